@@ -1,0 +1,1 @@
+"""Edge agent: one smart thermostat — the law, and (later) its Zenoh networking."""

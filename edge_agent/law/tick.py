@@ -1,0 +1,357 @@
+"""One control tick of a TCL's law — the single definition run by every host.
+
+A *tick* is the control period ``h = m · dt``: at its start the comfort guard and the phase
+lock are evaluated (and, outside this module, the consensus frequency is updated); then the
+switch is sampled ``m`` times, every ``dt`` seconds, and the temperature is advanced exactly
+(eq. (1)) with the switch held between samples. Within the tick the phase is
+``θ_j = θ + j · (ω dt)`` — written exactly like this in the agent and in the C++ core, so the
+three hosts produce the same switching sequence (golden vectors in ``tests/golden``).
+
+Two implementations of the same tick:
+
+* :func:`da_tick` / :func:`hysteresis_tick` step sample by sample (the reference, used by the
+  agent and the golden vectors);
+* :func:`da_tick_events` / :func:`hysteresis_tick_events` jump straight to each TCL's switching
+  sample — analytic for eq. (11), where the phase is linear within a tick — and return the
+  aggregate power directly. They cost O(N) per tick instead of O(m N); the population simulator
+  uses them, and tests prove them equal to the reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .comfort import GUARD_FREE, apply_guard, guard_update
+from .switching import TWO_PI, duty_bias, kuramoto_rate, locked_phase_rate, phase_switch, slot_phase
+from .thermal import deadband, equilibrium_temperature, step_decay
+
+PHASE_MODES = ("locked", "absolute")
+
+
+@dataclass
+class TCLParams:
+    """Static parameters of N TCLs (arrays of shape ``(N,)``).
+
+    Attributes: power ``P`` (kW), ``R`` (°C/kW), ``C`` (kWh/°C), ambient ``Ta``, set point
+    ``Ts`` and deadband ``delta`` (°C), duty cycle ``d`` and natural frequency ``f_nat`` (Hz).
+    """
+
+    P: NDArray[np.float64]
+    R: NDArray[np.float64]
+    C: NDArray[np.float64]
+    Ta: NDArray[np.float64]
+    Ts: NDArray[np.float64]
+    delta: NDArray[np.float64]
+    d: NDArray[np.float64]
+    f_nat: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        arrs = np.broadcast_arrays(*(np.asarray(getattr(self, k), dtype=float) for k in
+                                     ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat")))
+        for k, a in zip(("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat"), arrs):
+            setattr(self, k, np.ascontiguousarray(a, dtype=float))
+        self.Tmin, self.Tmax = deadband(self.Ts, self.delta)
+        self.s0 = duty_bias(self.d)
+        self.Teq_on = equilibrium_temperature(1, self.Ta, self.P, self.R)
+
+    @property
+    def n(self) -> int:
+        return int(self.P.size)
+
+
+@dataclass
+class LawConfig:
+    """How the law is run.
+
+    Attributes
+    ----------
+    dt : float
+        Sampling step of the switch and the temperature, s.
+    samples_per_tick : int
+        ``m``; the control tick is ``h = m dt``.
+    phase_mode : str
+        ``"locked"`` (continuous phase, rate-limited lock onto the eq. (11) slot) or
+        ``"absolute"`` (eq. (11) as written, phase jumps included).
+    lock_gain : float
+        κ, 1/s (``κ h ≤ 1``).
+    max_rate_dev : float
+        ρ, largest relative deviation of the phase rate from ``2π f`` (< 1).
+    guard : bool
+        Comfort guard on/off.
+    guard_margin : float
+        °C beyond the deadband before the guard acts.
+    """
+
+    dt: float = 1.0
+    samples_per_tick: int = 10
+    phase_mode: str = "locked"
+    lock_gain: float = 0.01
+    max_rate_dev: float = 0.2
+    guard: bool = True
+    guard_margin: float = 0.5
+
+    @property
+    def h(self) -> float:
+        return self.dt * self.samples_per_tick
+
+    def validate(self) -> None:
+        if not (self.dt > 0 and np.isfinite(self.dt)):
+            raise ValueError(f"dt must be positive, got {self.dt}")
+        if int(self.samples_per_tick) != self.samples_per_tick or self.samples_per_tick < 1:
+            raise ValueError(f"samples_per_tick must be a positive integer, got {self.samples_per_tick}")
+        if self.phase_mode not in PHASE_MODES:
+            raise ValueError(f"phase_mode must be one of {PHASE_MODES}, got {self.phase_mode!r}")
+        if not (0 <= self.lock_gain * self.h <= 1):
+            raise ValueError(f"lock_gain*h must lie in [0, 1] (got {self.lock_gain * self.h:g})")
+        if not (0 <= self.max_rate_dev < 1):
+            raise ValueError(f"max_rate_dev must lie in [0, 1), got {self.max_rate_dev}")
+        if not self.guard_margin >= 0:
+            raise ValueError(f"guard_margin must be >= 0, got {self.guard_margin}")
+
+
+@dataclass
+class TCLState:
+    """Dynamic state of N TCLs: temperature ``T`` (°C), switch ``s``, phase ``theta`` (rad,
+    in [0, 2π)), consensus frequency ``f`` (Hz), guard state and override counts."""
+
+    T: NDArray[np.float64]
+    s: NDArray[np.int8]
+    theta: NDArray[np.float64]
+    f: NDArray[np.float64]
+    guard: NDArray[np.int8] = field(default=None)  # type: ignore[assignment]
+    overrides: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.T).size
+        self.T = np.array(self.T, dtype=float).reshape(n)
+        self.s = np.array(self.s, dtype=np.int8).reshape(n)
+        self.theta = np.array(self.theta, dtype=float).reshape(n)
+        self.f = np.array(self.f, dtype=float).reshape(n)
+        if self.guard is None:
+            self.guard = np.zeros(n, dtype=np.int8)
+        if self.overrides is None:
+            self.overrides = np.zeros(n, dtype=np.int64)
+
+    def copy(self) -> "TCLState":
+        return TCLState(self.T.copy(), self.s.copy(), self.theta.copy(), self.f.copy(),
+                        self.guard.copy(), self.overrides.copy())
+
+
+def _tick_start(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float,
+                cfg: LawConfig) -> NDArray[np.float64]:
+    """Guard update and phase-rate choice at the start of a tick; returns ``ω dt`` (rad)."""
+    if cfg.guard:
+        st.guard, engaged = guard_update(st.T, st.guard, p.Tmin, p.Tmax, cfg.guard_margin)
+        st.overrides += engaged
+    else:
+        st.guard[:] = GUARD_FREE
+    if cfg.phase_mode == "absolute":
+        st.theta = slot_phase(st.f, t, k, alpha) % TWO_PI
+        omega = TWO_PI * st.f
+    else:
+        omega = locked_phase_rate(st.theta, st.f, t, k, alpha, cfg.lock_gain, cfg.max_rate_dev)
+    return omega * cfg.dt
+
+
+def da_tick(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg: LawConfig,
+            decay: NDArray[np.float64] | None = None) -> NDArray[np.int8]:
+    """Reference tick of the distributed-averaging law, eq. (11), sample by sample.
+
+    Parameters
+    ----------
+    p, st : TCLParams, TCLState
+        Parameters and state (``st`` is updated in place; ``st.f`` is the consensus frequency
+        for this tick, set by the caller from eq. (10) or the gossip layer).
+    t : float
+        Fleet clock at the start of the tick, s.
+    k : array_like of int
+        Phase slots; ``alpha`` the phase separation, rad.
+    cfg : LawConfig
+    decay : array, optional
+        ``exp(-dt/tau)`` (precomputed by callers that tick repeatedly).
+
+    Returns
+    -------
+    numpy.ndarray of int8, shape ``(m, N)``
+        Switch state at each sample of the tick.
+    """
+    if decay is None:
+        decay = step_decay(cfg.dt, p.R, p.C)
+    inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
+    m = cfg.samples_per_tick
+    out = np.empty((m, p.n), dtype=np.int8)
+    T = st.T
+    for j in range(m):
+        s = apply_guard(phase_switch(st.theta + j * inc, p.s0), st.guard)
+        out[j] = s
+        Teq = np.where(s == 1, p.Teq_on, p.Ta)
+        T = Teq + (T - Teq) * decay
+    st.T = T
+    st.s = out[-1].copy()
+    st.theta = (st.theta + m * inc) % TWO_PI
+    return out
+
+
+def _on_arc_coordinate(theta: NDArray, d: NDArray) -> NDArray:
+    """Phase measured from the start of the ON arc ``π/2 − π d``, in [0, 2π)."""
+    return (theta - (0.5 * np.pi - np.pi * d)) % TWO_PI
+
+
+def _two_segment_temperature(T, s_a, s_b, j, m, p: TCLParams, log_decay):
+    """Exact temperature after ``j`` samples at ``s_a`` then ``m − j`` at ``s_b``."""
+    Ta_ = np.where(s_a == 1, p.Teq_on, p.Ta)
+    Tb_ = np.where(s_b == 1, p.Teq_on, p.Ta)
+    mid = Ta_ + (T - Ta_) * np.exp(j * log_decay)
+    return Tb_ + (mid - Tb_) * np.exp((m - j) * log_decay)
+
+
+def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg: LawConfig,
+                   log_decay: NDArray[np.float64], decay_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Event-driven tick of the DA law: same result as :func:`da_tick`, O(N) work.
+
+    Within a tick the phase is linear, so each TCL's next switching sample is found in closed
+    form (then confirmed by evaluating eq. (11) at that sample and the one before, which makes
+    the result equal to the reference's sample-by-sample evaluation, rounding included).
+    Requires at most one switch per TCL per tick: ``h (1 + ρ) f < min(d, 1 − d)``.
+
+    Parameters
+    ----------
+    log_decay : array
+        ``-dt / tau`` per TCL.
+    decay_m : array
+        ``exp(-m dt / tau)`` per TCL.
+
+    Returns
+    -------
+    numpy.ndarray, shape ``(m,)``
+        Aggregate power at each sample of the tick, kW (eq. (2) with η = 1).
+    """
+    inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
+    m = cfg.samples_per_tick
+    s_first = apply_guard(phase_switch(st.theta, p.s0), st.guard)
+    free = st.guard == GUARD_FREE
+    phi = _on_arc_coordinate(st.theta, p.d)
+    on = s_first == 1
+    # samples until the phase leaves the ON arc / reaches its start again
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist = np.where(on, TWO_PI * p.d - phi, TWO_PI - phi)
+        jstar = np.where(on, np.floor(dist / inc) + 1, np.ceil(dist / inc))
+    jstar = np.where(free, np.clip(jstar, 1, m + 1), m + 1).astype(np.int64)
+    cand = np.nonzero(jstar <= m)[0]
+    if cand.size:
+        # confirm against the exact sample-wise definition (at most one sample off from rounding)
+        jc = jstar[cand]
+        th, inc_c, s0c, sf = st.theta[cand], inc[cand], p.s0[cand], s_first[cand]
+        before = phase_switch(th + (jc - 1) * inc_c, s0c)
+        at = phase_switch(th + jc * inc_c, s0c)
+        jc = np.where(before != sf, jc - 1, np.where(at == sf, jc + 1, jc))
+        jstar[cand] = jc
+    change = np.nonzero((jstar >= 1) & (jstar < m))[0]
+    power = np.full(m, float(p.P @ s_first))
+    s_last = s_first.copy()
+    if change.size:
+        s_last[change] = 1 - s_first[change]
+        delta_p = np.bincount(jstar[change], weights=p.P[change] * (s_last[change] - s_first[change]),
+                              minlength=m)[:m]
+        power += np.cumsum(delta_p)
+    # temperature: one exact segment for most TCLs, two for those that switched
+    Teq = np.where(s_first == 1, p.Teq_on, p.Ta)
+    T = Teq + (st.T - Teq) * decay_m
+    if change.size:
+        T[change] = _two_segment_temperature(st.T[change], s_first[change], s_last[change],
+                                             jstar[change], m, _Sub(p, change), log_decay[change])
+    st.T = T
+    st.s = s_last
+    st.theta = (st.theta + m * inc) % TWO_PI
+    return power
+
+
+class _Sub:
+    """Row subset of TCLParams for the fields the temperature update needs."""
+
+    def __init__(self, p: TCLParams, idx: NDArray) -> None:
+        self.Teq_on = p.Teq_on[idx]
+        self.Ta = p.Ta[idx]
+
+
+def hysteresis_tick(p: TCLParams, st: TCLState, cfg: LawConfig,
+                    decay: NDArray[np.float64] | None = None) -> NDArray[np.int8]:
+    """Reference tick of the plain thermostat, eq. (1), sample by sample.
+
+    At each sample the thermostat reads the temperature, sets the switch, and the temperature
+    advances one ``dt`` with that switch. Returns the switch states, shape ``(m, N)``.
+    """
+    if decay is None:
+        decay = step_decay(cfg.dt, p.R, p.C)
+    m = cfg.samples_per_tick
+    out = np.empty((m, p.n), dtype=np.int8)
+    T, s = st.T, st.s
+    for j in range(m):
+        s = np.where(T > p.Tmax, 1, np.where(T < p.Tmin, 0, s)).astype(np.int8)
+        out[j] = s
+        Teq = np.where(s == 1, p.Teq_on, p.Ta)
+        T = Teq + (T - Teq) * decay
+    st.T, st.s = T, s
+    return out
+
+
+def hysteresis_tick_events(p: TCLParams, st: TCLState, cfg: LawConfig, log_decay: NDArray[np.float64],
+                           decay_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Event-driven tick of the thermostat: the threshold crossing sample in closed form.
+
+    With the switch held, ``T_j = T_eq + (T_0 − T_eq) e^{j·log_decay}`` crosses the threshold at
+    ``j = ln((thr − T_eq)/(T_0 − T_eq)) / log_decay``. Rounding can move a crossing by one
+    sample against the reference stepping (never more), which tests bound. Requires at most one
+    switch per tick (``h`` shorter than every ON and OFF time). Returns aggregate power, shape
+    ``(m,)``.
+    """
+    m = cfg.samples_per_tick
+    s_first = np.where(st.T > p.Tmax, 1, np.where(st.T < p.Tmin, 0, st.s)).astype(np.int8)
+    Teq = np.where(s_first == 1, p.Teq_on, p.Ta)
+    thr = np.where(s_first == 1, p.Tmin, p.Tmax)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (thr - Teq) / (st.T - Teq)
+        jcross = np.where(x > 0, np.log(np.where(x > 0, x, 1.0)) / log_decay, np.inf)
+    # the sample after the crossing is the first one that reads beyond the threshold
+    jstar = np.floor(jcross) + 1
+    jstar = np.where(np.isfinite(jstar), np.clip(jstar, 1, m + 1), m + 1).astype(np.int64)
+    change = np.nonzero(jstar < m)[0]
+    power = np.full(m, float(p.P @ s_first))
+    s_last = s_first.copy()
+    if change.size:
+        s_last[change] = 1 - s_first[change]
+        delta_p = np.bincount(jstar[change], weights=p.P[change] * (s_last[change] - s_first[change]),
+                              minlength=m)[:m]
+        power += np.cumsum(delta_p)
+    T = Teq + (st.T - Teq) * decay_m
+    if change.size:
+        T[change] = _two_segment_temperature(st.T[change], s_first[change], s_last[change],
+                                             jstar[change], m, _Sub(p, change), log_decay[change])
+    st.T, st.s = T, s_last
+    return power
+
+
+def kuramoto_tick(p: TCLParams, st: TCLState, omega: NDArray[np.float64], K: float, alpha: float,
+                  cfg: LawConfig, decay: NDArray[np.float64] | None = None) -> NDArray[np.int8]:
+    """Tick of the Boolean phase-oscillator baseline, eq. (4)–(6).
+
+    The coupling is discontinuous (Heaviside), so it is integrated by forward Euler at the
+    sample step ``dt`` — as in the original model; ``dt`` must be small against ``1/ω``.
+    ``st.theta`` holds φ. Returns switch states, shape ``(m, N)``.
+    """
+    if decay is None:
+        decay = step_decay(cfg.dt, p.R, p.C)
+    m = cfg.samples_per_tick
+    out = np.empty((m, p.n), dtype=np.int8)
+    T, phi = st.T, st.theta
+    for j in range(m):
+        s = phase_switch(phi, p.s0)
+        out[j] = s
+        Teq = np.where(s == 1, p.Teq_on, p.Ta)
+        T = Teq + (T - Teq) * decay
+        phi = (phi + cfg.dt * kuramoto_rate(phi, omega, K, alpha)) % TWO_PI
+    st.T, st.theta, st.s = T, phi, out[-1].copy()
+    return out

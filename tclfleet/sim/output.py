@@ -1,0 +1,140 @@
+"""Writing a simulation's run folder: metrics.json, CSV time series and PNG plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tclfleet.runfolder import atomic_dir, write_json
+
+from .population import SimResult
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_power(res: SimResult, path: Path, title: str | None = None) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
+    t_h = res.t / 3600.0
+    ax.plot(t_h, res.p_agg, lw=0.6, color="tab:blue", label=r"$P_{agg}$")
+    ax.axhline(res.metrics["p_target_kW"], color="k", ls="--", lw=0.8, label=r"$\Sigma P_i d_i$")
+    ax.axvline(res.scenario.steady_after / 3600.0, color="tab:gray", ls=":", lw=0.8, label="steady window")
+    ax.set_xlabel("time [h]")
+    ax.set_ylabel("aggregate power [kW]")
+    m = res.metrics
+    ax.set_title(title or f"{res.scenario.name}: N={m['n']}, law={m['law']}, mean {m['p_mean_kW']:.2f} kW, "
+                          f"±{m['fluctuation_pct']:.2f} %")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_sample(res: SimResult, path: Path) -> None:
+    """Temperatures of the sampled TCLs and their phase portrait (T, dT/dt), eq. (1)."""
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8), dpi=110)
+    t_h = res.out_t / 3600.0
+    for j in range(res.sample_T.shape[1]):
+        a1.plot(t_h, res.sample_T[:, j], lw=0.6)
+        dT = np.gradient(res.sample_T[:, j], res.out_t)
+        a2.plot(res.sample_T[:, j], dT * 60, lw=0.5)
+    p = res.params
+    for a in (a1,):
+        a.axhline(p.Tmin.mean(), color="k", ls="--", lw=0.7)
+        a.axhline(p.Tmax.mean(), color="k", ls="--", lw=0.7)
+    a1.set_xlabel("time [h]")
+    a1.set_ylabel("temperature [°C]")
+    a1.set_title(f"temperature of {res.sample_T.shape[1]} sampled TCLs")
+    a2.set_xlabel("temperature [°C]")
+    a2.set_ylabel("dT/dt [°C/min]")
+    a2.set_title("phase portrait")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_frequency(res: SimResult, path: Path) -> None:
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6), dpi=110)
+    t_h = res.out_t / 3600.0
+    fs = res.f_stats
+    a1.fill_between(t_h, fs[:, 2] * 1e3, fs[:, 3] * 1e3, alpha=0.3, label="min–max")
+    a1.plot(t_h, fs[:, 0] * 1e3, color="k", lw=0.8, label="mean")
+    for j in range(min(10, res.sample_f.shape[1])):
+        a1.plot(t_h, res.sample_f[:, j] * 1e3, lw=0.5)
+    a1.set_xlabel("time [h]")
+    a1.set_ylabel("switching frequency [mHz]")
+    a1.set_title("frequency consensus, eq. (10)")
+    a1.legend(fontsize=8)
+    a2.plot(t_h, fs[:, 4], color="tab:red", lw=0.8)
+    a2.set_ylim(0, 1.05)
+    a2.set_xlabel("time [h]")
+    a2.set_ylabel("order parameter r")
+    a2.set_title("phase synchrony (1 = in phase)")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_run(res: SimResult, out: str | Path, overwrite: bool = False) -> Path:
+    """Write the run folder atomically; returns its path."""
+    out = Path(out)
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        write_json(tmp / "metrics.json", res.metrics)
+        step = res.scenario.dt
+        np.savetxt(tmp / "power.csv", np.column_stack([res.t, res.p_agg, res.alpha]), delimiter=",",
+                   header="t_s,p_agg_kW,alpha_rad", comments="", fmt=["%.6g", "%.6f", "%.9g"])
+        np.savetxt(tmp / "frequency.csv", np.column_stack([res.out_t, res.f_stats]), delimiter=",",
+                   header="t_s,f_mean_Hz,f_std_Hz,f_min_Hz,f_max_Hz,order_parameter", comments="", fmt="%.10g")
+        if res.sample_T.shape[1]:
+            rows = []
+            for j, i in enumerate(res.sample_ids):
+                rows.append(np.column_stack([res.out_t, np.full(res.out_t.size, i), res.sample_T[:, j],
+                                             res.sample_s[:, j], res.sample_theta[:, j], res.sample_f[:, j]]))
+            np.savetxt(tmp / "tcl_sample.csv", np.vstack(rows), delimiter=",", header="t_s,tcl,T_C,s,theta_rad,f_Hz",
+                       comments="", fmt=["%.6g", "%d", "%.5f", "%d", "%.6f", "%.10g"])
+            plot_sample(res, tmp / "temperatures.png")
+        plot_power(res, tmp / "power.png")
+        if res.scenario.law == "da":
+            plot_frequency(res, tmp / "frequency.png")
+        (tmp / "scenario.toml").write_text(_toml_dump(res.scenario.source))
+        del step
+    return out
+
+
+def _toml_dump(d: dict) -> str:
+    """Minimal TOML writer for scenario tables (numbers, strings, bools, lists, nested tables)."""
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + "}"
+        raise TypeError(type(v))
+
+    lines = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,218 @@
+"""Population simulator: N TCLs under one law, ticked on the shared fleet clock.
+
+Per control tick (``h = m dt``): the consensus frequency advances by eq. (10) (exact on the
+complete graph, backward Euler on sparse graphs), the control schedule sets α / consensus /
+phase lock, and the tick law of :mod:`edge_agent.law.tick` advances every TCL — event-driven by
+default, sample by sample with ``time.engine = "stepped"``. Aggregate power is kept at every
+sample ``dt``; temperatures, phases and frequencies of a sample of TCLs at ``output_every``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from edge_agent import topology
+from edge_agent.law import (ComfortAccumulator, ImplicitConsensus, LawConfig, TCLParams, TCLState,
+                            complete_graph_step, da_tick, da_tick_events, hysteresis_tick,
+                            hysteresis_tick_events, kuramoto_tick, laplacian, natural_cycle,
+                            order_parameter, rc_from_cycle, step_decay, time_constant)
+from tclfleet import metrics as M
+
+from .scenario import Scenario, ScenarioError
+
+
+@dataclass
+class SimResult:
+    """Everything a run produced (arrays are numpy)."""
+
+    scenario: Scenario
+    t: np.ndarray                 # sample times, s
+    p_agg: np.ndarray             # aggregate power per sample, kW
+    alpha: np.ndarray             # α in force per sample, rad
+    tick_t: np.ndarray            # tick start times, s
+    f_stats: np.ndarray           # per output row: mean, std, min, max of f (Hz), order parameter
+    out_t: np.ndarray             # output times, s
+    sample_ids: np.ndarray
+    sample_T: np.ndarray          # (n_out, n_sample) °C
+    sample_s: np.ndarray
+    sample_theta: np.ndarray
+    sample_f: np.ndarray
+    params: TCLParams
+    comfort: dict[str, float]
+    overrides: int
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
+    """Draw per-TCL parameters; derive (R, C) from (f, d) or (f, d) from (R, C), eq. (1)."""
+    n = sc.n
+    P = sc.params["P"].sample(rng, n)
+    Ts = sc.params["Ts"].sample(rng, n)
+    delta = sc.params["delta"].sample(rng, n)
+    Ta = sc.params["Ta"].sample(rng, n)
+    if "R" in sc.params:
+        R = sc.params["R"].sample(rng, n)
+        C = sc.params["C"].sample(rng, n)
+        try:
+            f, d = natural_cycle(R, C, P, Ta, Ts, delta)
+        except ValueError as e:
+            raise ScenarioError("fleet.R", sc.source.get("fleet", {}).get("R"), str(e)) from None
+    else:
+        f = sc.params["f"].sample(rng, n)
+        d = sc.params["d"].sample(rng, n)
+        R, C = rc_from_cycle(f, d, P, Ta, Ts, delta)
+    return TCLParams(P=P, R=R, C=C, Ta=Ta, Ts=Ts, delta=delta, d=d, f_nat=f)
+
+
+def law_config(sc: Scenario) -> LawConfig:
+    cfg = LawConfig(dt=sc.dt, samples_per_tick=sc.samples_per_tick, phase_mode=sc.phase_mode,
+                    lock_gain=sc.lock_gain, max_rate_dev=sc.max_rate_dev, guard=sc.guard,
+                    guard_margin=sc.guard_margin)
+    cfg.validate()
+    return cfg
+
+
+def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
+    """The event engine needs at most one switch per TCL per tick; else fall back to stepping."""
+    if sc.engine != "events" or sc.law == "kuramoto":
+        return "stepped"
+    if sc.law == "da":
+        shortest = np.min(np.minimum(p.d, 1 - p.d) / (p.f_nat.max() * (1 + cfg.max_rate_dev)))
+    else:
+        shortest = np.min(np.minimum(p.d, 1 - p.d) / p.f_nat)
+    return "events" if cfg.h < 0.9 * shortest else "stepped"
+
+
+def simulate(sc: Scenario, progress: bool = True) -> SimResult:
+    """Run a scenario and return its :class:`SimResult` (no files written)."""
+    rng = np.random.default_rng(sc.seed)
+    p = build_fleet(sc, rng)
+    cfg = law_config(sc)
+    n, m, h = sc.n, cfg.samples_per_tick, cfg.h
+    n_ticks = int(round(sc.duration / h))
+    T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
+    theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
+    st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
+    slots = rng.permutation(n) if sc.slots == "random" else np.arange(n)
+    omega = None
+    if sc.law == "kuramoto":
+        omega = sc.omega.sample(rng, n)  # type: ignore[union-attr]
+
+    implicit = None
+    if sc.law == "da" and sc.topology != "complete" and sc.W > 0:
+        edges = topology.make(sc.topology, n, seed=sc.seed, k=int(sc.topo_opts["k"]),
+                              chords=int(sc.topo_opts["chords"]), p=sc.topo_opts["p"])
+        implicit = ImplicitConsensus(laplacian(n, edges), sc.W, h)
+
+    engine = _check_event_engine(sc, p, cfg)
+    decay = step_decay(cfg.dt, p.R, p.C)
+    log_decay = -cfg.dt / time_constant(p.R, p.C)
+    decay_m = np.exp(m * log_decay)
+
+    out_every = int(round(sc.output_every / h))
+    n_out = n_ticks // out_every + 1
+    ns = sc.sample_tcls
+    sample_ids = np.sort(rng.choice(n, ns, replace=False)) if ns else np.zeros(0, dtype=int)
+    p_agg = np.empty(n_ticks * m)
+    alpha_s = np.empty(n_ticks * m)
+    out_t = np.empty(n_out)
+    f_stats = np.empty((n_out, 5))
+    sT, sS, sTh, sF = (np.empty((n_out, ns)) for _ in range(4))
+    comfort = ComfortAccumulator(n)
+
+    def record(row: int, t: float) -> None:
+        out_t[row] = t
+        f_stats[row] = (st.f.mean(), st.f.std(), st.f.min(), st.f.max(), order_parameter(st.theta))
+        sT[row], sS[row], sTh[row], sF[row] = (st.T[sample_ids], st.s[sample_ids],
+                                               st.theta[sample_ids], st.f[sample_ids])
+
+    sched = sc.schedule
+    si = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_ticks, desc=f"simulate {sc.name}", unit="tick", mininterval=0.5,
+                   disable=None, leave=False)
+    row = 0
+    for tick in range(n_ticks):
+        t = tick * h
+        while si + 1 < len(sched) and sched[si + 1].t <= t + 1e-9:
+            si += 1
+        phase = sched[si]
+        comfort.add(st.T, p.Tmin, p.Tmax, h)
+        if tick % out_every == 0:
+            record(row, t)
+            row += 1
+        sl = slice(tick * m, (tick + 1) * m)
+        alpha_s[sl] = phase.alpha
+        if sc.law == "da":
+            if not phase.consensus:
+                st.f = p.f_nat.copy()
+            elif sc.W > 0:
+                st.f = complete_graph_step(st.f, sc.W, h) if implicit is None else implicit.step(st.f)
+            lock = phase.lock
+            cfg_t = cfg if lock else _free(cfg)
+            if engine == "events":
+                p_agg[sl] = da_tick_events(p, st, t, slots, phase.alpha, cfg_t, log_decay, decay_m)
+            else:
+                p_agg[sl] = da_tick(p, st, t, slots, phase.alpha, cfg_t, decay).astype(float) @ p.P
+        elif sc.law == "hysteresis":
+            if engine == "events":
+                p_agg[sl] = hysteresis_tick_events(p, st, cfg, log_decay, decay_m)
+            else:
+                p_agg[sl] = hysteresis_tick(p, st, cfg, decay).astype(float) @ p.P
+        else:
+            p_agg[sl] = kuramoto_tick(p, st, omega, sc.K, phase.alpha, cfg, decay).astype(float) @ p.P
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    if row < n_out:
+        record(row, n_ticks * h)
+        row += 1
+    res = SimResult(scenario=sc, t=np.arange(n_ticks * m) * cfg.dt, p_agg=p_agg, alpha=alpha_s,
+                    tick_t=np.arange(n_ticks) * h, f_stats=f_stats[:row], out_t=out_t[:row],
+                    sample_ids=sample_ids, sample_T=sT[:row], sample_s=sS[:row], sample_theta=sTh[:row],
+                    sample_f=sF[:row], params=p, comfort=comfort.summary(), overrides=int(st.overrides.sum()))
+    res.metrics = summarise(res, engine)
+    return res
+
+
+def _free(cfg: LawConfig) -> LawConfig:
+    """The law with the phase lock off: each TCL free-runs at its own frequency."""
+    return LawConfig(dt=cfg.dt, samples_per_tick=cfg.samples_per_tick, phase_mode="locked", lock_gain=0.0,
+                     max_rate_dev=cfg.max_rate_dev, guard=cfg.guard, guard_margin=cfg.guard_margin)
+
+
+def summarise(res: SimResult, engine: str) -> dict[str, Any]:
+    """Metrics of a run: steady-state mean/RMS power and fluctuation, eq. (12) RMSE, comfort."""
+    sc, p = res.scenario, res.params
+    steady = res.t >= sc.steady_after
+    ps = res.p_agg[steady]
+    target = float(p.P @ p.d)  # Σ P d: the mean an ideal fleet draws whatever α is
+    last = res.f_stats[-1]
+    return {
+        "scenario": sc.name,
+        "n": sc.n,
+        "law": sc.law,
+        "engine": engine,
+        "seed": sc.seed,
+        "p_mean_kW": float(ps.mean()),
+        "p_rms_kW": M.rms(ps),
+        "p_target_kW": target,
+        "fluctuation_pct": M.fluctuation_pct(ps),
+        "std_pct": float(ps.std() / ps.mean() * 100),
+        "rmse_pct_total": M.rmse_pct(np.full(res.p_agg.size, target), res.p_agg, target),
+        "rmse_pct_steady": M.rmse_pct(np.full(ps.size, target), ps, target),
+        "relative_error_pct_steady": M.relative_error_pct(np.full(ps.size, target), ps),
+        "f_mean_Hz": float(last[0]),
+        "f_spread_rel": float((last[3] - last[2]) / last[0]),
+        "order_parameter_final": float(last[4]),
+        "comfort": res.comfort,
+        "guard_overrides": res.overrides,
+        "steady_after_s": sc.steady_after,
+        "duration_s": sc.duration,
+    }

@@ -13,6 +13,7 @@ import sys
 # (module, ...) each providing register(subparsers) -> None; order is the --help order
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
+    "coordinator.cli",         # keys, dnn, loadfollow, report
 ]
 
 

@@ -1,0 +1,212 @@
+// Host unit tests of firmware/lib/tclcore (built with g++ and run by tests/firmware and by
+// `pio test -e native`). Exit code 0 when every check passes; each failure is printed.
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "tclcore.h"
+#include "tclproto.h"
+
+static int failures = 0, checks = 0;
+#define CHECK(cond)                                                        \
+    do {                                                                   \
+        checks++;                                                          \
+        if (!(cond)) {                                                     \
+            failures++;                                                    \
+            printf("FAIL %s:%d: %s\n", __FILE__, __LINE__, #cond);         \
+        }                                                                  \
+    } while (0)
+#define NEAR(a, b, tol) CHECK(fabs((double)(a) - (double)(b)) <= (tol))
+
+using namespace tcl;
+
+static void test_angles() {
+    NEAR(wrap_angle(0), 0, 1e-6);
+    NEAR(wrap_angle(3 * PI / 2), -PI / 2, 1e-5);
+    NEAR(wrap_angle(-3 * PI / 2), PI / 2, 1e-5);
+    for (int i = -200; i <= 200; i++) {
+        real x = (real)i * (real)0.37;
+        real w = wrap_angle(x);
+        CHECK(w >= -PI && w < PI);
+        real r = fmod_floor(x, TWO_PI);
+        CHECK(r >= 0 && r < TWO_PI);
+        NEAR(sin(w), sin(x), 1e-4);
+    }
+}
+
+static void test_switching() {
+    // ON fraction of Θ[sin θ − s0] over a uniform phase grid equals d
+    const real ds[] = {(real)0.1, (real)0.422, (real)0.5, (real)0.75};
+    for (unsigned q = 0; q < sizeof(ds) / sizeof(ds[0]); q++) {
+        real s0 = duty_bias(ds[q]);
+        NEAR(s0, cos(PI * ds[q]), 1e-6);
+        long on = 0, N = 100000;
+        for (long i = 0; i < N; i++) on += phase_switch(TWO_PI * (real)i / (real)N, s0);
+        NEAR((double)on / N, ds[q], 1e-3);
+    }
+    CHECK(phase_switch(PI / 2, duty_bias((real)0.3)) == 1);
+    CHECK(phase_switch(3 * PI / 2, duty_bias((real)0.3)) == 0);
+    // the lock: rate clipped to ±ρ 2πf, zero correction on the slot
+    NEAR(locked_phase_rate(0, 1, 0, 0, 0, 4, (real)0.5), TWO_PI, 1e-5);
+    NEAR(locked_phase_rate(0, 1, 0, 1, PI / 2, 100, (real)0.5), TWO_PI * 1.5, 1e-4);
+    NEAR(locked_phase_rate(PI / 2, 1, 0, 0, 0, 100, (real)0.5), TWO_PI * 0.5, 1e-4);
+    NEAR(locked_phase_rate(0, 1, 0, 1, (real)0.1, 2, (real)0.5), TWO_PI + (real)0.2, 1e-5);
+}
+
+static void test_thermal() {
+    // exact exponential: two half steps equal one full step; ON drives towards Ta − P R
+    Params p;
+    make_params(p, (real)1.66, (real)2.0, (real)0.5, 32, 27, 3, (real)0.45, (real)0.003, 0, 1);
+    NEAR(p.Tmin, 25.5, 1e-6);
+    NEAR(p.Tmax, 28.5, 1e-6);
+    NEAR(p.Teq_on, 32 - 1.66 * 2.0, 1e-4);
+    NEAR(p.decay, exp(-1.0 / 3600.0), 1e-7);
+    NEAR(time_constant(2, (real)0.5), 3600, 1e-3);
+    // guard: engages beyond the margin, holds until back inside the band, counts once
+    State st;
+    init_state(st, 29.2, 0, (real)0.003);
+    CHECK(guard_update(st, p, (real)0.5) == 1);
+    CHECK(st.guard == GUARD_FORCE_ON);
+    st.T = (real)28.9;
+    CHECK(guard_update(st, p, (real)0.5) == 0);
+    CHECK(st.guard == GUARD_FORCE_ON);
+    st.T = (real)28.4;
+    guard_update(st, p, (real)0.5);
+    CHECK(st.guard == GUARD_FREE);
+    st.T = (real)24.9;
+    CHECK(guard_update(st, p, (real)0.5) == 1);
+    CHECK(st.guard == GUARD_FORCE_OFF);
+    CHECK(apply_guard(1, GUARD_FORCE_OFF) == 0);
+    CHECK(apply_guard(0, GUARD_FORCE_ON) == 1);
+    CHECK(apply_guard(1, GUARD_FREE) == 1);
+}
+
+static void test_tick() {
+    Config cfg;
+    cfg.dt = (real)0.01;
+    cfg.m = 5;
+    cfg.phase_mode = PHASE_LOCKED;
+    cfg.lock_gain = 4;
+    cfg.max_rate_dev = (real)0.5;
+    cfg.guard = 1;
+    cfg.guard_margin = (real)0.5;
+    Params p;
+    make_params(p, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.5, 1, 0, cfg.dt);
+    State st;
+    init_state(st, 24, 0, 1);
+    // on its slot at t=0 the phase advances at exactly 2π f
+    uint8_t s[TCL_MAX_SAMPLES];
+    real T0 = st.T;
+    uint16_t bits = da_tick_one(p, st, 0, 0, cfg, s);
+    NEAR(st.theta, TWO_PI * 1 * 0.05, 1e-5);
+    CHECK(bits == 0x1F);  // sin θ >= cos(π/2) = 0 on the first quarter period: all ON
+    for (int j = 0; j < 5; j++) CHECK(s[j] == 1);
+    CHECK(st.T < T0);     // cooling
+    // one sample per tick, a 1 Hz 50 % signal over many ticks: ON fraction 0.5
+    long on = 0, total = 0;
+    for (int q = 1; q < 2000; q++) {
+        da_tick_one(p, st, (real)q * cfg.h(), 0, cfg, s);
+        for (int j = 0; j < 5; j++) on += s[j];
+        total += 5;
+    }
+    NEAR((double)on / total, 0.5, 0.02);
+    // absolute mode puts the phase on the slot
+    cfg.phase_mode = PHASE_ABSOLUTE;
+    p.k = 1;
+    da_tick_one(p, st, (real)0.3, PI / 2, cfg, s);
+    NEAR(st.theta, fmod_floor(TWO_PI * 0.3 + PI / 2 + TWO_PI * 0.05, TWO_PI), 1e-4);
+}
+
+static void test_consensus() {
+    real f[4] = {1, 2, 3, 6};
+    complete_graph_step(f, 4, (real)0.5, (real)0.05);
+    real sum = f[0] + f[1] + f[2] + f[3];
+    NEAR(sum, 12, 1e-5);
+    NEAR(f[0], 3 + (1 - 3) * exp(-0.5 * 4 * 0.05), 1e-5);
+    for (int q = 0; q < 400; q++) complete_graph_step(f, 4, (real)0.5, (real)0.05);
+    for (int i = 0; i < 4; i++) NEAR(f[i], 3, 1e-5);
+}
+
+static void test_proto() {
+    using namespace tclp;
+    const uint8_t v[] = {'1', '2', '3', '4', '5', '6', '7', '8', '9'};
+    CHECK(crc16(v, 9) == 0x29B1);  // CRC-16/CCITT-FALSE check value
+    // COBS round trip, zeros everywhere
+    uint8_t in[40], enc[48], dec[48];
+    for (int trial = 0; trial < 200; trial++) {
+        uint8_t n = (uint8_t)(trial % 40);
+        for (uint8_t i = 0; i < n; i++) in[i] = (uint8_t)((trial * 7 + i * 13) % 5 == 0 ? 0 : (trial + i * 31) & 0xFF);
+        uint8_t e = cobs_encode(in, n, enc);
+        for (uint8_t i = 0; i < e; i++) CHECK(enc[i] != 0);
+        memcpy(dec, enc, e);
+        int16_t d = cobs_decode(dec, e);
+        CHECK(d == n);
+        CHECK(memcmp(dec, in, n) == 0);
+    }
+    const uint8_t bad1[] = {5, 1, 2};  // code runs past the end
+    memcpy(dec, bad1, 3);
+    CHECK(cobs_decode(dec, 3) == -1);
+    // frames through the reader
+    FrameReader r;
+    uint8_t wire[MAX_ENCODED + 1];
+    uint8_t pl[4] = {0, 1, 0, 2};
+    uint8_t w = build_frame(MSG_TICK, 7, pl, 4, wire);
+    uint8_t got = 0;
+    for (uint8_t i = 0; i < w; i++) got = r.push(wire[i]);
+    CHECK(got == HEADER + 4);
+    CHECK(r.buf[1] == MSG_TICK && r.buf[2] == 7 && memcmp(r.buf + 3, pl, 4) == 0);
+    CHECK(r.c.ok == 1 && r.c.frames == 1);
+    // corrupt one byte: CRC (or COBS) failure, never a frame
+    wire[2] ^= 0x40;
+    got = 0;
+    for (uint8_t i = 0; i < w; i++) got |= r.push(wire[i]);
+    CHECK(got == 0);
+    CHECK(r.c.bad_crc + r.c.bad_cobs == 1);
+    // a run of garbage longer than the buffer, then a good frame: one overflow, then recovery
+    for (int i = 0; i < 500; i++) r.push((uint8_t)(1 + i % 250));
+    r.push(0);
+    CHECK(r.c.bad_len == 1);
+    w = build_frame(MSG_PING, 9, 0, 0, wire);
+    got = 0;
+    for (uint8_t i = 0; i < w; i++) got = r.push(wire[i]);
+    CHECK(got == HEADER && r.buf[1] == MSG_PING && r.buf[2] == 9);
+    // empty delimiters are idle, not frames
+    uint32_t frames = r.c.frames;
+    r.push(0);
+    r.push(0);
+    CHECK(r.c.frames == frames);
+    // short frame (valid COBS, too short for header+CRC)
+    r.push(3);
+    r.push(1);
+    r.push(1);
+    r.push(0);
+    CHECK(r.c.bad_len == 2);
+    // wrong version
+    uint8_t body[8] = {2, MSG_PING, 1, 0, 0};
+    uint16_t crc = crc16(body, 3);
+    body[3] = (uint8_t)crc;
+    body[4] = (uint8_t)(crc >> 8);
+    w = cobs_encode(body, 5, wire);
+    wire[w++] = 0;
+    for (uint8_t i = 0; i < w; i++) r.push(wire[i]);
+    CHECK(r.c.bad_version == 1);
+    // fields
+    uint8_t b[4];
+    put_f32(b, (float)-1.5);
+    CHECK(get_f32(b) == (float)-1.5);
+    put_u32(b, 0xA1B2C3D4UL);
+    CHECK(b[0] == 0xD4 && get_u32(b) == 0xA1B2C3D4UL);
+    put_u16(b, 0xBEEF);
+    CHECK(get_u16(b) == 0xBEEF);
+}
+
+int main() {
+    test_angles();
+    test_switching();
+    test_thermal();
+    test_tick();
+    test_consensus();
+    test_proto();
+    printf("%d checks, %d failures (real = %s)\n", checks, failures, sizeof(real) == 4 ? "float" : "double");
+    return failures ? 1 : 0;
+}

@@ -1,0 +1,99 @@
+"""Golden vectors for the C++ core: write their inputs for the firmware drivers, read back the
+switch samples, and compare with the Python reference under the stated float32 tolerance.
+
+Tolerance (float32 on AVR, see firmware/README.md): a sample may differ from the reference only
+within ±1 sample of a reference switching edge of that TCL, and at most 0.5 % of all samples
+may differ.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MAX_MISMATCH_FRAC = 0.005
+EDGE_WINDOW = 1
+
+
+def load(path: str | Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def write_inputs(vec: dict) -> str:
+    """Inputs of a golden vector in the text format read by firmware/test/golden_host."""
+    c = vec["config"]
+    mode = {"locked": 0, "absolute": 1}[c["phase_mode"]]
+    lines = [f"{c['dt']!r} {c['samples_per_tick']} {mode} {c['lock_gain']!r} {c['max_rate_dev']!r} "
+             f"{int(bool(c['guard']))} {c['guard_margin']!r}",
+             f"{len(vec['tcls'])} {len(vec['ticks'])}"]
+    for p in vec["tcls"]:
+        lines.append(" ".join(repr(float(p[k])) for k in ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat"))
+                     + f" {int(p['k'])} {float(p['T0'])!r} {float(p['theta0'])!r}")
+    for tk in vec["ticks"]:
+        lines.append(" ".join(repr(float(x)) for x in [tk["t"], tk["alpha"], *tk["f"]]))
+    return "\n".join(lines) + "\n"
+
+
+def expected_samples(vec: dict) -> np.ndarray:
+    """Reference switch states, shape (ticks * m, N)."""
+    s = np.asarray(vec["expected"]["s"], dtype=np.int8)       # (ticks, N, m)
+    return s.transpose(0, 2, 1).reshape(-1, s.shape[1])
+
+
+def samples_from_masks(masks: list[list[int]], n: int) -> np.ndarray:
+    """Per-tick lists of per-sample bit masks (bit i = TCL i) → array (ticks * m, N)."""
+    flat = np.asarray([b for tick in masks for b in tick], dtype=np.int64)
+    return ((flat[:, None] >> np.arange(n)[None, :]) & 1).astype(np.int8)
+
+
+@dataclass
+class Comparison:
+    samples: int
+    mismatches: int
+    outside_edge_window: int
+    frac: float
+
+    @property
+    def ok(self) -> bool:
+        return self.outside_edge_window == 0 and self.frac <= MAX_MISMATCH_FRAC
+
+    def as_dict(self) -> dict:
+        return {"samples": self.samples, "mismatches": self.mismatches,
+                "outside_edge_window": self.outside_edge_window, "mismatch_frac": self.frac, "ok": self.ok}
+
+
+def compare(ref: np.ndarray, got: np.ndarray, window: int = EDGE_WINDOW) -> Comparison:
+    """Count mismatched samples and those farther than ``window`` samples from a reference edge."""
+    if ref.shape != got.shape:
+        raise ValueError(f"shape mismatch: reference {ref.shape}, firmware {got.shape}")
+    diff = ref != got
+    edge = np.zeros_like(diff)
+    change = np.zeros_like(diff)
+    change[1:] = ref[1:] != ref[:-1]                # an edge between sample j-1 and j
+    for sh in range(-window, window + 1):
+        # samples j-1 and j straddle an edge at j: mark j-1-window .. j+window
+        for base in (0, -1):
+            off = sh + base
+            if off >= 0:
+                edge[off:] |= change[:change.shape[0] - off]
+            else:
+                edge[:off] |= change[-off:]
+    outside = diff & ~edge
+    n = int(diff.size)
+    return Comparison(n, int(diff.sum()), int(outside.sum()), float(diff.sum()) / max(n, 1))
+
+
+def parse_host_output(text: str, n: int, m: int) -> tuple[np.ndarray, dict]:
+    """Parse the stdout of the golden_host driver."""
+    lines = text.strip().splitlines()
+    ticks = [ln for ln in lines if not ln[:1].isalpha()]
+    masks = [[int(ln[2 * j:2 * j + 2], 16) for j in range(m)] for ln in ticks]
+    final = {}
+    for ln in lines:
+        if ln[:1].isalpha():
+            key, *vals = ln.split()
+            final[key] = [float(v) for v in vals]
+    return samples_from_masks(masks, n), final

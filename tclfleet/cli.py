@@ -10,15 +10,13 @@ import argparse
 import importlib
 import sys
 
+from tclfleet.errors import UsageError  # noqa: F401  (re-exported: subcommands raise it)
+
 # (module, ...) each providing register(subparsers) -> None; order is the --help order
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
     "coordinator.cli",         # keys, dnn, loadfollow, report
 ]
-
-
-class UsageError(Exception):
-    """Bad command-line use or bad input file: printed, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

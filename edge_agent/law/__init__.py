@@ -6,11 +6,27 @@ in ``firmware/lib/tclcore``) the firmware.
 
 from .comfort import ComfortAccumulator, apply_guard, excursion, guard_update
 from .consensus import ImplicitConsensus, complete_graph_step, laplacian, spectral_gap
-from .switching import (duty_bias, hysteresis_switch, kuramoto_rate, locked_phase_rate, order_parameter,
-                        phase_switch, slot_phase, wrap_angle)
+from .switching import (
+                        duty_bias,
+                        hysteresis_switch,
+                        kuramoto_rate,
+                        locked_phase_rate,
+                        order_parameter,
+                        phase_switch,
+                        slot_phase,
+                        wrap_angle,
+)
 from .thermal import deadband, natural_cycle, rc_from_cycle, step_decay, temperature_step, time_constant
-from .tick import (LawConfig, TCLParams, TCLState, da_tick, da_tick_events, hysteresis_tick,
-                   hysteresis_tick_events, kuramoto_tick)
+from .tick import (
+                        LawConfig,
+                        TCLParams,
+                        TCLState,
+                        da_tick,
+                        da_tick_events,
+                        hysteresis_tick,
+                        hysteresis_tick_events,
+                        kuramoto_tick,
+)
 
 __all__ = [
     "ComfortAccumulator", "apply_guard", "excursion", "guard_update",

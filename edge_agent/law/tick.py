@@ -135,7 +135,7 @@ class TCLState:
         if self.overrides is None:
             self.overrides = np.zeros(n, dtype=np.int64)
 
-    def copy(self) -> "TCLState":
+    def copy(self) -> TCLState:
         return TCLState(self.T.copy(), self.s.copy(), self.theta.copy(), self.f.copy(),
                         self.guard.copy(), self.overrides.copy())
 

@@ -15,10 +15,25 @@ from typing import Any
 import numpy as np
 
 from edge_agent import topology
-from edge_agent.law import (ComfortAccumulator, ImplicitConsensus, LawConfig, TCLParams, TCLState,
-                            complete_graph_step, da_tick, da_tick_events, hysteresis_tick,
-                            hysteresis_tick_events, kuramoto_tick, laplacian, natural_cycle,
-                            order_parameter, rc_from_cycle, step_decay, time_constant)
+from edge_agent.law import (
+    ComfortAccumulator,
+    ImplicitConsensus,
+    LawConfig,
+    TCLParams,
+    TCLState,
+    complete_graph_step,
+    da_tick,
+    da_tick_events,
+    hysteresis_tick,
+    hysteresis_tick_events,
+    kuramoto_tick,
+    laplacian,
+    natural_cycle,
+    order_parameter,
+    rc_from_cycle,
+    step_decay,
+    time_constant,
+)
 from tclfleet import metrics as M
 
 from .scenario import Scenario, ScenarioError

@@ -1,0 +1,164 @@
+"""Distributed averaging of the switching frequency over lossy links — pure state machines.
+
+Two algorithms, both driven by the agent's gossip timer and fed by validated gossip frames:
+
+* :class:`RatioConsensus` — ratio consensus with **running sums** (C. N. Hadjicostis,
+  A. D. Domínguez-García, N. H. Vaidya, "Resilient average consensus in the presence of
+  heterogeneous packet dropping links", IEEE TAC 61(6), 2016, doi:10.1109/TAC.2015.2471695).
+  Node ``i`` holds a numerator ``y_i`` (starts at its natural frequency ``f_i``) and a
+  denominator ``z_i`` (starts at 1). Each round it keeps ``1/(D_i+1)`` of both and *adds* the
+  other shares to running sums ``σ_i, τ_i`` that it broadcasts; receiver ``j`` remembers the last
+  sums ``ρ_ji`` it absorbed from ``i`` and adds the difference. A lost frame only postpones mass:
+  the next frame that gets through carries everything sent since. Hence ``Σ_i y_i`` plus the mass
+  in flight is invariant and ``y_i / z_i → (1/N) Σ f_i`` **exactly**, despite drops, bounded
+  delays, reordering (older sequence numbers are ignored) and duplication (the difference of a
+  duplicate is zero).
+* :class:`LaplaceConsensus` — the paper's eq. (10) discretised at the gossip period,
+  ``f_i ← f_i + ε Σ_{j heard this round} (f_j − f_i)``. Under loss the update is no longer
+  symmetric, ``Σ f`` drifts and the fleet agrees on a biased value — kept as an option to show it.
+
+Membership (churn). Both run in *rounds*: a round is a fresh start (``y = f_i, z = 1``, all sums
+zero) and frames of different rounds never mix. An agent whose live neighbour set changes (a
+neighbour's liveliness token vanished — SIGKILL — or appeared — join — or its neighbour list was
+changed) starts round ``r + 1``; a frame of a higher round makes its receiver jump to that round
+before absorbing it, so a restart floods the fleet within a graph diameter of gossip periods.
+The mass a dead agent held (or had in flight) is therefore *discarded* with its round, and the
+survivors re-converge to the exact mean of the live set. Within a round the out-degree
+``D_i`` is fixed, which is what mass conservation needs.
+"""
+
+from __future__ import annotations
+
+RATIO, LAPLACE = "ratio", "laplace"
+
+
+class RatioConsensus:
+    """Ratio consensus with running sums (HDV 2016, Algorithm 1 with broadcast running sums).
+
+    Parameters
+    ----------
+    value : float
+        This agent's initial value (its natural switching frequency, Hz).
+    """
+
+    algorithm = RATIO
+
+    def __init__(self, value: float, round_: int = 0) -> None:
+        self.value = float(value)
+        self.restart(round_)
+
+    def restart(self, round_: int) -> None:
+        """Enter round ``round_`` afresh: own mass only, no sums sent or absorbed."""
+        self.round = int(round_)
+        self.y, self.z = self.value, 1.0
+        self.sigma = self.tau = 0.0
+        self.seq = 0
+        self.rho: dict[str, tuple[int, float, float]] = {}    # last absorbed (seq, σ, τ) per sender
+        self.inbox: dict[str, tuple[int, float, float]] = {}  # newest received, not yet absorbed
+
+    def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
+        """Store a validated frame; returns a drop reason (``None`` if kept).
+
+        A frame of a later round restarts this agent in that round first (returns ``None`` and
+        sets :attr:`restarted`)."""
+        self.restarted = False
+        if round_ < self.round:
+            return "stale_round"
+        if round_ > self.round:
+            self.restart(round_)
+            self.restarted = True
+        prev = self.inbox.get(src) or self.rho.get(src)
+        if prev is not None:
+            if seq <= prev[0]:
+                return "stale_seq"   # duplicate or overtaken by a newer frame (reordering)
+            if y < prev[1] or z < prev[2]:
+                return "non_monotone"   # running sums never decrease within a round
+        self.inbox[src] = (seq, y, z)
+        return None
+
+    def step(self, degree: int) -> tuple[int, float, float]:
+        """One gossip round: absorb what arrived, keep one share, add ``degree`` shares to the sums.
+
+        Returns ``(seq, σ, τ)`` to broadcast to the ``degree`` live neighbours."""
+        for src, (q, s, t) in self.inbox.items():
+            _, s0, t0 = self.rho.get(src, (0, 0.0, 0.0))
+            self.y += s - s0
+            self.z += t - t0
+            self.rho[src] = (q, s, t)
+        self.inbox.clear()
+        share = 1.0 / (degree + 1)
+        ys, zs = self.y * share, self.z * share
+        self.sigma += ys
+        self.tau += zs
+        self.y, self.z = ys, zs
+        self.seq += 1
+        return self.seq, self.sigma, self.tau
+
+    @property
+    def estimate(self) -> float:
+        """``y / z``: this agent's estimate of the live-set mean, Hz (``f_i`` if undefined)."""
+        e = self.y / self.z if self.z > 0 else self.value
+        return e if e == e and e > 0 else self.value
+
+    def forget(self, src: str) -> None:
+        self.inbox.pop(src, None)
+        self.rho.pop(src, None)
+
+
+class LaplaceConsensus:
+    """Plain Laplacian averaging, eq. (10), one explicit step per gossip round (biased under loss).
+
+    ``ε`` (``step``) must be below ``1/D_max`` for stability; ``ε = W · gossip period`` maps it to
+    the paper's ``W``."""
+
+    algorithm = LAPLACE
+
+    def __init__(self, value: float, step: float, round_: int = 0) -> None:
+        self.value = float(value)
+        self.eps = float(step)
+        self.restart(round_)
+
+    def restart(self, round_: int) -> None:
+        self.round = int(round_)
+        self.f = self.value
+        self.seq = 0
+        self.last_seq: dict[str, int] = {}
+        self.inbox: dict[str, float] = {}
+
+    def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
+        self.restarted = False
+        if round_ < self.round:
+            return "stale_round"
+        if round_ > self.round:
+            self.restart(round_)
+            self.restarted = True
+        if seq <= self.last_seq.get(src, 0):
+            return "stale_seq"
+        self.last_seq[src] = seq
+        self.inbox[src] = y
+        return None
+
+    def step(self, degree: int) -> tuple[int, float, float]:
+        """``f ← f + ε Σ (f_j − f)`` over the neighbours heard since the last round."""
+        f = self.f
+        self.f = f + self.eps * sum(fj - f for fj in self.inbox.values())
+        self.inbox.clear()
+        self.seq += 1
+        return self.seq, self.f, 1.0
+
+    @property
+    def estimate(self) -> float:
+        f = self.f
+        return f if f == f and f > 0 else self.value
+
+    @property
+    def y(self) -> float:
+        return self.f
+
+    @property
+    def z(self) -> float:
+        return 1.0
+
+    def forget(self, src: str) -> None:
+        self.inbox.pop(src, None)
+        self.last_seq.pop(src, None)

@@ -1,0 +1,86 @@
+"""Key-expression scheme of a tclfleet fleet on Zenoh — the one place it is defined.
+
+All keys live under ``tclfleet/<fleet>/``; ``<fleet>`` and ``<id>`` are *names*: 1–64 characters
+from ``[A-Za-z0-9_.-]`` (no ``/``, ``*``, ``$``, ``?``, ``#``), so a name can never widen a key
+expression into a wildcard.
+
+===============================================  ==============  ==========================================
+key expression                                   kind (wire.py)  who puts / who listens
+===============================================  ==============  ==========================================
+``tclfleet/<fleet>/agent/<id>/gossip``           gossip          agent ``<id>`` → its neighbours
+``tclfleet/<fleet>/agent/<id>/telemetry``        telemetry       agent ``<id>`` → coordinator, harness
+``tclfleet/<fleet>/agent/<id>/ctl``              ctl             harness → agent ``<id>`` (faults, neighbours)
+``tclfleet/<fleet>/ctl``                         ctl             harness → every agent of the fleet
+``tclfleet/<fleet>/hello/<id>``                  hello           agent ``<id>`` on start → coordinator
+``tclfleet/<fleet>/cmd/state``                   signed command  coordinator → every agent (edge_agent.auth)
+``tclfleet/<fleet>/cmd/current``                 signed command  queryable of the coordinator; a joining
+                                                                 agent ``get``s the command in force
+``tclfleet/<fleet>/alive/<id>``                  liveliness      token of agent ``<id>`` (membership)
+===============================================  ==============  ==========================================
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "tclfleet"
+NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+def check_name(name: str, what: str = "name") -> str:
+    """Return ``name`` if it is a valid fleet/agent name, else raise ``ValueError``."""
+    if not isinstance(name, str) or not NAME_RE.match(name) or name in (".", ".."):
+        raise ValueError(f"invalid {what} {name!r}: use 1-64 characters from [A-Za-z0-9_.-]")
+    return name
+
+
+def gossip(fleet: str, agent: str) -> str:
+    return f"{ROOT}/{fleet}/agent/{agent}/gossip"
+
+
+def telemetry(fleet: str, agent: str) -> str:
+    return f"{ROOT}/{fleet}/agent/{agent}/telemetry"
+
+
+def telemetry_all(fleet: str) -> str:
+    return f"{ROOT}/{fleet}/agent/*/telemetry"
+
+
+def agent_ctl(fleet: str, agent: str) -> str:
+    return f"{ROOT}/{fleet}/agent/{agent}/ctl"
+
+
+def fleet_ctl(fleet: str) -> str:
+    return f"{ROOT}/{fleet}/ctl"
+
+
+def hello(fleet: str, agent: str) -> str:
+    return f"{ROOT}/{fleet}/hello/{agent}"
+
+
+def cmd_state(fleet: str) -> str:
+    return f"{ROOT}/{fleet}/cmd/state"
+
+
+def cmd_current(fleet: str) -> str:
+    return f"{ROOT}/{fleet}/cmd/current"
+
+
+def alive(fleet: str, agent: str) -> str:
+    return f"{ROOT}/{fleet}/alive/{agent}"
+
+
+def alive_all(fleet: str) -> str:
+    return f"{ROOT}/{fleet}/alive/*"
+
+
+def agent_of(key: str, fleet: str, leaf: str) -> str | None:
+    """``<id>`` from ``tclfleet/<fleet>/agent/<id>/<leaf>`` (or ``alive/<id>`` with leaf ``""``), else None."""
+    parts = key.split("/")
+    if leaf:
+        if len(parts) == 5 and parts[0] == ROOT and parts[1] == fleet and parts[2] == "agent" and parts[4] == leaf:
+            return parts[3] if NAME_RE.match(parts[3]) else None
+        return None
+    if len(parts) == 4 and parts[0] == ROOT and parts[1] == fleet and parts[2] == "alive":
+        return parts[3] if NAME_RE.match(parts[3]) else None
+    return None

@@ -55,6 +55,7 @@ class TCLParams:
             setattr(self, k, np.ascontiguousarray(a, dtype=float))
         self.Tmin, self.Tmax = deadband(self.Ts, self.delta)
         self.s0 = duty_bias(self.d)
+        self.arc = TWO_PI * self.d  # width of the ON arc of eq. (11), rad
         self.Teq_on = equilibrium_temperature(1, self.Ta, self.P, self.R)
 
     @property
@@ -191,13 +192,26 @@ def da_tick(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg:
         T = Teq + (T - Teq) * decay
     st.T = T
     st.s = out[-1].copy()
-    st.theta = (st.theta + m * inc) % TWO_PI
+    st.theta = _advance_phase(st.theta, m * inc)
     return out
 
 
 def _on_arc_coordinate(theta: NDArray, d: NDArray) -> NDArray:
-    """Phase measured from the start of the ON arc ``π/2 − π d``, in [0, 2π)."""
-    return (theta - (0.5 * np.pi - np.pi * d)) % TWO_PI
+    """Phase measured from the start of the ON arc ``π/2 − π d``, in [0, 2π).
+
+    ``theta`` is in [0, 2π) and the arc start in (−π/2, π/2), so one conditional shift replaces
+    a (much slower) floating-point modulo.
+    """
+    phi = theta - (0.5 * np.pi - np.pi * d)
+    return np.where(phi < 0, phi + TWO_PI, np.where(phi >= TWO_PI, phi - TWO_PI, phi))
+
+
+def _advance_phase(theta: NDArray, total: NDArray) -> NDArray:
+    """``(theta + total) mod 2π``; a single subtraction (exact, by Sterbenz) when it suffices."""
+    x = theta + total
+    if np.all(total < TWO_PI):
+        return np.where(x >= TWO_PI, x - TWO_PI, x)
+    return x % TWO_PI
 
 
 def _two_segment_temperature(T, s_a, s_b, j, m, p: TCLParams, log_decay):
@@ -231,15 +245,20 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
     """
     inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
     m = cfg.samples_per_tick
-    s_first = apply_guard(phase_switch(st.theta, p.s0), st.guard)
-    free = st.guard == GUARD_FREE
+    guarded = bool(st.guard.any())
+    s_law = phase_switch(st.theta, p.s0)
+    s_first = apply_guard(s_law, st.guard) if guarded else s_law
     phi = _on_arc_coordinate(st.theta, p.d)
     on = s_first == 1
     # samples until the phase leaves the ON arc / reaches its start again
     with np.errstate(divide="ignore", invalid="ignore"):
-        dist = np.where(on, TWO_PI * p.d - phi, TWO_PI - phi)
-        jstar = np.where(on, np.floor(dist / inc) + 1, np.ceil(dist / inc))
-    jstar = np.where(free, np.clip(jstar, 1, m + 1), m + 1).astype(np.int64)
+        dist = np.where(on, p.arc - phi, TWO_PI - phi)
+        x = dist / inc
+        jstar = np.where(on, np.floor(x) + 1, np.ceil(x))
+    np.clip(jstar, 1, m + 1, out=jstar)
+    if guarded:
+        jstar[st.guard != GUARD_FREE] = m + 1  # a guarded TCL holds its forced state all tick
+    jstar = jstar.astype(np.int64)
     cand = np.nonzero(jstar <= m)[0]
     if cand.size:
         # confirm against the exact sample-wise definition (at most one sample off from rounding)
@@ -265,7 +284,7 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
                                              jstar[change], m, _Sub(p, change), log_decay[change])
     st.T = T
     st.s = s_last
-    st.theta = (st.theta + m * inc) % TWO_PI
+    st.theta = _advance_phase(st.theta, m * inc)
     return power
 
 

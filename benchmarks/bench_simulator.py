@@ -1,0 +1,132 @@
+"""Population-simulator throughput: TCL-steps per second, event engine vs time stepping.
+
+    .venv/bin/python benchmarks/bench_simulator.py [--sizes 1000 10000 100000] [--hours 24]
+
+For each law (DA eq. (11), thermostat eq. (1)) and N, three implementations of the *same*
+scenario run in this process:
+
+* ``events``  — the simulator's default engine (one closed-form step per control tick);
+* ``stepped`` — a plain time-stepped numpy loop over every 1 s sample (the reference tick);
+* ``naive``   — a per-agent pure-Python loop (math module), measured on a small N.
+
+The control tick ``h`` (consensus, phase lock and comfort guard run once per tick) is a scenario
+choice; runs are made at h = 10 s and h = 60 s. A TCL-step is one TCL advanced by one 1 s sample of P_agg. The stepped baseline runs a shorter
+slice of TCL time (``--baseline-hours``) — rates, not totals, are compared. Peak memory is
+tracemalloc's peak for the run. Results print and go to benchmarks/results/simulator.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from tclfleet.sim.population import simulate
+from tclfleet.sim.scenario import parse_scenario
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def scenario(law: str, n: int, hours: float, engine: str, control_step: float) -> dict:
+    return {
+        "name": f"bench_{law}_{n}", "seed": 1,
+        "fleet": {"n": n, "law": law, "P": 1.66, "Ts": 24.0, "delta": 2.0, "Ta": 32.0,
+                  "f": [0.0026, 0.0036], "d": [0.4812, 0.5354]},
+        "control": {"W": 2e-3 / n, "alpha": "2pi/N", "lock_gain": min(0.01, 1.0 / control_step)},
+        "time": {"duration": hours * 3600, "dt": 1.0, "control_step": control_step, "output_every": 600.0,
+                 "steady_after": hours * 1800, "engine": engine},
+        "output": {"sample_tcls": 0},
+    }
+
+
+def timed(raw: dict) -> tuple[float, float, object]:
+    sc = parse_scenario(raw)
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    res = simulate(sc, progress=False)
+    wall = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return wall, peak / 2**20, res
+
+
+def naive_rate(n: int = 200, seconds: int = 3600) -> float:
+    """Per-agent Python loop of the DA law (locked phase, exact thermal update), TCL-steps/s."""
+    rng = np.random.default_rng(0)
+    f = list(rng.uniform(0.0026, 0.0036, n))
+    d = list(rng.uniform(0.4812, 0.5354, n))
+    from edge_agent.law import rc_from_cycle
+
+    R, C = rc_from_cycle(np.array(f), np.array(d), 1.66, 32.0, 24.0, 2.0)
+    dec = [math.exp(-1.0 / (3600 * r * c)) for r, c in zip(R, C)]
+    s0 = [math.cos(math.pi * x) for x in d]
+    theta = list(rng.uniform(0, 2 * math.pi, n))
+    T = [24.0] * n
+    alpha = 2 * math.pi / n
+    t0 = time.perf_counter()
+    for step in range(seconds):
+        t = float(step)
+        mean = sum(f) / n
+        for i in range(n):
+            f[i] = mean + (f[i] - mean) * math.exp(-2e-3 / n * n)
+            target = 2 * math.pi * f[i] * t + alpha * i
+            err = (target - theta[i] + math.pi) % (2 * math.pi) - math.pi
+            base = 2 * math.pi * f[i]
+            theta[i] += base + max(-0.2 * base, min(0.2 * base, 0.01 * err))
+            s = 1 if math.sin(theta[i]) >= s0[i] else 0
+            teq = 32.0 - s * 1.66 * R[i]
+            T[i] = teq + (T[i] - teq) * dec[i]
+    return n * seconds / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
+    ap.add_argument("--hours", type=float, default=24.0, help="TCL time per events run")
+    ap.add_argument("--baseline-hours", type=float, default=2.0, help="TCL time per stepped run")
+    ap.add_argument("--control-steps", type=float, nargs="+", default=[10.0, 60.0],
+                    help="control tick(s) h, s: the event engine's cost is per tick, the baseline's per sample")
+    ap.add_argument("--out", default=str(RESULTS / "simulator.json"))
+    args = ap.parse_args()
+    rows = []
+    for law, n, cs in [(law, n, cs) for cs in args.control_steps for law in ("da", "hysteresis") for n in args.sizes]:
+        if True:
+            w_ev, mem_ev, res_ev = timed(scenario(law, n, args.hours, "events", cs))
+            w_st, mem_st, res_st = timed(scenario(law, n, args.baseline_hours, "stepped", cs))
+            steps_ev = n * res_ev.p_agg.size
+            steps_st = n * res_st.p_agg.size
+            # same physics: the events run's first baseline-hours equal the stepped run
+            k = res_st.p_agg.size
+            agree = float(np.mean(np.abs(res_ev.p_agg[:k] - res_st.p_agg) < 1e-6))
+            row = {"law": law, "n": n, "control_step_s": cs, "events_hours": args.hours, "stepped_hours": args.baseline_hours,
+                   "events_tcl_steps_per_s": steps_ev / w_ev, "stepped_tcl_steps_per_s": steps_st / w_st,
+                   "speedup_vs_stepped": (steps_ev / w_ev) / (steps_st / w_st),
+                   "events_wall_s": w_ev, "stepped_wall_s": w_st,
+                   "events_peak_MiB": mem_ev, "stepped_peak_MiB": mem_st,
+                   "samples_identical_frac": agree}
+            rows.append(row)
+            print(f"{law:10s} N={n:>6d} h={cs:g}s  events {row['events_tcl_steps_per_s']:.3g} steps/s "
+                  f"({w_ev:.1f} s, {mem_ev:.0f} MiB)  stepped {row['stepped_tcl_steps_per_s']:.3g} steps/s "
+                  f"({w_st:.1f} s)  speed-up {row['speedup_vs_stepped']:.1f}x  identical samples {agree:.4f}",
+                  flush=True)
+    nv = naive_rate()
+    print(f"naive per-agent Python loop (DA, N=200): {nv:.3g} TCL-steps/s")
+    out = {"benchmark": "simulator", "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                                                 "python": platform.python_version(), "numpy": np.__version__,
+                                                 "cpus": __import__("os").cpu_count()},
+           "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+           "rows": rows, "naive_python_tcl_steps_per_s": nv,
+           "targets": {"events_tcl_steps_per_s_min": 1e8, "speedup_vs_stepped_min": 3.0}}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -38,8 +38,8 @@ inline double r_exp(double x) { return exp(x); }
 inline double r_floor(double x) { return floor(x); }
 #endif
 
-static const real PI = (real)3.14159265358979323846;
-static const real TWO_PI = (real)6.28318530717958647692;
+static const real K_PI = (real)3.14159265358979323846;
+static const real K_TWO_PI = (real)6.28318530717958647692;
 static const real SECONDS_PER_HOUR = (real)3600.0;
 
 enum Guard { GUARD_FORCE_OFF = -1, GUARD_FREE = 0, GUARD_FORCE_ON = 1 };
@@ -54,13 +54,13 @@ inline real fmod_floor(real x, real y) {
 }
 
 // switching.py
-inline real wrap_angle(real x) { return fmod_floor(x + PI, TWO_PI) - PI; }
-inline real duty_bias(real d) { return r_sin((PI - TWO_PI * d) / (real)2.0); }
+inline real wrap_angle(real x) { return fmod_floor(x + K_PI, K_TWO_PI) - K_PI; }
+inline real duty_bias(real d) { return r_sin((K_PI - K_TWO_PI * d) / (real)2.0); }
 inline uint8_t phase_switch(real theta, real s0) { return (r_sin(theta) - s0) >= 0 ? 1 : 0; }
-inline real slot_phase(real f, real t, int16_t k, real alpha) { return TWO_PI * f * t + alpha * (real)k; }
+inline real slot_phase(real f, real t, int16_t k, real alpha) { return K_TWO_PI * f * t + alpha * (real)k; }
 inline real clip(real x, real lo, real hi) { return x < lo ? lo : (x > hi ? hi : x); }
 inline real locked_phase_rate(real theta, real f, real t, int16_t k, real alpha, real gain, real max_dev) {
-    real base = TWO_PI * f;
+    real base = K_TWO_PI * f;
     real err = wrap_angle(slot_phase(f, t, k, alpha) - theta);
     return base + clip(gain * err, -max_dev * base, max_dev * base);
 }
@@ -145,8 +145,8 @@ inline real tick_start(const Params& p, State& st, real t, real alpha, const Con
     }
     real omega;
     if (cfg.phase_mode == PHASE_ABSOLUTE) {
-        st.theta = fmod_floor(slot_phase(st.f, t, p.k, alpha), TWO_PI);
-        omega = TWO_PI * st.f;
+        st.theta = fmod_floor(slot_phase(st.f, t, p.k, alpha), K_TWO_PI);
+        omega = K_TWO_PI * st.f;
     } else {
         omega = locked_phase_rate(st.theta, st.f, t, p.k, alpha, cfg.lock_gain, cfg.max_rate_dev);
     }
@@ -170,7 +170,7 @@ inline uint16_t da_tick_one(const Params& p, State& st, real t, real alpha, cons
     }
     st.T = T;
     st.s = s;
-    st.theta = fmod_floor(st.theta + (real)cfg.m * inc, TWO_PI);
+    st.theta = fmod_floor(st.theta + (real)cfg.m * inc, K_TWO_PI);
     return bits;
 }
 

@@ -22,14 +22,14 @@ using namespace tcl;
 
 static void test_angles() {
     NEAR(wrap_angle(0), 0, 1e-6);
-    NEAR(wrap_angle(3 * PI / 2), -PI / 2, 1e-5);
-    NEAR(wrap_angle(-3 * PI / 2), PI / 2, 1e-5);
+    NEAR(wrap_angle(3 * K_PI / 2), -K_PI / 2, 1e-5);
+    NEAR(wrap_angle(-3 * K_PI / 2), K_PI / 2, 1e-5);
     for (int i = -200; i <= 200; i++) {
         real x = (real)i * (real)0.37;
         real w = wrap_angle(x);
-        CHECK(w >= -PI && w < PI);
-        real r = fmod_floor(x, TWO_PI);
-        CHECK(r >= 0 && r < TWO_PI);
+        CHECK(w >= -K_PI && w < K_PI);
+        real r = fmod_floor(x, K_TWO_PI);
+        CHECK(r >= 0 && r < K_TWO_PI);
         NEAR(sin(w), sin(x), 1e-4);
     }
 }
@@ -39,18 +39,18 @@ static void test_switching() {
     const real ds[] = {(real)0.1, (real)0.422, (real)0.5, (real)0.75};
     for (unsigned q = 0; q < sizeof(ds) / sizeof(ds[0]); q++) {
         real s0 = duty_bias(ds[q]);
-        NEAR(s0, cos(PI * ds[q]), 1e-6);
+        NEAR(s0, cos(K_PI * ds[q]), 1e-6);
         long on = 0, N = 100000;
-        for (long i = 0; i < N; i++) on += phase_switch(TWO_PI * (real)i / (real)N, s0);
+        for (long i = 0; i < N; i++) on += phase_switch(K_TWO_PI * (real)i / (real)N, s0);
         NEAR((double)on / N, ds[q], 1e-3);
     }
-    CHECK(phase_switch(PI / 2, duty_bias((real)0.3)) == 1);
-    CHECK(phase_switch(3 * PI / 2, duty_bias((real)0.3)) == 0);
+    CHECK(phase_switch(K_PI / 2, duty_bias((real)0.3)) == 1);
+    CHECK(phase_switch(3 * K_PI / 2, duty_bias((real)0.3)) == 0);
     // the lock: rate clipped to ±ρ 2πf, zero correction on the slot
-    NEAR(locked_phase_rate(0, 1, 0, 0, 0, 4, (real)0.5), TWO_PI, 1e-5);
-    NEAR(locked_phase_rate(0, 1, 0, 1, PI / 2, 100, (real)0.5), TWO_PI * 1.5, 1e-4);
-    NEAR(locked_phase_rate(PI / 2, 1, 0, 0, 0, 100, (real)0.5), TWO_PI * 0.5, 1e-4);
-    NEAR(locked_phase_rate(0, 1, 0, 1, (real)0.1, 2, (real)0.5), TWO_PI + (real)0.2, 1e-5);
+    NEAR(locked_phase_rate(0, 1, 0, 0, 0, 4, (real)0.5), K_TWO_PI, 1e-5);
+    NEAR(locked_phase_rate(0, 1, 0, 1, K_PI / 2, 100, (real)0.5), K_TWO_PI * 1.5, 1e-4);
+    NEAR(locked_phase_rate(K_PI / 2, 1, 0, 0, 0, 100, (real)0.5), K_TWO_PI * 0.5, 1e-4);
+    NEAR(locked_phase_rate(0, 1, 0, 1, (real)0.1, 2, (real)0.5), K_TWO_PI + (real)0.2, 1e-5);
 }
 
 static void test_thermal() {
@@ -98,7 +98,7 @@ static void test_tick() {
     uint8_t s[TCL_MAX_SAMPLES];
     real T0 = st.T;
     uint16_t bits = da_tick_one(p, st, 0, 0, cfg, s);
-    NEAR(st.theta, TWO_PI * 1 * 0.05, 1e-5);
+    NEAR(st.theta, K_TWO_PI * 1 * 0.05, 1e-5);
     CHECK(bits == 0x1F);  // sin θ >= cos(π/2) = 0 on the first quarter period: all ON
     for (int j = 0; j < 5; j++) CHECK(s[j] == 1);
     CHECK(st.T < T0);     // cooling
@@ -113,8 +113,8 @@ static void test_tick() {
     // absolute mode puts the phase on the slot
     cfg.phase_mode = PHASE_ABSOLUTE;
     p.k = 1;
-    da_tick_one(p, st, (real)0.3, PI / 2, cfg, s);
-    NEAR(st.theta, fmod_floor(TWO_PI * 0.3 + PI / 2 + TWO_PI * 0.05, TWO_PI), 1e-4);
+    da_tick_one(p, st, (real)0.3, K_PI / 2, cfg, s);
+    NEAR(st.theta, fmod_floor(K_TWO_PI * 0.3 + K_PI / 2 + K_TWO_PI * 0.05, K_TWO_PI), 1e-4);
 }
 
 static void test_consensus() {

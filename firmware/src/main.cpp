@@ -1,0 +1,322 @@
+// tclfleet firmware for the Arduino Uno: four TCL agents under the distributed-averaging law,
+// one LED each, and a framed serial protocol (firmware/README.md).
+//
+// Modes
+//   standalone (after reset): the four agents average their frequencies among themselves and
+//     replay the paper's hardware run — random (each at its natural frequency) until 6.25 s,
+//     synchronised (consensus, alpha = 0) until 12 s, then desynchronised with alpha = pi/2.
+//   bridged (SET_MODE 1): the host (tclfleet bridge) hands the board, every control tick, the
+//     fleet clock, alpha and each agent's consensus frequency; the board runs the tick, shows
+//     it on the LEDs and answers with the switch samples.
+//
+// Pins: TCL 0..3 -> D8..D11 (PB0..PB3, written together in one port write); D12 (PB4) is high
+// while a control tick is being computed (a scope/emulator probe of the loop budget).
+#include <Arduino.h>
+#include <avr/pgmspace.h>
+#include <avr/wdt.h>
+
+#include "tclcore.h"
+#include "tclproto.h"
+#define SA_PROGMEM PROGMEM
+#include "standalone_params.h"
+
+static const uint8_t FW_VERSION = 1;
+static const uint32_t BAUD = 115200;
+static const uint8_t LED_MASK = 0x0F;   // PB0..PB3
+static const uint8_t BUSY_BIT = 0x10;   // PB4
+enum Mode { MODE_STANDALONE = 0, MODE_BRIDGED = 1 };
+
+static tcl::Config cfg;
+static tcl::Params agents[TCL_MAX_AGENTS];
+static tcl::State states[TCL_MAX_AGENTS];
+static float f_cons[TCL_MAX_AGENTS];   // standalone: consensus frequencies
+static uint8_t n_agents;
+static uint8_t agents_set;             // bit i: agent i configured (bridged)
+static uint8_t mode;
+static uint32_t tick_count;
+static uint8_t out_buf[2][TCL_MAX_SAMPLES];
+static uint8_t cur_buf, out_j, out_active, need_compute;
+static uint32_t next_us, dt_us;
+static uint16_t compute_us;
+static tclp::FrameReader reader;
+static uint8_t reset_flags;
+
+static void write_leds(uint8_t bits) { PORTB = (uint8_t)((PORTB & ~LED_MASK) | (bits & LED_MASK)); }
+
+static void send(uint8_t type, uint8_t seq, const uint8_t* payload, uint8_t n) {
+    uint8_t wire[tclp::MAX_ENCODED + 1];
+    uint8_t w = tclp::build_frame(type, seq, payload, n, wire);
+    Serial.write(wire, w);
+}
+
+static void nack(uint8_t seq, uint8_t type, uint8_t code) {
+    uint8_t p[2] = {type, code};
+    send(tclp::MSG_NACK, seq, p, 2);
+}
+
+static void ack(uint8_t seq, uint8_t type) { send(tclp::MSG_ACK, seq, &type, 1); }
+
+// one control tick of all agents into out_buf[b]; D12 high meanwhile
+static void compute_tick(uint8_t b, float t, float alpha) {
+    PORTB |= BUSY_BIT;
+    uint32_t t0 = micros();
+    tcl::da_tick(agents, states, n_agents, t, alpha, cfg, out_buf[b]);
+    uint32_t us = micros() - t0;
+    compute_us = us > 0xFFFF ? 0xFFFF : (uint16_t)us;
+    PORTB &= (uint8_t)~BUSY_BIT;
+    tick_count++;
+}
+
+// the next standalone tick: the schedule of the paper's hardware run
+static void standalone_tick(uint8_t b) {
+    uint32_t i = tick_count;
+    float t = (float)i * cfg.h();
+    float alpha = i >= SA_DESYNC_TICK ? SA_ALPHA_DESYNC : 0.0f;
+    if (i >= SA_CONSENSUS_TICK) {
+        tcl::complete_graph_step(f_cons, n_agents, SA_W, cfg.h());
+    } else {
+        for (uint8_t a = 0; a < n_agents; a++) f_cons[a] = agents[a].f_nat;
+    }
+    for (uint8_t a = 0; a < n_agents; a++) states[a].f = f_cons[a];
+    compute_tick(b, t, alpha);
+}
+
+static void load_standalone() {
+    cfg.dt = SA_DT;
+    cfg.m = SA_M;
+    cfg.phase_mode = SA_PHASE_MODE;
+    cfg.lock_gain = SA_LOCK_GAIN;
+    cfg.max_rate_dev = SA_MAX_RATE_DEV;
+    cfg.guard = SA_GUARD;
+    cfg.guard_margin = SA_GUARD_MARGIN;
+    n_agents = SA_N;
+    for (uint8_t a = 0; a < SA_N; a++) {
+        StandaloneTcl p;
+        memcpy_P(&p, &SA_TCLS[a], sizeof(p));
+        tcl::make_params(agents[a], p.P, p.R, p.C, p.Ta, p.Ts, p.delta, p.d, p.f_nat, p.k, cfg.dt);
+        tcl::init_state(states[a], p.T0, p.theta0, p.f_nat);
+    }
+    agents_set = (uint8_t)((1u << SA_N) - 1);
+    dt_us = (uint32_t)(cfg.dt * 1e6f + 0.5f);
+    tick_count = 0;
+    mode = MODE_STANDALONE;
+    standalone_tick(0);
+    standalone_tick(1);
+    cur_buf = 0;
+    out_j = 0;
+    out_active = 1;
+    need_compute = 0;
+    next_us = micros();
+}
+
+static bool finite_pos(float x) { return x > 0 && x < 1e30f; }
+
+static void handle_frame(uint8_t n) {
+    const uint8_t* b = reader.buf;
+    uint8_t type = b[1], seq = b[2];
+    const uint8_t* p = b + tclp::HEADER;
+    uint8_t len = (uint8_t)(n - tclp::HEADER);
+    uint8_t r[tclp::MAX_PAYLOAD];
+    switch (type) {
+    case tclp::MSG_PING: {
+        if (len != 0) break;
+        r[0] = tclp::PROTO_VERSION;
+        r[1] = FW_VERSION;
+        r[2] = mode;
+        r[3] = n_agents;
+        r[4] = TCL_MAX_AGENTS;
+        r[5] = TCL_MAX_SAMPLES;
+        tclp::put_u32(r + 6, tick_count);
+        tclp::put_u32(r + 10, millis());
+        send(tclp::MSG_PONG, seq, r, 14);
+        return;
+    }
+    case tclp::MSG_GET_STATS: {
+        if (len != 0) break;
+        const uint32_t* c = &reader.c.frames;
+        for (uint8_t i = 0; i < tclp::N_COUNTERS; i++) tclp::put_u32(r + 4 * i, c[i]);
+        tclp::put_u16(r + 4 * tclp::N_COUNTERS, compute_us);
+        send(tclp::MSG_STATS, seq, r, 4 * tclp::N_COUNTERS + 2);
+        return;
+    }
+    case tclp::MSG_RESET_STATS:
+        if (len != 0) break;
+        memset(&reader.c, 0, sizeof(reader.c));
+        ack(seq, type);
+        return;
+    case tclp::MSG_SET_MODE:
+        if (len != 1) break;
+        if (p[0] == MODE_STANDALONE) {
+            load_standalone();
+        } else if (p[0] == MODE_BRIDGED) {
+            mode = MODE_BRIDGED;
+            out_active = 0;
+            need_compute = 0;
+            tick_count = 0;
+            write_leds(0);
+        } else {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        ack(seq, type);
+        return;
+    case tclp::MSG_CONFIG: {
+        if (len != 20) break;
+        if (mode != MODE_BRIDGED) { nack(seq, type, tclp::NACK_BAD_STATE); return; }
+        tcl::Config c;
+        c.dt = tclp::get_f32(p);
+        c.m = p[4];
+        c.phase_mode = p[5];
+        c.lock_gain = tclp::get_f32(p + 6);
+        c.max_rate_dev = tclp::get_f32(p + 10);
+        c.guard = p[14];
+        c.guard_margin = tclp::get_f32(p + 15);
+        uint8_t na = p[19];
+        float kh = c.lock_gain * c.dt * (float)c.m;
+        if (!finite_pos(c.dt) || c.m < 1 || c.m > TCL_MAX_SAMPLES || c.phase_mode > 1 || !(kh >= 0 && kh <= 1) ||
+            !(c.max_rate_dev >= 0 && c.max_rate_dev < 1) || c.guard > 1 || !(c.guard_margin >= 0 && c.guard_margin < 1e30f) ||
+            na < 1 || na > TCL_MAX_AGENTS) {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        cfg = c;
+        n_agents = na;
+        agents_set = 0;
+        tick_count = 0;
+        out_active = 0;
+        dt_us = (uint32_t)(cfg.dt * 1e6f + 0.5f);
+        ack(seq, type);
+        return;
+    }
+    case tclp::MSG_SET_AGENT: {
+        if (len != 43) break;
+        if (mode != MODE_BRIDGED) { nack(seq, type, tclp::NACK_BAD_STATE); return; }
+        uint8_t idx = p[0];
+        float v[8];
+        for (uint8_t i = 0; i < 8; i++) v[i] = tclp::get_f32(p + 1 + 4 * i);
+        int16_t k = (int16_t)tclp::get_u16(p + 33);
+        float T0 = tclp::get_f32(p + 35), th0 = tclp::get_f32(p + 39);
+        // P, R, C > 0; d in (0, 1); f_nat > 0; temperatures finite
+        bool ok = idx < n_agents && finite_pos(v[0]) && finite_pos(v[1]) && finite_pos(v[2]) && v[6] > 0 && v[6] < 1 &&
+                  finite_pos(v[7]) && v[3] > -1e6f && v[3] < 1e6f && v[4] > -1e6f && v[4] < 1e6f && v[5] >= 0 &&
+                  v[5] < 1e6f && T0 > -1e6f && T0 < 1e6f && th0 > -1e6f && th0 < 1e6f;
+        if (!ok) {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        tcl::make_params(agents[idx], v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], k, cfg.dt);
+        tcl::init_state(states[idx], T0, th0, v[7]);
+        agents_set |= (uint8_t)(1u << idx);
+        ack(seq, type);
+        return;
+    }
+    case tclp::MSG_TICK: {
+        if (len < 10 || (len - 10) % 4 != 0) break;
+        uint8_t nf = p[9];
+        if ((uint8_t)(len - 10) != 4 * nf) break;
+        if (mode != MODE_BRIDGED || agents_set != (uint8_t)((1u << n_agents) - 1)) {
+            nack(seq, type, tclp::NACK_BAD_STATE);
+            return;
+        }
+        if (nf != 0 && nf != n_agents) {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        float t = tclp::get_f32(p), alpha = tclp::get_f32(p + 4);
+        uint8_t flags = p[8];
+        bool ok = t > -1e9f && t < 1e9f && alpha > -1e3f && alpha < 1e3f;
+        for (uint8_t a = 0; a < nf && ok; a++) {
+            float f = tclp::get_f32(p + 10 + 4 * a);
+            ok = finite_pos(f) && f < 1e4f;
+        }
+        if (!ok) {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        for (uint8_t a = 0; a < nf; a++) states[a].f = tclp::get_f32(p + 10 + 4 * a);
+        compute_tick(0, t, alpha);
+        tclp::put_u32(r, tick_count);
+        tclp::put_u16(r + 4, compute_us);
+        r[6] = cfg.m;
+        memcpy(r + 7, out_buf[0], cfg.m);
+        send(tclp::MSG_TICK_RESULT, seq, r, (uint8_t)(7 + cfg.m));
+        if (!(flags & 1)) {   // flag bit 0: do not show on the LEDs
+            cur_buf = 0;
+            out_j = 0;
+            out_active = 1;
+            next_us = micros();
+        }
+        return;
+    }
+    case tclp::MSG_GET_AGENT: {
+        if (len != 1) break;
+        uint8_t idx = p[0];
+        if (idx >= n_agents) {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        const tcl::State& s = states[idx];
+        r[0] = idx;
+        tclp::put_f32(r + 1, s.T);
+        tclp::put_f32(r + 5, s.theta);
+        tclp::put_f32(r + 9, s.f);
+        r[13] = s.s;
+        r[14] = (uint8_t)s.guard;
+        tclp::put_u16(r + 15, s.overrides);
+        send(tclp::MSG_AGENT, seq, r, 17);
+        return;
+    }
+    default:
+        reader.c.bad_type++;
+        nack(seq, type, tclp::NACK_BAD_TYPE);
+        return;
+    }
+    // a known type with a payload of the wrong length
+    reader.c.bad_arg++;
+    nack(seq, type, tclp::NACK_BAD_LENGTH);
+}
+
+void setup() {
+    reset_flags = MCUSR;
+    MCUSR = 0;
+    wdt_disable();
+    DDRB |= LED_MASK | BUSY_BIT;
+    write_leds(0);
+    Serial.begin(BAUD);
+    uint8_t hello[4] = {tclp::PROTO_VERSION, FW_VERSION, MODE_STANDALONE, reset_flags};
+    send(tclp::MSG_HELLO, 0, hello, 4);
+    load_standalone();
+    wdt_enable(WDTO_500MS);   // a hung loop resets the board (the bridge sees a new HELLO)
+}
+
+void loop() {
+    wdt_reset();
+    // bounded work per pass: at most one serial buffer's worth of bytes
+    for (uint8_t i = 0; i < 64 && Serial.available() > 0; i++) {
+        uint8_t n = reader.push((uint8_t)Serial.read());
+        if (n) handle_frame(n);
+    }
+    if (out_active && (int32_t)(micros() - next_us) >= 0) {
+        write_leds(out_buf[cur_buf][out_j]);
+        next_us += dt_us;
+        if (++out_j >= cfg.m) {
+            out_j = 0;
+            if (mode == MODE_STANDALONE) {
+                cur_buf ^= 1;           // the next tick was computed in advance
+                need_compute = 1;
+            } else {
+                out_active = 0;         // bridged: hold the last sample until the next TICK
+            }
+        }
+    }
+    if (need_compute && mode == MODE_STANDALONE) {
+        need_compute = 0;
+        standalone_tick((uint8_t)(cur_buf ^ 1));
+    }
+}

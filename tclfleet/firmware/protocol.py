@@ -1,0 +1,258 @@
+"""Serial protocol of the tclfleet firmware, version 1 (host side; mirrors firmware/lib/tclcore/tclproto.h).
+
+Wire: ``COBS(body) 0x00`` with ``body = ver type seq payload crc16_le`` and CRC-16/CCITT-FALSE
+over ``ver..payload``. Little endian, reals are float32. Message layouts: :data:`LAYOUTS` and
+firmware/README.md.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from dataclasses import dataclass, field
+
+PROTO_VERSION = 1
+MAX_BODY = 56
+HEADER = 3
+MAX_PAYLOAD = MAX_BODY - HEADER - 2
+
+PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS = range(1, 9)
+ACK, PONG, STATS, TICK_RESULT, AGENT, HELLO, NACK = 0x80, 0x81, 0x82, 0x86, 0x87, 0x90, 0xFF
+HOST_TYPES = {PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS}
+MODE_STANDALONE, MODE_BRIDGED = 0, 1
+NACK_BAD_TYPE, NACK_BAD_LENGTH, NACK_BAD_ARG, NACK_BAD_STATE = 1, 2, 3, 4
+TICK_FLAG_NO_LEDS = 1
+COUNTER_NAMES = ("frames", "ok", "bad_cobs", "bad_len", "bad_crc", "bad_version", "bad_type", "bad_arg")
+
+# struct formats of the fixed payloads ("<" little endian)
+LAYOUTS = {
+    SET_MODE: "<B",                        # mode
+    CONFIG: "<fBBffBfB",                   # dt m phase_mode lock_gain max_rate_dev guard guard_margin n_agents
+    SET_AGENT: "<B8fhff",                  # idx P R C Ta Ts delta d f_nat k T0 theta0
+    GET_AGENT: "<B",                       # idx
+    ACK: "<B",                             # acknowledged type
+    NACK: "<BB",                           # type, code
+    PONG: "<BBBBBBII",                     # proto fw mode n_agents max_agents max_samples tick_count uptime_ms
+    STATS: "<8IH",                         # counters..., last tick compute time (us)
+    AGENT: "<BfffBbH",                     # idx T theta f s guard overrides
+    HELLO: "<BBBB",                        # proto fw mode reset_flags (MCUSR)
+}
+
+
+def crc16(data: bytes) -> int:
+    crc = 0xFFFF
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def cobs_encode(data: bytes) -> bytes:
+    out = bytearray([0])
+    code_pos, code = 0, 1
+    for b in data:
+        if b == 0:
+            out[code_pos] = code
+            code_pos, code = len(out), 1
+            out.append(0)
+        else:
+            out.append(b)
+            code += 1
+            if code == 0xFF:
+                out[code_pos] = code
+                code_pos, code = len(out), 1
+                out.append(0)
+    out[code_pos] = code
+    return bytes(out)
+
+
+def cobs_decode(data: bytes) -> bytes | None:
+    """Decode one COBS block (no delimiter); None when invalid."""
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0 or i + code > n:
+            return None
+        block = data[i + 1:i + code]
+        if 0 in block:
+            return None
+        out += block
+        i += code
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def encode(mtype: int, seq: int, payload: bytes = b"", version: int = PROTO_VERSION) -> bytes:
+    """Wire bytes of one frame (COBS + delimiter)."""
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    body = bytes([version, mtype & 0xFF, seq & 0xFF]) + payload
+    return cobs_encode(body + struct.pack("<H", crc16(body))) + b"\x00"
+
+
+@dataclass
+class Frame:
+    type: int
+    seq: int
+    payload: bytes
+
+    def unpack(self) -> tuple:
+        return struct.unpack(LAYOUTS[self.type], self.payload)
+
+
+@dataclass
+class FrameReader:
+    """Byte stream → frames, with the firmware's drop-and-count rules (same counters)."""
+
+    max_encoded: int = MAX_BODY + MAX_BODY // 254 + 1
+    buf: bytearray = field(default_factory=bytearray)
+    overflow: bool = False
+    counters: dict = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
+
+    def feed(self, data: bytes) -> list[Frame]:
+        frames = []
+        for b in data:
+            if b != 0:
+                if len(self.buf) < self.max_encoded:
+                    self.buf.append(b)
+                else:
+                    self.overflow = True
+                continue
+            if not self.buf and not self.overflow:
+                continue
+            c = self.counters
+            c["frames"] += 1
+            raw, over = bytes(self.buf), self.overflow
+            self.buf.clear()
+            self.overflow = False
+            if over:
+                c["bad_len"] += 1
+                continue
+            body = cobs_decode(raw)
+            if body is None:
+                c["bad_cobs"] += 1
+                continue
+            if len(body) < HEADER + 2 or len(body) > MAX_BODY:
+                c["bad_len"] += 1
+                continue
+            if crc16(body[:-2]) != struct.unpack("<H", body[-2:])[0]:
+                c["bad_crc"] += 1
+                continue
+            if body[0] != PROTO_VERSION:
+                c["bad_version"] += 1
+                continue
+            c["ok"] += 1
+            frames.append(Frame(body[1], body[2], body[3:-2]))
+        return frames
+
+
+# ---- payload builders ---------------------------------------------------------------------------
+
+def config_payload(dt: float, m: int, phase_mode: str | int, lock_gain: float, max_rate_dev: float, guard: bool,
+                   guard_margin: float, n_agents: int) -> bytes:
+    mode = {"locked": 0, "absolute": 1}.get(phase_mode, phase_mode)
+    return struct.pack(LAYOUTS[CONFIG], dt, m, int(mode), lock_gain, max_rate_dev, int(bool(guard)), guard_margin,
+                       n_agents)
+
+
+def agent_payload(idx: int, P, R, C, Ta, Ts, delta, d, f_nat, k: int, T0, theta0) -> bytes:
+    return struct.pack(LAYOUTS[SET_AGENT], idx, P, R, C, Ta, Ts, delta, d, f_nat, k, T0, theta0)
+
+
+def tick_payload(t: float, alpha: float, f: list[float] | tuple = (), flags: int = 0) -> bytes:
+    return struct.pack(f"<ffBB{len(f)}f", t, alpha, flags, len(f), *f)
+
+
+@dataclass
+class TickResult:
+    tick_count: int
+    compute_us: int
+    samples: list[int]        # per sample: bit i = agent i ON
+
+
+def parse_tick_result(payload: bytes) -> TickResult:
+    tick, us, m = struct.unpack_from("<IHB", payload)
+    return TickResult(tick, us, list(payload[7:7 + m]))
+
+
+class ProtocolError(RuntimeError):
+    """No (or a wrong) answer from the board."""
+
+
+class BoardLink:
+    """Request/response over any pyserial-like object (``read``/``write``; a real port or the
+    emulator's ``socket://`` URL). Unsolicited HELLO frames (board resets) are recorded."""
+
+    def __init__(self, ser, timeout: float = 2.0) -> None:
+        self.ser = ser
+        self.timeout = timeout
+        self.reader = FrameReader()
+        self.seq = 0
+        self.hellos: list[Frame] = []
+        self.pending: list[Frame] = []
+
+    def send(self, mtype: int, payload: bytes = b"") -> int:
+        self.seq = (self.seq + 1) & 0xFF
+        self.ser.write(encode(mtype, self.seq, payload))
+        return self.seq
+
+    def _read_frames(self) -> list[Frame]:
+        data = self.ser.read(max(1, getattr(self.ser, "in_waiting", 0) or 1))
+        frames = self.reader.feed(data) if data else []
+        for f in frames:
+            if f.type == HELLO:
+                self.hellos.append(f)
+        return frames
+
+    def wait(self, seq: int, timeout: float | None = None) -> Frame:
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            for i, f in enumerate(self.pending):
+                if f.seq == seq and f.type != HELLO:
+                    return self.pending.pop(i)
+            if time.monotonic() > deadline:
+                raise ProtocolError(f"no answer to seq {seq} within {self.timeout} s")
+            self.pending.extend(self._read_frames())
+            self.pending = [f for f in self.pending if f.type != HELLO][-64:]
+
+    def request(self, mtype: int, payload: bytes = b"", expect: int | None = None,
+                timeout: float | None = None) -> Frame:
+        f = self.wait(self.send(mtype, payload), timeout)
+        if expect is not None and f.type != expect:
+            detail = f" (NACK code {f.payload[1]})" if f.type == NACK and len(f.payload) == 2 else ""
+            raise ProtocolError(f"expected type 0x{expect:02x} for 0x{mtype:02x}, got 0x{f.type:02x}{detail}")
+        return f
+
+    # convenience
+    def ping(self, timeout: float | None = None) -> dict:
+        v = self.request(PING, expect=PONG, timeout=timeout).unpack()
+        return dict(zip(("proto", "fw", "mode", "n_agents", "max_agents", "max_samples", "tick_count", "uptime_ms"),
+                        v))
+
+    def stats(self) -> dict:
+        v = self.request(GET_STATS, expect=STATS).unpack()
+        return {**dict(zip(COUNTER_NAMES, v[:8])), "compute_us": v[8]}
+
+    def set_mode(self, mode: int) -> None:
+        self.request(SET_MODE, struct.pack("<B", mode), expect=ACK)
+
+    def tick(self, t: float, alpha: float, f=(), flags: int = 0) -> TickResult:
+        return parse_tick_result(self.request(TICK, tick_payload(t, alpha, list(f), flags), expect=TICK_RESULT).payload)
+
+    def agent(self, idx: int) -> dict:
+        v = self.request(GET_AGENT, struct.pack("<B", idx), expect=AGENT).unpack()
+        return dict(zip(("idx", "T", "theta", "f", "s", "guard", "overrides"), v))
+
+    def load_vector(self, vec: dict) -> None:
+        """Configure the board (bridged mode) with a golden vector's law and TCLs."""
+        c = vec["config"]
+        self.set_mode(MODE_BRIDGED)
+        self.request(CONFIG, config_payload(c["dt"], c["samples_per_tick"], c["phase_mode"], c["lock_gain"],
+                                            c["max_rate_dev"], c["guard"], c["guard_margin"], len(vec["tcls"])),
+                     expect=ACK)
+        for i, p in enumerate(vec["tcls"]):
+            self.request(SET_AGENT, agent_payload(i, p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"], p["d"],
+                                                  p["f_nat"], p["k"], p["T0"], p["theta0"]), expect=ACK)

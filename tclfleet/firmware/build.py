@@ -70,7 +70,9 @@ def build_emulator(build_dir: str | Path | None = None) -> Path:
 
 def build_host(target: str, build_dir: str | Path | None = None) -> Path:
     """A host binary: ``host/test_core_float``, ``host/golden_double``, ..."""
-    return make(target, build_dir=build_dir) / target
+    bdir = (Path(build_dir) if build_dir else FIRMWARE_DIR / "build").resolve()
+    make(str(bdir / target), build_dir=bdir)
+    return bdir / target
 
 
 def memory_usage(elf: str | Path) -> dict:

@@ -1,0 +1,34 @@
+"""Fixtures of the firmware tests: the toolchain (a failure under CI=true, a skip otherwise),
+the built firmware and the simavr harness."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from tclfleet.firmware import build
+
+
+def _require_toolchain() -> None:
+    miss = build.missing_tools()
+    if miss:
+        msg = "AVR toolchain / simavr missing: " + ", ".join(miss) + " (run `make sysdeps`)"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+
+
+@pytest.fixture(scope="session")
+def toolchain() -> None:
+    _require_toolchain()
+
+
+@pytest.fixture(scope="session")
+def firmware_elf(toolchain):
+    return build.build_firmware()
+
+
+@pytest.fixture(scope="session")
+def harness(toolchain):
+    return build.build_emulator()

@@ -1,0 +1,109 @@
+"""The emulated board in standalone mode: the paper's hardware run on four LEDs, judged from
+the pin log in simulated time (never wall time)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tclfleet.firmware import GOLDEN_DIR, golden
+from tclfleet.firmware.emulator import F_CPU, LED_PINS, Emulator, busy_windows, led_samples
+
+DT_NS = 10_000_000          # 10 ms samples (da_hardware4: dt = 0.01 s, m = 5)
+N_SAMPLES = 1800            # the vector's 360 ticks = 18 s
+VEC = golden.load(GOLDEN_DIR / "da_hardware4.json")
+P = np.array([p["P"] for p in VEC["tcls"]])
+
+
+@pytest.fixture(scope="module")
+def run(firmware_elf, harness, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("standalone")
+    emu = Emulator(firmware_elf, sim_seconds=18.3, vcd=wd / "leds.vcd", workdir=wd)
+    emu.start()
+    emu.wait(timeout=180)
+    s, origin = led_samples(emu.events, DT_NS, N_SAMPLES)
+    return emu, np.array(s, dtype=np.int8), origin
+
+
+def window(s, a, b):
+    return s[int(round(a / 0.01)):int(round(b / 0.01))]
+
+
+def rising(col):
+    return np.nonzero((col[1:] == 1) & (col[:-1] == 0))[0] + 1
+
+
+def test_ran_for_the_simulated_time(run):
+    emu, s, origin = run
+    assert emu.end_ns >= 18.3e9
+    assert 0 < origin < 50e6, "LED output starts within 50 ms of reset"
+    vcd = (emu.workdir / "leds.vcd").read_text()
+    assert all(p in vcd for p in LED_PINS)
+
+
+def test_edges_on_the_sample_grid(run):
+    """Every LED edge falls on the 10 ms sample grid (simulated time, ±50 us)."""
+    emu, s, origin = run
+    edges = [e for e in emu.events if e.pin in LED_PINS and e.ns >= origin]
+    assert len(edges) > 100
+    off = np.array([(e.ns - origin + DT_NS // 2) % DT_NS - DT_NS // 2 for e in edges])
+    assert np.max(np.abs(off)) < 50_000, np.max(np.abs(off))
+
+
+def test_leds_match_python_simulation(run):
+    """Same four agents, same schedule: the LED sequence equals the Python law's within the
+    float32 tolerance, and so does the aggregate power."""
+    _, s, _ = run
+    ref = golden.expected_samples(VEC)
+    cmp = golden.compare(ref, s)
+    assert cmp.ok, cmp.as_dict()
+    p_led, p_ref = s @ P, ref @ P
+    for a, b in [(0, 6.25), (6.25, 12), (12, 18)]:
+        wl, wr = window(p_led, a, b), window(p_ref, a, b)
+        assert abs(wl.mean() - wr.mean()) <= 0.01 * P.sum()
+        assert abs(wl.std() - wr.std()) <= 0.02 * P.sum()
+
+
+def test_random_phase(run):
+    """0–6.25 s: each LED at its own natural frequency, not synchronised."""
+    _, s, _ = run
+    w = window(s, 0, 6.25)
+    assert np.mean((w == w[:, :1]).all(axis=1)) < 0.5
+    periods = np.array([np.diff(rising(w[:, i])).mean() * 0.01 for i in range(4)])
+    f_nat = np.array([p["f_nat"] for p in VEC["tcls"]])
+    np.testing.assert_allclose(periods, 1 / f_nat, rtol=0.06)
+    assert periods.max() / periods.min() > 1.1
+
+
+def test_synchronised_phase(run):
+    """6.25–12 s: consensus on f with α = 0 — the LEDs switch together (after ~2 s to converge)."""
+    _, s, _ = run
+    w = window(s, 8, 12)
+    assert np.mean((w == w[:, :1]).all(axis=1)) > 0.85
+    assert (w @ P).std() > 0.35 * P.sum()          # the aggregate swings between 0 and all-on
+    periods = [np.diff(rising(w[:, i])).mean() for i in range(4)]
+    assert max(periods) - min(periods) <= 1.0        # same frequency (samples)
+
+
+def test_desynchronised_phase(run):
+    """From 12 s: α = π/2 — LED k leads LED 0 by k quarter periods; the aggregate is flat."""
+    _, s, _ = run
+    w = window(s, 14, 18)
+    assert np.mean((w == w[:, :1]).all(axis=1)) < 0.05
+    assert (w @ P).std() < 0.2 * P.sum()
+    sync_std = (window(s, 8, 12) @ P).std()
+    assert (w @ P).std() < 0.3 * sync_std
+    T = np.diff(rising(w[:, 0])).mean()
+    r0 = rising(w[:, 0])[0]
+    for k in range(1, 4):
+        rk = rising(w[:, k])
+        lead = (r0 - rk[np.argmin(np.abs(rk - r0))]) % T
+        assert abs(lead - k * T / 4) < 0.05 * T, (k, lead, T)
+
+
+def test_loop_budget(run):
+    """A control tick (4 agents × 5 samples) takes well under its 50 ms period."""
+    emu, _, _ = run
+    cycles = [b - a for a, b in busy_windows(emu.events)]
+    assert len(cycles) >= 360
+    assert max(cycles) < 0.25 * 0.05 * F_CPU

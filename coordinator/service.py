@@ -1,0 +1,308 @@
+"""The networked coordinator: membership, phase slots, signed α commands, telemetry.
+
+It never averages frequencies (the agents do, eq. (10)); it decides α and the slots, signs
+commands and records what the fleet did.
+
+* **Membership** — the liveliness tokens ``tclfleet/<fleet>/alive/<id>`` (a SIGKILLed agent's
+  token vanishes within milliseconds, a stopped one after the link lease).
+* **Slots** — :func:`coordinator.slots.assign_slots` on every membership change (debounced),
+  and α = 2π/N (``alpha = "flat"``), a fixed α, or the α a delay calculator picks for a
+  requested P_norm.
+* **Commands** — signed by :class:`edge_agent.auth.CommandSigner`, put on
+  ``tclfleet/<fleet>/cmd/state`` on every change and re-signed before they expire (an agent
+  that stops hearing the coordinator keeps the last command until it expires, then falls back to
+  its thermostat); a queryable on ``tclfleet/<fleet>/cmd/current`` answers joining agents at once.
+* **Telemetry** — every agent's frames (validated by :func:`edge_agent.wire.decode_telemetry`;
+  bad ones dropped and counted) update a latest-state table; P_agg is the sum over live agents,
+  sampled every ``sample_period_s`` into the optional sink (e.g. the SQLite store).
+
+Zenoh callbacks only enqueue; one coordinator thread does the rest.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from edge_agent import keys, wire
+from edge_agent.auth import CommandSigner
+
+from .slots import assign_slots, moved
+
+log = logging.getLogger("coordinator.service")
+
+MODES = ("desync", "sync", "free", "thermostat")
+
+
+@dataclass
+class CoordinatorConfig:
+    """What the coordinator needs. ``alpha``: ``"flat"`` (2π/N) or a number (rad)."""
+
+    fleet: str
+    key: Any                       # FleetKey | path of a key file | bytes (HMAC secret)
+    kid: str | None = None
+    mode: str = "desync"
+    alpha: str | float = "flat"
+    speedup: float = 1.0
+    epoch: float | None = None     # unix s of fleet clock zero; default: coordinator start
+    ttl_s: float = 30.0
+    resign_every_s: float = 10.0
+    debounce_s: float = 0.2
+    sample_period_s: float = 1.0
+    seq_file: str | None = None
+
+    def __post_init__(self) -> None:
+        keys.check_name(self.fleet, "fleet name")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not (self.alpha == "flat" or (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha)
+                                         and 0 <= self.alpha <= 2 * math.pi)):
+            raise ValueError(f"alpha must be 'flat' or a number in [0, 2π], got {self.alpha!r}")
+        for name in ("speedup", "ttl_s", "resign_every_s", "sample_period_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.resign_every_s >= self.ttl_s:
+            raise ValueError("resign_every_s must be shorter than ttl_s (commands would lapse)")
+
+
+@dataclass
+class FleetView:
+    """What the coordinator currently believes about the fleet (read under ``lock``)."""
+
+    live: set[str] = field(default_factory=set)
+    slots: dict[str, int] = field(default_factory=dict)
+    alpha: float = 0.0
+    latest: dict[str, dict] = field(default_factory=dict)   # agent -> last telemetry map
+    counters: dict[str, int] = field(default_factory=dict)
+    commands: int = 0
+    last_seq: int = -1
+
+
+class Coordinator:
+    """Run with :meth:`start` / :meth:`stop` (or as a context manager).
+
+    Parameters
+    ----------
+    cfg : CoordinatorConfig
+    zenoh_config : callable
+        Returns a fresh ``zenoh.Config``.
+    sink : callable, optional
+        ``sink(kind, record)`` for history: ``"membership"``, ``"command"``, ``"sample"``,
+        ``"telemetry"``; exceptions in the sink are counted, never fatal.
+    alpha_for : callable, optional
+        ``alpha_for(view) -> float`` overriding ``cfg.alpha`` (e.g. load following).
+    """
+
+    def __init__(self, cfg: CoordinatorConfig, zenoh_config: Callable[[], Any],
+                 sink: Callable[[str, dict], None] | None = None,
+                 alpha_for: Callable[[FleetView], float] | None = None) -> None:
+        self.cfg = cfg
+        self._zcfg = zenoh_config
+        self.sink = sink
+        self.alpha_for = alpha_for
+        self.view = FleetView()
+        self.lock = threading.Lock()
+        self.epoch = cfg.epoch if cfg.epoch is not None else time.time()
+        self.signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet, seq_file=cfg.seq_file)
+        self._q: queue.Queue = queue.Queue()
+        self._current: bytes | None = None
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._session = None
+        self._decls: list[Any] = []
+        self.mode = cfg.mode
+        self.alpha_override: float | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def count(self, k: str, n: int = 1) -> None:
+        with self.lock:
+            self.view.counters[k] = self.view.counters.get(k, 0) + n
+
+    def _emit(self, kind: str, rec: dict) -> None:
+        if self.sink is None:
+            return
+        try:
+            self.sink(kind, rec)
+        except Exception:
+            self.count("sink_errors")
+            log.exception("sink failed for %s", kind)
+
+    def p_agg(self) -> float:
+        """Sum of the latest reported power of the live agents, kW (eq. (2))."""
+        with self.lock:
+            return float(sum(tm["P"] for a, tm in self.view.latest.items() if a in self.view.live))
+
+    def fleet_time(self, now: float | None = None) -> float:
+        return ((time.time() if now is None else now) - self.epoch) * self.cfg.speedup
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> Coordinator:
+        import zenoh
+
+        from edge_agent.worker import open_session
+
+        self._session = s = open_session(self._zcfg)
+        f = self.cfg.fleet
+        put = self._q.put
+
+        def on_alive(sample):
+            put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        def on_tm(sample):
+            put(("tm", str(sample.key_expr), sample.payload.to_bytes()))
+
+        def on_query(query):
+            cur = self._current
+            try:
+                if cur is not None:
+                    query.reply(keys.cmd_current(f), cur)
+            except Exception:
+                pass
+
+        cb = zenoh.handlers.Callback
+        self._decls += [
+            s.liveliness().declare_subscriber(keys.alive_all(f), cb(on_alive, indirect=False), history=True),
+            s.declare_subscriber(keys.telemetry_all(f), cb(on_tm, indirect=False)),
+            s.declare_queryable(keys.cmd_current(f), cb(on_query, indirect=False)),
+        ]
+        self._pub_cmd = s.declare_publisher(keys.cmd_state(f))
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="coordinator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._running = False
+        self._q.put(("stop",))
+        if self._thread is not None:
+            self._thread.join(5.0)
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._decls.clear()
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception:
+                pass
+            self._session = None
+
+    def __enter__(self) -> Coordinator:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ control API (any thread)
+    def set_mode(self, mode: str, alpha: float | None = None) -> None:
+        """Change the commanded mode (and optionally pin α); publishes a new command."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}")
+        if alpha is not None and not (math.isfinite(alpha) and 0 <= alpha <= 2 * math.pi):
+            raise ValueError("alpha must lie in [0, 2π]")
+        self._q.put(("mode", mode, alpha))
+
+    # ------------------------------------------------------------------ the loop
+    def _loop(self) -> None:
+        dirty_at: float | None = time.monotonic()  # publish an initial command at once
+        next_resign = time.monotonic() + self.cfg.resign_every_s
+        next_sample = time.monotonic() + self.cfg.sample_period_s
+        while self._running:
+            now = time.monotonic()
+            timeout = max(0.0, min(next_resign, next_sample, dirty_at if dirty_at is not None else math.inf) - now)
+            try:
+                ev = self._q.get(timeout=min(timeout, 0.5))
+            except queue.Empty:
+                ev = None
+            if ev is not None:
+                kind = ev[0]
+                if kind == "stop":
+                    break
+                if kind == "alive":
+                    agent = keys.agent_of(ev[1], self.cfg.fleet, "")
+                    if agent is None:
+                        self.count("alive_bad_key")
+                    else:
+                        with self.lock:
+                            changed = (agent in self.view.live) != ev[2]
+                            (self.view.live.add if ev[2] else self.view.live.discard)(agent)
+                        if changed:
+                            self._emit("membership", {"ts": time.time(), "agent": agent,
+                                                      "event": "join" if ev[2] else "leave"})
+                            dirty_at = dirty_at or (time.monotonic() + self.cfg.debounce_s)
+                elif kind == "tm":
+                    self._on_telemetry(ev[1], ev[2])
+                elif kind == "mode":
+                    self.mode = ev[1]
+                    self.alpha_override = ev[2]
+                    dirty_at = time.monotonic()
+            now = time.monotonic()
+            if dirty_at is not None and now >= dirty_at:
+                self._publish()
+                dirty_at = None
+                next_resign = now + self.cfg.resign_every_s
+            elif now >= next_resign:
+                self._publish()
+                next_resign = now + self.cfg.resign_every_s
+            if now >= next_sample:
+                next_sample = now + self.cfg.sample_period_s
+                with self.lock:
+                    n_live = len(self.view.live)
+                    reporting = sum(1 for a in self.view.latest if a in self.view.live)
+                self._emit("sample", {"ts": time.time(), "t": self.fleet_time(), "p_agg": self.p_agg(),
+                                      "n_live": n_live, "n_reporting": reporting, "alpha": self.view.alpha})
+
+    def _on_telemetry(self, key: str, raw: bytes) -> None:
+        agent = keys.agent_of(key, self.cfg.fleet, "telemetry")
+        try:
+            tm = wire.decode_telemetry(raw)
+        except wire.Drop as e:
+            self.count("tm_dropped")
+            self.count("tm_drop_" + e.reason)
+            return
+        if agent is None or tm["src"] != agent:
+            self.count("tm_dropped")
+            self.count("tm_drop_src_mismatch")
+            return
+        with self.lock:
+            self.view.latest[agent] = tm
+        self.count("tm_accepted")
+        self._emit("telemetry", tm)
+
+    def _publish(self) -> None:
+        with self.lock:
+            live = set(self.view.live)
+            old = dict(self.view.slots)
+        slots = assign_slots(old, live)
+        n = max(len(slots), 1)
+        if self.alpha_override is not None:
+            alpha = self.alpha_override
+        elif self.alpha_for is not None:
+            alpha = float(self.alpha_for(self.view))
+        elif self.cfg.alpha == "flat":
+            alpha = 2 * math.pi / n
+        else:
+            alpha = float(self.cfg.alpha)
+        body = {"epoch": float(self.epoch), "speedup": float(self.cfg.speedup), "alpha": float(alpha),
+                "mode": self.mode, "n": int(n), "slots": slots}
+        raw = self.signer.sign(body, ttl=self.cfg.ttl_s)
+        self._current = raw
+        try:
+            self._pub_cmd.put(raw)
+        except Exception:
+            self.count("cmd_put_errors")
+        with self.lock:
+            self.view.slots = slots
+            self.view.alpha = alpha
+            self.view.commands += 1
+        self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": self.mode,
+                               "moved": moved(old, slots), "bytes": len(raw)})

@@ -16,6 +16,7 @@ from tclfleet.errors import UsageError  # noqa: F401  (re-exported: subcommands 
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
     "coordinator.cli",         # keys, dnn, loadfollow, report
+    "tclfleet.firmware.cli",   # flash, firmware, bridge
 ]
 
 

@@ -21,11 +21,13 @@ References
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:  # scipy is imported lazily: an agent process never needs it (memory per agent)
+    import scipy.sparse as sp
 
 
 def complete_graph_step(f: ArrayLike, W: float, h: float) -> NDArray[np.float64]:
@@ -45,8 +47,10 @@ def complete_graph_step(f: ArrayLike, W: float, h: float) -> NDArray[np.float64]
     return mean + (f - mean) * np.exp(-W * f.size * h)
 
 
-def laplacian(n: int, edges: Sequence[tuple[int, int]] | NDArray[np.int64]) -> sp.csr_matrix:
-    """Graph Laplacian ``L = D − A`` of an undirected graph on ``n`` nodes (CSR)."""
+def laplacian(n: int, edges: Sequence[tuple[int, int]] | NDArray[np.int64]) -> Any:
+    """Graph Laplacian ``L = D − A`` of an undirected graph on ``n`` nodes (scipy CSR)."""
+    import scipy.sparse as sp
+
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     e = e[e[:, 0] != e[:, 1]]
     rows = np.concatenate([e[:, 0], e[:, 1]])
@@ -71,6 +75,9 @@ class ImplicitConsensus:
     """
 
     def __init__(self, L: sp.spmatrix, W: float, h: float) -> None:
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
         n = L.shape[0]
         self._lu = spla.splu((sp.identity(n, format="csc") + (W * h) * L.tocsc()).tocsc())
 
@@ -81,6 +88,8 @@ class ImplicitConsensus:
 
 def spectral_gap(L: sp.spmatrix) -> float:
     """Algebraic connectivity λ₂ of a Laplacian (dense for small graphs)."""
+    import scipy.sparse.linalg as spla
+
     n = L.shape[0]
     if n < 2:
         return 0.0

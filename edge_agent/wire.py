@@ -42,7 +42,7 @@ TS_MIN, TS_MAX = 0.0, 1e11   # unix seconds (year ~5000); the fleet clock may st
 
 GOSSIP_RATIO, GOSSIP_LAPLACE = 0, 1
 
-_UNPACK_LIMITS = dict(raw=False, strict_map_key=True, use_list=True, max_buffer_size=MAX_CTL_BYTES,
+_UNPACK_LIMITS = dict(raw=False, strict_map_key=True, use_list=True,
                       max_str_len=4096, max_bin_len=MAX_CTL_BYTES, max_array_len=4096, max_map_len=256,
                       max_ext_len=0)
 

@@ -15,6 +15,7 @@ from tclfleet.errors import UsageError  # noqa: F401  (re-exported: subcommands 
 # (module, ...) each providing register(subparsers) -> None; order is the --help order
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
+    "edge_agent.cli",          # agent
     "coordinator.cli",         # keys, dnn, loadfollow, report
     "tclfleet.firmware.cli",   # flash, firmware, bridge
 ]

@@ -1,0 +1,433 @@
+"""One edge agent: a TCL that gossips with its neighbours over Zenoh and runs the law.
+
+Per agent, on the worker's scheduler thread:
+
+* **gossip timer** (``gossip_period_s``, wall time): one round of ratio consensus with running
+  sums (or plain Laplacian averaging, eq. (10)) — absorb what arrived, publish the new sums;
+* **control tick** (``h = m · dt`` on the fleet clock, i.e. ``h / speedup`` wall seconds): the
+  law of ``edge_agent.law`` via :class:`~edge_agent.lawpath.LawRunner` — eq. (1) thermal model,
+  eq. (11) switching at the consensus frequency, comfort guard (overrides counted);
+* **telemetry timer** (``telemetry_hz``): publishes s, T, f, P, consensus state and counters.
+
+Receive path: Zenoh callback → deque → validation (``wire``) → fault layer (``faults``) → now
+or at its due time → consensus. Every invalid frame is counted under ``drop_<reason>`` and
+discarded before it can touch any state.
+
+Commands: the only entry point is :meth:`Agent.handle_command`, which calls
+``edge_agent.auth.CommandVerifier.verify``; only verified commands change α, slot, clock or mode.
+Before any command the agent runs in its ``initial_mode`` with α = 0, slot 0; when the last valid
+command expires it falls back to its local thermostat (comfort first).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import zlib
+from collections import deque
+from typing import Any
+
+import zenoh
+
+from . import keys, wire
+from .config import AgentConfig
+from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
+from .gossip import LaplaceConsensus, RatioConsensus
+from .lawpath import FleetClock, LawRunner
+
+log = logging.getLogger("edge_agent.agent")
+
+MAX_CATCHUP_TICKS = 100   # a stalled scheduler catches up at most this many control ticks, then skips
+
+
+class Agent:
+    """An addressable node of the fleet (keys in :mod:`edge_agent.keys`, schemas in :mod:`edge_agent.wire`).
+
+    Create agents through :meth:`edge_agent.worker.Worker.add_agent`; read-only attributes
+    (:attr:`estimate`, :attr:`counters`, ...) may be read from any thread.
+    """
+
+    def __init__(self, cfg: AgentConfig, worker, session) -> None:
+        self.cfg = cfg
+        self.id, self.fleet = cfg.id, cfg.fleet
+        self.worker = worker
+        self.session = session
+        self.owns_session = worker.session_mode == "per_agent"
+        self.neighbours: list[str] = list(cfg.neighbours)
+        self.live: set[str] = set()
+        self.counters: dict[str, int] = {}
+        self.cons = (RatioConsensus(cfg.f) if cfg.algorithm == "ratio"
+                     else LaplaceConsensus(cfg.f, cfg.laplace_step))
+        self.gossip_mode = wire.GOSSIP_RATIO if cfg.algorithm == "ratio" else wire.GOSSIP_LAPLACE
+        self.law = LawRunner(cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.Ts, cfg.delta, cfg.d, cfg.f, cfg.T0, cfg.theta0,
+                             cfg.law)
+        now = time.time()
+        self.clock = FleetClock(cfg.epoch if cfg.epoch is not None else now, cfg.speedup)
+        self.mode, self.alpha, self.slot = cfg.initial_mode, 0.0, 0
+        self.cmd_expires: float | None = None
+        self.cmd_seq = -1
+        self._verifier = None
+        self.faults = FaultInjector(self.id, FaultSpec(), now)
+        self._ctl_seq = -1
+        self.install_faults(cfg.faults)
+        self.held = False
+        self.closed = False
+        self.lags: deque[float] = deque(maxlen=8192)
+        self.next_tick = 0
+        self.last_t = float("nan")
+        self._subs: dict[str, list[Any]] = {}
+        self._other: list[Any] = []
+        self._token = None
+
+    # ------------------------------------------------------------------ helpers
+    def count(self, key: str, n: int = 1) -> None:
+        self.counters[key] = self.counters.get(key, 0) + n
+
+    def _cb(self, fn):
+        """A non-blocking Zenoh callback that hands the payload bytes to the scheduler."""
+        post, mono = self.worker.post, time.monotonic
+
+        def cb(sample):
+            post(fn, sample.payload.to_bytes(), mono())
+        return zenoh.handlers.Callback(cb, indirect=False)
+
+    @property
+    def estimate(self) -> float:
+        """Current consensus frequency (Hz): ``y/z`` (ratio) or ``f`` (Laplace)."""
+        return self.cons.estimate
+
+    @property
+    def degree(self) -> int:
+        return len(self.live)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Declare the agent's key expressions, token and timers (called once by the worker)."""
+        s, f, me = self.session, self.fleet, self.id
+        self._pub_gossip = s.declare_publisher(keys.gossip(f, me))
+        self._pub_tm = s.declare_publisher(keys.telemetry(f, me))
+        for n in self.neighbours:
+            self._subscribe_neighbour(n)
+        for key in (keys.agent_ctl(f, me), keys.fleet_ctl(f)):
+            self._other.append(s.declare_subscriber(key, self._cb(self._rx_ctl)))
+        self._other.append(s.declare_subscriber(keys.cmd_state(f), self._cb(self._rx_cmd)))
+        self._token = s.liveliness().declare_token(keys.alive(f, me))
+        s.put(keys.hello(f, me), wire.encode_hello(me, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
+                                                   self.neighbours, _version()))
+        # the command in force, from the coordinator's queryable (a reply arrives on a zenoh thread)
+        post, mono = self.worker.post, time.monotonic
+
+        def on_reply(reply):
+            ok = reply.ok
+            if ok is not None:
+                post(self._rx_cmd, ok.payload.to_bytes(), mono())
+        s.get(keys.cmd_current(f), zenoh.handlers.Callback(on_reply, indirect=False), timeout=5.0)
+        self.worker.post(self._schedule_timers)
+
+    def _subscribe_neighbour(self, n: str) -> None:
+        s, f = self.session, self.fleet
+        post, mono = self.worker.post, time.monotonic
+        rx = self._rx_gossip
+
+        def on_gossip(sample, n=n):
+            post(rx, n, sample.payload.to_bytes(), mono())
+
+        def on_alive(sample, n=n):
+            post(self._on_alive, n, sample.kind == zenoh.SampleKind.PUT)
+        self._subs[n] = [
+            s.declare_subscriber(keys.gossip(f, n), zenoh.handlers.Callback(on_gossip, indirect=False)),
+            s.liveliness().declare_subscriber(keys.alive(f, n), zenoh.handlers.Callback(on_alive, indirect=False),
+                                              history=True),
+        ]
+
+    def _unsubscribe_neighbour(self, n: str) -> None:
+        for sub in self._subs.pop(n, []):
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+
+    def _schedule_timers(self) -> None:
+        mono = time.monotonic()
+        # spread the rounds of co-hosted agents over the period (seeded per agent)
+        phase = (zlib.crc32(f"{self.cfg.seed}:{self.id}".encode()) % 1000) / 1000.0
+        self.worker.call_at(mono + phase * self.cfg.gossip_period_s, self._gossip_timer)
+        h = self.cfg.law.h
+        self.next_tick = math.floor(self.clock.fleet(time.time()) / h) + 1
+        self._schedule_control()
+        self.worker.call_at(mono + phase / self.cfg.telemetry_hz, self._telemetry_timer)
+
+    def close(self) -> None:
+        """Withdraw the token and undeclare everything (graceful leave; SIGKILL skips this)."""
+        if self.closed:
+            return
+        self.closed = True
+        for n in list(self._subs):
+            self._unsubscribe_neighbour(n)
+        for obj in (*self._other, self._pub_gossip, self._pub_tm, self._token):
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+        if self.owns_session:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+
+    def hold(self, on: bool = True) -> None:
+        """Stop (``on``) or resume gossip rounds and control ticks; receiving continues (tests)."""
+        self.held = on
+
+    # ------------------------------------------------------------------ membership
+    def _on_alive(self, n: str, present: bool) -> None:
+        if self.closed or n not in self._subs:
+            return
+        was = n in self.live
+        if present == was:
+            return
+        if present:
+            self.live.add(n)
+            self.count("nbr_joined")
+        else:
+            self.live.discard(n)
+            self.count("nbr_left")
+        self._new_round("membership")
+
+    def _new_round(self, why: str) -> None:
+        """Restart consensus in a fresh round: the live set (hence the out-degree) changed."""
+        self.cons.restart(self.cons.round + 1)
+        self.count("round_restart")
+
+    def set_neighbours(self, nbrs: list[str]) -> None:
+        """Replace the neighbour list at run time (scheduler thread)."""
+        nbrs = [n for n in nbrs if n != self.id]
+        old = set(self.neighbours)
+        for n in old - set(nbrs):
+            self._unsubscribe_neighbour(n)
+            self.live.discard(n)
+            self.cons.forget(n)
+        for n in nbrs:
+            if n not in old:
+                self._subscribe_neighbour(n)
+        self.neighbours = list(nbrs)
+        self.count("nbr_list_changes")
+        self._new_round("neighbours")
+
+    # ------------------------------------------------------------------ gossip
+    def _drop(self, reason: str) -> None:
+        self.count("rx_dropped")
+        self.count("drop_" + reason)
+
+    def _rx_gossip(self, n: str, raw: bytes, t_arr: float) -> None:
+        self.count("rx_gossip")
+        try:
+            src, r, q, m, y, z, ts = wire.decode_gossip(raw)
+        except wire.Drop as e:
+            self._drop(e.reason)
+            return
+        if src != n:
+            self._drop("src_mismatch")
+            return
+        if m != self.gossip_mode:
+            self._drop("algorithm_mismatch")
+            return
+        delays = self.faults.decide(n, t_arr)
+        for d in delays:
+            if d <= 0.0:
+                self._deliver(n, r, q, y, z, ts)
+            else:
+                self.worker.call_at(t_arr + d, self._deliver, n, r, q, y, z, ts)
+
+    def _deliver(self, n: str, r: int, q: int, y: float, z: float, ts: float) -> None:
+        if self.closed:
+            return
+        if n not in self.live:
+            if n not in self._subs:
+                self._drop("not_neighbour")
+                return
+            # A frame from a configured neighbour proves it is alive even if its liveliness PUT has
+            # not reached us (seen: a history=True subscriber can miss a token declared concurrently).
+            self.count("live_by_gossip")
+            self._on_alive(n, True)
+        reason = self.cons.receive(n, r, q, y, z)
+        if self.cons.restarted:
+            self.count("round_adopted")
+        if reason is not None:
+            self._drop(reason)
+            return
+        self.count("gossip_accepted")
+        self.lags.append(time.time() - ts)
+
+    def _gossip_timer(self) -> None:
+        if self.closed:
+            return
+        self.worker.call_at(time.monotonic() + self.cfg.gossip_period_s, self._gossip_timer)
+        if self.held or not self.live:
+            return
+        seq, y, z = self.cons.step(len(self.live))
+        try:
+            self._pub_gossip.put(wire.encode_gossip(self.id, self.cons.round, seq, self.gossip_mode, y, z,
+                                                    time.time()))
+            self.count("tx_gossip")
+        except Exception:
+            self.count("tx_error")
+
+    # ------------------------------------------------------------------ control ticks (the law)
+    def _schedule_control(self) -> None:
+        wall_due = self.clock.wall_at(self.next_tick * self.cfg.law.h)
+        delay = min(max(wall_due - time.time(), 0.0), 3600.0)
+        self.worker.call_at(time.monotonic() + delay, self._control_timer)
+
+    def _control_timer(self) -> None:
+        if self.closed:
+            return
+        if not self.held:
+            now = time.time()
+            self._check_expiry(now)
+            h = self.cfg.law.h
+            due = math.floor(self.clock.fleet(now) / h)
+            done = 0
+            while self.next_tick <= due and done < MAX_CATCHUP_TICKS:
+                self.control_step(self.next_tick * h)
+                self.next_tick += 1
+                done += 1
+            if self.next_tick <= due:
+                self.count("ticks_skipped", due + 1 - self.next_tick)
+                self.next_tick = due + 1
+        else:
+            self.next_tick = math.floor(self.clock.fleet(time.time()) / self.cfg.law.h) + 1
+        self._schedule_control()
+
+    def control_step(self, t: float) -> None:
+        """One control tick at fleet time ``t``: the law with the current consensus frequency."""
+        before = self.law.overrides
+        self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot)
+        self.last_t = t
+        self.count("ticks")
+        if self.law.overrides != before:
+            self.count("guard_overrides", self.law.overrides - before)
+
+    # ------------------------------------------------------------------ telemetry
+    def telemetry(self) -> dict:
+        s = self.law.s
+        cnt = dict(self.counters)
+        for k in INJECT_COUNTERS:
+            cnt[k] = self.faults.counts[k]
+        return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
+                "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
+                "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,
+                "ovr": self.law.overrides,
+                "cons": {"y": float(self.cons.y), "z": float(self.cons.z), "r": self.cons.round,
+                         "D": len(self.live), "est": self.cons.estimate},
+                "cnt": cnt}
+
+    def _telemetry_timer(self) -> None:
+        if self.closed:
+            return
+        self.worker.call_at(time.monotonic() + 1.0 / self.cfg.telemetry_hz, self._telemetry_timer)
+        try:
+            self._pub_tm.put(wire.encode_telemetry(self.telemetry()))
+            self.count("tx_telemetry")
+        except Exception:
+            self.count("tx_error")
+
+    # ------------------------------------------------------------------ ctl (faults, neighbours)
+    def install_faults(self, spec: FaultSpec) -> None:
+        now = time.time()
+        old = self.faults.counts
+        self.faults = FaultInjector(self.id, spec, time.monotonic())
+        for k in INJECT_COUNTERS:   # counters are cumulative over spec changes
+            self.faults.counts[k] += old[k]
+        cf = spec.clock_for(self.id)
+        self.clock.fault(cf.offset_s, cf.skew_ppm, now)
+
+    def _rx_ctl(self, raw: bytes, t_arr: float) -> None:
+        self.count("rx_ctl")
+        try:
+            o = wire.decode_ctl(raw)
+            if o["seq"] <= self._ctl_seq:
+                raise wire.Drop("stale_seq")
+            spec = None
+            if o["op"] == "faults":
+                try:
+                    spec = FaultSpec.from_dict(o["faults"])
+                except FaultSpecError as e:
+                    raise wire.Drop("ctl_faults", str(e)) from None
+        except wire.Drop as e:
+            self._drop(e.reason)
+            return
+        self._ctl_seq = o["seq"]
+        if spec is not None:
+            self.install_faults(spec)
+            self.count("ctl_faults")
+        else:
+            self.set_neighbours(o["nbrs"])
+
+    # ------------------------------------------------------------------ commands
+    def _rx_cmd(self, raw: bytes, t_arr: float) -> None:
+        self.handle_command(raw, time.time())
+
+    def _get_verifier(self):
+        if self._verifier is None:
+            from .auth import CommandVerifier, FleetKey, load_key
+
+            if self.cfg.command_key_file:
+                key = load_key(self.cfg.command_key_file)
+            elif self.cfg.command_key is not None:
+                key = FleetKey(alg="hmac-sha256", kid=self.cfg.command_kid or "default", secret=self.cfg.command_key)
+            else:
+                return None
+            self._verifier = CommandVerifier(key, self.fleet)
+        return self._verifier
+
+    def handle_command(self, raw: bytes, now: float) -> bool:
+        """The single path of a coordinator command: verify (``edge_agent.auth``), then apply.
+
+        Returns True if the command was applied. Rejections are counted as
+        ``cmd_rejected_<reason>`` and leave the agent untouched."""
+        from .auth import CommandRejected
+
+        self.count("cmd_rx")
+        try:
+            v = self._get_verifier()
+        except Exception:
+            v = None
+            self.count("cmd_key_error")
+        if v is None:
+            self.count("cmd_rejected_no_key")
+            return False
+        try:
+            payload = v.verify(raw, now)
+        except CommandRejected as e:
+            self.count("cmd_rejected_" + e.reason)
+            return False
+        b = payload["body"]
+        try:
+            self.clock.set(b["epoch"], b["speedup"])
+        except ValueError:
+            self.count("cmd_rejected_out_of_range")
+            return False
+        self.alpha = float(b["alpha"])
+        self.mode = b["mode"]
+        self.slot = int(b["slots"].get(self.id, 0))
+        self.cmd_seq, self.cmd_expires = payload["seq"], payload["expires"]
+        self.count("cmd_applied")
+        # the clock may have jumped: re-aim the next control tick
+        self.next_tick = math.floor(self.clock.fleet(now) / self.cfg.law.h) + 1
+        return True
+
+    def _check_expiry(self, now: float) -> None:
+        if self.cmd_expires is not None and now > self.cmd_expires:
+            self.cmd_expires = None
+            self.mode = "thermostat"   # comfort first: the local thermostat until a new command
+            self.count("cmd_expired")
+
+
+def _version() -> str:
+    try:
+        from tclfleet import __version__
+        return __version__
+    except Exception:
+        return "0"

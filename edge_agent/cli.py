@@ -1,0 +1,134 @@
+"""``tclfleet agent``: run one edge agent (TOML config + flags + Zenoh JSON5 config)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+from tclfleet.cli import UsageError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "agent", help="run one networked edge agent (a TCL gossiping over Zenoh)",
+        description="Run one edge agent: its thermal model, its consensus on the switching frequency (ratio "
+                    "consensus with running sums, or plain Laplacian averaging) with its neighbours over Zenoh, "
+                    "and the distributed-averaging switching law against the fleet clock. Settings come from a "
+                    "TOML file (see deploy/zenoh/agent.toml) and are overridden by flags. Key expressions and "
+                    "wire schemas: edge_agent/PROTOCOL.md.")
+    p.add_argument("-c", "--config", help="agent TOML file")
+    p.add_argument("--id", help="agent id ([A-Za-z0-9_.-]{1,64})")
+    p.add_argument("--fleet", help="fleet name (default: 'default')")
+    p.add_argument("--neighbours", help="comma-separated neighbour ids")
+    p.add_argument("--f", type=float, help="natural switching frequency, Hz")
+    p.add_argument("--d", type=float, help="duty cycle in (0, 1)")
+    p.add_argument("--algorithm", choices=["ratio", "laplace"], help="consensus algorithm")
+    p.add_argument("--gossip-period", type=float, help="gossip round period, wall seconds")
+    p.add_argument("--speedup", type=float, help="fleet clock speed-up factor")
+    p.add_argument("--epoch", type=float, help="fleet clock zero, unix seconds (default: now)")
+    p.add_argument("--telemetry-hz", type=float, help="telemetry publish rate, Hz")
+    p.add_argument("--initial-mode", choices=["free", "sync"], help="mode before any command")
+    p.add_argument("--faults", help="TOML file with a [faults] table (edge_agent/faults.py)")
+    p.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (deploy/zenoh/*.json5)")
+    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (overrides the JSON5 file)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
+    p.add_argument("--status-every", type=float, default=0.0,
+                   help="print a JSON status line every this many seconds (0: never)")
+    p.set_defaults(func=_agent)
+
+
+def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
+    from .config import ConfigError, load_toml
+
+    data: dict = {}
+    base = None
+    if args.config:
+        try:
+            data = load_toml(args.config)
+        except ConfigError as e:
+            raise UsageError(str(e)) from None
+        base = Path(args.config).resolve().parent
+    sec = lambda name: data.setdefault(name, {})  # noqa: E731
+    if args.id is not None:
+        sec("agent")["id"] = args.id
+    if args.fleet is not None:
+        sec("agent")["fleet"] = args.fleet
+    if args.neighbours is not None:
+        sec("agent")["neighbours"] = [n for n in args.neighbours.split(",") if n]
+    if args.initial_mode is not None:
+        sec("agent")["initial_mode"] = args.initial_mode
+    for flag, s, k in (("f", "tcl", "f"), ("d", "tcl", "d"), ("algorithm", "consensus", "algorithm"),
+                       ("gossip_period", "consensus", "gossip_period_s"), ("speedup", "clock", "speedup"),
+                       ("epoch", "clock", "epoch"), ("telemetry_hz", "telemetry", "rate_hz")):
+        v = getattr(args, flag)
+        if v is not None:
+            sec(s)[k] = v
+    if args.command_key is not None:
+        sec("command")["key_file"] = str(Path(args.command_key).resolve())
+    if args.faults:
+        from .config import ConfigError, load_toml
+        try:
+            fdata = load_toml(args.faults)
+        except ConfigError as e:
+            raise UsageError(str(e)) from None
+        data["faults"] = fdata.get("faults", {})
+    z = sec("zenoh")
+    if args.zenoh_config:
+        z["config"] = str(Path(args.zenoh_config).resolve())
+    elif "config" in z and base is not None and not Path(z["config"]).is_absolute():
+        z["config"] = str(base / z["config"])
+    if args.mode:
+        z["mode"] = args.mode
+    if args.connect:
+        z["connect"] = args.connect
+    if args.listen:
+        z["listen"] = args.listen
+    return data, base
+
+
+def _agent(args: argparse.Namespace) -> int:
+    from .config import ConfigError, agent_config, zenoh_config
+    from .worker import Worker
+
+    data, base = _merge(args)
+    try:
+        cfg = agent_config(data, base)
+        z = data.get("zenoh", {})
+        factory = lambda: zenoh_config(z.get("config"), z.get("mode"), z.get("connect"), z.get("listen"))  # noqa: E731
+        factory()  # fail early (exit 2) on a bad JSON5 file
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    w = Worker(factory, session_mode="shared").start()
+    try:
+        a = w.add_agent(cfg)
+    except RuntimeError as e:
+        w.stop()
+        raise UsageError(str(e)) from None
+    print(json.dumps({"agent": cfg.id, "fleet": cfg.fleet, "neighbours": cfg.neighbours, "f_nat": cfg.f,
+                      "algorithm": cfg.algorithm}), flush=True)
+    t_end = time.monotonic() + args.duration if args.duration else None
+    try:
+        while not stop.is_set():
+            wait = args.status_every or 1.0
+            if t_end is not None:
+                wait = min(wait, max(t_end - time.monotonic(), 0.0))
+            stop.wait(wait)
+            if args.status_every and not stop.is_set():
+                tm = a.telemetry()
+                print(json.dumps({"t": tm["t"], "f": tm["f"], "round": tm["cons"]["r"], "D": tm["cons"]["D"],
+                                  "s": tm["s"], "T": round(tm["T"], 4), "mode": tm["mode"]}), flush=True)
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+    finally:
+        w.stop()
+    return 0

@@ -1,0 +1,229 @@
+"""Agent configuration: a TOML file, command-line flags on top, and a Zenoh JSON5 file.
+
+TOML layout (every key optional except ``agent.id``; see ``deploy/zenoh/agent.toml``)::
+
+    [agent]      id, fleet, neighbours = [...], seed, initial_mode = "free" | "sync"
+    [tcl]        P, Ts, delta, Ta, and either (f, d) or (R, C); T0, theta0 (default: seeded draw)
+    [law]        dt, samples_per_tick, phase_mode, lock_gain, max_rate_dev, guard, guard_margin
+    [consensus]  algorithm = "ratio" | "laplace", gossip_period_s, laplace_step
+    [clock]      epoch (unix s; default: agent start), speedup
+    [telemetry]  rate_hz
+    [command]    key_hex | key_file, kid
+    [zenoh]      config (path to a JSON5 file), mode, connect = [...], listen = [...]
+    [faults]     see edge_agent/faults.py
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
+
+from .faults import FaultSpec, FaultSpecError
+from .keys import check_name
+
+
+class ConfigError(ValueError):
+    """Invalid agent configuration (message names the field)."""
+
+
+@dataclass
+class AgentConfig:
+    """Everything one agent needs. Frequencies in Hz, temperatures in °C, power in kW."""
+
+    id: str
+    fleet: str = "default"
+    neighbours: list[str] = field(default_factory=list)
+    seed: int = 0
+    initial_mode: str = "sync"
+    # TCL (defaults: the paper's Case 1 centre)
+    P: float = 1.66
+    Ts: float = 27.0
+    delta: float = 3.0
+    Ta: float = 32.0
+    f: float | None = 0.0031
+    d: float | None = 0.452
+    R: float | None = None
+    C: float | None = None
+    T0: float | None = None
+    theta0: float | None = None
+    law: LawConfig = field(default_factory=LawConfig)
+    algorithm: str = "ratio"
+    gossip_period_s: float = 0.05
+    laplace_step: float = 0.1
+    epoch: float | None = None
+    speedup: float = 1.0
+    telemetry_hz: float = 1.0
+    command_key: bytes | None = None      # HMAC-SHA256 fleet secret (with command_kid) ...
+    command_kid: str | None = None
+    command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.auth)
+    faults: FaultSpec = field(default_factory=FaultSpec)
+
+    def __post_init__(self) -> None:
+        try:
+            check_name(self.id, "agent id")
+            check_name(self.fleet, "fleet name")
+            for n in self.neighbours:
+                check_name(n, "neighbour id")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        if self.id in self.neighbours or len(set(self.neighbours)) != len(self.neighbours):
+            raise ConfigError("neighbours must be distinct and must not include the agent itself")
+        if self.initial_mode not in ("free", "sync"):
+            raise ConfigError(f"agent.initial_mode must be 'free' or 'sync', got {self.initial_mode!r}")
+        if self.algorithm not in ("ratio", "laplace"):
+            raise ConfigError(f"consensus.algorithm must be 'ratio' or 'laplace', got {self.algorithm!r}")
+        for k in ("gossip_period_s", "speedup", "telemetry_hz", "P", "delta"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{k} must be a positive number, got {v!r}")
+        if not 0 < self.laplace_step < 1:
+            raise ConfigError(f"consensus.laplace_step must lie in (0, 1), got {self.laplace_step!r}")
+        try:
+            self.law.validate()
+        except ValueError as e:
+            raise ConfigError(f"law: {e}") from None
+        if self.R is not None and self.C is not None:
+            try:
+                f, d = natural_cycle(self.R, self.C, self.P, self.Ta, self.Ts, self.delta)
+            except ValueError as e:
+                raise ConfigError(f"tcl: {e}") from None
+            self.f, self.d = float(f), float(d)
+        elif self.f is not None and self.d is not None:
+            if not (0 < self.f <= 1e3 and 0 < self.d < 1):
+                raise ConfigError(f"tcl: need 0 < f <= 1000 Hz and 0 < d < 1, got f={self.f!r}, d={self.d!r}")
+            try:
+                R, C = rc_from_cycle(self.f, self.d, self.P, self.Ta, self.Ts, self.delta)
+            except ValueError as e:
+                raise ConfigError(f"tcl: {e}") from None
+            self.R, self.C = float(R), float(C)
+        else:
+            raise ConfigError("tcl: give either (f, d) or (R, C)")
+        rng = np.random.default_rng([self.seed, *self.id.encode()])
+        if self.T0 is None:
+            lo, hi = self.Ts - self.delta / 2, self.Ts + self.delta / 2
+            self.T0 = float(rng.uniform(lo, hi))
+        if self.theta0 is None:
+            self.theta0 = float(rng.uniform(0, 2 * np.pi))
+        if self.command_key is not None and len(self.command_key) < 16:
+            raise ConfigError("command key must be at least 16 bytes")
+
+
+_SECTIONS = {
+    "agent": {"id", "fleet", "neighbours", "seed", "initial_mode"},
+    "tcl": {"P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"},
+    "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin"},
+    "consensus": {"algorithm", "gossip_period_s", "laplace_step"},
+    "clock": {"epoch", "speedup"},
+    "telemetry": {"rate_hz"},
+    "command": {"key_hex", "key_file", "kid"},
+    "zenoh": {"config", "mode", "connect", "listen", "session"},
+    "faults": None,
+}
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read an agent TOML file, rejecting unknown sections and keys."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: {e}") from None
+    for sec, body in data.items():
+        if sec not in _SECTIONS:
+            raise ConfigError(f"{path}: unknown section [{sec}]")
+        allowed = _SECTIONS[sec]
+        if allowed is not None:
+            if not isinstance(body, dict):
+                raise ConfigError(f"{path}: [{sec}] must be a table")
+            bad = set(body) - allowed
+            if bad:
+                raise ConfigError(f"{path}: unknown key(s) in [{sec}]: {sorted(bad)}")
+    return data
+
+
+def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentConfig:
+    """Build an :class:`AgentConfig` from the parsed TOML sections (plus flag overrides merged in)."""
+    a, t, law, cons = (data.get(k, {}) for k in ("agent", "tcl", "law", "consensus"))
+    clock, tm, cmd = (data.get(k, {}) for k in ("clock", "telemetry", "command"))
+    if "id" not in a:
+        raise ConfigError("agent.id is required")
+    key = None
+    if "key_hex" in cmd:
+        try:
+            key = bytes.fromhex(cmd["key_hex"])
+        except (ValueError, TypeError):
+            raise ConfigError("command.key_hex is not hex") from None
+    key_file = None
+    if "key_file" in cmd:
+        p = Path(cmd["key_file"])
+        if base_dir is not None and not p.is_absolute():
+            p = base_dir / p
+        key_file = str(p)
+    try:
+        faults = FaultSpec.from_dict(data.get("faults"))
+    except FaultSpecError as e:
+        raise ConfigError(f"faults: {e}") from None
+    try:
+        lc = LawConfig(**law)
+    except TypeError as e:
+        raise ConfigError(f"law: {e}") from None
+    kw: dict[str, Any] = dict(id=a["id"], fleet=a.get("fleet", "default"), neighbours=list(a.get("neighbours", [])),
+                              seed=a.get("seed", 0), initial_mode=a.get("initial_mode", "sync"), law=lc,
+                              faults=faults, command_key=key, command_kid=cmd.get("kid"),
+                              command_key_file=key_file)
+    for k in ("P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"):
+        if k in t:
+            kw[k] = t[k]
+    if "R" in t:
+        kw.setdefault("f", None)
+        kw.setdefault("d", None)
+    for src, dst in (("algorithm", "algorithm"), ("gossip_period_s", "gossip_period_s"),
+                     ("laplace_step", "laplace_step")):
+        if src in cons:
+            kw[dst] = cons[src]
+    if "epoch" in clock:
+        kw["epoch"] = float(clock["epoch"])
+    if "speedup" in clock:
+        kw["speedup"] = clock["speedup"]
+    if "rate_hz" in tm:
+        kw["telemetry_hz"] = tm["rate_hz"]
+    try:
+        return AgentConfig(**kw)
+    except TypeError as e:
+        raise ConfigError(str(e)) from None
+
+
+def zenoh_config(path: str | Path | None = None, mode: str | None = None, connect: list[str] | None = None,
+                 listen: list[str] | None = None):
+    """A ``zenoh.Config`` from an optional JSON5 file, with fleet-safe settings forced on top.
+
+    Shared memory is switched off (it runs out at a few hundred sessions per host); multicast
+    scouting is off unless the file turns it on explicitly, so tests and fleets never discover
+    strangers on the LAN."""
+    import zenoh
+
+    if path:
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except Exception as e:  # zenoh raises ZError with the parser's message
+            raise ConfigError(f"zenoh config {path}: {e}") from None
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    if mode:
+        if mode not in ("peer", "client", "router"):
+            raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
+        cfg.insert_json5("mode", json.dumps(mode))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return cfg

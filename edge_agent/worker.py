@@ -1,0 +1,187 @@
+"""A worker process hosts one or many agents: Zenoh sessions and one scheduler thread.
+
+Threads. Zenoh callbacks (``zenoh.handlers.Callback(cb, indirect=False)``) run on Zenoh's own
+receive threads holding the GIL, so they only append ``(function, args)`` to a deque and, if the
+scheduler sleeps, set an event — they never block, never decode, never touch agent state. The
+scheduler thread does everything else: validation, fault injection, consensus, law ticks,
+telemetry. Agent state therefore has a single writer and needs no locks.
+
+Time. Timers and delayed deliveries sit in one heap keyed on ``time.monotonic()``.
+
+Sessions. ``session_mode = "shared"``: all agents of the worker use one session (deliveries
+between them stay inside the process); ``"per_agent"``: each agent opens its own session, so each
+is a separate Zenoh node. Session opens are paced and retried (a burst of opens against one
+router fails a few percent of them, DESIGN.md §3).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+log = logging.getLogger("edge_agent.worker")
+
+SESSION_MODES = ("shared", "per_agent")
+
+
+def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s: float = 0.2):
+    """``zenoh.open`` with retries and exponential back-off (a fresh Config per attempt)."""
+    import zenoh
+
+    err: Exception | None = None
+    for i in range(retries):
+        try:
+            return zenoh.open(config_factory())
+        except Exception as e:  # ZError("Unable to connect ...") under bursts
+            err = e
+            time.sleep(backoff_s * (1.5 ** i))
+    raise RuntimeError(f"zenoh.open failed after {retries} attempts: {err}")
+
+
+class Worker:
+    """Scheduler and sessions for a set of agents in this process.
+
+    Parameters
+    ----------
+    config_factory : callable
+        Returns a fresh ``zenoh.Config`` (see :func:`edge_agent.config.zenoh_config`).
+    session_mode : ``"shared"`` or ``"per_agent"``
+    open_pace_s : float
+        Pause between two session opens.
+    """
+
+    def __init__(self, config_factory: Callable[[], Any], session_mode: str = "shared",
+                 open_pace_s: float = 0.01) -> None:
+        if session_mode not in SESSION_MODES:
+            raise ValueError(f"session_mode must be one of {SESSION_MODES}")
+        self.config_factory = config_factory
+        self.session_mode = session_mode
+        self.open_pace_s = open_pace_s
+        self.agents: dict[str, Any] = {}
+        self._sessions: list[Any] = []
+        self._shared = None
+        self._dq: deque = deque()
+        self._heap: list = []
+        self._tie = itertools.count()
+        self._wake = threading.Event()
+        self._sleeping = False
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self.errors = 0
+        self.loop_runs = 0
+
+    # ------------------------------------------------------------------ sessions and agents
+    def session(self):
+        """The session for the next agent (opening one if needed)."""
+        if self.session_mode == "shared":
+            if self._shared is None:
+                self._shared = open_session(self.config_factory)
+                self._sessions.append(self._shared)
+            return self._shared
+        if self._sessions and self.open_pace_s:
+            time.sleep(self.open_pace_s)
+        s = open_session(self.config_factory)
+        self._sessions.append(s)
+        return s
+
+    def add_agent(self, cfg) -> Any:
+        """Create, declare and schedule an agent (``cfg``: :class:`edge_agent.config.AgentConfig`)."""
+        from .agent import Agent
+
+        if cfg.id in self.agents:
+            raise ValueError(f"agent {cfg.id!r} already runs in this worker")
+        a = Agent(cfg, self, self.session())
+        self.agents[cfg.id] = a
+        a.start()
+        return a
+
+    def remove_agent(self, agent_id: str) -> None:
+        """Stop an agent gracefully (its liveliness token is withdrawn)."""
+        a = self.agents.pop(agent_id)
+        done = threading.Event()
+        self.post(lambda: (a.close(), done.set()))
+        if self._running and threading.current_thread() is not self._thread:
+            done.wait(5.0)
+        else:
+            a.close()
+
+    # ------------------------------------------------------------------ scheduling
+    def post(self, fn: Callable, *args: Any) -> None:
+        """Run ``fn(*args)`` on the scheduler thread as soon as possible (any thread; never blocks)."""
+        self._dq.append((fn, args))
+        if self._sleeping:
+            self._wake.set()
+
+    def call_at(self, due: float, fn: Callable, *args: Any) -> None:
+        """Run ``fn(*args)`` at monotonic time ``due`` (scheduler thread only)."""
+        heapq.heappush(self._heap, (due, next(self._tie), fn, args))
+
+    def start(self) -> Worker:
+        if self._thread is None:
+            self._running = True
+            self._thread = threading.Thread(target=self._loop, name="edge-agent-scheduler", daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self, fn: Callable, args: tuple) -> None:
+        try:
+            fn(*args)
+        except Exception:  # one faulty handler must not stop every agent of the worker
+            self.errors += 1
+            if self.errors <= 20:
+                log.exception("handler %r failed", fn)
+
+    def _loop(self) -> None:
+        dq, heap, mono = self._dq, self._heap, time.monotonic
+        while self._running:
+            self.loop_runs += 1
+            n = len(dq)
+            for _ in range(n):
+                fn, args = dq.popleft()
+                self._run(fn, args)
+            now = mono()
+            while heap and heap[0][0] <= now:
+                _, _, fn, args = heapq.heappop(heap)
+                self._run(fn, args)
+            if dq:
+                continue
+            timeout = min(max(heap[0][0] - mono(), 0.0), 0.5) if heap else 0.5
+            if timeout <= 0:
+                continue
+            self._sleeping = True
+            if not dq:
+                self._wake.wait(timeout)
+            self._sleeping = False
+            self._wake.clear()
+
+    def stop(self) -> None:
+        """Stop the agents, the scheduler and the sessions."""
+        for aid in list(self.agents):
+            try:
+                self.remove_agent(aid)
+            except Exception:
+                log.exception("closing agent %s", aid)
+        self._running = False
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        for s in self._sessions:
+            try:
+                s.close()
+            except Exception:
+                pass
+        self._sessions.clear()
+        self._shared = None
+
+    def __enter__(self) -> Worker:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()

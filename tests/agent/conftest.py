@@ -1,74 +1,20 @@
-"""Fixtures for the agent tests: a real Zenoh router on loopback and fleet builders."""
+"""Fixtures for the agent tests: a real Zenoh router on loopback, workers cleaned up after use."""
 
 from __future__ import annotations
 
-import socket
-import time
-from collections.abc import Callable
-
-import numpy as np
 import pytest
+from agent_helpers import client_factory, free_port, router_factory
 
-from edge_agent import topology
-from edge_agent.config import AgentConfig, zenoh_config
-from edge_agent.faults import FaultSpec
-from edge_agent.law import LawConfig
 from edge_agent.worker import Worker, open_session
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def router():
     """A Zenoh router opened from Python on a free loopback port; yields its endpoint."""
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-
-    def cfg():
-        c = zenoh_config(mode="router", listen=[ep])
-        c.insert_json5("transport/unicast/max_sessions", "4000")
-        return c
-    r = open_session(cfg)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = open_session(router_factory(ep))
     yield ep
     r.close()
-
-
-def client_factory(endpoint: str) -> Callable:
-    return lambda: zenoh_config(mode="client", connect=[endpoint])
-
-
-def fleet_configs(n: int, kind: str = "ring_chords", seed: int = 3, algorithm: str = "ratio",
-                  faults: dict | None = None, gossip_period_s: float = 0.05, prefix: str = "a",
-                  fleet: str = "t", **kw) -> tuple[list[AgentConfig], np.ndarray, list[tuple[int, int]]]:
-    """Configs of ``n`` agents on a named topology; natural frequencies drawn like Case 1."""
-    rng = np.random.default_rng(seed)
-    f = np.round(rng.uniform(0.0029, 0.0033, n), 7)
-    d = rng.uniform(0.422, 0.482, n)
-    edges = topology.make(kind, n, seed=seed)
-    nb = topology.neighbours(n, edges)
-    spec = FaultSpec.from_dict(faults) if faults else FaultSpec()
-    law = LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2)
-    cfgs = [AgentConfig(id=f"{prefix}{i}", fleet=fleet, neighbours=[f"{prefix}{j}" for j in nb[i]], seed=seed,
-                        f=float(f[i]), d=float(d[i]), algorithm=algorithm, gossip_period_s=gossip_period_s,
-                        faults=spec, law=law, speedup=100.0, telemetry_hz=2.0, **kw) for i in range(n)]
-    return cfgs, f, edges
-
-
-def wait_for(pred: Callable[[], bool], timeout: float, poll: float = 0.1) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
-
-
-def max_rel_err(agents, truth: float) -> float:
-    return max(abs(a.estimate - truth) / truth for a in agents)
 
 
 @pytest.fixture

@@ -29,7 +29,7 @@ enum Mode { MODE_STANDALONE = 0, MODE_BRIDGED = 1 };
 static tcl::Config cfg;
 static tcl::Params agents[TCL_MAX_AGENTS];
 static tcl::State states[TCL_MAX_AGENTS];
-static float f_cons[TCL_MAX_AGENTS];   // standalone: consensus frequencies
+static float f_cons[SA_N];             // standalone: consensus frequencies
 static uint8_t n_agents;
 static uint8_t agents_set;             // bit i: agent i configured (bridged)
 static uint8_t mode;
@@ -40,6 +40,22 @@ static uint32_t next_us, dt_us;
 static uint16_t compute_us;
 static tclp::FrameReader reader;
 static uint8_t reset_flags;
+
+// SRAM budget: paint the free RAM (end of .bss .. stack) before main() runs, and count the bytes
+// never touched since — 2048 minus that is the peak SRAM use, stack included.
+extern uint8_t __heap_start;
+static const uint8_t PAINT = 0xA5;
+extern "C" void paint_stack(void) __attribute__((naked, used, section(".init3")));
+extern "C" void paint_stack(void) {
+    uint8_t* p = &__heap_start;
+    while (p < (uint8_t*)RAMEND - 16) *p++ = PAINT;   // the 16 bytes under RAMEND hold the startup frame
+}
+static uint16_t sram_untouched() {
+    const uint8_t* p = &__heap_start;
+    uint16_t n = 0;
+    while (p < (const uint8_t*)RAMEND && *p == PAINT) { p++; n++; }
+    return n;
+}
 
 static void write_leds(uint8_t bits) { PORTB = (uint8_t)((PORTB & ~LED_MASK) | (bits & LED_MASK)); }
 
@@ -73,11 +89,11 @@ static void standalone_tick(uint8_t b) {
     float t = (float)i * cfg.h();
     float alpha = i >= SA_DESYNC_TICK ? SA_ALPHA_DESYNC : 0.0f;
     if (i >= SA_CONSENSUS_TICK) {
-        tcl::complete_graph_step(f_cons, n_agents, SA_W, cfg.h());
+        tcl::complete_graph_step(f_cons, SA_N, SA_W, cfg.h());
     } else {
-        for (uint8_t a = 0; a < n_agents; a++) f_cons[a] = agents[a].f_nat;
+        for (uint8_t a = 0; a < SA_N; a++) f_cons[a] = agents[a].f_nat;
     }
-    for (uint8_t a = 0; a < n_agents; a++) states[a].f = f_cons[a];
+    for (uint8_t a = 0; a < SA_N; a++) states[a].f = f_cons[a];
     compute_tick(b, t, alpha);
 }
 
@@ -136,7 +152,8 @@ static void handle_frame(uint8_t n) {
         const uint32_t* c = &reader.c.frames;
         for (uint8_t i = 0; i < tclp::N_COUNTERS; i++) tclp::put_u32(r + 4 * i, c[i]);
         tclp::put_u16(r + 4 * tclp::N_COUNTERS, compute_us);
-        send(tclp::MSG_STATS, seq, r, 4 * tclp::N_COUNTERS + 2);
+        tclp::put_u16(r + 4 * tclp::N_COUNTERS + 2, sram_untouched());
+        send(tclp::MSG_STATS, seq, r, 4 * tclp::N_COUNTERS + 4);
         return;
     }
     case tclp::MSG_RESET_STATS:

@@ -42,7 +42,7 @@ class Emulator:
     """
 
     def __init__(self, elf: str | Path | None = None, sim_seconds: float | None = None, vcd: str | Path | None = None,
-                 workdir: str | Path | None = None, realtime: bool = False) -> None:
+                 workdir: str | Path | None = None, realtime: bool = False, tcp_port: int = 0) -> None:
         self.elf = Path(elf) if elf else build_firmware()
         self.harness = build_emulator()
         self._tmp = None if workdir else tempfile.TemporaryDirectory(prefix="tclemu-")
@@ -51,6 +51,7 @@ class Emulator:
         self.sim_seconds = sim_seconds
         self.vcd = vcd
         self.realtime = realtime
+        self.tcp_port = tcp_port
         self.proc: subprocess.Popen | None = None
         self.port = 0
         self.events: list[PinEvent] = []
@@ -61,7 +62,7 @@ class Emulator:
         return f"socket://127.0.0.1:{self.port}"
 
     def start(self) -> Emulator:
-        cmd = [str(self.harness), "-f", str(self.elf), "-p", "0", "-l", str(self.pin_log)]
+        cmd = [str(self.harness), "-f", str(self.elf), "-p", str(self.tcp_port), "-l", str(self.pin_log)]
         if self.sim_seconds:
             cmd += ["-t", str(self.sim_seconds)]
         if self.vcd:

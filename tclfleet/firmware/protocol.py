@@ -33,7 +33,7 @@ LAYOUTS = {
     ACK: "<B",                             # acknowledged type
     NACK: "<BB",                           # type, code
     PONG: "<BBBBBBII",                     # proto fw mode n_agents max_agents max_samples tick_count uptime_ms
-    STATS: "<8IH",                         # counters..., last tick compute time (us)
+    STATS: "<8IHH",                        # counters..., last tick compute time (us), SRAM never touched (B)
     AGENT: "<BfffBbH",                     # idx T theta f s guard overrides
     HELLO: "<BBBB",                        # proto fw mode reset_flags (MCUSR)
 }
@@ -234,7 +234,7 @@ class BoardLink:
 
     def stats(self) -> dict:
         v = self.request(GET_STATS, expect=STATS).unpack()
-        return {**dict(zip(COUNTER_NAMES, v[:8])), "compute_us": v[8]}
+        return {**dict(zip(COUNTER_NAMES, v[:8])), "compute_us": v[8], "sram_untouched": v[9]}
 
     def set_mode(self, mode: int) -> None:
         self.request(SET_MODE, struct.pack("<B", mode), expect=ACK)

@@ -14,7 +14,7 @@ from tclfleet.firmware import protocol as pr
 from tclfleet.firmware.emulator import Emulator
 
 N_FRAMES = 10_000
-BATCH = 50
+IN_FLIGHT = 48      # bytes per batch: with our PING it fits the board's 64-byte receive ring
 UNSAFE = {pr.RESET_STATS}          # would clear the counters being checked
 
 
@@ -64,6 +64,20 @@ def fuzz_frames(rng: random.Random, n: int) -> list[bytes]:
     return out
 
 
+def batches(frames: list[bytes]):
+    """Frames grouped so that at most IN_FLIGHT bytes are unanswered (a longer frame goes alone):
+    the host-side flow control of the protocol (firmware/README.md)."""
+    cur, size = [], 0
+    for f in frames:
+        if cur and size + len(f) > IN_FLIGHT:
+            yield cur
+            cur, size = [], 0
+        cur.append(f)
+        size += len(f)
+    if cur:
+        yield cur
+
+
 def test_fuzz_frames(firmware_elf, harness):
     rng = random.Random(20261213)
     frames = fuzz_frames(rng, N_FRAMES)
@@ -81,15 +95,14 @@ def test_fuzz_frames(firmware_elf, harness):
                 assert time.monotonic() < deadline
         link.request(pr.RESET_STATS, expect=pr.ACK)
         replies = 0
-        for b in range(0, N_FRAMES, BATCH):
-            ser.write(b"".join(frames[b:b + BATCH]))
-            seq = 128 + (b // BATCH) % 128
-            ser.write(pr.encode(pr.PING, seq))
+        for bi, batch in enumerate(batches(frames)):
+            seq = 128 + bi % 128
+            ser.write(b"".join(batch) + pr.encode(pr.PING, seq))
             deadline = time.monotonic() + 10
             done = False
             while not done:
-                assert time.monotonic() < deadline, f"no PONG after batch {b // BATCH}"
-                for f in link.reader.feed(ser.read(4096)):
+                assert time.monotonic() < deadline, f"no PONG after batch {bi}"
+                for f in link.reader.feed(ser.read(max(1, ser.in_waiting))):
                     assert f.type != pr.HELLO, "the board reset during the fuzz"
                     if f.type == pr.PONG and f.seq == seq:
                         done = True
@@ -105,7 +118,7 @@ def test_fuzz_frames(firmware_elf, harness):
         assert not link.hellos
     exp = model.counters
     # every counter of the board equals the model's (+1 frame/ok for each of our PINGs)
-    pings = N_FRAMES // BATCH + 1            # our PINGs and the GET_STATS itself
+    pings = bi + 2                        # our PINGs and the GET_STATS itself
     assert stats["frames"] == exp["frames"] + pings
     assert stats["ok"] == exp["ok"] + pings
     for k in ("bad_cobs", "bad_len", "bad_crc", "bad_version"):
@@ -123,3 +136,5 @@ def test_fuzz_frames(firmware_elf, harness):
     ref = golden.expected_samples(vec)[:40 * 5]
     assert golden.compare(ref, golden.samples_from_masks(masks, 4)).mismatches == 0
     assert np.all(np.isfinite(list(stats.values())))
+    # SRAM budget under every handler: peak use (stack included) within half of the 2 KB
+    assert 2048 - stats["sram_untouched"] <= 1024, stats

@@ -64,6 +64,6 @@ def test_payload_layouts_match_firmware_sizes():
     assert len(pr.agent_payload(0, 1, 2, 3, 4, 5, 6, 0.5, 1, -3, 7, 8)) == 43
     assert len(pr.tick_payload(0.0, 1.0, [1.0] * 4)) == 26
     assert struct.calcsize(pr.LAYOUTS[pr.PONG]) == 14
-    assert struct.calcsize(pr.LAYOUTS[pr.STATS]) == 34
+    assert struct.calcsize(pr.LAYOUTS[pr.STATS]) == 36
     assert struct.calcsize(pr.LAYOUTS[pr.AGENT]) == 17
-    assert len(pr.tick_payload(0.0, 1.0, [1.0] * 8)) <= pr.MAX_PAYLOAD
+    assert len(pr.tick_payload(0.0, 1.0, [1.0] * 6)) <= pr.MAX_PAYLOAD

@@ -18,7 +18,7 @@
 #endif
 
 #ifndef TCL_MAX_AGENTS
-#define TCL_MAX_AGENTS 8
+#define TCL_MAX_AGENTS 6
 #endif
 #ifndef TCL_MAX_SAMPLES
 #define TCL_MAX_SAMPLES 16

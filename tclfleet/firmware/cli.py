@@ -1,0 +1,107 @@
+"""``tclfleet flash``, ``tclfleet firmware build|size|emulate`` and ``tclfleet bridge``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from tclfleet.cli import UsageError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    f = sub.add_parser(
+        "flash", help="upload the firmware to an Arduino Uno (pio run -t upload)",
+        description="Build and upload the firmware (firmware/) to an Arduino Uno with PlatformIO "
+                    "(`pio run -e uno -t upload`), or offline with avrdude. The port is auto-detected; "
+                    "exit code 2 when no board is attached.")
+    f.add_argument("--port", help="serial port of the board (default: auto-detect)")
+    f.add_argument("--env", default="uno", help="PlatformIO environment (default: uno)")
+    f.add_argument("--avrdude", action="store_true",
+                   help="offline: build with Debian's avr-gcc (firmware/Makefile) and upload with avrdude")
+    f.add_argument("--dry-run", action="store_true", help="print the upload command instead of running it")
+    f.add_argument("--list", action="store_true", help="list the boards found and exit")
+    f.set_defaults(func=_flash)
+
+    fw = sub.add_parser("firmware", help="build the firmware offline, report its size, run it in the emulator",
+                        description="Offline firmware tools: the same sources `pio run -e uno` builds, compiled "
+                                    "with Debian's avr-gcc and Arduino core; the simavr emulator.")
+    fsub = fw.add_subparsers(dest="fw_command", metavar="ACTION")
+    fsub.required = True
+    b = fsub.add_parser("build", help="build firmware/build/firmware.{elf,hex} and print flash/SRAM use")
+    b.add_argument("--install", action="store_true", help="apt-get the toolchain if missing")
+    b.set_defaults(func=_build)
+    e = fsub.add_parser("emulate", help="run the firmware in simavr with its UART on a TCP port",
+                        description="Runs the firmware in simavr. Its UART is served on TCP (pyserial URL "
+                                    "socket://127.0.0.1:PORT, usable with `tclfleet bridge --port`); pin changes "
+                                    "are logged with simulated timestamps.")
+    e.add_argument("--port", type=int, default=0, help="TCP port (default: any free port)")
+    e.add_argument("--seconds", type=float, default=0, help="stop after this much simulated time (default: never)")
+    e.add_argument("--log", help="pin log file")
+    e.add_argument("--vcd", help="VCD trace file (GTKWave)")
+    e.add_argument("--realtime", action="store_true", help="throttle to real time")
+    e.set_defaults(func=_emulate)
+
+    br = sub.add_parser("bridge", help="bridge a board's agents into a Zenoh fleet over serial",
+                        description="Serial bridge: maps the board's agents onto fleet agents.")
+    br.add_argument("--port", required=True, help="pyserial URL: /dev/ttyACM0, socket://127.0.0.1:PORT, ...")
+    br.add_argument("--baud", type=int, default=115200)
+    br.add_argument("--check", action="store_true", help="connect, print the board's identity and counters, exit")
+    br.set_defaults(func=_bridge)
+
+
+def _flash(args: argparse.Namespace) -> int:
+    from .flash import BOARD_VIDS, FlashError, detect_boards, flash
+    if args.list:
+        boards = detect_boards()
+        for p in boards:
+            print(f"{p.device}\t{BOARD_VIDS[p.vid]}\t{p.description}")
+        if not boards:
+            raise UsageError("no board attached")
+        return 0
+    try:
+        return flash(args.port, args.env, args.avrdude, args.dry_run)
+    except FlashError as e:
+        raise UsageError(str(e)) from None
+
+
+def _build(args: argparse.Namespace) -> int:
+    from .build import ToolchainMissing, build_firmware, ensure_toolchain, memory_usage
+    try:
+        ensure_toolchain(install=args.install)
+    except ToolchainMissing as e:
+        raise UsageError(str(e)) from None
+    elf = build_firmware()
+    mem = memory_usage(elf)
+    print(json.dumps({"elf": str(elf), "hex": str(elf.with_suffix(".hex")),
+                      **{k: v for k, v in mem.items() if k != "sections"}}, indent=1))
+    return 0
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from .build import ToolchainMissing
+    from .emulator import Emulator
+    try:
+        emu = Emulator(sim_seconds=args.seconds or None, vcd=args.vcd, realtime=args.realtime,
+                       tcp_port=args.port)
+    except ToolchainMissing as e:
+        raise UsageError(str(e)) from None
+    if args.log:
+        from pathlib import Path
+        emu.pin_log = Path(args.log)
+    emu.start()
+    print(f"board UART at {emu.url}", flush=True)
+    try:
+        while emu.alive():
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    emu.stop()
+    print(f"simulated {emu.end_ns / 1e9:.3f} s", file=sys.stderr)
+    return 0
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    from .bridge import run_bridge
+    return run_bridge(args)

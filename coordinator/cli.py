@@ -14,6 +14,8 @@ from tclfleet.cli import UsageError
 def register(sub: argparse._SubParsersAction) -> None:
     _register_keys(sub)
     _register_dnn(sub)
+    _register_loadfollow(sub)
+    _register_report(sub)
 
 
 # ------------------------------------------------------------------------------------------ keys
@@ -91,9 +93,12 @@ def _dataset_args(p: argparse.ArgumentParser, seed: int) -> None:
     g.add_argument("--n-alpha", type=int, default=100, help="α values per fleet on [0, 2π/N] (default 100)")
     g.add_argument("--duty", type=float, nargs=2, default=(0.42, 0.54), metavar=("LO", "HI"),
                    help="range of the per-fleet duty centre (default 0.42 0.54)")
-    g.add_argument("--duty-spread", type=float, default=0.03, help="per-TCL duty spread ± around the centre")
+    g.add_argument("--duty-spread", type=float, default=0.06,
+                   help="largest per-fleet half-spread of the duty cycles around the centre (default 0.06)")
     g.add_argument("--power", type=float, nargs=2, default=(1.4, 1.9), metavar=("LO", "HI"),
-                   help="per-TCL power range, kW (default 1.4 1.9)")
+                   help="range of the per-fleet rated power, kW (default 1.4 1.9)")
+    g.add_argument("--power-spread", type=float, default=0.3,
+                   help="largest per-fleet relative half-spread of the TCL powers (default 0.3)")
     g.add_argument("--data-seed", type=int, default=seed, help=f"dataset seed (default {seed})")
 
 
@@ -102,6 +107,7 @@ def _spec(args: argparse.Namespace):
 
     spec = DatasetSpec(n_min=args.n_min, n_max=args.n_max, n_step=args.n_step, n_alpha=args.n_alpha,
                        duty=tuple(args.duty), duty_spread=args.duty_spread, power=tuple(args.power),
+                       power_spread=args.power_spread,
                        seed=args.data_seed)
     try:
         spec.validate()
@@ -138,8 +144,8 @@ def _register_dnn(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--n", type=int, required=True, help="number of TCLs")
     q.add_argument("--p-norm", type=float, action="append", required=True, help="requested P_norm, %% (repeatable)")
     q.add_argument("--d-mean", type=float, default=0.48, help="mean duty cycle (default 0.48)")
-    q.add_argument("--d-std", type=float, default=0.017, help="std of the duty cycles (default 0.017)")
-    q.add_argument("--p-cv", type=float, default=0.08, help="std/mean of the TCL powers (default 0.08)")
+    q.add_argument("--d-std", type=float, default=0.0, help="std of the duty cycles (default 0)")
+    q.add_argument("--p-cv", type=float, default=0.0, help="std/mean of the TCL powers (default 0)")
     q.set_defaults(func=_dnn_predict)
 
 
@@ -215,4 +221,159 @@ def _dnn_predict(args: argparse.Namespace) -> int:
     for p, ai in zip(args.p_norm, a):
         print(f"P_norm {p:8.4f} %  ->  alpha = {ai:.6e} rad = {math.degrees(ai):.5f} deg  (alpha N / 2pi = "
               f"{ai * args.n / (2 * math.pi):.4f})")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ loadfollow
+
+def parse_reference(spec: str, p_base: float | None, amplitude: float | None, calc=None, time_scale: float = 1.0):
+    """A reference from ``constant:V``, ``steps:t:p,t:p,...``, ``csv:FILE`` or ``pjm[:DAY]``."""
+    from coordinator import reference as R
+
+    kind, _, rest = spec.partition(":")
+    try:
+        if kind == "constant":
+            return R.Constant(float(rest))
+        if kind == "steps":
+            return R.Steps.parse(rest)
+        if kind == "csv":
+            return R.CsvReference(Path(rest))
+        if kind == "pjm":
+            day: str | int = rest if rest and not rest.isdigit() else int(rest or 0)
+            if calc is not None and (p_base is None or amplitude is None):
+                lo, hi = float(calc.rms(calc.alpha_max)[0]), calc.rms0
+                p_base = 0.5 * (lo + hi) if p_base is None else p_base
+                amplitude = 0.4 * (hi - lo) if amplitude is None else amplitude
+            if p_base is None or amplitude is None:
+                raise ValueError("pjm needs --p-base and --amplitude")
+            return R.PJMRegulation(p_base=p_base, amplitude=amplitude, day=day, time_scale=time_scale)
+    except R.ReferenceFileError as e:
+        raise UsageError(str(e)) from None
+    except ValueError as e:
+        raise UsageError(f"--ref {spec!r}: {e}") from None
+    raise UsageError(f"--ref {spec!r}: expected constant:V, steps:t:p,..., csv:FILE or pjm[:DAY]")
+
+
+def _register_loadfollow(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "loadfollow", help="offline load following: choose α per window to follow a utility request",
+        description="Close the loop over the population simulator (Section V-B): every window the requested "
+                    "RMS aggregate (or P_norm) is turned into α by the exact delay calculator or the DNN, the "
+                    "fleet is simulated and the measured P_norm corrects the next command. α reshapes the "
+                    "ripple (RMS/peak); the mean aggregate stays sum(P d) whatever α is.")
+    p.add_argument("scenario", help="scenario TOML (fleet.law = 'da'); its control.schedule is replaced")
+    p.add_argument("--ref", default="pjm", help="constant:V | steps:t:p,t:p,... | csv:FILE | pjm[:DAY] "
+                                                "(default pjm: P_base + A r(t), August 1 2017)")
+    p.add_argument("--target", choices=["rms_kW", "p_norm"], default="rms_kW",
+                   help="the reference is a requested RMS aggregate in kW (default) or P_norm in %%")
+    p.add_argument("--p-base", type=float, help="PJM: base power, kW (default: middle of the reachable RMS range)")
+    p.add_argument("--amplitude", type=float, help="PJM: regulation capacity A, kW (default: 40%% of the range)")
+    p.add_argument("--time-scale", type=float, default=1.0, help="PJM: signal seconds per simulated second")
+    p.add_argument("--method", choices=["exact", "dnn"], default="exact", help="α from the delay calculator or DNN")
+    p.add_argument("--model", help="DNN model (default: the shipped one)")
+    p.add_argument("--window", type=float, default=1800.0, help="control window, s (default 1800)")
+    p.add_argument("--settle", type=float, default=600.0, help="minimum settling time after a change, s")
+    p.add_argument("--gain", type=float, default=0.3, help="integral gain on the P_norm error (default 0.3)")
+    p.add_argument("--duration", type=float, help="run length, s (default: the scenario's)")
+    p.add_argument("-o", "--out", help="run folder (default runs/loadfollow-<scenario>)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--store", help="also record the run in this SQLite telemetry store")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_loadfollow)
+
+
+def _loadfollow(args: argparse.Namespace) -> int:
+    import csv
+    import tomllib
+
+    import numpy as np
+
+    from coordinator import loadfollow as LF
+    from coordinator.delay_calculator import DelayCalculator
+    from tclfleet.runfolder import atomic_dir, write_json
+    from tclfleet.sim.population import build_fleet
+    from tclfleet.sim.scenario import ScenarioError, parse_scenario
+
+    try:
+        raw = tomllib.loads(Path(args.scenario).read_text())
+    except OSError as e:
+        raise UsageError(f"cannot read {args.scenario}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"{args.scenario}: not valid TOML: {e}") from None
+    try:
+        sc = parse_scenario(raw)
+    except ScenarioError as e:
+        raise UsageError(f"{args.scenario}: {e}") from None
+    if sc.law != "da":
+        raise UsageError(f"{args.scenario}: load following needs fleet.law = 'da', got {sc.law!r}")
+    out = Path(args.out or Path("runs") / f"loadfollow-{sc.name}")
+    if out.exists() and not args.overwrite:
+        raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
+    params = build_fleet(sc, np.random.default_rng(sc.seed))
+    calc = DelayCalculator(params.P, params.d)
+    ref = parse_reference(args.ref, args.p_base, args.amplitude, calc, args.time_scale)
+    cfg = LF.LoadFollowConfig(window_s=args.window, settle_s=args.settle, method=args.method, gain=args.gain,
+                              target=args.target, model=args.model)
+    try:
+        cfg.validate()
+        res = LF.run_load_following(raw, ref, cfg, duration=args.duration, progress=not args.no_progress)
+    except (ValueError, ScenarioError) as e:
+        raise UsageError(str(e)) from None
+    band = LF.mean_tracking_band(params.P, params.d, params.R, params.delta)
+    with atomic_dir(out, overwrite=args.overwrite) as tmp:
+        write_json(tmp / "metrics.json", {**res.metrics, "mean_tracking_band": band, "reference": args.ref})
+        with open(tmp / "windows.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(res.windows[0]))
+            w.writeheader()
+            w.writerows(res.windows)
+        LF.plot(res, tmp / "loadfollow.png")
+    if args.store:
+        from coordinator.store import TelemetryStore
+
+        with TelemetryStore(args.store) as st:
+            run_id = st.record_loadfollow(res, name=f"loadfollow-{sc.name}", meta={"reference": args.ref,
+                                                                                     "scenario": args.scenario})
+        print(f"stored as run {run_id} in {args.store}")
+    m = res.metrics
+    print(json.dumps({k: v for k, v in m.items() if k != "comfort"}, indent=1))
+    print(f"mean-tracking band by duty modulation within comfort (not simulated): "
+          f"{band['low_kW']:.1f} .. {band['high_kW']:.1f} kW (±{band['band_pct']:.1f} %)")
+    print(f"run folder: {out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- report
+
+DEFAULT_STORE = "runs/tclfleet.db"
+
+
+def _register_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="render plots and a metrics table of a run from the telemetry store",
+                       description="Read one run (by id or name) from the SQLite telemetry store and write a folder "
+                                   "with report.md (metrics table, membership events), metrics.json and PNG plots.")
+    p.add_argument("run", nargs="?", help="run id or name (default: list the runs)")
+    p.add_argument("--store", default=DEFAULT_STORE, help=f"store file (default {DEFAULT_STORE})")
+    p.add_argument("-o", "--out", help="report folder (default runs/report-<run id>)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from coordinator.store import StoreError, TelemetryStore, render_report
+
+    try:
+        if args.run is None:
+            with TelemetryStore(args.store, readonly=True) as st:
+                for r in st.runs():
+                    print(f"{r['id']:4d}  {r['name']:30s} {r['kind']:12s} started {r['started']:.0f}")
+            return 0
+        with TelemetryStore(args.store, readonly=True) as st:
+            rid = st.run(int(args.run) if args.run.isdigit() else args.run)["id"]
+        out = Path(args.out or Path("runs") / f"report-{rid}")
+        if out.exists() and not args.overwrite:
+            raise UsageError(f"report folder {out} exists (use --overwrite or -o)")
+        render_report(args.store, rid, out, overwrite=args.overwrite)
+    except StoreError as e:
+        raise UsageError(str(e)) from None
+    print(f"report: {out / 'report.md'}")
     return 0

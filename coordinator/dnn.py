@@ -2,9 +2,10 @@
 
 Dataset (Section VII-A)
 -----------------------
-For every fleet size ``N = n_min … n_max`` one heterogeneous fleet is drawn (per-TCL power
-``P ~ U[power]`` kW; per-fleet duty centre ``d_c ~ U[duty]`` and per-TCL ``d ~ U[d_c ± duty_spread]``;
-random slots), and P_norm is computed **exactly** (:mod:`coordinator.delay_calculator`) at
+For every fleet size ``N = n_min … n_max`` one heterogeneous fleet is drawn — per fleet a duty
+centre ``d_c ~ U[duty]``, a duty half-spread ``w_d ~ U[0, duty_spread]``, a rated power
+``P_0 ~ U[power]`` kW and a power half-spread ``w_P ~ U[0, power_spread]``; per TCL
+``d ~ U[d_c ± w_d]``, ``P ~ P_0 · U[1 ± w_P]``; random slots — and P_norm is computed **exactly** (:mod:`coordinator.delay_calculator`) at
 ``n_alpha`` equally spaced α in ``[0, 2π/N]``. With the defaults (N = 10…500, 100 α) that is
 491 × 100 = 49,100 rows; the paper states 49,490 = 490 × 101, i.e. probably ``range(10, 500)``
 with 101 α values — the same construction.
@@ -72,8 +73,9 @@ class DatasetSpec:
     n_step: int = 1
     n_alpha: int = 100
     duty: tuple[float, float] = (0.42, 0.54)
-    duty_spread: float = 0.03
+    duty_spread: float = 0.06
     power: tuple[float, float] = (1.4, 1.9)
+    power_spread: float = 0.3
     seed: int = 0
 
     def validate(self) -> None:
@@ -86,6 +88,16 @@ class DatasetSpec:
             raise ValueError("duty range ± duty_spread must stay inside (0, 1)")
         if not (0 < self.power[0] <= self.power[1]):
             raise ValueError("power range must be positive")
+        if not (0 <= self.duty_spread and 0 <= self.power_spread < 1):
+            raise ValueError("need duty_spread >= 0 and 0 <= power_spread < 1")
+
+    def draw_fleet(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """One random fleet of ``n`` TCLs: ``(P kW, d)`` (see the module docstring)."""
+        dc, wd = rng.uniform(*self.duty), rng.uniform(0, self.duty_spread)
+        p0, wp = rng.uniform(*self.power), rng.uniform(0, self.power_spread)
+        d = rng.uniform(dc - wd, dc + wd, n)
+        P = p0 * rng.uniform(1 - wp, 1 + wp, n)
+        return P, d
 
 
 def fleet_features(P: np.ndarray, d: np.ndarray) -> dict[str, float]:
@@ -107,9 +119,7 @@ def make_dataset(spec: DatasetSpec | None = None, progress: bool = False) -> dic
         from tqdm import tqdm
         it = tqdm(ns, desc="dataset", unit="fleet", leave=False, disable=None)
     for n in it:
-        P = rng.uniform(*spec.power, n)
-        dc_ = rng.uniform(*spec.duty)
-        d = rng.uniform(dc_ - spec.duty_spread, dc_ + spec.duty_spread, n)
+        P, d = spec.draw_fleet(rng, n)
         calc = DelayCalculator(P, d, k=rng.permutation(n), grid=8)
         alphas = np.linspace(0.0, calc.alpha_max, spec.n_alpha)
         pn = calc.p_norm(alphas)
@@ -234,8 +244,8 @@ class AlphaModel:
             alpha = y
         return np.clip(alpha, 0.0, 2 * math.pi / n)
 
-    def predict(self, n: int, p_norm: float | np.ndarray, d_mean: float = 0.48, d_std: float = 0.017,
-                p_cv: float = 0.08) -> np.ndarray:
+    def predict(self, n: int, p_norm: float | np.ndarray, d_mean: float = 0.48, d_std: float = 0.0,
+                p_cv: float = 0.0) -> np.ndarray:
         """α (rad) for a fleet of ``n`` TCLs and requested P_norm value(s), %.
 
         ``d_mean``, ``d_std`` (duty) and ``p_cv`` (std/mean of P) describe the fleet; the
@@ -367,9 +377,7 @@ def p_norm_check(model: AlphaModel, spec: DatasetSpec, fleets: int = 60, targets
     q = 0
     for _ in range(fleets):
         n = int(rng.integers(spec.n_min, spec.n_max + 1))
-        P = rng.uniform(*spec.power, n)
-        c = rng.uniform(*spec.duty)
-        d = rng.uniform(c - spec.duty_spread, c + spec.duty_spread, n)
+        P, d = spec.draw_fleet(rng, n)
         k = rng.permutation(n)
         t0 = time.perf_counter()
         calc = DelayCalculator(P, d, k=k)

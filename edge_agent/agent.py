@@ -56,6 +56,7 @@ class Agent:
         self.owns_session = worker.session_mode == "per_agent"
         self.neighbours: list[str] = list(cfg.neighbours)
         self.live: set[str] = set()
+        self.gone: set[str] = set()    # neighbours whose liveliness token was seen to vanish
         self.counters: dict[str, int] = {}
         self.cons = (RatioConsensus(cfg.f) if cfg.algorithm == "ratio"
                      else LaplaceConsensus(cfg.f, cfg.laplace_step))
@@ -184,14 +185,18 @@ class Agent:
     def _on_alive(self, n: str, present: bool) -> None:
         if self.closed or n not in self._subs:
             return
+        if not present:
+            self.gone.add(n)
         was = n in self.live
         if present == was:
             return
         if present:
             self.live.add(n)
+            self.gone.discard(n)
             self.count("nbr_joined")
         else:
             self.live.discard(n)
+            self.gone.add(n)
             self.count("nbr_left")
         self._new_round("membership")
 
@@ -244,11 +249,13 @@ class Agent:
         if self.closed:
             return
         if n not in self.live:
-            if n not in self._subs:
-                self._drop("not_neighbour")
+            if n not in self._subs or n in self.gone or r < self.cons.round:
+                # delayed frames of a neighbour whose token vanished must not bring it back
+                self._drop("not_live")
                 return
-            # A frame from a configured neighbour proves it is alive even if its liveliness PUT has
-            # not reached us (seen: a history=True subscriber can miss a token declared concurrently).
+            # A current frame from a configured neighbour proves it is alive even if its liveliness
+            # PUT has not reached us (seen: a history=True subscriber can miss a token declared
+            # at the same time). Its departure is still detected by the token's DELETE.
             self.count("live_by_gossip")
             self._on_alive(n, True)
         reason = self.cons.receive(n, r, q, y, z)

@@ -270,6 +270,61 @@ static void handle_frame(uint8_t n) {
         }
         return;
     }
+    case tclp::MSG_TICK_ONE: {
+        // idx u8, mode u8 (0 law, 1 free, 2 thermostat), flags u8, k i16, t f32, alpha f32, f f32
+        if (len != 17) break;
+        uint8_t idx = p[0], am = p[1];
+        if (mode != MODE_BRIDGED || idx >= n_agents || !(agents_set & (1u << idx))) {
+            nack(seq, type, tclp::NACK_BAD_STATE);
+            return;
+        }
+        float t = tclp::get_f32(p + 5), alpha = tclp::get_f32(p + 9), f = tclp::get_f32(p + 13);
+        if (am > 2 || !(t > -1e9f && t < 1e9f && alpha > -1e3f && alpha < 1e3f && finite_pos(f) && f < 1e4f)) {
+            reader.c.bad_arg++;
+            nack(seq, type, tclp::NACK_BAD_ARG);
+            return;
+        }
+        tcl::Params& ag = agents[idx];
+        tcl::State& st = states[idx];
+        ag.k = (int16_t)tclp::get_u16(p + 3);
+        PORTB |= BUSY_BIT;
+        uint16_t bits;
+        if (am == 2) {
+            bits = tcl::hysteresis_tick_one(ag, st, cfg, 0);
+        } else if (am == 1) {   // free: natural frequency, phase lock off (LawRunner.cfg_free)
+            tcl::Config cf = cfg;
+            cf.lock_gain = 0;
+            st.f = ag.f_nat;
+            bits = tcl::da_tick_one(ag, st, t, 0, cf, 0);
+        } else {
+            st.f = f;
+            bits = tcl::da_tick_one(ag, st, t, alpha, cfg, 0);
+        }
+        PORTB &= (uint8_t)~BUSY_BIT;
+        tick_count++;
+        // idx u8, tick_count u32, m u8, bits u16 (bit j = sample j), T f32, theta f32, s u8, guard i8, overrides u16
+        r[0] = idx;
+        tclp::put_u32(r + 1, tick_count);
+        r[5] = cfg.m;
+        tclp::put_u16(r + 6, bits);
+        tclp::put_f32(r + 8, st.T);
+        tclp::put_f32(r + 12, st.theta);
+        r[16] = st.s;
+        r[17] = (uint8_t)st.guard;
+        tclp::put_u16(r + 18, st.overrides);
+        send(tclp::MSG_TICK_ONE_RESULT, seq, r, 20);
+        if (idx < 4 && !(p[2] & 1)) {   // show this agent's samples on its LED
+            for (uint8_t j = 0; j < cfg.m; j++) {
+                uint8_t m = (uint8_t)(1u << idx);
+                out_buf[0][j] = (uint8_t)((out_buf[0][j] & ~m) | (((bits >> j) & 1) ? m : 0));
+            }
+            cur_buf = 0;
+            out_j = 0;
+            out_active = 1;
+            next_us = micros();
+        }
+        return;
+    }
     case tclp::MSG_GET_AGENT: {
         if (len != 1) break;
         uint8_t idx = p[0];

@@ -16,9 +16,10 @@ MAX_BODY = 56
 HEADER = 3
 MAX_PAYLOAD = MAX_BODY - HEADER - 2
 
-PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS = range(1, 9)
-ACK, PONG, STATS, TICK_RESULT, AGENT, HELLO, NACK = 0x80, 0x81, 0x82, 0x86, 0x87, 0x90, 0xFF
-HOST_TYPES = {PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS}
+PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS, TICK_ONE = range(1, 10)
+ACK, PONG, STATS, TICK_RESULT, AGENT, TICK_ONE_RESULT, HELLO, NACK = 0x80, 0x81, 0x82, 0x86, 0x87, 0x89, 0x90, 0xFF
+HOST_TYPES = {PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS, TICK_ONE}
+TICK_ONE_MODES = {"law": 0, "free": 1, "thermostat": 2}
 MODE_STANDALONE, MODE_BRIDGED = 0, 1
 NACK_BAD_TYPE, NACK_BAD_LENGTH, NACK_BAD_ARG, NACK_BAD_STATE = 1, 2, 3, 4
 TICK_FLAG_NO_LEDS = 1
@@ -30,6 +31,8 @@ LAYOUTS = {
     CONFIG: "<fBBffBfB",                   # dt m phase_mode lock_gain max_rate_dev guard guard_margin n_agents
     SET_AGENT: "<B8fhff",                  # idx P R C Ta Ts delta d f_nat k T0 theta0
     GET_AGENT: "<B",                       # idx
+    TICK_ONE: "<BBBhfff",                  # idx mode(0 law, 1 free, 2 thermostat) flags k t alpha f
+    TICK_ONE_RESULT: "<BIBHffBbH",         # idx tick_count m bits(bit j = sample j) T theta s guard overrides
     ACK: "<B",                             # acknowledged type
     NACK: "<BB",                           # type, code
     PONG: "<BBBBBBII",                     # proto fw mode n_agents max_agents max_samples tick_count uptime_ms
@@ -241,6 +244,15 @@ class BoardLink:
 
     def tick(self, t: float, alpha: float, f=(), flags: int = 0) -> TickResult:
         return parse_tick_result(self.request(TICK, tick_payload(t, alpha, list(f), flags), expect=TICK_RESULT).payload)
+
+    def tick_one(self, idx: int, mode: str, t: float, alpha: float, f: float, k: int, flags: int = 0,
+                 timeout: float | None = None) -> dict:
+        """One control tick of one agent (the bridge's path); returns its samples and state."""
+        pl = struct.pack(LAYOUTS[TICK_ONE], idx, TICK_ONE_MODES[mode], flags, k, t, alpha, f)
+        v = self.request(TICK_ONE, pl, expect=TICK_ONE_RESULT, timeout=timeout).unpack()
+        r = dict(zip(("idx", "tick_count", "m", "bits", "T", "theta", "s", "guard", "overrides"), v))
+        r["samples"] = [(r["bits"] >> j) & 1 for j in range(r["m"])]
+        return r
 
     def agent(self, idx: int) -> dict:
         v = self.request(GET_AGENT, struct.pack("<B", idx), expect=AGENT).unpack()

@@ -22,7 +22,7 @@ def fuzz_frames(rng: random.Random, n: int) -> list[bytes]:
     host = sorted(pr.HOST_TYPES - UNSAFE)
     unknown = [t for t in range(256) if t not in pr.HOST_TYPES]
     good_len = {pr.PING: 0, pr.GET_STATS: 0, pr.SET_MODE: 1, pr.CONFIG: 20, pr.SET_AGENT: 43, pr.GET_AGENT: 1,
-                pr.TICK: 26}
+                pr.TICK: 26, pr.TICK_ONE: 17}
 
     def rbytes(k):
         return bytes(rng.randrange(256) for _ in range(k))
@@ -126,7 +126,8 @@ def test_fuzz_frames(firmware_elf, harness):
     assert stats["bad_type"] == sum(f.type not in pr.HOST_TYPES for f in model_valid)
     assert stats["bad_arg"] >= sum(1 for f in model_valid if f.type in pr.HOST_TYPES and f.type != pr.TICK
                                    and len(f.payload) != {pr.PING: 0, pr.GET_STATS: 0, pr.SET_MODE: 1,
-                                                          pr.CONFIG: 20, pr.SET_AGENT: 43, pr.GET_AGENT: 1}[f.type])
+                                                          pr.CONFIG: 20, pr.SET_AGENT: 43, pr.GET_AGENT: 1,
+                                                          pr.TICK_ONE: 17}[f.type])
     assert replies == exp["ok"], "one answer per well-formed frame"
     assert sum(exp[k] for k in ("bad_cobs", "bad_len", "bad_crc", "bad_version")) > 0.5 * N_FRAMES
     # the standalone control loop kept real time all along: one tick per 50 ms of uptime

@@ -46,3 +46,43 @@ def test_golden_on_avr(emu, name):
     assert np.max(np.abs(dth)) < 1e-3
     assert [a["overrides"] for a in agents] == vec["expected"]["overrides"]
     assert stats["bad_crc"] == stats["bad_cobs"] == stats["bad_len"] == 0
+
+
+def test_tick_one_matches_agent_law_runner(emu):
+    """The bridge's path (TICK_ONE: one agent, its own mode and slot) against the networked
+    agent's LawRunner, through every mode: free, sync, desync with slots, thermostat."""
+    from edge_agent.law import LawConfig
+    from edge_agent.lawpath import LawRunner
+
+    vec = golden.load(GOLDEN_DIR / "da_case1_small.json")
+    c = vec["config"]
+    cfg = LawConfig(dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
+                    lock_gain=c["lock_gain"], max_rate_dev=c["max_rate_dev"], guard=c["guard"],
+                    guard_margin=c["guard_margin"])
+    runners = [LawRunner(p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"], p["d"], p["f_nat"], p["T0"],
+                         p["theta0"], cfg) for p in vec["tcls"]]
+    schedule = [("free", 0.0), ("sync", 0.0), ("desync", 2 * np.pi / 6), ("thermostat", 0.0), ("desync", 1.0)]
+    ref, got = [], []
+    with emu.open() as ser:
+        link = pr.BoardLink(ser)
+        link.ping(timeout=5)
+        link.load_vector(vec)
+        for q, tk in enumerate(vec["ticks"]):
+            mode, alpha = schedule[min(q // 80, len(schedule) - 1)]
+            a = alpha if mode == "desync" else 0.0
+            for i, r in enumerate(runners):
+                slot = (i * 5 + q // 80) % 6
+                ref.append(r.tick(mode, tk["t"], tk["f"][i], alpha, slot))
+                board_mode = {"free": "free", "thermostat": "thermostat"}.get(mode, "law")
+                res = link.tick_one(i, board_mode, tk["t"], a, tk["f"][i], slot, flags=pr.TICK_FLAG_NO_LEDS)
+                got.append(res["samples"])
+        final = [link.agent(i) for i in range(len(runners))]
+        link.set_mode(pr.MODE_STANDALONE)
+    n, m = len(runners), c["samples_per_tick"]
+
+    def per_tcl(x):          # (ticks, n, m) -> (ticks * m, n)
+        return np.array(x, dtype=np.int8).reshape(-1, n, m).transpose(0, 2, 1).reshape(-1, n)
+    cmp = golden.compare(per_tcl(ref), per_tcl(got))
+    assert cmp.ok, cmp.as_dict()
+    np.testing.assert_allclose([f["T"] for f in final], [r.T for r in runners], atol=1e-3)
+    assert [f["overrides"] for f in final] == [r.overrides for r in runners]

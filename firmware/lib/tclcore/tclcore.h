@@ -174,6 +174,24 @@ inline uint16_t da_tick_one(const Params& p, State& st, real t, real alpha, cons
     return bits;
 }
 
+// tick.py::hysteresis_tick for one TCL: the plain thermostat of eq. (1), sample by sample
+// (the agent's "thermostat" mode). Returns the samples as a bit mask like da_tick_one.
+inline uint16_t hysteresis_tick_one(const Params& p, State& st, const Config& cfg, uint8_t* s_out) {
+    uint16_t bits = 0;
+    real T = st.T;
+    uint8_t s = st.s;
+    for (uint8_t j = 0; j < cfg.m; j++) {
+        s = T > p.Tmax ? 1 : (T < p.Tmin ? 0 : s);
+        if (s_out) s_out[j] = s;
+        if (s) bits |= (uint16_t)(1u << j);
+        real Teq = s ? p.Teq_on : p.Ta;
+        T = Teq + (T - Teq) * p.decay;
+    }
+    st.T = T;
+    st.s = s;
+    return bits;
+}
+
 // da_tick over n TCLs; samples[j] gets bit i set when TCL i is ON at sample j.
 inline void da_tick(const Params* p, State* st, uint8_t n, real t, real alpha, const Config& cfg,
                     uint8_t* samples) {

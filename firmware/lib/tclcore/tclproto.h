@@ -33,12 +33,14 @@ enum MsgType {
     MSG_TICK = 0x06,
     MSG_GET_AGENT = 0x07,
     MSG_RESET_STATS = 0x08,
+    MSG_TICK_ONE = 0x09,     // one agent, with its own mode and slot (the bridge's agents)
     // board -> host
     MSG_ACK = 0x80,
     MSG_PONG = 0x81,
     MSG_STATS = 0x82,
     MSG_TICK_RESULT = 0x86,
     MSG_AGENT = 0x87,
+    MSG_TICK_ONE_RESULT = 0x89,
     MSG_HELLO = 0x90,   // sent once after every reset
     MSG_NACK = 0xFF
 };

@@ -21,6 +21,8 @@ import torch
 from coordinator import dnn
 from coordinator.delay_calculator import DelayCalculator
 
+TARGET = 15.0  # requested P_norm, %
+
 
 def timeit(fn, repeat: int) -> float:
     """Median wall time of ``fn()`` over ``repeat`` calls, s."""
@@ -56,15 +58,15 @@ def main() -> int:
     for n in (10, 100, 500, 2000, 10000):
         P, d = rng.uniform(1.4, 1.9, n), rng.uniform(0.45, 0.51, n)
         k = rng.permutation(n)
-        target = 15.0
-        exact = timeit(lambda: DelayCalculator(P, d, k=k).alpha_for(target, tol=1e-9), max(1, repeat // 3))
+        exact = timeit(lambda P=P, d=d, k=k: DelayCalculator(P, d, k=k).alpha_for(TARGET, tol=1e-9),
+                       max(1, repeat // 3))
         calc = DelayCalculator(P, d, k=k)
-        exact_warm = timeit(lambda: calc.alpha_for(target, tol=1e-9), repeat)
+        exact_warm = timeit(lambda calc=calc: calc.alpha_for(TARGET, tol=1e-9), repeat)
         row = {"n": n, "exact_cold_s": exact, "exact_warm_s": exact_warm}
         for arch, m in models.items():
-            row[f"{arch}_s"] = timeit(lambda m=m: m.predict_fleet(P, d, target), repeat)
-            a = float(m.predict_fleet(P, d, target)[0])
-            row[f"{arch}_p_norm_err_pp"] = float(calc.p_norm(a)[0] - target)
+            row[f"{arch}_s"] = timeit(lambda m=m, P=P, d=d: m.predict_fleet(P, d, TARGET), repeat)
+            a = float(m.predict_fleet(P, d, TARGET)[0])
+            row[f"{arch}_p_norm_err_pp"] = float(calc.p_norm(a)[0] - TARGET)
             row[f"speedup_{arch}_vs_exact_cold"] = exact / row[f"{arch}_s"]
         lat.append(row)
     # batch throughput: 10,000 queries

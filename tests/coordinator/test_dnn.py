@@ -35,12 +35,15 @@ def test_dataset_rows_and_consistency(small):
     assert abs(te.size / data["alpha"].size - 0.3) < 0.01
     assert np.all(data["alpha"] >= 0) and np.all(data["alpha"] <= 2 * np.pi / data["N"] + 1e-15)
     np.testing.assert_allclose(data["x"], data["alpha"] * data["N"] / (2 * np.pi))
-    # P_norm = 0 at α = 0 and grows to ~(1 − √d) at 2π/N for every fleet
+    # P_norm = 0 at α = 0; at 2π/N it reaches (up to O(1/N) dips) the fleet's maximum, which
+    # heterogeneity keeps just below the homogeneous bound 1 − √d
     first = data["alpha"] == 0
     np.testing.assert_allclose(data["p_norm"][first], 0, atol=1e-9)
     last = np.isclose(data["x"], 1.0)
-    bound = (1 - np.sqrt(data["d_mean"][last])) * 100
-    assert np.all(np.abs(data["p_norm"][last] - bound) < 1.5)
+    gap = data["p_norm"][last] - (1 - np.sqrt(data["d_mean"][last])) * 100
+    assert np.all(gap < 0.05) and np.all(gap > -3.0)
+    pn = data["p_norm"].reshape(-1, 40)
+    assert np.all(pn.max(axis=1) - pn[:, -1] < 0.1)
     # same seed, same data
     again = dnn.make_dataset(SMALL)
     np.testing.assert_array_equal(again["p_norm"], data["p_norm"])

@@ -21,9 +21,11 @@ is there. ``synchronous = NORMAL`` (default) is durable against process crashes;
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sqlite3
+import threading
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -134,6 +136,15 @@ def validate_frame(frame: Any) -> dict[str, Any]:
     return row
 
 
+def _locked(fn):
+    """Run a reader under the store's lock (the connection is shared between threads)."""
+    @functools.wraps(fn)
+    def wrapper(self, *a, **kw):
+        with self._lock:
+            return fn(self, *a, **kw)
+    return wrapper
+
+
 class TelemetryStore:
     """A SQLite telemetry store (see module docstring). Use as a context manager or call :meth:`close`."""
 
@@ -144,10 +155,12 @@ class TelemetryStore:
         if readonly:
             if not self.path.exists():
                 raise StoreError(f"{self.path}: no such store")
-            self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, isolation_level=None)
+            self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, isolation_level=None,
+                                      check_same_thread=False)
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
+            self.db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0, check_same_thread=False)
+        self._lock = threading.RLock()   # one connection shared by the coordinator's threads
         try:
             self.db.execute("PRAGMA foreign_keys = ON")
             if not readonly:
@@ -177,7 +190,7 @@ class TelemetryStore:
 
     # --------------------------------------------------------------------------- writing
     def _tx(self):
-        return _Tx(self.db)
+        return _Tx(self.db, self._lock)
 
     def begin_run(self, name: str, kind: str = "run", meta: Mapping[str, Any] | None = None,
                   started: float | None = None) -> int:
@@ -287,7 +300,33 @@ class TelemetryStore:
         self.end_run(run, res.metrics)
         return run
 
+    def sink(self, run_id: int):
+        """A ``sink(kind, record)`` callable for :class:`coordinator.service` history records.
+
+        ``"telemetry"`` (decoded frame) → :meth:`add_telemetry` (bad frames dropped and counted);
+        ``"sample"`` ``{t, p_agg, alpha, ...}`` → :meth:`add_p_agg`; ``"command"`` ``{ts, n, alpha,
+        mode, ...}`` → :meth:`add_command`; ``"membership"`` ``{ts, agent, event, detail?}`` →
+        :meth:`add_membership`. Unknown kinds are counted as drops (``unknown_kind``).
+        """
+        def _sink(kind: str, rec: Mapping[str, Any]) -> None:
+            if kind == "telemetry":
+                self.add_telemetry(run_id, rec)
+            elif kind == "sample":
+                self.add_p_agg(run_id, float(rec.get("t", rec.get("ts"))), float(rec["p_agg"]), rec.get("alpha"),
+                               rec.get("p_ref"))
+            elif kind == "command":
+                extra = {k: v for k, v in rec.items() if k not in ("ts", "alpha", "mode", "n", "seq")}
+                self.add_command(run_id, float(rec.get("ts", time.time())), float(rec["alpha"]), seq=rec.get("seq"),
+                                 mode=rec.get("mode"), n=rec.get("n"), envelope=rec.get("envelope"), meta=extra)
+            elif kind == "membership":
+                self.add_membership(run_id, float(rec.get("ts", time.time())), str(rec["agent"]), str(rec["event"]),
+                                    str(rec.get("detail", "")))
+            else:
+                self._drop(run_id, "unknown_kind")
+        return _sink
+
     # --------------------------------------------------------------------------- reading
+    @_locked
     def runs(self) -> list[dict[str, Any]]:
         cur = self.db.execute("SELECT id, name, kind, started, ended, meta, metrics FROM runs ORDER BY id")
         return [{"id": r[0], "name": r[1], "kind": r[2], "started": r[3], "ended": r[4], "meta": json.loads(r[5]),
@@ -302,6 +341,7 @@ class TelemetryStore:
                 return r
         raise StoreError(f"{self.path}: no run {run!r} (have: {[(r['id'], r['name']) for r in rs][:20]})")
 
+    @_locked
     def p_agg(self, run_id: int):
         import numpy as np
 
@@ -310,45 +350,58 @@ class TelemetryStore:
         a = np.array(rows, dtype=float).reshape(-1, 4)
         return {"t": a[:, 0], "p_kW": a[:, 1], "alpha": a[:, 2], "p_ref_kW": a[:, 3]}
 
+    @_locked
     def telemetry(self, run_id: int) -> list[dict[str, Any]]:
         cur = self.db.execute("SELECT agent, t, ts, s, temp_C, f, P, mode, alpha, slot FROM telemetry WHERE run_id = ? "
                               "ORDER BY t, id", (run_id,))
         keys = ("agent", "t", "ts", "s", "T", "f", "P", "mode", "alpha", "slot")
         return [dict(zip(keys, r)) for r in cur]
 
+    @_locked
     def commands(self, run_id: int) -> list[dict[str, Any]]:
         cur = self.db.execute("SELECT t, seq, alpha, mode, n, p_norm_target, meta FROM commands WHERE run_id = ? "
                               "ORDER BY t, id", (run_id,))
         return [{"t": r[0], "seq": r[1], "alpha": r[2], "mode": r[3], "n": r[4], "p_norm_target": r[5],
                  "meta": json.loads(r[6]) if r[6] else {}} for r in cur]
 
+    @_locked
     def membership(self, run_id: int) -> list[dict[str, Any]]:
         cur = self.db.execute("SELECT t, agent, event, detail FROM membership WHERE run_id = ? ORDER BY t, id",
                               (run_id,))
         return [{"t": r[0], "agent": r[1], "event": r[2], "detail": r[3]} for r in cur]
 
+    @_locked
     def windows(self, run_id: int) -> list[dict[str, Any]]:
         cur = self.db.execute("SELECT data FROM windows WHERE run_id = ? ORDER BY idx", (run_id,))
         return [json.loads(r[0]) for r in cur]
 
+    @_locked
     def drop_counts(self, run_id: int) -> dict[str, int]:
         return dict(self.db.execute("SELECT reason, count FROM drops WHERE run_id = ?", (run_id,)).fetchall())
 
 
 class _Tx:
-    """``BEGIN IMMEDIATE … COMMIT`` (rollback on error) on an autocommit connection."""
+    """``BEGIN IMMEDIATE … COMMIT`` (rollback on error) on an autocommit connection, under the store's lock."""
 
-    def __init__(self, db: sqlite3.Connection) -> None:
-        self.db = db
+    def __init__(self, db: sqlite3.Connection, lock: threading.RLock) -> None:
+        self.db, self.lock = db, lock
 
     def __enter__(self) -> None:
-        self.db.execute("BEGIN IMMEDIATE")
+        self.lock.acquire()
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+        except BaseException:
+            self.lock.release()
+            raise
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.db.execute("COMMIT")
-        else:
-            self.db.execute("ROLLBACK")
+        try:
+            if exc_type is None:
+                self.db.execute("COMMIT")
+            else:
+                self.db.execute("ROLLBACK")
+        finally:
+            self.lock.release()
 
 
 def _opt(x: Any) -> float | None:

@@ -69,6 +69,31 @@ def test_bad_frames_dropped_counted_never_half_written(tmp_path):
         assert s.db.execute("SELECT COUNT(*) FROM telemetry").fetchone()[0] == 2
 
 
+def test_sink_for_the_service_records(tmp_path):
+    """The history records coordinator/service.py emits, written from another thread."""
+    import threading
+
+    with TelemetryStore(tmp_path / "s.db") as s:
+        run = s.begin_run("svc", "emulation")
+        sink = s.sink(run)
+        recs = [("membership", {"ts": 10.0, "agent": "a1", "event": "join"}),
+                ("telemetry", frame(1)),
+                ("telemetry", frame(2, s=7)),
+                ("sample", {"ts": 11.0, "t": 1.5, "p_agg": 12.5, "n_live": 3, "n_reporting": 3, "alpha": 0.2}),
+                ("command", {"ts": 12.0, "n": 3, "alpha": 2.09, "mode": "desync", "moved": 1, "bytes": 180}),
+                ("membership", {"ts": 13.0, "agent": "a1", "event": "leave"}),
+                ("weird", {})]
+        th = threading.Thread(target=lambda: [sink(k, r) for k, r in recs])
+        th.start()
+        th.join()
+        assert len(s.telemetry(run)) == 1
+        assert [m["event"] for m in s.membership(run)] == ["join", "leave"]
+        assert s.p_agg(run)["p_kW"].tolist() == [12.5]
+        c = s.commands(run)
+        assert c[0]["n"] == 3 and c[0]["meta"]["moved"] == 1
+        assert s.drop_counts(run) == {"range": 1, "unknown_kind": 1}
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=300))
 def test_validate_frame_fuzz(raw):

@@ -43,11 +43,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--realtime", action="store_true", help="throttle to real time")
     e.set_defaults(func=_emulate)
 
-    br = sub.add_parser("bridge", help="bridge a board's agents into a Zenoh fleet over serial",
-                        description="Serial bridge: maps the board's agents onto fleet agents.")
+    br = sub.add_parser(
+        "bridge", help="bridge a board's agents into a Zenoh fleet over serial",
+        description="Serial bridge: each of the board's four agents becomes a fleet agent on Zenoh (liveliness, "
+                    "gossip, telemetry, signed commands — verified here, on the host, before anything reaches the "
+                    "board); every control tick runs on the board (TICK_ONE frames). Survives board resets and "
+                    "pulled cables (reconnects and re-configures the board).")
     br.add_argument("--port", required=True, help="pyserial URL: /dev/ttyACM0, socket://127.0.0.1:PORT, ...")
     br.add_argument("--baud", type=int, default=115200)
     br.add_argument("--check", action="store_true", help="connect, print the board's identity and counters, exit")
+    br.add_argument("--fleet", default="default", help="fleet name (default: 'default')")
+    br.add_argument("--prefix", default="uno", help="agent ids are <prefix>0..3 (default: uno)")
+    br.add_argument("--neighbours", help="comma-separated fleet agents the board's agents gossip with")
+    br.add_argument("--zenoh-config", help="Zenoh JSON5 config file")
+    br.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode")
+    br.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to")
+    br.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
+    br.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands")
+    br.add_argument("--speedup", type=float, default=1.0, help="fleet clock speed-up (default 1: LED-scale TCLs)")
+    br.add_argument("--epoch", type=float, help="fleet clock zero, unix seconds (default: now)")
+    br.add_argument("--telemetry-hz", type=float, default=2.0)
+    br.add_argument("--initial-mode", choices=["free", "sync"], default="sync")
+    br.add_argument("--duration", type=float, help="stop after this many seconds (default: until signalled)")
+    br.add_argument("--status-every", type=float, default=0.0, help="print a JSON status line every N seconds")
     br.set_defaults(func=_bridge)
 
 

@@ -63,3 +63,4 @@ def test_golden_compare_detects_mismatch():
 def test_standalone_header_is_current():
     """firmware/src/standalone_params.h is generated from the golden hardware vector."""
     assert gen.HEADER.read_text() == gen.render(), "run: python -m tclfleet.firmware.gen"
+    assert gen.PYMOD.read_text() == gen.render_py(), "run: python -m tclfleet.firmware.gen"

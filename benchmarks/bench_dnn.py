@@ -74,10 +74,31 @@ def main() -> int:
     pn = rng.uniform(1, 25, 10_000)
     batch_s = timeit(lambda: m.predict(200, pn), repeat)
 
+    # closed loop through the population simulator (tclfleet.sim): P_norm steps on the shipped
+    # load-following scenario (N = 100, P = 14 kW), α from the exact inverse and from each DNN
+    import tomllib
+
+    from coordinator.loadfollow import LoadFollowConfig, run_load_following
+    from coordinator.reference import Steps
+
+    raw = tomllib.loads((Path(__file__).parents[1] / "tclfleet" / "scenarios" / "load_following.toml").read_text())
+    steps = Steps([(0, 0.0), (3600, 5.0), (7200, 10.0), (10800, 20.0), (14400, 28.0), (18000, 12.0)])
+    loop = {}
+    for method, stem in (("exact", None), ("dnn", "alpha_mlp"), ("dnn", "alpha_paper")):
+        cfg = LoadFollowConfig(method=method, target="p_norm", gain=0.0,
+                               model=None if stem is None else str(dnn.PACKAGED.parent / stem))
+        t0 = time.perf_counter()
+        lf = run_load_following(raw, steps, cfg, duration=3600.0 if args.quick else None)
+        mm = lf.metrics
+        loop[stem or "exact"] = {"p_norm_mae_pp": mm["p_norm_mae_pp"], "p_norm_max_abs_pp": mm["p_norm_max_abs_pp"],
+                                 "settled_windows": mm["settled_windows"], "windows": mm["windows"],
+                                 "mean_power_dev_max_pct": mm["mean_power_dev_max_pct"],
+                                 "wall_s": time.perf_counter() - t0}
+
     res = {"benchmark": "dnn", "python": platform.python_version(), "torch": torch.__version__,
            "threads": torch.get_num_threads(), "quick": args.quick, "dataset_rows": int(data["alpha"].size),
            "paper_table4": dnn.PAPER_TABLE4, "accuracy": acc, "latency": lat,
-           "mlp_batch_10000_queries_s": batch_s}
+           "mlp_batch_10000_queries_s": batch_s, "closed_loop_sim_feedforward": loop}
     print(f"{'model':6s} {'RMSE%':>8s} {'MSE%':>9s} {'MAE rad':>10s} {'MAE deg':>9s} {'P_norm MAE pp':>14s} "
           f"{'max pp':>8s}")
     print(f"{'paper*':6s} {3.06:8.3f} {0.09:9.4f} {3.7e-4:10.2e} {0.0214:9.4f} {'-':>14s} {'-':>8s}")
@@ -92,6 +113,10 @@ def main() -> int:
         print(f"{r['n']:6d} {r['exact_cold_s'] * 1e3:9.3f}ms {r['exact_warm_s'] * 1e3:9.3f}ms "
               f"{r['paper_s'] * 1e6:7.1f}µs {r['mlp_s'] * 1e6:7.1f}µs {r['speedup_mlp_vs_exact_cold']:11.0f}×")
     print(f"mlp batch of 10,000 queries: {batch_s * 1e3:.2f} ms")
+    print("\nclosed loop through tclfleet.sim (feed-forward α, no integral correction), settled windows:")
+    for k, v in loop.items():
+        print(f"  {k:12s} P_norm error mean {v['p_norm_mae_pp']:.3f} pp, max {v['p_norm_max_abs_pp']:.3f} pp "
+              f"({v['settled_windows']}/{v['windows']} windows); mean power moved ≤ {v['mean_power_dev_max_pct']:.2f} %")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")

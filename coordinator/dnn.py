@@ -542,3 +542,40 @@ def plot_predictions(model: AlphaModel, data: dict[str, np.ndarray], idx: np.nda
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_p_norm_curves(path: str | Path, n_values: tuple[int, ...] = (10, 25, 50, 100, 250, 500),
+                       spec: DatasetSpec | None = None) -> Path:
+    """P_norm vs α across N (the paper's Fig. "Variation of P_norm vs α across N") and vs x = αN/2π, PNG.
+
+    The right panel shows the collapse onto one curve per duty distribution that motivates the
+    ``mlp`` architecture's N-normalised target.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = spec or DatasetSpec()
+    rng = np.random.default_rng(spec.seed)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    for n in n_values:
+        P, d = spec.draw_fleet(rng, n)
+        calc = DelayCalculator(P, d, k=rng.permutation(n))
+        a = np.linspace(0, calc.alpha_max, 200)
+        pn = calc.p_norm(a)
+        ax[0].plot(a, pn, label=f"N = {n}, d̄ = {d.mean():.3f}")
+        ax[1].plot(a * n / (2 * math.pi), pn)
+    ax[0].set_xscale("log")
+    ax[0].set_xlabel("α, rad")
+    ax[1].set_xlabel("x = α N / 2π")
+    for a_ in ax:
+        a_.set_ylabel("P_norm, %")
+        a_.grid(True, alpha=0.3)
+    ax[0].legend(fontsize=7)
+    fig.suptitle("Delay calculator: P_norm(α) on [0, 2π/N]")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -115,3 +115,22 @@ def test_from_slots_and_validation():
     for bad in [dict(P=[1.0], d=[1.0]), dict(P=[1.0], d=[0.0]), dict(P=[-1.0], d=[0.5]), dict(P=[1.0, 2], d=[0.5])]:
         with pytest.raises(ValueError):
             DelayCalculator(**bad)
+
+
+def test_cli_delay():
+    import os
+    import subprocess
+    import sys
+
+    code = "import sys; from tclfleet.cli import main; sys.exit(main())"
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    r = subprocess.run([sys.executable, "-c", code, "delay", "--n", "100", "--power", "14", "--p-norm", "15",
+                        "--alpha", "0"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    line = [x for x in r.stdout.splitlines() if x.startswith("P_norm 15")][0]
+    a = float(line.split("alpha = ")[1].split()[0])
+    dc = DelayCalculator(np.full(100, 14.0), np.full(100, 0.5083))
+    assert dc.p_norm(a)[0] == pytest.approx(15.0, abs=1e-6)
+    r = subprocess.run([sys.executable, "-c", code, "delay", "--n", "100", "--p-norm", "40"], capture_output=True,
+                       text=True, env=env)
+    assert r.returncode == 2 and "reachable" in r.stderr

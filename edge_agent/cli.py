@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run one edge agent: its thermal model, its consensus on the switching frequency (ratio "
                     "consensus with running sums, or plain Laplacian averaging) with its neighbours over Zenoh, "
                     "and the distributed-averaging switching law against the fleet clock. Settings come from a "
-                    "TOML file (see deploy/zenoh/agent.toml) and are overridden by flags. Key expressions and "
+                    "TOML file (see edge_agent/examples/agent.toml) and are overridden by flags. Key expressions and "
                     "wire schemas: edge_agent/PROTOCOL.md.")
     p.add_argument("-c", "--config", help="agent TOML file")
     p.add_argument("--id", help="agent id ([A-Za-z0-9_.-]{1,64})")

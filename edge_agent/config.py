@@ -1,6 +1,6 @@
 """Agent configuration: a TOML file, command-line flags on top, and a Zenoh JSON5 file.
 
-TOML layout (every key optional except ``agent.id``; see ``deploy/zenoh/agent.toml``)::
+TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/agent.toml``)::
 
     [agent]      id, fleet, neighbours = [...], seed, initial_mode = "free" | "sync"
     [tcl]        P, Ts, delta, Ta, and either (f, d) or (R, C); T0, theta0 (default: seeded draw)

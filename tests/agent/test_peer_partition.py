@@ -32,8 +32,8 @@ def test_peer_mode_runtime_partition_and_clock_fault():
     try:
         agents = []
         for i, c in enumerate(cfgs):
-            fac = (lambda i=i: zenoh_config(mode="peer", listen=[f"tcp/127.0.0.1:{ports[i]}"],
-                                            connect=[ep0] if i else None))
+            def fac(i=i):
+                return zenoh_config(mode="peer", listen=[f"tcp/127.0.0.1:{ports[i]}"], connect=[ep0] if i else None)
             w = Worker(fac, session_mode="per_agent").start()
             workers.append(w)
             agents.append(w.add_agent(c))

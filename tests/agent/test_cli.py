@@ -1,0 +1,67 @@
+"""``tclfleet agent``: TOML + flags + Zenoh JSON5, misuse exits 2, a real run prints its state."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from edge_agent.config import AgentConfig, ConfigError, agent_config, load_toml
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "edge_agent" / "examples" / "agent.toml"
+
+
+def run(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tclfleet.cli", "agent", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_example_files_load():
+    cfg = agent_config(load_toml(EXAMPLE), EXAMPLE.parent)
+    assert cfg.id == "a0" and cfg.algorithm == "ratio" and cfg.R > 0
+    faults = load_toml(ROOT / "edge_agent" / "examples" / "faults.toml")["faults"]
+    from edge_agent.faults import FaultSpec
+    assert FaultSpec.from_dict(faults).default.drop == 0.2
+    import zenoh
+    for f in ("agent-peer", "agent-client"):
+        assert zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / f"{f}.json5")).get_json("mode") in ('"peer"',
+                                                                                                 '"client"')
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("[agent]\nid = 'x'\n[bogus]\n", "unknown section"),
+    ("[agent]\nid = 'x'\ncolour = 1\n", "unknown key"),
+    ("[agent]\nid = 'x/y'\n", "invalid agent id"),
+    ("[agent]\nid = 'x'\n[tcl]\nd = 1.5\n", "0 < d < 1"),
+    ("[agent]\nid = 'x'\n[consensus]\nalgorithm = 'magic'\n", "algorithm"),
+    ("[agent]\nid = 'x'\n[faults.default]\ndrop = 3\n", "probability"),
+])
+def test_bad_config_exits_2(tmp_path, text, msg):
+    p = tmp_path / "a.toml"
+    p.write_text(text)
+    r = run("-c", str(p))
+    assert r.returncode == 2 and msg in r.stderr, r.stderr
+    with pytest.raises(ConfigError):
+        agent_config(load_toml(p))
+
+
+def test_bad_zenoh_file_exits_2(tmp_path):
+    z = tmp_path / "z.json5"
+    z.write_text("{ mode: ")
+    r = run("--id", "x", "--zenoh-config", str(z))
+    assert r.returncode == 2 and "zenoh config" in r.stderr
+
+
+def test_agent_runs_from_example_with_flags(router):
+    r = run("-c", str(EXAMPLE), "--id", "cli0", "--fleet", "cli", "--neighbours", "", "--mode", "client",
+            "--connect", router, "--duration", "2", "--status-every", "0.5", "--speedup", "100")
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert lines[0]["agent"] == "cli0" and lines[0]["neighbours"] == []
+    status = lines[1:]
+    assert len(status) >= 2 and status[-1]["mode"] == "sync" and status[-1]["t"] > 0
+    assert AgentConfig(id="cli0").f == lines[0]["f_nat"]

@@ -187,7 +187,7 @@ def _register_dnn(sub: argparse._SubParsersAction) -> None:
     t.add_argument("-o", "--out", default="runs/dnn", help="run folder (default runs/dnn)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     t.add_argument("--arch", choices=["paper", "mlp", "both"], default="both", help="architecture(s) (default both)")
-    t.add_argument("--epochs", type=int, default=60, help="training epochs (default 60)")
+    t.add_argument("--epochs", type=int, default=100, help="training epochs (default 100, as the shipped models)")
     t.add_argument("--batch-size", type=int, default=256)
     t.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")
     t.add_argument("--seed", type=int, default=0, help="training/split seed")

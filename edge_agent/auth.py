@@ -543,7 +543,11 @@ class CommandVerifier:
 
         Order: size and shape of the envelope → key → signature → payload shape → fleet →
         ranges → time window → replay. State (``last_seq``) changes only on acceptance.
+        ``now`` (the verifier's Unix time, s) must be finite: a NaN clock would disable the time
+        checks, so it raises ``ValueError`` (a caller bug, not a property of the message).
         """
+        if isinstance(now, bool) or not isinstance(now, (int, float)) or not math.isfinite(now):
+            raise ValueError(f"now must be a finite Unix time in seconds, got {now!r}")
         with self._lock:
             try:
                 payload = self._verify(raw, float(now))

@@ -131,6 +131,17 @@ def test_signature_and_key_failures(key):
     v.verify(raw, NOW)  # the untouched one still verifies
 
 
+def test_non_finite_clock_is_a_caller_error():
+    key = auth.generate_key()
+    v = CommandVerifier(key, "fleetA")
+    raw = CommandSigner(key, key.kid, "fleetA").sign(body(), 30.0, now=NOW)
+    for bad in (float("nan"), float("inf"), None):
+        with pytest.raises(ValueError, match="finite"):
+            v.verify(raw, bad)
+    assert v.counters["accepted"] == 0
+    v.verify(raw, NOW)
+
+
 def test_public_key_cannot_sign():
     key = auth.generate_key("ed25519")
     with pytest.raises(ValueError, match="public-only"):

@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     b = fsub.add_parser("build", help="build firmware/build/firmware.{elf,hex} and print flash/SRAM use")
     b.add_argument("--install", action="store_true", help="apt-get the toolchain if missing")
     b.set_defaults(func=_build)
+    pi = fsub.add_parser("pio", help="run PlatformIO offline in firmware/ (e.g. `run -e uno_offline`)",
+                         description="Runs `pio ARGS` in firmware/ with a private core dir whose tool-scons is PyPI's "
+                                     "scons==4.11.1, so the offline envs uno_offline and native_offline build and "
+                                     "test without the PlatformIO registry.")
+    pi.add_argument("pio_args", nargs=argparse.REMAINDER, help="arguments for pio")
+    pi.set_defaults(func=_pio)
     e = fsub.add_parser("emulate", help="run the firmware in simavr with its UART on a TCP port",
                         description="Runs the firmware in simavr. Its UART is served on TCP (pyserial URL "
                                     "socket://127.0.0.1:PORT, usable with `tclfleet bridge --port`); pin changes "
@@ -95,6 +101,16 @@ def _build(args: argparse.Namespace) -> int:
     print(json.dumps({"elf": str(elf), "hex": str(elf.with_suffix(".hex")),
                       **{k: v for k, v in mem.items() if k != "sections"}}, indent=1))
     return 0
+
+
+def _pio(args: argparse.Namespace) -> int:
+    from .pio import PioUnavailable, run_pio
+    if not args.pio_args:
+        raise UsageError("give pio arguments, e.g. `tclfleet firmware pio run -e uno_offline`")
+    try:
+        return run_pio(args.pio_args).returncode
+    except PioUnavailable as e:
+        raise UsageError(str(e)) from None
 
 
 def _emulate(args: argparse.Namespace) -> int:

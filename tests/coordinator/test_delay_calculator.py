@@ -134,3 +134,27 @@ def test_cli_delay():
     r = subprocess.run([sys.executable, "-c", code, "delay", "--n", "100", "--p-norm", "40"], capture_output=True,
                        text=True, env=env)
     assert r.returncode == 2 and "reachable" in r.stderr
+
+
+def _pairwise_rms(P, d, k, alpha):
+    """Independent exact RMS: P_rms² = (1/2π) Σ_ij P_i P_j |arc_i ∩ arc_j| (circular arc overlaps)."""
+    c = np.mod(-alpha * np.asarray(k, dtype=float), 2 * np.pi)      # arc centres up to a common shift
+    h = np.pi * np.asarray(d, dtype=float)                           # half widths
+    delta = np.abs(c[:, None] - c[None, :])
+    a, b = h[:, None], h[None, :]
+    ov = np.zeros_like(delta)
+    for shift in (-2 * np.pi, 0.0, 2 * np.pi):                       # images of arc j on the line
+        x = delta + shift
+        ov += np.clip(np.minimum(a, x + b) - np.maximum(-a, x - b), 0.0, None)
+    return math.sqrt(float(P @ ov @ P) / (2 * np.pi))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sweep_equals_pairwise_overlaps(seed):
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(1, 80))
+    P, d, k = rng.uniform(0.1, 5, n), rng.uniform(0.01, 0.99, n), rng.permutation(n)
+    alphas = np.concatenate([[0.0, 2 * np.pi / n], rng.uniform(0, 2 * np.pi, 5)])
+    got = dcm.rms_power(P, d, k, alphas)
+    want = [_pairwise_rms(P, d, k, a) for a in alphas]
+    np.testing.assert_allclose(got, want, rtol=1e-10)

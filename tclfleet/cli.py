@@ -16,8 +16,9 @@ from tclfleet.errors import UsageError  # noqa: F401  (re-exported: subcommands 
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
     "edge_agent.cli",          # agent
-    "coordinator.cli",         # keys, dnn, loadfollow, report
+    "coordinator.cli",         # keys, delay, dnn, loadfollow, report
     "tclfleet.firmware.cli",   # flash, firmware, bridge
+    "tclfleet.fleet.cli",      # fleet run, fleet report
 ]
 
 

@@ -1,0 +1,63 @@
+"""The coordinator process of a fleet run (killable and restartable by the nemesis).
+
+    python -m tclfleet.fleet.coord_main SPEC.json
+
+The spec holds the router endpoint, fleet id, key file, clock (epoch, speed-up), command TTL and
+the phase schedule ``[(t_s, mode, alpha), ...]`` relative to the run start ``t0``. A restarted
+coordinator picks up the phase in force, keeps the fleet epoch, and — through its sequence file —
+never reissues a sequence number.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m tclfleet.fleet.coord_main SPEC.json", file=sys.stderr)
+        return 2
+    spec = json.loads(open(argv[0]).read())
+    from coordinator.service import Coordinator, CoordinatorConfig
+    from edge_agent.config import zenoh_config
+
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    phases = spec["phases"]
+    t0 = spec["t0"]
+
+    def phase_at(now: float):
+        cur = phases[0]
+        for p in phases:
+            if now - t0 >= p[0]:
+                cur = p
+        return cur
+
+    first = phase_at(time.time())
+    cfg = CoordinatorConfig(fleet=spec["fleet"], key=spec["key_file"], mode=first[1], speedup=spec["speedup"],
+                            epoch=spec["epoch"], ttl_s=spec["ttl_s"], resign_every_s=spec["resign_every_s"],
+                            seq_file=spec["seq_file"])
+    endpoints = spec["endpoints"]
+    coord = Coordinator(cfg, lambda: zenoh_config(mode="client", connect=endpoints)).start()
+    if first[2] is not None:
+        coord.set_mode(first[1], first[2])
+    applied = first
+    print(f"coordinator up, phase {first}", flush=True)
+    while not done.wait(0.05):
+        p = phase_at(time.time())
+        if p is not applied:
+            coord.set_mode(p[1], p[2])
+            applied = p
+            print(f"phase {p}", flush=True)
+    coord.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""The nemesis: faults on a schedule, applied to a live fleet, every one recorded in the history.
+
+Each scenario entry ``{t_s, fault, ...}`` (seconds after the fleet is up) maps to one action:
+
+==========================  ================================================================
+``links``                   drop / delay+jitter / duplication / reordering on every gossip link
+                            (the agents' receive-path fault layer, pushed over ``.../ctl``),
+                            healed after ``duration_s``
+``partition``               a random ``fraction`` of the live agents is cut off from the rest
+                            for ``duration_s``, then heals
+``kill``                    SIGKILL of ``count`` agents' processes (hosting ``processes``: exactly
+                            those thermostats; otherwise the workers hosting them); with
+                            ``restart_after_s`` they come back, same ids, fresh state
+``kill_worker``             SIGKILL of ``count`` whole worker processes
+``stop``                    SIGSTOP of ``count`` agents' processes for ``duration_s``, then SIGCONT
+``router_restart``          SIGKILL of the router, restarted on the same port after ``down_s``
+``coordinator_restart``     SIGKILL of the coordinator, restarted after ``down_s``
+``skew``                    clock offset/skew on ``count`` agents for ``duration_s``
+``churn``                   ``leave`` agents SIGKILLed and ``join`` new agents started, wired to
+                            live neighbours (their neighbour lists updated at run time)
+``forge``                   ``count`` forged (wrong key) and ``count`` replayed commands put on
+                            the command key
+==========================  ================================================================
+
+Targets are drawn from the live agents by a generator seeded from the scenario seed.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .run import FleetRun
+    from .scenario import Fault
+
+
+class Nemesis:
+    """Runs the schedule on its own thread; :attr:`windows` lists (start, end, fault) for checkers."""
+
+    def __init__(self, run: FleetRun, schedule: list[Fault], seed: int) -> None:
+        self.run = run
+        self.rng = np.random.default_rng([seed, 0xFA17])
+        self._heap: list = []
+        self._tie = itertools.count()
+        for f in schedule:
+            self._push(f.t_s, self._start, f)
+        self.links: dict[int, dict] = {}        # active link faults by id
+        self.partitions: dict[int, tuple[list[str], float]] = {}  # id -> (members, end wall time)
+        self.clock: dict[str, dict] = {}
+        self._ids = itertools.count()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.errors: list[str] = []
+
+    def _push(self, t_s: float, fn, *args: Any) -> None:
+        heapq.heappush(self._heap, (t_s, next(self._tie), fn, args))
+
+    def start(self) -> Nemesis:
+        self._thread = threading.Thread(target=self._loop, name="nemesis", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(30.0)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            now = self.run.t_run()
+            if self._heap and self._heap[0][0] <= now:
+                _, _, fn, args = heapq.heappop(self._heap)
+                try:
+                    fn(*args)
+                except Exception as e:  # a failed action is recorded, the run goes on
+                    self.errors.append(f"{fn.__name__}: {e!r}")
+                    self.run.history.event("nemesis_error", None, error=repr(e))
+                continue
+            wait = min(0.2, self._heap[0][0] - now) if self._heap else 0.2
+            self._stop.wait(max(wait, 0.005))
+
+    # ------------------------------------------------------------------ helpers
+    def _pick(self, count: int, pool: list[str] | None = None) -> list[str]:
+        pool = sorted(pool if pool is not None else self.run.live_agents())
+        count = min(count, len(pool))
+        return [pool[i] for i in self.rng.choice(len(pool), count, replace=False)] if count else []
+
+    def publish(self) -> None:
+        """Push the union of the active faults to every agent (one ctl message, fleet key)."""
+        now = time.time()
+        spec: dict[str, Any] = {"seed": int(self.rng.integers(2**31))}
+        if self.links:
+            spec["default"] = list(self.links.values())[-1]
+        parts = []
+        for members, end in self.partitions.values():
+            if end > now:
+                parts.append({"members": members, "start_s": 0.0, "end_s": end - now})
+        if parts:
+            spec["partitions"] = parts
+        if self.clock:
+            spec["clock"] = dict(self.clock)
+        self.run.publish_faults(spec)
+
+    def _record(self, fault: Fault, **detail: Any) -> None:
+        self.run.history.event("fault", None, fault=fault.fault, t_s=fault.t_s, params=fault.params, **detail)
+
+    def _heal(self, fault: Fault, **detail: Any) -> None:
+        self.run.history.event("heal", None, fault=fault.fault, t_s=fault.t_s, **detail)
+
+    # ------------------------------------------------------------------ actions
+    def _start(self, f: Fault) -> None:
+        p, k = f.params, f.fault
+        if k == "links":
+            i = next(self._ids)
+            self.links[i] = {key: p[key] for key in ("drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder",
+                                                     "reorder_ms") if key in p}
+            self.publish()
+            self._record(f)
+            self._push(self.run.t_run() + p.get("duration_s", 10.0), self._end_links, f, i)
+        elif k == "partition":
+            i = next(self._ids)
+            live = self.run.live_agents()
+            members = self._pick(max(1, int(round(p.get("fraction", 0.5) * len(live)))), live)
+            dur = p.get("duration_s", 10.0)
+            self.partitions[i] = (members, time.time() + dur)
+            self.publish()
+            self._record(f, members=members)
+            self._push(self.run.t_run() + dur, self._end_partition, f, i)
+        elif k == "kill":
+            victims = self._pick(p.get("count", 1))
+            killed = self.run.kill_agents(victims)
+            self._record(f, agents=victims, processes=killed)
+            if "restart_after_s" in p:
+                self._push(self.run.t_run() + p["restart_after_s"], self._restart, f, victims)
+        elif k == "kill_worker":
+            names = self.run.kill_workers(p.get("count", 1), self.rng)
+            self._record(f, processes=names)
+        elif k == "stop":
+            victims = self._pick(p.get("count", 1))
+            names = self.run.signal_agents(victims, stop=True)
+            self._record(f, agents=victims, processes=names)
+            self._push(self.run.t_run() + p.get("duration_s", 5.0), self._cont, f, names)
+        elif k == "router_restart":
+            self.run.kill_router()
+            self._record(f)
+            self._push(self.run.t_run() + p.get("down_s", 2.0), self._router_up, f)
+        elif k == "coordinator_restart":
+            self.run.kill_coordinator()
+            self._record(f)
+            self._push(self.run.t_run() + p.get("down_s", 2.0), self._coordinator_up, f)
+        elif k == "skew":
+            victims = self._pick(p.get("count", 1))
+            for a in victims:
+                self.clock[a] = {"offset_s": p.get("offset_s", 0.0), "skew_ppm": p.get("skew_ppm", 0.0)}
+            self.publish()
+            self._record(f, agents=victims)
+            self._push(self.run.t_run() + p.get("duration_s", 10.0), self._end_skew, f, victims)
+        elif k == "churn":
+            leave = self._pick(p.get("leave", 1))
+            killed = self.run.kill_agents(leave)
+            joined = self.run.join_agents(p.get("join", 1), self.rng)
+            self._record(f, left=leave, processes=killed, joined=joined)
+            self.publish()  # newcomers get the faults in force
+        elif k == "forge":
+            n = self.run.forge_commands(p.get("count", 1))
+            self._record(f, sent=n)
+        else:  # pragma: no cover - the scenario schema rejects unknown faults
+            raise ValueError(k)
+
+    def _end_links(self, f: Fault, i: int) -> None:
+        self.links.pop(i, None)
+        self.publish()
+        self._heal(f)
+
+    def _end_partition(self, f: Fault, i: int) -> None:
+        self.partitions.pop(i, None)
+        self.publish()
+        self._heal(f)
+
+    def _end_skew(self, f: Fault, victims: list[str]) -> None:
+        for a in victims:
+            self.clock.pop(a, None)
+        self.publish()
+        self._heal(f)
+
+    def _restart(self, f: Fault, victims: list[str]) -> None:
+        self.run.respawn_agents(victims)
+        self._heal(f, agents=victims)
+        self.publish()
+
+    def _cont(self, f: Fault, names: list[str]) -> None:
+        self.run.continue_processes(names)
+        self._heal(f, processes=names)
+
+    def _router_up(self, f: Fault) -> None:
+        self.run.start_router()
+        self._heal(f)
+
+    def _coordinator_up(self, f: Fault) -> None:
+        self.run.start_coordinator()
+        self._heal(f)

@@ -1,0 +1,35 @@
+"""The fleet-run report: a Markdown page with the verdict table and every checker's plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from tclfleet.runfolder import write_json
+
+from .checkers import Verdict
+from .scenario import FleetScenario
+
+
+def write_report(folder: Path, sc: FleetScenario, verdicts: list[Verdict], info: dict[str, Any]) -> Path:
+    ok = all(v.passed for v in verdicts)
+    lines = [f"# Fleet run `{sc.name}` — {'PASS' if ok else 'FAIL'}", "",
+             f"{sc.description}" if sc.description else "", "",
+             f"- agents: {sc.n} ({sc.hosting} hosting, {sc.agents_per_worker if sc.hosting != 'processes' else 1} per "
+             f"process), topology {sc.topology}, consensus {sc.algorithm}, speed-up {sc.speedup:g}×",
+             f"- duration {sc.duration_s:g} s after the fleet was up (spawn took {info.get('spawn_s', 0):.1f} s)",
+             "- phases: " + ", ".join(f"{p.mode} from {p.t_s:g} s" for p in sc.phases),
+             "- nemesis: " + (", ".join(f"{f.fault} at {f.t_s:g} s" for f in sc.nemesis) or "none"), "",
+             "| checker | verdict | summary |", "|---|---|---|"]
+    for v in verdicts:
+        lines.append(f"| {v.name} | {'pass' if v.passed else '**FAIL**'} | {v.summary} |")
+    lines.append("")
+    for v in verdicts:
+        if v.plot:
+            lines += [f"## {v.name}", "", f"![{v.name}]({v.plot})", ""]
+    if info.get("nemesis_errors"):
+        lines += ["## Nemesis errors", ""] + [f"- {e}" for e in info["nemesis_errors"]]
+    path = folder / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    write_json(folder / "verdicts.json", {"passed": ok, "verdicts": [v.__dict__ for v in verdicts]})
+    return path

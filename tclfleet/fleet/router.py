@@ -1,0 +1,46 @@
+"""A Zenoh router as its own process, opened from Python (no zenohd binary needed).
+
+    python -m tclfleet.fleet.router --listen tcp/127.0.0.1:7447 [--config router.json5]
+           [--connect tcp/host:port ...] [--max-sessions 4000]
+
+``--connect`` links this router to other routers (multi-host fleets: one router per host,
+router-to-router links). Runs until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tclfleet.fleet.router", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--listen", action="append", required=True, help="endpoint to listen on (repeatable)")
+    ap.add_argument("--connect", action="append", default=[], help="router endpoint to link to (repeatable)")
+    ap.add_argument("--config", help="Zenoh JSON5 config file to start from")
+    ap.add_argument("--max-sessions", type=int, default=4000)
+    a = ap.parse_args(argv)
+    from edge_agent.config import zenoh_config
+    from edge_agent.worker import open_session
+
+    def cfg():
+        c = zenoh_config(a.config, mode="router", listen=a.listen, connect=a.connect or None)
+        c.insert_json5("transport/unicast/max_sessions", json.dumps(a.max_sessions))
+        return c
+
+    session = open_session(cfg)
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    print(f"router listening on {a.listen}", flush=True)
+    done.wait()
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,292 @@
+"""One fleet run: router, coordinator and agents as real processes, the nemesis, the history.
+
+:func:`run_fleet` starts everything (paced), waits until every agent is live, runs the phase and
+nemesis schedules for ``duration_s`` with a progress display, stops every process it started,
+then runs the checkers and writes the report. Its return value says whether all checkers passed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge_agent import keys, topology, wire
+from edge_agent.auth import CommandSigner, generate_key, load_key, save_key
+
+from .history import History
+from .nemesis import Nemesis
+from .observer import Observer
+from .procs import Supervisor, free_port, wait_port
+from .scenario import FleetScenario
+
+
+class FleetRun:
+    def __init__(self, sc: FleetScenario, out: Path, progress: bool = True) -> None:
+        self.sc = sc
+        self.out = out
+        self.progress = progress
+        self.sup = Supervisor(log_dir=out / "logs")
+        self.t0 = math.inf
+        self.port = None
+        self.endpoint = sc.router_endpoint
+        self.key_file = out / "fleet.key"
+        save_key(generate_key(kid=f"{sc.fleet_id}-key"), self.key_file)
+        self.key = load_key(self.key_file)
+        self.history = History(out / "history.sqlite", t0=time.time())
+        self.agent_proc: dict[str, str] = {}       # agent -> process name
+        self.proc_agents: dict[str, list[str]] = {}
+        self.agent_cfg: dict[str, dict] = {}
+        self.neighbours: dict[str, list[str]] = {}
+        self.next_index = sc.n
+        self._ctl_seq = time.time_ns()
+        self._worker_no = 0
+        self.epoch = time.time()
+
+    # ------------------------------------------------------------------ time
+    def t_run(self) -> float:
+        return time.time() - self.t0
+
+    # ------------------------------------------------------------------ router
+    def start_router(self) -> None:
+        if self.sc.router_endpoint is not None:
+            return
+        if self.port is None:
+            self.port = free_port()
+            self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.sup.python("router", "router", "tclfleet.fleet.router", "--listen", self.endpoint,
+                        "--max-sessions", str(self.sc.n * 2 + 200))
+        if not wait_port(self.port, timeout=20):
+            raise RuntimeError("the Zenoh router did not come up")
+        self.history.event("process_start", None, process="router", endpoint=self.endpoint)
+
+    def kill_router(self) -> None:
+        self.sup.kill("router")
+        self.history.event("process_kill", None, process="router")
+
+    # ------------------------------------------------------------------ coordinator
+    def start_coordinator(self) -> None:
+        spec = {"endpoints": [self.endpoint], "fleet": self.sc.fleet_id, "key_file": str(self.key_file),
+                "speedup": self.sc.speedup, "epoch": self.epoch, "ttl_s": self.sc.ttl_s,
+                "resign_every_s": self.sc.resign_every_s, "seq_file": str(self.out / "coordinator.seq"),
+                "t0": self.t0, "phases": [(p.t_s, p.mode, p.alpha) for p in self.sc.phases]}
+        path = self.out / "specs" / "coordinator.json"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(spec))
+        self.sup.python("coordinator", "coordinator", "tclfleet.fleet.coord_main", str(path))
+        self.history.event("process_start", None, process="coordinator")
+
+    def kill_coordinator(self) -> None:
+        self.sup.kill("coordinator")
+        self.history.event("process_kill", None, process="coordinator")
+
+    # ------------------------------------------------------------------ agents
+    def agent_config(self, i: int, neighbours: list[str]) -> dict:
+        sc = self.sc
+        tcl = sc.draw_tcl(i)
+        return {"id": f"a{i}", "fleet": sc.fleet_id, "neighbours": neighbours, "seed": sc.seed + i,
+                "initial_mode": "free", **tcl, "law": dict(sc.law), "algorithm": sc.algorithm,
+                "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
+                "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.key_file)}
+
+    def _spawn(self, agents: list[str]) -> str:
+        sc = self.sc
+        name = f"w{self._worker_no}"
+        self._worker_no += 1
+        spec = {"endpoints": [self.endpoint], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
+                "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents]}
+        path = self.out / "specs" / f"{name}.json"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(spec))
+        self.sup.python(name, "worker", "tclfleet.fleet.worker_main", str(path), agents=agents)
+        for a in agents:
+            self.agent_proc[a] = name
+        self.proc_agents[name] = list(agents)
+        self.history.event("process_start", None, process=name, agents=agents)
+        return name
+
+    def start_agents(self) -> None:
+        sc = self.sc
+        ids = sc.agent_ids()
+        edges = topology.make(sc.topology, sc.n, seed=sc.seed, k=int(sc.topo_opts["k"]),
+                              chords=int(sc.topo_opts["chords"]), p=sc.topo_opts["p"])
+        nb = topology.neighbours(sc.n, edges)
+        for i, a in enumerate(ids):
+            self.neighbours[a] = [ids[j] for j in nb[i]]
+            self.agent_cfg[a] = self.agent_config(i, self.neighbours[a])
+        per = 1 if sc.hosting == "processes" else sc.agents_per_worker
+        for k in range(0, sc.n, per):
+            self._spawn(ids[k:k + per])
+            time.sleep(sc.spawn_pace_s)
+
+    def live_agents(self) -> list[str]:
+        with self.observer.lock:
+            return sorted(self.observer.live)
+
+    def kill_agents(self, agents: list[str]) -> list[str]:
+        procs = sorted({self.agent_proc[a] for a in agents if a in self.agent_proc})
+        for name in procs:
+            self.sup.kill(name)
+            self.history.event("process_kill", None, process=name, agents=self.proc_agents.get(name, []))
+        return procs
+
+    def kill_workers(self, count: int, rng: np.random.Generator) -> list[str]:
+        alive = sorted(c.name for c in self.sup.by_role("worker") if c.alive())
+        pick = [alive[i] for i in rng.choice(len(alive), min(count, len(alive)), replace=False)] if alive else []
+        for name in pick:
+            self.sup.kill(name)
+            self.history.event("process_kill", None, process=name, agents=self.proc_agents.get(name, []))
+        return pick
+
+    def signal_agents(self, agents: list[str], stop: bool) -> list[str]:
+        procs = sorted({self.agent_proc[a] for a in agents if a in self.agent_proc})
+        for name in procs:
+            self.sup.signal(name, signal.SIGSTOP if stop else signal.SIGCONT)
+            self.history.event("process_stop" if stop else "process_cont", None, process=name,
+                               agents=self.proc_agents.get(name, []))
+        return procs
+
+    def continue_processes(self, names: list[str]) -> None:
+        for name in names:
+            self.sup.signal(name, signal.SIGCONT)
+            self.history.event("process_cont", None, process=name, agents=self.proc_agents.get(name, []))
+
+    def respawn_agents(self, agents: list[str]) -> None:
+        # a killed process took all its agents: bring back exactly what it hosted
+        procs = sorted({self.agent_proc[a] for a in agents if a in self.agent_proc})
+        for name in procs:
+            c = self.sup.children.get(name)
+            if c is not None and not c.alive():
+                self._spawn(self.proc_agents[name])
+
+    def join_agents(self, count: int, rng: np.random.Generator) -> list[str]:
+        live = self.live_agents()
+        new = []
+        for _ in range(count):
+            i = self.next_index
+            self.next_index += 1
+            a = f"a{i}"
+            nbrs = [live[j] for j in rng.choice(len(live), min(3, len(live)), replace=False)] if live else []
+            self.neighbours[a] = nbrs
+            self.agent_cfg[a] = self.agent_config(i, nbrs)
+            for b in nbrs:  # links are symmetric: the new agent's neighbours must listen to it too
+                self.neighbours[b] = sorted(set(self.neighbours.get(b, [])) | {a})
+                self.send_ctl(keys.agent_ctl(self.sc.fleet_id, b), "neighbours", nbrs=self.neighbours[b])
+            new.append(a)
+        per = 1 if self.sc.hosting == "processes" else max(1, len(new))
+        for k in range(0, len(new), per):
+            self._spawn(new[k:k + per])
+        return new
+
+    # ------------------------------------------------------------------ control messages
+    def send_ctl(self, key: str, op: str, **fields: Any) -> None:
+        self._ctl_seq = max(self._ctl_seq + 1, time.time_ns())
+        self.observer.session.put(key, wire.encode_ctl(op, self._ctl_seq, **fields))
+
+    def publish_faults(self, spec: dict) -> None:
+        self.send_ctl(keys.fleet_ctl(self.sc.fleet_id), "faults", faults=spec)
+        self.history.event("faults_installed", None, spec=spec)
+
+    def forge_commands(self, count: int) -> int:
+        forger = CommandSigner(generate_key(kid=self.key.kid), self.key.kid, self.sc.fleet_id)
+        live = self.live_agents()
+        body = {"epoch": self.epoch, "speedup": self.sc.speedup, "alpha": 1.234567, "mode": "sync",
+                "n": max(1, len(live)), "slots": {a: 0 for a in live}}
+        key = keys.cmd_state(self.sc.fleet_id)
+        sent = 0
+        for _ in range(count):
+            self.observer.session.put(key, forger.sign(body, ttl=30.0))
+            sent += 1
+            if self.observer.last_valid is not None:
+                self.observer.session.put(key, self.observer.last_valid)  # a replay
+                sent += 1
+        self.history.event("forged", None, sent=sent, alpha=body["alpha"])
+        return sent
+
+    # ------------------------------------------------------------------ the run
+    def wait_live(self, n: int, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if len(self.observer.live) >= n:
+                return True
+            time.sleep(0.1)
+        return False
+
+    def execute(self) -> dict[str, Any]:
+        sc = self.sc
+        self.start_router()
+        self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, self.key).start()
+        t_spawn = time.time()
+        self.start_agents()
+        up = self.wait_live(sc.n, timeout=60 + 0.05 * sc.n)
+        spawn_s = time.time() - t_spawn
+        self.history.event("fleet_up", None, live=len(self.observer.live), spawn_s=spawn_s)
+        if not up:
+            raise RuntimeError(f"only {len(self.observer.live)} of {sc.n} agents came up in time")
+        self.t0 = time.time()
+        self.history.meta("t0", self.t0)
+        self.history.meta("scenario", sc.source)
+        self.history.meta("agents", self.agent_cfg)
+        self.start_coordinator()
+        nem = Nemesis(self, sc.nemesis, sc.seed).start()
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+            bar = tqdm(total=int(sc.duration_s), desc=f"fleet {sc.name}", unit="s", disable=None,
+                       bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} s {postfix}", file=sys.stderr)
+        shown = 0
+        try:
+            while self.t_run() < sc.duration_s:
+                time.sleep(0.25)
+                if bar is not None:
+                    el = int(min(self.t_run(), sc.duration_s))
+                    bar.update(el - shown)
+                    shown = el
+                    with self.observer.lock:
+                        lat = [tm for a, tm in self.observer.latest.items() if a in self.observer.live]
+                    if lat:
+                        p = sum(tm["P"] for tm in lat)
+                        modes = {tm["mode"] for tm in lat}
+                        bar.set_postfix_str(f"live {len(lat)}  P_agg {p:.0f} kW  mode {'/'.join(sorted(modes))}")
+        finally:
+            if bar is not None:
+                bar.close()
+            nem.stop()
+        info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "observer_counters": dict(self.observer.counters),
+                "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint}
+        return info
+
+    def close(self) -> None:
+        for c in self.sup.by_role("worker"):
+            if c.stopped:
+                self.sup.signal(c.name, signal.SIGCONT)
+        self.sup.shutdown(timeout=10.0)
+        if hasattr(self, "observer"):
+            self.observer.stop()
+        self.history.close()
+
+
+def run_fleet(sc: FleetScenario, out: Path, progress: bool = True, overwrite: bool = False) -> tuple[bool, Path]:
+    """Run a scenario into run folder ``out``; returns ``(all checkers passed, out)``."""
+    from tclfleet.runfolder import atomic_dir, write_json
+
+    from .checkers import run_checkers
+    from .report import write_report
+
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        run = FleetRun(sc, tmp, progress=progress)
+        try:
+            info = run.execute()
+        finally:
+            run.close()
+        write_json(tmp / "run.json", info)
+        verdicts = run_checkers(tmp / "history.sqlite", sc)
+        ok = all(v.passed for v in verdicts)
+        write_report(tmp, sc, verdicts, info)
+    return ok, out

@@ -1,0 +1,215 @@
+"""The fleet harness end to end: real processes over Zenoh, the nemesis, the checkers.
+
+Three runs (≤ 60 agents, ~50 s each): one per hosting family with every nemesis, and a
+deliberately broken run (plain Laplacian averaging under loss) that the consensus checker must
+fail. After each run no process the harness started may be left."""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from tclfleet.cli import main
+from tclfleet.fleet.run import run_fleet
+from tclfleet.fleet.scenario import parse_fleet_scenario
+from tclfleet.sim.scenario import ScenarioError
+
+COMMON = """
+[tcl]
+P = 1.66
+Ts = 27.0
+delta = 3.0
+Ta = 32.0
+f = [0.0029, 0.0033]
+d = [0.422, 0.482]
+[law]
+lock_gain = 0.05
+max_rate_dev = 0.5
+[clock]
+speedup = 20
+[telemetry]
+rate_hz = 5
+[coordinator]
+ttl_s = 8
+resign_every_s = 1
+"""
+
+PROCESSES = """
+name = "t_processes"
+seed = 5
+duration_s = 56
+[fleet]
+n = 24
+hosting = "processes"
+spawn_pace_s = 0.03
+[[phases]]
+t_s = 0
+mode = "desync"
+[[nemesis]]
+t_s = 4
+fault = "kill"
+count = 3
+restart_after_s = 9
+[[nemesis]]
+t_s = 23
+fault = "stop"
+count = 2
+duration_s = 3
+[[nemesis]]
+t_s = 30
+fault = "coordinator_restart"
+down_s = 2
+[[nemesis]]
+t_s = 36
+fault = "churn"
+leave = 2
+join = 2
+[[nemesis]]
+t_s = 46
+fault = "forge"
+count = 2
+[checkers]
+converge_within_s = 8
+settle_s = 18
+""" + COMMON
+
+SHARED = """
+name = "t_shared"
+seed = 6
+duration_s = 52
+[fleet]
+n = 60
+hosting = "shared"
+agents_per_worker = 20
+[[phases]]
+t_s = 0
+mode = "desync"
+[[nemesis]]
+t_s = 3
+fault = "links"
+duration_s = 10
+drop = 0.2
+delay_ms = 50
+jitter_ms = 25
+dup = 0.05
+reorder = 0.05
+[[nemesis]]
+t_s = 21
+fault = "partition"
+fraction = 0.3
+duration_s = 5
+[[nemesis]]
+t_s = 34
+fault = "skew"
+count = 5
+offset_s = 0.3
+skew_ppm = 2000
+duration_s = 4
+[[nemesis]]
+t_s = 41
+fault = "router_restart"
+down_s = 2
+[checkers]
+converge_within_s = 8
+settle_s = 18
+""" + COMMON
+
+BROKEN = """
+name = "t_broken"
+seed = 7
+duration_s = 25
+[fleet]
+n = 20
+hosting = "shared"
+agents_per_worker = 20
+[consensus]
+algorithm = "laplace"
+[[phases]]
+t_s = 0
+mode = "desync"
+[[nemesis]]
+t_s = 0
+fault = "links"
+duration_s = 25
+drop = 0.3
+[checkers]
+enabled = ["consensus", "accounting"]
+converge_within_s = 20
+""" + COMMON
+
+
+def leftovers(tag: str) -> list[int]:
+    pids = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                cmd = (p / "cmdline").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            if tag in cmd and ("worker_main" in cmd or "coord_main" in cmd or "fleet.router" in cmd):
+                pids.append(int(p.name))
+    return pids
+
+
+def run(text: str, tmp_path: Path):
+    sc = parse_fleet_scenario(tomllib.loads(text))
+    out = tmp_path / sc.name
+    ok, out = run_fleet(sc, out, progress=False)
+    verdicts = {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
+    assert not leftovers(str(tmp_path)), "processes left running after the run"
+    return ok, out, verdicts
+
+
+def test_processes_hosting_with_kills_stops_restarts_churn_and_forgery(tmp_path):
+    ok, out, v = run(PROCESSES, tmp_path)
+    assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
+    # the run folder holds the history, the report and its plots
+    for f in ("history.sqlite", "report.md", "check_consensus.png", "check_desync.png", "verdicts.json"):
+        assert (out / f).exists()
+    heals = v["consensus"]["details"]["heals"]
+    assert len(heals) >= 3 and all(h["converged_after_s"] is not None for h in heals)
+    cs = v["command_safety"]["details"]
+    assert cs["forged_sent"] >= 2 and cs["rejected"]["cmd_rejected_bad_signature"] > 0
+    assert cs["rejected"]["cmd_rejected_replayed"] > 0
+    # the fleet report command re-judges the same history
+    assert main(["fleet", "report", str(out)]) == 0
+
+
+def test_shared_hosting_with_link_faults_partition_skew_and_router_restart(tmp_path):
+    ok, out, v = run(SHARED, tmp_path)
+    assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
+    tot = v["accounting"]["details"]["totals"]
+    assert tot["nemesis"] > 1000 and tot["dup"] > 0   # the link faults really were injected
+
+
+def test_checker_fails_on_plain_averaging_under_loss(tmp_path):
+    ok, out, v = run(BROKEN, tmp_path)
+    assert not ok
+    assert not v["consensus"]["passed"]
+    assert v["consensus"]["details"]["final_error"] > 1e-4   # Laplacian averaging loses mass: biased mean
+    assert v["accounting"]["passed"]
+
+
+@pytest.mark.parametrize("patch, field", [
+    (("n = 24", "n = 1"), "fleet.n"),
+    (("hosting = \"processes\"", "hosting = \"threads\""), "fleet.hosting"),
+    (("fault = \"stop\"", "fault = \"meteor\""), "nemesis[1].fault"),
+    (("count = 3", "count = 3\nbogus = 1"), "nemesis[0].bogus"),
+    (("t_s = 46", "t_s = 460"), "nemesis[4].t_s"),
+    (("speedup = 20", "speedup = -1"), "clock.speedup"),
+])
+def test_bad_fleet_scenarios_are_refused_naming_the_field(tmp_path, capsys, patch, field):
+    text = PROCESSES.replace(*patch, 1)
+    with pytest.raises(ScenarioError) as e:
+        parse_fleet_scenario(tomllib.loads(text))
+    assert e.value.field == field
+    p = tmp_path / "sc.toml"
+    p.write_text(text)
+    assert main(["fleet", "run", str(p), "-o", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert f"'{field}'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    assert os.listdir(tmp_path) == ["sc.toml"]

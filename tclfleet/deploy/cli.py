@@ -1,0 +1,225 @@
+"""``tclfleet deploy``: certificates, fleet bundles, host installs and the Zenoh router."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tclfleet.cli import UsageError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser("deploy", help="secure deployment: certificates, Zenoh configs (TLS, auth, ACL), "
+                                      "systemd units, installs, the router",
+                       description="Deploy a fleet: `init` makes a bundle (roster, CA and certificates, "
+                                   "passwords), `install` puts one host's share of it (its Zenoh config, "
+                                   "certificate, env file, systemd unit) under a root, `router` runs a Zenoh "
+                                   "router from a config file, `certs` only issues certificates. "
+                                   "See deploy/README.md.")
+    ds = d.add_subparsers(dest="deploy_command", metavar="ACTION")
+    ds.required = True
+
+    c = ds.add_parser("certs", help="issue a CA, router certificates (SAN) and client certificates",
+                      description="Write DIR/ca.pem+ca.key (reused if present), DIR/router-<name>.pem/.key for each "
+                                  "--router (SAN: localhost, 127.0.0.1 and the hosts given) and "
+                                  "DIR/client-<name>.pem/.key for each --client. Keys are 0600, writes atomic.")
+    c.add_argument("--out", required=True, help="directory to write")
+    c.add_argument("--hosts", default="", help="comma-separated hosts of the (single) router 'router' "
+                                                "(short for --router router=HOSTS)")
+    c.add_argument("--router", action="append", default=[], metavar="NAME=HOST[,HOST...]",
+                   help="a router certificate (repeatable)")
+    c.add_argument("--client", action="append", default=[], metavar="NAME",
+                   help="a client certificate with CN NAME, e.g. agent-a0 (repeatable; comma lists allowed)")
+    c.add_argument("--days", type=int, default=825, help="validity of issued certificates (default 825)")
+    c.add_argument("--force", action="store_true", help="overwrite existing certificates")
+    c.set_defaults(func=_certs)
+
+    i = ds.add_parser("init", help="create a fleet bundle: roster, certificates, passwords",
+                      description="Make a bundle directory for a fleet. Keep it on the admin machine: it holds "
+                                  "the CA key and every password. Example: tclfleet deploy init --fleet demo "
+                                  "--out fleet-demo --router hub=10.0.0.1 --agents a0,a1,a2 --worker w1=a3,a4 "
+                                  "--coordinator")
+    i.add_argument("--fleet", required=True, help="fleet id")
+    i.add_argument("--out", required=True, help="bundle directory")
+    i.add_argument("--router", action="append", default=[], required=True,
+                   metavar="NAME=HOST[:PORT][@PEER,...]",
+                   help="a router; @PEER makes it connect to router PEER (router-to-router, repeatable)")
+    i.add_argument("--agents", action="append", default=[], metavar="ID[,ID...]",
+                   help="agents (and bridges) with their own credentials; ID@ROUTER homes them on ROUTER")
+    i.add_argument("--worker", action="append", default=[], metavar="NAME=ID,ID...[@ROUTER]",
+                   help="a worker process hosting these agent ids under one credential")
+    i.add_argument("--bridge", action="append", default=[], metavar="PREFIX[@ROUTER]",
+                   help="a serial bridge: the Uno's four agents PREFIX0..PREFIX3 under one credential")
+    i.add_argument("--coordinator", action="store_true", help="add the coordinator principal")
+    i.add_argument("--coordinator-router", default="", help="router of the coordinator (default: the first)")
+    i.add_argument("--harness", action="store_true",
+                   help="add the test-harness principal (may put ctl: faults, neighbour lists) — not for production")
+    i.add_argument("--no-mtls", action="store_true",
+                   help="TLS without client certificates (single router only; ACL then matches usernames only)")
+    i.add_argument("--max-sessions", type=int, default=4000, help="router transport/unicast/max_sessions")
+    i.add_argument("--lease-ms", type=int, default=3000, help="link lease (liveliness loss after SIGSTOP)")
+    i.add_argument("--force", action="store_true", help="replace an existing bundle")
+    i.set_defaults(func=_init)
+
+    n = ds.add_parser("install", help="install one host's role from a bundle under a root directory",
+                      description="Copy the CA certificate, this principal's certificate/key, its rendered Zenoh "
+                                  "config (0600), an environment file and the systemd unit under ROOT "
+                                  "(default /). Paths inside the files use --path-root (default ROOT).")
+    n.add_argument("--bundle", required=True, help="bundle directory from `tclfleet deploy init`")
+    n.add_argument("--role", required=True, choices=["router", "agent", "worker", "bridge", "coordinator"])
+    n.add_argument("--name", required=True,
+                   help="router name, agent id (agent/bridge), worker name, or fleet id (coordinator)")
+    n.add_argument("--root", default="/", help="install root (default /)")
+    n.add_argument("--path-root", help="root the installed files refer to (default: --root)")
+    n.add_argument("--command-key", help="command key file from `tclfleet keys new` (agents get only the "
+                                         "public half of an Ed25519 key; the coordinator the signing key)")
+    n.add_argument("--agent-config", help="agent TOML to install as <role>-<name>.toml")
+    n.add_argument("--serial-port", default="/dev/ttyACM0", help="bridge: the Arduino's device (default /dev/ttyACM0)")
+    n.add_argument("--python", help="interpreter of the venv holding tclfleet, used by the units (default: this one)")
+    n.add_argument("--group", help="services' group: secrets become root:GROUP 0640 (needs root)")
+    n.set_defaults(func=_install)
+
+    r = ds.add_parser("router", help="run a Zenoh router from a JSON5 config file (until SIGTERM)",
+                      description="Open a Zenoh router with mode \"router\" from the config file as it is (TLS, "
+                                  "usrpwd dictionary, ACL) and keep it running; prints 'ready <zid> <endpoints>'.")
+    r.add_argument("--config", required=True, help="router JSON5 file (e.g. /etc/tclfleet/zenoh/router-hub.json5)")
+    r.add_argument("--log", help="zenoh log level (error, warn, info, debug)")
+    r.set_defaults(func=_router)
+
+    k = ds.add_parser("check", help="load a Zenoh config file and print its mode, endpoints, TLS and ACL summary")
+    k.add_argument("config", help="JSON5 file")
+    k.set_defaults(func=_check)
+
+
+def _split(items: list[str]) -> list[str]:
+    return [x.strip() for it in items for x in it.split(",") if x.strip()]
+
+
+def _certs(args: argparse.Namespace) -> int:
+    from .certs import CertError, make_certs
+
+    routers: dict[str, list[str]] = {}
+    if args.hosts or not args.router:
+        routers["router"] = _split([args.hosts])
+    for spec in args.router:
+        name, _, hosts = spec.partition("=")
+        routers[name] = _split([hosts])
+    try:
+        made = make_certs(args.out, routers, _split(args.client), overwrite=args.force, days=args.days)
+    except (CertError, FileExistsError) as e:
+        raise UsageError(str(e)) from None
+    for label, w in made.items():
+        print(f"{label}: {w.cert}" + (f" (key {w.key})" if w.key else ""))
+    return 0
+
+
+def parse_roster_args(args: argparse.Namespace):
+    from . import zconf
+
+    routers = []
+    for spec in args.router:
+        name, eq, rest = spec.partition("=")
+        if not eq or not rest:
+            raise UsageError(f"--router {spec!r}: expected NAME=HOST[:PORT][@PEER,...]")
+        addr, _, peers = rest.partition("@")
+        host, _, port = addr.partition(":")
+        try:
+            port_n = int(port) if port else zconf.DEFAULT_PORT
+        except ValueError:
+            raise UsageError(f"--router {spec!r}: port {port!r} is not a number") from None
+        routers.append(zconf.RouterSpec(name=name, host=host, port=port_n, connect=_split([peers])))
+    principals = []
+    for a in _split(args.agents):
+        aid, _, rt = a.partition("@")
+        principals.append(zconf.Principal("agent", aid, router=rt))
+    for spec in args.worker:
+        name, eq, rest = spec.partition("=")
+        ids, _, rt = rest.partition("@")
+        if not eq or not ids:
+            raise UsageError(f"--worker {spec!r}: expected NAME=ID,ID...[@ROUTER]")
+        principals.append(zconf.Principal("worker", name, agents=_split([ids]), router=rt))
+    for spec in args.bridge:
+        prefix, _, rt = spec.partition("@")
+        principals.append(zconf.Principal("bridge", prefix, agents=[f"{prefix}{k}" for k in range(4)], router=rt))
+    if args.coordinator:
+        principals.append(zconf.Principal("coordinator", "coordinator", router=args.coordinator_router))
+    if args.harness:
+        principals.append(zconf.Principal("harness", "harness"))
+    try:
+        return zconf.Roster(fleet=args.fleet, routers=routers, principals=principals, mtls=not args.no_mtls,
+                            max_sessions=args.max_sessions, lease_ms=args.lease_ms)
+    except zconf.RosterError as e:
+        raise UsageError(str(e)) from None
+
+
+def _init(args: argparse.Namespace) -> int:
+    from .certs import CertError, check_host
+    from .install import InstallError, init_bundle
+
+    roster = parse_roster_args(args)
+    try:
+        for r in roster.routers:
+            check_host(r.host)
+        written = init_bundle(args.out, roster, overwrite=args.force)
+    except (InstallError, CertError, FileExistsError) as e:
+        raise UsageError(str(e)) from None
+    print(f"bundle {args.out}: fleet {roster.fleet}, {len(roster.routers)} router(s), "
+          f"{len(roster.principals)} principal(s), mTLS {'on' if roster.mtls else 'off'}; {len(written)} files")
+    print("keep it offline: it holds the CA key (certs/ca.key) and every password (secrets/passwords.json)")
+    return 0
+
+
+def _install(args: argparse.Namespace) -> int:
+    from . import zconf
+    from .install import Bundle, InstallError, install
+
+    try:
+        b = Bundle.load(args.bundle)
+        written = install(b, args.role, args.name, root=args.root, path_root=args.path_root,
+                          command_key=args.command_key, serial_port=args.serial_port, python=args.python,
+                          agent_config=args.agent_config, group=args.group)
+    except (InstallError, zconf.RosterError) as e:
+        raise UsageError(str(e)) from None
+    except OSError as e:
+        raise UsageError(f"cannot install: {e}") from None
+    for p in written:
+        print(f"wrote {p}")
+    print(f"enable with: systemctl enable --now tclfleet-{args.role}@{args.name}")
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    from .router import run
+
+    if not Path(args.config).is_file():
+        raise UsageError(f"config file {args.config} not found")
+    try:
+        return run(args.config, args.log)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def _check(args: argparse.Namespace) -> int:
+    import zenoh
+
+    try:
+        cfg = zenoh.Config.from_file(args.config)
+    except Exception as e:
+        raise UsageError(f"{args.config}: {e}") from None
+
+    def g(k: str):
+        try:
+            return json.loads(cfg.get_json(k))
+        except Exception:
+            return None
+    acl = g("access_control") or {}
+    info = {"mode": g("mode"), "listen": g("listen/endpoints"), "connect": g("connect/endpoints"),
+            "protocols": g("transport/link/protocols"), "mtls": g("transport/link/tls/enable_mtls"),
+            "ca": g("transport/link/tls/root_ca_certificate"),
+            "user": g("transport/auth/usrpwd/user"), "dictionary": g("transport/auth/usrpwd/dictionary_file"),
+            "acl": {"enabled": acl.get("enabled"), "default": acl.get("default_permission"),
+                    "rules": len(acl.get("rules") or []), "subjects": len(acl.get("subjects") or [])},
+            "shared_memory": g("transport/shared_memory/enabled")}
+    print(json.dumps(info, indent=1))
+    return 0

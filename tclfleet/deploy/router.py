@@ -1,0 +1,39 @@
+"""``tclfleet deploy router``: a Zenoh router opened from the Python wheel (no zenohd binary).
+
+The config file is loaded **as it is** (``zenoh.Config.from_file``): whatever TLS, auth and ACL it
+holds is what the router enforces. The process prints one line ``ready <zid> <endpoints>`` on
+stdout once the router listens, then runs until SIGTERM/SIGINT and closes the session.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+
+def run(config_path: str, log_level: str | None = None) -> int:
+    import zenoh
+
+    if log_level:
+        zenoh.init_log_from_env_or(log_level)
+    cfg = zenoh.Config.from_file(config_path)
+    mode = cfg.get_json("mode")
+    if mode != '"router"':
+        raise ValueError(f"{config_path}: mode is {mode}, expected \"router\"")
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    session = zenoh.open(cfg)
+    try:
+        print(f"ready {session.zid()} {cfg.get_json('listen/endpoints')}", flush=True)
+        while not stop.wait(1.0):
+            pass
+    finally:
+        session.close()
+    print("stopped", flush=True)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - the CLI is the entry point
+    sys.exit(run(sys.argv[1]))

@@ -10,6 +10,7 @@
  *   -t SEC   stop after SEC simulated seconds (default: run until killed)
  *   -r       throttle to real time (default: as fast as possible)
  *
+ * SIGUSR1 resets the MCU (the reset button: the firmware reboots, the TCP client stays).
  * One client at a time; when it disconnects the board keeps running and the next client is
  * accepted (a pulled cable). SIGTERM/SIGINT stop cleanly (logs flushed). On exit it prints
  * "END <cycles> <ns>" on stdout.
@@ -37,7 +38,7 @@
 static avr_t *avr;
 static FILE *pinlog;
 static int listen_fd = -1, client_fd = -1;
-static volatile sig_atomic_t stop;
+static volatile sig_atomic_t stop, reset_req;
 static int xon = 1;
 static uint8_t inbuf[4096];
 static size_t in_head, in_len;
@@ -46,6 +47,7 @@ static avr_irq_t *uart_in;
 static uint64_t sim_ns(void) { return (uint64_t)((double)avr->cycle * 1e9 / (double)avr->frequency); }
 
 static void on_signal(int sig) { (void)sig; stop = 1; }
+static void on_reset(int sig) { (void)sig; reset_req = 1; }
 
 static void pin_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
@@ -166,6 +168,7 @@ int main(int argc, char **argv) {
 
     signal(SIGTERM, on_signal);
     signal(SIGINT, on_signal);
+    signal(SIGUSR1, on_reset);
     struct timespec w0;
     clock_gettime(CLOCK_MONOTONIC, &w0);
     uint64_t next_poll = 0;
@@ -175,6 +178,13 @@ int main(int argc, char **argv) {
         if (avr->cycle >= next_poll) {
             next_poll = avr->cycle + 1600;   /* every 100 us of simulated time */
             poll_net();
+            if (reset_req) {
+                reset_req = 0;
+                uint64_t c = avr->cycle;
+                avr_reset(avr);
+                avr->cycle = c;              /* keep simulated time monotonic across the reset */
+                xon = 1;
+            }
             if (tmax > 0 && (double)avr->cycle / avr->frequency >= tmax) break;
             if (throttle) {
                 struct timespec w;

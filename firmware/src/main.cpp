@@ -361,6 +361,7 @@ void setup() {
     DDRB |= LED_MASK | BUSY_BIT;
     write_leds(0);
     Serial.begin(BAUD);
+    Serial.write((uint8_t)0);   // a delimiter first: ends whatever partial frame the host holds
     uint8_t hello[4] = {tclp::PROTO_VERSION, FW_VERSION, MODE_STANDALONE, reset_flags};
     send(tclp::MSG_HELLO, 0, hello, 4);
     load_standalone();

@@ -45,6 +45,7 @@ class BoardConnection:
         self.last = [{"T": p["T0"], "theta": p["theta0"]} for p in tcls]
         self.counters = {"board_connects": 0, "board_resets": 0, "board_errors": 0, "board_ticks": 0}
         self.identity: dict | None = None
+        self.last_error = ""
         self._lock = threading.Lock()
         self._ser = None
         self._link: pr.BoardLink | None = None
@@ -132,7 +133,7 @@ class BoardConnection:
             link = self._link
             if link is None:
                 return None
-            for attempt in range(2):
+            for attempt in range(3):
                 try:
                     if link.hellos:                        # the board reset since the last frame
                         self.counters["board_resets"] += 1
@@ -140,16 +141,20 @@ class BoardConnection:
                     r = link.tick_one(idx, mode, t, alpha, f, slot)
                     break
                 except pr.ProtocolError as e:
-                    if attempt == 0 and "NACK code 4" in str(e):   # came back in standalone mode
-                        self.counters["board_resets"] += 1
-                        self._configure(link)
+                    # a reset shows as a HELLO (maybe after a lost request) or as a NACK "bad state"
+                    # (the board is back in standalone mode): re-configure on the same link
+                    if attempt < 2 and (link.hellos or "NACK code 4" in str(e)):
+                        if not link.hellos:
+                            self.counters["board_resets"] += 1
+                            self._configure(link)
                         continue
                     raise
             self.last[idx] = {"T": r["T"], "theta": r["theta"]}
             self.counters["board_ticks"] += 1
             return r
-        except (pr.ProtocolError, serial.SerialException, OSError):
+        except (pr.ProtocolError, serial.SerialException, OSError) as e:
             self.counters["board_errors"] += 1
+            self.last_error = f"{type(e).__name__}: {e}"
             self._drop()
             return None
         finally:
@@ -224,7 +229,8 @@ class Bridge:
         return self
 
     def status(self) -> dict:
-        return {"board": {"url": self.conn.url, "connected": self.conn.connected, **self.conn.counters},
+        return {"board": {"url": self.conn.url, "connected": self.conn.connected, **self.conn.counters,
+                          "last_error": self.conn.last_error},
                 "agents": [{"id": a.id, "f": a.estimate, "mode": a.mode, "alpha": a.alpha, "slot": a.slot,
                             "s": a.law.s, "T": round(a.law.T, 4), "live": len(a.live),
                             "offline_ticks": a.counters.get("board_offline_ticks", 0)} for a in self.agents]}

@@ -97,6 +97,11 @@ class Emulator:
                 self.proc.wait()
         self._finish()
 
+    def reset_board(self) -> None:
+        """Press the reset button: the MCU reboots (HELLO frame, standalone mode); TCP stays up."""
+        import signal
+        self.proc.send_signal(signal.SIGUSR1)
+
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 

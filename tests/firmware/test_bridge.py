@@ -137,6 +137,14 @@ def test_board_in_fleet(router, firmware_elf, harness):
         assert wait_for(lambda: br.conn.counters["board_ticks"] > t1 + 40, 10)
         assert all((a.mode, a.alpha) == ("desync", math.pi / 2) for a in br.agents)
         assert wait_for(locked, 20)
+        # the reset button (link up, board rebooted into standalone mode): HELLO → re-configured
+        r0, c0 = br.conn.counters["board_resets"], br.conn.counters["board_connects"]
+        emu.reset_board()
+        assert wait_for(lambda: br.conn.counters["board_resets"] > r0, 10), (br.conn.counters, br.conn.last_error)
+        t2 = br.conn.counters["board_ticks"]
+        assert wait_for(lambda: br.conn.counters["board_ticks"] > t2 + 40, 10)
+        assert br.conn.counters["board_connects"] == c0          # the same link, not a reconnect
+        assert wait_for(locked, 20)
     finally:
         sub.undeclare()
         br.stop()

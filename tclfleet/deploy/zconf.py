@@ -310,7 +310,10 @@ def client_config(roster: Roster, user: str, password: str, paths: Paths = Paths
     p = roster.principal(user)
     c = _common(roster)
     c["mode"] = "client"
-    c["connect"] = {"endpoints": [roster.router(p.router).endpoint], "timeout_ms": -1, "exit_on_failure": False}
+    # a client fails its open after timeout_ms (the worker retries; systemd restarts the unit) and
+    # reconnects by itself with this back-off once connected
+    c["connect"] = {"endpoints": [roster.router(p.router).endpoint], "timeout_ms": 5000,
+                    "retry": {"period_init_ms": 250, "period_max_ms": 4000, "period_increase_factor": 1.5}}
     tls = {"root_ca_certificate": f"{paths.certs}/ca.pem"}
     if roster.mtls:
         tls["connect_certificate"] = f"{paths.certs}/client-{user}.pem"

@@ -27,7 +27,10 @@ sysdeps:
 	  $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $$missing; \
 	fi
 
+# The main job: a real fleet of 300 agents over Zenoh (random -> synchronised -> desynchronised),
+# judged and reported in runs/fleet_demo/report.md; then the paper reproduction in runs/reproduce/.
 demo: $(STAMP)
+	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_demo.toml -o runs/fleet_demo --overwrite
 	$(BIN)/tclfleet reproduce -o runs/reproduce
 
 test: $(STAMP) sysdeps
@@ -36,6 +39,7 @@ test: $(STAMP) sysdeps
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_simulator.py
+	$(BIN)/python benchmarks/bench_fleet.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

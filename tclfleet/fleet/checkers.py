@@ -239,7 +239,9 @@ def check_desync(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     for a, b, mode, alpha in _phase_windows(sc, run.duration):
         sel = (s[:, 0] >= a + settle) & (s[:, 0] < b) & (s[:, 3] >= 0.95 * s[:, 2]) & quiet
         if mode != "desync" or sel.sum() < 10:
-            if sel.sum() >= 10:
+            # other phases are shown, not judged: their whole span, past the first few seconds
+            sel = (s[:, 0] >= a + min(settle / 4, 0.25 * (b - a))) & (s[:, 0] < b) & (s[:, 3] >= 0.95 * s[:, 2])
+            if mode != "desync" and sel.sum() >= 10:
                 p = s[sel, 1]
                 rows.append({"phase": mode, "from": a, "to": b, "fluct_pct": float(0.5 * np.ptp(p) / p.mean() * 100)})
             continue

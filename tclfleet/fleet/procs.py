@@ -113,6 +113,26 @@ class Supervisor:
     def alive_pids(self) -> list[int]:
         return [c.pid for c in self.children.values() if c.alive()]
 
+    def resources(self) -> dict[str, dict[str, float]]:
+        """Per role: live processes, total PSS (MiB, from smaps_rollup) and CPU seconds used so far."""
+        tick = os.sysconf("SC_CLK_TCK")
+        out: dict[str, dict[str, float]] = {}
+        for c in self.children.values():
+            if not c.alive():
+                continue
+            r = out.setdefault(c.role, {"processes": 0, "pss_MiB": 0.0, "cpu_s": 0.0, "agents": 0})
+            r["processes"] += 1
+            r["agents"] += len(c.agents)
+            try:
+                for line in Path(f"/proc/{c.pid}/smaps_rollup").read_text().splitlines():
+                    if line.startswith("Pss:"):
+                        r["pss_MiB"] += int(line.split()[1]) / 1024
+                stat = Path(f"/proc/{c.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                r["cpu_s"] += (int(stat[11]) + int(stat[12])) / tick
+            except (OSError, ValueError, IndexError):
+                pass
+        return out
+
     def shutdown(self, timeout: float = 5.0) -> None:
         with self._lock:
             if self._closed:

@@ -258,7 +258,7 @@ class FleetRun:
             if bar is not None:
                 bar.close()
             nem.stop()
-        info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "observer_counters": dict(self.observer.counters),
+        info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "resources": self.sup.resources(), "observer_counters": dict(self.observer.counters),
                 "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint}
         return info
 

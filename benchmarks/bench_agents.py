@@ -144,7 +144,7 @@ def bench_raw(n: int, mode: str, ep: str, duration: float) -> dict:
             "delivered_fraction": delivered / max(puts * fanout / n, 1)}
 
 
-def bench_agents(n: int, mode: str, ep: str, duration: float, period: float) -> dict:
+def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, speedup: float = 1.0) -> dict:
     edges, nb = graph(n)
     rng = np.random.default_rng(7)
     f = rng.uniform(0.0029, 0.0033, n)
@@ -153,7 +153,7 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float) -> 
     w = Worker(client(ep), session_mode=mode, open_pace_s=0.002).start()
     t_open = time.perf_counter()
     agents = [w.add_agent(AgentConfig(id=f"b{i}", fleet=f"bench{n}{mode}", neighbours=[f"b{j}" for j in nb[i]],
-                                      f=float(f[i]), d=0.45, gossip_period_s=period, speedup=60.0,
+                                      f=float(f[i]), d=0.45, gossip_period_s=period, speedup=speedup,
                                       telemetry_hz=1.0, law=law)) for i in range(n)]
     t_open = time.perf_counter() - t_open
     truth = float(f.mean())
@@ -202,10 +202,17 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float) -> 
     # rounds to ε from a simultaneous fresh start
     eps = 1e-6
     r_new = max(a.cons.round for a in agents) + 1
+    txs: dict[str, int] = {}
+
+    def restart(a):   # on the scheduler thread: restart and note the rounds gossiped so far, atomically
+        if a.cons.round < r_new:   # it may have adopted r_new from a neighbour already: keep that mass
+            a.cons.restart(r_new)
+        txs[a.id] = a.counters.get("tx_gossip", 0)
     for a in agents:
-        w.post(a.cons.restart, r_new)
-    time.sleep(0.05)
-    txs = [a.counters.get("tx_gossip", 0) for a in agents]
+        w.post(restart, a)
+    t_wait = time.monotonic() + 60
+    while len(txs) < n and time.monotonic() < t_wait:
+        time.sleep(0.005)
     eps0 = float(np.max(np.abs(f - truth)) / truth)
     t0 = time.perf_counter()
     ok = False
@@ -215,7 +222,7 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float) -> 
             break
         time.sleep(0.1)
     out["time_to_eps_s"] = time.perf_counter() - t0 if ok else None
-    out["rounds_to_eps"] = float(np.mean([a.counters.get("tx_gossip", 0) - t for a, t in zip(agents, txs)])) \
+    out["rounds_to_eps"] = float(np.mean([a.counters.get("tx_gossip", 0) - txs[a.id] for a in agents])) \
         if ok else None
     out["restarts_during_eps_run"] = int(sum(a.cons.round != r_new for a in agents))
     out["final_rel_err"] = err()

@@ -25,7 +25,7 @@ import logging
 import math
 import time
 import zlib
-from collections import deque
+from collections import defaultdict, deque
 from typing import Any
 
 import zenoh
@@ -57,7 +57,7 @@ class Agent:
         self.neighbours: list[str] = list(cfg.neighbours)
         self.live: set[str] = set()
         self.gone: set[str] = set()    # neighbours whose liveliness token was seen to vanish
-        self.counters: dict[str, int] = {}
+        self.counters: defaultdict[str, int] = defaultdict(int)
         self.cons = (RatioConsensus(cfg.f) if cfg.algorithm == "ratio"
                      else LaplaceConsensus(cfg.f, cfg.laplace_step))
         self.gossip_mode = wire.GOSSIP_RATIO if cfg.algorithm == "ratio" else wire.GOSSIP_LAPLACE
@@ -83,7 +83,7 @@ class Agent:
 
     # ------------------------------------------------------------------ helpers
     def count(self, key: str, n: int = 1) -> None:
-        self.counters[key] = self.counters.get(key, 0) + n
+        self.counters[key] += n
 
     def _cb(self, fn):
         """A non-blocking Zenoh callback that hands the payload bytes to the scheduler."""
@@ -226,7 +226,7 @@ class Agent:
         self.count("drop_" + reason)
 
     def _rx_gossip(self, n: str, raw: bytes, t_arr: float) -> None:
-        self.count("rx_gossip")
+        self.counters["rx_gossip"] += 1
         try:
             src, r, q, m, y, z, ts = wire.decode_gossip(raw)
         except wire.Drop as e:
@@ -264,7 +264,7 @@ class Agent:
         if reason is not None:
             self._drop(reason)
             return
-        self.count("gossip_accepted")
+        self.counters["gossip_accepted"] += 1
         self.lags.append(time.time() - ts)
 
     def _gossip_timer(self) -> None:
@@ -277,7 +277,7 @@ class Agent:
         try:
             self._pub_gossip.put(wire.encode_gossip(self.id, self.cons.round, seq, self.gossip_mode, y, z,
                                                     time.time()))
-            self.count("tx_gossip")
+            self.counters["tx_gossip"] += 1
         except Exception:
             self.count("tx_error")
 

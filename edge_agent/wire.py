@@ -137,8 +137,33 @@ def encode_gossip(src: str, round_: int, seq: int, mode: int, y: float, z: float
                   "y": float(y), "z": float(z), "ts": float(ts)})
 
 
+_name_match = NAME_RE.match
+_unpackb = msgpack.unpackb
+
+
 def decode_gossip(raw: bytes) -> tuple[str, int, int, int, float, float, float]:
-    """Validate a gossip frame; returns ``(src, round, seq, mode, y, z, ts)`` or raises :class:`Drop`."""
+    """Validate a gossip frame; returns ``(src, round, seq, mode, y, z, ts)`` or raises :class:`Drop`.
+
+    The common case — a valid ratio-consensus frame with float sums — is checked inline (the
+    receive path's hot spot); anything else takes the field-by-field path, which also names the
+    reason. Both accept exactly the same frames (the fast path only returns when every check of
+    the slow path would pass; NaN fails every comparison and falls through)."""
+    if type(raw) is bytes and len(raw) <= MAX_GOSSIP_BYTES:
+        try:
+            o = _unpackb(raw, **_UNPACK_LIMITS)
+        except Exception as e:
+            raise Drop("malformed", type(e).__name__) from None
+        if type(o) is dict and o.keys() == _GOSSIP_KEYS:
+            v, src, r, q, m, y, z, ts = o["v"], o["src"], o["r"], o["q"], o["m"], o["y"], o["z"], o["ts"]
+            if (o["k"] == KIND_GOSSIP and type(v) is int and v == VERSION and type(src) is str and _name_match(src)
+                    and type(r) is int and 0 <= r <= MAX_INT and type(q) is int and 0 <= q <= MAX_INT
+                    and type(m) is int and m == GOSSIP_RATIO and type(y) is float and 0.0 <= y <= MAX_SUM
+                    and type(z) is float and 0.0 <= z <= MAX_SUM and type(ts) is float and TS_MIN <= ts <= TS_MAX):
+                return src, r, q, m, y, z, ts
+    return _decode_gossip_checked(raw)
+
+
+def _decode_gossip_checked(raw: bytes) -> tuple[str, int, int, int, float, float, float]:
     o = _unpack(raw, MAX_GOSSIP_BYTES)
     _header(o, KIND_GOSSIP, _GOSSIP_KEYS)
     src = _name(o, "src")

@@ -129,13 +129,10 @@ class Worker:
             self._thread.start()
         return self
 
-    def _run(self, fn: Callable, args: tuple) -> None:
-        try:
-            fn(*args)
-        except Exception:  # one faulty handler must not stop every agent of the worker
-            self.errors += 1
-            if self.errors <= 20:
-                log.exception("handler %r failed", fn)
+    def _failed(self, fn: Callable) -> None:
+        self.errors += 1
+        if self.errors <= 20:
+            log.exception("handler %r failed", fn)
 
     def _loop(self) -> None:
         dq, heap, mono = self._dq, self._heap, time.monotonic
@@ -144,11 +141,17 @@ class Worker:
             n = len(dq)
             for _ in range(n):
                 fn, args = dq.popleft()
-                self._run(fn, args)
+                try:
+                    fn(*args)
+                except Exception:  # one faulty handler must not stop every agent of the worker
+                    self._failed(fn)
             now = mono()
             while heap and heap[0][0] <= now:
                 _, _, fn, args = heapq.heappop(heap)
-                self._run(fn, args)
+                try:
+                    fn(*args)
+                except Exception:
+                    self._failed(fn)
             if dq:
                 continue
             timeout = min(max(heap[0][0] - mono(), 0.0), 0.5) if heap else 0.5

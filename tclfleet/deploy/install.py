@@ -177,12 +177,17 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
     if role == "router" or ro.mtls:
         env["TCLFLEET_CERT"] = f"{paths.certs}/{own}.pem"
         env["TCLFLEET_KEY"] = f"{paths.certs}/{own}.key"
-    if command_key is not None and role != "router":
+    if role != "router":
+        if command_key is None:
+            raise InstallError(f"a {role} needs --command-key (agents verify every command with it)")
         env["TCLFLEET_COMMAND_KEY"] = str(_install_command_key(Path(command_key), role, etc, etc_ref, written))
-    if role in ("agent", "worker"):
-        cfg_name = f"{role}-{name}.toml"
+    if role == "agent":
+        cfg_name = f"agent-{name}.toml"
         if agent_config is not None:
             put(cfg_name, Path(agent_config).read_bytes(), 0o644)
+        elif not (etc / cfg_name).exists():
+            put(cfg_name, f'# minimal agent config; see edge_agent/examples/agent.toml\n[agent]\nid = "{name}"\n'
+                          f'fleet = "{ro.fleet}"\n', 0o644)
         env["TCLFLEET_AGENT_CONFIG"] = str(etc_ref / cfg_name)
     if role == "bridge":
         env["TCLFLEET_SERIAL_PORT"] = serial_port

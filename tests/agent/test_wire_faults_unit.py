@@ -160,3 +160,26 @@ def test_round_semantics():
     assert a.receive("b", 3, 4, 0.5, 0.5) == "stale_seq"      # overtaken
     assert a.receive("b", 3, 6, 0.5, 0.5) == "non_monotone"
     assert a.receive("b", 4, 1, 0.1, 0.1) is None and a.restarted and a.round == 4 and a.y == 1.0
+
+
+_field_values = st.one_of(st.none(), st.booleans(), st.integers(-3, 2**63 - 1), st.floats(), st.text(max_size=70),
+                          st.binary(max_size=4))
+
+
+@settings(max_examples=1000)
+@given(st.fixed_dictionaries({}, optional={k: _field_values for k in ("k", "v", "src", "r", "q", "m", "y", "z", "ts")}),
+       st.data())
+def test_gossip_fast_path_accepts_exactly_what_the_checked_path_accepts(d, data):
+    import msgpack
+    base = {"k": "g", "v": 1, "src": "a", "r": 1, "q": 2, "m": 0, "y": 0.5, "z": 0.25, "ts": 1.0}
+    keep = data.draw(st.sets(st.sampled_from(sorted(base))))
+    frame = {**{k: v for k, v in base.items() if k in keep}, **d}
+    raw = msgpack.packb(frame)
+
+    def outcome(fn):
+        try:
+            return fn(raw)
+        except wire.Drop as e:
+            return ("drop", e.reason)
+    fast, checked = outcome(wire.decode_gossip), outcome(wire._decode_gossip_checked)
+    assert fast == checked   # same frames accepted, same values, same drop reasons

@@ -94,6 +94,7 @@ def test_fuzz_frames(firmware_elf, harness):
             except pr.ProtocolError:
                 assert time.monotonic() < deadline
         link.request(pr.RESET_STATS, expect=pr.ACK)
+        boot_hellos = len(link.hellos)        # the power-on HELLO, if we connected before it was sent
         replies = 0
         for bi, batch in enumerate(batches(frames)):
             seq = 128 + bi % 128
@@ -115,7 +116,7 @@ def test_fuzz_frames(firmware_elf, harness):
         link.load_vector(vec)
         masks = [link.tick(tk["t"], tk["alpha"], tk["f"], flags=pr.TICK_FLAG_NO_LEDS).samples
                  for tk in vec["ticks"][:40]]
-        assert not link.hellos
+        assert len(link.hellos) == boot_hellos, "the board reset during the fuzz"
     exp = model.counters
     # every counter of the board equals the model's (+1 frame/ok for each of our PINGs)
     pings = bi + 2                        # our PINGs and the GET_STATS itself

@@ -78,15 +78,18 @@ def main() -> None:
                 got = golden.samples_from_masks(masks, len(vec["tcls"]))
                 avr[name] = golden.compare(golden.expected_samples(vec), got).as_dict()
                 n_ticks = len(vec["ticks"])
+            # the bridge's path: one agent per TICK_ONE (hardware4 TCL 0, 5 samples)
+            hw = golden.load(GOLDEN_DIR / "da_hardware4.json")
+            link.load_vector(hw)
+            for q in range(50):
+                link.tick_one(0, "law", q * 0.05, 0.0, 1.0, 0, flags=pr.TICK_FLAG_NO_LEDS)
             stats = link.stats()
-            link.set_mode(pr.MODE_STANDALONE)
-            time.sleep(0.2)
     br = [b - a for a, b in busy_windows(emu.events)]
-    case1 = br[-n_ticks - 1:-1] if len(br) > n_ticks else br
-    case1 = [c for c in case1 if c > 100_000] or case1
+    one, case1 = br[-50:], br[-50 - n_ticks:-50]     # the last ticks of the session, in order
     out["golden_avr"] = avr
     out["bridged_tick_cycles"] = {**summary(case1), "agents": 6, "samples_per_tick": 10,
                                   "cycles_per_agent_sample_median": statistics.median(case1) / 60}
+    out["tick_one_cycles"] = {**summary(one), "agents": 1, "samples_per_tick": 5}
     out["sram_peak_bytes"] = 2048 - stats["sram_untouched"]
     out["sram_peak_frac"] = out["sram_peak_bytes"] / 2048
 
@@ -101,6 +104,7 @@ def main() -> None:
           f"({100 * s['cpu_load_max']:.1f} % CPU); {s['cycles_per_agent_sample_median']:.0f} cycles/agent-sample")
     b = out["bridged_tick_cycles"]
     print(f"bridged tick (6 x 10): median {b['median']} cycles ({b['median'] / F_CPU * 1e3:.2f} ms)")
+    print(f"bridge TICK_ONE (1 x 5): median {out['tick_one_cycles']['median']} cycles")
     for k, v in {**{f"host {k}": v for k, v in host.items()}, **{f"avr {k}": v for k, v in avr.items()}}.items():
         print(f"golden {k}: {v['mismatches']} / {v['samples']} samples differ")
     print(f"emulator: {out['emulator']['speed_x']:.1f}x real time")

@@ -69,3 +69,56 @@ def test_cli(tmp_path, capsys):
     assert main(["deploy", "certs", "--out", str(out), "--hosts", "hub.lan"]) == 2      # exists, no --force
     assert main(["deploy", "certs", "--out", str(tmp_path / "d"), "--hosts", "no spaces"]) == 2
     assert "error" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(__import__("shutil").which("openssl") is None, reason="openssl not installed")
+def test_documented_openssl_steps_interoperate(tmp_path):
+    """Certificates from deploy/certs-openssl.sh (the documented openssl steps) in place of the
+    bundle's: a real router and two mTLS clients exchange a sample through the ACL."""
+    import subprocess
+    import time
+    from pathlib import Path
+
+    import zenoh
+
+    from edge_agent import keys
+    from edge_agent.auth import generate_key, save_key
+    from edge_agent.config import zenoh_config
+    from tclfleet.deploy import zconf
+    from tclfleet.deploy.install import Bundle, init_bundle, install
+
+    from .conftest import free_port, start_router, stop, wait_for
+
+    port = free_port()
+    ro = zconf.Roster(fleet="o", routers=[zconf.RouterSpec("hub", "127.0.0.1", port, listen=f"tls/127.0.0.1:{port}")],
+                      principals=[zconf.Principal("agent", "a0"), zconf.Principal("agent", "a1")])
+    init_bundle(tmp_path / "b", ro)
+    certs = tmp_path / "b/certs"
+    for p in certs.iterdir():
+        p.unlink()
+    script = Path(__file__).resolve().parents[2] / "deploy/certs-openssl.sh"
+    r = subprocess.run(["sh", str(script), str(certs), "hub", "DNS:hub.lan", "agent-a0", "agent-a1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert mode(certs / "router-hub.key") == 0o600 and not list(certs.glob("*.csr"))
+    b = Bundle.load(tmp_path / "b")
+    save_key(generate_key("ed25519", kid="k"), tmp_path / "k")
+    root = tmp_path / "root"
+    install(b, "router", "hub", root=root)
+    for a in ("a0", "a1"):
+        install(b, "agent", a, root=root, command_key=tmp_path / "k")
+    etc = root / "etc/tclfleet"
+    router = start_router(etc / "zenoh/router-hub.json5")
+    try:
+        s0 = zenoh.open(zenoh_config(etc / "zenoh/agent-a0.json5"))
+        s1 = zenoh.open(zenoh_config(etc / "zenoh/agent-a1.json5"))
+        got = []
+        sub = s1.declare_subscriber(keys.gossip("o", "*"), lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        s0.put(keys.gossip("o", "a0"), b"hello")
+        assert wait_for(lambda: got == [b"hello"], 5.0)
+        sub.undeclare()
+        s0.close()
+        s1.close()
+    finally:
+        stop(router)

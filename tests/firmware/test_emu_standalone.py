@@ -107,3 +107,22 @@ def test_loop_budget(run):
     cycles = [b - a for a, b in busy_windows(emu.events)]
     assert len(cycles) >= 360
     assert max(cycles) < 0.25 * 0.05 * F_CPU
+
+
+def test_phase_transitions_at_the_right_times(run):
+    """In simulated time from the first sample: never synchronised before 6.25 s, synchronised
+    (1 s windows with the four LEDs equal ≥ 90 % of the time) within 2 s after consensus starts,
+    and desynchronised (< 10 %) within 1 s after α = π/2 at 12 s — as in the paper's figure."""
+    _, s, _ = run
+    eq = (s == s[:, :1]).all(axis=1).astype(float)
+    w = 100                                            # 1 s of 10 ms samples
+    roll = np.convolve(eq, np.ones(w) / w, mode="valid")
+    t = np.arange(roll.size) * 0.01                    # window start, s
+    assert roll[t + 1.0 <= 6.25].max() < 0.8           # random: no synchronised second before 6.25 s
+    t_sync = t[np.argmax(roll > 0.9)]
+    assert 6.25 <= t_sync <= 8.25, t_sync
+    assert roll[(t >= t_sync) & (t + 1.0 <= 12.0)].min() > 0.85
+    after = t >= 12.0
+    t_desync = t[after][np.argmax(roll[after] < 0.1)]
+    assert 12.0 <= t_desync <= 13.0, t_desync
+    assert roll[t >= t_desync].max() < 0.2

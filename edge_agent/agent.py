@@ -35,6 +35,7 @@ from .config import AgentConfig
 from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
 from .gossip import LaplaceConsensus, RatioConsensus
 from .lawpath import FleetClock, LawRunner
+from .worker import COALESCE_S
 
 log = logging.getLogger("edge_agent.agent")
 
@@ -64,7 +65,9 @@ class Agent:
         self.law = LawRunner(cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.Ts, cfg.delta, cfg.d, cfg.f, cfg.T0, cfg.theta0,
                              cfg.law)
         now = time.time()
-        self.clock = FleetClock(cfg.epoch if cfg.epoch is not None else now, cfg.speedup)
+        # without a configured epoch the agents of one worker share the worker's start time as fleet
+        # clock zero (until a command sets the fleet's epoch), so their ticks coincide and batch
+        self.clock = FleetClock(cfg.epoch if cfg.epoch is not None else getattr(worker, "epoch", now), cfg.speedup)
         self.mode, self.alpha, self.slot = cfg.initial_mode, 0.0, 0
         self.cmd_expires: float | None = None
         self.cmd_seq = -1
@@ -294,12 +297,17 @@ class Agent:
             now = time.time()
             self._check_expiry(now)
             h = self.cfg.law.h
-            due = math.floor(self.clock.fleet(now) / h)
+            # the worker may run this timer up to COALESCE_S early; the tick times themselves are n·h
+            due = math.floor(self.clock.fleet(now + 2 * COALESCE_S) / h)
             done = 0
+            ts = []
             while self.next_tick <= due and done < MAX_CATCHUP_TICKS:
-                self.control_step(self.next_tick * h)
+                ts.append(self.next_tick * h)
                 self.next_tick += 1
                 done += 1
+            if ts:
+                # the worker ticks agents due together in one vectorised call (lawpath.tick_many)
+                self.worker.enqueue_ticks(self, ts)
             if self.next_tick <= due:
                 self.count("ticks_skipped", due + 1 - self.next_tick)
                 self.next_tick = due + 1
@@ -308,13 +316,20 @@ class Agent:
         self._schedule_control()
 
     def control_step(self, t: float) -> None:
-        """One control tick at fleet time ``t``: the law with the current consensus frequency."""
+        """One control tick at fleet time ``t``, alone: the law with the current consensus frequency."""
         before = self.law.overrides
         self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot)
+        self.ticked(t, before)
+
+    def tick_group(self, t: float) -> tuple:
+        """Agents whose ticks at ``t`` may share one vectorised law call have equal keys."""
+        return (t, self.mode, self.alpha if self.mode == "desync" else 0.0, self.law.cfg_key)
+
+    def ticked(self, t: float, overrides_before: int) -> None:
         self.last_t = t
-        self.count("ticks")
-        if self.law.overrides != before:
-            self.count("guard_overrides", self.law.overrides - before)
+        self.counters["ticks"] += 1
+        if self.law.overrides != overrides_before:
+            self.count("guard_overrides", self.law.overrides - overrides_before)
 
     # ------------------------------------------------------------------ telemetry
     def telemetry(self) -> dict:

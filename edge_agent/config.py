@@ -6,7 +6,7 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
     [tcl]        P, Ts, delta, Ta, and either (f, d) or (R, C); T0, theta0 (default: seeded draw)
     [law]        dt, samples_per_tick, phase_mode, lock_gain, max_rate_dev, guard, guard_margin
     [consensus]  algorithm = "ratio" | "laplace", gossip_period_s, laplace_step
-    [clock]      epoch (unix s; default: agent start), speedup
+    [clock]      epoch (unix s; default: start of the agent's worker process), speedup
     [telemetry]  rate_hz
     [command]    key_hex | key_file, kid
     [zenoh]      config (path to a JSON5 file), mode, connect = [...], listen = [...]

@@ -9,6 +9,8 @@ the population simulator uses, so the switching sequence is the simulator's bit 
 
 from __future__ import annotations
 
+from dataclasses import astuple
+
 import numpy as np
 
 from edge_agent.law import LawConfig, TCLParams, TCLState, da_tick, hysteresis_tick, step_decay
@@ -41,6 +43,7 @@ class LawRunner:
         self.st = TCLState(T=np.array([T0]), s=np.zeros(1), theta=np.array([theta0]), f=np.array([f_nat]))
         self.decay = step_decay(cfg.dt, self.p.R, self.p.C)
         self._k = np.zeros(1, dtype=np.int64)
+        self.cfg_key = astuple(cfg)   # runners with equal keys can be ticked together (tick_many)
 
     def tick(self, mode: str, t: float, f: float, alpha: float, slot: int) -> np.ndarray:
         """Advance one control tick starting at fleet time ``t``; returns the ``m`` switch samples.
@@ -76,6 +79,55 @@ class LawRunner:
     @property
     def overrides(self) -> int:
         return int(self.st.overrides[0])
+
+
+def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alpha: float, slots: list[int],
+              cache: dict | None = None, key=None) -> np.ndarray:
+    """One control tick of several agents' TCLs at once — the same call as :meth:`LawRunner.tick`.
+
+    A worker hosting many agents gathers the states of those due at the same fleet time ``t``
+    with the same mode, α and law configuration into one population, calls
+    :func:`edge_agent.law.da_tick` (or ``hysteresis_tick``) **once**, and scatters the result
+    back. The law is elementwise over TCLs, so each agent's switching sequence, temperature and
+    phase are bit for bit those of ticking it alone (``tests/agent/test_golden.py`` checks both
+    paths against the simulator's golden vectors); the cost of a tick is paid once per group
+    instead of once per agent. ``cache`` (with ``key = tuple(map(id, runners))``) keeps the
+    concatenated parameters between ticks. Returns switch samples, shape ``(m, N)``.
+    """
+    if len(runners) == 1:
+        return runners[0].tick(mode, t, f[0], alpha, slots[0])[:, None]
+    ent = cache.get(key) if cache is not None and key is not None else None
+    if ent is None:
+        cat = lambda name: np.concatenate([getattr(r.p, name) for r in runners])  # noqa: E731
+        p = TCLParams(P=cat("P"), R=cat("R"), C=cat("C"), Ta=cat("Ta"), Ts=cat("Ts"), delta=cat("delta"), d=cat("d"),
+                      f_nat=cat("f_nat"))
+        # the runners are kept in the entry so that their ids (the key) cannot be reused meanwhile
+        ent = (p, np.concatenate([r.decay for r in runners]), list(runners))
+        if cache is not None and key is not None:
+            if len(cache) > 256:
+                cache.clear()
+            cache[key] = ent
+    p, decay = ent[0], ent[1]
+    sts = [r.st for r in runners]
+    st = TCLState(T=np.array([x.T[0] for x in sts]), s=np.array([x.s[0] for x in sts], dtype=np.int8),
+                  theta=np.array([x.theta[0] for x in sts]), f=np.array([x.f[0] for x in sts]),
+                  guard=np.array([x.guard[0] for x in sts], dtype=np.int8),
+                  overrides=np.array([x.overrides[0] for x in sts], dtype=np.int64))
+    r0 = runners[0]
+    if mode == "thermostat":
+        out = hysteresis_tick(p, st, r0.cfg, decay)
+    else:
+        k = np.asarray(slots, dtype=np.int64)
+        if mode == "free":
+            st.f[:] = p.f_nat
+            out = da_tick(p, st, t, k, 0.0, r0.cfg_free, decay)
+        else:
+            st.f[:] = f
+            out = da_tick(p, st, t, k, alpha if mode == "desync" else 0.0, r0.cfg, decay)
+    T, s_, th, fr, g, ov = st.T, st.s, st.theta, st.f, st.guard, st.overrides
+    for i, x in enumerate(sts):
+        x.T[0], x.s[0], x.theta[0], x.f[0], x.guard[0], x.overrides[0] = T[i], s_[i], th[i], fr[i], g[i], ov[i]
+    return out
 
 
 class FleetClock:

@@ -28,6 +28,7 @@ from typing import Any
 log = logging.getLogger("edge_agent.worker")
 
 SESSION_MODES = ("shared", "per_agent")
+COALESCE_S = 0.002
 
 
 def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s: float = 0.2):
@@ -73,8 +74,12 @@ class Worker:
         self._sleeping = False
         self._running = False
         self._thread: threading.Thread | None = None
+        self.epoch = time.time()   # default fleet-clock zero of the agents hosted here
         self.errors = 0
         self.loop_runs = 0
+        self._law_pending: list[tuple[Any, list[float]]] = []
+        self._law_cache: dict = {}
+        self.law_calls = 0
 
     # ------------------------------------------------------------------ sessions and agents
     def session(self):
@@ -145,13 +150,17 @@ class Worker:
                     fn(*args)
                 except Exception:  # one faulty handler must not stop every agent of the worker
                     self._failed(fn)
-            now = mono()
+            # items due within the next COALESCE_S run in this pass: agents whose control ticks fall
+            # due together then share one vectorised law call (their tick times are exact anyway)
+            now = mono() + COALESCE_S
             while heap and heap[0][0] <= now:
                 _, _, fn, args = heapq.heappop(heap)
                 try:
                     fn(*args)
                 except Exception:
                     self._failed(fn)
+            if self._law_pending:
+                self._flush_ticks()
             if dq:
                 continue
             timeout = min(max(heap[0][0] - mono(), 0.0), 0.5) if heap else 0.5
@@ -162,6 +171,36 @@ class Worker:
                 self._wake.wait(timeout)
             self._sleeping = False
             self._wake.clear()
+
+    def enqueue_ticks(self, agent, ts: list[float]) -> None:
+        """Control ticks of ``agent`` at fleet times ``ts`` (in order), run at the end of this loop pass."""
+        self._law_pending.append((agent, ts))
+
+    def _flush_ticks(self) -> None:
+        """Run pending control ticks, one vectorised law call per group of agents due together."""
+        from .lawpath import tick_many
+
+        queues = [(a, list(ts)) for a, ts in self._law_pending]
+        self._law_pending = []
+        step = 0
+        while queues:
+            groups: dict[tuple, list] = {}
+            for a, ts in queues:
+                if not a.closed:
+                    groups.setdefault(a.tick_group(ts[step]), []).append(a)
+            for key, agents in groups.items():
+                try:
+                    before = [a.law.overrides for a in agents]
+                    runners = [a.law for a in agents]
+                    tick_many(runners, key[1], key[0], [a.cons.estimate for a in agents], key[2],
+                              [a.slot for a in agents], self._law_cache, tuple(map(id, runners)))
+                    self.law_calls += 1
+                    for a, b in zip(agents, before):
+                        a.ticked(key[0], b)
+                except Exception:
+                    self._failed(tick_many)
+            step += 1
+            queues = [(a, ts) for a, ts in queues if len(ts) > step]
 
     def stop(self) -> None:
         """Stop the agents, the scheduler and the sessions."""

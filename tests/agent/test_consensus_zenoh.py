@@ -46,6 +46,10 @@ def test_ratio_exact_and_laplace_biased_under_loss_and_latency(router, worker_fa
     # telemetry carries the consensus state and the injected-fault counters, and validates
     tm = wire.decode_telemetry(wire.encode_telemetry(agents[0].telemetry()))
     assert tm["cnt"]["inj_drop"] > 0 and tm["cons"]["D"] == len(cfgs[0].neighbours)
+    # the law ran on every agent, co-hosted agents due together sharing one vectorised call
+    ticks = sum(a.counters["ticks"] for a in agents)
+    assert min(a.counters["ticks"] for a in agents) > 10 and w.errors == 0
+    assert w.law_calls < ticks / 5, (w.law_calls, ticks)
     for a in list(agents):
         w.remove_agent(a.id)
 

@@ -33,3 +33,50 @@ def test_agent_law_path_matches_golden(path: Path) -> None:
     assert [r.theta for r in runners] == g["expected"]["theta_end"]
     assert [r.overrides for r in runners] == g["expected"]["overrides"]
     assert np.any([r.overrides for r in runners]) or not cfg.guard
+
+
+@pytest.mark.parametrize("path", GOLDEN, ids=[p.stem for p in GOLDEN])
+def test_batched_law_path_matches_golden(path: Path) -> None:
+    """The worker's vectorised tick of co-hosted agents (lawpath.tick_many) gives the same bits."""
+    from edge_agent.lawpath import tick_many
+
+    g = json.loads(path.read_text())
+    cfg = LawConfig(**g["config"])
+    runners = [LawRunner(c["P"], c["R"], c["C"], c["Ta"], c["Ts"], c["delta"], c["d"], c["f_nat"], c["T0"],
+                         c["theta0"], cfg) for c in g["tcls"]]
+    cache: dict = {}
+    slots = [c["k"] for c in g["tcls"]]
+    for i, tick in enumerate(g["ticks"]):
+        s = tick_many(runners, "desync", tick["t"], tick["f"], tick["alpha"], slots, cache, tuple(map(id, runners)))
+        assert s.T.tolist() == g["expected"]["s"][i], f"{path.name}: tick {i}"
+    assert [r.T for r in runners] == g["expected"]["T_end"]
+    assert [r.theta for r in runners] == g["expected"]["theta_end"]
+    assert [r.overrides for r in runners] == g["expected"]["overrides"]
+
+
+@pytest.mark.parametrize("mode", ["free", "sync", "desync", "thermostat"])
+def test_batched_equals_alone_in_every_mode(mode: str) -> None:
+    from edge_agent.lawpath import tick_many
+
+    rng = np.random.default_rng(5)
+    cfg = LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2, guard=True)
+
+    def fleet():
+        from edge_agent.law import rc_from_cycle
+        out = []
+        r2 = np.random.default_rng(9)
+        for _ in range(7):
+            f, d = r2.uniform(0.0029, 0.0033), r2.uniform(0.42, 0.48)
+            R, C = rc_from_cycle(f, d, 1.66, 32.0, 27.0, 3.0)
+            out.append(LawRunner(1.66, float(R), float(C), 32.0, 27.0, 3.0, d, f, r2.uniform(24.0, 30.5),
+                                 r2.uniform(0, 6.28), cfg))
+        return out
+    alone, batch = fleet(), fleet()
+    slots = list(range(7))
+    for i in range(300):
+        f = list(rng.uniform(0.0029, 0.0033, 7))
+        s1 = np.stack([r.tick(mode, 10.0 * i, fi, 0.9, k) for r, fi, k in zip(alone, f, slots)], axis=1)
+        s2 = tick_many(batch, mode, 10.0 * i, f, 0.9, slots)
+        assert np.array_equal(s1, s2)
+    assert [r.T for r in alone] == [r.T for r in batch] and [r.theta for r in alone] == [r.theta for r in batch]
+    assert [r.overrides for r in alone] == [r.overrides for r in batch]

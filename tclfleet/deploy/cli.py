@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from tclfleet.cli import UsageError
@@ -185,6 +186,13 @@ def _install(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot install: {e}") from None
     for p in written:
         print(f"wrote {p}")
+    if args.command_key and args.role in ("agent", "worker", "bridge"):
+        from edge_agent.auth import load_key
+
+        if load_key(args.command_key).alg == "hmac-sha256":
+            print("warning: an HMAC command key is a shared secret: this host can now sign commands for the whole "
+                  "fleet. Prefer `tclfleet keys new --ed25519` (agents then hold only the public half).",
+                  file=sys.stderr)
     print(f"enable with: systemctl enable --now tclfleet-{args.role}@{args.name}")
     return 0
 

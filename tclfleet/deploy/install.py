@@ -189,6 +189,21 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
             put(cfg_name, f'# minimal agent config; see edge_agent/examples/agent.toml\n[agent]\nid = "{name}"\n'
                           f'fleet = "{ro.fleet}"\n', 0o644)
         env["TCLFLEET_AGENT_CONFIG"] = str(etc_ref / cfg_name)
+    state_ref = base / "var/lib/tclfleet"
+    if role == "worker" and not (etc / f"worker-{name}.json").exists():
+        # the spec of tclfleet.fleet.worker_main: edit agents (neighbours, tcl, law) as needed
+        spec = {"zenoh_config": env["TCLFLEET_ZENOH_CONFIG"], "endpoints": cfg["connect"]["endpoints"],
+                "session_mode": "shared", "open_pace_s": 0.01,
+                "agents": [{"id": a, "fleet": ro.fleet, "neighbours": [], "law": {},
+                            "command_key_file": env["TCLFLEET_COMMAND_KEY"]} for a in ro.principal(user).agents]}
+        put(f"worker-{name}.json", json.dumps(spec, indent=1) + "\n", 0o644)
+    if role == "coordinator" and not (etc / f"coordinator-{name}.json").exists():
+        # the spec of tclfleet.fleet.coord_main: phases are [t_s, mode, alpha or null] from t0
+        spec = {"zenoh_config": env["TCLFLEET_ZENOH_CONFIG"], "endpoints": cfg["connect"]["endpoints"],
+                "fleet": ro.fleet, "key_file": env["TCLFLEET_COMMAND_KEY"], "speedup": 1.0, "epoch": None,
+                "ttl_s": 30.0, "resign_every_s": 10.0, "seq_file": str(state_ref / "coordinator.seq"),
+                "t0": 0.0, "phases": [[0.0, "desync", None]]}
+        put(f"coordinator-{name}.json", json.dumps(spec, indent=1) + "\n", 0o644)
     if role == "bridge":
         env["TCLFLEET_SERIAL_PORT"] = serial_port
         env["TCLFLEET_BRIDGE_ARGS"] = ""

@@ -67,7 +67,7 @@ def test_init_misuse(tmp_path, argv):
     assert main(["deploy", "init", "--fleet", "demo", "--out", str(tmp_path / "b"), *argv]) == 2
 
 
-def test_install_roles(bundle, tmp_path):
+def test_install_roles(bundle, tmp_path, capsys):
     _, b, key, hkey, _ = bundle
     root = tmp_path / "r"
     base = ["deploy", "install", "--bundle", str(b), "--root", str(root)]
@@ -101,6 +101,7 @@ def test_install_roles(bundle, tmp_path):
     env = (r4 / "etc/tclfleet/bridge-uno.env").read_text()
     assert "TCLFLEET_ZENOH_CONFIG=/etc/tclfleet/zenoh/bridge-uno.json5" in env and "TCLFLEET_SERIAL_PORT=/dev/ttyUSB0" in env
     assert mode(r4 / "etc/tclfleet/keys/command.key") == 0o600            # an HMAC secret stays 0600
+    assert "warning: an HMAC command key" in capsys.readouterr().err
     # misuse
     assert main([*base, "--role", "agent", "--name", "a1"]) == 2                                  # no command key
     assert main([*base, "--role", "agent", "--name", "zz", "--command-key", str(key)]) == 2         # not in roster
@@ -202,3 +203,25 @@ def test_shipped_examples_are_current_and_load(tmp_path):
         if p.suffix == ".json5":
             zenoh.Config.from_file(str(shipped / p.name))
     assert wait_for(lambda: True, 0.0)
+
+
+def test_worker_and_coordinator_specs(bundle, tmp_path):
+    """The specs installed for the worker and coordinator units build valid configurations with
+    the entry points' own loaders (and point at the installed secure Zenoh config)."""
+    from coordinator.service import CoordinatorConfig
+    from tclfleet.fleet.worker_main import agent_config
+
+    _, b, key, _, _ = bundle
+    root = tmp_path / "r"
+    for role, name in (("worker", "w1"), ("coordinator", "demo")):
+        assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", role, "--name", name,
+                     "--command-key", str(key)]) == 0
+    etc = root / "etc/tclfleet"
+    w = json.loads((etc / "worker-w1.json").read_text())
+    assert [agent_config(d).id for d in w["agents"]] == ["e0", "e1"]
+    assert Path(w["zenoh_config"]) == etc / "zenoh/worker-w1.json5"
+    zenoh.Config.from_file(w["zenoh_config"])
+    c = json.loads((etc / "coordinator-demo.json").read_text())
+    cfg = CoordinatorConfig(fleet=c["fleet"], key=c["key_file"], mode=c["phases"][0][1], speedup=c["speedup"],
+                            epoch=c["epoch"], ttl_s=c["ttl_s"], resign_every_s=c["resign_every_s"], seq_file=c["seq_file"])
+    assert cfg.fleet == "demo" and Path(c["key_file"]) == etc / "keys/command.key"

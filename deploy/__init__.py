@@ -1,0 +1,2 @@
+"""Deployment data shipped with tclfleet: systemd units (``systemd/``), Zenoh configs (``zenoh/``),
+``certs-openssl.sh`` and ``README.md``. Code lives in :mod:`tclfleet.deploy`."""

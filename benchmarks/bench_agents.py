@@ -11,7 +11,8 @@ a Zenoh router running in a separate process on loopback:
   thread can, and each neighbour's ``Callback(indirect=False)`` only counts. Deliveries/s is the
   ceiling the agent stack is compared with (target: agents ≥ 50 % of it).
 * **agents** — N real :class:`edge_agent.agent.Agent`s (validation, fault layer, ratio consensus,
-  law ticks, telemetry) gossiping every ``gossip_period`` s (0.05 s for N ≤ 500, else 0.2 s):
+  law ticks at ``--speedup`` (default 60: a 10 s control tick every 1/6 s), telemetry at 1 Hz)
+  gossiping every ``gossip_period`` s (0.05 s for N ≤ 500, else 0.2 s):
   delivered gossip frames/s (frames that reached an agent's receive path), end-to-end lag
   (sender's ``time.time()`` in the frame to consensus update, median and p99), RSS per agent
   (process RSS growth / N; target ≤ 1 MB). Then **saturated**: every agent's period is set to
@@ -168,11 +169,13 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
         a.lags.clear()
     c0 = sum(a.counters.get("rx_gossip", 0) for a in agents)
     tx0 = sum(a.counters.get("tx_gossip", 0) for a in agents)
+    k0, l0 = sum(a.counters.get("ticks", 0) for a in agents), w.law_calls
     t0 = time.perf_counter()
     time.sleep(duration)
     el = time.perf_counter() - t0
     c1 = sum(a.counters.get("rx_gossip", 0) for a in agents)
     tx1 = sum(a.counters.get("tx_gossip", 0) for a in agents)
+    k1, l1 = sum(a.counters.get("ticks", 0) for a in agents), w.law_calls
     lags = np.concatenate([np.asarray(a.lags) for a in agents if a.lags]) if any(a.lags for a in agents) else []
     out = {"agents": n, "gossip_period_s": period, "open_s": t_open,
            "live_links_seen": sum(a.degree for a in agents), "links_expected": 2 * len(edges),
@@ -180,7 +183,8 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
            "delivered_gossip_per_s": (c1 - c0) / el,
            "lag_median_ms": float(np.median(lags) * 1e3) if len(lags) else None,
            "lag_p99_ms": float(np.percentile(lags, 99) * 1e3) if len(lags) else None,
-           "rss_per_agent_mb": (rss1 - rss0) / n, "scheduler_errors": w.errors}
+           "rss_per_agent_mb": (rss1 - rss0) / n, "scheduler_errors": w.errors, "speedup": speedup,
+           "law_ticks_per_s": (k1 - k0) / el, "law_calls_per_s": (l1 - l0) / el}
     # capacity: every agent gossips as often as the scheduler allows (period 1 ms)
     for a in agents:
         a.cfg.gossip_period_s = 1e-3
@@ -250,6 +254,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[500, 2000])
     ap.add_argument("--modes", nargs="+", default=["per_agent", "shared"])
     ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--speedup", type=float, default=60.0, help="fleet clock speed-up (law ticks every 10/speedup s)")
     ap.add_argument("--out", default=str(RESULTS / "agents.json"))
     args = ap.parse_args()
     router, ep = start_router()
@@ -262,7 +267,7 @@ def main() -> None:
                 print(f"--- N={n} sessions={mode}", flush=True)
                 raw = bench_raw(n, mode, ep, args.duration / 2)
                 print("raw   ", json.dumps(raw), flush=True)
-                ag = bench_agents(n, mode, ep, args.duration, period)
+                ag = bench_agents(n, mode, ep, args.duration, period, args.speedup)
                 pred = prediction(n, 1e-6, ag["eps0"])
                 ratio = ag["saturated_delivered_gossip_per_s"] / raw["deliveries_per_s"]
                 row = {"n": n, "sessions": mode, "raw": raw, "agents": ag, "prediction": pred,

@@ -67,9 +67,32 @@ def stop(p: subprocess.Popen) -> None:
             p.wait(5)
 
 
+def exec_start(unit: Path, env_file: Path, **override: str) -> list[str]:
+    """ExecStart of an installed unit with its env file expanded as systemd does (``${X}`` in a
+    word, ``$X`` split into words); ``override`` replaces env values."""
+    import re
+    import shlex
+
+    env = {}
+    for line in env_file.read_text().splitlines():
+        k, _, v = line.partition("=")
+        env[k] = shlex.split(v)[0] if shlex.split(v) else ""
+    env.update(override)
+    line = next(x for x in unit.read_text().splitlines() if x.startswith("ExecStart="))[len("ExecStart="):]
+    out: list[str] = []
+    for w in line.split():
+        m = re.fullmatch(r"\$(\w+)", w)
+        if m:
+            out += env[m.group(1)].split()
+        else:
+            out.append(re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], w))
+    return out
+
+
 def roster(port: int, mtls: bool = True) -> zconf.Roster:
     ps = [zconf.Principal("agent", a) for a in AGENTS]
     ps += [zconf.Principal("worker", "w1", agents=list(HONEST)), zconf.Principal("coordinator", "coordinator"),
+           zconf.Principal("bridge", "uno", agents=[f"uno{i}" for i in range(4)]),
            zconf.Principal("harness", "harness")]
     return zconf.Roster(fleet=FLEET, mtls=mtls, routers=[zconf.RouterSpec("hub", "127.0.0.1", port,
                                                                           listen=f"tls/127.0.0.1:{port}")],
@@ -93,6 +116,7 @@ class SecureFleet:
         for a in AGENTS:
             install(self.bundle, "agent", a, root=self.root, command_key=tmp / "command.key")
         install(self.bundle, "worker", "w1", root=self.root, command_key=tmp / "command.key")
+        install(self.bundle, "bridge", "uno", root=self.root, command_key=tmp / "command.key")
         install(self.bundle, "coordinator", FLEET, root=self.root, command_key=tmp / "command.key")
         self.etc = self.root / "etc/tclfleet"
         self.router_proc = start_router(self.etc / "zenoh/router-hub.json5")

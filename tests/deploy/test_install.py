@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shlex
 import shutil
 import stat
 import subprocess
@@ -20,7 +19,7 @@ from edge_agent.auth import generate_key, save_key
 from tclfleet.cli import main
 from tclfleet.deploy import zconf
 
-from .conftest import free_port, stop, wait_for
+from .conftest import exec_start, free_port, stop, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -140,23 +139,6 @@ def test_units_verify(bundle, tmp_path):
         inst.write_text(text)
         r = subprocess.run(["systemd-analyze", "verify", str(inst)], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
-
-
-def exec_start(unit: Path, env_file: Path) -> list[str]:
-    """ExecStart of an installed unit with the env file expanded as systemd does (${X}, $X)."""
-    env = {}
-    for line in env_file.read_text().splitlines():
-        k, _, v = line.partition("=")
-        env[k] = shlex.split(v)[0] if v else ""
-    line = next(x for x in unit.read_text().splitlines() if x.startswith("ExecStart="))[len("ExecStart="):]
-    out: list[str] = []
-    for w in line.split():
-        m = re.fullmatch(r"\$(\w+)", w)
-        if m:
-            out += env[m.group(1)].split()
-        else:
-            out.append(re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], w))
-    return out
 
 
 def test_installed_units_run(bundle, tmp_path):

@@ -172,6 +172,9 @@ class BoardLaw:
         p = conn.tcls[idx]
         self.T, self.theta, self.s, self.guard, self.overrides = p["T0"], p["theta0"], 0, 0, 0
         self.count = lambda key, n=1: None              # set to the agent's counter
+        # the worker ticks agents with equal keys in one vectorised host call (lawpath.tick_many);
+        # a unique key keeps each board agent in a group of its own, ticked through tick()
+        self.cfg_key = ("tclfleet.firmware.BoardLaw", id(conn), idx)
 
     def tick(self, mode: str, t: float, f: float, alpha: float, slot: int) -> np.ndarray:
         a = alpha if mode == "desync" else 0.0

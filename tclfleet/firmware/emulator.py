@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import subprocess
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,9 +41,10 @@ class Emulator:
     """
 
     def __init__(self, elf: str | Path | None = None, sim_seconds: float | None = None, vcd: str | Path | None = None,
-                 workdir: str | Path | None = None, realtime: bool = False, tcp_port: int = 0) -> None:
+                 workdir: str | Path | None = None, realtime: bool = False, tcp_port: int = 0,
+                 harness: str | Path | None = None) -> None:
         self.elf = Path(elf) if elf else build_firmware()
-        self.harness = build_emulator()
+        self.harness = Path(harness) if harness else build_emulator()
         self._tmp = None if workdir else tempfile.TemporaryDirectory(prefix="tclemu-")
         self.workdir = Path(workdir or self._tmp.name)
         self.pin_log = self.workdir / "pins.log"
@@ -122,7 +122,6 @@ class Emulator:
     def __exit__(self, *exc) -> None:
         self.stop()
         if self._tmp:
-            time.sleep(0)
             self._tmp.cleanup()
 
 

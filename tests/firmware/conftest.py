@@ -25,10 +25,16 @@ def toolchain() -> None:
 
 
 @pytest.fixture(scope="session")
-def firmware_elf(toolchain):
-    return build.build_firmware()
+def build_dir(toolchain, tmp_path_factory):
+    """A private build directory: concurrent test runs never share objects."""
+    return tmp_path_factory.mktemp("firmware-build")
 
 
 @pytest.fixture(scope="session")
-def harness(toolchain):
-    return build.build_emulator()
+def firmware_elf(build_dir):
+    return build.build_firmware(build_dir)
+
+
+@pytest.fixture(scope="session")
+def harness(build_dir):
+    return build.build_emulator(build_dir)

@@ -59,7 +59,7 @@ def client(ep):
 
 @pytest.mark.timeout(180)
 def test_board_in_fleet(router, firmware_elf, harness):
-    emu = Emulator(firmware_elf, realtime=True).start()
+    emu = Emulator(firmware_elf, harness=harness, realtime=True).start()
     tcp_port = emu.port
     kw = {"telemetry_hz": 5.0, "command_key": KEY, "command_kid": "k1"}
     br = Bridge(emu.url, client(router), fleet=FLEET, prefix="uno", neighbours=["py0", "py1"], agent_kw=kw)
@@ -130,7 +130,7 @@ def test_board_in_fleet(router, firmware_elf, harness):
                                     for a, o in zip(br.agents, off)), 10)
         assert all(len(a.live) == 5 for a in pys)
         # ... and comes back (a fresh, reset board on the same port): re-configured, ticking again
-        emu = Emulator(firmware_elf, realtime=True, tcp_port=tcp_port).start()
+        emu = Emulator(firmware_elf, harness=harness, realtime=True, tcp_port=tcp_port).start()
         assert wait_for(lambda: br.conn.connected, 20)
         assert br.conn.counters["board_connects"] == 2
         t1 = br.conn.counters["board_ticks"]
@@ -154,7 +154,7 @@ def test_board_in_fleet(router, firmware_elf, harness):
 
 
 def test_bridge_cli_check(firmware_elf, harness):
-    with Emulator(firmware_elf, realtime=True) as emu:
+    with Emulator(firmware_elf, harness=harness, realtime=True) as emu:
         r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--port", emu.url, "--check"],
                            capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -13,8 +13,8 @@ VECTORS = ["da_hardware4", "da_case1_small"]
 
 
 @pytest.mark.parametrize("real", ["float", "double"])
-def test_core_unit_tests(toolchain, real):
-    exe = build.build_host(f"host/test_core_{real}")
+def test_core_unit_tests(build_dir, real):
+    exe = build.build_host(f"host/test_core_{real}", build_dir)
     r = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
     assert " 0 failures" in r.stdout and f"real = {real}" in r.stdout
@@ -22,9 +22,9 @@ def test_core_unit_tests(toolchain, real):
 
 @pytest.mark.parametrize("real", ["float", "double"])
 @pytest.mark.parametrize("name", VECTORS)
-def test_golden_host(toolchain, name, real):
+def test_golden_host(build_dir, name, real):
     vec = golden.load(GOLDEN_DIR / f"{name}.json")
-    exe = build.build_host(f"host/golden_{real}")
+    exe = build.build_host(f"host/golden_{real}", build_dir)
     r = subprocess.run([str(exe)], input=golden.write_inputs(vec), capture_output=True, text=True, timeout=60,
                        check=True)
     n, m = len(vec["tcls"]), vec["config"]["samples_per_tick"]

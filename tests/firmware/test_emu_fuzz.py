@@ -84,7 +84,7 @@ def test_fuzz_frames(firmware_elf, harness):
     model = pr.FrameReader()
     model_valid = model.feed(b"".join(frames))
     assert not [f for f in model_valid if f.type in UNSAFE or (f.type == pr.SET_MODE and f.payload in (b"\0", b"\1"))]
-    with Emulator(firmware_elf) as emu, emu.open() as ser:
+    with Emulator(firmware_elf, harness=harness) as emu, emu.open() as ser:
         link = pr.BoardLink(ser, timeout=5)
         deadline = time.monotonic() + 10
         while True:

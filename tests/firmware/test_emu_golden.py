@@ -16,7 +16,7 @@ from tclfleet.firmware.emulator import Emulator
 
 @pytest.fixture(scope="module")
 def emu(firmware_elf, harness):
-    with Emulator(firmware_elf) as e:
+    with Emulator(firmware_elf, harness=harness) as e:
         yield e
 
 

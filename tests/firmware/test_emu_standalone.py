@@ -18,7 +18,7 @@ P = np.array([p["P"] for p in VEC["tcls"]])
 @pytest.fixture(scope="module")
 def run(firmware_elf, harness, tmp_path_factory):
     wd = tmp_path_factory.mktemp("standalone")
-    emu = Emulator(firmware_elf, sim_seconds=18.3, vcd=wd / "leds.vcd", workdir=wd)
+    emu = Emulator(firmware_elf, harness=harness, sim_seconds=18.3, vcd=wd / "leds.vcd", workdir=wd)
     emu.start()
     emu.wait(timeout=180)
     s, origin = led_samples(emu.events, DT_NS, N_SAMPLES)

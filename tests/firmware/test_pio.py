@@ -35,7 +35,7 @@ def test_pio_build_matches_makefile(pio_elf, firmware_elf):
 
 
 def test_pio_firmware_runs_the_sequence(pio_elf, harness):
-    with Emulator(pio_elf, sim_seconds=7.0) as emu:
+    with Emulator(pio_elf, harness=harness, sim_seconds=7.0) as emu:
         emu.wait(timeout=120)
     s, _ = led_samples(emu.events, 10_000_000, 650)
     ref = golden.expected_samples(golden.load(GOLDEN_DIR / "da_hardware4.json"))[:650]

@@ -4,7 +4,7 @@
 #   make            build/firmware.elf, .hex and the size report (build/size.txt)
 #   make host-test  build and run the host unit tests of lib/tclcore (g++, float and double)
 #   make emu        build the simavr harness build/tclemu
-#   make sysdeps    install the Debian packages if missing
+#   make sysdeps    install the Debian packages if missing (all and emu do it first)
 SHELL := /bin/bash
 ARDUINO_DIR ?= /usr/share/arduino/hardware/arduino/avr
 CORE := $(ARDUINO_DIR)/cores/arduino
@@ -34,7 +34,7 @@ APP_OBJS := $(patsubst %,$(BUILD)/app/%.o,$(APP_SRCS))
 HEADERS := $(wildcard lib/tclcore/*.h src/*.h)
 
 .PHONY: all host-test emu sysdeps clean
-all: $(BUILD)/firmware.hex $(BUILD)/size.txt
+all: sysdeps $(BUILD)/firmware.hex $(BUILD)/size.txt
 
 sysdeps:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -68,7 +68,7 @@ $(BUILD)/host/test_core_%: test/test_core/test_main.cpp $(HEADERS)
 $(BUILD)/host/golden_%: test/golden_host/golden_main.cpp $(HEADERS)
 	@mkdir -p $(@D); g++ -std=c++11 -O2 -Wall -Wextra -Werror -DTCL_REAL=$* -Ilib/tclcore $< -o $@
 
-emu: $(BUILD)/tclemu
+emu: sysdeps $(BUILD)/tclemu
 $(BUILD)/tclemu: emu/tclemu.c
 	@mkdir -p $(@D); gcc -O2 -Wall -I/usr/include/simavr $< -o $@ -lsimavrparts -lsimavr -lpthread -lutil
 

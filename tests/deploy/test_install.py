@@ -207,3 +207,21 @@ def test_worker_and_coordinator_specs(bundle, tmp_path):
     cfg = CoordinatorConfig(fleet=c["fleet"], key=c["key_file"], mode=c["phases"][0][1], speedup=c["speedup"],
                             epoch=c["epoch"], ttl_s=c["ttl_s"], resign_every_s=c["resign_every_s"], seq_file=c["seq_file"])
     assert cfg.fleet == "demo" and Path(c["key_file"]) == etc / "keys/command.key"
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="--group chowns files: needs root")
+def test_install_group_readable_secrets(bundle, tmp_path):
+    import grp
+
+    _, b, key, _, _ = bundle
+    g = grp.getgrgid(os.getgid()).gr_name if os.getgid() != 0 else "daemon"
+    gid = grp.getgrnam(g).gr_gid
+    root = tmp_path / "r"
+    assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", "agent", "--name", "a0",
+                 "--command-key", str(key), "--group", g]) == 0
+    for rel in ("zenoh/agent-a0.json5", "certs/client-agent-a0.key"):
+        p = root / "etc/tclfleet" / rel
+        assert mode(p) == 0o640 and p.stat().st_gid == gid and p.stat().st_uid == 0
+    assert mode(root / "etc/tclfleet/certs/ca.pem") == 0o644
+    assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", "agent", "--name", "a0",
+                 "--command-key", str(key), "--group", "no-such-group-xyz"]) == 2

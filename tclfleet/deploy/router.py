@@ -17,14 +17,21 @@ def run(config_path: str, log_level: str | None = None) -> int:
 
     if log_level:
         zenoh.init_log_from_env_or(log_level)
-    cfg = zenoh.Config.from_file(config_path)
+    try:
+        cfg = zenoh.Config.from_file(config_path)
+    except Exception as e:  # zenoh raises ZError with the parser's message
+        raise ValueError(f"{config_path}: {e}") from None
     mode = cfg.get_json("mode")
     if mode != '"router"':
         raise ValueError(f"{config_path}: mode is {mode}, expected \"router\"")
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    session = zenoh.open(cfg)
+    try:
+        session = zenoh.open(cfg)
+    except Exception as e:  # a missing certificate, a port in use, ...
+        print(f"tclfleet deploy router: cannot open the router: {e}", file=sys.stderr)
+        return 1
     try:
         print(f"ready {session.zid()} {cfg.get_json('listen/endpoints')}", flush=True)
         while not stop.wait(1.0):

@@ -225,3 +225,27 @@ def test_install_group_readable_secrets(bundle, tmp_path):
     assert mode(root / "etc/tclfleet/certs/ca.pem") == 0o644
     assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", "agent", "--name", "a0",
                  "--command-key", str(key), "--group", "no-such-group-xyz"]) == 2
+
+
+def test_router_and_check_cli(bundle, tmp_path, capsys):
+    _, b, key, _, _ = bundle
+    root = tmp_path / "r"
+    assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", "agent", "--name", "a0",
+                 "--command-key", str(key)]) == 0
+    cfg = root / "etc/tclfleet/zenoh/agent-a0.json5"
+    capsys.readouterr()
+    assert main(["deploy", "check", str(cfg)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["mode"] == "client" and info["mtls"] is True and info["user"] == "agent-a0"
+    assert main(["deploy", "router", "--config", str(cfg)]) == 2              # a client config is no router
+    assert main(["deploy", "router", "--config", str(tmp_path / "missing.json5")]) == 2
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    assert main(["deploy", "check", str(bad)]) == 2
+    assert main(["deploy", "router", "--config", str(bad)]) == 2
+    # a router config whose certificate is missing: the router does not start (exit 1, message)
+    assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", "router", "--name", "hub"]) == 0
+    (root / "etc/tclfleet/certs/router-hub.key").unlink()
+    capsys.readouterr()
+    assert main(["deploy", "router", "--config", str(root / "etc/tclfleet/zenoh/router-hub.json5")]) == 1
+    assert "cannot open the router" in capsys.readouterr().err

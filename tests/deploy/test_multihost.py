@@ -61,11 +61,13 @@ def test_two_routers(tmp_path):
         xs = __import__("zenoh").open(zenoh_config(etc / "zenoh/agent-x.json5"))
         try:
             for _ in range(5):
-                xs.put(keys.cmd_state(F), b"\x80")     # would count as cmd_rejected_malformed if delivered
+                xs.put(keys.cmd_state(F), b"\x80")     # would be counted as cmd_rejected_unsigned if delivered
             time.sleep(1.5)
         finally:
             xs.close()
-        assert all(a.counters.get("cmd_rejected_malformed", 0) == 0 for a in ags), [a.counters for a in ags]
+        rejected = [{k: v for k, v in a.counters.items() if k.startswith("cmd_rejected_") and k != "cmd_rejected_replayed"}
+                    for a in ags]
+        assert rejected == [{}, {}], rejected
     finally:
         if coord is not None:
             coord.stop()

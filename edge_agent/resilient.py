@@ -25,8 +25,15 @@ How it composes with the agent's consensus (``edge_agent.gossip``):
   within the honest range (trimming honest extremes biases it). It is the option for adversarial
   settings (``consensus.algorithm = "wmsr"``, ``consensus.f_byzantine = F``); lossy-but-honest
   fleets keep ratio consensus.
-* Rounds, sequence numbers and membership restarts behave as in :class:`LaplaceConsensus`.
-  A neighbour that sends nothing in a round is simply absent from that round's sort (under loss
+* **Rounds carry no authority here.** Ratio consensus needs rounds (mass of a departed agent must
+  be discarded together), W-MSR does not: its whole state is one value, and any value it holds is
+  already inside the honest range. So a frame of a higher round does *not* restart the receiver
+  (in ``LaplaceConsensus`` it does, and a Byzantine agent bumping the round in every frame keeps
+  the fleet from ever converging), and :meth:`restart` (called by the agent on membership changes,
+  which a Byzantine agent can also provoke by toggling its liveliness token) only moves to the new
+  round and forgets the neighbours' sequence numbers — it keeps the current value. Staleness is
+  judged per sender on ``(round, seq)``.
+* A neighbour that sends nothing in a round is simply absent from that round's sort (under loss
   the trimming acts on the frames that arrived).
 
 :class:`ResilientConsensus` has the same interface as ``LaplaceConsensus`` (``receive``,
@@ -91,25 +98,23 @@ class ResilientConsensus:
         self.F = int(F)
         self.eps = step
         self.trimmed = 0          # cumulative count of neighbour values discarded
+        self.f = self.value
+        self.restarted = False
         self.restart(round_)
 
     def restart(self, round_: int) -> None:
-        self.round = int(round_)
-        self.f = self.value
+        """Enter round ``round_``: fresh sequence numbers, the current value is kept (see module doc)."""
+        self.round = max(int(round_), getattr(self, "round", 0))
         self.seq = 0
-        self.last_seq: dict[str, int] = {}
+        self.last: dict[str, tuple[int, int]] = {}
         self.inbox: dict[str, float] = {}
 
     def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
         self.restarted = False
-        if round_ < self.round:
-            return "stale_round"
-        if round_ > self.round:
-            self.restart(round_)
-            self.restarted = True
-        if seq <= self.last_seq.get(src, 0):
+        key = (int(round_), int(seq))
+        if key <= self.last.get(src, (-1, 0)):
             return "stale_seq"
-        self.last_seq[src] = seq
+        self.last[src] = key
         self.inbox[src] = y
         return None
 
@@ -139,4 +144,4 @@ class ResilientConsensus:
 
     def forget(self, src: str) -> None:
         self.inbox.pop(src, None)
-        self.last_seq.pop(src, None)
+        self.last.pop(src, None)

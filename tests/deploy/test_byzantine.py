@@ -166,3 +166,42 @@ def test_byzantine_agent_networked(fleet, name, values):
     print(f"{name} with W-MSR F=1: estimates {np.round(est, 6)}, spread {est.max() - est.min():.2e} Hz")
     assert (est >= lo - 1e-12).all() and (est <= hi + 1e-12).all()
     assert est.max() - est.min() < 0.05 * (hi - lo)
+
+
+def test_round_bumps_do_not_stall_wmsr():
+    """A Byzantine node announcing a higher round in every frame: LaplaceConsensus restarts every
+    round (no convergence); ResilientConsensus ignores round authority and still converges."""
+    def run(make):
+        rng = np.random.default_rng(3)
+        f0 = rng.uniform(0.0029, 0.0033, 6)
+        nodes = [make(float(v)) for v in f0]
+        for r in range(1, 201):
+            vals = [c.estimate for c in nodes]
+            top = max(c.round for c in nodes)
+            for i, c in enumerate(nodes):
+                for j in range(6):
+                    if j != i:
+                        c.receive(f"h{j}", nodes[j].round, r, vals[j], 1.0)
+                c.receive("x", top + 1, r, 1.0 if r % 2 else 1e-6, 1.0)
+            for c in nodes:
+                c.step(6)
+        est = np.array([c.estimate for c in nodes])
+        return f0, est
+    f0, lap = run(lambda v: LaplaceConsensus(v, step=0.1))
+    assert lap.max() - lap.min() > 0.1 * (f0.max() - f0.min())          # kept from converging
+    f0, res = run(lambda v: ResilientConsensus(v, F=1))
+    assert (res >= f0.min()).all() and (res <= f0.max()).all()
+    assert res.max() - res.min() < 1e-3 * (f0.max() - f0.min())
+
+
+def test_restart_keeps_value_and_sequence_order():
+    c = ResilientConsensus(1.0, F=0)
+    c.receive("a", 0, 1, 3.0, 1.0)
+    c.step(1)
+    assert c.estimate == pytest.approx(2.0)
+    c.restart(c.round + 1)                      # membership change: value kept
+    assert c.estimate == pytest.approx(2.0) and c.round == 1
+    assert c.receive("a", 0, 5, 9.0, 1.0) is None      # a sender still in round 0 is heard
+    assert c.receive("a", 0, 5, 9.0, 1.0) == "stale_seq"
+    assert c.receive("a", 1, 1, 9.0, 1.0) is None      # its own restart: (1, 1) > (0, 5)
+    assert c.receive("a", 0, 9, 9.0, 1.0) == "stale_seq"

@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
     "edge_agent.cli",          # agent
     "coordinator.cli",         # keys, delay, dnn, loadfollow, report
+    "coordinator.service_cli",  # coordinator (the networked service)
     "tclfleet.deploy.cli",     # deploy certs|init|install|router|check
     "tclfleet.firmware.cli",   # flash, firmware, bridge
     "tclfleet.fleet.cli",      # fleet run, fleet report

@@ -43,8 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = CoordinatorConfig(fleet=spec["fleet"], key=spec["key_file"], mode=first[1], speedup=spec["speedup"],
                             epoch=spec["epoch"], ttl_s=spec["ttl_s"], resign_every_s=spec["resign_every_s"],
                             seq_file=spec["seq_file"])
-    endpoints = spec["endpoints"]
-    coord = Coordinator(cfg, lambda: zenoh_config(mode="client", connect=endpoints)).start()
+    zfile, endpoints = spec.get("zenoh_config"), spec.get("endpoints") or None
+    coord = Coordinator(cfg, lambda: zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints)).start()
     if first[2] is not None:
         coord.set_mode(first[1], first[2])
     applied = first

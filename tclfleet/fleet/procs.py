@@ -17,6 +17,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -28,20 +29,54 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 @dataclass
 class Child:
+    """A started process: ``popen`` (a command line) or ``proc`` (forked from the fork server)."""
+
     name: str
     role: str                       # router | coordinator | worker
     argv: list[str]
-    popen: subprocess.Popen
+    popen: subprocess.Popen | None
     log: Path | None
     agents: list[str] = field(default_factory=list)
     stopped: bool = False
+    proc: Any = None
 
     @property
     def pid(self) -> int:
-        return self.popen.pid
+        return self.popen.pid if self.popen is not None else self.proc.pid
 
     def alive(self) -> bool:
-        return self.popen.poll() is None
+        if self.popen is not None:
+            return self.popen.poll() is None
+        return self.proc.is_alive()
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the process to end; True if it has."""
+        if self.popen is not None:
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                return False
+            return True
+        self.proc.join(timeout)
+        return not self.proc.is_alive()
+
+
+def _forked_main(target: str, args: list[str], log: str | None) -> None:
+    """Entry of a forked child: own session (process group), output to its log, then ``target``."""
+    os.setsid()
+    if log is not None:
+        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
+        sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
+    module, _, func = target.partition(":")
+    import importlib
+
+    rc = getattr(importlib.import_module(module), func)(args)
+    sys.stdout.flush()
+    os._exit(int(rc or 0))
 
 
 class Supervisor:
@@ -53,6 +88,7 @@ class Supervisor:
         self.env = {**os.environ, **(env or {})}
         self._lock = threading.Lock()
         self._closed = False
+        self._ctx = None
         atexit.register(self.shutdown)
 
     def start(self, name: str, role: str, argv: list[str], agents: list[str] | None = None) -> Child:
@@ -77,6 +113,30 @@ class Supervisor:
     def python(self, name: str, role: str, module: str, *args: str, agents: list[str] | None = None) -> Child:
         return self.start(name, role, [sys.executable, "-m", module, *args], agents)
 
+    def fork(self, name: str, role: str, target: str, args: list[str], agents: list[str] | None = None,
+             preload: str = "tclfleet.fleet.preload") -> Child:
+        """Start ``target`` (``"module:function"``, called with ``args``) in a process forked from a
+        fork server that has imported ``preload`` once: a fast start, and the imported code and data
+        stay shared between all such processes (~8 MB PSS per agent process instead of ~21 MB)."""
+        import multiprocessing as mp
+
+        if self._ctx is None:
+            self._ctx = mp.get_context("forkserver")
+            self._ctx.set_forkserver_preload([preload])
+        log = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            log = str(self.log_dir / f"{name}.log")
+        p = self._ctx.Process(target=_forked_main, args=(target, list(args), log), name=name, daemon=False)
+        p.start()
+        c = Child(name, role, [target, *args], None, Path(log) if log else None, list(agents or []), proc=p)
+        with self._lock:
+            if self._closed:
+                _end([c], 1.0)
+                raise RuntimeError("supervisor is shut down")
+            self.children[name] = c
+        return c
+
     def signal(self, name: str, sig: int) -> bool:
         c = self.children.get(name)
         if c is None or not c.alive():
@@ -96,10 +156,7 @@ class Supervisor:
         ok = self.signal(name, signal.SIGKILL)
         c = self.children.get(name)
         if ok and c is not None:
-            try:
-                c.popen.wait(5.0)
-            except subprocess.TimeoutExpired:
-                pass
+            c.wait(5.0)
         return ok
 
     def terminate(self, name: str, timeout: float = 5.0) -> None:
@@ -155,20 +212,17 @@ def _end(kids: list[Child], timeout: float) -> None:
                     pass
     end = time.monotonic() + timeout
     for c in live:
-        try:
-            c.popen.wait(max(0.05, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
+        c.wait(max(0.05, end - time.monotonic()))
     for c in live:
         if c.alive():
             try:
                 os.killpg(c.pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                c.popen.wait(2.0)
-            except subprocess.TimeoutExpired:
-                pass
+                try:
+                    os.kill(c.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            c.wait(2.0)
 
 
 def wait_port(port: int, host: str = "127.0.0.1", timeout: float = 10.0) -> bool:

@@ -104,7 +104,7 @@ class FleetRun:
         path = self.out / "specs" / f"{name}.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(spec))
-        self.sup.python(name, "worker", "tclfleet.fleet.worker_main", str(path), agents=agents)
+        self.sup.fork(name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents=agents)
         for a in agents:
             self.agent_proc[a] = name
         self.proc_agents[name] = list(agents)
@@ -224,7 +224,8 @@ class FleetRun:
         self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, self.key).start()
         t_spawn = time.time()
         self.start_agents()
-        up = self.wait_live(sc.n, timeout=60 + 0.05 * sc.n)
+        # each agent process imports numpy and zenoh (~0.3 s of CPU): allow for it on small machines
+        up = self.wait_live(sc.n, timeout=60 + (0.5 if sc.hosting == "processes" else 0.05) * sc.n)
         spawn_s = time.time() - t_spawn
         self.history.event("fleet_up", None, live=len(self.observer.live), spawn_s=spawn_s)
         if not up:

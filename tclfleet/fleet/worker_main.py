@@ -38,8 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    endpoints = spec["endpoints"]
-    w = Worker(lambda: zenoh_config(mode="client", connect=endpoints), session_mode=spec["session_mode"],
+    # a deployed worker brings its own (TLS, user/password) Zenoh config; the harness gives endpoints
+    zfile, endpoints = spec.get("zenoh_config"), spec.get("endpoints") or None
+    w = Worker(lambda: zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints),
+               session_mode=spec["session_mode"],
                open_pace_s=spec.get("open_pace_s", 0.01)).start()
     for d in spec["agents"]:
         if done.is_set():

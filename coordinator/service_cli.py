@@ -1,0 +1,90 @@
+"""``tclfleet coordinator``: run the networked coordinator of a fleet until Ctrl-C / SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+
+from tclfleet.errors import UsageError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "coordinator", help="run the fleet's coordinator (membership, slots, signed α commands, telemetry store)",
+        description="Track the live agents of FLEET through their Zenoh liveliness tokens, give them phase slots, "
+                    "sign and publish α commands (re-signed before they expire, answered to joiners by a "
+                    "queryable), and record telemetry, P_agg, commands and membership in a SQLite store "
+                    "(render it with `tclfleet report`).")
+    p.add_argument("--fleet", required=True, help="fleet name")
+    p.add_argument("--key", required=True, help="signing key file from `tclfleet keys new`")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
+    p.add_argument("--connect", action="append", default=[], help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--mode", default="desync", choices=["desync", "sync", "free", "thermostat"])
+    p.add_argument("--alpha", default="flat", help="'flat' (2π/N, the flattest aggregate) or a phase separation in rad")
+    p.add_argument("--speedup", type=float, default=1.0, help="fleet clock speed-up (emulation), default 1")
+    p.add_argument("--ttl", type=float, default=30.0, help="command lifetime, s (agents fall back to their "
+                                                          "thermostat when it lapses)")
+    p.add_argument("--resign", type=float, default=10.0, help="re-sign period, s (< ttl)")
+    p.add_argument("--seq-file", help="file keeping the last sequence number across restarts")
+    p.add_argument("--store", default="runs/tclfleet.db", help="SQLite telemetry store (default runs/tclfleet.db)")
+    p.add_argument("--name", default="coordinator", help="run name in the store")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from edge_agent.auth import KeyFileError, load_key
+    from edge_agent.config import ConfigError, zenoh_config
+
+    from .service import Coordinator, CoordinatorConfig
+    from .store import TelemetryStore
+
+    if not args.zenoh_config and not args.connect:
+        raise UsageError("give --connect ENDPOINT or --zenoh-config FILE")
+    try:
+        key = load_key(args.key)
+    except (KeyFileError, OSError) as e:
+        raise UsageError(f"--key {args.key}: {e}") from None
+    alpha: str | float = "flat"
+    if args.alpha != "flat":
+        try:
+            alpha = float(args.alpha)
+        except ValueError:
+            raise UsageError(f"--alpha must be 'flat' or a number, got {args.alpha!r}") from None
+    try:
+        cfg = CoordinatorConfig(fleet=args.fleet, key=key, mode=args.mode, alpha=alpha, speedup=args.speedup,
+                                ttl_s=args.ttl, resign_every_s=args.resign, seq_file=args.seq_file)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError("--duration must be a positive number of seconds")
+    try:
+        zenoh_config(args.zenoh_config)  # validate the file before anything starts
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    Path(args.store).parent.mkdir(parents=True, exist_ok=True)
+    store = TelemetryStore(args.store)
+    run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
+                                                  connect=args.connect or None), sink=store.sink(run_id))
+    coord.start()
+    print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)
+    t0 = time.monotonic()
+    try:
+        while not done.wait(1.0):
+            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+    finally:
+        coord.stop()
+        store.end_run(run_id, {"live": len(coord.view.live), "commands": coord.view.commands,
+                               "counters": dict(coord.view.counters)})
+        store.close()
+    print(f"coordinator stopped: {coord.view.commands} commands, {len(coord.view.live)} live agents")
+    return 0

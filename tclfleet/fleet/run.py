@@ -47,6 +47,9 @@ class FleetRun:
         self.next_index = sc.n
         self._ctl_seq = time.time_ns()
         self._worker_no = 0
+        self.worker_site: dict[str, str] = {}
+        self.site_ports: list[int] = []
+        self.site_endpoints: list[str] = []
         self.epoch = time.time()
 
     # ------------------------------------------------------------------ time
@@ -55,16 +58,31 @@ class FleetRun:
 
     # ------------------------------------------------------------------ router
     def start_router(self) -> None:
+        """Router 0 (the fleet's; restarted by the nemesis on the same port) and, for a multi-host
+        layout, routers 1… ("sites") linked to it router-to-router; workers are spread over all."""
         if self.sc.router_endpoint is not None:
+            self.site_endpoints = [self.sc.router_endpoint]
             return
         if self.port is None:
             self.port = free_port()
             self.endpoint = f"tcp/127.0.0.1:{self.port}"
+            self.site_ports = [free_port() for _ in range(self.sc.routers - 1)]
+            self.site_endpoints = [self.endpoint] + [f"tcp/127.0.0.1:{p}" for p in self.site_ports]
         self.sup.python("router", "router", "tclfleet.fleet.router", "--listen", self.endpoint,
                         "--max-sessions", str(self.sc.n * 2 + 200))
         if not wait_port(self.port, timeout=20):
             raise RuntimeError("the Zenoh router did not come up")
         self.history.event("process_start", None, process="router", endpoint=self.endpoint)
+        for i, (port, ep) in enumerate(zip(self.site_ports, self.site_endpoints[1:]), start=1):
+            name = f"router{i}"
+            c = self.sup.children.get(name)
+            if c is not None and c.alive():
+                continue
+            self.sup.python(name, "router", "tclfleet.fleet.router", "--listen", ep, "--connect", self.endpoint,
+                            "--max-sessions", str(self.sc.n * 2 + 200))
+            if not wait_port(port, timeout=20):
+                raise RuntimeError(f"site router {i} did not come up")
+            self.history.event("process_start", None, process=name, endpoint=ep, linked_to=self.endpoint)
 
     def kill_router(self) -> None:
         self.sup.kill("router")
@@ -99,12 +117,14 @@ class FleetRun:
         sc = self.sc
         name = f"w{self._worker_no}"
         self._worker_no += 1
-        spec = {"endpoints": [self.endpoint], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
+        site = self.site_endpoints[self._worker_no % len(self.site_endpoints)]
+        spec = {"endpoints": [site], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
                 "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents]}
         path = self.out / "specs" / f"{name}.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(spec))
         self.sup.fork(name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents=agents)
+        self.worker_site[name] = site
         for a in agents:
             self.agent_proc[a] = name
         self.proc_agents[name] = list(agents)
@@ -260,7 +280,8 @@ class FleetRun:
                 bar.close()
             nem.stop()
         info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "resources": self.sup.resources(), "observer_counters": dict(self.observer.counters),
-                "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint}
+                "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint,
+                "sites": self.site_endpoints, "worker_site": self.worker_site}
         return info
 
     def close(self) -> None:

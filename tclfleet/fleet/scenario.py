@@ -78,6 +78,7 @@ class FleetScenario:
     checks: dict[str, Any]
     enabled_checkers: list[str]
     router_endpoint: str | None
+    routers: int = 1
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
 
@@ -226,15 +227,19 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
                                            nonneg=True),
               "liveness_gap_s": _num(ch, "liveness_gap_s", "checkers.liveness_gap_s", 5.0, positive=True),
               "accounting_slack": _num(ch, "accounting_slack", "checkers.accounting_slack", 0.0, nonneg=True)}
-    rt = _table(raw, "router", {"endpoint"}, "")
+    rt = _table(raw, "router", {"endpoint", "count"}, "")
     ep = rt.get("endpoint")
     if ep is not None and (not isinstance(ep, str) or "/" not in ep):
         raise ScenarioError("router.endpoint", ep, "expected a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
+    routers = _num(rt, "count", "router.count", 1, integer=True, lo=1, hi=16)
+    if ep is not None and routers != 1:
+        raise ScenarioError("router.count", routers, "an existing router.endpoint means count = 1")
     return FleetScenario(name=name, seed=seed, duration_s=duration, fleet_id=fleet_id, n=n, hosting=hosting,
                          agents_per_worker=apw, topology=topology, topo_opts=topo_opts, spawn_pace_s=pace, tcl=tcl,
                          law=law, algorithm=algorithm, gossip_period_s=gossip, speedup=speedup, telemetry_hz=tel,
                          ttl_s=ttl, resign_every_s=resign, phases=phases, nemesis=nemesis, checks=checks,
-                         enabled_checkers=list(enabled), router_endpoint=ep, description=desc, source=raw)
+                         enabled_checkers=list(enabled), router_endpoint=ep, routers=routers, description=desc,
+                         source=raw)
 
 
 def load_fleet_scenario(path: str | Path) -> FleetScenario:

@@ -213,3 +213,35 @@ def test_bad_fleet_scenarios_are_refused_naming_the_field(tmp_path, capsys, patc
     assert f"'{field}'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
     assert os.listdir(tmp_path) == ["sc.toml"]
+
+
+MULTIHOST = """
+name = "t_multihost"
+seed = 8
+duration_s = 30
+[fleet]
+n = 30
+hosting = "shared"
+agents_per_worker = 10
+[router]
+count = 2
+[[phases]]
+t_s = 0
+mode = "desync"
+[[nemesis]]
+t_s = 2
+fault = "kill_worker"
+count = 1
+[checkers]
+enabled = ["consensus", "command_safety", "liveness", "accounting"]
+converge_within_s = 10
+""" + COMMON
+
+
+def test_two_routers_linked_router_to_router_carry_one_fleet(tmp_path):
+    ok, out, v = run(MULTIHOST, tmp_path)
+    info = json.loads((out / "run.json").read_text())
+    assert len(info["sites"]) == 2 and set(info["worker_site"].values()) == set(info["sites"])
+    assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
+    # agents on both routers converged together after a whole worker was killed
+    assert v["consensus"]["details"]["final_error"] < 1e-6

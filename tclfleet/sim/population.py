@@ -58,6 +58,7 @@ class SimResult:
     params: TCLParams
     comfort: dict[str, float]
     overrides: int
+    slots: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # phase slot k_i per TCL
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
@@ -191,7 +192,8 @@ def simulate(sc: Scenario, progress: bool = True) -> SimResult:
     res = SimResult(scenario=sc, t=np.arange(n_ticks * m) * cfg.dt, p_agg=p_agg, alpha=alpha_s,
                     tick_t=np.arange(n_ticks) * h, f_stats=f_stats[:row], out_t=out_t[:row],
                     sample_ids=sample_ids, sample_T=sT[:row], sample_s=sS[:row], sample_theta=sTh[:row],
-                    sample_f=sF[:row], params=p, comfort=comfort.summary(), overrides=int(st.overrides.sum()))
+                    sample_f=sF[:row], params=p, comfort=comfort.summary(), overrides=int(st.overrides.sum()),
+                    slots=slots)
     res.metrics = summarise(res, engine)
     return res
 

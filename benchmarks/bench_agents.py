@@ -125,6 +125,7 @@ def bench_raw(n: int, mode: str, ep: str, duration: float) -> dict:
         for j in nb[i]:
             subs.append(s.declare_subscriber(f"bench/raw/{j}", zenoh.handlers.Callback(cb, indirect=False)))
     time.sleep(2.0 + n / 1000)
+    phase(f"raw: {n} publishers, {len(subs)} subscribers declared")
     payload = b"x" * 58
     t0 = time.perf_counter()
     c0 = count[0]
@@ -145,6 +146,10 @@ def bench_raw(n: int, mode: str, ep: str, duration: float) -> dict:
             "delivered_fraction": delivered / max(puts * fanout / n, 1)}
 
 
+def phase(msg: str) -> None:
+    print(f"  [{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
 def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, speedup: float = 1.0) -> dict:
     edges, nb = graph(n)
     rng = np.random.default_rng(7)
@@ -157,12 +162,14 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
                                       f=float(f[i]), d=0.45, gossip_period_s=period, speedup=speedup,
                                       telemetry_hz=1.0, law=law)) for i in range(n)]
     t_open = time.perf_counter() - t_open
+    phase(f"{n} agents opened in {t_open:.1f} s")
     truth = float(f.mean())
     err = lambda: max(abs(a.estimate - truth) / truth for a in agents)  # noqa: E731
     # wait until membership is complete (every agent sees all its neighbours) and rounds settle
-    t_end = time.monotonic() + 60 + n / 20
+    t_end = time.monotonic() + 30 + n / 50
     while time.monotonic() < t_end and sum(a.degree for a in agents) < 2 * len(edges):
         time.sleep(0.5)
+    phase(f"membership: {sum(a.degree for a in agents)} of {2 * len(edges)} live links seen")
     time.sleep(3.0)
     rss1 = rss_mb()
     for a in agents:
@@ -185,6 +192,7 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
            "lag_p99_ms": float(np.percentile(lags, 99) * 1e3) if len(lags) else None,
            "rss_per_agent_mb": (rss1 - rss0) / n, "scheduler_errors": w.errors, "speedup": speedup,
            "law_ticks_per_s": (k1 - k0) / el, "law_calls_per_s": (l1 - l0) / el}
+    phase("nominal phase done")
     # capacity: every agent gossips as often as the scheduler allows (period 1 ms)
     for a in agents:
         a.cfg.gossip_period_s = 1e-3
@@ -203,6 +211,7 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
     for a in agents:
         a.cfg.gossip_period_s = period
     time.sleep(2.0)
+    phase("saturated phase done")
     # rounds to ε from a simultaneous fresh start
     eps = 1e-6
     r_new = max(a.cons.round for a in agents) + 1
@@ -220,7 +229,7 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
     eps0 = float(np.max(np.abs(f - truth)) / truth)
     t0 = time.perf_counter()
     ok = False
-    while time.perf_counter() - t0 < 120:
+    while time.perf_counter() - t0 < 60:
         if err() < eps:
             ok = True
             break
@@ -231,7 +240,10 @@ def bench_agents(n: int, mode: str, ep: str, duration: float, period: float, spe
     out["restarts_during_eps_run"] = int(sum(a.cons.round != r_new for a in agents))
     out["final_rel_err"] = err()
     out["eps0"] = eps0
+    phase(f"rounds to eps done ({out['time_to_eps_s']}); stopping")
+    t_stop = time.perf_counter()
     w.stop()
+    out["stop_s"] = time.perf_counter() - t_stop
     return out
 
 

@@ -162,14 +162,18 @@ class Agent:
         self._schedule_control()
         self.worker.call_at(mono + phase / self.cfg.telemetry_hz, self._telemetry_timer)
 
-    def close(self) -> None:
+    def close(self, close_session: bool = True) -> None:
         """Withdraw the token and undeclare everything (graceful leave; SIGKILL skips this)."""
         if self.closed:
             return
         self.closed = True
+        if self.owns_session and not close_session:
+            return   # the worker closes the session, which undeclares everything at once
         for n in list(self._subs):
             self._unsubscribe_neighbour(n)
-        for obj in (*self._other, self._pub_gossip, self._pub_tm, self._token):
+        for obj in (*self._other, getattr(self, "_pub_gossip", None), getattr(self, "_pub_tm", None), self._token):
+            if obj is None:
+                continue
             try:
                 obj.undeclare()
             except Exception:

@@ -203,24 +203,33 @@ class Worker:
             queues = [(a, ts) for a, ts in queues if len(ts) > step]
 
     def stop(self) -> None:
-        """Stop the agents, the scheduler and the sessions."""
-        for aid in list(self.agents):
-            try:
-                self.remove_agent(aid)
-            except Exception:
-                log.exception("closing agent %s", aid)
+        """Stop the scheduler, then leave: undeclare every agent and close the sessions.
+
+        The scheduler goes first so nothing runs against entities being undeclared; sessions are
+        closed from a few threads at once (closing thousands one by one takes minutes)."""
         self._running = False
         self._wake.set()
         if self._thread is not None:
-            self._thread.join(5.0)
+            self._thread.join(10.0)
             self._thread = None
-        for s in self._sessions:
+        agents = list(self.agents.values())
+        self.agents.clear()
+        for a in agents:
+            a.closed = True   # closing the sessions below undeclares their entities at once
+        sessions, self._sessions, self._shared = list(self._sessions), [], None
+
+        def close(s):
             try:
                 s.close()
             except Exception:
                 pass
-        self._sessions.clear()
-        self._shared = None
+        if len(sessions) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(max_workers=8) as ex:
+                list(ex.map(close, sessions))
+        else:
+            for s in sessions:
+                close(s)
 
     def __enter__(self) -> Worker:
         return self.start()

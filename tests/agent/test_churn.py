@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -87,11 +88,15 @@ def test_sigkill_five_of_fifty_then_join(router, worker_factory, tmp_path):
                           speedup=100.0)
         ctl = open_session(client_factory(router))
         try:
-            for seq, i in enumerate((0, 20), start=1):
-                nb = list(cfgs[i].neighbours) + ["c50"]
-                ctl.put(keys.agent_ctl("churn", f"c{i}"), wire.encode_ctl("neighbours", seq, nbrs=nb),
-                        congestion_control=zenoh.CongestionControl.BLOCK)
-            assert wait_for(lambda: "c50" in agents[0].neighbours and "c50" in agents[20].neighbours, 10.0)
+            frames = {i: wire.encode_ctl("neighbours", 1, nbrs=list(cfgs[i].neighbours) + ["c50"]) for i in (0, 20)}
+            updated = lambda: all("c50" in agents[i].neighbours for i in frames)  # noqa: E731
+            deadline = time.monotonic() + 20.0
+            while not updated() and time.monotonic() < deadline:   # same seq: repeats are dropped as stale
+                for i, fr in frames.items():
+                    ctl.put(keys.agent_ctl("churn", f"c{i}"), fr, congestion_control=zenoh.CongestionControl.BLOCK)
+                time.sleep(0.2)
+            assert updated()
+            assert agents[0].counters["nbr_list_changes"] == 1 and agents[20].counters["nbr_list_changes"] == 1
             joined = w.add_agent(new)
             live.append(joined)
             mean46 = float(np.mean(np.r_[f[survivors], 0.0036]))

@@ -44,9 +44,14 @@ def test_peer_mode_runtime_partition_and_clock_fault():
         ctl = open_session(lambda: zenoh_config(mode="peer", connect=[ep0]))
         spec = {"seed": 1, "partitions": [{"members": ["p0", "p1", "p2"], "start_s": 0.0, "end_s": 2.0}],
                 "clock": {"p4": {"offset_s": 3.0, "skew_ppm": 50.0}}}
-        ctl.put(keys.fleet_ctl("peer"), wire.encode_ctl("faults", 1, faults=spec),
-                congestion_control=zenoh.CongestionControl.BLOCK)
-        assert wait_for(lambda: all(a.counters.get("ctl_faults", 0) == 1 for a in agents), 10.0)
+        frame = wire.encode_ctl("faults", 1, faults=spec)
+        # a freshly opened peer may not have learned every subscriber yet: repeat the *same* frame
+        # (same seq: an agent that already has it drops the copy as stale) until all have it
+        deadline = time.monotonic() + 20.0
+        while not all(a.counters.get("ctl_faults", 0) == 1 for a in agents) and time.monotonic() < deadline:
+            ctl.put(keys.fleet_ctl("peer"), frame, congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.2)
+        assert all(a.counters.get("ctl_faults", 0) == 1 for a in agents)
         assert agents[4].clock.offset == 3.0 and agents[4].clock.skew == pytest.approx(5e-5)
         time.sleep(0.5)
         cut = sum(a.faults.counts["inj_partition"] for a in agents)

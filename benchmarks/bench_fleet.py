@@ -63,7 +63,8 @@ def measure(n: int, hosting: str, duration: float) -> dict:
             "pss_MiB_total": w.get("pss_MiB", 0.0),
             "cpu_s_per_agent_per_s": w.get("cpu_s", 0.0) / agents / live_s,
             "deliveries_per_s": tot["accepted"] / live_s, "converge_s": conv,
-            "final_consensus_error": verdicts["consensus"]["details"]["final_error"], "wall_s": wall}
+            "final_consensus_error": verdicts["consensus"]["details"]["final_error"], "wall_s": wall,
+            "failed_checkers": {k: v["summary"] for k, v in verdicts.items() if not v["passed"]}}
 
 
 def main() -> None:

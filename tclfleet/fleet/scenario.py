@@ -7,7 +7,6 @@ Validated in full before anything starts; errors name the field (exit code 2 fro
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from edge_agent.keys import NAME_RE
-from tclfleet.sim.scenario import Dist, ScenarioError, _bool, _choice, _dist, _num, _table, parse_angle
+from tclfleet.sim.scenario import Dist, ScenarioError, _bool, _choice, _dist, _num, _table, parse_angle, read_toml
 
 HOSTING = ("shared", "sessions", "processes")
 MODES = ("free", "sync", "desync", "thermostat")
@@ -243,13 +242,5 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
 
 
 def load_fleet_scenario(path: str | Path) -> FleetScenario:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ScenarioError("<file>", str(path), f"cannot read: {e.strerror}") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError("<file>", str(path), f"not valid TOML: {e}") from None
-    return parse_fleet_scenario(raw)
+    """Read and validate a fleet scenario TOML file."""
+    return parse_fleet_scenario(read_toml(path))

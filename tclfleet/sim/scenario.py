@@ -331,15 +331,19 @@ def _missing(fieldname: str) -> Dist:
     raise ScenarioError(fieldname, None, "required field is missing")
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file."""
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a mapping; unreadable or invalid files raise :class:`ScenarioError`."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as e:
         raise ScenarioError("<file>", str(path), f"cannot read: {e.strerror}") from None
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError("<file>", str(path), f"not valid TOML: {e}") from None
-    return parse_scenario(raw)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    return parse_scenario(read_toml(path))

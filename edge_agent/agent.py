@@ -59,8 +59,13 @@ class Agent:
         self.live: set[str] = set()
         self.gone: set[str] = set()    # neighbours whose liveliness token was seen to vanish
         self.counters: defaultdict[str, int] = defaultdict(int)
-        self.cons = (RatioConsensus(cfg.f) if cfg.algorithm == "ratio"
-                     else LaplaceConsensus(cfg.f, cfg.laplace_step))
+        if cfg.algorithm == "ratio":
+            self.cons = RatioConsensus(cfg.f)
+        elif cfg.algorithm == "laplace":
+            self.cons = LaplaceConsensus(cfg.f, cfg.laplace_step)
+        else:   # W-MSR against Byzantine neighbours: values on Laplace-mode frames, not exact
+            from .resilient import ResilientConsensus
+            self.cons = ResilientConsensus(cfg.f, F=cfg.f_byzantine)
         self.gossip_mode = wire.GOSSIP_RATIO if cfg.algorithm == "ratio" else wire.GOSSIP_LAPLACE
         self.law = LawRunner(cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.Ts, cfg.delta, cfg.d, cfg.f, cfg.T0, cfg.theta0,
                              cfg.law)

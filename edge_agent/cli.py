@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--neighbours", help="comma-separated neighbour ids")
     p.add_argument("--f", type=float, help="natural switching frequency, Hz")
     p.add_argument("--d", type=float, help="duty cycle in (0, 1)")
-    p.add_argument("--algorithm", choices=["ratio", "laplace"], help="consensus algorithm")
+    p.add_argument("--algorithm", choices=["ratio", "laplace", "wmsr"], help="consensus algorithm")
     p.add_argument("--gossip-period", type=float, help="gossip round period, wall seconds")
     p.add_argument("--speedup", type=float, help="fleet clock speed-up factor")
     p.add_argument("--epoch", type=float, help="fleet clock zero, unix seconds (default: now)")

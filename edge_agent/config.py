@@ -5,7 +5,7 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
     [agent]      id, fleet, neighbours = [...], seed, initial_mode = "free" | "sync"
     [tcl]        P, Ts, delta, Ta, and either (f, d) or (R, C); T0, theta0 (default: seeded draw)
     [law]        dt, samples_per_tick, phase_mode, lock_gain, max_rate_dev, guard, guard_margin
-    [consensus]  algorithm = "ratio" | "laplace", gossip_period_s, laplace_step
+    [consensus]  algorithm = "ratio" | "laplace" | "wmsr", gossip_period_s, laplace_step, f_byzantine
     [clock]      epoch (unix s; default: start of the agent's worker process), speedup
     [telemetry]  rate_hz
     [command]    key_hex | key_file, kid
@@ -58,6 +58,7 @@ class AgentConfig:
     algorithm: str = "ratio"
     gossip_period_s: float = 0.05
     laplace_step: float = 0.1
+    f_byzantine: int = 1          # W-MSR: faulty neighbours tolerated (edge_agent.resilient)
     epoch: float | None = None
     speedup: float = 1.0
     telemetry_hz: float = 1.0
@@ -78,8 +79,10 @@ class AgentConfig:
             raise ConfigError("neighbours must be distinct and must not include the agent itself")
         if self.initial_mode not in ("free", "sync"):
             raise ConfigError(f"agent.initial_mode must be 'free' or 'sync', got {self.initial_mode!r}")
-        if self.algorithm not in ("ratio", "laplace"):
-            raise ConfigError(f"consensus.algorithm must be 'ratio' or 'laplace', got {self.algorithm!r}")
+        if self.algorithm not in ("ratio", "laplace", "wmsr"):
+            raise ConfigError(f"consensus.algorithm must be 'ratio', 'laplace' or 'wmsr', got {self.algorithm!r}")
+        if type(self.f_byzantine) is not int or self.f_byzantine < 0:
+            raise ConfigError(f"consensus.f_byzantine must be a non-negative int, got {self.f_byzantine!r}")
         for k in ("gossip_period_s", "speedup", "telemetry_hz", "P", "delta"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -120,7 +123,7 @@ _SECTIONS = {
     "agent": {"id", "fleet", "neighbours", "seed", "initial_mode"},
     "tcl": {"P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"},
     "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin"},
-    "consensus": {"algorithm", "gossip_period_s", "laplace_step"},
+    "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine"},
     "clock": {"epoch", "speedup"},
     "telemetry": {"rate_hz"},
     "command": {"key_hex", "key_file", "kid"},
@@ -185,7 +188,7 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
         kw.setdefault("f", None)
         kw.setdefault("d", None)
     for src, dst in (("algorithm", "algorithm"), ("gossip_period_s", "gossip_period_s"),
-                     ("laplace_step", "laplace_step")):
+                     ("laplace_step", "laplace_step"), ("f_byzantine", "f_byzantine")):
         if src in cons:
             kw[dst] = cons[src]
     if "epoch" in clock:

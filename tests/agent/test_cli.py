@@ -65,3 +65,17 @@ def test_agent_runs_from_example_with_flags(router):
     status = lines[1:]
     assert len(status) >= 2 and status[-1]["mode"] == "sync" and status[-1]["t"] > 0
     assert AgentConfig(id="cli0").f == lines[0]["f_nat"]
+
+
+def test_wmsr_option_selects_the_resilient_consensus(tmp_path):
+    from edge_agent.agent import Agent
+    from edge_agent.resilient import ResilientConsensus
+    from edge_agent.worker import Worker
+
+    p = tmp_path / "w.toml"
+    p.write_text("[agent]\nid = 'w'\n[consensus]\nalgorithm = 'wmsr'\nf_byzantine = 2\n")
+    cfg = agent_config(load_toml(p))
+    a = Agent(cfg, Worker(lambda: None), session=None)   # never started: no network needed
+    assert isinstance(a.cons, ResilientConsensus) and a.cons.F == 2 and a.gossip_mode == 1
+    with pytest.raises(ConfigError):
+        AgentConfig(id="w", algorithm="wmsr", f_byzantine=-1)

@@ -118,11 +118,11 @@ def test_clock_offset_and_skew():
 
 # --------------------------------------------------------------------------- consensus, no network
 def _simulate(alg: str, n: int = 40, loss: float = 0.3, max_delay: int = 3, dup: float = 0.1, rounds: int = 600,
-              seed: int = 1):
+              seed: int = 1, kind: str = "ring_chords"):
     """Synchronous rounds over a lossy, delaying, duplicating, reordering channel (in memory)."""
     rng = random.Random(seed)
     f = np.random.default_rng(seed).uniform(0.0029, 0.0033, n)
-    nb = topology.neighbours(n, topology.ring_chords(n, 1, seed))
+    nb = topology.neighbours(n, topology.make(kind, n, seed=seed))
     nodes = [RatioConsensus(f[i]) if alg == "ratio" else LaplaceConsensus(f[i], 0.2) for i in range(n)]
     pending: list[tuple[int, int, tuple]] = []
     for k in range(rounds):
@@ -141,8 +141,10 @@ def _simulate(alg: str, n: int = 40, loss: float = 0.3, max_delay: int = 3, dup:
     return f, np.array([x.estimate for x in nodes])
 
 
-def test_ratio_consensus_exact_under_loss_delay_duplication():
-    f, est = _simulate("ratio")
+@pytest.mark.parametrize("kind", sorted(topology.GENERATORS))
+def test_ratio_consensus_exact_under_loss_delay_duplication(kind):
+    slow = kind in ("ring", "small_world")   # degree 2 and 4 lattices mix slowly
+    f, est = _simulate("ratio", n=20 if slow else 40, kind=kind, rounds=2000 if slow else 600)
     assert np.max(np.abs(est - f.mean()) / f.mean()) < 1e-10
 
 

@@ -138,8 +138,13 @@ class Agent:
         s, f = self.session, self.fleet
         post, mono = self.worker.post, time.monotonic
         rx = self._rx_gossip
+        w = self.worker
+        dq, limit = w._dq, w.max_backlog
 
         def on_gossip(sample, n=n):
+            if len(dq) > limit:   # overloaded scheduler: shed gossip here rather than grow without bound
+                w.overload += 1
+                return
             post(rx, n, sample.payload.to_bytes(), mono())
 
         def on_alive(sample, n=n):
@@ -346,6 +351,7 @@ class Agent:
         cnt = dict(self.counters)
         for k in INJECT_COUNTERS:
             cnt[k] = self.faults.counts[k]
+        cnt["worker_rx_overload"] = self.worker.overload
         return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
                 "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,

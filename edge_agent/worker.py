@@ -77,6 +77,11 @@ class Worker:
         self.epoch = time.time()   # default fleet-clock zero of the agents hosted here
         self.errors = 0
         self.loop_runs = 0
+        # Gossip frames arriving while more than max_backlog items wait are shed in the Zenoh
+        # callback (counted in `overload`, approximately: incremented from Zenoh's threads).
+        # Ratio consensus loses nothing by it: the next frame carries the running sums.
+        self.max_backlog = 200_000
+        self.overload = 0
         self._law_pending: list[tuple[Any, list[float]]] = []
         self._law_cache: dict = {}
         self.law_calls = 0

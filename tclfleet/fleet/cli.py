@@ -43,6 +43,11 @@ def _run(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / sc.name)
     if out.exists() and not args.overwrite:
         raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
+    import signal
+
+    def on_term(*_):  # SIGTERM ends the run like Ctrl-C: every started process is stopped
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, on_term)
     ok, out = run_fleet(sc, out, progress=not args.no_progress, overwrite=args.overwrite)
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'}")

@@ -61,9 +61,21 @@ class Child:
         return not self.proc.is_alive()
 
 
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this process when its parent (the fork server, which itself ends with the
+    harness) dies — so even a SIGKILLed harness leaves no agent running."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _forked_main(target: str, args: list[str], log: str | None) -> None:
     """Entry of a forked child: own session (process group), output to its log, then ``target``."""
     os.setsid()
+    _die_with_parent()
     if log is not None:
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         os.dup2(fd, 1)

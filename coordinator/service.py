@@ -80,6 +80,7 @@ class FleetView:
     slots: dict[str, int] = field(default_factory=dict)
     alpha: float = 0.0
     latest: dict[str, dict] = field(default_factory=dict)   # agent -> last telemetry map
+    info: dict[str, dict] = field(default_factory=dict)     # agent -> {P, d, fnat} from its hello
     counters: dict[str, int] = field(default_factory=dict)
     commands: int = 0
     last_seq: int = -1
@@ -97,13 +98,18 @@ class Coordinator:
         ``sink(kind, record)`` for history: ``"membership"``, ``"command"``, ``"sample"``,
         ``"telemetry"``; exceptions in the sink are counted, never fatal.
     alpha_for : callable, optional
-        ``alpha_for(view) -> float`` overriding ``cfg.alpha`` (e.g. load following).
+        ``alpha_for(view) -> float`` overriding ``cfg.alpha``.
+    follower : coordinator.follow.LiveFollower, optional
+        Live load following: a new α every ``follower.window_s`` from the delay calculator.
     """
 
     def __init__(self, cfg: CoordinatorConfig, zenoh_config: Callable[[], Any],
                  sink: Callable[[str, dict], None] | None = None,
-                 alpha_for: Callable[[FleetView], float] | None = None) -> None:
+                 alpha_for: Callable[[FleetView], float] | None = None, follower: Any = None) -> None:
         self.cfg = cfg
+        self.follower = follower
+        self._follow_alpha: float | None = None
+        self._samples: list[tuple[float, float]] = []
         self._zcfg = zenoh_config
         self.sink = sink
         self.alpha_for = alpha_for
@@ -158,6 +164,9 @@ class Coordinator:
         def on_tm(sample):
             put(("tm", str(sample.key_expr), sample.payload.to_bytes()))
 
+        def on_hello(sample):
+            put(("hello", str(sample.key_expr), sample.payload.to_bytes()))
+
         def on_query(query):
             cur = self._current
             try:
@@ -170,6 +179,7 @@ class Coordinator:
         self._decls += [
             s.liveliness().declare_subscriber(keys.alive_all(f), cb(on_alive, indirect=False), history=True),
             s.declare_subscriber(keys.telemetry_all(f), cb(on_tm, indirect=False)),
+            s.declare_subscriber(f"{keys.ROOT}/{f}/hello/*", cb(on_hello, indirect=False)),
             s.declare_queryable(keys.cmd_current(f), cb(on_query, indirect=False)),
         ]
         self._pub_cmd = s.declare_publisher(keys.cmd_state(f))
@@ -216,6 +226,7 @@ class Coordinator:
         dirty_at: float | None = time.monotonic()  # publish an initial command at once
         next_resign = time.monotonic() + self.cfg.resign_every_s
         next_sample = time.monotonic() + self.cfg.sample_period_s
+        next_window = time.monotonic() + (self.follower.window_s if self.follower is not None else math.inf)
         while self._running:
             now = time.monotonic()
             timeout = max(0.0, min(next_resign, next_sample, dirty_at if dirty_at is not None else math.inf) - now)
@@ -241,6 +252,8 @@ class Coordinator:
                             dirty_at = dirty_at or (time.monotonic() + self.cfg.debounce_s)
                 elif kind == "tm":
                     self._on_telemetry(ev[1], ev[2])
+                elif kind == "hello":
+                    self._on_hello(ev[1], ev[2])
                 elif kind == "mode":
                     self.mode = ev[1]
                     self.alpha_override = ev[2]
@@ -253,13 +266,39 @@ class Coordinator:
             elif now >= next_resign:
                 self._publish()
                 next_resign = now + self.cfg.resign_every_s
+            if self.follower is not None and now >= next_window:
+                next_window = now + self.follower.window_s
+                try:
+                    stepped = self._follow_step()
+                except Exception:  # a failed policy step must not stop the coordinator
+                    self.count("follow_errors")
+                    log.exception("load-following step failed")
+                    stepped = False
+                if stepped:
+                    self._publish()
+                    next_resign = now + self.cfg.resign_every_s
             if now >= next_sample:
                 next_sample = now + self.cfg.sample_period_s
+                self._samples.append((time.time(), self.p_agg()))
+                del self._samples[:-2000]
                 with self.lock:
                     n_live = len(self.view.live)
                     reporting = sum(1 for a in self.view.latest if a in self.view.live)
                 self._emit("sample", {"ts": time.time(), "t": self.fleet_time(), "p_agg": self.p_agg(),
                                       "n_live": n_live, "n_reporting": reporting, "alpha": self.view.alpha})
+
+    def _on_hello(self, key: str, raw: bytes) -> None:
+        agent = key.rsplit("/", 1)[-1]
+        try:
+            h = wire.decode_hello(raw)
+        except wire.Drop as e:
+            self.count("hello_drop_" + e.reason)
+            return
+        if h["src"] != agent:
+            self.count("hello_drop_src_mismatch")
+            return
+        with self.lock:
+            self.view.info[agent] = {"P": h["P"], "d": h["d"], "fnat": h["fnat"]}
 
     def _on_telemetry(self, key: str, raw: bytes) -> None:
         agent = keys.agent_of(key, self.cfg.fleet, "telemetry")
@@ -278,6 +317,26 @@ class Coordinator:
         self.count("tm_accepted")
         self._emit("telemetry", tm)
 
+    def _follow_step(self) -> bool:
+        """Close the last follow window, open the next with a new α; False if the fleet is unknown."""
+        from .delay_calculator import DelayCalculator
+
+        with self.lock:
+            slots = dict(self.view.slots)
+            info = {a: self.view.info[a] for a in slots if a in self.view.info}
+        fn = [v["fnat"] for v in info.values()]
+        period = 1.0 / (sum(fn) / len(fn) * self.cfg.speedup) if fn else None  # wall s per TCL cycle
+        self.follower.close(list(self._samples), period)
+        if len(info) < len(slots) or len(slots) < 2:
+            self.count("follow_skipped_unknown_agents")
+            return False
+        calc = DelayCalculator.from_slots(slots, {a: v["P"] for a, v in info.items()},
+                                          {a: v["d"] for a, v in info.items()})
+        alpha, target = self.follower.choose(time.time(), calc)
+        self.follower.open(time.time(), alpha, target, calc.rms0)
+        self._follow_alpha = alpha
+        return True
+
     def _publish(self) -> None:
         with self.lock:
             live = set(self.view.live)
@@ -286,6 +345,8 @@ class Coordinator:
         n = max(len(slots), 1)
         if self.alpha_override is not None:
             alpha = self.alpha_override
+        elif self._follow_alpha is not None:
+            alpha = self._follow_alpha
         elif self.alpha_for is not None:
             alpha = float(self.alpha_for(self.view))
         elif self.cfg.alpha == "flat":

@@ -33,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", default="runs/tclfleet.db", help="SQLite telemetry store (default runs/tclfleet.db)")
     p.add_argument("--name", default="coordinator", help="run name in the store")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    p.add_argument("--follow", choices=["pjm"], help="live load following: a new α every --window s so that "
+                                                    "P_norm follows the PJM regulation signal (mapped onto the "
+                                                    "fleet's reachable P_norm range)")
+    p.add_argument("--window", type=float, default=30.0, help="load-following window, s (default 30)")
+    p.add_argument("--pjm-day", default="0", help="PJM column: index or date like 8/1/2017 (default 0)")
+    p.add_argument("--pjm-time-scale", type=float, default=1.0, help="PJM signal seconds per wall second")
     p.set_defaults(func=_run)
 
 
@@ -66,6 +72,17 @@ def _run(args: argparse.Namespace) -> int:
         zenoh_config(args.zenoh_config)  # validate the file before anything starts
     except ConfigError as e:
         raise UsageError(str(e)) from None
+    follower = None
+    if args.follow:
+        from .follow import LiveFollower
+
+        if not (math.isfinite(args.window) and args.window > 0 and args.pjm_time_scale > 0):
+            raise UsageError("--window and --pjm-time-scale must be positive")
+        day = int(args.pjm_day) if args.pjm_day.isdigit() else args.pjm_day
+        try:
+            follower = LiveFollower.pjm(window_s=args.window, day=day, time_scale=args.pjm_time_scale)
+        except ValueError as e:
+            raise UsageError(f"--pjm-day: {e}") from None
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)
     run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
@@ -73,7 +90,8 @@ def _run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
-                                                  connect=args.connect or None), sink=store.sink(run_id))
+                                                  connect=args.connect or None), sink=store.sink(run_id),
+                        follower=follower)
     coord.start()
     print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)
     t0 = time.monotonic()
@@ -83,8 +101,13 @@ def _run(args: argparse.Namespace) -> int:
                 break
     finally:
         coord.stop()
-        store.end_run(run_id, {"live": len(coord.view.live), "commands": coord.view.commands,
-                               "counters": dict(coord.view.counters)})
+        metrics = {"live": len(coord.view.live), "commands": coord.view.commands,
+                   "counters": dict(coord.view.counters)}
+        if follower is not None:
+            store.add_windows(run_id, [w.__dict__ for w in follower.windows])
+            metrics["load_following"] = follower.summary()
+            print(f"load following: {metrics['load_following']}")
+        store.end_run(run_id, metrics)
         store.close()
     print(f"coordinator stopped: {coord.view.commands} commands, {len(coord.view.live)} live agents")
     return 0

@@ -1,0 +1,58 @@
+"""Live load following: the networked coordinator follows the PJM regulation signal with α on a
+real 30-agent fleet and reports eq. (12)'s RMSE%; the mean aggregate does not move."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+
+from coordinator.follow import LiveFollower
+from coordinator.service import Coordinator, CoordinatorConfig
+from edge_agent import topology
+from edge_agent.auth import generate_key
+from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.law import LawConfig
+from edge_agent.worker import Worker, open_session
+
+N = 30
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_pjm_following_on_a_live_fleet():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    key = generate_key(kid="f")
+    follower = LiveFollower.pjm(window_s=10.0, time_scale=600.0)
+    coord = Coordinator(CoordinatorConfig(fleet="lf", key=key, speedup=100.0, ttl_s=10, resign_every_s=2,
+                                          sample_period_s=0.05), client, follower=follower).start()
+    rng = np.random.default_rng(2)
+    nb = topology.neighbours(N, topology.ring_chords(N, 1, seed=2))
+    law = LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.1, max_rate_dev=0.5, guard=False)
+    w = Worker(client, session_mode="shared").start()
+    try:
+        for i in range(N):
+            w.add_agent(AgentConfig(id=f"l{i}", fleet="lf", neighbours=[f"l{j}" for j in nb[i]], f=0.0031,
+                                    d=float(rng.uniform(0.45, 0.5)), law=law, speedup=100.0, telemetry_hz=20.0,
+                                    command_key=key.secret, command_kid=key.kid))
+        time.sleep(55)
+    finally:
+        w.stop()
+        coord.stop()
+        router.close()
+    s = follower.summary()
+    print("load following summary:", s)
+    alphas = {round(x.alpha, 9) for x in follower.windows}
+    assert s["windows"] >= 4 and len(alphas) >= 3
+    targets = [x.target_pct for x in follower.windows]
+    assert np.ptp(targets) > 3                      # the request really moved
+    assert s["p_norm_rmse_pp"] < 8                  # and the fleet followed it (telemetry-sampled RMS)
+    assert s["p_mean_spread_pct"] < 6               # the mean stays Σ P d
+    assert np.isfinite(s["rmse_pct_eq12"])

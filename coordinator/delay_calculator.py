@@ -13,7 +13,7 @@ use as an independent cross-check). Then
 
     P_norm(α) = (P_rms(0) − P_rms(α)) / P_rms(0) × 100                                   (Section V-B)
 
-Structure (measured, see :func:`structure_report` and ``tests/coordinator/test_delay_calculator.py``)
+Structure (measured, see :func:`structure_report` and ``tests/coordinator_offline/test_delay_calculator.py``)
 --------------------------------------------------------------------------------------------
 * The mean ``Σ P_i d_i`` does not depend on α; only the ripple does. ``P_rms(0) = sqrt(Σ_ij P_i P_j
   min(d_i, d_j))`` (all arcs concentric) and ``P_rms ≥ Σ P d`` always, so

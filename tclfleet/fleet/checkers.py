@@ -231,7 +231,7 @@ def check_desync(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     # the ripple is judged only where the fleet had time to re-settle after a disturbance
     quiet = np.ones(len(s), dtype=bool)
     for lo, hi, name in fault_windows(run):
-        if name in CONSENSUS_FAULTS:
+        if name in CONSENSUS_FAULTS - {"links"}:  # lossy links do not unsettle a locked fleet
             quiet &= ~((s[:, 0] >= lo) & (s[:, 0] < hi + settle / 2))
     for e in run.events_of("join", "leave"):
         quiet &= ~((s[:, 0] >= e["t_run"]) & (s[:, 0] < e["t_run"] + settle / 2))
@@ -248,9 +248,15 @@ def check_desync(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         p = s[sel, 1]
         fl = float(0.5 * np.ptp(p) / p.mean() * 100)
         floor, mean_pred, a_used = predicted_floor(run, (a + b) / 2, alpha, window)
-        ok = fl <= floor + margin
+        # P_agg is summed from asynchronous telemetry snapshots: a TCL that switches between two
+        # agents' frames shifts the sampled sum by one TCL either way, so small fleets get at least
+        # two TCLs' worth of allowance (a synchronised fleet is still ~100 % off)
+        p_max = max((c["P"] for c in run.agents.values()), default=0.0)
+        allowed = floor + max(margin, 2 * 100 * p_max / p.mean())
+        ok = fl <= allowed
         rows.append({"phase": mode, "from": a, "to": b, "fluct_pct": fl, "floor_pct": floor, "alpha": a_used,
-                     "mean_kW": float(p.mean()), "predicted_mean_kW": mean_pred, "passed": ok})
+                     "allowed_pct": allowed, "mean_kW": float(p.mean()), "predicted_mean_kW": mean_pred,
+                     "passed": ok})
         if not ok:
             failed.append(a)
     judged = [r for r in rows if "floor_pct" in r]
@@ -272,8 +278,9 @@ def check_desync(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     fig.tight_layout()
     fig.savefig(out / "check_desync.png")
     plt.close(fig)
-    summary = "; ".join(f"{r['phase']} ±{r['fluct_pct']:.1f} %" + (f" vs floor {r['floor_pct']:.1f} % + {margin:g}"
-                                                                    if "floor_pct" in r else "") for r in rows)
+    summary = "; ".join(f"{r['phase']} ±{r['fluct_pct']:.1f} %" + (f" (floor {r['floor_pct']:.1f} %, allowed "
+                                                                    f"{r['allowed_pct']:.1f} %)" if "floor_pct" in r
+                                                                    else "") for r in rows)
     return Verdict("desync", passed, summary or "no desynchronised phase long enough to judge", {"phases": rows},
                    "check_desync.png")
 

@@ -130,15 +130,16 @@ agents_per_worker = 20
 algorithm = "laplace"
 [[phases]]
 t_s = 0
-mode = "desync"
+mode = "sync"
 [[nemesis]]
 t_s = 0
 fault = "links"
 duration_s = 25
 drop = 0.3
 [checkers]
-enabled = ["consensus", "accounting"]
+enabled = ["consensus", "accounting", "desync"]
 converge_within_s = 20
+settle_s = 8
 """ + COMMON
 
 
@@ -192,6 +193,12 @@ def test_checker_fails_on_plain_averaging_under_loss(tmp_path):
     assert not v["consensus"]["passed"]
     assert v["consensus"]["details"]["final_error"] > 1e-4   # Laplacian averaging loses mass: biased mean
     assert v["accounting"]["passed"]
+    # the fleet ran synchronised: judged as if it had been told to desynchronise, the desync checker fails
+    from tclfleet.fleet.checkers import run_checkers
+
+    sc = parse_fleet_scenario(tomllib.loads(BROKEN.replace('mode = "sync"', 'mode = "desync"')))
+    desync = {x.name: x for x in run_checkers(out / "history.sqlite", sc)}["desync"]
+    assert not desync.passed and desync.details["phases"][0]["fluct_pct"] > 60
 
 
 @pytest.mark.parametrize("patch, field", [

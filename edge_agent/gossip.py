@@ -105,7 +105,29 @@ class RatioConsensus:
         self.rho.pop(src, None)
 
 
-class LaplaceConsensus:
+class ValueGossip:
+    """What value-gossip consensus objects share (Laplace, W-MSR): the frequency ``f`` is both the
+    estimate and the gossiped value (``y = f``, ``z = 1``); a non-finite or non-positive ``f``
+    falls back to the natural value."""
+
+    f: float
+    value: float
+
+    @property
+    def estimate(self) -> float:
+        f = self.f
+        return f if f == f and f > 0 else self.value
+
+    @property
+    def y(self) -> float:
+        return self.f
+
+    @property
+    def z(self) -> float:
+        return 1.0
+
+
+class LaplaceConsensus(ValueGossip):
     """Plain Laplacian averaging, eq. (10), one explicit step per gossip round (biased under loss).
 
     ``ε`` (``step``) must be below ``1/D_max`` for stability; ``ε = W · gossip period`` maps it to
@@ -145,19 +167,6 @@ class LaplaceConsensus:
         self.inbox.clear()
         self.seq += 1
         return self.seq, self.f, 1.0
-
-    @property
-    def estimate(self) -> float:
-        f = self.f
-        return f if f == f and f > 0 else self.value
-
-    @property
-    def y(self) -> float:
-        return self.f
-
-    @property
-    def z(self) -> float:
-        return 1.0
 
     def forget(self, src: str) -> None:
         self.inbox.pop(src, None)

@@ -45,6 +45,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
+from .gossip import ValueGossip
+
 WMSR = "wmsr"
 
 
@@ -76,7 +78,7 @@ def wmsr_step(own: float, values: Iterable[float], F: int, eps: float | None = N
     return own + e * sum(v - own for v in kept)
 
 
-class ResilientConsensus:
+class ResilientConsensus(ValueGossip):
     """W-MSR on the frequency, driven like :class:`edge_agent.gossip.LaplaceConsensus`.
 
     Parameters
@@ -128,19 +130,6 @@ class ResilientConsensus:
         self.inbox.clear()
         self.seq += 1
         return self.seq, self.f, 1.0
-
-    @property
-    def estimate(self) -> float:
-        f = self.f
-        return f if f == f and f > 0 else self.value
-
-    @property
-    def y(self) -> float:
-        return self.f
-
-    @property
-    def z(self) -> float:
-        return 1.0
 
     def forget(self, src: str) -> None:
         self.inbox.pop(src, None)

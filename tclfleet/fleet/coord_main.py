@@ -10,25 +10,19 @@ never reissues a sequence number.
 
 from __future__ import annotations
 
-import json
-import signal
 import sys
-import threading
 import time
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m tclfleet.fleet.coord_main SPEC.json", file=sys.stderr)
-        return 2
-    spec = json.loads(open(argv[0]).read())
     from coordinator.service import Coordinator, CoordinatorConfig
-    from edge_agent.config import zenoh_config
 
-    done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
+    from .spec import read_spec, stop_event, zenoh_factory
+
+    spec = read_spec(argv, "tclfleet.fleet.coord_main")
+    if spec is None:
+        return 2
+    done = stop_event()
     phases = spec["phases"]
     t0 = spec["t0"]
 
@@ -43,8 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = CoordinatorConfig(fleet=spec["fleet"], key=spec["key_file"], mode=first[1], speedup=spec["speedup"],
                             epoch=spec["epoch"], ttl_s=spec["ttl_s"], resign_every_s=spec["resign_every_s"],
                             seq_file=spec["seq_file"])
-    zfile, endpoints = spec.get("zenoh_config"), spec.get("endpoints") or None
-    coord = Coordinator(cfg, lambda: zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints)).start()
+    coord = Coordinator(cfg, zenoh_factory(spec)).start()
     if first[2] is not None:
         coord.set_mode(first[1], first[2])
     applied = first

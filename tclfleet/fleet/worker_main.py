@@ -10,10 +10,7 @@ session this is the "one OS process per thermostat" hosting mode.
 
 from __future__ import annotations
 
-import json
-import signal
 import sys
-import threading
 import time
 
 
@@ -27,21 +24,15 @@ def agent_config(d: dict):
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m tclfleet.fleet.worker_main SPEC.json", file=sys.stderr)
-        return 2
-    spec = json.loads(open(argv[0]).read())
-    from edge_agent.config import zenoh_config
     from edge_agent.worker import Worker
 
-    done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
-    # a deployed worker brings its own (TLS, user/password) Zenoh config; the harness gives endpoints
-    zfile, endpoints = spec.get("zenoh_config"), spec.get("endpoints") or None
-    w = Worker(lambda: zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints),
-               session_mode=spec["session_mode"],
+    from .spec import read_spec, stop_event, zenoh_factory
+
+    spec = read_spec(argv, "tclfleet.fleet.worker_main")
+    if spec is None:
+        return 2
+    done = stop_event()
+    w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"],
                open_pace_s=spec.get("open_pace_s", 0.01)).start()
     for d in spec["agents"]:
         if done.is_set():

@@ -191,7 +191,10 @@ def test_checker_fails_on_plain_averaging_under_loss(tmp_path):
     ok, out, v = run(BROKEN, tmp_path)
     assert not ok
     assert not v["consensus"]["passed"]
-    assert v["consensus"]["details"]["final_error"] > 1e-4   # Laplacian averaging loses mass: biased mean
+    # Laplacian averaging loses mass on every dropped exchange, so its mean random-walks away from
+    # the true one. The walk grows with the number of lossy rounds: ~1e-3 on a quiet machine,
+    # ~7e-5 seen on a loaded CI box. Ten times ε (1e-5) separates it from DA's ~1e-9 either way.
+    assert v["consensus"]["details"]["final_error"] > 10 * 1e-6
     assert v["accounting"]["passed"]
     # the fleet ran synchronised: judged as if it had been told to desynchronise, the desync checker fails
     from tclfleet.fleet.checkers import run_checkers

@@ -146,6 +146,14 @@ def consensus_error(run: Run, grid: np.ndarray, window: float) -> np.ndarray:
         warnings.simplefilter("ignore", RuntimeWarning)  # nobody reporting (router down): NaN, not a warning
         truth = np.nanmean(FN, axis=0)
         err = np.nanmax(np.abs(F - truth) / truth, axis=0)
+    # A handful of reporters agree trivially (one agent is always "converged"): judge a grid time
+    # only when at least 90 % of the agents reporting around it (± one window) have reported.
+    if F.size:
+        cnt = np.sum(~np.isnan(F), axis=0).astype(float)
+        w = max(1, int(round(window / (grid[1] - grid[0])))) if grid.size > 1 else 1
+        pad = np.concatenate([np.zeros(w), cnt, np.zeros(w)])
+        peak = np.lib.stride_tricks.sliding_window_view(pad, 2 * w + 1).max(axis=1)
+        err = np.where(cnt >= 0.9 * peak, err, np.inf)
     return err
 
 

@@ -48,6 +48,8 @@ def _run(args: argparse.Namespace) -> int:
     def on_term(*_):  # SIGTERM ends the run like Ctrl-C: every started process is stopped
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, on_term)
+    # a shell starts background jobs with SIGINT ignored, and Python keeps that: `kill -INT` must stop a run too
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     ok, out = run_fleet(sc, out, progress=not args.no_progress, overwrite=args.overwrite)
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'}")

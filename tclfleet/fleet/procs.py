@@ -8,6 +8,7 @@ die of SIGTERM), SIGTERM, waits, then SIGKILLs what is left — nothing outlives
 from __future__ import annotations
 
 import atexit
+import json
 import os
 import signal
 import socket
@@ -61,34 +62,98 @@ class Child:
         return not self.proc.is_alive()
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGKILL this process when its parent (the fork server, which itself ends with the
-    harness) dies — so even a SIGKILLed harness leaves no agent running."""
-    try:
-        import ctypes
+class ForkServer:
+    """Client of :mod:`tclfleet.fleet.forkserver`: one preloaded server per supervisor, started on
+    first use; children are forked by it, their exits reported back on its stdout."""
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+    def __init__(self, preload: str, env: dict[str, str]) -> None:
+        self.popen = subprocess.Popen([sys.executable, "-m", "tclfleet.fleet.forkserver", preload],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                                      start_new_session=True)
+        self._cv = threading.Condition()
+        self._replies: dict[int, dict] = {}
+        self.exited: dict[int, int] = {}
+        self._ids = 0
+        self._dead = False
+        first = self.popen.stdout.readline()
+        if not first.startswith(b'{"ready"'):
+            self.popen.kill()
+            raise RuntimeError(f"the fork server did not start (preload {preload!r}): {first[:200]!r}")
+        threading.Thread(target=self._read, name="forkserver-reader", daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.popen.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            with self._cv:
+                if "exited" in msg:
+                    self.exited[msg["exited"]] = msg["rc"]
+                else:
+                    self._replies[msg.get("id")] = msg
+                self._cv.notify_all()
+        with self._cv:
+            self._dead = True
+            self._cv.notify_all()
+
+    def fork(self, batch: list[dict]) -> list[int]:
+        """Fork one child per entry (``target``, ``args``, ``log``, ``delay_s``); their pids, in order."""
+        with self._cv:
+            self._ids += 1
+            rid = self._ids
+            req = json.dumps({"id": rid, "batch": batch}) + "\n"
+            try:
+                self.popen.stdin.write(req.encode())
+                self.popen.stdin.flush()
+            except (BrokenPipeError, ValueError):
+                raise RuntimeError("the fork server is gone") from None
+            if not self._cv.wait_for(lambda: rid in self._replies or self._dead, timeout=30.0 + 0.05 * len(batch)):
+                raise RuntimeError("the fork server did not answer in time")
+            msg = self._replies.pop(rid, None)
+        if msg is None:
+            raise RuntimeError("the fork server is gone")
+        if "error" in msg:
+            for pid in msg.get("pids", []):   # a partial batch is not left running
+                try:
+                    os.killpg(pid, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    pass
+            raise RuntimeError(msg["error"])
+        return [int(p) for p in msg["pids"]]
+
+    def alive(self, pid: int) -> bool:
+        with self._cv:
+            return pid not in self.exited and not self._dead
+
+    def join(self, pid: int, timeout: float) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: pid in self.exited or self._dead, timeout=timeout)
+
+    def close(self) -> None:
+        """Close the server's stdin: it SIGKILLs whatever it still has, then exits."""
+        try:
+            self.popen.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.popen.wait(5.0)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait(2.0)
 
 
-def _forked_main(target: str, args: list[str], log: str | None) -> None:
-    """Entry of a forked child: own session (process group), output to its log, then ``target``."""
-    os.setsid()
-    _die_with_parent()
-    if log is not None:
-        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        os.dup2(fd, 1)
-        os.dup2(fd, 2)
-        os.close(fd)
-        sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
-        sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
-    module, _, func = target.partition(":")
-    import importlib
+class ForkedProc:
+    """A process forked by a :class:`ForkServer` (``pid``, ``is_alive``, ``join``)."""
 
-    rc = getattr(importlib.import_module(module), func)(args)
-    sys.stdout.flush()
-    os._exit(int(rc or 0))
+    def __init__(self, server: ForkServer, pid: int) -> None:
+        self.server, self.pid = server, pid
+
+    def is_alive(self) -> bool:
+        return self.server.alive(self.pid)
+
+    def join(self, timeout: float) -> None:
+        self.server.join(self.pid, timeout)
 
 
 class Supervisor:
@@ -100,7 +165,7 @@ class Supervisor:
         self.env = {**os.environ, **(env or {})}
         self._lock = threading.Lock()
         self._closed = False
-        self._ctx = None
+        self._server: ForkServer | None = None
         atexit.register(self.shutdown)
 
     def start(self, name: str, role: str, argv: list[str], agents: list[str] | None = None) -> Child:
@@ -126,28 +191,41 @@ class Supervisor:
         return self.start(name, role, [sys.executable, "-m", module, *args], agents)
 
     def fork(self, name: str, role: str, target: str, args: list[str], agents: list[str] | None = None,
-             preload: str = "tclfleet.fleet.preload") -> Child:
-        """Start ``target`` (``"module:function"``, called with ``args``) in a process forked from a
-        fork server that has imported ``preload`` once: a fast start, and the imported code and data
-        stay shared between all such processes (~8 MB PSS per agent process instead of ~21 MB)."""
-        import multiprocessing as mp
+             delay_s: float = 0.0) -> Child:
+        """Start ``target`` (``"module:function"``, called with ``args``) in a process forked from the
+        fork server (:mod:`tclfleet.fleet.forkserver`, which has imported
+        :mod:`tclfleet.fleet.preload` once): a fast start, and the imported code and data stay
+        shared between all such processes."""
+        return self.fork_many([(name, role, target, args, agents, delay_s)])[0]
 
-        if self._ctx is None:
-            self._ctx = mp.get_context("forkserver")
-            self._ctx.set_forkserver_preload([preload])
-        log = None
-        if self.log_dir is not None:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            log = str(self.log_dir / f"{name}.log")
-        p = self._ctx.Process(target=_forked_main, args=(target, list(args), log), name=name, daemon=False)
-        p.start()
-        c = Child(name, role, [target, *args], None, Path(log) if log else None, list(agents or []), proc=p)
+    def fork_many(self, entries: list[tuple[str, str, str, list[str], list[str] | None, float]]) -> list[Child]:
+        """Several :meth:`fork` at once, ``(name, role, target, args, agents, delay_s)`` each: forked
+        back to back so they share the most memory; each child sleeps its ``delay_s`` first."""
         with self._lock:
             if self._closed:
-                _end([c], 1.0)
                 raise RuntimeError("supervisor is shut down")
-            self.children[name] = c
-        return c
+            if self._server is None:
+                self._server = ForkServer("tclfleet.fleet.preload", self.env)
+            server = self._server
+        logs = []
+        for name, *_ in entries:
+            log = None
+            if self.log_dir is not None:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+                log = str(self.log_dir / f"{name}.log")
+            logs.append(log)
+        pids = server.fork([{"target": t, "args": list(a), "log": log, "delay_s": float(d)}
+                            for (_, _, t, a, _, d), log in zip(entries, logs)])
+        kids = [Child(name, role, [t, *a], None, Path(log) if log else None, list(ag or []),
+                      proc=ForkedProc(server, pid))
+                for (name, role, t, a, ag, _), log, pid in zip(entries, logs, pids)]
+        with self._lock:
+            if self._closed:
+                _end(kids, 1.0)
+                raise RuntimeError("supervisor is shut down")
+            for c in kids:
+                self.children[c.name] = c
+        return kids
 
     def signal(self, name: str, sig: int) -> bool:
         c = self.children.get(name)
@@ -209,6 +287,8 @@ class Supervisor:
             self._closed = True
             kids = list(self.children.values())
         _end(kids, timeout)
+        if self._server is not None:
+            self._server.close()
 
 
 def _end(kids: list[Child], timeout: float) -> None:

@@ -23,13 +23,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", default=[], help="router endpoint to link to (repeatable)")
     ap.add_argument("--config", help="Zenoh JSON5 config file to start from")
     ap.add_argument("--max-sessions", type=int, default=4000)
+    ap.add_argument("--lease-s", type=float, default=10.0,
+                    help="session lease in seconds (Zenoh's default 10; keep-alives every lease/4)")
     a = ap.parse_args(argv)
     from edge_agent.config import zenoh_config
     from edge_agent.worker import open_session
 
+    from .spec import lease_json5
+
     def cfg():
         c = zenoh_config(a.config, mode="router", listen=a.listen, connect=a.connect or None)
         c.insert_json5("transport/unicast/max_sessions", json.dumps(a.max_sessions))
+        for k, v in lease_json5(a.lease_s).items():
+            c.insert_json5(k, v)
         return c
 
     session = open_session(cfg)

@@ -69,7 +69,7 @@ class FleetRun:
             self.site_ports = [free_port() for _ in range(self.sc.routers - 1)]
             self.site_endpoints = [self.endpoint] + [f"tcp/127.0.0.1:{p}" for p in self.site_ports]
         self.sup.python("router", "router", "tclfleet.fleet.router", "--listen", self.endpoint,
-                        "--max-sessions", str(self.sc.n * 2 + 200))
+                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s))
         if not wait_port(self.port, timeout=20):
             raise RuntimeError("the Zenoh router did not come up")
         self.history.event("process_start", None, process="router", endpoint=self.endpoint)
@@ -79,7 +79,7 @@ class FleetRun:
             if c is not None and c.alive():
                 continue
             self.sup.python(name, "router", "tclfleet.fleet.router", "--listen", ep, "--connect", self.endpoint,
-                            "--max-sessions", str(self.sc.n * 2 + 200))
+                            "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s))
             if not wait_port(port, timeout=20):
                 raise RuntimeError(f"site router {i} did not come up")
             self.history.event("process_start", None, process=name, endpoint=ep, linked_to=self.endpoint)
@@ -93,7 +93,8 @@ class FleetRun:
         spec = {"endpoints": [self.endpoint], "fleet": self.sc.fleet_id, "key_file": str(self.key_file),
                 "speedup": self.sc.speedup, "epoch": self.epoch, "ttl_s": self.sc.ttl_s,
                 "resign_every_s": self.sc.resign_every_s, "seq_file": str(self.out / "coordinator.seq"),
-                "t0": self.t0, "phases": [(p.t_s, p.mode, p.alpha) for p in self.sc.phases]}
+                "t0": self.t0, "phases": [(p.t_s, p.mode, p.alpha) for p in self.sc.phases],
+                "lease_s": self.sc.lease_s}
         path = self.out / "specs" / "coordinator.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(spec))
@@ -113,23 +114,30 @@ class FleetRun:
                 "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
                 "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.key_file)}
 
-    def _spawn(self, agents: list[str]) -> str:
+    def _spawn(self, groups: list[list[str]], pace_s: float = 0.0) -> list[str]:
+        """One worker process per group of agents, forked in one batch; worker ``k`` waits
+        ``k · pace_s`` before it opens its sessions (a burst of opens fails some, DESIGN.md §3)."""
         sc = self.sc
-        name = f"w{self._worker_no}"
-        self._worker_no += 1
-        site = self.site_endpoints[self._worker_no % len(self.site_endpoints)]
-        spec = {"endpoints": [site], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
-                "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents]}
-        path = self.out / "specs" / f"{name}.json"
-        path.parent.mkdir(exist_ok=True)
-        path.write_text(json.dumps(spec))
-        self.sup.fork(name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents=agents)
-        self.worker_site[name] = site
-        for a in agents:
-            self.agent_proc[a] = name
-        self.proc_agents[name] = list(agents)
-        self.history.event("process_start", None, process=name, agents=agents)
-        return name
+        entries = []
+        for k, agents in enumerate(groups):
+            name = f"w{self._worker_no}"
+            self._worker_no += 1
+            site = self.site_endpoints[self._worker_no % len(self.site_endpoints)]
+            spec = {"endpoints": [site], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
+                    "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents],
+                    "lease_s": sc.lease_s, "lean_runtime": sc.lean_runtime}
+            path = self.out / "specs" / f"{name}.json"
+            path.parent.mkdir(exist_ok=True)
+            path.write_text(json.dumps(spec))
+            entries.append((name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))
+            self.worker_site[name] = site
+        self.sup.fork_many(entries)
+        for name, _, _, _, agents, _ in entries:
+            for a in agents:
+                self.agent_proc[a] = name
+            self.proc_agents[name] = list(agents)
+            self.history.event("process_start", None, process=name, agents=agents)
+        return [e[0] for e in entries]
 
     def start_agents(self) -> None:
         sc = self.sc
@@ -141,9 +149,7 @@ class FleetRun:
             self.neighbours[a] = [ids[j] for j in nb[i]]
             self.agent_cfg[a] = self.agent_config(i, self.neighbours[a])
         per = 1 if sc.hosting == "processes" else sc.agents_per_worker
-        for k in range(0, sc.n, per):
-            self._spawn(ids[k:k + per])
-            time.sleep(sc.spawn_pace_s)
+        self._spawn([ids[k:k + per] for k in range(0, sc.n, per)], pace_s=sc.spawn_pace_s)
 
     def live_agents(self) -> list[str]:
         with self.observer.lock:
@@ -183,7 +189,7 @@ class FleetRun:
         for name in procs:
             c = self.sup.children.get(name)
             if c is not None and not c.alive():
-                self._spawn(self.proc_agents[name])
+                self._spawn([self.proc_agents[name]])
 
     def join_agents(self, count: int, rng: np.random.Generator) -> list[str]:
         live = self.live_agents()
@@ -200,8 +206,7 @@ class FleetRun:
                 self.send_ctl(keys.agent_ctl(self.sc.fleet_id, b), "neighbours", nbrs=self.neighbours[b])
             new.append(a)
         per = 1 if self.sc.hosting == "processes" else max(1, len(new))
-        for k in range(0, len(new), per):
-            self._spawn(new[k:k + per])
+        self._spawn([new[k:k + per] for k in range(0, len(new), per)], pace_s=self.sc.spawn_pace_s)
         return new
 
     # ------------------------------------------------------------------ control messages

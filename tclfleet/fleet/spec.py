@@ -29,10 +29,33 @@ def stop_event() -> threading.Event:
     return done
 
 
+# Zenoh's runtime pools, one thread each: an agent process needs no more, and 2,000 processes with
+# the default pools (2 rx threads, ...) spend a third of their idle CPU on thread wake-ups.
+LEAN_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
+                "rx: (worker_threads: 1), net: (worker_threads: 1))")
+
+
+def lease_json5(lease_s: float) -> dict[str, str]:
+    """Config overrides for a session lease of ``lease_s`` (keep-alives every lease/4)."""
+    return {"transport/link/tx/lease": json.dumps(int(round(lease_s * 1000)))}
+
+
 def zenoh_factory(spec: dict) -> Callable[[], Any]:
     """A deployed process brings its own (TLS, user/password) Zenoh config file; the harness gives
-    router endpoints."""
+    router endpoints, and may ask for a lease (``lease_s``) and lean runtime pools (``lean_runtime``,
+    applied through ``ZENOH_RUNTIME`` before this process opens its first session)."""
+    import os
+
     from edge_agent.config import zenoh_config
 
+    if spec.get("lean_runtime"):
+        os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
     zfile, endpoints = spec.get("zenoh_config"), spec.get("endpoints") or None
-    return lambda: zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints)
+    extra = lease_json5(spec["lease_s"]) if spec.get("lease_s") else {}
+
+    def make():
+        cfg = zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints)
+        for k, v in extra.items():
+            cfg.insert_json5(k, v)
+        return cfg
+    return make

@@ -39,8 +39,7 @@ def main(argv: list[str] | None = None) -> int:
             break
         w.add_agent(agent_config(d))
     print(f"worker up: {len(w.agents)} agents", flush=True)
-    while not done.wait(1.0):
-        pass
+    done.wait()   # no polling: thousands of idle worker processes must not wake every second
     t = time.monotonic()
     w.stop()
     print(f"worker stopped in {time.monotonic() - t:.2f} s", flush=True)

@@ -31,18 +31,29 @@ SESSION_MODES = ("shared", "per_agent")
 COALESCE_S = 0.002
 
 
-def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s: float = 0.2):
-    """``zenoh.open`` with retries and exponential back-off (a fresh Config per attempt)."""
+def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s: float = 0.2,
+                 deadline_s: float = 0.0):
+    """``zenoh.open`` with retries and exponential back-off (a fresh Config per attempt).
+
+    At least ``retries`` attempts; with ``deadline_s`` it keeps trying until that many seconds
+    have passed (a router busy accepting a thousand new sessions refuses some for tens of
+    seconds). Back-off grows ×1.5 up to 5 s, with ±25 % jitter so refused clients do not all
+    come back at the same instant."""
+    import random
+
     import zenoh
 
     err: Exception | None = None
-    for i in range(retries):
+    end = time.monotonic() + deadline_s
+    i = 0
+    while i < retries or time.monotonic() < end:
         try:
             return zenoh.open(config_factory())
         except Exception as e:  # ZError("Unable to connect ...") under bursts
             err = e
-            time.sleep(backoff_s * (1.5 ** i))
-    raise RuntimeError(f"zenoh.open failed after {retries} attempts: {err}")
+            time.sleep(min(backoff_s * (1.5 ** i), 5.0) * random.uniform(0.75, 1.25))
+            i += 1
+    raise RuntimeError(f"zenoh.open failed after {i} attempts: {err}")
 
 
 class Worker:
@@ -58,12 +69,13 @@ class Worker:
     """
 
     def __init__(self, config_factory: Callable[[], Any], session_mode: str = "shared",
-                 open_pace_s: float = 0.01) -> None:
+                 open_pace_s: float = 0.01, open_deadline_s: float = 0.0) -> None:
         if session_mode not in SESSION_MODES:
             raise ValueError(f"session_mode must be one of {SESSION_MODES}")
         self.config_factory = config_factory
         self.session_mode = session_mode
         self.open_pace_s = open_pace_s
+        self.open_deadline_s = open_deadline_s
         self.agents: dict[str, Any] = {}
         self._sessions: list[Any] = []
         self._shared = None
@@ -91,12 +103,12 @@ class Worker:
         """The session for the next agent (opening one if needed)."""
         if self.session_mode == "shared":
             if self._shared is None:
-                self._shared = open_session(self.config_factory)
+                self._shared = open_session(self.config_factory, deadline_s=self.open_deadline_s)
                 self._sessions.append(self._shared)
             return self._shared
         if self._sessions and self.open_pace_s:
             time.sleep(self.open_pace_s)
-        s = open_session(self.config_factory)
+        s = open_session(self.config_factory, deadline_s=self.open_deadline_s)
         self._sessions.append(s)
         return s
 
@@ -168,7 +180,9 @@ class Worker:
                 self._flush_ticks()
             if dq:
                 continue
-            timeout = min(max(heap[0][0] - mono(), 0.0), 0.5) if heap else 0.5
+            # sleep until the next timer: post() and stop() wake us, so no polling (2,000 agent
+            # processes waking twice a second for nothing cost a tenth of a core)
+            timeout = min(max(heap[0][0] - mono(), 0.0), 60.0) if heap else 60.0
             if timeout <= 0:
                 continue
             self._sleeping = True

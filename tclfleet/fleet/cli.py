@@ -45,11 +45,19 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
     import signal
 
-    def on_term(*_):  # SIGTERM ends the run like Ctrl-C: every started process is stopped
+    stopping = []
+
+    def on_signal(*_):
+        # SIGTERM ends the run like Ctrl-C: every started process is stopped. Only the first one
+        # interrupts; a second (Ctrl-C twice, `timeout` forwarding a TERM) must not break off the
+        # clean-up half way and leave the router running.
+        if stopping:
+            return
+        stopping.append(True)
         raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGTERM, on_signal)
     # a shell starts background jobs with SIGINT ignored, and Python keeps that: `kill -INT` must stop a run too
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, on_signal)
     ok, out = run_fleet(sc, out, progress=not args.no_progress, overwrite=args.overwrite)
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'}")

@@ -1,6 +1,9 @@
 """A minimal fork server for agent processes: import once, then ``os.fork()`` per agent.
 
-    python -m tclfleet.fleet.forkserver PRELOAD_MODULE
+    python -m tclfleet.fleet.forkserver PRELOAD_MODULE [LABEL]
+
+``LABEL`` does nothing but show in ``ps`` (the harness passes its run folder): the children share
+the server's command line, so ``pgrep -f RUN_FOLDER`` finds every process of a run.
 
 Why not :mod:`multiprocessing`'s ``forkserver``: its children unpickle a process object and re-run
 the parent's ``__main__`` before they start, which writes to (and so un-shares) ~4.5 MB of the
@@ -178,8 +181,8 @@ def serve(preload: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if len(argv) > 1:
-        print("usage: python -m tclfleet.fleet.forkserver [PRELOAD_MODULE]", file=sys.stderr)
+    if len(argv) > 2:
+        print("usage: python -m tclfleet.fleet.forkserver [PRELOAD_MODULE [LABEL]]", file=sys.stderr)
         return 2
     return serve(argv[0] if argv else "")
 

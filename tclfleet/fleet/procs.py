@@ -66,8 +66,9 @@ class ForkServer:
     """Client of :mod:`tclfleet.fleet.forkserver`: one preloaded server per supervisor, started on
     first use; children are forked by it, their exits reported back on its stdout."""
 
-    def __init__(self, preload: str, env: dict[str, str]) -> None:
-        self.popen = subprocess.Popen([sys.executable, "-m", "tclfleet.fleet.forkserver", preload],
+    def __init__(self, preload: str, env: dict[str, str], label: str = "") -> None:
+        argv = [sys.executable, "-m", "tclfleet.fleet.forkserver", preload] + ([label] if label else [])
+        self.popen = subprocess.Popen(argv,
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
                                       start_new_session=True)
         self._cv = threading.Condition()
@@ -205,7 +206,8 @@ class Supervisor:
             if self._closed:
                 raise RuntimeError("supervisor is shut down")
             if self._server is None:
-                self._server = ForkServer("tclfleet.fleet.preload", self.env)
+                self._server = ForkServer("tclfleet.fleet.preload", self.env,
+                                          label=str(self.log_dir) if self.log_dir is not None else "")
             server = self._server
         logs = []
         for name, *_ in entries:
@@ -261,19 +263,23 @@ class Supervisor:
         return [c.pid for c in self.children.values() if c.alive()]
 
     def resources(self) -> dict[str, dict[str, float]]:
-        """Per role: live processes, total PSS (MiB, from smaps_rollup) and CPU seconds used so far."""
+        """Per role: live processes, agents, total PSS and private memory (MiB, from smaps_rollup) and
+        CPU seconds used so far."""
         tick = os.sysconf("SC_CLK_TCK")
         out: dict[str, dict[str, float]] = {}
         for c in self.children.values():
             if not c.alive():
                 continue
-            r = out.setdefault(c.role, {"processes": 0, "pss_MiB": 0.0, "cpu_s": 0.0, "agents": 0})
+            r = out.setdefault(c.role, {"processes": 0, "pss_MiB": 0.0, "private_MiB": 0.0, "cpu_s": 0.0,
+                                        "agents": 0})
             r["processes"] += 1
             r["agents"] += len(c.agents)
             try:
                 for line in Path(f"/proc/{c.pid}/smaps_rollup").read_text().splitlines():
                     if line.startswith("Pss:"):
                         r["pss_MiB"] += int(line.split()[1]) / 1024
+                    elif line.startswith(("Private_Clean:", "Private_Dirty:")):
+                        r["private_MiB"] += int(line.split()[1]) / 1024
                 stat = Path(f"/proc/{c.pid}/stat").read_text().rsplit(")", 1)[1].split()
                 r["cpu_s"] += (int(stat[11]) + int(stat[12])) / tick
             except (OSError, ValueError, IndexError):

@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", default=[], help="router endpoint to link to (repeatable)")
     ap.add_argument("--config", help="Zenoh JSON5 config file to start from")
     ap.add_argument("--max-sessions", type=int, default=4000)
+    ap.add_argument("--label", default="", help="ignored; shows in ps (the harness passes its run folder)")
     ap.add_argument("--lease-s", type=float, default=10.0,
                     help="session lease in seconds (Zenoh's default 10; keep-alives every lease/4)")
     a = ap.parse_args(argv)
@@ -34,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     def cfg():
         c = zenoh_config(a.config, mode="router", listen=a.listen, connect=a.connect or None)
         c.insert_json5("transport/unicast/max_sessions", json.dumps(a.max_sessions))
+        # Zenoh accepts 100 handshakes at a time by default: a fleet coming up opens more
+        c.insert_json5("transport/unicast/accept_pending", json.dumps(max(100, a.max_sessions // 2)))
+        c.insert_json5("transport/unicast/accept_timeout", "30000")   # a starved CPU handshakes slowly
         for k, v in lease_json5(a.lease_s).items():
             c.insert_json5(k, v)
         return c

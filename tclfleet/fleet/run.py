@@ -69,7 +69,7 @@ class FleetRun:
             self.site_ports = [free_port() for _ in range(self.sc.routers - 1)]
             self.site_endpoints = [self.endpoint] + [f"tcp/127.0.0.1:{p}" for p in self.site_ports]
         self.sup.python("router", "router", "tclfleet.fleet.router", "--listen", self.endpoint,
-                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s))
+                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--label", str(self.out))
         if not wait_port(self.port, timeout=20):
             raise RuntimeError("the Zenoh router did not come up")
         self.history.event("process_start", None, process="router", endpoint=self.endpoint)
@@ -79,7 +79,7 @@ class FleetRun:
             if c is not None and c.alive():
                 continue
             self.sup.python(name, "router", "tclfleet.fleet.router", "--listen", ep, "--connect", self.endpoint,
-                            "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s))
+                            "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--label", str(self.out))
             if not wait_port(port, timeout=20):
                 raise RuntimeError(f"site router {i} did not come up")
             self.history.event("process_start", None, process=name, endpoint=ep, linked_to=self.endpoint)
@@ -125,7 +125,9 @@ class FleetRun:
             site = self.site_endpoints[self._worker_no % len(self.site_endpoints)]
             spec = {"endpoints": [site], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
                     "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents],
-                    "lease_s": sc.lease_s, "lean_runtime": sc.lean_runtime}
+                    "lease_s": sc.lease_s, "lean_runtime": sc.lean_runtime,
+                    # the harness waits for the fleet up to wait_live's timeout: so may a worker's opens
+                    "open_deadline_s": 60.0 + 0.05 * sc.n}
             path = self.out / "specs" / f"{name}.json"
             path.parent.mkdir(exist_ok=True)
             path.write_text(json.dumps(spec))
@@ -256,6 +258,7 @@ class FleetRun:
         if not up:
             raise RuntimeError(f"only {len(self.observer.live)} of {sc.n} agents came up in time")
         self.t0 = time.time()
+        res_up = self.sup.resources()   # steady-state costs are end minus this
         self.history.meta("t0", self.t0)
         self.history.meta("scenario", sc.source)
         self.history.meta("agents", self.agent_cfg)
@@ -284,7 +287,8 @@ class FleetRun:
             if bar is not None:
                 bar.close()
             nem.stop()
-        info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "resources": self.sup.resources(), "observer_counters": dict(self.observer.counters),
+        info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "resources": self.sup.resources(),
+                "resources_at_up": res_up, "observer_counters": dict(self.observer.counters),
                 "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint,
                 "sites": self.site_endpoints, "worker_site": self.worker_site}
         return info

@@ -151,7 +151,8 @@ def leftovers(tag: str) -> list[int]:
                 cmd = (p / "cmdline").read_bytes().decode(errors="replace")
             except OSError:
                 continue
-            if tag in cmd and ("worker_main" in cmd or "coord_main" in cmd or "fleet.router" in cmd):
+            # forked agent processes carry the fork server's command line, labelled with the run folder
+            if tag in cmd and any(k in cmd for k in ("worker_main", "coord_main", "fleet.router", "fleet.forkserver")):
                 pids.append(int(p.name))
     return pids
 
@@ -255,3 +256,34 @@ def test_two_routers_linked_router_to_router_carry_one_fleet(tmp_path):
     assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
     # agents on both routers converged together after a whole worker was killed
     assert v["consensus"]["details"]["final_error"] < 1e-6
+
+
+def test_terminated_twice_mid_spawn_leaves_no_process_and_no_run_folder(tmp_path):
+    """SIGTERM while the agents come up, then SIGTERM and SIGINT again during the clean-up
+    (Ctrl-C twice, `timeout` forwarding a TERM): every process ends, no half-written run folder."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sc = tmp_path / "sc.toml"
+    sc.write_text(PROCESSES.replace("n = 24", "n = 60").replace("spawn_pace_s = 0.03", "spawn_pace_s = 0.1"))
+    out = tmp_path / "run"
+    cli = "import sys; from tclfleet.cli import main; sys.exit(main(sys.argv[1:]))"
+    p = subprocess.Popen([sys.executable, "-c", cli, "fleet", "run", str(sc), "-o", str(out), "--no-progress"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    time.sleep(4.0)   # the fork server is up and some agents are opening their sessions
+    assert leftovers(str(tmp_path)) or p.poll() is None
+    p.send_signal(signal.SIGTERM)
+    time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    time.sleep(0.2)
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    p.communicate(timeout=60)
+    assert p.returncode != 0
+    deadline = time.monotonic() + 10
+    while leftovers(str(tmp_path)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not leftovers(str(tmp_path))
+    assert not out.exists()

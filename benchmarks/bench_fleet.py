@@ -1,15 +1,18 @@
 """Fleet-harness scale: spawn time, PSS and CPU per agent, gossip deliveries/s, time to converge.
 
     .venv/bin/python benchmarks/bench_fleet.py [--plan 500:shared,500:sessions,500:processes,...]
-                                               [--duration 40]
+                                               [--duration S] [--merge]
 
 Each entry of the plan is a real fleet run (router + coordinator + agents as processes over
 Zenoh, no nemesis) of ``duration`` seconds after every agent is live. Measured from the run:
-spawn time (first process start to all liveliness tokens seen), PSS of the agent processes (from
-/proc/*/smaps_rollup, at the end of the run) per agent, CPU seconds of the agent processes per
-agent per second, accepted gossip deliveries per second (agents' own counters), and the time from
-"all live" until every agent is within 1e-6 of the live mean. Prints and writes JSON to
-benchmarks/results/fleet.json. A plan entry that fails is recorded with its error.
+spawn time (first process start to all liveliness tokens seen), PSS and private memory of the
+agent processes (from /proc/*/smaps_rollup, at the end of the run) per agent, steady-state CPU
+seconds of the agent processes per agent per second (from "all live" to the end; the figure with
+the spawn included is given too), CPU of the router, coordinator and fork server over the run,
+accepted gossip deliveries per second (agents' own counters), and the time from "all live" until
+every agent is within 1e-6 of the live mean. Prints and writes JSON to
+benchmarks/results/fleet.json (``--merge`` keeps the rows of pairs not re-run). A plan entry that
+fails is recorded with its error. Fleets of 1,000 and more use the shipped scale scenarios.
 """
 
 from __future__ import annotations
@@ -24,28 +27,45 @@ from pathlib import Path
 
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
+from tclfleet.sim.scenario import read_toml
 
 RESULTS = Path(__file__).parent / "results"
 
 
-def scenario(n: int, hosting: str, duration: float) -> dict:
-    per = 1000 if n >= 5000 else 100
+SCENARIOS = Path(__file__).parent.parent / "tclfleet" / "scenarios"
+
+
+def scenario(n: int, hosting: str, duration: float | None) -> dict:
+    """Fleets of 1,000 and more run the shipped scale scenarios (``fleet_scale_processes.toml``,
+    ``fleet_scale_shared.toml``: slower gossip and telemetry, long leases, lean Zenoh runtimes) with
+    ``n`` and ``hosting`` replaced; smaller fleets a quicker profile."""
+    if n >= 1000:
+        raw = read_toml(SCENARIOS / f"fleet_scale_{'processes' if hosting == 'processes' else 'shared'}.toml")
+        raw["name"] = f"bench_{hosting}_{n}"
+        raw["fleet"].update(n=n, hosting=hosting)
+        if hosting != "processes":
+            raw["fleet"]["agents_per_worker"] = 1000 if n >= 5000 else 100
+            raw["fleet"]["spawn_pace_s"] = 1.0 if n >= 5000 else 0.2
+        if duration is not None:
+            raw["duration_s"] = duration
+            raw["checkers"]["converge_within_s"] = duration - 5
+        return raw
+    duration = duration or 40.0
     return {
         "name": f"bench_{hosting}_{n}", "seed": 1, "duration_s": duration,
-        "fleet": {"n": n, "hosting": hosting, "agents_per_worker": per, "topology": "ring_chords",
+        "fleet": {"n": n, "hosting": hosting, "agents_per_worker": 100, "topology": "ring_chords",
                   "spawn_pace_s": 0.02 if hosting == "processes" else 0.2},
         "law": {"lock_gain": 0.05, "max_rate_dev": 0.5},
-        # bigger fleets gossip and report less often: 2 cores must carry every agent's timers
-        "consensus": {"gossip_period_s": 0.2 if n < 1000 else (1.0 if hosting == "processes" else 0.5)},
-        "clock": {"speedup": 20}, "telemetry": {"rate_hz": 1.0 if n < 1000 else 0.5},
+        "consensus": {"gossip_period_s": 0.2}, "clock": {"speedup": 20}, "telemetry": {"rate_hz": 1.0},
         "coordinator": {"ttl_s": 20, "resign_every_s": 5},
         "phases": [{"t_s": 0, "mode": "desync"}],
         "checkers": {"enabled": ["consensus", "accounting"], "converge_within_s": duration * 0.9},
     }
 
 
-def measure(n: int, hosting: str, duration: float) -> dict:
-    sc = parse_fleet_scenario(scenario(n, hosting, duration))
+def measure(n: int, hosting: str, duration: float | None) -> dict:
+    raw = scenario(n, hosting, duration)
+    sc = parse_fleet_scenario(raw)
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         ok, out = run_fleet(sc, Path(d) / "run", progress=False)
@@ -53,42 +73,60 @@ def measure(n: int, hosting: str, duration: float) -> dict:
         info = json.loads((out / "run.json").read_text())
         verdicts = {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
     w = info["resources"].get("worker", {})
+    w0 = info.get("resources_at_up", {}).get("worker", {})
     agents = max(w.get("agents", 0), 1)
     tot = verdicts["accounting"]["details"]["totals"]
     heals = verdicts["consensus"]["details"]["heals"]
     conv = heals[0]["converged_after_s"] if heals else None
-    live_s = duration + info["spawn_s"]
-    return {"n": n, "hosting": hosting, "worker_processes": w.get("processes", 0), "passed": ok,
-            "spawn_s": info["spawn_s"], "pss_MiB_per_agent": w.get("pss_MiB", 0.0) / agents,
-            "pss_MiB_total": w.get("pss_MiB", 0.0),
-            "cpu_s_per_agent_per_s": w.get("cpu_s", 0.0) / agents / live_s,
-            "deliveries_per_s": tot["accepted"] / live_s, "converge_s": conv,
+    live_s = sc.duration_s + info["spawn_s"]
+    others = {r: round(v.get("cpu_s", 0.0) - info.get("resources_at_up", {}).get(r, {}).get("cpu_s", 0.0), 2)
+              for r, v in info["resources"].items() if r != "worker"}
+    return {"n": n, "hosting": hosting, "scenario": raw["name"] if n < 1000 else
+            f"fleet_scale_{'processes' if hosting == 'processes' else 'shared'}.toml (n, hosting replaced)",
+            "worker_processes": w.get("processes", 0), "passed": ok, "spawn_s": info["spawn_s"],
+            "pss_MiB_per_agent": w.get("pss_MiB", 0.0) / agents,
+            "private_MiB_per_agent": w.get("private_MiB", 0.0) / agents, "pss_MiB_total": w.get("pss_MiB", 0.0),
+            # steady state: CPU between "every agent live" and the end, per agent per wall second
+            "cpu_s_per_agent_per_s": (w.get("cpu_s", 0.0) - w0.get("cpu_s", 0.0)) / agents / sc.duration_s,
+            "cpu_s_per_agent_per_s_incl_spawn": w.get("cpu_s", 0.0) / agents / live_s,
+            "cpu_s_other_roles_during_run": others,
+            "gossip_period_s": sc.gossip_period_s, "deliveries_per_s": tot["accepted"] / live_s,
+            "converge_s": conv, "duration_s": sc.duration_s,
             "final_consensus_error": verdicts["consensus"]["details"]["final_error"], "wall_s": wall,
-            "failed_checkers": {k: v["summary"] for k, v in verdicts.items() if not v["passed"]}}
+            "failed_checkers": {k: v["summary"] for k, v in verdicts.items() if not v["passed"]},
+            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plan", default="500:shared,500:sessions,500:processes,2000:shared,2000:processes,"
                                       "10000:shared")
-    ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--duration", type=float, default=None,
+                    help="seconds after the fleet is up (default: 40, or the scale scenario's)")
     ap.add_argument("--out", default=str(RESULTS / "fleet.json"))
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the rows of --out for (n, hosting) pairs not in this plan")
     args = ap.parse_args()
+    plan = [(int(n), h) for n, h in (item.split(":") for item in args.plan.split(","))]
+    keep = []
+    if args.merge and Path(args.out).exists():
+        keep = [r for r in json.loads(Path(args.out).read_text()).get("rows", [])
+                if (r.get("n"), r.get("hosting")) not in plan]
     rows = []
-    for item in args.plan.split(","):
-        n, hosting = item.split(":")
+    for n, hosting in plan:
         try:
-            row = measure(int(n), hosting, args.duration)
+            row = measure(n, hosting, args.duration)
         except Exception as e:
-            row = {"n": int(n), "hosting": hosting, "error": repr(e), "trace": traceback.format_exc(limit=3)}
+            row = {"n": n, "hosting": hosting, "error": repr(e), "trace": traceback.format_exc(limit=3)}
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "trace"}),
               flush=True)
+        allrows = sorted(keep + rows, key=lambda r: (r.get("n", 0), r.get("hosting", "")))
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({
             "benchmark": "fleet", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
             "machine": {"platform": platform.platform(), "cpus": __import__("os").cpu_count()},
-            "duration_s": args.duration, "rows": rows}, indent=2) + "\n")
+            "rows": allrows}, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -147,15 +147,25 @@ class Agent:
                 return
             post(rx, n, sample.payload.to_bytes(), mono())
 
-        def on_alive(sample, n=n):
-            post(self._on_alive, n, sample.kind == zenoh.SampleKind.PUT)
         self._subs[n] = [
             s.declare_subscriber(keys.gossip(f, n), zenoh.handlers.Callback(on_gossip, indirect=False)),
-            s.liveliness().declare_subscriber(keys.alive(f, n), zenoh.handlers.Callback(on_alive, indirect=False),
-                                              history=True),
         ]
+        if w.session_mode == "shared":
+            # one fleet-wide liveliness subscriber per shared session (Worker.watch_alive): a router
+            # answers each history=True subscriber by matching every token, and 40,000 of them
+            # (10,000 agents × 4 neighbours) took it minutes at start-up
+            w.watch_alive(self, f, n)
+            return
+
+        def on_alive(sample, n=n):
+            post(self._on_alive, n, sample.kind == zenoh.SampleKind.PUT)
+        self._subs[n].append(
+            s.liveliness().declare_subscriber(keys.alive(f, n), zenoh.handlers.Callback(on_alive, indirect=False),
+                                              history=True))
 
     def _unsubscribe_neighbour(self, n: str) -> None:
+        if self.worker.session_mode == "shared":
+            self.worker.unwatch_alive(self, self.fleet, n)
         for sub in self._subs.pop(n, []):
             try:
                 sub.undeclare()

@@ -94,6 +94,10 @@ class Worker:
         # Ratio consensus loses nothing by it: the next frame carries the running sums.
         self.max_backlog = 200_000
         self.overload = 0
+        self._alive_lock = threading.Lock()
+        self._alive_subs: dict[str, Any] = {}                 # fleet -> its alive/* subscriber
+        self._alive_watch: dict[tuple[str, str], set] = {}    # (fleet, neighbour) -> hosted agents watching
+        self._alive_state: dict[tuple[str, str], bool] = {}   # (fleet, neighbour) -> last liveliness seen
         self._law_pending: list[tuple[Any, list[float]]] = []
         self._law_cache: dict = {}
         self.law_calls = 0
@@ -132,6 +136,40 @@ class Worker:
             done.wait(5.0)
         else:
             a.close()
+
+    # ------------------------------------------------------------------ shared-session liveliness
+    def watch_alive(self, agent, fleet: str, n: str) -> None:
+        """Deliver the liveliness of agent ``n`` of ``fleet`` to ``agent._on_alive`` (shared sessions).
+
+        The first call per fleet declares one ``alive/*`` liveliness subscriber (with history) on
+        the shared session; tokens are fanned out to the hosted agents that watch them, on the
+        scheduler thread. A token already seen present is delivered at once, as history would."""
+        with self._alive_lock:
+            if fleet not in self._alive_subs:
+                import zenoh
+
+                from . import keys
+
+                def on_alive(sample):
+                    nid = keys.agent_of(str(sample.key_expr), fleet, "")
+                    if nid is not None:
+                        self.post(self._alive_event, (fleet, nid), sample.kind == zenoh.SampleKind.PUT)
+                self._alive_subs[fleet] = self.session().liveliness().declare_subscriber(
+                    keys.alive_all(fleet), zenoh.handlers.Callback(on_alive, indirect=False), history=True)
+        self.post(self._watch, agent, (fleet, n))
+
+    def unwatch_alive(self, agent, fleet: str, n: str) -> None:
+        self.post(lambda: self._alive_watch.get((fleet, n), set()).discard(agent))
+
+    def _watch(self, agent, key: tuple[str, str]) -> None:
+        self._alive_watch.setdefault(key, set()).add(agent)
+        if self._alive_state.get(key):
+            agent._on_alive(key[1], True)
+
+    def _alive_event(self, key: tuple[str, str], present: bool) -> None:
+        self._alive_state[key] = present
+        for a in list(self._alive_watch.get(key, ())):
+            a._on_alive(key[1], present)
 
     # ------------------------------------------------------------------ scheduling
     def post(self, fn: Callable, *args: Any) -> None:
@@ -236,6 +274,7 @@ class Worker:
         for a in agents:
             a.closed = True   # closing the sessions below undeclares their entities at once
         sessions, self._sessions, self._shared = list(self._sessions), [], None
+        self._alive_subs.clear()   # undeclared with the shared session
 
         def close(s):
             try:

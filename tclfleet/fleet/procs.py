@@ -323,6 +323,16 @@ def _end(kids: list[Child], timeout: float) -> None:
             c.wait(2.0)
 
 
+def wait_until(pred, timeout: float, poll: float = 0.05) -> bool:
+    """Poll ``pred()`` every ``poll`` s until it is true or ``timeout`` s have passed; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())
+
+
 def wait_port(port: int, host: str = "127.0.0.1", timeout: float = 10.0) -> bool:
     """True once something accepts TCP connections on ``host:port``."""
     end = time.monotonic() + timeout

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import socket
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -12,12 +10,7 @@ from edge_agent import topology
 from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.faults import FaultSpec
 from edge_agent.law import LawConfig
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
 
 
 def router_factory(endpoint: str) -> Callable:
@@ -49,15 +42,6 @@ def fleet_configs(n: int, kind: str = "ring_chords", seed: int = 3, algorithm: s
                         f=float(f[i]), d=float(d[i]), algorithm=algorithm, gossip_period_s=gossip_period_s,
                         faults=spec, law=law, **kw) for i in range(n)]
     return cfgs, f, edges
-
-
-def wait_for(pred: Callable[[], bool], timeout: float, poll: float = 0.1) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
 
 
 def max_rel_err(agents, truth: float) -> float:

@@ -3,7 +3,6 @@ real 30-agent fleet and reports eq. (12)'s RMSE%; the mean aggregate does not mo
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -15,14 +14,9 @@ from edge_agent.auth import generate_key
 from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker, open_session
+from tclfleet.fleet.procs import free_port
 
 N = 30
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_pjm_following_on_a_live_fleet():

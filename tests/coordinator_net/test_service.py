@@ -4,7 +4,6 @@ forged and replayed commands are rejected by the agents; a leave and a join re-a
 from __future__ import annotations
 
 import math
-import socket
 import time
 
 import numpy as np
@@ -16,24 +15,11 @@ from edge_agent.auth import CommandSigner, generate_key
 from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker, open_session
+from tclfleet.fleet.procs import free_port
+from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "cn"
 N = 32
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout, poll=0.1):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -12,12 +11,7 @@ import time
 from edge_agent.auth import generate_key, save_key
 from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.worker import Worker, open_session
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tclfleet.fleet.procs import free_port
 
 
 def test_coordinator_command_drives_agents_and_records_the_store(tmp_path):

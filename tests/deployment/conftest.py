@@ -6,36 +6,20 @@ from __future__ import annotations
 import json
 import os
 import select
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from tclfleet.deploy import zconf
 from tclfleet.deploy.install import Bundle, init_bundle, install
+from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
 
 FLEET = "sec"
 HONEST = [f"h{i}" for i in range(6)]      # hosted by worker w1 (Byzantine tests)
 AGENTS = ["a0", "a1", "a2", "x"]         # x: an authenticated agent turned attacker
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred: Callable[[], bool], timeout: float, poll: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
 
 
 def start_router(config: Path, timeout: float = 20.0) -> subprocess.Popen:

@@ -5,7 +5,6 @@ obey verified commands only, and survive the board going away and coming back.""
 from __future__ import annotations
 
 import math
-import socket
 import subprocess
 import sys
 import time
@@ -22,24 +21,11 @@ from edge_agent.worker import Worker, open_session
 from tclfleet.firmware import board_tcls
 from tclfleet.firmware.bridge import Bridge, law_config
 from tclfleet.firmware.emulator import Emulator
+from tclfleet.fleet.procs import free_port
+from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "brt"
 KEY = bytes(range(7, 39))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout: float, poll: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.faults import FaultSpec
 from edge_agent.law import LawConfig
 from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
+from tclfleet.fleet.procs import wait_until as wait_for  # noqa: F401
 
 
 def router_factory(endpoint: str) -> Callable:

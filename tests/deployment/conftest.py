@@ -16,6 +16,7 @@ import pytest
 from tclfleet.deploy import zconf
 from tclfleet.deploy.install import Bundle, init_bundle, install
 from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
+from tclfleet.fleet.procs import wait_until as wait_for  # noqa: F401
 
 FLEET = "sec"
 HONEST = [f"h{i}" for i in range(6)]      # hosted by worker w1 (Byzantine tests)

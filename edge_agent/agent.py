@@ -26,6 +26,7 @@ import math
 import time
 import zlib
 from collections import defaultdict, deque
+from functools import partial
 from typing import Any
 
 import zenoh
@@ -93,14 +94,6 @@ class Agent:
     def count(self, key: str, n: int = 1) -> None:
         self.counters[key] += n
 
-    def _cb(self, fn):
-        """A non-blocking Zenoh callback that hands the payload bytes to the scheduler."""
-        post, mono = self.worker.post, time.monotonic
-
-        def cb(sample):
-            post(fn, sample.payload.to_bytes(), mono())
-        return zenoh.handlers.Callback(cb, indirect=False)
-
     @property
     def estimate(self) -> float:
         """Current consensus frequency (Hz): ``y/z`` (ratio) or ``f`` (Laplace)."""
@@ -118,38 +111,25 @@ class Agent:
         self._pub_tm = s.declare_publisher(keys.telemetry(f, me))
         for n in self.neighbours:
             self._subscribe_neighbour(n)
+        w = self.worker
+        # through the worker: agents of a shared session listening to one key share one subscriber
         for key in (keys.agent_ctl(f, me), keys.fleet_ctl(f)):
-            self._other.append(s.declare_subscriber(key, self._cb(self._rx_ctl)))
-        self._other.append(s.declare_subscriber(keys.cmd_state(f), self._cb(self._rx_cmd)))
+            self._other.append(w.subscribe(s, key, self._rx_ctl))
+        self._other.append(w.subscribe(s, keys.cmd_state(f), self._rx_cmd))
         self._token = s.liveliness().declare_token(keys.alive(f, me))
         s.put(keys.hello(f, me), wire.encode_hello(me, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
                                                    self.neighbours, _version()))
-        # the command in force, from the coordinator's queryable (a reply arrives on a zenoh thread)
-        post, mono = self.worker.post, time.monotonic
-
-        def on_reply(reply):
-            ok = reply.ok
-            if ok is not None:
-                post(self._rx_cmd, ok.payload.to_bytes(), mono())
-        s.get(keys.cmd_current(f), zenoh.handlers.Callback(on_reply, indirect=False), timeout=5.0)
+        # the command in force, from the coordinator's queryable (agents joining together share the get)
+        w.fetch(s, keys.cmd_current(f), self._rx_cmd, timeout=5.0)
         self.worker.post(self._schedule_timers)
 
     def _subscribe_neighbour(self, n: str) -> None:
         s, f = self.session, self.fleet
-        post, mono = self.worker.post, time.monotonic
-        rx = self._rx_gossip
+        post = self.worker.post
         w = self.worker
-        dq, limit = w._dq, w.max_backlog
-
-        def on_gossip(sample, n=n):
-            if len(dq) > limit:   # overloaded scheduler: shed gossip here rather than grow without bound
-                w.overload += 1
-                return
-            post(rx, n, sample.payload.to_bytes(), mono())
-
-        self._subs[n] = [
-            s.declare_subscriber(keys.gossip(f, n), zenoh.handlers.Callback(on_gossip, indirect=False)),
-        ]
+        # decoded once per frame for every hosted agent listening to n; shed while overloaded
+        self._subs[n] = [w.subscribe(s, keys.gossip(f, n), partial(self._rx_gossip, n),
+                                     decode=wire.decode_gossip, shed=True)]
         if w.session_mode == "shared":
             # one fleet-wide liveliness subscriber per shared session (Worker.watch_alive): a router
             # answers each history=True subscriber by matching every token, and 40,000 of them
@@ -252,13 +232,15 @@ class Agent:
         self.count("rx_dropped")
         self.count("drop_" + reason)
 
-    def _rx_gossip(self, n: str, raw: bytes, t_arr: float) -> None:
+    def _rx_gossip(self, n: str, msg, t_arr: float) -> None:
+        """A gossip frame from neighbour ``n``: decoded by the worker, or the wire.Drop it raised."""
         self.counters["rx_gossip"] += 1
-        try:
-            src, r, q, m, y, z, ts = wire.decode_gossip(raw)
-        except wire.Drop as e:
-            self._drop(e.reason)
+        if self.closed:
             return
+        if isinstance(msg, wire.Drop):
+            self._drop(msg.reason)
+            return
+        src, r, q, m, y, z, ts = msg
         if src != n:
             self._drop("src_mismatch")
             return
@@ -427,6 +409,8 @@ class Agent:
             else:
                 return None
             self._verifier = CommandVerifier(key, self.fleet)
+            # agents of this worker with the same key authenticate each command once between them
+            self._verifier.use_cache(self.worker.auth_cache(self._verifier.profile))
         return self._verifier
 
     def handle_command(self, raw: bytes, now: float) -> bool:

@@ -493,6 +493,40 @@ class CommandSigner:
 
 # ----------------------------------------------------------------------------------- verifying
 
+class AuthCache:
+    """Results of the stateless checks for the last few envelopes, shared by verifiers of one profile.
+
+    Keyed by the exact envelope bytes, so a cached result is what re-checking those bytes under
+    the same keyring would give: a forged or altered envelope is different bytes and is checked
+    in full. Thread-safe; holds ``size`` entries (a fleet has one command in force, plus the
+    forgeries an attacker sends, which are cached as rejections and evicted oldest first)."""
+
+    def __init__(self, profile: tuple, size: int = 16) -> None:
+        from collections import OrderedDict
+
+        self.profile = profile
+        self.size = int(size)
+        self._d: OrderedDict[bytes, Any] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def get(self, raw: bytes) -> Any:
+        with self._lock:
+            v = self._d.get(raw)
+            if v is None:
+                self.misses += 1
+            else:
+                self.hits += 1
+                self._d.move_to_end(raw)
+            return v
+
+    def put(self, raw: bytes, result: Any) -> None:
+        with self._lock:
+            self._d[raw] = result
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+
 class CommandVerifier:
     """Verifies command envelopes for one fleet against a keyring.
 
@@ -511,6 +545,12 @@ class CommandVerifier:
         Largest envelope accepted (``malformed`` beyond), before any parsing.
     state_file : path, optional
         Persists the last accepted ``seq`` so a restarted agent still rejects replays.
+    cache : AuthCache, optional
+        Shares the stateless part of verification (envelope, signature, payload and body shape)
+        with other verifiers of the same :attr:`profile`: a worker hosting 1,000 agents
+        authenticates each command once instead of 1,000 times (its body lists a slot per agent,
+        so per-agent checks cost O(N²) per command fleet-wide). Time window and replay are still
+        judged by every verifier against its own clock and ``last_seq``.
 
     Attributes
     ----------
@@ -522,7 +562,7 @@ class CommandVerifier:
 
     def __init__(self, keyring: FleetKey | Iterable[FleetKey] | Mapping[str, FleetKey], fleet: str,
                  max_skew: float = 5.0, max_ttl: float = 24 * 3600.0, max_bytes: int = MAX_ENVELOPE_BYTES,
-                 state_file: str | Path | None = None) -> None:
+                 state_file: str | Path | None = None, cache: AuthCache | None = None) -> None:
         self.keyring = make_keyring(keyring)
         if not self.keyring:
             raise ValueError("keyring is empty")
@@ -537,6 +577,21 @@ class CommandVerifier:
             except ValueError:
                 raise ValueError(f"{self.state_file}: expected an integer sequence number") from None
         self._lock = threading.Lock()
+        self.cache = None
+        if cache is not None:
+            self.use_cache(cache)
+
+    @property
+    def profile(self) -> tuple:
+        """What the stateless checks depend on: fleet, size and ttl limits, and the keyring."""
+        ring = tuple(sorted((kid, k.alg, k.fingerprint()) for kid, k in self.keyring.items()))
+        return (self.fleet, self.max_bytes, self.max_ttl, ring)
+
+    def use_cache(self, cache: AuthCache) -> None:
+        """Share authentication results through ``cache`` (made for this verifier's profile)."""
+        if cache.profile != self.profile:
+            raise ValueError("this AuthCache was made for another keyring, fleet or limits")
+        self.cache = cache
 
     def verify(self, raw: Any, now: float) -> dict[str, Any]:
         """Check an envelope and return its payload ``{"kind", "fleet", "seq", "issued", "expires", "body"}``.
@@ -567,6 +622,28 @@ class CommandVerifier:
         if not isinstance(raw, (bytes, bytearray, memoryview)):
             raise CommandRejected("malformed", f"expected bytes, got {type(raw).__name__}")
         raw = bytes(raw)
+        cache = self.cache
+        hit = cache.get(raw) if cache is not None else None
+        if hit is None:
+            try:
+                hit = self._authenticate(raw)
+            except CommandRejected as e:
+                hit = e
+            if cache is not None:
+                cache.put(raw, hit)
+        if isinstance(hit, CommandRejected):
+            raise CommandRejected(hit.reason, hit.detail)
+        seq, issued, expires = hit["seq"], hit["issued"], hit["expires"]
+        if issued > now + self.max_skew:
+            raise CommandRejected("future", f"issued {issued - now:.3f} s ahead of the local clock")
+        if now > expires:
+            raise CommandRejected("expired", f"expired {now - expires:.3f} s ago")
+        if seq <= self.last_seq:
+            raise CommandRejected("replayed", f"seq {seq} <= last accepted {self.last_seq}")
+        return dict(hit)
+
+    def _authenticate(self, raw: bytes) -> dict[str, Any]:
+        """The checks that depend on the bytes alone (not on the clock or on ``last_seq``)."""
         if len(raw) > self.max_bytes:
             raise CommandRejected("malformed", f"envelope of {len(raw)} bytes exceeds {self.max_bytes}")
         env = _unpack(raw, "envelope")
@@ -608,11 +685,5 @@ class CommandVerifier:
             raise CommandRejected("out_of_range",
                                   f"validity window {expires - issued:g} s > max_ttl {self.max_ttl:g} s")
         body = validate_body(payload["body"])
-        if issued > now + self.max_skew:
-            raise CommandRejected("future", f"issued {issued - now:.3f} s ahead of the local clock")
-        if now > expires:
-            raise CommandRejected("expired", f"expired {now - expires:.3f} s ago")
-        if seq <= self.last_seq:
-            raise CommandRejected("replayed", f"seq {seq} <= last accepted {self.last_seq}")
         return {"kind": "cmd", "fleet": payload["fleet"], "seq": seq, "issued": issued, "expires": expires,
                 "body": body}

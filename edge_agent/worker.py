@@ -12,6 +12,15 @@ Sessions. ``session_mode = "shared"``: all agents of the worker use one session 
 between them stay inside the process); ``"per_agent"``: each agent opens its own session, so each
 is a separate Zenoh node. Session opens are paced and retried (a burst of opens against one
 router fails a few percent of them, DESIGN.md §3).
+
+Subscriptions. Agents never declare Zenoh subscribers themselves: :meth:`Worker.subscribe`
+declares **one subscriber per (session, key expression)** and fans each sample out to every hosted
+agent listening to that key, decoding the frame once. With a session per agent this is exactly one
+subscriber per listener; on a shared session it turns the 1,000 ``cmd/state`` and ``ctl``
+subscribers of 1,000 agents into one each, and the four gossip subscribers to a neighbour held by
+its four neighbours in the same worker into one — a router propagates, and a session matches,
+every declared subscriber, and each delivery is a Zenoh-to-Python callback. Likewise
+:meth:`Worker.fetch` runs one ``get`` for all agents asking the same question at once.
 """
 
 from __future__ import annotations
@@ -25,10 +34,61 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from .wire import Drop
+
 log = logging.getLogger("edge_agent.worker")
 
 SESSION_MODES = ("shared", "per_agent")
 COALESCE_S = 0.002
+
+
+class Listener:
+    """One hosted agent's interest in a key expression (:meth:`Worker.subscribe`); ``undeclare()`` ends it."""
+
+    __slots__ = ("worker", "entry", "handler")
+
+    def __init__(self, worker: Worker, entry: _Fanout, handler: Callable) -> None:
+        self.worker, self.entry, self.handler = worker, entry, handler
+
+    def undeclare(self) -> None:
+        self.worker._unlisten(self)
+
+
+class _Fanout:
+    """The Zenoh subscriber of one (session, key) and the handlers of the agents listening to it.
+
+    ``handlers`` is a tuple replaced whole (copy on write), so the scheduler thread iterates it
+    without a lock while agents are added from another thread."""
+
+    __slots__ = ("key", "decode", "handlers", "sub", "worker")
+
+    def __init__(self, worker: Worker, key: str, decode: Callable | None) -> None:
+        self.worker, self.key, self.decode = worker, key, decode
+        self.handlers: tuple = ()
+        self.sub = None
+
+    def dispatch(self, raw: bytes, t_arr: float) -> None:
+        msg: Any = raw
+        if self.decode is not None:
+            try:
+                msg = self.decode(raw)
+            except Drop as e:   # each listener counts the invalid frame under its own drop_<reason>
+                msg = e
+        for h in self.handlers:
+            try:
+                h(msg, t_arr)
+            except Exception:   # one agent's failure must not starve the others of the frame
+                self.worker._failed(h)
+
+
+class _Fetch:
+    """One ``get`` in flight on a session and the agents waiting for its replies."""
+
+    __slots__ = ("waiters", "replies")
+
+    def __init__(self) -> None:
+        self.waiters: list[Callable] = []
+        self.replies: list[tuple[bytes, float]] = []
 
 
 def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s: float = 0.2,
@@ -98,6 +158,11 @@ class Worker:
         self._alive_subs: dict[str, Any] = {}                 # fleet -> its alive/* subscriber
         self._alive_watch: dict[tuple[str, str], set] = {}    # (fleet, neighbour) -> hosted agents watching
         self._alive_state: dict[tuple[str, str], bool] = {}   # (fleet, neighbour) -> last liveliness seen
+        self._fan_lock = threading.Lock()
+        self._fanouts: dict[tuple[int, str], _Fanout] = {}
+        self._fetches: dict[tuple[int, str], _Fetch] = {}
+        self._auth_caches: dict[tuple, Any] = {}
+        self.zenoh_subscribers = 0   # declared through subscribe() and still live
         self._law_pending: list[tuple[Any, list[float]]] = []
         self._law_cache: dict = {}
         self.law_calls = 0
@@ -136,6 +201,118 @@ class Worker:
             done.wait(5.0)
         else:
             a.close()
+
+    # ------------------------------------------------------------------ subscriptions (one per key)
+    def subscribe(self, session, key: str, handler: Callable, decode: Callable | None = None,
+                  shed: bool = False) -> Listener:
+        """Call ``handler(msg, t_arrival)`` on the scheduler thread for every sample on ``key``.
+
+        ``msg`` is the payload bytes, or ``decode(bytes)`` (run once per sample for all listeners;
+        a :class:`edge_agent.wire.Drop` it raises is passed as ``msg``). ``shed``: drop samples in
+        the Zenoh callback while the scheduler's backlog exceeds :attr:`max_backlog` (counted in
+        :attr:`overload`). The first listener of (session, key) declares the Zenoh subscriber, the
+        last one to leave undeclares it."""
+        import zenoh
+
+        with self._fan_lock:
+            fk = (id(session), key)
+            e = self._fanouts.get(fk)
+            if e is None:
+                e = self._fanouts[fk] = _Fanout(self, key, decode)
+                post, mono, dq, dispatch = self.post, time.monotonic, self._dq, e.dispatch
+                limit = self.max_backlog
+
+                if shed:
+                    def cb(sample):
+                        if len(dq) > limit:   # overloaded: shed here rather than grow without bound
+                            self.overload += 1
+                            return
+                        post(dispatch, sample.payload.to_bytes(), mono())
+                else:
+                    def cb(sample):
+                        post(dispatch, sample.payload.to_bytes(), mono())
+                e.sub = session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
+                self.zenoh_subscribers += 1
+            e.handlers = e.handlers + (handler,)
+            return Listener(self, e, handler)
+
+    def _unlisten(self, li: Listener) -> None:
+        e = li.entry
+        with self._fan_lock:
+            hs = list(e.handlers)
+            if li.handler not in hs:
+                return
+            hs.remove(li.handler)
+            e.handlers = tuple(hs)
+            if hs or e.sub is None:
+                return
+            for fk, v in list(self._fanouts.items()):
+                if v is e:
+                    del self._fanouts[fk]
+            sub, e.sub = e.sub, None
+            self.zenoh_subscribers -= 1
+        try:
+            sub.undeclare()
+        except Exception:   # the session may already be closed
+            pass
+
+    def fetch(self, session, key: str, handler: Callable, timeout: float = 5.0) -> None:
+        """``get(key)`` and call ``handler(payload, t_arrival)`` per OK reply, on the scheduler thread.
+
+        Agents asking for the same key while a ``get`` is in flight share it (replies that
+        already arrived are handed to a late asker at once)."""
+        import zenoh
+
+        fk = (id(session), key)
+        with self._fan_lock:
+            q = self._fetches.get(fk)
+            issue = q is None
+            if issue:
+                q = self._fetches[fk] = _Fetch()
+            q.waiters.append(handler)
+            early = list(q.replies)
+        for raw, t in early:
+            self.post(handler, raw, t)
+        if not issue:
+            return
+        post, mono, lock = self.post, time.monotonic, self._fan_lock
+
+        def deliver(raw: bytes, t: float) -> None:
+            with lock:
+                q.replies.append((raw, t))
+                ws = tuple(q.waiters)
+            for h in ws:
+                try:
+                    h(raw, t)
+                except Exception:
+                    self._failed(h)
+
+        def on_reply(reply):
+            ok = reply.ok
+            if ok is not None:
+                post(deliver, ok.payload.to_bytes(), mono())
+
+        def finished() -> None:
+            with lock:
+                if self._fetches.get(fk) is q:
+                    del self._fetches[fk]
+
+        try:
+            session.get(key, zenoh.handlers.Callback(on_reply, drop=lambda: post(finished), indirect=False),
+                        timeout=timeout)
+        except Exception:
+            finished()
+            raise
+
+    def auth_cache(self, profile: tuple):
+        """The :class:`edge_agent.auth.AuthCache` shared by this worker's verifiers of ``profile``."""
+        from .auth import AuthCache
+
+        with self._fan_lock:
+            c = self._auth_caches.get(profile)
+            if c is None:
+                c = self._auth_caches[profile] = AuthCache(profile)
+            return c
 
     # ------------------------------------------------------------------ shared-session liveliness
     def watch_alive(self, agent, fleet: str, n: str) -> None:
@@ -275,6 +452,12 @@ class Worker:
             a.closed = True   # closing the sessions below undeclares their entities at once
         sessions, self._sessions, self._shared = list(self._sessions), [], None
         self._alive_subs.clear()   # undeclared with the shared session
+        with self._fan_lock:
+            for e in self._fanouts.values():
+                e.sub = None            # undeclared with their sessions below
+            self._fanouts.clear()
+            self._fetches.clear()
+            self.zenoh_subscribers = 0
 
         def close(s):
             try:

@@ -107,6 +107,33 @@ def test_time_window(key):
     assert v.counters == {**{r: 0 for r in auth.REASONS}, "accepted": 1, "expired": 1, "future": 1}
 
 
+def test_shared_auth_cache_keeps_time_and_replay_per_verifier(key):
+    """Verifiers sharing an AuthCache authenticate an envelope once; each still judges expiry and
+    replays itself, altered bytes are checked in full, and a cache of another keyring is refused."""
+    s = CommandSigner(key, key.kid, "fleetA")
+    v1, v2 = verifier_for(key), verifier_for(key)
+    cache = auth.AuthCache(v1.profile)
+    v1.use_cache(cache)
+    v2.use_cache(cache)
+    raw = s.sign(body(), ttl=10.0, now=NOW)
+    assert v1.verify(raw, NOW)["body"] == body()
+    assert v2.verify(raw, NOW)["body"] == body()
+    assert (cache.misses, cache.hits) == (1, 1)
+    assert reason(v1, raw) == "replayed" and reason(v2, raw) == "replayed"
+    v3 = verifier_for(key, cache=cache)
+    assert reason(v3, raw, now=NOW + 10.5) == "expired"        # a cached envelope, its own clock
+    tampered = bytearray(raw)
+    tampered[-1] ^= 1
+    assert reason(v3, bytes(tampered)) == "bad_signature"       # different bytes: full check
+    assert reason(v3, bytes(tampered)) == "bad_signature"       # cached rejection, same reason
+    assert v3.counters["bad_signature"] == 2
+    other = CommandVerifier(auth.generate_key("hmac-sha256"), "fleetA")
+    with pytest.raises(ValueError, match="another keyring"):
+        other.use_cache(cache)
+    with pytest.raises(ValueError, match="another keyring"):
+        CommandVerifier(v1.keyring, "fleetB", cache=cache)
+
+
 def test_signature_and_key_failures(key):
     s = CommandSigner(key, key.kid, "fleetA")
     v = verifier_for(key)

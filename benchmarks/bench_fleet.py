@@ -63,12 +63,14 @@ def scenario(n: int, hosting: str, duration: float | None) -> dict:
     }
 
 
-def measure(n: int, hosting: str, duration: float | None) -> dict:
+def measure(n: int, hosting: str, duration: float | None, keep: Path | None = None) -> dict:
     raw = scenario(n, hosting, duration)
     sc = parse_fleet_scenario(raw)
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
-        ok, out = run_fleet(sc, Path(d) / "run", progress=False)
+        # with --keep the run folder (history, report, logs) stays for inspection
+        ok, out = run_fleet(sc, (keep / raw["name"]) if keep else Path(d) / "run", progress=False,
+                            overwrite=keep is not None)
         wall = time.perf_counter() - t
         info = json.loads((out / "run.json").read_text())
         verdicts = {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
@@ -106,6 +108,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(RESULTS / "fleet.json"))
     ap.add_argument("--merge", action="store_true",
                     help="keep the rows of --out for (n, hosting) pairs not in this plan")
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="keep each run folder as DIR/bench_<hosting>_<n> (history, report, plots, logs)")
     args = ap.parse_args()
     plan = [(int(n), h) for n, h in (item.split(":") for item in args.plan.split(","))]
     keep = []
@@ -115,7 +119,7 @@ def main() -> None:
     rows = []
     for n, hosting in plan:
         try:
-            row = measure(n, hosting, args.duration)
+            row = measure(n, hosting, args.duration, args.keep)
         except Exception as e:
             row = {"n": n, "hosting": hosting, "error": repr(e), "trace": traceback.format_exc(limit=3)}
         rows.append(row)

@@ -35,12 +35,17 @@ RESULTS = Path(__file__).parent / "results"
 SCENARIOS = Path(__file__).parent.parent / "tclfleet" / "scenarios"
 
 
+def scale_scenario(hosting: str) -> str:
+    """The shipped scale scenario a hosting starts from (sessions and shared share one)."""
+    return f"fleet_scale_{'processes' if hosting == 'processes' else 'shared'}.toml"
+
+
 def scenario(n: int, hosting: str, duration: float | None) -> dict:
     """Fleets of 1,000 and more run the shipped scale scenarios (``fleet_scale_processes.toml``,
     ``fleet_scale_shared.toml``: slower gossip and telemetry, long leases, lean Zenoh runtimes) with
     ``n`` and ``hosting`` replaced; smaller fleets a quicker profile."""
     if n >= 1000:
-        raw = read_toml(SCENARIOS / f"fleet_scale_{'processes' if hosting == 'processes' else 'shared'}.toml")
+        raw = read_toml(SCENARIOS / scale_scenario(hosting))
         raw["name"] = f"bench_{hosting}_{n}"
         raw["fleet"].update(n=n, hosting=hosting)
         if hosting != "processes":
@@ -83,8 +88,8 @@ def measure(n: int, hosting: str, duration: float | None, keep: Path | None = No
     live_s = sc.duration_s + info["spawn_s"]
     others = {r: round(v.get("cpu_s", 0.0) - info.get("resources_at_up", {}).get(r, {}).get("cpu_s", 0.0), 2)
               for r, v in info["resources"].items() if r != "worker"}
-    return {"n": n, "hosting": hosting, "scenario": raw["name"] if n < 1000 else
-            f"fleet_scale_{'processes' if hosting == 'processes' else 'shared'}.toml (n, hosting replaced)",
+    return {"n": n, "hosting": hosting,
+            "scenario": raw["name"] if n < 1000 else f"{scale_scenario(hosting)} (n, hosting replaced)",
             "worker_processes": w.get("processes", 0), "passed": ok, "spawn_s": info["spawn_s"],
             "pss_MiB_per_agent": w.get("pss_MiB", 0.0) / agents,
             "private_MiB_per_agent": w.get("private_MiB", 0.0) / agents, "pss_MiB_total": w.get("pss_MiB", 0.0),
@@ -112,9 +117,9 @@ def main() -> None:
                     help="keep each run folder as DIR/bench_<hosting>_<n> (history, report, plots, logs)")
     args = ap.parse_args()
     plan = [(int(n), h) for n, h in (item.split(":") for item in args.plan.split(","))]
-    keep = []
+    kept_rows = []
     if args.merge and Path(args.out).exists():
-        keep = [r for r in json.loads(Path(args.out).read_text()).get("rows", [])
+        kept_rows = [r for r in json.loads(Path(args.out).read_text()).get("rows", [])
                 if (r.get("n"), r.get("hosting")) not in plan]
     rows = []
     for n, hosting in plan:
@@ -125,7 +130,7 @@ def main() -> None:
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "trace"}),
               flush=True)
-        allrows = sorted(keep + rows, key=lambda r: (r.get("n", 0), r.get("hosting", "")))
+        allrows = sorted(kept_rows + rows, key=lambda r: (r.get("n", 0), r.get("hosting", "")))
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({
             "benchmark": "fleet", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),

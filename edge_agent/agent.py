@@ -124,9 +124,7 @@ class Agent:
         self.worker.post(self._schedule_timers)
 
     def _subscribe_neighbour(self, n: str) -> None:
-        s, f = self.session, self.fleet
-        post = self.worker.post
-        w = self.worker
+        s, f, w = self.session, self.fleet, self.worker
         # decoded once per frame for every hosted agent listening to n; shed while overloaded
         self._subs[n] = [w.subscribe(s, keys.gossip(f, n), partial(self._rx_gossip, n),
                                      decode=wire.decode_gossip, shed=True)]
@@ -136,6 +134,8 @@ class Agent:
             # (10,000 agents × 4 neighbours) took it minutes at start-up
             w.watch_alive(self, f, n)
             return
+
+        post = w.post
 
         def on_alive(sample, n=n):
             post(self._on_alive, n, sample.kind == zenoh.SampleKind.PUT)
@@ -235,8 +235,6 @@ class Agent:
     def _rx_gossip(self, n: str, msg, t_arr: float) -> None:
         """A gossip frame from neighbour ``n``: decoded by the worker, or the wire.Drop it raised."""
         self.counters["rx_gossip"] += 1
-        if self.closed:
-            return
         if isinstance(msg, wire.Drop):
             self._drop(msg.reason)
             return

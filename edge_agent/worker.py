@@ -60,10 +60,10 @@ class _Fanout:
     ``handlers`` is a tuple replaced whole (copy on write), so the scheduler thread iterates it
     without a lock while agents are added from another thread."""
 
-    __slots__ = ("key", "decode", "handlers", "sub", "worker")
+    __slots__ = ("fk", "decode", "handlers", "sub", "worker")
 
-    def __init__(self, worker: Worker, key: str, decode: Callable | None) -> None:
-        self.worker, self.key, self.decode = worker, key, decode
+    def __init__(self, worker: Worker, fk: tuple[int, str], decode: Callable | None) -> None:
+        self.worker, self.fk, self.decode = worker, fk, decode
         self.handlers: tuple = ()
         self.sub = None
 
@@ -154,11 +154,10 @@ class Worker:
         # Ratio consensus loses nothing by it: the next frame carries the running sums.
         self.max_backlog = 200_000
         self.overload = 0
-        self._alive_lock = threading.Lock()
         self._alive_subs: dict[str, Any] = {}                 # fleet -> its alive/* subscriber
         self._alive_watch: dict[tuple[str, str], set] = {}    # (fleet, neighbour) -> hosted agents watching
         self._alive_state: dict[tuple[str, str], bool] = {}   # (fleet, neighbour) -> last liveliness seen
-        self._fan_lock = threading.Lock()
+        self._fan_lock = threading.Lock()   # guards the shared-subscription tables below
         self._fanouts: dict[tuple[int, str], _Fanout] = {}
         self._fetches: dict[tuple[int, str], _Fetch] = {}
         self._auth_caches: dict[tuple, Any] = {}
@@ -218,7 +217,7 @@ class Worker:
             fk = (id(session), key)
             e = self._fanouts.get(fk)
             if e is None:
-                e = self._fanouts[fk] = _Fanout(self, key, decode)
+                e = self._fanouts[fk] = _Fanout(self, fk, decode)
                 post, mono, dq, dispatch = self.post, time.monotonic, self._dq, e.dispatch
                 limit = self.max_backlog
 
@@ -246,9 +245,8 @@ class Worker:
             e.handlers = tuple(hs)
             if hs or e.sub is None:
                 return
-            for fk, v in list(self._fanouts.items()):
-                if v is e:
-                    del self._fanouts[fk]
+            if self._fanouts.get(e.fk) is e:
+                del self._fanouts[e.fk]
             sub, e.sub = e.sub, None
             self.zenoh_subscribers -= 1
         try:
@@ -321,7 +319,7 @@ class Worker:
         The first call per fleet declares one ``alive/*`` liveliness subscriber (with history) on
         the shared session; tokens are fanned out to the hosted agents that watch them, on the
         scheduler thread. A token already seen present is delivered at once, as history would."""
-        with self._alive_lock:
+        with self._fan_lock:
             if fleet not in self._alive_subs:
                 import zenoh
 

@@ -57,8 +57,17 @@ def test_ratio_exact_and_laplace_biased_under_loss_and_latency(router, worker_fa
     cfgs, f2, _ = fleet_configs(N, algorithm="laplace", faults=FAULTS, prefix="l", fleet="acc2")
     assert np.array_equal(f, f2)
     agents = [w.add_agent(c) for c in cfgs]
-    assert wait_for(lambda: _spread(agents) < 1e-6, timeout=60.0, poll=0.25), _spread(agents)
+    # Under loss the fleet's mean value random-walks away from the true mean. The walk's end point
+    # can land near zero by chance (CI once saw 7e-6 against a usual 5e-4 to 2e-3), so the test
+    # judges the largest drift seen while the fleet agrees, not only where it ended up.
+    drift = [0.0]
+
+    def agreed() -> bool:
+        drift[0] = max(drift[0], abs(np.mean([a.estimate for a in agents]) - truth) / truth)
+        return _spread(agents) < 1e-6
+    assert wait_for(agreed, timeout=60.0, poll=0.25), _spread(agents)
     bias = abs(np.mean([a.estimate for a in agents]) - truth) / truth
-    print(f"ratio worst error {err_ratio:.2e}; laplace agreed (spread {_spread(agents):.1e}) with bias {bias:.2e}")
-    assert bias > 1e-5, f"Laplacian averaging under loss should be biased; got {bias:.2e}"
-    assert bias > 100 * err_ratio
+    print(f"ratio worst error {err_ratio:.2e}; laplace agreed (spread {_spread(agents):.1e}) with bias {bias:.2e}, "
+          f"largest drift of the mean {drift[0]:.2e}")
+    assert drift[0] > 1e-5, f"Laplacian averaging under loss should not conserve the mean; drift {drift[0]:.2e}"
+    assert drift[0] > 100 * err_ratio

@@ -16,6 +16,7 @@ from .switching import (
                         slot_phase,
                         wrap_angle,
 )
+from .regulation import allocate, arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
 from .thermal import deadband, natural_cycle, rc_from_cycle, step_decay, temperature_step, time_constant
 from .tick import (
                         LawConfig,
@@ -26,6 +27,8 @@ from .tick import (
                         hysteresis_tick,
                         hysteresis_tick_events,
                         kuramoto_tick,
+                        regulation_state,
+                        set_duty,
 )
 
 __all__ = [
@@ -35,5 +38,6 @@ __all__ = [
     "phase_switch", "slot_phase", "wrap_angle",
     "deadband", "natural_cycle", "rc_from_cycle", "step_decay", "temperature_step", "time_constant",
     "LawConfig", "TCLParams", "TCLState", "da_tick", "da_tick_events", "hysteresis_tick",
-    "hysteresis_tick_events", "kuramoto_tick",
+    "hysteresis_tick_events", "kuramoto_tick", "regulation_state", "set_duty",
+    "allocate", "arc_offset_step", "base_orbit", "duty_limits", "flexibility", "orbit_deviation",
 ]

@@ -22,13 +22,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .comfort import GUARD_FREE, apply_guard, guard_update
+from .regulation import ARC_EDGES, arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
 from .switching import TWO_PI, duty_bias, kuramoto_rate, locked_phase_rate, phase_switch, slot_phase
-from .thermal import deadband, equilibrium_temperature, step_decay
+from .thermal import deadband, equilibrium_temperature, step_decay, time_constant
 
 PHASE_MODES = ("locked", "absolute")
+HELD_LONG = 1 << 40   # "held since forever", in samples (the state before the first switch)
 
 
 @dataclass
@@ -84,6 +86,17 @@ class LawConfig:
         Comfort guard on/off.
     guard_margin : float
         °C beyond the deadband before the guard acts.
+    min_on, min_off : float
+        Compressor protection, s: the switch never leaves a state it has held for less
+        (0: off). Enforced on whatever asks for a switch — law, guard or command.
+    arc_edges : str
+        How a duty change moves the ON arc: ``"retreat"`` or ``"centred"``
+        (:mod:`edge_agent.law.regulation`).
+    reg_hold : float
+        Holding time a TCL promises its flexibility for, s.
+    reg_reserve : float
+        Part of the guard margin regulation never uses, °C (the envelope is the deadband ±
+        ``guard_margin − reg_reserve``).
     """
 
     dt: float = 1.0
@@ -93,10 +106,23 @@ class LawConfig:
     max_rate_dev: float = 0.2
     guard: bool = True
     guard_margin: float = 0.5
+    min_on: float = 0.0
+    min_off: float = 0.0
+    arc_edges: str = "retreat"
+    reg_hold: float = 600.0
+    reg_reserve: float = 0.1
 
     @property
     def h(self) -> float:
         return self.dt * self.samples_per_tick
+
+    @property
+    def lockout(self) -> bool:
+        return self.min_on > 0 or self.min_off > 0
+
+    def lockout_samples(self) -> tuple[int, int]:
+        """``(min_on, min_off)`` in whole samples (integers keep every host's count exact)."""
+        return int(np.ceil(self.min_on / self.dt - 1e-9)), int(np.ceil(self.min_off / self.dt - 1e-9))
 
     def validate(self) -> None:
         if not (self.dt > 0 and np.isfinite(self.dt)):
@@ -111,12 +137,25 @@ class LawConfig:
             raise ValueError(f"max_rate_dev must lie in [0, 1), got {self.max_rate_dev}")
         if not self.guard_margin >= 0:
             raise ValueError(f"guard_margin must be >= 0, got {self.guard_margin}")
+        for name in ("min_on", "min_off"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number of seconds >= 0, got {v}")
+        if self.arc_edges not in ARC_EDGES:
+            raise ValueError(f"arc_edges must be one of {ARC_EDGES}, got {self.arc_edges!r}")
+        if not self.reg_hold > 0:
+            raise ValueError(f"reg_hold must be > 0 s, got {self.reg_hold}")
+        if not (0 <= self.reg_reserve <= self.guard_margin):
+            raise ValueError(f"reg_reserve must lie in [0, guard_margin], got {self.reg_reserve}")
 
 
 @dataclass
 class TCLState:
     """Dynamic state of N TCLs: temperature ``T`` (°C), switch ``s``, phase ``theta`` (rad,
-    in [0, 2π)), consensus frequency ``f`` (Hz), guard state and override counts."""
+    in [0, 2π)), consensus frequency ``f`` (Hz), guard state and override counts; for regulation
+    the commanded duty ``duty`` (``None``: each TCL's own d), the ON-arc centre offset ``arc``
+    (rad), the samples the switch has held its state ``held`` and the lock-out count
+    ``lockouts`` (control ticks in which the compressor protection held back a switch)."""
 
     T: NDArray[np.float64]
     s: NDArray[np.int8]
@@ -124,6 +163,10 @@ class TCLState:
     f: NDArray[np.float64]
     guard: NDArray[np.int8] = field(default=None)  # type: ignore[assignment]
     overrides: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
+    duty: NDArray[np.float64] | None = None
+    arc: NDArray[np.float64] = field(default=None)  # type: ignore[assignment]
+    held: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
+    lockouts: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         n = np.asarray(self.T).size
@@ -135,10 +178,59 @@ class TCLState:
             self.guard = np.zeros(n, dtype=np.int8)
         if self.overrides is None:
             self.overrides = np.zeros(n, dtype=np.int64)
+        if self.duty is not None:
+            self.duty = np.array(self.duty, dtype=float).reshape(n)
+        self.arc = np.zeros(n) if self.arc is None else np.array(self.arc, dtype=float).reshape(n)
+        self.held = np.full(n, HELD_LONG, dtype=np.int64) if self.held is None else \
+            np.array(self.held, dtype=np.int64).reshape(n)
+        self.lockouts = np.zeros(n, dtype=np.int64) if self.lockouts is None else \
+            np.array(self.lockouts, dtype=np.int64).reshape(n)
 
     def copy(self) -> TCLState:
         return TCLState(self.T.copy(), self.s.copy(), self.theta.copy(), self.f.copy(),
-                        self.guard.copy(), self.overrides.copy())
+                        self.guard.copy(), self.overrides.copy(), None if self.duty is None else self.duty.copy(),
+                        self.arc.copy(), self.held.copy(), self.lockouts.copy())
+
+
+def _duty_and_phase(p: TCLParams, st: TCLState) -> tuple[NDArray, NDArray, NDArray]:
+    """``(duty, s0, θ − arc offset)`` in force this tick (the paper's own d and θ when unregulated)."""
+    if st.duty is None:
+        return p.d, p.s0, st.theta
+    th = st.theta - st.arc
+    return st.duty, duty_bias(st.duty), np.where(th < 0.0, th + TWO_PI, th)
+
+
+def set_duty(p: TCLParams, st: TCLState, dd: ArrayLike | None, cfg: LawConfig) -> None:
+    """Command the duty channel of eq. (11): ``d' = clip(d + Δd, d_min, d_max)`` (``None``: own d).
+
+    ``d_min, d_max`` keep every ON and OFF run longer than the lock-out at the consensus
+    frequency; the arc moves per ``cfg.arc_edges``. Called at a tick boundary, before the tick.
+    """
+    if dd is None:
+        target = p.d
+    else:
+        lo, hi = duty_limits(st.f * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
+        target = np.clip(p.d + np.asarray(dd, dtype=float), np.maximum(lo, 1e-3), np.minimum(hi, 1.0 - 1e-3))
+    old = p.d if st.duty is None else st.duty
+    if dd is None and st.duty is None:
+        return
+    st.arc = arc_offset_step(st.arc, old, target, cfg.arc_edges)
+    st.duty = np.array(target, dtype=float)
+
+
+def regulation_state(p: TCLParams, st: TCLState, cfg: LawConfig) -> tuple[NDArray, NDArray, NDArray]:
+    """Each TCL's flexibility ``(up, down)`` in duty and its state of charge ``x`` (°C), now.
+
+    The base orbit is the TCL's own duty at its consensus frequency; the envelope is the deadband
+    ± (guard margin − reserve); duties stay inside the lock-out limits (eq. (1), (11);
+    :mod:`edge_agent.law.regulation`)."""
+    T_hi, T_lo = base_orbit(p.d, st.f, p.P, p.R, p.C, p.Ta)
+    x = orbit_deviation(st.T, st.s, np.minimum(st.held, 1 << 30) * cfg.dt, T_hi, T_lo, p.P, p.R, p.C, p.Ta)
+    use = cfg.guard_margin - cfg.reg_reserve
+    lo, hi = duty_limits(st.f * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
+    up, down = flexibility(p.d, x, T_hi, T_lo, p.P, p.R, time_constant(p.R, p.C), p.Tmax + use, p.Tmin - use,
+                           cfg.reg_hold, lo, hi)
+    return up, down, x
 
 
 def _tick_start(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float,
@@ -165,7 +257,8 @@ def da_tick(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg:
     ----------
     p, st : TCLParams, TCLState
         Parameters and state (``st`` is updated in place; ``st.f`` is the consensus frequency
-        for this tick, set by the caller from eq. (10) or the gossip layer).
+        for this tick, set by the caller from eq. (10) or the gossip layer; ``st.duty`` the duty
+        channel, see :func:`set_duty`).
     t : float
         Fleet clock at the start of the tick, s.
     k : array_like of int
@@ -177,27 +270,47 @@ def da_tick(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg:
     Returns
     -------
     numpy.ndarray of int8, shape ``(m, N)``
-        Switch state at each sample of the tick.
+        Switch state at each sample of the tick. The compressor protection (``cfg.min_on``,
+        ``cfg.min_off``) holds the switch in a state younger than its minimum, whatever the law
+        or the guard ask; each tick in which it did so counts one in ``st.lockouts``.
     """
     if decay is None:
         decay = step_decay(cfg.dt, p.R, p.C)
     inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
+    duty, s0, th = _duty_and_phase(p, st)
     m = cfg.samples_per_tick
     out = np.empty((m, p.n), dtype=np.int8)
     T = st.T
+    cur, held = st.s, st.held
+    if cfg.lockout:
+        on_min, off_min = cfg.lockout_samples()
+        need = np.where(cur == 1, on_min, off_min)
+        blocked = np.zeros(p.n, dtype=bool)
     for j in range(m):
-        s = apply_guard(phase_switch(st.theta + j * inc, p.s0), st.guard)
+        s = apply_guard(phase_switch(th + j * inc, s0), st.guard)
+        if cfg.lockout:
+            stop = (s != cur) & (held < need)
+            blocked |= stop
+            s = np.where(stop, cur, s).astype(np.int8)
+        switched = s != cur
+        held = np.where(switched, 1, held + 1)
+        if cfg.lockout:
+            need = np.where(switched, np.where(s == 1, on_min, off_min), need)
+        cur = s
         out[j] = s
         Teq = np.where(s == 1, p.Teq_on, p.Ta)
         T = Teq + (T - Teq) * decay
     st.T = T
     st.s = out[-1].copy()
+    st.held = held
+    if cfg.lockout:
+        st.lockouts += blocked
     st.theta = _advance_phase(st.theta, m * inc)
     return out
 
 
 def _on_arc_coordinate(theta: NDArray, d: NDArray) -> NDArray:
-    """Phase measured from the start of the ON arc ``π/2 − π d``, in [0, 2π).
+    """Phase measured from the start of the ON arc ``π/2 − π d``, in [0, 2π) (``theta`` in [0, 2π)).
 
     ``theta`` is in [0, 2π) and the arc start in (−π/2, π/2), so one conditional shift replaces
     a (much slower) floating-point modulo.
@@ -229,7 +342,9 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
     Within a tick the phase is linear, so each TCL's next switching sample is found in closed
     form (then confirmed by evaluating eq. (11) at that sample and the one before, which makes
     the result equal to the reference's sample-by-sample evaluation, rounding included).
-    Requires at most one switch per TCL per tick: ``h (1 + ρ) f < min(d, 1 − d)``.
+    Requires at most one switch of the law per TCL per tick: ``h (1 + ρ) f < min(d', 1 − d')``,
+    and a lock-out that is either off or at least one tick long (then the switch itself happens
+    at most once per tick, at the later of the law's sample and the end of the lock-out).
 
     Parameters
     ----------
@@ -244,15 +359,16 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
         Aggregate power at each sample of the tick, kW (eq. (2) with η = 1).
     """
     inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
+    duty, s0, th = _duty_and_phase(p, st)
     m = cfg.samples_per_tick
     guarded = bool(st.guard.any())
-    s_law = phase_switch(st.theta, p.s0)
+    s_law = phase_switch(th, s0)
     s_first = apply_guard(s_law, st.guard) if guarded else s_law
-    phi = _on_arc_coordinate(st.theta, p.d)
+    phi = _on_arc_coordinate(th, duty)
     on = s_first == 1
     # samples until the phase leaves the ON arc / reaches its start again
     with np.errstate(divide="ignore", invalid="ignore"):
-        dist = np.where(on, p.arc - phi, TWO_PI - phi)
+        dist = np.where(on, TWO_PI * duty - phi, TWO_PI - phi)
         x = dist / inc
         jstar = np.where(on, np.floor(x) + 1, np.ceil(x))
     np.clip(jstar, 1, m + 1, out=jstar)
@@ -263,11 +379,13 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
     if cand.size:
         # confirm against the exact sample-wise definition (at most one sample off from rounding)
         jc = jstar[cand]
-        th, inc_c, s0c, sf = st.theta[cand], inc[cand], p.s0[cand], s_first[cand]
-        before = phase_switch(th + (jc - 1) * inc_c, s0c)
-        at = phase_switch(th + jc * inc_c, s0c)
+        th_c, inc_c, s0c, sf = th[cand], inc[cand], s0[cand], s_first[cand]
+        before = phase_switch(th_c + (jc - 1) * inc_c, s0c)
+        at = phase_switch(th_c + jc * inc_c, s0c)
         jc = np.where(before != sf, jc - 1, np.where(at == sf, jc + 1, jc))
         jstar[cand] = jc
+    if cfg.lockout:
+        return _locked_out_events(p, st, cfg, s_first, jstar, inc, log_decay, decay_m)
     change = np.nonzero((jstar >= 1) & (jstar < m))[0]
     power = np.full(m, float(p.P @ s_first))
     s_last = s_first.copy()
@@ -282,8 +400,45 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
     if change.size:
         T[change] = _two_segment_temperature(st.T[change], s_first[change], s_last[change],
                                              jstar[change], m, _Sub(p, change), log_decay[change])
+    held = np.where(s_first != st.s, m, st.held + m)
+    held[change] = m - jstar[change]
     st.T = T
     st.s = s_last
+    st.held = held
+    st.theta = _advance_phase(st.theta, m * inc)
+    return power
+
+
+def _locked_out_events(p: TCLParams, st: TCLState, cfg: LawConfig, law0: NDArray, jstar: NDArray, inc: NDArray,
+                       log_decay: NDArray, decay_m: NDArray) -> NDArray[np.float64]:
+    """The event tick's switch under a lock-out of at least one tick: one switch at most.
+
+    The law asks for a switch at sample 0 (its state differs from the switch's) or at ``jstar``;
+    the lock-out allows one from sample ``j_free = need − held`` on. Asked at 0: it happens at
+    ``j_free`` unless the law has turned back by then (``jstar ≤ j_free``); asked at ``jstar``: at
+    ``max(jstar, j_free)``. Either way the tick counts a lock-out when the wish had to wait."""
+    m = cfg.samples_per_tick
+    on_min, off_min = cfg.lockout_samples()
+    prev = st.s
+    need = np.where(prev == 1, on_min, off_min)
+    j_free = np.maximum(need - st.held, 0)
+    asked_now = law0 != prev
+    jsw = np.where(asked_now, np.where(j_free < jstar, j_free, m + 1), np.maximum(jstar, j_free))
+    sw = np.nonzero(jsw < m)[0]
+    # a wish waited, or (switched at once) the law turned back within the tick and must wait
+    blocked = np.where(asked_now, (j_free > 0) | (jstar < m), (jstar < m) & (j_free > jstar))
+    st.lockouts += blocked
+    s_last = prev.copy()
+    power = np.full(m, float(p.P @ prev))
+    Teq = np.where(prev == 1, p.Teq_on, p.Ta)
+    T = Teq + (st.T - Teq) * decay_m
+    held = st.held + m
+    if sw.size:
+        s_last[sw] = 1 - prev[sw]
+        power += np.cumsum(np.bincount(jsw[sw], weights=p.P[sw] * (s_last[sw] - prev[sw]), minlength=m)[:m])
+        T[sw] = _two_segment_temperature(st.T[sw], prev[sw], s_last[sw], jsw[sw], m, _Sub(p, sw), log_decay[sw])
+        held[sw] = m - jsw[sw]
+    st.T, st.s, st.held = T, s_last, held
     st.theta = _advance_phase(st.theta, m * inc)
     return power
 

@@ -9,6 +9,8 @@ sample ``dt``; temperatures, phases and frequencies of a sample of TCLs at ``out
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -59,6 +61,8 @@ class SimResult:
     comfort: dict[str, float]
     overrides: int
     slots: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # phase slot k_i per TCL
+    lockouts: int = 0             # control ticks in which the compressor protection held a switch
+    law: LawConfig | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
@@ -83,12 +87,49 @@ def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
     return TCLParams(P=P, R=R, C=C, Ta=Ta, Ts=Ts, delta=delta, d=d, f_nat=f)
 
 
-def law_config(sc: Scenario) -> LawConfig:
+LOCKOUT_DEFAULT_S = 60.0    # compressor protection of a real air conditioner
+LOCKOUT_FRACTION = 0.5      # ... but never more than half the fleet's shortest natural run
+
+
+def lockout_seconds(value: float | str, p: TCLParams, dt: float) -> float:
+    """The lock-out a scenario asks for; ``"auto"``: 60 s, or half the shortest natural ON or OFF
+    run of the fleet if that is shorter (so LED "TCLs" cycling at 1 Hz get ~0.25 s), in whole ``dt``."""
+    if value != "auto":
+        return float(value)
+    shortest = float(np.min(np.minimum(p.d, 1 - p.d) / p.f_nat))
+    return max(math.floor(min(LOCKOUT_DEFAULT_S, LOCKOUT_FRACTION * shortest) / dt + 1e-9) * dt, 0.0)
+
+
+def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
+    reg = sc.regulation
+    lock = {} if p is None or sc.law != "da" else {
+        "min_on": lockout_seconds(sc.min_on, p, sc.dt), "min_off": lockout_seconds(sc.min_off, p, sc.dt)}
+    extra = {} if reg is None else {"reg_hold": reg.hold_s, "reg_reserve": reg.reserve}
     cfg = LawConfig(dt=sc.dt, samples_per_tick=sc.samples_per_tick, phase_mode=sc.phase_mode,
                     lock_gain=sc.lock_gain, max_rate_dev=sc.max_rate_dev, guard=sc.guard,
-                    guard_margin=sc.guard_margin)
+                    guard_margin=sc.guard_margin, arc_edges=sc.arc_edges, **lock, **extra)
     cfg.validate()
     return cfg
+
+
+def balanced_slots(d: np.ndarray) -> np.ndarray:
+    """Phase slots that pair duties around the mean: the k-th shortest ON arc next to the k-th longest.
+
+    With slots in duty order every arc end drifts by its own (d_i − d̄)/2 and the ON count swings
+    with the spread; neighbours whose deviations cancel keep the starts and ends evenly spread
+    (measured: ripple ~2× lower on Case 1). Pairs are laid out from the most to the least
+    unequal so that a deviation changes slowly along the ring. Returns ``k`` per TCL.
+    """
+    order = np.argsort(d, kind="stable")
+    n = d.size
+    lo, hi = order[: n // 2], order[::-1][: n // 2]
+    seq = np.empty(n, dtype=np.int64)
+    seq[0:2 * (n // 2):2], seq[1:2 * (n // 2):2] = lo, hi
+    if n % 2:
+        seq[-1] = order[n // 2]
+    k = np.empty(n, dtype=np.int64)
+    k[seq] = np.arange(n)
+    return k
 
 
 def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
@@ -96,23 +137,34 @@ def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
     if sc.engine != "events" or sc.law == "kuramoto":
         return "stepped"
     if sc.law == "da":
-        shortest = np.min(np.minimum(p.d, 1 - p.d) / (p.f_nat.max() * (1 + cfg.max_rate_dev)))
+        if cfg.lockout and min(cfg.min_on, cfg.min_off) < cfg.h:
+            return "stepped"   # a lock-out shorter than a tick may allow two switches in it
+        # regulated duties reach 0.1 beyond the own duty at most (flexibility is a few per cent)
+        dd = 0.1 if sc.regulation is not None else 0.0
+        shortest = np.min(np.minimum(p.d - dd, 1 - p.d - dd) / (p.f_nat.max() * (1 + cfg.max_rate_dev)))
     else:
         shortest = np.min(np.minimum(p.d, 1 - p.d) / p.f_nat)
     return "events" if cfg.h < 0.9 * shortest else "stepped"
 
 
-def simulate(sc: Scenario, progress: bool = True) -> SimResult:
-    """Run a scenario and return its :class:`SimResult` (no files written)."""
+def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
+    """Run a scenario and return its :class:`SimResult` (no files written).
+
+    ``controller`` (optional) is called at the start of every control tick as
+    ``controller(t, p, st, cfg, alpha) -> alpha``, after consensus and before the law: it may set
+    the duty channel (:func:`edge_agent.law.set_duty`), move set points (``p.Tmin``/``p.Tmax``)
+    or return another α — how :mod:`tclfleet.sim.regulate` drives regulation and its baselines.
+    """
     rng = np.random.default_rng(sc.seed)
     p = build_fleet(sc, rng)
-    cfg = law_config(sc)
+    cfg = law_config(sc, p)
     n, m, h = sc.n, cfg.samples_per_tick, cfg.h
     n_ticks = int(round(sc.duration / h))
     T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
     theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
     st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
-    slots = rng.permutation(n) if sc.slots == "random" else np.arange(n)
+    slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
+        else np.arange(n)
     omega = None
     if sc.law == "kuramoto":
         omega = sc.omega.sample(rng, n)  # type: ignore[union-attr]
@@ -171,11 +223,15 @@ def simulate(sc: Scenario, progress: bool = True) -> SimResult:
                 st.f = complete_graph_step(st.f, sc.W, h) if implicit is None else implicit.step(st.f)
             lock = phase.lock
             cfg_t = cfg if lock else _free(cfg)
+            alpha = phase.alpha if controller is None else controller(t, p, st, cfg_t, phase.alpha)
+            alpha_s[sl] = alpha
             if engine == "events":
-                p_agg[sl] = da_tick_events(p, st, t, slots, phase.alpha, cfg_t, log_decay, decay_m)
+                p_agg[sl] = da_tick_events(p, st, t, slots, alpha, cfg_t, log_decay, decay_m)
             else:
-                p_agg[sl] = da_tick(p, st, t, slots, phase.alpha, cfg_t, decay).astype(float) @ p.P
+                p_agg[sl] = da_tick(p, st, t, slots, alpha, cfg_t, decay).astype(float) @ p.P
         elif sc.law == "hysteresis":
+            if controller is not None:
+                controller(t, p, st, cfg, phase.alpha)
             if engine == "events":
                 p_agg[sl] = hysteresis_tick_events(p, st, cfg, log_decay, decay_m)
             else:
@@ -193,15 +249,14 @@ def simulate(sc: Scenario, progress: bool = True) -> SimResult:
                     tick_t=np.arange(n_ticks) * h, f_stats=f_stats[:row], out_t=out_t[:row],
                     sample_ids=sample_ids, sample_T=sT[:row], sample_s=sS[:row], sample_theta=sTh[:row],
                     sample_f=sF[:row], params=p, comfort=comfort.summary(), overrides=int(st.overrides.sum()),
-                    slots=slots)
+                    slots=slots, lockouts=int(st.lockouts.sum()), law=cfg)
     res.metrics = summarise(res, engine)
     return res
 
 
 def _free(cfg: LawConfig) -> LawConfig:
     """The law with the phase lock off: each TCL free-runs at its own frequency."""
-    return LawConfig(dt=cfg.dt, samples_per_tick=cfg.samples_per_tick, phase_mode="locked", lock_gain=0.0,
-                     max_rate_dev=cfg.max_rate_dev, guard=cfg.guard, guard_margin=cfg.guard_margin)
+    return dataclasses.replace(cfg, phase_mode="locked", lock_gain=0.0)
 
 
 def summarise(res: SimResult, engine: str) -> dict[str, Any]:
@@ -230,6 +285,9 @@ def summarise(res: SimResult, engine: str) -> dict[str, Any]:
         "order_parameter_final": float(last[4]),
         "comfort": res.comfort,
         "guard_overrides": res.overrides,
+        "lockouts": res.lockouts,
+        "min_on_s": res.law.min_on if res.law else 0.0,
+        "min_off_s": res.law.min_off if res.law else 0.0,
         "steady_after_s": sc.steady_after,
         "duration_s": sc.duration,
     }

@@ -91,6 +91,25 @@ class Phase:
 
 
 @dataclass
+class Regulation:
+    """The ``[regulation]`` table: how a regulation run is set up (``tclfleet regulate``).
+
+    ``capacity`` is a fraction of the fleet's baseline ``Σ P d`` (or ``capacity_kW`` absolute);
+    the signal starts at ``start`` s (the fleet converges and desynchronises before) and lasts
+    ``duration`` s. ``hold_s`` and ``reserve`` are the law's flexibility settings; ``alpha_window``
+    is how often the α baseline re-solves the delay calculator.
+    """
+
+    capacity: float = 0.1
+    capacity_kW: float | None = None
+    start: float = 7200.0
+    duration: float = 3600.0
+    hold_s: float = 600.0
+    reserve: float = 0.1
+    alpha_window: float = 60.0
+
+
+@dataclass
 class Scenario:
     name: str
     seed: int
@@ -120,16 +139,21 @@ class Scenario:
     sample_tcls: int
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
+    min_on: float | str = "auto"      # compressor lock-out, s ("auto": see lockout_seconds)
+    min_off: float | str = "auto"
+    arc_edges: str = "retreat"
+    regulation: Regulation | None = None
 
     @property
     def samples_per_tick(self) -> int:
         return int(round(self.control_step / self.dt))
 
 
-_TOP = {"name", "description", "seed", "fleet", "control", "kuramoto", "time", "output"}
+_TOP = {"name", "description", "seed", "fleet", "control", "kuramoto", "time", "output", "regulation"}
 _FLEET = {"n", "law", "P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "phase0"}
 _CONTROL = {"W", "topology", "degree", "chords", "rewire", "alpha", "slots", "phase_mode", "lock_gain",
-            "max_rate_dev", "guard", "guard_margin", "schedule"}
+            "max_rate_dev", "guard", "guard_margin", "schedule", "min_on", "min_off", "arc_edges"}
+_REGULATION = {"capacity", "capacity_kW", "start", "duration", "hold_s", "reserve", "alpha_window"}
 _KURAMOTO = {"omega", "K", "alpha"}
 _TIME = {"duration", "dt", "control_step", "output_every", "steady_after", "engine"}
 _OUTPUT = {"sample_tcls"}
@@ -259,7 +283,12 @@ def parse_scenario(raw: dict[str, Any]) -> Scenario:
                  "chords": float(_num(ct, "chords", "control.chords", 1, integer=True, nonneg=True)),
                  "p": _num(ct, "rewire", "control.rewire", 0.1, lo=0, hi=1)}
     alpha_default = parse_angle(ct.get("alpha", "2pi/N"), n, "control.alpha")
-    slots = _choice(ct, "slots", "control.slots", ("random", "index"), "random")
+    slots = _choice(ct, "slots", "control.slots", ("random", "index", "balanced"), "random")
+    lockout = {}
+    for key in ("min_on", "min_off"):
+        v = ct.get(key, "auto")
+        lockout[key] = v if v == "auto" else _num(ct, key, f"control.{key}", nonneg=True)
+    arc_edges = _choice(ct, "arc_edges", "control.arc_edges", ("retreat", "centred"), "retreat")
     phase_mode = _choice(ct, "phase_mode", "control.phase_mode", ("locked", "absolute"), "locked")
     lock_gain = _num(ct, "lock_gain", "control.lock_gain", 0.01, nonneg=True)
     max_rate_dev = _num(ct, "max_rate_dev", "control.max_rate_dev", 0.2, lo=0, hi=1, open_hi=True)
@@ -319,12 +348,27 @@ def parse_scenario(raw: dict[str, Any]) -> Scenario:
     out = _table(raw, "output", _OUTPUT, "")
     sample_tcls = _num(out, "sample_tcls", "output.sample_tcls", 20, integer=True, nonneg=True)
 
+    regulation = None
+    if "regulation" in raw:
+        rg = _table(raw, "regulation", _REGULATION, "")
+        regulation = Regulation(
+            capacity=_num(rg, "capacity", "regulation.capacity", 0.1, lo=0, hi=1, open_lo=True),
+            capacity_kW=_num(rg, "capacity_kW", "regulation.capacity_kW", positive=True) if "capacity_kW" in rg else None,
+            start=_num(rg, "start", "regulation.start", 7200.0, nonneg=True),
+            duration=_num(rg, "duration", "regulation.duration", 3600.0, positive=True),
+            hold_s=_num(rg, "hold_s", "regulation.hold_s", 600.0, positive=True),
+            reserve=_num(rg, "reserve", "regulation.reserve", 0.1, lo=0, hi=guard_margin),
+            alpha_window=_num(rg, "alpha_window", "regulation.alpha_window", 60.0, positive=True))
+        if law != "da":
+            raise ScenarioError("fleet.law", law, "a [regulation] scenario needs the DA law ('da')")
+
     return Scenario(name=name, seed=seed, n=n, law=law, params=params, T0=T0, phase0=phase0, W=W,
                     topology=topology, topo_opts=topo_opts, slots=slots, phase_mode=phase_mode,
                     lock_gain=lock_gain, max_rate_dev=max_rate_dev, guard=guard, guard_margin=guard_margin,
                     schedule=schedule, omega=omega, K=K, duration=duration, dt=dt, control_step=control_step,
                     output_every=output_every, steady_after=steady_after, engine=engine,
-                    sample_tcls=min(sample_tcls, n), description=desc, source=raw)
+                    sample_tcls=min(sample_tcls, n), description=desc, source=raw,
+                    min_on=lockout["min_on"], min_off=lockout["min_off"], arc_edges=arc_edges, regulation=regulation)
 
 
 def _missing(fieldname: str) -> Dist:

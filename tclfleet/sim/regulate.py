@@ -1,0 +1,397 @@
+"""Regulation on the population simulator: a fleet follows a grid operator's signal in mean power.
+
+``regulate(scenario, signal, method)`` runs the scenario's fleet (converging and desynchronising
+until ``[regulation] start``), then plays the signal ``r(t) ∈ [−1, 1]`` for ``duration`` seconds
+and scores the response ``(P_agg − Σ P d) / capacity`` against it by PJM Manual 12
+(:mod:`coordinator.score`). Three methods, on the same fleet and the same hour:
+
+* ``"tclfleet"`` — the duty channel of eq. (11) (:mod:`edge_agent.law.regulation`): each TCL
+  turns ``r · capacity`` into its own Δd from its flexibility (state of charge, comfort band,
+  lock-out); the fleet totals it needs are exact sums here (the ideal consensus; the networked
+  fleet gossips them);
+* ``"alpha"`` — the paper's load following as it stands: every ``alpha_window`` the delay
+  calculator picks the α whose steady RMS is ``Σ P d + capacity · r̄`` (α only reshapes the ripple);
+* ``"setpoint"`` — the classic baseline: a set-point offset ``ΔTs = −r · capacity / Σ (1/R_i)``
+  broadcast to plain thermostats (steady state of eq. (1): ``ΔP = −ΔTs Σ 1/R``), which is known
+  to synchronise the population and rebound (Callaway 2009).
+
+Comfort is judged against each TCL's own deadband (never a shifted one): TCL-minutes beyond
+deadband + guard margin, degree-minutes outside the deadband, the worst excursion, sampled every
+control tick. Switchings are counted against the free thermostat's ``2 f_i`` per second.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge_agent.law import allocate, regulation_state, set_duty
+from edge_agent.law.comfort import excursion
+
+from .population import SimResult, simulate
+from .scenario import ScenarioError, parse_scenario
+
+METHODS = ("tclfleet", "alpha", "setpoint")
+SCORE_STEP = 10.0      # PJM scores 10-s samples
+SCORE_TAIL = 300.0     # response kept past the hour so that every window can search every shift
+
+
+class SignalError(ValueError):
+    """A regulation signal spec or file is invalid (names the file, line and field)."""
+
+
+@dataclass
+class Signal:
+    """A regulation signal: ``r`` (normalised, in [−1, 1]) at times ``t`` (s from its start)."""
+
+    t: np.ndarray
+    r: np.ndarray
+    label: str
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] + (self.t[1] - self.t[0] if self.t.size > 1 else 0.0))
+
+    def at(self, t: np.ndarray | float) -> np.ndarray:
+        """Sample-and-hold value at ``t`` (s); 0 outside the signal."""
+        t = np.asarray(t, dtype=float)
+        i = np.searchsorted(self.t, t, side="right") - 1
+        inside = (i >= 0) & (t < self.duration)
+        return np.where(inside, self.r[np.clip(i, 0, self.r.size - 1)], 0.0)
+
+    def window(self, start: float, duration: float) -> Signal:
+        m = (self.t >= start - 1e-9) & (self.t < start + duration - 1e-9)
+        if not m.any():
+            raise SignalError(f"{self.label}: no samples in [{start}, {start + duration}) s")
+        return Signal(self.t[m] - start, self.r[m], self.label)
+
+
+def pjm_signal(day: str | None = None, hour: int | None = None) -> Signal:
+    """One hour of the shipped PJM RegD signal (August 2017, 16:00–24:00, 2-s samples).
+
+    ``day`` is ``YYYY-MM-DD`` (default the first day), ``hour`` the hour of day (16…23, default 17).
+    """
+    from coordinator.reference import load_pjm
+
+    t, cols = load_pjm()
+    days = list(cols)
+    iso = {_iso(d): d for d in days}
+    if day is None:
+        col = days[0]
+    elif day in iso:
+        col = iso[day]
+    else:
+        raise SignalError(f"PJM day {day!r} not shipped; choose from {sorted(iso)}")
+    hour = 17 if hour is None else int(hour)
+    first = 16  # the file starts at 16:00:00
+    if not first <= hour < first + int(t[-1] // 3600 + 1):
+        raise SignalError(f"PJM hour {hour} not shipped; choose from {first}..{first + int(t[-1] // 3600)}")
+    sig = Signal(t, cols[col], f"pjm:{_iso(col)}:{hour:02d}")
+    return sig.window((hour - first) * 3600.0, 3600.0)
+
+
+def pjm_hours() -> list[tuple[str, int]]:
+    """Every whole hour shipped: ``[(YYYY-MM-DD, hour), ...]``."""
+    from coordinator.reference import load_pjm
+
+    t, cols = load_pjm()
+    hours = int((t[-1] + 2.0) // 3600)
+    return [(_iso(d), 16 + h) for d in cols for h in range(hours)]
+
+
+def _iso(day: str) -> str:
+    mo, dd, yy = (int(x) for x in day.split("/"))
+    return f"{yy:04d}-{mo:02d}-{dd:02d}"
+
+
+def read_signal_csv(path: str | Path) -> Signal:
+    """A CSV of ``t_s, r`` rows (header optional), times increasing, ``r`` in [−1, 1]."""
+    path = Path(path)
+    try:
+        rows = list(csv.reader(path.read_text(encoding="utf-8").splitlines()))
+    except OSError as e:
+        raise SignalError(f"{path}: cannot read: {e.strerror}") from None
+    ts, rs = [], []
+    for lineno, row in enumerate(rows, start=1):
+        if not row or not "".join(row).strip():
+            continue
+        if len(row) != 2:
+            raise SignalError(f"{path}, line {lineno}: expected 2 columns 't_s, r', got {len(row)}")
+        try:
+            t, r = float(row[0]), float(row[1])
+        except ValueError:
+            if lineno == 1 and not ts:
+                continue  # header
+            raise SignalError(f"{path}, line {lineno}: not numbers: {row!r}") from None
+        if not (math.isfinite(t) and math.isfinite(r)):
+            raise SignalError(f"{path}, line {lineno}, field 't_s'/'r': must be finite")
+        if not -1.0 <= r <= 1.0:
+            raise SignalError(f"{path}, line {lineno}, field 'r': regulation signal {r!r} outside [-1, 1]")
+        if ts and t <= ts[-1]:
+            raise SignalError(f"{path}, line {lineno}, field 't_s': time does not increase")
+        ts.append(t)
+        rs.append(r)
+    if len(ts) < 2:
+        raise SignalError(f"{path}: need at least two data rows")
+    t0 = ts[0]
+    return Signal(np.array(ts) - t0, np.array(rs), str(path))
+
+
+def parse_signal(spec: str) -> Signal:
+    """``pjm``, ``pjm:YYYY-MM-DD:HH`` or a CSV path."""
+    if spec == "pjm":
+        return pjm_signal()
+    m = re.fullmatch(r"pjm:(\d{4}-\d{2}-\d{2}):(\d{1,2})", spec)
+    if m:
+        return pjm_signal(m.group(1), int(m.group(2)))
+    if spec.startswith("pjm:"):
+        raise SignalError(f"signal {spec!r}: expected pjm or pjm:YYYY-MM-DD:HH")
+    return read_signal_csv(spec)
+
+
+# ---------------------------------------------------------------------------------------------- hosts
+@dataclass
+class Tally:
+    """What a controller saw at every control tick of the signal: comfort and switchings."""
+
+    n: int
+    h: float
+    margin: float
+    beyond_s: np.ndarray = field(default=None)  # type: ignore[assignment]
+    degree_min: np.ndarray = field(default=None)  # type: ignore[assignment]
+    worst: float = 0.0
+    switches: int = 0
+    ticks: int = 0
+    rho_max: float = 0.0
+    short_ticks: int = 0
+    last_s: np.ndarray | None = None
+    last_held: np.ndarray | None = None
+    violations: int = 0
+    shortest: list[int] = field(default_factory=lambda: [1 << 40, 1 << 40])   # OFF, ON runs, samples
+    T_trace: list[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.beyond_s = np.zeros(self.n)
+        self.degree_min = np.zeros(self.n)
+
+    def runs(self, s: np.ndarray, held: np.ndarray, m: int, min_samples: tuple[int, int]) -> None:
+        """Check the runs that ended in the last tick against the lock-out (from the law's own
+        ``held`` counters: a run ended at sample ``m − held`` of the tick, after ``held_before + m − held``
+        samples). The lock-out is at least a tick, so a TCL switches at most once per tick."""
+        if self.last_s is not None and self.last_held is not None:
+            ended = np.nonzero(s != self.last_s)[0]
+            if ended.size:
+                length = self.last_held[ended] + m - held[ended]
+                left = self.last_s[ended]          # the state the run was in
+                need = np.where(left == 1, min_samples[0], min_samples[1])
+                fresh = self.last_held[ended] < 1 << 39   # runs that started inside the record
+                self.violations += int(np.count_nonzero((length < need) & fresh))
+                for state in (0, 1):
+                    sel = fresh & (left == state)
+                    if sel.any():
+                        self.shortest[state] = min(self.shortest[state], int(length[sel].min()))
+        self.last_held = held.copy()
+
+    def add(self, T: np.ndarray, s: np.ndarray, Tmin: np.ndarray, Tmax: np.ndarray, sample: np.ndarray) -> None:
+        e = excursion(T, Tmin, Tmax)
+        self.beyond_s += (e > self.margin + 1e-9) * self.h
+        self.degree_min += e * (self.h / 60.0)
+        self.worst = max(self.worst, float(e.max(initial=0.0)))
+        if self.last_s is not None:
+            self.switches += int(np.count_nonzero(s != self.last_s))
+        self.last_s = s.copy()
+        self.ticks += 1
+        self.T_trace.append(T[sample].copy())
+
+
+class _Controller:
+    """Called by :func:`simulate` at each tick; acts during ``[start, start + duration)``."""
+
+    def __init__(self, sig: Signal, start: float, capacity: float, baseline: float, n: int, h: float,
+                 margin: float, sample: np.ndarray) -> None:
+        self.sig, self.start, self.cap, self.base = sig, start, capacity, baseline
+        self.end = start + sig.duration + SCORE_TAIL
+        self.tally = Tally(n, h, margin)
+        self.sample = sample
+        self.Tmin0 = self.Tmax0 = None
+
+    def r(self, t: float) -> float:
+        return float(self.sig.at(t - self.start)) if self.start <= t < self.start + self.sig.duration else 0.0
+
+    def observe(self, t: float, p, st, cfg=None) -> None:
+        if self.start <= t < self.start + self.sig.duration:
+            if self.Tmin0 is None:
+                self.Tmin0, self.Tmax0 = p.Tmin.copy(), p.Tmax.copy()
+            if cfg is not None and cfg.lockout:
+                self.tally.runs(st.s, st.held, cfg.samples_per_tick, cfg.lockout_samples())
+            self.tally.add(st.T, st.s, self.Tmin0, self.Tmax0, self.sample)
+
+
+class DutyController(_Controller):
+    """tclfleet regulation: flexibility-weighted duty offsets (exact fleet totals)."""
+
+    def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
+        self.observe(t, p, st, cfg)
+        if not self.start <= t < self.end:
+            set_duty(p, st, None, cfg)
+            return alpha
+        up, down, _ = regulation_state(p, st, cfg)
+        req = self.r(t) * self.cap
+        dd, rho = allocate(req, float(p.P @ up), float(p.P @ down), up, down)
+        if t < self.start + self.sig.duration:
+            self.tally.rho_max = max(self.tally.rho_max, rho)
+            self.tally.short_ticks += int(rho >= 1.0 and req != 0.0 and abs(req) > float(p.P @ (up if req > 0 else down)))
+        set_duty(p, st, dd, cfg)
+        return alpha
+
+
+class AlphaController(_Controller):
+    """The paper's α load following: the delay calculator's α for P_ref = Σ P d + capacity · r̄."""
+
+    def __init__(self, *a, calc, window: float, alpha0: float, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.calc, self.window, self.alpha = calc, window, alpha0
+        self.next = self.start
+        self.lo, self.hi = calc.reachable()
+
+    def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
+        self.observe(t, p, st, cfg)
+        if not self.start <= t < self.end:
+            return alpha
+        if t >= self.next - 1e-9:
+            ts = t - self.start + np.arange(0.0, self.window, 2.0)
+            req = self.base + self.cap * float(np.mean(self.sig.at(ts)))
+            pn = float(np.clip((self.calc.rms0 - req) / self.calc.rms0 * 100.0, self.lo, self.hi))
+            self.alpha = self.calc.alpha_for(pn, tol=1e-8, clip=True)
+            self.next = t + self.window
+        return self.alpha
+
+
+class SetpointController(_Controller):
+    """Broadcast set-point offset to plain thermostats: ``ΔTs = −r · capacity / Σ (1/R)``."""
+
+    def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
+        self.observe(t, p, st)
+        if self.Tmin0 is None:
+            self.Tmin0, self.Tmax0 = p.Tmin.copy(), p.Tmax.copy()
+        shift = 0.0
+        if self.start <= t < self.end:
+            shift = -self.r(t) * self.cap / float(np.sum(1.0 / p.R))
+        p.Tmin = self.Tmin0 + shift
+        p.Tmax = self.Tmax0 + shift
+        return alpha
+
+
+@dataclass
+class RegulationResult:
+    method: str
+    signal: Signal
+    sim: SimResult
+    t: np.ndarray              # 10-s sample times from the signal's start, s
+    response: np.ndarray       # (P_agg − baseline)/capacity per 10-s sample (the hour + tail)
+    target: np.ndarray         # r per 10-s sample (the hour)
+    metrics: dict[str, Any]
+    T_sample: np.ndarray       # temperatures of sample TCLs at each tick of the hour, °C
+    t_ticks: np.ndarray
+
+
+def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfleet", progress: bool = False,
+             capacity_frac: float | None = None) -> RegulationResult:
+    """Run one regulation hour on the simulator (module docstring); returns the scored result."""
+    from coordinator.score import performance_score, resample
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    raw = copy.deepcopy(raw_scenario)
+    raw.setdefault("regulation", {})
+    sc0 = parse_scenario(raw)
+    reg = sc0.regulation
+    assert reg is not None
+    dur = min(reg.duration, signal.duration)
+    sig = signal.window(0.0, dur)
+    start = reg.start
+    total = start + dur + SCORE_TAIL
+    raw.setdefault("time", {})
+    raw["time"]["duration"] = math.ceil(total / sc0.control_step) * sc0.control_step
+    raw["time"]["steady_after"] = min(start, raw["time"]["duration"] / 2)
+    if method == "setpoint":
+        raw["fleet"]["law"] = "hysteresis"
+        raw.pop("regulation", None)
+    sc = parse_scenario(raw)
+
+    from .population import build_fleet
+    p = build_fleet(sc, np.random.default_rng(sc.seed))
+    baseline = float(p.P @ p.d)
+    cap = reg.capacity_kW if reg.capacity_kW is not None else (capacity_frac or reg.capacity) * baseline
+    if capacity_frac is not None:
+        cap = capacity_frac * baseline
+    rng = np.random.default_rng(sc.seed + 7)
+    sample = np.sort(rng.choice(sc.n, min(12, sc.n), replace=False))
+    args = (sig, start, cap, baseline, sc.n, sc.control_step, sc.guard_margin, sample)
+    if method == "tclfleet":
+        ctl: _Controller = DutyController(*args)
+    elif method == "setpoint":
+        ctl = SetpointController(*args)
+    else:
+        from coordinator.delay_calculator import DelayCalculator
+
+        from .population import balanced_slots
+        slots = (np.random.default_rng(sc.seed).permutation(sc.n) if sc.slots == "random"
+                 else balanced_slots(p.d) if sc.slots == "balanced" else np.arange(sc.n))
+        calc = DelayCalculator(p.P, p.d, k=slots)
+        ctl = AlphaController(*args, calc=calc, window=reg.alpha_window, alpha0=sc.schedule[0].alpha)
+    res = simulate(sc, progress=progress, controller=ctl)
+    if not np.allclose(res.params.d, p.d):
+        raise AssertionError("controller and simulated fleet differ")
+    resp_t0 = start
+    p10 = resample(res.t, res.p_agg, resp_t0, resp_t0 + dur + SCORE_TAIL, SCORE_STEP)
+    r10 = resample(sig.t, sig.r, 0.0, dur, SCORE_STEP)
+    resp = (p10 - baseline) / cap
+    score = performance_score(r10, resp)
+    n_hour = r10.size
+    err = resp[:n_hour] - r10
+    tal = ctl.tally
+    free_sw = 2.0 * float(np.sum(p.f_nat)) * dur
+    metrics = {
+        "method": method, "signal": sig.label, "n": sc.n, "scenario": sc.name,
+        "capacity_kW": cap, "capacity_frac": cap / baseline, "baseline_kW": baseline,
+        **score.as_dict(),
+        "rmse_pct": float(np.sqrt(np.mean(err ** 2)) * 100.0),
+        "comfort_violation_tcl_min": float(tal.beyond_s.sum() / 60.0),
+        "comfort_degree_min_mean": float(tal.degree_min.mean()),
+        "comfort_worst_excursion_C": tal.worst,
+        "comfort_envelope_C": sc.guard_margin,
+        "switchings_per_tcl_hour": tal.switches / sc.n / (dur / 3600.0),
+        "switch_ratio": tal.switches / free_sw if free_sw > 0 else float("nan"),
+        "lockouts": res.lockouts,
+        "min_on_s": res.law.min_on if res.law else 0.0,
+        "min_off_s": res.law.min_off if res.law else 0.0,
+        "lockout_violations": tal.violations if method != "setpoint" else None,
+        "shortest_on_s": tal.shortest[1] * sc.dt if tal.shortest[1] < 1 << 40 else None,
+        "shortest_off_s": tal.shortest[0] * sc.dt if tal.shortest[0] < 1 << 40 else None,
+        "guard_overrides": res.overrides,
+        "flexibility_exhausted_ticks": tal.short_ticks,
+        "start_s": start, "duration_s": dur,
+    }
+    return RegulationResult(method=method, signal=sig, sim=res, t=np.arange(resp.size) * SCORE_STEP, response=resp,
+                            target=r10, metrics=metrics, T_sample=np.array(tal.T_trace),
+                            t_ticks=np.arange(len(tal.T_trace)) * sc.control_step)
+
+
+def load_raw(path: str | Path) -> dict[str, Any]:
+    from .scenario import read_toml
+
+    raw = read_toml(path)
+    parse_scenario({**raw, "regulation": raw.get("regulation", {})})
+    return raw
+
+
+__all__ = ["METHODS", "RegulationResult", "Signal", "SignalError", "ScenarioError", "parse_signal", "pjm_hours",
+           "pjm_signal", "read_signal_csv", "regulate"]

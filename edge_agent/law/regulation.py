@@ -213,6 +213,52 @@ def allocate(request_kW: float, total_up_kW: float, total_down_kW: float, up: Ar
     return -rho * np.asarray(down, dtype=float), rho
 
 
+def fill_level(request: float, P: ArrayLike, cap: ArrayLike) -> float:
+    """The common duty offset λ with ``Σ P_i min(λ, cap_i) = request`` (water filling), or max(cap).
+
+    Every TCL then takes the *same* Δd = λ unless its own flexibility caps it: identical arcs keep
+    the fleet's evenly spread arc edges evenly spread (:mod:`tclfleet.sim.population`
+    ``balanced_slots``), where shares proportional to flexibility would scatter them.
+
+    Parameters
+    ----------
+    request : float
+        kW, ≥ 0.
+    P, cap : array_like
+        Power (kW) and flexibility (duty, ≥ 0) per TCL.
+    """
+    P = np.asarray(P, dtype=float)
+    cap = np.asarray(cap, dtype=float)
+    if request <= 0 or cap.size == 0:
+        return 0.0
+    order = np.argsort(cap)
+    c, w = cap[order], P[order]
+    # S(λ) at λ = c_j: Σ_{i<j} w_i c_i + c_j Σ_{i≥j} w_i
+    below = np.concatenate(([0.0], np.cumsum(w * c)[:-1]))
+    above = np.cumsum(w[::-1])[::-1]
+    S = below + c * above
+    j = int(np.searchsorted(S, request, side="left"))
+    if j >= c.size:
+        return float(c[-1])
+    lo_s = below[j]
+    return float((request - lo_s) / above[j])
+
+
+def fill_level_grid(request: float, levels: ArrayLike, sums: ArrayLike) -> float:
+    """λ from the fleet sums ``S(λ_g) = Σ P_i min(λ_g, cap_i)`` gossiped at grid levels ``λ_g``.
+
+    ``S`` is concave, piecewise linear and increasing: linear interpolation between grid points
+    never over-promises (it lands at or below the exact λ of :func:`fill_level` in power).
+    """
+    lv = np.concatenate(([0.0], np.asarray(levels, dtype=float)))
+    sv = np.concatenate(([0.0], np.asarray(sums, dtype=float)))
+    if request <= 0:
+        return 0.0
+    if request >= sv[-1]:
+        return float(lv[-1])
+    return float(np.interp(request, sv, lv))
+
+
 def arc_offset_step(offset: ArrayLike, d_old: ArrayLike, d_new: ArrayLike, edges: str = "retreat") -> NDArray[np.float64]:
     """New ON-arc centre offset (rad, in [0, 2π)) after the duty changes from ``d_old`` to ``d_new``.
 

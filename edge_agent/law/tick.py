@@ -97,6 +97,10 @@ class LawConfig:
     reg_reserve : float
         Part of the guard margin regulation never uses, °C (the envelope is the deadband ±
         ``guard_margin − reg_reserve``).
+    cycle_factor : float
+        The switch cycles at ``cycle_factor`` × the consensus frequency (1: eq. (11)). Above 1 the
+        temperature swing shrinks inside the deadband, which is room a regulating fleet can use;
+        every TCL switches that much more often.
     """
 
     dt: float = 1.0
@@ -111,6 +115,7 @@ class LawConfig:
     arc_edges: str = "retreat"
     reg_hold: float = 600.0
     reg_reserve: float = 0.1
+    cycle_factor: float = 1.0
 
     @property
     def h(self) -> float:
@@ -143,6 +148,8 @@ class LawConfig:
                 raise ValueError(f"{name} must be a finite number of seconds >= 0, got {v}")
         if self.arc_edges not in ARC_EDGES:
             raise ValueError(f"arc_edges must be one of {ARC_EDGES}, got {self.arc_edges!r}")
+        if not (1.0 <= self.cycle_factor <= 3.0):
+            raise ValueError(f"cycle_factor must lie in [1, 3], got {self.cycle_factor}")
         if not self.reg_hold > 0:
             raise ValueError(f"reg_hold must be > 0 s, got {self.reg_hold}")
         if not (0 <= self.reg_reserve <= self.guard_margin):
@@ -209,7 +216,7 @@ def set_duty(p: TCLParams, st: TCLState, dd: ArrayLike | None, cfg: LawConfig) -
     if dd is None:
         target = p.d
     else:
-        lo, hi = duty_limits(st.f * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
+        lo, hi = duty_limits(st.f * cfg.cycle_factor * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
         target = np.clip(p.d + np.asarray(dd, dtype=float), np.maximum(lo, 1e-3), np.minimum(hi, 1.0 - 1e-3))
     old = p.d if st.duty is None else st.duty
     if dd is None and st.duty is None:
@@ -224,10 +231,11 @@ def regulation_state(p: TCLParams, st: TCLState, cfg: LawConfig) -> tuple[NDArra
     The base orbit is the TCL's own duty at its consensus frequency; the envelope is the deadband
     ± (guard margin − reserve); duties stay inside the lock-out limits (eq. (1), (11);
     :mod:`edge_agent.law.regulation`)."""
-    T_hi, T_lo = base_orbit(p.d, st.f, p.P, p.R, p.C, p.Ta)
+    f_run = st.f * cfg.cycle_factor
+    T_hi, T_lo = base_orbit(p.d, f_run, p.P, p.R, p.C, p.Ta)
     x = orbit_deviation(st.T, st.s, np.minimum(st.held, 1 << 30) * cfg.dt, T_hi, T_lo, p.P, p.R, p.C, p.Ta)
     use = cfg.guard_margin - cfg.reg_reserve
-    lo, hi = duty_limits(st.f * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
+    lo, hi = duty_limits(f_run * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
     up, down = flexibility(p.d, x, T_hi, T_lo, p.P, p.R, time_constant(p.R, p.C), p.Tmax + use, p.Tmin - use,
                            cfg.reg_hold, lo, hi)
     return up, down, x
@@ -241,11 +249,14 @@ def _tick_start(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float,
         st.overrides += engaged
     else:
         st.guard[:] = GUARD_FREE
+    # the fleet may cycle faster than its consensus frequency (regulation: a smaller swing inside
+    # the deadband leaves room to shift the orbit); 1.0 is eq. (11) as written
+    f = st.f if cfg.cycle_factor == 1.0 else st.f * cfg.cycle_factor
     if cfg.phase_mode == "absolute":
-        st.theta = slot_phase(st.f, t, k, alpha) % TWO_PI
-        omega = TWO_PI * st.f
+        st.theta = slot_phase(f, t, k, alpha) % TWO_PI
+        omega = TWO_PI * f
     else:
-        omega = locked_phase_rate(st.theta, st.f, t, k, alpha, cfg.lock_gain, cfg.max_rate_dev)
+        omega = locked_phase_rate(st.theta, f, t, k, alpha, cfg.lock_gain, cfg.max_rate_dev)
     return omega * cfg.dt
 
 

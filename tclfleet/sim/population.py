@@ -104,7 +104,8 @@ def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
     reg = sc.regulation
     lock = {} if p is None or sc.law != "da" else {
         "min_on": lockout_seconds(sc.min_on, p, sc.dt), "min_off": lockout_seconds(sc.min_off, p, sc.dt)}
-    extra = {} if reg is None else {"reg_hold": reg.hold_s, "reg_reserve": reg.reserve}
+    extra = {} if reg is None else {"reg_hold": reg.hold_s, "reg_reserve": reg.reserve,
+                                    "cycle_factor": reg.cycle_factor}
     cfg = LawConfig(dt=sc.dt, samples_per_tick=sc.samples_per_tick, phase_mode=sc.phase_mode,
                     lock_gain=sc.lock_gain, max_rate_dev=sc.max_rate_dev, guard=sc.guard,
                     guard_margin=sc.guard_margin, arc_edges=sc.arc_edges, **lock, **extra)
@@ -113,23 +114,50 @@ def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
 
 
 def balanced_slots(d: np.ndarray) -> np.ndarray:
-    """Phase slots that pair duties around the mean: the k-th shortest ON arc next to the k-th longest.
+    """Phase slots under which ON arcs anchored at their start also *end* evenly spread.
 
-    With slots in duty order every arc end drifts by its own (d_i − d̄)/2 and the ON count swings
-    with the spread; neighbours whose deviations cancel keep the starts and ends evenly spread
-    (measured: ripple ~2× lower on Case 1). Pairs are laid out from the most to the least
-    unequal so that a deviation changes slowly along the ring. Returns ``k`` per TCL.
+    With every arc starting at its slot's phase (``arc_anchor = "start"``), the starts tile the
+    cycle; TCL i's arc ends ``e_i = N (d_i − d̄)`` slots from where an average arc would. If the
+    ends collide or leave gaps, the ON count swings with the duty spread (≈ √(N Δd/6) devices
+    for random slots). Pairing a TCL ``e > 0`` with one ``e < 0`` of about the same size and
+    placing them ``e`` slots apart makes each swap its end with the other's start, so both edge
+    sets stay evenly spread (blocks of ``2x`` slots hold ``x`` pairs of length ≈ ``x``). A common
+    duty offset (regulation) then moves all starts or all ends rigidly and keeps it so.
+
+    Returns ``k`` per TCL (0…N−1).
     """
-    order = np.argsort(d, kind="stable")
+    d = np.asarray(d, dtype=float)
     n = d.size
-    lo, hi = order[: n // 2], order[::-1][: n // 2]
-    seq = np.empty(n, dtype=np.int64)
-    seq[0:2 * (n // 2):2], seq[1:2 * (n // 2):2] = lo, hi
-    if n % 2:
-        seq[-1] = order[n // 2]
-    k = np.empty(n, dtype=np.int64)
-    k[seq] = np.arange(n)
-    return k
+    e = np.rint(n * (d - d.mean())).astype(np.int64)
+    pos = np.nonzero(e > 0)[0]
+    neg = np.nonzero(e < 0)[0]
+    pos = pos[np.argsort(-e[pos], kind="stable")]
+    neg = neg[np.argsort(e[neg], kind="stable")]
+    npair = min(pos.size, neg.size)
+    rest = list(np.nonzero(e == 0)[0]) + list(pos[npair:]) + list(neg[npair:])
+    start = np.full(n, -1, dtype=np.int64)   # start position of each TCL's arc, in slots
+    b, t = 0, 0
+    while t < npair:
+        x = int(max(1, round((e[pos[t]] - e[neg[t]]) / 2)))
+        take = min(x, npair - t)
+        if take < x:   # too few pairs of this length left: lay them at their own length
+            x = take
+        for u in range(take):
+            start[pos[t + u]] = b + u
+            start[neg[t + u]] = b + x + u
+        b += 2 * x
+        t += take
+    for i in rest:
+        start[i] = b
+        b += 1
+    assert b == n and np.all(start >= 0)
+    # eq. (11): a larger slot starts earlier (θ = 2π f t + α k), so slot = −start
+    return (-start) % n
+
+
+def start_anchored_arcs(d: np.ndarray) -> np.ndarray:
+    """Arc-centre offsets (rad) that put every ON arc's start at phase 0: ``c = π d − π/2``."""
+    return np.mod(np.pi * np.asarray(d, dtype=float) - 0.5 * np.pi, 2 * np.pi)
 
 
 def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
@@ -141,7 +169,8 @@ def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
             return "stepped"   # a lock-out shorter than a tick may allow two switches in it
         # regulated duties reach 0.1 beyond the own duty at most (flexibility is a few per cent)
         dd = 0.1 if sc.regulation is not None else 0.0
-        shortest = np.min(np.minimum(p.d - dd, 1 - p.d - dd) / (p.f_nat.max() * (1 + cfg.max_rate_dev)))
+        shortest = np.min(np.minimum(p.d - dd, 1 - p.d - dd) / (p.f_nat.max() * cfg.cycle_factor
+                                                                 * (1 + cfg.max_rate_dev)))
     else:
         shortest = np.min(np.minimum(p.d, 1 - p.d) / p.f_nat)
     return "events" if cfg.h < 0.9 * shortest else "stepped"
@@ -163,6 +192,8 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
     theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
     st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
+    if sc.arc_anchor == "start":
+        st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
     slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
         else np.arange(n)
     omega = None

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from edge_agent.law import allocate, regulation_state, set_duty
+from edge_agent.law.regulation import fill_level
 from edge_agent.law.comfort import excursion
 
 from .population import SimResult, simulate
@@ -174,6 +175,8 @@ class Tally:
     last_s: np.ndarray | None = None
     last_held: np.ndarray | None = None
     violations: int = 0
+    lockouts0: int | None = None
+    lockouts: int = 0
     shortest: list[int] = field(default_factory=lambda: [1 << 40, 1 << 40])   # OFF, ON runs, samples
     T_trace: list[np.ndarray] = field(default_factory=list)
 
@@ -231,11 +234,17 @@ class _Controller:
                 self.Tmin0, self.Tmax0 = p.Tmin.copy(), p.Tmax.copy()
             if cfg is not None and cfg.lockout:
                 self.tally.runs(st.s, st.held, cfg.samples_per_tick, cfg.lockout_samples())
+                total = int(st.lockouts.sum())
+                if self.tally.lockouts0 is None:
+                    self.tally.lockouts0 = total
+                self.tally.lockouts = total - self.tally.lockouts0
             self.tally.add(st.T, st.s, self.Tmin0, self.Tmax0, self.sample)
 
 
 class DutyController(_Controller):
-    """tclfleet regulation: flexibility-weighted duty offsets (exact fleet totals)."""
+    """tclfleet regulation: a common duty offset where flexibility allows (exact fleet totals)."""
+
+    fill = True
 
     def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
         self.observe(t, p, st, cfg)
@@ -244,7 +253,12 @@ class DutyController(_Controller):
             return alpha
         up, down, _ = regulation_state(p, st, cfg)
         req = self.r(t) * self.cap
-        dd, rho = allocate(req, float(p.P @ up), float(p.P @ down), up, down)
+        if self.fill:
+            lam = fill_level(abs(req), p.P, up if req >= 0 else down)
+            dd = np.sign(req) * np.minimum(lam, up if req >= 0 else down)
+            rho = 1.0 if abs(req) >= float(p.P @ (up if req >= 0 else down)) else 0.0
+        else:
+            dd, rho = allocate(req, float(p.P @ up), float(p.P @ down), up, down)
         if t < self.start + self.sig.duration:
             self.tally.rho_max = max(self.tally.rho_max, rho)
             self.tally.short_ticks += int(rho >= 1.0 and req != 0.0 and abs(req) > float(p.P @ (up if req > 0 else down)))
@@ -370,7 +384,7 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
         "comfort_envelope_C": sc.guard_margin,
         "switchings_per_tcl_hour": tal.switches / sc.n / (dur / 3600.0),
         "switch_ratio": tal.switches / free_sw if free_sw > 0 else float("nan"),
-        "lockouts": res.lockouts,
+        "lockouts": tal.lockouts if method != "setpoint" else None,
         "min_on_s": res.law.min_on if res.law else 0.0,
         "min_off_s": res.law.min_off if res.law else 0.0,
         "lockout_violations": tal.violations if method != "setpoint" else None,

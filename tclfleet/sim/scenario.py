@@ -107,6 +107,7 @@ class Regulation:
     hold_s: float = 600.0
     reserve: float = 0.1
     alpha_window: float = 60.0
+    cycle_factor: float = 1.0
 
 
 @dataclass
@@ -142,6 +143,7 @@ class Scenario:
     min_on: float | str = "auto"      # compressor lock-out, s ("auto": see lockout_seconds)
     min_off: float | str = "auto"
     arc_edges: str = "retreat"
+    arc_anchor: str = "centre"        # where an ON arc sits on its phase: "centre" (eq. 11) or "start"
     regulation: Regulation | None = None
 
     @property
@@ -152,8 +154,8 @@ class Scenario:
 _TOP = {"name", "description", "seed", "fleet", "control", "kuramoto", "time", "output", "regulation"}
 _FLEET = {"n", "law", "P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "phase0"}
 _CONTROL = {"W", "topology", "degree", "chords", "rewire", "alpha", "slots", "phase_mode", "lock_gain",
-            "max_rate_dev", "guard", "guard_margin", "schedule", "min_on", "min_off", "arc_edges"}
-_REGULATION = {"capacity", "capacity_kW", "start", "duration", "hold_s", "reserve", "alpha_window"}
+            "max_rate_dev", "guard", "guard_margin", "schedule", "min_on", "min_off", "arc_edges", "arc_anchor"}
+_REGULATION = {"capacity", "capacity_kW", "start", "duration", "hold_s", "reserve", "alpha_window", "cycle_factor"}
 _KURAMOTO = {"omega", "K", "alpha"}
 _TIME = {"duration", "dt", "control_step", "output_every", "steady_after", "engine"}
 _OUTPUT = {"sample_tcls"}
@@ -289,6 +291,7 @@ def parse_scenario(raw: dict[str, Any]) -> Scenario:
         v = ct.get(key, "auto")
         lockout[key] = v if v == "auto" else _num(ct, key, f"control.{key}", nonneg=True)
     arc_edges = _choice(ct, "arc_edges", "control.arc_edges", ("retreat", "centred"), "retreat")
+    arc_anchor = _choice(ct, "arc_anchor", "control.arc_anchor", ("centre", "start"), "centre")
     phase_mode = _choice(ct, "phase_mode", "control.phase_mode", ("locked", "absolute"), "locked")
     lock_gain = _num(ct, "lock_gain", "control.lock_gain", 0.01, nonneg=True)
     max_rate_dev = _num(ct, "max_rate_dev", "control.max_rate_dev", 0.2, lo=0, hi=1, open_hi=True)
@@ -358,7 +361,8 @@ def parse_scenario(raw: dict[str, Any]) -> Scenario:
             duration=_num(rg, "duration", "regulation.duration", 3600.0, positive=True),
             hold_s=_num(rg, "hold_s", "regulation.hold_s", 600.0, positive=True),
             reserve=_num(rg, "reserve", "regulation.reserve", 0.1, lo=0, hi=guard_margin),
-            alpha_window=_num(rg, "alpha_window", "regulation.alpha_window", 60.0, positive=True))
+            alpha_window=_num(rg, "alpha_window", "regulation.alpha_window", 60.0, positive=True),
+            cycle_factor=_num(rg, "cycle_factor", "regulation.cycle_factor", 1.0, lo=1.0, hi=3.0))
         if law != "da":
             raise ScenarioError("fleet.law", law, "a [regulation] scenario needs the DA law ('da')")
 
@@ -368,7 +372,8 @@ def parse_scenario(raw: dict[str, Any]) -> Scenario:
                     schedule=schedule, omega=omega, K=K, duration=duration, dt=dt, control_step=control_step,
                     output_every=output_every, steady_after=steady_after, engine=engine,
                     sample_tcls=min(sample_tcls, n), description=desc, source=raw,
-                    min_on=lockout["min_on"], min_off=lockout["min_off"], arc_edges=arc_edges, regulation=regulation)
+                    min_on=lockout["min_on"], min_off=lockout["min_off"], arc_edges=arc_edges, arc_anchor=arc_anchor,
+                    regulation=regulation)
 
 
 def _missing(fieldname: str) -> Dist:

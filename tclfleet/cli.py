@@ -15,6 +15,7 @@ from tclfleet.errors import UsageError  # noqa: F401  (re-exported: subcommands 
 # (module, ...) each providing register(subparsers) -> None; order is the --help order
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
+    "tclfleet.sim.regulate_cli",  # regulate
     "edge_agent.cli",          # agent
     "coordinator.cli",         # keys, delay, dnn, loadfollow, report
     "coordinator.service_cli",  # coordinator (the networked service)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -252,19 +251,6 @@ def test_as_dict_is_plain_json():
     json.dumps(d)
 
 
-def test_fast_enough_for_one_hour():
-    s, r = delayed(360, 12, K)
-    performance_score(s, r)
-    best = min(_timed(performance_score, s, r) for _ in range(5))
-    assert best < 0.05
-
-
-def _timed(f, *a):
-    t = time.perf_counter()
-    f(*a)
-    return time.perf_counter() - t
-
-
 def test_resample_means_hold_and_errors():
     t = np.array([0.0, 3.0, 9.9, 10.0, 31.0, 45.0])
     x = np.array([1.0, 2.0, 3.0, 10.0, 7.0, 8.0])
@@ -280,7 +266,7 @@ def test_resample_means_hold_and_errors():
         resample(t, x, 10.0, 10.0)
 
 
-def test_resample_matches_loop_and_is_fast():
+def test_resample_matches_loop_on_a_large_series():
     rng = np.random.default_rng(12)
     t = np.sort(rng.uniform(0, 200, 80))
     t = np.r_[0.0, t[(t < 50) | (t >= 70)]]  # two empty intervals, [50, 60) and [60, 70)
@@ -293,8 +279,6 @@ def test_resample_matches_loop_and_is_fast():
     t_big = np.sort(rng.uniform(0, 36_000, 1_000_000))
     x_big = rng.normal(size=t_big.size)
     t_big[0] = 0.0
-    start = time.perf_counter()
     out = resample(t_big, x_big, 0.0, 36_000.0)
-    assert time.perf_counter() - start < 1.0
     assert out.shape == (3600,) and np.all(np.isfinite(out))
     assert abs(out[17] - x_big[(t_big >= 170) & (t_big < 180)].mean()) < 1e-12

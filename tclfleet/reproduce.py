@@ -282,6 +282,33 @@ def exp_hardware(out: Path, quick: bool, progress: bool) -> ExpResult:
     return e
 
 
+def exp_regulation(out: Path, quick: bool, progress: bool) -> ExpResult:
+    """Beyond the paper: mean-power regulation on one PJM RegD hour, three methods side by side."""
+    from .sim.regulate import load_raw as load_reg
+    from .sim.regulate import pjm_signal, regulate
+    from .sim.regulate_cli import plot_response
+
+    raw = load_reg(SCENARIOS / "regulation_case1.toml")
+    if quick:
+        raw["fleet"]["n"], raw["regulation"]["start"] = 200, 3600
+    sig = pjm_signal("2017-08-01", 17)
+    res = {m: regulate(raw, sig, m) for m in ("tclfleet", "alpha", "setpoint")}
+    e = ExpResult()
+    names = {"tclfleet": "tclfleet duty channel", "alpha": "(a) paper's α load following",
+             "setpoint": "(b) set-point broadcast"}
+    for m, r in res.items():
+        x = r.metrics
+        e.rows.append(Row(f"Regulation, N = {x['n']}, {sig.label}, 10 % capacity", f"{names[m]}: PJM composite",
+                          "– (not in the paper)", x["composite"], "",
+                          f"accuracy {x['accuracy']:.2f}, delay {x['delay']:.2f}, precision {x['precision']:.2f}; "
+                          f"{x['comfort_violation_tcl_min']:.1f} TCL-min beyond deadband + margin; "
+                          f"switchings {x['switch_ratio']:.2f}× free"))
+    e.data["regulation"] = {m: r.metrics for m, r in res.items()}
+    plot_response(res, out / "regulation.png")
+    e.figures.append(("regulation.png", f"Regulation: PJM RegD ({sig.label}) against each method's response"))
+    return e
+
+
 EXPERIMENTS: dict[str, Callable[[Path, bool, bool], ExpResult]] = {
     "case1": exp_case("case1", 750.3203, 750.4472, 2.67, 1.0, "kW"),
     "case2": exp_case("case2", 8444.4, 8445.3, 2.5, 1000.0, "MW"),
@@ -290,6 +317,7 @@ EXPERIMENTS: dict[str, Callable[[Path, bool, bool], ExpResult]] = {
     "load_following": exp_load_following,
     "competitive": exp_competitive,
     "hardware": exp_hardware,
+    "regulation": exp_regulation,
 }
 
 

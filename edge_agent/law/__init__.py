@@ -6,6 +6,7 @@ in ``firmware/lib/tclcore``) the firmware.
 
 from .comfort import ComfortAccumulator, apply_guard, excursion, guard_update
 from .consensus import ImplicitConsensus, complete_graph_step, laplacian, spectral_gap
+from .regulation import allocate, arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
 from .switching import (
                         duty_bias,
                         hysteresis_switch,
@@ -16,7 +17,6 @@ from .switching import (
                         slot_phase,
                         wrap_angle,
 )
-from .regulation import allocate, arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
 from .thermal import deadband, natural_cycle, rc_from_cycle, step_decay, temperature_step, time_constant
 from .tick import (
                         LawConfig,

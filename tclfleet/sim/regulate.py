@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 
 from edge_agent.law import allocate, regulation_state, set_duty
-from edge_agent.law.regulation import fill_level
 from edge_agent.law.comfort import excursion
+from edge_agent.law.regulation import fill_level
 
 from .population import SimResult, simulate
 from .scenario import ScenarioError, parse_scenario

@@ -1,0 +1,98 @@
+"""Regulation benchmark: every shipped PJM hour, three methods, on the simulator.
+
+    python benchmarks/bench_regulation.py [--quick] [--out benchmarks/results/regulation.json]
+
+For each hour of the two shipped days (2017-08-01/02, 16:00–24:00) the Case 1 fleet (N = 1000,
+capacity 10 % of Σ P d, ``tclfleet/scenarios/regulation_case1.toml``) is scored by PJM Manual 12
+with tclfleet regulation, the paper's α load following and the set-point broadcast baseline.
+Then the N = 10,000 fleet runs one hour, and its wall time is compared with a plain
+desynchronisation run of the same fleet and length in the same process (the ratio is the figure
+of merit, not the seconds). Writes ``{"rows": [...], "n10000": {...}}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tclfleet.sim.population import simulate  # noqa: E402
+from tclfleet.sim.regulate import load_raw, pjm_hours, pjm_signal, regulate  # noqa: E402
+from tclfleet.sim.scenario import parse_scenario  # noqa: E402
+
+KEYS = ("composite", "accuracy", "delay", "precision", "rmse_pct", "comfort_violation_tcl_min",
+        "comfort_worst_excursion_C", "switch_ratio", "lockouts", "lockout_violations", "capacity_kW",
+        "flexibility_exhausted_ticks")
+
+
+def row(host: str, method: str, n: int, hour: str, m: dict, wall: float) -> dict:
+    return {"host": host, "method": method, "n": n, "hour": hour, **{k: m[k] for k in KEYS}, "wall_s": wall}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "regulation.json"))
+    ap.add_argument("--quick", action="store_true", help="two hours, no N = 10,000 run")
+    args = ap.parse_args()
+    from tqdm import tqdm
+
+    raw = load_raw(ROOT / "tclfleet" / "scenarios" / "regulation_case1.toml")
+    hours = pjm_hours()[:2] if args.quick else pjm_hours()
+    rows = []
+    for day, hour in tqdm(hours, desc="hours", unit="h", disable=None):
+        sig = pjm_signal(day, hour)
+        for method in ("tclfleet", "alpha", "setpoint"):
+            t0 = time.perf_counter()
+            r = regulate(raw, sig, method)
+            rows.append(row("simulator", method, r.metrics["n"], sig.label, r.metrics, time.perf_counter() - t0))
+    out = {"rows": rows, "scenario": "tclfleet/scenarios/regulation_case1.toml"}
+    ours = [x for x in rows if x["method"] == "tclfleet"]
+    worst = min(ours, key=lambda x: x["composite"])
+    out["worst_hour"] = {"hour": worst["hour"], "composite": worst["composite"]}
+    out["summary"] = {m: {"composite_min": min(x["composite"] for x in rows if x["method"] == m),
+                          "composite_mean": sum(x["composite"] for x in rows if x["method"] == m) / len(hours)}
+                      for m in ("tclfleet", "alpha", "setpoint")}
+    if not args.quick:
+        big = copy.deepcopy(raw)
+        big["fleet"]["n"] = 10_000
+        big["name"] = "regulation_case1_n10000"
+        sig = pjm_signal("2017-08-01", 17)
+        t0 = time.perf_counter()
+        r = regulate(big, sig, "tclfleet")
+        t_reg = time.perf_counter() - t0
+        # the same fleet and length, plain desynchronisation (no controller), same process
+        plain = copy.deepcopy(big)
+        plain.pop("regulation")
+        plain["time"]["duration"] = r.sim.scenario.duration
+        plain["time"]["steady_after"] = r.sim.scenario.steady_after
+        t0 = time.perf_counter()
+        simulate(parse_scenario(plain), progress=False)
+        t_desync = time.perf_counter() - t0
+        rows.append(row("simulator", "tclfleet", 10_000, sig.label, r.metrics, t_reg))
+        out["n10000"] = {"hour": sig.label, "composite": r.metrics["composite"],
+                         "comfort_violation_tcl_min": r.metrics["comfort_violation_tcl_min"],
+                         "switch_ratio": r.metrics["switch_ratio"], "wall_regulate_s": t_reg,
+                         "wall_desync_s": t_desync, "wall_ratio": t_reg / t_desync}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    print(f"{'hour':<20} " + " ".join(f"{m:>9}" for m in ("tclfleet", "alpha", "setpoint")) + "   comfort  switch")
+    for day, hour in hours:
+        lab = f"pjm:{day}:{hour:02d}"
+        sel = {x["method"]: x for x in rows if x["hour"] == lab and x["n"] == 1000}
+        print(f"{lab:<20} " + " ".join(f"{sel[m]['composite']:9.3f}" for m in ("tclfleet", "alpha", "setpoint"))
+              + f"   {sel['tclfleet']['comfort_violation_tcl_min']:7.1f}  {sel['tclfleet']['switch_ratio']:6.2f}")
+    print("worst hour (tclfleet):", out["worst_hour"])
+    if "n10000" in out:
+        print("N = 10,000:", json.dumps(out["n10000"]))
+    print("wrote", args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -32,12 +32,12 @@ from typing import Any
 
 from edge_agent import keys, wire
 from edge_agent.auth import CommandSigner
+from edge_agent.modes import MODES
 
 from .slots import assign_slots, moved
 
 log = logging.getLogger("coordinator.service")
 
-MODES = ("desync", "sync", "free", "thermostat")
 
 
 @dataclass

@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 
+from edge_agent.modes import MODES
 from tclfleet.errors import UsageError
 
 
@@ -23,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--key", required=True, help="signing key file from `tclfleet keys new`")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
     p.add_argument("--connect", action="append", default=[], help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--mode", default="desync", choices=["desync", "sync", "free", "thermostat"])
+    p.add_argument("--mode", default="desync", choices=list(MODES))
     p.add_argument("--alpha", default="flat", help="'flat' (2π/N, the flattest aggregate) or a phase separation in rad")
     p.add_argument("--speedup", type=float, default=1.0, help="fleet clock speed-up (emulation), default 1")
     p.add_argument("--ttl", type=float, default=30.0, help="command lifetime, s (agents fall back to their "

@@ -33,6 +33,8 @@ from typing import Any
 
 import msgpack
 
+from edge_agent.modes import MODES
+
 SCHEMA_VERSION = 1
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -62,7 +64,6 @@ CREATE TABLE IF NOT EXISTS drops (
 """
 MAX_FRAME_BYTES = 4096
 MAX_AGENT_LEN = 64
-MODES = ("free", "sync", "desync", "thermostat")
 
 
 class StoreError(Exception):

@@ -35,12 +35,18 @@ from . import keys, wire
 from .config import AgentConfig
 from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
 from .gossip import LaplaceConsensus, RatioConsensus
+from .law.regulation import fill_level_grid
 from .lawpath import FleetClock, LawRunner
 from .worker import COALESCE_S
 
 log = logging.getLogger("edge_agent.agent")
 
 MAX_CATCHUP_TICKS = 100   # a stalled scheduler catches up at most this many control ticks, then skips
+# Regulation totals gossiped with the frequency (running sums, same denominator): an indicator
+# that is 1 at slot 0 only (its mean is 1/N), Σ P, Σ P d, and on a grid of duty levels λ_g the
+# water-filling sums Σ P min(λ_g, up_i) and Σ P min(λ_g, down_i) (edge_agent.law.regulation)
+REG_GRID = (0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.07, 0.1)
+N_TOTALS = 3 + 2 * len(REG_GRID)
 
 
 class Agent:
@@ -61,7 +67,8 @@ class Agent:
         self.gone: set[str] = set()    # neighbours whose liveliness token was seen to vanish
         self.counters: defaultdict[str, int] = defaultdict(int)
         if cfg.algorithm == "ratio":
-            self.cons = RatioConsensus(cfg.f)
+            self.cons = RatioConsensus(cfg.f, extra=[0.0, cfg.P, cfg.P * cfg.d] + [0.0] * (2 * len(REG_GRID))
+                                       if cfg.totals else None)
         elif cfg.algorithm == "laplace":
             self.cons = LaplaceConsensus(cfg.f, cfg.laplace_step)
         else:   # W-MSR against Byzantine neighbours: values on Laplace-mode frames, not exact
@@ -78,6 +85,9 @@ class Agent:
         self.cmd_expires: float | None = None
         self.cmd_seq = -1
         self._verifier = None
+        self._sig_verifier = None
+        self.reg: dict | None = None     # the regulation signal in force: r, cap, base, seq, expires
+        self._dd_fn = self._regulation_offset
         self.faults = FaultInjector(self.id, FaultSpec(), now)
         self._ctl_seq = -1
         self.install_faults(cfg.faults)
@@ -116,6 +126,7 @@ class Agent:
         for key in (keys.agent_ctl(f, me), keys.fleet_ctl(f)):
             self._other.append(w.subscribe(s, key, self._rx_ctl))
         self._other.append(w.subscribe(s, keys.cmd_state(f), self._rx_cmd))
+        self._other.append(w.subscribe(s, keys.cmd_signal(f), self._rx_signal))
         self._token = s.liveliness().declare_token(keys.alive(f, me))
         s.put(keys.hello(f, me), wire.encode_hello(me, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
                                                    self.neighbours, _version()))
@@ -238,7 +249,7 @@ class Agent:
         if isinstance(msg, wire.Drop):
             self._drop(msg.reason)
             return
-        src, r, q, m, y, z, ts = msg
+        src, r, q, m, y, z, ts, w = msg
         if src != n:
             self._drop("src_mismatch")
             return
@@ -248,11 +259,11 @@ class Agent:
         delays = self.faults.decide(n, t_arr)
         for d in delays:
             if d <= 0.0:
-                self._deliver(n, r, q, y, z, ts)
+                self._deliver(n, r, q, y, z, ts, w)
             else:
-                self.worker.call_at(t_arr + d, self._deliver, n, r, q, y, z, ts)
+                self.worker.call_at(t_arr + d, self._deliver, n, r, q, y, z, ts, w)
 
-    def _deliver(self, n: str, r: int, q: int, y: float, z: float, ts: float) -> None:
+    def _deliver(self, n: str, r: int, q: int, y: float, z: float, ts: float, w=None) -> None:
         if self.closed:
             return
         if n not in self.live:
@@ -265,7 +276,10 @@ class Agent:
             # at the same time). Its departure is still detected by the token's DELETE.
             self.count("live_by_gossip")
             self._on_alive(n, True)
-        reason = self.cons.receive(n, r, q, y, z)
+        if w is not None and self.gossip_mode == wire.GOSSIP_RATIO:
+            reason = self.cons.receive(n, r, q, y, z, w)
+        else:
+            reason = self.cons.receive(n, r, q, y, z)
         if self.cons.restarted:
             self.count("round_adopted")
         if reason is not None:
@@ -281,9 +295,10 @@ class Agent:
         if self.held or not self.live:
             return
         seq, y, z = self.cons.step(len(self.live))
+        w = getattr(self.cons, "sw", None) or None
         try:
             self._pub_gossip.put(wire.encode_gossip(self.id, self.cons.round, seq, self.gossip_mode, y, z,
-                                                    time.time()))
+                                                    time.time(), w))
             self.counters["tx_gossip"] += 1
         except Exception:
             self.count("tx_error")
@@ -322,12 +337,79 @@ class Agent:
     def control_step(self, t: float) -> None:
         """One control tick at fleet time ``t``, alone: the law with the current consensus frequency."""
         before = self.law.overrides
-        self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot)
+        self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot, self._dd_fn)
         self.ticked(t, before)
+
+    # ------------------------------------------------------------------ regulation
+    def _regulation_offset(self, up: float, down: float) -> float:
+        """This TCL's duty offset for the tick, from its flexibility and the fleet totals.
+
+        Called by the law in ``regulate`` mode with this TCL's flexibility (duty it can add /
+        shed and hold within comfort, :func:`edge_agent.law.regulation_state`). Its totals join
+        the gossiped running sums; the fleet's come back as consensus estimates. No signal in
+        force (none yet, or expired): Δd = 0, plain desynchronisation."""
+        P = self.cfg.P
+        iota = 1.0 if (self.cmd_seq >= 0 and self.slot == 0) else 0.0
+        vals = [iota, P, P * self.cfg.d] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
+        inject = getattr(self.cons, "inject", None)
+        if inject is not None and self.cfg.totals:
+            inject(vals)
+        reg = self.reg
+        if reg is None:
+            self.count("reg_no_signal")
+            return 0.0
+        if time.time() > reg["expires"]:
+            self.reg = None
+            self.count("sig_expired")
+            return 0.0
+        est = self.cons.extra_estimate if self.cfg.totals and inject is not None else vals
+        if est[0] > 1e-9:
+            n = 1.0 / est[0]
+        elif est[2] > 0:
+            n = reg["base"] / est[2]        # no slot-0 indicator heard yet: N from the baseline
+            self.count("reg_n_from_baseline")
+        else:
+            return 0.0
+        req = reg["r"] * reg["cap"]
+        g = len(REG_GRID)
+        sums = [n * e for e in (est[3:3 + g] if req >= 0 else est[3 + g:3 + 2 * g])]
+        if abs(req) > sums[-1]:
+            self.count("reg_saturated")      # the fleet cannot deliver this much (counted per tick)
+        lam = fill_level_grid(abs(req), REG_GRID, sums)
+        self.count("reg_ticks")
+        return math.copysign(min(lam, up if req >= 0 else down), req) if req != 0 else 0.0
+
+    def _rx_signal(self, raw: bytes, t_arr: float) -> None:
+        self.handle_signal(raw, time.time())
+
+    def handle_signal(self, raw: bytes, now: float) -> bool:
+        """A regulation signal frame: verified like a command (signed, fresh, never replayed),
+        with its own sequence; counted ``sig_applied`` or ``sig_rejected_<reason>``."""
+        from .auth import CommandRejected
+
+        self.count("sig_rx")
+        try:
+            v = self._get_verifier("sig")
+        except Exception:
+            v = None
+            self.count("cmd_key_error")
+        if v is None:
+            self.count("sig_rejected_no_key")
+            return False
+        try:
+            payload = v.verify(raw, now)
+        except CommandRejected as e:
+            self.count("sig_rejected_" + e.reason)
+            return False
+        b = payload["body"]
+        self.reg = {"r": b["r"], "cap": b["cap"], "base": b["base"], "seq": payload["seq"],
+                    "expires": payload["expires"]}
+        self.count("sig_applied")
+        return True
 
     def tick_group(self, t: float) -> tuple:
         """Agents whose ticks at ``t`` may share one vectorised law call have equal keys."""
-        return (t, self.mode, self.alpha if self.mode == "desync" else 0.0, self.law.cfg_key)
+        return (t, self.mode, self.alpha if self.mode in ("desync", "regulate") else 0.0, self.law.cfg_key)
 
     def ticked(self, t: float, overrides_before: int) -> None:
         self.last_t = t
@@ -345,7 +427,8 @@ class Agent:
         return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
                 "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,
-                "ovr": self.law.overrides,
+                "ovr": self.law.overrides, "duty": self.law.duty, "dnat": self.cfg.d, "Prated": self.cfg.P,
+                "lock": self.law.lockouts,
                 "cons": {"y": float(self.cons.y), "z": float(self.cons.z), "r": self.cons.round,
                          "D": len(self.live), "est": self.cons.estimate},
                 "cnt": cnt}
@@ -396,8 +479,9 @@ class Agent:
     def _rx_cmd(self, raw: bytes, t_arr: float) -> None:
         self.handle_command(raw, time.time())
 
-    def _get_verifier(self):
-        if self._verifier is None:
+    def _get_verifier(self, kind: str = "cmd"):
+        attr = "_verifier" if kind == "cmd" else "_sig_verifier"
+        if getattr(self, attr) is None:
             from .auth import CommandVerifier, FleetKey, load_key
 
             if self.cfg.command_key_file:
@@ -406,10 +490,11 @@ class Agent:
                 key = FleetKey(alg="hmac-sha256", kid=self.cfg.command_kid or "default", secret=self.cfg.command_key)
             else:
                 return None
-            self._verifier = CommandVerifier(key, self.fleet)
+            v = CommandVerifier(key, self.fleet, kind=kind)
             # agents of this worker with the same key authenticate each command once between them
-            self._verifier.use_cache(self.worker.auth_cache(self._verifier.profile))
-        return self._verifier
+            v.use_cache(self.worker.auth_cache(v.profile))
+            setattr(self, attr, v)
+        return getattr(self, attr)
 
     def handle_command(self, raw: bytes, now: float) -> bool:
         """The single path of a coordinator command: verify (``edge_agent.auth``), then apply.

@@ -12,6 +12,11 @@ msgpack encoding of the payload::
      "body": {"epoch": float, "speedup": float, "alpha": float, "mode": str, "n": int,
               "slots": {agent_id: int}}}
 
+Regulation signal frames use the same envelope with ``"kind": "sig"`` and the body
+``{"r": float in [-1, 1], "cap": kW > 0, "base": kW >= 0}`` (:func:`validate_signal_body`); a
+verifier is made for one kind (a signal can never pass as a command, nor the reverse), and
+each kind keeps its own ``last_seq``.
+
 * ``seq`` grows strictly: :class:`CommandSigner` issues ``max(last + 1, time_ns // 1000)`` and
   persists it before returning, so a restarted coordinator never reuses a sequence number;
   :class:`CommandVerifier` rejects every ``seq <= last accepted`` (replay).
@@ -47,9 +52,11 @@ from typing import Any
 
 import msgpack
 
+from edge_agent.modes import MODES
+
 ENVELOPE_VERSION = 1
 ALGS = ("hmac-sha256", "ed25519")
-MODES = ("desync", "sync", "free", "thermostat")
+
 REASONS = ("unsigned", "bad_signature", "unknown_key", "replayed", "expired", "future", "out_of_range",
            "malformed", "wrong_fleet")
 
@@ -61,6 +68,8 @@ MAX_FLEET_LEN = 128
 MAX_KID_LEN = 64
 MAX_SPEEDUP = 1e6
 MAX_SEQ = (1 << 63) - 1
+KINDS = ("cmd", "sig")
+MAX_CAPACITY_KW = 1e8
 TWO_PI = 2.0 * math.pi
 KEY_FILE_VERSION = 1
 
@@ -414,6 +423,25 @@ def validate_body(body: Any) -> dict[str, Any]:
     return {"epoch": epoch, "speedup": speedup, "alpha": alpha, "mode": mode, "n": n, "slots": out_slots}
 
 
+def validate_signal_body(body: Any) -> dict[str, Any]:
+    """Check a regulation signal body: ``r`` (normalised signal, [−1, 1]), ``cap`` (committed
+    capacity, kW, > 0) and ``base`` (baseline, kW, ≥ 0); returns a normalised copy."""
+    b = _exact_keys(body, {"r", "cap", "base"}, "body")
+    r = _finite(b["r"], "body.r")
+    if not -1.0 <= r <= 1.0:
+        raise CommandRejected("out_of_range", f"body.r = {r} must be in [-1, 1]")
+    cap = _finite(b["cap"], "body.cap")
+    if not 0.0 < cap <= MAX_CAPACITY_KW:
+        raise CommandRejected("out_of_range", f"body.cap = {cap} kW must be in (0, {MAX_CAPACITY_KW:g}]")
+    base = _finite(b["base"], "body.base")
+    if not 0.0 <= base <= MAX_CAPACITY_KW:
+        raise CommandRejected("out_of_range", f"body.base = {base} kW must be in [0, {MAX_CAPACITY_KW:g}]")
+    return {"r": r, "cap": cap, "base": base}
+
+
+_BODY_CHECKS = {"cmd": validate_body, "sig": validate_signal_body}
+
+
 def _unpack(raw: bytes, what: str) -> Any:
     try:
         return msgpack.unpackb(raw, raw=False, strict_map_key=True, use_list=True)
@@ -471,20 +499,23 @@ class CommandSigner:
             self.last_seq = seq
             return seq
 
-    def sign(self, body: Mapping[str, Any], ttl: float, now: float | None = None) -> bytes:
+    def sign(self, body: Mapping[str, Any], ttl: float, now: float | None = None, kind: str = "cmd") -> bytes:
         """Validate ``body``, wrap it in a payload valid for ``ttl`` seconds and sign it.
 
-        Returns the msgpack envelope bytes. Raises ``ValueError`` for an invalid body or ttl
-        (the signer refuses to emit what a verifier would reject).
+        ``kind``: ``"cmd"`` (α command) or ``"sig"`` (regulation signal). Returns the msgpack
+        envelope bytes. Raises ``ValueError`` for an invalid body or ttl (the signer refuses to
+        emit what a verifier would reject).
         """
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         try:
-            clean = validate_body(dict(body) if isinstance(body, Mapping) else body)
+            clean = _BODY_CHECKS[kind](dict(body) if isinstance(body, Mapping) else body)
         except CommandRejected as e:
             raise ValueError(f"invalid command body: {e}") from None
         if not (_is_num(ttl) and math.isfinite(ttl) and ttl > 0):
             raise ValueError(f"ttl must be a positive finite number of seconds, got {ttl!r}")
         issued = time.time() if now is None else float(now)
-        payload = {"kind": "cmd", "fleet": self.fleet, "seq": self.next_seq(), "issued": issued,
+        payload = {"kind": kind, "fleet": self.fleet, "seq": self.next_seq(), "issued": issued,
                    "expires": issued + float(ttl), "body": clean}
         p = msgpack.packb(payload, use_bin_type=True)
         env = {"v": ENVELOPE_VERSION, "alg": self.key.alg, "kid": self.kid, "p": p, "sig": self.key.sign(p)}
@@ -562,7 +593,10 @@ class CommandVerifier:
 
     def __init__(self, keyring: FleetKey | Iterable[FleetKey] | Mapping[str, FleetKey], fleet: str,
                  max_skew: float = 5.0, max_ttl: float = 24 * 3600.0, max_bytes: int = MAX_ENVELOPE_BYTES,
-                 state_file: str | Path | None = None, cache: AuthCache | None = None) -> None:
+                 state_file: str | Path | None = None, cache: AuthCache | None = None, kind: str = "cmd") -> None:
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        self.kind = kind
         self.keyring = make_keyring(keyring)
         if not self.keyring:
             raise ValueError("keyring is empty")
@@ -585,7 +619,7 @@ class CommandVerifier:
     def profile(self) -> tuple:
         """What the stateless checks depend on: fleet, size and ttl limits, and the keyring."""
         ring = tuple(sorted((kid, k.alg, k.fingerprint()) for kid, k in self.keyring.items()))
-        return (self.fleet, self.max_bytes, self.max_ttl, ring)
+        return (self.fleet, self.max_bytes, self.max_ttl, ring, self.kind)
 
     def use_cache(self, cache: AuthCache) -> None:
         """Share authentication results through ``cache`` (made for this verifier's profile)."""
@@ -668,8 +702,8 @@ class CommandVerifier:
             raise CommandRejected("bad_signature", "signature does not verify")
         payload = _exact_keys(_unpack(p, "payload"), {"kind", "fleet", "seq", "issued", "expires", "body"},
                               "payload")
-        if payload["kind"] != "cmd":
-            raise CommandRejected("malformed", "payload kind must be 'cmd'")
+        if payload["kind"] != self.kind:
+            raise CommandRejected("malformed", f"payload kind must be {self.kind!r}")
         if not isinstance(payload["fleet"], str):
             raise CommandRejected("malformed", "payload.fleet must be a string")
         if payload["fleet"] != self.fleet:
@@ -684,6 +718,6 @@ class CommandVerifier:
         if expires - issued > self.max_ttl:
             raise CommandRejected("out_of_range",
                                   f"validity window {expires - issued:g} s > max_ttl {self.max_ttl:g} s")
-        body = validate_body(payload["body"])
-        return {"kind": "cmd", "fleet": payload["fleet"], "seq": seq, "issued": issued, "expires": expires,
+        body = _BODY_CHECKS[self.kind](payload["body"])
+        return {"kind": self.kind, "fleet": payload["fleet"], "seq": seq, "issued": issued, "expires": expires,
                 "body": body}

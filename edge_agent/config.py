@@ -4,7 +4,8 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
 
     [agent]      id, fleet, neighbours = [...], seed, initial_mode = "free" | "sync"
     [tcl]        P, Ts, delta, Ta, and either (f, d) or (R, C); T0, theta0 (default: seeded draw)
-    [law]        dt, samples_per_tick, phase_mode, lock_gain, max_rate_dev, guard, guard_margin
+    [law]        dt, samples_per_tick, phase_mode, lock_gain, max_rate_dev, guard, guard_margin,
+                 min_on, min_off ("auto" or s), arc_edges, cycle_factor, reg_hold, reg_reserve
     [consensus]  algorithm = "ratio" | "laplace" | "wmsr", gossip_period_s, laplace_step, f_byzantine
     [clock]      epoch (unix s; default: start of the agent's worker process), speedup
     [telemetry]  rate_hz
@@ -15,6 +16,7 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tomllib
@@ -28,6 +30,8 @@ from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
 
 from .faults import FaultSpec, FaultSpecError
 from .keys import check_name
+
+LOCKOUT_DEFAULT_S = 60.0   # a real compressor's minimum ON/OFF time
 
 
 class ConfigError(ValueError):
@@ -66,6 +70,8 @@ class AgentConfig:
     command_kid: str | None = None
     command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.auth)
     faults: FaultSpec = field(default_factory=FaultSpec)
+    lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")
+    totals: bool = False          # gossip the regulation totals with the frequency ([consensus] totals)
 
     def __post_init__(self) -> None:
         try:
@@ -81,6 +87,10 @@ class AgentConfig:
             raise ConfigError(f"agent.initial_mode must be 'free' or 'sync', got {self.initial_mode!r}")
         if self.algorithm not in ("ratio", "laplace", "wmsr"):
             raise ConfigError(f"consensus.algorithm must be 'ratio', 'laplace' or 'wmsr', got {self.algorithm!r}")
+        if type(self.totals) is not bool:
+            raise ConfigError(f"consensus.totals must be true or false, got {self.totals!r}")
+        if self.totals and self.algorithm != "ratio":
+            raise ConfigError("consensus.totals needs consensus.algorithm = 'ratio' (exact sums under loss)")
         if type(self.f_byzantine) is not int or self.f_byzantine < 0:
             raise ConfigError(f"consensus.f_byzantine must be a non-negative int, got {self.f_byzantine!r}")
         for k in ("gossip_period_s", "speedup", "telemetry_hz", "P", "delta"):
@@ -109,6 +119,11 @@ class AgentConfig:
             self.R, self.C = float(R), float(C)
         else:
             raise ConfigError("tcl: give either (f, d) or (R, C)")
+        if self.lockout_auto and self.law.min_on == 0 and self.law.min_off == 0:
+            # 60 s, or half this TCL's shorter natural run (LED "TCLs": a fraction of a second)
+            lock = min(LOCKOUT_DEFAULT_S, 0.5 * min(self.d, 1 - self.d) / self.f)
+            lock = math.floor(lock / self.law.dt + 1e-9) * self.law.dt
+            self.law = dataclasses.replace(self.law, min_on=lock, min_off=lock)
         rng = np.random.default_rng([self.seed, *self.id.encode()])
         if self.T0 is None:
             lo, hi = self.Ts - self.delta / 2, self.Ts + self.delta / 2
@@ -122,8 +137,9 @@ class AgentConfig:
 _SECTIONS = {
     "agent": {"id", "fleet", "neighbours", "seed", "initial_mode"},
     "tcl": {"P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"},
-    "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin"},
-    "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine"},
+    "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin",
+            "min_on", "min_off", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve", "arc_anchor"},
+    "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine", "totals"},
     "clock": {"epoch", "speedup"},
     "telemetry": {"rate_hz"},
     "command": {"key_hex", "key_file", "kid"},
@@ -173,6 +189,11 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
         faults = FaultSpec.from_dict(data.get("faults"))
     except FaultSpecError as e:
         raise ConfigError(f"faults: {e}") from None
+    law = dict(law)
+    auto = all(law.get(k, "auto") == "auto" for k in ("min_on", "min_off"))
+    for k in ("min_on", "min_off"):
+        if law.get(k) == "auto":
+            law.pop(k)
     try:
         lc = LawConfig(**law)
     except TypeError as e:
@@ -180,7 +201,7 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
     kw: dict[str, Any] = dict(id=a["id"], fleet=a.get("fleet", "default"), neighbours=list(a.get("neighbours", [])),
                               seed=a.get("seed", 0), initial_mode=a.get("initial_mode", "sync"), law=lc,
                               faults=faults, command_key=key, command_kid=cmd.get("kid"),
-                              command_key_file=key_file)
+                              command_key_file=key_file, lockout_auto=auto)
     for k in ("P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"):
         if k in t:
             kw[k] = t[k]
@@ -188,7 +209,7 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
         kw.setdefault("f", None)
         kw.setdefault("d", None)
     for src, dst in (("algorithm", "algorithm"), ("gossip_period_s", "gossip_period_s"),
-                     ("laplace_step", "laplace_step"), ("f_byzantine", "f_byzantine")):
+                     ("laplace_step", "laplace_step"), ("f_byzantine", "f_byzantine"), ("totals", "totals")):
         if src in cons:
             kw[dst] = cons[src]
     if "epoch" in clock:

@@ -43,8 +43,13 @@ class RatioConsensus:
 
     algorithm = RATIO
 
-    def __init__(self, value: float, round_: int = 0) -> None:
+    def __init__(self, value: float, round_: int = 0, extra: list[float] | None = None) -> None:
         self.value = float(value)
+        # extra values averaged alongside with the same denominator z (regulation totals); they
+        # may change at any time: inject() adds the change to this agent's mass, so the fleet
+        # tracks the mean of the *current* values (running sums conserve whatever is injected)
+        self.extra = [float(x) for x in extra] if extra else []
+        self.w_ignored = 0
         self.restart(round_)
 
     def restart(self, round_: int) -> None:
@@ -52,18 +57,33 @@ class RatioConsensus:
         self.round = int(round_)
         self.y, self.z = self.value, 1.0
         self.sigma = self.tau = 0.0
+        self.yw = list(self.extra)
+        self.sw = [0.0] * len(self.extra)
         self.seq = 0
-        self.rho: dict[str, tuple[int, float, float]] = {}    # last absorbed (seq, σ, τ) per sender
-        self.inbox: dict[str, tuple[int, float, float]] = {}  # newest received, not yet absorbed
+        self.rho: dict[str, tuple] = {}    # last absorbed (seq, σ, τ, σw) per sender
+        self.inbox: dict[str, tuple] = {}  # newest received, not yet absorbed
 
-    def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
+    def inject(self, values: list[float]) -> None:
+        """Replace this agent's extra values: their change joins its own mass."""
+        if len(values) != len(self.extra):
+            self.extra = [float(x) for x in values]
+            self.restart(self.round + 1)   # a new vector shape is a new round
+            return
+        for i, (new, old) in enumerate(zip(values, self.extra)):
+            self.yw[i] += float(new) - old
+        self.extra = [float(x) for x in values]
+
+    def receive(self, src: str, round_: int, seq: int, y: float, z: float, w: list[float] | None = None) -> str | None:
         """Store a validated frame; returns a drop reason (``None`` if kept).
 
         A frame of a later round restarts this agent in that round first (returns ``None`` and
-        sets :attr:`restarted`)."""
+        sets :attr:`restarted`). ``w``: the sender's running sums of the extra values."""
         self.restarted = False
         if round_ < self.round:
             return "stale_round"
+        if w is not None and len(w) != len(self.extra):
+            self.w_ignored += 1   # not the same totals vector: its mass cannot be absorbed, the rest can
+            w = None
         if round_ > self.round:
             self.restart(round_)
             self.restarted = True
@@ -73,18 +93,28 @@ class RatioConsensus:
                 return "stale_seq"   # duplicate or overtaken by a newer frame (reordering)
             if y < prev[1] or z < prev[2]:
                 return "non_monotone"   # running sums never decrease within a round
-        self.inbox[src] = (seq, y, z)
+        self.inbox[src] = (seq, y, z, w)
         return None
 
     def step(self, degree: int) -> tuple[int, float, float]:
         """One gossip round: absorb what arrived, keep one share, add ``degree`` shares to the sums.
 
-        Returns ``(seq, σ, τ)`` to broadcast to the ``degree`` live neighbours."""
-        for src, (q, s, t) in self.inbox.items():
-            _, s0, t0 = self.rho.get(src, (0, 0.0, 0.0))
+        Returns ``(seq, σ, τ)`` to broadcast to the ``degree`` live neighbours; the extra values'
+        running sums to send with them are :attr:`sw` (empty when there are none)."""
+        k = len(self.extra)
+        for src, (q, s, t, w) in self.inbox.items():
+            prev = self.rho.get(src)
+            s0, t0, w0 = (prev[1], prev[2], prev[3]) if prev else (0.0, 0.0, None)
             self.y += s - s0
             self.z += t - t0
-            self.rho[src] = (q, s, t)
+            if w is None:
+                w = w0      # no extra sums in this frame: nothing of them to absorb yet
+            elif k:
+                base = w0 if w0 is not None else [0.0] * k
+                yw = self.yw
+                for i in range(k):
+                    yw[i] += w[i] - base[i]
+            self.rho[src] = (q, s, t, w)
         self.inbox.clear()
         share = 1.0 / (degree + 1)
         ys, zs = self.y * share, self.z * share
@@ -92,7 +122,19 @@ class RatioConsensus:
         self.tau += zs
         self.y, self.z = ys, zs
         self.seq += 1
+        yw, sw = self.yw, self.sw
+        for i in range(k):
+            part = yw[i] * share
+            sw[i] += part
+            yw[i] = part
         return self.seq, self.sigma, self.tau
+
+    @property
+    def extra_estimate(self) -> list[float]:
+        """``yw / z``: this agent's estimate of the live-set mean of each extra value."""
+        if not self.z > 0:
+            return list(self.extra)
+        return [v / self.z for v in self.yw]
 
     @property
     def estimate(self) -> float:

@@ -62,6 +62,11 @@ def cmd_state(fleet: str) -> str:
     return f"{ROOT}/{fleet}/cmd/state"
 
 
+def cmd_signal(fleet: str) -> str:
+    """Signed regulation signal frames (r, capacity, baseline), published by the coordinator."""
+    return f"{ROOT}/{fleet}/cmd/signal"
+
+
 def cmd_current(fleet: str) -> str:
     return f"{ROOT}/{fleet}/cmd/current"
 

@@ -13,9 +13,16 @@ from dataclasses import astuple
 
 import numpy as np
 
-from edge_agent.law import LawConfig, TCLParams, TCLState, da_tick, hysteresis_tick, step_decay
-
-MODES = ("free", "sync", "desync", "thermostat")
+from edge_agent.law import (
+    LawConfig,
+    TCLParams,
+    TCLState,
+    da_tick,
+    hysteresis_tick,
+    regulation_state,
+    set_duty,
+    step_decay,
+)
 
 
 class LawRunner:
@@ -45,20 +52,32 @@ class LawRunner:
         self._k = np.zeros(1, dtype=np.int64)
         self.cfg_key = astuple(cfg)   # runners with equal keys can be ticked together (tick_many)
 
-    def tick(self, mode: str, t: float, f: float, alpha: float, slot: int) -> np.ndarray:
+    def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd_fn=None) -> np.ndarray:
         """Advance one control tick starting at fleet time ``t``; returns the ``m`` switch samples.
 
         ``mode``: ``"desync"`` eq. (11) with consensus ``f``, phase separation ``alpha`` and
-        ``slot``; ``"sync"`` the same with α = 0; ``"free"`` the natural frequency, no lock;
-        ``"thermostat"`` hysteresis, eq. (1)."""
+        ``slot``; ``"regulate"`` the same with the duty channel, whose offset ``dd_fn(up, down)``
+        returns from this TCL's flexibility (:func:`edge_agent.law.regulation_state`); ``"sync"``
+        with α = 0; ``"free"`` the natural frequency, no lock; ``"thermostat"`` hysteresis, eq. (1)."""
         if mode == "thermostat":
             return hysteresis_tick(self.p, self.st, self.cfg, self.decay)[:, 0]
         self._k[0] = slot
         if mode == "free":
             self.st.f[0] = self.p.f_nat[0]
+            _duty(self.p, self.st, self.cfg, mode, None)
             return da_tick(self.p, self.st, t, self._k, 0.0, self.cfg_free, self.decay)[:, 0]
         self.st.f[0] = f
-        return da_tick(self.p, self.st, t, self._k, alpha if mode == "desync" else 0.0, self.cfg, self.decay)[:, 0]
+        _duty(self.p, self.st, self.cfg, mode, None if dd_fn is None else [dd_fn])
+        a = alpha if mode in ("desync", "regulate") else 0.0
+        return da_tick(self.p, self.st, t, self._k, a, self.cfg, self.decay)[:, 0]
+
+    @property
+    def duty(self) -> float:
+        return float(self.p.d[0] if self.st.duty is None else self.st.duty[0])
+
+    @property
+    def lockouts(self) -> int:
+        return int(self.st.lockouts[0])
 
     @property
     def T(self) -> float:
@@ -81,8 +100,20 @@ class LawRunner:
         return int(self.st.overrides[0])
 
 
+def _duty(p: TCLParams, st: TCLState, cfg: LawConfig, mode: str, dd_fns: list | None) -> None:
+    """Set the duty channel for this tick: from each TCL's ``dd_fn(up, down)`` in ``regulate``
+    mode, back to the own duty cycle otherwise (the arc moving per ``cfg.arc_edges``)."""
+    if mode != "regulate" or dd_fns is None:
+        if st.duty is not None:
+            set_duty(p, st, None, cfg)
+        return
+    up, down, _ = regulation_state(p, st, cfg)
+    dd = np.array([fn(float(u), float(w)) for fn, u, w in zip(dd_fns, up, down)])
+    set_duty(p, st, dd, cfg)
+
+
 def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alpha: float, slots: list[int],
-              cache: dict | None = None, key=None) -> np.ndarray:
+              cache: dict | None = None, key=None, dd_fns: list | None = None) -> np.ndarray:
     """One control tick of several agents' TCLs at once — the same call as :meth:`LawRunner.tick`.
 
     A worker hosting many agents gathers the states of those due at the same fleet time ``t``
@@ -95,7 +126,7 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
     concatenated parameters between ticks. Returns switch samples, shape ``(m, N)``.
     """
     if len(runners) == 1:
-        return runners[0].tick(mode, t, f[0], alpha, slots[0])[:, None]
+        return runners[0].tick(mode, t, f[0], alpha, slots[0], None if dd_fns is None else dd_fns[0])[:, None]
     ent = cache.get(key) if cache is not None and key is not None else None
     if ent is None:
         cat = lambda name: np.concatenate([getattr(r.p, name) for r in runners])  # noqa: E731
@@ -109,10 +140,15 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
             cache[key] = ent
     p, decay = ent[0], ent[1]
     sts = [r.st for r in runners]
+    regulated = any(x.duty is not None for x in sts)
     st = TCLState(T=np.array([x.T[0] for x in sts]), s=np.array([x.s[0] for x in sts], dtype=np.int8),
                   theta=np.array([x.theta[0] for x in sts]), f=np.array([x.f[0] for x in sts]),
                   guard=np.array([x.guard[0] for x in sts], dtype=np.int8),
-                  overrides=np.array([x.overrides[0] for x in sts], dtype=np.int64))
+                  overrides=np.array([x.overrides[0] for x in sts], dtype=np.int64),
+                  duty=np.array([p.d[i] if x.duty is None else x.duty[0] for i, x in enumerate(sts)])
+                  if regulated else None,
+                  arc=np.array([x.arc[0] for x in sts]), held=np.array([x.held[0] for x in sts], dtype=np.int64),
+                  lockouts=np.array([x.lockouts[0] for x in sts], dtype=np.int64))
     r0 = runners[0]
     if mode == "thermostat":
         out = hysteresis_tick(p, st, r0.cfg, decay)
@@ -120,13 +156,18 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
         k = np.asarray(slots, dtype=np.int64)
         if mode == "free":
             st.f[:] = p.f_nat
+            _duty(p, st, r0.cfg, mode, None)
             out = da_tick(p, st, t, k, 0.0, r0.cfg_free, decay)
         else:
             st.f[:] = f
-            out = da_tick(p, st, t, k, alpha if mode == "desync" else 0.0, r0.cfg, decay)
+            _duty(p, st, r0.cfg, mode, dd_fns)
+            out = da_tick(p, st, t, k, alpha if mode in ("desync", "regulate") else 0.0, r0.cfg, decay)
     T, s_, th, fr, g, ov = st.T, st.s, st.theta, st.f, st.guard, st.overrides
     for i, x in enumerate(sts):
         x.T[0], x.s[0], x.theta[0], x.f[0], x.guard[0], x.overrides[0] = T[i], s_[i], th[i], fr[i], g[i], ov[i]
+        x.arc[0], x.held[0], x.lockouts[0] = st.arc[i], st.held[i], st.lockouts[i]
+        if st.duty is not None:
+            x.duty = st.duty[i:i + 1].copy()
     return out
 
 

@@ -25,12 +25,16 @@ from typing import Any
 
 import msgpack
 
+from edge_agent.modes import MODES
+
 from .keys import NAME_RE
 
 VERSION = 1
 KIND_GOSSIP, KIND_TELEMETRY, KIND_HELLO, KIND_CTL = "g", "tm", "hello", "ctl"
 
 MAX_GOSSIP_BYTES = 256
+MAX_GOSSIP_TOTALS_BYTES = 768   # a gossip frame that also carries the regulation totals' sums
+MAX_TOTALS = 48                 # length of that vector (regulation uses 2 grids of 10 + 3)
 MAX_TELEMETRY_BYTES = 4096
 MAX_HELLO_BYTES = 16384
 MAX_CTL_BYTES = 65536
@@ -130,19 +134,25 @@ def _pack(obj: dict) -> bytes:
 _GOSSIP_KEYS = frozenset(("k", "v", "src", "r", "q", "m", "y", "z", "ts"))
 
 
-def encode_gossip(src: str, round_: int, seq: int, mode: int, y: float, z: float, ts: float) -> bytes:
+def encode_gossip(src: str, round_: int, seq: int, mode: int, y: float, z: float, ts: float,
+                  w: list[float] | None = None) -> bytes:
     """Gossip v1. Ratio mode (``m = 0``): ``y``, ``z`` are the sender's running sums σ, τ.
-    Laplace mode (``m = 1``): ``y`` is the sender's current frequency, ``z = 1``."""
-    return _pack({"k": KIND_GOSSIP, "v": VERSION, "src": src, "r": round_, "q": seq, "m": mode,
-                  "y": float(y), "z": float(z), "ts": float(ts)})
+    Laplace mode (``m = 1``): ``y`` is the sender's current frequency, ``z = 1``. Optional ``w``
+    (ratio mode only): running sums of the regulation totals, sharing ``z`` (key ``"w"``)."""
+    o = {"k": KIND_GOSSIP, "v": VERSION, "src": src, "r": round_, "q": seq, "m": mode,
+         "y": float(y), "z": float(z), "ts": float(ts)}
+    if w is not None:
+        o["w"] = [float(x) for x in w]
+    return _pack(o)
 
 
 _name_match = NAME_RE.match
 _unpackb = msgpack.unpackb
 
 
-def decode_gossip(raw: bytes) -> tuple[str, int, int, int, float, float, float]:
-    """Validate a gossip frame; returns ``(src, round, seq, mode, y, z, ts)`` or raises :class:`Drop`.
+def decode_gossip(raw: bytes) -> tuple:
+    """Validate a gossip frame; returns ``(src, round, seq, mode, y, z, ts, w)`` or raises :class:`Drop`
+    (``w`` the totals' running sums, ``None`` when the frame has none).
 
     The common case — a valid ratio-consensus frame with float sums — is checked inline (the
     receive path's hot spot); anything else takes the field-by-field path, which also names the
@@ -159,13 +169,30 @@ def decode_gossip(raw: bytes) -> tuple[str, int, int, int, float, float, float]:
                     and type(r) is int and 0 <= r <= MAX_INT and type(q) is int and 0 <= q <= MAX_INT
                     and type(m) is int and m == GOSSIP_RATIO and type(y) is float and 0.0 <= y <= MAX_SUM
                     and type(z) is float and 0.0 <= z <= MAX_SUM and type(ts) is float and TS_MIN <= ts <= TS_MAX):
-                return src, r, q, m, y, z, ts
+                return src, r, q, m, y, z, ts, None
     return _decode_gossip_checked(raw)
 
 
-def _decode_gossip_checked(raw: bytes) -> tuple[str, int, int, int, float, float, float]:
-    o = _unpack(raw, MAX_GOSSIP_BYTES)
-    _header(o, KIND_GOSSIP, _GOSSIP_KEYS)
+_GOSSIP_W_KEYS = _GOSSIP_KEYS | {"w"}
+
+
+def _decode_gossip_checked(raw: bytes) -> tuple:
+    o = _unpack(raw, MAX_GOSSIP_TOTALS_BYTES)
+    w = None
+    if "w" in o:
+        _header(o, KIND_GOSSIP, _GOSSIP_W_KEYS)
+        w = o["w"]
+        if type(w) is not list or not 1 <= len(w) <= MAX_TOTALS:
+            raise Drop("schema", f"w must be a list of 1..{MAX_TOTALS} numbers")
+        for x in w:
+            if type(x) is not float or not -MAX_SUM <= x <= MAX_SUM:
+                raise Drop("range", "w")
+        if o.get("m") != GOSSIP_RATIO:
+            raise Drop("schema", "w only in ratio mode")
+    else:
+        if len(raw) > MAX_GOSSIP_BYTES:
+            raise Drop("size", f"{len(raw)} > {MAX_GOSSIP_BYTES} bytes without totals")
+        _header(o, KIND_GOSSIP, _GOSSIP_KEYS)
     src = _name(o, "src")
     r = _int(o, "r")
     q = _int(o, "q")
@@ -177,14 +204,13 @@ def _decode_gossip_checked(raw: bytes) -> tuple[str, int, int, int, float, float
         y = _num(o, "y", 0.0, MAX_FREQ)
         z = _num(o, "z", 1.0, 1.0)
     ts = _num(o, "ts", TS_MIN, TS_MAX)
-    return src, r, q, m, y, z, ts
+    return src, r, q, m, y, z, ts, w
 
 
 # ---------------------------------------------------------------- telemetry
 _TM_KEYS = frozenset(("k", "v", "src", "ts", "t", "s", "T", "f", "fnat", "P", "mode", "alpha", "slot", "guard",
-                      "ovr", "cons", "cnt"))
+                      "ovr", "cons", "cnt", "duty", "dnat", "Prated", "lock"))
 _TM_CONS_KEYS = frozenset(("y", "z", "r", "D", "est"))
-MODES = ("free", "sync", "desync", "thermostat")
 
 
 def encode_telemetry(d: dict) -> bytes:
@@ -210,6 +236,10 @@ def decode_telemetry(raw: bytes) -> dict:
     _int(o, "slot", -MAX_INT, MAX_INT)
     _int(o, "guard", -1, 1)
     _int(o, "ovr")
+    _num(o, "duty", 0.0, 1.0)
+    _num(o, "dnat", 0.0, 1.0)
+    _num(o, "Prated", 0.0, 1e4)
+    _int(o, "lock")
     c = o["cons"]
     if type(c) is not dict or c.keys() != _TM_CONS_KEYS:
         raise Drop("schema", "cons")

@@ -425,7 +425,8 @@ class Worker:
                     before = [a.law.overrides for a in agents]
                     runners = [a.law for a in agents]
                     tick_many(runners, key[1], key[0], [a.cons.estimate for a in agents], key[2],
-                              [a.slot for a in agents], self._law_cache, tuple(map(id, runners)))
+                              [a.slot for a in agents], self._law_cache, tuple(map(id, runners)),
+                              [a._dd_fn for a in agents] if key[1] == "regulate" else None)
                     self.law_calls += 1
                     for a, b in zip(agents, before):
                         a.ticked(key[0], b)

@@ -28,9 +28,9 @@ from edge_agent.law import (
     time_constant,
 )
 from edge_agent.law.regulation import allocate, fill_level, fill_level_grid
-from edge_agent.law.tick import da_tick_events
+from edge_agent.law.tick import da_tick_events, start_anchored_arcs
 from tclfleet.cli import main as cli
-from tclfleet.sim.population import balanced_slots, start_anchored_arcs
+from tclfleet.sim.population import balanced_slots
 from tclfleet.sim.regulate import Signal, SignalError, load_raw, parse_signal, read_signal_csv, regulate
 
 SCENARIO = "tclfleet/scenarios/regulation_case1.toml"

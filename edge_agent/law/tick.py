@@ -97,6 +97,11 @@ class LawConfig:
     reg_reserve : float
         Part of the guard margin regulation never uses, °C (the envelope is the deadband ±
         ``guard_margin − reg_reserve``).
+    arc_anchor : str
+        Where the duty channel puts an ON arc when regulation starts (``st.duty`` was ``None``):
+        ``"centre"`` keeps eq. (11)'s arc centred on π/2; ``"start"`` moves it so that it
+        starts at phase 0 (``arc = π d − π/2``), which with balanced slots spreads both arc
+        edges evenly (``tclfleet.sim.population.balanced_slots``).
     cycle_factor : float
         The switch cycles at ``cycle_factor`` × the consensus frequency (1: eq. (11)). Above 1 the
         temperature swing shrinks inside the deadband, which is room a regulating fleet can use;
@@ -116,6 +121,7 @@ class LawConfig:
     reg_hold: float = 600.0
     reg_reserve: float = 0.1
     cycle_factor: float = 1.0
+    arc_anchor: str = "centre"
 
     @property
     def h(self) -> float:
@@ -148,6 +154,8 @@ class LawConfig:
                 raise ValueError(f"{name} must be a finite number of seconds >= 0, got {v}")
         if self.arc_edges not in ARC_EDGES:
             raise ValueError(f"arc_edges must be one of {ARC_EDGES}, got {self.arc_edges!r}")
+        if self.arc_anchor not in ("centre", "start"):
+            raise ValueError(f"arc_anchor must be 'centre' or 'start', got {self.arc_anchor!r}")
         if not (1.0 <= self.cycle_factor <= 3.0):
             raise ValueError(f"cycle_factor must lie in [1, 3], got {self.cycle_factor}")
         if not self.reg_hold > 0:
@@ -199,6 +207,11 @@ class TCLState:
                         self.arc.copy(), self.held.copy(), self.lockouts.copy())
 
 
+def start_anchored_arcs(d: ArrayLike) -> NDArray[np.float64]:
+    """Arc-centre offsets (rad) that put every ON arc's start at phase 0: ``c = π d − π/2``."""
+    return np.mod(np.pi * np.asarray(d, dtype=float) - 0.5 * np.pi, TWO_PI)
+
+
 def _duty_and_phase(p: TCLParams, st: TCLState) -> tuple[NDArray, NDArray, NDArray]:
     """``(duty, s0, θ − arc offset)`` in force this tick (the paper's own d and θ when unregulated)."""
     if st.duty is None:
@@ -218,9 +231,11 @@ def set_duty(p: TCLParams, st: TCLState, dd: ArrayLike | None, cfg: LawConfig) -
     else:
         lo, hi = duty_limits(st.f * cfg.cycle_factor * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
         target = np.clip(p.d + np.asarray(dd, dtype=float), np.maximum(lo, 1e-3), np.minimum(hi, 1.0 - 1e-3))
-    old = p.d if st.duty is None else st.duty
     if dd is None and st.duty is None:
         return
+    if st.duty is None and cfg.arc_anchor == "start":
+        st.arc = start_anchored_arcs(p.d)
+    old = p.d if st.duty is None else st.duty
     st.arc = arc_offset_step(st.arc, old, target, cfg.arc_edges)
     st.duty = np.array(target, dtype=float)
 

@@ -4,10 +4,13 @@
 // Modes
 //   standalone (after reset): the four agents average their frequencies among themselves and
 //     replay the paper's hardware run — random (each at its natural frequency) until 6.25 s,
-//     synchronised (consensus, alpha = 0) until 12 s, then desynchronised with alpha = pi/2.
+//     synchronised (consensus, alpha = 0) until 12 s, then desynchronised with alpha = pi/2 —
+//     and then regulate: from 18 s to 30 s a common duty offset dd = amplitude * r(t) (a small
+//     built-in table, PROGMEM) through the duty channel, with the compressor lock-out on (from
+//     18 s on); after 30 s each LED is back at its own duty (lock-out still on).
 //   bridged (SET_MODE 1): the host (tclfleet bridge) hands the board, every control tick, the
-//     fleet clock, alpha and each agent's consensus frequency; the board runs the tick, shows
-//     it on the LEDs and answers with the switch samples.
+//     fleet clock, alpha, each agent's consensus frequency and optionally a duty offset; the
+//     board runs the tick, shows it on the LEDs and answers with the switch samples.
 //
 // Pins: TCL 0..3 -> D8..D11 (PB0..PB3, written together in one port write); D12 (PB4) is high
 // while a control tick is being computed (a scope/emulator probe of the loop budget).
@@ -20,7 +23,7 @@
 #define SA_PROGMEM PROGMEM
 #include "standalone_params.h"
 
-static const uint8_t FW_VERSION = 1;
+static const uint8_t FW_VERSION = 2;
 static const uint32_t BAUD = 115200;
 static const uint8_t LED_MASK = 0x0F;   // PB0..PB3
 static const uint8_t BUSY_BIT = 0x10;   // PB4
@@ -59,18 +62,38 @@ static uint16_t sram_untouched() {
 
 static void write_leds(uint8_t bits) { PORTB = (uint8_t)((PORTB & ~LED_MASK) | (bits & LED_MASK)); }
 
-static void send(uint8_t type, uint8_t seq, const uint8_t* payload, uint8_t n) {
+// body: payload at body[HEADER..HEADER+n), room for the header and the CRC around it
+static void send_body(uint8_t type, uint8_t seq, uint8_t* body, uint8_t n) {
     uint8_t wire[tclp::MAX_ENCODED + 1];
-    uint8_t w = tclp::build_frame(type, seq, payload, n, wire);
+    uint8_t w = tclp::build_frame_in_place(type, seq, body, n, wire);
     Serial.write(wire, w);
 }
 
 static void nack(uint8_t seq, uint8_t type, uint8_t code) {
-    uint8_t p[2] = {type, code};
-    send(tclp::MSG_NACK, seq, p, 2);
+    uint8_t b[tclp::HEADER + 2 + 2] = {0, 0, 0, type, code};
+    send_body(tclp::MSG_NACK, seq, b, 2);
 }
 
-static void ack(uint8_t seq, uint8_t type) { send(tclp::MSG_ACK, seq, &type, 1); }
+static void ack(uint8_t seq, uint8_t type) {
+    uint8_t b[tclp::HEADER + 1 + 2] = {0, 0, 0, type};
+    send_body(tclp::MSG_ACK, seq, b, 1);
+}
+
+// the duty channel's command: an int16 of 1e-4 duty, DUTY_NONE = own duty (set_duty(None))
+static void command_duty(uint8_t a, int16_t q, const tcl::Config& c) {
+    if (q == tclp::DUTY_NONE)
+        tcl::release_duty(agents[a], states[a], c);
+    else
+        tcl::set_duty(agents[a], states[a], (float)q * tclp::DUTY_LSB, c);
+}
+
+// duty in force as f32, NaN when unregulated (own d)
+static void put_duty(uint8_t* p, float duty) {
+    if (duty < 0)
+        tclp::put_u32(p, 0x7FC00000UL);
+    else
+        tclp::put_f32(p, duty);
+}
 
 // one control tick of all agents into out_buf[b]; D12 high meanwhile
 static void compute_tick(uint8_t b, float t, float alpha) {
@@ -94,10 +117,23 @@ static void standalone_tick(uint8_t b) {
         for (uint8_t a = 0; a < SA_N; a++) f_cons[a] = agents[a].f_nat;
     }
     for (uint8_t a = 0; a < SA_N; a++) states[a].f = f_cons[a];
+    if (i >= SA_REG_TICK) {       // regulation: lock-out on, common duty offset from the table
+        cfg.min_on = SA_MIN_ON;
+        cfg.min_off = SA_MIN_OFF;
+        if (i < SA_REG_END_TICK) {
+            int8_t r = (int8_t)pgm_read_byte(&SA_REG_R[(i - SA_REG_TICK) / SA_REG_SEG_TICKS]);
+            float dd = SA_REG_AMPLITUDE * ((float)r * 0.01f);
+            for (uint8_t a = 0; a < SA_N; a++) tcl::set_duty(agents[a], states[a], dd, cfg);
+        } else {
+            for (uint8_t a = 0; a < SA_N; a++) tcl::release_duty(agents[a], states[a], cfg);
+        }
+    }
     compute_tick(b, t, alpha);
 }
 
 static void load_standalone() {
+    cfg = tcl::Config();          // lock-out off until the regulation phase, eq. (11) frequency
+    cfg.arc_edges = SA_ARC_EDGES;
     cfg.dt = SA_DT;
     cfg.m = SA_M;
     cfg.phase_mode = SA_PHASE_MODE;
@@ -132,7 +168,8 @@ static void handle_frame(uint8_t n) {
     uint8_t type = b[1], seq = b[2];
     const uint8_t* p = b + tclp::HEADER;
     uint8_t len = (uint8_t)(n - tclp::HEADER);
-    uint8_t r[tclp::MAX_PAYLOAD];
+    uint8_t rb[tclp::MAX_BODY];          // the answer, built in place
+    uint8_t* r = rb + tclp::HEADER;
     switch (type) {
     case tclp::MSG_PING: {
         if (len != 0) break;
@@ -144,7 +181,7 @@ static void handle_frame(uint8_t n) {
         r[5] = TCL_MAX_SAMPLES;
         tclp::put_u32(r + 6, tick_count);
         tclp::put_u32(r + 10, millis());
-        send(tclp::MSG_PONG, seq, r, 14);
+        send_body(tclp::MSG_PONG, seq, rb, 14);
         return;
     }
     case tclp::MSG_GET_STATS: {
@@ -153,7 +190,7 @@ static void handle_frame(uint8_t n) {
         for (uint8_t i = 0; i < tclp::N_COUNTERS; i++) tclp::put_u32(r + 4 * i, c[i]);
         tclp::put_u16(r + 4 * tclp::N_COUNTERS, compute_us);
         tclp::put_u16(r + 4 * tclp::N_COUNTERS + 2, sram_untouched());
-        send(tclp::MSG_STATS, seq, r, 4 * tclp::N_COUNTERS + 4);
+        send_body(tclp::MSG_STATS, seq, rb, 4 * tclp::N_COUNTERS + 4);
         return;
     }
     case tclp::MSG_RESET_STATS:
@@ -179,7 +216,9 @@ static void handle_frame(uint8_t n) {
         ack(seq, type);
         return;
     case tclp::MSG_CONFIG: {
-        if (len != 20) break;
+        // dt f32, m u8, phase_mode u8, lock_gain f32, max_rate_dev f32, guard u8, guard_margin f32,
+        // n_agents u8, min_on u16, min_off u16 (samples), arc_edges u8, cycle_factor f32
+        if (len != 29) break;
         if (mode != MODE_BRIDGED) { nack(seq, type, tclp::NACK_BAD_STATE); return; }
         tcl::Config c;
         c.dt = tclp::get_f32(p);
@@ -190,10 +229,14 @@ static void handle_frame(uint8_t n) {
         c.guard = p[14];
         c.guard_margin = tclp::get_f32(p + 15);
         uint8_t na = p[19];
+        c.min_on = tclp::get_u16(p + 20);
+        c.min_off = tclp::get_u16(p + 22);
+        c.arc_edges = p[24];
+        c.cycle_factor = tclp::get_f32(p + 25);
         float kh = c.lock_gain * c.dt * (float)c.m;
         if (!finite_pos(c.dt) || c.m < 1 || c.m > TCL_MAX_SAMPLES || c.phase_mode > 1 || !(kh >= 0 && kh <= 1) ||
             !(c.max_rate_dev >= 0 && c.max_rate_dev < 1) || c.guard > 1 || !(c.guard_margin >= 0 && c.guard_margin < 1e30f) ||
-            na < 1 || na > TCL_MAX_AGENTS) {
+            na < 1 || na > TCL_MAX_AGENTS || c.arc_edges > 1 || !(c.cycle_factor >= 1 && c.cycle_factor <= 3)) {
             reader.c.bad_arg++;
             nack(seq, type, tclp::NACK_BAD_ARG);
             return;
@@ -231,20 +274,21 @@ static void handle_frame(uint8_t n) {
         return;
     }
     case tclp::MSG_TICK: {
-        if (len < 10 || (len - 10) % 4 != 0) break;
-        uint8_t nf = p[9];
-        if ((uint8_t)(len - 10) != 4 * nf) break;
+        // t f32, alpha f32, flags u8, n u8, f[n] f32, dd[n] i16 (only with flag bit 1)
+        if (len < 10) break;
+        uint8_t flags = p[8], nf = p[9];
+        uint8_t duty = flags & 2;
+        if ((uint16_t)len != 10u + (uint16_t)nf * (duty ? 6u : 4u)) break;
         if (mode != MODE_BRIDGED || agents_set != (uint8_t)((1u << n_agents) - 1)) {
             nack(seq, type, tclp::NACK_BAD_STATE);
             return;
         }
-        if (nf != 0 && nf != n_agents) {
+        if ((nf != 0 && nf != n_agents) || (duty && nf == 0)) {
             reader.c.bad_arg++;
             nack(seq, type, tclp::NACK_BAD_ARG);
             return;
         }
         float t = tclp::get_f32(p), alpha = tclp::get_f32(p + 4);
-        uint8_t flags = p[8];
         bool ok = t > -1e9f && t < 1e9f && alpha > -1e3f && alpha < 1e3f;
         for (uint8_t a = 0; a < nf && ok; a++) {
             float f = tclp::get_f32(p + 10 + 4 * a);
@@ -256,12 +300,18 @@ static void handle_frame(uint8_t n) {
             return;
         }
         for (uint8_t a = 0; a < nf; a++) states[a].f = tclp::get_f32(p + 10 + 4 * a);
+        const uint8_t* dq = p + 10 + 4 * nf;
+        for (uint8_t a = 0; a < n_agents; a++) command_duty(a, duty ? tclp::get_i16(dq + 2 * a) : tclp::DUTY_NONE, cfg);
         compute_tick(0, t, alpha);
+        // tick_count u32, compute_us u16, m u8, samples[m] u8, n u8, lockouts[n] u16
         tclp::put_u32(r, tick_count);
         tclp::put_u16(r + 4, compute_us);
         r[6] = cfg.m;
         memcpy(r + 7, out_buf[0], cfg.m);
-        send(tclp::MSG_TICK_RESULT, seq, r, (uint8_t)(7 + cfg.m));
+        uint8_t* q = r + 7 + cfg.m;
+        *q++ = n_agents;
+        for (uint8_t a = 0; a < n_agents; a++, q += 2) tclp::put_u16(q, states[a].lockouts);
+        send_body(tclp::MSG_TICK_RESULT, seq, rb, (uint8_t)(q - r));
         if (!(flags & 1)) {   // flag bit 0: do not show on the LEDs
             cur_buf = 0;
             out_j = 0;
@@ -271,8 +321,8 @@ static void handle_frame(uint8_t n) {
         return;
     }
     case tclp::MSG_TICK_ONE: {
-        // idx u8, mode u8 (0 law, 1 free, 2 thermostat), flags u8, k i16, t f32, alpha f32, f f32
-        if (len != 17) break;
+        // idx u8, mode u8 (0 law, 1 free, 2 thermostat), flags u8, k i16, t f32, alpha f32, f f32, dd i16
+        if (len != 19) break;
         uint8_t idx = p[0], am = p[1];
         if (mode != MODE_BRIDGED || idx >= n_agents || !(agents_set & (1u << idx))) {
             nack(seq, type, tclp::NACK_BAD_STATE);
@@ -287,22 +337,27 @@ static void handle_frame(uint8_t n) {
         tcl::Params& ag = agents[idx];
         tcl::State& st = states[idx];
         ag.k = (int16_t)tclp::get_u16(p + 3);
+        int16_t dq = tclp::get_i16(p + 17);
         PORTB |= BUSY_BIT;
         uint16_t bits;
-        if (am == 2) {
+        if (am == 2) {          // thermostat: the duty channel does not apply
             bits = tcl::hysteresis_tick_one(ag, st, cfg, 0);
-        } else if (am == 1) {   // free: natural frequency, phase lock off (LawRunner.cfg_free)
+        } else if (am == 1) {   // free: natural frequency, phase lock off (LawRunner.cfg_free); lock-out kept
             tcl::Config cf = cfg;
             cf.lock_gain = 0;
+            cf.cycle_factor = 1;
             st.f = ag.f_nat;
+            command_duty(idx, dq, cf);
             bits = tcl::da_tick_one(ag, st, t, 0, cf, 0);
         } else {
             st.f = f;
+            command_duty(idx, dq, cfg);
             bits = tcl::da_tick_one(ag, st, t, alpha, cfg, 0);
         }
         PORTB &= (uint8_t)~BUSY_BIT;
         tick_count++;
-        // idx u8, tick_count u32, m u8, bits u16 (bit j = sample j), T f32, theta f32, s u8, guard i8, overrides u16
+        // idx u8, tick_count u32, m u8, bits u16 (bit j = sample j), T f32, theta f32, s u8, guard i8,
+        // overrides u16, lockouts u16, held u32, duty f32 (NaN: own d)
         r[0] = idx;
         tclp::put_u32(r + 1, tick_count);
         r[5] = cfg.m;
@@ -312,7 +367,10 @@ static void handle_frame(uint8_t n) {
         r[16] = st.s;
         r[17] = (uint8_t)st.guard;
         tclp::put_u16(r + 18, st.overrides);
-        send(tclp::MSG_TICK_ONE_RESULT, seq, r, 20);
+        tclp::put_u16(r + 20, st.lockouts);
+        tclp::put_u32(r + 22, st.held);
+        put_duty(r + 26, st.duty);
+        send_body(tclp::MSG_TICK_ONE_RESULT, seq, rb, 30);
         if (idx < 4 && !(p[2] & 1)) {   // show this agent's samples on its LED
             for (uint8_t j = 0; j < cfg.m; j++) {
                 uint8_t m = (uint8_t)(1u << idx);
@@ -341,7 +399,11 @@ static void handle_frame(uint8_t n) {
         r[13] = s.s;
         r[14] = (uint8_t)s.guard;
         tclp::put_u16(r + 15, s.overrides);
-        send(tclp::MSG_AGENT, seq, r, 17);
+        put_duty(r + 17, s.duty);
+        tclp::put_f32(r + 21, s.arc);
+        tclp::put_u32(r + 25, s.held);
+        tclp::put_u16(r + 29, s.lockouts);
+        send_body(tclp::MSG_AGENT, seq, rb, 31);
         return;
     }
     default:
@@ -362,8 +424,8 @@ void setup() {
     write_leds(0);
     Serial.begin(BAUD);
     Serial.write((uint8_t)0);   // a delimiter first: ends whatever partial frame the host holds
-    uint8_t hello[4] = {tclp::PROTO_VERSION, FW_VERSION, MODE_STANDALONE, reset_flags};
-    send(tclp::MSG_HELLO, 0, hello, 4);
+    uint8_t hello[tclp::HEADER + 4 + 2] = {0, 0, 0, tclp::PROTO_VERSION, FW_VERSION, MODE_STANDALONE, reset_flags};
+    send_body(tclp::MSG_HELLO, 0, hello, 4);
     load_standalone();
     wdt_enable(WDTO_500MS);   // a hung loop resets the board (the bridge sees a new HELLO)
 }
@@ -373,7 +435,12 @@ void loop() {
     // bounded work per pass: at most one serial buffer's worth of bytes
     for (uint8_t i = 0; i < 64 && Serial.available() > 0; i++) {
         uint8_t n = reader.push((uint8_t)Serial.read());
-        if (n) handle_frame(n);
+        if (n) {
+            handle_frame(n);
+        } else if (reader.wrong_version) {   // CRC-valid, other protocol version: counted, answered
+            reader.wrong_version = 0;
+            nack(reader.buf[2], reader.buf[1], tclp::NACK_BAD_VERSION);
+        }
     }
     if (out_active && (int32_t)(micros() - next_us) >= 0) {
         write_leds(out_buf[cur_buf][out_j]);

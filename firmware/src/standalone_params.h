@@ -16,6 +16,13 @@ struct StandaloneTcl { float P, R, C, Ta, Ts, delta, d, f_nat; int16_t k; float 
 #define SA_CONSENSUS_TICK 125UL   // t = 6.25 s: consensus on (synchronise)
 #define SA_DESYNC_TICK 240UL   // t = 12.0 s: alpha = pi/2 (desynchronise)
 #define SA_ALPHA_DESYNC 1.5707963267948966f
+#define SA_REG_TICK 360UL   // t = 18.0 s: regulation, lock-out on
+#define SA_REG_END_TICK 600UL   // t = 30.0 s: own duty again
+#define SA_REG_SEG_TICKS 20UL   // ticks per value of SA_REG_R
+#define SA_REG_AMPLITUDE 0.12f   // duty offset at r = 100 %
+#define SA_MIN_ON 20   // lock-out, samples
+#define SA_MIN_OFF 20
+#define SA_ARC_EDGES 0   // retreat
 
 #ifndef SA_PROGMEM
 #define SA_PROGMEM
@@ -26,5 +33,7 @@ static const StandaloneTcl SA_TCLS[SA_N] SA_PROGMEM = {
     {0.02f, 754.9389097670031f, 6.280126821812703e-07f, 32.0f, 24.0f, 2.0f, 0.5302f, 1.095249f, 2, 25.448f, 6.183616f},
     {0.02f, 855.0691655694143f, 7.513180078914533e-07f, 32.0f, 24.0f, 2.0f, 0.4675f, 0.916167f, 3, 23.918f, 2.323056f},
 };
+// regulation signal r(t), percent, one value per SA_REG_SEG_TICKS
+static const int8_t SA_REG_R[12] SA_PROGMEM = {30, 80, 100, 40, -20, -70, -100, -60, 0, 60, 20, -40};
 
 #endif

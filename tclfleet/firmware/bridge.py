@@ -3,8 +3,10 @@
 Each of the board's agents is a full :class:`edge_agent.agent.Agent` in this process — liveliness
 token, gossip (ratio consensus) with its neighbours, telemetry, commands — whose law object is a
 :class:`BoardLaw`: every control tick goes over serial as a TICK_ONE frame (fleet clock, mode,
-α, slot and the consensus frequency) and the board answers with the switch samples, temperature
-and phase, which it also shows on that agent's LED.
+α, slot, the consensus frequency and the regulation duty offset ``dd``, if any) and the board
+answers with the switch samples, temperature, phase and lock-out count, and shows the samples on
+that agent's LED. The law's compressor lock-out, ``arc_edges`` and ``cycle_factor`` go to the
+board in CONFIG.
 
 Commands are **verified on the host**: the agent's own ``handle_command`` checks the signature,
 fleet, expiry and replay (edge_agent.auth) before any field of it reaches the board, so the
@@ -84,9 +86,7 @@ class BoardConnection:
     def _configure(self, link: pr.BoardLink) -> None:
         c = self.law
         link.set_mode(pr.MODE_BRIDGED)
-        link.request(pr.CONFIG, pr.config_payload(c.dt, c.samples_per_tick, c.phase_mode, c.lock_gain,
-                                                  c.max_rate_dev, c.guard, c.guard_margin, len(self.tcls)),
-                     expect=pr.ACK)
+        link.request(pr.CONFIG, pr.law_config_payload(c, len(self.tcls)), expect=pr.ACK)
         for i, p in enumerate(self.tcls):
             st = self.last[i]
             link.request(pr.SET_AGENT, pr.agent_payload(i, p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"],
@@ -125,8 +125,10 @@ class BoardConnection:
             self._stop.wait(self.retry_s)
 
     # -------------------------------------------------------------- the law path
-    def tick_one(self, idx: int, mode: str, t: float, alpha: float, f: float, slot: int) -> dict | None:
-        """One tick of agent ``idx`` on the board; None when the board is not reachable."""
+    def tick_one(self, idx: int, mode: str, t: float, alpha: float, f: float, slot: int,
+                 dd: float | None = None) -> dict | None:
+        """One tick of agent ``idx`` on the board with duty offset ``dd`` (None: own duty); None
+        when the board is not reachable."""
         if not self._lock.acquire(blocking=False):
             return None                                   # (re)connecting right now
         try:
@@ -138,7 +140,7 @@ class BoardConnection:
                     if link.hellos:                        # the board reset since the last frame
                         self.counters["board_resets"] += 1
                         self._configure(link)
-                    r = link.tick_one(idx, mode, t, alpha, f, slot)
+                    r = link.tick_one(idx, mode, t, alpha, f, slot, dd=dd)
                     break
                 except pr.ProtocolError as e:
                     # a reset shows as a HELLO (maybe after a lost request) or as a NACK "bad state"
@@ -171,27 +173,34 @@ class BoardLaw:
         self.conn, self.idx, self.cfg = conn, idx, cfg
         p = conn.tcls[idx]
         self.T, self.theta, self.s, self.guard, self.overrides = p["T0"], p["theta0"], 0, 0, 0
+        self.lockouts, self.held, self.duty = 0, None, None     # duty: d' in force (None: own d)
         self.count = lambda key, n=1: None              # set to the agent's counter
         # the worker ticks agents with equal keys in one vectorised host call (lawpath.tick_many);
         # a unique key keeps each board agent in a group of its own, ticked through tick()
         self.cfg_key = ("tclfleet.firmware.BoardLaw", id(conn), idx)
 
-    def tick(self, mode: str, t: float, f: float, alpha: float, slot: int) -> np.ndarray:
+    def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd: float | None = None) -> np.ndarray:
+        """One control tick on the board; ``dd``: the regulation duty offset (``set_duty`` before
+        the tick, sent as int16 of 1e-4 duty; None: own duty). Thermostat mode ignores it."""
         a = alpha if mode == "desync" else 0.0
-        r = self.conn.tick_one(self.idx, self.BOARD_MODE[mode], t, a, f, slot)
+        r = self.conn.tick_one(self.idx, self.BOARD_MODE[mode], t, a, f, slot, dd)
         m = self.cfg.samples_per_tick
         if r is None:
             self.count("board_offline_ticks")
             return np.full(m, self.s, dtype=np.int8)
         self.T, self.theta, self.s, self.guard, self.overrides = r["T"], r["theta"], r["s"], r["guard"], r["overrides"]
+        self.lockouts, self.held, self.duty = r["lockouts"], r["held"], r["duty"]
         self.count("board_ticks")
         return np.asarray(r["samples"], dtype=np.int8)
 
 
 def law_config(d: dict) -> LawConfig:
+    """A LawConfig from a law dict (``board_tcls.LAW``, a golden vector's config); the regulation
+    fields (``min_on``, ``min_off``, ``arc_edges``, ``cycle_factor``) are optional."""
+    extra = {k: d[k] for k in ("min_on", "min_off", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve") if k in d}
     return LawConfig(dt=d["dt"], samples_per_tick=d["samples_per_tick"], phase_mode=d["phase_mode"],
                      lock_gain=d["lock_gain"], max_rate_dev=d["max_rate_dev"], guard=d["guard"],
-                     guard_margin=d["guard_margin"])
+                     guard_margin=d["guard_margin"], **extra)
 
 
 class Bridge:

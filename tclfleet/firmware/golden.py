@@ -4,6 +4,10 @@ switch samples, and compare with the Python reference under the stated float32 t
 Tolerance (float32 on AVR, see firmware/README.md): a sample may differ from the reference only
 within ±1 sample of a reference switching edge of that TCL, and at most 0.5 % of all samples
 may differ.
+
+Regulation vectors (``da_regulation4``) also carry, per tick, each TCL's duty offset ``dd``
+(``None``: own duty) and the lock-out configuration (``min_on``/``min_off`` in seconds,
+``arc_edges``, ``cycle_factor``); older vectors lack those keys and mean "unregulated, no lock-out".
 """
 
 from __future__ import annotations
@@ -14,27 +18,72 @@ from pathlib import Path
 
 import numpy as np
 
+from edge_agent.law import LawConfig
+
 MAX_MISMATCH_FRAC = 0.005
 EDGE_WINDOW = 1
+ARC_EDGES = {"retreat": 0, "centred": 1}
+HELD_SATURATED = 0xFFFFFFFF        # the C++ core's held counter is a saturating uint32
 
 
 def load(path: str | Path) -> dict:
     return json.loads(Path(path).read_text())
 
 
+def law_config(config: dict) -> LawConfig:
+    """The vector's law configuration as an :class:`edge_agent.law.LawConfig`."""
+    return LawConfig(**config)
+
+
+def regulation(config: dict) -> tuple[int, int, int, float]:
+    """``(min_on, min_off, arc_edges, cycle_factor)`` as the firmware takes them: lock-out in whole
+    samples (``LawConfig.lockout_samples``), arc_edges as its code (0 retreat, 1 centred)."""
+    cfg = law_config(config)
+    on, off = cfg.lockout_samples()
+    return on, off, ARC_EDGES[cfg.arc_edges], float(cfg.cycle_factor)
+
+
+def has_duty(vec: dict) -> bool:
+    return any("dd" in tk for tk in vec["ticks"])
+
+
 def write_inputs(vec: dict) -> str:
     """Inputs of a golden vector in the text format read by firmware/test/golden_host."""
     c = vec["config"]
     mode = {"locked": 0, "absolute": 1}[c["phase_mode"]]
+    on, off, edges, cf = regulation(c)
+    duty = has_duty(vec)
+    n = len(vec["tcls"])
     lines = [f"{c['dt']!r} {c['samples_per_tick']} {mode} {c['lock_gain']!r} {c['max_rate_dev']!r} "
-             f"{int(bool(c['guard']))} {c['guard_margin']!r}",
-             f"{len(vec['tcls'])} {len(vec['ticks'])}"]
+             f"{int(bool(c['guard']))} {c['guard_margin']!r} {on} {off} {edges} {cf!r}",
+             f"{n} {len(vec['ticks'])} {int(duty)}"]
     for p in vec["tcls"]:
         lines.append(" ".join(repr(float(p[k])) for k in ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat"))
                      + f" {int(p['k'])} {float(p['T0'])!r} {float(p['theta0'])!r}")
     for tk in vec["ticks"]:
-        lines.append(" ".join(repr(float(x)) for x in [tk["t"], tk["alpha"], *tk["f"]]))
+        row = [repr(float(x)) for x in [tk["t"], tk["alpha"], *tk["f"]]]
+        if duty:
+            row += ["nan" if x is None else repr(float(x)) for x in tk.get("dd", [None] * n)]
+        lines.append(" ".join(row))
     return "\n".join(lines) + "\n"
+
+
+def check_regulation_state(vec: dict, final: dict, tol: float, exact: bool) -> None:
+    """Assert the final duty-channel state of a regulation vector: lock-out counts and held
+    samples (equal when ``exact``, else within ±1 — a switch one sample off moves them), duty and
+    arc offset within ``tol``. ``final``: lists under ``lockouts``, ``held``, ``duty`` (NaN: own d),
+    ``arc``."""
+    e = vec["expected"]
+    slack = 0 if exact else 1
+    lock = np.asarray(final["lockouts"], dtype=np.int64)
+    assert np.all(np.abs(lock - np.asarray(e["lockouts"])) <= slack), (final["lockouts"], e["lockouts"])
+    held_ref = np.minimum(np.asarray(e["held_end"], dtype=np.int64), HELD_SATURATED)
+    held = np.asarray(final["held"], dtype=np.int64)
+    assert np.all(np.abs(held - held_ref) <= slack), (final["held"], e["held_end"])
+    duty_ref = np.full(len(vec["tcls"]), np.nan) if e["duty_end"] is None else np.asarray(e["duty_end"], float)
+    np.testing.assert_allclose(np.asarray(final["duty"], dtype=float), duty_ref, atol=tol, equal_nan=True)
+    darc = np.angle(np.exp(1j * (np.asarray(final["arc"], dtype=float) - np.asarray(e["arc_end"]))))
+    assert np.max(np.abs(darc)) < tol, (final["arc"], e["arc_end"])
 
 
 def expected_samples(vec: dict) -> np.ndarray:

@@ -1,8 +1,16 @@
-"""Serial protocol of the tclfleet firmware, version 1 (host side; mirrors firmware/lib/tclcore/tclproto.h).
+"""Serial protocol of the tclfleet firmware, version 2 (host side; mirrors firmware/lib/tclcore/tclproto.h).
 
 Wire: ``COBS(body) 0x00`` with ``body = ver type seq payload crc16_le`` and CRC-16/CCITT-FALSE
 over ``ver..payload``. Little endian, reals are float32. Message layouts: :data:`LAYOUTS` and
 firmware/README.md.
+
+Version 2 adds the regulation duty channel: ``CONFIG`` carries the compressor lock-out
+(``min_on``/``min_off`` in samples, u16), ``arc_edges`` (u8: 0 retreat, 1 centred) and
+``cycle_factor`` (f32); ``TICK`` (with flag bit 1) and ``TICK_ONE`` carry duty offsets as **int16
+in units of 1e-4 duty** (:data:`DUTY_LSB`; :data:`DUTY_NONE` = −32768 means "own duty", i.e.
+``set_duty(None)``) — float32 would not fit six agents in ``TICK``'s 51 bytes; the results report
+the lock-out counts. A CRC-valid frame of another version is counted and answered with
+NACK 5 "bad version" (the NACK frame itself carries the board's version).
 """
 
 from __future__ import annotations
@@ -11,7 +19,7 @@ import struct
 import time
 from dataclasses import dataclass, field
 
-PROTO_VERSION = 1
+PROTO_VERSION = 2
 MAX_BODY = 56
 HEADER = 3
 MAX_PAYLOAD = MAX_BODY - HEADER - 2
@@ -21,25 +29,36 @@ ACK, PONG, STATS, TICK_RESULT, AGENT, TICK_ONE_RESULT, HELLO, NACK = 0x80, 0x81,
 HOST_TYPES = {PING, GET_STATS, SET_MODE, CONFIG, SET_AGENT, TICK, GET_AGENT, RESET_STATS, TICK_ONE}
 TICK_ONE_MODES = {"law": 0, "free": 1, "thermostat": 2}
 MODE_STANDALONE, MODE_BRIDGED = 0, 1
-NACK_BAD_TYPE, NACK_BAD_LENGTH, NACK_BAD_ARG, NACK_BAD_STATE = 1, 2, 3, 4
+NACK_BAD_TYPE, NACK_BAD_LENGTH, NACK_BAD_ARG, NACK_BAD_STATE, NACK_BAD_VERSION = 1, 2, 3, 4, 5
 TICK_FLAG_NO_LEDS = 1
+TICK_FLAG_DUTY = 2              # TICK: dd[n] i16 follow f[n]
+DUTY_LSB = 1e-4                 # duty offsets on the wire: int16 × 1e-4
+DUTY_NONE = -32768              # "own duty" (set_duty(None))
+ARC_EDGES = {"retreat": 0, "centred": 1}
 COUNTER_NAMES = ("frames", "ok", "bad_cobs", "bad_len", "bad_crc", "bad_version", "bad_type", "bad_arg")
 
 # struct formats of the fixed payloads ("<" little endian)
 LAYOUTS = {
     SET_MODE: "<B",                        # mode
-    CONFIG: "<fBBffBfB",                   # dt m phase_mode lock_gain max_rate_dev guard guard_margin n_agents
+    # dt m phase_mode lock_gain max_rate_dev guard guard_margin n_agents min_on min_off (samples) arc_edges
+    # cycle_factor
+    CONFIG: "<fBBffBfBHHBf",
     SET_AGENT: "<B8fhff",                  # idx P R C Ta Ts delta d f_nat k T0 theta0
     GET_AGENT: "<B",                       # idx
-    TICK_ONE: "<BBBhfff",                  # idx mode(0 law, 1 free, 2 thermostat) flags k t alpha f
-    TICK_ONE_RESULT: "<BIBHffBbH",         # idx tick_count m bits(bit j = sample j) T theta s guard overrides
+    TICK_ONE: "<BBBhfffh",                 # idx mode(0 law, 1 free, 2 thermostat) flags k t alpha f dd(1e-4)
+    # idx tick_count m bits(bit j = sample j) T theta s guard overrides lockouts held duty(NaN: own d)
+    TICK_ONE_RESULT: "<BIBHffBbHHIf",
     ACK: "<B",                             # acknowledged type
     NACK: "<BB",                           # type, code
     PONG: "<BBBBBBII",                     # proto fw mode n_agents max_agents max_samples tick_count uptime_ms
     STATS: "<8IHH",                        # counters..., last tick compute time (us), SRAM never touched (B)
-    AGENT: "<BfffBbH",                     # idx T theta f s guard overrides
+    AGENT: "<BfffBbHffIH",                 # idx T theta f s guard overrides duty(NaN: own d) arc held lockouts
     HELLO: "<BBBB",                        # proto fw mode reset_flags (MCUSR)
 }
+# payload sizes the board accepts for the fixed-size host frames (TICK: 10 + n·4, or 10 + n·6 with
+# TICK_FLAG_DUTY)
+PAYLOAD_SIZES = {PING: 0, GET_STATS: 0, SET_MODE: 1, CONFIG: 29, SET_AGENT: 43, GET_AGENT: 1, RESET_STATS: 0,
+                 TICK_ONE: 19}
 
 
 def crc16(data: bytes) -> int:
@@ -114,6 +133,7 @@ class FrameReader:
     buf: bytearray = field(default_factory=bytearray)
     overflow: bool = False
     counters: dict = field(default_factory=lambda: dict.fromkeys(COUNTER_NAMES, 0))
+    other_version: int | None = None      # version byte of the last CRC-valid frame of another version
 
     def feed(self, data: bytes) -> list[Frame]:
         frames = []
@@ -146,6 +166,7 @@ class FrameReader:
                 continue
             if body[0] != PROTO_VERSION:
                 c["bad_version"] += 1
+                self.other_version = body[0]
                 continue
             c["ok"] += 1
             frames.append(Frame(body[1], body[2], body[3:-2]))
@@ -155,18 +176,48 @@ class FrameReader:
 # ---- payload builders ---------------------------------------------------------------------------
 
 def config_payload(dt: float, m: int, phase_mode: str | int, lock_gain: float, max_rate_dev: float, guard: bool,
-                   guard_margin: float, n_agents: int) -> bytes:
+                   guard_margin: float, n_agents: int, min_on: int = 0, min_off: int = 0,
+                   arc_edges: str | int = "retreat", cycle_factor: float = 1.0) -> bytes:
+    """CONFIG payload; ``min_on``/``min_off``: the lock-out in samples (``LawConfig.lockout_samples()``)."""
     mode = {"locked": 0, "absolute": 1}.get(phase_mode, phase_mode)
+    edges = ARC_EDGES.get(arc_edges, arc_edges)
     return struct.pack(LAYOUTS[CONFIG], dt, m, int(mode), lock_gain, max_rate_dev, int(bool(guard)), guard_margin,
-                       n_agents)
+                       n_agents, min(int(min_on), 0xFFFF), min(int(min_off), 0xFFFF), int(edges), cycle_factor)
+
+
+def law_config_payload(cfg, n_agents: int) -> bytes:
+    """CONFIG payload of an :class:`edge_agent.law.LawConfig`."""
+    on, off = cfg.lockout_samples()
+    return config_payload(cfg.dt, cfg.samples_per_tick, cfg.phase_mode, cfg.lock_gain, cfg.max_rate_dev, cfg.guard,
+                          cfg.guard_margin, n_agents, on, off, cfg.arc_edges, cfg.cycle_factor)
+
+
+def duty_to_wire(dd: float | None) -> int:
+    """A duty offset as the int16 of the wire (1e-4 duty, rounded, clipped); None → DUTY_NONE."""
+    if dd is None:
+        return DUTY_NONE
+    return max(-32767, min(32767, round(float(dd) / DUTY_LSB)))
+
+
+def duty_from_wire(q: int) -> float | None:
+    return None if q == DUTY_NONE else q * DUTY_LSB
 
 
 def agent_payload(idx: int, P, R, C, Ta, Ts, delta, d, f_nat, k: int, T0, theta0) -> bytes:
     return struct.pack(LAYOUTS[SET_AGENT], idx, P, R, C, Ta, Ts, delta, d, f_nat, k, T0, theta0)
 
 
-def tick_payload(t: float, alpha: float, f: list[float] | tuple = (), flags: int = 0) -> bytes:
-    return struct.pack(f"<ffBB{len(f)}f", t, alpha, flags, len(f), *f)
+def tick_payload(t: float, alpha: float, f: list[float] | tuple = (), flags: int = 0, dd=None) -> bytes:
+    """TICK payload. ``dd``: one duty offset per agent (None entries: own duty), sent with
+    TICK_FLAG_DUTY — needs ``f`` for every agent too; without it every agent runs its own duty."""
+    f = list(f)
+    if dd is None:
+        return struct.pack(f"<ffBB{len(f)}f", t, alpha, flags & ~TICK_FLAG_DUTY, len(f), *f)
+    dd = list(dd)
+    if len(dd) != len(f) or not f:
+        raise ValueError(f"dd needs one value per agent, with f: got {len(dd)} dd for {len(f)} f")
+    return struct.pack(f"<ffBB{len(f)}f{len(f)}h", t, alpha, flags | TICK_FLAG_DUTY, len(f), *f,
+                       *(duty_to_wire(x) for x in dd))
 
 
 @dataclass
@@ -174,11 +225,13 @@ class TickResult:
     tick_count: int
     compute_us: int
     samples: list[int]        # per sample: bit i = agent i ON
+    lockouts: list[int] = field(default_factory=list)    # per agent: ticks the lock-out held back a switch
 
 
 def parse_tick_result(payload: bytes) -> TickResult:
     tick, us, m = struct.unpack_from("<IHB", payload)
-    return TickResult(tick, us, list(payload[7:7 + m]))
+    n = payload[7 + m]
+    return TickResult(tick, us, list(payload[7:7 + m]), list(struct.unpack_from(f"<{n}H", payload, 8 + m)))
 
 
 class ProtocolError(RuntimeError):
@@ -217,7 +270,10 @@ class BoardLink:
                 if f.seq == seq and f.type != HELLO:
                     return self.pending.pop(i)
             if time.monotonic() > deadline:
-                raise ProtocolError(f"no answer to seq {seq} within {self.timeout} s")
+                other = self.reader.other_version
+                hint = f" (the board speaks protocol version {other}, this host {PROTO_VERSION})" \
+                    if other is not None else ""
+                raise ProtocolError(f"no answer to seq {seq} within {self.timeout} s{hint}")
             self.pending.extend(self._read_frames())
             self.pending = [f for f in self.pending if f.type != HELLO][-64:]
 
@@ -242,29 +298,36 @@ class BoardLink:
     def set_mode(self, mode: int) -> None:
         self.request(SET_MODE, struct.pack("<B", mode), expect=ACK)
 
-    def tick(self, t: float, alpha: float, f=(), flags: int = 0) -> TickResult:
-        return parse_tick_result(self.request(TICK, tick_payload(t, alpha, list(f), flags), expect=TICK_RESULT).payload)
+    def tick(self, t: float, alpha: float, f=(), flags: int = 0, dd=None) -> TickResult:
+        """One TICK of all agents; ``dd``: per-agent duty offsets (None: every agent at its own duty)."""
+        return parse_tick_result(self.request(TICK, tick_payload(t, alpha, list(f), flags, dd),
+                                              expect=TICK_RESULT).payload)
 
     def tick_one(self, idx: int, mode: str, t: float, alpha: float, f: float, k: int, flags: int = 0,
-                 timeout: float | None = None) -> dict:
-        """One control tick of one agent (the bridge's path); returns its samples and state."""
-        pl = struct.pack(LAYOUTS[TICK_ONE], idx, TICK_ONE_MODES[mode], flags, k, t, alpha, f)
+                 timeout: float | None = None, dd: float | None = None) -> dict:
+        """One control tick of one agent (the bridge's path) with duty offset ``dd`` (None: own
+        duty); returns its samples and state."""
+        pl = struct.pack(LAYOUTS[TICK_ONE], idx, TICK_ONE_MODES[mode], flags, k, t, alpha, f, duty_to_wire(dd))
         v = self.request(TICK_ONE, pl, expect=TICK_ONE_RESULT, timeout=timeout).unpack()
-        r = dict(zip(("idx", "tick_count", "m", "bits", "T", "theta", "s", "guard", "overrides"), v))
+        r = dict(zip(("idx", "tick_count", "m", "bits", "T", "theta", "s", "guard", "overrides", "lockouts", "held",
+                      "duty"), v))
+        r["duty"] = None if r["duty"] != r["duty"] else r["duty"]     # NaN: own duty
         r["samples"] = [(r["bits"] >> j) & 1 for j in range(r["m"])]
         return r
 
     def agent(self, idx: int) -> dict:
         v = self.request(GET_AGENT, struct.pack("<B", idx), expect=AGENT).unpack()
-        return dict(zip(("idx", "T", "theta", "f", "s", "guard", "overrides"), v))
+        a = dict(zip(("idx", "T", "theta", "f", "s", "guard", "overrides", "duty", "arc", "held", "lockouts"), v))
+        a["duty"] = None if a["duty"] != a["duty"] else a["duty"]     # NaN: own duty
+        return a
 
     def load_vector(self, vec: dict) -> None:
-        """Configure the board (bridged mode) with a golden vector's law and TCLs."""
-        c = vec["config"]
+        """Configure the board (bridged mode) with a golden vector's law (lock-out and duty channel
+        included) and TCLs."""
+        from edge_agent.law import LawConfig
+
         self.set_mode(MODE_BRIDGED)
-        self.request(CONFIG, config_payload(c["dt"], c["samples_per_tick"], c["phase_mode"], c["lock_gain"],
-                                            c["max_rate_dev"], c["guard"], c["guard_margin"], len(vec["tcls"])),
-                     expect=ACK)
+        self.request(CONFIG, law_config_payload(LawConfig(**vec["config"]), len(vec["tcls"])), expect=ACK)
         for i, p in enumerate(vec["tcls"]):
             self.request(SET_AGENT, agent_payload(i, p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"], p["d"],
                                                   p["f_nat"], p["k"], p["T0"], p["theta0"]), expect=ACK)

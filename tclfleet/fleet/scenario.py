@@ -14,10 +14,11 @@ from typing import Any
 import numpy as np
 
 from edge_agent.keys import NAME_RE
+from edge_agent.modes import MODES
 from tclfleet.sim.scenario import Dist, ScenarioError, _bool, _choice, _dist, _num, _table, parse_angle, read_toml
 
 HOSTING = ("shared", "sessions", "processes")
-MODES = ("free", "sync", "desync", "thermostat")
+
 FAULTS = {
     # fault: allowed keys (besides t_s, fault)
     "links": {"duration_s", "drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder", "reorder_ms"},

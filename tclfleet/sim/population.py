@@ -36,6 +36,7 @@ from edge_agent.law import (
     step_decay,
     time_constant,
 )
+from edge_agent.law.tick import start_anchored_arcs
 from tclfleet import metrics as M
 
 from .scenario import Scenario, ScenarioError
@@ -106,6 +107,7 @@ def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
         "min_on": lockout_seconds(sc.min_on, p, sc.dt), "min_off": lockout_seconds(sc.min_off, p, sc.dt)}
     extra = {} if reg is None else {"reg_hold": reg.hold_s, "reg_reserve": reg.reserve,
                                     "cycle_factor": reg.cycle_factor}
+    extra["arc_anchor"] = sc.arc_anchor
     cfg = LawConfig(dt=sc.dt, samples_per_tick=sc.samples_per_tick, phase_mode=sc.phase_mode,
                     lock_gain=sc.lock_gain, max_rate_dev=sc.max_rate_dev, guard=sc.guard,
                     guard_margin=sc.guard_margin, arc_edges=sc.arc_edges, **lock, **extra)
@@ -155,11 +157,6 @@ def balanced_slots(d: np.ndarray) -> np.ndarray:
     return (-start) % n
 
 
-def start_anchored_arcs(d: np.ndarray) -> np.ndarray:
-    """Arc-centre offsets (rad) that put every ON arc's start at phase 0: ``c = π d − π/2``."""
-    return np.mod(np.pi * np.asarray(d, dtype=float) - 0.5 * np.pi, 2 * np.pi)
-
-
 def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
     """The event engine needs at most one switch per TCL per tick; else fall back to stepping."""
     if sc.engine != "events" or sc.law == "kuramoto":
@@ -192,7 +189,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
     theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
     st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
-    if sc.arc_anchor == "start":
+    if sc.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
         st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
     slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
         else np.arange(n)

@@ -24,7 +24,8 @@ def test_agent_law_path_matches_golden(path: Path) -> None:
     n_samples = 0
     for i, tick in enumerate(g["ticks"]):
         for j, (r, c) in enumerate(zip(runners, g["tcls"])):
-            s = r.tick("desync", tick["t"], tick["f"][j], tick["alpha"], c["k"])
+            mode, fn = _mode(tick, j)
+            s = r.tick(mode, tick["t"], tick["f"][j], tick["alpha"], c["k"], fn)
             assert s.tolist() == expected[i][j], f"{path.name}: tick {i}, TCL {j}"
             n_samples += s.size
     assert n_samples == len(g["ticks"]) * len(g["tcls"]) * cfg.samples_per_tick
@@ -33,6 +34,17 @@ def test_agent_law_path_matches_golden(path: Path) -> None:
     assert [r.theta for r in runners] == g["expected"]["theta_end"]
     assert [r.overrides for r in runners] == g["expected"]["overrides"]
     assert np.any([r.overrides for r in runners]) or not cfg.guard
+    if "lockouts" in g["expected"]:
+        assert [r.lockouts for r in runners] == g["expected"]["lockouts"]
+        assert [r.duty for r in runners] == g["expected"]["duty_end"]
+
+
+def _mode(tick: dict, j: int):
+    """A golden tick with duty offsets is a ``regulate`` tick whose offset is the recorded one."""
+    if "dd" not in tick or tick["dd"][j] is None:
+        return "desync", None     # own duty (the law returns to it if it was regulated)
+    dd = tick["dd"][j]
+    return "regulate", (lambda up, down: dd)
 
 
 @pytest.mark.parametrize("path", GOLDEN, ids=[p.stem for p in GOLDEN])
@@ -47,7 +59,10 @@ def test_batched_law_path_matches_golden(path: Path) -> None:
     cache: dict = {}
     slots = [c["k"] for c in g["tcls"]]
     for i, tick in enumerate(g["ticks"]):
-        s = tick_many(runners, "desync", tick["t"], tick["f"], tick["alpha"], slots, cache, tuple(map(id, runners)))
+        modes = [_mode(tick, j) for j in range(len(runners))]
+        fns = [m[1] for m in modes] if modes[0][1] is not None else None   # dd is common to the 4 TCLs
+        s = tick_many(runners, modes[0][0], tick["t"], tick["f"], tick["alpha"], slots, cache, tuple(map(id, runners)),
+                      fns)
         assert s.T.tolist() == g["expected"]["s"][i], f"{path.name}: tick {i}"
     assert [r.T for r in runners] == g["expected"]["T_end"]
     assert [r.theta for r in runners] == g["expected"]["theta_end"]

@@ -22,7 +22,47 @@ finite = st.floats(min_value=0.0, max_value=1e15, allow_nan=False, allow_infinit
 @given(src=names, r=st.integers(0, 2**62), q=st.integers(0, 2**62), y=finite, z=finite,
        ts=st.floats(0.0, 1e11, allow_nan=False))
 def test_gossip_roundtrip(src, r, q, y, z, ts):
-    assert wire.decode_gossip(wire.encode_gossip(src, r, q, 0, y, z, ts)) == (src, r, q, 0, y, z, ts)
+    assert wire.decode_gossip(wire.encode_gossip(src, r, q, 0, y, z, ts)) == (src, r, q, 0, y, z, ts, None)
+    w = [y, -z, 1.5]
+    assert wire.decode_gossip(wire.encode_gossip(src, r, q, 0, y, z, ts, w)) == (src, r, q, 0, y, z, ts, w)
+
+
+def test_gossip_totals_vector_is_bounded_and_ratio_only():
+    ok = wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [0.5] * wire.MAX_TOTALS)
+    assert wire.decode_gossip(ok)[-1] == [0.5] * wire.MAX_TOTALS
+    for bad, reason in ((wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [0.5] * (wire.MAX_TOTALS + 1)), "schema"),
+                        (wire.encode_gossip("a", 1, 1, 1, 1.0, 1.0, 1.0, [0.5]), "schema"),
+                        (wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [float("nan")]), "range")):
+        with pytest.raises(wire.Drop) as e:
+            wire.decode_gossip(bad)
+        assert e.value.reason in (reason, "size")
+
+
+def test_ratio_consensus_tracks_changing_extra_values_exactly_under_loss():
+    """Regulation totals: values that change while gossip runs (injected), lossy links — every
+    agent's estimate converges to the mean of the *current* values."""
+    rng = np.random.default_rng(3)
+    n = 30
+    nb = topology.neighbours(n, topology.make("ring_chords", n, seed=1, chords=1))
+    vals = rng.uniform(0, 1, (n, 3))
+    nodes = [RatioConsensus(1.0, extra=list(vals[i])) for i in range(n)]
+    for k in range(1500):
+        if k in (200, 400):   # every agent's totals change (a new state of charge)
+            vals = rng.uniform(0, 1, (n, 3))
+            for i, node in enumerate(nodes):
+                node.inject(list(vals[i]))
+        out = []
+        for i, node in enumerate(nodes):
+            seq, y, z = node.step(len(nb[i]))
+            out.append((i, seq, y, z, list(node.sw)))
+        for i, seq, y, z, w in out:
+            for j in nb[i]:
+                if rng.random() < 0.2:
+                    continue
+                nodes[j].receive(str(i), 0, seq, y, z, w)
+    est = np.array([node.extra_estimate for node in nodes])
+    assert np.max(np.abs(est - vals.mean(0))) < 1e-9
+    assert nodes[0].receive("x", 0, 10**6, 1.0, 1.0, [1.0]) is None and nodes[0].w_ignored == 1
 
 
 @settings(max_examples=500)

@@ -44,8 +44,8 @@ def test_shared_worker_one_subscriber_per_key_and_one_authentication(router, wor
         agents = [w.add_agent(c) for c in cfgs]
         distinct = {nb for c in cfgs for nb in c.neighbours}
         listened = sum(len(c.neighbours) for c in cfgs)
-        # gossip keys once each, one ctl per agent, the fleet ctl and cmd/state once for all
-        assert w.zenoh_subscribers == len(distinct) + n + 2
+        # gossip keys once each, one ctl per agent, the fleet ctl, cmd/state and cmd/signal once for all
+        assert w.zenoh_subscribers == len(distinct) + n + 3
         assert listened > len(distinct)
         assert wait_for(lambda: all(a.counters.get("cmd_applied", 0) == 1 for a in agents), 20.0)
         assert [a.slot for a in agents] == list(range(n))

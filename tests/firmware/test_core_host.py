@@ -9,7 +9,7 @@ import pytest
 
 from tclfleet.firmware import GOLDEN_DIR, build, gen, golden
 
-VECTORS = ["da_hardware4", "da_case1_small"]
+VECTORS = ["da_hardware4", "da_case1_small", "da_regulation4"]
 
 
 @pytest.mark.parametrize("real", ["float", "double"])
@@ -39,6 +39,12 @@ def test_golden_host(build_dir, name, real):
     dth = np.angle(np.exp(1j * (np.array(final["theta"]) - vec["expected"]["theta_end"])))
     assert np.max(np.abs(dth)) < tol
     assert final["overrides"] == vec["expected"]["overrides"]
+    if golden.has_duty(vec):
+        # the duty channel and the lock-out: counts equal on double (±1 allowed on float), duty and
+        # arc offset within rounding
+        golden.check_regulation_state(vec, final, tol, exact=real == "double")
+        if real == "double":
+            assert final["lockouts"] == vec["expected"]["lockouts"] and min(final["lockouts"]) > 0
 
 
 def test_golden_compare_detects_mismatch():

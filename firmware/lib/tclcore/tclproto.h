@@ -1,4 +1,4 @@
-// tclproto — the serial protocol of the tclfleet firmware (version 1), header-only, no Arduino.
+// tclproto — the serial protocol of the tclfleet firmware (version 2), header-only, no Arduino.
 //
 // A frame on the wire is COBS(body) followed by one 0x00 delimiter, where
 //   body = ver(1) type(1) seq(1) payload(0..MAX_PAYLOAD) crc16(2, little endian)
@@ -8,7 +8,12 @@
 // tclfleet/firmware/protocol.py.
 //
 // FrameReader turns a byte stream into validated frames. Any input — garbage, truncated frames,
-// bad CRC, frames longer than the buffer — is dropped and counted; nothing blocks or grows.
+// bad CRC, frames longer than the buffer — is dropped and counted; nothing blocks or grows. A
+// CRC-valid frame of another protocol version is counted (bad_version) and flagged so that the
+// application answers NACK 5 "bad version" (in its own version: the host learns which it is).
+//
+// Version 2 (regulation duty channel): CONFIG carries the lock-out, arc_edges and cycle_factor;
+// TICK / TICK_ONE a duty offset (int16, 1e-4 duty); the results report the lock-out counts.
 #ifndef TCLPROTO_H
 #define TCLPROTO_H
 
@@ -17,7 +22,7 @@
 
 namespace tclp {
 
-static const uint8_t PROTO_VERSION = 1;
+static const uint8_t PROTO_VERSION = 2;
 static const uint8_t MAX_BODY = 56;                  // ver+type+seq+payload+crc
 static const uint8_t HEADER = 3;
 static const uint8_t MAX_PAYLOAD = MAX_BODY - HEADER - 2;
@@ -45,7 +50,11 @@ enum MsgType {
     MSG_NACK = 0xFF
 };
 
-enum NackCode { NACK_BAD_TYPE = 1, NACK_BAD_LENGTH = 2, NACK_BAD_ARG = 3, NACK_BAD_STATE = 4 };
+enum NackCode { NACK_BAD_TYPE = 1, NACK_BAD_LENGTH = 2, NACK_BAD_ARG = 3, NACK_BAD_STATE = 4, NACK_BAD_VERSION = 5 };
+
+// duty offsets on the wire: int16 in units of DUTY_LSB; DUTY_NONE = "own duty" (set_duty(None))
+static const int16_t DUTY_NONE = -32768;
+static const float DUTY_LSB = 1e-4f;
 
 inline uint16_t crc16(const uint8_t* p, uint8_t n) {
     uint16_t crc = 0xFFFF;
@@ -113,9 +122,10 @@ class FrameReader {
     uint8_t buf[MAX_ENCODED];
     uint8_t len;
     uint8_t overflow;
+    uint8_t wrong_version;   // set when the last frame was CRC-valid but of another version (body in buf)
     Counters c;
 
-    FrameReader() { reset(); memset(&c, 0, sizeof(c)); }
+    FrameReader() : wrong_version(0) { reset(); memset(&c, 0, sizeof(c)); }
     void reset() { len = 0; overflow = 0; }
 
     // Returns the decoded body length (>= HEADER, CRC stripped) when byte completes a valid frame;
@@ -139,20 +149,20 @@ class FrameReader {
         uint8_t body = (uint8_t)(d - 2);
         uint16_t want = (uint16_t)buf[body] | ((uint16_t)buf[body + 1] << 8);
         if (crc16(buf, body) != want) { c.bad_crc++; return 0; }
-        if (buf[0] != PROTO_VERSION) { c.bad_version++; return 0; }
+        if (buf[0] != PROTO_VERSION) { c.bad_version++; wrong_version = 1; return 0; }
         c.ok++;
         return body;
     }
 };
 
-// Builds a frame: body in, wire bytes (COBS + 0x00) out. Returns the wire length.
-inline uint8_t build_frame(uint8_t type, uint8_t seq, const uint8_t* payload, uint8_t plen, uint8_t* wire) {
-    uint8_t body[MAX_BODY];
+// Builds a frame in place: body[HEADER..HEADER+plen) holds the payload, body has room for
+// MAX_BODY bytes; the header and CRC are written around it. Wire bytes (COBS + 0x00) out, returns
+// the wire length. (No second copy of the body: the firmware's deepest stack path.)
+inline uint8_t build_frame_in_place(uint8_t type, uint8_t seq, uint8_t* body, uint8_t plen, uint8_t* wire) {
     if (plen > MAX_PAYLOAD) plen = MAX_PAYLOAD;
     body[0] = PROTO_VERSION;
     body[1] = type;
     body[2] = seq;
-    if (plen) memcpy(body + HEADER, payload, plen);
     uint8_t n = HEADER + plen;
     uint16_t crc = crc16(body, n);
     body[n++] = (uint8_t)(crc & 0xFF);
@@ -160,6 +170,14 @@ inline uint8_t build_frame(uint8_t type, uint8_t seq, const uint8_t* payload, ui
     uint8_t w = cobs_encode(body, n, wire);
     wire[w++] = 0;
     return w;
+}
+
+// Builds a frame: payload in, wire bytes (COBS + 0x00) out. Returns the wire length.
+inline uint8_t build_frame(uint8_t type, uint8_t seq, const uint8_t* payload, uint8_t plen, uint8_t* wire) {
+    uint8_t body[MAX_BODY];
+    if (plen > MAX_PAYLOAD) plen = MAX_PAYLOAD;
+    if (plen) memcpy(body + HEADER, payload, plen);
+    return build_frame_in_place(type, seq, body, plen, wire);
 }
 
 // little-endian field helpers
@@ -173,6 +191,7 @@ inline uint32_t get_u32(const uint8_t* p) {
     return v;
 }
 inline float get_f32(const uint8_t* p) { uint32_t u = get_u32(p); float v; memcpy(&v, &u, 4); return v; }
+inline int16_t get_i16(const uint8_t* p) { return (int16_t)get_u16(p); }
 
 }  // namespace tclp
 

@@ -3,22 +3,27 @@
 // tick by tick, prints the switch samples and the final state. Built with TCL_REAL=float (what
 // the Uno computes) and TCL_REAL=double.
 //
-// input:  dt m phase_mode lock_gain max_rate_dev guard guard_margin
-//         n ticks
+// input:  dt m phase_mode lock_gain max_rate_dev guard guard_margin min_on min_off arc_edges cycle_factor
+//         n ticks has_dd                       (min_on/min_off in samples; arc_edges 0 retreat, 1 centred)
 //         n lines: P R C Ta Ts delta d f_nat k T0 theta0
-//         ticks lines: t alpha f_0 .. f_{n-1}
+//         ticks lines: t alpha f_0 .. f_{n-1} [dd_0 .. dd_{n-1} when has_dd; nan = own d (None)]
 // output: one line per tick: m hex bytes (bit i = TCL i ON at that sample)
-//         T <n values> / theta <n values> / overrides <n values>
+//         T / theta / overrides / lockouts / held / duty (nan = own d) / arc, <n values> each
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 
 #include "tclcore.h"
 
 int main() {
-    double dt, lock_gain, max_dev, margin;
-    int m, mode, guard, n, ticks;
-    if (scanf("%lf %d %d %lf %lf %d %lf", &dt, &m, &mode, &lock_gain, &max_dev, &guard, &margin) != 7) return 3;
-    if (scanf("%d %d", &n, &ticks) != 2 || n < 1 || n > TCL_MAX_AGENTS || m < 1 || m > TCL_MAX_SAMPLES) return 3;
+    double dt, lock_gain, max_dev, margin, cycle_factor;
+    int m, mode, guard, n, ticks, min_on, min_off, arc_edges, has_dd;
+    if (scanf("%lf %d %d %lf %lf %d %lf %d %d %d %lf", &dt, &m, &mode, &lock_gain, &max_dev, &guard, &margin,
+              &min_on, &min_off, &arc_edges, &cycle_factor) != 11)
+        return 3;
+    if (scanf("%d %d %d", &n, &ticks, &has_dd) != 3 || n < 1 || n > TCL_MAX_AGENTS || m < 1 || m > TCL_MAX_SAMPLES ||
+        min_on < 0 || min_on > 0xFFFF || min_off < 0 || min_off > 0xFFFF)
+        return 3;
     tcl::Config cfg;
     cfg.dt = (tcl::real)dt;
     cfg.m = (uint8_t)m;
@@ -27,6 +32,10 @@ int main() {
     cfg.max_rate_dev = (tcl::real)max_dev;
     cfg.guard = (uint8_t)guard;
     cfg.guard_margin = (tcl::real)margin;
+    cfg.min_on = (uint16_t)min_on;
+    cfg.min_off = (uint16_t)min_off;
+    cfg.arc_edges = (uint8_t)arc_edges;
+    cfg.cycle_factor = (tcl::real)cycle_factor;
     tcl::Params p[TCL_MAX_AGENTS];
     tcl::State st[TCL_MAX_AGENTS];
     for (int i = 0; i < n; i++) {
@@ -48,6 +57,14 @@ int main() {
             if (scanf("%lf", &f) != 1) return 3;
             st[i].f = (tcl::real)f;
         }
+        for (int i = 0; i < n && has_dd; i++) {   // the duty command, at the tick boundary
+            double dd;
+            if (scanf("%lf", &dd) != 1) return 3;
+            if (isnan(dd))
+                tcl::release_duty(p[i], st[i], cfg);
+            else
+                tcl::set_duty(p[i], st[i], (tcl::real)dd, cfg);
+        }
         tcl::da_tick(p, st, (uint8_t)n, (tcl::real)t, (tcl::real)alpha, cfg, samples);
         for (int j = 0; j < m; j++) printf("%02x", samples[j]);
         printf("\n");
@@ -58,6 +75,19 @@ int main() {
     for (int i = 0; i < n; i++) printf(" %.9g", (double)st[i].theta);
     printf("\noverrides");
     for (int i = 0; i < n; i++) printf(" %u", (unsigned)st[i].overrides);
+    printf("\nlockouts");
+    for (int i = 0; i < n; i++) printf(" %u", (unsigned)st[i].lockouts);
+    printf("\nheld");
+    for (int i = 0; i < n; i++) printf(" %lu", (unsigned long)st[i].held);
+    printf("\nduty");
+    for (int i = 0; i < n; i++) {
+        if (st[i].duty < 0)
+            printf(" nan");
+        else
+            printf(" %.9g", (double)st[i].duty);
+    }
+    printf("\narc");
+    for (int i = 0; i < n; i++) printf(" %.9g", (double)st[i].arc);
     printf("\n");
     return 0;
 }

@@ -117,6 +117,215 @@ static void test_tick() {
     NEAR(st.theta, fmod_floor(K_TWO_PI * 0.3 + K_PI / 2 + K_TWO_PI * 0.05, K_TWO_PI), 1e-4);
 }
 
+static Config led_config() {
+    Config cfg;
+    cfg.dt = (real)0.01;
+    cfg.m = 5;
+    cfg.phase_mode = PHASE_LOCKED;
+    cfg.lock_gain = 4;
+    cfg.max_rate_dev = (real)0.5;
+    cfg.guard = 0;
+    cfg.guard_margin = (real)0.5;
+    return cfg;
+}
+
+// shortest ON/OFF run between two switches of a sample sequence (runs before the first switch
+// and after the last one are not whole runs)
+static int shortest_run(const uint8_t* s, int n) {
+    int last = -1, shortest = 1 << 30;
+    for (int j = 1; j < n; j++) {
+        if (s[j] == s[j - 1]) continue;
+        if (last >= 0 && j - last < shortest) shortest = j - last;
+        last = j;
+    }
+    return shortest;
+}
+
+static void test_lockout_under_chattering_duty() {
+    // a duty command that flips between its extremes every tick, both arc modes: the switch
+    // never leaves a state younger than min_on / min_off, and the lock-out is counted
+    static uint8_t seq[4000];
+    for (uint8_t edges = 0; edges < 2; edges++) {
+        for (uint16_t lock = 7; lock <= 20; lock += 13) {
+            Config cfg = led_config();
+            cfg.min_on = lock;
+            cfg.min_off = (uint16_t)(lock + 3);
+            cfg.arc_edges = edges;
+            Params p;
+            make_params(p, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.5, 1, 0, cfg.dt);
+            State st;
+            init_state(st, 24, (real)1.0, 1);
+            int n = 0;
+            uint8_t s[TCL_MAX_SAMPLES];
+            for (int q = 0; q < 800; q++) {
+                set_duty(p, st, (q % 2) ? (real)0.45 : (real)-0.45, cfg);   // clipped to the limits
+                da_tick_one(p, st, (real)q * cfg.h(), 0, cfg, s);
+                for (int j = 0; j < cfg.m; j++) seq[n++] = s[j];
+                CHECK(st.arc >= 0 && st.arc < K_TWO_PI);
+            }
+            int shortest = 1 << 30, last = -1;
+            for (int j = 1; j < n; j++) {   // per state: ON runs >= min_on, OFF runs >= min_off
+                if (seq[j] == seq[j - 1]) continue;
+                if (last >= 0) {
+                    int need = seq[j - 1] ? cfg.min_on : cfg.min_off;
+                    CHECK(j - last >= need);
+                    if (j - last < shortest) shortest = j - last;
+                }
+                last = j;
+            }
+            CHECK(shortest < 1 << 30);        // it did switch
+            CHECK(st.lockouts > 0);           // and the chatter asked for switches the lock-out refused
+            CHECK(st.held >= 1 && st.held < 4000);
+        }
+    }
+    // without the lock-out the same chatter does produce shorter runs (the test has teeth)
+    Config cfg = led_config();
+    Params p;
+    make_params(p, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.5, 1, 0, cfg.dt);
+    State st;
+    init_state(st, 24, (real)1.0, 1);
+    int n = 0;
+    uint8_t s[TCL_MAX_SAMPLES];
+    for (int q = 0; q < 800; q++) {
+        set_duty(p, st, (q % 2) ? (real)0.45 : (real)-0.45, cfg);
+        da_tick_one(p, st, (real)q * cfg.h(), 0, cfg, s);
+        for (int j = 0; j < cfg.m; j++) seq[n++] = s[j];
+    }
+    CHECK(shortest_run(seq, n) < 7);
+    CHECK(st.lockouts == 0);
+}
+
+static void test_held_counter() {
+    Config cfg = led_config();
+    cfg.min_on = cfg.min_off = 20;
+    Params p;
+    make_params(p, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.5, 1, 0, cfg.dt);
+    State st;
+    init_state(st, 24, (real)(1.5 * K_PI), 1);   // deep in the OFF arc: no switch this tick
+    CHECK(st.held == HELD_LONG);
+    da_tick_one(p, st, 0, 0, cfg, 0);
+    CHECK(st.s == 0 && st.held == HELD_LONG);     // saturated, never wraps
+    // "held since forever" never blocks the first switch
+    init_state(st, 24, (real)(K_PI / 2), 1);
+    uint16_t bits = da_tick_one(p, st, 0, 0, cfg, 0);
+    CHECK(bits == 0x1F && st.held == 5 && st.lockouts == 0);
+}
+
+static void test_set_duty_clipping() {
+    Config cfg = led_config();     // ρ = 0.5, dt = 10 ms
+    cfg.min_on = cfg.min_off = 20; // 0.2 s: d_min = 1.1 · 1 · 1.5 · 0.2 = 0.33, d_max = 0.67 at 1 Hz
+    Params p;
+    make_params(p, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.5, 1, 0, cfg.dt);
+    State st;
+    init_state(st, 24, 0, 1);
+    set_duty(p, st, (real)0.1, cfg);
+    NEAR(st.duty, 0.6, 1e-6);
+    set_duty(p, st, (real)0.5, cfg);
+    NEAR(st.duty, 1 - 1.1 * 1.5 * 0.2, 1e-6);
+    set_duty(p, st, (real)-0.5, cfg);
+    NEAR(st.duty, 1.1 * 1.5 * 0.2, 1e-6);
+    // the limits follow the consensus frequency in force and the cycle factor
+    st.f = (real)1.2;
+    cfg.cycle_factor = (real)1.25;
+    set_duty(p, st, (real)-0.5, cfg);
+    NEAR(st.duty, 1.1 * 1.2 * 1.25 * 1.5 * 0.2, 1e-6);
+    // limits that cross: np.clip's order, the upper one wins
+    st.f = 2;
+    cfg.cycle_factor = 1;
+    set_duty(p, st, 0, cfg);       // d_min = 0.66, d_max = 0.34
+    NEAR(st.duty, 1 - 1.1 * 2 * 1.5 * 0.2, 1e-6);
+    // no lock-out: only the 1e-3 margins
+    cfg.min_on = cfg.min_off = 0;
+    st.f = 1;
+    set_duty(p, st, 2, cfg);
+    NEAR(st.duty, 1 - 1e-3, 1e-7);
+    set_duty(p, st, -2, cfg);
+    NEAR(st.duty, 1e-3, 1e-7);
+    // the ON fraction of the law follows the commanded duty
+    init_state(st, 24, 0, 1);
+    set_duty(p, st, (real)0.2, cfg);
+    long on = 0, total = 0;
+    uint8_t s[TCL_MAX_SAMPLES];
+    for (int q = 0; q < 2000; q++) {
+        da_tick_one(p, st, (real)q * cfg.h(), 0, cfg, s);
+        for (int j = 0; j < cfg.m; j++) on += s[j];
+        total += cfg.m;
+    }
+    NEAR((double)on / total, 0.7, 0.02);
+}
+
+// start and end of the ON arc of Θ[sin(θ − arc) − cos(π d')] on a fine phase grid, rad
+static void on_arc(real duty, real arc, double& start, double& end) {
+    const int N = 36000;
+    start = end = -1;
+    real s0 = duty_bias(duty);
+    for (int i = 0; i < N; i++) {
+        real th0 = K_TWO_PI * (real)i / (real)N, th1 = K_TWO_PI * (real)((i + 1) % N) / (real)N;
+        real a0 = th0 - arc, a1 = th1 - arc;
+        if (a0 < 0) a0 += K_TWO_PI;
+        if (a1 < 0) a1 += K_TWO_PI;
+        uint8_t s_a = phase_switch(a0, s0), s_b = phase_switch(a1, s0);
+        if (!s_a && s_b) start = 2 * M_PI * (i + 1) / N;
+        if (s_a && !s_b) end = 2 * M_PI * (i + 1) / N;
+    }
+}
+
+static double ang_diff(double a, double b) {
+    double d = fmod(a - b + 3 * M_PI, 2 * M_PI) - M_PI;
+    return fabs(d);
+}
+
+static void test_retreat_arc() {
+    Config cfg = led_config();
+    Params p;
+    make_params(p, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.5, 1, 0, cfg.dt);
+    State st;
+    init_state(st, 24, 0, 1);
+    release_duty(p, st, cfg);                 // never regulated: nothing moves
+    CHECK(st.duty < 0 && st.arc == 0);
+    set_duty(p, st, 0, cfg);                  // own duty through the channel: the arc stays
+    NEAR(st.duty, 0.5, 1e-7);
+    CHECK(st.arc == 0);
+    double s0, e0, s1, e1;
+    on_arc(st.duty, st.arc, s0, e0);
+    // wider: starts earlier, ends where it did; the centre moves back by π Δd (wrapped)
+    set_duty(p, st, (real)0.1, cfg);
+    NEAR(st.arc, 2 * M_PI - 0.1 * M_PI, 1e-5);
+    on_arc(st.duty, st.arc, s1, e1);
+    CHECK(ang_diff(e1, e0) < 1e-3);
+    CHECK(ang_diff(s1, s0 - 0.2 * M_PI) < 1e-3);
+    // narrower (0.6 → 0.4): starts where it did, ends earlier
+    set_duty(p, st, (real)-0.1, cfg);
+    NEAR(st.arc, 2 * M_PI - 0.3 * M_PI, 1e-5);
+    double s2, e2;
+    on_arc(st.duty, st.arc, s2, e2);
+    CHECK(ang_diff(s2, s1) < 1e-3);
+    CHECK(ang_diff(e2, e1 - 0.4 * M_PI) < 1e-3);
+    // back to own duty: one more retreat by π |d − d'|
+    release_duty(p, st, cfg);
+    NEAR(st.duty, 0.5, 1e-7);
+    NEAR(st.arc, 2 * M_PI - 0.4 * M_PI, 1e-5);
+    // centred: the arc never moves
+    cfg.arc_edges = ARC_CENTRED;
+    real arc = st.arc;
+    set_duty(p, st, (real)0.2, cfg);
+    CHECK(st.arc == arc);
+    NEAR(arc_offset_step((real)0.1, (real)0.3, (real)0.5, ARC_RETREAT), 0.1 - 0.2 * M_PI + 2 * M_PI, 1e-5);
+    NEAR(arc_offset_step((real)0.1, (real)0.3, (real)0.5, ARC_CENTRED), 0.1, 1e-7);
+    // regulated at its own duty with no arc offset: the unregulated law bit for bit
+    Config c2 = led_config();
+    State a, b;
+    init_state(a, 24, (real)0.3, 1);
+    init_state(b, 24, (real)0.3, 1);
+    set_duty(p, b, 0, c2);
+    for (int q = 0; q < 200; q++) {
+        uint16_t x = da_tick_one(p, a, (real)q * c2.h(), 0, c2, 0);
+        uint16_t y = da_tick_one(p, b, (real)q * c2.h(), 0, c2, 0);
+        CHECK(x == y);
+    }
+    CHECK(a.T == b.T && a.theta == b.theta && a.held == b.held);
+}
+
 static void test_consensus() {
     real f[4] = {1, 2, 3, 6};
     complete_graph_step(f, 4, (real)0.5, (real)0.05);
@@ -182,7 +391,7 @@ static void test_proto() {
     r.push(0);
     CHECK(r.c.bad_len == 2);
     // wrong version
-    uint8_t body[8] = {2, MSG_PING, 1, 0, 0};
+    uint8_t body[8] = {1, MSG_PING, 1, 0, 0};   // a version-1 host
     uint16_t crc = crc16(body, 3);
     body[3] = (uint8_t)crc;
     body[4] = (uint8_t)(crc >> 8);
@@ -190,6 +399,14 @@ static void test_proto() {
     wire[w++] = 0;
     for (uint8_t i = 0; i < w; i++) r.push(wire[i]);
     CHECK(r.c.bad_version == 1);
+    CHECK(r.wrong_version == 1 && r.buf[1] == MSG_PING && r.buf[2] == 1);   // the app NACKs it (code 5)
+    CHECK(PROTO_VERSION == 2 && NACK_BAD_VERSION == 5);
+    // building in place gives the same wire bytes
+    uint8_t body2[MAX_BODY], wire2[MAX_ENCODED + 1];
+    memcpy(body2 + HEADER, pl, 4);
+    uint8_t w2 = build_frame_in_place(MSG_TICK, 7, body2, 4, wire2);
+    w = build_frame(MSG_TICK, 7, pl, 4, wire);
+    CHECK(w2 == w && memcmp(wire, wire2, w) == 0);
     // fields
     uint8_t b[4];
     put_f32(b, (float)-1.5);
@@ -205,6 +422,10 @@ int main() {
     test_switching();
     test_thermal();
     test_tick();
+    test_lockout_under_chattering_duty();
+    test_held_counter();
+    test_set_duty_clipping();
+    test_retreat_arc();
     test_consensus();
     test_proto();
     printf("%d checks, %d failures (real = %s)\n", checks, failures, sizeof(real) == 4 ? "float" : "double");

@@ -30,11 +30,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from edge_agent import keys, wire
 from edge_agent.auth import CommandSigner
 from edge_agent.modes import MODES
 
-from .slots import assign_slots, moved
+from .slots import assign_slots, balanced_slots, moved
 
 log = logging.getLogger("coordinator.service")
 
@@ -105,9 +107,11 @@ class Coordinator:
 
     def __init__(self, cfg: CoordinatorConfig, zenoh_config: Callable[[], Any],
                  sink: Callable[[str, dict], None] | None = None,
-                 alpha_for: Callable[[FleetView], float] | None = None, follower: Any = None) -> None:
+                 alpha_for: Callable[[FleetView], float] | None = None, follower: Any = None,
+                 regulator: Any = None) -> None:
         self.cfg = cfg
         self.follower = follower
+        self.regulator = regulator   # coordinator.regulate.LiveRegulator: signal frames in "regulate" mode
         self._follow_alpha: float | None = None
         self._samples: list[tuple[float, float]] = []
         self._zcfg = zenoh_config
@@ -117,6 +121,9 @@ class Coordinator:
         self.lock = threading.Lock()
         self.epoch = cfg.epoch if cfg.epoch is not None else time.time()
         self.signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet, seq_file=cfg.seq_file)
+        # signal frames carry their own sequence (agents verify each kind with its own last_seq)
+        self.sig_signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet,
+                                        seq_file=None if cfg.seq_file is None else cfg.seq_file + ".sig")
         self._q: queue.Queue = queue.Queue()
         self._current: bytes | None = None
         self._thread: threading.Thread | None = None
@@ -183,6 +190,7 @@ class Coordinator:
             s.declare_queryable(keys.cmd_current(f), cb(on_query, indirect=False)),
         ]
         self._pub_cmd = s.declare_publisher(keys.cmd_state(f))
+        self._pub_sig = s.declare_publisher(keys.cmd_signal(f))
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="coordinator", daemon=True)
         self._thread.start()
@@ -227,6 +235,7 @@ class Coordinator:
         next_resign = time.monotonic() + self.cfg.resign_every_s
         next_sample = time.monotonic() + self.cfg.sample_period_s
         next_window = time.monotonic() + (self.follower.window_s if self.follower is not None else math.inf)
+        next_signal = time.monotonic()
         while self._running:
             now = time.monotonic()
             timeout = max(0.0, min(next_resign, next_sample, dirty_at if dirty_at is not None else math.inf) - now)
@@ -277,6 +286,14 @@ class Coordinator:
                 if stepped:
                     self._publish()
                     next_resign = now + self.cfg.resign_every_s
+            if self.regulator is not None and self.mode == "regulate" and now >= next_signal:
+                period = max(self.regulator.period_s / self.cfg.speedup, 0.05)
+                next_signal = now + period
+                try:
+                    self._publish_signal(period)
+                except Exception:
+                    self.count("signal_errors")
+                    log.exception("signal frame failed")
             if now >= next_sample:
                 next_sample = now + self.cfg.sample_period_s
                 self._samples.append((time.time(), self.p_agg()))
@@ -337,11 +354,47 @@ class Coordinator:
         self._follow_alpha = alpha
         return True
 
+    def baseline_kW(self) -> float:
+        """Σ P d of the live agents from their hellos (telemetry's rated P and own d as fallback), kW."""
+        with self.lock:
+            total = 0.0
+            for a in self.view.live:
+                inf = self.view.info.get(a)
+                tm = self.view.latest.get(a)
+                if inf is not None:
+                    total += inf["P"] * inf["d"]
+                elif tm is not None and "Prated" in tm:
+                    total += tm["Prated"] * tm["dnat"]
+            return total
+
+    def _publish_signal(self, period: float) -> None:
+        reg = self.regulator
+        base = self.baseline_kW()
+        body = reg.body(self.fleet_time(), base)
+        raw = self.sig_signer.sign(body, ttl=period * reg.ttl_periods, kind="sig")
+        self._pub_sig.put(raw)
+        reg.frames += 1
+        with self.lock:
+            offers = [tm["offer"] for a, tm in self.view.latest.items() if a in self.view.live and "offer" in tm]
+        offer = reg.offer(offers)
+        if offer is not None and body["cap"] > min(offer):
+            self.count("capacity_over_offer")
+        rec = {"ts": time.time(), "t": self.fleet_time(), "r": body["r"], "cap": body["cap"], "base": base,
+               "offer_up": None if offer is None else offer[0], "offer_down": None if offer is None else offer[1]}
+        self._emit("signal", rec)
+
     def _publish(self) -> None:
         with self.lock:
             live = set(self.view.live)
             old = dict(self.view.slots)
-        slots = assign_slots(old, live)
+            duties = {a: v["d"] for a, v in self.view.info.items() if a in live}
+        if self.mode == "regulate" and len(duties) == len(live) and live:
+            # both ON-arc edges evenly spread: pair long arcs with short ones (balanced slots)
+            order = sorted(live)
+            k = balanced_slots(np.array([duties[a] for a in order]))
+            slots = {a: int(x) for a, x in zip(order, k)}
+        else:
+            slots = assign_slots(old, live)
         n = max(len(slots), 1)
         if self.alpha_override is not None:
             alpha = self.alpha_override

@@ -319,6 +319,10 @@ class TelemetryStore:
                 extra = {k: v for k, v in rec.items() if k not in ("ts", "alpha", "mode", "n", "seq")}
                 self.add_command(run_id, float(rec.get("ts", time.time())), float(rec["alpha"]), seq=rec.get("seq"),
                                  mode=rec.get("mode"), n=rec.get("n"), envelope=rec.get("envelope"), meta=extra)
+            elif kind == "signal":
+                # the regulation signal frame the coordinator published (kept with the commands)
+                self.add_command(run_id, float(rec.get("ts", time.time())), 0.0, mode="regulate-signal",
+                                 meta={k: v for k, v in rec.items() if k != "ts"})
             elif kind == "membership":
                 self.add_membership(run_id, float(rec.get("ts", time.time())), str(rec["agent"]), str(rec["event"]),
                                     str(rec.get("detail", "")))

@@ -379,6 +379,17 @@ class Agent:
         self.count("reg_ticks")
         return math.copysign(min(lam, up if req >= 0 else down), req) if req != 0 else 0.0
 
+    def offer(self) -> list[float]:
+        """This agent's estimate of what the fleet can add / shed and hold (kW), from the gossiped
+        totals at the top of the duty grid; ``[-1, -1]`` when it carries no totals or N is unknown."""
+        if not self.cfg.totals or not hasattr(self.cons, "extra_estimate"):
+            return [-1.0, -1.0]
+        est = self.cons.extra_estimate
+        if not est[0] > 1e-9:
+            return [-1.0, -1.0]
+        g = len(REG_GRID)
+        return [max(est[2 + g] / est[0], 0.0), max(est[2 + 2 * g] / est[0], 0.0)]
+
     def _rx_signal(self, raw: bytes, t_arr: float) -> None:
         self.handle_signal(raw, time.time())
 
@@ -428,7 +439,7 @@ class Agent:
                 "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,
                 "ovr": self.law.overrides, "duty": self.law.duty, "dnat": self.cfg.d, "Prated": self.cfg.P,
-                "lock": self.law.lockouts,
+                "lock": self.law.lockouts, "offer": self.offer(), "E": self.law.energy,
                 "cons": {"y": float(self.cons.y), "z": float(self.cons.z), "r": self.cons.round,
                          "D": len(self.live), "est": self.cons.estimate},
                 "cnt": cnt}

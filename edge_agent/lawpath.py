@@ -51,8 +51,14 @@ class LawRunner:
         self.decay = step_decay(cfg.dt, self.p.R, self.p.C)
         self._k = np.zeros(1, dtype=np.int64)
         self.cfg_key = astuple(cfg)   # runners with equal keys can be ticked together (tick_many)
+        self.energy = 0.0   # kWh drawn since start (a meter's counter: fleet P_agg over any window from it)
 
     def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd_fn=None) -> np.ndarray:
+        s = self._tick(mode, t, f, alpha, slot, dd_fn)
+        self.energy += float(self.p.P[0]) * float(s.sum()) * self.cfg.dt / 3600.0
+        return s
+
+    def _tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd_fn=None) -> np.ndarray:
         """Advance one control tick starting at fleet time ``t``; returns the ``m`` switch samples.
 
         ``mode``: ``"desync"`` eq. (11) with consensus ``f``, phase separation ``alpha`` and
@@ -168,6 +174,9 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
         x.arc[0], x.held[0], x.lockouts[0] = st.arc[i], st.held[i], st.lockouts[i]
         if st.duty is not None:
             x.duty = st.duty[i:i + 1].copy()
+    on = out.sum(axis=0)
+    for i, r in enumerate(runners):
+        r.energy += float(p.P[i]) * float(on[i]) * r0.cfg.dt / 3600.0
     return out
 
 

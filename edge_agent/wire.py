@@ -209,7 +209,7 @@ def _decode_gossip_checked(raw: bytes) -> tuple:
 
 # ---------------------------------------------------------------- telemetry
 _TM_KEYS = frozenset(("k", "v", "src", "ts", "t", "s", "T", "f", "fnat", "P", "mode", "alpha", "slot", "guard",
-                      "ovr", "cons", "cnt", "duty", "dnat", "Prated", "lock"))
+                      "ovr", "cons", "cnt", "duty", "dnat", "Prated", "lock", "offer", "E"))
 _TM_CONS_KEYS = frozenset(("y", "z", "r", "D", "est"))
 
 
@@ -240,6 +240,10 @@ def decode_telemetry(raw: bytes) -> dict:
     _num(o, "dnat", 0.0, 1.0)
     _num(o, "Prated", 0.0, 1e4)
     _int(o, "lock")
+    _num(o, "E", 0.0, MAX_SUM)
+    off = o["offer"]
+    if type(off) is not list or len(off) != 2 or any(type(x) is not float or not -1.0 <= x <= MAX_SUM for x in off):
+        raise Drop("schema", "offer")
     c = o["cons"]
     if type(c) is not dict or c.keys() != _TM_CONS_KEYS:
         raise Drop("schema", "cons")

@@ -66,7 +66,7 @@ def load(db: Path, sc: FleetScenario) -> Run:
     last_cnt: dict[str, dict] = {}
     # times are re-based on the moment the fleet was up (t0), whatever the recorder's own origin
     t0 = meta.get("t0", 0.0)
-    cols = ("t_run", "t_fleet", "s", "T", "f", "fnat", "P", "alpha", "slot", "guard", "ovr")
+    cols = ("t_run", "t_fleet", "s", "T", "f", "fnat", "P", "alpha", "slot", "guard", "ovr", "E", "duty", "lock")
     for r in con.execute("SELECT * FROM telemetry ORDER BY ts"):
         d = tm.setdefault(r["agent"], {c: [] for c in (*cols, "mode")})
         for c in cols:
@@ -420,6 +420,85 @@ def check_accounting(run: Run, sc: FleetScenario, out: Path) -> Verdict:
                    {"totals": tot, "bad": bad[:20]})
 
 
+def regulation_series(run: Run, sc: FleetScenario, step: float = 10.0) -> dict[str, Any] | None:
+    """Signal and response of the regulate phase on a grid of ``step`` fleet seconds.
+
+    The response is metered, not snapshotted: each agent reports its energy counter E (kWh) and
+    the fleet's mean power over a grid interval is Σ_i ΔE_i / Δt (agents' counters interpolated
+    at the grid times). The signal is what the coordinator signed (observer's ``signal`` events,
+    held until the next), normalised response ``(P − base) / cap`` with the frame's own baseline
+    and capacity."""
+    phases = _phase_windows(sc, sc.duration_s)
+    reg = [(a, b) for a, b, mode, _ in phases if mode == "regulate"]
+    sig = run.events_of("signal")
+    if not reg or not sig or not run.agents:
+        return None
+    any_cfg = next(iter(run.agents.values()))
+    S, epoch = float(any_cfg["speedup"]), float(any_cfg["epoch"])
+    to_fleet = lambda t_run: (t_run + run.t0 - epoch) * S  # noqa: E731
+    a, b = reg[0]
+    fa = to_fleet(a + sc.checks["regulation_settle_s"])
+    # up to the last counter every surviving meter reported (a dead agent's counter stops)
+    last = [float(np.nanmax(arr["t_fleet"])) for arr in run.tm.values() if arr["t_fleet"].size]
+    fb = min(to_fleet(b), float(np.percentile(last, 90)) if last else to_fleet(b))
+    grid = np.arange(fa, fb + 1e-9, step)
+    if grid.size < 40:
+        return None
+    e_sum = np.zeros(grid.size)
+    for arr in run.tm.values():
+        tf, E = arr["t_fleet"], arr["E"].astype(float)
+        ok = np.isfinite(E)
+        if ok.sum() < 2:
+            continue
+        tf, E = tf[ok], E[ok]
+        order = np.argsort(tf, kind="stable")
+        e_sum += np.interp(grid, tf[order], E[order])
+    p = np.diff(e_sum) * 3600.0 / step            # kW over each interval
+    ts_sig = np.array([to_fleet(e["t_run"]) for e in sig])
+    idx = np.clip(np.searchsorted(ts_sig, grid[:-1] + step / 2, side="right") - 1, 0, len(sig) - 1)
+    r = np.array([sig[i]["detail"]["r"] for i in idx])
+    base = np.array([sig[i]["detail"]["base"] for i in idx])
+    cap = np.array([sig[i]["detail"]["cap"] for i in idx])
+    return {"t": grid[:-1] - fa, "p": p, "r": r, "base": base, "cap": cap, "resp": (p - base) / cap}
+
+
+def check_regulation(run: Run, sc: FleetScenario, out: Path) -> Verdict:
+    """PJM Manual 12 composite of the regulate phase against ``checkers.regulation_min_composite``."""
+    from coordinator.score import performance_score
+
+    if not any(p.mode == "regulate" for p in sc.phases):
+        return Verdict("regulation", True, "no regulate phase in this scenario", {"skipped": True})
+    ser = regulation_series(run, sc)
+    if ser is None:
+        return Verdict("regulation", False, "no signal frames or too short a regulate phase to score", {})
+    tail = 30                              # 5 min of response past the scored signal
+    n = ser["r"].size - tail
+    if n < 30:
+        return Verdict("regulation", False, f"regulate phase scores {n} samples of 10 s, need >= 30", {})
+    sc_ = performance_score(ser["r"][:n], ser["resp"])
+    limit = sc.checks["regulation_min_composite"]
+    details = {**sc_.as_dict(), "samples": int(n), "capacity_kW": float(np.median(ser["cap"])),
+               "baseline_kW": float(np.median(ser["base"])),
+               "rmse_pct": float(np.sqrt(np.mean((ser["resp"][:n] - ser["r"][:n]) ** 2)) * 100)}
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 3.2), dpi=110)
+    ax.plot(ser["t"] / 60, ser["r"], color="k", lw=1.0, label="signal r (signed frames)")
+    ax.plot(ser["t"] / 60, ser["resp"], lw=0.8, label="metered response (P − base)/cap")
+    ax.set_xlabel("fleet minutes into the regulate phase")
+    ax.set_ylabel("normalised")
+    ax.set_title(f"regulation: composite {sc_.composite:.3f} (accuracy {sc_.accuracy:.2f}, delay {sc_.delay:.2f}, "
+                 f"precision {sc_.precision:.2f})", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "check_regulation.png")
+    plt.close(fig)
+    return Verdict("regulation", sc_.composite >= limit,
+                   f"PJM composite {sc_.composite:.3f} (limit {limit:g}): accuracy {sc_.accuracy:.3f}, delay "
+                   f"{sc_.delay:.3f}, precision {sc_.precision:.3f} over {n * 10 / 60:.0f} fleet minutes",
+                   details, "check_regulation.png")
+
+
 def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None = None) -> list[Verdict]:
     run = load(db, sc)
     out = Path(db).parent
@@ -427,5 +506,5 @@ def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None =
         valid_alphas = sorted({e["detail"]["alpha"] for e in run.events_of("command")})
     fns = {"consensus": check_consensus, "desync": check_desync, "comfort": check_comfort,
            "command_safety": lambda r, s, o: check_command_safety(r, s, o, valid_alphas),
-           "liveness": check_liveness, "accounting": check_accounting}
+           "liveness": check_liveness, "accounting": check_accounting, "regulation": check_regulation}
     return [fns[name](run, sc, out) for name in sc.enabled_checkers]

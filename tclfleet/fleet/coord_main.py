@@ -37,7 +37,19 @@ def main(argv: list[str] | None = None) -> int:
     cfg = CoordinatorConfig(fleet=spec["fleet"], key=spec["key_file"], mode=first[1], speedup=spec["speedup"],
                             epoch=spec["epoch"], ttl_s=spec["ttl_s"], resign_every_s=spec["resign_every_s"],
                             seq_file=spec["seq_file"])
-    coord = Coordinator(cfg, zenoh_factory(spec)).start()
+    regulator = None
+    if spec.get("regulation"):
+        from coordinator.regsignal import parse_signal
+        from coordinator.regulate import LiveRegulator
+
+        rg = spec["regulation"]
+        regulator = LiveRegulator(parse_signal(rg["signal"]), capacity_frac=rg["capacity"],
+                                  capacity_kW=rg.get("capacity_kW"), period_s=rg["period_s"])
+        # a restarted coordinator resumes the signal where the fleet clock says it is
+        starts = [p[0] for p in phases if p[1] == "regulate"]
+        if starts:
+            regulator.t_start = starts[0] * spec["speedup"] + (t0 - spec["epoch"]) * spec["speedup"]
+    coord = Coordinator(cfg, zenoh_factory(spec), regulator=regulator).start()
     if first[2] is not None:
         coord.set_mode(first[1], first[2])
     applied = first

@@ -26,7 +26,7 @@ SCHEMA = """
 CREATE TABLE IF NOT EXISTS events(ts REAL, t_run REAL, kind TEXT, agent TEXT, detail TEXT);
 CREATE TABLE IF NOT EXISTS telemetry(ts REAL, t_run REAL, agent TEXT, t_fleet REAL, s INTEGER, T REAL, f REAL,
     fnat REAL, P REAL, mode TEXT, alpha REAL, slot INTEGER, guard INTEGER, ovr INTEGER, round INTEGER,
-    degree INTEGER, counters TEXT);
+    degree INTEGER, counters TEXT, E REAL, duty REAL, lock INTEGER);
 CREATE TABLE IF NOT EXISTS samples(ts REAL, t_run REAL, p_agg REAL, n_live INTEGER, n_reporting INTEGER);
 CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT);
 CREATE INDEX IF NOT EXISTS telemetry_agent ON telemetry(agent, t_run);
@@ -59,10 +59,10 @@ class History:
 
     def telemetry(self, tm: dict, ts: float) -> None:
         c = tm["cons"]
-        self._q.put(("INSERT INTO telemetry VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+        self._q.put(("INSERT INTO telemetry VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                      (ts, ts - self.t0, tm["src"], tm["t"], tm["s"], tm["T"], tm["f"], tm["fnat"], tm["P"],
                       tm["mode"], tm["alpha"], tm["slot"], tm["guard"], tm["ovr"], c["r"], c["D"],
-                      json.dumps(tm["cnt"]))))
+                      json.dumps(tm["cnt"]), tm["E"], tm["duty"], tm["lock"])))
 
     def sample(self, p_agg: float, n_live: int, n_reporting: int, ts: float | None = None) -> None:
         ts = time.time() if ts is None else ts

@@ -24,6 +24,7 @@ class Observer:
         self.endpoints = endpoints
         self.history = history
         self.verifier = CommandVerifier(key, fleet)
+        self.sig_verifier = CommandVerifier(key, fleet, kind="sig")
         self.sample_s = sample_s
         self.latest: dict[str, dict] = {}
         self.live: set[str] = set()
@@ -58,6 +59,8 @@ class Observer:
                    indirect=False), history=True),
             s.declare_subscriber(keys.cmd_state(self.fleet),
                                  cb(lambda smp: put(("cmd", smp.payload.to_bytes(), time.time())), indirect=False)),
+            s.declare_subscriber(keys.cmd_signal(self.fleet),
+                                 cb(lambda smp: put(("sig", smp.payload.to_bytes(), time.time())), indirect=False)),
         ]
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="observer", daemon=True)
@@ -109,6 +112,14 @@ class Observer:
                 (self.live.add if ev[2] else self.live.discard)(agent)
             if was != ev[2]:
                 self.history.event("join" if ev[2] else "leave", agent, ts=ev[3])
+        elif kind == "sig":
+            try:
+                payload = self.sig_verifier.verify(ev[1], ev[2])
+            except CommandRejected as e:
+                self.history.event("signal_rejected", None, ts=ev[2], reason=e.reason)
+                return
+            b = payload["body"]
+            self.history.event("signal", None, ts=ev[2], seq=payload["seq"], r=b["r"], cap=b["cap"], base=b["base"])
         elif kind == "cmd":
             try:
                 payload = self.verifier.verify(ev[1], ev[2])

@@ -94,7 +94,7 @@ class FleetRun:
                 "speedup": self.sc.speedup, "epoch": self.epoch, "ttl_s": self.sc.ttl_s,
                 "resign_every_s": self.sc.resign_every_s, "seq_file": str(self.out / "coordinator.seq"),
                 "t0": self.t0, "phases": [(p.t_s, p.mode, p.alpha) for p in self.sc.phases],
-                "lease_s": self.sc.lease_s}
+                "lease_s": self.sc.lease_s, "regulation": self.sc.regulation}
         path = self.out / "specs" / "coordinator.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(spec))
@@ -112,7 +112,7 @@ class FleetRun:
         return {"id": f"a{i}", "fleet": sc.fleet_id, "neighbours": neighbours, "seed": sc.seed + i,
                 "initial_mode": "free", **tcl, "law": dict(sc.law), "algorithm": sc.algorithm,
                 "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
-                "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.key_file)}
+                "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.key_file), "totals": sc.totals}
 
     def _spawn(self, groups: list[list[str]], pace_s: float = 0.0) -> list[str]:
         """One worker process per group of agents, forked in one batch; worker ``k`` waits

@@ -32,7 +32,7 @@ FAULTS = {
     "churn": {"leave", "join"},
     "forge": {"count"},
 }
-CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting")
+CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation")
 
 
 @dataclass
@@ -83,6 +83,12 @@ class FleetScenario:
     lean_runtime: bool = False
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
+    regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
+
+    @property
+    def totals(self) -> bool:
+        """Agents gossip the regulation totals when any phase regulates."""
+        return any(p.mode == "regulate" for p in self.phases)
 
     def agent_ids(self) -> list[str]:
         return [f"a{i}" for i in range(self.n)]
@@ -95,7 +101,7 @@ class FleetScenario:
 
 
 _TOP = {"name", "description", "seed", "duration_s", "fleet", "tcl", "law", "consensus", "clock", "telemetry",
-        "coordinator", "phases", "nemesis", "checkers", "router", "zenoh"}
+        "coordinator", "phases", "nemesis", "checkers", "router", "zenoh", "regulation"}
 
 
 def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
@@ -138,7 +144,8 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
         raise ScenarioError("tcl.Ta", tc.get("Ta"), "must exceed Ts + delta/2")
 
     lw = _table(raw, "law", {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard",
-                             "guard_margin"}, "")
+                             "guard_margin", "min_on", "min_off", "arc_edges", "arc_anchor", "cycle_factor",
+                             "reg_hold", "reg_reserve"}, "")
     law = {"dt": _num(lw, "dt", "law.dt", 1.0, positive=True),
            "samples_per_tick": _num(lw, "samples_per_tick", "law.samples_per_tick", 10, integer=True, lo=1),
            "phase_mode": _choice(lw, "phase_mode", "law.phase_mode", ("locked", "absolute"), "locked"),
@@ -146,6 +153,18 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
            "max_rate_dev": _num(lw, "max_rate_dev", "law.max_rate_dev", 0.3, lo=0, hi=1, open_hi=True),
            "guard": _bool(lw, "guard", "law.guard", True),
            "guard_margin": _num(lw, "guard_margin", "law.guard_margin", 0.5, nonneg=True)}
+    for key in ("min_on", "min_off"):
+        if key in lw:
+            law[key] = lw[key] if lw[key] == "auto" else _num(lw, key, f"law.{key}", nonneg=True)
+    for key, choices in (("arc_edges", ("retreat", "centred")), ("arc_anchor", ("centre", "start"))):
+        if key in lw:
+            law[key] = _choice(lw, key, f"law.{key}", choices, choices[0])
+    if "cycle_factor" in lw:
+        law["cycle_factor"] = _num(lw, "cycle_factor", "law.cycle_factor", lo=1.0, hi=3.0)
+    if "reg_hold" in lw:
+        law["reg_hold"] = _num(lw, "reg_hold", "law.reg_hold", positive=True)
+    if "reg_reserve" in lw:
+        law["reg_reserve"] = _num(lw, "reg_reserve", "law.reg_reserve", lo=0.0, hi=law["guard_margin"])
     if law["lock_gain"] * law["dt"] * law["samples_per_tick"] > 1:
         raise ScenarioError("law.lock_gain", law["lock_gain"], "lock_gain * dt * samples_per_tick must be <= 1")
     cs = _table(raw, "consensus", {"algorithm", "gossip_period_s"}, "")
@@ -217,7 +236,8 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
     nemesis.sort(key=lambda f: f.t_s)
 
     ch = _table(raw, "checkers", {"enabled", "consensus_eps", "converge_within_s", "settle_s", "desync_margin_pct",
-                                  "comfort_dm_per_h_max", "liveness_gap_s", "accounting_slack"}, "")
+                                  "comfort_dm_per_h_max", "liveness_gap_s", "accounting_slack",
+                                  "regulation_min_composite", "regulation_settle_s"}, "")
     enabled = ch.get("enabled", list(CHECKERS))
     if not isinstance(enabled, list) or any(c not in CHECKERS for c in enabled):
         raise ScenarioError("checkers.enabled", enabled, f"expected a list from {list(CHECKERS)}")
@@ -228,7 +248,31 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
               "comfort_dm_per_h_max": _num(ch, "comfort_dm_per_h_max", "checkers.comfort_dm_per_h_max", 30.0,
                                            nonneg=True),
               "liveness_gap_s": _num(ch, "liveness_gap_s", "checkers.liveness_gap_s", 5.0, positive=True),
-              "accounting_slack": _num(ch, "accounting_slack", "checkers.accounting_slack", 0.0, nonneg=True)}
+              "accounting_slack": _num(ch, "accounting_slack", "checkers.accounting_slack", 0.0, nonneg=True),
+              "regulation_min_composite": _num(ch, "regulation_min_composite", "checkers.regulation_min_composite",
+                                               0.9, lo=0, hi=1),
+              "regulation_settle_s": _num(ch, "regulation_settle_s", "checkers.regulation_settle_s", 5.0,
+                                          nonneg=True)}
+    regulation = None
+    if any(p.mode == "regulate" for p in phases):
+        rg = _table(raw, "regulation", {"signal", "capacity", "capacity_kW", "period_s"}, "")
+        sig = rg.get("signal", "pjm")
+        if not isinstance(sig, str):
+            raise ScenarioError("regulation.signal", sig, "expected 'pjm', 'pjm:YYYY-MM-DD:HH' or a CSV path")
+        from coordinator.regsignal import SignalError, parse_signal
+        try:
+            parse_signal(sig)
+        except SignalError as e:
+            raise ScenarioError("regulation.signal", sig, str(e)) from None
+        regulation = {"signal": sig, "capacity": _num(rg, "capacity", "regulation.capacity", 0.1, lo=0, hi=1,
+                                                      open_lo=True),
+                      "capacity_kW": _num(rg, "capacity_kW", "regulation.capacity_kW", positive=True)
+                      if "capacity_kW" in rg else None,
+                      "period_s": _num(rg, "period_s", "regulation.period_s", 2.0, positive=True)}
+        if algorithm != "ratio":
+            raise ScenarioError("consensus.algorithm", algorithm, "regulation gossips its totals by ratio consensus")
+    elif "regulation" in raw:
+        raise ScenarioError("regulation", raw["regulation"], "needs a phase with mode = 'regulate'")
     rt = _table(raw, "router", {"endpoint", "count"}, "")
     ep = rt.get("endpoint")
     if ep is not None and (not isinstance(ep, str) or "/" not in ep):
@@ -246,7 +290,7 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
                          law=law, algorithm=algorithm, gossip_period_s=gossip, speedup=speedup, telemetry_hz=tel,
                          ttl_s=ttl, resign_every_s=resign, phases=phases, nemesis=nemesis, checks=checks,
                          enabled_checkers=list(enabled), router_endpoint=ep, routers=routers, lease_s=lease,
-                         lean_runtime=lean, description=desc,
+                         lean_runtime=lean, description=desc, regulation=regulation,
                          source=raw)
 
 

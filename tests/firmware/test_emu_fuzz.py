@@ -1,6 +1,7 @@
 """10⁴ fuzzed serial frames into the emulated board: it keeps running (no reset, the control
-loop keeps real time), answers every well-formed request exactly once, and counts every bad
-frame exactly as the host-side model of the same decoder does."""
+loop keeps real time), answers every well-formed request exactly once (and every CRC-valid frame
+of another protocol version with NACK "bad version"), and counts every bad frame exactly as the
+host-side model of the same decoder does."""
 
 from __future__ import annotations
 
@@ -21,8 +22,7 @@ UNSAFE = {pr.RESET_STATS}          # would clear the counters being checked
 def fuzz_frames(rng: random.Random, n: int) -> list[bytes]:
     host = sorted(pr.HOST_TYPES - UNSAFE)
     unknown = [t for t in range(256) if t not in pr.HOST_TYPES]
-    good_len = {pr.PING: 0, pr.GET_STATS: 0, pr.SET_MODE: 1, pr.CONFIG: 20, pr.SET_AGENT: 43, pr.GET_AGENT: 1,
-                pr.TICK: 26, pr.TICK_ONE: 17}
+    good_len = {**pr.PAYLOAD_SIZES, pr.TICK: 26}
 
     def rbytes(k):
         return bytes(rng.randrange(256) for _ in range(k))
@@ -58,7 +58,8 @@ def fuzz_frames(rng: random.Random, n: int) -> list[bytes]:
         elif kind == 5:                                    # longer than any frame
             out.append(bytes(rng.randrange(1, 256) for _ in range(rng.randrange(60, 200))) + b"\x00")
         elif kind == 6:                                    # wrong protocol version
-            out.append(pr.encode(pr.PING, rng.randrange(128), version=rng.randrange(2, 256)))
+            out.append(pr.encode(pr.PING, rng.randrange(128),
+                                 version=rng.choice([v for v in range(256) if v != pr.PROTO_VERSION])))
         else:                                              # well-formed, random contents
             out.append(valid())
     return out
@@ -96,6 +97,7 @@ def test_fuzz_frames(firmware_elf, harness):
         link.request(pr.RESET_STATS, expect=pr.ACK)
         boot_hellos = len(link.hellos)        # the power-on HELLO, if we connected before it was sent
         replies = 0
+        version_nacks = 0
         for bi, batch in enumerate(batches(frames)):
             seq = 128 + bi % 128
             ser.write(b"".join(batch) + pr.encode(pr.PING, seq))
@@ -109,6 +111,7 @@ def test_fuzz_frames(firmware_elf, harness):
                         done = True
                     else:
                         replies += 1
+                        version_nacks += f.type == pr.NACK and f.payload[1:] == bytes([pr.NACK_BAD_VERSION])
         stats = link.stats()
         last = link.ping()
         # still computing correctly: the first 40 ticks of the hardware vector
@@ -126,10 +129,10 @@ def test_fuzz_frames(firmware_elf, harness):
         assert stats[k] == exp[k], (k, stats, exp)
     assert stats["bad_type"] == sum(f.type not in pr.HOST_TYPES for f in model_valid)
     assert stats["bad_arg"] >= sum(1 for f in model_valid if f.type in pr.HOST_TYPES and f.type != pr.TICK
-                                   and len(f.payload) != {pr.PING: 0, pr.GET_STATS: 0, pr.SET_MODE: 1,
-                                                          pr.CONFIG: 20, pr.SET_AGENT: 43, pr.GET_AGENT: 1,
-                                                          pr.TICK_ONE: 17}[f.type])
-    assert replies == exp["ok"], "one answer per well-formed frame"
+                                   and len(f.payload) != pr.PAYLOAD_SIZES[f.type])
+    # one answer per well-formed frame, and a NACK "bad version" per CRC-valid frame of another version
+    assert version_nacks == exp["bad_version"] > 0
+    assert replies == exp["ok"] + exp["bad_version"], "one answer per well-formed frame"
     assert sum(exp[k] for k in ("bad_cobs", "bad_len", "bad_crc", "bad_version")) > 0.5 * N_FRAMES
     # the standalone control loop kept real time all along: one tick per 50 ms of uptime
     assert last["mode"] == pr.MODE_STANDALONE

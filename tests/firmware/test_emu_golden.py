@@ -20,7 +20,7 @@ def emu(firmware_elf, harness):
         yield e
 
 
-@pytest.mark.parametrize("name", ["da_hardware4", "da_case1_small"])
+@pytest.mark.parametrize("name", ["da_hardware4", "da_case1_small", "da_regulation4"])
 def test_golden_on_avr(emu, name):
     vec = golden.load(GOLDEN_DIR / f"{name}.json")
     n = len(vec["tcls"])
@@ -34,7 +34,9 @@ def test_golden_on_avr(emu, name):
             except pr.ProtocolError:
                 assert time.monotonic() < deadline
         link.load_vector(vec)
-        masks = [link.tick(tk["t"], tk["alpha"], tk["f"], flags=pr.TICK_FLAG_NO_LEDS).samples for tk in vec["ticks"]]
+        results = [link.tick(tk["t"], tk["alpha"], tk["f"], flags=pr.TICK_FLAG_NO_LEDS, dd=tk.get("dd"))
+                   for tk in vec["ticks"]]
+        masks = [r.samples for r in results]
         agents = [link.agent(i) for i in range(n)]
         stats = link.stats()
         link.set_mode(pr.MODE_STANDALONE)
@@ -46,6 +48,40 @@ def test_golden_on_avr(emu, name):
     assert np.max(np.abs(dth)) < 1e-3
     assert [a["overrides"] for a in agents] == vec["expected"]["overrides"]
     assert stats["bad_crc"] == stats["bad_cobs"] == stats["bad_len"] == 0
+    # the lock-out counts reported with every TICK_RESULT are the agents' own
+    assert results[-1].lockouts == [a["lockouts"] for a in agents]
+    if golden.has_duty(vec):
+        final = {"lockouts": [a["lockouts"] for a in agents], "held": [a["held"] for a in agents],
+                 "duty": [np.nan if a["duty"] is None else a["duty"] for a in agents],
+                 "arc": [a["arc"] for a in agents]}
+        golden.check_regulation_state(vec, final, 1e-3, exact=False)
+        assert min(final["lockouts"]) > 0
+    else:
+        assert all(a["lockouts"] == 0 and a["duty"] is None for a in agents)
+
+
+def test_regulation_golden_through_tick_one(emu):
+    """The bridge's path with the duty channel: da_regulation4 replayed agent by agent with
+    TICK_ONE (law mode, own slot, the vector's duty offset each tick)."""
+    vec = golden.load(GOLDEN_DIR / "da_regulation4.json")
+    n, m = len(vec["tcls"]), vec["config"]["samples_per_tick"]
+    got = []
+    with emu.open() as ser:
+        link = pr.BoardLink(ser)
+        link.ping(timeout=5)
+        link.load_vector(vec)
+        for tk in vec["ticks"]:
+            for i, p in enumerate(vec["tcls"]):
+                r = link.tick_one(i, "law", tk["t"], tk["alpha"], tk["f"][i], p["k"], flags=pr.TICK_FLAG_NO_LEDS,
+                                  dd=tk["dd"][i])
+                got.append(r["samples"])
+        link.set_mode(pr.MODE_STANDALONE)
+    got = np.array(got, dtype=np.int8).reshape(-1, n, m).transpose(0, 2, 1).reshape(-1, n)
+    cmp = golden.compare(golden.expected_samples(vec), got)
+    assert cmp.ok, cmp.as_dict()
+    # the last answer is the last agent's: its lock-out count and duty in force
+    assert abs(r["lockouts"] - vec["expected"]["lockouts"][n - 1]) <= 1
+    assert r["duty"] == pytest.approx(vec["expected"]["duty_end"][n - 1], abs=1e-6)
 
 
 def test_tick_one_matches_agent_law_runner(emu):

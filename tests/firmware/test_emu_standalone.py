@@ -1,16 +1,20 @@
-"""The emulated board in standalone mode: the paper's hardware run on four LEDs, judged from
-the pin log in simulated time (never wall time)."""
+"""The emulated board in standalone mode: the paper's hardware run on four LEDs, then the
+regulation phase (18–30 s: a common duty offset through the duty channel, lock-out on), judged
+from the pin log in simulated time (never wall time)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tclfleet.firmware import GOLDEN_DIR, golden
+from tclfleet.firmware import GOLDEN_DIR, gen, golden
 from tclfleet.firmware.emulator import F_CPU, LED_PINS, Emulator, busy_windows, led_samples
 
 DT_NS = 10_000_000          # 10 ms samples (da_hardware4: dt = 0.01 s, m = 5)
-N_SAMPLES = 1800            # the vector's 360 ticks = 18 s
+N_GOLDEN = 1800             # the vector's 360 ticks = 18 s
+REG = gen.REGULATION        # the 4th phase: regulation, 18 s to 30 s
+N_SAMPLES = int(round((REG["t_end"] + 1.0) / 0.01))    # and one second after it
+LOCKOUT = int(round(REG["min_on"] / 0.01))             # samples (min_on = min_off)
 VEC = golden.load(GOLDEN_DIR / "da_hardware4.json")
 P = np.array([p["P"] for p in VEC["tcls"]])
 
@@ -18,7 +22,7 @@ P = np.array([p["P"] for p in VEC["tcls"]])
 @pytest.fixture(scope="module")
 def run(firmware_elf, harness, tmp_path_factory):
     wd = tmp_path_factory.mktemp("standalone")
-    emu = Emulator(firmware_elf, harness=harness, sim_seconds=18.3, vcd=wd / "leds.vcd", workdir=wd)
+    emu = Emulator(firmware_elf, harness=harness, sim_seconds=N_SAMPLES * 0.01 + 0.3, vcd=wd / "leds.vcd", workdir=wd)
     emu.start()
     emu.wait(timeout=180)
     s, origin = led_samples(emu.events, DT_NS, N_SAMPLES)
@@ -35,7 +39,7 @@ def rising(col):
 
 def test_ran_for_the_simulated_time(run):
     emu, s, origin = run
-    assert emu.end_ns >= 18.3e9
+    assert emu.end_ns >= (N_SAMPLES * 0.01 + 0.3) * 1e9
     assert 0 < origin < 50e6, "LED output starts within 50 ms of reset"
     vcd = (emu.workdir / "leds.vcd").read_text()
     assert all(p in vcd for p in LED_PINS)
@@ -55,7 +59,7 @@ def test_leds_match_python_simulation(run):
     float32 tolerance, and so does the aggregate power."""
     _, s, _ = run
     ref = golden.expected_samples(VEC)
-    cmp = golden.compare(ref, s)
+    cmp = golden.compare(ref, s[:N_GOLDEN])
     assert cmp.ok, cmp.as_dict()
     p_led, p_ref = s @ P, ref @ P
     for a, b in [(0, 6.25), (6.25, 12), (12, 18)]:
@@ -126,3 +130,42 @@ def test_phase_transitions_at_the_right_times(run):
     t_desync = t[after][np.argmax(roll[after] < 0.1)]
     assert 12.0 <= t_desync <= 13.0, t_desync
     assert roll[t >= t_desync].max() < 0.2
+
+
+def test_regulation_phase_matches_python_simulation(run):
+    """All four phases against the Python law running the same schedule (gen.standalone_reference:
+    the duty offsets through set_duty, the lock-out on from 18 s), within the float32 tolerance."""
+    _, s, _ = run
+    ref = gen.standalone_reference(N_SAMPLES // 5)
+    cmp = golden.compare(ref, s)
+    assert cmp.ok, cmp.as_dict()
+
+
+def test_regulation_follows_the_signal(run):
+    """18–30 s: the fraction of LED-ON time per second rises and falls with r (correlation > 0.8),
+    around the fleet's own mean duty by about amplitude · r; after 30 s the LEDs are back at their
+    own duty."""
+    _, s, _ = run
+    r = np.array(REG["r_percent"]) / 100.0
+    seg = REG["segment_s"]
+    on = np.array([window(s, REG["t_start"] + k * seg + 0.2, REG["t_start"] + (k + 1) * seg).mean()
+                   for k in range(r.size)])
+    assert np.corrcoef(on, r)[0, 1] > 0.8, (on, r)
+    d = np.mean([p["d"] for p in VEC["tcls"]])
+    np.testing.assert_allclose(on, d + REG["amplitude"] * r, atol=0.04)
+    assert on[np.argmax(r)] - on[np.argmin(r)] > REG["amplitude"]      # a real swing, both ways
+    assert abs(window(s, REG["t_end"] + 0.2, REG["t_end"] + 1.0).mean() - d) < 0.06
+    # the aggregate stays flat-ish while it moves: the LEDs are still desynchronised
+    w = window(s, REG["t_start"], REG["t_end"])
+    assert np.mean((w == w[:, :1]).all(axis=1)) < 0.05
+
+
+def test_no_run_shorter_than_the_lockout(run):
+    """In every phase, no LED ON or OFF run between two of its switches is shorter than the
+    lock-out (0.2 s = 20 samples) minus one sample."""
+    _, s, _ = run
+    for i in range(s.shape[1]):
+        edges = np.nonzero(s[1:, i] != s[:-1, i])[0] + 1
+        runs = np.diff(edges)                     # whole runs only: after the first switch, before the last
+        assert runs.size > 40
+        assert runs.min() >= LOCKOUT - 1, (i, runs.min(), edges[np.argmin(runs)] * 0.01)

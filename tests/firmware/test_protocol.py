@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -50,7 +51,7 @@ def test_reader_rejects_and_recovers():
     assert r.counters["bad_crc"] == 1
     assert r.feed(bytes(range(1, 200)) + b"\x00") == []      # longer than any frame
     assert r.counters["bad_len"] == 1
-    assert r.feed(pr.encode(pr.PING, 2, version=2)) == []
+    assert r.feed(pr.encode(pr.PING, 2, version=1)) == []
     assert r.counters["bad_version"] == 1
     assert r.feed(b"\x00\x00\x00") == []                     # idle delimiters are not frames
     (f,) = r.feed(b"\x05\x01\x00" + good)                     # a garbage frame, then a good one
@@ -60,10 +61,50 @@ def test_reader_rejects_and_recovers():
 
 def test_payload_layouts_match_firmware_sizes():
     # sizes checked by the firmware's handlers (main.cpp)
-    assert len(pr.config_payload(0.01, 5, "locked", 4.0, 0.5, False, 0.5, 4)) == 20
-    assert len(pr.agent_payload(0, 1, 2, 3, 4, 5, 6, 0.5, 1, -3, 7, 8)) == 43
+    assert pr.PROTO_VERSION == 2
+    assert len(pr.config_payload(0.01, 5, "locked", 4.0, 0.5, False, 0.5, 4)) == 29 == pr.PAYLOAD_SIZES[pr.CONFIG]
+    assert len(pr.agent_payload(0, 1, 2, 3, 4, 5, 6, 0.5, 1, -3, 7, 8)) == 43 == pr.PAYLOAD_SIZES[pr.SET_AGENT]
+    assert struct.calcsize(pr.LAYOUTS[pr.TICK_ONE]) == 19 == pr.PAYLOAD_SIZES[pr.TICK_ONE]
     assert len(pr.tick_payload(0.0, 1.0, [1.0] * 4)) == 26
+    assert len(pr.tick_payload(0.0, 1.0, [1.0] * 4, dd=[0.1, None, -0.2, 0.0])) == 34
     assert struct.calcsize(pr.LAYOUTS[pr.PONG]) == 14
     assert struct.calcsize(pr.LAYOUTS[pr.STATS]) == 36
-    assert struct.calcsize(pr.LAYOUTS[pr.AGENT]) == 17
-    assert len(pr.tick_payload(0.0, 1.0, [1.0] * 6)) <= pr.MAX_PAYLOAD
+    assert struct.calcsize(pr.LAYOUTS[pr.AGENT]) == 31
+    assert struct.calcsize(pr.LAYOUTS[pr.TICK_ONE_RESULT]) == 30
+    # six agents with a duty offset each fit; the biggest TICK_RESULT (16 samples, 6 agents) too
+    assert len(pr.tick_payload(0.0, 1.0, [1.0] * 6, dd=[0.0] * 6)) == 46 <= pr.MAX_PAYLOAD
+    assert 7 + 16 + 1 + 2 * 6 <= pr.MAX_PAYLOAD
+
+
+def test_config_payload_carries_the_lockout():
+    from edge_agent.law import LawConfig
+
+    cfg = LawConfig(dt=0.01, samples_per_tick=5, min_on=0.2, min_off=0.25, arc_edges="centred", cycle_factor=1.25)
+    v = struct.unpack(pr.LAYOUTS[pr.CONFIG], pr.law_config_payload(cfg, 4))
+    assert v[7:] == (4, 20, 25, 1, 1.25)
+
+
+def test_duty_offsets_on_the_wire():
+    assert pr.duty_to_wire(None) == pr.DUTY_NONE == -32768
+    assert pr.duty_to_wire(0.0375) == 375 and pr.duty_to_wire(-0.15) == -1500
+    assert pr.duty_to_wire(9.0) == 32767 and pr.duty_to_wire(-9.0) == -32767     # never the sentinel
+    assert pr.duty_from_wire(pr.DUTY_NONE) is None
+    assert abs(pr.duty_from_wire(-1500) + 0.15) < 1e-12
+    pl = pr.tick_payload(1.0, 2.0, [1.0, 1.1], dd=[0.12, None])
+    t, a, flags, n, f0, f1, q0, q1 = struct.unpack("<ffBB2f2h", pl)
+    assert flags & pr.TICK_FLAG_DUTY and n == 2 and (q0, q1) == (1200, pr.DUTY_NONE)
+    assert not pr.tick_payload(1.0, 2.0, [1.0], flags=pr.TICK_FLAG_DUTY)[8] & pr.TICK_FLAG_DUTY
+    with pytest.raises(ValueError):
+        pr.tick_payload(0.0, 0.0, [], dd=[0.1])
+
+
+def test_tick_result_reports_lockouts():
+    pl = struct.pack("<IHB", 7, 100, 3) + bytes([1, 3, 0]) + bytes([2]) + struct.pack("<2H", 5, 0)
+    r = pr.parse_tick_result(pl)
+    assert (r.tick_count, r.samples, r.lockouts) == (7, [1, 3, 0], [5, 0])
+
+
+def test_reader_remembers_another_version():
+    r = pr.FrameReader()
+    assert r.feed(pr.encode(pr.NACK, 3, bytes([pr.PING, pr.NACK_BAD_VERSION]), version=1)) == []
+    assert r.other_version == 1 and r.counters["bad_version"] == 1

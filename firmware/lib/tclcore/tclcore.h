@@ -108,6 +108,7 @@ struct Params {
 struct State {
     real T, theta, f;
     real duty;          // d' in force, or DUTY_OWN (< 0): own d
+    real s0;            // duty_bias(duty) while regulated (Python recomputes it every tick: same value)
     real arc;           // ON-arc centre offset, rad, in [0, 2π)
     uint32_t held;      // samples the switch has held its state (saturating at HELD_LONG)
     uint8_t s;
@@ -154,6 +155,7 @@ inline void init_state(State& st, real T0, real theta0, real f0) {
     st.theta = theta0;
     st.f = f0;
     st.duty = DUTY_OWN;
+    st.s0 = 0;
     st.arc = 0;
     st.held = HELD_LONG;
     st.s = 0;
@@ -176,15 +178,18 @@ inline void set_duty(const Params& p, State& st, real dd, const Config& cfg) {
     real x = p.d + dd;
     x = x < lo ? lo : x;                                                 // np.clip: min(max(x, lo), hi)
     x = x > hi ? hi : x;
+    if (x == st.duty) return;     // unchanged: the arc would move by π·0 (exactly nothing) — skip the work
     st.arc = arc_offset_step(st.arc, st.duty < 0 ? p.d : st.duty, x, cfg.arc_edges);
     st.duty = x;
+    st.s0 = duty_bias(x);
 }
 
 // tick.py::set_duty(dd=None): back to the TCL's own d (nothing to do if never regulated).
 inline void release_duty(const Params& p, State& st, const Config& cfg) {
-    if (st.duty < 0) return;
+    if (st.duty < 0 || st.duty == p.d) return;
     st.arc = arc_offset_step(st.arc, st.duty, p.d, cfg.arc_edges);
     st.duty = p.d;
+    st.s0 = p.s0;
 }
 
 // guard_update for one TCL; returns 1 when an override starts at this tick.
@@ -199,6 +204,9 @@ inline uint8_t guard_update(State& st, const Params& p, real margin) {
     }
     return 0;
 }
+
+// held + n samples, saturating at HELD_LONG
+inline uint32_t held_add(uint32_t held, uint8_t n) { return held > HELD_LONG - n ? HELD_LONG : held + n; }
 
 // tick.py::_tick_start for one TCL; returns the phase increment per sample, ω dt (rad).
 inline real tick_start(const Params& p, State& st, real t, real alpha, const Config& cfg) {
@@ -229,7 +237,7 @@ inline uint16_t da_tick_one(const Params& p, State& st, real t, real alpha, cons
     real inc = tick_start(p, st, t, alpha, cfg);
     real s0 = p.s0, th = st.theta;          // tick.py::_duty_and_phase
     if (st.duty >= 0) {
-        s0 = duty_bias(st.duty);
+        s0 = st.s0;                         // = duty_bias(st.duty), cached by set_duty
         th = st.theta - st.arc;
         if (th < 0) th += K_TWO_PI;
     }
@@ -237,19 +245,24 @@ inline uint16_t da_tick_one(const Params& p, State& st, real t, real alpha, cons
     uint16_t bits = 0;
     real T = st.T;
     uint8_t cur = st.s, blocked = 0;
-    uint32_t held = st.held;
+    // held before sample j is st.held + j until the first switch of the tick, then j − (sample of
+    // the last switch): Python's per-sample counter, evaluated only where a switch is asked for
+    int8_t js = -1;
     uint16_t need = cur ? cfg.min_on : cfg.min_off;
     for (uint8_t j = 0; j < cfg.m; j++) {
         uint8_t s = apply_guard(phase_switch(th + (real)j * inc, s0), st.guard);
-        if (lock && s != cur && held < need) {
-            s = cur;
-            blocked = 1;
-        }
         if (s != cur) {
-            held = 1;
-            need = s ? cfg.min_on : cfg.min_off;
-        } else if (held != HELD_LONG) {
-            held++;
+            if (lock) {
+                uint32_t held = js < 0 ? held_add(st.held, j) : (uint32_t)(j - js);
+                if (held < need) {
+                    s = cur;
+                    blocked = 1;
+                }
+            }
+            if (s != cur) {
+                js = (int8_t)j;
+                need = s ? cfg.min_on : cfg.min_off;
+            }
         }
         cur = s;
         if (s_out) s_out[j] = s;
@@ -259,7 +272,7 @@ inline uint16_t da_tick_one(const Params& p, State& st, real t, real alpha, cons
     }
     st.T = T;
     st.s = cur;
-    st.held = held;
+    st.held = js < 0 ? held_add(st.held, cfg.m) : (uint32_t)(cfg.m - js);
     if (blocked && st.lockouts != 0xFFFF) st.lockouts++;
     st.theta = fmod_floor(st.theta + (real)cfg.m * inc, K_TWO_PI);
     return bits;

@@ -28,9 +28,11 @@ sysdeps:
 	fi
 
 # The main job: a real fleet of 300 agents over Zenoh (random -> synchronised -> desynchronised),
-# judged and reported in runs/fleet_demo/report.md; then the paper reproduction in runs/reproduce/.
+# judged and reported in runs/fleet_demo/report.md; the same fleet size following PJM RegD
+# (runs/fleet_regulation/report.md); then the paper reproduction in runs/reproduce/.
 demo: $(STAMP)
 	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_demo.toml -o runs/fleet_demo --overwrite
+	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_regulation.toml -o runs/fleet_regulation --overwrite
 	$(BIN)/tclfleet reproduce -o runs/reproduce
 
 test: $(STAMP) sysdeps

@@ -132,6 +132,7 @@ class Coordinator:
         self._decls: list[Any] = []
         self.mode = cfg.mode
         self.alpha_override: float | None = None
+        self._balanced = False
 
     # ------------------------------------------------------------------ helpers
     def count(self, k: str, n: int = 1) -> None:
@@ -387,9 +388,15 @@ class Coordinator:
         with self.lock:
             live = set(self.view.live)
             old = dict(self.view.slots)
-            duties = {a: v["d"] for a, v in self.view.info.items() if a in live}
-        if self.mode == "regulate" and len(duties) == len(live) and live:
-            # both ON-arc edges evenly spread: pair long arcs with short ones (balanced slots)
+            # own duty cycles from the hellos, or from telemetry (dnat) for agents whose hello this
+            # coordinator missed (it started after them)
+            duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
+            duties.update({a: v["d"] for a, v in self.view.info.items() if a in live})
+        if self.mode == "regulate" and not self._balanced and len(duties) == len(live) and live:
+            # both ON-arc edges evenly spread: pair long arcs with short ones (balanced slots),
+            # laid out once when regulation starts; later membership changes keep the survivors'
+            # slots (a fresh layout would move every agent's phase target at once)
+            self._balanced = True
             order = sorted(live)
             k = balanced_slots(np.array([duties[a] for a in order]))
             slots = {a: int(x) for a, x in zip(order, k)}

@@ -38,6 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                     "P_norm follows the PJM regulation signal (mapped onto the "
                                                     "fleet's reachable P_norm range)")
     p.add_argument("--window", type=float, default=30.0, help="load-following window, s (default 30)")
+    p.add_argument("--regulate", metavar="SIGNAL",
+                   help="regulation: sign and publish the signal frame (r, capacity, baseline) every --signal-period "
+                        "fleet seconds; SIGNAL is pjm, pjm:YYYY-MM-DD:HH or a CSV 't_s, r' (implies --mode regulate)")
+    p.add_argument("--capacity", type=float, default=0.1,
+                   help="regulation capacity as a fraction of the fleet's baseline sum(P d) (default 0.1)")
+    p.add_argument("--capacity-kw", type=float, help="regulation capacity in kW (instead of --capacity)")
+    p.add_argument("--signal-period", type=float, default=2.0, help="fleet seconds between signal frames (default 2)")
     p.add_argument("--pjm-day", default="0", help="PJM column: index or date like 8/1/2017 (default 0)")
     p.add_argument("--pjm-time-scale", type=float, default=1.0, help="PJM signal seconds per wall second")
     p.set_defaults(func=_run)
@@ -84,6 +91,17 @@ def _run(args: argparse.Namespace) -> int:
             follower = LiveFollower.pjm(window_s=args.window, day=day, time_scale=args.pjm_time_scale)
         except ValueError as e:
             raise UsageError(f"--pjm-day: {e}") from None
+    regulator = None
+    if args.regulate:
+        from .regsignal import SignalError, parse_signal
+        from .regulate import LiveRegulator
+
+        try:
+            regulator = LiveRegulator(parse_signal(args.regulate), capacity_frac=args.capacity,
+                                      capacity_kW=args.capacity_kw, period_s=args.signal_period)
+        except (SignalError, ValueError) as e:
+            raise UsageError(f"--regulate: {e}") from None
+        cfg.mode = "regulate"
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)
     run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
@@ -92,7 +110,7 @@ def _run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: done.set())
     coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
                                                   connect=args.connect or None), sink=store.sink(run_id),
-                        follower=follower)
+                        follower=follower, regulator=regulator)
     coord.start()
     print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)
     t0 = time.monotonic()

@@ -131,7 +131,16 @@ static void standalone_tick(uint8_t b) {
     compute_tick(b, t, alpha);
 }
 
-static void load_standalone() {
+// SRAM: the helpers that hold big locals are kept out of line, so that their frames are gone
+// before the control tick (the deepest call chain) runs
+static void __attribute__((noinline)) load_standalone_agent(uint8_t a) {
+    StandaloneTcl p;
+    memcpy_P(&p, &SA_TCLS[a], sizeof(p));
+    tcl::make_params(agents[a], p.P, p.R, p.C, p.Ta, p.Ts, p.delta, p.d, p.f_nat, p.k, cfg.dt);
+    tcl::init_state(states[a], p.T0, p.theta0, p.f_nat);
+}
+
+static void __attribute__((noinline)) load_standalone_config() {
     cfg = tcl::Config();          // lock-out off until the regulation phase, eq. (11) frequency
     cfg.arc_edges = SA_ARC_EDGES;
     cfg.dt = SA_DT;
@@ -142,14 +151,13 @@ static void load_standalone() {
     cfg.guard = SA_GUARD;
     cfg.guard_margin = SA_GUARD_MARGIN;
     n_agents = SA_N;
-    for (uint8_t a = 0; a < SA_N; a++) {
-        StandaloneTcl p;
-        memcpy_P(&p, &SA_TCLS[a], sizeof(p));
-        tcl::make_params(agents[a], p.P, p.R, p.C, p.Ta, p.Ts, p.delta, p.d, p.f_nat, p.k, cfg.dt);
-        tcl::init_state(states[a], p.T0, p.theta0, p.f_nat);
-    }
+    for (uint8_t a = 0; a < SA_N; a++) load_standalone_agent(a);
     agents_set = (uint8_t)((1u << SA_N) - 1);
     dt_us = (uint32_t)(cfg.dt * 1e6f + 0.5f);
+}
+
+static void load_standalone() {
+    load_standalone_config();
     tick_count = 0;
     mode = MODE_STANDALONE;
     standalone_tick(0);
@@ -163,7 +171,7 @@ static void load_standalone() {
 
 static bool finite_pos(float x) { return x > 0 && x < 1e30f; }
 
-static void handle_frame(uint8_t n) {
+static void __attribute__((noinline)) handle_frame(uint8_t n) {
     const uint8_t* b = reader.buf;
     uint8_t type = b[1], seq = b[2];
     const uint8_t* p = b + tclp::HEADER;

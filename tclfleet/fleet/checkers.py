@@ -440,7 +440,7 @@ def regulation_series(run: Run, sc: FleetScenario, step: float = 10.0) -> dict[s
     fa = to_fleet(a + sc.checks["regulation_settle_s"])
     # up to the last counter every surviving meter reported (a dead agent's counter stops)
     last = [float(np.nanmax(arr["t_fleet"])) for arr in run.tm.values() if arr["t_fleet"].size]
-    fb = min(to_fleet(b), float(np.percentile(last, 90)) if last else to_fleet(b))
+    fb = min(to_fleet(b - 2.0), float(np.percentile(last, 90)) if last else to_fleet(b))
     grid = np.arange(fa, fb + 1e-9, step)
     if grid.size < 40:
         return None

@@ -30,7 +30,8 @@ class LiveRegulator:
     capacity_frac: float = 0.1
     capacity_kW: float | None = None
     period_s: float = 2.0          # fleet seconds between frames
-    ttl_periods: float = 4.0       # a frame lives this many wall periods (a few lost frames are fine)
+    ttl_periods: float = 10.0      # a frame lives this many periods (20 fleet s at 2 s: PJM allows ~10 s
+    min_ttl_s: float = 1.0         # ... and at least this long in wall time (a loaded host delays frames)
     t_start: float | None = None   # fleet time regulation started
     frames: int = 0
     log: list[dict] = field(default_factory=list)

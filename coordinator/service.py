@@ -372,7 +372,7 @@ class Coordinator:
         reg = self.regulator
         base = self.baseline_kW()
         body = reg.body(self.fleet_time(), base)
-        raw = self.sig_signer.sign(body, ttl=period * reg.ttl_periods, kind="sig")
+        raw = self.sig_signer.sign(body, ttl=max(period * reg.ttl_periods, reg.min_ttl_s), kind="sig")
         self._pub_sig.put(raw)
         reg.frames += 1
         with self.lock:

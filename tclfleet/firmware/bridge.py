@@ -22,6 +22,7 @@ with each agent's last reported temperature and phase. Meanwhile the agents stay
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import threading
@@ -30,7 +31,8 @@ import time
 import numpy as np
 import serial
 
-from edge_agent.law import LawConfig
+from edge_agent.law import LawConfig, TCLParams, TCLState, regulation_state
+from edge_agent.law.tick import HELD_LONG
 
 from . import board_tcls
 from . import protocol as pr
@@ -165,31 +167,50 @@ class BoardConnection:
 
 class BoardLaw:
     """Stands in for :class:`edge_agent.lawpath.LawRunner` in an Agent: same ``tick`` and state
-    properties, the tick computed on the board."""
+    properties (``T``, ``theta``, ``s``, ``guard``, ``overrides``, ``duty``, ``lockouts``,
+    ``energy``), the tick computed on the board."""
 
-    BOARD_MODE = {"desync": "law", "sync": "law", "free": "free", "thermostat": "thermostat"}
+    BOARD_MODE = {"desync": "law", "sync": "law", "regulate": "law", "free": "free", "thermostat": "thermostat"}
 
     def __init__(self, conn: BoardConnection, idx: int, cfg: LawConfig) -> None:
         self.conn, self.idx, self.cfg = conn, idx, cfg
         p = conn.tcls[idx]
         self.T, self.theta, self.s, self.guard, self.overrides = p["T0"], p["theta0"], 0, 0, 0
-        self.lockouts, self.held, self.duty = 0, None, None     # duty: d' in force (None: own d)
+        self.lockouts, self.held, self.energy = 0, HELD_LONG, 0.0
+        self.duty_cmd: float | None = None               # d' in force on the board (None: own d)
         self.count = lambda key, n=1: None              # set to the agent's counter
         # the worker ticks agents with equal keys in one vectorised host call (lawpath.tick_many);
         # a unique key keeps each board agent in a group of its own, ticked through tick()
         self.cfg_key = ("tclfleet.firmware.BoardLaw", id(conn), idx)
+        self._p = TCLParams(**{k: np.array([float(p[k])]) for k in ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat")})
 
-    def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd: float | None = None) -> np.ndarray:
-        """One control tick on the board; ``dd``: the regulation duty offset (``set_duty`` before
-        the tick, sent as int16 of 1e-4 duty; None: own duty). Thermostat mode ignores it."""
-        a = alpha if mode == "desync" else 0.0
+    @property
+    def duty(self) -> float:
+        """The duty in force (the own d when unregulated), as LawRunner.duty."""
+        return float(self._p.d[0]) if self.duty_cmd is None else self.duty_cmd
+
+    def _offset(self, dd_fn, f: float) -> float:
+        """``dd_fn(up, down)`` with this TCL's flexibility computed on the host from the board's
+        last reported state (T, s, held) at this tick's frequency — what LawRunner does."""
+        st = TCLState(T=[self.T], s=[self.s], theta=[self.theta], f=[f], held=[self.held])
+        up, down, _ = regulation_state(self._p, st, self.cfg)
+        return float(dd_fn(float(up[0]), float(down[0])))
+
+    def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd=None) -> np.ndarray:
+        """One control tick on the board with duty offset ``dd``, applied with ``set_duty`` before
+        the tick (sent as an int16 of 1e-4 duty; None: own duty; thermostat mode ignores it). ``dd``
+        may also be the agent's ``dd_fn(up, down)``: used in ``regulate`` mode only, as LawRunner."""
+        a = alpha if mode in ("desync", "regulate") else 0.0
+        if callable(dd):
+            dd = self._offset(dd, f) if mode == "regulate" else None
         r = self.conn.tick_one(self.idx, self.BOARD_MODE[mode], t, a, f, slot, dd)
         m = self.cfg.samples_per_tick
         if r is None:
             self.count("board_offline_ticks")
             return np.full(m, self.s, dtype=np.int8)
         self.T, self.theta, self.s, self.guard, self.overrides = r["T"], r["theta"], r["s"], r["guard"], r["overrides"]
-        self.lockouts, self.held, self.duty = r["lockouts"], r["held"], r["duty"]
+        self.lockouts, self.held, self.duty_cmd = r["lockouts"], r["held"], r["duty"]
+        self.energy += float(self._p.P[0]) * float(sum(r["samples"])) * self.cfg.dt / 3600.0
         self.count("board_ticks")
         return np.asarray(r["samples"], dtype=np.int8)
 
@@ -213,15 +234,24 @@ class Bridge:
 
         self.law = law_config(board_tcls.LAW)
         self.tcls = [dict(p) for p in board_tcls.TCLS]
-        self.conn = BoardConnection(url, self.law, self.tcls, baud=baud)
         self.ids = [f"{prefix}{i}" for i in range(len(self.tcls))]
         self.worker = Worker(config_factory, session_mode="shared")
         extra = list(neighbours or [])
         kw = dict(agent_kw or {})
-        self.cfgs = [AgentConfig(id=aid, fleet=fleet, neighbours=[n for n in self.ids if n != aid] + extra,
-                                 f=p["f_nat"], d=p["d"], P=p["P"], Ta=p["Ta"], Ts=p["Ts"], delta=p["delta"],
-                                 T0=p["T0"], theta0=p["theta0"], law=self.law, **kw)
-                     for aid, p in zip(self.ids, self.tcls)]
+
+        def configs(law: LawConfig) -> list:
+            return [AgentConfig(id=aid, fleet=fleet, neighbours=[n for n in self.ids if n != aid] + extra,
+                                f=p["f_nat"], d=p["d"], P=p["P"], Ta=p["Ta"], Ts=p["Ts"], delta=p["delta"],
+                                T0=p["T0"], theta0=p["theta0"], law=law, **kw)
+                    for aid, p in zip(self.ids, self.tcls)]
+        self.cfgs = configs(self.law)
+        # one law for the board: an agent's automatic lock-out (AgentConfig.lockout_auto) depends on its
+        # own cycle, the board has one CONFIG for all — the longest of them, for every agent
+        on, off = max(c.law.min_on for c in self.cfgs), max(c.law.min_off for c in self.cfgs)
+        if (on, off) != (self.law.min_on, self.law.min_off):
+            self.law = dataclasses.replace(self.law, min_on=on, min_off=off)
+            self.cfgs = configs(self.law)
+        self.conn = BoardConnection(url, self.law, self.tcls, baud=baud)
         self.agents: list = []
 
     def start(self, connect_timeout: float = 10.0) -> Bridge:

@@ -7,7 +7,8 @@ may differ.
 
 Regulation vectors (``da_regulation4``) also carry, per tick, each TCL's duty offset ``dd``
 (``None``: own duty) and the lock-out configuration (``min_on``/``min_off`` in seconds,
-``arc_edges``, ``cycle_factor``); older vectors lack those keys and mean "unregulated, no lock-out".
+``arc_edges``, ``cycle_factor``, optionally ``arc_anchor``); older vectors lack those keys and mean
+"unregulated, no lock-out".
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from edge_agent.law import LawConfig
 MAX_MISMATCH_FRAC = 0.005
 EDGE_WINDOW = 1
 ARC_EDGES = {"retreat": 0, "centred": 1}
+ARC_ANCHORS = {"centre": 0, "start": 1}
 HELD_SATURATED = 0xFFFFFFFF        # the C++ core's held counter is a saturating uint32
 
 
@@ -35,12 +37,13 @@ def law_config(config: dict) -> LawConfig:
     return LawConfig(**config)
 
 
-def regulation(config: dict) -> tuple[int, int, int, float]:
-    """``(min_on, min_off, arc_edges, cycle_factor)`` as the firmware takes them: lock-out in whole
-    samples (``LawConfig.lockout_samples``), arc_edges as its code (0 retreat, 1 centred)."""
+def regulation(config: dict) -> tuple[int, int, int, int, float]:
+    """``(min_on, min_off, arc_edges, arc_anchor, cycle_factor)`` as the firmware takes them:
+    lock-out in whole samples (``LawConfig.lockout_samples``), arc_edges / arc_anchor as codes
+    (0 retreat, 1 centred / 0 centre, 1 start)."""
     cfg = law_config(config)
     on, off = cfg.lockout_samples()
-    return on, off, ARC_EDGES[cfg.arc_edges], float(cfg.cycle_factor)
+    return on, off, ARC_EDGES[cfg.arc_edges], ARC_ANCHORS[cfg.arc_anchor], float(cfg.cycle_factor)
 
 
 def has_duty(vec: dict) -> bool:
@@ -51,11 +54,11 @@ def write_inputs(vec: dict) -> str:
     """Inputs of a golden vector in the text format read by firmware/test/golden_host."""
     c = vec["config"]
     mode = {"locked": 0, "absolute": 1}[c["phase_mode"]]
-    on, off, edges, cf = regulation(c)
+    on, off, edges, anchor, cf = regulation(c)
     duty = has_duty(vec)
     n = len(vec["tcls"])
     lines = [f"{c['dt']!r} {c['samples_per_tick']} {mode} {c['lock_gain']!r} {c['max_rate_dev']!r} "
-             f"{int(bool(c['guard']))} {c['guard_margin']!r} {on} {off} {edges} {cf!r}",
+             f"{int(bool(c['guard']))} {c['guard_margin']!r} {on} {off} {edges} {anchor} {cf!r}",
              f"{n} {len(vec['ticks'])} {int(duty)}"]
     for p in vec["tcls"]:
         lines.append(" ".join(repr(float(p[k])) for k in ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat"))
@@ -66,6 +69,33 @@ def write_inputs(vec: dict) -> str:
             row += ["nan" if x is None else repr(float(x)) for x in tk.get("dd", [None] * n)]
         lines.append(" ".join(row))
     return "\n".join(lines) + "\n"
+
+
+def reference(vec: dict) -> dict:
+    """The ``expected`` block of a vector recomputed from its inputs with the Python law
+    (:func:`edge_agent.law.set_duty` + :func:`edge_agent.law.da_tick`, as ``make_golden.py``): for
+    variants of a vector made on the fly (another ``arc_anchor``, ``arc_edges``, ``cycle_factor``)."""
+    from edge_agent.law import TCLParams, TCLState, da_tick, set_duty
+
+    cfg = law_config(vec["config"])
+    tc = vec["tcls"]
+    p = TCLParams(**{k: np.array([x[k] for x in tc], dtype=float)
+                     for k in ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat")})
+    st = TCLState(T=np.array([x["T0"] for x in tc]), s=np.zeros(len(tc)), theta=np.array([x["theta0"] for x in tc]),
+                  f=p.f_nat.copy())
+    k = np.array([x["k"] for x in tc])
+    s_all = []
+    for tk in vec["ticks"]:
+        st.f = np.array(tk["f"], dtype=float)
+        if "dd" in tk:
+            dd = tk["dd"]
+            if any(x is None for x in dd) and not all(x is None for x in dd):
+                raise ValueError("the Python reference takes one kind of duty command per tick (all None or none)")
+            set_duty(p, st, None if dd[0] is None else np.array(dd, dtype=float), cfg)
+        s_all.append(da_tick(p, st, tk["t"], k, tk["alpha"], cfg).T.tolist())
+    return {"s": s_all, "T_end": st.T.tolist(), "theta_end": st.theta.tolist(), "overrides": st.overrides.tolist(),
+            "lockouts": st.lockouts.tolist(), "held_end": st.held.tolist(),
+            "duty_end": None if st.duty is None else st.duty.tolist(), "arc_end": st.arc.tolist()}
 
 
 def check_regulation_state(vec: dict, final: dict, tol: float, exact: bool) -> None:

@@ -6,7 +6,7 @@ firmware/README.md.
 
 Version 2 adds the regulation duty channel: ``CONFIG`` carries the compressor lock-out
 (``min_on``/``min_off`` in samples, u16), ``arc_edges`` (u8: 0 retreat, 1 centred) and
-``cycle_factor`` (f32); ``TICK`` (with flag bit 1) and ``TICK_ONE`` carry duty offsets as **int16
+``arc_anchor`` (u8: 0 centre, 1 start) and ``cycle_factor`` (f32); ``TICK`` (with flag bit 1) and ``TICK_ONE`` carry duty offsets as **int16
 in units of 1e-4 duty** (:data:`DUTY_LSB`; :data:`DUTY_NONE` = −32768 means "own duty", i.e.
 ``set_duty(None)``) — float32 would not fit six agents in ``TICK``'s 51 bytes; the results report
 the lock-out counts. A CRC-valid frame of another version is counted and answered with
@@ -35,14 +35,15 @@ TICK_FLAG_DUTY = 2              # TICK: dd[n] i16 follow f[n]
 DUTY_LSB = 1e-4                 # duty offsets on the wire: int16 × 1e-4
 DUTY_NONE = -32768              # "own duty" (set_duty(None))
 ARC_EDGES = {"retreat": 0, "centred": 1}
+ARC_ANCHORS = {"centre": 0, "start": 1}
 COUNTER_NAMES = ("frames", "ok", "bad_cobs", "bad_len", "bad_crc", "bad_version", "bad_type", "bad_arg")
 
 # struct formats of the fixed payloads ("<" little endian)
 LAYOUTS = {
     SET_MODE: "<B",                        # mode
     # dt m phase_mode lock_gain max_rate_dev guard guard_margin n_agents min_on min_off (samples) arc_edges
-    # cycle_factor
-    CONFIG: "<fBBffBfBHHBf",
+    # arc_anchor cycle_factor
+    CONFIG: "<fBBffBfBHHBBf",
     SET_AGENT: "<B8fhff",                  # idx P R C Ta Ts delta d f_nat k T0 theta0
     GET_AGENT: "<B",                       # idx
     TICK_ONE: "<BBBhfffh",                 # idx mode(0 law, 1 free, 2 thermostat) flags k t alpha f dd(1e-4)
@@ -57,7 +58,7 @@ LAYOUTS = {
 }
 # payload sizes the board accepts for the fixed-size host frames (TICK: 10 + n·4, or 10 + n·6 with
 # TICK_FLAG_DUTY)
-PAYLOAD_SIZES = {PING: 0, GET_STATS: 0, SET_MODE: 1, CONFIG: 29, SET_AGENT: 43, GET_AGENT: 1, RESET_STATS: 0,
+PAYLOAD_SIZES = {PING: 0, GET_STATS: 0, SET_MODE: 1, CONFIG: 30, SET_AGENT: 43, GET_AGENT: 1, RESET_STATS: 0,
                  TICK_ONE: 19}
 
 
@@ -177,19 +178,22 @@ class FrameReader:
 
 def config_payload(dt: float, m: int, phase_mode: str | int, lock_gain: float, max_rate_dev: float, guard: bool,
                    guard_margin: float, n_agents: int, min_on: int = 0, min_off: int = 0,
-                   arc_edges: str | int = "retreat", cycle_factor: float = 1.0) -> bytes:
+                   arc_edges: str | int = "retreat", cycle_factor: float = 1.0, arc_anchor: str | int = "centre") -> bytes:
     """CONFIG payload; ``min_on``/``min_off``: the lock-out in samples (``LawConfig.lockout_samples()``)."""
     mode = {"locked": 0, "absolute": 1}.get(phase_mode, phase_mode)
     edges = ARC_EDGES.get(arc_edges, arc_edges)
+    anchor = ARC_ANCHORS.get(arc_anchor, arc_anchor)
     return struct.pack(LAYOUTS[CONFIG], dt, m, int(mode), lock_gain, max_rate_dev, int(bool(guard)), guard_margin,
-                       n_agents, min(int(min_on), 0xFFFF), min(int(min_off), 0xFFFF), int(edges), cycle_factor)
+                       n_agents, min(int(min_on), 0xFFFF), min(int(min_off), 0xFFFF), int(edges), int(anchor),
+                       cycle_factor)
 
 
 def law_config_payload(cfg, n_agents: int) -> bytes:
     """CONFIG payload of an :class:`edge_agent.law.LawConfig`."""
     on, off = cfg.lockout_samples()
     return config_payload(cfg.dt, cfg.samples_per_tick, cfg.phase_mode, cfg.lock_gain, cfg.max_rate_dev, cfg.guard,
-                          cfg.guard_margin, n_agents, on, off, cfg.arc_edges, cfg.cycle_factor)
+                          cfg.guard_margin, n_agents, on, off, cfg.arc_edges, cfg.cycle_factor,
+                          getattr(cfg, "arc_anchor", "centre"))
 
 
 def duty_to_wire(dd: float | None) -> int:

@@ -19,6 +19,7 @@ from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.law import wrap_angle
 from edge_agent.worker import Worker, open_session
 from tclfleet.firmware import board_tcls
+from tclfleet.firmware import protocol as pr
 from tclfleet.firmware.bridge import Bridge, law_config
 from tclfleet.firmware.emulator import Emulator
 from tclfleet.fleet.procs import free_port
@@ -144,7 +145,7 @@ def test_bridge_cli_check(firmware_elf, harness):
         r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--port", emu.url, "--check"],
                            capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert '"proto": 1' in r.stdout and '"bad_crc": 0' in r.stdout
+    assert f'"proto": {pr.PROTO_VERSION}' in r.stdout and '"bad_crc": 0' in r.stdout
     r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--port", "socket://127.0.0.1:1", "--check"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "cannot open" in r.stderr

@@ -47,6 +47,30 @@ def test_golden_host(build_dir, name, real):
             assert final["lockouts"] == vec["expected"]["lockouts"] and min(final["lockouts"]) > 0
 
 
+@pytest.mark.parametrize("variant", [{"arc_anchor": "start"},
+                                     {"arc_edges": "centred", "cycle_factor": 1.25, "min_off": 0.25}])
+def test_regulation_variants_host(build_dir, variant):
+    """The regulation vector's inputs under other duty-channel settings (start-anchored arcs; centred
+    arcs, a faster cycle, a longer OFF lock-out), the reference recomputed by the Python law: the
+    host double build switches exactly like it, the float build within the tolerance."""
+    vec = golden.load(GOLDEN_DIR / "da_regulation4.json")
+    vec = {**vec, "config": {**vec["config"], **variant}}
+    vec["expected"] = golden.reference(vec)
+    n, m = len(vec["tcls"]), vec["config"]["samples_per_tick"]
+    for real in ("double", "float"):
+        exe = build.build_host(f"host/golden_{real}", build_dir)
+        r = subprocess.run([str(exe)], input=golden.write_inputs(vec), capture_output=True, text=True, timeout=60,
+                           check=True)
+        got, final = golden.parse_host_output(r.stdout, n, m)
+        cmp = golden.compare(golden.expected_samples(vec), got)
+        assert cmp.ok, (real, cmp.as_dict())
+        tol = 1e-6 if real == "double" else 1e-4
+        if real == "double":
+            assert cmp.mismatches == 0
+        np.testing.assert_allclose(final["T"], vec["expected"]["T_end"], atol=tol)
+        golden.check_regulation_state(vec, final, tol, exact=real == "double")
+
+
 def test_golden_compare_detects_mismatch():
     """The tolerance check fails on a shifted edge beyond the window and on too many flips."""
     vec = golden.load(GOLDEN_DIR / "da_hardware4.json")

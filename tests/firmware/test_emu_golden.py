@@ -122,3 +122,60 @@ def test_tick_one_matches_agent_law_runner(emu):
     assert cmp.ok, cmp.as_dict()
     np.testing.assert_allclose([f["T"] for f in final], [r.T for r in runners], atol=1e-3)
     assert [f["overrides"] for f in final] == [r.overrides for r in runners]
+
+
+def test_board_law_regulates_like_law_runner(emu):
+    """The bridge's law object in ``regulate`` mode: BoardLaw hands the agent's ``dd_fn(up, down)``
+    the flexibility computed from the board's reported state and sends the offset with TICK_ONE;
+    the switching equals the agent's own LawRunner (lock-out on), then the channel is released."""
+    from edge_agent.lawpath import LawRunner
+    from tclfleet.firmware.bridge import BoardLaw, law_config
+
+    vec = golden.load(GOLDEN_DIR / "da_hardware4.json")
+    vec = {**vec, "config": {**vec["config"], "min_on": 0.2, "min_off": 0.2, "arc_edges": "retreat"}}
+    cfg = law_config(vec["config"])
+    tcls = vec["tcls"]
+    runners = [LawRunner(p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"], p["d"], p["f_nat"], p["T0"],
+                         p["theta0"], cfg) for p in tcls]
+    seen: dict[str, list] = {"ref": [], "board": []}
+
+    def dd_fn(q, who):
+        def fn(up, down):
+            seen[who].append((up, down))
+            return 0.1 if (q // 30) % 2 == 0 else -0.1      # a square wave, independent of up/down
+        return fn
+
+    with emu.open() as ser:
+        link = pr.BoardLink(ser)
+        link.ping(timeout=5)
+        link.load_vector(vec)
+
+        class Conn:                       # BoardConnection's tick_one over this link, LEDs off
+            def __init__(self):
+                self.tcls = tcls
+
+            def tick_one(self, idx, mode, t, alpha, f, slot, dd=None):
+                return link.tick_one(idx, mode, t, alpha, f, slot, flags=pr.TICK_FLAG_NO_LEDS, dd=dd)
+        laws = [BoardLaw(Conn(), i, cfg) for i in range(len(tcls))]
+        ref, got = [], []
+        for q, tk in enumerate(vec["ticks"][:300]):
+            mode = "desync" if q < 60 else ("regulate" if q < 240 else ("desync" if q < 280 else "thermostat"))
+            for i, (r, b) in enumerate(zip(runners, laws)):
+                ref.append(r.tick(mode, tk["t"], tk["f"][i], np.pi / 2, i, dd_fn(q, "ref")))
+                got.append(b.tick(mode, tk["t"], tk["f"][i], np.pi / 2, i, dd_fn(q, "board")))
+            if q == 200:
+                assert all(abs(b.duty - r.duty) < 1e-6 for r, b in zip(runners, laws))
+                assert all(b.duty != p["d"] for b, p in zip(laws, tcls))
+        link.set_mode(pr.MODE_STANDALONE)
+    n, m = len(tcls), vec["config"]["samples_per_tick"]
+
+    def per_tcl(x):
+        return np.array(x, dtype=np.int8).reshape(-1, n, m).transpose(0, 2, 1).reshape(-1, n)
+    cmp = golden.compare(per_tcl(ref), per_tcl(got))
+    assert cmp.ok, cmp.as_dict()
+    # the flexibility the board's state gives equals the agent's own, within float32 rounding
+    assert len(seen["ref"]) == len(seen["board"]) == 180 * n
+    np.testing.assert_allclose(np.array(seen["board"]), np.array(seen["ref"]), atol=2e-3)
+    assert [b.duty for b in laws] == pytest.approx([p["d"] for p in tcls], abs=1e-6)   # released: own duty
+    assert [b.lockouts for b in laws] == [r.lockouts for r in runners]
+    np.testing.assert_allclose([b.energy for b in laws], [r.energy for r in runners], rtol=1e-3)

@@ -62,7 +62,7 @@ def test_reader_rejects_and_recovers():
 def test_payload_layouts_match_firmware_sizes():
     # sizes checked by the firmware's handlers (main.cpp)
     assert pr.PROTO_VERSION == 2
-    assert len(pr.config_payload(0.01, 5, "locked", 4.0, 0.5, False, 0.5, 4)) == 29 == pr.PAYLOAD_SIZES[pr.CONFIG]
+    assert len(pr.config_payload(0.01, 5, "locked", 4.0, 0.5, False, 0.5, 4)) == 30 == pr.PAYLOAD_SIZES[pr.CONFIG]
     assert len(pr.agent_payload(0, 1, 2, 3, 4, 5, 6, 0.5, 1, -3, 7, 8)) == 43 == pr.PAYLOAD_SIZES[pr.SET_AGENT]
     assert struct.calcsize(pr.LAYOUTS[pr.TICK_ONE]) == 19 == pr.PAYLOAD_SIZES[pr.TICK_ONE]
     assert len(pr.tick_payload(0.0, 1.0, [1.0] * 4)) == 26
@@ -79,9 +79,10 @@ def test_payload_layouts_match_firmware_sizes():
 def test_config_payload_carries_the_lockout():
     from edge_agent.law import LawConfig
 
-    cfg = LawConfig(dt=0.01, samples_per_tick=5, min_on=0.2, min_off=0.25, arc_edges="centred", cycle_factor=1.25)
+    cfg = LawConfig(dt=0.01, samples_per_tick=5, min_on=0.2, min_off=0.25, arc_edges="centred", cycle_factor=1.25,
+                    arc_anchor="start")
     v = struct.unpack(pr.LAYOUTS[pr.CONFIG], pr.law_config_payload(cfg, 4))
-    assert v[7:] == (4, 20, 25, 1, 1.25)
+    assert v[7:] == (4, 20, 25, 1, 1, 1.25)
 
 
 def test_duty_offsets_on_the_wire():

@@ -59,6 +59,7 @@ static const uint32_t HELD_LONG = 0xFFFFFFFFul;  // "held since forever" (satura
 enum Guard { GUARD_FORCE_OFF = -1, GUARD_FREE = 0, GUARD_FORCE_ON = 1 };
 enum PhaseMode { PHASE_LOCKED = 0, PHASE_ABSOLUTE = 1 };
 enum ArcEdges { ARC_RETREAT = 0, ARC_CENTRED = 1 };
+enum ArcAnchor { ANCHOR_CENTRE = 0, ANCHOR_START = 1 };
 
 // Python's floor-mod `x % y` for y > 0: result in [0, y)
 inline real fmod_floor(real x, real y) {
@@ -127,10 +128,12 @@ struct Config {
     real guard_margin;
     uint16_t min_on, min_off;   // compressor lock-out, samples (LawConfig.lockout_samples(); 0: off)
     uint8_t arc_edges;          // ArcEdges
+    uint8_t arc_anchor;         // ArcAnchor: where the arc sits when regulation starts
     real cycle_factor;          // the switch cycles at cycle_factor × the consensus frequency
     Config()
         : dt(1), m(10), phase_mode(PHASE_LOCKED), lock_gain((real)0.01), max_rate_dev((real)0.2), guard(1),
-          guard_margin((real)0.5), min_on(0), min_off(0), arc_edges(ARC_RETREAT), cycle_factor(1) {}
+          guard_margin((real)0.5), min_on(0), min_off(0), arc_edges(ARC_RETREAT), arc_anchor(ANCHOR_CENTRE),
+          cycle_factor(1) {}
     real h() const { return dt * (real)m; }
     bool lockout() const { return min_on != 0 || min_off != 0; }
 };
@@ -167,7 +170,9 @@ inline void init_state(State& st, real T0, real theta0, real f0) {
 // tick.py::set_duty for one TCL, at a tick boundary before the tick (st.f = the consensus
 // frequency in force): d' = clip(d + dd, max(d_min, 1e-3), min(d_max, 1 − 1e-3)) with
 // d_min = 1.1 f_r min_on, d_max = 1 − 1.1 f_r min_off, f_r = f · cycle_factor · (1 + ρ),
-// min_on/min_off in seconds (samples · dt); the arc moves per cfg.arc_edges.
+// min_on/min_off in seconds (samples · dt); the arc moves per cfg.arc_edges. When regulation starts
+// (duty was own d) with arc_anchor "start", the arc is first put to start at phase 0
+// (tick.py::start_anchored_arcs: offset π d − π/2, wrapped to [0, 2π)).
 inline void set_duty(const Params& p, State& st, real dd, const Config& cfg) {
     real fr = st.f * cfg.cycle_factor * ((real)1.0 + cfg.max_rate_dev);
     real lo = LOCKOUT_SLACK * fr * ((real)cfg.min_on * cfg.dt);
@@ -179,6 +184,10 @@ inline void set_duty(const Params& p, State& st, real dd, const Config& cfg) {
     x = x < lo ? lo : x;                                                 // np.clip: min(max(x, lo), hi)
     x = x > hi ? hi : x;
     if (x == st.duty) return;     // unchanged: the arc would move by π·0 (exactly nothing) — skip the work
+    if (st.duty < 0 && cfg.arc_anchor == ANCHOR_START) {
+        real c = K_PI * p.d - (real)0.5 * K_PI;
+        st.arc = c < 0 ? c + K_TWO_PI : c;
+    }
     st.arc = arc_offset_step(st.arc, st.duty < 0 ? p.d : st.duty, x, cfg.arc_edges);
     st.duty = x;
     st.s0 = duty_bias(x);

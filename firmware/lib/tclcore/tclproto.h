@@ -155,11 +155,32 @@ class FrameReader {
     }
 };
 
-// Builds a frame in place: body[HEADER..HEADER+plen) holds the payload, body has room for
-// MAX_BODY bytes; the header and CRC are written around it. Wire bytes (COBS + 0x00) out, returns
-// the wire length. (No second copy of the body: the firmware's deepest stack path.)
-inline uint8_t build_frame_in_place(uint8_t type, uint8_t seq, uint8_t* body, uint8_t plen, uint8_t* wire) {
+// COBS in place: the n data bytes sit at buf[1..n] (buf[0] is free); afterwards buf[0..n] holds
+// their COBS encoding (n + 1 bytes). For n < 254 the encoding of data byte i lands exactly where
+// the byte already is (a zero becomes the next block's code), so nothing moves.
+inline uint8_t cobs_encode_in_place(uint8_t* buf, uint8_t n) {
+    uint8_t code_pos = 0, code = 1;
+    for (uint8_t i = 1; i <= n; i++) {
+        if (buf[i] == 0) {
+            buf[code_pos] = code;
+            code_pos = i;
+            code = 1;
+        } else {
+            code++;
+        }
+    }
+    buf[code_pos] = code;
+    return (uint8_t)(n + 1);
+}
+
+// Builds a frame in place, with no second buffer (the firmware's deepest stack path): fb has
+// room for FRAME_BUF bytes, the payload at fb[1 + HEADER ..]; header, CRC, COBS and the delimiter
+// are written around it. Returns the wire length; the wire bytes are fb[0 .. length).
+static const uint8_t FRAME_BUF = MAX_BODY + 2;
+static const uint8_t FRAME_PAYLOAD = 1 + HEADER;   // offset of the payload in a frame buffer
+inline uint8_t build_frame_in_place(uint8_t type, uint8_t seq, uint8_t* fb, uint8_t plen) {
     if (plen > MAX_PAYLOAD) plen = MAX_PAYLOAD;
+    uint8_t* body = fb + 1;
     body[0] = PROTO_VERSION;
     body[1] = type;
     body[2] = seq;
@@ -167,8 +188,8 @@ inline uint8_t build_frame_in_place(uint8_t type, uint8_t seq, uint8_t* body, ui
     uint16_t crc = crc16(body, n);
     body[n++] = (uint8_t)(crc & 0xFF);
     body[n++] = (uint8_t)(crc >> 8);
-    uint8_t w = cobs_encode(body, n, wire);
-    wire[w++] = 0;
+    uint8_t w = cobs_encode_in_place(fb, n);
+    fb[w++] = 0;
     return w;
 }
 
@@ -176,8 +197,17 @@ inline uint8_t build_frame_in_place(uint8_t type, uint8_t seq, uint8_t* body, ui
 inline uint8_t build_frame(uint8_t type, uint8_t seq, const uint8_t* payload, uint8_t plen, uint8_t* wire) {
     uint8_t body[MAX_BODY];
     if (plen > MAX_PAYLOAD) plen = MAX_PAYLOAD;
+    body[0] = PROTO_VERSION;
+    body[1] = type;
+    body[2] = seq;
     if (plen) memcpy(body + HEADER, payload, plen);
-    return build_frame_in_place(type, seq, body, plen, wire);
+    uint8_t n = HEADER + plen;
+    uint16_t crc = crc16(body, n);
+    body[n++] = (uint8_t)(crc & 0xFF);
+    body[n++] = (uint8_t)(crc >> 8);
+    uint8_t w = cobs_encode(body, n, wire);
+    wire[w++] = 0;
+    return w;
 }
 
 // little-endian field helpers

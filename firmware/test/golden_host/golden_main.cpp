@@ -3,8 +3,9 @@
 // tick by tick, prints the switch samples and the final state. Built with TCL_REAL=float (what
 // the Uno computes) and TCL_REAL=double.
 //
-// input:  dt m phase_mode lock_gain max_rate_dev guard guard_margin min_on min_off arc_edges cycle_factor
-//         n ticks has_dd                       (min_on/min_off in samples; arc_edges 0 retreat, 1 centred)
+// input:  dt m phase_mode lock_gain max_rate_dev guard guard_margin min_on min_off arc_edges arc_anchor
+//         cycle_factor      (min_on/min_off in samples; arc_edges 0 retreat, 1 centred; arc_anchor 0 centre, 1 start)
+//         n ticks has_dd
 //         n lines: P R C Ta Ts delta d f_nat k T0 theta0
 //         ticks lines: t alpha f_0 .. f_{n-1} [dd_0 .. dd_{n-1} when has_dd; nan = own d (None)]
 // output: one line per tick: m hex bytes (bit i = TCL i ON at that sample)
@@ -17,9 +18,9 @@
 
 int main() {
     double dt, lock_gain, max_dev, margin, cycle_factor;
-    int m, mode, guard, n, ticks, min_on, min_off, arc_edges, has_dd;
-    if (scanf("%lf %d %d %lf %lf %d %lf %d %d %d %lf", &dt, &m, &mode, &lock_gain, &max_dev, &guard, &margin,
-              &min_on, &min_off, &arc_edges, &cycle_factor) != 11)
+    int m, mode, guard, n, ticks, min_on, min_off, arc_edges, arc_anchor, has_dd;
+    if (scanf("%lf %d %d %lf %lf %d %lf %d %d %d %d %lf", &dt, &m, &mode, &lock_gain, &max_dev, &guard, &margin,
+              &min_on, &min_off, &arc_edges, &arc_anchor, &cycle_factor) != 12)
         return 3;
     if (scanf("%d %d %d", &n, &ticks, &has_dd) != 3 || n < 1 || n > TCL_MAX_AGENTS || m < 1 || m > TCL_MAX_SAMPLES ||
         min_on < 0 || min_on > 0xFFFF || min_off < 0 || min_off > 0xFFFF)
@@ -35,6 +36,7 @@ int main() {
     cfg.min_on = (uint16_t)min_on;
     cfg.min_off = (uint16_t)min_off;
     cfg.arc_edges = (uint8_t)arc_edges;
+    cfg.arc_anchor = (uint8_t)arc_anchor;
     cfg.cycle_factor = (tcl::real)cycle_factor;
     tcl::Params p[TCL_MAX_AGENTS];
     tcl::State st[TCL_MAX_AGENTS];

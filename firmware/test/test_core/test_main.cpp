@@ -311,6 +311,21 @@ static void test_retreat_arc() {
     set_duty(p, st, (real)0.2, cfg);
     CHECK(st.arc == arc);
     NEAR(arc_offset_step((real)0.1, (real)0.3, (real)0.5, ARC_RETREAT), 0.1 - 0.2 * M_PI + 2 * M_PI, 1e-5);
+    // start-anchored: when regulation starts the ON arc is moved to start at phase 0
+    Config ca = led_config();
+    ca.arc_anchor = ANCHOR_START;
+    Params p3;
+    make_params(p3, (real)0.02, 800, (real)6.5e-7, 32, 24, 2, (real)0.3, 1, 0, ca.dt);
+    State s3;
+    init_state(s3, 24, 0, 1);
+    set_duty(p3, s3, 0, ca);
+    NEAR(s3.arc, 2 * M_PI - 0.2 * M_PI, 1e-5);
+    double st3, en3;
+    on_arc(s3.duty, s3.arc, st3, en3);
+    CHECK(ang_diff(st3, 0) < 1e-3 && ang_diff(en3, 0.6 * M_PI) < 1e-3);
+    set_duty(p3, s3, (real)0.1, ca);          // then retreat as usual: the start moves back by 2π Δd
+    on_arc(s3.duty, s3.arc, st3, en3);
+    CHECK(ang_diff(st3, -0.2 * M_PI) < 1e-3 && ang_diff(en3, 0.6 * M_PI) < 1e-3);
     NEAR(arc_offset_step((real)0.1, (real)0.3, (real)0.5, ARC_CENTRED), 0.1, 1e-7);
     // regulated at its own duty with no arc offset: the unregulated law bit for bit
     Config c2 = led_config();
@@ -401,12 +416,15 @@ static void test_proto() {
     CHECK(r.c.bad_version == 1);
     CHECK(r.wrong_version == 1 && r.buf[1] == MSG_PING && r.buf[2] == 1);   // the app NACKs it (code 5)
     CHECK(PROTO_VERSION == 2 && NACK_BAD_VERSION == 5);
-    // building in place gives the same wire bytes
-    uint8_t body2[MAX_BODY], wire2[MAX_ENCODED + 1];
-    memcpy(body2 + HEADER, pl, 4);
-    uint8_t w2 = build_frame_in_place(MSG_TICK, 7, body2, 4, wire2);
-    w = build_frame(MSG_TICK, 7, pl, 4, wire);
-    CHECK(w2 == w && memcmp(wire, wire2, w) == 0);
+    // building (and COBS-encoding) in place gives the same wire bytes, zeros and all lengths
+    for (uint8_t plen = 0; plen <= MAX_PAYLOAD; plen++) {
+        uint8_t fb[FRAME_BUF], data[MAX_PAYLOAD];
+        for (uint8_t i = 0; i < plen; i++) data[i] = (uint8_t)((i * 37 + plen) % 3 == 0 ? 0 : i * 11 + 1);
+        memcpy(fb + FRAME_PAYLOAD, data, plen);
+        uint8_t w2 = build_frame_in_place(MSG_TICK, 7, fb, plen);
+        w = build_frame(MSG_TICK, 7, data, plen, wire);
+        CHECK(w2 == w && memcmp(wire, fb, w) == 0);
+    }
     // fields
     uint8_t b[4];
     put_f32(b, (float)-1.5);

@@ -35,13 +35,44 @@ def row(host: str, method: str, n: int, hour: str, m: dict, wall: float) -> dict
     return {"host": host, "method": method, "n": n, "hour": hour, **{k: m[k] for k in KEYS}, "wall_s": wall}
 
 
+def fleet_row() -> dict:
+    """The live fleet scenario, run for real; its regulation checker's score as a row."""
+    import tempfile
+
+    from tclfleet.fleet.run import run_fleet
+    from tclfleet.fleet.scenario import load_fleet_scenario
+
+    sc = load_fleet_scenario(ROOT / "tclfleet" / "scenarios" / "fleet_regulation.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        ok, out = run_fleet(sc, Path(tmp) / sc.name, progress=False)
+        wall = time.perf_counter() - t0
+        verdicts = {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
+    d = verdicts["regulation"]["details"]
+    return {"host": "fleet", "method": "tclfleet", "n": sc.n, "hour": sc.regulation["signal"],
+            **{k: d.get(k) for k in ("composite", "accuracy", "delay", "precision", "rmse_pct", "capacity_kW")},
+            "comfort_worst_excursion_C": verdicts["comfort"]["details"].get("worst_C"),
+            "all_checkers_passed": ok, "checkers": {k: v["passed"] for k, v in verdicts.items()},
+            "nemesis": "20 % gossip loss for 40 s, one worker (50 agents) SIGKILLed", "wall_s": wall}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "regulation.json"))
     ap.add_argument("--quick", action="store_true", help="two hours, no N = 10,000 run")
+    ap.add_argument("--fleet", action="store_true",
+                    help="also run the live fleet (tclfleet/scenarios/fleet_regulation.toml: 300 agents over Zenoh, "
+                         "20 %% gossip loss, a killed worker; ~4 min) and add its row")
+    ap.add_argument("--fleet-only", action="store_true", help="only the live fleet row, merged into --out")
     args = ap.parse_args()
     from tqdm import tqdm
 
+    if args.fleet_only:
+        out = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {"rows": []}
+        out["rows"] = [x for x in out["rows"] if x["host"] != "fleet"] + [fleet_row()]
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+        print(json.dumps(out["rows"][-1]))
+        return 0
     raw = load_raw(ROOT / "tclfleet" / "scenarios" / "regulation_case1.toml")
     hours = pjm_hours()[:2] if args.quick else pjm_hours()
     rows = []
@@ -79,6 +110,8 @@ def main() -> int:
                          "comfort_violation_tcl_min": r.metrics["comfort_violation_tcl_min"],
                          "switch_ratio": r.metrics["switch_ratio"], "wall_regulate_s": t_reg,
                          "wall_desync_s": t_desync, "wall_ratio": t_reg / t_desync}
+    if args.fleet:
+        rows.append(fleet_row())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"{'hour':<20} " + " ".join(f"{m:>9}" for m in ("tclfleet", "alpha", "setpoint")) + "   comfort  switch")

@@ -9,6 +9,7 @@ the population simulator uses, so the switching sequence is the simulator's bit 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import astuple
 
 import numpy as np
@@ -42,9 +43,8 @@ class LawRunner:
         cfg.validate()
         self.cfg = cfg
         # "free": the natural, uncoordinated oscillator — same tick, phase lock off
-        self.cfg_free = LawConfig(dt=cfg.dt, samples_per_tick=cfg.samples_per_tick, phase_mode="locked",
-                                  lock_gain=0.0, max_rate_dev=cfg.max_rate_dev, guard=cfg.guard,
-                                  guard_margin=cfg.guard_margin)
+        # (every other setting kept: the lock-out protects the compressor in every mode)
+        self.cfg_free = dataclasses.replace(cfg, phase_mode="locked", lock_gain=0.0)
         self.p = TCLParams(P=np.array([P]), R=np.array([R]), C=np.array([C]), Ta=np.array([Ta]), Ts=np.array([Ts]),
                            delta=np.array([delta]), d=np.array([d]), f_nat=np.array([f_nat]))
         self.st = TCLState(T=np.array([T0]), s=np.zeros(1), theta=np.array([theta0]), f=np.array([f_nat]))

@@ -31,8 +31,24 @@ KEYS = ("composite", "accuracy", "delay", "precision", "rmse_pct", "comfort_viol
         "flexibility_exhausted_ticks")
 
 
+def provenance() -> dict:
+    """The commit measured and the load the machine was under (wall-time ratios depend on it)."""
+    import os
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], capture_output=True,
+                                    text=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = "unknown", None
+    return {"commit": commit, "dirty": dirty, "loadavg": list(os.getloadavg())}
+
+
 def row(host: str, method: str, n: int, hour: str, m: dict, wall: float) -> dict:
-    return {"host": host, "method": method, "n": n, "hour": hour, **{k: m[k] for k in KEYS}, "wall_s": wall}
+    return {"host": host, "method": method, "n": n, "hour": hour, **{k: m[k] for k in KEYS}, "wall_s": wall,
+            **provenance()}
 
 
 def fleet_row() -> dict:
@@ -53,7 +69,8 @@ def fleet_row() -> dict:
             **{k: d.get(k) for k in ("composite", "accuracy", "delay", "precision", "rmse_pct", "capacity_kW")},
             "comfort_worst_excursion_C": verdicts["comfort"]["details"].get("worst_C"),
             "all_checkers_passed": ok, "checkers": {k: v["passed"] for k, v in verdicts.items()},
-            "nemesis": "20 % gossip loss for 40 s, one worker (50 agents) SIGKILLed", "wall_s": wall}
+            "nemesis": "20 % gossip loss for 40 s, one worker (50 agents) SIGKILLed", "wall_s": wall,
+            **provenance()}
 
 
 def main() -> int:

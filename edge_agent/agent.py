@@ -396,21 +396,8 @@ class Agent:
     def handle_signal(self, raw: bytes, now: float) -> bool:
         """A regulation signal frame: verified like a command (signed, fresh, never replayed),
         with its own sequence; counted ``sig_applied`` or ``sig_rejected_<reason>``."""
-        from .auth import CommandRejected
-
-        self.count("sig_rx")
-        try:
-            v = self._get_verifier("sig")
-        except Exception:
-            v = None
-            self.count("cmd_key_error")
-        if v is None:
-            self.count("sig_rejected_no_key")
-            return False
-        try:
-            payload = v.verify(raw, now)
-        except CommandRejected as e:
-            self.count("sig_rejected_" + e.reason)
+        payload = self._verified(raw, now, "sig")
+        if payload is None:
             return False
         b = payload["body"]
         self.reg = {"r": b["r"], "cap": b["cap"], "base": b["base"], "seq": payload["seq"],
@@ -507,26 +494,33 @@ class Agent:
             setattr(self, attr, v)
         return getattr(self, attr)
 
+    def _verified(self, raw: bytes, now: float, kind: str) -> dict | None:
+        """The one verification path of a signed envelope (``kind`` "cmd" or "sig"): its payload,
+        or ``None`` with the rejection counted as ``<kind>_rejected_<reason>``."""
+        from .auth import CommandRejected
+
+        self.count(f"{kind}_rx")
+        try:
+            v = self._get_verifier(kind)
+        except Exception:
+            v = None
+            self.count("cmd_key_error")
+        if v is None:
+            self.count(f"{kind}_rejected_no_key")
+            return None
+        try:
+            return v.verify(raw, now)
+        except CommandRejected as e:
+            self.count(f"{kind}_rejected_{e.reason}")
+            return None
+
     def handle_command(self, raw: bytes, now: float) -> bool:
         """The single path of a coordinator command: verify (``edge_agent.auth``), then apply.
 
         Returns True if the command was applied. Rejections are counted as
         ``cmd_rejected_<reason>`` and leave the agent untouched."""
-        from .auth import CommandRejected
-
-        self.count("cmd_rx")
-        try:
-            v = self._get_verifier()
-        except Exception:
-            v = None
-            self.count("cmd_key_error")
-        if v is None:
-            self.count("cmd_rejected_no_key")
-            return False
-        try:
-            payload = v.verify(raw, now)
-        except CommandRejected as e:
-            self.count("cmd_rejected_" + e.reason)
+        payload = self._verified(raw, now, "cmd")
+        if payload is None:
             return False
         b = payload["body"]
         try:

@@ -229,9 +229,9 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
     from .population import build_fleet
     p = build_fleet(sc, np.random.default_rng(sc.seed))
     baseline = float(p.P @ p.d)
-    cap = reg.capacity_kW if reg.capacity_kW is not None else (capacity_frac or reg.capacity) * baseline
-    if capacity_frac is not None:
-        cap = capacity_frac * baseline
+    # an explicit fraction (the caller's) wins over the scenario's kW, which wins over its fraction
+    cap = capacity_frac * baseline if capacity_frac is not None else \
+        reg.capacity_kW if reg.capacity_kW is not None else reg.capacity * baseline
     rng = np.random.default_rng(sc.seed + 7)
     sample = np.sort(rng.choice(sc.n, min(12, sc.n), replace=False))
     args = (sig, start, cap, baseline, sc.n, sc.control_step, sc.guard_margin, sample)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from tclfleet.cli import UsageError
@@ -24,13 +23,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _register_keys(sub: argparse._SubParsersAction) -> None:
     k = sub.add_parser("keys", help="create or inspect command-signing keys",
                        description="Fleet keys sign the coordinator's α commands (edge_agent.auth). "
-                                   "HMAC-SHA256 keys are shared secrets; Ed25519 keys let agents hold only "
-                                   "the public half (written beside the key as <file>.pub).")
+                                   "The default, Ed25519, lets agents hold only the public half (written beside "
+                                   "the key as <file>.pub); --hmac makes a shared HMAC-SHA256 secret instead "
+                                   "(every agent then holds the signing secret). Secret key files must be 0600: "
+                                   "one readable by group or others is refused wherever it is loaded.")
     ks = k.add_subparsers(dest="keys_command", metavar="ACTION")
     ks.required = True
     n = ks.add_parser("new", help="generate a key file (0600, atomic; refuses to overwrite)")
     n.add_argument("--out", required=True, help="key file to write, e.g. fleet.key")
-    n.add_argument("--ed25519", action="store_true", help="Ed25519 key pair instead of an HMAC-SHA256 secret")
+    alg = n.add_mutually_exclusive_group()
+    alg.add_argument("--ed25519", action="store_true", help="Ed25519 key pair (the default)")
+    alg.add_argument("--hmac", action="store_true",
+                     help="HMAC-SHA256 shared secret instead (agents then hold the signing secret)")
     n.add_argument("--kid", help="key id (default: the key's fingerprint)")
     n.add_argument("--force", action="store_true", help="overwrite an existing file")
     n.set_defaults(func=_keys_new)
@@ -44,7 +48,7 @@ def _keys_new(args: argparse.Namespace) -> int:
     from edge_agent.auth import generate_key, save_key
 
     try:
-        key = generate_key("ed25519" if args.ed25519 else "hmac-sha256", kid=args.kid)
+        key = generate_key("hmac-sha256" if args.hmac else "ed25519", kid=args.kid)
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
@@ -77,10 +81,6 @@ def _keys_show(args: argparse.Namespace) -> int:
         for kk, v in info.items():
             if v is not None:
                 print(f"{kk}: {v}")
-    mode = Path(args.file).stat().st_mode & 0o077
-    if key.can_sign and mode:
-        print(f"warning: {args.file} is readable by group/others (mode {oct(Path(args.file).stat().st_mode & 0o777)})",
-              file=sys.stderr)
     return 0
 
 

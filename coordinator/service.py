@@ -34,6 +34,7 @@ import numpy as np
 
 from edge_agent import keys, wire
 from edge_agent.auth import CommandSigner
+from edge_agent.inbox import Inbox
 from edge_agent.modes import MODES
 
 from .slots import assign_slots, balanced_slots, moved
@@ -58,6 +59,8 @@ class CoordinatorConfig:
     debounce_s: float = 0.2
     sample_period_s: float = 1.0
     seq_file: str | None = None
+    inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
+    inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
 
     def __post_init__(self) -> None:
         keys.check_name(self.fleet, "fleet name")
@@ -124,7 +127,9 @@ class Coordinator:
         # signal frames carry their own sequence (agents verify each kind with its own last_seq)
         self.sig_signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet,
                                         seq_file=None if cfg.seq_file is None else cfg.seq_file + ".sig")
-        self._q: queue.Queue = queue.Queue()
+        # bounded: a flood of telemetry/hello/liveliness is shed (counted inbox_shed_<kind>), never queued
+        self._q = Inbox(max_items=cfg.inbox_items, max_bytes=cfg.inbox_bytes,
+                        on_shed=lambda k: self.count("inbox_shed_" + k))
         self._current: bytes | None = None
         self._thread: threading.Thread | None = None
         self._running = False
@@ -164,16 +169,26 @@ class Coordinator:
 
         self._session = s = open_session(self._zcfg)
         f = self.cfg.fleet
-        put = self._q.put
+        offer, count = self._q.offer, self.count
 
         def on_alive(sample):
-            put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            key = str(sample.key_expr)
+            offer("alive", ("alive", key, sample.kind == zenoh.SampleKind.PUT), len(key))
 
         def on_tm(sample):
-            put(("tm", str(sample.key_expr), sample.payload.to_bytes()))
+            raw = sample.payload.to_bytes()
+            if len(raw) > wire.MAX_TELEMETRY_BYTES:   # what decode_telemetry would drop, before queueing
+                count("tm_dropped")
+                count("tm_drop_size")
+                return
+            offer("tm", ("tm", str(sample.key_expr), raw), len(raw))
 
         def on_hello(sample):
-            put(("hello", str(sample.key_expr), sample.payload.to_bytes()))
+            raw = sample.payload.to_bytes()
+            if len(raw) > wire.MAX_HELLO_BYTES:
+                count("hello_drop_size")
+                return
+            offer("hello", ("hello", str(sample.key_expr), raw), len(raw))
 
         def on_query(query):
             cur = self._current
@@ -331,6 +346,14 @@ class Coordinator:
             self.count("tm_drop_src_mismatch")
             return
         with self.lock:
+            inf = self.view.info.get(agent)
+        # a device's reported P is bounded by its rated P (its hello's; else the frame's own Prated):
+        # one lying device must not skew P_agg. Violations are counted and clamped.
+        rated = inf["P"] if inf is not None else tm.get("Prated")
+        if rated is not None and tm["P"] > rated * (1 + 1e-9):
+            self.count("tm_p_over_rated")
+            tm = dict(tm, P=float(rated))
+        with self.lock:
             self.view.latest[agent] = tm
         self.count("tm_accepted")
         self._emit("telemetry", tm)
@@ -392,10 +415,13 @@ class Coordinator:
             # coordinator missed (it started after them)
             duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
             duties.update({a: v["d"] for a, v in self.view.info.items() if a in live})
-        if self.mode == "regulate" and not self._balanced and len(duties) == len(live) and live:
+        layout = self.mode == "regulate" or (self.mode == "desync" and self.regulator is not None)
+        if layout and not self._balanced and len(duties) == len(live) and live:
             # both ON-arc edges evenly spread: pair long arcs with short ones (balanced slots),
-            # laid out once when regulation starts; later membership changes keep the survivors'
-            # slots (a fresh layout would move every agent's phase target at once)
+            # laid out once: at the first desync of a coordinator that will regulate (the phases
+            # have settled on it when the first signal frame goes out; moving every phase target
+            # at regulate start would cost minutes of response while the phases re-lock), else
+            # when regulation starts. Later membership changes keep the survivors' slots.
             self._balanced = True
             order = sorted(live)
             k = balanced_slots(np.array([duties[a] for a in order]))

@@ -41,6 +41,7 @@ from .worker import COALESCE_S
 
 log = logging.getLogger("edge_agent.agent")
 
+CTL_SEQ_AHEAD_S = 30.0    # a ctl seq (Unix ns at the sender) may lead this agent's wall clock by this much
 MAX_CATCHUP_TICKS = 100   # a stalled scheduler catches up at most this many control ticks, then skips
 # Regulation totals gossiped with the frequency (running sums, same denominator): an indicator
 # that is 1 at slot 0 only (its mean is 1/N), Σ P, Σ P d, and on a grid of duty levels λ_g the
@@ -86,6 +87,7 @@ class Agent:
         self.cmd_seq = -1
         self._verifier = None
         self._sig_verifier = None
+        self._ctl_verifier = None
         self.reg: dict | None = None     # the regulation signal in force: r, cap, base, seq, expires
         self._dd_fn = self._regulation_offset
         self.faults = FaultInjector(self.id, FaultSpec(), now)
@@ -337,10 +339,35 @@ class Agent:
     def control_step(self, t: float) -> None:
         """One control tick at fleet time ``t``, alone: the law with the current consensus frequency."""
         before = self.law.overrides
-        self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot, self._dd_fn)
+        self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot, self.law_fn())
         self.ticked(t, before)
 
     # ------------------------------------------------------------------ regulation
+    def law_fn(self):
+        """What the law calls each tick with this TCL's flexibility: the duty offset in
+        ``regulate``; in ``desync`` (with ``[consensus] totals``) the totals only, so they are
+        converged before the first signal frame; nothing otherwise."""
+        if self.mode == "regulate":
+            return self._dd_fn
+        if self.mode == "desync" and self.cfg.totals and hasattr(self.cons, "inject"):
+            return self._totals_only
+        return None
+
+    def _fleet_totals(self, up: float, down: float) -> list[float]:
+        """This TCL's terms of the gossiped sums (slot-0 indicator, P, P d, the duty grids) —
+        joined to the running-sum consensus when it carries totals."""
+        P = self.cfg.P
+        iota = 1.0 if (self.cmd_seq >= 0 and self.slot == 0) else 0.0
+        vals = [iota, P, P * self.cfg.d] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
+        inject = getattr(self.cons, "inject", None)
+        if inject is not None and self.cfg.totals:
+            inject(vals)
+        return vals
+
+    def _totals_only(self, up: float, down: float) -> float:
+        self._fleet_totals(up, down)
+        return 0.0
+
     def _regulation_offset(self, up: float, down: float) -> float:
         """This TCL's duty offset for the tick, from its flexibility and the fleet totals.
 
@@ -348,12 +375,8 @@ class Agent:
         shed and hold within comfort, :func:`edge_agent.law.regulation_state`). Its totals join
         the gossiped running sums; the fleet's come back as consensus estimates. No signal in
         force (none yet, or expired): Δd = 0, plain desynchronisation."""
-        P = self.cfg.P
-        iota = 1.0 if (self.cmd_seq >= 0 and self.slot == 0) else 0.0
-        vals = [iota, P, P * self.cfg.d] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
+        vals = self._fleet_totals(up, down)
         inject = getattr(self.cons, "inject", None)
-        if inject is not None and self.cfg.totals:
-            inject(vals)
         reg = self.reg
         if reg is None:
             self.count("reg_no_signal")
@@ -452,43 +475,88 @@ class Agent:
         self.clock.fault(cf.offset_s, cf.skew_ppm, now)
 
     def _rx_ctl(self, raw: bytes, t_arr: float) -> None:
+        """A harness control frame, obeyed only as ``[harness] control`` allows (``AgentConfig.harness_control``):
+
+        * ``"off"`` (the default of ``tclfleet agent``): dropped, ``drop_ctl_disabled``;
+        * ``"open"`` (the fleet harness, the emulator): a plain ctl frame (``wire.decode_ctl``);
+        * ``"signed"``: an ``edge_agent.auth`` envelope of kind ``"ctl"`` signed with the harness key
+          (its own ``last_seq``; ``ctl_rejected_<reason>`` and ``drop_ctl_rejected`` otherwise) whose
+          body carries the plain frame.
+
+        The plain frame's ``seq`` must exceed the last accepted one (``stale_seq``) and may not lie
+        more than :data:`CTL_SEQ_AHEAD_S` ahead of this agent's wall clock read as Unix
+        nanoseconds (``ctl_seq_future``): the harness numbers its frames ``max(last + 1,
+        time_ns())``, and a frame with ``seq = 2**62`` cannot lock it out (the most any one
+        frame can do is to hold back the next ones for ``CTL_SEQ_AHEAD_S``). Clock faults beyond
+        ``max_clock_offset_s`` / ``max_clock_skew_ppm`` reject the whole frame
+        (``ctl_clock_bound``)."""
         self.count("rx_ctl")
+        mode = self.cfg.harness_control
+        if mode == "off":
+            self._drop("ctl_disabled")
+            return
+        if mode == "signed":
+            payload = self._verified(raw, time.time(), "ctl")
+            if payload is None:
+                self._drop("ctl_rejected")
+                return
+            raw = payload["body"]["frame"]
         try:
             o = wire.decode_ctl(raw)
             if o["seq"] <= self._ctl_seq:
                 raise wire.Drop("stale_seq")
+            if o["seq"] > time.time_ns() + int(CTL_SEQ_AHEAD_S * 1e9):
+                raise wire.Drop("ctl_seq_future", f"seq {o['seq']} is more than {CTL_SEQ_AHEAD_S:g} s ahead")
             spec = None
             if o["op"] == "faults":
                 try:
                     spec = FaultSpec.from_dict(o["faults"])
                 except FaultSpecError as e:
                     raise wire.Drop("ctl_faults", str(e)) from None
+                self._check_clock_bounds(spec)
         except wire.Drop as e:
             self._drop(e.reason)
+            log.debug("%s: ctl frame dropped: %s", self.id, e)   # the detail names the field
             return
         self._ctl_seq = o["seq"]
         if spec is not None:
             self.install_faults(spec)
             self.count("ctl_faults")
+            # not a counter: the seq of the fault spec in force, read back by the nemesis (telemetry)
+            self.counters["ctl_faults_seq"] = o["seq"]
         else:
             self.set_neighbours(o["nbrs"])
+
+    def _check_clock_bounds(self, spec: FaultSpec) -> None:
+        lim_off, lim_skew = self.cfg.max_clock_offset_s, self.cfg.max_clock_skew_ppm
+        for where, cf in spec.clock_faults():
+            if abs(cf.offset_s) > lim_off:
+                raise wire.Drop("ctl_clock_bound", f"{where}.offset_s = {cf.offset_s:g} beyond ±{lim_off:g} s")
+            if abs(cf.skew_ppm) > lim_skew:
+                raise wire.Drop("ctl_clock_bound", f"{where}.skew_ppm = {cf.skew_ppm:g} beyond ±{lim_skew:g} ppm")
 
     # ------------------------------------------------------------------ commands
     def _rx_cmd(self, raw: bytes, t_arr: float) -> None:
         self.handle_command(raw, time.time())
 
     def _get_verifier(self, kind: str = "cmd"):
-        attr = "_verifier" if kind == "cmd" else "_sig_verifier"
+        attr = {"cmd": "_verifier", "sig": "_sig_verifier", "ctl": "_ctl_verifier"}[kind]
         if getattr(self, attr) is None:
             from .auth import CommandVerifier, FleetKey, load_key
 
-            if self.cfg.command_key_file:
+            if kind == "ctl":   # harness control frames: the harness's key, never the coordinator's
+                if not self.cfg.harness_key_file:
+                    return None
+                key = load_key(self.cfg.harness_key_file)
+            elif self.cfg.command_key_file:
                 key = load_key(self.cfg.command_key_file)
             elif self.cfg.command_key is not None:
                 key = FleetKey(alg="hmac-sha256", kid=self.cfg.command_kid or "default", secret=self.cfg.command_key)
             else:
                 return None
-            v = CommandVerifier(key, self.fleet, kind=kind)
+            # the last accepted seq per kind survives restarts (one file per worker and fleet)
+            store = self.worker.seq_store(self.cfg.state_dir, self.fleet) if self.cfg.state_dir else None
+            v = CommandVerifier(key, self.fleet, kind=kind, seq_store=store)
             # agents of this worker with the same key authenticate each command once between them
             v.use_cache(self.worker.auth_cache(v.profile))
             setattr(self, attr, v)
@@ -523,6 +591,7 @@ class Agent:
         if payload is None:
             return False
         b = payload["body"]
+        clock_before = (self.clock.epoch, self.clock.speedup)
         try:
             self.clock.set(b["epoch"], b["speedup"])
         except ValueError:
@@ -533,8 +602,12 @@ class Agent:
         self.slot = int(b["slots"].get(self.id, 0))
         self.cmd_seq, self.cmd_expires = payload["seq"], payload["expires"]
         self.count("cmd_applied")
-        # the clock may have jumped: re-aim the next control tick
-        self.next_tick = math.floor(self.clock.fleet(now) / self.cfg.law.h) + 1
+        if (self.clock.epoch, self.clock.speedup) != clock_before:
+            # the fleet clock jumped: re-aim the next control tick. Only then: a re-signed command
+            # (every few seconds) must not move it, or an agent running late would drop the ticks
+            # it still owes, and with them the energy its TCL draws in them
+            self.next_tick = math.floor(self.clock.fleet(now) / self.cfg.law.h) + 1
+            self.count("clock_reset")
         return True
 
     def _check_expiry(self, now: float) -> None:

@@ -15,7 +15,9 @@ msgpack encoding of the payload::
 Regulation signal frames use the same envelope with ``"kind": "sig"`` and the body
 ``{"r": float in [-1, 1], "cap": kW > 0, "base": kW >= 0}`` (:func:`validate_signal_body`); a
 verifier is made for one kind (a signal can never pass as a command, nor the reverse), and
-each kind keeps its own ``last_seq``.
+each kind keeps its own ``last_seq``. Harness control frames (``tclfleet agent`` with
+``[harness] control = "signed"``) use kind ``"ctl"`` and the body ``{"frame": bin}``, the plain
+ctl frame of ``edge_agent.wire`` (≤ 64 KiB, :func:`validate_ctl_body`), signed with the harness key.
 
 * ``seq`` grows strictly: :class:`CommandSigner` issues ``max(last + 1, time_ns // 1000)`` and
   persists it before returning, so a restarted coordinator never reuses a sequence number;
@@ -30,8 +32,15 @@ Key files (JSON, written 0600 by ``tclfleet keys new``)::
     {"tclfleet_key": 1, "alg": "hmac-sha256", "kid": "...", "secret": "<base64, 32 bytes>"}
     {"tclfleet_key": 1, "alg": "ed25519", "kid": "...", "private": "<base64>", "public": "<base64>"}
 
-An Ed25519 key also gets a ``<file>.pub`` companion with only ``public`` — the file to give to
-agents.
+An Ed25519 key (the default of ``tclfleet keys new``) also gets a ``<file>.pub`` companion with
+only ``public`` — the file to give to agents. :func:`load_key` refuses a secret key file that
+group or others may access.
+
+Bounded before trusted: an envelope is size-checked (:data:`ENVELOPE_LIMITS`, from the fleet size
+:data:`MAX_FLEET_AGENTS`) and decoded with tight msgpack limits (one map of five entries, short
+strings, no arrays) before its signature is checked; the payload is decoded, with limits of its
+own, only after the signature verifies. :class:`AuthCache` is bounded in entries and bytes.
+Across restarts, :class:`SeqStore` keeps the last accepted ``seq`` per kind on disk.
 """
 
 from __future__ import annotations
@@ -60,15 +69,32 @@ ALGS = ("hmac-sha256", "ed25519")
 REASONS = ("unsigned", "bad_signature", "unknown_key", "replayed", "expired", "future", "out_of_range",
            "malformed", "wrong_fleet")
 
-MAX_ENVELOPE_BYTES = 8 << 20      # 8 MiB: ~250k slot entries with 20-character agent ids
-MAX_SLOTS = 1_000_000
+# Bounded before trusted: everything decoded before the signature is checked has a size that
+# follows from the fleet's size. A command lists one slot per agent (a name of at most 64 ASCII
+# characters and a uint32: at most SLOT_ENTRY_BYTES packed), so its envelope is at most
+# envelope_limit(MAX_FLEET_AGENTS); signal frames are a few dozen bytes.
+MAX_FLEET_AGENTS = 16_384
+SLOT_ENTRY_BYTES = 72
+ENVELOPE_OVERHEAD = 1024
+
+
+def envelope_limit(n_agents: int) -> int:
+    """Largest command envelope a fleet of ``n_agents`` produces, bytes."""
+    return ENVELOPE_OVERHEAD + SLOT_ENTRY_BYTES * int(n_agents)
+
+
+MAX_ENVELOPE_BYTES = envelope_limit(MAX_FLEET_AGENTS)    # ≈ 1.13 MiB
+MAX_SIG_ENVELOPE_BYTES = 1024
+MAX_SLOTS = MAX_FLEET_AGENTS
+AUTH_CACHE_BYTES = 4 << 20        # envelope bytes an AuthCache may hold (besides its entry count)
 MAX_N = 10_000_000
 MAX_ID_LEN = 128
 MAX_FLEET_LEN = 128
 MAX_KID_LEN = 64
 MAX_SPEEDUP = 1e6
 MAX_SEQ = (1 << 63) - 1
-KINDS = ("cmd", "sig")
+KINDS = ("cmd", "sig", "ctl")
+MAX_CTL_FRAME_BYTES = 65536       # edge_agent.wire.MAX_CTL_BYTES: the plain ctl frame a "ctl" envelope carries
 MAX_CAPACITY_KW = 1e8
 TWO_PI = 2.0 * math.pi
 KEY_FILE_VERSION = 1
@@ -174,8 +200,8 @@ def _check_kid(kid: Any) -> None:
         raise ValueError(f"kid must be a printable string of 1..{MAX_KID_LEN} characters, got {kid!r}")
 
 
-def generate_key(alg: str = "hmac-sha256", kid: str | None = None) -> FleetKey:
-    """A fresh random key; ``kid`` defaults to its fingerprint."""
+def generate_key(alg: str = "ed25519", kid: str | None = None) -> FleetKey:
+    """A fresh random key (Ed25519 unless ``alg`` says otherwise); ``kid`` defaults to its fingerprint."""
     if alg == "hmac-sha256":
         k = FleetKey(alg=alg, kid="tmp", secret=secrets.token_bytes(32))
     elif alg == "ed25519":
@@ -253,16 +279,33 @@ def key_from_json(text: str, source: str = "<key>") -> FleetKey:
         raise KeyFileError(f"{source}: {e}") from None
 
 
+MAX_KEY_FILE_BYTES = 16384
+
+
 def load_key(path: str | Path) -> FleetKey:
-    """Read a key file written by ``tclfleet keys new`` (or its ``.pub`` companion)."""
+    """Read a key file written by ``tclfleet keys new`` (or its ``.pub`` companion).
+
+    A file holding secret material (an HMAC secret or an Ed25519 private key) is refused with
+    :class:`KeyFileError` when its mode lets group or others read or write it: a key that has
+    been readable by others has to be treated as leaked. Public ``.pub`` files may be 0644."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            mode = os.fstat(f.fileno()).st_mode
+            data = f.read(MAX_KEY_FILE_BYTES + 1)
     except OSError as e:
         raise KeyFileError(f"{path}: cannot read: {e.strerror}") from None
+    if len(data) > MAX_KEY_FILE_BYTES:
+        raise KeyFileError(f"{path}: not a tclfleet key file (larger than {MAX_KEY_FILE_BYTES} bytes)")
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise KeyFileError(f"{path}: not a tclfleet key file (not UTF-8 text)") from None
-    return key_from_json(text, str(path))
+    key = key_from_json(text, str(path))
+    if key.can_sign and mode & 0o077:
+        raise KeyFileError(f"{path}: secret key file is accessible by group or others (mode {oct(mode & 0o777)}); "
+                           f"refusing to use it — run `chmod 600 {path}` (and rotate the key if others could read it)")
+    return key
 
 
 def atomic_write(path: str | Path, data: bytes, mode: int = 0o600, overwrite: bool = False) -> None:
@@ -439,14 +482,47 @@ def validate_signal_body(body: Any) -> dict[str, Any]:
     return {"r": r, "cap": cap, "base": base}
 
 
-_BODY_CHECKS = {"cmd": validate_body, "sig": validate_signal_body}
+def validate_ctl_body(body: Any) -> dict[str, Any]:
+    """Check a harness control body: ``frame``, the bytes of a plain ctl frame (``edge_agent.wire``,
+    decoded and validated by the agent once the envelope verifies)."""
+    b = _exact_keys(body, {"frame"}, "body")
+    frame = b["frame"]
+    if not isinstance(frame, bytes) or not 0 < len(frame) <= MAX_CTL_FRAME_BYTES:
+        raise CommandRejected("malformed", f"body.frame must be 1..{MAX_CTL_FRAME_BYTES} bytes of bin")
+    return {"frame": frame}
 
 
-def _unpack(raw: bytes, what: str) -> Any:
+_BODY_CHECKS = {"cmd": validate_body, "sig": validate_signal_body, "ctl": validate_ctl_body}
+
+
+# msgpack limits, per decode. The envelope (decoded before the signature is checked) is one map
+# of 5 short strings and two bins: no arrays, no ext, no large maps. A payload is decoded only
+# once its signature verifies, still with limits (a leaked key must not buy unbounded work).
+_BASE_LIMITS = dict(raw=False, strict_map_key=True, use_list=True, max_ext_len=0)
+
+
+def envelope_unpack_limits(max_bytes: int) -> dict[str, int]:
+    """``msgpack.unpackb`` limits for an envelope of at most ``max_bytes`` (before authentication)."""
+    return dict(_BASE_LIMITS, max_bin_len=int(max_bytes), max_str_len=4 * MAX_KID_LEN, max_array_len=0,
+                max_map_len=8)   # 5 keys; a few more so a stray or bare payload map is named, not just refused
+
+
+PAYLOAD_UNPACK_LIMITS = {
+    # 6 payload keys, 6 body keys, one slot per agent; strings: fleet, kind, mode, agent ids
+    "cmd": dict(_BASE_LIMITS, max_bin_len=0, max_str_len=4 * MAX_ID_LEN, max_array_len=0,
+                max_map_len=MAX_SLOTS),
+    "sig": dict(_BASE_LIMITS, max_bin_len=0, max_str_len=4 * MAX_FLEET_LEN, max_array_len=0, max_map_len=8),
+    "ctl": dict(_BASE_LIMITS, max_bin_len=MAX_CTL_FRAME_BYTES, max_str_len=4 * MAX_FLEET_LEN, max_array_len=0,
+                max_map_len=8),
+}
+ENVELOPE_LIMITS = {"cmd": MAX_ENVELOPE_BYTES, "sig": MAX_SIG_ENVELOPE_BYTES, "ctl": MAX_CTL_FRAME_BYTES + 1024}
+
+
+def _unpack(raw: bytes, what: str, limits: Mapping[str, Any]) -> Any:
     try:
-        return msgpack.unpackb(raw, raw=False, strict_map_key=True, use_list=True)
+        return msgpack.unpackb(raw, **limits)
     except Exception as e:  # msgpack raises many types (ExtraData, FormatError, StackError, ValueError, ...)
-        raise CommandRejected("malformed", f"{what} is not valid msgpack ({type(e).__name__})") from None
+        raise CommandRejected("malformed", f"{what} is not valid msgpack within limits ({type(e).__name__})") from None
 
 
 # ------------------------------------------------------------------------------------- signing
@@ -524,38 +600,113 @@ class CommandSigner:
 
 # ----------------------------------------------------------------------------------- verifying
 
+class SeqStore:
+    """The highest accepted ``seq`` per kind, persisted in one JSON file (the agent's state dir).
+
+    ``{"tclfleet_seq": 1, "last_seq": {"cmd": int, "sig": int, ...}}``, rewritten atomically
+    (temporary file, fsync, rename) whenever a kind's maximum grows. Verifiers of many agents in
+    one worker share one store: a command accepted by 1,000 hosted agents is written once. A
+    file that cannot be read is an error naming it (a reset to −1 would re-open every replay).
+
+    Verifiers start from :meth:`initial` — what the file held when this process opened it — not
+    from the running maximum: the agents of one worker each accept a command once, and the first
+    one to do so must not make it a "replay" for the others."""
+
+    VERSION = 1
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self.writes = 0
+        self._seq: dict[str, int] = {}
+        if self.path.exists():
+            try:
+                doc = json.loads(self.path.read_text(encoding="utf-8"))
+                if not isinstance(doc, dict) or doc.get("tclfleet_seq") != self.VERSION:
+                    raise ValueError("field 'tclfleet_seq' missing or not 1")
+                seqs = doc.get("last_seq")
+                if not isinstance(seqs, dict) or not all(
+                        isinstance(k, str) and type(v) is int and -1 <= v <= MAX_SEQ for k, v in seqs.items()):
+                    raise ValueError("field 'last_seq' must map kinds to integers")
+            except (OSError, ValueError) as e:   # JSONDecodeError and UnicodeDecodeError are ValueErrors
+                raise ValueError(f"{self.path}: unreadable sequence state ({e}); refusing to start "
+                                 "without replay protection (move the file away to reset it)") from None
+            self._seq = dict(seqs)
+        self._boot = dict(self._seq)
+
+    def initial(self, kind: str) -> int:
+        """The highest ``seq`` of ``kind`` accepted before this process started (−1 if none)."""
+        return self._boot.get(kind, -1)
+
+    def get(self, kind: str) -> int:
+        with self._lock:
+            return self._seq.get(kind, -1)
+
+    def advance(self, kind: str, seq: int) -> None:
+        """Raise ``kind``'s maximum to ``seq`` and persist it before returning (no-op if not higher)."""
+        with self._lock:
+            if seq <= self._seq.get(kind, -1):
+                return
+            new = dict(self._seq, **{kind: int(seq)})
+            doc = {"tclfleet_seq": self.VERSION, "last_seq": new}
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(self.path, (json.dumps(doc, sort_keys=True) + "\n").encode(), 0o600, overwrite=True)
+            self._seq = new
+            self.writes += 1
+
+
 class AuthCache:
     """Results of the stateless checks for the last few envelopes, shared by verifiers of one profile.
 
     Keyed by the exact envelope bytes, so a cached result is what re-checking those bytes under
     the same keyring would give: a forged or altered envelope is different bytes and is checked
-    in full. Thread-safe; holds ``size`` entries (a fleet has one command in force, plus the
-    forgeries an attacker sends, which are cached as rejections and evicted oldest first)."""
+    in full. Thread-safe; holds at most ``size`` entries **and** ``max_bytes`` (each entry costs
+    its envelope's length, three times that when it holds an accepted payload, whose decoded
+    slot map is about twice the packed one; plus a small constant), evicting oldest first. A
+    fleet has one command in force, plus the forgeries an attacker sends, which are cached as
+    rejections; an entry larger than the whole budget is not cached (``oversize``)."""
 
-    def __init__(self, profile: tuple, size: int = 16) -> None:
+    ENTRY_OVERHEAD = 256
+
+    def __init__(self, profile: tuple, size: int = 16, max_bytes: int = AUTH_CACHE_BYTES) -> None:
         from collections import OrderedDict
 
         self.profile = profile
         self.size = int(size)
-        self._d: OrderedDict[bytes, Any] = OrderedDict()
+        self.max_bytes = int(max_bytes)
+        self._d: OrderedDict[bytes, tuple[Any, int]] = OrderedDict()
         self._lock = threading.Lock()
-        self.hits = self.misses = 0
+        self.bytes = 0
+        self.hits = self.misses = self.evicted = self.oversize = 0
+
+    def _cost(self, raw: bytes, result: Any) -> int:
+        return self.ENTRY_OVERHEAD + len(raw) * (1 if isinstance(result, CommandRejected) else 3)
 
     def get(self, raw: bytes) -> Any:
         with self._lock:
             v = self._d.get(raw)
             if v is None:
                 self.misses += 1
-            else:
-                self.hits += 1
-                self._d.move_to_end(raw)
-            return v
+                return None
+            self.hits += 1
+            self._d.move_to_end(raw)
+            return v[0]
 
     def put(self, raw: bytes, result: Any) -> None:
+        cost = self._cost(raw, result)
         with self._lock:
-            self._d[raw] = result
-            while len(self._d) > self.size:
-                self._d.popitem(last=False)
+            old = self._d.pop(raw, None)
+            if old is not None:
+                self.bytes -= old[1]
+            if cost > self.max_bytes:
+                self.oversize += 1
+                return
+            self._d[raw] = (result, cost)
+            self.bytes += cost
+            while len(self._d) > self.size or self.bytes > self.max_bytes:
+                _, (_, c) = self._d.popitem(last=False)
+                self.bytes -= c
+                self.evicted += 1
 
 
 class CommandVerifier:
@@ -572,10 +723,15 @@ class CommandVerifier:
         beyond). Expiry is checked strictly: ``now > expires`` is ``expired``.
     max_ttl : float
         Longest validity window ``expires − issued`` accepted, s (``out_of_range`` beyond).
-    max_bytes : int
-        Largest envelope accepted (``malformed`` beyond), before any parsing.
+    max_bytes : int, optional
+        Largest envelope accepted (``malformed`` beyond), before any parsing; default by kind
+        (:data:`ENVELOPE_LIMITS`: a command of a fleet of :data:`MAX_FLEET_AGENTS`, or 1 KiB).
     state_file : path, optional
         Persists the last accepted ``seq`` so a restarted agent still rejects replays.
+    seq_store : SeqStore, optional
+        The same, shared by the verifiers of one process (one file, one write per new ``seq``
+        for all the agents a worker hosts). Either way the new ``seq`` is on disk (atomic
+        rename, fsync'ed) before :meth:`verify` returns, so before the command takes effect.
     cache : AuthCache, optional
         Shares the stateless part of verification (envelope, signature, payload and body shape)
         with other verifiers of the same :attr:`profile`: a worker hosting 1,000 agents
@@ -592,8 +748,9 @@ class CommandVerifier:
     """
 
     def __init__(self, keyring: FleetKey | Iterable[FleetKey] | Mapping[str, FleetKey], fleet: str,
-                 max_skew: float = 5.0, max_ttl: float = 24 * 3600.0, max_bytes: int = MAX_ENVELOPE_BYTES,
-                 state_file: str | Path | None = None, cache: AuthCache | None = None, kind: str = "cmd") -> None:
+                 max_skew: float = 5.0, max_ttl: float = 24 * 3600.0, max_bytes: int | None = None,
+                 state_file: str | Path | None = None, cache: AuthCache | None = None, kind: str = "cmd",
+                 seq_store: SeqStore | None = None) -> None:
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         self.kind = kind
@@ -601,6 +758,8 @@ class CommandVerifier:
         if not self.keyring:
             raise ValueError("keyring is empty")
         self.fleet = fleet
+        if max_bytes is None:
+            max_bytes = ENVELOPE_LIMITS.get(kind, MAX_ENVELOPE_BYTES)
         self.max_skew, self.max_ttl, self.max_bytes = float(max_skew), float(max_ttl), int(max_bytes)
         self.counters: dict[str, int] = {"accepted": 0, **{r: 0 for r in REASONS}}
         self.last_seq = -1
@@ -610,6 +769,9 @@ class CommandVerifier:
                 self.last_seq = int(self.state_file.read_text().strip())
             except ValueError:
                 raise ValueError(f"{self.state_file}: expected an integer sequence number") from None
+        self.seq_store = seq_store
+        if seq_store is not None:
+            self.last_seq = max(self.last_seq, seq_store.initial(kind))
         self._lock = threading.Lock()
         self.cache = None
         if cache is not None:
@@ -646,6 +808,8 @@ class CommandVerifier:
             except Exception as e:  # pragma: no cover - a bug; still never leak another type
                 self.counters["malformed"] += 1
                 raise CommandRejected("malformed", f"internal: {type(e).__name__}") from None
+            if self.seq_store is not None:
+                self.seq_store.advance(self.kind, payload["seq"])
             self.last_seq = payload["seq"]
             if self.state_file is not None:
                 atomic_write(self.state_file, f"{self.last_seq}\n".encode(), 0o600, overwrite=True)
@@ -680,7 +844,7 @@ class CommandVerifier:
         """The checks that depend on the bytes alone (not on the clock or on ``last_seq``)."""
         if len(raw) > self.max_bytes:
             raise CommandRejected("malformed", f"envelope of {len(raw)} bytes exceeds {self.max_bytes}")
-        env = _unpack(raw, "envelope")
+        env = _unpack(raw, "envelope", envelope_unpack_limits(self.max_bytes))
         if not isinstance(env, dict):
             raise CommandRejected("malformed", "envelope must be a map")
         if "sig" not in env or env.get("sig") in (None, b""):
@@ -700,7 +864,8 @@ class CommandVerifier:
             raise CommandRejected("bad_signature", f"key {kid!r} is {key.alg}, envelope says {alg}")
         if not key.check(p, sig):
             raise CommandRejected("bad_signature", "signature does not verify")
-        payload = _exact_keys(_unpack(p, "payload"), {"kind", "fleet", "seq", "issued", "expires", "body"},
+        limits = PAYLOAD_UNPACK_LIMITS.get(self.kind, PAYLOAD_UNPACK_LIMITS["cmd"])
+        payload = _exact_keys(_unpack(p, "payload", limits), {"kind", "fleet", "seq", "issued", "expires", "body"},
                               "payload")
         if payload["kind"] != self.kind:
             raise CommandRejected("malformed", f"payload kind must be {self.kind!r}")

@@ -33,7 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--telemetry-hz", type=float, help="telemetry publish rate, Hz")
     p.add_argument("--initial-mode", choices=["free", "sync"], help="mode before any command")
     p.add_argument("--faults", help="TOML file with a [faults] table (edge_agent/faults.py)")
-    p.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands")
+    p.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands (give agents "
+                                         "the .pub of an Ed25519 key; a secret key file must be 0600)")
+    p.add_argument("--state-dir", help="directory keeping the last accepted command/signal sequence numbers, so "
+                                       "a restarted agent still rejects replays (agent.state_dir)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (deploy/zenoh/*.json5)")
     p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (overrides the JSON5 file)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
@@ -72,6 +75,8 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
             sec(s)[k] = v
     if args.command_key is not None:
         sec("command")["key_file"] = str(Path(args.command_key).resolve())
+    if args.state_dir is not None:
+        sec("agent")["state_dir"] = str(Path(args.state_dir).resolve())
     if args.faults:
         from .config import ConfigError, load_toml
         try:
@@ -93,6 +98,22 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
     return data, base
 
 
+def _check_keys(cfg) -> None:
+    """Load the command key and the sequence state now, so a bad or exposed key file, or an
+    unreadable state file, is an exit 2 naming the file rather than commands silently ignored."""
+    from .auth import SeqStore, load_key
+
+    if cfg.command_key_file:
+        load_key(cfg.command_key_file)
+    if cfg.state_dir:
+        sd = Path(cfg.state_dir)
+        try:
+            sd.mkdir(parents=True, exist_ok=True, mode=0o700)
+        except OSError as e:
+            raise ValueError(f"agent.state_dir {sd}: cannot create: {e.strerror}") from None
+        SeqStore(sd / f"{cfg.fleet}.lastseq.json")
+
+
 def _agent(args: argparse.Namespace) -> int:
     from .config import ConfigError, agent_config, zenoh_config
     from .worker import Worker
@@ -103,7 +124,8 @@ def _agent(args: argparse.Namespace) -> int:
         z = data.get("zenoh", {})
         factory = lambda: zenoh_config(z.get("config"), z.get("mode"), z.get("connect"), z.get("listen"))  # noqa: E731
         factory()  # fail early (exit 2) on a bad JSON5 file
-    except ConfigError as e:
+        _check_keys(cfg)
+    except (ConfigError, ValueError) as e:   # KeyFileError and unreadable state are ValueErrors
         raise UsageError(str(e)) from None
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

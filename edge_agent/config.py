@@ -2,14 +2,16 @@
 
 TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/agent.toml``)::
 
-    [agent]      id, fleet, neighbours = [...], seed, initial_mode = "free" | "sync"
+    [agent]      id, fleet, neighbours = [...], seed, initial_mode = "free" | "sync",
+                 state_dir (last accepted command/signal seq, kept across restarts)
     [tcl]        P, Ts, delta, Ta, and either (f, d) or (R, C); T0, theta0 (default: seeded draw)
     [law]        dt, samples_per_tick, phase_mode, lock_gain, max_rate_dev, guard, guard_margin,
                  min_on, min_off ("auto" or s), arc_edges, cycle_factor, reg_hold, reg_reserve
     [consensus]  algorithm = "ratio" | "laplace" | "wmsr", gossip_period_s, laplace_step, f_byzantine
     [clock]      epoch (unix s; default: start of the agent's worker process), speedup
     [telemetry]  rate_hz
-    [command]    key_hex | key_file, kid
+    [command]    key_file (key material lives in files only: ``tclfleet keys new``)
+    [harness]    control = "off" | "open" | "signed", key_file, max_clock_offset_s, max_clock_skew_ppm
     [zenoh]      config (path to a JSON5 file), mode, connect = [...], listen = [...]
     [faults]     see edge_agent/faults.py
 """
@@ -32,6 +34,17 @@ from .faults import FaultSpec, FaultSpecError
 from .keys import check_name
 
 LOCKOUT_DEFAULT_S = 60.0   # a real compressor's minimum ON/OFF time
+# Harness control (ctl frames: fault injection, neighbour lists). "off": ignored (counted as
+# drop_ctl_disabled), the production default; "open": plain ctl frames are obeyed (the fleet
+# harness and the emulator, behind an ACL); "signed": only ctl frames signed with the harness key
+# (edge_agent.auth, kind "ctl") are obeyed.
+HARNESS_CONTROL = ("off", "open", "signed")
+MAX_CLOCK_OFFSET_DEFAULT_S = 5.0      # largest clock fault a ctl frame may inject, by default
+MAX_CLOCK_SKEW_DEFAULT_PPM = 500.0
+# Zenoh's largest reassembled message (transport/link/rx/max_message_size; Zenoh's default is
+# 1 GiB): a command of the largest fleet the agents accept (edge_agent.auth.MAX_ENVELOPE_BYTES,
+# ≈ 1.13 MiB) with room; every config tclfleet writes or ships sets it.
+ZENOH_MAX_MESSAGE_BYTES = 2 << 20
 
 
 class ConfigError(ValueError):
@@ -69,9 +82,14 @@ class AgentConfig:
     command_key: bytes | None = None      # HMAC-SHA256 fleet secret (with command_kid) ...
     command_kid: str | None = None
     command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.auth)
+    state_dir: str | None = None  # persists the last accepted seq per kind (replays after a restart)
     faults: FaultSpec = field(default_factory=FaultSpec)
     lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")
     totals: bool = False          # gossip the regulation totals with the frequency ([consensus] totals)
+    harness_control: str = "off"              # [harness] control: "off" | "open" | "signed"
+    harness_key_file: str | None = None       # [harness] key_file: key verifying signed ctl frames
+    max_clock_offset_s: float = MAX_CLOCK_OFFSET_DEFAULT_S   # bound on ctl clock faults (|offset_s|)
+    max_clock_skew_ppm: float = MAX_CLOCK_SKEW_DEFAULT_PPM   # bound on ctl clock faults (|skew_ppm|)
 
     def __post_init__(self) -> None:
         try:
@@ -132,17 +150,26 @@ class AgentConfig:
             self.theta0 = float(rng.uniform(0, 2 * np.pi))
         if self.command_key is not None and len(self.command_key) < 16:
             raise ConfigError("command key must be at least 16 bytes")
+        if self.harness_control not in HARNESS_CONTROL:
+            raise ConfigError(f"harness.control must be one of {HARNESS_CONTROL}, got {self.harness_control!r}")
+        if self.harness_control == "signed" and not self.harness_key_file:
+            raise ConfigError("harness.control = 'signed' needs harness.key_file (the harness's verifying key)")
+        for k, hi in (("max_clock_offset_s", 1e9), ("max_clock_skew_ppm", 1e5)):
+            v = getattr(self, k)
+            if type(v) not in (int, float) or not math.isfinite(v) or not 0 <= v <= hi:
+                raise ConfigError(f"harness.{k} must be a number in [0, {hi:g}], got {v!r}")
 
 
 _SECTIONS = {
-    "agent": {"id", "fleet", "neighbours", "seed", "initial_mode"},
+    "agent": {"id", "fleet", "neighbours", "seed", "initial_mode", "state_dir"},
     "tcl": {"P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"},
     "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin",
             "min_on", "min_off", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve", "arc_anchor"},
     "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine", "totals"},
     "clock": {"epoch", "speedup"},
     "telemetry": {"rate_hz"},
-    "command": {"key_hex", "key_file", "kid"},
+    "command": {"key_file", "kid"},
+    "harness": {"control", "key_file", "max_clock_offset_s", "max_clock_skew_ppm"},
     "zenoh": {"config", "mode", "connect", "listen", "session"},
     "faults": None,
 }
@@ -162,6 +189,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             if not isinstance(body, dict):
                 raise ConfigError(f"{path}: [{sec}] must be a table")
             bad = set(body) - allowed
+            if sec == "command" and "key_hex" in bad:
+                raise ConfigError(f"{path}: [command] key_hex is no longer supported: key material lives in files "
+                                  "only. Write the key with `tclfleet keys new --out fleet.key` (give agents "
+                                  "fleet.key.pub) and set [command] key_file instead")
             if bad:
                 raise ConfigError(f"{path}: unknown key(s) in [{sec}]: {sorted(bad)}")
     return data
@@ -173,18 +204,30 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
     clock, tm, cmd = (data.get(k, {}) for k in ("clock", "telemetry", "command"))
     if "id" not in a:
         raise ConfigError("agent.id is required")
-    key = None
     if "key_hex" in cmd:
-        try:
-            key = bytes.fromhex(cmd["key_hex"])
-        except (ValueError, TypeError):
-            raise ConfigError("command.key_hex is not hex") from None
+        raise ConfigError("command.key_hex is no longer supported: key material lives in files only "
+                          "(`tclfleet keys new`, then command.key_file)")
     key_file = None
     if "key_file" in cmd:
         p = Path(cmd["key_file"])
         if base_dir is not None and not p.is_absolute():
             p = base_dir / p
         key_file = str(p)
+    state_dir = None
+    if a.get("state_dir") is not None:
+        if not isinstance(a["state_dir"], str) or not a["state_dir"]:
+            raise ConfigError(f"agent.state_dir must be a directory path, got {a['state_dir']!r}")
+        sd = Path(a["state_dir"])
+        if base_dir is not None and not sd.is_absolute():
+            sd = base_dir / sd
+        state_dir = str(sd)
+    hs = data.get("harness", {})
+    harness_key = None
+    if "key_file" in hs:
+        hp = Path(hs["key_file"])
+        if base_dir is not None and not hp.is_absolute():
+            hp = base_dir / hp
+        harness_key = str(hp)
     try:
         faults = FaultSpec.from_dict(data.get("faults"))
     except FaultSpecError as e:
@@ -200,8 +243,12 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
         raise ConfigError(f"law: {e}") from None
     kw: dict[str, Any] = dict(id=a["id"], fleet=a.get("fleet", "default"), neighbours=list(a.get("neighbours", [])),
                               seed=a.get("seed", 0), initial_mode=a.get("initial_mode", "sync"), law=lc,
-                              faults=faults, command_key=key, command_kid=cmd.get("kid"),
-                              command_key_file=key_file, lockout_auto=auto)
+                              faults=faults, command_kid=cmd.get("kid"), command_key_file=key_file,
+                              state_dir=state_dir, lockout_auto=auto,
+                              harness_control=hs.get("control", "off"), harness_key_file=harness_key)
+    for k in ("max_clock_offset_s", "max_clock_skew_ppm"):
+        if k in hs:
+            kw[k] = hs[k]
     for k in ("P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"):
         if k in t:
             kw[k] = t[k]
@@ -228,7 +275,8 @@ def zenoh_config(path: str | Path | None = None, mode: str | None = None, connec
                  listen: list[str] | None = None):
     """A ``zenoh.Config`` from an optional JSON5 file, with fleet-safe settings forced on top.
 
-    Shared memory is switched off (it runs out at a few hundred sessions per host); multicast
+    Shared memory is switched off (it runs out at a few hundred sessions per host); Zenoh's
+    largest reassembled message is capped at :data:`ZENOH_MAX_MESSAGE_BYTES`; multicast
     scouting is off unless the file turns it on explicitly, so tests and fleets never discover
     strangers on the LAN."""
     import zenoh
@@ -242,6 +290,12 @@ def zenoh_config(path: str | Path | None = None, mode: str | None = None, connec
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("transport/shared_memory/enabled", "false")
+    try:
+        mm = int(json.loads(cfg.get_json("transport/link/rx/max_message_size")))
+    except Exception:
+        mm = 1 << 30
+    if mm > ZENOH_MAX_MESSAGE_BYTES:   # never larger than what tclfleet needs (bounded before trusted)
+        cfg.insert_json5("transport/link/rx/max_message_size", str(ZENOH_MAX_MESSAGE_BYTES))
     if mode:
         if mode not in ("peer", "client", "router"):
             raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")

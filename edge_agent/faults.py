@@ -36,10 +36,26 @@ Scenario file / ctl message layout (TOML shown; the ctl map has the same keys)::
     [faults.clock.default]      # or [faults.clock.<agent>]
     offset_s = 0.0
     skew_ppm = 0.0
+
+Groups of any size in constant space (a fleet of 10,000 would not fit a list of members in one
+ctl frame): ``group = {salt, max}`` selects every agent whose 64-bit :func:`group_hash` of
+``(salt, id)`` is ``<= max``. A sender that knows the live set picks exactly ``count`` of them by
+taking the ``count``-th smallest hash as ``max`` (:func:`select_group`); every agent decides its
+own membership and its neighbours' from the rule alone::
+
+    [[faults.partitions]]
+    group = {salt = 12345, max = 9223372036854775807}   # instead of members: about half the fleet
+    end_s = 10.0
+    [[faults.clock_groups]]     # a clock fault on a group; an explicit [faults.clock.<agent>] wins
+    salt = 99
+    max = 184467440737095516
+    offset_s = 0.3
+    skew_ppm = 200.0
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import random
 from dataclasses import dataclass, field
@@ -105,11 +121,57 @@ class LinkFault:
         return bool(self.drop or self.delay_ms or self.jitter_ms or self.dup or self.reorder)
 
 
+MAX_HASH = (1 << 64) - 1
+
+
+def group_hash(salt: int, name: str) -> int:
+    """The 64-bit hash that places agent ``name`` in the groups of ``salt`` (BLAKE2b, reproducible)."""
+    return int.from_bytes(hashlib.blake2b(f"{salt}:{name}".encode(), digest_size=8).digest(), "big")
+
+
+def select_group(salt: int, pool: list[str], count: int) -> tuple[dict[str, int], list[str]]:
+    """A group rule ``{"salt", "max"}`` selecting exactly ``count`` agents of ``pool`` (the ``count``
+    smallest hashes; a uniformly random subset for a random salt), and those members."""
+    if count <= 0 or not pool:
+        raise ValueError("a group needs count >= 1 and a non-empty pool")
+    ranked = sorted((group_hash(salt, a), a) for a in set(pool))
+    hi = ranked[min(count, len(ranked)) - 1][0]
+    return {"salt": int(salt), "max": hi}, sorted(a for h, a in ranked if h <= hi)
+
+
+@dataclass(frozen=True)
+class Group:
+    """Agents whose :func:`group_hash` under ``salt`` is at most ``max``."""
+
+    salt: int
+    max: int
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> Group:
+        if not isinstance(d, dict) or set(d) != {"salt", "max"}:
+            raise FaultSpecError(f"{where} must be a table with exactly salt and max")
+        salt, hi = d["salt"], d["max"]
+        if type(salt) is not int or not 0 <= salt < 2**63:
+            raise FaultSpecError(f"{where}.salt must be an int in [0, 2^63), got {salt!r}")
+        if type(hi) is not int or not 0 <= hi <= MAX_HASH:
+            raise FaultSpecError(f"{where}.max must be an int in [0, 2^64), got {hi!r}")
+        return cls(salt, hi)
+
+    def __contains__(self, name: str) -> bool:
+        return group_hash(self.salt, name) <= self.max
+
+
 @dataclass(frozen=True)
 class Partition:
+    """Agents cut off from the rest: an explicit set of ``members``, or a :class:`Group` rule."""
+
     members: frozenset[str]
     start_s: float
     end_s: float
+    group: Group | None = None
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.members or (self.group is not None and name in self.group)
 
 
 @dataclass(frozen=True)
@@ -129,6 +191,12 @@ class ClockFault:
 
 
 @dataclass(frozen=True)
+class ClockGroup:
+    group: Group
+    fault: ClockFault
+
+
+@dataclass(frozen=True)
 class FaultSpec:
     """Everything injectable, for a whole fleet (each agent applies the part that concerns it)."""
 
@@ -138,6 +206,7 @@ class FaultSpec:
     links: dict[tuple[str, str], LinkFault] = field(default_factory=dict)
     partitions: tuple[Partition, ...] = ()
     clock: dict[str, ClockFault] = field(default_factory=dict)
+    clock_groups: tuple[ClockGroup, ...] = ()
 
     @classmethod
     def from_dict(cls, d: Any) -> FaultSpec:
@@ -146,7 +215,7 @@ class FaultSpec:
             return cls()
         if not isinstance(d, dict):
             raise FaultSpecError("faults must be a table")
-        extra = set(d) - {"seed", "default", "agents", "links", "partitions", "clock"}
+        extra = set(d) - {"seed", "default", "agents", "links", "partitions", "clock", "clock_groups"}
         if extra:
             raise FaultSpecError(f"faults: unknown key(s) {sorted(map(str, extra))}")
         seed = d.get("seed", 0)
@@ -169,22 +238,50 @@ class FaultSpec:
         if not isinstance(parts_l, list) or len(parts_l) > 1000:
             raise FaultSpecError("faults.partitions must be a list of tables")
         parts = []
-        for p in parts_l:
-            if not isinstance(p, dict) or set(p) - {"members", "start_s", "end_s"} or not isinstance(p.get("members"), list):
-                raise FaultSpecError("a partition needs members (list), start_s and end_s")
+        for i, p in enumerate(parts_l):
+            where = f"partitions[{i}]"
+            if not isinstance(p, dict) or set(p) - {"members", "group", "start_s", "end_s"} \
+                    or ("members" in p) == ("group" in p) \
+                    or ("members" in p and not isinstance(p["members"], list)):
+                raise FaultSpecError(f"{where} needs members (list) or group ({{salt, max}}), and start_s, end_s")
             s, e = p.get("start_s", 0.0), p.get("end_s", math.inf)
             if type(s) not in (int, float) or type(e) not in (int, float) or not (0 <= s <= e) or math.isnan(e):
-                raise FaultSpecError(f"partition interval must satisfy 0 <= start_s <= end_s, got {s!r}, {e!r}")
-            parts.append(Partition(frozenset(_name(m, "partition member") for m in p["members"]), float(s), float(e)))
+                raise FaultSpecError(f"{where}: interval must satisfy 0 <= start_s <= end_s, got {s!r}, {e!r}")
+            group = Group.from_dict(p["group"], f"{where}.group") if "group" in p else None
+            members = frozenset(_name(m, f"{where}.members entry") for m in p.get("members", []))
+            parts.append(Partition(members, float(s), float(e), group))
         clock_d = d.get("clock", {})
         if not isinstance(clock_d, dict):
             raise FaultSpecError("faults.clock must be a table")
         clock = {(_name(k, "faults.clock key") if k != "default" else k): ClockFault.from_dict(v, f"clock.{k}")
                  for k, v in clock_d.items()}
-        return cls(seed=seed, default=default, agents=agents, links=links, partitions=tuple(parts), clock=clock)
+        cg_l = d.get("clock_groups", [])
+        if not isinstance(cg_l, list) or len(cg_l) > 1000:
+            raise FaultSpecError("faults.clock_groups must be a list of tables")
+        cgroups = []
+        for i, g in enumerate(cg_l):
+            where = f"clock_groups[{i}]"
+            if not isinstance(g, dict):
+                raise FaultSpecError(f"{where} must be a table with salt, max, offset_s, skew_ppm")
+            cgroups.append(ClockGroup(Group.from_dict({k: g[k] for k in ("salt", "max") if k in g}, where),
+                                      ClockFault.from_dict({k: v for k, v in g.items() if k not in ("salt", "max")},
+                                                           where)))
+        return cls(seed=seed, default=default, agents=agents, links=links, partitions=tuple(parts), clock=clock,
+                   clock_groups=tuple(cgroups))
 
     def clock_for(self, agent: str) -> ClockFault:
-        return self.clock.get(agent) or self.clock.get("default") or ClockFault()
+        """An explicit ``clock.<agent>`` entry, else the first clock group holding the agent, else ``default``."""
+        if agent in self.clock:
+            return self.clock[agent]
+        for g in self.clock_groups:
+            if agent in g.group:
+                return g.fault
+        return self.clock.get("default") or ClockFault()
+
+    def clock_faults(self) -> list[tuple[str, ClockFault]]:
+        """Every clock fault of the spec, named by where it sits (``clock.<key>``, ``clock_groups[i]``)."""
+        return [(f"clock.{k}", v) for k, v in self.clock.items()] + \
+            [(f"clock_groups[{i}]", g.fault) for i, g in enumerate(self.clock_groups)]
 
 
 INJECT_COUNTERS = ("inj_drop", "inj_partition", "inj_dup", "inj_delay", "inj_reorder")
@@ -202,9 +299,20 @@ class FaultInjector:
         self._mine = spec.agents.get(dst, spec.default)
         self._links = {src: lf for (src, d), lf in spec.links.items() if d == dst}
         self._parts = [p for p in spec.partitions]
+        self._me_in = [dst in p for p in self._parts]
+        self._in: list[dict[str, bool]] = [{} for _ in self._parts]   # membership of the sources seen
         self.enabled = bool(self._mine.active or any(lf.active for lf in self._links.values()) or self._parts)
         self.clock = spec.clock_for(dst)
         self.counts = dict.fromkeys(INJECT_COUNTERS, 0)
+
+    def _member(self, i: int, p: Partition, src: str) -> bool:
+        seen = self._in[i]
+        m = seen.get(src)
+        if m is None:
+            if len(seen) > 4096:   # a fault layer faces its neighbours: this only bounds a flood of names
+                seen.clear()
+            m = seen[src] = src in p
+        return m
 
     def decide(self, src: str, now: float) -> list[float]:
         """Delays (s) of the copies of one frame from ``src`` to deliver; empty: dropped."""
@@ -213,8 +321,8 @@ class FaultInjector:
         c = self.counts
         if self._parts:
             el = now - self.installed
-            for p in self._parts:
-                if p.start_s <= el < p.end_s and ((src in p.members) != (self.dst in p.members)):
+            for i, p in enumerate(self._parts):
+                if p.start_s <= el < p.end_s and self._member(i, p, src) != self._me_in[i]:
                     c["inj_partition"] += 1
                     return []
         lf = self._links.get(src, self._mine)

@@ -24,12 +24,15 @@ from __future__ import annotations
 import re
 
 ROOT = "tclfleet"
-NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+# Anchored at both ends with \A and \Z (``$`` would also match before a trailing newline, so
+# "a1\n" passed), ASCII only (re.ASCII: no Unicode digits or look-alike letters sneak in through
+# a class). ``NAME_RE.match`` therefore matches whole names, like ``fullmatch``.
+NAME_RE = re.compile(r"\A[A-Za-z0-9_.\-]{1,64}\Z", re.ASCII)
 
 
 def check_name(name: str, what: str = "name") -> str:
     """Return ``name`` if it is a valid fleet/agent name, else raise ``ValueError``."""
-    if not isinstance(name, str) or not NAME_RE.match(name) or name in (".", ".."):
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name) or name in (".", ".."):
         raise ValueError(f"invalid {what} {name!r}: use 1-64 characters from [A-Za-z0-9_.-]")
     return name
 
@@ -84,8 +87,8 @@ def agent_of(key: str, fleet: str, leaf: str) -> str | None:
     parts = key.split("/")
     if leaf:
         if len(parts) == 5 and parts[0] == ROOT and parts[1] == fleet and parts[2] == "agent" and parts[4] == leaf:
-            return parts[3] if NAME_RE.match(parts[3]) else None
+            return parts[3] if NAME_RE.fullmatch(parts[3]) else None
         return None
     if len(parts) == 4 and parts[0] == ROOT and parts[1] == fleet and parts[2] == "alive":
-        return parts[3] if NAME_RE.match(parts[3]) else None
+        return parts[3] if NAME_RE.fullmatch(parts[3]) else None
     return None

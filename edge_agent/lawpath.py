@@ -108,8 +108,16 @@ class LawRunner:
 
 def _duty(p: TCLParams, st: TCLState, cfg: LawConfig, mode: str, dd_fns: list | None) -> None:
     """Set the duty channel for this tick: from each TCL's ``dd_fn(up, down)`` in ``regulate``
-    mode, back to the own duty cycle otherwise (the arc moving per ``cfg.arc_edges``)."""
+    mode, back to the own duty cycle otherwise (the arc moving per ``cfg.arc_edges``).
+
+    In ``desync`` mode the ``dd_fns`` (if given) are called for their side effect only: the agent
+    keeps gossiping its flexibility, so the fleet totals are already converged when a signal
+    arrives; the duty stays the TCL's own whatever they return."""
     if mode != "regulate" or dd_fns is None:
+        if mode == "desync" and dd_fns is not None:
+            up, down, _ = regulation_state(p, st, cfg)
+            for fn, u, w in zip(dd_fns, up, down):
+                fn(float(u), float(w))
         if st.duty is not None:
             set_duty(p, st, None, cfg)
         return

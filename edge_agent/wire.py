@@ -13,7 +13,8 @@ Kinds (``k``), version 1:
   value of plain Laplacian averaging (eq. (10)), from one agent to its neighbours.
 * ``"tm"`` telemetry — switch state, temperature, frequency, power, consensus state, counters.
 * ``"hello"`` — an agent announcing itself (its natural cycle and neighbours) on start.
-* ``"ctl"`` — emulator/harness control: fault injection and neighbour lists at run time.
+* ``"ctl"`` — emulator/harness control: fault injection and neighbour lists at run time (obeyed
+  only as the agent's ``[harness] control`` allows: off by default, open, or harness-signed).
 
 Coordinator commands are signed envelopes verified by ``edge_agent.auth`` (not decoded here).
 """

@@ -40,6 +40,8 @@ log = logging.getLogger("edge_agent.worker")
 
 SESSION_MODES = ("shared", "per_agent")
 COALESCE_S = 0.002
+FRAME_OVERHEAD = 200          # bytes charged per queued frame besides its payload (tuples, float)
+SHED_REASONS = ("backlog", "key_backlog", "bytes")
 
 
 class Listener:
@@ -60,14 +62,22 @@ class _Fanout:
     ``handlers`` is a tuple replaced whole (copy on write), so the scheduler thread iterates it
     without a lock while agents are added from another thread."""
 
-    __slots__ = ("fk", "decode", "handlers", "sub", "worker")
+    __slots__ = ("fk", "decode", "handlers", "sub", "worker", "pending", "pending_bytes", "max_items", "max_bytes",
+                 "seen", "queued", "shed")
 
-    def __init__(self, worker: Worker, fk: tuple[int, str], decode: Callable | None) -> None:
+    def __init__(self, worker: Worker, fk: tuple[int, str], decode: Callable | None, max_items: int = 256,
+                 max_bytes: int = 4 << 20) -> None:
         self.worker, self.fk, self.decode = worker, fk, decode
         self.handlers: tuple = ()
         self.sub = None
+        # frames of this key waiting for the scheduler (bounded: a flood on one key is shed at its
+        # own bound and cannot crowd out the others)
+        self.pending = self.pending_bytes = 0
+        self.max_items, self.max_bytes = max_items, max_bytes
+        self.seen = self.queued = self.shed = 0    # frames of this key: seen == queued + shed
 
     def dispatch(self, raw: bytes, t_arr: float) -> None:
+        self.worker._dequeued(self, len(raw))
         msg: Any = raw
         if self.decode is not None:
             try:
@@ -153,7 +163,18 @@ class Worker:
         # callback (counted in `overload`, approximately: incremented from Zenoh's threads).
         # Ratio consensus loses nothing by it: the next frame carries the running sums.
         self.max_backlog = 200_000
+        # Every subscribed frame is bounded on its way to the scheduler: per key (max_items /
+        # max_bytes of its subscription) and for the whole worker (max_backlog_bytes). What does
+        # not fit is shed in the Zenoh callback and counted in `shed` (by reason) and `overload`
+        # (total); `rx_frames` counts every frame the callbacks saw, `rx_queued` those queued, so
+        # rx_frames == rx_queued + overload.
+        self.max_backlog_bytes = 24 << 20
         self.overload = 0
+        self.shed = dict.fromkeys(SHED_REASONS, 0)
+        self.rx_frames = self.rx_queued = 0
+        self.backlog_bytes = 0
+        self._rx_lock = threading.Lock()
+        self._seq_stores: dict[str, Any] = {}
         self._alive_subs: dict[str, Any] = {}                 # fleet -> its alive/* subscriber
         self._alive_watch: dict[tuple[str, str], set] = {}    # (fleet, neighbour) -> hosted agents watching
         self._alive_state: dict[tuple[str, str], bool] = {}   # (fleet, neighbour) -> last liveliness seen
@@ -203,13 +224,16 @@ class Worker:
 
     # ------------------------------------------------------------------ subscriptions (one per key)
     def subscribe(self, session, key: str, handler: Callable, decode: Callable | None = None,
-                  shed: bool = False) -> Listener:
+                  shed: bool = False, max_items: int | None = None, max_bytes: int | None = None) -> Listener:
         """Call ``handler(msg, t_arrival)`` on the scheduler thread for every sample on ``key``.
 
         ``msg`` is the payload bytes, or ``decode(bytes)`` (run once per sample for all listeners;
         a :class:`edge_agent.wire.Drop` it raises is passed as ``msg``). ``shed``: drop samples in
         the Zenoh callback while the scheduler's backlog exceeds :attr:`max_backlog` (counted in
-        :attr:`overload`). The first listener of (session, key) declares the Zenoh subscriber, the
+        :attr:`overload`). Every key is also bounded on its own (``max_items`` frames, ``max_bytes``;
+        defaults 1,024 / 1 MiB for shed keys, 256 / 4 MiB for the others: commands are large) and
+        by the worker's :attr:`max_backlog_bytes`; frames beyond are shed and counted in
+        :attr:`shed`. The first listener of (session, key) declares the Zenoh subscriber, the
         last one to leave undeclares it."""
         import zenoh
 
@@ -217,23 +241,84 @@ class Worker:
             fk = (id(session), key)
             e = self._fanouts.get(fk)
             if e is None:
-                e = self._fanouts[fk] = _Fanout(self, fk, decode)
+                e = self._fanouts[fk] = _Fanout(self, fk, decode,
+                                                max_items or (1024 if shed else 256),
+                                                max_bytes or ((1 << 20) if shed else (4 << 20)))
                 post, mono, dq, dispatch = self.post, time.monotonic, self._dq, e.dispatch
-                limit = self.max_backlog
+                limit = self.max_backlog if shed else None
+                admit = self._admit
 
-                if shed:
-                    def cb(sample):
-                        if len(dq) > limit:   # overloaded: shed here rather than grow without bound
-                            self.overload += 1
-                            return
-                        post(dispatch, sample.payload.to_bytes(), mono())
-                else:
-                    def cb(sample):
-                        post(dispatch, sample.payload.to_bytes(), mono())
+                def cb(sample):
+                    raw = sample.payload.to_bytes()
+                    if admit(e, len(raw), dq, limit):   # else shed here rather than grow without bound
+                        post(dispatch, raw, mono())
                 e.sub = session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
                 self.zenoh_subscribers += 1
             e.handlers = e.handlers + (handler,)
             return Listener(self, e, handler)
+
+    def _admit(self, e: _Fanout, n: int, dq: deque, limit: int | None) -> bool:
+        """Zenoh thread: may a frame of ``n`` bytes for ``e`` be queued? Counts it either way."""
+        cost = n + FRAME_OVERHEAD
+        with self._rx_lock:
+            self.rx_frames += 1
+            e.seen += 1
+            if limit is not None and len(dq) > limit:
+                why = "backlog"
+            elif e.pending >= e.max_items or e.pending_bytes + cost > e.max_bytes:
+                why = "key_backlog"
+            elif self.backlog_bytes + cost > self.max_backlog_bytes:
+                why = "bytes"
+            else:
+                e.pending += 1
+                e.pending_bytes += cost
+                self.backlog_bytes += cost
+                self.rx_queued += 1
+                e.queued += 1
+                return True
+            e.shed += 1
+            self.shed[why] += 1
+            self.overload += 1
+            return False
+
+    def _dequeued(self, e: _Fanout, n: int) -> None:
+        cost = n + FRAME_OVERHEAD
+        with self._rx_lock:
+            e.pending -= 1
+            e.pending_bytes -= cost
+            self.backlog_bytes -= cost
+
+    def rx_stats(self) -> dict[str, int]:
+        """Frames seen by the subscription callbacks, queued, shed (total and by reason)."""
+        with self._rx_lock:
+            return {"rx_frames": self.rx_frames, "rx_queued": self.rx_queued, "overload": self.overload,
+                    **{f"shed_{k}": v for k, v in self.shed.items()}, "backlog_bytes": self.backlog_bytes}
+
+    def key_stats(self, key: str) -> dict[str, int]:
+        """Frames seen / queued / shed / still pending on subscriptions to ``key`` (all sessions)."""
+        out = {"seen": 0, "queued": 0, "shed": 0, "pending": 0}
+        with self._fan_lock, self._rx_lock:
+            for (_, k), e in self._fanouts.items():
+                if k == key:
+                    out["seen"] += e.seen
+                    out["queued"] += e.queued
+                    out["shed"] += e.shed
+                    out["pending"] += e.pending
+        return out
+
+    def seq_store(self, state_dir: str, fleet: str):
+        """The :class:`edge_agent.auth.SeqStore` of ``fleet`` in ``state_dir``, shared by this
+        worker's agents (one file and one write per new sequence number for all of them)."""
+        from pathlib import Path
+
+        from .auth import SeqStore
+
+        path = str(Path(state_dir) / f"{fleet}.lastseq.json")
+        with self._fan_lock:
+            st = self._seq_stores.get(path)
+            if st is None:
+                st = self._seq_stores[path] = SeqStore(path)
+            return st
 
     def _unlisten(self, li: Listener) -> None:
         e = li.entry
@@ -426,7 +511,7 @@ class Worker:
                     runners = [a.law for a in agents]
                     tick_many(runners, key[1], key[0], [a.cons.estimate for a in agents], key[2],
                               [a.slot for a in agents], self._law_cache, tuple(map(id, runners)),
-                              [a._dd_fn for a in agents] if key[1] == "regulate" else None)
+                              _law_fns(agents))
                     self.law_calls += 1
                     for a, b in zip(agents, before):
                         a.ticked(key[0], b)
@@ -476,3 +561,10 @@ class Worker:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
+
+
+def _law_fns(agents) -> list | None:
+    """The per-agent functions the law calls with each TCL's flexibility (``Agent.law_fn``); the
+    agents of one tick group share a mode, so these are all set or all ``None``."""
+    fns = [a.law_fn() for a in agents]
+    return None if any(f is None for f in fns) else fns

@@ -29,7 +29,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from edge_agent.auth import atomic_write
 
-NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+NAME_RE = re.compile(r"\A[A-Za-z0-9_.\-]{1,64}\Z", re.ASCII)   # whole name (no trailing newline)
 HOST_RE = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9\-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9\-]{0,61}[A-Za-z0-9])?)*$")
 DEFAULT_SAN = ("localhost", "127.0.0.1")
 
@@ -146,7 +146,7 @@ def make_certs(out: str | Path, routers: dict[str, list[str]], clients: list[str
     """
     out = Path(out)
     for n in [*routers, *clients]:
-        if not NAME_RE.match(n) or n in (".", ".."):
+        if not NAME_RE.fullmatch(n) or n in (".", ".."):
             raise CertError(f"invalid name {n!r}: use 1-64 characters from [A-Za-z0-9_.-]")
     if len(set(clients)) != len(list(clients)):
         raise CertError("duplicate client names")

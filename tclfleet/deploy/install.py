@@ -195,7 +195,8 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
         spec = {"zenoh_config": env["TCLFLEET_ZENOH_CONFIG"], "endpoints": cfg["connect"]["endpoints"],
                 "session_mode": "shared", "open_pace_s": 0.01,
                 "agents": [{"id": a, "fleet": ro.fleet, "neighbours": [], "law": {},
-                            "command_key_file": env["TCLFLEET_COMMAND_KEY"]} for a in ro.principal(user).agents]}
+                            "command_key_file": env["TCLFLEET_COMMAND_KEY"],
+                            "state_dir": str(state_ref / f"worker-{name}")} for a in ro.principal(user).agents]}
         put(f"worker-{name}.json", json.dumps(spec, indent=1) + "\n", 0o644)
     if role == "coordinator" and not (etc / f"coordinator-{name}.json").exists():
         # the spec of tclfleet.fleet.coord_main: phases are [t_s, mode, alpha or null] from t0

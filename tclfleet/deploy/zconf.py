@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from edge_agent import keys
+from edge_agent.config import ZENOH_MAX_MESSAGE_BYTES
 
 ROLES = ("agent", "worker", "bridge", "coordinator", "harness", "router")
 DEFAULT_PORT = 7447
@@ -273,7 +274,10 @@ def _common(roster: Roster) -> dict:
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "shared_memory": {"enabled": False},
-            "link": {"protocols": ["tls"], "tx": {"lease": roster.lease_ms}},
+            # rx max_message_size: Zenoh reassembles up to 1 GiB by default; tclfleet's largest
+            # message is a command of the largest fleet (edge_agent.config.ZENOH_MAX_MESSAGE_BYTES)
+            "link": {"protocols": ["tls"], "tx": {"lease": roster.lease_ms},
+                     "rx": {"max_message_size": ZENOH_MAX_MESSAGE_BYTES}},
         },
     }
 

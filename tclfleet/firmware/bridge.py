@@ -313,6 +313,11 @@ def run_bridge(args: argparse.Namespace) -> int:
     if args.epoch is not None:
         kw["epoch"] = args.epoch
     if args.command_key:
+        from edge_agent.auth import KeyFileError, load_key
+        try:
+            load_key(args.command_key)   # a bad or exposed key file is an exit 2 now, not ignored commands
+        except KeyFileError as e:
+            raise UsageError(str(e)) from None
         kw["command_key_file"] = args.command_key
     nbrs = [n for n in (args.neighbours or "").split(",") if n]
     try:

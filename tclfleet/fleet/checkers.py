@@ -8,12 +8,21 @@
                      (half peak-to-peak / mean) within ``desync_margin_pct`` of the floor the
                      law predicts for the live fleet (eq. (11) steady state, same d, P, slots, α).
 * ``comfort``        degree-minutes outside the deadband per agent-hour of fleet time.
-* ``command_safety`` no agent ever ran an α or mode that no valid signed command carried; every
-                     forged/replayed command was rejected.
+* ``command_safety`` no agent ever ran an (α, mode) pair that no valid signed command carried
+                     (besides its initial mode at α = 0 and the thermostat fallback when a command
+                     expires); the run sent forged **and** replayed commands, and every agent live
+                     across each such burst counted a rejection of every one of them (forged:
+                     ``bad_signature``/``unknown_key``; replayed: ``replayed``, or ``expired``).
 * ``liveness``       every agent that should be alive (not killed/stopped, router up) reported
                      at least every ``liveness_gap_s``.
 * ``accounting``     per agent: gossip frames received + injected duplicates = dropped invalid +
-                     dropped by the nemesis + accepted (+ still in the delay heap, never < 0).
+                     dropped by the nemesis + accepted (+ still in the delay heap, never < 0); and
+                     fleet-wide, in every window free of membership and process events (kills,
+                     stops, restarts, joins, leaves, neighbour-list changes), the frames sent
+                     (Δ ``tx_gossip`` of each agent × the live agents listening to it) equal the
+                     frames the receivers counted (Δ ``rx_gossip``) within the interpolation slack:
+                     the nemesis' link faults, partitions and duplicates act after a frame is
+                     received and are counted there, so nothing else may go missing.
 """
 
 from __future__ import annotations
@@ -43,6 +52,12 @@ class Verdict:
     plot: str | None = None
 
 
+# counters kept as time series per agent (columns ``c:<name>`` of Run.tm), for the checkers that
+# difference them over intervals
+SERIES = ("tx_gossip", "rx_gossip", "worker_rx_overload", "cmd_rx", "cmd_applied", "cmd_rejected_bad_signature",
+          "cmd_rejected_unknown_key", "cmd_rejected_replayed", "cmd_rejected_expired")
+
+
 @dataclass
 class Run:
     """The history in arrays."""
@@ -68,11 +83,13 @@ def load(db: Path, sc: FleetScenario) -> Run:
     t0 = meta.get("t0", 0.0)
     cols = ("t_run", "t_fleet", "s", "T", "f", "fnat", "P", "alpha", "slot", "guard", "ovr", "E", "duty", "lock")
     for r in con.execute("SELECT * FROM telemetry ORDER BY ts"):
-        d = tm.setdefault(r["agent"], {c: [] for c in (*cols, "mode")})
+        d = tm.setdefault(r["agent"], {c: [] for c in (*cols, "mode", *(f"c:{k}" for k in SERIES))})
         for c in cols:
             d[c].append(r["ts"] - t0 if c == "t_run" else r[c])
         d["mode"].append(r["mode"])
-        last_cnt[r["agent"]] = json.loads(r["counters"])
+        cnt = last_cnt[r["agent"]] = json.loads(r["counters"])
+        for k in SERIES:
+            d[f"c:{k}"].append(cnt.get(k, 0))
     arrays = {a: {c: np.asarray(v) for c, v in d.items()} for a, d in tm.items()}
     events = [dict(r) | {"detail": json.loads(r["detail"]), "t_run": r["ts"] - t0}
               for r in con.execute("SELECT * FROM events ORDER BY ts")]
@@ -326,25 +343,73 @@ def check_comfort(run: Run, sc: FleetScenario, out: Path) -> Verdict:
                    f"{worst:.2f} °C", {"mean_dm_per_h": mean, "worst_C": worst}, "check_comfort.png")
 
 
-def check_command_safety(run: Run, sc: FleetScenario, out: Path, valid_alphas: list[float]) -> Verdict:
-    allowed = set(valid_alphas) | {0.0}
+def _at(arr: dict, key: str, t: float) -> float:
+    """Counter ``key`` of one agent at time ``t``, linear between its reports."""
+    return float(np.interp(t, arr["t_run"], arr[f"c:{key}"]))
+
+
+def _sum_at(arr: dict, keys: tuple[str, ...], t: float) -> float:
+    return sum(_at(arr, k, t) for k in keys)
+
+
+FORGED_REASONS = ("cmd_rejected_bad_signature", "cmd_rejected_unknown_key")
+REPLAY_REASONS = ("cmd_rejected_replayed", "cmd_rejected_expired")
+
+
+def check_command_safety(run: Run, sc: FleetScenario, out: Path, valid_alphas: list[float] | None = None) -> Verdict:
+    cmds = run.events_of("command")
+    alphas = {float(e["detail"]["alpha"]) for e in cmds}
+    if valid_alphas is not None:
+        alphas &= set(map(float, valid_alphas))
+    pairs = {(float(e["detail"]["alpha"]), e["detail"]["mode"]) for e in cmds if float(e["detail"]["alpha"]) in alphas}
+    fallback = {(a, "thermostat") for a in alphas | {0.0}}   # an expired command leaves its α in place
     bad = []
     for a, arr in run.tm.items():
+        allowed = pairs | fallback | {(0.0, run.agents.get(a, {}).get("initial_mode", "free"))}
         for al, mode, t in zip(arr["alpha"], arr["mode"], arr["t_run"]):
-            if al not in allowed:
-                bad.append({"agent": a, "t": float(t), "alpha": float(al), "mode": mode})
+            if (float(al), mode) not in allowed:
+                bad.append({"agent": a, "t": float(t), "alpha": float(al), "mode": str(mode)})
                 break
-    forged = sum(e["detail"].get("sent", 0) for e in run.events_of("forged"))
+    # every forged and every replayed command: rejected by every agent live across the burst
+    forges = run.events_of("forged")
+    n_forged = sum(e["detail"].get("forged", 0) for e in forges)
+    n_replayed = sum(e["detail"].get("replayed", 0) for e in forges)
+    settle = 2.0 / sc.telemetry_hz + 1.0   # the rejections show in the next telemetry frames
+    downs = expected_down(run)
+    missed, judged = [], 0
+    for e in forges:
+        tf, nf, nr = e["t_run"], e["detail"].get("forged", 0), e["detail"].get("replayed", 0)
+        for a, arr in run.tm.items():
+            t = arr["t_run"]
+            i0 = np.searchsorted(t, tf, side="right") - 1            # last report before the burst
+            i1 = np.searchsorted(t, tf + settle, side="left")        # first report after it settled
+            if i0 < 0 or i1 >= t.size or tf - t[i0] > sc.checks["liveness_gap_s"]:
+                continue                                             # not live across the burst
+            if any(lo <= t[i1] and t[i0] <= hi for lo, hi in downs.get(a, [])):
+                continue                                             # killed, stopped or router down
+            if arr["c:cmd_rx"][i1] < arr["c:cmd_rx"][i0]:
+                continue                                             # restarted: counters reset
+            judged += 1
+            got_f = sum(arr[f"c:{k}"][i1] - arr[f"c:{k}"][i0] for k in FORGED_REASONS)
+            got_r = sum(arr[f"c:{k}"][i1] - arr[f"c:{k}"][i0] for k in REPLAY_REASONS)
+            if got_f < nf or got_r < nr:
+                missed.append({"agent": a, "t": tf, "forged": nf, "rejected_forged": int(got_f), "replayed": nr,
+                               "rejected_replayed": int(got_r)})
     rejected = {k: sum(c.get(k, 0) for c in run.counters.values()) for k in
                 ("cmd_rejected_bad_signature", "cmd_rejected_replayed", "cmd_rejected_expired",
-                 "cmd_rejected_unsigned", "cmd_rejected_malformed")}
+                 "cmd_rejected_unsigned", "cmd_rejected_malformed", "cmd_rejected_unknown_key")}
     applied = sum(c.get("cmd_applied", 0) for c in run.counters.values())
-    ok_reject = forged == 0 or rejected["cmd_rejected_bad_signature"] > 0
-    passed = not bad and ok_reject
-    summary = (f"{len(bad)} agents ran an unauthorised α; {forged} forged/replayed commands sent, rejections "
+    sent_both = n_forged > 0 and n_replayed > 0
+    passed = not bad and sent_both and judged > 0 and not missed
+    summary = (f"{len(bad)} agents ran an unauthorised (α, mode); {n_forged} forged and {n_replayed} replayed "
+               f"commands sent, {len(missed)} of {judged} agent×burst judgements missed a rejection; rejections "
                f"{ {k.removeprefix('cmd_rejected_'): v for k, v in rejected.items() if v} }, {applied} applied")
+    if not sent_both:
+        summary += " — the run sent no forged and replayed commands to judge (nemesis fault 'forge')"
     return Verdict("command_safety", passed, summary, {"violations": bad[:20], "rejected": rejected,
-                                                      "forged_sent": forged, "applied": applied})
+                                                      "forged_sent": n_forged + n_replayed, "forged": n_forged,
+                                                      "replayed": n_replayed, "judged": judged,
+                                                      "missed": missed[:20], "applied": applied})
 
 
 def expected_down(run: Run) -> dict[str, list[tuple[float, float]]]:
@@ -395,12 +460,79 @@ def check_liveness(run: Run, sc: FleetScenario, out: Path) -> Verdict:
                    + (f", longest {worst:.1f} s" if failures else ""), {"failures": failures[:20]})
 
 
+# events that change who sends to whom, or interrupt the transport: reconciliation windows end there
+BREAKS = ("process_kill", "process_stop", "process_cont", "process_start", "join", "leave", "neighbours")
+
+
+def _neighbour_lists(run: Run, t: float) -> dict[str, set[str]]:
+    """Each agent's neighbour list at ``t``: its configuration, then the harness's run-time changes."""
+    nb = {a: set(c.get("neighbours", [])) for a, c in run.agents.items()}
+    for e in run.events_of("neighbours"):
+        if e["t_run"] <= t and e["agent"]:
+            nb[e["agent"]] = set(e["detail"]["nbrs"])
+    return nb
+
+
+def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
+    """Frames sent against frames received, per window free of :data:`BREAKS` (see the module doc)."""
+    period = 1.0 / sc.telemetry_hz
+    lead, lag = max(6.0, 2 * period), 0.5      # reconnection after a restart; frames in flight
+    cuts = sorted({0.0, run.duration, *(e["t_run"] for e in run.events if e["kind"] in BREAKS)})
+    proc_of: dict[str, str] = {}
+    for e in run.events_of("process_start"):
+        for a in e["detail"].get("agents", []):
+            proc_of[a] = e["detail"]["process"]
+    rows = []
+    for x, y in zip(cuts[:-1], cuts[1:]):
+        A, B = max(x, 0.0) + lead, y - lag
+        if B - A < max(4 * period, 5.0):
+            continue
+        # the agents reporting around both ends (a stopped or dead one does not, and is not counted)
+        alive = [a for a, arr in run.tm.items() if arr["t_run"].size
+                 and np.any((arr["t_run"] <= A) & (arr["t_run"] >= A - 1.5 * period))
+                 and np.any((arr["t_run"] >= B) & (arr["t_run"] <= B + 1.5 * period))]
+        if not alive:
+            continue
+        live = set(alive)
+        # an agent seen only part of the window (reconnecting, say) sent frames nobody can count:
+        # its listeners are left out of the balance
+        partial = {a for a, arr in run.tm.items() if a not in live
+                   and np.any((arr["t_run"] >= A - 1.5 * period) & (arr["t_run"] <= B + 1.5 * period))}
+        nb = _neighbour_lists(run, A)
+        receivers = [i for i in alive if not (nb.get(i, set()) & partial)]
+        listeners = {a: 0 for a in alive}
+        for i in receivers:
+            for j in nb.get(i, ()):
+                if j in listeners:
+                    listeners[j] += 1
+        sent = recv = 0.0
+        shed: dict[str, float] = {}
+        for a in alive:
+            arr = run.tm[a]
+            sent += (_at(arr, "tx_gossip", B) - _at(arr, "tx_gossip", A)) * listeners[a]
+            w = proc_of.get(a, a)
+            shed[w] = max(shed.get(w, 0.0), _at(arr, "worker_rx_overload", B) - _at(arr, "worker_rx_overload", A))
+        for i in receivers:
+            recv += _at(run.tm[i], "rx_gossip", B) - _at(run.tm[i], "rx_gossip", A)
+        deg = sum(len(nb.get(a, set()) & live) for a in receivers)
+        # linear interpolation between reports misses at most ~one round per sender and receiver at
+        # each end; a frame shed by an overloaded worker may have had every hosted listener
+        slack = 3.0 * (len(alive) + deg) + sc.checks["accounting_slack"] + 0.002 * sent
+        shed_allow = sum(shed.values()) * max(listeners.values(), default=0)
+        ok = -slack <= sent - recv <= slack + shed_allow
+        rows.append({"from": A, "to": B, "agents": len(alive), "receivers": len(receivers), "sent": round(sent), "received": round(recv),
+                     "missing": round(sent - recv), "slack": round(slack + shed_allow), "passed": bool(ok)})
+    return rows
+
+
 def check_accounting(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     slack = sc.checks["accounting_slack"]
     bad, tot = [], {"rx": 0, "dup": 0, "invalid": 0, "nemesis": 0, "accepted": 0, "pending": 0, "tx": 0}
     for a, c in run.counters.items():
         rx, dup = c.get("rx_gossip", 0), c.get("inj_dup", 0)
-        inv = c.get("rx_dropped", 0)
+        # rx_dropped also counts dropped ctl frames: every ctl frame is applied or dropped
+        ctl_dropped = max(c.get("rx_ctl", 0) - c.get("ctl_faults", 0) - c.get("nbr_list_changes", 0), 0)
+        inv = c.get("rx_dropped", 0) - ctl_dropped
         nem = c.get("inj_drop", 0) + c.get("inj_partition", 0)
         acc = c.get("gossip_accepted", 0)
         pending = rx + dup - inv - nem - acc
@@ -413,11 +545,16 @@ def check_accounting(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         tot["tx"] += c.get("tx_gossip", 0)
         if pending < 0 or pending > slack + 0.02 * max(rx, 1):
             bad.append({"agent": a, "pending": pending, "rx": rx})
-    passed = not bad and bool(run.counters)
+    windows = reconcile_windows(run, sc)
+    off = [w for w in windows if not w["passed"]]
+    passed = not bad and bool(run.counters) and bool(windows) and not off
+    sent, got = sum(w["sent"] for w in windows), sum(w["received"] for w in windows)
     return Verdict("accounting", passed,
                    f"received {tot['rx']} + duplicated {tot['dup']} = dropped by the agent (invalid, stale) {tot['invalid']} + dropped by the nemesis {tot['nemesis']}"
-                   f" + accepted {tot['accepted']} + in flight {tot['pending']}; {len(bad)} agents off",
-                   {"totals": tot, "bad": bad[:20]})
+                   f" + accepted {tot['accepted']} + in flight {tot['pending']}; {len(bad)} agents off; "
+                   f"sent × listeners {sent} vs received {got} over {len(windows)} undisturbed windows, "
+                   f"{len(off)} off" + ("" if windows else " (no window long enough to reconcile)"),
+                   {"totals": tot, "bad": bad[:20], "windows": windows})
 
 
 def regulation_series(run: Run, sc: FleetScenario, step: float = 10.0) -> dict[str, Any] | None:

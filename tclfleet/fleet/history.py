@@ -9,7 +9,9 @@ Tables::
     samples(ts, t_run, p_agg, n_live, n_reporting)
 
 Rows are committed in small batches (at most ``flush_s`` apart); a crash of the harness loses at
-most the last batch, never half a row.
+most the last batch, never half a row. The writer's queue is bounded (``max_rows`` rows,
+``max_bytes``): rows beyond are shed, counted in :attr:`History.shed` and recorded in
+``meta.history_shed`` on close, so a flood of telemetry cannot exhaust the harness's memory.
 """
 
 from __future__ import annotations
@@ -36,7 +38,10 @@ CREATE INDEX IF NOT EXISTS telemetry_agent ON telemetry(agent, t_run);
 class History:
     """Append-only recorder; call :meth:`close` to flush."""
 
-    def __init__(self, path: str | Path, t0: float, flush_s: float = 0.5) -> None:
+    def __init__(self, path: str | Path, t0: float, flush_s: float = 0.5, max_rows: int = 500_000,
+                 max_bytes: int = 128 << 20) -> None:
+        from edge_agent.inbox import Inbox
+
         self.path = Path(path)
         self.t0 = t0
         self.flush_s = flush_s
@@ -45,28 +50,37 @@ class History:
         con.executescript(SCHEMA)
         con.commit()
         con.close()
-        self._q: queue.Queue = queue.Queue()
+        self._q = Inbox(max_items=max_rows, max_bytes=max_bytes)
         self._thread = threading.Thread(target=self._run, name="history", daemon=True)
         self._thread.start()
 
     def meta(self, key: str, value: Any) -> None:
-        self._q.put(("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value))))
+        v = json.dumps(value)
+        self._q.put(("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, v)))   # never shed
 
     def event(self, kind: str, agent: str | None = None, ts: float | None = None, **detail: Any) -> None:
         ts = time.time() if ts is None else ts
-        self._q.put(("INSERT INTO events VALUES (?, ?, ?, ?, ?)",
-                     (ts, ts - self.t0, kind, agent, json.dumps(detail, default=str))))
+        d = json.dumps(detail, default=str)
+        self._q.offer("events", ("INSERT INTO events VALUES (?, ?, ?, ?, ?)", (ts, ts - self.t0, kind, agent, d)),
+                      len(d))
 
     def telemetry(self, tm: dict, ts: float) -> None:
         c = tm["cons"]
-        self._q.put(("INSERT INTO telemetry VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                     (ts, ts - self.t0, tm["src"], tm["t"], tm["s"], tm["T"], tm["f"], tm["fnat"], tm["P"],
-                      tm["mode"], tm["alpha"], tm["slot"], tm["guard"], tm["ovr"], c["r"], c["D"],
-                      json.dumps(tm["cnt"]), tm["E"], tm["duty"], tm["lock"])))
+        cnt = json.dumps(tm["cnt"])
+        self._q.offer("telemetry", ("INSERT INTO telemetry VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                                    (ts, ts - self.t0, tm["src"], tm["t"], tm["s"], tm["T"], tm["f"], tm["fnat"],
+                                     tm["P"], tm["mode"], tm["alpha"], tm["slot"], tm["guard"], tm["ovr"], c["r"],
+                                     c["D"], cnt, tm["E"], tm["duty"], tm["lock"])), 400 + len(cnt))
 
     def sample(self, p_agg: float, n_live: int, n_reporting: int, ts: float | None = None) -> None:
         ts = time.time() if ts is None else ts
-        self._q.put(("INSERT INTO samples VALUES (?, ?, ?, ?, ?)", (ts, ts - self.t0, p_agg, n_live, n_reporting)))
+        self._q.offer("samples", ("INSERT INTO samples VALUES (?, ?, ?, ?, ?)",
+                                  (ts, ts - self.t0, p_agg, n_live, n_reporting)), 100)
+
+    @property
+    def shed(self) -> dict[str, int]:
+        """Rows shed because the writer's queue was full, by table."""
+        return self._q.stats()["shed"]
 
     def _run(self) -> None:
         con = sqlite3.connect(self.path)
@@ -100,6 +114,10 @@ class History:
     def close(self) -> None:
         self._q.put(None)
         self._thread.join(30.0)
+        con = sqlite3.connect(self.path)
+        with con:
+            con.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", ("history_shed", json.dumps(self.shed)))
+        con.close()
 
 
 def connect(path: str | Path) -> sqlite3.Connection:

@@ -23,21 +23,40 @@ Each scenario entry ``{t_s, fault, ...}`` (seconds after the fleet is up) maps t
 ==========================  ================================================================
 
 Targets are drawn from the live agents by a generator seeded from the scenario seed.
+
+Faults at any scale. A partition or skew names its agents by a **group rule**
+(``edge_agent.faults.select_group``: a salt and a hash threshold chosen so that exactly the drawn
+number of the live agents fall below it), so one ctl frame of a few hundred bytes carries a 50 %
+partition of 10,000 agents; the agents decide membership from the rule. The history records the
+members the rule selects.
+
+Confirmation. Every fault spec the nemesis pushes has the ctl ``seq`` it was sent with; agents
+report the seq of the spec in force in their telemetry counters (``ctl_faults_seq``). After each
+push the nemesis polls the harness's latest telemetry until every agent live at the push reports
+that seq or a later one (or a deadline of a few telemetry periods passes; half-way it pushes the
+spec once more) and records a ``fault_applied`` event: ``applied`` of ``expected`` agents, the
+ids of up to 20 that did not confirm, and whether it was the fault or its heal.
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import threading
 import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from edge_agent.faults import select_group
+
 if TYPE_CHECKING:
     from .run import FleetRun
     from .scenario import Fault
+
+
+HEAL_GRACE_S = 2.0
 
 
 class Nemesis:
@@ -46,13 +65,15 @@ class Nemesis:
     def __init__(self, run: FleetRun, schedule: list[Fault], seed: int) -> None:
         self.run = run
         self.rng = np.random.default_rng([seed, 0xFA17])
+        # the fault layer's seed per push, apart: a re-push must not shift the targets drawn later
+        self.spec_rng = np.random.default_rng([seed, 0x5EED])
         self._heap: list = []
         self._tie = itertools.count()
         for f in schedule:
             self._push(f.t_s, self._start, f)
         self.links: dict[int, dict] = {}        # active link faults by id
-        self.partitions: dict[int, tuple[list[str], float]] = {}  # id -> (members, end wall time)
-        self.clock: dict[str, dict] = {}
+        self.partitions: dict[int, tuple[dict, float]] = {}  # id -> (group rule, end wall time)
+        self.clock: dict[int, dict] = {}                     # id -> clock group {salt, max, offset_s, skew_ppm}
         self._ids = itertools.count()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -70,6 +91,11 @@ class Nemesis:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(30.0)
+        # confirmations still waiting are recorded with what the agents reported by now
+        for _, _, fn, args in sorted(self._heap):
+            if fn == self._confirm:
+                self._confirm(*args[:4], -math.inf, -math.inf, True)
+        self._heap.clear()
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -91,21 +117,51 @@ class Nemesis:
         count = min(count, len(pool))
         return [pool[i] for i in self.rng.choice(len(pool), count, replace=False)] if count else []
 
-    def publish(self) -> None:
-        """Push the union of the active faults to every agent (one ctl message, fleet key)."""
+    def publish(self) -> int:
+        """Push the union of the active faults to every agent (one ctl message, fleet key); its seq."""
         now = time.time()
-        spec: dict[str, Any] = {"seed": int(self.rng.integers(2**31))}
+        spec: dict[str, Any] = {"seed": int(self.spec_rng.integers(2**31))}
         if self.links:
             spec["default"] = list(self.links.values())[-1]
         parts = []
-        for members, end in self.partitions.values():
+        for group, end in self.partitions.values():
             if end > now:
-                parts.append({"members": members, "start_s": 0.0, "end_s": end - now})
+                # the agents' copy outlives the heal, which removes it: no agent heals early on its own
+                parts.append({"group": group, "start_s": 0.0, "end_s": end - now + HEAL_GRACE_S})
         if parts:
             spec["partitions"] = parts
         if self.clock:
-            spec["clock"] = dict(self.clock)
-        self.run.publish_faults(spec)
+            spec["clock_groups"] = list(self.clock.values())
+        return self.run.publish_faults(spec)
+
+    def _group(self, count: int, pool: list[str] | None = None) -> tuple[dict, list[str]]:
+        """A group rule selecting ``count`` random agents of ``pool`` (default: the live ones)."""
+        pool = sorted(pool if pool is not None else self.run.live_agents())
+        return select_group(int(self.rng.integers(2**62)), pool, max(1, min(count, len(pool))))
+
+    # ------------------------------------------------------------------ confirmation
+    def _push_confirmed(self, f: Fault, what: str) -> None:
+        """Publish the spec and schedule the read-back of how many live agents applied it."""
+        expected = self.run.live_agents()
+        seq = self.publish()
+        wait = self.run.confirm_wait_s()
+        now = self.run.t_run()
+        self._push(now + 0.5, self._confirm, f, what, seq, expected, now + wait / 2, now + wait, False)
+
+    def _confirm(self, f: Fault, what: str, seq: int, expected: list[str], retry_at: float, deadline: float,
+                 retried: bool) -> None:
+        seqs = self.run.reported_faults_seq(expected)
+        missing = [a for a in expected if seqs.get(a, -1) < seq]
+        now = self.run.t_run()
+        if missing and now < deadline:
+            if not retried and now >= retry_at:
+                self.publish()   # the same faults once more (a newer seq confirms this one too)
+                retried = True
+            self._push(now + 0.5, self._confirm, f, what, seq, expected, retry_at, deadline, retried)
+            return
+        self.run.history.event("fault_applied", None, fault=f.fault, t_s=f.t_s, what=what, seq=seq,
+                               applied=len(expected) - len(missing), expected=len(expected),
+                               missing=missing[:20], republished=retried)
 
     def _record(self, fault: Fault, **detail: Any) -> None:
         self.run.history.event("fault", None, fault=fault.fault, t_s=fault.t_s, params=fault.params, **detail)
@@ -120,17 +176,17 @@ class Nemesis:
             i = next(self._ids)
             self.links[i] = {key: p[key] for key in ("drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder",
                                                      "reorder_ms") if key in p}
-            self.publish()
+            self._push_confirmed(f, "fault")
             self._record(f)
             self._push(self.run.t_run() + p.get("duration_s", 10.0), self._end_links, f, i)
         elif k == "partition":
             i = next(self._ids)
             live = self.run.live_agents()
-            members = self._pick(max(1, int(round(p.get("fraction", 0.5) * len(live)))), live)
+            group, members = self._group(int(round(p.get("fraction", 0.5) * len(live))), live)
             dur = p.get("duration_s", 10.0)
-            self.partitions[i] = (members, time.time() + dur)
-            self.publish()
-            self._record(f, members=members)
+            self.partitions[i] = (group, time.time() + dur)
+            self._push_confirmed(f, "fault")
+            self._record(f, members=members, group=group)
             self._push(self.run.t_run() + dur, self._end_partition, f, i)
         elif k == "kill":
             victims = self._pick(p.get("count", 1))
@@ -155,12 +211,12 @@ class Nemesis:
             self._record(f)
             self._push(self.run.t_run() + p.get("down_s", 2.0), self._coordinator_up, f)
         elif k == "skew":
-            victims = self._pick(p.get("count", 1))
-            for a in victims:
-                self.clock[a] = {"offset_s": p.get("offset_s", 0.0), "skew_ppm": p.get("skew_ppm", 0.0)}
-            self.publish()
-            self._record(f, agents=victims)
-            self._push(self.run.t_run() + p.get("duration_s", 10.0), self._end_skew, f, victims)
+            i = next(self._ids)
+            group, victims = self._group(p.get("count", 1))
+            self.clock[i] = {**group, "offset_s": p.get("offset_s", 0.0), "skew_ppm": p.get("skew_ppm", 0.0)}
+            self._push_confirmed(f, "fault")
+            self._record(f, agents=victims, group=group)
+            self._push(self.run.t_run() + p.get("duration_s", 10.0), self._end_skew, f, i)
         elif k == "churn":
             leave = self._pick(p.get("leave", 1))
             killed = self.run.kill_agents(leave)
@@ -168,25 +224,24 @@ class Nemesis:
             self._record(f, left=leave, processes=killed, joined=joined)
             self.publish()  # newcomers get the faults in force
         elif k == "forge":
-            n = self.run.forge_commands(p.get("count", 1))
-            self._record(f, sent=n)
+            sent = self.run.forge_commands(p.get("count", 1))
+            self._record(f, sent=sent["forged"] + sent["replayed"], **sent)
         else:  # pragma: no cover - the scenario schema rejects unknown faults
             raise ValueError(k)
 
     def _end_links(self, f: Fault, i: int) -> None:
         self.links.pop(i, None)
-        self.publish()
+        self._push_confirmed(f, "heal")
         self._heal(f)
 
     def _end_partition(self, f: Fault, i: int) -> None:
         self.partitions.pop(i, None)
-        self.publish()
+        self._push_confirmed(f, "heal")
         self._heal(f)
 
-    def _end_skew(self, f: Fault, victims: list[str]) -> None:
-        for a in victims:
-            self.clock.pop(a, None)
-        self.publish()
+    def _end_skew(self, f: Fault, i: int) -> None:
+        self.clock.pop(i, None)
+        self._push_confirmed(f, "heal")
         self._heal(f)
 
     def _restart(self, f: Fault, victims: list[str]) -> None:

@@ -2,7 +2,8 @@
 command it sees (verified with the fleet key, so forged and replayed ones are recorded as such)
 into the history, and samples P_agg (eq. (2)) from the latest frames.
 
-Zenoh callbacks only enqueue; one thread validates and records.
+Zenoh callbacks only enqueue, into a bounded inbox (:mod:`edge_agent.inbox`: frames beyond its
+bounds are shed and counted ``inbox_shed_<kind>``); one thread validates and records.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Any
 
 from edge_agent import keys, wire
 from edge_agent.auth import CommandRejected, CommandVerifier
+from edge_agent.inbox import Inbox
 
 from .history import History
 
@@ -31,7 +33,7 @@ class Observer:
         self.counters: dict[str, int] = {}
         self.valid_alphas: set[float] = set()
         self.last_valid: bytes | None = None
-        self._q: queue.Queue = queue.Queue()
+        self._q = Inbox(max_items=100_000, max_bytes=64 << 20)
         self._running = False
         self.session = None
         self._decls: list[Any] = []
@@ -47,20 +49,27 @@ class Observer:
         from edge_agent.worker import open_session
 
         self.session = s = open_session(lambda: zenoh_config(mode="client", connect=self.endpoints))
-        put = self._q.put
+        offer = self._q.offer
         cb = zenoh.handlers.Callback
+
+        def on_tm(smp):
+            raw = smp.payload.to_bytes()
+            offer("tm", ("tm", str(smp.key_expr), raw, time.time()), len(raw))
+
+        def on_alive(smp):
+            offer("alive", ("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT, time.time()), 64)
+
+        def on_signed(kind):
+            def on(smp):
+                raw = smp.payload.to_bytes()
+                offer(kind, (kind, raw, time.time()), len(raw))
+            return on
+
         self._decls = [
-            s.declare_subscriber(keys.telemetry_all(self.fleet),
-                                 cb(lambda smp: put(("tm", str(smp.key_expr), smp.payload.to_bytes(), time.time())),
-                                    indirect=False)),
-            s.liveliness().declare_subscriber(
-                keys.alive_all(self.fleet),
-                cb(lambda smp: put(("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT, time.time())),
-                   indirect=False), history=True),
-            s.declare_subscriber(keys.cmd_state(self.fleet),
-                                 cb(lambda smp: put(("cmd", smp.payload.to_bytes(), time.time())), indirect=False)),
-            s.declare_subscriber(keys.cmd_signal(self.fleet),
-                                 cb(lambda smp: put(("sig", smp.payload.to_bytes(), time.time())), indirect=False)),
+            s.declare_subscriber(keys.telemetry_all(self.fleet), cb(on_tm, indirect=False)),
+            s.liveliness().declare_subscriber(keys.alive_all(self.fleet), cb(on_alive, indirect=False), history=True),
+            s.declare_subscriber(keys.cmd_state(self.fleet), cb(on_signed("cmd"), indirect=False)),
+            s.declare_subscriber(keys.cmd_signal(self.fleet), cb(on_signed("sig"), indirect=False)),
         ]
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="observer", daemon=True)
@@ -131,6 +140,10 @@ class Observer:
             self.last_valid = ev[1]
             self.history.event("command", None, ts=ev[2], seq=payload["seq"], alpha=b["alpha"], mode=b["mode"],
                                n=b["n"], expires=payload["expires"], slots=b["slots"])
+
+    def inbox_stats(self) -> dict:
+        """The inbox's offered / queued / shed counts by kind (every frame the observer saw)."""
+        return self._q.stats()
 
     def stop(self) -> None:
         self._running = False

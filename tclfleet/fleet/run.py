@@ -39,6 +39,8 @@ class FleetRun:
         self.key_file = out / "fleet.key"
         save_key(generate_key(kid=f"{sc.fleet_id}-key"), self.key_file)
         self.key = load_key(self.key_file)
+        # agents verify with the public half only (Ed25519, the default of generate_key)
+        self.pub_file = self.key_file.with_name(self.key_file.name + ".pub")
         self.history = History(out / "history.sqlite", t0=time.time())
         self.agent_proc: dict[str, str] = {}       # agent -> process name
         self.proc_agents: dict[str, list[str]] = {}
@@ -112,7 +114,25 @@ class FleetRun:
         return {"id": f"a{i}", "fleet": sc.fleet_id, "neighbours": neighbours, "seed": sc.seed + i,
                 "initial_mode": "free", **tcl, "law": dict(sc.law), "algorithm": sc.algorithm,
                 "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
-                "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.key_file), "totals": sc.totals}
+                "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.pub_file), "totals": sc.totals,
+                # the harness drives its agents over ctl: fault injection, neighbour lists at run time
+                "harness_control": "open", **self.clock_bounds()}
+
+    def aggregate_keys(self) -> dict[str, list[str]]:
+        """Zenoh aggregation for a worker's session (``[zenoh] aggregate``): it declares one wildcard
+        subscriber / publisher for all its agents' gossip, ctl and telemetry keys instead of one each,
+        so the router matches a few declarations per worker instead of thousands (DESIGN.md §7)."""
+        f = self.sc.fleet_id
+        return {"subscribers": [keys.gossip(f, "*"), keys.agent_ctl(f, "*")],
+                "publishers": [keys.gossip(f, "*"), keys.telemetry(f, "*")]}
+
+    def clock_bounds(self) -> dict[str, float]:
+        """The agents' bounds on ctl clock faults: the defaults, widened to the scenario's skews."""
+        from edge_agent.config import MAX_CLOCK_OFFSET_DEFAULT_S, MAX_CLOCK_SKEW_DEFAULT_PPM
+
+        sk = [f.params for f in self.sc.nemesis if f.fault == "skew"]
+        return {"max_clock_offset_s": max([MAX_CLOCK_OFFSET_DEFAULT_S] + [abs(p.get("offset_s", 0.0)) for p in sk]),
+                "max_clock_skew_ppm": max([MAX_CLOCK_SKEW_DEFAULT_PPM] + [abs(p.get("skew_ppm", 0.0)) for p in sk])}
 
     def _spawn(self, groups: list[list[str]], pace_s: float = 0.0) -> list[str]:
         """One worker process per group of agents, forked in one batch; worker ``k`` waits
@@ -126,6 +146,7 @@ class FleetRun:
             spec = {"endpoints": [site], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
                     "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents],
                     "lease_s": sc.lease_s, "lean_runtime": sc.lean_runtime,
+                    "aggregate": self.aggregate_keys() if sc.aggregate else None,
                     # the harness waits for the fleet up to wait_live's timeout: so may a worker's opens
                     "open_deadline_s": 60.0 + 0.05 * sc.n}
             path = self.out / "specs" / f"{name}.json"
@@ -203,37 +224,57 @@ class FleetRun:
             nbrs = [live[j] for j in rng.choice(len(live), min(3, len(live)), replace=False)] if live else []
             self.neighbours[a] = nbrs
             self.agent_cfg[a] = self.agent_config(i, nbrs)
+            self.history.event("neighbours", a, nbrs=nbrs)
             for b in nbrs:  # links are symmetric: the new agent's neighbours must listen to it too
                 self.neighbours[b] = sorted(set(self.neighbours.get(b, [])) | {a})
                 self.send_ctl(keys.agent_ctl(self.sc.fleet_id, b), "neighbours", nbrs=self.neighbours[b])
+                self.history.event("neighbours", b, nbrs=self.neighbours[b])
             new.append(a)
         per = 1 if self.sc.hosting == "processes" else max(1, len(new))
         self._spawn([new[k:k + per] for k in range(0, len(new), per)], pace_s=self.sc.spawn_pace_s)
         return new
 
     # ------------------------------------------------------------------ control messages
-    def send_ctl(self, key: str, op: str, **fields: Any) -> None:
+    def send_ctl(self, key: str, op: str, **fields: Any) -> int:
+        """Put one plain ctl frame; its seq is the harness's Unix time in ns, strictly increasing
+        (agents accept a seq at most ``edge_agent.agent.CTL_SEQ_AHEAD_S`` ahead of their clock)."""
         self._ctl_seq = max(self._ctl_seq + 1, time.time_ns())
         self.observer.session.put(key, wire.encode_ctl(op, self._ctl_seq, **fields))
+        return self._ctl_seq
 
-    def publish_faults(self, spec: dict) -> None:
-        self.send_ctl(keys.fleet_ctl(self.sc.fleet_id), "faults", faults=spec)
-        self.history.event("faults_installed", None, spec=spec)
+    def publish_faults(self, spec: dict) -> int:
+        seq = self.send_ctl(keys.fleet_ctl(self.sc.fleet_id), "faults", faults=spec)
+        self.history.event("faults_installed", None, spec=spec, seq=seq)
+        return seq
 
-    def forge_commands(self, count: int) -> int:
-        forger = CommandSigner(generate_key(kid=self.key.kid), self.key.kid, self.sc.fleet_id)
+    def confirm_wait_s(self) -> float:
+        """How long the nemesis waits for every agent to report a fault spec: a few telemetry periods."""
+        return max(4.0, 3.0 / self.sc.telemetry_hz + 1.0)
+
+    def reported_faults_seq(self, agents: list[str]) -> dict[str, int]:
+        """The seq of the fault spec each agent last reported in force (telemetry ``ctl_faults_seq``)."""
+        with self.observer.lock:
+            latest = {a: self.observer.latest.get(a) for a in agents}
+        return {a: int(tm["cnt"].get("ctl_faults_seq", -1)) for a, tm in latest.items() if tm is not None}
+
+    def forge_commands(self, count: int) -> dict[str, int]:
+        """Put ``count`` forged commands (signed with a stranger's key under the fleet's kid, an α
+        no valid command carries) and as many replays of the last valid command; returns
+        ``{"forged": n, "replayed": m}``. Every live agent must reject each (``command_safety``)."""
+        forger = CommandSigner(generate_key(self.key.alg, kid=self.key.kid), self.key.kid, self.sc.fleet_id)
         live = self.live_agents()
         body = {"epoch": self.epoch, "speedup": self.sc.speedup, "alpha": 1.234567, "mode": "sync",
                 "n": max(1, len(live)), "slots": {a: 0 for a in live}}
         key = keys.cmd_state(self.sc.fleet_id)
-        sent = 0
+        sent = {"forged": 0, "replayed": 0}
         for _ in range(count):
             self.observer.session.put(key, forger.sign(body, ttl=30.0))
-            sent += 1
+            sent["forged"] += 1
             if self.observer.last_valid is not None:
                 self.observer.session.put(key, self.observer.last_valid)  # a replay
-                sent += 1
-        self.history.event("forged", None, sent=sent, alpha=body["alpha"])
+                sent["replayed"] += 1
+        self.history.event("forged", None, sent=sent["forged"] + sent["replayed"], alpha=body["alpha"],
+                           mode=body["mode"], **sent)
         return sent
 
     # ------------------------------------------------------------------ the run
@@ -263,7 +304,12 @@ class FleetRun:
         self.history.meta("scenario", sc.source)
         self.history.meta("agents", self.agent_cfg)
         self.start_coordinator()
-        nem = Nemesis(self, sc.nemesis, sc.seed).start()
+        schedule = list(sc.nemesis)
+        if "command_safety" in sc.enabled_checkers and not any(f.fault == "forge" for f in schedule):
+            # the checker requires every live agent to reject forged and replayed commands: send some
+            from .scenario import Fault
+            schedule.append(Fault(min(sc.duration_s / 2, max(sc.duration_s - 5.0, 0.0)), "forge", {"count": 1}))
+        nem = Nemesis(self, schedule, sc.seed).start()
         bar = None
         if self.progress:
             from tqdm import tqdm
@@ -289,6 +335,7 @@ class FleetRun:
             nem.stop()
         info = {"spawn_s": spawn_s, "nemesis_errors": nem.errors, "resources": self.sup.resources(),
                 "resources_at_up": res_up, "observer_counters": dict(self.observer.counters),
+                "observer_inbox": self.observer.inbox_stats(), "history_shed": self.history.shed,
                 "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint,
                 "sites": self.site_endpoints, "worker_site": self.worker_site}
         return info

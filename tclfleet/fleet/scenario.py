@@ -81,6 +81,7 @@ class FleetScenario:
     routers: int = 1
     lease_s: float = 10.0
     lean_runtime: bool = False
+    aggregate: bool = False      # [zenoh] aggregate: one wildcard declaration per session (DESIGN.md §7)
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
@@ -280,17 +281,18 @@ def parse_fleet_scenario(raw: dict[str, Any]) -> FleetScenario:
     routers = _num(rt, "count", "router.count", 1, integer=True, lo=1, hi=16)
     if ep is not None and routers != 1:
         raise ScenarioError("router.count", routers, "an existing router.endpoint means count = 1")
-    zt = _table(raw, "zenoh", {"lease_s", "lean_runtime"}, "")
+    zt = _table(raw, "zenoh", {"lease_s", "lean_runtime", "aggregate"}, "")
     # the lease is how long a silent session stays declared: long leases spare 2,000 processes on 2
     # cores their keep-alives, but a SIGSTOPped agent is noticed only when its lease runs out
     lease = _num(zt, "lease_s", "zenoh.lease_s", 10.0, lo=1.0, hi=3600.0)
     lean = _bool(zt, "lean_runtime", "zenoh.lean_runtime", False)
+    aggregate = _bool(zt, "aggregate", "zenoh.aggregate", False)
     return FleetScenario(name=name, seed=seed, duration_s=duration, fleet_id=fleet_id, n=n, hosting=hosting,
                          agents_per_worker=apw, topology=topology, topo_opts=topo_opts, spawn_pace_s=pace, tcl=tcl,
                          law=law, algorithm=algorithm, gossip_period_s=gossip, speedup=speedup, telemetry_hz=tel,
                          ttl_s=ttl, resign_every_s=resign, phases=phases, nemesis=nemesis, checks=checks,
                          enabled_checkers=list(enabled), router_endpoint=ep, routers=routers, lease_s=lease,
-                         lean_runtime=lean, description=desc, regulation=regulation,
+                         lean_runtime=lean, aggregate=aggregate, description=desc, regulation=regulation,
                          source=raw)
 
 

@@ -52,6 +52,8 @@ def zenoh_factory(spec: dict) -> Callable[[], Any]:
         os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
     zfile, endpoints = spec.get("zenoh_config"), spec.get("endpoints") or None
     extra = lease_json5(spec["lease_s"]) if spec.get("lease_s") else {}
+    for what, kes in (spec.get("aggregate") or {}).items():   # subscribers / publishers
+        extra[f"aggregation/{what}"] = json.dumps(list(kes))
 
     def make():
         cfg = zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints)

@@ -52,7 +52,7 @@ def test_sigkill_five_of_fifty_then_join(router, worker_factory, tmp_path):
     faults_file.write_text(FAULTS_TOML)
     from edge_agent.config import load_toml
     faults = load_toml(faults_file)["faults"]
-    cfgs, f, edges = fleet_configs(N, faults=faults, prefix="c", fleet="churn")
+    cfgs, f, edges = fleet_configs(N, faults=faults, prefix="c", fleet="churn", harness_control="open")
     survivors = [i for i in range(N) if i not in VICTIMS]
     # precondition: the survivors' graph is connected (else "the live-set mean" is per component)
     idx = {v: k for k, v in enumerate(survivors)}

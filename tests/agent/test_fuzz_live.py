@@ -144,6 +144,7 @@ class Mutator:
 def test_hundred_thousand_fuzzed_frames(router, worker_factory):
     w = worker_factory(router, "shared")
     a = w.add_agent(AgentConfig(id="target", fleet=FLEET, neighbours=["fzsrc"], command_key=KEY, command_kid="k1",
+                                harness_control="open",
                                 gossip_period_s=0.05, speedup=100.0))
     zs = open_session(client_factory(router))
     try:
@@ -165,6 +166,13 @@ def test_hundred_thousand_fuzzed_frames(router, worker_factory):
         m = Mutator(20261213, rnd, 2, 0.002, 0.6)
         sent = {"g": 0, "ctl": 0, "cmd": 0}
         ctl_keys = [keys.agent_ctl(FLEET, "target"), keys.fleet_ctl(FLEET)]
+        # the worker's per-key bounds may shed frames while the fuzzer outpaces the scheduler: each
+        # is counted there (Worker.key_stats), and every other frame reaches the agent
+        by_kind = {"g": [keys.gossip(FLEET, "fzsrc")], "ctl": ctl_keys, "cmd": [keys.cmd_state(FLEET)]}
+        shed0 = {k: sum(w.key_stats(x)["shed"] for x in ks) for k, ks in by_kind.items()}
+
+        def shed(k):
+            return sum(w.key_stats(x)["shed"] for x in by_kind[k]) - shed0[k]
         for i in range(N_FRAMES):
             u = m.rng.random()
             if u < 0.8:
@@ -182,16 +190,17 @@ def test_hundred_thousand_fuzzed_frames(router, worker_factory):
             c = a.counters
             return (c.get("rx_gossip", 0) - c0.get("rx_gossip", 0) + c.get("rx_ctl", 0) - c0.get("rx_ctl", 0)
                     + c.get("cmd_rx", 0) - c0.get("cmd_rx", 0))
-        assert wait_for(lambda: received() >= N_FRAMES, 90.0, poll=0.2), (received(), sent)
+        assert wait_for(lambda: received() + sum(map(shed, sent)) >= N_FRAMES, 90.0, poll=0.2), (received(), sent)
         after = on_scheduler(w, lambda: (digest(a), dict(a.counters)))
         c1 = after[1]
         assert w.errors == 0
         assert after[0] == before[0], "a fuzzed frame changed the agent's state"
         d = lambda k: c1.get(k, 0) - c0.get(k, 0)  # noqa: E731
-        assert d("rx_gossip") == sent["g"] and d("rx_ctl") == sent["ctl"] and d("cmd_rx") == sent["cmd"]
-        assert d("rx_dropped") == sent["g"] + sent["ctl"], "every invalid gossip/ctl frame is counted as a drop"
+        got = {k: sent[k] - shed(k) for k in sent}
+        assert d("rx_gossip") == got["g"] and d("rx_ctl") == got["ctl"] and d("cmd_rx") == got["cmd"]
+        assert d("rx_dropped") == got["g"] + got["ctl"], "every invalid gossip/ctl frame is counted as a drop"
         rejected = sum(v - c0.get(k, 0) for k, v in c1.items() if k.startswith("cmd_rejected_"))
-        assert rejected == sent["cmd"] and d("cmd_applied") == 0
+        assert rejected == got["cmd"] and d("cmd_applied") == 0
         assert d("gossip_accepted") == 0
         reasons = {k[5:]: d(k) for k in c1 if k.startswith("drop_") and d(k)}
         print("drop reasons:", reasons)

@@ -24,7 +24,8 @@ from edge_agent.worker import Worker, open_session
 @pytest.mark.timeout(90)
 def test_peer_mode_runtime_partition_and_clock_fault():
     n = 6
-    cfgs, f, _ = fleet_configs(n, kind="ring", prefix="p", fleet="peer", gossip_period_s=0.03)
+    cfgs, f, _ = fleet_configs(n, kind="ring", prefix="p", fleet="peer", gossip_period_s=0.03,
+                              harness_control="open")
     ports = [free_port() for _ in range(n)]
     ep0 = f"tcp/127.0.0.1:{ports[0]}"
     workers = []

@@ -23,7 +23,7 @@ def test_pjm_following_on_a_live_fleet():
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
     client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
-    key = generate_key(kid="f")
+    key = generate_key("hmac-sha256", kid="f")   # in-process agents take the secret as bytes
     follower = LiveFollower.pjm(window_s=10.0, time_scale=600.0)
     coord = Coordinator(CoordinatorConfig(fleet="lf", key=key, speedup=100.0, ttl_s=10, resign_every_s=2,
                                           sample_period_s=0.05), client, follower=follower).start()

@@ -31,7 +31,7 @@ def net():
         c.insert_json5("transport/unicast/max_sessions", "1000")
         return c
     router = open_session(rcfg)
-    key = generate_key(kid="fleet-test")
+    key = generate_key("hmac-sha256", kid="fleet-test")   # in-process agents take the secret as bytes
     client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
     samples: list[dict] = []
     coord = Coordinator(CoordinatorConfig(fleet=FLEET, key=key, speedup=100.0, ttl_s=20.0, resign_every_s=2.0,

@@ -99,3 +99,40 @@ def test_command_path_is_the_auth_verifier():
     assert a.counters["cmd_rejected_no_key"] == 1 and a.mode == "free"
     a.cfg.command_key, a.cfg.command_kid = KEY, "k1"
     assert a.handle_command(raw, time.time()) is True and a.mode == "desync" and a.alpha == 0.1
+
+
+@pytest.mark.timeout(60)
+def test_resigned_command_keeps_the_ticks_a_late_agent_owes(router, worker_factory):
+    """A coordinator re-signs its command every few seconds. An agent running late (its
+    scheduler stalled) must still run every control tick it owes when such a command arrives:
+    only a real clock change re-aims the next tick. Dropped ticks are energy the TCL never drew
+    (the live regulation response dipped by up to 2x capacity when they were dropped)."""
+    signer = CommandSigner(KEY, "k1", FLEET)
+    epoch = time.time() - 5.0
+    body = {"epoch": epoch, "speedup": 500.0, "alpha": 0.5, "mode": "desync", "n": 2, "slots": {"late": 1}}
+    w = worker_factory(router, "shared")
+    a = w.add_agent(AgentConfig(id="late", fleet=FLEET, neighbours=[], command_key=KEY, command_kid="k1",
+                                initial_mode="free", speedup=10.0, telemetry_hz=2.0))
+    w.post(a.handle_command, signer.sign(body, ttl=60.0), time.time())
+    assert wait_for(lambda: a.counters.get("cmd_applied", 0) == 1, 10.0), a.counters
+    assert a.counters.get("clock_reset") == 1          # the first command moved the clock
+    assert wait_for(lambda: a.counters.get("ticks", 0) > 5, 10.0)
+    seen: dict = {}
+
+    def stall_then_resign():
+        seen["ticks"], seen["next"] = a.counters["ticks"], a.next_tick
+        time.sleep(0.6)                                # 300 fleet s late: ~30 control ticks (h = 10 s) owed
+        a.handle_command(signer.sign(body, ttl=60.0), time.time())
+    w.post(stall_then_resign)
+    assert wait_for(lambda: a.counters.get("cmd_applied", 0) == 2, 10.0)
+    time.sleep(0.5)
+    done = {}
+
+    def read():
+        done["ticks"], done["next"] = a.counters["ticks"], a.next_tick
+    w.post(read)
+    assert wait_for(lambda: "ticks" in done, 5.0)
+    ran, scheduled = done["ticks"] - seen["ticks"], done["next"] - seen["next"]
+    assert scheduled >= 40                             # 1.1 s wall = 550 fleet s
+    assert ran == scheduled, (ran, scheduled)          # every tick scheduled ran: none dropped
+    assert a.counters.get("clock_reset") == 1 and not a.counters.get("ticks_skipped")

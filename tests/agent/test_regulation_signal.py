@@ -95,3 +95,22 @@ def test_signal_frames_drive_the_duty_channel_and_bad_frames_are_rejected(router
         tsub.undeclare()
         qbl.undeclare()
         zs.close()
+
+
+@pytest.mark.timeout(60)
+def test_desync_agents_gossip_their_totals_before_any_signal(router, worker_factory):
+    """With ``totals`` on, a desynchronised agent already joins its flexibility to the gossiped
+    sums, so the fleet totals (and the offer the coordinator reads) are converged when the first
+    signal frame arrives; its duty stays its own."""
+    signer = CommandSigner(KEY, "k1", FLEET)
+    body = {"epoch": time.time() - 5.0, "speedup": 50.0, "alpha": math.pi / 2, "mode": "desync", "n": 4,
+            "slots": {"dz": 0}}
+    w = worker_factory(router, "shared")
+    a = w.add_agent(AgentConfig(id="dz", fleet=FLEET, neighbours=[], command_key=KEY, command_kid="k1",
+                                initial_mode="free", speedup=50.0, telemetry_hz=10.0, totals=True,
+                                law=LawConfig(dt=1.0, samples_per_tick=2, arc_anchor="start")))
+    w.post(a.handle_command, signer.sign(body, ttl=60.0), time.time())
+    assert wait_for(lambda: a.counters.get("cmd_applied", 0) == 1 and a.mode == "desync", 10.0), a.counters
+    assert wait_for(lambda: a.offer()[0] > 0.0 and a.offer()[1] > 0.0, 10.0), a.offer()
+    assert a.law.duty == a.cfg.d
+    assert not a.counters.get("reg_ticks") and not a.counters.get("reg_no_signal")

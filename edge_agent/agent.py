@@ -76,6 +76,11 @@ class Agent:
             from .resilient import ResilientConsensus
             self.cons = ResilientConsensus(cfg.f, F=cfg.f_byzantine)
         self.gossip_mode = wire.GOSSIP_RATIO if cfg.algorithm == "ratio" else wire.GOSSIP_LAPLACE
+        # the plausible frequency band ([consensus] f_band × own f): gossip outside it is dropped
+        # ("implausible"), and the law never runs at a consensus frequency outside it (f_clamped)
+        self.f_band = (cfg.f_band[0] * cfg.f, cfg.f_band[1] * cfg.f)
+        if cfg.algorithm == "ratio":
+            self.cons.band = self.f_band
         self.law = LawRunner(cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.Ts, cfg.delta, cfg.d, cfg.f, cfg.T0, cfg.theta0,
                              cfg.law)
         now = time.time()
@@ -280,6 +285,8 @@ class Agent:
             self._on_alive(n, True)
         if w is not None and self.gossip_mode == wire.GOSSIP_RATIO:
             reason = self.cons.receive(n, r, q, y, z, w)
+        elif self.gossip_mode != wire.GOSSIP_RATIO and not (self.f_band[0] <= y <= self.f_band[1]):
+            reason = "implausible"      # a value-gossip frame carries the sender's frequency itself
         else:
             reason = self.cons.receive(n, r, q, y, z)
         if self.cons.restarted:
@@ -339,8 +346,18 @@ class Agent:
     def control_step(self, t: float) -> None:
         """One control tick at fleet time ``t``, alone: the law with the current consensus frequency."""
         before = self.law.overrides
-        self.law.tick(self.mode, t, self.cons.estimate, self.alpha, self.slot, self.law_fn())
+        self.law.tick(self.mode, t, self.law_frequency(), self.alpha, self.slot, self.law_fn())
         self.ticked(t, before)
+
+    def law_frequency(self) -> float:
+        """The consensus frequency the law runs at this tick, kept inside the plausible band
+        (each tick it had to be clamped counts in ``f_clamped``)."""
+        f = self.cons.estimate
+        lo, hi = self.f_band
+        if lo <= f <= hi:
+            return f
+        self.count("f_clamped")
+        return lo if f < lo else hi
 
     # ------------------------------------------------------------------ regulation
     def law_fn(self):
@@ -465,10 +482,13 @@ class Agent:
             self.count("tx_error")
 
     # ------------------------------------------------------------------ ctl (faults, neighbours)
-    def install_faults(self, spec: FaultSpec) -> None:
+    def install_faults(self, spec: FaultSpec, installed: float | None = None) -> None:
+        """Replace the fault spec; its intervals count from ``installed`` (monotonic s; default now).
+        A ctl frame's spec counts from the frame's arrival: every gossip frame that arrived after it
+        is judged by it, however long a backlog kept the scheduler from handling it."""
         now = time.time()
         old = self.faults.counts
-        self.faults = FaultInjector(self.id, spec, time.monotonic())
+        self.faults = FaultInjector(self.id, spec, time.monotonic() if installed is None else installed)
         for k in INJECT_COUNTERS:   # counters are cumulative over spec changes
             self.faults.counts[k] += old[k]
         cf = spec.clock_for(self.id)
@@ -520,7 +540,7 @@ class Agent:
             return
         self._ctl_seq = o["seq"]
         if spec is not None:
-            self.install_faults(spec)
+            self.install_faults(spec, t_arr)
             self.count("ctl_faults")
             # not a counter: the seq of the fault spec in force, read back by the nemesis (telemetry)
             self.counters["ctl_faults_seq"] = o["seq"]

@@ -86,6 +86,7 @@ class AgentConfig:
     faults: FaultSpec = field(default_factory=FaultSpec)
     lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")
     totals: bool = False          # gossip the regulation totals with the frequency ([consensus] totals)
+    f_band: tuple[float, float] = (0.5, 2.0)   # plausible consensus frequency, × own f ([consensus] f_band)
     harness_control: str = "off"              # [harness] control: "off" | "open" | "signed"
     harness_key_file: str | None = None       # [harness] key_file: key verifying signed ctl frames
     max_clock_offset_s: float = MAX_CLOCK_OFFSET_DEFAULT_S   # bound on ctl clock faults (|offset_s|)
@@ -109,6 +110,12 @@ class AgentConfig:
             raise ConfigError(f"consensus.totals must be true or false, got {self.totals!r}")
         if self.totals and self.algorithm != "ratio":
             raise ConfigError("consensus.totals needs consensus.algorithm = 'ratio' (exact sums under loss)")
+        fb = self.f_band
+        if (not isinstance(fb, (list, tuple)) or len(fb) != 2 or any(type(x) not in (int, float) for x in fb)
+                or not (0 < fb[0] <= 1 <= fb[1] < math.inf)):
+            raise ConfigError(f"consensus.f_band must be [lo, hi] with 0 < lo <= 1 <= hi (factors of the own "
+                              f"frequency), got {fb!r}")
+        self.f_band = (float(fb[0]), float(fb[1]))
         if type(self.f_byzantine) is not int or self.f_byzantine < 0:
             raise ConfigError(f"consensus.f_byzantine must be a non-negative int, got {self.f_byzantine!r}")
         for k in ("gossip_period_s", "speedup", "telemetry_hz", "P", "delta"):
@@ -164,8 +171,8 @@ _SECTIONS = {
     "agent": {"id", "fleet", "neighbours", "seed", "initial_mode", "state_dir"},
     "tcl": {"P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"},
     "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin",
-            "min_on", "min_off", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve", "arc_anchor"},
-    "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine", "totals"},
+            "min_on", "min_off", "max_cycles_per_hour", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve", "arc_anchor"},
+    "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine", "totals", "f_band"},
     "clock": {"epoch", "speedup"},
     "telemetry": {"rate_hz"},
     "command": {"key_file", "kid"},
@@ -256,7 +263,8 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
         kw.setdefault("f", None)
         kw.setdefault("d", None)
     for src, dst in (("algorithm", "algorithm"), ("gossip_period_s", "gossip_period_s"),
-                     ("laplace_step", "laplace_step"), ("f_byzantine", "f_byzantine"), ("totals", "totals")):
+                     ("laplace_step", "laplace_step"), ("f_byzantine", "f_byzantine"), ("totals", "totals"),
+                     ("f_band", "f_band")):
         if src in cons:
             kw[dst] = cons[src]
     if "epoch" in clock:

@@ -50,6 +50,10 @@ class RatioConsensus:
         # tracks the mean of the *current* values (running sums conserve whatever is injected)
         self.extra = [float(x) for x in extra] if extra else []
         self.w_ignored = 0
+        # plausible frequency band (Hz) of what a neighbour may add: every increment of its running
+        # sums carries mass at the ratio Δσ/Δτ of its own estimates, which for honest agents lies
+        # in the hull of the fleet's frequencies; ``None``: no check
+        self.band: tuple[float, float] | None = None
         self.restart(round_)
 
     def restart(self, round_: int) -> None:
@@ -84,17 +88,29 @@ class RatioConsensus:
         if w is not None and len(w) != len(self.extra):
             self.w_ignored += 1   # not the same totals vector: its mass cannot be absorbed, the rest can
             w = None
-        if round_ > self.round:
-            self.restart(round_)
-            self.restarted = True
-        prev = self.inbox.get(src) or self.rho.get(src)
+        # a frame of a later round will restart this agent in it (below): nothing of this round counts
+        prev = (self.inbox.get(src) or self.rho.get(src)) if round_ == self.round else None
         if prev is not None:
             if seq <= prev[0]:
                 return "stale_seq"   # duplicate or overtaken by a newer frame (reordering)
             if y < prev[1] or z < prev[2]:
                 return "non_monotone"   # running sums never decrease within a round
+        if self.band is not None and not self._plausible(prev, y, z):
+            return "implausible"    # checked before a restart: such a frame cannot even move the round
+        if round_ > self.round:
+            self.restart(round_)
+            self.restarted = True
         self.inbox[src] = (seq, y, z, w)
         return None
+
+    def _plausible(self, prev: tuple | None, y: float, z: float) -> bool:
+        """Does the mass this frame adds (``Δσ / Δτ`` over ``prev``, the sender's last frame of
+        this round) lie in :attr:`band`?"""
+        dy, dz = (y - prev[1], z - prev[2]) if prev is not None else (y, z)
+        if not dz > 0:
+            return not dy > 0          # numerator mass without denominator mass: any ratio at all
+        lo, hi = self.band
+        return lo * dz <= dy <= hi * dz
 
     def step(self, degree: int) -> tuple[int, float, float]:
         """One gossip round: absorb what arrived, keep one share, add ``degree`` shares to the sums.

@@ -509,7 +509,7 @@ class Worker:
                 try:
                     before = [a.law.overrides for a in agents]
                     runners = [a.law for a in agents]
-                    tick_many(runners, key[1], key[0], [a.cons.estimate for a in agents], key[2],
+                    tick_many(runners, key[1], key[0], [a.law_frequency() for a in agents], key[2],
                               [a.slot for a in agents], self._law_cache, tuple(map(id, runners)),
                               _law_fns(agents))
                     self.law_calls += 1

@@ -89,6 +89,10 @@ class LawConfig:
     min_on, min_off : float
         Compressor protection, s: the switch never leaves a state it has held for less
         (0: off). Enforced on whatever asks for a switch — law, guard or command.
+    max_cycles_per_hour : float
+        Compressor protection, cycles per hour (0: off): the OFF lock-out is lengthened to
+        ``3600 / max_cycles_per_hour − min_on`` when that is longer, so two switch-ONs are at
+        least ``3600 / max_cycles_per_hour`` apart and no hour holds more cycles.
     arc_edges : str
         How a duty change moves the ON arc: ``"retreat"`` or ``"centred"``
         (:mod:`edge_agent.law.regulation`).
@@ -117,6 +121,7 @@ class LawConfig:
     guard_margin: float = 0.5
     min_on: float = 0.0
     min_off: float = 0.0
+    max_cycles_per_hour: float = 0.0
     arc_edges: str = "retreat"
     reg_hold: float = 600.0
     reg_reserve: float = 0.1
@@ -129,11 +134,22 @@ class LawConfig:
 
     @property
     def lockout(self) -> bool:
-        return self.min_on > 0 or self.min_off > 0
+        return self.min_on > 0 or self.min_off > 0 or self.max_cycles_per_hour > 0
 
     def lockout_samples(self) -> tuple[int, int]:
-        """``(min_on, min_off)`` in whole samples (integers keep every host's count exact)."""
-        return int(np.ceil(self.min_on / self.dt - 1e-9)), int(np.ceil(self.min_off / self.dt - 1e-9))
+        """``(min_on, min_off)`` in whole samples (integers keep every host's count exact); the
+        OFF lock-out includes what ``max_cycles_per_hour`` needs (a cycle is one ON and one OFF
+        run, each at least its lock-out long)."""
+        on = int(np.ceil(self.min_on / self.dt - 1e-9))
+        off = int(np.ceil(self.min_off / self.dt - 1e-9))
+        if self.max_cycles_per_hour > 0:
+            off = max(off, int(np.ceil(3600.0 / self.max_cycles_per_hour / self.dt - 1e-9)) - on)
+        return on, off
+
+    def lockout_seconds(self) -> tuple[float, float]:
+        """The lock-outs in force, s: :meth:`lockout_samples` × ``dt``."""
+        on, off = self.lockout_samples()
+        return on * self.dt, off * self.dt
 
     def validate(self) -> None:
         if not (self.dt > 0 and np.isfinite(self.dt)):
@@ -152,6 +168,9 @@ class LawConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number of seconds >= 0, got {v}")
+        if not (np.isfinite(self.max_cycles_per_hour) and 0 <= self.max_cycles_per_hour <= 3600 / self.dt):
+            raise ValueError(f"max_cycles_per_hour must lie in [0, 3600/dt] (0: no limit), got "
+                             f"{self.max_cycles_per_hour}")
         if self.arc_edges not in ARC_EDGES:
             raise ValueError(f"arc_edges must be one of {ARC_EDGES}, got {self.arc_edges!r}")
         if self.arc_anchor not in ("centre", "start"):
@@ -229,7 +248,7 @@ def set_duty(p: TCLParams, st: TCLState, dd: ArrayLike | None, cfg: LawConfig) -
     if dd is None:
         target = p.d
     else:
-        lo, hi = duty_limits(st.f * cfg.cycle_factor * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
+        lo, hi = duty_limits(st.f * cfg.cycle_factor * (1.0 + cfg.max_rate_dev), *cfg.lockout_seconds())
         target = np.clip(p.d + np.asarray(dd, dtype=float), np.maximum(lo, 1e-3), np.minimum(hi, 1.0 - 1e-3))
     if dd is None and st.duty is None:
         return
@@ -250,7 +269,7 @@ def regulation_state(p: TCLParams, st: TCLState, cfg: LawConfig) -> tuple[NDArra
     T_hi, T_lo = base_orbit(p.d, f_run, p.P, p.R, p.C, p.Ta)
     x = orbit_deviation(st.T, st.s, np.minimum(st.held, 1 << 30) * cfg.dt, T_hi, T_lo, p.P, p.R, p.C, p.Ta)
     use = cfg.guard_margin - cfg.reg_reserve
-    lo, hi = duty_limits(f_run * (1.0 + cfg.max_rate_dev), cfg.min_on, cfg.min_off)
+    lo, hi = duty_limits(f_run * (1.0 + cfg.max_rate_dev), *cfg.lockout_seconds())
     up, down = flexibility(p.d, x, T_hi, T_lo, p.P, p.R, time_constant(p.R, p.C), p.Tmax + use, p.Tmin - use,
                            cfg.reg_hold, lo, hi)
     return up, down, x
@@ -482,19 +501,33 @@ def hysteresis_tick(p: TCLParams, st: TCLState, cfg: LawConfig,
     """Reference tick of the plain thermostat, eq. (1), sample by sample.
 
     At each sample the thermostat reads the temperature, sets the switch, and the temperature
-    advances one ``dt`` with that switch. Returns the switch states, shape ``(m, N)``.
+    advances one ``dt`` with that switch. The compressor protection holds as in :func:`da_tick`
+    (a thermostat taking over from the law — a command expired — may find the switch younger
+    than its lock-out); ``st.held`` is kept so the law can take over again. Returns the switch
+    states, shape ``(m, N)``.
     """
     if decay is None:
         decay = step_decay(cfg.dt, p.R, p.C)
     m = cfg.samples_per_tick
     out = np.empty((m, p.n), dtype=np.int8)
-    T, s = st.T, st.s
+    T, cur, held = st.T, st.s, st.held
+    if cfg.lockout:
+        on_min, off_min = cfg.lockout_samples()
+        blocked = np.zeros(p.n, dtype=bool)
     for j in range(m):
-        s = np.where(T > p.Tmax, 1, np.where(T < p.Tmin, 0, s)).astype(np.int8)
+        s = np.where(T > p.Tmax, 1, np.where(T < p.Tmin, 0, cur)).astype(np.int8)
+        if cfg.lockout:
+            stop = (s != cur) & (held < np.where(cur == 1, on_min, off_min))
+            blocked |= stop
+            s = np.where(stop, cur, s).astype(np.int8)
+        held = np.where(s != cur, 1, held + 1)
+        cur = s
         out[j] = s
         Teq = np.where(s == 1, p.Teq_on, p.Ta)
         T = Teq + (T - Teq) * decay
-    st.T, st.s = T, s
+    st.T, st.s, st.held = T, cur, held
+    if cfg.lockout:
+        st.lockouts += blocked
     return out
 
 
@@ -505,8 +538,9 @@ def hysteresis_tick_events(p: TCLParams, st: TCLState, cfg: LawConfig, log_decay
     With the switch held, ``T_j = T_eq + (T_0 − T_eq) e^{j·log_decay}`` crosses the threshold at
     ``j = ln((thr − T_eq)/(T_0 − T_eq)) / log_decay``. Rounding can move a crossing by one
     sample against the reference stepping (never more), which tests bound. Requires at most one
-    switch per tick (``h`` shorter than every ON and OFF time). Returns aggregate power, shape
-    ``(m,)``.
+    switch per tick (``h`` shorter than every ON and OFF time) and natural runs longer than the
+    lock-out (which a free thermostat's are: the lock-out is not applied here, ``st.held`` is kept).
+    Returns aggregate power, shape ``(m,)``.
     """
     m = cfg.samples_per_tick
     s_first = np.where(st.T > p.Tmax, 1, np.where(st.T < p.Tmin, 0, st.s)).astype(np.int8)
@@ -530,7 +564,9 @@ def hysteresis_tick_events(p: TCLParams, st: TCLState, cfg: LawConfig, log_decay
     if change.size:
         T[change] = _two_segment_temperature(st.T[change], s_first[change], s_last[change],
                                              jstar[change], m, _Sub(p, change), log_decay[change])
-    st.T, st.s = T, s_last
+    held = np.where(s_first != st.s, m, st.held + m)
+    held[change] = m - jstar[change]
+    st.T, st.s, st.held = T, s_last, held
     return power
 
 

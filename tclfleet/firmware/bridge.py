@@ -199,10 +199,16 @@ class BoardLaw:
     def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd=None) -> np.ndarray:
         """One control tick on the board with duty offset ``dd``, applied with ``set_duty`` before
         the tick (sent as an int16 of 1e-4 duty; None: own duty; thermostat mode ignores it). ``dd``
-        may also be the agent's ``dd_fn(up, down)``: used in ``regulate`` mode only, as LawRunner."""
+        may also be the agent's ``dd_fn(up, down)``: its offset is used in ``regulate`` mode; in
+        ``desync`` it is called for its side effect only (the gossiped totals), as LawRunner."""
         a = alpha if mode in ("desync", "regulate") else 0.0
         if callable(dd):
-            dd = self._offset(dd, f) if mode == "regulate" else None
+            if mode == "regulate":
+                dd = self._offset(dd, f)
+            else:
+                if mode == "desync":
+                    self._offset(dd, f)
+                dd = None
         r = self.conn.tick_one(self.idx, self.BOARD_MODE[mode], t, a, f, slot, dd)
         m = self.cfg.samples_per_tick
         if r is None:
@@ -218,7 +224,8 @@ class BoardLaw:
 def law_config(d: dict) -> LawConfig:
     """A LawConfig from a law dict (``board_tcls.LAW``, a golden vector's config); the regulation
     fields (``min_on``, ``min_off``, ``arc_edges``, ``cycle_factor``) are optional."""
-    extra = {k: d[k] for k in ("min_on", "min_off", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve") if k in d}
+    extra = {k: d[k] for k in ("min_on", "min_off", "max_cycles_per_hour", "arc_edges", "cycle_factor", "reg_hold",
+                               "reg_reserve") if k in d}
     return LawConfig(dt=d["dt"], samples_per_tick=d["samples_per_tick"], phase_mode=d["phase_mode"],
                      lock_gain=d["lock_gain"], max_rate_dev=d["max_rate_dev"], guard=d["guard"],
                      guard_margin=d["guard_margin"], **extra)

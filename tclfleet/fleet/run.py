@@ -249,7 +249,7 @@ class FleetRun:
 
     def confirm_wait_s(self) -> float:
         """How long the nemesis waits for every agent to report a fault spec: a few telemetry periods."""
-        return max(4.0, 3.0 / self.sc.telemetry_hz + 1.0)
+        return max(5.0, 4.0 / self.sc.telemetry_hz + 2.0)
 
     def reported_faults_seq(self, agents: list[str]) -> dict[str, int]:
         """The seq of the fault spec each agent last reported in force (telemetry ``ctl_faults_seq``)."""

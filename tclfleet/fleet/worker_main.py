@@ -33,11 +33,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     done = stop_event()
     w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"],
-               open_pace_s=spec.get("open_pace_s", 0.01), open_deadline_s=spec.get("open_deadline_s", 0.0)).start()
+               open_pace_s=spec.get("open_pace_s", 0.01), open_deadline_s=spec.get("open_deadline_s", 0.0))
     for d in spec["agents"]:
         if done.is_set():
             break
         w.add_agent(agent_config(d))
+    # the scheduler starts once every agent is declared: while it runs, each Zenoh call of the
+    # declaring thread waits for the GIL behind it (2,000 agents took 50 s to declare, 5 s without);
+    # what arrived meanwhile is queued and handled first
+    w.start()
     print(f"worker up: {len(w.agents)} agents", flush=True)
     done.wait()   # no polling: thousands of idle worker processes must not wake every second
     t = time.monotonic()

@@ -174,7 +174,8 @@ def test_board_law_regulates_like_law_runner(emu):
     cmp = golden.compare(per_tcl(ref), per_tcl(got))
     assert cmp.ok, cmp.as_dict()
     # the flexibility the board's state gives equals the agent's own, within float32 rounding
-    assert len(seen["ref"]) == len(seen["board"]) == 180 * n
+    # asked every regulate tick, and every desync tick for the gossiped totals (180 + 100 ticks)
+    assert len(seen["ref"]) == len(seen["board"]) == 280 * n
     np.testing.assert_allclose(np.array(seen["board"]), np.array(seen["ref"]), atol=2e-3)
     assert [b.duty for b in laws] == pytest.approx([p["d"] for p in tcls], abs=1e-6)   # released: own duty
     assert [b.lockouts for b in laws] == [r.lockouts for r in runners]

@@ -10,6 +10,8 @@ heal. The history must record 5,000 of 5,000 agents applying both; during the pa
 agent with a neighbour across the cut drops that neighbour's frames and no other agent drops any
 (every agent evaluated the rule alike, for itself and for its neighbours); the agents whose
 neighbours are all across the cut accept nothing while it lasts and gossip again after the heal.
+About 50 s wall on this 2-core machine when it is otherwise idle (the agents are declared in ~40 s
+with ``[zenoh] aggregate``, and each worker starts its scheduler once its agents are declared).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def test_bad_group_specs_are_refused_naming_the_field(faults, field):
 SCALE = """
 name = "t_partition_5k"
 seed = 4
-duration_s = 16
+duration_s = 18
 [fleet]
 n = 5000
 hosting = "shared"
@@ -91,7 +93,7 @@ aggregate = true
 t_s = 0
 mode = "desync"
 [[nemesis]]
-t_s = 2
+t_s = 4
 fault = "partition"
 fraction = 0.5
 duration_s = 6
@@ -131,8 +133,9 @@ def test_half_of_5000_shared_agents_partitioned_split_and_rejoin(tmp_path):
     s = series(con)
     isolated, dropped_wrongly, missed = [], [], []
     for a, rows in s.items():
-        during = [c for _, c in rows if c["ctl_faults_seq"] == seq_fault]
-        after = [c for _, c in rows if c["ctl_faults_seq"] == seq_heal]
+        # reports while the partition's spec (or its re-push) was in force, and after the heal's
+        during = [c for _, c in rows if seq_fault <= c["ctl_faults_seq"] < seq_heal]
+        after = [c for _, c in rows if c["ctl_faults_seq"] >= seq_heal]
         assert during and after, a
         cut = after[-1]["inj_partition"]
         assert cut == after[0]["inj_partition"], f"{a} still cut off after the heal"

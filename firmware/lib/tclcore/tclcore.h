@@ -288,20 +288,33 @@ inline uint16_t da_tick_one(const Params& p, State& st, real t, real alpha, cons
 }
 
 // tick.py::hysteresis_tick for one TCL: the plain thermostat of eq. (1), sample by sample
-// (the agent's "thermostat" mode). Returns the samples as a bit mask like da_tick_one.
+// (the agent's "thermostat" mode), under the same lock-out as the law (a thermostat taking over
+// when a command expires may find the switch younger than its lock-out). Returns the samples as
+// a bit mask like da_tick_one.
 inline uint16_t hysteresis_tick_one(const Params& p, State& st, const Config& cfg, uint8_t* s_out) {
     uint16_t bits = 0;
     real T = st.T;
-    uint8_t s = st.s;
+    uint8_t cur = st.s;
+    uint32_t held = st.held;
+    const bool lock = cfg.lockout();
+    bool blocked = false;
     for (uint8_t j = 0; j < cfg.m; j++) {
-        s = T > p.Tmax ? 1 : (T < p.Tmin ? 0 : s);
+        uint8_t s = T > p.Tmax ? 1 : (T < p.Tmin ? 0 : cur);
+        if (lock && s != cur && held < (uint32_t)(cur ? cfg.min_on : cfg.min_off)) {
+            s = cur;
+            blocked = true;
+        }
+        held = s != cur ? 1u : held_add(held, 1);
+        cur = s;
         if (s_out) s_out[j] = s;
         if (s) bits |= (uint16_t)(1u << j);
         real Teq = s ? p.Teq_on : p.Ta;
         T = Teq + (T - Teq) * p.decay;
     }
     st.T = T;
-    st.s = s;
+    st.s = cur;
+    st.held = held;
+    if (blocked && st.lockouts != 0xFFFF) st.lockouts++;
     return bits;
 }
 

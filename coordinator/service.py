@@ -21,13 +21,16 @@ Zenoh callbacks only enqueue; one coordinator thread does the rest.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import queue
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -59,6 +62,8 @@ class CoordinatorConfig:
     debounce_s: float = 0.2
     sample_period_s: float = 1.0
     seq_file: str | None = None
+    learn_s: float = 1.0           # wall s listening to the fleet before the first command (a restart
+                                   # adopts the slots in force from telemetry instead of moving them)
     inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
     inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
 
@@ -73,6 +78,8 @@ class CoordinatorConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (isinstance(self.learn_s, (int, float)) and math.isfinite(self.learn_s) and 0 <= self.learn_s <= 60):
+            raise ValueError(f"learn_s must be a number of seconds in [0, 60], got {self.learn_s!r}")
         if self.resign_every_s >= self.ttl_s:
             raise ValueError("resign_every_s must be shorter than ttl_s (commands would lapse)")
 
@@ -122,7 +129,14 @@ class Coordinator:
         self.alpha_for = alpha_for
         self.view = FleetView()
         self.lock = threading.Lock()
-        self.epoch = cfg.epoch if cfg.epoch is not None else time.time()
+        # what a restarted coordinator must keep (next to the sequence file): the fleet clock's
+        # epoch (a new one would jump every agent's phase) and when regulation started
+        self._state_file = None if cfg.seq_file is None else Path(cfg.seq_file + ".state.json")
+        state = _read_state(self._state_file)
+        self.epoch = cfg.epoch if cfg.epoch is not None else state.get("epoch", time.time())
+        if regulator is not None and regulator.t_start is None and "reg_t_start" in state:
+            regulator.t_start = float(state["reg_t_start"])
+        self._write_state()
         self.signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet, seq_file=cfg.seq_file)
         # signal frames carry their own sequence (agents verify each kind with its own last_seq)
         self.sig_signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet,
@@ -140,6 +154,19 @@ class Coordinator:
         self._balanced = False
 
     # ------------------------------------------------------------------ helpers
+    def _write_state(self) -> None:
+        if self._state_file is None:
+            return
+        st = {"epoch": self.epoch}
+        if self.regulator is not None and self.regulator.t_start is not None:
+            st["reg_t_start"] = self.regulator.t_start
+        tmp = self._state_file.with_suffix(".tmp")
+        with open(tmp, "w") as fh:
+            json.dump(st, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self._state_file)
+
     def count(self, k: str, n: int = 1) -> None:
         with self.lock:
             self.view.counters[k] = self.view.counters.get(k, 0) + n
@@ -247,7 +274,8 @@ class Coordinator:
 
     # ------------------------------------------------------------------ the loop
     def _loop(self) -> None:
-        dirty_at: float | None = time.monotonic()  # publish an initial command at once
+        # the first command after listening to the fleet for learn_s (telemetry tells the slots in force)
+        dirty_at: float | None = time.monotonic() + self.cfg.learn_s
         next_resign = time.monotonic() + self.cfg.resign_every_s
         next_sample = time.monotonic() + self.cfg.sample_period_s
         next_window = time.monotonic() + (self.follower.window_s if self.follower is not None else math.inf)
@@ -355,6 +383,10 @@ class Coordinator:
             tm = dict(tm, P=float(rated))
         with self.lock:
             self.view.latest[agent] = tm
+            if inf is None and "Prated" in tm and "dnat" in tm:
+                # its hello went by before this coordinator started: telemetry carries the same facts
+                self.view.info[agent] = {"P": float(tm["Prated"]), "d": float(tm["dnat"]), "fnat": float(tm["fnat"])}
+                self.view.counters["info_from_telemetry"] = self.view.counters.get("info_from_telemetry", 0) + 1
         self.count("tm_accepted")
         self._emit("telemetry", tm)
 
@@ -394,7 +426,10 @@ class Coordinator:
     def _publish_signal(self, period: float) -> None:
         reg = self.regulator
         base = self.baseline_kW()
+        first = reg.t_start is None
         body = reg.body(self.fleet_time(), base)
+        if first:
+            self._write_state()      # a restart resumes the signal where it is, not from its start
         raw = self.sig_signer.sign(body, ttl=max(period * reg.ttl_periods, reg.min_ttl_s), kind="sig")
         self._pub_sig.put(raw)
         reg.frames += 1
@@ -407,10 +442,25 @@ class Coordinator:
                "offer_up": None if offer is None else offer[0], "offer_down": None if offer is None else offer[1]}
         self._emit("signal", rec)
 
+    def _slots_in_force(self, live: set[str]) -> dict[str, int]:
+        """The slots the live agents report running under (a coordinator restarted over a running
+        fleet), if they form one valid layout; else ``{}``. Called under ``lock``."""
+        got = {a: self.view.latest[a].get("slot") for a in live if a in self.view.latest}
+        if not live or len(got) != len(live) or any(self.view.latest[a].get("mode") not in ("desync", "regulate")
+                                                     for a in got):
+            return {}
+        if sorted(got.values()) != list(range(len(got))):
+            return {}
+        self.view.counters["slots_adopted"] = self.view.counters.get("slots_adopted", 0) + 1
+        self._balanced = True       # whatever layout was in force stays (balanced or contiguous)
+        return {a: int(k) for a, k in got.items()}
+
     def _publish(self) -> None:
         with self.lock:
             live = set(self.view.live)
             old = dict(self.view.slots)
+            if not old and self.view.commands == 0:
+                old = self._slots_in_force(live)
             # own duty cycles from the hellos, or from telemetry (dnat) for agents whose hello this
             # coordinator missed (it started after them)
             duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
@@ -453,3 +503,17 @@ class Coordinator:
             self.view.commands += 1
         self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": self.mode,
                                "moved": moved(old, slots), "bytes": len(raw)})
+
+
+def _read_state(path: Path | None) -> dict:
+    """The coordinator's persisted state (``{}`` when there is none); a corrupt file is an error
+    naming it, never silently a fresh epoch."""
+    if path is None or not path.exists():
+        return {}
+    try:
+        st = json.loads(path.read_text())
+        if not isinstance(st, dict) or not all(isinstance(st.get(k, 0.0), (int, float)) for k in ("epoch", "reg_t_start")):
+            raise ValueError("epoch / reg_t_start must be numbers")
+        return st
+    except (OSError, ValueError) as e:
+        raise ValueError(f"coordinator state file {path} is unreadable ({e}); remove it to start a new fleet clock") from None

@@ -135,8 +135,7 @@ class Agent:
         self._other.append(w.subscribe(s, keys.cmd_state(f), self._rx_cmd))
         self._other.append(w.subscribe(s, keys.cmd_signal(f), self._rx_signal))
         self._token = s.liveliness().declare_token(keys.alive(f, me))
-        s.put(keys.hello(f, me), wire.encode_hello(me, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
-                                                   self.neighbours, _version()))
+        self._send_hello()
         # the command in force, from the coordinator's queryable (agents joining together share the get)
         w.fetch(s, keys.cmd_current(f), self._rx_cmd, timeout=5.0)
         self.worker.post(self._schedule_timers)
@@ -179,6 +178,25 @@ class Agent:
         self.next_tick = math.floor(self.clock.fleet(time.time()) / h) + 1
         self._schedule_control()
         self.worker.call_at(mono + phase / self.cfg.telemetry_hz, self._telemetry_timer)
+        if self.cfg.hello_period_s > 0:
+            self.worker.call_at(mono + (1.0 + phase) * self.cfg.hello_period_s, self._hello_timer)
+
+    def _send_hello(self) -> None:
+        try:
+            self.session.put(keys.hello(self.fleet, self.id),
+                             wire.encode_hello(self.id, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
+                                               self.neighbours, _version()))
+            self.count("tx_hello")
+        except Exception:
+            self.count("tx_error")
+
+    def _hello_timer(self) -> None:
+        """The hello again every ``hello_period_s``: a coordinator (re)started after this agent
+        joined learns its rated P, duty and frequency without a round trip."""
+        if self.closed:
+            return
+        self.worker.call_at(time.monotonic() + self.cfg.hello_period_s, self._hello_timer)
+        self._send_hello()
 
     def close(self, close_session: bool = True) -> None:
         """Withdraw the token and undeclare everything (graceful leave; SIGKILL skips this)."""

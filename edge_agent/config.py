@@ -79,6 +79,7 @@ class AgentConfig:
     epoch: float | None = None
     speedup: float = 1.0
     telemetry_hz: float = 1.0
+    hello_period_s: float = 30.0  # the hello is repeated this often (0: once, at start) ([telemetry] hello_period_s)
     command_key: bytes | None = None      # HMAC-SHA256 fleet secret (with command_kid) ...
     command_kid: str | None = None
     command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.auth)
@@ -122,6 +123,9 @@ class AgentConfig:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{k} must be a positive number, got {v!r}")
+        if not (type(self.hello_period_s) in (int, float) and 0 <= self.hello_period_s <= 86400):
+            raise ConfigError(f"telemetry.hello_period_s must be a number of seconds in [0, 86400], got "
+                              f"{self.hello_period_s!r}")
         if not 0 < self.laplace_step < 1:
             raise ConfigError(f"consensus.laplace_step must lie in (0, 1), got {self.laplace_step!r}")
         try:
@@ -174,7 +178,7 @@ _SECTIONS = {
             "min_on", "min_off", "max_cycles_per_hour", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve", "arc_anchor"},
     "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine", "totals", "f_band"},
     "clock": {"epoch", "speedup"},
-    "telemetry": {"rate_hz"},
+    "telemetry": {"rate_hz", "hello_period_s"},
     "command": {"key_file", "kid"},
     "harness": {"control", "key_file", "max_clock_offset_s", "max_clock_skew_ppm"},
     "zenoh": {"config", "mode", "connect", "listen", "session"},
@@ -273,6 +277,8 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
         kw["speedup"] = clock["speedup"]
     if "rate_hz" in tm:
         kw["telemetry_hz"] = tm["rate_hz"]
+    if "hello_period_s" in tm:
+        kw["hello_period_s"] = tm["hello_period_s"]
     try:
         return AgentConfig(**kw)
     except TypeError as e:

@@ -484,7 +484,8 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
             proc_of[a] = e["detail"]["process"]
     rows = []
     for x, y in zip(cuts[:-1], cuts[1:]):
-        A, B = max(x, 0.0) + lead, y - lag
+        # both ends need reports around them: no window end within a report period of the run's end
+        A, B = max(x, 0.0) + lead, min(y - lag, run.duration - 1.5 * period)
         if B - A < max(4 * period, 5.0):
             continue
         # the agents reporting around both ends (a stopped or dead one does not, and is not counted)
@@ -514,10 +515,14 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
             shed[w] = max(shed.get(w, 0.0), _at(arr, "worker_rx_overload", B) - _at(arr, "worker_rx_overload", A))
         for i in receivers:
             recv += _at(run.tm[i], "rx_gossip", B) - _at(run.tm[i], "rx_gossip", A)
-        deg = sum(len(nb.get(a, set()) & live) for a in receivers)
-        # linear interpolation between reports misses at most ~one round per sender and receiver at
-        # each end; a frame shed by an overloaded worker may have had every hosted listener
-        slack = 3.0 * (len(alive) + deg) + sc.checks["accounting_slack"] + 0.002 * sent
+        # Interpolating a counter between two reports errs by up to the frames of one report period
+        # (k rounds) times the agent's links, either way and independently from agent to agent: the
+        # sums err by ~k·sqrt(Σ (1 + in + out)²); 4 of those, plus 0.2 % for frames in flight. A
+        # frame shed by an overloaded worker may have had every hosted listener.
+        k = max(1.0, 1.0 / (sc.gossip_period_s * sc.telemetry_hz))
+        rx_set = set(receivers)
+        links = [1 + len(nb.get(a, set()) & live) * (a in rx_set) + listeners[a] for a in alive]
+        slack = 4.0 * k * math.sqrt(sum(x * x for x in links)) + sc.checks["accounting_slack"] + 0.002 * sent
         shed_allow = sum(shed.values()) * max(listeners.values(), default=0)
         ok = -slack <= sent - recv <= slack + shed_allow
         rows.append({"from": A, "to": B, "agents": len(alive), "receivers": len(receivers), "sent": round(sent), "received": round(recv),

@@ -141,4 +141,4 @@ def test_accounting_skips_windows_broken_by_a_kill(tmp_path):
           (15.0, "process_start", None, {"process": "w9", "agents": []})]
     v = check_accounting(write(tmp_path, obeys, cnt, ev), SC, tmp_path)
     assert v.passed, v.summary
-    assert [(round(w["from"]), round(w["to"])) for w in v.details["windows"]] == [(6, 14), (21, 30)]
+    assert [(round(w["from"]), round(w["to"])) for w in v.details["windows"]] == [(6, 14), (21, 29)]

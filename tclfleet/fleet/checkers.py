@@ -495,12 +495,10 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
         if not alive:
             continue
         live = set(alive)
-        # an agent seen only part of the window (reconnecting, say) sent frames nobody can count:
-        # its listeners are left out of the balance
-        partial = {a for a, arr in run.tm.items() if a not in live
-                   and np.any((arr["t_run"] >= A - 1.5 * period) & (arr["t_run"] <= B + 1.5 * period))}
+        # a neighbour not seen at both ends (reconnecting, dead, or its reports lost) may have sent
+        # frames nobody can count: only receivers whose every neighbour is in the balance take part
         nb = _neighbour_lists(run, A)
-        receivers = [i for i in alive if not (nb.get(i, set()) & partial)]
+        receivers = [i for i in alive if nb.get(i, set()) <= live]
         listeners = {a: 0 for a in alive}
         for i in receivers:
             for j in nb.get(i, ()):

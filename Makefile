@@ -13,7 +13,7 @@ export PLATFORMIO_SETTING_ENABLE_TELEMETRY := no
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test,firmware]'
+	$(BIN)/pip install -q -e '.[coordinator,plots,firmware,test]'
 	touch $(STAMP)
 
 venv: $(STAMP)

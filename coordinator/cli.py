@@ -7,7 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tclfleet.cli import UsageError
+from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -194,12 +194,12 @@ def _register_dnn(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     t.add_argument("--no-progress", action="store_true")
     _dataset_args(t, 0)
-    t.set_defaults(func=_dnn_train)
+    t.set_defaults(func=_dnn_train, needs=("torch", "tqdm", "matplotlib"))
     e = ds.add_parser("evaluate", help="metrics of a saved model on a freshly drawn dataset")
     e.add_argument("model", nargs="?", help="model stem/.json/.pt (default: the shipped model)")
     e.add_argument("--fleets", type=int, default=60, help="fleets for the closed-loop P_norm check (default 60)")
     _dataset_args(e, 1)
-    e.set_defaults(func=_dnn_evaluate)
+    e.set_defaults(func=_dnn_evaluate, needs=("torch", "tqdm"))
     q = ds.add_parser("predict", help="α for a fleet size and requested P_norm value(s)")
     q.add_argument("model", nargs="?", help="model stem/.json/.pt (default: the shipped model)")
     q.add_argument("--n", type=int, required=True, help="number of TCLs")
@@ -207,7 +207,7 @@ def _register_dnn(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--d-mean", type=float, default=0.48, help="mean duty cycle (default 0.48)")
     q.add_argument("--d-std", type=float, default=0.0, help="std of the duty cycles (default 0)")
     q.add_argument("--p-cv", type=float, default=0.0, help="std/mean of the TCL powers (default 0)")
-    q.set_defaults(func=_dnn_predict)
+    q.set_defaults(func=_dnn_predict, needs=("torch",))
 
 
 def _load(path):
@@ -341,7 +341,7 @@ def _register_loadfollow(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--store", help="also record the run in this SQLite telemetry store")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=_loadfollow)
+    p.set_defaults(func=_loadfollow, needs=("scipy", "tqdm", "matplotlib"))
 
 
 def _loadfollow(args: argparse.Namespace) -> int:
@@ -417,7 +417,7 @@ def _register_report(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", default=DEFAULT_STORE, help=f"store file (default {DEFAULT_STORE})")
     p.add_argument("-o", "--out", help="report folder (default runs/report-<run id>)")
     p.add_argument("--overwrite", action="store_true")
-    p.set_defaults(func=_report)
+    p.set_defaults(func=_report, needs=("matplotlib",))
 
 
 def _report(args: argparse.Namespace) -> int:

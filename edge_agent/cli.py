@@ -9,7 +9,7 @@ import threading
 import time
 from pathlib import Path
 
-from tclfleet.cli import UsageError
+from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -2,6 +2,10 @@
 
 Each subcommand lives beside the code it drives and exposes ``register(subparsers)``; this
 module only collects them. Misuse exits with code 2 and a message naming what was wrong.
+
+Importing this module and building the parser pulls no optional extra (torch, scipy, matplotlib):
+a subcommand imports what it drives inside its handler, and declares the modules of extras it needs
+with ``set_defaults(needs=(...))``, so that on a base (edge) install it exits 2 naming the extra.
 """
 
 from __future__ import annotations
@@ -10,7 +14,9 @@ import argparse
 import importlib
 import sys
 
-from tclfleet.errors import UsageError  # noqa: F401  (re-exported: subcommands raise it)
+from tclfleet.errors import MODULE_EXTRA, MissingExtra, UsageError, missing_modules, require
+
+__all__ = ["UsageError", "build_parser", "main"]  # UsageError re-exported (it lives in tclfleet.errors)
 
 # (module, ...) each providing register(subparsers) -> None; order is the --help order
 SUBCOMMAND_MODULES = [
@@ -45,7 +51,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        require(args.command, getattr(args, "needs", ()))
         rc = args.func(args)
+    except MissingExtra as e:
+        print(e, file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:  # a module of an extra that no `needs` declared
+        top = (e.name or "").partition(".")[0]
+        if top not in MODULE_EXTRA or not missing_modules([top]):
+            raise
+        print(MissingExtra(args.command, [top]), file=sys.stderr)
+        return 2
     except UsageError as e:
         print(f"tclfleet {args.command}: error: {e}", file=sys.stderr)
         return 2

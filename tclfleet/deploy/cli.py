@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from tclfleet.cli import UsageError
+from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

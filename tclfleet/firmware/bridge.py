@@ -291,7 +291,7 @@ class Bridge:
 
 def run_bridge(args: argparse.Namespace) -> int:
     from edge_agent.config import ConfigError, zenoh_config
-    from tclfleet.cli import UsageError
+    from tclfleet.errors import UsageError
 
     if args.check:
         conn = BoardConnection(args.port, law_config(board_tcls.LAW), board_tcls.TCLS, baud=args.baud)

@@ -7,7 +7,7 @@ import json
 import sys
 import time
 
-from tclfleet.cli import UsageError
+from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -23,11 +23,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("-o", "--out", help="run folder (default: runs/<name>)")
     r.add_argument("--overwrite", action="store_true")
     r.add_argument("--no-progress", action="store_true")
-    r.set_defaults(func=_run)
+    r.set_defaults(func=_run, needs=("tqdm", "matplotlib"))
     rp = fs.add_parser("report", help="re-run the checkers on a recorded run and rewrite its report",
                        description="Re-judge a finished run folder from its history.sqlite.")
     rp.add_argument("run", help="run folder")
-    rp.set_defaults(func=_report)
+    rp.set_defaults(func=_report, needs=("matplotlib",))
 
 
 def _run(args: argparse.Namespace) -> int:

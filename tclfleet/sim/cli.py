@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tclfleet.cli import UsageError
+from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--out", help="run folder to write (default: runs/<scenario name>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_simulate)
+    p.set_defaults(func=_simulate, needs=("scipy", "tqdm", "matplotlib"))
 
     r = sub.add_parser(
         "reproduce", help="reproduce every numeric result of the paper and print the table",
@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--only", action="append", metavar="NAME", help="run only these experiments (repeatable)")
     r.add_argument("--quick", action="store_true", help="shorter runs (for smoke tests)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
-    r.set_defaults(func=_reproduce)
+    r.set_defaults(func=_reproduce, needs=("scipy", "tqdm", "matplotlib", "torch"))
 
 
 def _simulate(args: argparse.Namespace) -> int:

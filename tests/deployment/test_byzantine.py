@@ -145,7 +145,8 @@ def _run_fleet(fleet, resilient: bool, values, seconds: float = 4.0):
         live_x = [("x" in a.live) for a in ags]
         rx = [a.counters.get("gossip_accepted", 0) for a in ags]
         trimmed = [getattr(a.cons, "trimmed", 0) for a in ags]
-        return f, est, live_x, rx, trimmed, atk.sent
+        implausible = [a.counters.get("drop_implausible", 0) for a in ags]
+        return f, est, live_x, rx, trimmed, atk.sent, implausible
     finally:
         if atk is not None:
             atk.close()
@@ -153,19 +154,29 @@ def _run_fleet(fleet, resilient: bool, values, seconds: float = 4.0):
         xs.close()
 
 
-@pytest.mark.parametrize("name, values", [("extreme", lambda s: 1.0),
-                                          ("oscillating", lambda s: 1.0 if s % 2 else 1e-6)])
+# Values inside every honest agent's plausible band ([consensus] f_band, 0.5-2x its own frequency,
+# so 0.00165-0.0058 Hz for all of them) but outside the honest range: what the band cannot stop
+@pytest.mark.parametrize("name, values", [("extreme", lambda s: 0.0057),
+                                          ("oscillating", lambda s: 0.0057 if s % 2 else 0.0017)])
 def test_byzantine_agent_networked(fleet, name, values):
-    f, est, live_x, rx, _, sent = _run_fleet(fleet, resilient=False, values=values)
+    f, est, live_x, rx, _, sent, _ = _run_fleet(fleet, resilient=False, values=values)
     assert all(live_x) and sent > 50 and min(rx) > 50
     lo, hi = f.min(), f.max()
     print(f"{name} without W-MSR: honest f in [{lo:.5f}, {hi:.5f}] Hz, estimates {np.round(est, 5)}")
     assert ((est < lo) | (est > hi)).any(), "the attack should pull plain averaging outside the honest range"
-    f, est, live_x, rx, trimmed, sent = _run_fleet(fleet, resilient=True, values=values)
+    f, est, live_x, rx, trimmed, sent, _ = _run_fleet(fleet, resilient=True, values=values)
     assert all(live_x) and sent > 50 and min(rx) > 50 and min(trimmed) > 0
     print(f"{name} with W-MSR F=1: estimates {np.round(est, 6)}, spread {est.max() - est.min():.2e} Hz")
     assert (est >= lo - 1e-12).all() and (est <= hi + 1e-12).all()
     assert est.max() - est.min() < 0.05 * (hi - lo)
+
+
+def test_implausible_values_are_dropped_even_without_wmsr(fleet):
+    """1 Hz, 300x the fleet's frequency: outside every agent's plausible band, so each frame is
+    dropped and counted (drop_implausible) and plain averaging stays in the honest range."""
+    f, est, live_x, rx, _, sent, implausible = _run_fleet(fleet, resilient=False, values=lambda s: 1.0)
+    assert sent > 50 and min(implausible) > 50 and min(rx) > 50
+    assert (est >= f.min() - 1e-12).all() and (est <= f.max() + 1e-12).all()
 
 
 def test_round_bumps_do_not_stall_wmsr():

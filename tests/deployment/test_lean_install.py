@@ -1,0 +1,202 @@
+"""The lean (edge) install: ``pip install tclfleet`` with the base dependencies only.
+
+An edge device runs an agent, the serial bridge and ``tclfleet deploy``; none of them may need
+torch, scipy or matplotlib (the ``[coordinator]`` and ``[plots]`` extras). The slow test builds a
+clean venv (no system site-packages), installs this checkout with its base dependencies for real,
+and in it runs the CLI, a Zenoh router, the networked coordinator and one agent session over
+loopback; commands that need an extra must exit 2 naming it. The fast tests check the same import
+boundary in the development venv and that ``tclfleet.errors.EXTRAS`` matches pyproject.toml.
+
+The venv build takes ~10–20 s with pip's wheel cache warm (about 150 MB). Set
+``TCLFLEET_SKIP_LEAN_INSTALL=1`` to skip it (e.g. on a machine without access to a package index).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+import venv
+from pathlib import Path
+
+import pytest
+
+from tclfleet.errors import EXTRAS
+from tclfleet.fleet.procs import free_port, wait_until
+
+ROOT = Path(__file__).resolve().parents[2]
+HEAVY = ("torch", "scipy", "matplotlib", "tqdm")
+# what an edge device imports: the agent, its CLI and worker, the bridge, deploy, and the CLI's parser
+EDGE_IMPORTS = ("import edge_agent.agent, edge_agent.cli, edge_agent.worker, tclfleet.firmware.bridge, "
+                "tclfleet.deploy.cli, tclfleet.cli; tclfleet.cli.build_parser()")
+CHECK_LEAN = (f"import sys; {EDGE_IMPORTS}; "
+              f"heavy = sorted({{m.partition('.')[0] for m in sys.modules}} & {set(HEAVY)!r}); "
+              "print(heavy); assert not heavy, heavy")
+DIST_MODULE = {"scons": "SCons"}  # distribution name -> top-level module, where they differ
+
+
+def _dist(req: str) -> str:
+    return re.match(r"[A-Za-z0-9_.-]+", req).group(0).lower()
+
+
+# --------------------------------------------------------------------------------------- fast tests
+
+def test_importing_the_agent_pulls_no_heavy_extra():
+    """In the development venv (everything installed), the edge modules still import none of them."""
+    r = subprocess.run([sys.executable, "-c", CHECK_LEAN], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_extras_table_matches_pyproject():
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    opt = meta["optional-dependencies"]
+    base = {_dist(d) for d in meta["dependencies"]}
+    assert not base & {"torch", "scipy", "matplotlib", "tqdm", "platformio", "scons"}, base
+    for extra, modules in EXTRAS.items():
+        assert sorted(modules) == sorted(DIST_MODULE.get(_dist(d), _dist(d)) for d in opt[extra]), extra
+    assert "tclfleet[coordinator,plots]" in opt["test"]
+    makefile = (ROOT / "Makefile").read_text()
+    line = next(x for x in makefile.splitlines() if "pip install" in x and " -e " in x)
+    assert all(e in line for e in ("coordinator", "plots", "firmware", "test")), line
+
+
+# --------------------------------------------------------------------------------------- the venv
+
+@pytest.fixture(scope="module")
+def lean(tmp_path_factory):
+    """A clean venv holding this checkout installed with its base dependencies; its bin/ dir."""
+    if os.environ.get("TCLFLEET_SKIP_LEAN_INSTALL"):
+        pytest.skip("TCLFLEET_SKIP_LEAN_INSTALL is set")
+    tmp = tmp_path_factory.mktemp("lean")
+    # a copy of what the wheel is built from, so the build leaves no build/ or egg-info in the checkout
+    src = tmp / "src"
+    src.mkdir()
+    for f in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / f, src / f)
+    for pkg in ("tclfleet", "edge_agent", "coordinator", "deploy"):
+        shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    env_dir = tmp / "venv"
+    t0 = time.monotonic()
+    venv.EnvBuilder(with_pip=True, system_site_packages=False, clear=True).create(env_dir)
+    bin_dir = env_dir / "bin"
+    r = subprocess.run([str(bin_dir / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check",
+                        str(src)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    took = time.monotonic() - t0
+    size = sum(p.stat().st_size for p in env_dir.rglob("*") if p.is_file() and not p.is_symlink())
+    print(f"lean venv: {took:.1f} s, {size / 1e6:.0f} MB")
+    yield bin_dir
+    shutil.rmtree(tmp, ignore_errors=True)  # ~150 MB: not kept among pytest's last three base temps
+
+
+def _run(lean: Path, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    # cwd outside the checkout, no PYTHONPATH: the venv's own install is what runs
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    return subprocess.run([str(lean / "tclfleet"), *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=lean.parent, env=env)
+
+
+def _popen(lean: Path, *args: str) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    return subprocess.Popen([str(lean / "tclfleet"), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=lean.parent, env=env)
+
+
+def _stop(p: subprocess.Popen) -> tuple[str, str]:
+    if p.poll() is None:
+        p.terminate()
+    try:
+        return p.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.communicate(timeout=10)
+
+
+@pytest.mark.slow
+def test_base_install_has_no_heavy_extra(lean):
+    py = str(lean / "python")
+    r = subprocess.run([py, "-c", f"import importlib.util as u; print([m for m in {HEAVY!r} if u.find_spec(m)])"],
+                       capture_output=True, text=True, cwd=lean.parent, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+    r = subprocess.run([py, "-c", CHECK_LEAN], capture_output=True, text=True, cwd=lean.parent, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = subprocess.run([py, "-c", "import tclfleet, sys; print(tclfleet.__file__)"], capture_output=True, text=True,
+                       cwd=lean.parent, timeout=60)
+    assert str(lean.parent) in r.stdout, r.stdout  # the installed copy, not the checkout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cmd", [[], ["agent"], ["bridge"], ["deploy"], ["deploy", "init"], ["keys"],
+                                 ["coordinator"]])
+def test_edge_commands_help(lean, cmd):
+    r = _run(lean, *cmd, "--help")
+    assert r.returncode == 0 and "usage: tclfleet" in r.stdout, r.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cmd,extras", [
+    (["simulate", "x.toml"], "[coordinator] and [plots] extras"),
+    (["reproduce", "--quick"], "[coordinator] and [plots] extras"),
+    (["dnn", "predict", "--n", "10", "--p-norm", "50"], "[coordinator] extra"),
+    (["report", "x.db"], "[plots] extra"),
+    (["fleet", "run", "x.toml"], "[coordinator] and [plots] extras"),
+])
+def test_commands_needing_an_extra_name_it(lean, cmd, extras):
+    r = _run(lean, *cmd)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"tclfleet {cmd[0]} needs the {extras}" in r.stderr and "pip install 'tclfleet[" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_one_agent_session_on_the_base_install(lean, tmp_path):
+    """Router, coordinator and one agent, all from the lean venv, on loopback: the agent gossips,
+    publishes telemetry and applies the coordinator's signed command."""
+    from edge_agent import wire
+    from edge_agent.config import zenoh_config
+    from edge_agent.worker import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rcfg = tmp_path / "router.json5"
+    rcfg.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [ep]},
+                                "scouting": {"multicast": {"enabled": False}}}))
+    key = tmp_path / "fleet.key"
+    r = _run(lean, "keys", "new", "--ed25519", "--out", str(key))
+    assert r.returncode == 0 and key.with_suffix(".key.pub").is_file(), r.stderr
+    r = _run(lean, "deploy", "check", str(rcfg))
+    assert r.returncode == 0 and "router" in r.stdout, r.stderr
+
+    procs: list[subprocess.Popen] = []
+    frames: list[dict] = []
+    try:
+        router = _popen(lean, "deploy", "router", "--config", str(rcfg))
+        procs.append(router)
+        assert router.stdout.readline().startswith("ready"), _stop(router)
+        sess = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
+        sub = sess.declare_subscriber("tclfleet/lean/agent/*/telemetry",
+                                      lambda s: frames.append(wire.decode_telemetry(s.payload.to_bytes())))
+        coord = _popen(lean, "coordinator", "--fleet", "lean", "--key", str(key), "--connect", ep,
+                       "--speedup", "20", "--store", str(tmp_path / "coord.db"), "--duration", "30")
+        procs.append(coord)
+        agent = _popen(lean, "agent", "--id", "lean0", "--fleet", "lean", "--neighbours", "", "--mode", "client",
+                       "--connect", ep, "--speedup", "20", "--telemetry-hz", "5", "--duration", "12",
+                       "--command-key", str(key.with_suffix(".key.pub")), "--status-every", "1")
+        procs.append(agent)
+        applied = lambda: any(f["cnt"].get("cmd_applied", 0) > 0 for f in frames)  # noqa: E731
+        assert wait_until(applied, 25.0), (frames[-1:] or "no telemetry", _stop(agent), _stop(coord))
+        out, err = agent.communicate(timeout=30)
+        assert agent.returncode == 0, err
+        lines = [json.loads(x) for x in out.splitlines()]
+        assert lines[0]["agent"] == "lean0" and len(lines) >= 3 and lines[-1]["t"] > 0, out
+        sub.undeclare()
+        sess.close()
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+    last = frames[-1]
+    assert last["src"] == "lean0" and last["cnt"]["tx_telemetry"] > 0

@@ -218,27 +218,18 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
     if "key_hex" in cmd:
         raise ConfigError("command.key_hex is no longer supported: key material lives in files only "
                           "(`tclfleet keys new`, then command.key_file)")
-    key_file = None
-    if "key_file" in cmd:
-        p = Path(cmd["key_file"])
-        if base_dir is not None and not p.is_absolute():
-            p = base_dir / p
-        key_file = str(p)
-    state_dir = None
-    if a.get("state_dir") is not None:
-        if not isinstance(a["state_dir"], str) or not a["state_dir"]:
-            raise ConfigError(f"agent.state_dir must be a directory path, got {a['state_dir']!r}")
-        sd = Path(a["state_dir"])
-        if base_dir is not None and not sd.is_absolute():
-            sd = base_dir / sd
-        state_dir = str(sd)
+    def path(table: dict, key: str, where: str) -> str | None:
+        """A path from the TOML, relative to the file's folder (``None`` when absent)."""
+        if table.get(key) is None:
+            return None
+        if not isinstance(table[key], str) or not table[key]:
+            raise ConfigError(f"{where}.{key} must be a path, got {table[key]!r}")
+        p = Path(table[key])
+        return str(base_dir / p if base_dir is not None and not p.is_absolute() else p)
+    key_file = path(cmd, "key_file", "command")
+    state_dir = path(a, "state_dir", "agent")
     hs = data.get("harness", {})
-    harness_key = None
-    if "key_file" in hs:
-        hp = Path(hs["key_file"])
-        if base_dir is not None and not hp.is_absolute():
-            hp = base_dir / hp
-        harness_key = str(hp)
+    harness_key = path(hs, "key_file", "harness")
     try:
         faults = FaultSpec.from_dict(data.get("faults"))
     except FaultSpecError as e:

@@ -234,12 +234,8 @@ class FaultSpec:
             if not isinstance(e, dict):
                 raise FaultSpecError("faults.links entries must be tables")
             links[(_name(e.get("src"), "links.src"), _name(e.get("dst"), "links.dst"))] = LinkFault.from_dict(e, "links")
-        parts_l = d.get("partitions", [])
-        if not isinstance(parts_l, list) or len(parts_l) > 1000:
-            raise FaultSpecError("faults.partitions must be a list of tables")
         parts = []
-        for i, p in enumerate(parts_l):
-            where = f"partitions[{i}]"
+        for where, p in _table_list(d, "partitions"):
             if not isinstance(p, dict) or set(p) - {"members", "group", "start_s", "end_s"} \
                     or ("members" in p) == ("group" in p) \
                     or ("members" in p and not isinstance(p["members"], list)):
@@ -255,12 +251,8 @@ class FaultSpec:
             raise FaultSpecError("faults.clock must be a table")
         clock = {(_name(k, "faults.clock key") if k != "default" else k): ClockFault.from_dict(v, f"clock.{k}")
                  for k, v in clock_d.items()}
-        cg_l = d.get("clock_groups", [])
-        if not isinstance(cg_l, list) or len(cg_l) > 1000:
-            raise FaultSpecError("faults.clock_groups must be a list of tables")
         cgroups = []
-        for i, g in enumerate(cg_l):
-            where = f"clock_groups[{i}]"
+        for where, g in _table_list(d, "clock_groups"):
             if not isinstance(g, dict):
                 raise FaultSpecError(f"{where} must be a table with salt, max, offset_s, skew_ppm")
             cgroups.append(ClockGroup(Group.from_dict({k: g[k] for k in ("salt", "max") if k in g}, where),
@@ -350,3 +342,12 @@ class FaultInjector:
                 c["inj_delay"] += 1
             out.append(d)
         return out
+
+
+def _table_list(d: dict, key: str, limit: int = 1000) -> list[tuple[str, Any]]:
+    """``d[key]`` (default empty) as ``(where, entry)`` pairs, ``where`` naming the entry; a list
+    of at most ``limit`` entries, else :class:`FaultSpecError` naming the field."""
+    entries = d.get(key, [])
+    if not isinstance(entries, list) or len(entries) > limit:
+        raise FaultSpecError(f"faults.{key} must be a list of at most {limit} tables")
+    return [(f"{key}[{i}]", e) for i, e in enumerate(entries)]

@@ -171,8 +171,12 @@ def _junk_envelope_prefix() -> str:
     return "\x85\xa1v\x01\xa3alg\xa7ed25519\xa3kid\xa5rogue\xa3sig\xc4\x40" + "s" * 64 + "\xa1p\xc4\x08"
 
 
-def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None) -> dict:
-    """``frames`` junk frames (half gossip, half commands) at a worker hosting ``n_agents``."""
+def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None, stall_s: float = 0.0) -> dict:
+    """``frames`` junk frames (half gossip, half commands) at a worker hosting ``n_agents``.
+
+    ``stall_s``: the worker's scheduler is kept busy that long as the flood starts, so its
+    per-key bounds are reached whatever the machine's speed (a fast scheduler would otherwise
+    keep up with a slow flood and shed nothing)."""
     import tempfile
 
     import numpy as np
@@ -219,6 +223,8 @@ def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None) ->
         with RssSampler() as rss:
             att.go()
             t0 = time.monotonic()
+            if stall_s > 0:
+                w.post(time.sleep, stall_s)
             for a in agents:
                 w.post(a._new_round, "flood")
                 a.hold(False)

@@ -13,7 +13,7 @@ import bench_flood  # noqa: E402
 
 
 def test_flood_at_a_worker_is_bounded_counted_and_consensus_reaches_eps(tmp_path):
-    r = bench_flood.flood_worker(30_000, key_dir=tmp_path)
+    r = bench_flood.flood_worker(30_000, key_dir=tmp_path, stall_s=1.0)   # a stalled scheduler: bounds bind
     assert r["rss_growth_mib"] <= 50, r
     assert r["converged"] and r["err"] < bench_flood.EPS, r
     g, c = r["ghost"], r["cmd"]

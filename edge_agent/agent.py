@@ -35,9 +35,9 @@ from . import keys, wire
 from .config import AgentConfig
 from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
 from .gossip import LaplaceConsensus, RatioConsensus
+from .host import COALESCE_S, Host
 from .law.regulation import fill_level_grid
 from .lawpath import FleetClock, LawRunner
-from .worker import COALESCE_S
 
 log = logging.getLogger("edge_agent.agent")
 
@@ -57,7 +57,7 @@ class Agent:
     (:attr:`estimate`, :attr:`counters`, ...) may be read from any thread.
     """
 
-    def __init__(self, cfg: AgentConfig, worker, session) -> None:
+    def __init__(self, cfg: AgentConfig, worker: Host, session) -> None:
         self.cfg = cfg
         self.id, self.fleet = cfg.id, cfg.fleet
         self.worker = worker

@@ -34,12 +34,12 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from .host import COALESCE_S
 from .wire import Drop
 
 log = logging.getLogger("edge_agent.worker")
 
 SESSION_MODES = ("shared", "per_agent")
-COALESCE_S = 0.002
 FRAME_OVERHEAD = 200          # bytes charged per queued frame besides its payload (tuples, float)
 SHED_REASONS = ("backlog", "key_backlog", "bytes")
 

@@ -45,15 +45,39 @@ import itertools
 import math
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from edge_agent.faults import select_group
 
 if TYPE_CHECKING:
-    from .run import FleetRun
+    from .history import History
     from .scenario import Fault
+
+
+class FleetControl(Protocol):
+    """What the nemesis may do to a running fleet (``tclfleet.fleet.run.FleetRun`` implements it);
+    the nemesis knows nothing else about the run."""
+
+    history: History           # where every fault, heal and confirmation is recorded
+
+    def confirm_wait_s(self) -> float: ...   # how long to wait for agents to confirm a fault spec
+    def t_run(self) -> float: ...
+    def live_agents(self) -> list[str]: ...
+    def kill_agents(self, agents: list[str]) -> list[str]: ...
+    def kill_workers(self, count: int, rng: np.random.Generator) -> list[str]: ...
+    def signal_agents(self, agents: list[str], stop: bool) -> list[str]: ...
+    def continue_processes(self, names: list[str]) -> None: ...
+    def respawn_agents(self, agents: list[str]) -> None: ...
+    def join_agents(self, count: int, rng: np.random.Generator) -> list[str]: ...
+    def kill_router(self) -> None: ...
+    def start_router(self) -> None: ...
+    def kill_coordinator(self) -> None: ...
+    def start_coordinator(self) -> None: ...
+    def publish_faults(self, spec: dict) -> int: ...
+    def reported_faults_seq(self, agents: list[str]) -> dict[str, int]: ...
+    def forge_commands(self, count: int) -> dict[str, int]: ...
 
 
 HEAL_GRACE_S = 2.0
@@ -62,7 +86,7 @@ HEAL_GRACE_S = 2.0
 class Nemesis:
     """Runs the schedule on its own thread; :attr:`windows` lists (start, end, fault) for checkers."""
 
-    def __init__(self, run: FleetRun, schedule: list[Fault], seed: int) -> None:
+    def __init__(self, run: FleetControl, schedule: list[Fault], seed: int) -> None:
         self.run = run
         self.rng = np.random.default_rng([seed, 0xFA17])
         # the fault layer's seed per push, apart: a re-push must not shift the targets drawn later

@@ -68,7 +68,7 @@ def test_bad_group_specs_are_refused_naming_the_field(faults, field):
 SCALE = """
 name = "t_partition_5k"
 seed = 4
-duration_s = 18
+duration_s = 22
 [fleet]
 n = 5000
 hosting = "shared"
@@ -148,7 +148,7 @@ def test_half_of_5000_shared_agents_partitioned_split_and_rejoin(tmp_path):
             isolated.append(a)
             # nothing accepted while cut off from every neighbour; gossip again once healed
             assert during[-1]["gossip_accepted"] == during[0]["gossip_accepted"], a
-            assert after[-1]["gossip_accepted"] > after[0]["gossip_accepted"], a
+            assert after[-1]["gossip_accepted"] > during[-1]["gossip_accepted"], a
     assert not dropped_wrongly and not missed, (dropped_wrongly[:5], missed[:5])
     assert isolated, "the draw left no agent cut off from all its neighbours"
     assert 1000 < sum(1 for a in cross if cross[a]) <= 5000

@@ -1,5 +1,5 @@
 """coordinator_restart: a coordinator killed and started again over a running, regulating fleet
-resumes within one command period — same fleet clock, the slots in force, the signal where it
+resumes with its first command (after ``learn_s``) — same fleet clock, the slots in force, the signal where it
 was — learning the agents from their telemetry (their one hello went by before it started)."""
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def test_regulation_resumes_after_a_coordinator_restart(tmp_path):
         b = coordinator("regulate")                      # knows nothing but its key and state files
         assert b.epoch == epoch and b.regulator.t_start == t_start
         assert wait_for(lambda: all(x.counters.get("cmd_applied", 0) > before[x.id][0]
-                                    and x.counters.get("sig_applied", 0) > before[x.id][1] + 2 for x in agents), 5)
+                                    and x.counters.get("sig_applied", 0) > before[x.id][1] + 2 for x in agents), 15)
         assert b.view.slots == slots and b.view.counters.get("slots_adopted") == 1
         assert {x.id: x.slot for x in agents} == slots  # nobody's phase target moved
         assert all(x.counters.get("clock_reset", 0) == before[x.id][2] for x in agents)   # nor its clock

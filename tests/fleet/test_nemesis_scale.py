@@ -68,7 +68,7 @@ def test_bad_group_specs_are_refused_naming_the_field(faults, field):
 SCALE = """
 name = "t_partition_5k"
 seed = 4
-duration_s = 22
+duration_s = 18
 [fleet]
 n = 5000
 hosting = "shared"

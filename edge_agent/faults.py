@@ -56,72 +56,21 @@ own membership and its neighbours' from the rule alone::
 from __future__ import annotations
 
 import hashlib
-import math
 import random
 from dataclasses import dataclass, field
 from typing import Any
 
-from .keys import NAME_RE
+from tclfleet.schema import SchemaError, convert
+from tclfleet.schema.faults import MAX_HASH, ClockFault, FaultsTable, LinkFault
 
-_LINK_KEYS = {"drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder", "reorder_ms"}
-_MAX_DELAY_MS = 60_000.0
+__all__ = ["FaultSpecError", "LinkFault", "ClockFault", "Group", "Partition", "ClockGroup", "FaultSpec",
+           "FaultInjector", "group_hash", "select_group", "MAX_HASH", "INJECT_COUNTERS"]
 
 
 class FaultSpecError(ValueError):
     """A fault specification is invalid (message names the field)."""
 
 
-def _prob(d: dict, key: str) -> float:
-    x = d.get(key, 0.0)
-    if type(x) not in (int, float) or not (0.0 <= x <= 1.0):
-        raise FaultSpecError(f"{key} must be a probability in [0, 1], got {x!r}")
-    return float(x)
-
-
-def _ms(d: dict, key: str, default: float = 0.0) -> float:
-    x = d.get(key, default)
-    if type(x) not in (int, float) or not math.isfinite(x) or not (0.0 <= x <= _MAX_DELAY_MS):
-        raise FaultSpecError(f"{key} must be in [0, {_MAX_DELAY_MS:g}] ms, got {x!r}")
-    return float(x)
-
-
-def _name(x: Any, what: str) -> str:
-    if type(x) is not str or not NAME_RE.match(x):
-        raise FaultSpecError(f"{what} must be an agent name, got {x!r}")
-    return x
-
-
-@dataclass(frozen=True)
-class LinkFault:
-    """Faults of one directed link (or a set of links)."""
-
-    drop: float = 0.0
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    dist: str = "uniform"
-    dup: float = 0.0
-    reorder: float = 0.0
-    reorder_ms: float = 100.0
-
-    @classmethod
-    def from_dict(cls, d: Any, where: str) -> LinkFault:
-        if not isinstance(d, dict):
-            raise FaultSpecError(f"{where} must be a table")
-        extra = set(d) - _LINK_KEYS - ({"src", "dst"} if where == "links" else set())
-        if extra:
-            raise FaultSpecError(f"{where}: unknown key(s) {sorted(map(str, extra))}")
-        dist = d.get("dist", "uniform")
-        if dist not in ("uniform", "normal"):
-            raise FaultSpecError(f"{where}.dist must be 'uniform' or 'normal', got {dist!r}")
-        return cls(drop=_prob(d, "drop"), delay_ms=_ms(d, "delay_ms"), jitter_ms=_ms(d, "jitter_ms"), dist=dist,
-                   dup=_prob(d, "dup"), reorder=_prob(d, "reorder"), reorder_ms=_ms(d, "reorder_ms", 100.0))
-
-    @property
-    def active(self) -> bool:
-        return bool(self.drop or self.delay_ms or self.jitter_ms or self.dup or self.reorder)
-
-
-MAX_HASH = (1 << 64) - 1
 
 
 def group_hash(salt: int, name: str) -> int:
@@ -146,17 +95,6 @@ class Group:
     salt: int
     max: int
 
-    @classmethod
-    def from_dict(cls, d: Any, where: str) -> Group:
-        if not isinstance(d, dict) or set(d) != {"salt", "max"}:
-            raise FaultSpecError(f"{where} must be a table with exactly salt and max")
-        salt, hi = d["salt"], d["max"]
-        if type(salt) is not int or not 0 <= salt < 2**63:
-            raise FaultSpecError(f"{where}.salt must be an int in [0, 2^63), got {salt!r}")
-        if type(hi) is not int or not 0 <= hi <= MAX_HASH:
-            raise FaultSpecError(f"{where}.max must be an int in [0, 2^64), got {hi!r}")
-        return cls(salt, hi)
-
     def __contains__(self, name: str) -> bool:
         return group_hash(self.salt, name) <= self.max
 
@@ -172,22 +110,6 @@ class Partition:
 
     def __contains__(self, name: str) -> bool:
         return name in self.members or (self.group is not None and name in self.group)
-
-
-@dataclass(frozen=True)
-class ClockFault:
-    offset_s: float = 0.0
-    skew_ppm: float = 0.0
-
-    @classmethod
-    def from_dict(cls, d: Any, where: str) -> ClockFault:
-        if not isinstance(d, dict) or set(d) - {"offset_s", "skew_ppm"}:
-            raise FaultSpecError(f"{where} must be a table with offset_s and/or skew_ppm")
-        off, skew = d.get("offset_s", 0.0), d.get("skew_ppm", 0.0)
-        for k, v, lim in (("offset_s", off, 1e9), ("skew_ppm", skew, 1e5)):
-            if type(v) not in (int, float) or not math.isfinite(v) or abs(v) > lim:
-                raise FaultSpecError(f"{where}.{k} must be a finite number within ±{lim:g}, got {v!r}")
-        return cls(float(off), float(skew))
 
 
 @dataclass(frozen=True)
@@ -210,56 +132,24 @@ class FaultSpec:
 
     @classmethod
     def from_dict(cls, d: Any) -> FaultSpec:
-        """Strict parse of a ``[faults]`` table or a ctl ``faults`` map (raises :class:`FaultSpecError`)."""
+        """A ``[faults]`` table or a ctl ``faults`` map, validated against
+        :class:`tclfleet.schema.faults.FaultsTable` (or one already decoded, by ``wire.decode_ctl``);
+        raises :class:`FaultSpecError` naming the field."""
         if d is None:
             return cls()
-        if not isinstance(d, dict):
-            raise FaultSpecError("faults must be a table")
-        extra = set(d) - {"seed", "default", "agents", "links", "partitions", "clock", "clock_groups"}
-        if extra:
-            raise FaultSpecError(f"faults: unknown key(s) {sorted(map(str, extra))}")
-        seed = d.get("seed", 0)
-        if type(seed) is not int or not 0 <= seed < 2**63:
-            raise FaultSpecError(f"faults.seed must be a non-negative int, got {seed!r}")
-        default = LinkFault.from_dict(d.get("default", {}), "default")
-        agents_d = d.get("agents", {})
-        if not isinstance(agents_d, dict) or len(agents_d) > 100_000:
-            raise FaultSpecError("faults.agents must be a table of agent tables")
-        agents = {_name(k, "faults.agents key"): LinkFault.from_dict(v, f"agents.{k}") for k, v in agents_d.items()}
-        links_l = d.get("links", [])
-        if not isinstance(links_l, list) or len(links_l) > 100_000:
-            raise FaultSpecError("faults.links must be a list of tables with src and dst")
-        links = {}
-        for e in links_l:
-            if not isinstance(e, dict):
-                raise FaultSpecError("faults.links entries must be tables")
-            links[(_name(e.get("src"), "links.src"), _name(e.get("dst"), "links.dst"))] = LinkFault.from_dict(e, "links")
-        parts = []
-        for where, p in _table_list(d, "partitions"):
-            if not isinstance(p, dict) or set(p) - {"members", "group", "start_s", "end_s"} \
-                    or ("members" in p) == ("group" in p) \
-                    or ("members" in p and not isinstance(p["members"], list)):
-                raise FaultSpecError(f"{where} needs members (list) or group ({{salt, max}}), and start_s, end_s")
-            s, e = p.get("start_s", 0.0), p.get("end_s", math.inf)
-            if type(s) not in (int, float) or type(e) not in (int, float) or not (0 <= s <= e) or math.isnan(e):
-                raise FaultSpecError(f"{where}: interval must satisfy 0 <= start_s <= end_s, got {s!r}, {e!r}")
-            group = Group.from_dict(p["group"], f"{where}.group") if "group" in p else None
-            members = frozenset(_name(m, f"{where}.members entry") for m in p.get("members", []))
-            parts.append(Partition(members, float(s), float(e), group))
-        clock_d = d.get("clock", {})
-        if not isinstance(clock_d, dict):
-            raise FaultSpecError("faults.clock must be a table")
-        clock = {(_name(k, "faults.clock key") if k != "default" else k): ClockFault.from_dict(v, f"clock.{k}")
-                 for k, v in clock_d.items()}
-        cgroups = []
-        for where, g in _table_list(d, "clock_groups"):
-            if not isinstance(g, dict):
-                raise FaultSpecError(f"{where} must be a table with salt, max, offset_s, skew_ppm")
-            cgroups.append(ClockGroup(Group.from_dict({k: g[k] for k in ("salt", "max") if k in g}, where),
-                                      ClockFault.from_dict({k: v for k, v in g.items() if k not in ("salt", "max")},
-                                                           where)))
-        return cls(seed=seed, default=default, agents=agents, links=links, partitions=tuple(parts), clock=clock,
-                   clock_groups=tuple(cgroups))
+        if not isinstance(d, FaultsTable):
+            try:
+                d = convert(d, FaultsTable, "faults")
+            except SchemaError as e:
+                raise FaultSpecError(str(e)) from None
+        parts = tuple(Partition(frozenset(p.members or ()), float(p.start_s), float(p.end_s),
+                                Group(p.group.salt, p.group.max) if p.group is not None else None)
+                      for p in d.partitions)
+        links = {(e.src, e.dst): LinkFault(e.drop, e.delay_ms, e.jitter_ms, e.dist, e.dup, e.reorder, e.reorder_ms)
+                 for e in d.links}
+        cgroups = tuple(ClockGroup(Group(g.salt, g.max), ClockFault(g.offset_s, g.skew_ppm)) for g in d.clock_groups)
+        return cls(seed=d.seed, default=d.default, agents=dict(d.agents), links=links, partitions=parts,
+                   clock=dict(d.clock), clock_groups=cgroups)
 
     def clock_for(self, agent: str) -> ClockFault:
         """An explicit ``clock.<agent>`` entry, else the first clock group holding the agent, else ``default``."""
@@ -342,12 +232,3 @@ class FaultInjector:
                 c["inj_delay"] += 1
             out.append(d)
         return out
-
-
-def _table_list(d: dict, key: str, limit: int = 1000) -> list[tuple[str, Any]]:
-    """``d[key]`` (default empty) as ``(where, entry)`` pairs, ``where`` naming the entry; a list
-    of at most ``limit`` entries, else :class:`FaultSpecError` naming the field."""
-    entries = d.get(key, [])
-    if not isinstance(entries, list) or len(entries) > limit:
-        raise FaultSpecError(f"faults.{key} must be a list of at most {limit} tables")
-    return [(f"{key}[{i}]", e) for i, e in enumerate(entries)]

@@ -32,7 +32,8 @@ def test_gossip_totals_vector_is_bounded_and_ratio_only():
     assert wire.decode_gossip(ok)[-1] == [0.5] * wire.MAX_TOTALS
     for bad, reason in ((wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [0.5] * (wire.MAX_TOTALS + 1)), "schema"),
                         (wire.encode_gossip("a", 1, 1, 1, 1.0, 1.0, 1.0, [0.5]), "schema"),
-                        (wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [float("nan")]), "range")):
+                        (wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [float("nan")]), "nonfinite"),
+                        (wire.encode_gossip("a", 1, 1, 0, 1.0, 1.0, 1.0, [2e15]), "range")):
         with pytest.raises(wire.Drop) as e:
             wire.decode_gossip(bad)
         assert e.value.reason in (reason, "size")
@@ -211,17 +212,34 @@ _field_values = st.one_of(st.none(), st.booleans(), st.integers(-3, 2**63 - 1), 
 @settings(max_examples=1000)
 @given(st.fixed_dictionaries({}, optional={k: _field_values for k in ("k", "v", "src", "r", "q", "m", "y", "z", "ts")}),
        st.data())
-def test_gossip_fast_path_accepts_exactly_what_the_checked_path_accepts(d, data):
+def test_gossip_decoder_accepts_exactly_the_declared_frames(d, data):
+    """Any mix of good and bad fields: the frame is accepted iff every field is within its
+    declaration (``tclfleet.schema.frames.Gossip``), and a dropped one names a known reason."""
     import msgpack
     base = {"k": "g", "v": 1, "src": "a", "r": 1, "q": 2, "m": 0, "y": 0.5, "z": 0.25, "ts": 1.0}
     keep = data.draw(st.sets(st.sampled_from(sorted(base))))
     frame = {**{k: v for k, v in base.items() if k in keep}, **d}
-    raw = msgpack.packb(frame)
 
-    def outcome(fn):
-        try:
-            return fn(raw)
-        except wire.Drop as e:
-            return ("drop", e.reason)
-    fast, checked = outcome(wire.decode_gossip), outcome(wire._decode_gossip_checked)
-    assert fast == checked   # same frames accepted, same values, same drop reasons
+    def ok(k, v):
+        num = type(v) in (int, float)
+        return {"k": v == "g", "v": type(v) is int and v == 1,
+                "src": type(v) is str and bool(wire_name(v)),
+                "r": type(v) is int and 0 <= v <= wire.MAX_INT, "q": type(v) is int and 0 <= v <= wire.MAX_INT,
+                "m": type(v) is int and v == 0, "y": num and 0 <= v <= wire.MAX_SUM,
+                "z": num and 0 <= v <= wire.MAX_SUM, "ts": num and wire.TS_MIN <= v <= wire.TS_MAX}[k]
+    valid = frame.keys() == base.keys() and all(ok(k, v) for k, v in frame.items())
+    try:
+        out = wire.decode_gossip(msgpack.packb(frame))
+    except wire.Drop as e:
+        assert not valid and e.reason in ("malformed", "schema", "range", "nonfinite", "kind", "version", "size")
+    else:
+        assert valid and out == (frame["src"], frame["r"], frame["q"], 0, float(frame["y"]), float(frame["z"]),
+                                 float(frame["ts"]), None)
+
+
+def wire_name(s: str) -> bool:
+    from edge_agent.keys import check_name
+    try:
+        return bool(check_name(s))
+    except ValueError:
+        return False

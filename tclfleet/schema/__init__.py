@@ -1,0 +1,18 @@
+"""tclfleet's one schema layer: every wire frame, config file and scenario, declared once.
+
+* :mod:`.core` — decode/convert against a declaration; :class:`SchemaError` names the field;
+* :mod:`.types` — the shared field types (names, counters, clocks, quantities) with their limits;
+* :mod:`.frames` — the agent's msgpack frames and the signed command envelope;
+* :mod:`.faults` — the fault spec (TOML ``[faults]`` and ctl frames);
+* :mod:`.configs` — the agent's TOML file;
+* :mod:`.scenarios` — simulator and fleet scenarios.
+
+This package sits at the bottom of the import graph, beside ``tclfleet.errors``: it imports
+nothing of tclfleet but ``edge_agent.modes``, so the edge agent, the coordinator and the tools
+all validate with the same declarations.
+"""
+
+from .core import SchemaError, convert, decode_msgpack, fields_table, invalid, load_toml, read_toml, to_plain
+
+__all__ = ["SchemaError", "convert", "decode_msgpack", "fields_table", "invalid", "load_toml", "read_toml",
+           "to_plain"]

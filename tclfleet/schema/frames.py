@@ -1,0 +1,261 @@
+"""Every frame on the wire, declared once: the agent's msgpack frames (``edge_agent.wire``), the
+signed command envelope and its payloads (``edge_agent`` verification), the fault spec a ctl frame
+carries.
+
+Each frame is a msgpack **map** with string keys. The agent's own frames carry ``"k"`` (the kind:
+the Struct's tag) and ``"v"`` (the schema version, 1); receivers decode them with
+:func:`tclfleet.schema.core.decode_msgpack`, count the :class:`~tclfleet.schema.core.SchemaError`
+reason of a bad one and drop it. ``edge_agent/PROTOCOL.md`` shows these tables, generated from the
+declarations here (``tests/test_schema.py`` checks that they agree).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from msgspec import UNSET, Meta, Struct, UnsetType
+
+from edge_agent.modes import MODES
+
+from .core import invalid
+from .faults import FaultsTable
+from .types import (
+    KW,
+    MAX_FREQ,
+    MAX_INT,
+    MAX_NEIGHBOURS,
+    MAX_SUM,
+    Celsius,
+    Count,
+    FleetTime,
+    Fraction,
+    Hz,
+    Name,
+    Names,
+    Rad,
+    SignedInt,
+    SignedSum,
+    Sum,
+    UnixTime,
+)
+
+VERSION = 1
+Version = Literal[1]
+Mode = Literal[MODES]  # type: ignore[valid-type]  # the operating modes, edge_agent.modes
+
+# ------------------------------------------------------------------------- sizes, bytes per frame
+MAX_GOSSIP_BYTES = 256
+MAX_GOSSIP_TOTALS_BYTES = 768   # a gossip frame that also carries the regulation totals' sums
+MAX_TOTALS = 48                 # length of that vector (regulation uses 2 grids of 10 + 3)
+MAX_TELEMETRY_BYTES = 4096
+MAX_HELLO_BYTES = 16384
+MAX_CTL_BYTES = 65536
+MAX_COUNTERS = 128
+
+GOSSIP_RATIO, GOSSIP_LAPLACE = 0, 1
+
+
+class _Frame(Struct, forbid_unknown_fields=True):
+    """An agent frame: ``k`` names the kind, ``v`` the schema version. (``k`` is a required
+    field, not a msgspec tag: a Struct decoded on its own accepts a frame without its tag.)"""
+
+
+class Gossip(_Frame):
+    """Gossip v1, from one agent to its neighbours. Ratio mode (``m = 0``): ``y``, ``z`` are the
+    sender's running sums σ, τ of ratio consensus (Hadjicostis et al., IEEE TAC 2016), ``w`` the
+    running sums of the regulation totals sharing ``z``. Laplace mode (``m = 1``, eq. (10)): ``y``
+    is the sender's frequency, ``z = 1``."""
+
+    k: Literal["g"]
+    v: Version
+    src: Name
+    r: Count                       # the sender's consensus round (restarts after membership changes)
+    q: Count                       # the sender's sequence number
+    m: Literal[0, 1]
+    y: Sum
+    z: Sum
+    ts: UnixTime
+    w: Annotated[list[SignedSum], Meta(min_length=1, max_length=MAX_TOTALS)] | UnsetType = UNSET
+
+    def __post_init__(self) -> None:
+        if self.m == GOSSIP_LAPLACE:
+            if self.w is not UNSET:
+                raise invalid("schema", "w", "totals only in ratio mode")
+            if self.y > MAX_FREQ:
+                raise invalid("range", "y", f"a Laplace frequency must be <= {MAX_FREQ:g} Hz")
+            if self.z != 1.0:
+                raise invalid("range", "z", "must be 1 in Laplace mode")
+
+
+class Consensus(Struct, forbid_unknown_fields=True):
+    """The consensus state an agent reports."""
+
+    y: SignedSum
+    z: SignedSum
+    r: Count
+    D: Annotated[int, Meta(ge=0, le=MAX_NEIGHBOURS)]   # live out-degree
+    est: SignedSum                                     # the frequency estimate, Hz
+
+
+Counters = Annotated[dict[Annotated[str, Meta(max_length=64)], Count], Meta(max_length=MAX_COUNTERS)]
+Offer = tuple[Annotated[float, Meta(ge=-1.0, le=MAX_SUM)], Annotated[float, Meta(ge=-1.0, le=MAX_SUM)]]
+
+
+class Telemetry(_Frame):
+    """Telemetry v1, an agent's state (for the coordinator and the harness)."""
+
+    k: Literal["tm"]
+    v: Version
+    src: Name
+    ts: UnixTime
+    t: FleetTime
+    s: Literal[0, 1]               # switch state (ON = 1)
+    T: Celsius
+    f: Hz                          # the frequency the switching law runs at
+    fnat: Hz                       # the TCL's natural frequency
+    P: KW                          # power drawn now
+    mode: Mode
+    alpha: Rad
+    slot: SignedInt
+    guard: Annotated[int, Meta(ge=-1, le=1)]
+    ovr: Count
+    cons: Consensus
+    cnt: Counters
+    duty: Fraction
+    dnat: Fraction
+    Prated: KW
+    lock: Count
+    offer: Offer
+    E: Sum
+
+
+class Hello(_Frame):
+    """Hello v1: an agent announcing itself (natural cycle, neighbours) on start and every
+    ``hello_period_s``."""
+
+    k: Literal["hello"]
+    v: Version
+    src: Name
+    ts: UnixTime
+    fnat: Hz
+    d: Fraction
+    P: KW
+    nbrs: Names
+    ver: Annotated[str, Meta(max_length=32)]
+
+    def __post_init__(self) -> None:
+        _distinct(self.nbrs, "nbrs")
+
+
+class Ctl(_Frame):
+    """Ctl v1: ``op = "faults"`` with ``faults``, the fault spec to apply (it replaces the one in
+    force), or ``op = "neighbours"`` with ``nbrs``, the agent's neighbour list from now on."""
+
+    k: Literal["ctl"]
+    v: Version
+    op: Literal["faults", "neighbours"]
+    seq: Count
+    faults: FaultsTable | UnsetType = UNSET
+    nbrs: Names | UnsetType = UNSET
+
+    def __post_init__(self) -> None:
+        need, other = ("faults", "nbrs") if self.op == "faults" else ("nbrs", "faults")
+        if getattr(self, need) is UNSET:
+            raise invalid("schema", need, f"op {self.op!r} needs {need}")
+        if getattr(self, other) is not UNSET:
+            raise invalid("schema", other, f"not allowed with op {self.op!r}")
+        if self.nbrs is not UNSET:
+            _distinct(self.nbrs, "nbrs")
+
+
+def _distinct(names: list[str], where: str) -> None:
+    if len(set(names)) != len(names):
+        raise invalid("schema", where, "has duplicates")
+
+
+# ------------------------------------------------------------------ signed command envelope
+ALGS = ("hmac-sha256", "ed25519")
+ENVELOPE_VERSION = 1
+MAX_KID_LEN = 64
+MAX_FLEET_AGENTS = 16_384
+MAX_SLOTS = MAX_FLEET_AGENTS
+MAX_N = 10_000_000
+MAX_SPEEDUP = 1e6
+MAX_SEQ = (1 << 63) - 1
+MAX_CAPACITY_KW = 1e8
+MAX_CTL_FRAME_BYTES = MAX_CTL_BYTES
+TWO_PI = 2.0 * math.pi
+
+
+class Envelope(Struct, forbid_unknown_fields=True):
+    """The signed envelope: ``sig`` over the raw bytes ``p`` (never over a re-encoding)."""
+
+    v: Literal[1]
+    alg: Literal[ALGS]  # type: ignore[valid-type]
+    kid: Annotated[str, Meta(max_length=MAX_KID_LEN)]
+    p: bytes
+    sig: bytes
+
+
+class CommandBody(Struct, forbid_unknown_fields=True):
+    """A coordinator command (kind ``cmd``): the fleet clock, α (eq. (11)), the mode, the slots."""
+
+    epoch: Annotated[float, Meta(ge=0.0, le=1e11, description="fleet clock origin, unix s")]
+    speedup: Annotated[float, Meta(gt=0.0, le=MAX_SPEEDUP)]
+    alpha: Annotated[float, Meta(ge=0.0, le=TWO_PI, description="phase separation, rad")]
+    mode: Mode
+    n: Annotated[int, Meta(ge=1, le=MAX_N)]
+    slots: Annotated[dict[Name, Annotated[int, Meta(ge=0, le=MAX_N)]], Meta(max_length=MAX_SLOTS)]
+
+    def __post_init__(self) -> None:
+        if len(self.slots) > self.n:
+            raise invalid("range", "slots", f"{len(self.slots)} entries, more than n = {self.n}")
+        for aid, k in self.slots.items():
+            if k >= self.n:
+                raise invalid("range", f"slots.{aid}", f"{k} must be in [0, n = {self.n})")
+
+
+class SignalBody(Struct, forbid_unknown_fields=True):
+    """A regulation signal frame (kind ``sig``): ``r`` in [−1, 1], committed ``cap`` and ``base``."""
+
+    r: Annotated[float, Meta(ge=-1.0, le=1.0, description="normalised regulation signal")]
+    cap: Annotated[float, Meta(gt=0.0, le=MAX_CAPACITY_KW, description="committed capacity, kW")]
+    base: Annotated[float, Meta(ge=0.0, le=MAX_CAPACITY_KW, description="baseline, kW")]
+
+
+class CtlBody(Struct, forbid_unknown_fields=True):
+    """A harness-signed ctl frame (kind ``ctl``): the bytes of a plain ctl frame."""
+
+    frame: Annotated[bytes, Meta(min_length=1, max_length=MAX_CTL_FRAME_BYTES)]
+
+
+_Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
+_When = Annotated[float, Meta(ge=-1e12, le=1e12)]
+
+
+class _Payload(Struct, forbid_unknown_fields=True, tag_field="kind"):
+    fleet: Annotated[str, Meta(max_length=128)]
+    seq: _Seq
+    issued: _When
+    expires: _When
+
+
+class CommandPayload(_Payload, tag="cmd"):
+    body: CommandBody
+
+
+class SignalPayload(_Payload, tag="sig"):
+    body: SignalBody
+
+
+class CtlPayload(_Payload, tag="ctl"):
+    body: CtlBody
+
+
+PAYLOADS = {"cmd": CommandPayload, "sig": SignalPayload, "ctl": CtlPayload}
+BODIES = {"cmd": CommandBody, "sig": SignalBody, "ctl": CtlBody}
+
+__all__ = ["VERSION", "Gossip", "Telemetry", "Hello", "Ctl", "Consensus", "Envelope",
+           "CommandBody", "SignalBody", "CtlBody", "CommandPayload", "SignalPayload", "CtlPayload", "PAYLOADS",
+           "BODIES", "MAX_INT"]

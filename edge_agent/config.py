@@ -21,17 +21,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from msgspec import UNSET
 
 from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
+from tclfleet.schema import SchemaError, convert, read_toml
+from tclfleet.schema.configs import AgentFile
 
 from .faults import FaultSpec, FaultSpecError
-from .keys import check_name
 
 LOCKOUT_DEFAULT_S = 60.0   # a real compressor's minimum ON/OFF time
 # Harness control (ctl frames: fault injection, neighbour lists). "off": ignored (counted as
@@ -94,40 +95,13 @@ class AgentConfig:
     max_clock_skew_ppm: float = MAX_CLOCK_SKEW_DEFAULT_PPM   # bound on ctl clock faults (|skew_ppm|)
 
     def __post_init__(self) -> None:
+        # every single-field type and limit is declared once, in the file's tables
+        # (tclfleet.schema.configs): an AgentConfig made in code is checked against them too
         try:
-            check_name(self.id, "agent id")
-            check_name(self.fleet, "fleet name")
-            for n in self.neighbours:
-                check_name(n, "neighbour id")
-        except ValueError as e:
+            convert(_plain(self._as_tables()), AgentFile, "agent config")
+        except SchemaError as e:
             raise ConfigError(str(e)) from None
-        if self.id in self.neighbours or len(set(self.neighbours)) != len(self.neighbours):
-            raise ConfigError("neighbours must be distinct and must not include the agent itself")
-        if self.initial_mode not in ("free", "sync"):
-            raise ConfigError(f"agent.initial_mode must be 'free' or 'sync', got {self.initial_mode!r}")
-        if self.algorithm not in ("ratio", "laplace", "wmsr"):
-            raise ConfigError(f"consensus.algorithm must be 'ratio', 'laplace' or 'wmsr', got {self.algorithm!r}")
-        if type(self.totals) is not bool:
-            raise ConfigError(f"consensus.totals must be true or false, got {self.totals!r}")
-        if self.totals and self.algorithm != "ratio":
-            raise ConfigError("consensus.totals needs consensus.algorithm = 'ratio' (exact sums under loss)")
-        fb = self.f_band
-        if (not isinstance(fb, (list, tuple)) or len(fb) != 2 or any(type(x) not in (int, float) for x in fb)
-                or not (0 < fb[0] <= 1 <= fb[1] < math.inf)):
-            raise ConfigError(f"consensus.f_band must be [lo, hi] with 0 < lo <= 1 <= hi (factors of the own "
-                              f"frequency), got {fb!r}")
-        self.f_band = (float(fb[0]), float(fb[1]))
-        if type(self.f_byzantine) is not int or self.f_byzantine < 0:
-            raise ConfigError(f"consensus.f_byzantine must be a non-negative int, got {self.f_byzantine!r}")
-        for k in ("gossip_period_s", "speedup", "telemetry_hz", "P", "delta"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"{k} must be a positive number, got {v!r}")
-        if not (type(self.hello_period_s) in (int, float) and 0 <= self.hello_period_s <= 86400):
-            raise ConfigError(f"telemetry.hello_period_s must be a number of seconds in [0, 86400], got "
-                              f"{self.hello_period_s!r}")
-        if not 0 < self.laplace_step < 1:
-            raise ConfigError(f"consensus.laplace_step must lie in (0, 1), got {self.laplace_step!r}")
+        self.f_band = (float(self.f_band[0]), float(self.f_band[1]))
         try:
             self.law.validate()
         except ValueError as e:
@@ -139,8 +113,6 @@ class AgentConfig:
                 raise ConfigError(f"tcl: {e}") from None
             self.f, self.d = float(f), float(d)
         elif self.f is not None and self.d is not None:
-            if not (0 < self.f <= 1e3 and 0 < self.d < 1):
-                raise ConfigError(f"tcl: need 0 < f <= 1000 Hz and 0 < d < 1, got f={self.f!r}, d={self.d!r}")
             try:
                 R, C = rc_from_cycle(self.f, self.d, self.P, self.Ta, self.Ts, self.delta)
             except ValueError as e:
@@ -161,119 +133,95 @@ class AgentConfig:
             self.theta0 = float(rng.uniform(0, 2 * np.pi))
         if self.command_key is not None and len(self.command_key) < 16:
             raise ConfigError("command key must be at least 16 bytes")
-        if self.harness_control not in HARNESS_CONTROL:
-            raise ConfigError(f"harness.control must be one of {HARNESS_CONTROL}, got {self.harness_control!r}")
-        if self.harness_control == "signed" and not self.harness_key_file:
-            raise ConfigError("harness.control = 'signed' needs harness.key_file (the harness's verifying key)")
-        for k, hi in (("max_clock_offset_s", 1e9), ("max_clock_skew_ppm", 1e5)):
-            v = getattr(self, k)
-            if type(v) not in (int, float) or not math.isfinite(v) or not 0 <= v <= hi:
-                raise ConfigError(f"harness.{k} must be a number in [0, {hi:g}], got {v!r}")
+
+    def _as_tables(self) -> dict[str, Any]:
+        """This config as the tables of an agent file (what :class:`AgentFile` checks)."""
+        law = dataclasses.asdict(self.law)
+        return {
+            "agent": {"id": self.id, "fleet": self.fleet, "neighbours": list(self.neighbours), "seed": self.seed,
+                      "initial_mode": self.initial_mode, "state_dir": self.state_dir},
+            "tcl": {"P": self.P, "Ts": self.Ts, "delta": self.delta, "Ta": self.Ta, "f": self.f, "d": self.d,
+                    "R": self.R, "C": self.C, "T0": self.T0, "theta0": self.theta0},
+            "law": law,
+            "consensus": {"algorithm": self.algorithm, "gossip_period_s": self.gossip_period_s,
+                          "laplace_step": self.laplace_step, "f_byzantine": self.f_byzantine, "totals": self.totals,
+                          "f_band": list(self.f_band) if isinstance(self.f_band, (list, tuple)) else self.f_band},
+            "clock": {"epoch": self.epoch, "speedup": self.speedup},
+            "telemetry": {"rate_hz": self.telemetry_hz, "hello_period_s": self.hello_period_s},
+            "command": {"key_file": self.command_key_file, "kid": self.command_kid},
+            "harness": {"control": self.harness_control, "key_file": self.harness_key_file,
+                        "max_clock_offset_s": self.max_clock_offset_s, "max_clock_skew_ppm": self.max_clock_skew_ppm},
+        }
 
 
-_SECTIONS = {
-    "agent": {"id", "fleet", "neighbours", "seed", "initial_mode", "state_dir"},
-    "tcl": {"P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"},
-    "law": {"dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin",
-            "min_on", "min_off", "max_cycles_per_hour", "arc_edges", "cycle_factor", "reg_hold", "reg_reserve", "arc_anchor"},
-    "consensus": {"algorithm", "gossip_period_s", "laplace_step", "f_byzantine", "totals", "f_band"},
-    "clock": {"epoch", "speedup"},
-    "telemetry": {"rate_hz", "hello_period_s"},
-    "command": {"key_file", "kid"},
-    "harness": {"control", "key_file", "max_clock_offset_s", "max_clock_skew_ppm"},
-    "zenoh": {"config", "mode", "connect", "listen", "session"},
-    "faults": None,
-}
+def _plain(x: Any) -> Any:
+    """numpy scalars as Python numbers (code builds configs from numpy draws; files never hold them)."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x.item() if isinstance(x, np.generic) else x
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read an agent TOML file, rejecting unknown sections and keys."""
+_KEY_HEX = ("[command] key_hex is no longer supported: key material lives in files only. Write the key with "
+            "`tclfleet keys new --out fleet.key` (give agents fleet.key.pub) and set [command] key_file instead")
+
+
+def load_toml(path: str | Path, kind: type = AgentFile) -> dict[str, Any]:
+    """Read an agent TOML file (or, with ``kind=FaultsFile``, a faults file), rejecting unknown
+    sections and keys and every value outside its declaration (:mod:`tclfleet.schema.configs`).
+    Returns the parsed map, for command-line flags to be merged into before :func:`agent_config`."""
     try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{path}: {e}") from None
-    for sec, body in data.items():
-        if sec not in _SECTIONS:
-            raise ConfigError(f"{path}: unknown section [{sec}]")
-        allowed = _SECTIONS[sec]
-        if allowed is not None:
-            if not isinstance(body, dict):
-                raise ConfigError(f"{path}: [{sec}] must be a table")
-            bad = set(body) - allowed
-            if sec == "command" and "key_hex" in bad:
-                raise ConfigError(f"{path}: [command] key_hex is no longer supported: key material lives in files "
-                                  "only. Write the key with `tclfleet keys new --out fleet.key` (give agents "
-                                  "fleet.key.pub) and set [command] key_file instead")
-            if bad:
-                raise ConfigError(f"{path}: unknown key(s) in [{sec}]: {sorted(bad)}")
+        data = read_toml(path)
+        if isinstance(data.get("command"), dict) and "key_hex" in data["command"]:
+            raise ConfigError(f"{path}: {_KEY_HEX}")
+        if kind is AgentFile and "agent" not in data:   # flags may still give the id: check the rest
+            convert({**data, "agent": {"id": "x"}}, kind, str(path))
+        else:
+            convert(data, kind, str(path))
+    except SchemaError as e:
+        raise ConfigError(str(e)) from None
     return data
 
 
 def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentConfig:
     """Build an :class:`AgentConfig` from the parsed TOML sections (plus flag overrides merged in)."""
-    a, t, law, cons = (data.get(k, {}) for k in ("agent", "tcl", "law", "consensus"))
-    clock, tm, cmd = (data.get(k, {}) for k in ("clock", "telemetry", "command"))
-    if "id" not in a:
-        raise ConfigError("agent.id is required")
-    if "key_hex" in cmd:
-        raise ConfigError("command.key_hex is no longer supported: key material lives in files only "
-                          "(`tclfleet keys new`, then command.key_file)")
-    def path(table: dict, key: str, where: str) -> str | None:
-        """A path from the TOML, relative to the file's folder (``None`` when absent)."""
-        if table.get(key) is None:
-            return None
-        if not isinstance(table[key], str) or not table[key]:
-            raise ConfigError(f"{where}.{key} must be a path, got {table[key]!r}")
-        p = Path(table[key])
-        return str(base_dir / p if base_dir is not None and not p.is_absolute() else p)
-    key_file = path(cmd, "key_file", "command")
-    state_dir = path(a, "state_dir", "agent")
-    hs = data.get("harness", {})
-    harness_key = path(hs, "key_file", "harness")
+    if isinstance(data.get("command"), dict) and "key_hex" in data["command"]:
+        raise ConfigError(_KEY_HEX)
     try:
-        faults = FaultSpec.from_dict(data.get("faults"))
+        f = convert(data, AgentFile, "agent config")
+    except SchemaError as e:
+        raise ConfigError(str(e)) from None
+
+    def path(p: str | None) -> str | None:
+        """A path from the TOML, relative to the file's folder (``None`` when absent)."""
+        if p is None:
+            return None
+        q = Path(p)
+        return str(base_dir / q if base_dir is not None and not q.is_absolute() else q)
+    law = {k: getattr(f.law, k) for k in f.law.__struct_fields__}
+    auto = law["min_on"] == "auto" and law["min_off"] == "auto"
+    for k in ("min_on", "min_off"):
+        if law[k] == "auto":
+            law[k] = 0.0
+    t, c, a, h = f.tcl, f.consensus, f.agent, f.harness
+    if t.R is not None and t.f is UNSET and t.d is UNSET:
+        fd = {"f": None, "d": None}          # the natural cycle follows from (R, C)
+    else:
+        fd = {k: getattr(t, k) for k in ("f", "d") if getattr(t, k) is not UNSET}
+    try:
+        return AgentConfig(
+            id=a.id, fleet=a.fleet, neighbours=list(a.neighbours), seed=a.seed, initial_mode=a.initial_mode,
+            state_dir=path(a.state_dir), law=LawConfig(**law), lockout_auto=auto,
+            faults=FaultSpec.from_dict(f.faults), P=t.P, Ts=t.Ts, delta=t.delta, Ta=t.Ta, R=t.R, C=t.C, T0=t.T0,
+            theta0=t.theta0, **fd, algorithm=c.algorithm, gossip_period_s=c.gossip_period_s,
+            laplace_step=c.laplace_step, f_byzantine=c.f_byzantine, totals=c.totals, f_band=tuple(c.f_band),
+            epoch=f.clock.epoch, speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz,
+            hello_period_s=f.telemetry.hello_period_s, command_kid=f.command.kid,
+            command_key_file=path(f.command.key_file), harness_control=h.control, harness_key_file=path(h.key_file),
+            max_clock_offset_s=h.max_clock_offset_s, max_clock_skew_ppm=h.max_clock_skew_ppm)
     except FaultSpecError as e:
         raise ConfigError(f"faults: {e}") from None
-    law = dict(law)
-    auto = all(law.get(k, "auto") == "auto" for k in ("min_on", "min_off"))
-    for k in ("min_on", "min_off"):
-        if law.get(k) == "auto":
-            law.pop(k)
-    try:
-        lc = LawConfig(**law)
-    except TypeError as e:
-        raise ConfigError(f"law: {e}") from None
-    kw: dict[str, Any] = dict(id=a["id"], fleet=a.get("fleet", "default"), neighbours=list(a.get("neighbours", [])),
-                              seed=a.get("seed", 0), initial_mode=a.get("initial_mode", "sync"), law=lc,
-                              faults=faults, command_kid=cmd.get("kid"), command_key_file=key_file,
-                              state_dir=state_dir, lockout_auto=auto,
-                              harness_control=hs.get("control", "off"), harness_key_file=harness_key)
-    for k in ("max_clock_offset_s", "max_clock_skew_ppm"):
-        if k in hs:
-            kw[k] = hs[k]
-    for k in ("P", "Ts", "delta", "Ta", "f", "d", "R", "C", "T0", "theta0"):
-        if k in t:
-            kw[k] = t[k]
-    if "R" in t:
-        kw.setdefault("f", None)
-        kw.setdefault("d", None)
-    for src, dst in (("algorithm", "algorithm"), ("gossip_period_s", "gossip_period_s"),
-                     ("laplace_step", "laplace_step"), ("f_byzantine", "f_byzantine"), ("totals", "totals"),
-                     ("f_band", "f_band")):
-        if src in cons:
-            kw[dst] = cons[src]
-    if "epoch" in clock:
-        kw["epoch"] = float(clock["epoch"])
-    if "speedup" in clock:
-        kw["speedup"] = clock["speedup"]
-    if "rate_hz" in tm:
-        kw["telemetry_hz"] = tm["rate_hz"]
-    if "hello_period_s" in tm:
-        kw["hello_period_s"] = tm["hello_period_s"]
-    try:
-        return AgentConfig(**kw)
-    except TypeError as e:
-        raise ConfigError(str(e)) from None
 
 
 def zenoh_config(path: str | Path | None = None, mode: str | None = None, connect: list[str] | None = None,

@@ -83,13 +83,18 @@ def _unwrap(t: Any) -> tuple[Any, str]:
 
 def _describe(type_: Any, path: str) -> str:
     """The description declared for the field at ``path`` of ``type_`` ("" if none)."""
+    return _field(type_, path)[1]
+
+
+def _field(type_: Any, path: str) -> tuple[Any, str]:
+    """The inspected type and description of the field at ``path`` of ``type_``."""
     I = msgspec.inspect
     t: Any = I.type_info(type_) if type_ is not None else None
     desc = ""
     for key, idx in re.findall(r"\.([^.\[]+)|\[(\d+)\]", path):
         t, _ = _unwrap(t)
         if isinstance(t, I.UnionType):
-            subs = [x for x in t.types if not isinstance(x, (I.NoneType, I.UnsetType))]
+            subs = [x for x in t.types if not isinstance(x, I.NoneType)]
             t, _ = _unwrap(subs[0]) if len(subs) == 1 else (None, "")
         if isinstance(t, I.StructType) and key:
             t = next((f.type for f in t.fields if f.encode_name == key), None)
@@ -100,9 +105,13 @@ def _describe(type_: Any, path: str) -> str:
         elif isinstance(t, I.TupleType) and idx and int(idx) < len(t.item_types):
             t = t.item_types[int(idx)]
         else:
-            return ""
+            return None, ""
         t, desc = _unwrap(t)
-    return desc
+        if isinstance(t, I.UnionType):
+            subs = [x for x in t.types if not isinstance(x, I.NoneType)]
+            if len(subs) == 1:
+                t, desc = _unwrap(subs[0])
+    return t, desc
 
 
 def _error(e: msgspec.MsgspecError, source: str, raw: Any = None, type_: Any = None) -> SchemaError:
@@ -123,6 +132,7 @@ def _error(e: msgspec.MsgspecError, source: str, raw: Any = None, type_: Any = N
     f = _FIELD.search(msg)
     if f:
         path = f"{path}.{f.group('f')}"
+        msg = "unknown key" if "unknown" in msg else "required key missing"
     last = path.rpartition(".")[2]
     if msg.startswith(("Invalid value", "Invalid enum value")) and last == "k":
         reason = "kind"                       # another kind of frame
@@ -140,6 +150,12 @@ def _error(e: msgspec.MsgspecError, source: str, raw: Any = None, type_: Any = N
         reason = "schema"
     if "matching regex" in msg and "A-Za-z0-9_" in msg:   # the Name pattern: say it in words
         msg = "expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'"
+    elif msg.startswith("Invalid enum value") and type_ is not None:
+        t, _ = _field(type_, path)
+        if isinstance(t, msgspec.inspect.UnionType):
+            t = next((x for x in t.types if isinstance(x, msgspec.inspect.LiteralType)), None)
+        if isinstance(t, msgspec.inspect.LiteralType):
+            msg = f"{msg}: use one of {', '.join(repr(v) for v in t.values)}"
     elif reason in ("range", "nonfinite") and type_ is not None:
         desc = _describe(type_, path)
         msg = f"{msg} ({desc})" if desc else msg
@@ -245,7 +261,7 @@ def _type_name(t: Any) -> str:
     I = msgspec.inspect
     t, _ = _unwrap(t)
     if isinstance(t, I.UnionType):
-        return " | ".join(_type_name(x) for x in t.types if not isinstance(x, I.UnsetType))
+        return " | ".join(_type_name(x) for x in t.types if x is not None)
     if isinstance(t, I.LiteralType):
         return " | ".join(repr(v) for v in t.values)
     if isinstance(t, (I.ListType, I.VarTupleType)):

@@ -11,7 +11,7 @@ from msgspec import Meta
 # A fleet or agent name: 1–64 characters of [A-Za-z0-9_.-], ASCII, not "." or ".." (the key
 # expressions of edge_agent.keys are built from names, so a name can never be a wildcard).
 NAME_PATTERN = r"(?a)\A(?!\.\.?\Z)[A-Za-z0-9_.\-]{1,64}\Z"
-Name = Annotated[str, Meta(pattern=NAME_PATTERN, description="fleet or agent name")]
+Name = Annotated[str, Meta(pattern=NAME_PATTERN)]
 
 MAX_INT = 2**62          # counters, rounds and sequence numbers stay far below this
 MAX_SUM = 1e15           # running sums of frequencies (Hz · rounds)

@@ -33,12 +33,14 @@ def test_example_files_load():
 
 
 @pytest.mark.parametrize("text,msg", [
-    ("[agent]\nid = 'x'\n[bogus]\n", "unknown section"),
-    ("[agent]\nid = 'x'\ncolour = 1\n", "unknown key"),
-    ("[agent]\nid = 'x/y'\n", "invalid agent id"),
-    ("[agent]\nid = 'x'\n[tcl]\nd = 1.5\n", "0 < d < 1"),
-    ("[agent]\nid = 'x'\n[consensus]\nalgorithm = 'magic'\n", "algorithm"),
-    ("[agent]\nid = 'x'\n[faults.default]\ndrop = 3\n", "probability"),
+    ("[agent]\nid = 'x'\n[bogus]\n", ": bogus: unknown key"),
+    ("[agent]\nid = 'x'\ncolour = 1\n", "agent.colour: unknown key"),
+    ("[agent]\nid = 'x/y'\n", "agent.id: expected a name"),
+    ("[agent]\nid = 'x'\n[tcl]\nd = 1.5\n", "tcl.d: Expected `float` < 1.0 (natural duty cycle)"),
+    ("[agent]\nid = 'x'\n[consensus]\nalgorithm = 'magic'\n", "consensus.algorithm: Invalid enum value 'magic': use one of"),
+    ("[agent]\nid = 'x'\n[faults.default]\ndrop = 3\n", "faults.default.drop: Expected `float` <= 1.0 (probability)"),
+    ("[agent]\nid = 'x'\n[law]\nsamples_per_tick = true\n", "law.samples_per_tick: Expected `int`, got `bool`"),
+    ("[agent]\nid = 'x'\n[zenoh]\nconnect = 'tcp/127.0.0.1:7447'\n", "zenoh.connect: Expected `array`"),
 ])
 def test_bad_config_exits_2(tmp_path, text, msg):
     p = tmp_path / "a.toml"

@@ -1,0 +1,163 @@
+"""The agent's TOML file, declared once (``tclfleet agent -c agent.toml``; ``edge_agent.config``
+builds its :class:`~edge_agent.config.AgentConfig` from it, and checks every AgentConfig made in
+code against the same tables).
+
+Every key is optional except ``agent.id``; absent keys take the defaults shown (``absent``: the
+agent derives it — the TCL's natural cycle from (f, d) or (R, C), its initial temperature and
+phase from the seed). ``edge_agent/examples/agent.toml`` is a complete example.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from msgspec import UNSET, Meta, Struct, UnsetType, field
+
+from edge_agent.law.regulation import ARC_EDGES
+from edge_agent.law.tick import PHASE_MODES
+
+from .core import invalid
+from .faults import FaultsTable
+from .types import MAX_POWER, Celsius, Name, Names, UnixTime
+
+Path_ = Annotated[str, Meta(min_length=1, max_length=4096, description="path, relative to the file's folder")]
+Positive = Annotated[float, Meta(gt=0.0, le=1e12)]
+NonNegative = Annotated[float, Meta(ge=0.0, le=1e12)]
+LockOut = Annotated[float, Meta(ge=0.0, le=1e9, description="s")] | Literal["auto"]
+
+
+class _Table(Struct, forbid_unknown_fields=True):
+    pass
+
+
+class AgentTable(_Table):
+    """``[agent]``: who the agent is and where it keeps its state."""
+
+    id: Name
+    fleet: Name = "default"
+    neighbours: Names = field(default_factory=list)
+    seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
+    initial_mode: Literal["free", "sync"] = "sync"
+    state_dir: Path_ | None = None   # the last accepted command/signal seq, kept across restarts
+
+    def __post_init__(self) -> None:
+        if self.id in self.neighbours or len(set(self.neighbours)) != len(self.neighbours):
+            raise invalid("schema", "neighbours", "must be distinct and must not include the agent itself")
+
+
+class TclTable(_Table):
+    """``[tcl]``: the thermal model, eq. (1): either the natural cycle (f, d) or (R, C)."""
+
+    P: Annotated[float, Meta(gt=0.0, le=MAX_POWER, description="rated power, kW")] = 1.66
+    Ts: Celsius = 27.0
+    delta: Annotated[float, Meta(gt=0.0, le=100.0, description="deadband width, °C")] = 3.0
+    Ta: Celsius = 32.0
+    # the natural cycle; absent: 0.0031 Hz and 0.452 (the paper's Case 1 centre), unless R and C are given
+    f: Annotated[float, Meta(gt=0.0, le=1e3, description="natural frequency, Hz")] | None | UnsetType = UNSET
+    d: Annotated[float, Meta(gt=0.0, lt=1.0, description="natural duty cycle")] | None | UnsetType = UNSET
+    R: Annotated[float, Meta(gt=0.0, le=1e6, description="thermal resistance, °C/kW")] | None = None
+    C: Annotated[float, Meta(gt=0.0, le=1e9, description="thermal capacitance, kWh/°C")] | None = None
+    T0: Celsius | None = None
+    theta0: Annotated[float, Meta(ge=-1e3, le=1e3, description="rad")] | None = None
+
+
+class LawTable(_Table):
+    """``[law]``: how the switching law runs (``edge_agent.law.LawConfig``; its cross-field rules,
+    e.g. ``lock_gain · h ≤ 1``, are checked by ``LawConfig.validate``)."""
+
+    dt: Annotated[float, Meta(gt=0.0, le=3600.0, description="sampling step, s")] = 1.0
+    samples_per_tick: Annotated[int, Meta(ge=1, le=1_000_000)] = 10
+    phase_mode: Literal[PHASE_MODES] = "locked"  # type: ignore[valid-type]
+    lock_gain: Annotated[float, Meta(ge=0.0, le=1e6, description="κ, 1/s")] = 0.01
+    max_rate_dev: Annotated[float, Meta(ge=0.0, lt=1.0, description="ρ")] = 0.2
+    guard: bool = True
+    guard_margin: Annotated[float, Meta(ge=0.0, le=100.0, description="°C")] = 0.5
+    min_on: LockOut = "auto"
+    min_off: LockOut = "auto"
+    max_cycles_per_hour: Annotated[float, Meta(ge=0.0, le=3.6e6)] = 0.0
+    arc_edges: Literal[ARC_EDGES] = "retreat"  # type: ignore[valid-type]
+    cycle_factor: Annotated[float, Meta(ge=1.0, le=3.0)] = 1.0
+    reg_hold: Annotated[float, Meta(gt=0.0, le=1e9, description="s")] = 600.0
+    reg_reserve: Annotated[float, Meta(ge=0.0, le=100.0, description="°C")] = 0.1
+    arc_anchor: Literal["centre", "start"] = "centre"
+
+
+class ConsensusTable(_Table):
+    """``[consensus]``: the frequency consensus, eq. (10) (ratio consensus by default)."""
+
+    algorithm: Literal["ratio", "laplace", "wmsr"] = "ratio"
+    gossip_period_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 0.05
+    laplace_step: Annotated[float, Meta(gt=0.0, lt=1.0)] = 0.1
+    f_byzantine: Annotated[int, Meta(ge=0, le=1024)] = 1
+    totals: bool = False
+    f_band: tuple[Annotated[float, Meta(gt=0.0, le=1.0)], Annotated[float, Meta(ge=1.0, le=1e6)]] = (0.5, 2.0)
+
+    def __post_init__(self) -> None:
+        if self.totals and self.algorithm != "ratio":
+            raise invalid("schema", "totals", "needs consensus.algorithm = 'ratio' (exact sums under loss)")
+
+
+class ClockTable(_Table):
+    """``[clock]``: the fleet clock (the coordinator's commands set it too)."""
+
+    epoch: UnixTime | None = None
+    speedup: Annotated[float, Meta(gt=0.0, le=1e6)] = 1.0
+
+
+class TelemetryTable(_Table):
+    rate_hz: Annotated[float, Meta(gt=0.0, le=1000.0)] = 1.0
+    hello_period_s: Annotated[float, Meta(ge=0.0, le=86400.0)] = 30.0
+
+
+class CommandTable(_Table):
+    """``[command]``: the key verifying coordinator commands (key material lives in files only)."""
+
+    key_file: Path_ | None = None
+    kid: Annotated[str, Meta(min_length=1, max_length=64)] | None = None
+
+
+class HarnessTable(_Table):
+    """``[harness]``: whether ctl frames (fault injection, neighbour lists) are obeyed: ``off``
+    (production), ``open`` (the harness, behind an ACL) or ``signed`` (with the harness key)."""
+
+    control: Literal["off", "open", "signed"] = "off"
+    key_file: Path_ | None = None
+    max_clock_offset_s: Annotated[float, Meta(ge=0.0, le=1e9)] = 5.0
+    max_clock_skew_ppm: Annotated[float, Meta(ge=0.0, le=1e5)] = 500.0
+
+    def __post_init__(self) -> None:
+        if self.control == "signed" and not self.key_file:
+            raise invalid("schema", "key_file", "harness.control = 'signed' needs the harness's verifying key")
+
+
+Endpoint = Annotated[str, Meta(min_length=1, max_length=512)]
+
+
+class ZenohTable(_Table):
+    """``[zenoh]``: the session (a JSON5 file, and/or mode and endpoints on top of it)."""
+
+    config: Path_ | None = None
+    mode: Literal["peer", "client", "router"] | None = None
+    connect: Annotated[list[Endpoint], Meta(max_length=64)] = field(default_factory=list)
+    listen: Annotated[list[Endpoint], Meta(max_length=64)] = field(default_factory=list)
+
+
+class AgentFile(_Table):
+    """An agent's TOML file."""
+
+    agent: AgentTable
+    tcl: TclTable = field(default_factory=TclTable)
+    law: LawTable = field(default_factory=LawTable)
+    consensus: ConsensusTable = field(default_factory=ConsensusTable)
+    clock: ClockTable = field(default_factory=ClockTable)
+    telemetry: TelemetryTable = field(default_factory=TelemetryTable)
+    command: CommandTable = field(default_factory=CommandTable)
+    harness: HarnessTable = field(default_factory=HarnessTable)
+    zenoh: ZenohTable = field(default_factory=ZenohTable)
+    faults: FaultsTable = field(default_factory=FaultsTable)
+
+
+class FaultsFile(_Table):
+    """A file of faults only (``tclfleet agent --faults FILE``)."""
+
+    faults: FaultsTable = field(default_factory=FaultsTable)

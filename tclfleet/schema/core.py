@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from functools import cache
+from functools import cache, lru_cache
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -72,6 +72,17 @@ def _lookup(obj: Any, path: str) -> Any:
     return obj
 
 
+@cache
+def _type_info(type_: Any) -> Any:
+    """msgspec's inspection of a declaration, once (it walks the whole declaration)."""
+    return msgspec.inspect.type_info(type_)
+
+
+@lru_cache(maxsize=4096)   # paths are bounded by the declarations' sizes; the bound is for safety
+def _field_cached(type_: Any, path: str) -> tuple[Any, str]:
+    return _field(type_, path)
+
+
 def _unwrap(t: Any) -> tuple[Any, str]:
     """An inspected type without its ``Metadata`` wrapper, and the description the wrapper held."""
     desc = ""
@@ -83,13 +94,13 @@ def _unwrap(t: Any) -> tuple[Any, str]:
 
 def _describe(type_: Any, path: str) -> str:
     """The description declared for the field at ``path`` of ``type_`` ("" if none)."""
-    return _field(type_, path)[1]
+    return _field_cached(type_, path)[1]
 
 
 def _field(type_: Any, path: str) -> tuple[Any, str]:
     """The inspected type and description of the field at ``path`` of ``type_``."""
     I = msgspec.inspect
-    t: Any = I.type_info(type_) if type_ is not None else None
+    t: Any = _type_info(type_) if type_ is not None else None
     desc = ""
     for key, idx in re.findall(r"\.([^.\[]+)|\[(\d+)\]", path):
         t, _ = _unwrap(t)
@@ -151,7 +162,7 @@ def _error(e: msgspec.MsgspecError, source: str, raw: Any = None, type_: Any = N
     if "matching regex" in msg and "A-Za-z0-9_" in msg:   # the Name pattern: say it in words
         msg = "expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'"
     elif msg.startswith("Invalid enum value") and type_ is not None:
-        t, _ = _field(type_, path)
+        t, _ = _field_cached(type_, path)
         if isinstance(t, msgspec.inspect.UnionType):
             t = next((x for x in t.types if isinstance(x, msgspec.inspect.LiteralType)), None)
         if isinstance(t, msgspec.inspect.LiteralType):
@@ -217,25 +228,27 @@ def to_plain(obj: Any) -> Any:
     return msgspec.to_builtins(obj)
 
 
-def fields_table(type_: Any, prefix: str = "") -> list[tuple[str, str, str, str]]:
-    """The declaration as documentation rows ``(field, type, limits, default)``, nested tables
-    flattened into dotted names: the docs' tables are generated from, and tested against, this."""
-    info = msgspec.inspect.type_info(type_)
-    rows: list[tuple[str, str, str, str]] = []
-    for f in info.fields:
+def fields_table(type_: Any, prefix: str = "") -> list[tuple[str, str, str, str, str]]:
+    """The declaration as documentation rows ``(field, type, limits, default, meaning)``, nested
+    tables flattened into dotted names (the meaning is the ``Meta(description=...)`` of the field
+    or of its type): the docs' tables are generated from, and tested against, this."""
+    rows: list[tuple[str, str, str, str, str]] = []
+    for f in _type_info(type_).fields:
         name = f"{prefix}{f.encode_name}"
         t, desc = _unwrap(f.type)
         sub = _struct_of(t)
         if sub is not None:
             rows.extend(fields_table(sub.cls, f"{name}."))
             continue
+        if isinstance(t, msgspec.inspect.UnionType) and not desc:
+            desc = next((d for d in (_unwrap(x)[1] for x in t.types) if d), "")
         if f.default is not msgspec.NODEFAULT:
             default = _show(f.default)
         elif f.default_factory is not msgspec.NODEFAULT:
             default = _show(f.default_factory())
         else:
             default = "required" if f.required else "absent"
-        rows.append((name, _type_name(t), ", ".join(x for x in (_limits(t), desc) if x), default))
+        rows.append((name, _type_name(t), _limits(t), default, desc))
     return rows
 
 
@@ -277,6 +290,8 @@ def _type_name(t: Any) -> str:
 
 
 def _num(v: float) -> str:
+    if isinstance(v, int) and v < 0:
+        return f"-{_num(-v)}"
     if isinstance(v, int) and v > 1 << 20 and (v & (v - 1) == 0 or (v + 1) & v == 0):
         e = (v + 1).bit_length() - 1 if (v + 1) & v == 0 else v.bit_length() - 1
         return f"2^{e}" if v & (v - 1) == 0 else f"2^{e} - 1"

@@ -41,7 +41,7 @@ from .types import (
 )
 
 VERSION = 1
-Version = Literal[1]
+Version = Annotated[Literal[1], Meta(description="schema version")]
 Mode = Literal[MODES]  # type: ignore[valid-type]  # the operating modes, edge_agent.modes
 
 # ------------------------------------------------------------------------- sizes, bytes per frame
@@ -69,14 +69,16 @@ class Gossip(_Frame):
 
     k: Literal["g"]
     v: Version
-    src: Name
-    r: Count                       # the sender's consensus round (restarts after membership changes)
-    q: Count                       # the sender's sequence number
-    m: Literal[0, 1]
-    y: Sum
-    z: Sum
-    ts: UnixTime
-    w: Annotated[list[SignedSum], Meta(min_length=1, max_length=MAX_TOTALS)] | UnsetType = UNSET
+    src: Annotated[Name, Meta(description="sender; must equal the <id> of the key")]
+    r: Annotated[Count, Meta(description="consensus round (restart epoch, PROTOCOL.md §3)")]
+    q: Annotated[Count, Meta(description="sequence number within the round (starts at 1)")]
+    m: Annotated[Literal[0, 1], Meta(description="algorithm, 0 ratio, 1 Laplace; must match the receiver's")]
+    y: Annotated[Sum, Meta(description="ratio: running sum σ; Laplace: the frequency, Hz (≤ 1000)")]
+    z: Annotated[Sum, Meta(description="ratio: running sum τ; Laplace: exactly 1")]
+    ts: Annotated[UnixTime, Meta(description="sender's wall clock at send, unix s (end-to-end lag)")]
+    w: Annotated[list[SignedSum], Meta(min_length=1, max_length=MAX_TOTALS, description=(
+        "ratio mode with [consensus] totals: running sums of the regulation totals, sharing z "
+        "(the frame may then be up to 768 bytes)"))] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         if self.m == GOSSIP_LAPLACE:
@@ -91,15 +93,16 @@ class Gossip(_Frame):
 class Consensus(Struct, forbid_unknown_fields=True):
     """The consensus state an agent reports."""
 
-    y: SignedSum
-    z: SignedSum
-    r: Count
-    D: Annotated[int, Meta(ge=0, le=MAX_NEIGHBOURS)]   # live out-degree
-    est: SignedSum                                     # the frequency estimate, Hz
+    y: Annotated[SignedSum, Meta(description="running sum σ (ratio) or the value (Laplace)")]
+    z: Annotated[SignedSum, Meta(description="running sum τ (ratio), 1 (Laplace)")]
+    r: Annotated[Count, Meta(description="consensus round")]
+    D: Annotated[Annotated[int, Meta(ge=0, le=MAX_NEIGHBOURS)], Meta(description="live neighbours (out-degree)")]
+    est: Annotated[SignedSum, Meta(description="the frequency estimate, Hz")]
 
 
 Counters = Annotated[dict[Annotated[str, Meta(max_length=64)], Count], Meta(max_length=MAX_COUNTERS)]
-Offer = tuple[Annotated[float, Meta(ge=-1.0, le=MAX_SUM)], Annotated[float, Meta(ge=-1.0, le=MAX_SUM)]]
+# the regulation flexibility offered (down, up), kW; -1: none
+Offer = Annotated[list[Annotated[float, Meta(ge=-1.0, le=MAX_SUM)]], Meta(min_length=2, max_length=2)]
 
 
 class Telemetry(_Frame):
@@ -107,27 +110,27 @@ class Telemetry(_Frame):
 
     k: Literal["tm"]
     v: Version
-    src: Name
-    ts: UnixTime
-    t: FleetTime
-    s: Literal[0, 1]               # switch state (ON = 1)
-    T: Celsius
-    f: Hz                          # the frequency the switching law runs at
-    fnat: Hz                       # the TCL's natural frequency
-    P: KW                          # power drawn now
-    mode: Mode
-    alpha: Rad
-    slot: SignedInt
-    guard: Annotated[int, Meta(ge=-1, le=1)]
-    ovr: Count
+    src: Annotated[Name, Meta(description="agent id")]
+    ts: Annotated[UnixTime, Meta(description="wall clock, unix s")]
+    t: Annotated[FleetTime, Meta(description="fleet clock at the start of the last control tick, s")]
+    s: Annotated[Literal[0, 1], Meta(description="switch state (last sample), ON = 1")]
+    T: Annotated[Celsius, Meta(description="temperature, °C")]
+    f: Annotated[Hz, Meta(description="consensus frequency in use, Hz")]
+    fnat: Annotated[Hz, Meta(description="natural frequency, Hz")]
+    P: Annotated[KW, Meta(description="power drawn now, kW (s · P)")]
+    mode: Annotated[Mode, Meta(description="operating mode (edge_agent.modes)")]
+    alpha: Annotated[Rad, Meta(description="phase separation in force, rad")]
+    slot: Annotated[SignedInt, Meta(description="phase slot in force")]
+    guard: Annotated[Annotated[int, Meta(ge=-1, le=1)], Meta(description="comfort guard: −1 forcing OFF, 0 free, +1 forcing ON")]
+    ovr: Annotated[Count, Meta(description="comfort-guard overrides so far")]
     cons: Consensus
-    cnt: Counters
-    duty: Fraction
-    dnat: Fraction
-    Prated: KW
-    lock: Count
-    offer: Offer
-    E: Sum
+    cnt: Annotated[Counters, Meta(description="counters (names in PROTOCOL.md)")]
+    duty: Annotated[Fraction, Meta(description="duty cycle in force (the duty channel's d′; the own d when unregulated)")]
+    dnat: Annotated[Fraction, Meta(description="the TCL's own duty cycle d")]
+    Prated: Annotated[KW, Meta(description="rated power, kW")]
+    lock: Annotated[Count, Meta(description="control ticks in which the compressor lock-out held back a switch")]
+    offer: Annotated[Offer, Meta(description="the fleet capacity up / down this agent estimates it can hold, kW (−1: unknown)")]
+    E: Annotated[Sum, Meta(description="energy drawn since start, kWh (P_agg over a window is ΣΔE/Δt)")]
 
 
 class Hello(_Frame):
@@ -136,13 +139,13 @@ class Hello(_Frame):
 
     k: Literal["hello"]
     v: Version
-    src: Name
-    ts: UnixTime
-    fnat: Hz
-    d: Fraction
-    P: KW
-    nbrs: Names
-    ver: Annotated[str, Meta(max_length=32)]
+    src: Annotated[Name, Meta(description="agent id")]
+    ts: Annotated[UnixTime, Meta(description="wall clock, unix s")]
+    fnat: Annotated[Hz, Meta(description="natural frequency, Hz")]
+    d: Annotated[Fraction, Meta(description="natural duty cycle")]
+    P: Annotated[KW, Meta(description="rated power, kW")]
+    nbrs: Annotated[Names, Meta(description="neighbours (distinct)")]
+    ver: Annotated[Annotated[str, Meta(max_length=32)], Meta(description="tclfleet version")]
 
     def __post_init__(self) -> None:
         _distinct(self.nbrs, "nbrs")
@@ -155,9 +158,9 @@ class Ctl(_Frame):
     k: Literal["ctl"]
     v: Version
     op: Literal["faults", "neighbours"]
-    seq: Count
-    faults: FaultsTable | UnsetType = UNSET
-    nbrs: Names | UnsetType = UNSET
+    seq: Annotated[Count, Meta(description="grows strictly; older frames are ignored")]
+    faults: Annotated[FaultsTable, Meta(description="op faults: the fault spec (keys of the [faults] TOML table)")] | UnsetType = UNSET
+    nbrs: Annotated[Names, Meta(description="op neighbours: the neighbour list (the agent starts a new round)")] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         need, other = ("faults", "nbrs") if self.op == "faults" else ("nbrs", "faults")

@@ -36,7 +36,7 @@ MAX_NEMESIS = 10_000
 MAX_SAMPLES = 5e8            # time.duration / time.dt
 MAX_TEXT = 4096              # descriptions, signal names
 
-Seed = Annotated[int, Meta(ge=0, lt=2**63, description="random seed")]
+Seed = Annotated[int, Meta(ge=0, le=2**63 - 1, description="random seed")]
 NonNegative = Annotated[float, Meta(ge=0.0, le=MAX_FINITE)]
 Positive = Annotated[float, Meta(gt=0.0, le=MAX_FINITE)]
 OpenFraction = Annotated[float, Meta(gt=0.0, lt=1.0)]
@@ -50,12 +50,12 @@ Angle = Rad | Annotated[str, Meta(max_length=32)]
 Degree = Annotated[int, Meta(ge=2, le=MAX_NEIGHBOURS)]
 Chords = Annotated[int, Meta(ge=0, le=MAX_NEIGHBOURS)]
 Lockout = Literal["auto"] | Seconds           # compressor lock-out, s ("auto": from the cycle)
+Law = Literal["da", "hysteresis", "kuramoto"]
 Topology = Literal["complete", "ring", "ring_chords", "random_regular", "small_world"]
 PhaseMode = Literal["locked", "absolute"]
 ArcEdges = Literal["retreat", "centred"]
 ArcAnchor = Literal["centre", "start"]
-# a simulator run's name names its run folder: no path separators, not "." or ".."
-RunName = Annotated[str, Meta(pattern=r"\A(?!\.\.?\Z)[^/\\\x00]{1,255}\Z", description="run name")]
+RunName = Annotated[str, Meta(min_length=1, max_length=255, description="run folder name")]
 
 
 def _dist(item: Any) -> Any:
@@ -126,7 +126,7 @@ class SimFleet(_Table, kw_only=True):
     """``[fleet]``: the population. Give (``f``, ``d``) — (R, C) are derived — or (``R``, ``C``)."""
 
     n: Annotated[int, Meta(ge=1, le=MAX_SIM_TCLS, description="number of TCLs")]
-    law: Literal["da", "hysteresis", "kuramoto"] = "da"
+    law: Law = "da"
     P: PowerDist
     Ts: CelsiusDist                        # set point
     delta: DeadbandDist                    # deadband
@@ -200,6 +200,9 @@ class SimKuramoto(_Table):
     K: NonNegative = 0.267                 # rad/s coupling
     alpha: Angle | UnsetType = UNSET       # replaces the control schedule
 
+    def __post_init__(self) -> None:
+        _ranges(self, ("omega",))
+
 
 class SimTime(_Table):
     """``[time]``. Absent: ``control_step`` is 10 ``dt``, ``output_every`` one control step,
@@ -262,7 +265,7 @@ class SimScenarioFile(_Table, kw_only=True):
     """A simulator scenario (``tclfleet simulate``). ``[regulation]``, when the file has one, makes
     it a regulation scenario (its presence is read from the file: the default here documents it)."""
 
-    name: RunName = "scenario"             # run folder name
+    name: RunName = "scenario"
     description: Text = ""
     seed: Seed = 0                         # everything random is drawn from this seed
     fleet: SimFleet
@@ -273,6 +276,8 @@ class SimScenarioFile(_Table, kw_only=True):
     regulation: SimRegulation = field(default_factory=SimRegulation)
 
     def __post_init__(self) -> None:
+        if any(c in self.name for c in "/\\\0") or self.name in (".", ".."):
+            raise invalid("schema", "name", "a run folder name: no path separators, not '.' or '..'")
         n, ct = self.fleet.n, self.control
         _angle(ct.alpha, n, "control.alpha")
         for i, e in enumerate(ct.schedule):

@@ -36,3 +36,4 @@ Rad = Annotated[float, Meta(ge=-1e3, le=1e3, description="angle, rad")]
 Names = Annotated[list[Name], Meta(max_length=MAX_NEIGHBOURS)]
 Seconds = Annotated[float, Meta(ge=0.0, le=1e9, description="duration, s")]
 PositiveSeconds = Annotated[float, Meta(gt=0.0, le=1e9, description="duration, s")]
+

@@ -1,0 +1,68 @@
+"""The docs' tables, generated from the declarations: every block of a Markdown file between
+``<!-- schema: <module>.<Class> -->`` and ``<!-- /schema -->`` is the field table of that Struct.
+
+    python -m tclfleet.schema.docs            # rewrite the blocks of the project's docs
+    python -m tclfleet.schema.docs --check    # exit 1 if a block is stale (tests/test_schema.py)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import sys
+from pathlib import Path
+
+from .core import fields_table
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCS = ("edge_agent/PROTOCOL.md", "edge_agent/examples/README.md", "README.md", "deploy/README.md")
+_BLOCK = re.compile(r"(<!-- schema: (?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /schema -->)", re.S)
+
+
+def table(dotted: str) -> str:
+    """The Markdown table of the Struct ``dotted`` (``tclfleet.schema.frames.Gossip`` or short
+    ``frames.Gossip``)."""
+    mod, _, cls = dotted.rpartition(".")
+    if not mod.startswith("tclfleet."):
+        mod = f"tclfleet.schema.{mod}"
+    type_ = getattr(importlib.import_module(mod), cls)
+    rows = ["| field | type | limits | default | meaning |", "|---|---|---|---|---|"]
+    for name, typ, limits, default, meaning in fields_table(type_):
+        cells = [f"`{name}`", typ, limits, default, meaning]
+        rows.append("| " + " | ".join(c.replace("|", r"\|") for c in cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def render(text: str) -> str:
+    return _BLOCK.sub(lambda m: m.group(1) + table(m.group("name")) + m.group(4), text)
+
+
+def stale(root: Path = ROOT) -> list[str]:
+    """The doc files whose generated blocks differ from the declarations."""
+    out = []
+    for rel in DOCS:
+        p = root / rel
+        if p.exists() and render(p.read_text()) != p.read_text():
+            out.append(rel)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tclfleet.schema.docs", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="only report stale blocks (exit 1 if any)")
+    args = ap.parse_args(argv)
+    bad = stale()
+    if args.check:
+        for rel in bad:
+            print(f"{rel}: schema tables are stale: run python -m tclfleet.schema.docs", file=sys.stderr)
+        return 1 if bad else 0
+    for rel in bad:
+        p = ROOT / rel
+        p.write_text(render(p.read_text()))
+        print(f"rewrote {rel}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -33,12 +33,13 @@ class _Table(Struct, forbid_unknown_fields=True):
 class AgentTable(_Table):
     """``[agent]``: who the agent is and where it keeps its state."""
 
-    id: Name
-    fleet: Name = "default"
-    neighbours: Names = field(default_factory=list)
-    seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
-    initial_mode: Literal["free", "sync"] = "sync"
-    state_dir: Path_ | None = None   # the last accepted command/signal seq, kept across restarts
+    id: Annotated[Name, Meta(description="this agent's name (its key expressions)")]
+    fleet: Annotated[Name, Meta(description="the fleet's name")] = "default"
+    neighbours: Annotated[Names, Meta(description="ids of the agents this one gossips with")] = field(
+        default_factory=list)
+    seed: Annotated[int, Meta(ge=0, le=2**63 - 1, description="seeds the T0/theta0 draw when absent")] = 0
+    initial_mode: Annotated[Literal["free", "sync"], Meta(description="mode before any command")] = "sync"
+    state_dir: Annotated[Path_, Meta(description="keeps the last accepted seq per kind across restarts")] | None = None
 
     def __post_init__(self) -> None:
         if self.id in self.neighbours or len(set(self.neighbours)) != len(self.neighbours):
@@ -49,16 +50,16 @@ class TclTable(_Table):
     """``[tcl]``: the thermal model, eq. (1): either the natural cycle (f, d) or (R, C)."""
 
     P: Annotated[float, Meta(gt=0.0, le=MAX_POWER, description="rated power, kW")] = 1.66
-    Ts: Celsius = 27.0
+    Ts: Annotated[Celsius, Meta(description="set point, °C")] = 27.0
     delta: Annotated[float, Meta(gt=0.0, le=100.0, description="deadband width, °C")] = 3.0
-    Ta: Celsius = 32.0
+    Ta: Annotated[Celsius, Meta(description="ambient temperature, °C")] = 32.0
     # the natural cycle; absent: 0.0031 Hz and 0.452 (the paper's Case 1 centre), unless R and C are given
     f: Annotated[float, Meta(gt=0.0, le=1e3, description="natural frequency, Hz")] | None | UnsetType = UNSET
     d: Annotated[float, Meta(gt=0.0, lt=1.0, description="natural duty cycle")] | None | UnsetType = UNSET
     R: Annotated[float, Meta(gt=0.0, le=1e6, description="thermal resistance, °C/kW")] | None = None
     C: Annotated[float, Meta(gt=0.0, le=1e9, description="thermal capacitance, kWh/°C")] | None = None
-    T0: Celsius | None = None
-    theta0: Annotated[float, Meta(ge=-1e3, le=1e3, description="rad")] | None = None
+    T0: Annotated[Celsius, Meta(description="initial temperature, °C (default: seeded draw)")] | None = None
+    theta0: Annotated[float, Meta(ge=-1e3, le=1e3, description="initial phase, rad (default: seeded draw)")] | None = None
 
 
 class LawTable(_Table):
@@ -66,17 +67,17 @@ class LawTable(_Table):
     e.g. ``lock_gain · h ≤ 1``, are checked by ``LawConfig.validate``)."""
 
     dt: Annotated[float, Meta(gt=0.0, le=3600.0, description="sampling step, s")] = 1.0
-    samples_per_tick: Annotated[int, Meta(ge=1, le=1_000_000)] = 10
+    samples_per_tick: Annotated[int, Meta(ge=1, le=1_000_000, description="m; the control tick is h = m dt")] = 10
     phase_mode: Literal[PHASE_MODES] = "locked"  # type: ignore[valid-type]
     lock_gain: Annotated[float, Meta(ge=0.0, le=1e6, description="κ, 1/s")] = 0.01
     max_rate_dev: Annotated[float, Meta(ge=0.0, lt=1.0, description="ρ")] = 0.2
-    guard: bool = True
+    guard: Annotated[bool, Meta(description="comfort guard on/off")] = True
     guard_margin: Annotated[float, Meta(ge=0.0, le=100.0, description="°C")] = 0.5
-    min_on: LockOut = "auto"
-    min_off: LockOut = "auto"
-    max_cycles_per_hour: Annotated[float, Meta(ge=0.0, le=3.6e6)] = 0.0
+    min_on: Annotated[LockOut, Meta(description="compressor lock-out, s; auto: 60 s or half the shorter natural run")] = "auto"
+    min_off: Annotated[LockOut, Meta(description="compressor lock-out, s; auto: as min_on")] = "auto"
+    max_cycles_per_hour: Annotated[float, Meta(ge=0.0, le=3.6e6, description="0: no limit; lengthens the OFF lock-out")] = 0.0
     arc_edges: Literal[ARC_EDGES] = "retreat"  # type: ignore[valid-type]
-    cycle_factor: Annotated[float, Meta(ge=1.0, le=3.0)] = 1.0
+    cycle_factor: Annotated[float, Meta(ge=1.0, le=3.0, description="switch cycles at this × the consensus frequency")] = 1.0
     reg_hold: Annotated[float, Meta(gt=0.0, le=1e9, description="s")] = 600.0
     reg_reserve: Annotated[float, Meta(ge=0.0, le=100.0, description="°C")] = 0.1
     arc_anchor: Literal["centre", "start"] = "centre"
@@ -85,12 +86,14 @@ class LawTable(_Table):
 class ConsensusTable(_Table):
     """``[consensus]``: the frequency consensus, eq. (10) (ratio consensus by default)."""
 
-    algorithm: Literal["ratio", "laplace", "wmsr"] = "ratio"
-    gossip_period_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 0.05
-    laplace_step: Annotated[float, Meta(gt=0.0, lt=1.0)] = 0.1
-    f_byzantine: Annotated[int, Meta(ge=0, le=1024)] = 1
-    totals: bool = False
-    f_band: tuple[Annotated[float, Meta(gt=0.0, le=1.0)], Annotated[float, Meta(ge=1.0, le=1e6)]] = (0.5, 2.0)
+    algorithm: Annotated[Literal["ratio", "laplace", "wmsr"], Meta(
+        description="ratio: exact under loss; laplace: eq. (10); wmsr: tolerates f_byzantine faulty neighbours")] = "ratio"
+    gossip_period_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="s")] = 0.05
+    laplace_step: Annotated[float, Meta(gt=0.0, lt=1.0, description="ε of eq. (10)")] = 0.1
+    f_byzantine: Annotated[int, Meta(ge=0, le=1024, description="W-MSR: faulty neighbours tolerated")] = 1
+    totals: Annotated[bool, Meta(description="also gossip the regulation totals (ratio only)")] = False
+    f_band: Annotated[tuple[Annotated[float, Meta(gt=0.0, le=1.0)], Annotated[float, Meta(ge=1.0, le=1e6)]], Meta(
+        description="plausible consensus frequency, × own f; gossip outside is dropped")] = (0.5, 2.0)
 
     def __post_init__(self) -> None:
         if self.totals and self.algorithm != "ratio":
@@ -100,30 +103,30 @@ class ConsensusTable(_Table):
 class ClockTable(_Table):
     """``[clock]``: the fleet clock (the coordinator's commands set it too)."""
 
-    epoch: UnixTime | None = None
-    speedup: Annotated[float, Meta(gt=0.0, le=1e6)] = 1.0
+    epoch: Annotated[UnixTime, Meta(description="fleet clock zero, unix s (default: the worker's start)")] | None = None
+    speedup: Annotated[float, Meta(gt=0.0, le=1e6, description="fleet seconds per wall second")] = 1.0
 
 
 class TelemetryTable(_Table):
-    rate_hz: Annotated[float, Meta(gt=0.0, le=1000.0)] = 1.0
-    hello_period_s: Annotated[float, Meta(ge=0.0, le=86400.0)] = 30.0
+    rate_hz: Annotated[float, Meta(gt=0.0, le=1000.0, description="telemetry frames per wall second")] = 1.0
+    hello_period_s: Annotated[float, Meta(ge=0.0, le=86400.0, description="hello repeat, s (0: once)")] = 30.0
 
 
 class CommandTable(_Table):
     """``[command]``: the key verifying coordinator commands (key material lives in files only)."""
 
-    key_file: Path_ | None = None
-    kid: Annotated[str, Meta(min_length=1, max_length=64)] | None = None
+    key_file: Annotated[Path_, Meta(description="a key of `tclfleet keys new` (agents: the .pub)")] | None = None
+    kid: Annotated[str, Meta(min_length=1, max_length=64, description="key id (default: the file's)")] | None = None
 
 
 class HarnessTable(_Table):
     """``[harness]``: whether ctl frames (fault injection, neighbour lists) are obeyed: ``off``
     (production), ``open`` (the harness, behind an ACL) or ``signed`` (with the harness key)."""
 
-    control: Literal["off", "open", "signed"] = "off"
-    key_file: Path_ | None = None
-    max_clock_offset_s: Annotated[float, Meta(ge=0.0, le=1e9)] = 5.0
-    max_clock_skew_ppm: Annotated[float, Meta(ge=0.0, le=1e5)] = 500.0
+    control: Annotated[Literal["off", "open", "signed"], Meta(description="whether ctl frames are obeyed")] = "off"
+    key_file: Annotated[Path_, Meta(description="the harness's verifying key (control = signed)")] | None = None
+    max_clock_offset_s: Annotated[float, Meta(ge=0.0, le=1e9, description="largest clock fault a ctl may inject")] = 5.0
+    max_clock_skew_ppm: Annotated[float, Meta(ge=0.0, le=1e5, description="largest clock skew a ctl may inject")] = 500.0
 
     def __post_init__(self) -> None:
         if self.control == "signed" and not self.key_file:
@@ -136,10 +139,12 @@ Endpoint = Annotated[str, Meta(min_length=1, max_length=512)]
 class ZenohTable(_Table):
     """``[zenoh]``: the session (a JSON5 file, and/or mode and endpoints on top of it)."""
 
-    config: Path_ | None = None
-    mode: Literal["peer", "client", "router"] | None = None
-    connect: Annotated[list[Endpoint], Meta(max_length=64)] = field(default_factory=list)
-    listen: Annotated[list[Endpoint], Meta(max_length=64)] = field(default_factory=list)
+    config: Annotated[Path_, Meta(description="Zenoh JSON5 file (deploy/zenoh/*.json5)")] | None = None
+    mode: Annotated[Literal["peer", "client", "router"], Meta(description="overrides the file's mode")] | None = None
+    connect: Annotated[list[Endpoint], Meta(max_length=64, description="endpoints to connect to")] = field(
+        default_factory=list)
+    listen: Annotated[list[Endpoint], Meta(max_length=64, description="endpoints to listen on")] = field(
+        default_factory=list)
 
 
 class AgentFile(_Table):

@@ -181,8 +181,8 @@ def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None, st
 
     import numpy as np
 
-    from edge_agent.auth import generate_key, save_key
     from edge_agent.config import AgentConfig
+    from edge_agent.fleetkeys import generate_key, save_key
     from edge_agent.law import LawConfig
     from edge_agent.worker import Worker
     from tclfleet.fleet.procs import free_port
@@ -266,7 +266,7 @@ def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None, st
 def flood_coordinator(frames: int, inbox_items: int = 50_000) -> dict:
     """``frames`` junk telemetry and hello frames at a coordinator."""
     from coordinator.service import Coordinator, CoordinatorConfig
-    from edge_agent.auth import generate_key
+    from edge_agent.fleetkeys import generate_key
     from tclfleet.fleet.procs import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"

@@ -408,7 +408,7 @@ def save_model(model: AlphaModel, stem: str | Path, extra: dict[str, Any] | None
     """Write ``<stem>.pt`` (state dict) and ``<stem>.json`` (metadata, scalers, SHA-256 of the .pt)."""
     import torch
 
-    from edge_agent.auth import atomic_write
+    from edge_agent.atomic import atomic_write
 
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -493,13 +493,30 @@ def load_model(stem: str | Path | None = None) -> AlphaModel:
     return AlphaModel(arch=arch, hidden=hidden, net=net, x_scaler=xs, y_scaler=ys, meta=meta)
 
 
-def plot_history(histories: dict[str, dict[str, list[float]]], path: str | Path) -> Path:
-    """Loss curves (train/test MSE of the scaled target, and RMSE) per model, PNG."""
+def _pyplot():
+    """``matplotlib.pyplot`` on the Agg backend (figures go to files, never to a display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save_png(fig, path: str | Path, title: str | None = None) -> Path:
+    """Lay ``fig`` out (under the figure title ``title``), write it to ``path`` as PNG (110 dpi) and close it."""
+    if title is not None:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_history(histories: dict[str, dict[str, list[float]]], path: str | Path) -> Path:
+    """Loss curves (train/test MSE of the scaled target, and RMSE) per model, PNG."""
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for name, h in histories.items():
         ep = np.arange(1, len(h["train_mse"]) + 1)
@@ -513,21 +530,12 @@ def plot_history(histories: dict[str, dict[str, list[float]]], path: str | Path)
         ax.set_xlabel("epoch")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("α DNN training (Section VII)")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_png(fig, path, "α DNN training (Section VII)")
 
 
 def plot_predictions(model: AlphaModel, data: dict[str, np.ndarray], idx: np.ndarray, path: str | Path) -> Path:
     """α_pred vs α_true (the paper's correlation figure), PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     sub = {k: np.asarray(v)[idx] for k, v in data.items()}
     a = sub["alpha"]
     p = model.predict_rows(sub)
@@ -537,11 +545,7 @@ def plot_predictions(model: AlphaModel, data: dict[str, np.ndarray], idx: np.nda
     ax.set_xlabel("α true, rad")
     ax.set_ylabel("α predicted, rad")
     ax.set_title(f"{model.arch}: α_pred vs α_true")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_png(fig, path)
 
 
 def plot_p_norm_curves(path: str | Path, n_values: tuple[int, ...] = (10, 25, 50, 100, 250, 500),
@@ -551,11 +555,7 @@ def plot_p_norm_curves(path: str | Path, n_values: tuple[int, ...] = (10, 25, 50
     The right panel shows the collapse onto one curve per duty distribution that motivates the
     ``mlp`` architecture's N-normalised target.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     spec = spec or DatasetSpec()
     rng = np.random.default_rng(spec.seed)
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
@@ -573,9 +573,4 @@ def plot_p_norm_curves(path: str | Path, n_values: tuple[int, ...] = (10, 25, 50
         a_.set_ylabel("P_norm, %")
         a_.grid(True, alpha=0.3)
     ax[0].legend(fontsize=7)
-    fig.suptitle("Delay calculator: P_norm(α) on [0, 2π/N]")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_png(fig, path, "Delay calculator: P_norm(α) on [0, 2π/N]")

@@ -14,7 +14,7 @@ or at its due time → consensus. Every invalid frame is counted under ``drop_<r
 discarded before it can touch any state.
 
 Commands: the only entry point is :meth:`Agent.handle_command`, which calls
-``edge_agent.auth.CommandVerifier.verify``; only verified commands change α, slot, clock or mode.
+``edge_agent.verifier.CommandVerifier.verify``; only verified commands change α, slot, clock or mode.
 Before any command the agent runs in its ``initial_mode`` with α = 0, slot 0; when the last valid
 command expires it falls back to its local thermostat (comfort first).
 """
@@ -26,6 +26,7 @@ import math
 import time
 import zlib
 from collections import defaultdict, deque
+from collections.abc import Callable
 from functools import partial
 from typing import Any
 
@@ -55,9 +56,28 @@ class Agent:
 
     Create agents through :meth:`edge_agent.worker.Worker.add_agent`; read-only attributes
     (:attr:`estimate`, :attr:`counters`, ...) may be read from any thread.
+
+    Parameters
+    ----------
+    cfg : AgentConfig
+    worker : Host
+        What hosts the agent (:mod:`edge_agent.host`): its scheduler, subscriptions, caches.
+    session
+        The Zenoh session the agent declares its publishers, token and subscriptions on.
+    make_law : callable, optional
+        ``make_law(count)`` returns the law the agent ticks, given the agent's :meth:`count` (for
+        counters of its own). It has :class:`~edge_agent.lawpath.LawRunner`'s ``tick`` and state
+        properties and a ``cfg_key`` (agents with equal keys are ticked in one vectorised call).
+        Default: :func:`make_law_runner` — the law in this process. A host whose law runs
+        elsewhere passes its own (``tclfleet.firmware.bridge``: the law on a board).
+    consensus : optional
+        The consensus object (``receive``, ``step``, ``estimate``, ``restart``, ``forget``, ``y``,
+        ``z``, ``round``; see :mod:`edge_agent.gossip`). Default: :func:`make_consensus`, the one
+        ``cfg.algorithm`` names. Its frames go out in the gossip mode of ``cfg.algorithm``.
     """
 
-    def __init__(self, cfg: AgentConfig, worker: Host, session) -> None:
+    def __init__(self, cfg: AgentConfig, worker: Host, session, make_law: Callable[..., Any] | None = None,
+                 consensus: Any = None) -> None:
         self.cfg = cfg
         self.id, self.fleet = cfg.id, cfg.fleet
         self.worker = worker
@@ -67,22 +87,14 @@ class Agent:
         self.live: set[str] = set()
         self.gone: set[str] = set()    # neighbours whose liveliness token was seen to vanish
         self.counters: defaultdict[str, int] = defaultdict(int)
-        if cfg.algorithm == "ratio":
-            self.cons = RatioConsensus(cfg.f, extra=[0.0, cfg.P, cfg.P * cfg.d] + [0.0] * (2 * len(REG_GRID))
-                                       if cfg.totals else None)
-        elif cfg.algorithm == "laplace":
-            self.cons = LaplaceConsensus(cfg.f, cfg.laplace_step)
-        else:   # W-MSR against Byzantine neighbours: values on Laplace-mode frames, not exact
-            from .resilient import ResilientConsensus
-            self.cons = ResilientConsensus(cfg.f, F=cfg.f_byzantine)
+        self.cons = consensus if consensus is not None else make_consensus(cfg)
         self.gossip_mode = wire.GOSSIP_RATIO if cfg.algorithm == "ratio" else wire.GOSSIP_LAPLACE
         # the plausible frequency band ([consensus] f_band × own f): gossip outside it is dropped
         # ("implausible"), and the law never runs at a consensus frequency outside it (f_clamped)
         self.f_band = (cfg.f_band[0] * cfg.f, cfg.f_band[1] * cfg.f)
         if cfg.algorithm == "ratio":
             self.cons.band = self.f_band
-        self.law = LawRunner(cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.Ts, cfg.delta, cfg.d, cfg.f, cfg.T0, cfg.theta0,
-                             cfg.law)
+        self.law = make_law(self.count) if make_law is not None else make_law_runner(cfg)
         now = time.time()
         # without a configured epoch the agents of one worker share the worker's start time as fleet
         # clock zero (until a command sets the fleet's epoch), so their ticks coincide and batch
@@ -517,7 +529,7 @@ class Agent:
 
         * ``"off"`` (the default of ``tclfleet agent``): dropped, ``drop_ctl_disabled``;
         * ``"open"`` (the fleet harness, the emulator): a plain ctl frame (``wire.decode_ctl``);
-        * ``"signed"``: an ``edge_agent.auth`` envelope of kind ``"ctl"`` signed with the harness key
+        * ``"signed"``: an ``edge_agent.envelope`` envelope of kind ``"ctl"`` signed with the harness key
           (its own ``last_seq``; ``ctl_rejected_<reason>`` and ``drop_ctl_rejected`` otherwise) whose
           body carries the plain frame.
 
@@ -580,7 +592,8 @@ class Agent:
     def _get_verifier(self, kind: str = "cmd"):
         attr = {"cmd": "_verifier", "sig": "_sig_verifier", "ctl": "_ctl_verifier"}[kind]
         if getattr(self, attr) is None:
-            from .auth import CommandVerifier, FleetKey, load_key
+            from .fleetkeys import FleetKey, load_key
+            from .verifier import CommandVerifier
 
             if kind == "ctl":   # harness control frames: the harness's key, never the coordinator's
                 if not self.cfg.harness_key_file:
@@ -603,7 +616,7 @@ class Agent:
     def _verified(self, raw: bytes, now: float, kind: str) -> dict | None:
         """The one verification path of a signed envelope (``kind`` "cmd" or "sig"): its payload,
         or ``None`` with the rejection counted as ``<kind>_rejected_<reason>``."""
-        from .auth import CommandRejected
+        from .envelope import CommandRejected
 
         self.count(f"{kind}_rx")
         try:
@@ -621,7 +634,7 @@ class Agent:
             return None
 
     def handle_command(self, raw: bytes, now: float) -> bool:
-        """The single path of a coordinator command: verify (``edge_agent.auth``), then apply.
+        """The single path of a coordinator command: verify (``edge_agent.verifier``), then apply.
 
         Returns True if the command was applied. Rejections are counted as
         ``cmd_rejected_<reason>`` and leave the agent untouched."""
@@ -653,6 +666,24 @@ class Agent:
             self.cmd_expires = None
             self.mode = "thermostat"   # comfort first: the local thermostat until a new command
             self.count("cmd_expired")
+
+
+def make_consensus(cfg: AgentConfig):
+    """The consensus ``cfg.algorithm`` names: ratio consensus (running sums, carrying the regulation
+    totals with ``cfg.totals``), Laplacian averaging, or W-MSR against Byzantine neighbours."""
+    if cfg.algorithm == "ratio":
+        return RatioConsensus(cfg.f, extra=[0.0, cfg.P, cfg.P * cfg.d] + [0.0] * (2 * len(REG_GRID))
+                              if cfg.totals else None)
+    if cfg.algorithm == "laplace":
+        return LaplaceConsensus(cfg.f, cfg.laplace_step)
+    # W-MSR against Byzantine neighbours: values on Laplace-mode frames, not exact
+    from .resilient import ResilientConsensus
+    return ResilientConsensus(cfg.f, F=cfg.f_byzantine)
+
+
+def make_law_runner(cfg: AgentConfig) -> LawRunner:
+    """The law of ``edge_agent.law`` for the TCL ``cfg`` describes, run in this process."""
+    return LawRunner(cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.Ts, cfg.delta, cfg.d, cfg.f, cfg.T0, cfg.theta0, cfg.law)
 
 
 def _version() -> str:

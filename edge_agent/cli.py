@@ -78,9 +78,11 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
     if args.state_dir is not None:
         sec("agent")["state_dir"] = str(Path(args.state_dir).resolve())
     if args.faults:
+        from tclfleet.schema.configs import FaultsFile
+
         from .config import ConfigError, load_toml
         try:
-            fdata = load_toml(args.faults)
+            fdata = load_toml(args.faults, FaultsFile)
         except ConfigError as e:
             raise UsageError(str(e)) from None
         data["faults"] = fdata.get("faults", {})
@@ -101,7 +103,8 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
 def _check_keys(cfg) -> None:
     """Load the command key and the sequence state now, so a bad or exposed key file, or an
     unreadable state file, is an exit 2 naming the file rather than commands silently ignored."""
-    from .auth import SeqStore, load_key
+    from .fleetkeys import load_key
+    from .verifier import SeqStore
 
     if cfg.command_key_file:
         load_key(cfg.command_key_file)

@@ -29,6 +29,8 @@ survivors re-converge to the exact mean of the live set. Within a round the out-
 
 from __future__ import annotations
 
+from typing import Any
+
 RATIO, LAPLACE = "ratio", "laplace"
 
 
@@ -166,10 +168,41 @@ class RatioConsensus:
 class ValueGossip:
     """What value-gossip consensus objects share (Laplace, W-MSR): the frequency ``f`` is both the
     estimate and the gossiped value (``y = f``, ``z = 1``); a non-finite or non-positive ``f``
-    falls back to the natural value."""
+    falls back to the natural value. Each round's step absorbs the ``inbox`` (the newest value of
+    each neighbour heard since the last step); ``last`` holds each neighbour's newest accepted
+    frame as the key that judges staleness (subclasses say which: its ``seq``, or ``(round, seq)``)."""
 
     f: float
     value: float
+    seq: int
+    inbox: dict[str, float]
+    last: dict[str, Any]
+    restarted = False
+
+    def _new_round(self) -> None:
+        """Forget the round's frames: sequence numbers start again, nothing heard yet."""
+        self.seq = 0
+        self.last = {}
+        self.inbox = {}
+
+    def _hear(self, src: str, key: Any, never: Any, y: float) -> str | None:
+        """Keep ``y`` from ``src`` unless its staleness ``key`` is not above the last one accepted
+        from ``src`` (``never`` before any): ``"stale_seq"`` then."""
+        if key <= self.last.get(src, never):
+            return "stale_seq"
+        self.last[src] = key
+        self.inbox[src] = y
+        return None
+
+    def _sent(self) -> tuple[int, float, float]:
+        """End a step: the inbox is absorbed; the frame to gossip, ``(seq, y = f, z = 1)``."""
+        self.inbox.clear()
+        self.seq += 1
+        return self.seq, self.f, 1.0
+
+    def forget(self, src: str) -> None:
+        self.inbox.pop(src, None)
+        self.last.pop(src, None)
 
     @property
     def estimate(self) -> float:
@@ -201,9 +234,7 @@ class LaplaceConsensus(ValueGossip):
     def restart(self, round_: int) -> None:
         self.round = int(round_)
         self.f = self.value
-        self.seq = 0
-        self.last_seq: dict[str, int] = {}
-        self.inbox: dict[str, float] = {}
+        self._new_round()
 
     def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
         self.restarted = False
@@ -212,20 +243,10 @@ class LaplaceConsensus(ValueGossip):
         if round_ > self.round:
             self.restart(round_)
             self.restarted = True
-        if seq <= self.last_seq.get(src, 0):
-            return "stale_seq"
-        self.last_seq[src] = seq
-        self.inbox[src] = y
-        return None
+        return self._hear(src, seq, 0, y)       # within a round: per-sender seq
 
     def step(self, degree: int) -> tuple[int, float, float]:
         """``f ← f + ε Σ (f_j − f)`` over the neighbours heard since the last round."""
         f = self.f
         self.f = f + self.eps * sum(fj - f for fj in self.inbox.values())
-        self.inbox.clear()
-        self.seq += 1
-        return self.seq, self.f, 1.0
-
-    def forget(self, src: str) -> None:
-        self.inbox.pop(src, None)
-        self.last_seq.pop(src, None)
+        return self._sent()

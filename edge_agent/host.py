@@ -4,6 +4,9 @@ fleet emulator and ``tclfleet agent``) or a bridge that hosts agents whose law r
 
 The agent imports only this module; hosts import the agent. Everything the agent does with its
 host goes through the methods below, all called on the host's scheduler thread unless noted.
+What an agent runs is given to it when it is made, never patched in afterwards: its law and its
+consensus are parameters of ``Agent`` (``make_law``, ``consensus``; ``Worker.add_agent`` passes
+them on — the bridge's agents tick a law on the board that way).
 """
 
 from __future__ import annotations

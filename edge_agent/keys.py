@@ -12,7 +12,7 @@ key expression                                   kind (wire.py)  who puts / who 
 ``tclfleet/<fleet>/agent/<id>/ctl``              ctl             harness → agent ``<id>`` (faults, neighbours)
 ``tclfleet/<fleet>/ctl``                         ctl             harness → every agent of the fleet
 ``tclfleet/<fleet>/hello/<id>``                  hello           agent ``<id>`` on start → coordinator
-``tclfleet/<fleet>/cmd/state``                   signed command  coordinator → every agent (edge_agent.auth)
+``tclfleet/<fleet>/cmd/state``                   signed command  coordinator → every agent (edge_agent.envelope)
 ``tclfleet/<fleet>/cmd/current``                 signed command  queryable of the coordinator; a joining
                                                                  agent ``get``s the command in force
 ``tclfleet/<fleet>/alive/<id>``                  liveliness      token of agent ``<id>`` (membership)
@@ -37,49 +37,59 @@ def check_name(name: str, what: str = "name") -> str:
     return name
 
 
+def _fleet_key(fleet: str, *path: str) -> str:
+    """``tclfleet/<fleet>/<path...>``: every key of the fleet."""
+    return "/".join((ROOT, fleet, *path))
+
+
+def _agent_key(fleet: str, agent: str, leaf: str) -> str:
+    """``tclfleet/<fleet>/agent/<id>/<leaf>``: the keys each agent puts (``agent = "*"``: all agents')."""
+    return _fleet_key(fleet, "agent", agent, leaf)
+
+
 def gossip(fleet: str, agent: str) -> str:
-    return f"{ROOT}/{fleet}/agent/{agent}/gossip"
+    return _agent_key(fleet, agent, "gossip")
 
 
 def telemetry(fleet: str, agent: str) -> str:
-    return f"{ROOT}/{fleet}/agent/{agent}/telemetry"
+    return _agent_key(fleet, agent, "telemetry")
 
 
 def telemetry_all(fleet: str) -> str:
-    return f"{ROOT}/{fleet}/agent/*/telemetry"
+    return _agent_key(fleet, "*", "telemetry")
 
 
 def agent_ctl(fleet: str, agent: str) -> str:
-    return f"{ROOT}/{fleet}/agent/{agent}/ctl"
+    return _agent_key(fleet, agent, "ctl")
 
 
 def fleet_ctl(fleet: str) -> str:
-    return f"{ROOT}/{fleet}/ctl"
+    return _fleet_key(fleet, "ctl")
 
 
 def hello(fleet: str, agent: str) -> str:
-    return f"{ROOT}/{fleet}/hello/{agent}"
+    return _fleet_key(fleet, "hello", agent)
 
 
 def cmd_state(fleet: str) -> str:
-    return f"{ROOT}/{fleet}/cmd/state"
+    return _fleet_key(fleet, "cmd", "state")
 
 
 def cmd_signal(fleet: str) -> str:
     """Signed regulation signal frames (r, capacity, baseline), published by the coordinator."""
-    return f"{ROOT}/{fleet}/cmd/signal"
+    return _fleet_key(fleet, "cmd", "signal")
 
 
 def cmd_current(fleet: str) -> str:
-    return f"{ROOT}/{fleet}/cmd/current"
+    return _fleet_key(fleet, "cmd", "current")
 
 
 def alive(fleet: str, agent: str) -> str:
-    return f"{ROOT}/{fleet}/alive/{agent}"
+    return _fleet_key(fleet, "alive", agent)
 
 
 def alive_all(fleet: str) -> str:
-    return f"{ROOT}/{fleet}/alive/*"
+    return _fleet_key(fleet, "alive", "*")
 
 
 def agent_of(key: str, fleet: str, leaf: str) -> str | None:

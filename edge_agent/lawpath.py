@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import astuple
+from operator import attrgetter
 
 import numpy as np
 
@@ -26,8 +27,17 @@ from edge_agent.law import (
 )
 
 
+def _state_of_one(field: str, cast: type) -> property:
+    """A read-only property: this one TCL's ``TCLState.<field>`` (element 0) as ``cast``."""
+    get = attrgetter(field)
+    return property(lambda self: cast(get(self.st)[0]), doc=f"``TCLState.{field}`` of this TCL, as {cast.__name__}.")
+
+
 class LawRunner:
     """Thermal model, phase and comfort guard of one TCL.
+
+    State properties, read from :attr:`st`: ``T`` (°C), ``s`` (switch), ``theta`` (rad),
+    ``guard``, ``overrides``, ``lockouts``, ``duty``; :attr:`energy` is a plain attribute.
 
     Parameters
     ----------
@@ -81,29 +91,12 @@ class LawRunner:
     def duty(self) -> float:
         return float(self.p.d[0] if self.st.duty is None else self.st.duty[0])
 
-    @property
-    def lockouts(self) -> int:
-        return int(self.st.lockouts[0])
-
-    @property
-    def T(self) -> float:
-        return float(self.st.T[0])
-
-    @property
-    def s(self) -> int:
-        return int(self.st.s[0])
-
-    @property
-    def theta(self) -> float:
-        return float(self.st.theta[0])
-
-    @property
-    def guard(self) -> int:
-        return int(self.st.guard[0])
-
-    @property
-    def overrides(self) -> int:
-        return int(self.st.overrides[0])
+    lockouts = _state_of_one("lockouts", int)
+    T = _state_of_one("T", float)
+    s = _state_of_one("s", int)
+    theta = _state_of_one("theta", float)
+    guard = _state_of_one("guard", int)
+    overrides = _state_of_one("overrides", int)
 
 
 def _duty(p: TCLParams, st: TCLState, cfg: LawConfig, mode: str, dd_fns: list | None) -> None:

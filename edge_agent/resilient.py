@@ -107,18 +107,11 @@ class ResilientConsensus(ValueGossip):
     def restart(self, round_: int) -> None:
         """Enter round ``round_``: fresh sequence numbers, the current value is kept (see module doc)."""
         self.round = max(int(round_), getattr(self, "round", 0))
-        self.seq = 0
-        self.last: dict[str, tuple[int, int]] = {}
-        self.inbox: dict[str, float] = {}
+        self._new_round()
 
     def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
         self.restarted = False
-        key = (int(round_), int(seq))
-        if key <= self.last.get(src, (-1, 0)):
-            return "stale_seq"
-        self.last[src] = key
-        self.inbox[src] = y
-        return None
+        return self._hear(src, (int(round_), int(seq)), (-1, 0), y)   # staleness per sender on (round, seq)
 
     def step(self, degree: int) -> tuple[int, float, float]:
         vals = list(self.inbox.values())
@@ -127,10 +120,4 @@ class ResilientConsensus(ValueGossip):
         if kept:
             e = 1.0 / (len(kept) + 1) if self.eps is None else min(self.eps, 1.0 / (len(kept) + 1))
             self.f = self.f + e * sum(v - self.f for v in kept)
-        self.inbox.clear()
-        self.seq += 1
-        return self.seq, self.f, 1.0
-
-    def forget(self, src: str) -> None:
-        self.inbox.pop(src, None)
-        self.last.pop(src, None)
+        return self._sent()

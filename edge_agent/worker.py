@@ -201,13 +201,17 @@ class Worker:
         self._sessions.append(s)
         return s
 
-    def add_agent(self, cfg) -> Any:
-        """Create, declare and schedule an agent (``cfg``: :class:`edge_agent.config.AgentConfig`)."""
+    def add_agent(self, cfg, make_law: Callable | None = None, consensus: Any = None) -> Any:
+        """Create, declare and schedule an agent (``cfg``: :class:`edge_agent.config.AgentConfig`).
+
+        ``make_law`` and ``consensus`` go to :class:`edge_agent.agent.Agent`: a law run elsewhere
+        (a board, ``tclfleet.firmware.bridge``) or a consensus of the caller's choosing; by default
+        the agent builds both from ``cfg``."""
         from .agent import Agent
 
         if cfg.id in self.agents:
             raise ValueError(f"agent {cfg.id!r} already runs in this worker")
-        a = Agent(cfg, self, self.session())
+        a = Agent(cfg, self, self.session(), make_law=make_law, consensus=consensus)
         self.agents[cfg.id] = a
         a.start()
         return a
@@ -307,11 +311,11 @@ class Worker:
         return out
 
     def seq_store(self, state_dir: str, fleet: str):
-        """The :class:`edge_agent.auth.SeqStore` of ``fleet`` in ``state_dir``, shared by this
+        """The :class:`edge_agent.verifier.SeqStore` of ``fleet`` in ``state_dir``, shared by this
         worker's agents (one file and one write per new sequence number for all of them)."""
         from pathlib import Path
 
-        from .auth import SeqStore
+        from .verifier import SeqStore
 
         path = str(Path(state_dir) / f"{fleet}.lastseq.json")
         with self._fan_lock:
@@ -388,8 +392,8 @@ class Worker:
             raise
 
     def auth_cache(self, profile: tuple):
-        """The :class:`edge_agent.auth.AuthCache` shared by this worker's verifiers of ``profile``."""
-        from .auth import AuthCache
+        """The :class:`edge_agent.verifier.AuthCache` shared by this worker's verifiers of ``profile``."""
+        from .verifier import AuthCache
 
         with self._fan_lock:
             c = self._auth_caches.get(profile)

@@ -432,6 +432,17 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
     if cfg.lockout:
         return _locked_out_events(p, st, cfg, s_first, jstar, inc, log_decay, decay_m)
     change = np.nonzero((jstar >= 1) & (jstar < m))[0]
+    power = _switch_once(p, st, m, s_first, np.where(s_first == 1, p.Teq_on, p.Ta), jstar, change, log_decay,
+                         decay_m)
+    st.theta = _advance_phase(st.theta, m * inc)
+    return power
+
+
+def _switch_once(p: TCLParams, st: TCLState, m: int, s_first: NDArray, Teq: NDArray, jstar: NDArray,
+                 change: NDArray, log_decay: NDArray, decay_m: NDArray) -> NDArray[np.float64]:
+    """The tick of the event-driven paths once the switch times are known: every TCL starts it in
+    ``s_first`` (whose equilibrium temperature is ``Teq``) and those in ``change`` switch once, at
+    sample ``jstar``. Updates ``st.T``, ``st.s``, ``st.held``; returns the aggregate power, ``(m,)``."""
     power = np.full(m, float(p.P @ s_first))
     s_last = s_first.copy()
     if change.size:
@@ -440,17 +451,13 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
                               minlength=m)[:m]
         power += np.cumsum(delta_p)
     # temperature: one exact segment for most TCLs, two for those that switched
-    Teq = np.where(s_first == 1, p.Teq_on, p.Ta)
     T = Teq + (st.T - Teq) * decay_m
     if change.size:
         T[change] = _two_segment_temperature(st.T[change], s_first[change], s_last[change],
                                              jstar[change], m, _Sub(p, change), log_decay[change])
     held = np.where(s_first != st.s, m, st.held + m)
     held[change] = m - jstar[change]
-    st.T = T
-    st.s = s_last
-    st.held = held
-    st.theta = _advance_phase(st.theta, m * inc)
+    st.T, st.s, st.held = T, s_last, held
     return power
 
 
@@ -553,21 +560,7 @@ def hysteresis_tick_events(p: TCLParams, st: TCLState, cfg: LawConfig, log_decay
     jstar = np.floor(jcross) + 1
     jstar = np.where(np.isfinite(jstar), np.clip(jstar, 1, m + 1), m + 1).astype(np.int64)
     change = np.nonzero(jstar < m)[0]
-    power = np.full(m, float(p.P @ s_first))
-    s_last = s_first.copy()
-    if change.size:
-        s_last[change] = 1 - s_first[change]
-        delta_p = np.bincount(jstar[change], weights=p.P[change] * (s_last[change] - s_first[change]),
-                              minlength=m)[:m]
-        power += np.cumsum(delta_p)
-    T = Teq + (st.T - Teq) * decay_m
-    if change.size:
-        T[change] = _two_segment_temperature(st.T[change], s_first[change], s_last[change],
-                                             jstar[change], m, _Sub(p, change), log_decay[change])
-    held = np.where(s_first != st.s, m, st.held + m)
-    held[change] = m - jstar[change]
-    st.T, st.s, st.held = T, s_last, held
-    return power
+    return _switch_once(p, st, m, s_first, Teq, jstar, change, log_decay, decay_m)
 
 
 def kuramoto_tick(p: TCLParams, st: TCLState, omega: NDArray[np.float64], K: float, alpha: float,

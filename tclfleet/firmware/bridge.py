@@ -9,7 +9,7 @@ that agent's LED. The law's compressor lock-out, ``arc_edges`` and ``cycle_facto
 board in CONFIG.
 
 Commands are **verified on the host**: the agent's own ``handle_command`` checks the signature,
-fleet, expiry and replay (edge_agent.auth) before any field of it reaches the board, so the
+fleet, expiry and replay (edge_agent.verifier) before any field of it reaches the board, so the
 board only ever receives verified α/slot/mode values (it has no key and no room for one).
 
 The link survives the board resetting and the cable being pulled: a reset shows as a HELLO frame
@@ -27,6 +27,7 @@ import json
 import signal
 import threading
 import time
+from functools import partial
 
 import numpy as np
 import serial
@@ -166,19 +167,19 @@ class BoardConnection:
 
 
 class BoardLaw:
-    """Stands in for :class:`edge_agent.lawpath.LawRunner` in an Agent: same ``tick`` and state
-    properties (``T``, ``theta``, ``s``, ``guard``, ``overrides``, ``duty``, ``lockouts``,
-    ``energy``), the tick computed on the board."""
+    """Stands in for :class:`edge_agent.lawpath.LawRunner` in an Agent (its ``make_law``): same
+    ``tick`` and state properties (``T``, ``theta``, ``s``, ``guard``, ``overrides``, ``duty``,
+    ``lockouts``, ``energy``), the tick computed on the board; ``count`` is the agent's counter."""
 
     BOARD_MODE = {"desync": "law", "sync": "law", "regulate": "law", "free": "free", "thermostat": "thermostat"}
 
-    def __init__(self, conn: BoardConnection, idx: int, cfg: LawConfig) -> None:
+    def __init__(self, conn: BoardConnection, idx: int, cfg: LawConfig, count=lambda key, n=1: None) -> None:
         self.conn, self.idx, self.cfg = conn, idx, cfg
         p = conn.tcls[idx]
         self.T, self.theta, self.s, self.guard, self.overrides = p["T0"], p["theta0"], 0, 0, 0
         self.lockouts, self.held, self.energy = 0, HELD_LONG, 0.0
         self.duty_cmd: float | None = None               # d' in force on the board (None: own d)
-        self.count = lambda key, n=1: None              # set to the agent's counter
+        self.count = count                               # the agent's counter (board_ticks, board_offline_ticks)
         # the worker ticks agents with equal keys in one vectorised host call (lawpath.tick_many);
         # a unique key keeps each board agent in a group of its own, ticked through tick()
         self.cfg_key = ("tclfleet.firmware.BoardLaw", id(conn), idx)
@@ -262,19 +263,12 @@ class Bridge:
         self.agents: list = []
 
     def start(self, connect_timeout: float = 10.0) -> Bridge:
-        from edge_agent.agent import Agent
-
         self.conn.start()
         self.conn.wait_connected(connect_timeout)       # agents start anyway: the board may come later
         self.worker.start()
         for i, cfg in enumerate(self.cfgs):
-            a = Agent(cfg, self.worker, self.worker.session())
-            law = BoardLaw(self.conn, i, self.law)
-            law.count = a.count
-            a.law = law
-            self.worker.agents[cfg.id] = a
-            a.start()
-            self.agents.append(a)
+            # the agent runs its law on the board: a BoardLaw counting into the agent's counters
+            self.agents.append(self.worker.add_agent(cfg, make_law=partial(BoardLaw, self.conn, i, self.law)))
         return self
 
     def status(self) -> dict:
@@ -320,7 +314,7 @@ def run_bridge(args: argparse.Namespace) -> int:
     if args.epoch is not None:
         kw["epoch"] = args.epoch
     if args.command_key:
-        from edge_agent.auth import KeyFileError, load_key
+        from edge_agent.fleetkeys import KeyFileError, load_key
         try:
             load_key(args.command_key)   # a bad or exposed key file is an exit 2 now, not ignored commands
         except KeyFileError as e:

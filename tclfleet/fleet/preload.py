@@ -12,8 +12,8 @@ import numpy  # noqa: F401
 import zenoh  # noqa: F401
 
 import edge_agent.agent  # noqa: F401
-import edge_agent.auth  # noqa: F401
 import edge_agent.config  # noqa: F401
+import edge_agent.verifier  # noqa: F401
 import edge_agent.worker  # noqa: F401
 import tclfleet.fleet.spec  # noqa: F401
 import tclfleet.fleet.worker_main  # noqa: F401

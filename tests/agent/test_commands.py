@@ -1,4 +1,4 @@
-"""Coordinator commands reach the agent only through edge_agent.auth, over real Zenoh.
+"""Coordinator commands reach the agent only through edge_agent.verifier, over real Zenoh.
 
 The joining agent fetches the command in force from the ``cmd/current`` queryable, then obeys
 ``cmd/state`` puts; forged, replayed and foreign-fleet commands are rejected and counted without
@@ -16,8 +16,8 @@ import zenoh
 from agent_helpers import client_factory, wait_for
 
 from edge_agent import keys, wire
-from edge_agent.auth import CommandSigner
 from edge_agent.config import AgentConfig
+from edge_agent.envelope import CommandSigner
 from edge_agent.worker import open_session
 
 FLEET = "cmdt"

@@ -14,9 +14,11 @@ import msgpack
 import pytest
 from agent_helpers import free_port, wait_for
 
-from edge_agent import auth, keys, wire
-from edge_agent.auth import CommandRejected, CommandSigner, CommandVerifier, FleetKey
+from edge_agent import envelope, fleetkeys, keys, verifier, wire
 from edge_agent.config import ZENOH_MAX_MESSAGE_BYTES, ConfigError, agent_config, load_toml, zenoh_config
+from edge_agent.envelope import CommandRejected, CommandSigner
+from edge_agent.fleetkeys import FleetKey
+from edge_agent.verifier import CommandVerifier
 
 REPO = Path(__file__).resolve().parents[2]
 NOW = 1_800_000_000.0
@@ -49,13 +51,13 @@ def test_envelope_size_follows_the_fleet_size():
     p = msgpack.packb({"kind": "cmd", "fleet": "f", "seq": 1, "issued": NOW, "expires": NOW + 60,
                        "body": body(30_000)})
     big = msgpack.packb({"v": 1, "alg": "hmac-sha256", "kid": "k1", "p": p, "sig": HKEY.sign(p)})
-    assert auth.MAX_ENVELOPE_BYTES < len(big) < 8 << 20
+    assert envelope.MAX_ENVELOPE_BYTES < len(big) < 8 << 20
     e = reject(CommandVerifier(HKEY, "f"), big)
     assert e.reason == "malformed" and "exceeds" in e.detail
-    ok = CommandSigner(HKEY, None, "f").sign(body(auth.MAX_FLEET_AGENTS), 60.0, now=NOW)
-    assert len(ok) <= auth.MAX_ENVELOPE_BYTES
-    assert CommandVerifier(HKEY, "f").verify(ok, NOW)["body"]["n"] == auth.MAX_FLEET_AGENTS
-    assert CommandVerifier(HKEY, "f", kind="sig").max_bytes == auth.MAX_SIG_ENVELOPE_BYTES
+    ok = CommandSigner(HKEY, None, "f").sign(body(envelope.MAX_FLEET_AGENTS), 60.0, now=NOW)
+    assert len(ok) <= envelope.MAX_ENVELOPE_BYTES
+    assert CommandVerifier(HKEY, "f").verify(ok, NOW)["body"]["n"] == envelope.MAX_FLEET_AGENTS
+    assert CommandVerifier(HKEY, "f", kind="sig").max_bytes == envelope.MAX_SIG_ENVELOPE_BYTES
     e = reject(CommandVerifier(HKEY, "f", kind="sig"), b"\x00" * 2000)
     assert e.reason == "malformed" and "exceeds" in e.detail
 
@@ -82,7 +84,7 @@ def test_payload_is_decoded_with_limits_even_when_signed():
 
 def test_auth_cache_is_bounded_in_bytes():
     v = CommandVerifier(HKEY, "f")
-    cache = auth.AuthCache(v.profile)
+    cache = verifier.AuthCache(v.profile)
     v.use_cache(cache)
     for _ in range(20):   # 20 distinct forgeries of 1 MiB each: 16 entries would pin 16 MiB
         raw = msgpack.packb({"v": 1, "alg": "hmac-sha256", "kid": "k1", "p": os.urandom(1 << 20),
@@ -90,7 +92,7 @@ def test_auth_cache_is_bounded_in_bytes():
         assert reject(v, raw).reason == "bad_signature"
         assert cache.bytes <= cache.max_bytes
     assert cache.max_bytes <= 8 << 20 and cache.evicted > 0
-    ok = CommandSigner(HKEY, None, "f").sign(body(auth.MAX_FLEET_AGENTS), 60.0, now=NOW)
+    ok = CommandSigner(HKEY, None, "f").sign(body(envelope.MAX_FLEET_AGENTS), 60.0, now=NOW)
     v.verify(ok, NOW)                     # the largest legitimate command still fits the budget
     assert cache.get(ok) is not None and cache.bytes <= cache.max_bytes
 
@@ -122,26 +124,26 @@ def test_keys_new_defaults_to_ed25519_and_agents_get_the_pub(tmp_path):
     r = cli("keys", "new", "--out", "fleet.key", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "alg=ed25519" in r.stdout
-    assert auth.load_key(tmp_path / "fleet.key").alg == "ed25519"
-    pub = auth.load_key(tmp_path / "fleet.key.pub")
+    assert fleetkeys.load_key(tmp_path / "fleet.key").alg == "ed25519"
+    pub = fleetkeys.load_key(tmp_path / "fleet.key.pub")
     assert not pub.can_sign
     r = cli("keys", "new", "--out", "h.key", "--hmac", cwd=tmp_path)
-    assert r.returncode == 0 and auth.load_key(tmp_path / "h.key").alg == "hmac-sha256"
+    assert r.returncode == 0 and fleetkeys.load_key(tmp_path / "h.key").alg == "hmac-sha256"
     assert not (tmp_path / "h.key.pub").exists()
 
 
 def test_exposed_secret_key_files_are_refused(tmp_path):
-    auth.save_key(auth.generate_key(kid="k"), tmp_path / "k.key")
-    auth.save_key(auth.generate_key("hmac-sha256", kid="h"), tmp_path / "h.key")
-    assert auth.load_key(tmp_path / "k.key").can_sign          # 0600: fine
+    fleetkeys.save_key(fleetkeys.generate_key(kid="k"), tmp_path / "k.key")
+    fleetkeys.save_key(fleetkeys.generate_key("hmac-sha256", kid="h"), tmp_path / "h.key")
+    assert fleetkeys.load_key(tmp_path / "k.key").can_sign          # 0600: fine
     os.chmod(tmp_path / "k.key.pub", 0o644)
-    assert not auth.load_key(tmp_path / "k.key.pub").can_sign  # a public key may be world-readable
+    assert not fleetkeys.load_key(tmp_path / "k.key.pub").can_sign  # a public key may be world-readable
     for name, mode in (("k.key", 0o640), ("h.key", 0o604), ("h.key", 0o620)):
         os.chmod(tmp_path / name, mode)
-        with pytest.raises(auth.KeyFileError, match="group or others") as e:
-            auth.load_key(tmp_path / name)
+        with pytest.raises(fleetkeys.KeyFileError, match="group or others") as e:
+            fleetkeys.load_key(tmp_path / name)
         assert str(tmp_path / name) in str(e.value)
-        with pytest.raises(auth.KeyFileError):          # wherever it is loaded: signer, verifier
+        with pytest.raises(fleetkeys.KeyFileError):          # wherever it is loaded: signer, verifier
             CommandSigner(tmp_path / name, None, "f")
     r = cli("keys", "show", "h.key", cwd=tmp_path)
     assert r.returncode == 2 and "h.key" in r.stderr and "group or others" in r.stderr

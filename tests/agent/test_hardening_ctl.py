@@ -18,8 +18,9 @@ import zenoh
 from agent_helpers import client_factory, wait_for
 
 from edge_agent import keys, wire
-from edge_agent.auth import CommandSigner, generate_key, save_key
 from edge_agent.config import AgentConfig, ConfigError, agent_config
+from edge_agent.envelope import CommandSigner
+from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import open_session
 
 FLEET = "hctl"

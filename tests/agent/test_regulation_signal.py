@@ -1,4 +1,4 @@
-"""Regulation signal frames reach the agent only through edge_agent.auth, over real Zenoh.
+"""Regulation signal frames reach the agent only through edge_agent.verifier, over real Zenoh.
 
 A regulating agent applies signed frames, moves its duty channel with r, rejects (and counts)
 unsigned, forged, replayed, expired and out-of-range frames without changing anything, and falls
@@ -17,8 +17,8 @@ import zenoh
 from agent_helpers import client_factory, wait_for
 
 from edge_agent import keys, wire
-from edge_agent.auth import CommandSigner
 from edge_agent.config import AgentConfig
+from edge_agent.envelope import CommandSigner
 from edge_agent.law import LawConfig
 from edge_agent.worker import open_session
 

@@ -17,8 +17,9 @@ import zenoh
 from agent_helpers import free_port, wait_for
 
 from edge_agent import keys, wire
-from edge_agent.auth import CommandSigner, generate_key, save_key
 from edge_agent.config import zenoh_config
+from edge_agent.envelope import CommandSigner
+from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import open_session
 
 REPO = Path(__file__).resolve().parents[2]

@@ -16,7 +16,7 @@ import zenoh
 from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
 
 from edge_agent import keys
-from edge_agent.auth import CommandSigner
+from edge_agent.envelope import CommandSigner
 from edge_agent.worker import open_session
 
 FLEET = "fan"

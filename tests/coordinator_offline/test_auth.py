@@ -15,8 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge_agent import auth
-from edge_agent.auth import CommandRejected, CommandSigner, CommandVerifier
+from edge_agent import envelope, fleetkeys, verifier
+from edge_agent.envelope import CommandRejected, CommandSigner
+from edge_agent.verifier import CommandVerifier
 
 NOW = 1_800_000_000.0
 
@@ -30,7 +31,7 @@ def body(**kw):
 
 @pytest.fixture(params=["hmac-sha256", "ed25519"])
 def key(request):
-    return auth.generate_key(request.param)
+    return fleetkeys.generate_key(request.param)
 
 
 def verifier_for(key, **kw):
@@ -74,15 +75,15 @@ def test_seq_monotonic_and_replay_rejected(key):
 
 
 def test_seq_survives_restart_even_with_clock_going_back(tmp_path, monkeypatch):
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     f = tmp_path / "seq"
     s1 = CommandSigner(key, key.kid, "fleetA", seq_file=f)
     last = [s1.sign(body(), 10.0, now=NOW) for _ in range(3)][-1]
     last_seq = msgpack.unpackb(msgpack.unpackb(last)["p"])["seq"]
     assert int(f.read_text()) == last_seq
     # wall clock jumps back one hour: a fresh signer must still exceed the persisted seq
-    real = auth.time.time_ns
-    monkeypatch.setattr(auth.time, "time_ns", lambda: real() - 3600 * 10**9)
+    real = envelope.time.time_ns
+    monkeypatch.setattr(envelope.time, "time_ns", lambda: real() - 3600 * 10**9)
     s2 = CommandSigner(key, key.kid, "fleetA", seq_file=f)
     seq2 = msgpack.unpackb(msgpack.unpackb(s2.sign(body(), 10.0, now=NOW))["p"])["seq"]
     assert seq2 == last_seq + 1
@@ -90,7 +91,7 @@ def test_seq_survives_restart_even_with_clock_going_back(tmp_path, monkeypatch):
 
 
 def test_verifier_state_file_rejects_replay_after_agent_restart(tmp_path):
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     s = CommandSigner(key, key.kid, "fleetA")
     raw = s.sign(body(), 30.0, now=NOW)
     CommandVerifier(key, "fleetA", state_file=tmp_path / "st").verify(raw, NOW)
@@ -104,7 +105,7 @@ def test_time_window(key):
     assert reason(v, s.sign(body(), 5.0, now=NOW), now=NOW + 5.001) == "expired"
     assert reason(v, s.sign(body(), 5.0, now=NOW + 2.5)) == "future"
     v.verify(s.sign(body(), 5.0, now=NOW + 1.9), NOW)  # within skew: accepted
-    assert v.counters == {**{r: 0 for r in auth.REASONS}, "accepted": 1, "expired": 1, "future": 1}
+    assert v.counters == {**{r: 0 for r in envelope.REASONS}, "accepted": 1, "expired": 1, "future": 1}
 
 
 def test_shared_auth_cache_keeps_time_and_replay_per_verifier(key):
@@ -112,7 +113,7 @@ def test_shared_auth_cache_keeps_time_and_replay_per_verifier(key):
     replays itself, altered bytes are checked in full, and a cache of another keyring is refused."""
     s = CommandSigner(key, key.kid, "fleetA")
     v1, v2 = verifier_for(key), verifier_for(key)
-    cache = auth.AuthCache(v1.profile)
+    cache = verifier.AuthCache(v1.profile)
     v1.use_cache(cache)
     v2.use_cache(cache)
     raw = s.sign(body(), ttl=10.0, now=NOW)
@@ -127,7 +128,7 @@ def test_shared_auth_cache_keeps_time_and_replay_per_verifier(key):
     assert reason(v3, bytes(tampered)) == "bad_signature"       # different bytes: full check
     assert reason(v3, bytes(tampered)) == "bad_signature"       # cached rejection, same reason
     assert v3.counters["bad_signature"] == 2
-    other = CommandVerifier(auth.generate_key("hmac-sha256"), "fleetA")
+    other = CommandVerifier(fleetkeys.generate_key("hmac-sha256"), "fleetA")
     with pytest.raises(ValueError, match="another keyring"):
         other.use_cache(cache)
     with pytest.raises(ValueError, match="another keyring"):
@@ -147,7 +148,7 @@ def test_signature_and_key_failures(key):
     sig[0] ^= 0x80
     assert reason(v, msgpack.packb({**env, "sig": bytes(sig)})) == "bad_signature"
     assert reason(v, msgpack.packb({**env, "kid": "nobody"})) == "unknown_key"
-    other = auth.generate_key(key.alg, kid=key.kid)  # same kid, different key material
+    other = fleetkeys.generate_key(key.alg, kid=key.kid)  # same kid, different key material
     assert reason(v, CommandSigner(other, key.kid, "fleetA").sign(body(), 30.0, now=NOW)) == "bad_signature"
     wrong_alg = "ed25519" if key.alg == "hmac-sha256" else "hmac-sha256"
     assert reason(v, msgpack.packb({**env, "alg": wrong_alg})) == "bad_signature"
@@ -159,7 +160,7 @@ def test_signature_and_key_failures(key):
 
 
 def test_non_finite_clock_is_a_caller_error():
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     v = CommandVerifier(key, "fleetA")
     raw = CommandSigner(key, key.kid, "fleetA").sign(body(), 30.0, now=NOW)
     for bad in (float("nan"), float("inf"), None):
@@ -170,13 +171,13 @@ def test_non_finite_clock_is_a_caller_error():
 
 
 def test_public_key_cannot_sign():
-    key = auth.generate_key("ed25519")
+    key = fleetkeys.generate_key("ed25519")
     with pytest.raises(ValueError, match="public-only"):
         CommandSigner(key.public_only(), key.kid, "f")
 
 
 def test_wrong_fleet_and_ranges():
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     v = CommandVerifier(key, "fleetA")
     assert reason(v, CommandSigner(key, key.kid, "fleetB").sign(body(), 30.0, now=NOW)) == "wrong_fleet"
     good = msgpack.unpackb(msgpack.unpackb(CommandSigner(key, key.kid, "fleetA").sign(body(), 30.0, now=NOW))["p"])
@@ -208,7 +209,7 @@ def test_wrong_fleet_and_ranges():
 
 
 def test_signer_refuses_invalid_body():
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     s = CommandSigner(key, key.kid, "fleetA")
     with pytest.raises(ValueError, match="alpha"):
         s.sign(body(alpha=7.0), 30.0)
@@ -217,7 +218,7 @@ def test_signer_refuses_invalid_body():
 
 
 def test_size_limit():
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     v = CommandVerifier(key, "fleetA", max_bytes=1000)
     raw = CommandSigner(key, key.kid, "fleetA").sign(body(n=200, slots={f"agent-{i}": i for i in range(200)}),
                                                      30.0, now=NOW)
@@ -253,7 +254,7 @@ def test_seeded_fuzz_never_raises_anything_else(key):
             v.verify(raw, NOW)
             accepted += 1
         except CommandRejected as e:
-            assert e.reason in auth.REASONS
+            assert e.reason in envelope.REASONS
     assert sum(v.counters.values()) == 3000
     assert v.counters["malformed"] > 0 and v.counters["bad_signature"] > 0
     # a mutated envelope is accepted only if the signed payload survived intact (e.g. a changed
@@ -264,11 +265,11 @@ def test_seeded_fuzz_never_raises_anything_else(key):
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=400))
 def test_hypothesis_arbitrary_bytes(raw):
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     v = CommandVerifier(key, "fleetA")
     with pytest.raises(CommandRejected) as ei:
         v.verify(raw, NOW)
-    assert ei.value.reason in auth.REASONS
+    assert ei.value.reason in envelope.REASONS
 
 
 _leaf = st.one_of(st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=True),
@@ -282,25 +283,25 @@ _objs = st.recursive(_leaf, lambda c: st.one_of(st.lists(c, max_size=4), st.dict
 @given(st.dictionaries(st.sampled_from(["v", "alg", "kid", "p", "sig", "x"]), _objs, max_size=6), _objs)
 def test_hypothesis_structured_envelopes(env, payload):
     """Well-formed msgpack of the wrong shape, and validly signed payloads of arbitrary shape."""
-    key = auth.generate_key()
+    key = fleetkeys.generate_key()
     v = CommandVerifier(key, "fleetA")
     for raw in (msgpack.packb(env, use_bin_type=True), resign(key, payload)):
         with pytest.raises(CommandRejected) as ei:
             v.verify(raw, NOW)
-        assert ei.value.reason in auth.REASONS
+        assert ei.value.reason in envelope.REASONS
 
 
 def test_key_files_and_errors(tmp_path):
-    for alg in auth.ALGS:
-        k = auth.generate_key(alg)
-        paths = auth.save_key(k, tmp_path / f"{alg}.key")
+    for alg in fleetkeys.ALGS:
+        k = fleetkeys.generate_key(alg)
+        paths = fleetkeys.save_key(k, tmp_path / f"{alg}.key")
         assert stat.S_IMODE(os.stat(paths[0]).st_mode) == 0o600
-        assert auth.load_key(paths[0]) == k
+        assert fleetkeys.load_key(paths[0]) == k
         with pytest.raises(FileExistsError):
-            auth.save_key(auth.generate_key(alg), tmp_path / f"{alg}.key")
-        assert auth.load_key(paths[0]) == k  # untouched
+            fleetkeys.save_key(fleetkeys.generate_key(alg), tmp_path / f"{alg}.key")
+        assert fleetkeys.load_key(paths[0]) == k  # untouched
         if alg == "ed25519":
-            pub = auth.load_key(paths[1])
+            pub = fleetkeys.load_key(paths[1])
             assert not pub.can_sign and pub.public == k.public_bytes()
     bad = tmp_path / "bad.key"
     for text, field in [("nonsense", "invalid JSON"), ("[]", "JSON object"),
@@ -309,8 +310,8 @@ def test_key_files_and_errors(tmp_path):
                          "'secret'"),
                         (json.dumps({"tclfleet_key": 1, "alg": "hmac-sha256", "kid": "k"}), "'secret'")]:
         bad.write_text(text)
-        with pytest.raises(auth.KeyFileError, match=field) as ei:
-            auth.load_key(bad)
+        with pytest.raises(fleetkeys.KeyFileError, match=field) as ei:
+            fleetkeys.load_key(bad)
         assert str(bad) in str(ei.value)
 
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from edge_agent import keys
-from edge_agent.auth import CommandSigner
 from edge_agent.config import AgentConfig
+from edge_agent.envelope import CommandSigner
 from edge_agent.worker import Worker
 from tclfleet.firmware import build
 

@@ -121,7 +121,6 @@ class Attacker:
 
 
 def _run_fleet(fleet, resilient: bool, values, seconds: float = 4.0):
-    from edge_agent.agent import Agent
     from edge_agent.worker import Worker
 
     f = np.linspace(0.0029, 0.0033, len(HONEST))
@@ -133,12 +132,8 @@ def _run_fleet(fleet, resilient: bool, values, seconds: float = 4.0):
         for i, aid in enumerate(HONEST):
             cfg = AgentConfig(id=aid, fleet=FLEET, neighbours=[j for j in HONEST if j != aid] + ["x"], f=float(f[i]),
                               d=0.45, algorithm="laplace", laplace_step=0.1, gossip_period_s=0.05)
-            a = Agent(cfg, w, w.session())
-            if resilient:   # the integration point: Agent.__init__ picks the consensus class
-                a.cons = ResilientConsensus(cfg.f, F=1)
-            w.agents[aid] = a
-            a.start()
-            ags.append(a)
+            # the integration point: the consensus is injected (Laplace-mode frames either way)
+            ags.append(w.add_agent(cfg, consensus=ResilientConsensus(cfg.f, F=1) if resilient else None))
         atk = Attacker(xs, values)
         time.sleep(seconds)
         est = np.array([a.estimate for a in ags])

@@ -14,8 +14,8 @@ import pytest
 import zenoh
 
 from edge_agent import keys, wire
-from edge_agent.auth import CommandSigner
 from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.envelope import CommandSigner
 from edge_agent.law import wrap_angle
 from edge_agent.worker import Worker, open_session
 from tclfleet.firmware import board_tcls

@@ -13,7 +13,10 @@ frame: the same accepted values, a drop for the same frames. Frame mixes:
 * ``gossip_totals`` — gossip carrying the 23 regulation totals;
 * ``telemetry`` — valid telemetry (coordinator and harness intake);
 * ``hello`` — a hello with 8 neighbours;
-* ``junk`` — invalid gossip (bad types, out-of-range, non-finite, unknown keys, truncated).
+* ``junk`` — invalid gossip (bad types, out-of-range, non-finite, unknown keys, truncated);
+* ``cmd_payload`` — the payload of a coordinator command with 300 slots, decoded and checked
+  once its signature verified (before: msgpack with ``auth.py``'s limits, then its
+  ``validate_body``, at ``--before``; after: ``edge_agent.envelope.open_payload``).
 
 Results print and go to ``benchmarks/results/schema.json`` (frames/s before and after, and the
 ratio after/before; > 1 means the schema layer is faster).
@@ -38,14 +41,15 @@ sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def load_before(commit: str):
-    """``edge_agent/wire.py`` at ``commit``, as module ``edge_agent._wire_before``."""
-    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:edge_agent/wire.py"], check=True,
+def load_before(commit: str, path: str = "edge_agent/wire.py"):
+    """``path`` at ``commit``, as a module beside the current ones (``edge_agent._<name>_before``)."""
+    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:{path}"], check=True,
                          capture_output=True, text=True).stdout
-    spec = importlib.util.spec_from_loader("edge_agent._wire_before", loader=None)
+    spec = importlib.util.spec_from_loader(f"edge_agent._{Path(path).stem}_before", loader=None)
     mod = importlib.util.module_from_spec(spec)
     mod.__package__ = "edge_agent"          # its relative imports (.keys) resolve inside edge_agent
-    exec(compile(src, f"{commit}:edge_agent/wire.py", "exec"), mod.__dict__)
+    sys.modules[spec.name] = mod            # (dataclasses look their module up there)
+    exec(compile(src, f"{commit}:{path}", "exec"), mod.__dict__)
     return mod
 
 
@@ -113,6 +117,27 @@ def main() -> None:
     before = load_before(args.before)
     mixes = frame_mixes(after)
     rows = []
+    old_auth = load_before(args.before, "edge_agent/auth.py")
+    from edge_agent import envelope
+    cmd = {"epoch": 1.7e9, "speedup": 1.0, "alpha": 0.7, "mode": "desync", "n": 300,
+           "slots": {f"agent-{i:05d}": i for i in range(300)}}
+    p = msgpack.packb({"kind": "cmd", "fleet": "f", "seq": 1, "issued": 1.7e9, "expires": 1.7e9 + 60, "body": cmd})
+
+    def before_payload(p):   # what auth.py's verifier did with a verified payload's bytes
+        o = msgpack.unpackb(p, **old_auth.PAYLOAD_UNPACK_LIMITS["cmd"])
+        return old_auth.validate_body(o["body"])
+
+    def after_payload(p):
+        return envelope.open_payload(p, "cmd", "f", 3600.0)["body"]
+    assert before_payload(p) == after_payload(p)
+    payloads = [p] * 20
+    rb = ra = 0.0
+    for _ in range(5):
+        rb = max(rb, rate(lambda ps: [before_payload(x) for x in ps], payloads, args.seconds))
+        ra = max(ra, rate(lambda ps: [after_payload(x) for x in ps], payloads, args.seconds))
+    rows.append({"mix": "cmd_payload", "before_per_s": round(rb), "after_per_s": round(ra),
+                 "ratio": round(ra / rb, 3)})
+    print(f"{'cmd_payload':14s} before {rb:12,.0f}/s   after {ra:12,.0f}/s   × {ra / rb:5.2f}", flush=True)
     for mix, frames in mixes.items():
         fb, run_b = decoder(before, mix)
         fa, run_a = decoder(after, mix)

@@ -15,11 +15,13 @@ their files: :mod:`edge_agent.fleetkeys`). ``p`` is the msgpack encoding of the 
               "slots": {agent_id: int}}}
 
 Regulation signal frames use the same envelope with ``"kind": "sig"`` and the body
-``{"r": float in [-1, 1], "cap": kW > 0, "base": kW >= 0}`` (:func:`validate_signal_body`); a
+``{"r": float in [-1, 1], "cap": kW > 0, "base": kW >= 0}``; a
 verifier is made for one kind (a signal can never pass as a command, nor the reverse), and
 each kind keeps its own ``last_seq``. Harness control frames (``tclfleet agent`` with
 ``[harness] control = "signed"``) use kind ``"ctl"`` and the body ``{"frame": bin}``, the plain
-ctl frame of ``edge_agent.wire`` (≤ 64 KiB, :func:`validate_ctl_body`), signed with the harness key.
+ctl frame of ``edge_agent.wire`` (≤ 64 KiB), signed with the harness key. The envelope, the
+payloads and the bodies are declared once in :mod:`tclfleet.schema.frames` (``edge_agent/PROTOCOL.md``
+shows them); :func:`check_body` checks a body against its declaration.
 
 * ``seq`` grows strictly: :class:`CommandSigner` issues ``max(last + 1, time_ns // 1000)`` and
   persists it before returning, so a restarted coordinator never reuses a sequence number;
@@ -29,9 +31,10 @@ ctl frame of ``edge_agent.wire`` (≤ 64 KiB, :func:`validate_ctl_body`), signed
 * Every check raises :class:`CommandRejected` with a reason of :data:`REASONS`.
 
 Bounded before trusted: an envelope is size-checked (:data:`ENVELOPE_LIMITS`, from the fleet size
-:data:`MAX_FLEET_AGENTS`) and decoded with tight msgpack limits (one map of five entries, short
-strings, no arrays) before its signature is checked (:func:`unpack_envelope`); the payload is
-decoded, with limits of its own, only after the signature verifies (:func:`open_payload`).
+:data:`MAX_FLEET_AGENTS`) and decoded against its declaration (one map of five keys, a kid of at
+most 64 characters, two bins) before its signature is checked (:func:`unpack_envelope`); the
+payload is decoded against the declaration of its kind (at most 16,384 slots of agent names)
+only after the signature verifies (:func:`open_payload`).
 """
 
 from __future__ import annotations
@@ -44,12 +47,24 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import msgspec
 
 from edge_agent.atomic import atomic_write
-from edge_agent.fleetkeys import ALGS, MAX_KID_LEN, FleetKey, as_key
-from edge_agent.modes import MODES
+from edge_agent.fleetkeys import MAX_KID_LEN, FleetKey, as_key
+from tclfleet.schema import SchemaError, convert, decode_msgpack
+from tclfleet.schema.frames import (
+    BODIES,
+    ENVELOPE_VERSION,
+    MAX_CTL_FRAME_BYTES,
+    MAX_FLEET_AGENTS,
+    MAX_SEQ,
+    PAYLOADS,
+    Envelope,
+)
 
-ENVELOPE_VERSION = 1
+__all__ = ["ENVELOPE_VERSION", "MAX_SEQ", "MAX_FLEET_AGENTS", "REASONS", "KINDS", "CommandRejected",
+           "CommandSigner", "check_body", "unpack_envelope", "open_payload", "seal", "envelope_limit",
+           "ENVELOPE_LIMITS", "MAX_ENVELOPE_BYTES", "MAX_SIG_ENVELOPE_BYTES"]
 
 REASONS = ("unsigned", "bad_signature", "unknown_key", "replayed", "expired", "future", "out_of_range",
            "malformed", "wrong_fleet")
@@ -58,7 +73,6 @@ REASONS = ("unsigned", "bad_signature", "unknown_key", "replayed", "expired", "f
 # follows from the fleet's size. A command lists one slot per agent (a name of at most 64 ASCII
 # characters and a uint32: at most SLOT_ENTRY_BYTES packed), so its envelope is at most
 # envelope_limit(MAX_FLEET_AGENTS); signal frames are a few dozen bytes.
-MAX_FLEET_AGENTS = 16_384
 SLOT_ENTRY_BYTES = 72
 ENVELOPE_OVERHEAD = 1024
 
@@ -70,16 +84,8 @@ def envelope_limit(n_agents: int) -> int:
 
 MAX_ENVELOPE_BYTES = envelope_limit(MAX_FLEET_AGENTS)    # ≈ 1.13 MiB
 MAX_SIG_ENVELOPE_BYTES = 1024
-MAX_SLOTS = MAX_FLEET_AGENTS
-MAX_N = 10_000_000
-MAX_ID_LEN = 128
 MAX_FLEET_LEN = 128
-MAX_SPEEDUP = 1e6
-MAX_SEQ = (1 << 63) - 1
 KINDS = ("cmd", "sig", "ctl")
-MAX_CTL_FRAME_BYTES = 65536       # edge_agent.wire.MAX_CTL_BYTES: the plain ctl frame a "ctl" envelope carries
-MAX_CAPACITY_KW = 1e8
-TWO_PI = 2.0 * math.pi
 
 
 class CommandRejected(Exception):
@@ -95,188 +101,80 @@ class CommandRejected(Exception):
 
 # ---------------------------------------------------------------------------------- validation
 
-def _is_num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
+def _rejected(e: SchemaError, what: str) -> CommandRejected:
+    """A schema failure as a rejection: a value out of its range is ``out_of_range``, anything
+    else (shape, type, unknown or missing key, a bad name) ``malformed``; the field is named."""
+    reason = "out_of_range" if e.reason in ("range", "nonfinite") and e.path != "kind" else "malformed"
+    return CommandRejected(reason, f"{what}.{e.path}: {e.message}" if e.path else f"{what}: {e.message}")
 
 
-def _finite(x: Any, name: str) -> float:
-    if not _is_num(x):
-        raise CommandRejected("malformed", f"{name} must be a number, got {type(x).__name__}")
+def check_body(kind: str, body: Any) -> dict[str, Any]:
+    """Check a body of ``kind`` (``cmd``, ``sig``, ``ctl``) against its declaration
+    (:data:`tclfleet.schema.frames.BODIES`) and return it normalised (numbers as declared).
+    Raises :class:`CommandRejected` ``malformed`` or ``out_of_range``."""
     try:
-        v = float(x)
-    except OverflowError:
-        raise CommandRejected("out_of_range", f"{name} overflows a float") from None
-    if not math.isfinite(v):
-        raise CommandRejected("out_of_range", f"{name} must be finite, got {v!r}")
-    return v
+        return msgspec.structs.asdict(convert(body, BODIES[kind], "body"))
+    except SchemaError as e:
+        raise _rejected(e, "body") from None
 
 
-def _int(x: Any, name: str) -> int:
-    if not isinstance(x, int) or isinstance(x, bool):
-        raise CommandRejected("malformed", f"{name} must be an integer, got {type(x).__name__}")
-    return x
-
-
-def _exact_keys(m: Any, keys: set[str], name: str) -> dict:
-    if not isinstance(m, dict):
-        raise CommandRejected("malformed", f"{name} must be a map, got {type(m).__name__}")
-    got = set(m)
-    if got != keys:
-        missing, extra = sorted(keys - got), sorted(map(repr, got - keys))
-        raise CommandRejected("malformed", f"{name}: missing {missing}, unexpected {extra}")
-    return m
-
-
-def validate_body(body: Any) -> dict[str, Any]:
-    """Check a command body's types and ranges; return a normalised copy (floats as float).
-
-    Raises :class:`CommandRejected` ``malformed`` (wrong shape/type) or ``out_of_range``.
-    """
-    b = _exact_keys(body, {"epoch", "speedup", "alpha", "mode", "n", "slots"}, "body")
-    epoch = _finite(b["epoch"], "body.epoch")
-    if epoch < 0:
-        raise CommandRejected("out_of_range", f"body.epoch = {epoch} must be >= 0 (Unix s)")
-    speedup = _finite(b["speedup"], "body.speedup")
-    if not (0 < speedup <= MAX_SPEEDUP):
-        raise CommandRejected("out_of_range", f"body.speedup = {speedup} must be in (0, {MAX_SPEEDUP:g}]")
-    alpha = _finite(b["alpha"], "body.alpha")
-    if not (0.0 <= alpha <= TWO_PI):
-        raise CommandRejected("out_of_range", f"body.alpha = {alpha} rad must be in [0, 2π]")
-    mode = b["mode"]
-    if not isinstance(mode, str):
-        raise CommandRejected("malformed", "body.mode must be a string")
-    if mode not in MODES:
-        raise CommandRejected("out_of_range", f"body.mode = {mode[:32]!r} must be one of {list(MODES)}")
-    n = _int(b["n"], "body.n")
-    if not (1 <= n <= MAX_N):
-        raise CommandRejected("out_of_range", f"body.n = {n} must be in [1, {MAX_N}]")
-    slots = b["slots"]
-    if not isinstance(slots, dict):
-        raise CommandRejected("malformed", "body.slots must be a map {agent_id: slot}")
-    if len(slots) > min(n, MAX_SLOTS):
-        raise CommandRejected("out_of_range", f"body.slots has {len(slots)} entries, more than n = {n}")
-    out_slots: dict[str, int] = {}
-    for aid, k in slots.items():
-        if not isinstance(aid, str):
-            raise CommandRejected("malformed", "body.slots keys must be agent-id strings")
-        if not (1 <= len(aid) <= MAX_ID_LEN) or not aid.isprintable():
-            raise CommandRejected("out_of_range", f"agent id {aid[:32]!r} must be 1..{MAX_ID_LEN} printable chars")
-        k = _int(k, f"body.slots[{aid[:32]!r}]")
-        if not (0 <= k < n):
-            raise CommandRejected("out_of_range", f"body.slots[{aid[:32]!r}] = {k} must be in [0, n = {n})")
-        out_slots[aid] = k
-    return {"epoch": epoch, "speedup": speedup, "alpha": alpha, "mode": mode, "n": n, "slots": out_slots}
-
-
-def validate_signal_body(body: Any) -> dict[str, Any]:
-    """Check a regulation signal body: ``r`` (normalised signal, [−1, 1]), ``cap`` (committed
-    capacity, kW, > 0) and ``base`` (baseline, kW, ≥ 0); returns a normalised copy."""
-    b = _exact_keys(body, {"r", "cap", "base"}, "body")
-    r = _finite(b["r"], "body.r")
-    if not -1.0 <= r <= 1.0:
-        raise CommandRejected("out_of_range", f"body.r = {r} must be in [-1, 1]")
-    cap = _finite(b["cap"], "body.cap")
-    if not 0.0 < cap <= MAX_CAPACITY_KW:
-        raise CommandRejected("out_of_range", f"body.cap = {cap} kW must be in (0, {MAX_CAPACITY_KW:g}]")
-    base = _finite(b["base"], "body.base")
-    if not 0.0 <= base <= MAX_CAPACITY_KW:
-        raise CommandRejected("out_of_range", f"body.base = {base} kW must be in [0, {MAX_CAPACITY_KW:g}]")
-    return {"r": r, "cap": cap, "base": base}
-
-
-def validate_ctl_body(body: Any) -> dict[str, Any]:
-    """Check a harness control body: ``frame``, the bytes of a plain ctl frame (``edge_agent.wire``,
-    decoded and validated by the agent once the envelope verifies)."""
-    b = _exact_keys(body, {"frame"}, "body")
-    frame = b["frame"]
-    if not isinstance(frame, bytes) or not 0 < len(frame) <= MAX_CTL_FRAME_BYTES:
-        raise CommandRejected("malformed", f"body.frame must be 1..{MAX_CTL_FRAME_BYTES} bytes of bin")
-    return {"frame": frame}
-
-
-BODY_CHECKS = {"cmd": validate_body, "sig": validate_signal_body, "ctl": validate_ctl_body}
-
-
-# msgpack limits, per decode. The envelope (decoded before the signature is checked) is one map
-# of 5 short strings and two bins: no arrays, no ext, no large maps. A payload is decoded only
-# once its signature verifies, still with limits (a leaked key must not buy unbounded work).
-_BASE_LIMITS = dict(raw=False, strict_map_key=True, use_list=True, max_ext_len=0)
-
-
+# msgpack limits of the one decode done without a schema: naming an unsigned envelope (what is
+# missing) when it fails its declaration; bounded like everything read before the signature
 def envelope_unpack_limits(max_bytes: int) -> dict[str, int]:
     """``msgpack.unpackb`` limits for an envelope of at most ``max_bytes`` (before authentication)."""
-    return dict(_BASE_LIMITS, max_bin_len=int(max_bytes), max_str_len=4 * MAX_KID_LEN, max_array_len=0,
-                max_map_len=8)   # 5 keys; a few more so a stray or bare payload map is named, not just refused
+    return dict(raw=False, strict_map_key=True, use_list=True, max_ext_len=0, max_bin_len=int(max_bytes),
+                max_str_len=4 * MAX_KID_LEN, max_array_len=0, max_map_len=8)
 
 
-PAYLOAD_UNPACK_LIMITS = {
-    # 6 payload keys, 6 body keys, one slot per agent; strings: fleet, kind, mode, agent ids
-    "cmd": dict(_BASE_LIMITS, max_bin_len=0, max_str_len=4 * MAX_ID_LEN, max_array_len=0,
-                max_map_len=MAX_SLOTS),
-    "sig": dict(_BASE_LIMITS, max_bin_len=0, max_str_len=4 * MAX_FLEET_LEN, max_array_len=0, max_map_len=8),
-    "ctl": dict(_BASE_LIMITS, max_bin_len=MAX_CTL_FRAME_BYTES, max_str_len=4 * MAX_FLEET_LEN, max_array_len=0,
-                max_map_len=8),
-}
 ENVELOPE_LIMITS = {"cmd": MAX_ENVELOPE_BYTES, "sig": MAX_SIG_ENVELOPE_BYTES, "ctl": MAX_CTL_FRAME_BYTES + 1024}
 
 
-def _unpack(raw: bytes, what: str, limits: Mapping[str, Any]) -> Any:
+def _unsigned(raw: bytes, max_bytes: int) -> bool:
     try:
-        return msgpack.unpackb(raw, **limits)
-    except Exception as e:  # msgpack raises many types (ExtraData, FormatError, StackError, ValueError, ...)
-        raise CommandRejected("malformed", f"{what} is not valid msgpack within limits ({type(e).__name__})") from None
+        env = msgpack.unpackb(raw, **envelope_unpack_limits(max_bytes))
+    except Exception:  # noqa: BLE001 - it already failed its declaration: malformed
+        return False
+    return isinstance(env, dict) and env.get("sig") in (None, b"")
 
 
 def unpack_envelope(raw: bytes, max_bytes: int) -> tuple[str, str, bytes, bytes]:
     """``(alg, kid, p, sig)`` of an envelope of at most ``max_bytes``, before anything in it is
-    trusted: size, msgpack limits, shape and version (the signature is the verifier's to check).
+    trusted: size, then its declaration (:class:`tclfleet.schema.frames.Envelope`: five keys,
+    a known version and alg, a short kid, two bins) — the signature is the verifier's to check.
 
     Raises :class:`CommandRejected` ``malformed``, or ``unsigned`` when it carries no signature."""
     if len(raw) > max_bytes:
         raise CommandRejected("malformed", f"envelope of {len(raw)} bytes exceeds {max_bytes}")
-    env = _unpack(raw, "envelope", envelope_unpack_limits(max_bytes))
-    if not isinstance(env, dict):
-        raise CommandRejected("malformed", "envelope must be a map")
-    if "sig" not in env or env.get("sig") in (None, b""):
+    try:
+        env = decode_msgpack(raw, Envelope, max_bytes, "envelope")
+    except SchemaError as e:
+        if _unsigned(raw, max_bytes):
+            raise CommandRejected("unsigned", "envelope carries no signature") from None
+        raise CommandRejected("malformed", str(e)) from None
+    if not env.sig:
         raise CommandRejected("unsigned", "envelope carries no signature")
-    env = _exact_keys(env, {"v", "alg", "kid", "p", "sig"}, "envelope")
-    if env["v"] != ENVELOPE_VERSION or isinstance(env["v"], bool):
-        raise CommandRejected("malformed", f"envelope version {env['v']!r} != {ENVELOPE_VERSION}")
-    alg, kid, p, sig = env["alg"], env["kid"], env["p"], env["sig"]
-    if not isinstance(alg, str) or alg not in ALGS:
-        raise CommandRejected("malformed", "unknown alg")
-    if not isinstance(kid, str) or not isinstance(p, bytes) or not isinstance(sig, bytes):
-        raise CommandRejected("malformed", "kid must be str; p and sig must be bin")
-    return alg, kid, p, sig
+    return env.alg, env.kid, env.p, env.sig
 
 
 def open_payload(p: bytes, kind: str, fleet: str, max_ttl: float) -> dict[str, Any]:
-    """The payload ``p`` of an envelope whose signature verified, decoded (with the limits of its
-    ``kind``) and checked: kind, fleet (``wrong_fleet``), ``seq``, a validity window of at most
-    ``max_ttl`` s, and the body of its kind. Returns ``{"kind", "fleet", "seq", "issued",
-    "expires", "body"}`` normalised; the time window and replay are the verifier's to judge."""
-    limits = PAYLOAD_UNPACK_LIMITS.get(kind, PAYLOAD_UNPACK_LIMITS["cmd"])
-    payload = _exact_keys(_unpack(p, "payload", limits), {"kind", "fleet", "seq", "issued", "expires", "body"},
-                          "payload")
-    if payload["kind"] != kind:
-        raise CommandRejected("malformed", f"payload kind must be {kind!r}")
-    if not isinstance(payload["fleet"], str):
-        raise CommandRejected("malformed", "payload.fleet must be a string")
-    if payload["fleet"] != fleet:
-        raise CommandRejected("wrong_fleet", f"command for fleet {payload['fleet'][:MAX_FLEET_LEN]!r}")
-    seq = _int(payload["seq"], "payload.seq")
-    if not (0 <= seq <= MAX_SEQ):
-        raise CommandRejected("out_of_range", f"seq = {seq} outside [0, 2^63)")
-    issued = _finite(payload["issued"], "payload.issued")
-    expires = _finite(payload["expires"], "payload.expires")
-    if expires < issued:
+    """The payload ``p`` of an envelope whose signature verified, decoded against the declaration
+    of its ``kind`` (:data:`tclfleet.schema.frames.PAYLOADS`: kind, fleet, seq, times, body) and
+    checked: the fleet (``wrong_fleet``) and a validity window of at most ``max_ttl`` s. Returns
+    ``{"kind", "fleet", "seq", "issued", "expires", "body"}`` normalised; the time window and
+    replay are the verifier's to judge."""
+    try:
+        pl = decode_msgpack(p, PAYLOADS[kind], ENVELOPE_LIMITS[kind], "payload")
+    except SchemaError as e:
+        raise _rejected(e, "payload") from None
+    if pl.fleet != fleet:
+        raise CommandRejected("wrong_fleet", f"command for fleet {pl.fleet!r}")
+    if pl.expires < pl.issued:
         raise CommandRejected("out_of_range", "expires < issued")
-    if expires - issued > max_ttl:
+    if pl.expires - pl.issued > max_ttl:
         raise CommandRejected("out_of_range",
-                              f"validity window {expires - issued:g} s > max_ttl {max_ttl:g} s")
-    body = BODY_CHECKS[kind](payload["body"])
-    return {"kind": kind, "fleet": payload["fleet"], "seq": seq, "issued": issued, "expires": expires,
-            "body": body}
+                              f"validity window {pl.expires - pl.issued:g} s > max_ttl {max_ttl:g} s")
+    return {"kind": kind, "fleet": pl.fleet, "seq": pl.seq, "issued": float(pl.issued),
+            "expires": float(pl.expires), "body": msgspec.structs.asdict(pl.body)}
 
 
 def seal(key: FleetKey, payload: Mapping[str, Any]) -> bytes:
@@ -346,10 +244,10 @@ class CommandSigner:
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         try:
-            clean = BODY_CHECKS[kind](dict(body) if isinstance(body, Mapping) else body)
+            clean = check_body(kind, dict(body) if isinstance(body, Mapping) else body)
         except CommandRejected as e:
             raise ValueError(f"invalid command body: {e}") from None
-        if not (_is_num(ttl) and math.isfinite(ttl) and ttl > 0):
+        if not (type(ttl) in (int, float) and math.isfinite(ttl) and ttl > 0):
             raise ValueError(f"ttl must be a positive finite number of seconds, got {ttl!r}")
         issued = time.time() if now is None else float(now)
         payload = {"kind": kind, "fleet": self.fleet, "seq": self.next_seq(), "issued": issued,

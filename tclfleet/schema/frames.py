@@ -237,22 +237,27 @@ _Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
 _When = Annotated[float, Meta(ge=-1e12, le=1e12)]
 
 
-class _Payload(Struct, forbid_unknown_fields=True, tag_field="kind"):
-    fleet: Annotated[str, Meta(max_length=128)]
-    seq: _Seq
-    issued: _When
-    expires: _When
+class _Payload(Struct, forbid_unknown_fields=True):
+    """A signed payload; ``kind`` is a required field (see :class:`_Frame` on tags)."""
+
+    fleet: Annotated[str, Meta(max_length=128, description="the fleet it is for (else wrong_fleet)")]
+    seq: Annotated[_Seq, Meta(description="grows strictly, per kind (else replayed)")]
+    issued: Annotated[_When, Meta(description="unix s")]
+    expires: Annotated[_When, Meta(description="unix s; expires - issued ≤ the verifier's max_ttl")]
 
 
-class CommandPayload(_Payload, tag="cmd"):
+class CommandPayload(_Payload):
+    kind: Literal["cmd"]
     body: CommandBody
 
 
-class SignalPayload(_Payload, tag="sig"):
+class SignalPayload(_Payload):
+    kind: Literal["sig"]
     body: SignalBody
 
 
-class CtlPayload(_Payload, tag="ctl"):
+class CtlPayload(_Payload):
+    kind: Literal["ctl"]
     body: CtlBody
 
 

@@ -63,14 +63,15 @@ def test_envelope_size_follows_the_fleet_size():
 
 
 def test_envelope_structure_is_bounded_before_the_signature():
-    """Strings, arrays and maps in an unauthenticated envelope are refused by the decoder itself."""
+    """Strings, arrays and maps in an unauthenticated envelope are refused by its declaration
+    (tclfleet.schema.frames.Envelope), naming the field, before any signature work."""
     v = CommandVerifier(HKEY, "f")
     env = msgpack.unpackb(CommandSigner(HKEY, None, "f").sign(body(4), 60.0, now=NOW))
-    for bad in ({**env, "kid": "k" * 100_000},                       # a long string
-                {**env, "x": list(range(100_000))},                  # an array
-                {**env, "alg": {str(i): i for i in range(10_000)}}):  # a big map
+    for bad, field in (({**env, "kid": "k" * 100_000}, "kid"),                       # a long string
+                       ({**env, "x": list(range(100_000))}, "x: unknown key"),       # an array
+                       ({**env, "alg": {str(i): i for i in range(10_000)}}, "alg")):  # a big map
         e = reject(v, msgpack.packb(bad))
-        assert e.reason == "malformed" and "within limits" in e.detail, e
+        assert e.reason == "malformed" and f"envelope: {field}" in e.detail, e
 
 
 def test_payload_is_decoded_with_limits_even_when_signed():
@@ -79,7 +80,7 @@ def test_payload_is_decoded_with_limits_even_when_signed():
                        "body": {"junk": list(range(50_000))}})
     raw = msgpack.packb({"v": 1, "alg": "hmac-sha256", "kid": "k1", "p": p, "sig": HKEY.sign(p)})
     e = reject(CommandVerifier(HKEY, "f"), raw)
-    assert e.reason == "malformed" and "payload" in e.detail and "within limits" in e.detail
+    assert e.reason == "malformed" and "payload.body.junk: unknown key" in e.detail, e
 
 
 def test_auth_cache_is_bounded_in_bytes():

@@ -185,10 +185,10 @@ def test_wrong_fleet_and_ranges():
         "out_of_range": [dict(alpha=-0.001), dict(alpha=2 * math.pi + 1e-9), dict(alpha=float("nan")),
                          dict(alpha=float("inf")), dict(speedup=0.0), dict(speedup=-1.0), dict(n=0),
                          dict(epoch=float("nan")), dict(mode="party"), dict(slots={"a": 4}),
-                         dict(slots={"a": -1}), dict(n=1, slots={"a": 0, "b": 0}), dict(slots={"": 0}),
-                         dict(slots={"x" * 200: 0})],
+                         dict(slots={"a": -1}), dict(n=1, slots={"a": 0, "b": 0})],
         "malformed": [dict(alpha="1.0"), dict(alpha=True), dict(n=4.0), dict(n=True), dict(slots=[1, 2]),
-                      dict(slots={"a": 1.0}), dict(mode=3), dict(epoch=None)],
+                      dict(slots={"a": 1.0}), dict(mode=3), dict(epoch=None),
+                      dict(slots={"": 0}), dict(slots={"x" * 200: 0}), dict(slots={"a/b": 0})],   # not names
     }
     seq = good["seq"]
     for want, mods in cases.items():

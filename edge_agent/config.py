@@ -29,7 +29,7 @@ import numpy as np
 from msgspec import UNSET
 
 from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
-from tclfleet.schema import SchemaError, convert, read_toml
+from tclfleet.schema import SchemaError, convert, read_toml, to_python
 from tclfleet.schema.configs import AgentFile
 
 from .faults import FaultSpec, FaultSpecError
@@ -98,7 +98,7 @@ class AgentConfig:
         # every single-field type and limit is declared once, in the file's tables
         # (tclfleet.schema.configs): an AgentConfig made in code is checked against them too
         try:
-            convert(_plain(self._as_tables()), AgentFile, "agent config")
+            convert(to_python(self._as_tables()), AgentFile, "agent config")
         except SchemaError as e:
             raise ConfigError(str(e)) from None
         self.f_band = (float(self.f_band[0]), float(self.f_band[1]))
@@ -152,15 +152,6 @@ class AgentConfig:
             "harness": {"control": self.harness_control, "key_file": self.harness_key_file,
                         "max_clock_offset_s": self.max_clock_offset_s, "max_clock_skew_ppm": self.max_clock_skew_ppm},
         }
-
-
-def _plain(x: Any) -> Any:
-    """numpy scalars as Python numbers (code builds configs from numpy draws; files never hold them)."""
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    return x.item() if isinstance(x, np.generic) else x
 
 
 _KEY_HEX = ("[command] key_hex is no longer supported: key material lives in files only. Write the key with "

@@ -48,9 +48,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tclfleet.schema.law import ARC_EDGES  # noqa: F401 - the duty channel's arc policies, declared with [law]
+
 from .thermal import time_constant
 
-ARC_EDGES = ("retreat", "centred")
 LOCKOUT_SLACK = 1.1   # duty limits keep every run 10 % longer than the lock-out asks
 
 

@@ -19,17 +19,20 @@ Two implementations of the same tick:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tclfleet.schema import SchemaError, convert, to_python
+from tclfleet.schema.law import PHASE_MODES, LawTable  # noqa: F401 - PHASE_MODES: the law's phase modes
+
 from .comfort import GUARD_FREE, apply_guard, guard_update
-from .regulation import ARC_EDGES, arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
+from .regulation import arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
 from .switching import TWO_PI, duty_bias, kuramoto_rate, locked_phase_rate, phase_switch, slot_phase
 from .thermal import deadband, equilibrium_temperature, step_decay, time_constant
 
-PHASE_MODES = ("locked", "absolute")
 HELD_LONG = 1 << 40   # "held since forever", in samples (the state before the first switch)
 
 
@@ -152,33 +155,20 @@ class LawConfig:
         return on * self.dt, off * self.dt
 
     def validate(self) -> None:
-        if not (self.dt > 0 and np.isfinite(self.dt)):
-            raise ValueError(f"dt must be positive, got {self.dt}")
-        if int(self.samples_per_tick) != self.samples_per_tick or self.samples_per_tick < 1:
-            raise ValueError(f"samples_per_tick must be a positive integer, got {self.samples_per_tick}")
-        if self.phase_mode not in PHASE_MODES:
-            raise ValueError(f"phase_mode must be one of {PHASE_MODES}, got {self.phase_mode!r}")
-        if not (0 <= self.lock_gain * self.h <= 1):
-            raise ValueError(f"lock_gain*h must lie in [0, 1] (got {self.lock_gain * self.h:g})")
-        if not (0 <= self.max_rate_dev < 1):
-            raise ValueError(f"max_rate_dev must lie in [0, 1), got {self.max_rate_dev}")
-        if not self.guard_margin >= 0:
-            raise ValueError(f"guard_margin must be >= 0, got {self.guard_margin}")
+        """Check every field against its declaration (:class:`tclfleet.schema.law.LawTable`),
+        then the rules that tie fields together; raises ``ValueError`` naming the field."""
+        try:
+            convert(to_python(dataclasses.asdict(self)), LawTable, "law")
+        except SchemaError as e:
+            raise ValueError(f"{e.path}: {e.message}") from None
         for name in ("min_on", "min_off"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number of seconds >= 0, got {v}")
-        if not (np.isfinite(self.max_cycles_per_hour) and 0 <= self.max_cycles_per_hour <= 3600 / self.dt):
+            if isinstance(getattr(self, name), str):
+                raise ValueError(f"{name}: a number of seconds ('auto' is for files: AgentConfig resolves it)")
+        if not (self.lock_gain * self.h <= 1):
+            raise ValueError(f"lock_gain*h must lie in [0, 1] (got {self.lock_gain * self.h:g})")
+        if not self.max_cycles_per_hour <= 3600 / self.dt:
             raise ValueError(f"max_cycles_per_hour must lie in [0, 3600/dt] (0: no limit), got "
                              f"{self.max_cycles_per_hour}")
-        if self.arc_edges not in ARC_EDGES:
-            raise ValueError(f"arc_edges must be one of {ARC_EDGES}, got {self.arc_edges!r}")
-        if self.arc_anchor not in ("centre", "start"):
-            raise ValueError(f"arc_anchor must be 'centre' or 'start', got {self.arc_anchor!r}")
-        if not (1.0 <= self.cycle_factor <= 3.0):
-            raise ValueError(f"cycle_factor must lie in [1, 3], got {self.cycle_factor}")
-        if not self.reg_hold > 0:
-            raise ValueError(f"reg_hold must be > 0 s, got {self.reg_hold}")
         if not (0 <= self.reg_reserve <= self.guard_margin):
             raise ValueError(f"reg_reserve must lie in [0, guard_margin], got {self.reg_reserve}")
 

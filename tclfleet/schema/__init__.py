@@ -4,6 +4,7 @@
 * :mod:`.types` — the shared field types (names, counters, clocks, quantities) with their limits;
 * :mod:`.frames` — the agent's msgpack frames and the signed command envelope;
 * :mod:`.faults` — the fault spec (TOML ``[faults]`` and ctl frames);
+* :mod:`.law` — the switching law's settings (``[law]``, every ``LawConfig``);
 * :mod:`.configs` — the agent's TOML file;
 * :mod:`.scenarios` — simulator and fleet scenarios.
 
@@ -12,7 +13,17 @@ nothing of tclfleet but ``edge_agent.modes``, so the edge agent, the coordinator
 all validate with the same declarations.
 """
 
-from .core import SchemaError, convert, decode_msgpack, fields_table, invalid, load_toml, read_toml, to_plain
+from .core import (
+    SchemaError,
+    convert,
+    decode_msgpack,
+    fields_table,
+    invalid,
+    load_toml,
+    read_toml,
+    to_plain,
+    to_python,
+)
 
 __all__ = ["SchemaError", "convert", "decode_msgpack", "fields_table", "invalid", "load_toml", "read_toml",
-           "to_plain"]
+           "to_plain", "to_python"]

@@ -13,17 +13,14 @@ from typing import Annotated, Literal
 
 from msgspec import UNSET, Meta, Struct, UnsetType, field
 
-from edge_agent.law.regulation import ARC_EDGES
-from edge_agent.law.tick import PHASE_MODES
-
 from .core import invalid
 from .faults import FaultsTable
+from .law import LawTable
 from .types import MAX_POWER, Celsius, Name, Names, UnixTime
 
 Path_ = Annotated[str, Meta(min_length=1, max_length=4096, description="path, relative to the file's folder")]
 Positive = Annotated[float, Meta(gt=0.0, le=1e12)]
 NonNegative = Annotated[float, Meta(ge=0.0, le=1e12)]
-LockOut = Annotated[float, Meta(ge=0.0, le=1e9, description="s")] | Literal["auto"]
 
 
 class _Table(Struct, forbid_unknown_fields=True):
@@ -60,27 +57,6 @@ class TclTable(_Table):
     C: Annotated[float, Meta(gt=0.0, le=1e9, description="thermal capacitance, kWh/°C")] | None = None
     T0: Annotated[Celsius, Meta(description="initial temperature, °C (default: seeded draw)")] | None = None
     theta0: Annotated[float, Meta(ge=-1e3, le=1e3, description="initial phase, rad (default: seeded draw)")] | None = None
-
-
-class LawTable(_Table):
-    """``[law]``: how the switching law runs (``edge_agent.law.LawConfig``; its cross-field rules,
-    e.g. ``lock_gain · h ≤ 1``, are checked by ``LawConfig.validate``)."""
-
-    dt: Annotated[float, Meta(gt=0.0, le=3600.0, description="sampling step, s")] = 1.0
-    samples_per_tick: Annotated[int, Meta(ge=1, le=1_000_000, description="m; the control tick is h = m dt")] = 10
-    phase_mode: Literal[PHASE_MODES] = "locked"  # type: ignore[valid-type]
-    lock_gain: Annotated[float, Meta(ge=0.0, le=1e6, description="κ, 1/s")] = 0.01
-    max_rate_dev: Annotated[float, Meta(ge=0.0, lt=1.0, description="ρ")] = 0.2
-    guard: Annotated[bool, Meta(description="comfort guard on/off")] = True
-    guard_margin: Annotated[float, Meta(ge=0.0, le=100.0, description="°C")] = 0.5
-    min_on: Annotated[LockOut, Meta(description="compressor lock-out, s; auto: 60 s or half the shorter natural run")] = "auto"
-    min_off: Annotated[LockOut, Meta(description="compressor lock-out, s; auto: as min_on")] = "auto"
-    max_cycles_per_hour: Annotated[float, Meta(ge=0.0, le=3.6e6, description="0: no limit; lengthens the OFF lock-out")] = 0.0
-    arc_edges: Literal[ARC_EDGES] = "retreat"  # type: ignore[valid-type]
-    cycle_factor: Annotated[float, Meta(ge=1.0, le=3.0, description="switch cycles at this × the consensus frequency")] = 1.0
-    reg_hold: Annotated[float, Meta(gt=0.0, le=1e9, description="s")] = 600.0
-    reg_reserve: Annotated[float, Meta(ge=0.0, le=100.0, description="°C")] = 0.1
-    arc_anchor: Literal["centre", "start"] = "centre"
 
 
 class ConsensusTable(_Table):

@@ -223,6 +223,18 @@ def load_toml(path: str | Path, type_: type[T]) -> T:
     return convert(read_toml(path), type_, str(path))
 
 
+def to_python(x: Any) -> Any:
+    """numpy scalars as Python numbers, through maps and lists (code builds configs from numpy
+    draws; strict conversion accepts only Python's own ``int``/``float``/``bool``)."""
+    if isinstance(x, dict):
+        return {k: to_python(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_python(v) for v in x]
+    if type(x).__module__ == "numpy" and hasattr(x, "item"):
+        return x.item()
+    return x
+
+
 def to_plain(obj: Any) -> Any:
     """A decoded Struct as plain maps and lists (what older callers of the decoders received)."""
     return msgspec.to_builtins(obj)

@@ -2,7 +2,7 @@
 
 Every ``period_s`` of fleet time (PJM RegD changes every 2 s) the coordinator signs
 ``{"r": r(t), "cap": capacity kW, "base": Σ P d kW}`` with a sequence number and an expiry
-(``kind = "sig"``, :mod:`edge_agent.auth`) and puts it on ``tclfleet/<fleet>/cmd/signal``. It
+(``kind = "sig"``, :mod:`edge_agent.envelope`) and puts it on ``tclfleet/<fleet>/cmd/signal``. It
 dispatches nothing: each agent turns ``r · cap`` into its own duty offset from its flexibility
 and the fleet totals it gossips (:meth:`edge_agent.agent.Agent._regulation_offset`). When the
 frames stop (coordinator gone) they expire and the agents fall back to plain desynchronisation.

@@ -38,12 +38,12 @@ LOCKOUT_DEFAULT_S = 60.0   # a real compressor's minimum ON/OFF time
 # Harness control (ctl frames: fault injection, neighbour lists). "off": ignored (counted as
 # drop_ctl_disabled), the production default; "open": plain ctl frames are obeyed (the fleet
 # harness and the emulator, behind an ACL); "signed": only ctl frames signed with the harness key
-# (edge_agent.auth, kind "ctl") are obeyed.
+# (edge_agent.envelope, kind "ctl") are obeyed.
 HARNESS_CONTROL = ("off", "open", "signed")
 MAX_CLOCK_OFFSET_DEFAULT_S = 5.0      # largest clock fault a ctl frame may inject, by default
 MAX_CLOCK_SKEW_DEFAULT_PPM = 500.0
 # Zenoh's largest reassembled message (transport/link/rx/max_message_size; Zenoh's default is
-# 1 GiB): a command of the largest fleet the agents accept (edge_agent.auth.MAX_ENVELOPE_BYTES,
+# 1 GiB): a command of the largest fleet the agents accept (edge_agent.envelope.MAX_ENVELOPE_BYTES,
 # ≈ 1.13 MiB) with room; every config tclfleet writes or ships sets it.
 ZENOH_MAX_MESSAGE_BYTES = 2 << 20
 
@@ -83,7 +83,7 @@ class AgentConfig:
     hello_period_s: float = 30.0  # the hello is repeated this often (0: once, at start) ([telemetry] hello_period_s)
     command_key: bytes | None = None      # HMAC-SHA256 fleet secret (with command_kid) ...
     command_kid: str | None = None
-    command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.auth)
+    command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.fleetkeys)
     state_dir: str | None = None  # persists the last accepted seq per kind (replays after a restart)
     faults: FaultSpec = field(default_factory=FaultSpec)
     lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")

@@ -17,13 +17,15 @@ A *distribution* (``P``, ``f``, ``d``, …) is a number or a uniform range ``[lo
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union
 
-from msgspec import UNSET, Meta, Struct, UnsetType, field
+from msgspec import UNSET, Meta, Struct, UnsetType, defstruct, field
+from msgspec.structs import fields
 
 from .core import invalid
 from .faults import Ms, SkewPpm
 from .frames import Mode
+from .law import LawTable
 from .types import MAX_NEIGHBOURS, MAX_POWER, Celsius, Name, PositiveHz, PositiveSeconds, Probability, Rad, Seconds
 
 # --------------------------------------------------------------------------------- shared types
@@ -40,8 +42,6 @@ Seed = Annotated[int, Meta(ge=0, le=2**63 - 1, description="random seed")]
 NonNegative = Annotated[float, Meta(ge=0.0, le=MAX_FINITE)]
 Positive = Annotated[float, Meta(gt=0.0, le=MAX_FINITE)]
 OpenFraction = Annotated[float, Meta(gt=0.0, lt=1.0)]
-RateDev = Annotated[float, Meta(ge=0.0, lt=1.0, description="fraction of 2πf")]
-CycleFactor = Annotated[float, Meta(ge=1.0, le=3.0)]
 Capacity = Annotated[float, Meta(gt=0.0, le=1.0, description="fraction of the fleet's Σ P d")]
 CapacityKW = Annotated[float, Meta(gt=0.0, le=MAX_FINITE, description="kW")]
 Text = Annotated[str, Meta(max_length=MAX_TEXT)]
@@ -49,12 +49,15 @@ Text = Annotated[str, Meta(max_length=MAX_TEXT)]
 Angle = Rad | Annotated[str, Meta(max_length=32)]
 Degree = Annotated[int, Meta(ge=2, le=MAX_NEIGHBOURS)]
 Chords = Annotated[int, Meta(ge=0, le=MAX_NEIGHBOURS)]
-Lockout = Literal["auto"] | Seconds           # compressor lock-out, s ("auto": from the cycle)
 Law = Literal["da", "hysteresis", "kuramoto"]
 Topology = Literal["complete", "ring", "ring_chords", "random_regular", "small_world"]
-PhaseMode = Literal["locked", "absolute"]
-ArcEdges = Literal["retreat", "centred"]
-ArcAnchor = Literal["centre", "start"]
+# The law's settings (the simulator's [control], the fleet's [law], the regulation settings) have
+# the types and limits of the agent's [law] table: the same law runs in all three.
+_LAW = {f.name: f.type for f in fields(LawTable)}
+Step, Ticks, PhaseMode, LockGain, RateDev, Guard, GuardMargin = (
+    _LAW[k] for k in ("dt", "samples_per_tick", "phase_mode", "lock_gain", "max_rate_dev", "guard", "guard_margin"))
+LockOut, ArcEdges, ArcAnchor, CycleFactor, RegHold, RegReserve = (
+    _LAW[k] for k in ("min_on", "arc_edges", "arc_anchor", "cycle_factor", "reg_hold", "reg_reserve"))
 RunName = Annotated[str, Meta(min_length=1, max_length=255, description="run folder name")]
 
 
@@ -126,17 +129,17 @@ class SimFleet(_Table, kw_only=True):
     """``[fleet]``: the population. Give (``f``, ``d``) — (R, C) are derived — or (``R``, ``C``)."""
 
     n: Annotated[int, Meta(ge=1, le=MAX_SIM_TCLS, description="number of TCLs")]
-    law: Law = "da"
-    P: PowerDist
-    Ts: CelsiusDist                        # set point
-    delta: DeadbandDist                    # deadband
-    Ta: CelsiusDist                        # ambient; must exceed Ts + delta/2 (with f, d)
-    f: FreqDist | UnsetType = UNSET        # natural switching frequency
-    d: DutyDist | UnsetType = UNSET        # duty cycle
-    R: ThermalDist | UnsetType = UNSET     # °C/kW
-    C: ThermalDist | UnsetType = UNSET     # kWh/°C
-    T0: Literal["band"] | Celsius = "band"   # initial temperature: uniform in the deadband, or a number
-    phase0: Literal["random", "zero"] = "random"
+    law: Annotated[Law, Meta(description="the switching law: da (eq. 10-11), hysteresis (eq. 1) or kuramoto (eq. 4-6)")] = "da"
+    P: Annotated[PowerDist, Meta(description="rated power, kW: a number, or [lo, hi] drawn uniformly per TCL")]
+    Ts: Annotated[CelsiusDist, Meta(description="set point, °C")]
+    delta: Annotated[DeadbandDist, Meta(description="deadband width, °C")]
+    Ta: Annotated[CelsiusDist, Meta(description="ambient temperature, °C (above Ts + delta/2 for the TCL to cycle)")]
+    f: Annotated[FreqDist | UnsetType, Meta(description="natural switching frequency, Hz (give f and d, or R and C)")] = UNSET
+    d: Annotated[DutyDist | UnsetType, Meta(description="natural duty cycle")] = UNSET
+    R: Annotated[ThermalDist | UnsetType, Meta(description="thermal resistance, °C/kW (with C, instead of f and d)")] = UNSET
+    C: Annotated[ThermalDist | UnsetType, Meta(description="thermal capacitance, kWh/°C")] = UNSET
+    T0: Annotated[Literal["band"] | Celsius, Meta(description="initial temperature, °C, or band: uniform in the deadband")] = "band"
+    phase0: Annotated[Literal["random", "zero"], Meta(description="initial phase: random or zero")] = "random"
 
     def __post_init__(self) -> None:
         _ranges(self, ("P", "Ts", "delta", "Ta", "f", "d", "R", "C"))
@@ -160,32 +163,32 @@ class SimPhase(_Table):
     """A ``control.schedule`` entry: from ``t`` s on, this α (default ``control.alpha``), with or
     without consensus and phase lock."""
 
-    t: Seconds
-    alpha: Angle | UnsetType = UNSET
-    consensus: bool = True
-    lock: bool = True
+    t: Annotated[Seconds, Meta(description="from this time on, s (increasing)")]
+    alpha: Annotated[Angle | UnsetType, Meta(description="α, rad (absent: control.alpha)")] = UNSET
+    consensus: Annotated[bool, Meta(description="frequency consensus on")] = True
+    lock: Annotated[bool, Meta(description="phase lock on")] = True
 
 
 class SimControl(_Table):
     """``[control]``: the DA law's settings (law = "da")."""
 
-    W: NonNegative = 0.0                   # 1/s per edge, eq. (10)
-    topology: Topology = "complete"
-    degree: Degree = 4                     # random_regular / small_world degree
-    chords: Chords = 1
-    rewire: Probability = 0.1
-    alpha: Angle = "2pi/N"
-    slots: Literal["random", "index", "balanced"] = "random"
-    phase_mode: PhaseMode = "locked"
-    lock_gain: NonNegative = 0.01          # 1/s; lock_gain * time.control_step <= 1
+    W: Annotated[NonNegative, Meta(description="gossip weight per edge, 1/s, eq. (10)")] = 0.0
+    topology: Annotated[Topology, Meta(description="the gossip graph")] = "complete"
+    degree: Annotated[Degree, Meta(description="random_regular / small_world degree")] = 4
+    chords: Annotated[Chords, Meta(description="ring_chords: chords per node")] = 1
+    rewire: Annotated[Probability, Meta(description="small_world: rewiring probability")] = 0.1
+    alpha: Annotated[Angle, Meta(description="desynchronisation angle α, rad: a number or '2pi/N', 'pi/2', '0.25pi/N'")] = "2pi/N"
+    slots: Annotated[Literal["random", "index", "balanced"], Meta(description="phase slots k_i: a random permutation, the index, or balanced (long ON arcs paired with short)")] = "random"
+    phase_mode: Annotated[PhaseMode, Meta(description="locked (continuous phase) or absolute (eq. 11 as written)")] = "locked"
+    lock_gain: LockGain = 0.01             # lock_gain * time.control_step <= 1
     max_rate_dev: RateDev = 0.2
-    guard: bool = True
-    guard_margin: NonNegative = 0.5        # °C
-    schedule: Annotated[list[SimPhase], Meta(max_length=MAX_SCHEDULE)] = []
-    min_on: Lockout = "auto"
-    min_off: Lockout = "auto"
-    arc_edges: ArcEdges = "retreat"
-    arc_anchor: ArcAnchor = "centre"       # where an ON arc sits on its phase: "centre" (eq. 11) or "start"
+    guard: Guard = True
+    guard_margin: GuardMargin = 0.5
+    schedule: Annotated[list[SimPhase], Meta(max_length=MAX_SCHEDULE, description="from time t on: alpha, consensus, lock (an entry at t = 0 with the defaults is added if missing)")] = []
+    min_on: LockOut = "auto"
+    min_off: LockOut = "auto"
+    arc_edges: Annotated[ArcEdges, Meta(description="how ON arcs move under regulation: retreat or centred")] = "retreat"
+    arc_anchor: Annotated[ArcAnchor, Meta(description="where an ON arc sits on its phase: centre (eq. 11) or start")] = "centre"
 
     def __post_init__(self) -> None:
         for i in range(1, len(self.schedule)):
@@ -196,9 +199,9 @@ class SimControl(_Table):
 class SimKuramoto(_Table):
     """``[kuramoto]``: the baseline's settings (law = "kuramoto"; ``omega`` required then)."""
 
-    omega: OmegaDist | UnsetType = UNSET   # natural rates
-    K: NonNegative = 0.267                 # rad/s coupling
-    alpha: Angle | UnsetType = UNSET       # replaces the control schedule
+    omega: Annotated[OmegaDist | UnsetType, Meta(description="natural rates, rad/s (required for law = kuramoto)")] = UNSET
+    K: Annotated[NonNegative, Meta(description="coupling, rad/s")] = 0.267
+    alpha: Annotated[Angle | UnsetType, Meta(description="α, rad: replaces the control schedule")] = UNSET
 
     def __post_init__(self) -> None:
         _ranges(self, ("omega",))
@@ -208,12 +211,12 @@ class SimTime(_Table):
     """``[time]``. Absent: ``control_step`` is 10 ``dt``, ``output_every`` one control step,
     ``steady_after`` half the duration (``__post_init__`` fills them in)."""
 
-    duration: PositiveSeconds
-    dt: PositiveSeconds = 1.0
-    control_step: PositiveSeconds | UnsetType = UNSET     # a whole multiple of dt
-    output_every: PositiveSeconds | UnsetType = UNSET     # a whole multiple of control_step
-    steady_after: Seconds | UnsetType = UNSET             # < duration
-    engine: Literal["events", "stepped"] = "events"
+    duration: Annotated[PositiveSeconds, Meta(description="simulated time, s")]
+    dt: Annotated[PositiveSeconds, Meta(description="sampling step of switch, temperature and P_agg, s")] = 1.0
+    control_step: Annotated[PositiveSeconds | UnsetType, Meta(description="control tick, s: a whole multiple of dt (absent: 10 dt)")] = UNSET
+    output_every: Annotated[PositiveSeconds | UnsetType, Meta(description="cadence of the sampled-TCL and frequency series, s (absent: one control step)")] = UNSET
+    steady_after: Annotated[Seconds | UnsetType, Meta(description="start of the steady-state metrics window, s (absent: duration / 2)")] = UNSET
+    engine: Annotated[Literal["events", "stepped"], Meta(description="events, or stepped (the sample-by-sample reference)")] = "events"
 
     def __post_init__(self) -> None:
         dt, dur = self.dt, self.duration
@@ -242,7 +245,7 @@ def _multiple(x: float, unit: float) -> bool:
 
 
 class SimOutput(_Table):
-    sample_tcls: Annotated[int, Meta(ge=0, le=MAX_SIM_TCLS)] = 20   # TCLs whose series are recorded
+    sample_tcls: Annotated[int, Meta(ge=0, le=MAX_SIM_TCLS, description="TCLs whose temperature and phase are recorded")] = 20
 
 
 class SimRegulation(_Table):
@@ -252,12 +255,12 @@ class SimRegulation(_Table):
     the law's flexibility settings; ``alpha_window`` is how often the α baseline re-solves."""
 
     capacity: Capacity = 0.1
-    capacity_kW: CapacityKW | UnsetType = UNSET
-    start: Seconds = 7200.0
-    duration: PositiveSeconds = 3600.0
-    hold_s: PositiveSeconds = 600.0
-    reserve: NonNegative = 0.1
-    alpha_window: PositiveSeconds = 60.0
+    capacity_kW: Annotated[CapacityKW | UnsetType, Meta(description="capacity in kW (instead of capacity)")] = UNSET
+    start: Annotated[Seconds, Meta(description="signal start, s (the fleet converges and desynchronises before)")] = 7200.0
+    duration: Annotated[PositiveSeconds, Meta(description="signal length, s")] = 3600.0
+    hold_s: Annotated[RegHold, Meta(description="the law's hold time, s")] = 600.0
+    reserve: Annotated[RegReserve, Meta(description="the law's reserve, °C (at most control.guard_margin)")] = 0.1
+    alpha_window: Annotated[PositiveSeconds, Meta(description="how often the α baseline re-solves the delay calculator, s")] = 60.0
     cycle_factor: CycleFactor = 1.0
 
 
@@ -265,9 +268,9 @@ class SimScenarioFile(_Table, kw_only=True):
     """A simulator scenario (``tclfleet simulate``). ``[regulation]``, when the file has one, makes
     it a regulation scenario (its presence is read from the file: the default here documents it)."""
 
-    name: RunName = "scenario"
-    description: Text = ""
-    seed: Seed = 0                         # everything random is drawn from this seed
+    name: Annotated[RunName, Meta(description="run folder name (no path separators)")] = "scenario"
+    description: Annotated[Text, Meta(description="free text")] = ""
+    seed: Annotated[Seed, Meta(description="everything random is drawn from this seed")] = 0
     fleet: SimFleet
     control: SimControl = field(default_factory=SimControl)
     kuramoto: SimKuramoto = field(default_factory=SimKuramoto)
@@ -303,14 +306,14 @@ class FleetTable(_Table):
     """``[fleet]``: the agents and their gossip graph (``complete`` for n <= 50 only)."""
 
     n: Annotated[int, Meta(ge=2, le=MAX_FLEET, description="number of agents")]
-    id: Name | UnsetType = UNSET           # the fleet's name on the wire (default: the scenario's name)
-    hosting: Literal[HOSTING] = "shared"   # type: ignore[valid-type]
-    agents_per_worker: FleetSize = 100
-    topology: Topology = "ring_chords"
-    degree: Degree = 4
-    chords: Chords = 1
-    rewire: Probability = 0.1
-    spawn_pace_s: Annotated[float, Meta(ge=0.0, le=10.0, description="s")] = 0.01
+    id: Annotated[Name | UnsetType, Meta(description="the fleet's name in its key expressions (absent: the scenario's name)")] = UNSET
+    hosting: Annotated[Literal[HOSTING], Meta(description="shared: agents share their worker's Zenoh session; sessions: a session per agent; processes: a process per agent")] = "shared"
+    agents_per_worker: Annotated[FleetSize, Meta(description="agents per worker process (shared, sessions)")] = 100
+    topology: Annotated[Topology, Meta(description="the gossip graph (complete: n <= 50)")] = "ring_chords"
+    degree: Annotated[Degree, Meta(description="random_regular / small_world degree")] = 4
+    chords: Annotated[Chords, Meta(description="ring_chords: chords per node")] = 1
+    rewire: Annotated[Probability, Meta(description="small_world: rewiring probability")] = 0.1
+    spawn_pace_s: Annotated[float, Meta(ge=0.0, le=10.0, description="pause between starting two workers, s")] = 0.01
 
     def __post_init__(self) -> None:
         if self.topology == "complete" and self.n > 50:
@@ -320,12 +323,12 @@ class FleetTable(_Table):
 class FleetTcl(_Table):
     """``[tcl]``: each agent's thermostat, drawn per agent index (as in the simulator)."""
 
-    P: PowerDist = 1.66
-    Ts: CelsiusDist = 27.0
-    delta: DeadbandDist = 3.0
-    Ta: CelsiusDist = 32.0
-    f: FreqDist = field(default_factory=lambda: [0.0029, 0.0033])
-    d: DutyDist = field(default_factory=lambda: [0.422, 0.482])
+    P: Annotated[PowerDist, Meta(description="rated power, kW: a number, or [lo, hi] drawn per agent (seeded by its index)")] = 1.66
+    Ts: Annotated[CelsiusDist, Meta(description="set point, °C")] = 27.0
+    delta: Annotated[DeadbandDist, Meta(description="deadband width, °C")] = 3.0
+    Ta: Annotated[CelsiusDist, Meta(description="ambient temperature, °C (above Ts + delta/2)")] = 32.0
+    f: Annotated[FreqDist, Meta(description="natural switching frequency, Hz")] = field(default_factory=lambda: [0.0029, 0.0033])
+    d: Annotated[DutyDist, Meta(description="natural duty cycle")] = field(default_factory=lambda: [0.422, 0.482])
 
     def __post_init__(self) -> None:
         _ranges(self, ("P", "Ts", "delta", "Ta", "f", "d"))
@@ -333,22 +336,23 @@ class FleetTcl(_Table):
 
 
 class FleetLaw(_Table):
-    """``[law]``: the agents' switching law. Absent optional keys are left to the agent's defaults."""
+    """``[law]``: the agents' switching law (the agent's [law] keys, :class:`~.law.LawTable`): the
+    fleet's defaults where shown; absent keys are left to the agent's defaults."""
 
-    dt: PositiveSeconds = 1.0
-    samples_per_tick: Annotated[int, Meta(ge=1, le=1_000_000)] = 10
-    phase_mode: PhaseMode = "locked"
-    lock_gain: NonNegative = 0.02          # lock_gain * dt * samples_per_tick <= 1
+    dt: Step = 1.0
+    samples_per_tick: Ticks = 10
+    phase_mode: Annotated[PhaseMode, Meta(description="locked (continuous phase) or absolute (eq. 11 as written)")] = "locked"
+    lock_gain: LockGain = 0.02                      # lock_gain * dt * samples_per_tick <= 1
     max_rate_dev: RateDev = 0.3
-    guard: bool = True
-    guard_margin: NonNegative = 0.5
-    min_on: Lockout | UnsetType = UNSET
-    min_off: Lockout | UnsetType = UNSET
-    arc_edges: ArcEdges | UnsetType = UNSET
-    arc_anchor: ArcAnchor | UnsetType = UNSET
+    guard: Guard = True
+    guard_margin: GuardMargin = 0.5
+    min_on: LockOut | UnsetType = UNSET
+    min_off: LockOut | UnsetType = UNSET
+    arc_edges: Annotated[ArcEdges | UnsetType, Meta(description="how ON arcs move under regulation: retreat or centred")] = UNSET
+    arc_anchor: Annotated[ArcAnchor | UnsetType, Meta(description="where an ON arc sits on its phase: centre (eq. 11) or start")] = UNSET
     cycle_factor: CycleFactor | UnsetType = UNSET
-    reg_hold: Positive | UnsetType = UNSET
-    reg_reserve: NonNegative | UnsetType = UNSET   # <= guard_margin
+    reg_hold: RegHold | UnsetType = UNSET
+    reg_reserve: RegReserve | UnsetType = UNSET     # <= guard_margin
 
     def __post_init__(self) -> None:
         if self.reg_reserve is not UNSET and self.reg_reserve > self.guard_margin:
@@ -358,8 +362,8 @@ class FleetLaw(_Table):
 
 
 class FleetConsensus(_Table):
-    algorithm: Literal["ratio", "laplace"] = "ratio"
-    gossip_period_s: Annotated[float, Meta(ge=0.005, le=3600.0, description="s")] = 0.1
+    algorithm: Annotated[Literal["ratio", "laplace"], Meta(description="ratio (exact under loss) or laplace (eq. 10)")] = "ratio"
+    gossip_period_s: Annotated[float, Meta(ge=0.005, le=3600.0, description="gossip period, s")] = 0.1
 
 
 class FleetClock(_Table):
@@ -367,12 +371,12 @@ class FleetClock(_Table):
 
 
 class FleetTelemetry(_Table):
-    rate_hz: Annotated[float, Meta(gt=0.0, le=100.0, description="Hz")] = 4.0
+    rate_hz: Annotated[float, Meta(gt=0.0, le=100.0, description="telemetry frames per second")] = 4.0
 
 
 class FleetCoordinator(_Table):
-    ttl_s: PositiveSeconds = 10.0
-    resign_every_s: PositiveSeconds = 2.0   # < ttl_s
+    ttl_s: Annotated[PositiveSeconds, Meta(description="a command's lifetime, s")] = 10.0
+    resign_every_s: Annotated[PositiveSeconds, Meta(description="the coordinator re-signs its command this often, s (< ttl_s)")] = 2.0
 
     def __post_init__(self) -> None:
         if self.resign_every_s >= self.ttl_s:
@@ -382,77 +386,62 @@ class FleetCoordinator(_Table):
 class FleetPhase(_Table):
     """A ``[[phases]]`` entry: from ``t_s`` on, the fleet runs in ``mode`` (α in [0, 2π] optional)."""
 
-    t_s: Seconds
-    mode: Mode = "desync"
-    alpha: Angle | UnsetType = UNSET
+    t_s: Annotated[Seconds, Meta(description="from this time on, s (increasing)")]
+    mode: Annotated[Mode, Meta(description="the fleet's operating mode")] = "desync"
+    alpha: Annotated[Angle | UnsetType, Meta(description="α, rad, in [0, 2π] (optional)")] = UNSET
 
 
 # ----------------------------------------------------------------------------- the nemesis faults
 class _Fault(_Table, tag_field="fault", kw_only=True):
     """A ``[[nemesis]]`` entry: at ``t_s`` (< duration_s), the fault named by ``fault``, with its
-    own keys (tclfleet/fleet/nemesis.py). Counts are at most fleet.n."""
+    own keys (tclfleet/fleet/nemesis.py; absent: the nemesis's default). Counts are at most fleet.n."""
 
     t_s: Seconds
 
 
-class LinksFault(_Fault, tag="links"):
-    duration_s: Seconds | UnsetType = UNSET
-    drop: Probability | UnsetType = UNSET
-    delay_ms: Ms | UnsetType = UNSET
-    jitter_ms: Ms | UnsetType = UNSET
-    dist: Literal["uniform", "normal"] | UnsetType = UNSET
-    dup: Probability | UnsetType = UNSET
-    reorder: Probability | UnsetType = UNSET
-    reorder_ms: Ms | UnsetType = UNSET
+# every key a fault may take, with its type
+def _key(t: Any, meaning: str) -> Any:
+    return Annotated[t, Meta(description=meaning)]
 
 
-class PartitionFault(_Fault, tag="partition"):
-    duration_s: Seconds | UnsetType = UNSET
-    fraction: Probability | UnsetType = UNSET
-
-
-class KillFault(_Fault, tag="kill"):
-    count: FleetSize | UnsetType = UNSET
-    restart_after_s: Seconds | UnsetType = UNSET
-
-
-class KillWorkerFault(_Fault, tag="kill_worker"):
-    count: FleetSize | UnsetType = UNSET
-
-
-class StopFault(_Fault, tag="stop"):
-    count: FleetSize | UnsetType = UNSET
-    duration_s: Seconds | UnsetType = UNSET
-
-
-class RouterRestartFault(_Fault, tag="router_restart"):
-    down_s: Seconds | UnsetType = UNSET
-
-
-class CoordinatorRestartFault(_Fault, tag="coordinator_restart"):
-    down_s: Seconds | UnsetType = UNSET
-
-
-class SkewFault(_Fault, tag="skew"):
-    count: FleetSize | UnsetType = UNSET
-    duration_s: Seconds | UnsetType = UNSET
-    offset_s: Annotated[float, Meta(ge=-3600.0, le=3600.0, description="s")] | UnsetType = UNSET
-    skew_ppm: SkewPpm | UnsetType = UNSET
-
-
-class ChurnFault(_Fault, tag="churn"):
-    leave: FleetSize | UnsetType = UNSET
-    join: FleetSize | UnsetType = UNSET
-
-
-class ForgeFault(_Fault, tag="forge"):
-    count: FleetSize | UnsetType = UNSET
-
-
-NEMESIS_FAULTS = (LinksFault, PartitionFault, KillFault, KillWorkerFault, StopFault, RouterRestartFault,
-                  CoordinatorRestartFault, SkewFault, ChurnFault, ForgeFault)
-NemesisFault = (LinksFault | PartitionFault | KillFault | KillWorkerFault | StopFault | RouterRestartFault
-                | CoordinatorRestartFault | SkewFault | ChurnFault | ForgeFault)
+FAULT_KEYS: dict[str, Any] = {
+    "duration_s": _key(Seconds, "how long the fault lasts, s"),
+    "down_s": _key(Seconds, "how long the process stays down, s"),
+    "restart_after_s": _key(Seconds, "restart the killed agents after, s"),
+    "count": _key(FleetSize, "agents hit (at most fleet.n)"),
+    "leave": _key(FleetSize, "agents leaving (at most fleet.n)"),
+    "join": _key(FleetSize, "agents joining (at most fleet.n)"),
+    "drop": _key(Probability, "probability a frame is dropped"),
+    "dup": _key(Probability, "probability a frame is duplicated"),
+    "reorder": _key(Probability, "probability a frame is held back"),
+    "fraction": _key(Probability, "fraction of the agents cut off"),
+    "delay_ms": _key(Ms, "added delay, ms"),
+    "jitter_ms": _key(Ms, "delay jitter, ms"),
+    "reorder_ms": _key(Ms, "how long a reordered frame is held back, ms"),
+    "dist": _key(Literal["uniform", "normal"], "jitter distribution"),
+    "offset_s": Annotated[float, Meta(ge=-3600.0, le=3600.0, description="clock offset, s")],
+    "skew_ppm": _key(SkewPpm, "clock skew, ppm"),
+}
+# each fault and its keys
+FAULT_KINDS = {
+    "links": ("duration_s", "drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder", "reorder_ms"),
+    "partition": ("duration_s", "fraction"),
+    "kill": ("count", "restart_after_s"),
+    "kill_worker": ("count",),
+    "stop": ("count", "duration_s"),
+    "router_restart": ("down_s",),
+    "coordinator_restart": ("down_s",),
+    "skew": ("count", "duration_s", "offset_s", "skew_ppm"),
+    "churn": ("leave", "join"),
+    "forge": ("count",),
+}
+# one Struct per fault (LinksFault, KillWorkerFault, ...), tagged by its ``fault`` name
+NEMESIS_FAULTS: tuple[type[_Fault], ...] = tuple(
+    defstruct(f"{kind.title().replace('_', '')}Fault", [(k, FAULT_KEYS[k] | UnsetType, UNSET) for k in keys],
+              bases=(_Fault,), tag=kind, forbid_unknown_fields=True, kw_only=True, module=__name__)
+    for kind, keys in FAULT_KINDS.items())
+globals().update({c.__name__: c for c in NEMESIS_FAULTS})   # importable by name (docs blocks, pickle)
+NemesisFault = Union[NEMESIS_FAULTS]  # noqa: UP007 - a union of a tuple of classes
 
 
 def fault_kind(e: Struct) -> str:
@@ -468,24 +457,24 @@ def fault_params(e: Struct) -> dict[str, Any]:
 class FleetCheckers(_Table):
     """``[checkers]``: which checkers judge the run, and their thresholds."""
 
-    enabled: Annotated[list[Literal[CHECKERS]], Meta(max_length=len(CHECKERS))] = field(  # type: ignore[valid-type]
+    enabled: Annotated[list[Literal[CHECKERS]], Meta(max_length=len(CHECKERS), description="the checkers that judge the run")] = field(
         default_factory=lambda: list(CHECKERS))
-    consensus_eps: Positive = 1e-6
-    converge_within_s: PositiveSeconds = 20.0
-    settle_s: Seconds = 20.0
-    desync_margin_pct: NonNegative = 8.0
-    comfort_dm_per_h_max: NonNegative = 30.0
-    liveness_gap_s: PositiveSeconds = 5.0
-    accounting_slack: NonNegative = 0.0
-    regulation_min_composite: Probability = 0.9
-    regulation_settle_s: Seconds = 5.0
+    consensus_eps: Annotated[Positive, Meta(description="consensus: largest relative error of the agents' frequency against the mean")] = 1e-6
+    converge_within_s: Annotated[PositiveSeconds, Meta(description="consensus: time allowed to converge, s")] = 20.0
+    settle_s: Annotated[Seconds, Meta(description="desync: settling time after a phase change, s")] = 20.0
+    desync_margin_pct: Annotated[NonNegative, Meta(description="desync: allowed excess fluctuation, %")] = 8.0
+    comfort_dm_per_h_max: Annotated[NonNegative, Meta(description="comfort: largest excursion beyond the deadband, degree-minutes per hour")] = 30.0
+    liveness_gap_s: Annotated[PositiveSeconds, Meta(description="liveness: longest telemetry gap, s")] = 5.0
+    accounting_slack: Annotated[NonNegative, Meta(description="accounting: extra frames the balance may be off by")] = 0.0
+    regulation_min_composite: Annotated[Probability, Meta(description="regulation: lowest PJM composite score")] = 0.9
+    regulation_settle_s: Annotated[Seconds, Meta(description="regulation: settling time, s")] = 5.0
 
 
 class FleetRouter(_Table):
     """``[router]``: ``count`` routers started for the run, or an existing one's ``endpoint``."""
 
-    endpoint: Annotated[str, Meta(max_length=256)] | None = None   # a Zenoh endpoint "tcp/127.0.0.1:7447"
-    count: Annotated[int, Meta(ge=1, le=16)] = 1
+    endpoint: Annotated[Annotated[str, Meta(max_length=256)] | None, Meta(description="an existing router's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")] = None
+    count: Annotated[int, Meta(ge=1, le=16, description="routers started for the run")] = 1
 
     def __post_init__(self) -> None:
         if self.endpoint is not None and "/" not in self.endpoint:
@@ -499,29 +488,29 @@ class FleetZenoh(_Table):
     processes on 2 cores their keep-alives, but a SIGSTOPped agent is noticed only when its lease
     runs out. ``aggregate``: one wildcard declaration per session (DESIGN.md §7)."""
 
-    lease_s: Annotated[float, Meta(ge=1.0, le=3600.0, description="s")] = 10.0
-    lean_runtime: bool = False
-    aggregate: bool = False
+    lease_s: Annotated[float, Meta(ge=1.0, le=3600.0, description="Zenoh lease, s")] = 10.0
+    lean_runtime: Annotated[bool, Meta(description="lean Zenoh runtime pools per process (ZENOH_RUNTIME)")] = False
+    aggregate: Annotated[bool, Meta(description="one wildcard declaration per worker session")] = False
 
 
 class FleetRegulation(_Table):
     """``[regulation]``: the signal the fleet follows in its ``mode = "regulate"`` phases (only then:
     the reader refuses the table otherwise). ``signal``: "pjm", "pjm:YYYY-MM-DD:HH" or a CSV path."""
 
-    signal: Text = "pjm"
+    signal: Annotated[Text, Meta(description="pjm, pjm:YYYY-MM-DD:HH or a CSV path")] = "pjm"
     capacity: Capacity = 0.1
-    capacity_kW: CapacityKW | UnsetType = UNSET
-    period_s: PositiveSeconds = 2.0
+    capacity_kW: Annotated[CapacityKW | UnsetType, Meta(description="capacity in kW (instead of capacity)")] = UNSET
+    period_s: Annotated[PositiveSeconds, Meta(description="signal period, s")] = 2.0
 
 
 class FleetScenarioFile(_Table, kw_only=True):
     """A fleet-harness scenario (``tclfleet fleet run``): the workload, the phase schedule and
     the nemesis schedule."""
 
-    name: Name = "fleet"                     # run folder name
-    description: Text = ""
-    seed: Seed = 0
-    duration_s: PositiveSeconds              # wall seconds after every agent is live
+    name: Annotated[Name, Meta(description="run folder name; the fleet's id by default")] = "fleet"
+    description: Annotated[Text, Meta(description="free text")] = ""
+    seed: Annotated[Seed, Meta(description="seeds each agent's thermostat draw (with its index)")] = 0
+    duration_s: Annotated[PositiveSeconds, Meta(description="wall seconds after every agent is live")]
     fleet: FleetTable
     tcl: FleetTcl = field(default_factory=FleetTcl)
     law: FleetLaw = field(default_factory=FleetLaw)
@@ -529,9 +518,9 @@ class FleetScenarioFile(_Table, kw_only=True):
     clock: FleetClock = field(default_factory=FleetClock)
     telemetry: FleetTelemetry = field(default_factory=FleetTelemetry)
     coordinator: FleetCoordinator = field(default_factory=FleetCoordinator)
-    phases: Annotated[list[FleetPhase], Meta(min_length=1, max_length=MAX_PHASES)] = field(
+    phases: Annotated[list[FleetPhase], Meta(min_length=1, max_length=MAX_PHASES, description="the phase schedule")] = field(
         default_factory=lambda: [FleetPhase(t_s=0.0)])
-    nemesis: Annotated[list[NemesisFault], Meta(max_length=MAX_NEMESIS)] = []
+    nemesis: Annotated[list[NemesisFault], Meta(max_length=MAX_NEMESIS, description="the fault schedule (the fault tables list each fault's keys)")] = []
     checkers: FleetCheckers = field(default_factory=FleetCheckers)
     router: FleetRouter = field(default_factory=FleetRouter)
     zenoh: FleetZenoh = field(default_factory=FleetZenoh)

@@ -19,8 +19,6 @@ from .law import LawTable
 from .types import MAX_POWER, Celsius, Name, Names, UnixTime
 
 Path_ = Annotated[str, Meta(min_length=1, max_length=4096, description="path, relative to the file's folder")]
-Positive = Annotated[float, Meta(gt=0.0, le=1e12)]
-NonNegative = Annotated[float, Meta(ge=0.0, le=1e12)]
 
 
 class _Table(Struct, forbid_unknown_fields=True):

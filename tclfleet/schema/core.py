@@ -61,7 +61,7 @@ def _dotted(path: str) -> str:
     return path[1:] if path.startswith(".") else path
 
 
-def _lookup(obj: Any, path: str) -> Any:
+def lookup(obj: Any, path: str) -> Any:
     """The value at a msgspec path (``.a.b[2]``) of a plain decoded object, or ``None``."""
     for part in re.findall(r"\.([^.\[]+)|\[(\d+)\]", path):
         key, idx = part
@@ -154,7 +154,7 @@ def _error(e: msgspec.MsgspecError, source: str, raw: Any = None, type_: Any = N
     elif re.match(r"Expected `(int|float)` [<>]=? ", msg):
         reason = "range"
         if raw is not None:                   # a bound failed: NaN and ±inf fail every bound
-            v = _lookup(_plain(raw), path)
+            v = lookup(_plain(raw), path)
             if isinstance(v, float) and not math.isfinite(v):
                 reason = "nonfinite"
     else:

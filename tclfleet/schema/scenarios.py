@@ -26,10 +26,22 @@ from .core import invalid
 from .faults import Ms, SkewPpm
 from .frames import Mode
 from .law import LawTable
-from .types import MAX_NEIGHBOURS, MAX_POWER, Celsius, Name, PositiveHz, PositiveSeconds, Probability, Rad, Seconds
+from .types import (
+    MAX_FINITE,
+    MAX_NEIGHBOURS,
+    MAX_POWER,
+    Celsius,
+    Name,
+    NonNegative,
+    Positive,
+    PositiveHz,
+    PositiveSeconds,
+    Probability,
+    Rad,
+    Seconds,
+)
 
 # --------------------------------------------------------------------------------- shared types
-MAX_FINITE = 1e12            # the bound of a quantity with no physical one: it keeps inf out
 MAX_SIM_TCLS = 10_000_000    # TCLs in one simulation
 MAX_FLEET = 20_000           # agents in one fleet run
 MAX_SCHEDULE = 100_000       # control.schedule entries (load following appends one per window)
@@ -39,8 +51,6 @@ MAX_SAMPLES = 5e8            # time.duration / time.dt
 MAX_TEXT = 4096              # descriptions, signal names
 
 Seed = Annotated[int, Meta(ge=0, le=2**63 - 1, description="random seed")]
-NonNegative = Annotated[float, Meta(ge=0.0, le=MAX_FINITE)]
-Positive = Annotated[float, Meta(gt=0.0, le=MAX_FINITE)]
 OpenFraction = Annotated[float, Meta(gt=0.0, lt=1.0)]
 Capacity = Annotated[float, Meta(gt=0.0, le=1.0, description="fraction of the fleet's Σ P d")]
 CapacityKW = Annotated[float, Meta(gt=0.0, le=MAX_FINITE, description="kW")]

@@ -20,6 +20,9 @@ MAX_POWER = 1e4          # kW per TCL
 MAX_NEIGHBOURS = 1024
 TS_MIN, TS_MAX = 0.0, 1e11   # unix seconds (year ~5000)
 
+MAX_FINITE = 1e12        # the bound of a quantity with no physical one: it keeps inf out
+Positive = Annotated[float, Meta(gt=0.0, le=MAX_FINITE)]
+NonNegative = Annotated[float, Meta(ge=0.0, le=MAX_FINITE)]
 Count = Annotated[int, Meta(ge=0, le=MAX_INT)]
 SignedInt = Annotated[int, Meta(ge=-MAX_INT, le=MAX_INT)]
 UnixTime = Annotated[float, Meta(ge=TS_MIN, le=TS_MAX, description="unix time, s")]

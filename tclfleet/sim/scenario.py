@@ -18,7 +18,7 @@ import numpy as np
 from msgspec import UNSET
 from msgspec.structs import asdict, fields
 
-from tclfleet.schema.core import SchemaError, _lookup, convert
+from tclfleet.schema.core import SchemaError, convert, lookup
 from tclfleet.schema.scenarios import Law, SimRegulation, SimScenarioFile, Topology, angle, bounds
 
 LAWS, TOPOLOGIES = get_args(Law), get_args(Topology)
@@ -44,7 +44,7 @@ def decode(raw: Any, type_: type[T], source: str = "") -> T:
     try:
         return convert(raw, type_, source)
     except SchemaError as e:
-        value = _lookup(raw, f".{e.path}") if e.path else raw
+        value = lookup(raw, f".{e.path}") if e.path else raw
         raise ScenarioError(e.path or "<root>", value, e.message, source, e.reason) from None
 
 

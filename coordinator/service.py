@@ -12,11 +12,12 @@ commands and records what the fleet did.
   ``tclfleet/<fleet>/cmd/state`` on every change and re-signed before they expire (an agent
   that stops hearing the coordinator keeps the last command until it expires, then falls back to
   its thermostat); a queryable on ``tclfleet/<fleet>/cmd/current`` answers joining agents at once.
-* **Telemetry** — every agent's frames (validated by :func:`edge_agent.wire.decode_telemetry`;
-  bad ones dropped and counted) update a latest-state table; P_agg is the sum over live agents,
-  sampled every ``sample_period_s`` into the optional sink (e.g. the SQLite store).
+* **Telemetry** — taken in by :class:`coordinator.intake.Intake` (shared with the fleet harness's
+  observer): frames validated by :func:`edge_agent.wire.decode_telemetry` (bad ones dropped and
+  counted) update a latest-state table; P_agg (eq. (2), the live agents that are ON) is sampled
+  every ``sample_period_s`` into the optional sink (e.g. the SQLite store).
 
-Zenoh callbacks only enqueue; one coordinator thread does the rest.
+Zenoh callbacks only enqueue (the intake's bounded inbox); one coordinator thread does the rest.
 """
 
 from __future__ import annotations
@@ -29,21 +30,22 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from edge_agent import keys, wire
-from edge_agent.auth import CommandSigner
-from edge_agent.inbox import Inbox
+from edge_agent import keys
+from edge_agent.envelope import CommandSigner
 from edge_agent.modes import MODES
 
+from .intake import FleetView, Intake
 from .slots import assign_slots, balanced_slots, moved
 
-log = logging.getLogger("coordinator.service")
+__all__ = ["Coordinator", "CoordinatorConfig", "FleetView"]
 
+log = logging.getLogger("coordinator.service")
 
 
 @dataclass
@@ -84,20 +86,6 @@ class CoordinatorConfig:
             raise ValueError("resign_every_s must be shorter than ttl_s (commands would lapse)")
 
 
-@dataclass
-class FleetView:
-    """What the coordinator currently believes about the fleet (read under ``lock``)."""
-
-    live: set[str] = field(default_factory=set)
-    slots: dict[str, int] = field(default_factory=dict)
-    alpha: float = 0.0
-    latest: dict[str, dict] = field(default_factory=dict)   # agent -> last telemetry map
-    info: dict[str, dict] = field(default_factory=dict)     # agent -> {P, d, fnat} from its hello
-    counters: dict[str, int] = field(default_factory=dict)
-    commands: int = 0
-    last_seq: int = -1
-
-
 class Coordinator:
     """Run with :meth:`start` / :meth:`stop` (or as a context manager).
 
@@ -107,8 +95,9 @@ class Coordinator:
     zenoh_config : callable
         Returns a fresh ``zenoh.Config``.
     sink : callable, optional
-        ``sink(kind, record)`` for history: ``"membership"``, ``"command"``, ``"sample"``,
-        ``"telemetry"``; exceptions in the sink are counted, never fatal.
+        ``sink(kind, record)`` for history (records as :data:`coordinator.store.RECORD_KINDS`):
+        ``"membership"``, ``"command"``, ``"sample"``, ``"signal"``, ``"telemetry"``; exceptions in
+        the sink are counted, never fatal.
     alpha_for : callable, optional
         ``alpha_for(view) -> float`` overriding ``cfg.alpha``.
     follower : coordinator.follow.LiveFollower, optional
@@ -125,10 +114,14 @@ class Coordinator:
         self._follow_alpha: float | None = None
         self._samples: list[tuple[float, float]] = []
         self._zcfg = zenoh_config
-        self.sink = sink
         self.alpha_for = alpha_for
-        self.view = FleetView()
-        self.lock = threading.Lock()
+        # bounded: a flood of telemetry/hello/liveliness is shed (counted inbox_shed_<kind>), never queued
+        self.intake = Intake(cfg.fleet, sink, inbox_items=cfg.inbox_items, inbox_bytes=cfg.inbox_bytes)
+        self.view: FleetView = self.intake.view
+        self.lock = self.intake.lock
+        self._q = self.intake.inbox
+        self.count = self.intake.count
+        self._emit = self.intake.emit
         # what a restarted coordinator must keep (next to the sequence file): the fleet clock's
         # epoch (a new one would jump every agent's phase) and when regulation started
         self._state_file = None if cfg.seq_file is None else Path(cfg.seq_file + ".state.json")
@@ -141,9 +134,6 @@ class Coordinator:
         # signal frames carry their own sequence (agents verify each kind with its own last_seq)
         self.sig_signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet,
                                         seq_file=None if cfg.seq_file is None else cfg.seq_file + ".sig")
-        # bounded: a flood of telemetry/hello/liveliness is shed (counted inbox_shed_<kind>), never queued
-        self._q = Inbox(max_items=cfg.inbox_items, max_bytes=cfg.inbox_bytes,
-                        on_shed=lambda k: self.count("inbox_shed_" + k))
         self._current: bytes | None = None
         self._thread: threading.Thread | None = None
         self._running = False
@@ -167,23 +157,13 @@ class Coordinator:
             os.fsync(fh.fileno())
         os.replace(tmp, self._state_file)
 
-    def count(self, k: str, n: int = 1) -> None:
-        with self.lock:
-            self.view.counters[k] = self.view.counters.get(k, 0) + n
-
-    def _emit(self, kind: str, rec: dict) -> None:
-        if self.sink is None:
-            return
-        try:
-            self.sink(kind, rec)
-        except Exception:
-            self.count("sink_errors")
-            log.exception("sink failed for %s", kind)
+    @property
+    def sink(self) -> Callable[[str, dict], Any] | None:
+        return self.intake.sink
 
     def p_agg(self) -> float:
-        """Sum of the latest reported power of the live agents, kW (eq. (2))."""
-        with self.lock:
-            return float(sum(tm["P"] for a, tm in self.view.latest.items() if a in self.view.live))
+        """Aggregate power of the live agents, kW (eq. (2): the latest P of those that are ON)."""
+        return self.intake.p_agg()
 
     def fleet_time(self, now: float | None = None) -> float:
         return ((time.time() if now is None else now) - self.epoch) * self.cfg.speedup
@@ -196,26 +176,6 @@ class Coordinator:
 
         self._session = s = open_session(self._zcfg)
         f = self.cfg.fleet
-        offer, count = self._q.offer, self.count
-
-        def on_alive(sample):
-            key = str(sample.key_expr)
-            offer("alive", ("alive", key, sample.kind == zenoh.SampleKind.PUT), len(key))
-
-        def on_tm(sample):
-            raw = sample.payload.to_bytes()
-            if len(raw) > wire.MAX_TELEMETRY_BYTES:   # what decode_telemetry would drop, before queueing
-                count("tm_dropped")
-                count("tm_drop_size")
-                return
-            offer("tm", ("tm", str(sample.key_expr), raw), len(raw))
-
-        def on_hello(sample):
-            raw = sample.payload.to_bytes()
-            if len(raw) > wire.MAX_HELLO_BYTES:
-                count("hello_drop_size")
-                return
-            offer("hello", ("hello", str(sample.key_expr), raw), len(raw))
 
         def on_query(query):
             cur = self._current
@@ -225,13 +185,8 @@ class Coordinator:
             except Exception:
                 pass
 
-        cb = zenoh.handlers.Callback
-        self._decls += [
-            s.liveliness().declare_subscriber(keys.alive_all(f), cb(on_alive, indirect=False), history=True),
-            s.declare_subscriber(keys.telemetry_all(f), cb(on_tm, indirect=False)),
-            s.declare_subscriber(f"{keys.ROOT}/{f}/hello/*", cb(on_hello, indirect=False)),
-            s.declare_queryable(keys.cmd_current(f), cb(on_query, indirect=False)),
-        ]
+        self._decls += self.intake.subscribe(s)
+        self._decls.append(s.declare_queryable(keys.cmd_current(f), zenoh.handlers.Callback(on_query, indirect=False)))
         self._pub_cmd = s.declare_publisher(keys.cmd_state(f))
         self._pub_sig = s.declare_publisher(keys.cmd_signal(f))
         self._running = True
@@ -291,22 +246,9 @@ class Coordinator:
                 kind = ev[0]
                 if kind == "stop":
                     break
-                if kind == "alive":
-                    agent = keys.agent_of(ev[1], self.cfg.fleet, "")
-                    if agent is None:
-                        self.count("alive_bad_key")
-                    else:
-                        with self.lock:
-                            changed = (agent in self.view.live) != ev[2]
-                            (self.view.live.add if ev[2] else self.view.live.discard)(agent)
-                        if changed:
-                            self._emit("membership", {"ts": time.time(), "agent": agent,
-                                                      "event": "join" if ev[2] else "leave"})
-                            dirty_at = dirty_at or (time.monotonic() + self.cfg.debounce_s)
-                elif kind == "tm":
-                    self._on_telemetry(ev[1], ev[2])
-                elif kind == "hello":
-                    self._on_hello(ev[1], ev[2])
+                if kind in Intake.KINDS:
+                    if self.intake.handle(ev):     # the live set changed: new slots, after the debounce
+                        dirty_at = dirty_at or (time.monotonic() + self.cfg.debounce_s)
                 elif kind == "mode":
                     self.mode = ev[1]
                     self.alpha_override = ev[2]
@@ -340,55 +282,10 @@ class Coordinator:
                     log.exception("signal frame failed")
             if now >= next_sample:
                 next_sample = now + self.cfg.sample_period_s
-                self._samples.append((time.time(), self.p_agg()))
+                rec = self.intake.sample()
+                self._samples.append((rec["ts"], rec["p_agg"]))
                 del self._samples[:-2000]
-                with self.lock:
-                    n_live = len(self.view.live)
-                    reporting = sum(1 for a in self.view.latest if a in self.view.live)
-                self._emit("sample", {"ts": time.time(), "t": self.fleet_time(), "p_agg": self.p_agg(),
-                                      "n_live": n_live, "n_reporting": reporting, "alpha": self.view.alpha})
-
-    def _on_hello(self, key: str, raw: bytes) -> None:
-        agent = key.rsplit("/", 1)[-1]
-        try:
-            h = wire.decode_hello(raw)
-        except wire.Drop as e:
-            self.count("hello_drop_" + e.reason)
-            return
-        if h["src"] != agent:
-            self.count("hello_drop_src_mismatch")
-            return
-        with self.lock:
-            self.view.info[agent] = {"P": h["P"], "d": h["d"], "fnat": h["fnat"]}
-
-    def _on_telemetry(self, key: str, raw: bytes) -> None:
-        agent = keys.agent_of(key, self.cfg.fleet, "telemetry")
-        try:
-            tm = wire.decode_telemetry(raw)
-        except wire.Drop as e:
-            self.count("tm_dropped")
-            self.count("tm_drop_" + e.reason)
-            return
-        if agent is None or tm["src"] != agent:
-            self.count("tm_dropped")
-            self.count("tm_drop_src_mismatch")
-            return
-        with self.lock:
-            inf = self.view.info.get(agent)
-        # a device's reported P is bounded by its rated P (its hello's; else the frame's own Prated):
-        # one lying device must not skew P_agg. Violations are counted and clamped.
-        rated = inf["P"] if inf is not None else tm.get("Prated")
-        if rated is not None and tm["P"] > rated * (1 + 1e-9):
-            self.count("tm_p_over_rated")
-            tm = dict(tm, P=float(rated))
-        with self.lock:
-            self.view.latest[agent] = tm
-            if inf is None and "Prated" in tm and "dnat" in tm:
-                # its hello went by before this coordinator started: telemetry carries the same facts
-                self.view.info[agent] = {"P": float(tm["Prated"]), "d": float(tm["dnat"]), "fnat": float(tm["fnat"])}
-                self.view.counters["info_from_telemetry"] = self.view.counters.get("info_from_telemetry", 0) + 1
-        self.count("tm_accepted")
-        self._emit("telemetry", tm)
+                self._emit("sample", {**rec, "t": self.fleet_time(rec["ts"]), "alpha": self.view.alpha})
 
     def _follow_step(self) -> bool:
         """Close the last follow window, open the next with a new α; False if the fleet is unknown."""

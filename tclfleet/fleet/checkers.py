@@ -27,7 +27,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -36,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from .history import connect
+from coordinator.store import TelemetryStore
+
 from .scenario import FleetScenario
 
 # faults that perturb the frequency consensus (the others — clocks, commands, the coordinator — do not)
@@ -74,28 +74,42 @@ class Run:
         return [e for e in self.events if e["kind"] in kinds]
 
 
+# the per-agent telemetry arrays of Run.tm and the store's telemetry fields they hold
+_TM_ARRAYS = {"t_fleet": "t", "s": "s", "T": "T", "f": "f", "fnat": "fnat", "P": "P", "alpha": "alpha",
+              "slot": "slot", "guard": "guard", "ovr": "ovr", "E": "E", "duty": "duty", "lock": "lock"}
+
+
 def load(db: Path, sc: FleetScenario) -> Run:
-    con = connect(db)
-    meta = {r["key"]: json.loads(r["value"]) for r in con.execute("SELECT key, value FROM meta")}
-    tm: dict[str, dict[str, list]] = {}
-    last_cnt: dict[str, dict] = {}
-    # times are re-based on the moment the fleet was up (t0), whatever the recorder's own origin
-    t0 = meta.get("t0", 0.0)
-    cols = ("t_run", "t_fleet", "s", "T", "f", "fnat", "P", "alpha", "slot", "guard", "ovr", "E", "duty", "lock")
-    for r in con.execute("SELECT * FROM telemetry ORDER BY ts"):
-        d = tm.setdefault(r["agent"], {c: [] for c in (*cols, "mode", *(f"c:{k}" for k in SERIES))})
-        for c in cols:
-            d[c].append(r["ts"] - t0 if c == "t_run" else r[c])
-        d["mode"].append(r["mode"])
-        cnt = last_cnt[r["agent"]] = json.loads(r["counters"])
-        for k in SERIES:
-            d[f"c:{k}"].append(cnt.get(k, 0))
+    """The fleet run recorded in the store ``db`` (a run folder's history), times re-based on the
+    moment the fleet was up (meta ``t0``), whatever the recorder's own origin. Valid commands the
+    observer verified are events of kind ``command`` here, in time order with the others."""
+    with TelemetryStore(db, readonly=True) as st:
+        run = st.run()
+        rid, meta = run["id"], run["meta"]
+        t0 = meta.get("t0", 0.0)
+        tm: dict[str, dict[str, list]] = {}
+        last_cnt: dict[str, dict] = {}
+        for r in st.iter_telemetry(rid):
+            d = tm.get(r["agent"])
+            if d is None:
+                d = tm[r["agent"]] = {c: [] for c in ("t_run", *_TM_ARRAYS, "mode", *(f"c:{k}" for k in SERIES))}
+            d["t_run"].append(r["ts"] - t0)
+            for c, f in _TM_ARRAYS.items():
+                d[c].append(r[f])
+            d["mode"].append(r["mode"])
+            cnt = last_cnt[r["agent"]] = r["cnt"]
+            for k in SERIES:
+                d[f"c:{k}"].append(cnt.get(k, 0))
+        events = st.events(rid) + [
+            {"ts": c["ts"], "kind": "command", "agent": None,
+             "detail": {**c["detail"], "seq": c["seq"], "alpha": c["alpha"], "mode": c["mode"], "n": c["n"],
+                        "expires": c["expires"]}} for c in st.commands(rid)]
+        pa = st.p_agg(rid)
     arrays = {a: {c: np.asarray(v) for c, v in d.items()} for a, d in tm.items()}
-    events = [dict(r) | {"detail": json.loads(r["detail"]), "t_run": r["ts"] - t0}
-              for r in con.execute("SELECT * FROM events ORDER BY ts")]
-    samples = np.array([(r["ts"] - t0, r["p_agg"], r["n_live"], r["n_reporting"])
-                        for r in con.execute("SELECT * FROM samples ORDER BY ts")], dtype=float).reshape(-1, 4)
-    con.close()
+    events.sort(key=lambda e: e["ts"])
+    for e in events:
+        e["t_run"] = e["ts"] - t0
+    samples = np.column_stack([pa["ts"] - t0, pa["p_kW"], pa["n_live"], pa["n_reporting"]]).reshape(-1, 4)
     return Run(t0=t0, duration=sc.duration_s, agents=meta.get("agents", {}), tm=arrays,
                counters=last_cnt, events=events, samples=samples)
 

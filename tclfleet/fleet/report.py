@@ -1,13 +1,18 @@
-"""The fleet-run report: a Markdown page with the verdict table and every checker's plot."""
+"""The fleet-run report: a Markdown page with the verdict table, every checker's plot and what the
+history recorded (the store's run summary, :func:`coordinator.report.summary_lines`; ``tclfleet
+report RUN_FOLDER`` renders the recorded run itself)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
+from coordinator.report import summary_lines
+from coordinator.store import StoreError, TelemetryStore
 from tclfleet.runfolder import write_json
 
 from .checkers import Verdict
+from .history import HISTORY_FILE
 from .scenario import FleetScenario
 
 
@@ -28,7 +33,12 @@ def write_report(folder: Path, sc: FleetScenario, verdicts: list[Verdict], info:
         if v.plot:
             lines += [f"## {v.name}", "", f"![{v.name}]({v.plot})", ""]
     if info.get("nemesis_errors"):
-        lines += ["## Nemesis errors", ""] + [f"- {e}" for e in info["nemesis_errors"]]
+        lines += ["## Nemesis errors", ""] + [f"- {e}" for e in info["nemesis_errors"]] + [""]
+    try:
+        with TelemetryStore(folder / HISTORY_FILE, readonly=True) as st:
+            lines += ["## Recorded history", "", *summary_lines(st, st.run())]
+    except StoreError as e:
+        lines += ["## Recorded history", "", f"unreadable: {e}"]
     path = folder / "report.md"
     path.write_text("\n".join(lines) + "\n")
     write_json(folder / "verdicts.json", {"passed": ok, "verdicts": [v.__dict__ for v in verdicts]})

@@ -18,9 +18,10 @@ from typing import Any
 import numpy as np
 
 from edge_agent import keys, topology, wire
-from edge_agent.auth import CommandSigner, generate_key, load_key, save_key
+from edge_agent.envelope import CommandSigner
+from edge_agent.fleetkeys import generate_key, load_key, save_key
 
-from .history import History
+from .history import HISTORY_FILE, History
 from .nemesis import Nemesis
 from .observer import Observer
 from .procs import Supervisor, free_port, wait_port
@@ -41,7 +42,7 @@ class FleetRun:
         self.key = load_key(self.key_file)
         # agents verify with the public half only (Ed25519, the default of generate_key)
         self.pub_file = self.key_file.with_name(self.key_file.name + ".pub")
-        self.history = History(out / "history.sqlite", t0=time.time())
+        self.history = History(out / HISTORY_FILE, t0=time.time(), name=sc.name)
         self.agent_proc: dict[str, str] = {}       # agent -> process name
         self.proc_agents: dict[str, list[str]] = {}
         self.agent_cfg: dict[str, dict] = {}
@@ -267,13 +268,14 @@ class FleetRun:
                 "n": max(1, len(live)), "slots": {a: 0 for a in live}}
         key = keys.cmd_state(self.sc.fleet_id)
         sent = {"forged": 0, "replayed": 0}
+        started = time.time()   # the burst's time: a report sent during the burst already counts some rejections
         for _ in range(count):
             self.observer.session.put(key, forger.sign(body, ttl=30.0))
             sent["forged"] += 1
             if self.observer.last_valid is not None:
                 self.observer.session.put(key, self.observer.last_valid)  # a replay
                 sent["replayed"] += 1
-        self.history.event("forged", None, sent=sent["forged"] + sent["replayed"], alpha=body["alpha"],
+        self.history.event("forged", None, ts=started, sent=sent["forged"] + sent["replayed"], alpha=body["alpha"],
                            mode=body["mode"], **sent)
         return sent
 
@@ -323,8 +325,7 @@ class FleetRun:
                     el = int(min(self.t_run(), sc.duration_s))
                     bar.update(el - shown)
                     shown = el
-                    with self.observer.lock:
-                        lat = [tm for a, tm in self.observer.latest.items() if a in self.observer.live]
+                    lat = self.observer.intake.live_frames()
                     if lat:
                         p = sum(tm["P"] for tm in lat)
                         modes = {tm["mode"] for tm in lat}
@@ -364,7 +365,7 @@ def run_fleet(sc: FleetScenario, out: Path, progress: bool = True, overwrite: bo
         finally:
             run.close()
         write_json(tmp / "run.json", info)
-        verdicts = run_checkers(tmp / "history.sqlite", sc)
+        verdicts = run_checkers(tmp / HISTORY_FILE, sc)
         ok = all(v.passed for v in verdicts)
         write_report(tmp, sc, verdicts, info)
     return ok, out

@@ -7,8 +7,8 @@ import time
 
 from coordinator.service import Coordinator, CoordinatorConfig
 from edge_agent import keys, wire
-from edge_agent.auth import generate_key
 from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.fleetkeys import generate_key
 from edge_agent.worker import Worker, open_session
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for

@@ -10,8 +10,8 @@ import numpy as np
 from coordinator.follow import LiveFollower
 from coordinator.service import Coordinator, CoordinatorConfig
 from edge_agent import topology
-from edge_agent.auth import generate_key
 from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker, open_session
 from tclfleet.fleet.procs import free_port

@@ -11,8 +11,9 @@ import pytest
 
 from coordinator.service import Coordinator, CoordinatorConfig
 from edge_agent import keys, topology
-from edge_agent.auth import CommandSigner, generate_key
 from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.envelope import CommandSigner
+from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker, open_session
 from tclfleet.fleet.procs import free_port

@@ -8,8 +8,8 @@ import subprocess
 import sys
 import time
 
-from edge_agent.auth import generate_key, save_key
 from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker, open_session
 from tclfleet.fleet.procs import free_port
 
@@ -43,7 +43,7 @@ def test_coordinator_command_drives_agents_and_records_the_store(tmp_path):
             proc.kill()
     assert proc.returncode == 0, out
     con = sqlite3.connect(db)
-    assert con.execute("SELECT COUNT(*) FROM membership").fetchone()[0] >= 5
+    assert con.execute("SELECT COUNT(*) FROM events WHERE kind = 'join'").fetchone()[0] >= 5
     assert con.execute("SELECT COUNT(*) FROM commands").fetchone()[0] >= 2
     assert con.execute("SELECT COUNT(*) FROM telemetry").fetchone()[0] > 20
     assert con.execute("SELECT COUNT(*) FROM p_agg").fetchone()[0] >= 3

@@ -33,9 +33,11 @@ RING = {"a0": ["a1", "a2"], "a1": ["a0", "a2"], "a2": ["a0", "a1"]}
 
 
 def tm(agent: str, alpha: float, mode: str, cnt: dict) -> dict:
-    return {"src": agent, "t": 0.0, "s": 0, "T": 27.0, "f": 0.003, "fnat": 0.003, "P": 0.0, "mode": mode,
-            "alpha": alpha, "slot": 0, "guard": 0, "ovr": 0, "cons": {"r": 0, "D": 2}, "cnt": cnt, "E": 0.0,
-            "duty": 0.45, "lock": 0}
+    """A telemetry frame as the wire carries it (the history stores only what the wire's validator accepts)."""
+    return {"k": "tm", "v": 1, "src": agent, "ts": T0, "t": 0.0, "s": 0, "T": 27.0, "f": 0.003, "fnat": 0.003,
+            "P": 0.0, "mode": mode, "alpha": alpha, "slot": 0, "guard": 0, "ovr": 0,
+            "cons": {"y": 0.003, "z": 1.0, "r": 0, "D": 2, "est": 0.003}, "cnt": cnt, "E": 0.0, "duty": 0.45,
+            "dnat": 0.45, "Prated": 1.66, "lock": 0, "offer": [0.0, 0.0]}
 
 
 def write(tmp_path, state, counters, events=(), name="h.sqlite"):
@@ -45,7 +47,10 @@ def write(tmp_path, state, counters, events=(), name="h.sqlite"):
     h.meta("t0", T0)
     h.meta("agents", {a: {"neighbours": RING[a], "initial_mode": "free", "P": 1.66, "d": 0.45} for a in AGENTS})
     for t, kind, agent, detail in events:
-        h.event(kind, agent, ts=T0 + t, **detail)
+        if kind == "command":    # a valid command the observer verified
+            h.command(ts=T0 + t, **detail)
+        else:
+            h.event(kind, agent, ts=T0 + t, **detail)
     for k in range(int(30 * HZ) + 1):
         t = k / HZ
         for a in AGENTS:

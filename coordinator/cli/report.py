@@ -1,0 +1,66 @@
+"""``tclfleet report``: render one run of a store (:mod:`coordinator.report`), a coordinator's or
+offline tool's store file or a fleet run folder (its ``history.sqlite``): same schema, one renderer."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tclfleet.errors import UsageError
+
+DEFAULT_STORE = "runs/tclfleet.db"
+DESCRIPTION = ("Read one run from a SQLite telemetry store — the coordinator's or loadfollow's --store file, or a "
+               "fleet run folder (its history.sqlite) — and write a folder with report.md (metrics table, what "
+               "was recorded, membership events), metrics.json and PNG plots.")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", description=DESCRIPTION,
+                       help="render plots and a metrics table of a run from the telemetry store or a fleet run folder")
+    p.add_argument("run", nargs="?", help="run id or name in --store, or a fleet run folder, or a store file "
+                                          "(its latest run); default: list the runs of --store")
+    p.add_argument("--store", default=DEFAULT_STORE,
+                   help=f"store file or fleet run folder (default {DEFAULT_STORE})")
+    p.add_argument("-o", "--out", help="report folder (default runs/report-<run id>, for a run folder "
+                                       "runs/report-<folder name>)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_report, needs=("matplotlib",))
+
+
+def resolve(run: str | None, store: str) -> tuple[Path, int | str | None, str | None]:
+    """``(store file, run id / name / None for the latest, default report name)`` of the arguments."""
+    from coordinator.store import RUN_FOLDER_STORE
+
+    def file_of(p: Path) -> Path:
+        return p / RUN_FOLDER_STORE if p.is_dir() else p
+
+    if run is not None and Path(run).exists():       # a run folder or a store file: its latest run
+        p = Path(run)
+        return file_of(p), None, p.resolve().name if p.is_dir() else None
+    if run is not None:
+        return file_of(Path(store)), int(run) if run.isdigit() else run, None
+    return file_of(Path(store)), None, None
+
+
+def _report(args: argparse.Namespace) -> int:
+    from coordinator.report import render_report
+    from coordinator.store import StoreError, TelemetryStore
+    from tclfleet.runfolder import atomic_dir
+
+    path, run, name = resolve(args.run, args.store)
+    try:
+        with TelemetryStore(path, readonly=True) as st:
+            if args.run is None:
+                for r in st.runs():
+                    print(f"{r['id']:4d}  {r['name']:30s} {r['kind']:12s} started {r['started']:.0f}")
+                return 0
+            rid = st.run(run)["id"]
+        out = Path(args.out or Path("runs") / f"report-{name or rid}")
+        if out.exists() and not args.overwrite:
+            raise UsageError(f"report folder {out} exists (use --overwrite or -o)")
+        with atomic_dir(out, overwrite=args.overwrite) as tmp:
+            render_report(path, rid, tmp)
+    except StoreError as e:
+        raise UsageError(str(e)) from None
+    print(f"report: {out / 'report.md'}")
+    return 0

@@ -78,8 +78,8 @@ def main() -> int:
     # load-following scenario (N = 100, P = 14 kW), α from the exact inverse and from each DNN
     import tomllib
 
-    from coordinator.loadfollow import LoadFollowConfig, run_load_following
     from coordinator.reference import Steps
+    from tclfleet.sim.loadfollow import LoadFollowConfig, run_load_following
 
     raw = tomllib.loads((Path(__file__).parents[1] / "tclfleet" / "scenarios" / "load_following.toml").read_text())
     steps = Steps([(0, 0.0), (3600, 5.0), (7200, 10.0), (10800, 20.0), (14400, 28.0), (18000, 12.0)])

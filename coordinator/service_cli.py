@@ -12,51 +12,117 @@ from pathlib import Path
 from edge_agent.modes import MODES
 from tclfleet.errors import UsageError
 
+# flag dest -> (table, field) of the --config file (tclfleet/schema/coordinator.py)
+FILE_FIELDS = {
+    "fleet": ("coordinator", "fleet"), "key": ("coordinator", "key"), "store": ("coordinator", "store"),
+    "name": ("coordinator", "name"), "seq_file": ("coordinator", "seq_file"),
+    "zenoh_config": ("zenoh", "config"), "connect": ("zenoh", "connect"),
+    "mode": ("commands", "mode"), "alpha": ("commands", "alpha"), "speedup": ("commands", "speedup"),
+    "ttl": ("commands", "ttl_s"), "resign": ("commands", "resign_s"),
+    "follow": ("follow", "signal"), "window": ("follow", "window_s"), "pjm_day": ("follow", "pjm_day"),
+    "pjm_time_scale": ("follow", "pjm_time_scale"),
+    "regulate": ("regulate", "signal"), "capacity": ("regulate", "capacity"),
+    "capacity_kw": ("regulate", "capacity_kw"), "signal_period": ("regulate", "period_s"),
+}
+PATH_FIELDS = ("key", "store", "seq_file", "zenoh_config")   # relative to the file's folder when read from it
+
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from tclfleet.schema.coordinator import CommandsTable, CoordinatorTable, FollowTable, RegulateTable
+
+    co, cm, fo, rg = CoordinatorTable(), CommandsTable(), FollowTable(), RegulateTable(signal="pjm")
     p = sub.add_parser(
         "coordinator", help="run the fleet's coordinator (membership, slots, signed α commands, telemetry store)",
         description="Track the live agents of FLEET through their Zenoh liveliness tokens, give them phase slots, "
                     "sign and publish α commands (re-signed before they expire, answered to joiners by a "
                     "queryable), and record telemetry, P_agg, commands and membership in a SQLite store "
-                    "(render it with `tclfleet report`).")
-    p.add_argument("--fleet", required=True, help="fleet name")
-    p.add_argument("--key", required=True, help="signing key file from `tclfleet keys new`")
+                    "(render it with `tclfleet report`). Settings come from --config FILE (TOML: tables "
+                    "[coordinator], [zenoh], [commands], [follow], [regulate]; `tclfleet deploy init` writes one); "
+                    "a flag overrides the field of the file it names. The defaults below apply to what "
+                    "neither gives.")
+    # every default is None: "not given", so that a --config value can stand (defaults: the schema's)
+    p.add_argument("--config", metavar="FILE", help="coordinator TOML file (tclfleet/schema/coordinator.py)")
+    p.add_argument("--fleet", help="fleet name (required here or as [coordinator] fleet)")
+    p.add_argument("--key", help="signing key file from `tclfleet keys new` (required here or as [coordinator] key)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
-    p.add_argument("--connect", action="append", default=[], help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--mode", default="desync", choices=list(MODES))
-    p.add_argument("--alpha", default="flat", help="'flat' (2π/N, the flattest aggregate) or a phase separation in rad")
-    p.add_argument("--speedup", type=float, default=1.0, help="fleet clock speed-up (emulation), default 1")
-    p.add_argument("--ttl", type=float, default=30.0, help="command lifetime, s (agents fall back to their "
-                                                          "thermostat when it lapses)")
-    p.add_argument("--resign", type=float, default=10.0, help="re-sign period, s (< ttl)")
+    p.add_argument("--connect", action="append", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--mode", choices=list(MODES), help=f"default {cm.mode}")
+    p.add_argument("--alpha", help="'flat' (2π/N, the flattest aggregate) or a phase separation in rad")
+    p.add_argument("--speedup", type=float, help=f"fleet clock speed-up (emulation), default {cm.speedup:g}")
+    p.add_argument("--ttl", type=float, help=f"command lifetime, s (agents fall back to their thermostat when it "
+                                             f"lapses; default {cm.ttl_s:g})")
+    p.add_argument("--resign", type=float, help=f"re-sign period, s (< ttl; default {cm.resign_s:g})")
     p.add_argument("--seq-file", help="file keeping the last sequence number across restarts")
-    p.add_argument("--store", default="runs/tclfleet.db", help="SQLite telemetry store (default runs/tclfleet.db)")
-    p.add_argument("--name", default="coordinator", help="run name in the store")
+    p.add_argument("--store", help=f"SQLite telemetry store (default {co.store})")
+    p.add_argument("--name", help=f"run name in the store (default {co.name})")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
     p.add_argument("--follow", choices=["pjm"], help="live load following: a new α every --window s so that "
                                                     "P_norm follows the PJM regulation signal (mapped onto the "
                                                     "fleet's reachable P_norm range)")
-    p.add_argument("--window", type=float, default=30.0, help="load-following window, s (default 30)")
+    p.add_argument("--window", type=float, help=f"load-following window, s (default {fo.window_s:g})")
     p.add_argument("--regulate", metavar="SIGNAL",
                    help="regulation: sign and publish the signal frame (r, capacity, baseline) every --signal-period "
                         "fleet seconds; SIGNAL is pjm, pjm:YYYY-MM-DD:HH or a CSV 't_s, r' (implies --mode regulate)")
-    p.add_argument("--capacity", type=float, default=0.1,
-                   help="regulation capacity as a fraction of the fleet's baseline sum(P d) (default 0.1)")
+    p.add_argument("--capacity", type=float,
+                   help=f"regulation capacity as a fraction of the fleet's baseline sum(P d) (default {rg.capacity:g})")
     p.add_argument("--capacity-kw", type=float, help="regulation capacity in kW (instead of --capacity)")
-    p.add_argument("--signal-period", type=float, default=2.0, help="fleet seconds between signal frames (default 2)")
-    p.add_argument("--pjm-day", default="0", help="PJM column: index or date like 8/1/2017 (default 0)")
-    p.add_argument("--pjm-time-scale", type=float, default=1.0, help="PJM signal seconds per wall second")
+    p.add_argument("--signal-period", type=float,
+                   help=f"fleet seconds between signal frames (default {rg.period_s:g})")
+    p.add_argument("--pjm-day", help=f"PJM column: index or date like 8/1/2017 (default {fo.pjm_day})")
+    p.add_argument("--pjm-time-scale", type=float,
+                   help=f"PJM signal seconds per wall second (default {fo.pjm_time_scale:g})")
     p.set_defaults(func=_run)
 
 
+def settings(args: argparse.Namespace) -> argparse.Namespace:
+    """The effective settings: each flag given, else the --config file's field, else the default.
+    A bad file raises :class:`UsageError` naming the file and the field (exit code 2)."""
+    import msgspec
+
+    from tclfleet.schema import SchemaError, load_toml
+    from tclfleet.schema.coordinator import CoordinatorFile, FollowTable, RegulateTable
+
+    base = Path(".")
+    if args.config:
+        try:
+            doc = load_toml(args.config, CoordinatorFile)
+        except SchemaError as e:
+            raise UsageError(str(e)) from None
+        base = Path(args.config).parent
+    else:
+        doc = CoordinatorFile()
+    # an absent [follow] / [regulate] turns neither on, but its other fields keep their defaults
+    tables = {"follow": FollowTable(), "regulate": RegulateTable(signal="")}
+    out = argparse.Namespace(**vars(args))
+    for dest, (table, name) in FILE_FIELDS.items():
+        if getattr(args, dest) is not None:
+            continue
+        t = getattr(doc, table)
+        if t is msgspec.UNSET:
+            v = None if dest in ("follow", "regulate") else getattr(tables[table], name)
+        else:
+            v = getattr(t, name)
+            if args.config and isinstance(v, str) and (dest in PATH_FIELDS or (dest == "regulate" and not v.startswith("pjm"))):
+                v = str(base / v)   # relative to the file's folder (an absolute path stays as it is)
+        setattr(out, dest, None if v is msgspec.UNSET else list(v) if dest == "connect" else v)
+    if isinstance(out.alpha, float):
+        out.alpha = repr(out.alpha)
+    src = f" or in {args.config}" if args.config else ""
+    if out.fleet is None:
+        raise UsageError(f"give --fleet NAME (or [coordinator] fleet{src})")
+    if out.key is None:
+        raise UsageError(f"give --key FILE (or [coordinator] key{src})")
+    return out
+
+
 def _run(args: argparse.Namespace) -> int:
-    from edge_agent.auth import KeyFileError, load_key
     from edge_agent.config import ConfigError, zenoh_config
+    from edge_agent.fleetkeys import KeyFileError, load_key
 
     from .service import Coordinator, CoordinatorConfig
     from .store import TelemetryStore
 
+    args = settings(args)
     if not args.zenoh_config and not args.connect:
         raise UsageError("give --connect ENDPOINT or --zenoh-config FILE")
     try:

@@ -519,7 +519,7 @@ class TelemetryStore:
                                  for i, w in enumerate(windows)])
 
     def record_loadfollow(self, res: Any, name: str = "loadfollow", meta: Mapping[str, Any] | None = None) -> int:
-        """Store a :class:`coordinator.loadfollow.LoadFollowResult`: P_agg, P_ref, commands, windows, metrics
+        """Store a :class:`tclfleet.sim.loadfollow.LoadFollowResult`: P_agg, P_ref, commands, windows, metrics
         (times are simulated seconds, ``t_fleet``)."""
         run = self.begin_run(name, "loadfollow", {**dict(meta or {}), "method": res.config.method,
                                                   "window_s": res.config.window_s, "target": res.config.target})

@@ -22,8 +22,9 @@ __all__ = ["UsageError", "build_parser", "main"]  # UsageError re-exported (it l
 SUBCOMMAND_MODULES = [
     "tclfleet.sim.cli",        # simulate, reproduce
     "tclfleet.sim.regulate_cli",  # regulate
+    "tclfleet.sim.loadfollow_cli",  # loadfollow
     "edge_agent.cli",          # agent
-    "coordinator.cli",         # keys, delay, dnn, loadfollow, report
+    "coordinator.cli",         # keys, delay, dnn, report
     "coordinator.service_cli",  # coordinator (the networked service)
     "tclfleet.deploy.cli",     # deploy certs|init|install|router|check
     "tclfleet.firmware.cli",   # flash, firmware, bridge

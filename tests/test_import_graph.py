@@ -96,3 +96,25 @@ def test_no_import_cycles_between_modules():
     graph = {m: imports(m, p, mods) for m, p in mods.items()}
     assert graph["edge_agent.worker"] >= {"edge_agent.agent", "edge_agent.host"}
     assert cycles(graph) == []
+
+
+# Layers, bottom up: a module imports only from its own layer or below.
+# base: declarations, errors and leaf utilities that import nothing of the project's (but modes)
+BASE = ("tclfleet", "tclfleet.errors", "tclfleet.schema", "tclfleet.runfolder", "edge_agent.modes")
+
+
+def layer(mod: str) -> int:
+    if any(mod == b or mod.startswith(b + ".") for b in BASE[1:]) or mod in BASE:
+        return 0
+    return {"edge_agent": 1, "coordinator": 2, "tclfleet": 3}[mod.split(".")[0]]
+
+
+def test_layers_import_downwards_only():
+    """base (tclfleet.errors, tclfleet.schema, tclfleet.runfolder, edge_agent.modes) < edge_agent <
+    coordinator < tclfleet (CLI, harness, simulator, firmware, deploy): nothing imports back up."""
+    mods = modules()
+    up = sorted((m, t) for m, p in mods.items() for t in imports(m, p, mods) if layer(t) > layer(m))
+    assert up == []
+    assert layer("tclfleet.schema.frames") == 0 and layer("edge_agent.wire") == 1 and layer("tclfleet.fleet.run") == 3
+    base = [m for m in mods if layer(m) == 0]
+    assert all(layer(t) == 0 for m in base for t in imports(m, mods[m], mods)), "base modules import only base"

@@ -13,8 +13,7 @@ from hypothesis import strategies as st
 
 from edge_agent import wire
 from edge_agent.keys import check_name
-from tclfleet.schema import SchemaError, convert, decode_msgpack, fields_table, load_toml
-from tclfleet.schema import configs, docs, faults, frames
+from tclfleet.schema import SchemaError, configs, convert, decode_msgpack, docs, faults, fields_table, frames, load_toml
 from tclfleet.schema.core import msgpack_decoder
 from tclfleet.schema.types import Name
 

@@ -37,10 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from coordinator.delay_calculator import DelayCalculator
+from coordinator.reference import Reference
 from tclfleet import metrics as M
-
-from .delay_calculator import DelayCalculator
-from .reference import Reference
 
 
 @dataclass
@@ -163,7 +162,7 @@ def run_load_following(raw_scenario: dict[str, Any], reference: Reference, cfg: 
     lo, hi = calc.reachable()
     model = None
     if cfg.method == "dnn":
-        from .dnn import load_model
+        from coordinator.dnn import load_model
         model = load_model(cfg.model)
 
     schedule: list[dict[str, float]] = []

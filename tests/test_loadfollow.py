@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from coordinator import loadfollow as LF
 from coordinator.reference import PJMRegulation, Steps
+from tclfleet.sim import loadfollow as LF
 
 
 def scenario(n=60, duration=4 * 3600.0, seed=3, d=0.5083, P=14.0):

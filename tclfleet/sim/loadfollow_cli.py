@@ -73,9 +73,9 @@ def _loadfollow(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from coordinator import loadfollow as LF
     from coordinator.delay_calculator import DelayCalculator
     from tclfleet.runfolder import atomic_dir, write_json
+    from tclfleet.sim import loadfollow as LF
     from tclfleet.sim.population import build_fleet
     from tclfleet.sim.scenario import ScenarioError, parse_scenario
 

@@ -106,20 +106,17 @@ class AgentConfig:
             self.law.validate()
         except ValueError as e:
             raise ConfigError(f"law: {e}") from None
-        if self.R is not None and self.C is not None:
-            try:
+        try:   # the natural cycle (f, d) and the thermal constants (R, C) determine each other
+            if self.R is not None and self.C is not None:
                 f, d = natural_cycle(self.R, self.C, self.P, self.Ta, self.Ts, self.delta)
-            except ValueError as e:
-                raise ConfigError(f"tcl: {e}") from None
-            self.f, self.d = float(f), float(d)
-        elif self.f is not None and self.d is not None:
-            try:
+                self.f, self.d = float(f), float(d)
+            elif self.f is not None and self.d is not None:
                 R, C = rc_from_cycle(self.f, self.d, self.P, self.Ta, self.Ts, self.delta)
-            except ValueError as e:
-                raise ConfigError(f"tcl: {e}") from None
-            self.R, self.C = float(R), float(C)
-        else:
-            raise ConfigError("tcl: give either (f, d) or (R, C)")
+                self.R, self.C = float(R), float(C)
+            else:
+                raise ValueError("give either (f, d) or (R, C)")
+        except ValueError as e:
+            raise ConfigError(f"tcl: {e}") from None
         if self.lockout_auto and self.law.min_on == 0 and self.law.min_off == 0:
             # 60 s, or half this TCL's shorter natural run (LED "TCLs": a fraction of a second)
             lock = min(LOCKOUT_DEFAULT_S, 0.5 * min(self.d, 1 - self.d) / self.f)

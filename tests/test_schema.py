@@ -116,6 +116,7 @@ def test_fields_table_lists_every_field(t):
     rows = fields_table(t)
     assert [r[0] for r in rows] == _fields(t)
     assert all(len(r) == 5 for r in rows)
+    assert all(r[4] for r in rows if t is frames.Telemetry), "every telemetry field has a meaning"
 
 
 def test_docs_tables_are_generated_from_the_declarations():

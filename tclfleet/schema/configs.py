@@ -125,15 +125,15 @@ class AgentFile(_Table):
     """An agent's TOML file."""
 
     agent: AgentTable
-    tcl: TclTable = field(default_factory=TclTable)
-    law: LawTable = field(default_factory=LawTable)
-    consensus: ConsensusTable = field(default_factory=ConsensusTable)
-    clock: ClockTable = field(default_factory=ClockTable)
-    telemetry: TelemetryTable = field(default_factory=TelemetryTable)
-    command: CommandTable = field(default_factory=CommandTable)
-    harness: HarnessTable = field(default_factory=HarnessTable)
-    zenoh: ZenohTable = field(default_factory=ZenohTable)
-    faults: FaultsTable = field(default_factory=FaultsTable)
+    tcl: Annotated[TclTable, Meta(description="the thermal model")] = field(default_factory=TclTable)
+    law: Annotated[LawTable, Meta(description="the switching law")] = field(default_factory=LawTable)
+    consensus: Annotated[ConsensusTable, Meta(description="frequency consensus")] = field(default_factory=ConsensusTable)
+    clock: Annotated[ClockTable, Meta(description="the fleet clock")] = field(default_factory=ClockTable)
+    telemetry: Annotated[TelemetryTable, Meta(description="reports")] = field(default_factory=TelemetryTable)
+    command: Annotated[CommandTable, Meta(description="coordinator commands")] = field(default_factory=CommandTable)
+    harness: Annotated[HarnessTable, Meta(description="ctl frames")] = field(default_factory=HarnessTable)
+    zenoh: Annotated[ZenohTable, Meta(description="the Zenoh session")] = field(default_factory=ZenohTable)
+    faults: Annotated[FaultsTable, Meta(description="fault injection")] = field(default_factory=FaultsTable)
 
 
 class FaultsFile(_Table):

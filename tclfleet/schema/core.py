@@ -240,14 +240,41 @@ def to_plain(obj: Any) -> Any:
     return msgspec.to_builtins(obj)
 
 
+@cache
+def attribute_docs(cls: type) -> dict[str, str]:
+    """The numpydoc ``Attributes`` section of a class docstring (and of its bases) as
+    ``{field: meaning}`` — the other place a declaration may give a field's meaning (pvlib style,
+    for long frames), besides ``Meta(description=...)``."""
+    out: dict[str, str] = {}
+    for c in reversed(cls.__mro__):
+        doc = c.__dict__.get("__doc__") or ""
+        m = re.search(r"\n(\s*)Attributes\n\s*-+\n(?P<body>.*?)(?:\n\s*\n\s*\S[^\n]*\n\s*-+\n|\Z)", doc, re.S)
+        if not m:
+            continue
+        name, lines = None, []
+        for line in m.group("body").splitlines():
+            if re.match(r"^\s{0,4}\S", line) and not line.startswith(" " * 8):
+                if name:
+                    out[name] = " ".join(lines)
+                name, lines = line.split(":")[0].strip(), []
+            elif name and line.strip():
+                lines.append(line.strip().rstrip("."))
+        if name:
+            out[name] = " ".join(lines)
+    return out
+
+
 def fields_table(type_: Any, prefix: str = "") -> list[tuple[str, str, str, str, str]]:
     """The declaration as documentation rows ``(field, type, limits, default, meaning)``, nested
     tables flattened into dotted names (the meaning is the ``Meta(description=...)`` of the field
-    or of its type): the docs' tables are generated from, and tested against, this."""
+    or of its type, else the class docstring's ``Attributes`` entry): the docs' tables are
+    generated from, and tested against, this."""
     rows: list[tuple[str, str, str, str, str]] = []
+    notes = attribute_docs(type_)
     for f in _type_info(type_).fields:
         name = f"{prefix}{f.encode_name}"
         t, desc = _unwrap(f.type)
+        desc = notes.get(f.name) or desc      # a field's own note beats its type's description
         sub = _struct_of(t)
         if sub is not None:
             rows.extend(fields_table(sub.cls, f"{name}."))

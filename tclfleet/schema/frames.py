@@ -57,25 +57,37 @@ GOSSIP_RATIO, GOSSIP_LAPLACE = 0, 1
 
 
 class _Frame(Struct, forbid_unknown_fields=True):
-    """An agent frame: ``k`` names the kind, ``v`` the schema version. (``k`` is a required
-    field, not a msgspec tag: a Struct decoded on its own accepts a frame without its tag.)"""
+    """A frame of the agents' protocol. (``k`` is a required field of each kind, not a msgspec
+    tag: a Struct decoded on its own accepts a frame without its tag.)
+
+    Attributes
+    ----------
+    k
+        The kind of frame.
+    """
+
+    v: Version
 
 
-class Gossip(_Frame):
+class _AgentFrame(_Frame):
+    """A frame an agent sends about itself."""
+
+    src: Annotated[Name, Meta(description="the sending agent's id; must equal the <id> of the key expression")]
+    ts: Annotated[UnixTime, Meta(description="the sender's wall clock at send, unix s (end-to-end lag)")]
+
+
+class Gossip(_AgentFrame):
     """Gossip v1, from one agent to its neighbours. Ratio mode (``m = 0``): ``y``, ``z`` are the
     sender's running sums σ, τ of ratio consensus (Hadjicostis et al., IEEE TAC 2016), ``w`` the
     running sums of the regulation totals sharing ``z``. Laplace mode (``m = 1``, eq. (10)): ``y``
     is the sender's frequency, ``z = 1``."""
 
     k: Literal["g"]
-    v: Version
-    src: Annotated[Name, Meta(description="sender; must equal the <id> of the key")]
     r: Annotated[Count, Meta(description="consensus round (restart epoch, PROTOCOL.md §3)")]
     q: Annotated[Count, Meta(description="sequence number within the round (starts at 1)")]
     m: Annotated[Literal[0, 1], Meta(description="algorithm, 0 ratio, 1 Laplace; must match the receiver's")]
     y: Annotated[Sum, Meta(description="ratio: running sum σ; Laplace: the frequency, Hz (≤ 1000)")]
     z: Annotated[Sum, Meta(description="ratio: running sum τ; Laplace: exactly 1")]
-    ts: Annotated[UnixTime, Meta(description="sender's wall clock at send, unix s (end-to-end lag)")]
     w: Annotated[list[SignedSum], Meta(min_length=1, max_length=MAX_TOTALS, description=(
         "ratio mode with [consensus] totals: running sums of the regulation totals, sharing z "
         "(the frame may then be up to 768 bytes)"))] | UnsetType = UNSET
@@ -105,42 +117,78 @@ Counters = Annotated[dict[Annotated[str, Meta(max_length=64)], Count], Meta(max_
 Offer = Annotated[list[Annotated[float, Meta(ge=-1.0, le=MAX_SUM)]], Meta(min_length=2, max_length=2)]
 
 
-class Telemetry(_Frame):
-    """Telemetry v1, an agent's state (for the coordinator and the harness)."""
+class Telemetry(_AgentFrame):
+    """Telemetry v1, an agent's state (for the coordinator and the harness).
+
+    Attributes
+    ----------
+    t
+        Fleet clock at the start of the last control tick, s.
+    s
+        Switch state (last sample), ON = 1.
+    T
+        Temperature, °C.
+    f
+        Consensus frequency in use, Hz.
+    fnat
+        Natural frequency, Hz.
+    P
+        Power drawn now, kW (s · P).
+    mode
+        Operating mode (edge_agent.modes).
+    alpha
+        Phase separation in force, rad.
+    slot
+        Phase slot in force.
+    guard
+        Comfort guard: −1 forcing OFF, 0 free, +1 forcing ON.
+    ovr
+        Comfort-guard overrides so far.
+    cnt
+        Counters (names in PROTOCOL.md).
+    duty
+        Duty cycle in force (the duty channel's d′; the own d when unregulated).
+    dnat
+        The TCL's own duty cycle d.
+    Prated
+        Rated power, kW.
+    lock
+        Control ticks in which the compressor lock-out held back a switch.
+    offer
+        The fleet capacity up / down this agent estimates it can hold, kW (−1: unknown).
+    E
+        Energy drawn since start, kWh (P_agg over a window is ΣΔE/Δt).
+    cons
+        The consensus state (:class:`Consensus`).
+    """
 
     k: Literal["tm"]
-    v: Version
-    src: Annotated[Name, Meta(description="agent id")]
-    ts: Annotated[UnixTime, Meta(description="wall clock, unix s")]
-    t: Annotated[FleetTime, Meta(description="fleet clock at the start of the last control tick, s")]
-    s: Annotated[Literal[0, 1], Meta(description="switch state (last sample), ON = 1")]
-    T: Annotated[Celsius, Meta(description="temperature, °C")]
-    f: Annotated[Hz, Meta(description="consensus frequency in use, Hz")]
-    fnat: Annotated[Hz, Meta(description="natural frequency, Hz")]
-    P: Annotated[KW, Meta(description="power drawn now, kW (s · P)")]
-    mode: Annotated[Mode, Meta(description="operating mode (edge_agent.modes)")]
-    alpha: Annotated[Rad, Meta(description="phase separation in force, rad")]
-    slot: Annotated[SignedInt, Meta(description="phase slot in force")]
-    guard: Annotated[Annotated[int, Meta(ge=-1, le=1)], Meta(description="comfort guard: −1 forcing OFF, 0 free, +1 forcing ON")]
-    ovr: Annotated[Count, Meta(description="comfort-guard overrides so far")]
+    t: FleetTime
+    s: Literal[0, 1]
+    T: Celsius
+    f: Hz
+    fnat: Hz
+    P: KW
+    mode: Mode
+    alpha: Rad
+    slot: SignedInt
+    guard: Annotated[int, Meta(ge=-1, le=1)]
+    ovr: Count
     cons: Consensus
-    cnt: Annotated[Counters, Meta(description="counters (names in PROTOCOL.md)")]
-    duty: Annotated[Fraction, Meta(description="duty cycle in force (the duty channel's d′; the own d when unregulated)")]
-    dnat: Annotated[Fraction, Meta(description="the TCL's own duty cycle d")]
-    Prated: Annotated[KW, Meta(description="rated power, kW")]
-    lock: Annotated[Count, Meta(description="control ticks in which the compressor lock-out held back a switch")]
-    offer: Annotated[Offer, Meta(description="the fleet capacity up / down this agent estimates it can hold, kW (−1: unknown)")]
-    E: Annotated[Sum, Meta(description="energy drawn since start, kWh (P_agg over a window is ΣΔE/Δt)")]
+    cnt: Counters
+    duty: Fraction
+    dnat: Fraction
+    Prated: KW
+    lock: Count
+    offer: Offer
+    E: Sum
 
 
-class Hello(_Frame):
+class Hello(_AgentFrame):
     """Hello v1: an agent announcing itself (natural cycle, neighbours) on start and every
     ``hello_period_s``."""
 
     k: Literal["hello"]
-    v: Version
-    src: Annotated[Name, Meta(description="agent id")]
-    ts: Annotated[UnixTime, Meta(description="wall clock, unix s")]
     fnat: Annotated[Hz, Meta(description="natural frequency, Hz")]
     d: Annotated[Fraction, Meta(description="natural duty cycle")]
     P: Annotated[KW, Meta(description="rated power, kW")]
@@ -156,7 +204,6 @@ class Ctl(_Frame):
     force), or ``op = "neighbours"`` with ``nbrs``, the agent's neighbour list from now on."""
 
     k: Literal["ctl"]
-    v: Version
     op: Literal["faults", "neighbours"]
     seq: Annotated[Count, Meta(description="grows strictly; older frames are ignored")]
     faults: Annotated[FaultsTable, Meta(description="op faults: the fault spec (keys of the [faults] TOML table)")] | UnsetType = UNSET

@@ -88,6 +88,9 @@ class Agent:
         self.gone: set[str] = set()    # neighbours whose liveliness token was seen to vanish
         self.counters: defaultdict[str, int] = defaultdict(int)
         self.cons = consensus if consensus is not None else make_consensus(cfg)
+        # the regulation totals ride the gossip when configured and the consensus can carry them
+        # (running sums: ratio consensus); decided once, here
+        self.gossips_totals = bool(cfg.totals and hasattr(self.cons, "inject"))
         self.gossip_mode = wire.GOSSIP_RATIO if cfg.algorithm == "ratio" else wire.GOSSIP_LAPLACE
         # the plausible frequency band ([consensus] f_band × own f): gossip outside it is dropped
         # ("implausible"), and the law never runs at a consensus frequency outside it (f_clamped)
@@ -396,7 +399,7 @@ class Agent:
         converged before the first signal frame; nothing otherwise."""
         if self.mode == "regulate":
             return self._dd_fn
-        if self.mode == "desync" and self.cfg.totals and hasattr(self.cons, "inject"):
+        if self.mode == "desync" and self.gossips_totals:
             return self._totals_only
         return None
 
@@ -406,9 +409,8 @@ class Agent:
         P = self.cfg.P
         iota = 1.0 if (self.cmd_seq >= 0 and self.slot == 0) else 0.0
         vals = [iota, P, P * self.cfg.d] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
-        inject = getattr(self.cons, "inject", None)
-        if inject is not None and self.cfg.totals:
-            inject(vals)
+        if self.gossips_totals:
+            self.cons.inject(vals)
         return vals
 
     def _totals_only(self, up: float, down: float) -> float:
@@ -423,7 +425,6 @@ class Agent:
         the gossiped running sums; the fleet's come back as consensus estimates. No signal in
         force (none yet, or expired): Δd = 0, plain desynchronisation."""
         vals = self._fleet_totals(up, down)
-        inject = getattr(self.cons, "inject", None)
         reg = self.reg
         if reg is None:
             self.count("reg_no_signal")
@@ -432,7 +433,7 @@ class Agent:
             self.reg = None
             self.count("sig_expired")
             return 0.0
-        est = self.cons.extra_estimate if self.cfg.totals and inject is not None else vals
+        est = self.cons.extra_estimate if self.gossips_totals else vals
         if est[0] > 1e-9:
             n = 1.0 / est[0]
         elif est[2] > 0:
@@ -452,7 +453,7 @@ class Agent:
     def offer(self) -> list[float]:
         """This agent's estimate of what the fleet can add / shed and hold (kW), from the gossiped
         totals at the top of the duty grid; ``[-1, -1]`` when it carries no totals or N is unknown."""
-        if not self.cfg.totals or not hasattr(self.cons, "extra_estimate"):
+        if not self.gossips_totals:
             return [-1.0, -1.0]
         est = self.cons.extra_estimate
         if not est[0] > 1e-9:

@@ -19,7 +19,7 @@ import numpy as np
 
 from tclfleet import metrics as M
 from tclfleet.runfolder import atomic_dir, write_json
-from tclfleet.sim.output import plot_power, plot_sample
+from tclfleet.sim.output import figure, plot_frequency, plot_power, plot_sample, save
 from tclfleet.sim.population import SimResult, simulate
 from tclfleet.sim.scenario import parse_scenario
 
@@ -82,12 +82,36 @@ def run(name: str, quick: bool, progress: bool, **overrides: Any) -> SimResult:
     return simulate(parse_scenario(raw), progress=progress)
 
 
-def phase_frequency(res: SimResult, t0: float) -> float:
-    """Mean switching frequency of the sampled TCLs from their unwrapped phase after ``t0``, Hz."""
+def phase_rates(res: SimResult, t0: float) -> np.ndarray:
+    """Switching frequency of each sampled TCL from its unwrapped phase after ``t0``, Hz."""
     sel = res.out_t >= t0
     th = np.unwrap(res.sample_theta[sel], axis=0)
     dur = res.out_t[sel][-1] - res.out_t[sel][0]
-    return float(np.mean((th[-1] - th[0]) / (2 * np.pi * dur)))
+    return (th[-1] - th[0]) / (2 * np.pi * dur)
+
+
+def phase_frequency(res: SimResult, t0: float) -> float:
+    """Mean switching frequency of the sampled TCLs from their unwrapped phase after ``t0``, Hz."""
+    return float(np.mean(phase_rates(res, t0)))
+
+
+CONSENSUS_TOL = 1e-9   # relative: eq. (10) is integrated exactly on the complete graph
+
+
+def consensus_check(res: SimResult) -> dict[str, Any]:
+    """Eq. (10) on the complete graph conserves Σ f_i: every TCL must end up switching at the mean of
+    the fleet's natural frequencies. Measured from each TCL's phase over the steady window (what its
+    switch does), not from the consensus state; passes when the largest relative deviation of any
+    TCL from the mean is within :data:`CONSENSUS_TOL`. Needs every TCL sampled."""
+    f_nat = res.params.f_nat
+    if res.sample_theta.shape[1] != f_nat.size:
+        raise ValueError("consensus_check needs every TCL sampled (output.sample_tcls >= n)")
+    rates = phase_rates(res, res.scenario.steady_after)
+    expected = float(f_nat.mean())
+    dev = float(np.max(np.abs(rates - expected)) / expected)
+    return {"f_nat_Hz": f_nat.tolist(), "expected_Hz": expected, "measured_Hz": rates.tolist(),
+            "max_rel_dev": dev, "natural_rel_spread": float(np.ptp(f_nat) / expected), "tol": CONSENSUS_TOL,
+            "passed": dev <= CONSENSUS_TOL}
 
 
 def exp_case(name: str, paper_mean: float, paper_rms: float, paper_fluct: float, unit_scale: float,
@@ -97,7 +121,6 @@ def exp_case(name: str, paper_mean: float, paper_rms: float, paper_fluct: float,
         m = r.metrics
         plot_power(r, out / f"{name}_power.png")
         plot_sample(r, out / f"{name}_temperatures.png")
-        from tclfleet.sim.output import plot_frequency
         plot_frequency(r, out / f"{name}_frequency.png")
         e = ExpResult(data={"metrics": m})
         label = name.replace("case", "Case ")
@@ -119,17 +142,30 @@ def exp_case(name: str, paper_mean: float, paper_rms: float, paper_fluct: float,
 
 def exp_kuramoto_vs_da(out: Path, quick: bool, progress: bool) -> ExpResult:
     e = ExpResult()
-    for n, paper in ((4, "ω_FFT = 0.298 Hz"), (100, "±2 %")):
+    for n in (4, 100):
         ku = run(f"kuramoto_n{n}", quick, progress)
         da = run(f"da_n{n}", quick, progress)
+        label = f"Kuramoto vs DA, N = {n}"
         for tag, r in (("Kuramoto eq. (4)–(6)", ku), ("DA eq. (10)–(11)", da)):
-            m = r.metrics
-            t0 = r.scenario.steady_after
-            e.rows.append(Row(f"Kuramoto vs DA, N = {n}", f"{tag}: fluctuation ±", paper if n == 100 else "—",
-                              m["fluctuation_pct"], "%"))
-            e.rows.append(Row(f"Kuramoto vs DA, N = {n}", f"{tag}: common switching frequency",
-                              paper if n == 4 else "—", phase_frequency(r, t0), "Hz",
-                              "spread of phase rates" if n == 100 else ""))
+            e.rows.append(Row(label, f"{tag}: fluctuation ±", "±2 %" if n == 100 else "—",
+                              r.metrics["fluctuation_pct"], "%"))
+        e.rows.append(Row(label, "Kuramoto eq. (4)–(6): common switching frequency",
+                          "ω_FFT = 0.298 Hz" if n == 4 else "—", phase_frequency(ku, ku.scenario.steady_after), "Hz",
+                          "" if n == 4 else "spread of phase rates"))
+        if n == 100:
+            e.rows.append(Row(label, "DA eq. (10)–(11): common switching frequency", "—",
+                              phase_frequency(da, da.scenario.steady_after), "Hz", "spread of phase rates"))
+        else:
+            c = consensus_check(da)
+            f_nat = np.asarray(c["f_nat_Hz"])
+            e.rows.append(Row(label, "DA eq. (10): common frequency of the 4 TCLs / mean of their natural "
+                                     f"frequencies ({f_nat.min():.4f}–{f_nat.max():.4f} Hz)", "= mean f_i (eq. 10)",
+                              f"{min(c['measured_Hz']):.6f}–{max(c['measured_Hz']):.6f} / {c['expected_Hz']:.6f}", "Hz",
+                              f"largest relative deviation of a TCL from the mean {c['max_rel_dev']:.1e} (natural spread "
+                              f"{100 * c['natural_rel_spread']:.1f} %), tolerance {c['tol']:g}: "
+                              f"{'pass' if c['passed'] else 'FAIL'}"))
+            e.data["n4_consensus"] = c
+        for tag, r in (("Kuramoto eq. (4)–(6)", ku), ("DA eq. (10)–(11)", da)):
             plot_power(r, out / f"{r.scenario.name}_power.png")
             e.figures.append((f"{r.scenario.name}_power.png", f"{tag}, N = {n}: aggregate power"))
         e.data[f"n{n}"] = {"kuramoto": ku.metrics, "da": da.metrics}
@@ -161,18 +197,8 @@ def exp_random_vs_desync(out: Path, quick: bool, progress: bool) -> ExpResult:
     return e
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _plot_random_vs_desync(rnd: SimResult, des: SimResult, red_t: np.ndarray, sel: np.ndarray, path: Path) -> None:
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), dpi=110, sharex=True)
+    fig, (a1, a2) = figure(2, 1, (9, 5.5), sharex=True)
     th = rnd.t / 3600
     a1.plot(th, rnd.p_agg, lw=0.5, label="random (thermostats)")
     a1.plot(th, des.p_agg, lw=0.5, label="desynchronised (DA, α = 2π/N)")
@@ -182,11 +208,7 @@ def _plot_random_vs_desync(rnd: SimResult, des: SimResult, red_t: np.ndarray, se
     a2.plot(th[sel], red_t, lw=0.5, color="tab:green")
     a2.set_ylabel("P_red [%]")
     a2.set_xlabel("time [h]")
-    for a in (a1, a2):
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save(fig, path, (a1, a2))
 
 
 def exp_load_following(out: Path, quick: bool, progress: bool) -> ExpResult:
@@ -215,8 +237,7 @@ def exp_load_following(out: Path, quick: bool, progress: bool) -> ExpResult:
                           "P_norm", "Fig. 8", float(M.p_norm_pct(base, rms_a)), "%",
                           f"delay calculator {pred:.2f} %; mean P_agg {mean_a:.1f} kW"))
     e.data["segments"] = [{"t": t0, "alpha": a, "p_rms": pr, "p_mean": pm, "p_norm_pred": pp} for t0, a, pr, pm, pp in rows]
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), dpi=110, sharex=True)
+    fig, (a1, a2) = figure(2, 1, (9, 5.5), sharex=True)
     th = r.t / 3600
     win = int(600 / sc.dt)
     rms_run = np.sqrt(np.convolve(r.p_agg ** 2, np.ones(win) / win, mode="same"))
@@ -230,11 +251,7 @@ def exp_load_following(out: Path, quick: bool, progress: bool) -> ExpResult:
     a2.set_ylabel("P_agg [kW]")
     a2.set_xlabel("time [h]")
     a2.legend(fontsize=8)
-    for a in (a1, a2):
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "load_following.png")
-    plt.close(fig)
+    save(fig, out / "load_following.png", (a1, a2))
     e.figures.append(("load_following.png", "Load following: P_norm and P_agg as α steps (N = 100, P = 14 kW)"))
     return e
 
@@ -266,8 +283,7 @@ def exp_hardware(out: Path, quick: bool, progress: bool) -> ExpResult:
         ps = r.p_agg[(r.t >= a) & (r.t < b)]
         e.rows.append(Row("Hardware sequence, N = 4", f"{label}: order parameter r / LEDs on (min–max)",
                           "Fig. 11–13", f"{rr:.3f} / {ps.min() / r.params.P[0]:.0f}–{ps.max() / r.params.P[0]:.0f}"))
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
+    fig, ax = figure()
     for j in range(r.sample_s.shape[1]):
         ax.step(r.out_t, r.sample_s[:, j] * 0.8 + 1.2 * j, where="post", lw=0.8)
     for x in (6.25, 12.0):
@@ -275,9 +291,7 @@ def exp_hardware(out: Path, quick: bool, progress: bool) -> ExpResult:
     ax.set_yticks([0.4 + 1.2 * j for j in range(4)], [f"LED {j}" for j in range(4)])
     ax.set_xlabel("time [s]")
     ax.set_title("4 LEDs: random → synchronised → desynchronised (α = π/2)")
-    fig.tight_layout()
-    fig.savefig(out / "hardware4.png")
-    plt.close(fig)
+    save(fig, out / "hardware4.png")
     e.figures.append(("hardware4.png", "The hardware sequence (4 agents), as an oscilloscope would show it"))
     return e
 

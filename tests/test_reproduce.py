@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tclfleet.reproduce import run, run_reproduction
+from tclfleet.reproduce import EXPERIMENTS, consensus_check, run, run_reproduction
 
 
 @pytest.fixture(scope="module")
@@ -94,3 +94,31 @@ def test_broken_law_fails_the_case1_check():
     # without the phase separation the fleet stays synchronised: the tolerance above must reject it
     r = run("case1", quick=True, progress=False, control__alpha=0.0)
     assert r.metrics["fluctuation_pct"] > 50
+
+
+def test_n4_heterogeneous_consensus_is_the_mean_of_the_natural_frequencies():
+    """Eq. (10) on 4 TCLs with different natural frequencies: each one's switching (its phase rate
+    over the steady window) must settle on the mean of the four — not on any input value."""
+    r = run("da_n4", quick=False, progress=False)
+    c = consensus_check(r)
+    assert c["expected_Hz"] == pytest.approx(float(np.mean(r.params.f_nat)), rel=1e-15)
+    assert c["natural_rel_spread"] > 0.05                           # really heterogeneous
+    assert min(abs(f - c["expected_Hz"]) for f in c["f_nat_Hz"]) > 1e-3   # no TCL sat at the mean already
+    assert c["passed"] and c["max_rel_dev"] <= 1e-9, c
+
+
+def test_broken_consensus_fails_the_n4_check():
+    # W = 0: every TCL keeps its own frequency; their *average* is still the mean, so the check must
+    # judge each TCL, and it does
+    c = consensus_check(run("da_n4", quick=False, progress=False, control__W=0.0))
+    assert not c["passed"] and c["max_rel_dev"] > 0.01, c
+
+
+def test_n4_row_reports_the_check(tmp_path):
+    e = EXPERIMENTS["kuramoto_vs_da"](tmp_path, False, False)
+    row = next(r for r in e.rows if r.quantity.startswith("DA eq. (10): common frequency of the 4 TCLs"))
+    c = e.data["n4_consensus"]
+    assert row.note.endswith(": pass") and c["passed"]
+    lo_hi, expected = row.ours.split(" / ")
+    assert float(expected) == pytest.approx(c["expected_Hz"], abs=1e-6)
+    assert all(float(x) == pytest.approx(c["expected_Hz"], abs=1e-6) for x in lo_hi.split("–"))

@@ -7,24 +7,19 @@ import json
 import sys
 from pathlib import Path
 
+from tclfleet.cliutil import actions, command, usage_on
 from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    d = sub.add_parser("deploy", help="secure deployment: certificates, Zenoh configs (TLS, auth, ACL), "
-                                      "systemd units, installs, the router",
-                       description="Deploy a fleet: `init` makes a bundle (roster, CA and certificates, "
-                                   "passwords), `install` puts one host's share of it (its Zenoh config, "
-                                   "certificate, env file, systemd unit) under a root, `router` runs a Zenoh "
-                                   "router from a config file, `certs` only issues certificates. "
-                                   "See deploy/README.md.")
-    ds = d.add_subparsers(dest="deploy_command", metavar="ACTION")
-    ds.required = True
+    ds = actions(sub, "deploy", "secure deployment: certificates, Zenoh configs (TLS, auth, ACL), systemd units, "
+                                "installs, the router",
+                 "Deploy a fleet: `init` makes a bundle (roster, CA and certificates, passwords), `install` puts one "
+                 "host's share of it (its Zenoh config, certificate, env file, systemd unit) under a root, `router` "
+                 "runs a Zenoh router from a config file, `certs` only issues certificates. See deploy/README.md.",
+                 dest="deploy_command")
 
-    c = ds.add_parser("certs", help="issue a CA, router certificates (SAN) and client certificates",
-                      description="Write DIR/ca.pem+ca.key (reused if present), DIR/router-<name>.pem/.key for each "
-                                  "--router (SAN: localhost, 127.0.0.1 and the hosts given) and "
-                                  "DIR/client-<name>.pem/.key for each --client. Keys are 0600, writes atomic.")
+    c = command(ds, "certs", _certs, "issue a CA, router certificates (SAN) and client certificates")
     c.add_argument("--out", required=True, help="directory to write")
     c.add_argument("--hosts", default="", help="comma-separated hosts of the (single) router 'router' "
                                                 "(short for --router router=HOSTS)")
@@ -34,13 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a client certificate with CN NAME, e.g. agent-a0 (repeatable; comma lists allowed)")
     c.add_argument("--days", type=int, default=825, help="validity of issued certificates (default 825)")
     c.add_argument("--force", action="store_true", help="overwrite existing certificates")
-    c.set_defaults(func=_certs)
 
-    i = ds.add_parser("init", help="create a fleet bundle: roster, certificates, passwords",
-                      description="Make a bundle directory for a fleet. Keep it on the admin machine: it holds "
-                                  "the CA key and every password. Example: tclfleet deploy init --fleet demo "
-                                  "--out fleet-demo --router hub=10.0.0.1 --agents a0,a1,a2 --worker w1=a3,a4 "
-                                  "--coordinator")
+    i = command(ds, "init", _init, "create a fleet bundle: roster, certificates, passwords")
     i.add_argument("--fleet", required=True, help="fleet id")
     i.add_argument("--out", required=True, help="bundle directory")
     i.add_argument("--router", action="append", default=[], required=True,
@@ -52,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a worker process hosting these agent ids under one credential")
     i.add_argument("--bridge", action="append", default=[], metavar="PREFIX[@ROUTER]",
                    help="a serial bridge: the Uno's four agents PREFIX0..PREFIX3 under one credential")
-    i.add_argument("--coordinator", action="store_true", help="add the coordinator principal")
+    i.add_argument("--coordinator", action="store_true",
+                   help="add the coordinator principal (and write the bundle's coordinator.toml)")
     i.add_argument("--coordinator-router", default="", help="router of the coordinator (default: the first)")
     i.add_argument("--harness", action="store_true",
                    help="add the test-harness principal (may put ctl: faults, neighbour lists) — not for production")
@@ -61,12 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--max-sessions", type=int, default=4000, help="router transport/unicast/max_sessions")
     i.add_argument("--lease-ms", type=int, default=3000, help="link lease (liveliness loss after SIGSTOP)")
     i.add_argument("--force", action="store_true", help="replace an existing bundle")
-    i.set_defaults(func=_init)
 
-    n = ds.add_parser("install", help="install one host's role from a bundle under a root directory",
-                      description="Copy the CA certificate, this principal's certificate/key, its rendered Zenoh "
-                                  "config (0600), an environment file and the systemd unit under ROOT "
-                                  "(default /). Paths inside the files use --path-root (default ROOT).")
+    n = command(ds, "install", _install, "install one host's role from a bundle under a root directory")
     n.add_argument("--bundle", required=True, help="bundle directory from `tclfleet deploy init`")
     n.add_argument("--role", required=True, choices=["router", "agent", "worker", "bridge", "coordinator"])
     n.add_argument("--name", required=True,
@@ -79,18 +66,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     n.add_argument("--serial-port", default="/dev/ttyACM0", help="bridge: the Arduino's device (default /dev/ttyACM0)")
     n.add_argument("--python", help="interpreter of the venv holding tclfleet, used by the units (default: this one)")
     n.add_argument("--group", help="services' group: secrets become root:GROUP 0640 (needs root)")
-    n.set_defaults(func=_install)
 
-    r = ds.add_parser("router", help="run a Zenoh router from a JSON5 config file (until SIGTERM)",
-                      description="Open a Zenoh router with mode \"router\" from the config file as it is (TLS, "
-                                  "usrpwd dictionary, ACL) and keep it running; prints 'ready <zid> <endpoints>'.")
+    r = command(ds, "router", _router, "run a Zenoh router from a JSON5 config file (until SIGTERM)")
     r.add_argument("--config", required=True, help="router JSON5 file (e.g. /etc/tclfleet/zenoh/router-hub.json5)")
     r.add_argument("--log", help="zenoh log level (error, warn, info, debug)")
-    r.set_defaults(func=_router)
 
-    k = ds.add_parser("check", help="load a Zenoh config file and print its mode, endpoints, TLS and ACL summary")
+    k = command(ds, "check", _check, "load a Zenoh config file and print its mode, endpoints, TLS and ACL summary")
     k.add_argument("config", help="JSON5 file")
-    k.set_defaults(func=_check)
 
 
 def _split(items: list[str]) -> list[str]:
@@ -98,6 +80,9 @@ def _split(items: list[str]) -> list[str]:
 
 
 def _certs(args: argparse.Namespace) -> int:
+    """Write DIR/ca.pem+ca.key (reused if present), DIR/router-<name>.pem/.key for each --router (SAN:
+    localhost, 127.0.0.1 and the hosts given) and DIR/client-<name>.pem/.key for each --client. Keys
+    are 0600, writes atomic."""
     from .certs import CertError, make_certs
 
     routers: dict[str, list[str]] = {}
@@ -106,10 +91,8 @@ def _certs(args: argparse.Namespace) -> int:
     for spec in args.router:
         name, _, hosts = spec.partition("=")
         routers[name] = _split([hosts])
-    try:
+    with usage_on(CertError, FileExistsError):
         made = make_certs(args.out, routers, _split(args.client), overwrite=args.force, days=args.days)
-    except (CertError, FileExistsError) as e:
-        raise UsageError(str(e)) from None
     for label, w in made.items():
         print(f"{label}: {w.cert}" + (f" (key {w.key})" if w.key else ""))
     return 0
@@ -147,24 +130,25 @@ def parse_roster_args(args: argparse.Namespace):
         principals.append(zconf.Principal("coordinator", "coordinator", router=args.coordinator_router))
     if args.harness:
         principals.append(zconf.Principal("harness", "harness"))
-    try:
+    with usage_on(zconf.RosterError):
         return zconf.Roster(fleet=args.fleet, routers=routers, principals=principals, mtls=not args.no_mtls,
                             max_sessions=args.max_sessions, lease_ms=args.lease_ms)
-    except zconf.RosterError as e:
-        raise UsageError(str(e)) from None
 
 
 def _init(args: argparse.Namespace) -> int:
+    """Make a bundle directory for a fleet. Keep it on the admin machine: it holds the CA key and every
+    password. With --coordinator it also holds coordinator.toml, the coordinator's settings (α,
+    load following, regulation) that `install --role coordinator` renders for its host. Example:
+    tclfleet deploy init --fleet demo --out fleet-demo --router hub=10.0.0.1 --agents a0,a1,a2
+    --worker w1=a3,a4 --coordinator"""
     from .certs import CertError, check_host
     from .install import InstallError, init_bundle
 
     roster = parse_roster_args(args)
-    try:
+    with usage_on(InstallError, CertError, FileExistsError):
         for r in roster.routers:
             check_host(r.host)
         written = init_bundle(args.out, roster, overwrite=args.force)
-    except (InstallError, CertError, FileExistsError) as e:
-        raise UsageError(str(e)) from None
     print(f"bundle {args.out}: fleet {roster.fleet}, {len(roster.routers)} router(s), "
           f"{len(roster.principals)} principal(s), mTLS {'on' if roster.mtls else 'off'}; {len(written)} files")
     print("keep it offline: it holds the CA key (certs/ca.key) and every password (secrets/passwords.json)")
@@ -172,22 +156,22 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _install(args: argparse.Namespace) -> int:
+    """Copy the CA certificate, this principal's certificate/key, its rendered Zenoh config (0600), an
+    environment file and the systemd unit under ROOT (default /); the coordinator also gets
+    coordinator-<fleet>.toml for `tclfleet coordinator --config`. Paths inside the files use
+    --path-root (default ROOT)."""
     from . import zconf
     from .install import Bundle, InstallError, install
 
-    try:
+    with usage_on(OSError, prefix="cannot install: "), usage_on(InstallError, zconf.RosterError):
         b = Bundle.load(args.bundle)
         written = install(b, args.role, args.name, root=args.root, path_root=args.path_root,
                           command_key=args.command_key, serial_port=args.serial_port, python=args.python,
                           agent_config=args.agent_config, group=args.group)
-    except (InstallError, zconf.RosterError) as e:
-        raise UsageError(str(e)) from None
-    except OSError as e:
-        raise UsageError(f"cannot install: {e}") from None
     for p in written:
         print(f"wrote {p}")
     if args.command_key and args.role in ("agent", "worker", "bridge"):
-        from edge_agent.auth import load_key
+        from edge_agent.fleetkeys import load_key
 
         if load_key(args.command_key).alg == "hmac-sha256":
             print("warning: an HMAC command key is a shared secret: this host can now sign commands for the whole "
@@ -198,14 +182,14 @@ def _install(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
+    """Open a Zenoh router with mode "router" from the config file as it is (TLS, usrpwd dictionary,
+    ACL) and keep it running; prints 'ready <zid> <endpoints>'."""
     from .router import run
 
     if not Path(args.config).is_file():
         raise UsageError(f"config file {args.config} not found")
-    try:
+    with usage_on(ValueError):
         return run(args.config, args.log)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
 
 
 def _check(args: argparse.Namespace) -> int:

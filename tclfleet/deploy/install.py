@@ -5,6 +5,7 @@ A **bundle** is what the operator keeps on the admin machine (never on a device)
     BUNDLE/roster.json              fleet, routers, principals (no secrets)
     BUNDLE/certs/                   ca.pem, ca.key (CA private key!), router-*.{pem,key}, client-*.{pem,key}
     BUNDLE/secrets/passwords.json   {username: password}, 0600
+    BUNDLE/coordinator.toml         the coordinator's settings (α, follow, regulate), if the roster has one
 
 An **install** copies onto one host only what its role needs, renders its Zenoh config with the
 host's paths, and writes the systemd units and one environment file per instance::
@@ -15,6 +16,7 @@ host's paths, and writes the systemd units and one environment file per instance
     ROOT/etc/tclfleet/zenoh/<user>.json5           its Zenoh config (0600: holds its password)
     ROOT/etc/tclfleet/keys/command.key[.pub]       command key: public half on agents (Ed25519)
     ROOT/etc/tclfleet/<role>-<name>.env            TCLFLEET_* environment of the unit instance
+    ROOT/etc/tclfleet/coordinator-<fleet>.toml     coordinator: `tclfleet coordinator --config` (coordfile.py)
     ROOT/etc/systemd/system/tclfleet-<role>@.service
     ROOT/var/lib/tclfleet/                         state (replay counters, telemetry)
 
@@ -33,9 +35,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from edge_agent.auth import atomic_write
+from edge_agent.atomic import atomic_write
+from tclfleet.schema import SchemaError
 
-from . import zconf
+from . import coordfile, zconf
 from .certs import make_certs
 
 UNIT_ROLES = ("router", "agent", "worker", "bridge", "coordinator")
@@ -69,6 +72,9 @@ def init_bundle(out: str | Path, roster: zconf.Roster, overwrite: bool = False) 
     os.chmod(out / "secrets", 0o700)
     _write(out / "roster.json", json.dumps(roster.to_dict(), indent=1) + "\n", 0o644)
     written = [out / "roster.json", out / "secrets" / "passwords.json"]
+    if any(p.role == "coordinator" for p in roster.principals):
+        _write(out / coordfile.BUNDLE_FILE, coordfile.for_bundle(roster.fleet), 0o644)
+        written.append(out / coordfile.BUNDLE_FILE)
     for w in made.values():
         written += [w.cert] + ([w.key] if w.key else [])
     return written
@@ -198,18 +204,19 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
                             "command_key_file": env["TCLFLEET_COMMAND_KEY"],
                             "state_dir": str(state_ref / f"worker-{name}")} for a in ro.principal(user).agents]}
         put(f"worker-{name}.json", json.dumps(spec, indent=1) + "\n", 0o644)
-    if role == "coordinator" and not (etc / f"coordinator-{name}.json").exists():
-        # the spec of tclfleet.fleet.coord_main: phases are [t_s, mode, alpha or null] from t0
-        spec = {"zenoh_config": env["TCLFLEET_ZENOH_CONFIG"], "endpoints": cfg["connect"]["endpoints"],
-                "fleet": ro.fleet, "key_file": env["TCLFLEET_COMMAND_KEY"], "speedup": 1.0, "epoch": None,
-                "ttl_s": 30.0, "resign_every_s": 10.0, "seq_file": str(state_ref / "coordinator.seq"),
-                "t0": 0.0, "phases": [[0.0, "desync", None]]}
-        put(f"coordinator-{name}.json", json.dumps(spec, indent=1) + "\n", 0o644)
+    if role == "coordinator":
+        # `tclfleet coordinator --config` reads it (the unit passes TCLFLEET_COORDINATOR_CONFIG): the
+        # bundle's settings with this install's key, Zenoh config and state paths
+        try:
+            text = coordfile.for_host(bundle.path / coordfile.BUNDLE_FILE, ro.fleet,
+                                      Path(env["TCLFLEET_COMMAND_KEY"]), Path(env["TCLFLEET_ZENOH_CONFIG"]), base)
+        except SchemaError as e:
+            raise InstallError(str(e)) from None
+        put(f"coordinator-{name}.toml", text, 0o644)
+        env["TCLFLEET_COORDINATOR_CONFIG"] = str(etc_ref / f"coordinator-{name}.toml")
     if role == "bridge":
         env["TCLFLEET_SERIAL_PORT"] = serial_port
         env["TCLFLEET_BRIDGE_ARGS"] = ""
-    if role == "coordinator":
-        env["TCLFLEET_COORDINATOR_CONFIG"] = str(etc_ref / "coordinator.toml")
     put(f"{role}-{name}.env", "".join(f"{k}={_env_quote(v)}\n" for k, v in env.items()), 0o644)
 
     unit = root / "etc/systemd/system" / f"tclfleet-{role}@.service"
@@ -222,6 +229,14 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
     state.mkdir(parents=True, exist_ok=True)
     os.chmod(state, 0o750)
     return written
+
+
+def install_many(bundle: Bundle, instances: list[tuple[str, str]], root: str | Path, **kw) -> list[Path]:
+    """:func:`install` each ``(role, name)`` of ``instances`` into one root (a single-host fleet, a
+    test rig); ``kw`` as for :func:`install` (``command_key`` is passed to every role but routers)."""
+    key = kw.pop("command_key", None)
+    return [p for role, name in instances
+            for p in install(bundle, role, name, root=root, command_key=None if role == "router" else key, **kw)]
 
 
 def _gid(group: str | None) -> int | None:
@@ -245,7 +260,7 @@ def zpath_ref(etc_ref: Path, user: str) -> Path:
 def _install_command_key(src: Path, role: str, etc: Path, etc_ref: Path, written: list[Path]) -> Path:
     """Agents get the verifying key only: an Ed25519 ``.pub``; an HMAC secret is shared by design
     (and then any agent could forge commands — prefer Ed25519, see the security model)."""
-    from edge_agent.auth import KeyFileError, key_to_json, load_key
+    from edge_agent.fleetkeys import KeyFileError, key_to_json, load_key
 
     try:
         key = load_key(src)

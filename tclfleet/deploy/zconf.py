@@ -175,44 +175,40 @@ def _decl(fleet: str, u: str) -> dict:
     return _rule(f"{u}/rx-decl", ["declare_subscriber", "declare_queryable"], "egress", [f"{keys.ROOT}/{fleet}/**"])
 
 
+def _client(F: str, u: str, pub: list[str], sub: list[str], ingress: tuple[dict, ...] = (),
+            egress: tuple[dict, ...] = ()) -> list[dict]:
+    """What every client may do, besides its own ``ingress`` / ``egress`` rules: put/delete on
+    ``pub``, subscribe to ``sub`` and receive its data, watch the liveliness tokens, and get the
+    declarations its publishers need (see :func:`_decl`)."""
+    return [_rule(f"{u}/pub", ["put", "delete"], "ingress", pub),
+            _rule(f"{u}/sub", ["declare_subscriber"], "ingress", sub),
+            *ingress,
+            _rule(f"{u}/watch", LV_WATCH, "ingress", [keys.alive_all(F)]),
+            _rule(f"{u}/rx", ["put", "delete"], "egress", sub),
+            *egress,
+            _rule(f"{u}/rx-token", LIVELINESS, "egress", [keys.alive_all(F)]),
+            _decl(F, u)]
+
+
 def client_rules(fleet: str, p: Principal) -> list[dict]:
     """The allow rules of one client principal (ids prefixed with its username)."""
     F, u, ids = fleet, p.user, p.agents
-    r: list[dict] = []
     if p.role in ("agent", "worker", "bridge"):
         own_pub = [k for i in ids for k in (keys.gossip(F, i), keys.telemetry(F, i), keys.hello(F, i))]
         sub = [keys.gossip(F, "*"), keys.fleet_ctl(F), keys.cmd_state(F), *(keys.agent_ctl(F, i) for i in ids)]
-        r += [_rule(f"{u}/pub", ["put", "delete"], "ingress", own_pub),
-              _rule(f"{u}/sub", ["declare_subscriber"], "ingress", sub),
-              _rule(f"{u}/get", ["query"], "ingress", [keys.cmd_current(F)]),
-              _rule(f"{u}/token", LIVELINESS, "ingress", [keys.alive(F, i) for i in ids]),
-              _rule(f"{u}/watch", LV_WATCH, "ingress", [keys.alive_all(F)]),
-              # what the router may send it: the data it subscribes to, replies, tokens, and the
-              # declarations its publishers need to find their subscribers (see _decl)
-              _rule(f"{u}/rx", ["put", "delete"], "egress", sub),
-              _rule(f"{u}/rx-reply", ["reply"], "egress", [keys.cmd_current(F)]),
-              _rule(f"{u}/rx-token", LIVELINESS, "egress", [keys.alive_all(F)]),
-              _decl(F, u)]
-    elif p.role == "coordinator":
-        sub = [keys.telemetry_all(F), keys.hello(F, "*")]
-        r += [_rule(f"{u}/pub", ["put", "delete"], "ingress", [keys.cmd_state(F)]),
-              _rule(f"{u}/sub", ["declare_subscriber"], "ingress", sub),
-              _rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", [keys.cmd_current(F)]),
-              _rule(f"{u}/watch", LV_WATCH, "ingress", [keys.alive_all(F)]),
-              _rule(f"{u}/rx", ["put", "delete"], "egress", sub),
-              _rule(f"{u}/rx-query", ["query"], "egress", [keys.cmd_current(F)]),
-              _rule(f"{u}/rx-token", LIVELINESS, "egress", [keys.alive_all(F)]),
-              _decl(F, u)]
-    elif p.role == "harness":
-        ctl = [keys.fleet_ctl(F), keys.agent_ctl(F, "*")]
-        sub = [keys.telemetry_all(F), keys.hello(F, "*")]
-        r += [_rule(f"{u}/pub", ["put", "delete"], "ingress", ctl),
-              _rule(f"{u}/sub", ["declare_subscriber"], "ingress", sub),
-              _rule(f"{u}/watch", LV_WATCH, "ingress", [keys.alive_all(F)]),
-              _rule(f"{u}/rx", ["put", "delete"], "egress", sub),
-              _rule(f"{u}/rx-token", LIVELINESS, "egress", [keys.alive_all(F)]),
-              _decl(F, u)]
-    return r
+        # it may also query the current command and hold its own tokens; it receives the replies
+        return _client(F, u, own_pub, sub,
+                       ingress=(_rule(f"{u}/get", ["query"], "ingress", [keys.cmd_current(F)]),
+                                _rule(f"{u}/token", LIVELINESS, "ingress", [keys.alive(F, i) for i in ids])),
+                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.cmd_current(F)]),))
+    if p.role == "coordinator":
+        # it alone publishes commands and serves the current one to joiners
+        return _client(F, u, [keys.cmd_state(F)], [keys.telemetry_all(F), keys.hello(F, "*")],
+                       ingress=(_rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", [keys.cmd_current(F)]),),
+                       egress=(_rule(f"{u}/rx-query", ["query"], "egress", [keys.cmd_current(F)]),))
+    if p.role == "harness":
+        return _client(F, u, [keys.fleet_ctl(F), keys.agent_ctl(F, "*")], [keys.telemetry_all(F), keys.hello(F, "*")])
+    return []
 
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",

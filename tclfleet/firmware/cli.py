@@ -7,54 +7,34 @@ import json
 import sys
 import time
 
+from tclfleet.cliutil import actions, command, usage_on
 from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    f = sub.add_parser(
-        "flash", help="upload the firmware to an Arduino Uno (pio run -t upload)",
-        description="Build and upload the firmware (firmware/) to an Arduino Uno with PlatformIO "
-                    "(`pio run -e uno -t upload`), or offline with avrdude. The port is auto-detected; "
-                    "exit code 2 when no board is attached.")
+    f = command(sub, "flash", _flash, "upload the firmware to an Arduino Uno (pio run -t upload)")
     f.add_argument("--port", help="serial port of the board (default: auto-detect)")
     f.add_argument("--env", default="uno", help="PlatformIO environment (default: uno)")
     f.add_argument("--avrdude", action="store_true",
                    help="offline: build with Debian's avr-gcc (firmware/Makefile) and upload with avrdude")
     f.add_argument("--dry-run", action="store_true", help="print the upload command instead of running it")
     f.add_argument("--list", action="store_true", help="list the boards found and exit")
-    f.set_defaults(func=_flash)
 
-    fw = sub.add_parser("firmware", help="build the firmware offline, report its size, run it in the emulator",
-                        description="Offline firmware tools: the same sources `pio run -e uno` builds, compiled "
-                                    "with Debian's avr-gcc and Arduino core; the simavr emulator.")
-    fsub = fw.add_subparsers(dest="fw_command", metavar="ACTION")
-    fsub.required = True
-    b = fsub.add_parser("build", help="build firmware/build/firmware.{elf,hex} and print flash/SRAM use")
+    fsub = actions(sub, "firmware", "build the firmware offline, report its size, run it in the emulator",
+                   "Offline firmware tools: the same sources `pio run -e uno` builds, compiled with Debian's "
+                   "avr-gcc and Arduino core; the simavr emulator.", dest="fw_command")
+    b = command(fsub, "build", _build, "build firmware/build/firmware.{elf,hex} and print flash/SRAM use")
     b.add_argument("--install", action="store_true", help="apt-get the toolchain if missing")
-    b.set_defaults(func=_build)
-    pi = fsub.add_parser("pio", help="run PlatformIO offline in firmware/ (e.g. `run -e uno_offline`)",
-                         description="Runs `pio ARGS` in firmware/ with a private core dir whose tool-scons is PyPI's "
-                                     "scons==4.11.1, so the offline envs uno_offline and native_offline build and "
-                                     "test without the PlatformIO registry.")
+    pi = command(fsub, "pio", _pio, "run PlatformIO offline in firmware/ (e.g. `run -e uno_offline`)")
     pi.add_argument("pio_args", nargs=argparse.REMAINDER, help="arguments for pio")
-    pi.set_defaults(func=_pio)
-    e = fsub.add_parser("emulate", help="run the firmware in simavr with its UART on a TCP port",
-                        description="Runs the firmware in simavr. Its UART is served on TCP (pyserial URL "
-                                    "socket://127.0.0.1:PORT, usable with `tclfleet bridge --port`); pin changes "
-                                    "are logged with simulated timestamps.")
+    e = command(fsub, "emulate", _emulate, "run the firmware in simavr with its UART on a TCP port")
     e.add_argument("--port", type=int, default=0, help="TCP port (default: any free port)")
     e.add_argument("--seconds", type=float, default=0, help="stop after this much simulated time (default: never)")
     e.add_argument("--log", help="pin log file")
     e.add_argument("--vcd", help="VCD trace file (GTKWave)")
     e.add_argument("--realtime", action="store_true", help="throttle to real time")
-    e.set_defaults(func=_emulate)
 
-    br = sub.add_parser(
-        "bridge", help="bridge a board's agents into a Zenoh fleet over serial",
-        description="Serial bridge: each of the board's four agents becomes a fleet agent on Zenoh (liveliness, "
-                    "gossip, telemetry, signed commands — verified here, on the host, before anything reaches the "
-                    "board); every control tick runs on the board (TICK_ONE frames). Survives board resets and "
-                    "pulled cables (reconnects and re-configures the board).")
+    br = command(sub, "bridge", _bridge, "bridge a board's agents into a Zenoh fleet over serial")
     br.add_argument("--port", required=True, help="pyserial URL: /dev/ttyACM0, socket://127.0.0.1:PORT, ...")
     br.add_argument("--baud", type=int, default=115200)
     br.add_argument("--check", action="store_true", help="connect, print the board's identity and counters, exit")
@@ -72,10 +52,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     br.add_argument("--initial-mode", choices=["free", "sync"], default="sync")
     br.add_argument("--duration", type=float, help="stop after this many seconds (default: until signalled)")
     br.add_argument("--status-every", type=float, default=0.0, help="print a JSON status line every N seconds")
-    br.set_defaults(func=_bridge)
 
 
 def _flash(args: argparse.Namespace) -> int:
+    """Build and upload the firmware (firmware/) to an Arduino Uno with PlatformIO (`pio run -e uno
+    -t upload`), or offline with avrdude. The port is auto-detected; exit code 2 when no board is
+    attached."""
     from .flash import BOARD_VIDS, FlashError, detect_boards, flash
     if args.list:
         boards = detect_boards()
@@ -84,18 +66,14 @@ def _flash(args: argparse.Namespace) -> int:
         if not boards:
             raise UsageError("no board attached")
         return 0
-    try:
+    with usage_on(FlashError):
         return flash(args.port, args.env, args.avrdude, args.dry_run)
-    except FlashError as e:
-        raise UsageError(str(e)) from None
 
 
 def _build(args: argparse.Namespace) -> int:
     from .build import ToolchainMissing, build_firmware, ensure_toolchain, memory_usage
-    try:
+    with usage_on(ToolchainMissing):
         ensure_toolchain(install=args.install)
-    except ToolchainMissing as e:
-        raise UsageError(str(e)) from None
     elf = build_firmware()
     mem = memory_usage(elf)
     print(json.dumps({"elf": str(elf), "hex": str(elf.with_suffix(".hex")),
@@ -104,23 +82,24 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _pio(args: argparse.Namespace) -> int:
+    """Runs `pio ARGS` in firmware/ with a private core dir whose tool-scons is PyPI's scons==4.11.1,
+    so the offline envs uno_offline and native_offline build and test without the PlatformIO
+    registry."""
     from .pio import PioUnavailable, run_pio
     if not args.pio_args:
         raise UsageError("give pio arguments, e.g. `tclfleet firmware pio run -e uno_offline`")
-    try:
+    with usage_on(PioUnavailable):
         return run_pio(args.pio_args).returncode
-    except PioUnavailable as e:
-        raise UsageError(str(e)) from None
 
 
 def _emulate(args: argparse.Namespace) -> int:
+    """Runs the firmware in simavr. Its UART is served on TCP (pyserial URL socket://127.0.0.1:PORT,
+    usable with `tclfleet bridge --port`); pin changes are logged with simulated timestamps."""
     from .build import ToolchainMissing
     from .emulator import Emulator
-    try:
+    with usage_on(ToolchainMissing):
         emu = Emulator(sim_seconds=args.seconds or None, vcd=args.vcd, realtime=args.realtime,
                        tcp_port=args.port)
-    except ToolchainMissing as e:
-        raise UsageError(str(e)) from None
     if args.log:
         from pathlib import Path
         emu.pin_log = Path(args.log)
@@ -137,5 +116,9 @@ def _emulate(args: argparse.Namespace) -> int:
 
 
 def _bridge(args: argparse.Namespace) -> int:
+    """Serial bridge: each of the board's four agents becomes a fleet agent on Zenoh (liveliness,
+    gossip, telemetry, signed commands — verified here, on the host, before anything reaches the
+    board); every control tick runs on the board (TICK_ONE frames). Survives board resets and
+    pulled cables (reconnects and re-configures the board)."""
     from .bridge import run_bridge
     return run_bridge(args)

@@ -6,43 +6,35 @@ import argparse
 import json
 from pathlib import Path
 
+from tclfleet.cliutil import actions, command, new_run_folder, run_folder_args, usage_on
 from tclfleet.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fleet", help="spawn a fleet of real agents, inject faults, check and report",
-                       description="Fleet harness (Jepsen-style): a workload (agents + coordinator + router as real "
-                                   "processes over Zenoh), a nemesis (faults on a schedule), a recorded history "
-                                   "(SQLite) and checkers. See tclfleet/scenarios/fleet_*.toml.")
-    fs = p.add_subparsers(dest="fleet_command", metavar="ACTION")
-    fs.required = True
-    r = fs.add_parser("run", help="run a fleet scenario; exit code 0 iff every checker passed",
-                      description="Run a fleet scenario TOML and write the run folder (history.sqlite, report.md, "
-                                  "PNG plots, logs/). Exit code: 0 all checkers passed, 1 a checker failed, 2 misuse.")
+    fs = actions(sub, "fleet", "spawn a fleet of real agents, inject faults, check and report",
+                 "Fleet harness (Jepsen-style): a workload (agents + coordinator + router as real processes over "
+                 "Zenoh), a nemesis (faults on a schedule), a recorded history (SQLite) and checkers. "
+                 "See tclfleet/scenarios/fleet_*.toml.", dest="fleet_command")
+    r = command(fs, "run", _run, "run a fleet scenario; exit code 0 iff every checker passed",
+                needs=("tqdm", "matplotlib"))
     r.add_argument("scenario", help="fleet scenario TOML file")
-    r.add_argument("-o", "--out", help="run folder (default: runs/<name>)")
-    r.add_argument("--overwrite", action="store_true")
-    r.add_argument("--no-progress", action="store_true")
-    r.set_defaults(func=_run, needs=("tqdm", "matplotlib"))
-    rp = fs.add_parser("report", help="re-run the checkers on a recorded run and rewrite its report",
-                       description="Re-judge a finished run folder from its history.sqlite.")
+    run_folder_args(r)
+    rp = command(fs, "report", _report, "re-run the checkers on a recorded run and rewrite its report",
+                 needs=("matplotlib",))
     rp.add_argument("run", help="run folder")
-    rp.set_defaults(func=_report, needs=("matplotlib",))
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Run a fleet scenario TOML and write the run folder (history.sqlite, report.md, PNG plots,
+    logs/). Exit code: 0 all checkers passed, 1 a checker failed, 2 misuse."""
     from tclfleet.sim.scenario import ScenarioError
 
     from .run import run_fleet
     from .scenario import load_fleet_scenario
 
-    try:
+    with usage_on(ScenarioError):
         sc = load_fleet_scenario(args.scenario)
-    except ScenarioError as e:
-        raise UsageError(str(e)) from None
-    out = Path(args.out or Path("runs") / sc.name)
-    if out.exists() and not args.overwrite:
-        raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
+    out = new_run_folder(args.out, sc.name, args.overwrite)
     import signal
 
     stopping = []
@@ -65,25 +57,23 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
+    """Re-judge a finished run folder from its history.sqlite."""
+    from coordinator.store import StoreError, TelemetryStore
     from tclfleet.sim.scenario import ScenarioError
 
     from .checkers import run_checkers
+    from .history import HISTORY_FILE
     from .report import write_report
     from .scenario import parse_fleet_scenario
 
     folder = Path(args.run)
-    db = folder / "history.sqlite"
+    db = folder / HISTORY_FILE
     if not db.is_file():
-        raise UsageError(f"{folder} is not a fleet run folder (no history.sqlite)")
-    import sqlite3
-
+        raise UsageError(f"{folder} is not a fleet run folder (no {HISTORY_FILE})")
     try:
-        from .history import connect
-        con = connect(db)
-        raw = json.loads(con.execute("SELECT value FROM meta WHERE key='scenario'").fetchone()[0])
-        con.close()
-        sc = parse_fleet_scenario(raw)
-    except (sqlite3.DatabaseError, TypeError, ScenarioError) as e:
+        with TelemetryStore(db, readonly=True) as st:
+            sc = parse_fleet_scenario(st.run()["meta"]["scenario"])
+    except (StoreError, KeyError, TypeError, ScenarioError) as e:
         raise UsageError(f"{db}: unreadable history ({e})") from None
     info = json.loads((folder / "run.json").read_text()) if (folder / "run.json").exists() else {}
     verdicts = run_checkers(db, sc)

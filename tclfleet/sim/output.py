@@ -11,7 +11,8 @@ from tclfleet.runfolder import atomic_dir, write_json
 from .population import SimResult
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -20,9 +21,22 @@ def _plt():
     return plt
 
 
+def figure(nrows: int = 1, ncols: int = 1, size: tuple[float, float] = (9, 3.6), **kw):
+    """A new figure of the reports' resolution and its axes (``plt.subplots``)."""
+    return pyplot().subplots(nrows, ncols, figsize=size, dpi=110, **kw)
+
+
+def save(fig, path: Path, grid=()) -> None:
+    """Grid the axes ``grid``, lay ``fig`` out, write it to ``path`` and free it."""
+    for a in grid:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    pyplot().close(fig)
+
+
 def plot_power(res: SimResult, path: Path, title: str | None = None) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
+    fig, ax = figure()
     t_h = res.t / 3600.0
     ax.plot(t_h, res.p_agg, lw=0.6, color="tab:blue", label=r"$P_{agg}$")
     ax.axhline(res.metrics["p_target_kW"], color="k", ls="--", lw=0.8, label=r"$\Sigma P_i d_i$")
@@ -33,41 +47,31 @@ def plot_power(res: SimResult, path: Path, title: str | None = None) -> None:
     ax.set_title(title or f"{res.scenario.name}: N={m['n']}, law={m['law']}, mean {m['p_mean_kW']:.2f} kW, "
                           f"±{m['fluctuation_pct']:.2f} %")
     ax.legend(loc="upper right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save(fig, path, [ax])
 
 
 def plot_sample(res: SimResult, path: Path) -> None:
     """Temperatures of the sampled TCLs and their phase portrait (T, dT/dt), eq. (1)."""
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8), dpi=110)
+    fig, (a1, a2) = figure(1, 2, (11, 3.8))
     t_h = res.out_t / 3600.0
     for j in range(res.sample_T.shape[1]):
         a1.plot(t_h, res.sample_T[:, j], lw=0.6)
         dT = np.gradient(res.sample_T[:, j], res.out_t)
         a2.plot(res.sample_T[:, j], dT * 60, lw=0.5)
     p = res.params
-    for a in (a1,):
-        a.axhline(p.Tmin.mean(), color="k", ls="--", lw=0.7)
-        a.axhline(p.Tmax.mean(), color="k", ls="--", lw=0.7)
+    a1.axhline(p.Tmin.mean(), color="k", ls="--", lw=0.7)
+    a1.axhline(p.Tmax.mean(), color="k", ls="--", lw=0.7)
     a1.set_xlabel("time [h]")
     a1.set_ylabel("temperature [°C]")
     a1.set_title(f"temperature of {res.sample_T.shape[1]} sampled TCLs")
     a2.set_xlabel("temperature [°C]")
     a2.set_ylabel("dT/dt [°C/min]")
     a2.set_title("phase portrait")
-    for a in (a1, a2):
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save(fig, path, (a1, a2))
 
 
 def plot_frequency(res: SimResult, path: Path) -> None:
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6), dpi=110)
+    fig, (a1, a2) = figure(1, 2, (11, 3.6))
     t_h = res.out_t / 3600.0
     fs = res.f_stats
     a1.fill_between(t_h, fs[:, 2] * 1e3, fs[:, 3] * 1e3, alpha=0.3, label="min–max")
@@ -83,11 +87,7 @@ def plot_frequency(res: SimResult, path: Path) -> None:
     a2.set_xlabel("time [h]")
     a2.set_ylabel("order parameter r")
     a2.set_title("phase synchrony (1 = in phase)")
-    for a in (a1, a2):
-        a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save(fig, path, (a1, a2))
 
 
 def write_run(res: SimResult, out: str | Path, overwrite: bool = False) -> Path:
@@ -95,7 +95,6 @@ def write_run(res: SimResult, out: str | Path, overwrite: bool = False) -> Path:
     out = Path(out)
     with atomic_dir(out, overwrite=overwrite) as tmp:
         write_json(tmp / "metrics.json", res.metrics)
-        step = res.scenario.dt
         np.savetxt(tmp / "power.csv", np.column_stack([res.t, res.p_agg, res.alpha]), delimiter=",",
                    header="t_s,p_agg_kW,alpha_rad", comments="", fmt=["%.6g", "%.6f", "%.9g"])
         np.savetxt(tmp / "frequency.csv", np.column_stack([res.out_t, res.f_stats]), delimiter=",",
@@ -112,7 +111,6 @@ def write_run(res: SimResult, out: str | Path, overwrite: bool = False) -> Path:
         if res.scenario.law == "da":
             plot_frequency(res, tmp / "frequency.png")
         (tmp / "scenario.toml").write_text(_toml_dump(res.scenario.source))
-        del step
     return out
 
 

@@ -93,7 +93,7 @@ class SecureFleet:
         init_bundle(self.bundle_dir, roster(self.port, mtls))
         self.bundle = Bundle.load(self.bundle_dir)
         self.root = tmp / "root"
-        from edge_agent.auth import generate_key, save_key
+        from edge_agent.fleetkeys import generate_key, save_key
 
         self.cmd_key = generate_key("ed25519", kid="fleet-cmd")
         save_key(self.cmd_key, tmp / "command.key")
@@ -167,3 +167,33 @@ def fleet(tmp_path_factory):
     f = SecureFleet(tmp_path_factory.mktemp("secure"))
     yield f
     f.close()
+
+
+class Units:
+    """The systemd units installed under ``root``, started as systemd would (their ExecStart with the
+    instance's env file expanded, :func:`exec_start`); every process started is ended on exit."""
+
+    def __init__(self, root: Path) -> None:
+        self.etc, self.units = root / "etc/tclfleet", root / "etc/systemd/system"
+        self.env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+        self.procs: list[subprocess.Popen] = []
+
+    def command(self, role: str, name: str) -> list[str]:
+        return exec_start(self.units / f"tclfleet-{role}@.service", self.etc / f"{role}-{name}.env")
+
+    def start(self, role: str, name: str, *extra: str) -> subprocess.Popen:
+        """Start instance ``name`` of ``role`` (``extra``: flags after the unit's own); a router is
+        returned once it printed ``ready``."""
+        p = subprocess.Popen([*self.command(role, name), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, env=self.env)
+        self.procs.append(p)
+        if role == "router":
+            assert p.stdout.readline().startswith("ready"), p.stderr.read() if p.poll() is not None else ""
+        return p
+
+    def __enter__(self) -> Units:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in reversed(self.procs):
+            stop(p)

@@ -82,8 +82,8 @@ def test_documented_openssl_steps_interoperate(tmp_path):
     import zenoh
 
     from edge_agent import keys
-    from edge_agent.auth import generate_key, save_key
     from edge_agent.config import zenoh_config
+    from edge_agent.fleetkeys import generate_key, save_key
     from tclfleet.deploy import zconf
     from tclfleet.deploy.install import Bundle, init_bundle, install
 

@@ -9,8 +9,9 @@ import time
 import pytest
 
 from edge_agent import keys
-from edge_agent.auth import CommandSigner, generate_key
 from edge_agent.config import AgentConfig
+from edge_agent.envelope import CommandSigner
+from edge_agent.fleetkeys import generate_key
 from edge_agent.worker import Worker
 
 from .conftest import FLEET, wait_for

@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from edge_agent.auth import generate_key, save_key
+from edge_agent.fleetkeys import generate_key, save_key
 from tclfleet.cli import main
 from tclfleet.deploy import zconf
 
-from .conftest import exec_start, free_port, stop, wait_for
+from .conftest import Units, free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -152,28 +152,17 @@ def test_installed_units_run(bundle, tmp_path):
         toml = tmp_path / f"{a}.toml"
         toml.write_text(f'[agent]\nid = "{a}"\nfleet = "demo"\nneighbours = ["{n}"]\n[consensus]\ngossip_period_s = 0.05\n')
         assert main([*inst, "--role", "agent", "--name", a, "--command-key", str(key), "--agent-config", str(toml)]) == 0
-    etc, units = root / "etc/tclfleet", root / "etc/systemd/system"
-    envp = dict(os.environ, PYTHONPATH=str(REPO))
-    router = subprocess.Popen(exec_start(units / "tclfleet-router@.service", etc / "router-hub.env"),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=envp)
-    procs = []
-    try:
-        assert router.stdout.readline().startswith("ready")
+    with Units(root) as u:
+        u.start("router", "hub")
+        procs = []
         for a in ("a0", "a1"):
-            cmd = exec_start(units / "tclfleet-agent@.service", etc / f"agent-{a}.env")
-            assert cmd[:3] == [sys.executable, "-m", "tclfleet.cli"]
-            procs.append(subprocess.Popen([*cmd, "--duration", "4", "--status-every", "1"], stdout=subprocess.PIPE,
-                                          stderr=subprocess.PIPE, text=True, env=envp))
+            assert u.command("agent", a)[:3] == [sys.executable, "-m", "tclfleet.cli"]
+            procs.append(u.start("agent", a, "--duration", "4", "--status-every", "1"))
         outs = [p.communicate(timeout=60) for p in procs]
-        for p, (out, err) in zip(procs, outs):
-            assert p.returncode == 0, err[-2000:]
-            status = [json.loads(x) for x in out.splitlines() if x.startswith("{") and '"D"' in x]
-            assert any(s["D"] == 1 for s in status), out   # it saw its neighbour through the router
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-        stop(router)
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+        status = [json.loads(x) for x in out.splitlines() if x.startswith("{") and '"D"' in x]
+        assert any(s["D"] == 1 for s in status), out   # it saw its neighbour through the router
 
 
 def test_shipped_examples_are_current_and_load(tmp_path):
@@ -187,11 +176,12 @@ def test_shipped_examples_are_current_and_load(tmp_path):
     assert wait_for(lambda: True, 0.0)
 
 
-def test_worker_and_coordinator_specs(bundle, tmp_path):
-    """The specs installed for the worker and coordinator units build valid configurations with
-    the entry points' own loaders (and point at the installed secure Zenoh config)."""
-    from coordinator.service import CoordinatorConfig
+def test_worker_spec_and_coordinator_file(bundle, tmp_path):
+    """The worker unit's spec builds valid agent configurations with worker_main's own loader, and the
+    coordinator unit's TOML file validates against its schema; both point at this install's files."""
     from tclfleet.fleet.worker_main import agent_config
+    from tclfleet.schema import load_toml
+    from tclfleet.schema.coordinator import CoordinatorFile
 
     _, b, key, _, _ = bundle
     root = tmp_path / "r"
@@ -203,10 +193,12 @@ def test_worker_and_coordinator_specs(bundle, tmp_path):
     assert [agent_config(d).id for d in w["agents"]] == ["e0", "e1"]
     assert Path(w["zenoh_config"]) == etc / "zenoh/worker-w1.json5"
     zenoh.Config.from_file(w["zenoh_config"])
-    c = json.loads((etc / "coordinator-demo.json").read_text())
-    cfg = CoordinatorConfig(fleet=c["fleet"], key=c["key_file"], mode=c["phases"][0][1], speedup=c["speedup"],
-                            epoch=c["epoch"], ttl_s=c["ttl_s"], resign_every_s=c["resign_every_s"], seq_file=c["seq_file"])
-    assert cfg.fleet == "demo" and Path(c["key_file"]) == etc / "keys/command.key"
+    assert not (etc / "coordinator-demo.json").exists()          # the harness's coord_main spec is not deployed
+    c = load_toml(etc / "coordinator-demo.toml", CoordinatorFile)
+    assert c.coordinator.fleet == "demo" and Path(c.coordinator.key) == etc / "keys/command.key"
+    assert Path(c.zenoh.config) == etc / "zenoh/coordinator.json5"
+    assert Path(c.coordinator.store) == root / "var/lib/tclfleet/coordinator-demo.db"
+    assert f"TCLFLEET_COORDINATOR_CONFIG={etc}/coordinator-demo.toml" in (etc / "coordinator-demo.env").read_text()
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="--group chowns files: needs root")

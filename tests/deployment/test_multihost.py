@@ -8,8 +8,8 @@ import time
 
 from coordinator.service import Coordinator, CoordinatorConfig
 from edge_agent import keys
-from edge_agent.auth import generate_key, save_key
 from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
 from tclfleet.deploy import zconf
 from tclfleet.deploy.install import Bundle, init_bundle, install

@@ -197,7 +197,7 @@ def test_agent_victim_state_unchanged(fleet, sessions):
         x.put(keys.gossip(F, "a0"), frame)
         x.put(keys.agent_ctl(F, "a1"), wire.encode_ctl("neighbours", 10**9, nbrs=["x"]))
         x.put(keys.fleet_ctl(F), wire.encode_ctl("faults", 10**9, faults={"loss": 1.0}))
-        from edge_agent.auth import CommandSigner
+        from edge_agent.envelope import CommandSigner
 
         forged = CommandSigner(fleet.cmd_key, None, F).sign({"epoch": time.time(), "speedup": 1.0, "alpha": 1.0, "mode": "desync",
                                                        "n": 2, "slots": {"a1": 1}}, ttl=60)

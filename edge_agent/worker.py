@@ -11,7 +11,8 @@ Time. Timers and delayed deliveries sit in one heap keyed on ``time.monotonic()`
 Sessions. ``session_mode = "shared"``: all agents of the worker use one session (deliveries
 between them stay inside the process); ``"per_agent"``: each agent opens its own session, so each
 is a separate Zenoh node. Session opens are paced and retried (a burst of opens against one
-router fails a few percent of them, DESIGN.md §3).
+router fails some of them: Zenoh accepts ``transport/unicast/accept_pending`` handshakes at a time,
+100 by default, and a router refuses sessions beyond ``max_sessions``; ``benchmarks/bench_zenoh_limits.py``).
 
 Subscriptions. Agents never declare Zenoh subscribers themselves: :meth:`Worker.subscribe`
 declares **one subscriber per (session, key expression)** and fans each sample out to every hosted

@@ -122,7 +122,8 @@ class FleetRun:
     def aggregate_keys(self) -> dict[str, list[str]]:
         """Zenoh aggregation for a worker's session (``[zenoh] aggregate``): it declares one wildcard
         subscriber / publisher for all its agents' gossip, ctl and telemetry keys instead of one each,
-        so the router matches a few declarations per worker instead of thousands (DESIGN.md §7)."""
+        so the router matches a few declarations per worker instead of thousands (Zenoh's
+        ``aggregation/subscribers`` and ``aggregation/publishers`` session settings)."""
         f = self.sc.fleet_id
         return {"subscribers": [keys.gossip(f, "*"), keys.agent_ctl(f, "*")],
                 "publishers": [keys.gossip(f, "*"), keys.telemetry(f, "*")]}
@@ -137,7 +138,8 @@ class FleetRun:
 
     def _spawn(self, groups: list[list[str]], pace_s: float = 0.0) -> list[str]:
         """One worker process per group of agents, forked in one batch; worker ``k`` waits
-        ``k · pace_s`` before it opens its sessions (a burst of opens fails some, DESIGN.md §3)."""
+        ``k · pace_s`` before it opens its sessions (a burst of opens against one router fails some:
+        see :mod:`edge_agent.worker`)."""
         sc = self.sc
         entries = []
         for k, agents in enumerate(groups):

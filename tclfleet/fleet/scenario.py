@@ -79,7 +79,7 @@ class FleetScenario:
     routers: int = 1
     lease_s: float = 10.0
     lean_runtime: bool = False
-    aggregate: bool = False      # [zenoh] aggregate: one wildcard declaration per session (DESIGN.md §7)
+    aggregate: bool = False      # [zenoh] aggregate: one wildcard declaration per session (Zenoh aggregation)
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s

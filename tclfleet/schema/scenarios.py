@@ -496,7 +496,8 @@ class FleetRouter(_Table):
 class FleetZenoh(_Table):
     """``[zenoh]``. The lease is how long a silent session stays declared: long leases spare 2,000
     processes on 2 cores their keep-alives, but a SIGSTOPped agent is noticed only when its lease
-    runs out. ``aggregate``: one wildcard declaration per session (DESIGN.md §7)."""
+    runs out. ``aggregate``: one wildcard declaration per session (Zenoh's
+    ``aggregation/subscribers``/``publishers`` settings)."""
 
     lease_s: Annotated[float, Meta(ge=1.0, le=3600.0, description="Zenoh lease, s")] = 10.0
     lean_runtime: Annotated[bool, Meta(description="lean Zenoh runtime pools per process (ZENOH_RUNTIME)")] = False

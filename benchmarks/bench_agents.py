@@ -53,18 +53,6 @@ from edge_agent.law.consensus import laplacian, spectral_gap  # noqa: E402
 from edge_agent.worker import Worker, open_session  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-ROUTER_CODE = """
-import sys, time, zenoh, json
-c = zenoh.Config()
-c.insert_json5("mode", '"router"')
-c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("transport/shared_memory/enabled", "false")
-c.insert_json5("transport/unicast/max_sessions", "10000")
-s = zenoh.open(c)
-print("ready", flush=True)
-sys.stdin.read()
-"""
 
 
 def rss_mb() -> float:
@@ -84,9 +72,9 @@ def free_port() -> int:
 
 def start_router() -> tuple[subprocess.Popen, str]:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    p = subprocess.Popen([sys.executable, "-c", ROUTER_CODE, ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                         text=True)
-    assert p.stdout.readline().strip() == "ready"
+    p = subprocess.Popen([sys.executable, "-m", "tclfleet.fleet.router", "--listen", ep, "--max-sessions", "10000"],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert p.stdout.readline().startswith("ready"), "the router did not come up"
     return p, ep
 
 

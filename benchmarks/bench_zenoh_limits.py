@@ -38,19 +38,6 @@ sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results"
 
-PLAIN_ROUTER = r"""
-import json, sys, zenoh
-c = zenoh.Config()
-c.insert_json5("mode", '"router"')
-c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("transport/shared_memory/enabled", sys.argv[2])
-if sys.argv[3] != "default":
-    c.insert_json5("transport/unicast/max_sessions", sys.argv[3])
-s = zenoh.open(c)
-print("ready", flush=True)
-sys.stdin.readline()
-"""
 
 # one trial in a fresh interpreter: a failed trial's sessions are not reused by the next
 OPEN_SESSIONS = r"""
@@ -100,7 +87,17 @@ class Router:
 
 
 def plain_router(ep: str, shm: bool = False, max_sessions: str = "10000") -> Router:
-    return Router([sys.executable, "-c", PLAIN_ROUTER, ep, "true" if shm else "false", max_sessions])
+    """A router of Zenoh's own settings but these (no TLS, no ACL; shared memory as asked; the
+    default ``max_sessions`` with ``"default"``), run by tclfleet's one router process
+    (``tclfleet.deploy.router``, which loads a config file as it is)."""
+    cfg = {"mode": "router", "listen": {"endpoints": [ep]}, "scouting": {"multicast": {"enabled": False}},
+           "transport": {"shared_memory": {"enabled": shm}}}
+    if max_sessions != "default":
+        cfg["transport"]["unicast"] = {"max_sessions": int(max_sessions)}
+    fd, path = tempfile.mkstemp(suffix=".json5", prefix="router-")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(cfg, fh)
+    return Router([sys.executable, "-m", "tclfleet.deploy.router", path])
 
 
 def sessions(n_max: int, shm: bool, max_sessions: str) -> dict:

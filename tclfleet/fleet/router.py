@@ -4,16 +4,16 @@
            [--connect tcp/host:port ...] [--max-sessions 4000]
 
 ``--connect`` links this router to other routers (multi-host fleets: one router per host,
-router-to-router links). Runs until SIGTERM/SIGINT.
+router-to-router links). Runs until SIGTERM/SIGINT; prints ``ready <zid> <endpoints>`` once it
+listens (:func:`tclfleet.deploy.router.serve`, the one router process; this module only builds its
+config from flags, with what a fleet on one host needs: many sessions, many handshakes at once).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,14 +42,9 @@ def main(argv: list[str] | None = None) -> int:
             c.insert_json5(k, v)
         return c
 
-    session = open_session(cfg)
-    done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
-    print(f"router listening on {a.listen}", flush=True)
-    done.wait()
-    session.close()
-    return 0
+    from tclfleet.deploy.router import serve
+
+    return serve(cfg(), open_session=open_session)
 
 
 if __name__ == "__main__":

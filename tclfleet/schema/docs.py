@@ -16,7 +16,8 @@ from pathlib import Path
 from .core import fields_table
 
 ROOT = Path(__file__).resolve().parents[2]
-DOCS = ("edge_agent/PROTOCOL.md", "edge_agent/examples/README.md", "README.md", "deploy/README.md")
+DOCS = ("edge_agent/PROTOCOL.md", "edge_agent/examples/README.md", "tclfleet/scenarios/README.md", "README.md",
+        "deploy/README.md")
 _BLOCK = re.compile(r"(<!-- schema: (?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /schema -->)", re.S)
 
 

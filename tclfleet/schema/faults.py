@@ -15,7 +15,10 @@ from .types import Name, Probability
 
 MAX_DELAY_MS = 60_000.0
 MAX_HASH = (1 << 64) - 1
-MAX_ENTRIES = 100_000        # agents / links tables
+# sizes a fault spec may have, in a file as in a ctl frame (≤ 64 KiB): larger groups of agents are
+# named by a group rule ({salt, max}: constant size), never by listing them
+MAX_MEMBERS = 4096           # names in one partition's members, links entries
+MAX_TABLE = 256              # entries of the agents and clock tables
 MAX_RULES = 1000             # partitions / clock groups
 
 Ms = Annotated[float, Meta(ge=0.0, le=MAX_DELAY_MS, description="ms")]
@@ -71,7 +74,7 @@ class PartitionRule(Struct, forbid_unknown_fields=True, frozen=True):
     """Agents cut off from the rest between ``start_s`` and ``end_s`` (fleet clock): an explicit
     list of ``members`` or a :class:`Group` rule (exactly one of them)."""
 
-    members: Annotated[list[Name], Meta(max_length=MAX_ENTRIES)] | None = None
+    members: Annotated[list[Name], Meta(max_length=MAX_MEMBERS)] | None = None
     group: Group | None = None
     start_s: Annotated[float, Meta(ge=0.0)] = 0.0
     end_s: Annotated[float, Meta(ge=0.0)] = float("inf")
@@ -106,8 +109,8 @@ class FaultsTable(Struct, forbid_unknown_fields=True, frozen=True):
 
     seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
     default: LinkFault = field(default_factory=LinkFault)
-    agents: Annotated[dict[Name, LinkFault], Meta(max_length=MAX_ENTRIES)] = field(default_factory=dict)
-    links: Annotated[list[Link], Meta(max_length=MAX_ENTRIES)] = field(default_factory=list)
+    agents: Annotated[dict[Name, LinkFault], Meta(max_length=MAX_TABLE)] = field(default_factory=dict)
+    links: Annotated[list[Link], Meta(max_length=MAX_MEMBERS)] = field(default_factory=list)
     partitions: Annotated[list[PartitionRule], Meta(max_length=MAX_RULES)] = field(default_factory=list)
-    clock: Annotated[dict[Name, ClockFault], Meta(max_length=MAX_ENTRIES)] = field(default_factory=dict)
+    clock: Annotated[dict[Name, ClockFault], Meta(max_length=MAX_TABLE)] = field(default_factory=dict)
     clock_groups: Annotated[list[ClockGroupRule], Meta(max_length=MAX_RULES)] = field(default_factory=list)

@@ -44,7 +44,7 @@ def test_a_half_of_ten_thousand_fits_one_ctl_frame_and_every_agent_agrees_on_it(
         for b in ids[:40]:
             assert (inj.decide(b, 1.0) == []) == ((a in inside) != (b in inside))
         assert (spec.clock_for(a).offset_s == 0.1) == (a in inside)
-    # what the nemesis sent before: an explicit list, which every agent drops
+    # what the nemesis sent before: an explicit list, which every agent drops (at most 4,096 names)
     old = msgpack.packb({"k": "ctl", "v": 1, "op": "faults", "seq": 1,
                          "faults": {"partitions": [{"members": members, "end_s": 10.0}]}})
     with pytest.raises(wire.Drop):
@@ -54,9 +54,9 @@ def test_a_half_of_ten_thousand_fits_one_ctl_frame_and_every_agent_agrees_on_it(
 @pytest.mark.parametrize("faults, field", [
     ({"partitions": [{"group": {"salt": -1, "max": 5}}]}, "partitions[0].group.salt"),
     ({"partitions": [{"group": {"salt": 1, "max": 2**64}}]}, "partitions[0].group.max"),
-    ({"partitions": [{"group": {"salt": 1, "max": 5}, "members": ["a1"]}]}, "partitions[0] needs members"),
+    ({"partitions": [{"group": {"salt": 1, "max": 5}, "members": ["a1"]}]}, "partitions[0].members: give members"),
     ({"clock_groups": [{"salt": 1, "max": 5, "offset_s": "x"}]}, "clock_groups[0].offset_s"),
-    ({"clock_groups": [{"max": 5, "offset_s": 1.0}]}, "clock_groups[0] must be a table with exactly salt and max"),
+    ({"clock_groups": [{"max": 5, "offset_s": 1.0}]}, "clock_groups[0].salt: required key missing"),
 ])
 def test_bad_group_specs_are_refused_naming_the_field(faults, field):
     from edge_agent.faults import FaultSpecError

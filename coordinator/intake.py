@@ -85,26 +85,35 @@ class Intake:
             log.exception("sink failed for %s", kind)
 
     # ------------------------------------------------------------------ Zenoh side (callbacks only enqueue)
-    def subscribe(self, session: Any, extra: Mapping[str, str] | None = None) -> list[Any]:
+    def subscribe(self, session: Any, extra: Mapping[str, str] | None = None,
+                  accept: Callable[[str], bool] | None = None) -> list[Any]:
         """Declare the liveliness, telemetry and hello subscribers on ``session``, plus one per
         ``extra`` ``{kind: key}`` whose payloads are queued as ``(kind, raw, ts)``; returns the
-        declarations (undeclare them on stop)."""
+        declarations (undeclare them on stop). ``accept(agent_id)``: take only those agents'
+        tokens, telemetry and hellos from this session (an observer with one session per emulated
+        host hears each agent through its own host's router, also while hosts are cut apart)."""
         import zenoh
 
         offer, count, f = self.inbox.offer, self.count, self.fleet
+        ok = accept if accept is not None else (lambda _agent: True)
 
         def on_alive(sample):
             key = str(sample.key_expr)
+            if not ok(key.rpartition("/")[2]):
+                return
             offer("alive", ("alive", key, sample.kind == zenoh.SampleKind.PUT, time.time()), len(key))
 
-        def bounded(kind, limit, drops):
+        def bounded(kind, limit, drops, at):
             def on(sample):
+                key = str(sample.key_expr)
+                if accept is not None and not ok(key.split("/")[at] if key.count("/") >= abs(at) else ""):
+                    return
                 raw = sample.payload.to_bytes()
                 if len(raw) > limit:   # what the decoder would drop, before queueing
                     for k in drops:
                         count(k)
                     return
-                offer(kind, (kind, str(sample.key_expr), raw, time.time()), len(raw))
+                offer(kind, (kind, key, raw, time.time()), len(raw))
             return on
 
         def raw_of(kind):
@@ -117,10 +126,10 @@ class Intake:
         decls = [
             session.liveliness().declare_subscriber(keys.alive_all(f), cb(on_alive, indirect=False), history=True),
             session.declare_subscriber(keys.telemetry_all(f), cb(bounded("tm", wire.MAX_TELEMETRY_BYTES,
-                                                                         ("tm_dropped", "tm_drop_size")),
+                                                                         ("tm_dropped", "tm_drop_size"), -2),
                                                                  indirect=False)),
             session.declare_subscriber(f"{keys.ROOT}/{f}/hello/*", cb(bounded("hello", wire.MAX_HELLO_BYTES,
-                                                                              ("hello_drop_size",)), indirect=False)),
+                                                                              ("hello_drop_size",), -1), indirect=False)),
         ]
         for kind, key in (extra or {}).items():
             decls.append(session.declare_subscriber(key, cb(raw_of(kind), indirect=False)))

@@ -21,6 +21,7 @@ command expires it falls back to its local thermostat (comfort first).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -44,6 +45,8 @@ log = logging.getLogger("edge_agent.agent")
 
 CTL_SEQ_AHEAD_S = 30.0    # a ctl seq (Unix ns at the sender) may lead this agent's wall clock by this much
 MAX_CATCHUP_TICKS = 100   # a stalled scheduler catches up at most this many control ticks, then skips
+LAG_WINDOW = 256   # gossip frames the telemetry's lag percentiles are taken over
+
 # Regulation totals gossiped with the frequency (running sums, same denominator): an indicator
 # that is 1 at slot 0 only (its mean is 1/N), Σ P, Σ P d, and on a grid of duty levels λ_g the
 # water-filling sums Σ P min(λ_g, up_i) and Σ P min(λ_g, down_i) (edge_agent.law.regulation)
@@ -139,7 +142,10 @@ class Agent:
     def start(self) -> None:
         """Declare the agent's key expressions, token and timers (called once by the worker)."""
         s, f, me = self.session, self.fleet, self.id
-        self._pub_gossip = s.declare_publisher(keys.gossip(f, me))
+        if self.cfg.gossip_reliability == "best_effort":   # over a UDP link, a lost frame is lost (ratio consensus copes)
+            self._pub_gossip = s.declare_publisher(keys.gossip(f, me), reliability=zenoh.Reliability.BEST_EFFORT)
+        else:
+            self._pub_gossip = s.declare_publisher(keys.gossip(f, me))
         self._pub_tm = s.declare_publisher(keys.telemetry(f, me))
         for n in self.neighbours:
             self._subscribe_neighbour(n)
@@ -493,6 +499,10 @@ class Agent:
         for k in INJECT_COUNTERS:
             cnt[k] = self.faults.counts[k]
         cnt["worker_rx_overload"] = self.worker.overload
+        if self.lags:   # gauges: the gossip lag (sender's clock to delivery) of the last frames, ms
+            recent = sorted(itertools.islice(reversed(self.lags), LAG_WINDOW))
+            cnt["lag_p50_ms"] = int(recent[len(recent) // 2] * 1000)
+            cnt["lag_p99_ms"] = int(recent[min(len(recent) - 1, (99 * len(recent)) // 100)] * 1000)
         return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
                 "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,

@@ -89,6 +89,7 @@ class AgentConfig:
     lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")
     totals: bool = False          # gossip the regulation totals with the frequency ([consensus] totals)
     f_band: tuple[float, float] = (0.5, 2.0)   # plausible consensus frequency, × own f ([consensus] f_band)
+    gossip_reliability: str = "reliable"       # [consensus] gossip_reliability: "reliable" | "best_effort"
     harness_control: str = "off"              # [harness] control: "off" | "open" | "signed"
     harness_key_file: str | None = None       # [harness] key_file: key verifying signed ctl frames
     max_clock_offset_s: float = MAX_CLOCK_OFFSET_DEFAULT_S   # bound on ctl clock faults (|offset_s|)
@@ -142,6 +143,7 @@ class AgentConfig:
             "law": law,
             "consensus": {"algorithm": self.algorithm, "gossip_period_s": self.gossip_period_s,
                           "laplace_step": self.laplace_step, "f_byzantine": self.f_byzantine, "totals": self.totals,
+                          "gossip_reliability": self.gossip_reliability,
                           "f_band": list(self.f_band) if isinstance(self.f_band, (list, tuple)) else self.f_band},
             "clock": {"epoch": self.epoch, "speedup": self.speedup},
             "telemetry": {"rate_hz": self.telemetry_hz, "hello_period_s": self.hello_period_s},
@@ -204,6 +206,7 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
             faults=FaultSpec.from_dict(f.faults), P=t.P, Ts=t.Ts, delta=t.delta, Ta=t.Ta, R=t.R, C=t.C, T0=t.T0,
             theta0=t.theta0, **fd, algorithm=c.algorithm, gossip_period_s=c.gossip_period_s,
             laplace_step=c.laplace_step, f_byzantine=c.f_byzantine, totals=c.totals, f_band=tuple(c.f_band),
+            gossip_reliability=c.gossip_reliability,
             epoch=f.clock.epoch, speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz,
             hello_period_s=f.telemetry.hello_period_s, command_kid=f.command.kid,
             command_key_file=path(f.command.key_file), harness_control=h.control, harness_key_file=path(h.key_file),

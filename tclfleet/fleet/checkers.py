@@ -40,7 +40,9 @@ from coordinator.store import TelemetryStore
 from .scenario import FleetScenario
 
 # faults that perturb the frequency consensus (the others — clocks, commands, the coordinator — do not)
-CONSENSUS_FAULTS = {"links", "partition", "kill", "kill_worker", "stop", "churn", "router_restart"}
+NET_FAULTS = {"net_partition", "net_loss", "net_rate", "link_down", "host_kill"}   # emulated hosts
+CONSENSUS_FAULTS = {"links", "partition", "kill", "kill_worker", "stop", "churn", "router_restart",
+                    "net_partition", "net_loss", "net_rate", "link_down", "host_kill"}
 
 
 @dataclass
@@ -69,6 +71,7 @@ class Run:
     counters: dict[str, dict]
     events: list[dict]
     samples: np.ndarray
+    hosts: dict[str, Any] | None = None     # emulated hosts: {"agents": {agent: host}, "count", ...}
 
     def events_of(self, *kinds: str) -> list[dict]:
         return [e for e in self.events if e["kind"] in kinds]
@@ -111,7 +114,7 @@ def load(db: Path, sc: FleetScenario) -> Run:
         e["t_run"] = e["ts"] - t0
     samples = np.column_stack([pa["ts"] - t0, pa["p_kW"], pa["n_live"], pa["n_reporting"]]).reshape(-1, 4)
     return Run(t0=t0, duration=sc.duration_s, agents=meta.get("agents", {}), tm=arrays,
-               counters=last_cnt, events=events, samples=samples)
+               counters=last_cnt, events=events, samples=samples, hosts=meta.get("hosts"))
 
 
 def _plt():
@@ -130,7 +133,7 @@ def fault_windows(run: Run) -> list[tuple[float, float, str]]:
         d = e["detail"]
         if e["kind"] == "fault":
             instant = d["fault"] in ("kill_worker", "churn", "forge") or (
-                d["fault"] == "kill" and "restart_after_s" not in d.get("params", {}))
+                d["fault"] in ("kill", "host_kill") and "restart_after_s" not in d.get("params", {}))
             if instant:
                 out.append((e["t_run"], e["t_run"], d["fault"]))
             else:
@@ -163,19 +166,56 @@ def _latest_at(arr: np.ndarray, times: np.ndarray, grid: np.ndarray) -> tuple[np
     return val, age
 
 
-def consensus_error(run: Run, grid: np.ndarray, window: float) -> np.ndarray:
-    """Max relative error of the live agents' consensus frequency at each grid time."""
-    f_rows, fn_rows = [], []
-    for d in run.tm.values():
+def components(run: Run, groups: list[list[int]]) -> list[list[str]]:
+    """The connected components of the gossip graph once the emulated hosts are cut into
+    ``groups``: an edge survives only between two agents whose hosts are in the same group (hosts
+    in no group form one more group together). Each component agrees on its own live mean."""
+    host_of = (run.hosts or {}).get("agents", {})
+    count = (run.hosts or {}).get("count", 1)
+    side = {h: g for g, hs in enumerate(groups) for h in hs}
+    side.update({h: len(groups) for h in range(count) if h not in side})
+    grp = {a: side.get(host_of.get(a, 0), len(groups)) for a in run.agents}
+    seen: set[str] = set()
+    out = []
+    for a in sorted(run.agents):
+        if a in seen:
+            continue
+        comp, todo = [], [a]
+        seen.add(a)
+        while todo:
+            x = todo.pop()
+            comp.append(x)
+            for y in run.agents[x].get("neighbours", []):
+                if y in run.agents and y not in seen and grp[y] == grp[x]:
+                    seen.add(y)
+                    todo.append(y)
+        out.append(sorted(comp))
+    return out
+
+
+def consensus_error(run: Run, grid: np.ndarray, window: float, parts: list[list[str]] | None = None) -> np.ndarray:
+    """Max relative error of the live agents' consensus frequency at each grid time, against the
+    live mean of the whole fleet, or (``parts``) of each agent's own part of it."""
+    f_rows, fn_rows, names = [], [], []
+    for a, d in run.tm.items():
         f, age = _latest_at(d["f"], d["t_run"], grid)
         fn, _ = _latest_at(d["fnat"], d["t_run"], grid)
         live = age <= window
         f_rows.append(np.where(live, f, np.nan))
         fn_rows.append(np.where(live, fn, np.nan))
+        names.append(a)
     F, FN = np.array(f_rows), np.array(fn_rows)
     with np.errstate(invalid="ignore", all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # nobody reporting (router down): NaN, not a warning
-        truth = np.nanmean(FN, axis=0)
+        if parts is None or not F.size:
+            truth = np.nanmean(FN, axis=0)
+        else:   # each agent against the live mean of its own component
+            row = {a: i for i, a in enumerate(names)}
+            truth = np.full_like(FN, np.nan)
+            for comp in parts:
+                idx = [row[a] for a in comp if a in row]
+                if idx:
+                    truth[idx] = np.nanmean(FN[idx], axis=0)
         err = np.nanmax(np.abs(F - truth) / truth, axis=0)
     # A handful of reporters agree trivially (one agent is always "converged"): judge a grid time
     # only when at least 90 % of the agents reporting around it (± one window) have reported.
@@ -209,11 +249,33 @@ def check_consensus(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         results.append({"heal_t": h, "converged_after_s": t_conv})
         if t_conv is None:
             failed.append(h)
+    # emulated hosts cut apart: once leases expire and membership restarts consensus, each side's
+    # agents agree on their own side's live mean (judged per connected component, within the cut)
+    sides, side_failed, side_curves = [], [], []
+    cuts = {(e["detail"]["t_s"]): e for e in run.events_of("fault") if e["detail"]["fault"] == "net_partition"}
+    for lo, hi, name in fault_windows(run):
+        if name != "net_partition":
+            continue
+        ev = min(cuts.values(), key=lambda e: abs(e["t_run"] - lo), default=None)
+        groups = (ev or {}).get("detail", {}).get("groups") or []
+        parts = components(run, groups)
+        sel = (grid >= lo) & (grid < hi)
+        perr = consensus_error(run, grid[sel], window, parts)
+        okt = grid[sel][perr <= eps]
+        t_side = float(okt[0] - lo) if okt.size else None
+        side_curves.append((grid[sel], perr))
+        sides.append({"from": lo, "to": hi, "groups": groups, "components": len(parts),
+                      "sides_converged_after_s": t_side, "final_side_error": float(perr[-1]) if perr.size else None})
+        if t_side is None or not perr.size or perr[-1] > eps:
+            side_failed.append(lo)
     final = float(err[-1]) if err.size else math.inf
-    passed = not failed and final <= eps
+    passed = not failed and not side_failed and final <= eps
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
-    ax.semilogy(grid, np.maximum(err, 1e-16), lw=0.8)
+    ax.semilogy(grid, np.maximum(err, 1e-16), lw=0.8, label="against the whole live mean")
+    for i, (g, pe) in enumerate(side_curves):   # hosts cut apart: each agent against its own side's mean
+        ax.semilogy(g, np.maximum(pe, 1e-16), lw=1.0, color="tab:green",
+                    label="against its own side's mean (hosts cut apart)" if i == 0 else None)
     ax.axhline(eps, color="k", ls="--", lw=0.8, label=f"ε = {eps:g}")
     ax.set_xlabel("time since fleet up [s]")
     ax.set_ylabel("max |f_i − mean f_nat| / mean")
@@ -231,7 +293,11 @@ def check_consensus(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         summary += f", slowest {max(times):.1f} s" if times else ""
     else:
         summary += f"no heal was left {within:g} s undisturbed to judge"
-    return Verdict("consensus", passed, summary, {"heals": results, "final_error": final}, "check_consensus.png")
+    if sides:
+        summary += (f"; {len(sides) - len(side_failed)}/{len(sides)} host cuts: every side agreed on its own "
+                    "live mean within the cut")
+    return Verdict("consensus", passed, summary, {"heals": results, "final_error": final, "host_cuts": sides},
+                   "check_consensus.png")
 
 
 def _phase_windows(sc: FleetScenario, duration: float) -> list[tuple[float, float, str, float | None]]:
@@ -427,27 +493,36 @@ def check_command_safety(run: Run, sc: FleetScenario, out: Path, valid_alphas: l
 
 
 def expected_down(run: Run) -> dict[str, list[tuple[float, float]]]:
-    """Per agent, intervals when it is not expected to report (killed, stopped, router down)."""
+    """Per agent, intervals when it is not expected to report (killed, stopped, its router down:
+    the fleet's router, or with emulated hosts its own host's)."""
     down: dict[str, list[list[float]]] = {}
-    router_down: list[list[float]] = []
+    router_down: dict[int | None, list[list[float]]] = {}     # host (None: the one router) -> intervals
+    host_of = (run.hosts or {}).get("agents")
+
+    def router_host(d: dict) -> int | None | bool:
+        p = str(d.get("process", ""))
+        if not (p == "router" or (p.startswith("router") and p[6:].isdigit())):
+            return False
+        return d.get("host", 0) if host_of is not None else None
     for e in run.events:
         d = e["detail"]
+        h = router_host(d)
         if e["kind"] in ("process_kill", "process_stop"):
-            if d.get("process") == "router":
-                router_down.append([e["t_run"], run.duration])
+            if h is not False:
+                router_down.setdefault(h, []).append([e["t_run"], run.duration])
             for a in d.get("agents", []):
                 down.setdefault(a, []).append([e["t_run"], run.duration])
         elif e["kind"] in ("process_start", "process_cont"):
-            if d.get("process") == "router":
-                if router_down:
-                    router_down[-1][1] = e["t_run"]
+            if h is not False and router_down.get(h):
+                router_down[h][-1][1] = e["t_run"]
             for a in d.get("agents", []):
                 if a in down and down[a][-1][1] >= run.duration:
                     down[a][-1][1] = e["t_run"]
     out = {a: [tuple(x) for x in v] for a, v in down.items()}
     for a in run.tm:
         out.setdefault(a, [])
-        out[a] = out[a] + [tuple(x) for x in router_down]
+        mine = router_down.get(None, []) if host_of is None else router_down.get(host_of.get(a, 0), [])
+        out[a] = out[a] + [tuple(x) for x in mine]
     return out
 
 
@@ -491,7 +566,11 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
     """Frames sent against frames received, per window free of :data:`BREAKS` (see the module doc)."""
     period = 1.0 / sc.telemetry_hz
     lead, lag = max(6.0, 2 * period), 0.5      # reconnection after a restart; frames in flight
-    cuts = sorted({0.0, run.duration, *(e["t_run"] for e in run.events if e["kind"] in BREAKS)})
+    # packets really lost in the network (emulated hosts) are lost before any counter sees them:
+    # only windows clear of packet-level faults reconcile fleet-wide
+    net = [(lo, hi) for lo, hi, name in fault_windows(run) if name in NET_FAULTS]
+    cuts = sorted({0.0, run.duration, *(e["t_run"] for e in run.events if e["kind"] in BREAKS),
+                   *(t for w in net for t in w)})
     proc_of: dict[str, str] = {}
     for e in run.events_of("process_start"):
         for a in e["detail"].get("agents", []):
@@ -500,7 +579,7 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
     for x, y in zip(cuts[:-1], cuts[1:]):
         # both ends need reports around them: no window end within a report period of the run's end
         A, B = max(x, 0.0) + lead, min(y - lag, run.duration - 1.5 * period)
-        if B - A < max(4 * period, 5.0):
+        if B - A < max(4 * period, 5.0) or any(lo < y and x < hi for lo, hi in net):
             continue
         # the agents reporting around both ends (a stopped or dead one does not, and is not counted)
         alive = [a for a, arr in run.tm.items() if arr["t_run"].size

@@ -1,4 +1,4 @@
-"""``tclfleet fleet run`` and ``tclfleet fleet report``."""
+"""``tclfleet fleet run``, ``tclfleet fleet report`` and ``tclfleet fleet clean``."""
 
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     rp = command(fs, "report", _report, "re-run the checkers on a recorded run and rewrite its report",
                  needs=("matplotlib",))
     rp.add_argument("run", help="run folder")
+    cl = command(fs, "clean", _clean, "remove the emulated hosts a killed run left behind")
+    cl.add_argument("--dry-run", action="store_true", help="only list them")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -81,3 +83,27 @@ def _report(args: argparse.Namespace) -> int:
     ok = all(v.passed for v in verdicts)
     print((folder / "report.md").read_text())
     return 0 if ok else 1
+
+
+def _clean(args: argparse.Namespace) -> int:
+    """Find the network namespaces of emulated hosts (``tf-<tag>-*``, tclfleet.fleet.netns) that a
+    killed or crashed ``fleet run`` left behind, kill the processes still in them and delete them,
+    with the unix-socket folders of their routers. Prints what it removed (with --dry-run, what it
+    would). Needs root."""
+    import glob
+    import shutil
+    import tempfile
+
+    from .netns import clean, leftovers
+
+    names = leftovers() if args.dry_run else clean()
+    tags = sorted({n.split("-")[1] for n in names if n.count("-") >= 2})
+    folders = [d for t in tags for d in glob.glob(str(Path(tempfile.gettempdir()) / f"tf-{t}-*"))]
+    if not args.dry_run:
+        for d in folders:
+            shutil.rmtree(d, ignore_errors=True)
+    verb = "would remove" if args.dry_run else "removed"
+    print(f"{verb} {len(names)} namespaces" + (f": {', '.join(names)}" if names else ""))
+    for d in folders:
+        print(f"{verb} {d}")
+    return 0

@@ -20,7 +20,18 @@ Each scenario entry ``{t_s, fault, ...}`` (seconds after the fleet is up) maps t
                             live neighbours (their neighbour lists updated at run time)
 ``forge``                   ``count`` forged (wrong key) and ``count`` replayed commands put on
                             the command key
+``net_partition``           emulated hosts (``[hosts]``): nftables drops between the ``groups``
+                            of hosts (default: first half against the rest) for ``duration_s``
+``net_loss``                ``percent`` of the packets into ``host`` (from ``peer``, of ``proto``)
+                            dropped at random (nftables ``numgen``) for ``duration_s``
+``net_rate``                ``host``'s link limited to ``kbit`` (``tc tbf``) for ``duration_s``
+``link_down``               ``host``'s link down (``ip link``) for ``duration_s``, then up
+``host_kill``               SIGKILL of every process of ``host`` (router, workers, coordinator);
+                            with ``restart_after_s`` they come back
 ==========================  ================================================================
+
+Packet-level faults are recorded with what was really installed (nftables rule handles, qdiscs,
+commands) and, at the heal, the packets each rule dropped (its counters).
 
 Targets are drawn from the live agents by a generator seeded from the scenario seed.
 
@@ -71,13 +82,16 @@ class FleetControl(Protocol):
     def continue_processes(self, names: list[str]) -> None: ...
     def respawn_agents(self, agents: list[str]) -> None: ...
     def join_agents(self, count: int, rng: np.random.Generator) -> list[str]: ...
-    def kill_router(self) -> None: ...
+    def kill_router(self, host: int = 0) -> None: ...
     def start_router(self) -> None: ...
     def kill_coordinator(self) -> None: ...
     def start_coordinator(self) -> None: ...
     def publish_faults(self, spec: dict) -> int: ...
     def reported_faults_seq(self, agents: list[str]) -> dict[str, int]: ...
     def forge_commands(self, count: int) -> dict[str, int]: ...
+    def network(self) -> Any: ...            # the emulated hosts (tclfleet.fleet.netns.TestNet) or None
+    def kill_host(self, host: int) -> dict[str, Any]: ...
+    def restart_host(self, host: int) -> None: ...
 
 
 HEAL_GRACE_S = 2.0
@@ -227,8 +241,8 @@ class Nemesis:
             self._record(f, agents=victims, processes=names)
             self._push(self.run.t_run() + p.get("duration_s", 5.0), self._cont, f, names)
         elif k == "router_restart":
-            self.run.kill_router()
-            self._record(f)
+            self.run.kill_router(p.get("host", 0))
+            self._record(f, host=p.get("host", 0))
             self._push(self.run.t_run() + p.get("down_s", 2.0), self._router_up, f)
         elif k == "coordinator_restart":
             self.run.kill_coordinator()
@@ -250,8 +264,49 @@ class Nemesis:
         elif k == "forge":
             sent = self.run.forge_commands(p.get("count", 1))
             self._record(f, sent=sent["forged"] + sent["replayed"], **sent)
+        elif k in ("net_partition", "net_loss", "net_rate", "link_down"):
+            self._start_net(f)
+        elif k == "host_kill":
+            killed = self.run.kill_host(p["host"])
+            self._record(f, host=p["host"], **killed)
+            if "restart_after_s" in p:
+                self._push(self.run.t_run() + p["restart_after_s"], self._host_up, f)
         else:  # pragma: no cover - the scenario schema rejects unknown faults
             raise ValueError(k)
+
+    def _start_net(self, f: Fault) -> None:
+        """A packet-level fault on the emulated hosts, healed after ``duration_s``."""
+        p, k, net = f.params, f.fault, self.run.network()
+        if k == "net_partition":
+            count = len(net.host_ns)
+            groups = p.get("groups") or [list(range(count // 2)), list(range(count // 2, count))]
+            rec = net.partition(groups)
+            self._record(f, groups=groups, installed=rec)
+        elif k == "net_loss":
+            rec = net.loss(p["host"], p.get("percent", 20.0), peer=p.get("peer"), proto=p.get("proto"))
+            self._record(f, host=p["host"], installed=rec)
+        elif k == "net_rate":
+            rec = net.rate(p["host"], p["kbit"])
+            self._record(f, host=p["host"], installed=rec)
+        else:
+            rec = net.link_down(p["host"])
+            self._record(f, host=p["host"], installed=rec)
+        self._push(self.run.t_run() + p.get("duration_s", 10.0), self._end_net, f, rec)
+
+    def _end_net(self, f: Fault, rec: dict) -> None:
+        net = self.run.network()
+        if f.fault in ("net_partition", "net_loss"):
+            dropped = net.counters(rec)     # what the rules really dropped, before they go
+            self._heal(f, removed=net.heal(rec), dropped=dropped)
+        elif f.fault == "net_rate":
+            self._heal(f, removed=net.unrate(f.params["host"]))
+        else:
+            self._heal(f, removed=net.link_up(f.params["host"]))
+
+    def _host_up(self, f: Fault) -> None:
+        self.run.restart_host(f.params["host"])
+        self._heal(f, host=f.params["host"])
+        self.publish()
 
     def _end_links(self, f: Fault, i: int) -> None:
         self.links.pop(i, None)

@@ -24,9 +24,19 @@ from .history import History
 
 
 class Observer:
-    def __init__(self, fleet: str, endpoints: list[str], history: History, key: Any, sample_s: float = 0.5) -> None:
+    """``endpoints``: the router(s) of a one-host fleet. With emulated hosts, ``host_endpoints``
+    gives each host's router (a unix socket: the harness stays in the root namespace) and
+    ``host_of`` each agent's host: one client session per host, each taking only its own host's
+    agents, so the observer sees every agent also while hosts are cut apart. Commands and signals
+    are heard on the first (the coordinator's host)."""
+
+    def __init__(self, fleet: str, endpoints: list[str], history: History, key: Any, sample_s: float = 0.5,
+                 host_endpoints: list[list[str]] | None = None, host_of: dict[str, int] | None = None) -> None:
         self.fleet = fleet
         self.endpoints = endpoints
+        self.host_endpoints = host_endpoints
+        self.host_of = host_of if host_of is not None else {}
+        self.sessions: list[Any] = []
         self.history = history
         self.intake = Intake(fleet, history.sink(), inbox_items=100_000, inbox_bytes=64 << 20)
         self.verifiers = {"cmd": CommandVerifier(key, fleet), "sig": CommandVerifier(key, fleet, kind="sig")}
@@ -58,9 +68,18 @@ class Observer:
         from edge_agent.config import zenoh_config
         from edge_agent.worker import open_session
 
-        self.session = s = open_session(lambda: zenoh_config(mode="client", connect=self.endpoints))
-        self._decls = self.intake.subscribe(s, extra={"cmd": keys.cmd_state(self.fleet),
-                                                      "sig": keys.cmd_signal(self.fleet)})
+        extra = {"cmd": keys.cmd_state(self.fleet), "sig": keys.cmd_signal(self.fleet)}
+        if self.host_endpoints is None:
+            self.session = s = open_session(lambda: zenoh_config(mode="client", connect=self.endpoints))
+            self.sessions = [s]
+            self._decls = self.intake.subscribe(s, extra=extra)
+        else:
+            for h, eps in enumerate(self.host_endpoints):
+                s = open_session(lambda eps=eps: zenoh_config(mode="client", connect=eps))
+                self.sessions.append(s)
+                self._decls += self.intake.subscribe(s, extra=extra if h == 0 else None,
+                                                     accept=lambda a, h=h: self.host_of.get(a, -1) == h)
+            self.session = self.sessions[0]
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="observer", daemon=True)
         self._thread.start()
@@ -120,5 +139,5 @@ class Observer:
                 d.undeclare()
             except Exception:
                 pass
-        if self.session is not None:
-            self.session.close()
+        for s in self.sessions:
+            s.close()

@@ -66,8 +66,10 @@ class ForkServer:
     """Client of :mod:`tclfleet.fleet.forkserver`: one preloaded server per supervisor, started on
     first use; children are forked by it, their exits reported back on its stdout."""
 
-    def __init__(self, preload: str, env: dict[str, str], label: str = "") -> None:
-        argv = [sys.executable, "-m", "tclfleet.fleet.forkserver", preload] + ([label] if label else [])
+    def __init__(self, preload: str, env: dict[str, str], label: str = "", prefix: list[str] | None = None) -> None:
+        # prefix: e.g. ``ip netns exec NS``, so the server and every child it forks live in a netns
+        argv = list(prefix or []) + [sys.executable, "-m", "tclfleet.fleet.forkserver", preload] + \
+            ([label] if label else [])
         self.popen = subprocess.Popen(argv,
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
                                       start_new_session=True)
@@ -166,10 +168,14 @@ class Supervisor:
         self.env = {**os.environ, **(env or {})}
         self._lock = threading.Lock()
         self._closed = False
-        self._server: ForkServer | None = None
+        self._servers: dict[tuple[str, ...], ForkServer] = {}   # by argv prefix (one per network namespace)
         atexit.register(self.shutdown)
 
-    def start(self, name: str, role: str, argv: list[str], agents: list[str] | None = None) -> Child:
+    def start(self, name: str, role: str, argv: list[str], agents: list[str] | None = None,
+              prefix: list[str] | None = None) -> Child:
+        """Start ``argv`` (behind ``prefix``, e.g. ``ip netns exec NS``: it execs, so the pid is the
+        command's own) as child ``name``."""
+        argv = list(prefix or []) + list(argv)
         log = None
         out = subprocess.DEVNULL
         if self.log_dir is not None:
@@ -188,8 +194,9 @@ class Supervisor:
             self.children[name] = c
         return c
 
-    def python(self, name: str, role: str, module: str, *args: str, agents: list[str] | None = None) -> Child:
-        return self.start(name, role, [sys.executable, "-m", module, *args], agents)
+    def python(self, name: str, role: str, module: str, *args: str, agents: list[str] | None = None,
+               prefix: list[str] | None = None) -> Child:
+        return self.start(name, role, [sys.executable, "-m", module, *args], agents, prefix=prefix)
 
     def fork(self, name: str, role: str, target: str, args: list[str], agents: list[str] | None = None,
              delay_s: float = 0.0) -> Child:
@@ -199,16 +206,20 @@ class Supervisor:
         shared between all such processes."""
         return self.fork_many([(name, role, target, args, agents, delay_s)])[0]
 
-    def fork_many(self, entries: list[tuple[str, str, str, list[str], list[str] | None, float]]) -> list[Child]:
+    def fork_many(self, entries: list[tuple[str, str, str, list[str], list[str] | None, float]],
+                  prefix: list[str] | None = None) -> list[Child]:
         """Several :meth:`fork` at once, ``(name, role, target, args, agents, delay_s)`` each: forked
-        back to back so they share the most memory; each child sleeps its ``delay_s`` first."""
+        back to back so they share the most memory; each child sleeps its ``delay_s`` first.
+        ``prefix`` (``ip netns exec NS``) picks the fork server of that network namespace."""
         with self._lock:
             if self._closed:
                 raise RuntimeError("supervisor is shut down")
-            if self._server is None:
-                self._server = ForkServer("tclfleet.fleet.preload", self.env,
-                                          label=str(self.log_dir) if self.log_dir is not None else "")
-            server = self._server
+            key = tuple(prefix or ())
+            server = self._servers.get(key)
+            if server is None:
+                server = self._servers[key] = ForkServer(
+                    "tclfleet.fleet.preload", self.env, label=str(self.log_dir) if self.log_dir is not None else "",
+                    prefix=list(key))
         logs = []
         for name, *_ in entries:
             log = None
@@ -293,8 +304,8 @@ class Supervisor:
             self._closed = True
             kids = list(self.children.values())
         _end(kids, timeout)
-        if self._server is not None:
-            self._server.close()
+        for server in self._servers.values():
+            server.close()
 
 
 def _end(kids: list[Child], timeout: float) -> None:

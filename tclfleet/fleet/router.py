@@ -23,6 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", default=[], help="router endpoint to link to (repeatable)")
     ap.add_argument("--config", help="Zenoh JSON5 config file to start from")
     ap.add_argument("--max-sessions", type=int, default=4000)
+    ap.add_argument("--max-links", type=int, default=1,
+                    help="links per session (2: a UDP link beside the TCP one carries best-effort traffic)")
     ap.add_argument("--label", default="", help="ignored; shows in ps (the harness passes its run folder)")
     ap.add_argument("--lease-s", type=float, default=10.0,
                     help="session lease in seconds (Zenoh's default 10; keep-alives every lease/4)")
@@ -38,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
         # Zenoh accepts 100 handshakes at a time by default: a fleet coming up opens more
         c.insert_json5("transport/unicast/accept_pending", json.dumps(max(100, a.max_sessions // 2)))
         c.insert_json5("transport/unicast/accept_timeout", "30000")   # a starved CPU handshakes slowly
+        if a.max_links > 1:
+            c.insert_json5("transport/unicast/max_links", json.dumps(a.max_links))
         for k, v in lease_json5(a.lease_s).items():
             c.insert_json5(k, v)
         return c

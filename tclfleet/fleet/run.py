@@ -54,15 +54,74 @@ class FleetRun:
         self.site_ports: list[int] = []
         self.site_endpoints: list[str] = []
         self.epoch = time.time()
+        self.net = None                             # emulated hosts ([hosts]): tclfleet.fleet.netns.TestNet
+        self.agent_host: dict[str, int] = {}        # agent -> its emulated host
+        self.host_procs: dict[int, list[str]] = {}  # host -> names of the processes running there
 
     # ------------------------------------------------------------------ time
     def t_run(self) -> float:
         return time.time() - self.t0
 
     # ------------------------------------------------------------------ router
+    # ------------------------------------------------------------------ emulated hosts
+    def start_hosts(self) -> None:
+        """``[hosts]``: K network namespaces joined by a bridge (tclfleet.fleet.netns), named after
+        the run; each gets its own router, its workers, and (host 0) the coordinator."""
+        import hashlib
+        import tempfile
+
+        from .netns import TestNet
+
+        k = self.sc.hosts["count"]
+        tag = hashlib.sha1(f"{self.out}:{time.time_ns()}".encode()).hexdigest()[:6]
+        self.net = TestNet(tag, k)
+        # unix sockets (≤ 108 bytes of path) in a short folder of their own: the harness, in the
+        # root namespace, reaches each host's router through its socket and no interface
+        self.sock_dir = Path(tempfile.mkdtemp(prefix=f"tf-{tag}-"))
+        self.history.event("hosts_up", None, tag=tag, subnet=str(self.net.net),
+                           hosts=[{"host": i, "ns": self.net.ns(i), "addr": self.net.addr(i)} for i in range(k)])
+
+    def host_endpoints(self, i: int) -> list[str]:
+        """The endpoints agents of host ``i`` use to reach its router (TCP, and UDP with
+        ``transport = "udp"``: a best-effort link beside the reliable one)."""
+        a = self.net.addr(i)
+        return [f"tcp/{a}:7447"] + ([f"udp/{a}:7447"] if self.sc.hosts["transport"] == "udp" else [])
+
+    def host_socket(self, i: int) -> str:
+        return f"unixsock-stream/{self.sock_dir / f'r{i}.sock'}"
+
+    def _start_host_router(self, i: int) -> None:
+        name = "router" if i == 0 else f"router{i}"
+        c = self.sup.children.get(name)
+        if c is not None and c.alive():
+            return
+        path = self.sock_dir / f"r{i}.sock"
+        path.unlink(missing_ok=True)
+        listen = [x for ep in self.host_endpoints(i) + [self.host_socket(i)] for x in ("--listen", ep)]
+        # a mesh: every router links to every other (i to all j < i), so any set of hosts that a
+        # partition leaves together still reaches each other
+        connect = [x for j in range(i) for x in ("--connect", self.host_endpoints(j)[0])]
+        links = ["--max-links", "2"] if self.sc.hosts["transport"] == "udp" else []
+        self.sup.python(name, "router", "tclfleet.fleet.router", *listen, *connect, *links,
+                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s),
+                        "--label", str(self.out), prefix=self.net.exec_prefix(i))
+        self.host_procs.setdefault(i, []).append(name)
+        end = time.monotonic() + 20
+        while not path.exists():
+            if time.monotonic() > end:
+                raise RuntimeError(f"the router of host {i} did not come up")
+            time.sleep(0.05)
+        self.history.event("process_start", None, process=name, host=i, endpoints=self.host_endpoints(i))
+
     def start_router(self) -> None:
         """Router 0 (the fleet's; restarted by the nemesis on the same port) and, for a multi-host
-        layout, routers 1… ("sites") linked to it router-to-router; workers are spread over all."""
+        layout, routers 1… ("sites") linked to it router-to-router; workers are spread over all.
+        With emulated hosts, one router per host, inside its namespace."""
+        if self.net is not None:
+            for i in range(self.sc.hosts["count"]):
+                self._start_host_router(i)
+            self.endpoint = self.host_endpoints(0)[0]
+            return
         if self.sc.router_endpoint is not None:
             self.site_endpoints = [self.sc.router_endpoint]
             return
@@ -87,9 +146,33 @@ class FleetRun:
                 raise RuntimeError(f"site router {i} did not come up")
             self.history.event("process_start", None, process=name, endpoint=ep, linked_to=self.endpoint)
 
-    def kill_router(self) -> None:
-        self.sup.kill("router")
-        self.history.event("process_kill", None, process="router")
+    def network(self):
+        """The emulated hosts (``tclfleet.fleet.netns.TestNet``), or ``None`` without ``[hosts]``."""
+        return self.net
+
+    def kill_host(self, host: int) -> dict[str, Any]:
+        """SIGKILL every process of emulated host ``host``: those the supervisor started there, then
+        whatever else still runs in its namespace."""
+        names = [n for n in self.host_procs.get(host, []) if (c := self.sup.children.get(n)) is not None and c.alive()]
+        for name in names:
+            self.sup.kill(name)
+            self.history.event("process_kill", None, process=name, host=host,
+                               agents=self.proc_agents.get(name, []))
+        rest = self.net.host_kill(host)
+        return {"processes": names, "other_pids": rest}
+
+    def restart_host(self, host: int) -> None:
+        """Bring back what ``kill_host`` took: the host's router, its agents, the coordinator on host 0."""
+        self._start_host_router(host)
+        self.respawn_agents([a for a, h in self.agent_host.items() if h == host])
+        c = self.sup.children.get("coordinator")
+        if host == 0 and c is not None and not c.alive():
+            self.start_coordinator()
+
+    def kill_router(self, host: int = 0) -> None:
+        name = "router" if host == 0 else f"router{host}"
+        self.sup.kill(name)
+        self.history.event("process_kill", None, process=name, host=host)
 
     # ------------------------------------------------------------------ coordinator
     def start_coordinator(self) -> None:
@@ -101,7 +184,10 @@ class FleetRun:
         path = self.out / "specs" / "coordinator.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(spec))
-        self.sup.python("coordinator", "coordinator", "tclfleet.fleet.coord_main", str(path))
+        self.sup.python("coordinator", "coordinator", "tclfleet.fleet.coord_main", str(path),
+                        prefix=self.net.exec_prefix(0) if self.net is not None else None)
+        if self.net is not None:
+            self.host_procs.setdefault(0, []).append("coordinator")
         self.history.event("process_start", None, process="coordinator")
 
     def kill_coordinator(self) -> None:
@@ -117,7 +203,9 @@ class FleetRun:
                 "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
                 "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.pub_file), "totals": sc.totals,
                 # the harness drives its agents over ctl: fault injection, neighbour lists at run time
-                "harness_control": "open", **self.clock_bounds()}
+                "harness_control": "open", **self.clock_bounds(),
+                # over UDP links (emulated hosts, transport = "udp") a lost gossip frame stays lost
+                "gossip_reliability": "best_effort" if sc.hosts and sc.hosts["transport"] == "udp" else "reliable"}
 
     def aggregate_keys(self) -> dict[str, list[str]]:
         """Zenoh aggregation for a worker's session (``[zenoh] aggregate``): it declares one wildcard
@@ -139,25 +227,38 @@ class FleetRun:
     def _spawn(self, groups: list[list[str]], pace_s: float = 0.0) -> list[str]:
         """One worker process per group of agents, forked in one batch; worker ``k`` waits
         ``k · pace_s`` before it opens its sessions (a burst of opens against one router fails some:
-        see :mod:`edge_agent.worker`)."""
+        see :mod:`edge_agent.worker`). With emulated hosts a group is split by host, and each
+        host's workers are forked by that host's fork server, inside its namespace."""
         sc = self.sc
-        entries = []
+        if self.net is not None:
+            groups = [[a for a in g if self.agent_host[a] == h] for g in groups for h in sorted({self.agent_host[a]
+                                                                                            for a in g})]
+        by_prefix: dict[tuple[str, ...], list[tuple]] = {}
         for k, agents in enumerate(groups):
             name = f"w{self._worker_no}"
             self._worker_no += 1
-            site = self.site_endpoints[self._worker_no % len(self.site_endpoints)]
-            spec = {"endpoints": [site], "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
+            if self.net is not None:
+                host = self.agent_host[agents[0]]
+                endpoints, prefix = self.host_endpoints(host), tuple(self.net.exec_prefix(host))
+                self.host_procs.setdefault(host, []).append(name)
+            else:
+                endpoints, prefix = [self.site_endpoints[self._worker_no % len(self.site_endpoints)]], ()
+            spec = {"endpoints": endpoints, "session_mode": "shared" if sc.hosting == "shared" else "per_agent",
                     "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents],
                     "lease_s": sc.lease_s, "lean_runtime": sc.lean_runtime,
                     "aggregate": self.aggregate_keys() if sc.aggregate else None,
+                    "max_links": 2 if len(endpoints) > 1 else None,
                     # the harness waits for the fleet up to wait_live's timeout: so may a worker's opens
                     "open_deadline_s": 60.0 + 0.05 * sc.n}
             path = self.out / "specs" / f"{name}.json"
             path.parent.mkdir(exist_ok=True)
             path.write_text(json.dumps(spec))
-            entries.append((name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))
-            self.worker_site[name] = site
-        self.sup.fork_many(entries)
+            by_prefix.setdefault(prefix, []).append(
+                (name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))
+            self.worker_site[name] = endpoints[0]
+        entries = [e for prefix, es in by_prefix.items() for e in es]
+        for prefix, es in by_prefix.items():
+            self.sup.fork_many(es, prefix=list(prefix) or None)
         for name, _, _, _, agents, _ in entries:
             for a in agents:
                 self.agent_proc[a] = name
@@ -174,6 +275,7 @@ class FleetRun:
         for i, a in enumerate(ids):
             self.neighbours[a] = [ids[j] for j in nb[i]]
             self.agent_cfg[a] = self.agent_config(i, self.neighbours[a])
+            self.agent_host[a] = sc.host_of(i)
         per = 1 if sc.hosting == "processes" else sc.agents_per_worker
         self._spawn([ids[k:k + per] for k in range(0, sc.n, per)], pace_s=sc.spawn_pace_s)
 
@@ -227,6 +329,7 @@ class FleetRun:
             nbrs = [live[j] for j in rng.choice(len(live), min(3, len(live)), replace=False)] if live else []
             self.neighbours[a] = nbrs
             self.agent_cfg[a] = self.agent_config(i, nbrs)
+            self.agent_host[a] = self.sc.host_of(i)
             self.history.event("neighbours", a, nbrs=nbrs)
             for b in nbrs:  # links are symmetric: the new agent's neighbours must listen to it too
                 self.neighbours[b] = sorted(set(self.neighbours.get(b, [])) | {a})
@@ -242,7 +345,9 @@ class FleetRun:
         """Put one plain ctl frame; its seq is the harness's Unix time in ns, strictly increasing
         (agents accept a seq at most ``edge_agent.agent.CTL_SEQ_AHEAD_S`` ahead of their clock)."""
         self._ctl_seq = max(self._ctl_seq + 1, time.time_ns())
-        self.observer.session.put(key, wire.encode_ctl(op, self._ctl_seq, **fields))
+        frame = wire.encode_ctl(op, self._ctl_seq, **fields)
+        for s in self.observer.sessions:   # emulated hosts: through every host's router, cut apart or not
+            s.put(key, frame)
         return self._ctl_seq
 
     def publish_faults(self, spec: dict) -> int:
@@ -271,11 +376,14 @@ class FleetRun:
         key = keys.cmd_state(self.sc.fleet_id)
         sent = {"forged": 0, "replayed": 0}
         started = time.time()   # the burst's time: a report sent during the burst already counts some rejections
-        for _ in range(count):
-            self.observer.session.put(key, forger.sign(body, ttl=30.0))
+        for _ in range(count):   # through every host's router (emulated hosts): cut apart or not, all hear it
+            forged = forger.sign(body, ttl=30.0)
+            for s in self.observer.sessions:
+                s.put(key, forged)
             sent["forged"] += 1
             if self.observer.last_valid is not None:
-                self.observer.session.put(key, self.observer.last_valid)  # a replay
+                for s in self.observer.sessions:
+                    s.put(key, self.observer.last_valid)  # a replay
                 sent["replayed"] += 1
         self.history.event("forged", None, ts=started, sent=sent["forged"] + sent["replayed"], alpha=body["alpha"],
                            mode=body["mode"], **sent)
@@ -292,8 +400,15 @@ class FleetRun:
 
     def execute(self) -> dict[str, Any]:
         sc = self.sc
+        if sc.hosts is not None:
+            self.start_hosts()
         self.start_router()
-        self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, self.key).start()
+        if self.net is not None:
+            self.observer = Observer(sc.fleet_id, [], self.history, self.key,
+                                     host_endpoints=[[self.host_socket(i)] for i in range(sc.hosts["count"])],
+                                     host_of=self.agent_host).start()
+        else:
+            self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, self.key).start()
         t_spawn = time.time()
         self.start_agents()
         # each agent process imports numpy and zenoh (~0.3 s of CPU): allow for it on small machines
@@ -307,6 +422,10 @@ class FleetRun:
         self.history.meta("t0", self.t0)
         self.history.meta("scenario", sc.source)
         self.history.meta("agents", self.agent_cfg)
+        if self.net is not None:
+            self.history.meta("hosts", {"agents": self.agent_host, "count": sc.hosts["count"],
+                                        "addrs": [self.net.addr(i) for i in range(sc.hosts["count"])],
+                                        "transport": sc.hosts["transport"]})
         self.start_coordinator()
         schedule = list(sc.nemesis)
         if "command_safety" in sc.enabled_checkers and not any(f.fault == "forge" for f in schedule):
@@ -340,7 +459,12 @@ class FleetRun:
                 "resources_at_up": res_up, "observer_counters": dict(self.observer.counters),
                 "observer_inbox": self.observer.inbox_stats(), "history_shed": self.history.shed,
                 "valid_alphas": sorted(self.observer.valid_alphas), "endpoint": self.endpoint,
-                "sites": self.site_endpoints, "worker_site": self.worker_site}
+                "sites": self.site_endpoints, "worker_site": self.worker_site,
+                "hosts": None if self.net is None else {"tag": self.net.tag if hasattr(self.net, "tag") else None,
+                                                        "namespaces": self.net.names(),
+                                                        "agents_per_host": {h: sum(1 for x in self.agent_host.values()
+                                                                                   if x == h)
+                                                                            for h in range(sc.hosts["count"])}}}
         return info
 
     def close(self) -> None:
@@ -350,6 +474,12 @@ class FleetRun:
         self.sup.shutdown(timeout=10.0)
         if hasattr(self, "observer"):
             self.observer.stop()
+        if self.net is not None:
+            import shutil
+
+            self.net.close()
+            shutil.rmtree(self.sock_dir, ignore_errors=True)
+            self.history.event("hosts_down", None)
         self.history.close()
 
 

@@ -83,6 +83,14 @@ class FleetScenario:
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
+    hosts: dict[str, Any] | None = None        # [hosts]: count, spread, transport (emulated hosts)
+
+    def host_of(self, i: int) -> int:
+        """The emulated host of agent ``i`` (0 without [hosts])."""
+        if self.hosts is None:
+            return 0
+        k = self.hosts["count"]
+        return i % k if self.hosts["spread"] == "round_robin" else min(k - 1, i * k // max(self.n, 1))
 
     @property
     def totals(self) -> bool:
@@ -128,7 +136,8 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
                          checks={k: v for k, v in asdict(f.checkers).items() if k != "enabled"},
                          enabled_checkers=list(f.checkers.enabled), router_endpoint=f.router.endpoint,
                          routers=f.router.count, lease_s=f.zenoh.lease_s, lean_runtime=f.zenoh.lean_runtime,
-                         aggregate=f.zenoh.aggregate, description=f.description, regulation=regulation, source=raw)
+                         aggregate=f.zenoh.aggregate, description=f.description, regulation=regulation, source=raw,
+                         hosts=asdict(f.hosts) if f.hosts is not None else None)
 
 
 def load_fleet_scenario(path: str | Path) -> FleetScenario:

@@ -54,6 +54,8 @@ def zenoh_factory(spec: dict) -> Callable[[], Any]:
     extra = lease_json5(spec["lease_s"]) if spec.get("lease_s") else {}
     for what, kes in (spec.get("aggregate") or {}).items():   # subscribers / publishers
         extra[f"aggregation/{what}"] = json.dumps(list(kes))
+    if spec.get("max_links"):   # a UDP link beside the TCP one: best-effort traffic takes it
+        extra["transport/unicast/max_links"] = json.dumps(int(spec["max_links"]))
 
     def make():
         cfg = zenoh_config(zfile, mode=None if zfile else "client", connect=endpoints)

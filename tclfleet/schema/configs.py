@@ -66,6 +66,8 @@ class ConsensusTable(_Table):
     laplace_step: Annotated[float, Meta(gt=0.0, lt=1.0, description="ε of eq. (10)")] = 0.1
     f_byzantine: Annotated[int, Meta(ge=0, le=1024, description="W-MSR: faulty neighbours tolerated")] = 1
     totals: Annotated[bool, Meta(description="also gossip the regulation totals (ratio only)")] = False
+    gossip_reliability: Annotated[Literal["reliable", "best_effort"], Meta(
+        description="best_effort: gossip rides a UDP link when the session has one (loss stays loss)")] = "reliable"
     f_band: Annotated[tuple[Annotated[float, Meta(gt=0.0, le=1.0)], Annotated[float, Meta(ge=1.0, le=1e6)]], Meta(
         description="plausible consensus frequency, × own f; gossip outside is dropped")] = (0.5, 2.0)
 

@@ -310,6 +310,8 @@ class SimScenarioFile(_Table, kw_only=True):
 HOSTING = ("shared", "sessions", "processes")
 CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation")
 FleetSize = Annotated[int, Meta(ge=1, le=MAX_FLEET)]
+MAX_HOSTS = 16
+HostIndex = Annotated[int, Meta(ge=0, lt=MAX_HOSTS)]
 
 
 class FleetTable(_Table):
@@ -431,6 +433,15 @@ FAULT_KEYS: dict[str, Any] = {
     "dist": _key(Literal["uniform", "normal"], "jitter distribution"),
     "offset_s": Annotated[float, Meta(ge=-3600.0, le=3600.0, description="clock offset, s")],
     "skew_ppm": _key(SkewPpm, "clock skew, ppm"),
+    # packet-level faults of emulated hosts ([hosts]; tclfleet.fleet.netns)
+    "host": _key(HostIndex, "the emulated host (0 … hosts.count − 1)"),
+    "peer": _key(HostIndex, "only packets from this host"),
+    "groups": _key(Annotated[list[Annotated[list[HostIndex], Meta(min_length=1, max_length=MAX_HOSTS)]],
+                             Meta(min_length=2, max_length=MAX_HOSTS)],
+                   "sets of hosts cut from each other (default: the first half against the rest)"),
+    "percent": _key(Annotated[float, Meta(ge=0.0, le=100.0)], "packets dropped, %"),
+    "proto": _key(Literal["udp", "tcp"], "only this protocol (default: every packet)"),
+    "kbit": _key(Annotated[float, Meta(ge=8.0, le=1e7)], "bandwidth limit, kbit/s (tc tbf)"),
 }
 # each fault and its keys
 FAULT_KINDS = {
@@ -439,12 +450,18 @@ FAULT_KINDS = {
     "kill": ("count", "restart_after_s"),
     "kill_worker": ("count",),
     "stop": ("count", "duration_s"),
-    "router_restart": ("down_s",),
+    "router_restart": ("down_s", "host"),
     "coordinator_restart": ("down_s",),
     "skew": ("count", "duration_s", "offset_s", "skew_ppm"),
     "churn": ("leave", "join"),
     "forge": ("count",),
+    "net_partition": ("duration_s", "groups"),
+    "net_loss": ("duration_s", "host", "percent", "peer", "proto"),
+    "net_rate": ("duration_s", "host", "kbit"),
+    "link_down": ("duration_s", "host"),
+    "host_kill": ("host", "restart_after_s"),
 }
+NET_FAULTS = ("net_partition", "net_loss", "net_rate", "link_down", "host_kill")   # need [hosts]
 # one Struct per fault (LinksFault, KillWorkerFault, ...), tagged by its ``fault`` name
 NEMESIS_FAULTS: tuple[type[_Fault], ...] = tuple(
     defstruct(f"{kind.title().replace('_', '')}Fault", [(k, FAULT_KEYS[k] | UnsetType, UNSET) for k in keys],
@@ -514,6 +531,17 @@ class FleetRegulation(_Table):
     period_s: Annotated[PositiveSeconds, Meta(description="signal period, s")] = 2.0
 
 
+class FleetHosts(_Table):
+    """``[hosts]``: emulated hosts — one network namespace each, joined by a bridge, with its own
+    Zenoh router (tclfleet.fleet.netns): the packet-level nemesis faults act on them."""
+
+    count: Annotated[int, Meta(ge=1, le=MAX_HOSTS, description="emulated hosts")] = 2
+    spread: Annotated[Literal["round_robin", "block"], Meta(
+        description="agent i on host i mod count (round_robin) or in contiguous blocks")] = "round_robin"
+    transport: Annotated[Literal["tcp", "udp"], Meta(
+        description="gossip on TCP, or best effort on a UDP link beside the session's TCP one")] = "tcp"
+
+
 class FleetScenarioFile(_Table, kw_only=True):
     """A fleet-harness scenario (``tclfleet fleet run``): the workload, the phase schedule and
     the nemesis schedule."""
@@ -536,9 +564,26 @@ class FleetScenarioFile(_Table, kw_only=True):
     router: FleetRouter = field(default_factory=FleetRouter)
     zenoh: FleetZenoh = field(default_factory=FleetZenoh)
     regulation: FleetRegulation = field(default_factory=FleetRegulation)
+    hosts: Annotated[FleetHosts | None, Meta(description="emulated hosts (absent: one, the machine)")] = None
 
     def __post_init__(self) -> None:
         n = self.fleet.n
+        k = self.hosts.count if self.hosts is not None else 0
+        if self.hosts is not None and (self.router.endpoint is not None or self.router.count != 1):
+            raise invalid("schema", "router", "with [hosts], each host runs its own router")
+        for i, e in enumerate(self.nemesis):
+            kind = e.__struct_config__.tag
+            if kind in NET_FAULTS and self.hosts is None:
+                raise invalid("schema", f"nemesis[{i}].fault", f"{kind} needs a [hosts] table")
+            for key in ("host", "peer"):
+                v = getattr(e, key, UNSET)
+                if v is not UNSET and v >= k:
+                    raise invalid("range", f"nemesis[{i}].{key}", f"must be < hosts.count = {k}")
+            groups = getattr(e, "groups", UNSET)
+            if groups is not UNSET:
+                flat = [h for g in groups for h in g]
+                if len(set(flat)) != len(flat) or any(h >= k for h in flat):
+                    raise invalid("range", f"nemesis[{i}].groups", f"distinct hosts < hosts.count = {k}")
         for i, p in enumerate(self.phases):
             if i and p.t_s <= self.phases[i - 1].t_s:
                 raise invalid("range", f"phases[{i}].t_s", "phase times must increase")

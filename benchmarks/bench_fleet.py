@@ -13,6 +13,8 @@ accepted gossip deliveries per second (agents' own counters), and the time from 
 every agent is within 1e-6 of the live mean. Prints and writes JSON to
 benchmarks/results/fleet.json (``--merge`` keeps the rows of pairs not re-run). A plan entry that
 fails is recorded with its error. Fleets of 1,000 and more use the shipped scale scenarios.
+``N:hosts`` runs ``tclfleet/scenarios/fleet_hosts.toml`` (emulated hosts, its nemesis of real
+packet faults; root) with N agents: its row carries ``"hosts": 4``.
 """
 
 from __future__ import annotations
@@ -41,6 +43,17 @@ def scale_scenario(hosting: str) -> str:
 
 
 def scenario(n: int, hosting: str, duration: float | None) -> dict:
+    if hosting == "hosts":   # the shipped emulated-hosts scenario (real packet faults), n replaced
+        raw = read_toml(SCENARIOS / "fleet_hosts.toml")
+        raw["fleet"]["n"] = n
+        raw["fleet"]["agents_per_worker"] = max(1, n // raw["hosts"]["count"])
+        if duration is not None:
+            raw["duration_s"] = duration
+        return raw
+    return _scenario(n, hosting, duration)
+
+
+def _scenario(n: int, hosting: str, duration: float | None) -> dict:
     """Fleets of 1,000 and more run the shipped scale scenarios (``fleet_scale_processes.toml``,
     ``fleet_scale_shared.toml``: slower gossip and telemetry, long leases, lean Zenoh runtimes) with
     ``n`` and ``hosting`` replaced; smaller fleets a quicker profile."""
@@ -89,7 +102,9 @@ def measure(n: int, hosting: str, duration: float | None, keep: Path | None = No
     others = {r: round(v.get("cpu_s", 0.0) - info.get("resources_at_up", {}).get(r, {}).get("cpu_s", 0.0), 2)
               for r, v in info["resources"].items() if r != "worker"}
     return {"n": n, "hosting": hosting,
-            "scenario": raw["name"] if n < 1000 else f"{scale_scenario(hosting)} (n, hosting replaced)",
+            "scenario": ("fleet_hosts.toml (n replaced)" if hosting == "hosts" else raw["name"] if n < 1000
+                         else f"{scale_scenario(hosting)} (n, hosting replaced)"),
+            "hosts": raw.get("hosts", {}).get("count", 1),
             "worker_processes": w.get("processes", 0), "passed": ok, "spawn_s": info["spawn_s"],
             "pss_MiB_per_agent": w.get("pss_MiB", 0.0) / agents,
             "private_MiB_per_agent": w.get("private_MiB", 0.0) / agents, "pss_MiB_total": w.get("pss_MiB", 0.0),

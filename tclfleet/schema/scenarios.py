@@ -575,6 +575,10 @@ class FleetScenarioFile(_Table, kw_only=True):
             kind = e.__struct_config__.tag
             if kind in NET_FAULTS and self.hosts is None:
                 raise invalid("schema", f"nemesis[{i}].fault", f"{kind} needs a [hosts] table")
+            for key in {"net_loss": ("host",), "net_rate": ("host", "kbit"), "link_down": ("host",),
+                        "host_kill": ("host",)}.get(kind, ()):
+                if getattr(e, key) is UNSET:
+                    raise invalid("schema", f"nemesis[{i}].{key}", f"{kind} needs {key}")
             for key in ("host", "peer"):
                 v = getattr(e, key, UNSET)
                 if v is not UNSET and v >= k:

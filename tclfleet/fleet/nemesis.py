@@ -280,7 +280,7 @@ class Nemesis:
         if k == "net_partition":
             count = len(net.host_ns)
             groups = p.get("groups") or [list(range(count // 2)), list(range(count // 2, count))]
-            rec = net.partition(groups)
+            rec = net.partition(groups, action=p.get("action", "drop"))
             self._record(f, groups=groups, installed=rec)
         elif k == "net_loss":
             rec = net.loss(p["host"], p.get("percent", 20.0), peer=p.get("peer"), proto=p.get("proto"))

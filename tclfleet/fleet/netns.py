@@ -331,9 +331,13 @@ class TestNet:
             (deleted if p.returncode == 0 else missing).append(r["handle"])
         return {"op": record.get("op", "") + "_heal", "deleted": deleted, "missing": missing}
 
-    def partition(self, groups: list[list[int]]) -> dict:
+    def partition(self, groups: list[list[int]], action: str = "drop") -> dict:
         """Cut the hosts of each group from those of every other group (hosts in no group form one
-        more group). Record: every rule installed, with its host, chain and nft handle."""
+        more group). ``action``: ``"drop"`` (silently: connections time out, leases expire) or
+        ``"reject"`` (TCP answered with a reset, the rest with ICMP admin-prohibited: links close at
+        once). Record: every rule installed, with its host, chain and nft handle."""
+        if action not in ("drop", "reject"):
+            raise NetnsError(f"partition action must be 'drop' or 'reject', got {action!r}")
         seen: dict[int, int] = {}
         for g, members in enumerate(groups):
             for h in members:
@@ -350,10 +354,22 @@ class TestNet:
             if not others:
                 continue
             s = "{ " + ", ".join(others) + " }"
-            rules.append(self._add_rule(h, "input", f"ip saddr {s} counter drop comment \"tf partition\""))
-            rules.append(self._add_rule(h, "output", f"ip daddr {s} counter drop comment \"tf partition\""))
-        return {"op": "net_partition", "groups": [list(g) for g in groups] + ([rest] if rest and groups else []),
-                "rules": rules}
+            if action == "drop":
+                for chain, match in (("input", f"ip saddr {s}"), ("output", f"ip daddr {s}")):
+                    rules.append(self._add_rule(h, chain, f"{match} counter drop comment \"tf partition\""))
+            else:
+                # Refused where it arrives, so that the refusal reaches the sender: its resets and
+                # ICMP errors pass; every other packet from the far side is answered with a TCP
+                # reset or ICMP admin-prohibited. (An output rule would turn the sender's own
+                # packets into soft errors: its TCP links would linger until their lease expires.)
+                m = f"ip saddr {s}"
+                for rule in (f"{m} tcp flags rst accept comment \"tf partition\"",
+                             f"{m} meta l4proto icmp accept comment \"tf partition\"",
+                             f"{m} meta l4proto tcp counter reject with tcp reset comment \"tf partition\"",
+                             f"{m} counter reject with icmpx type admin-prohibited comment \"tf partition\""):
+                    rules.append(self._add_rule(h, "input", rule))
+        return {"op": "net_partition", "action": action,
+                "groups": [list(g) for g in groups] + ([rest] if rest and groups else []), "rules": rules}
 
     def heal(self, record: dict) -> dict:
         """Delete exactly the rules of ``record`` (partition or loss). Returns the handles deleted and

@@ -100,7 +100,8 @@ class FleetRun:
         listen = [x for ep in self.host_endpoints(i) + [self.host_socket(i)] for x in ("--listen", ep)]
         # a mesh: every router links to every other (i to all j < i), so any set of hosts that a
         # partition leaves together still reaches each other
-        connect = [x for j in range(i) for x in ("--connect", self.host_endpoints(j)[0])]
+        # (with transport = "udp" the routers link over UDP too: gossip crosses hosts best effort)
+        connect = [x for j in range(i) for ep in self.host_endpoints(j) for x in ("--connect", ep)]
         links = ["--max-links", "2"] if self.sc.hosts["transport"] == "udp" else []
         self.sup.python(name, "router", "tclfleet.fleet.router", *listen, *connect, *links,
                         "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s),

@@ -442,6 +442,8 @@ FAULT_KEYS: dict[str, Any] = {
     "percent": _key(Annotated[float, Meta(ge=0.0, le=100.0)], "packets dropped, %"),
     "proto": _key(Literal["udp", "tcp"], "only this protocol (default: every packet)"),
     "kbit": _key(Annotated[float, Meta(ge=8.0, le=1e7)], "bandwidth limit, kbit/s (tc tbf)"),
+    "action": _key(Literal["drop", "reject"], "drop: silently (leases expire); reject: TCP reset / ICMP "
+                                              "admin-prohibited (links close at once); default drop"),
 }
 # each fault and its keys
 FAULT_KINDS = {
@@ -455,7 +457,7 @@ FAULT_KINDS = {
     "skew": ("count", "duration_s", "offset_s", "skew_ppm"),
     "churn": ("leave", "join"),
     "forge": ("count",),
-    "net_partition": ("duration_s", "groups"),
+    "net_partition": ("duration_s", "groups", "action"),
     "net_loss": ("duration_s", "host", "percent", "peer", "proto"),
     "net_rate": ("duration_s", "host", "kbit"),
     "link_down": ("duration_s", "host"),

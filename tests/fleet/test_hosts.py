@@ -137,4 +137,4 @@ def test_fleet_clean_removes_what_a_killed_run_left(tmp_path):
 def test_the_shipped_scenario_loads():
     sc = load_fleet_scenario(ROOT / "tclfleet/scenarios/fleet_hosts.toml")
     assert sc.hosts == {"count": 4, "spread": "block", "transport": "tcp"} and sc.n == 400
-    assert [f.fault for f in sc.nemesis] == ["net_loss", "net_partition", "router_restart"]
+    assert [f.fault for f in sc.nemesis] == ["net_loss", "forge", "net_partition", "router_restart"]

@@ -138,3 +138,31 @@ def test_the_shipped_scenario_loads():
     sc = load_fleet_scenario(ROOT / "tclfleet/scenarios/fleet_hosts.toml")
     assert sc.hosts == {"count": 4, "spread": "block", "transport": "tcp"} and sc.n == 400
     assert [f.fault for f in sc.nemesis] == ["net_loss", "forge", "net_partition", "router_restart"]
+
+
+def test_interrupted_run_removes_its_hosts(tmp_path):
+    """SIGTERM (as Ctrl-C) while the fleet runs on emulated hosts: every process and every
+    namespace of the run is gone, and no run folder is left half-written."""
+    import signal
+    import time
+
+    from tclfleet.fleet.netns import leftovers as ns_left
+
+    scen = tmp_path / "h.toml"
+    scen.write_text(UDP.replace('name = "t_hosts_udp"', 'name = "t_hosts_int"').replace("duration_s = 40",
+                                                                                       "duration_s = 120"))
+    before = set(ns_left())
+    socks = set(Path("/tmp").glob("tf-*"))   # the routers' unix-socket folders
+    p = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "fleet", "run", str(scen), "-o",
+                          str(tmp_path / "out"), "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    end = time.monotonic() + 60
+    while time.monotonic() < end and not (set(ns_left()) - before):
+        time.sleep(0.2)
+    assert set(ns_left()) - before, "the run never created its hosts"
+    time.sleep(8.0)   # the fleet is up and running on them
+    p.send_signal(signal.SIGTERM)
+    p.wait(60)
+    assert set(ns_left()) <= before, p.stdout.read()[-2000:]
+    assert not (tmp_path / "out").exists()
+    assert set(Path("/tmp").glob("tf-*")) <= socks

@@ -116,7 +116,10 @@ def measure(n: int, hosting: str, duration: float | None, keep: Path | None = No
             "converge_s": conv, "duration_s": sc.duration_s,
             "final_consensus_error": verdicts["consensus"]["details"]["final_error"], "wall_s": wall,
             "failed_checkers": {k: v["summary"] for k, v in verdicts.items() if not v["passed"]},
-            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+            "commit": __import__("subprocess").run(["git", "-C", str(Path(__file__).resolve().parent.parent), "rev-parse",
+                                                    "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
+            "loadavg": __import__("os").getloadavg()}
 
 
 def main() -> None:

@@ -154,7 +154,9 @@ def main() -> None:
         print(f"{mix:14s} before {rb:12,.0f}/s   after {ra:12,.0f}/s   × {ra / rb:5.2f}", flush=True)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
+    import os
     out = {"benchmark": "schema", "before": args.before, "commit": commit, "python": platform.python_version(),
+           "loadavg": os.getloadavg(),
            "seconds": args.seconds, "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")

@@ -1,11 +1,11 @@
 # tclfleet — the two commands: `make demo` (main job) and `make test` (whole suite).
-# Both create .venv and install everything they need (pip; apt-get for the AVR toolchain and nftables).
+# Both create .venv and install everything they need (pip; apt-get for the AVR toolchain, nftables, chromium, mosquitto).
 SHELL := /bin/bash
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-APT_PKGS := gcc-avr avr-libc binutils-avr arduino-core-avr simavr libsimavr-dev nftables iproute2
+APT_PKGS := gcc-avr avr-libc binutils-avr arduino-core-avr simavr libsimavr-dev nftables iproute2 chromium mosquitto
 export PLATFORMIO_SETTING_ENABLE_TELEMETRY := no
 
 .PHONY: demo test venv sysdeps lint bench reproduce clean
@@ -18,7 +18,8 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# System packages for the firmware build and emulator, and nftables for the emulated hosts (Debian); skipped when present.
+# System packages (Debian; skipped when present): the firmware build and emulator, nftables for the emulated hosts,
+# chromium for the dashboard's browser test, mosquitto for the MQTT gateway's broker tests.
 sysdeps:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \

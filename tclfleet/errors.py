@@ -14,6 +14,8 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "coordinator": ("torch", "scipy", "tqdm"),
     "plots": ("matplotlib",),
     "firmware": ("platformio", "SCons"),
+    "mqtt": ("paho",),
+    "openadr": ("openleadr",),
 }
 MODULE_EXTRA: dict[str, str] = {m: extra for extra, mods in EXTRAS.items() for m in mods}
 

@@ -23,6 +23,7 @@ FILE_FIELDS = {
     "pjm_time_scale": ("follow", "pjm_time_scale"),
     "regulate": ("regulate", "signal"), "capacity": ("regulate", "capacity"),
     "capacity_kw": ("regulate", "capacity_kw"), "signal_period": ("regulate", "period_s"),
+    "metrics_port": ("coordinator", "metrics_port"), "metrics_addr": ("coordinator", "metrics_addr"),
 }
 PATH_FIELDS = ("key", "store", "seq_file", "zenoh_config")   # relative to the file's folder when read from it
 
@@ -56,6 +57,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", help=f"SQLite telemetry store (default {co.store})")
     p.add_argument("--name", help=f"run name in the store (default {co.name})")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    p.add_argument("--metrics-port", type=int, metavar="PORT",
+                   help="serve OpenMetrics (Prometheus) on http://ADDR:PORT/metrics (0: a free port; "
+                        "coordinator/openmetrics.py lists the metrics)")
+    p.add_argument("--metrics-addr", metavar="ADDR", help=f"address of the metrics endpoint (default {co.metrics_addr})")
     p.add_argument("--follow", choices=["pjm"], help="live load following: a new α every --window s so that "
                                                     "P_norm follows the PJM regulation signal (mapped onto the "
                                                     "fleet's reachable P_norm range)")
@@ -142,6 +147,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError("--duration must be a positive number of seconds")
+    if args.metrics_port is not None and not 0 <= args.metrics_port <= 65535:
+        raise UsageError(f"--metrics-port must be a TCP port in [0, 65535], got {args.metrics_port}")
     try:
         zenoh_config(args.zenoh_config)  # validate the file before anything starts
     except ConfigError as e:
@@ -171,20 +178,40 @@ def _run(args: argparse.Namespace) -> int:
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)
     run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
+    sink, tap = store.sink(run_id), None
+    if args.metrics_port is not None:
+        from .openmetrics import RecordTap
+
+        tap = RecordTap(speedup=cfg.speedup)   # sees the signal frames and samples: capacity and live score
+        sink = tap.tee(sink)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
-                                                  connect=args.connect or None), sink=store.sink(run_id),
+                                                  connect=args.connect or None), sink=sink,
                         follower=follower, regulator=regulator)
+    exporter = None
+    if tap is not None:   # bound before the coordinator starts: a port in use stops nothing half-started
+        from .openmetrics import FleetCollector, serve
+
+        try:
+            exporter = serve(FleetCollector(coord.intake, tap=tap), args.metrics_port, args.metrics_addr)
+        except OSError as e:
+            store.end_run(run_id, {"error": f"metrics endpoint: {e}"})
+            store.close()
+            raise UsageError(f"--metrics-port {args.metrics_port} / --metrics-addr {args.metrics_addr}: {e}") from None
     coord.start()
     print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)
+    if exporter is not None:
+        print(f"metrics: {exporter.url}", flush=True)
     t0 = time.monotonic()
     try:
         while not done.wait(1.0):
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
     finally:
+        if exporter is not None:
+            exporter.close()
         coord.stop()
         metrics = {"live": len(coord.view.live), "commands": coord.view.commands,
                    "counters": dict(coord.view.counters)}

@@ -29,6 +29,7 @@ SUBCOMMAND_MODULES = [
     "tclfleet.deploy.cli",     # deploy certs|init|install|router|check
     "tclfleet.firmware.cli",   # flash, firmware, bridge
     "tclfleet.fleet.cli",      # fleet run, fleet report
+    "tclfleet.dashboard.cli",  # dashboard (live or replay, in a browser)
 ]
 
 
@@ -45,12 +46,48 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for mod in SUBCOMMAND_MODULES:
         importlib.import_module(mod).register(sub)
+    add_log_flags(parser)
     return parser
 
 
+def _leaves(parser: argparse.ArgumentParser):
+    """The parsers that run a handler: those without subcommands of their own, at any depth."""
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield parser
+    for a in subs:
+        for p in dict.fromkeys(a.choices.values()):   # aliases map to the same parser: once each
+            yield from _leaves(p)
+
+
+def add_log_flags(parser: argparse.ArgumentParser) -> None:
+    """``-v/--verbose`` and ``--log-level`` on every leaf subcommand that does not define them.
+    Only on leaves: argparse lets a subparser's defaults overwrite what a parent parsed, so
+    ``tclfleet -v fleet run`` would silently lose the ``-v``."""
+    for p in _leaves(parser):
+        if p is parser:
+            continue
+        have = {s for a in p._actions for s in a.option_strings}
+        g = p.add_argument_group("logging")
+        if not have & {"-v", "--verbose"}:
+            g.add_argument("-v", "--verbose", action="count", default=0,
+                           help="more log output on stderr: -v INFO, -vv DEBUG (default WARNING)")
+        if "--log-level" not in have:
+            g.add_argument("--log-level", metavar="LEVEL",
+                           help="log level on stderr: debug, info, warning, error, critical (overrides -v)")
+
+
 def main(argv: list[str] | None = None) -> int:
+    from tclfleet import logs
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        level = logs.level_from_args(getattr(args, "verbose", 0) or 0, getattr(args, "log_level", None))
+    except ValueError as e:
+        print(f"tclfleet {args.command}: error: --log-level: {e}", file=sys.stderr)
+        return 2
+    logs.setup(level)
     try:
         require(args.command, getattr(args, "needs", ()))
         rc = args.func(args)

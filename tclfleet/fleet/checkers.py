@@ -732,7 +732,12 @@ def check_regulation(run: Run, sc: FleetScenario, out: Path) -> Verdict:
                    details, "check_regulation.png")
 
 
-def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None = None) -> list[Verdict]:
+def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None = None,
+                 progress: bool = True) -> list[Verdict]:
+    """Every enabled checker on the history ``db``, in order; ``progress``: a bar on stderr
+    (terminal only), one step per checker, named as it runs."""
+    from tclfleet.progress import bar
+
     run = load(db, sc)
     out = Path(db).parent
     if valid_alphas is None:
@@ -740,4 +745,10 @@ def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None =
     fns = {"consensus": check_consensus, "desync": check_desync, "comfort": check_comfort,
            "command_safety": lambda r, s, o: check_command_safety(r, s, o, valid_alphas),
            "liveness": check_liveness, "accounting": check_accounting, "regulation": check_regulation}
-    return [fns[name](run, sc, out) for name in sc.enabled_checkers]
+    verdicts = []
+    with bar(len(sc.enabled_checkers), "checkers", unit="checker", enabled=progress, leave=False) as pb:
+        for name in sc.enabled_checkers:
+            pb.set_postfix_str(name)
+            verdicts.append(fns[name](run, sc, out))
+            pb.update(1)
+    return verdicts

@@ -19,6 +19,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                 needs=("tqdm", "matplotlib"))
     r.add_argument("scenario", help="fleet scenario TOML file")
     run_folder_args(r)
+    r.add_argument("--dashboard", action="store_true",
+                   help="serve the run's live dashboard (the URL with its access token is printed; "
+                        "replay it later with `tclfleet dashboard RUN_FOLDER`)")
+    from tclfleet.dashboard.cli import dashboard_args
+
+    dashboard_args(r, flag="dashboard-")
+    r.add_argument("--linger", type=float, default=0.0, metavar="S",
+                   help="with --dashboard: keep it up S seconds after the report (the verdicts shown)")
+    r.add_argument("--metrics-port", type=int, metavar="PORT",
+                   help="expose the run's OpenMetrics (Prometheus) on 127.0.0.1:PORT (0: a free port)")
     rp = command(fs, "report", _report, "re-run the checkers on a recorded run and rewrite its report",
                  needs=("matplotlib",))
     rp.add_argument("run", help="run folder")
@@ -52,7 +62,26 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     # a shell starts background jobs with SIGINT ignored, and Python keeps that: `kill -INT` must stop a run too
     signal.signal(signal.SIGINT, on_signal)
-    ok, out = run_fleet(sc, out, progress=not args.no_progress, overwrite=args.overwrite)
+    dashboard = None
+    if args.dashboard:
+        import math
+
+        from tclfleet.dashboard.cli import check_host
+
+        check_host(args.dashboard_host)
+        if not (math.isfinite(args.linger) and args.linger >= 0):
+            raise UsageError("--linger must be a number of seconds ≥ 0")
+
+        def on_url(url: str, folder: Path) -> None:
+            print(f"dashboard: {url}", flush=True)
+        dashboard = {"host": args.dashboard_host, "port": args.dashboard_port, "linger_s": args.linger,
+                     "on_url": on_url}
+    if args.metrics_port is not None and not 0 <= args.metrics_port <= 65535:
+        raise UsageError("--metrics-port must lie in 0…65535")
+    ok, out = run_fleet(sc, out, progress=not args.no_progress, overwrite=args.overwrite, dashboard=dashboard,
+                        metrics_port=args.metrics_port)
+    if args.dashboard:
+        print(f"replay the run: tclfleet dashboard {out}")
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'}")
     return 0 if ok else 1

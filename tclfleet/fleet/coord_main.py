@@ -10,8 +10,11 @@ never reissues a sequence number.
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
+
+log = logging.getLogger("tclfleet.fleet.coord_main")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,12 +57,14 @@ def main(argv: list[str] | None = None) -> int:
         coord.set_mode(first[1], first[2])
     applied = first
     print(f"coordinator up, phase {first}", flush=True)
+    log.info("coordinator up, phase %s", first, extra={"phase": list(first)})
     while not done.wait(0.05):
         p = phase_at(time.time())
         if p is not applied:
             coord.set_mode(p[1], p[2])
             applied = p
             print(f"phase {p}", flush=True)
+            log.info("phase %s", p, extra={"phase": list(p)})
     coord.stop()
     return 0
 

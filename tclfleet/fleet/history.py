@@ -13,7 +13,9 @@ harness's memory.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 from coordinator.store import RUN_FOLDER_STORE, TelemetryStore, WriteBehind
 
@@ -32,8 +34,21 @@ class History(WriteBehind):
         store = TelemetryStore(path)
         run_id = store.begin_run(name or Path(path).stem, "fleet", started=t0)
         super().__init__(store, run_id, flush_s=flush_s, max_rows=max_rows, max_bytes=max_bytes)
+        # readers of the history as it is written (the live dashboard): each sees every record
+        # before it is queued; a tap that fails is counted, never lets the record go unwritten
+        self.taps: list[Callable[[str, Mapping[str, Any]], Any]] = []
+        self.tap_errors = 0
+
+    def record(self, kind: str, rec: Mapping[str, Any]) -> bool:
+        for tap in self.taps:
+            try:
+                tap(kind, rec)
+            except Exception:
+                self.tap_errors += 1
+        return super().record(kind, rec)
 
     def close(self, timeout: float = 30.0) -> None:
         super().close(timeout)
-        self.store.end_run(self.run_id, {"history_shed": self.shed, "write_errors": self.errors})
+        self.store.end_run(self.run_id, {"history_shed": self.shed, "write_errors": self.errors,
+                                         "tap_errors": self.tap_errors})
         self.store.close()

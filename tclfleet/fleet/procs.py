@@ -182,8 +182,10 @@ class Supervisor:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             log = self.log_dir / f"{name}.log"
             out = open(log, "ab")  # noqa: SIM115  (kept open by the child)
+        # its name, for its own log files (tclfleet.logs.setup_from_env: RUN/logs/<name>.jsonl)
+        env = {**self.env, "TCLFLEET_LOG_NAME": name}
         p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                             env=self.env, start_new_session=True)
+                             env=env, start_new_session=True)
         if out is not subprocess.DEVNULL:
             out.close()
         c = Child(name, role, argv, p, log, list(agents or []))

@@ -29,6 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lease-s", type=float, default=10.0,
                     help="session lease in seconds (Zenoh's default 10; keep-alives every lease/4)")
     a = ap.parse_args(argv)
+    from tclfleet import logs
+
+    logs.setup_from_env("router")   # the harness's TCLFLEET_LOG_* (the name comes from TCLFLEET_LOG_NAME)
     from edge_agent.config import zenoh_config
     from edge_agent.worker import open_session
 

@@ -8,6 +8,7 @@ then runs the checkers and writes the report. Its return value says whether all 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import signal
 import sys
@@ -27,13 +28,30 @@ from .observer import Observer
 from .procs import Supervisor, free_port, wait_port
 from .scenario import FleetScenario
 
+log = logging.getLogger("tclfleet.fleet.run")
+
 
 class FleetRun:
-    def __init__(self, sc: FleetScenario, out: Path, progress: bool = True) -> None:
+    """One run of ``sc`` into folder ``out`` (:meth:`execute`, then always :meth:`close`).
+
+    ``progress``: bars on stderr (terminal only) for the spawn and the run. ``metrics_port``: serve
+    the run's OpenMetrics (:mod:`coordinator.openmetrics`, over the observer's intake) on
+    ``127.0.0.1:PORT`` while it runs (0: a free port, :attr:`metrics_url`). The harness logs JSON
+    lines to ``out/logs/harness.jsonl``, and every child process to ``out/logs/<name>.jsonl``
+    (:mod:`tclfleet.logs`)."""
+
+    def __init__(self, sc: FleetScenario, out: Path, progress: bool = True, metrics_port: int | None = None) -> None:
+        from tclfleet import logs
+
         self.sc = sc
         self.out = out
         self.progress = progress
-        self.sup = Supervisor(log_dir=out / "logs")
+        self.metrics_port = metrics_port
+        self.exporter = None
+        self.metrics_url: str | None = None
+        self._root_level = logging.getLogger().level     # add_jsonl lowers it to INFO for the file; close restores it
+        self._log_handler = logs.add_jsonl(out / "logs" / "harness.jsonl", process="harness")
+        self.sup = Supervisor(log_dir=out / "logs", env=logs.child_env(out / "logs"))
         self.t0 = math.inf
         self.port = None
         self.endpoint = sc.router_endpoint
@@ -392,12 +410,37 @@ class FleetRun:
 
     # ------------------------------------------------------------------ the run
     def wait_live(self, n: int, timeout: float) -> bool:
+        """True once ``n`` agents are live, False after ``timeout`` s; a bar shows agents live of
+        ``n``, the rate they come up and the ETA."""
+        from tclfleet.progress import bar
+
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if len(self.observer.live) >= n:
-                return True
-            time.sleep(0.1)
-        return False
+        with bar(n, "spawn", unit="agent", enabled=self.progress, leave=False) as pb:
+            while True:
+                k = len(self.observer.live)
+                if k > pb.n:                   # tqdm's rate and ETA need increments; a leave does not undo one
+                    pb.update(min(k, n) - pb.n)
+                if k >= n:
+                    return True
+                if time.monotonic() >= end:
+                    log.warning("%d of %d agents live after %.0f s", k, n, timeout)
+                    return False
+                time.sleep(0.1)
+
+    def start_metrics(self) -> None:
+        """The OpenMetrics exporter over the observer's intake: commands sent = the valid commands
+        the observer verified; signal frames and P_agg samples seen through a history tap."""
+        from coordinator.openmetrics import FleetCollector, RecordTap, serve
+
+        tap = RecordTap(speedup=self.sc.speedup)
+        self.history.taps.append(tap)
+        self.exporter = serve(FleetCollector(self.observer.intake, commands=lambda: tap.commands, tap=tap),
+                              self.metrics_port, "127.0.0.1")
+        self.metrics_url = self.exporter.url
+        self.history.event("metrics_up", None, url=self.metrics_url)
+        log.info("metrics on %s", self.metrics_url, extra={"url": self.metrics_url})
+        if self.progress:
+            print(f"metrics: {self.metrics_url}", file=sys.stderr, flush=True)
 
     def execute(self) -> dict[str, Any]:
         sc = self.sc
@@ -410,12 +453,17 @@ class FleetRun:
                                      host_of=self.agent_host).start()
         else:
             self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, self.key).start()
+        if self.metrics_port is not None:
+            self.start_metrics()
         t_spawn = time.time()
+        log.info("spawning %d agents (%s hosting)", sc.n, sc.hosting, extra={"agents": sc.n, "hosting": sc.hosting})
         self.start_agents()
         # each agent process imports numpy and zenoh (~0.3 s of CPU): allow for it on small machines
         up = self.wait_live(sc.n, timeout=60 + (0.5 if sc.hosting == "processes" else 0.05) * sc.n)
         spawn_s = time.time() - t_spawn
         self.history.event("fleet_up", None, live=len(self.observer.live), spawn_s=spawn_s)
+        log.info("fleet up: %d live in %.1f s", len(self.observer.live), spawn_s,
+                 extra={"live": len(self.observer.live), "spawn_s": round(spawn_s, 3)})
         if not up:
             raise RuntimeError(f"only {len(self.observer.live)} of {sc.n} agents came up in time")
         self.t0 = time.time()
@@ -469,6 +517,9 @@ class FleetRun:
         return info
 
     def close(self) -> None:
+        if self.exporter is not None:
+            self.exporter.close()
+            self.exporter = None
         for c in self.sup.by_role("worker"):
             if c.stopped:
                 self.sup.signal(c.name, signal.SIGCONT)
@@ -482,23 +533,56 @@ class FleetRun:
             shutil.rmtree(self.sock_dir, ignore_errors=True)
             self.history.event("hosts_down", None)
         self.history.close()
+        logging.getLogger().removeHandler(self._log_handler)
+        logging.getLogger().setLevel(self._root_level)
+        self._log_handler.close()
 
 
-def run_fleet(sc: FleetScenario, out: Path, progress: bool = True, overwrite: bool = False) -> tuple[bool, Path]:
-    """Run a scenario into run folder ``out``; returns ``(all checkers passed, out)``."""
+def run_fleet(sc: FleetScenario, out: Path, progress: bool = True, overwrite: bool = False,
+              dashboard: dict[str, Any] | None = None, metrics_port: int | None = None) -> tuple[bool, Path]:
+    """Run a scenario into run folder ``out``; returns ``(all checkers passed, out)``.
+
+    ``dashboard``: serve the live dashboard of the run (``{"host", "port", "linger_s", "on_url"}``;
+    ``on_url(url, run_folder)`` is called once it listens, with the folder the run writes into),
+    fed by the history as it is written; the checkers' verdicts appear on it, and it stays up
+    ``linger_s`` seconds after the report. ``metrics_port``: OpenMetrics of the run on that port."""
     from tclfleet.runfolder import atomic_dir, write_json
 
     from .checkers import run_checkers
     from .report import write_report
 
     with atomic_dir(out, overwrite=overwrite) as tmp:
-        run = FleetRun(sc, tmp, progress=progress)
+        run = FleetRun(sc, tmp, progress=progress, metrics_port=metrics_port)
+        server = _start_dashboard(run, sc, tmp, dashboard) if dashboard is not None else None
         try:
-            info = run.execute()
+            try:
+                info = run.execute()
+            finally:
+                run.close()
+            write_json(tmp / "run.json", info)
+            verdicts = run_checkers(tmp / HISTORY_FILE, sc, progress=progress)
+            ok = all(v.passed for v in verdicts)
+            if server is not None:
+                server.board.verdicts(verdicts)
+            write_report(tmp, sc, verdicts, info, progress=progress)
+            if server is not None and dashboard.get("linger_s"):
+                time.sleep(float(dashboard["linger_s"]))
         finally:
-            run.close()
-        write_json(tmp / "run.json", info)
-        verdicts = run_checkers(tmp / HISTORY_FILE, sc)
-        ok = all(v.passed for v in verdicts)
-        write_report(tmp, sc, verdicts, info)
+            if server is not None:
+                server.stop()
     return ok, out
+
+
+def _start_dashboard(run: FleetRun, sc: FleetScenario, folder: Path, opts: dict[str, Any]):
+    """The live dashboard of ``run``: a board tapping its history, served until the run ends."""
+    from tclfleet.dashboard.board import Board
+    from tclfleet.dashboard.server import DashboardServer
+
+    board = Board(sc.fleet_id, agents=sc.agent_ids(), title=sc.name)
+    run.history.taps.append(board.feed)
+    server = DashboardServer(board, opts.get("host", "127.0.0.1"), int(opts.get("port", 0)),
+                             info={"run_folder": str(folder), "scenario": sc.name}).start()
+    on_url = opts.get("on_url")
+    if on_url is not None:
+        on_url(server.url, folder)
+    return server

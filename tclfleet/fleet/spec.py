@@ -1,4 +1,5 @@
-"""What the worker and coordinator process entry points share: reading their spec file, a stop
+"""What the worker and coordinator process entry points share: reading their spec file (and
+setting up their logging from the environment the harness gives, :mod:`tclfleet.logs`), a stop
 event set by SIGTERM/SIGINT, and the Zenoh config their spec asks for."""
 
 from __future__ import annotations
@@ -8,7 +9,10 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+from tclfleet import logs  # imported here, not per call: the fork server preloads this module
 
 
 def read_spec(argv: list[str] | None, prog: str) -> dict | None:
@@ -18,7 +22,11 @@ def read_spec(argv: list[str] | None, prog: str) -> dict | None:
         print(f"usage: python -m {prog} SPEC.json", file=sys.stderr)
         return None
     with open(argv[0]) as f:
-        return json.load(f)
+        spec = json.load(f)
+    # the harness names each spec after its process (specs/w3.json, specs/coordinator.json): that
+    # name picks its log file RUN/logs/<name>.jsonl (forked workers share one environment)
+    logs.setup_from_env(Path(argv[0]).stem)
+    return spec
 
 
 def stop_event() -> threading.Event:

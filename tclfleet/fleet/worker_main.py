@@ -10,8 +10,11 @@ session this is the "one OS process per thermostat" hosting mode.
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
+
+log = logging.getLogger("tclfleet.fleet.worker_main")
 
 
 def agent_config(d: dict):
@@ -43,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     # what arrived meanwhile is queued and handled first
     w.start()
     print(f"worker up: {len(w.agents)} agents", flush=True)
+    log.info("worker up: %d agents", len(w.agents), extra={"agents": len(w.agents)})
     done.wait()   # no polling: thousands of idle worker processes must not wake every second
     t = time.monotonic()
     w.stop()

@@ -27,6 +27,7 @@ Endpoint = Annotated[str, Meta(min_length=1, max_length=256, description="Zenoh 
 Alpha = Annotated[float, Meta(ge=0.0, le=2 * math.pi, description="phase separation, rad")]
 Speedup = Annotated[float, Meta(gt=0.0, le=1e6, description="fleet seconds per wall second")]
 TimeScale = Annotated[float, Meta(gt=0.0, le=1e6, description="signal seconds per wall second")]
+Port = Annotated[int, Meta(ge=0, le=65535, description="TCP port")]
 Mode = Literal[MODES]  # type: ignore[valid-type]  # edge_agent.modes
 
 
@@ -38,6 +39,8 @@ class CoordinatorTable(Struct, forbid_unknown_fields=True):
     store: Path_ = "runs/tclfleet.db"       # --store: SQLite telemetry store
     name: Name = "coordinator"              # --name: run name in the store
     seq_file: Path_ | UnsetType = UNSET     # --seq-file: last sequence number across restarts
+    metrics_port: Port | UnsetType = UNSET  # --metrics-port: OpenMetrics on http://ADDR:PORT/metrics (0: free)
+    metrics_addr: Annotated[str, Meta(min_length=1, max_length=256)] = "127.0.0.1"   # --metrics-addr
 
 
 class ZenohTable(Struct, forbid_unknown_fields=True):

@@ -1,0 +1,106 @@
+"""A running fleet as records for a board, heard over Zenoh (``tclfleet dashboard --connect``).
+
+One client session to the fleet's router(s) takes in telemetry, liveliness and hellos through the
+coordinator's intake (:class:`coordinator.intake.Intake`: bounded inbox, the wire validator, drop
+counters), and hears the coordinator's command and signal frames. With the fleet's public key
+(``--key``) each frame is verified as the agents verify it: valid ones are shown as commands,
+forged or replayed ones as rejected. Without it the page shows only what the agents report applying
+and rejecting (their telemetry counters), never an unverified frame as a command. P_agg and the live
+count are sampled every ``sample_s`` (eq. (2), as the coordinator computes it).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from coordinator.intake import Intake
+from edge_agent import keys
+
+from .board import Board
+
+log = logging.getLogger("tclfleet.dashboard")
+
+
+class LiveFeed:
+    """Feed ``board`` from fleet ``fleet`` through a Zenoh session made by ``zenoh_config()``."""
+
+    def __init__(self, board: Board, fleet: str, zenoh_config: Callable[[], Any], key: Any = None,
+                 sample_s: float = 0.5) -> None:
+        self.board = board
+        self.fleet = fleet
+        self._zcfg = zenoh_config
+        self.sample_s = sample_s
+        self.intake = Intake(fleet, board.feed)
+        self.verifiers: dict[str, Any] = {}
+        if key is not None:
+            from edge_agent.verifier import CommandVerifier
+
+            self.verifiers = {"cmd": CommandVerifier(key, fleet), "sig": CommandVerifier(key, fleet, kind="sig")}
+        self._running = False
+        self._session = None
+        self._decls: list[Any] = []
+
+    def start(self) -> LiveFeed:
+        from edge_agent.worker import open_session
+
+        self._session = open_session(self._zcfg)
+        extra = {"cmd": keys.cmd_state(self.fleet), "sig": keys.cmd_signal(self.fleet)} if self.verifiers else None
+        self._decls = self.intake.subscribe(self._session, extra=extra)
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="dashboard-feed", daemon=True)
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        nxt = time.monotonic() + self.sample_s
+        while self._running:
+            try:
+                ev = self.intake.get(timeout=0.1)
+            except queue.Empty:
+                ev = None
+            if ev is not None:
+                try:
+                    self._handle(ev)
+                except Exception:   # one bad item must not stop the page
+                    self.intake.count("dashboard_errors")
+                    log.exception("dashboard feed item failed")
+            if time.monotonic() >= nxt:
+                nxt += self.sample_s
+                self.board.feed("sample", self.intake.sample())
+
+    def _handle(self, ev: tuple) -> None:
+        from edge_agent.envelope import CommandRejected
+
+        kind = ev[0]
+        if kind in Intake.KINDS:
+            self.intake.handle(ev)
+            return
+        raw, ts = ev[1], ev[2]
+        try:
+            payload = self.verifiers[kind].verify(raw, ts)
+        except CommandRejected as e:
+            self.board.feed("event", {"ts": ts, "kind": "command_rejected" if kind == "cmd" else "signal_rejected",
+                                      "detail": {"reason": e.reason}})
+            return
+        b = payload["body"]
+        if kind == "sig":
+            self.board.feed("signal", {"ts": ts, "r": b["r"], "cap": b["cap"], "base": b["base"]})
+        else:
+            self.board.feed("command", {"ts": ts, "alpha": b["alpha"], "mode": b["mode"], "n": b["n"]})
+
+    def stop(self) -> None:
+        self._running = False
+        if hasattr(self, "_thread"):
+            self._thread.join(5.0)
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        if self._session is not None:
+            self._session.close()

@@ -28,11 +28,12 @@ sysdeps:
 	  $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $$missing; \
 	fi
 
-# The main job: a real fleet of 300 agents over Zenoh (random -> synchronised -> desynchronised),
+# The main job: a real fleet of 300 agents over Zenoh (random -> synchronised -> desynchronised), watched live
+# at the printed dashboard URL,
 # judged and reported in runs/fleet_demo/report.md; the same fleet size following PJM RegD
 # (runs/fleet_regulation/report.md); then the paper reproduction in runs/reproduce/.
 demo: $(STAMP)
-	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_demo.toml -o runs/fleet_demo --overwrite
+	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_demo.toml -o runs/fleet_demo --overwrite --dashboard
 	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_regulation.toml -o runs/fleet_regulation --overwrite
 	$(BIN)/tclfleet reproduce -o runs/reproduce
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import hmac
 import json
 import logging
+import math
 import mimetypes
 import secrets
 import threading
@@ -140,6 +141,24 @@ class DashboardServer:
         return given is not None and hmac.compare_digest(given.encode(), self.token.encode())
 
 
+def dumps(obj: Any) -> str:
+    """Compact JSON for the page; a number that is not finite becomes null (JSON has no NaN)."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
+
+
+def _finite(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
 class _Handler(BaseHTTPRequestHandler):
     dash: DashboardServer
     protocol_version = "HTTP/1.1"
@@ -163,7 +182,7 @@ class _Handler(BaseHTTPRequestHandler):
             self.wfile.write(body)
 
     def _json(self, obj: Any) -> None:
-        self._send(HTTPStatus.OK, json.dumps(obj, separators=(",", ":"), allow_nan=False).encode(), "application/json")
+        self._send(HTTPStatus.OK, dumps(obj).encode(), "application/json")
 
     def do_HEAD(self) -> None:
         self.do_GET()
@@ -219,7 +238,7 @@ class _Handler(BaseHTTPRequestHandler):
         d.clients += 1
         seen = -1
         try:
-            self.wfile.write(f"retry: 1000\n\n".encode())
+            self.wfile.write(b"retry: 1000\n\n")
             self.wfile.flush()
             while d.running:
                 with d.cond:
@@ -237,7 +256,7 @@ class _Handler(BaseHTTPRequestHandler):
                         time.sleep(5.0)
                     continue
                 seen = seq
-                msg = json.dumps({"frame": fr, "events": events}, separators=(",", ":"), allow_nan=False)
+                msg = dumps({"frame": fr, "events": events})
                 self.wfile.write(f"id: {after}\nevent: frame\ndata: {msg}\n\n".encode())
                 self.wfile.flush()
                 d.sent += 1

@@ -26,7 +26,9 @@ LAYOUT = ("/etc/tclfleet/", "/var/lib/tclfleet/")   # absolute paths of the inst
 FLAGS = {
     "coordinator": {"fleet": "--fleet", "key": "--key: the signing key `deploy install` puts there",
                     "store": "--store: SQLite telemetry store", "name": "--name: run name in the store",
-                    "seq_file": "--seq-file: last sequence number across restarts"},
+                    "seq_file": "--seq-file: last sequence number across restarts",
+                    "metrics_port": "--metrics-port: OpenMetrics on http://ADDR:PORT/metrics",
+                    "metrics_addr": "--metrics-addr: address of the metrics endpoint"},
     "zenoh": {"config": "--zenoh-config: TLS + user/password of principal `coordinator`",
               "connect": "--connect: extra endpoints (the config names its router)"},
     "commands": {"mode": "--mode: free | sync | desync | regulate | thermostat",
@@ -49,8 +51,10 @@ ABOUT = {"coordinator": "who it is and where it keeps its state", "zenoh": "how 
 def _value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(float(v))
+    if isinstance(v, int):      # an int field (a port): float fields hold floats already (msgspec converts)
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):

@@ -19,8 +19,10 @@ from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker, open_session
 from tclfleet.cli import build_parser
+from tclfleet.deploy.coordfile import render
 from tclfleet.errors import UsageError
 from tclfleet.fleet.procs import free_port
+from tclfleet.schema.coordinator import CoordinatorFile, CoordinatorTable
 
 EXE = [sys.executable, "-m", "tclfleet.cli", "coordinator"]
 
@@ -112,3 +114,6 @@ def test_metrics_flags_and_file_fields_are_checked(tmp_path):
     cfg.write_text('[coordinator]\nfleet = "f"\nkey = "k.key"\nmetrics_port = 65536\n')
     with pytest.raises(UsageError, match="metrics_port"):
         settings(p.parse_args(["coordinator", "--config", str(cfg)]))
+    # deploy writes the field back as the integer it is (render re-reads what it writes, strictly)
+    text = render(CoordinatorFile(coordinator=CoordinatorTable(fleet="f", metrics_port=9464)), "h")
+    assert "\nmetrics_port = 9464 " in text

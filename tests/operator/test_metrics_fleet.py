@@ -17,6 +17,7 @@ import urllib.request
 
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 
+from tclfleet.cli import main
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
@@ -127,3 +128,10 @@ def test_scrape_during_a_live_run_then_logs_and_html(tmp_path):
     assert not re.search(r"""(?:src|href)\s*=\s*["']?(?:https?:)?//""", page)
     srcs = re.findall(r'<img[^>]*src="([^"]*)"', page)
     assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+
+    # `tclfleet fleet report RUN` rewrites both pages; a dashboard screenshot gets its section
+    (out / "dashboard.png").write_bytes((out / "check_comfort.png").read_bytes())
+    assert main(["fleet", "report", str(out)]) == (0 if result["ok"] else 1)
+    assert "## Dashboard\n\n![dashboard](dashboard.png)" in (out / "report.md").read_text()
+    page = (out / "report.html").read_text()
+    assert '<h2>Dashboard</h2>\n<figure><img alt="dashboard" src="data:image/png;base64,' in page

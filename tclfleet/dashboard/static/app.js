@@ -4,6 +4,8 @@
 
 const MAX_POINTS = 6000;          // points kept per curve in live mode (50 min at 2 frames/s)
 const $ = (id) => document.getElementById(id);
+// what the page costs to draw, read by benchmarks/bench_dashboard.py (messages taken, draws, ms per draw)
+window.tclfleetPerf = { messages: 0, draws: 0, drawMs: [] };
 const S = {                        // the page's state
   meta: null, frames: [], events: [], lastEvent: -1, windows: new Map(), verdicts: new Map(),
   charts: {}, replay: false, cursorT: null, playing: null, grid: null,
@@ -185,6 +187,7 @@ function live() {
   es.addEventListener("error", () => { $("status").textContent = "reconnecting…"; });
   es.addEventListener("frame", (m) => {
     const msg = JSON.parse(m.data), f = msg.frame;
+    window.tclfleetPerf.messages += 1;
     takeEvents(msg.events || []);
     const last = S.frames[S.frames.length - 1];
     if (!last || f.ts > last.ts) S.frames.push(f);
@@ -192,7 +195,14 @@ function live() {
     S.latest = f;
     if (!pending) {   // draw once per animation frame, however many messages came in
       pending = true;
-      requestAnimationFrame(() => { pending = false; showFrame(S.latest); drawCharts(); });
+      requestAnimationFrame(() => {
+        pending = false;
+        const t0 = performance.now();
+        showFrame(S.latest); drawCharts();
+        const p = window.tclfleetPerf;
+        p.draws += 1; p.drawMs.push(performance.now() - t0);
+        if (p.drawMs.length > 5000) p.drawMs.shift();
+      });
     }
     $("status").textContent = `live · ${new Date(f.ts * 1000).toLocaleTimeString()}`;
   });

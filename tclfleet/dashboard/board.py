@@ -213,11 +213,14 @@ class Board:
         ev["t"] = None   # run time, filled when read (t0 may arrive after the event)
         self.events.append(ev)
 
-    def verdicts(self, verdicts: Iterable[Any]) -> None:
-        """Checker verdicts (objects with ``name``, ``passed``, ``summary``) as events."""
+    def verdicts(self, verdicts: Iterable[Any], ts: float | None = None) -> None:
+        """Checker verdicts (objects or maps with ``name``, ``passed``, ``summary``) as events at ``ts``
+        (default now)."""
         with self.lock:
             for v in verdicts:
-                self._event("verdict", time.time(), name=v.name, passed=bool(v.passed), summary=str(v.summary))
+                get = v.get if isinstance(v, Mapping) else lambda k, v=v: getattr(v, k)
+                self._event("verdict", time.time() if ts is None else ts, name=str(get("name")),
+                            passed=bool(get("passed")), summary=str(get("summary")))
 
     # ------------------------------------------------------------------ output
     def frame(self, ts: float | None = None, bits: bool = True) -> dict[str, Any]:

@@ -8,6 +8,7 @@ grid is taken every ``step_s`` of wall time: the page's time slider moves over t
 from __future__ import annotations
 
 import heapq
+import json
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -94,4 +95,11 @@ def replay(path: str | Path, step_s: float = 0.5,
             board.feed(kind, rec)
         if next_t is not None:
             frames.append(board.frame(next_t))
+    # the checkers' verdicts of a fleet run folder (written with its report), at the run's end
+    vj = db.parent / "verdicts.json"
+    if vj.is_file() and frames:
+        try:
+            board.verdicts(json.loads(vj.read_text()).get("verdicts", []), ts=frames[-1]["ts"])
+        except (ValueError, AttributeError, KeyError):
+            pass   # an unreadable verdicts file: the replay shows the run without them
     return board, frames

@@ -210,6 +210,8 @@ def test_replay_serves_the_recorded_timeline(tmp_path):
     h.event("fault", None, ts=1003.0, fault="links", t_s=3.0)
     h.event("heal", None, ts=1006.0, fault="links", t_s=3.0)
     h.close()
+    (tmp_path / "verdicts.json").write_text('{"passed": false, "verdicts": [{"name": "consensus", "passed": false, '
+                                            '"summary": "2 agents off"}]}')
     with TelemetryStore(tmp_path / "history.sqlite", readonly=True) as st:
         assert st.counts(st.run()["id"])["telemetry"] == 60
     proc = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "dashboard", str(tmp_path), "--duration", "60"],
@@ -227,6 +229,7 @@ def test_replay_serves_the_recorded_timeline(tmp_path):
         assert n >= 19
         assert page.text_content("#live") == "3"
         assert page.locator(".nemesis-window[data-fault='links'][data-end]").count() == 1
+        assert page.get_attribute("#verdicts tr[data-checker='consensus']", "data-passed") == "false"
         # the frame at t = 3 s holds what was recorded before it: sample k = 5, ON where (5 + i) is odd: two of three
         page.fill("#slider", "6")
         page.dispatch_event("#slider", "input")

@@ -8,36 +8,37 @@ nothing to fall out of date. :func:`serve` puts the collector on its own registr
 
 Metrics (label ``fleet`` on each):
 
-=========================================  =======  ==================================================
-name                                       type     meaning
-=========================================  =======  ==================================================
-``tclfleet_live_agents``                   gauge    agents whose liveliness token is up
-``tclfleet_reporting_agents``              gauge    live agents that sent at least one telemetry frame
-``tclfleet_p_agg_kw``                      gauge    eq. (2): latest reported P of the live agents ON, kW
-``tclfleet_agents_by_mode{mode}``          gauge    live agents reporting each mode
-``tclfleet_alpha_rad``                     gauge    α the coordinator last commanded (coordinator only)
-``tclfleet_frequency_mean_hz``             gauge    mean consensus frequency f of the live agents
-``tclfleet_consensus_spread``              gauge    (max f − min f) / mean f over the live agents
-``tclfleet_consensus_rel_std``             gauge    population std of f / mean f over the live agents
-``tclfleet_commands_sent_total``           counter  signed α commands (coordinator: published;
-                                                    harness: valid ones the observer verified)
-``tclfleet_commands_applied_total``        counter  Σ agents' ``cmd_applied``
-``tclfleet_commands_rejected_total{reason}``  counter  Σ agents' ``cmd_rejected_<reason>``
-``tclfleet_signals_applied_total``         counter  Σ agents' ``sig_applied``
-``tclfleet_signals_rejected_total{reason}``   counter  Σ agents' ``sig_rejected_<reason>``
-``tclfleet_drops_total{side,reason}``      counter  ``side="agent"``: Σ agents' ``drop_<reason>``;
-                                                    ``side="intake"``: this receiver's own drops
-                                                    (``tm_drop_*``, ``hello_drop_*``, ``inbox_shed_*``,
-                                                    ``alive_bad_key``, ``sink_errors``)
-``tclfleet_regulation_capacity_kw{kind}``  gauge    ``committed`` (last signal frame's cap),
-                                                    ``offered_up`` / ``offered_down`` (median of the
-                                                    live agents' telemetry ``offer``)
-``tclfleet_regulation_signal``             gauge    r of the last signal frame, [−1, 1]
-``tclfleet_regulation_baseline_kw``        gauge    base of the last signal frame, kW
-``tclfleet_regulation_score{part}``        gauge    PJM Manual 12 score over the trailing
-                                                    :attr:`RecordTap.score_span_s` fleet seconds
-``tclfleet_exporter_errors_total``         counter  scrapes in which computing a family failed
-=========================================  =======  ==================================================
+============================================== =======  ====================================================
+name                                           type     meaning
+============================================== =======  ====================================================
+``tclfleet_live_agents``                       gauge    agents whose liveliness token is up
+``tclfleet_reporting_agents``                  gauge    live agents that sent at least one telemetry frame
+``tclfleet_p_agg_kw``                          gauge    eq. (2): latest reported P of the live agents ON, kW
+``tclfleet_agents_by_mode{mode}``              gauge    live agents reporting each mode
+``tclfleet_alpha_rad``                         gauge    α the coordinator last commanded (coordinator only)
+``tclfleet_frequency_mean_hz``                 gauge    mean consensus frequency f of the live agents
+``tclfleet_consensus_spread``                  gauge    (max f − min f) / mean f over the live agents
+``tclfleet_consensus_rel_std``                 gauge    population std of f / mean f over the live agents
+``tclfleet_commands_sent_total``               counter  signed α commands (coordinator: published;
+                                                        harness: valid ones the observer verified)
+``tclfleet_commands_applied_total``            counter  Σ agents' ``cmd_applied``
+``tclfleet_commands_rejected_total{reason}``   counter  Σ agents' ``cmd_rejected_<reason>``
+``tclfleet_signals_applied_total``             counter  Σ agents' ``sig_applied``
+``tclfleet_signals_rejected_total{reason}``    counter  Σ agents' ``sig_rejected_<reason>``
+``tclfleet_drops_total{side,reason}``          counter  ``side="agent"``: Σ agents' ``drop_<reason>``;
+                                                        ``side="intake"``: this receiver's own drops
+                                                        (``tm_drop_*``, ``hello_drop_*``, ``inbox_shed_*``,
+                                                        ``alive_bad_key``, ``sink_errors``)
+``tclfleet_regulation_capacity_kw{kind}``      gauge    ``committed`` (last signal frame's cap),
+                                                        ``offered_up`` / ``offered_down`` (median of the
+                                                        live agents' telemetry ``offer``)
+``tclfleet_regulation_signal``                 gauge    r of the last signal frame, [−1, 1]
+``tclfleet_regulation_baseline_kw``            gauge    base of the last signal frame, kW
+``tclfleet_regulation_score{part}``            gauge    PJM Manual 12 score (composite, accuracy,
+                                                        delay, precision) over the trailing 15 fleet
+                                                        minutes, response metered from energy counters
+``tclfleet_exporter_errors_total``             counter  metric families that failed to compute (per scrape)
+============================================== =======  ====================================================
 
 Counters summed from telemetry are summed over **every agent this receiver has heard** (the last
 frame of each, live or not): summing only the live ones would make a counter fall each time an
@@ -45,14 +46,14 @@ agent leaves. It still falls when an agent restarts (its counters start again at
 ``rate()`` treats that as a counter reset.
 
 The live regulation score (``tclfleet_regulation_score``) needs what only the records show —
-signal frames ``(r, cap, base)`` and P_agg samples — so it exists only where a :class:`RecordTap`
-sees them (``tap.tee(sink)``). It follows :func:`coordinator.score.performance_score` on a 10-s
-fleet-time grid over the last 15 fleet minutes (the first 10 scored, 5 more of response for the
-delay search, as the ``regulation`` checker does over the whole phase), with one difference
-stated here: the response is the **snapshot** P_agg of eq. (2) (the receiver's samples), not the
-checker's metered energy, so a fleet's switching ripple lowers it somewhat; it is an operator's
-indication, the checker's verdict is the reference. It is absent until 15 fleet minutes of
-signal frames and samples exist, and when the last signal frame is older than 3 signal periods.
+signal frames ``(r, cap, base)`` and every telemetry frame's energy counter — so it exists only
+where a :class:`RecordTap` sees them (``tap.tee(sink)``, or a history tap). It is the
+``regulation`` checker's score, computed live: :func:`coordinator.score.performance_score` on a
+10-s fleet-time grid over the last 15 fleet minutes (the first 10 scored, 5 more of response for
+the delay search), the response metered from the agents' energy counters as the checker meters
+it. Where it differs from the checker's verdict: a trailing 15-minute window instead of the whole
+regulate phase, and no settle time. It is absent until 15 fleet minutes of signal frames and
+metered bins exist, and once the last signal frame is older than 3 signal periods.
 
 A collector error never reaches the receiver: the failing family is left out of that scrape,
 counted in ``tclfleet_exporter_errors_total`` and logged.
@@ -86,41 +87,85 @@ _INTAKE_DROP_NAMES = ("alive_bad_key", "sink_errors")
 
 class RecordTap:
     """Sees the records a receiver writes (``tap(kind, record)``, :data:`coordinator.store.RECORD_KINDS`):
-    counts commands and keeps the recent signal frames and P_agg samples for the regulation metrics.
+    counts commands, keeps the recent signal frames, and meters the fleet's energy for the live
+    regulation score.
+
+    Metering is the ``regulation`` checker's (:func:`tclfleet.fleet.checkers.regulation_series`),
+    done as frames arrive: each telemetry frame's energy counter ``E`` (kWh) minus the same agent's
+    previous one is spread over the 10-s fleet-time bins between the two frames' clocks ``t`` —
+    what interpolating every counter at the grid times gives — so a bin holds the fleet's energy in
+    it, i.e. its mean power, not a snapshot of who is ON. A counter that goes back (the agent
+    restarted) starts that agent again; an agent that stops reporting stops adding energy.
 
     Parameters
     ----------
     speedup : float
-        Fleet seconds per wall second (the score's grid is in fleet seconds; records carry wall ts).
+        Fleet seconds per wall second.
+    epoch : float, optional
+        Unix time of fleet clock zero: puts a signal frame recorded with its wall ``ts`` only (the
+        harness's observer) on the fleet clock; frames that carry ``t`` (the coordinator's) need none.
     score_span_s : float, default 900.0
-        Fleet seconds of signal and response the live score uses (the last 300 only as response).
-    keep : int, default 5000
-        Records of each kind kept (bounded memory whatever the run's length).
+        Fleet seconds the live score covers (its last 300 only as response for the delay search).
+    margin_s : float, default 30.0
+        Fleet seconds behind the newest frame still treated as incomplete (agents report at their
+        own times: a bin is scored once every agent has likely reported past it; ≥ 2 telemetry periods).
+    keep_bins : int, default 2000
+        Energy bins kept (bounded memory whatever the run's length).
     """
 
     STEP_S = 10.0      # PJM's sample period, fleet s
     TAIL_S = 300.0     # response past the scored signal: the delay search's 5 minutes
 
-    def __init__(self, speedup: float = 1.0, score_span_s: float = 900.0, keep: int = 5000) -> None:
+    def __init__(self, speedup: float = 1.0, epoch: float | None = None, score_span_s: float = 900.0,
+                 margin_s: float = 30.0, keep_bins: int = 2000) -> None:
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be positive, got {speedup!r}")
         if score_span_s < 2 * self.TAIL_S:
             raise ValueError(f"score_span_s must be at least {2 * self.TAIL_S:g} fleet s, got {score_span_s!r}")
-        self.speedup = float(speedup)
-        self.score_span_s = float(score_span_s)
+        self.speedup, self.epoch = float(speedup), epoch
+        self.score_span_s, self.margin_s, self.keep_bins = float(score_span_s), float(margin_s), int(keep_bins)
         self.lock = threading.Lock()
         self.commands = 0
-        self.signals: deque[tuple[float, float, float, float]] = deque(maxlen=keep)   # (ts, r, cap, base)
-        self.samples: deque[tuple[float, float]] = deque(maxlen=keep)                 # (ts, p_agg)
+        self.signals: deque[tuple[float, float, float, float, float]] = deque(maxlen=keep_bins)  # ts, t, r, cap, base
+        self._last: dict[str, tuple[float, float]] = {}    # agent -> (t, E) of its last frame
+        self._bins: dict[int, float] = {}                   # 10-s fleet bin -> kWh drawn in it
+        self._t_max = -math.inf
 
     def __call__(self, kind: str, rec: dict) -> None:
+        if kind == "telemetry":
+            frame = rec.get("frame")
+            if isinstance(frame, dict) and "E" in frame:
+                self._meter(str(frame["src"]), float(frame["t"]), float(frame["E"]))
+            return
         with self.lock:
             if kind == "command":
                 self.commands += 1
             elif kind == "signal":
-                self.signals.append((float(rec["ts"]), float(rec["r"]), float(rec["cap"]), float(rec["base"])))
-            elif kind == "sample":
-                self.samples.append((float(rec["ts"]), float(rec["p_agg"])))
+                t = rec.get("t")
+                if t is None and self.epoch is not None:
+                    t = (float(rec["ts"]) - self.epoch) * self.speedup
+                if t is not None:
+                    self.signals.append((float(rec["ts"]), float(t), float(rec["r"]), float(rec["cap"]),
+                                         float(rec["base"])))
+
+    def _meter(self, agent: str, t: float, e: float) -> None:
+        step = self.STEP_S
+        with self.lock:
+            prev = self._last.get(agent)
+            self._last[agent] = (t, e)
+            self._t_max = max(self._t_max, t)
+            if prev is None or t <= prev[0] or e < prev[1]:
+                return                     # first frame, a reordered one, or a restarted counter
+            t0, e0 = prev
+            k = math.floor(t0 / step)
+            while k * step < t:
+                overlap = min(t, (k + 1) * step) - max(t0, k * step)
+                if overlap > 0:
+                    self._bins[k] = self._bins.get(k, 0.0) + (e - e0) * overlap / (t - t0)
+                k += 1
+            if len(self._bins) > self.keep_bins:
+                for old in sorted(self._bins)[: len(self._bins) - self.keep_bins]:
+                    del self._bins[old]
 
     def tee(self, sink: Callable[[str, dict], Any] | None) -> Callable[[str, dict], Any]:
         """A sink that shows each record to this tap, then hands it to ``sink`` (its return value).
@@ -133,35 +178,36 @@ class RecordTap:
             return None if sink is None else sink(kind, rec)
         return both
 
-    def last_signal(self) -> tuple[float, float, float, float] | None:
+    def last_signal(self) -> tuple[float, float, float, float, float] | None:
+        """``(ts, t, r, cap, base)`` of the last signal frame, or None."""
         with self.lock:
             return self.signals[-1] if self.signals else None
 
     def score(self, now: float | None = None) -> dict[str, float] | None:
         """PJM composite and its parts over the trailing span (see the module docstring), or None."""
-        from .score import performance_score, resample
+        from .score import performance_score
 
         now = time.time() if now is None else now
         with self.lock:
-            sig, smp = list(self.signals), list(self.samples)
-        if len(sig) < 2 or len(smp) < 2:
+            sig, bins, t_max = list(self.signals), dict(self._bins), self._t_max
+        if len(sig) < 2:
             return None
         period = (sig[-1][0] - sig[0][0]) / (len(sig) - 1)      # wall s between frames
         if now - sig[-1][0] > 3 * period + 1.0:                 # regulation has stopped
             return None
-        step = self.STEP_S / self.speedup                       # wall s per 10 fleet s
-        t1 = min(sig[-1][0], smp[-1][0])
-        t0 = t1 - self.score_span_s / self.speedup
-        if t0 < max(sig[0][0], smp[0][0]):
+        step, n = self.STEP_S, int(round(self.score_span_s / self.STEP_S))
+        k_end = math.floor((min(t_max - self.margin_s, sig[-1][1])) / step)   # bins [k_end - n, k_end)
+        k0 = k_end - n
+        if k0 * step < sig[0][1] or any(k not in bins for k in range(k0, k_end)):
             return None
-        ts = [s[0] for s in sig]
-        r = resample(ts, [s[1] for s in sig], t0, t1, step)
-        cap = resample(ts, [s[2] for s in sig], t0, t1, step)
-        base = resample(ts, [s[3] for s in sig], t0, t1, step)
-        p = resample([s[0] for s in smp], [s[1] for s in smp], t0, t1, step)
-        tail = int(round(self.TAIL_S / self.STEP_S))
-        resp = (p - base) / np.maximum(cap, 1e-9)
-        sc = performance_score(r[:r.size - tail], resp, step=self.STEP_S)
+        ks = np.arange(k0, k_end)
+        p = np.array([bins[k] for k in ks]) * 3600.0 / step    # kWh per bin -> mean kW
+        ts = np.array([x[1] for x in sig])
+        # the frame in force at each bin's middle (the checker's sample-and-hold)
+        idx = np.clip(np.searchsorted(ts, (ks + 0.5) * step, side="right") - 1, 0, len(sig) - 1)
+        r, cap, base = (np.array([sig[i][j] for i in idx]) for j in (2, 3, 4))
+        tail = int(round(self.TAIL_S / step))
+        sc = performance_score(r[:n - tail], (p - base) / np.maximum(cap, 1e-9), step=step)
         return {"composite": sc.composite, "accuracy": sc.accuracy, "delay": sc.delay, "precision": sc.precision}
 
 
@@ -204,7 +250,7 @@ class FleetCollector(Collector):
             except Exception:       # a bad frame or a bug costs this family, never the scrape or the receiver
                 self.errors += 1
                 log.exception("metrics family failed")
-        out.append(self._counter("tclfleet_exporter_errors", "scrapes in which computing a metric family failed",
+        out.append(self._counter("tclfleet_exporter_errors", "metric families that failed to compute, over all scrapes",
                                  [((), self.errors)]))
         return iter(out)
 
@@ -280,10 +326,10 @@ class FleetCollector(Collector):
             caps += [(("offered_up",), offer[0]), (("offered_down",), offer[1])]
         last = self.tap.last_signal() if self.tap is not None else None
         if last is not None:
-            caps.append((("committed",), last[2]))
-            out += [self._gauge("tclfleet_regulation_signal", "r of the last signal frame", [((), last[1])]),
+            caps.append((("committed",), last[3]))
+            out += [self._gauge("tclfleet_regulation_signal", "r of the last signal frame", [((), last[2])]),
                     self._gauge("tclfleet_regulation_baseline_kw", "baseline of the last signal frame, kW",
-                                [((), last[3])])]
+                                [((), last[4])])]
         if caps:
             out.append(self._gauge("tclfleet_regulation_capacity_kw", "regulation capacity: committed (last signal "
                                                                       "frame) and offered (median agent report), kW",
@@ -291,7 +337,7 @@ class FleetCollector(Collector):
         score = self.tap.score() if self.tap is not None else None
         if score is not None:
             out.append(self._gauge("tclfleet_regulation_score", "PJM Manual 12 score over the trailing "
-                                                                "15 fleet minutes (snapshot P_agg response)",
+                                                                "15 fleet minutes (metered response)",
                                    [((k,), x) for k, x in score.items()], labels=("part",)))
         return out
 

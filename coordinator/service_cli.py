@@ -182,7 +182,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.metrics_port is not None:
         from .openmetrics import RecordTap
 
-        tap = RecordTap(speedup=cfg.speedup)   # sees the signal frames and samples: capacity and live score
+        tap = RecordTap(speedup=cfg.speedup)   # sees the signal frames and telemetry: capacity and live score
         sink = tap.tee(sink)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

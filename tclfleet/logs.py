@@ -38,6 +38,22 @@ _MARK = "_tclfleet_handler"          # handlers this module installed (setup rep
 _state: dict[str, Any] = {"level": DEFAULT, "name": None}
 
 
+class _Stderr(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when a record is emitted (not when it was made):
+    a test's capture or a child's redirected stderr replaced after setup still gets the lines."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):  # noqa: D102
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def parse_level(text: str) -> int:
     """A level name (case-insensitive: debug, info, warning, error, critical) as a number.
 
@@ -122,7 +138,7 @@ def setup(level: int | str = DEFAULT, jsonl_path: str | Path | None = None, proc
             root.removeHandler(h)
             h.close()
     _state.update(level=lvl, name=process)
-    err = logging.StreamHandler(sys.stderr)
+    err = _Stderr()
     err.setLevel(lvl)
     err.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s", "%H:%M:%S"))
     setattr(err, _MARK, True)

@@ -49,8 +49,6 @@ class FleetRun:
         self.metrics_port = metrics_port
         self.exporter = None
         self.metrics_url: str | None = None
-        self._root_level = logging.getLogger().level     # add_jsonl lowers it to INFO for the file; close restores it
-        self._log_handler = logs.add_jsonl(out / "logs" / "harness.jsonl", process="harness")
         self.sup = Supervisor(log_dir=out / "logs", env=logs.child_env(out / "logs"))
         self.t0 = math.inf
         self.port = None
@@ -75,6 +73,9 @@ class FleetRun:
         self.net = None                             # emulated hosts ([hosts]): tclfleet.fleet.netns.TestNet
         self.agent_host: dict[str, int] = {}        # agent -> its emulated host
         self.host_procs: dict[int, list[str]] = {}  # host -> names of the processes running there
+        # last: close() removes it, and nothing above may fail leaving it on the root logger
+        self._root_level = logging.getLogger().level     # add_jsonl lowers it to INFO for the file; close restores it
+        self._log_handler = logs.add_jsonl(out / "logs" / "harness.jsonl", process="harness")
 
     # ------------------------------------------------------------------ time
     def t_run(self) -> float:
@@ -429,13 +430,21 @@ class FleetRun:
 
     def start_metrics(self) -> None:
         """The OpenMetrics exporter over the observer's intake: commands sent = the valid commands
-        the observer verified; signal frames and P_agg samples seen through a history tap."""
+        the observer verified; signal frames and telemetry (the metered live score) seen through a
+        history tap."""
         from coordinator.openmetrics import FleetCollector, RecordTap, serve
 
-        tap = RecordTap(speedup=self.sc.speedup)
+        # a bin is metered once every agent has reported past it: three telemetry periods of fleet time
+        tap = RecordTap(speedup=self.sc.speedup, epoch=self.epoch,
+                        margin_s=max(30.0, 3 * self.sc.speedup / self.sc.telemetry_hz))
         self.history.taps.append(tap)
-        self.exporter = serve(FleetCollector(self.observer.intake, commands=lambda: tap.commands, tap=tap),
-                              self.metrics_port, "127.0.0.1")
+        try:
+            self.exporter = serve(FleetCollector(self.observer.intake, commands=lambda: tap.commands, tap=tap),
+                                  self.metrics_port, "127.0.0.1")
+        except OSError as e:   # a port in use is the caller's choice gone wrong: exit 2 naming the flag
+            from tclfleet.errors import UsageError
+
+            raise UsageError(f"--metrics-port {self.metrics_port}: {e}") from None
         self.metrics_url = self.exporter.url
         self.history.event("metrics_up", None, url=self.metrics_url)
         log.info("metrics on %s", self.metrics_url, extra={"url": self.metrics_url})

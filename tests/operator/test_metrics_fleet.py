@@ -135,3 +135,19 @@ def test_scrape_during_a_live_run_then_logs_and_html(tmp_path):
     assert "## Dashboard\n\n![dashboard](dashboard.png)" in (out / "report.md").read_text()
     page = (out / "report.html").read_text()
     assert '<h2>Dashboard</h2>\n<figure><img alt="dashboard" src="data:image/png;base64,' in page
+
+
+def test_fleet_run_on_a_metrics_port_in_use_exits_2_and_leaves_nothing(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    (tmp_path / "sc.toml").write_text(SCENARIO)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "fleet", "run", str(tmp_path / "sc.toml"), "-o",
+                            str(tmp_path / "run"), "--metrics-port", str(busy.getsockname()[1])],
+                           capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--metrics-port" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "run").exists()

@@ -56,24 +56,40 @@ def test_collector_sums_counters_and_survives_a_bad_frame():
     assert m[("tclfleet_commands_applied_total", ())] == 10          # the other families still there (c: none now)
 
 
-def test_live_regulation_score_follows_the_response():
-    def tap_with(lag_s: float, gain: float, span_fleet_s: float = 1000.0) -> RecordTap:
-        tap = RecordTap(speedup=10.0)
-        t0 = 1_000_000.0
-        for k in range(int(span_fleet_s / 2)):                       # a frame every 2 fleet s, 0.2 wall s
-            ts = t0 + k * 0.2
-            r = math.sin(2 * math.pi * k * 2 / 400)
-            tap("signal", {"ts": ts, "r": r, "cap": 10.0, "base": 100.0})
-            rl = math.sin(2 * math.pi * (k * 2 - lag_s) / 400)
-            tap("sample", {"ts": ts, "p_agg": 100.0 + gain * 10.0 * rl})
-        tap.now = ts
-        return tap
+def metered_tap(lag_s: float, gain: float, span_fleet_s: float = 1100.0, agents: int = 10) -> RecordTap:
+    """Signal r(t) = sin(2π t / 400 s) every 2 fleet s; the fleet draws base + gain·cap·r(t − lag),
+    split over ``agents`` meters that each report every 5 fleet s, at their own offsets."""
+    speedup, epoch, base, cap = 10.0, 1_000_000.0, 100.0, 10.0
+    tap = RecordTap(speedup=speedup, epoch=epoch)
+    power = lambda t: base + gain * cap * math.sin(2 * math.pi * (t - lag_s) / 400)  # noqa: E731
+    events = [(t, "sig", None) for t in range(0, int(span_fleet_s), 2)]
+    events += [(off + 5 * k, "tm", i) for i in range(agents) for off in [0.37 * i] for k in range(int(span_fleet_s / 5))]
+    energy = [0.0] * agents
+    last = [0.0] * agents
+    for t, kind, i in sorted(events, key=lambda e: e[0]):
+        if kind == "sig":      # the observer's records carry wall ts only
+            tap("signal", {"ts": epoch + t / speedup, "r": math.sin(2 * math.pi * t / 400), "cap": cap, "base": base})
+            continue
+        # exact energy since the last report: ∫ power / agents dt (trapezoid on 0.1-s steps)
+        n = max(1, int((t - last[i]) * 10))
+        dt = (t - last[i]) / n
+        energy[i] += sum(power(last[i] + (j + 0.5) * dt) for j in range(n)) * dt / agents / 3600
+        last[i] = t
+        tap("telemetry", {"ts": epoch + t / speedup, "frame": {"src": f"a{i}", "t": float(t), "E": energy[i]}})
+    tap.now = epoch + span_fleet_s / speedup
+    return tap
 
-    good, late, flat = tap_with(0, 1.0), tap_with(120, 1.0), tap_with(0, 0.0)
+
+def test_live_regulation_score_is_metered_and_follows_the_response():
+    good, late, flat = metered_tap(0, 1.0), metered_tap(120, 1.0), metered_tap(0, 0.0)
     sg, sl, sf = (t.score(now=t.now) for t in (good, late, flat))
-    assert sg["composite"] > 0.95 and sg["delay"] == 1.0
+    assert sg["composite"] > 0.97 and sg["precision"] > 0.95 and sg["delay"] == 1.0   # metered: no snapshot ripple
     assert sl["delay"] < 0.75 and sl["composite"] < sg["composite"]
     assert sf["composite"] < 0.5
-    short = tap_with(0, 1.0, span_fleet_s=600)                      # less than 15 fleet minutes: no score
+    short = metered_tap(0, 1.0, span_fleet_s=700)                 # less than 15 fleet minutes: no score
     assert short.score(now=short.now) is None
-    assert good.score(now=good.now + 60) is None                    # frames stopped: regulation is over
+    assert good.score(now=good.now + 60) is None                   # frames stopped: regulation is over
+    # a restarted agent (counter back to 0) neither adds negative energy nor stops the metering
+    before = dict(good._bins)
+    good("telemetry", {"ts": good.now, "frame": {"src": "a0", "t": 2000.0, "E": 0.0}})
+    assert good._bins == before

@@ -102,12 +102,15 @@ class Coordinator:
         ``alpha_for(view) -> float`` overriding ``cfg.alpha``.
     follower : coordinator.follow.LiveFollower, optional
         Live load following: a new α every ``follower.window_s`` from the delay calculator.
+    operators : sequence of FleetKey, optional
+        Operator public keys: serve signed requests on ``tclfleet/<fleet>/coord/request``
+        (:mod:`coordinator.requests`); without any, no request channel is declared.
     """
 
     def __init__(self, cfg: CoordinatorConfig, zenoh_config: Callable[[], Any],
                  sink: Callable[[str, dict], None] | None = None,
                  alpha_for: Callable[[FleetView], float] | None = None, follower: Any = None,
-                 regulator: Any = None) -> None:
+                 regulator: Any = None, operators: Any = ()) -> None:
         self.cfg = cfg
         self.follower = follower
         self.regulator = regulator   # coordinator.regulate.LiveRegulator: signal frames in "regulate" mode
@@ -142,6 +145,11 @@ class Coordinator:
         self.mode = cfg.mode
         self.alpha_override: float | None = None
         self._balanced = False
+        self.requests = None
+        if operators:
+            from .requests import OperatorRequests
+
+            self.requests = OperatorRequests(self, operators, state_dir_prefix=cfg.seq_file)
 
     # ------------------------------------------------------------------ helpers
     def _write_state(self) -> None:
@@ -189,6 +197,8 @@ class Coordinator:
         self._decls.append(s.declare_queryable(keys.cmd_current(f), zenoh.handlers.Callback(on_query, indirect=False)))
         self._pub_cmd = s.declare_publisher(keys.cmd_state(f))
         self._pub_sig = s.declare_publisher(keys.cmd_signal(f))
+        if self.requests is not None:
+            self._decls.append(self.requests.declare(s))
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="coordinator", daemon=True)
         self._thread.start()

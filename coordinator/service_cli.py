@@ -16,6 +16,7 @@ from tclfleet.errors import UsageError
 FILE_FIELDS = {
     "fleet": ("coordinator", "fleet"), "key": ("coordinator", "key"), "store": ("coordinator", "store"),
     "name": ("coordinator", "name"), "seq_file": ("coordinator", "seq_file"),
+    "operator_pub": ("coordinator", "operators"),
     "zenoh_config": ("zenoh", "config"), "connect": ("zenoh", "connect"),
     "mode": ("commands", "mode"), "alpha": ("commands", "alpha"), "speedup": ("commands", "speedup"),
     "ttl": ("commands", "ttl_s"), "resign": ("commands", "resign_s"),
@@ -44,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="coordinator TOML file (tclfleet/schema/coordinator.py)")
     p.add_argument("--fleet", help="fleet name (required here or as [coordinator] fleet)")
     p.add_argument("--key", help="signing key file from `tclfleet keys new` (required here or as [coordinator] key)")
+    p.add_argument("--operator-pub", action="append", metavar="FILE",
+                   help="trust signed operator requests (e.g. from `tclfleet mqtt-gateway`) by this Ed25519 public "
+                        "key file; repeatable (coordinator/requests.py)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
     p.add_argument("--connect", action="append", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--mode", choices=list(MODES), help=f"default {cm.mode}")
@@ -104,7 +108,9 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
             v = getattr(t, name)
             if args.config and isinstance(v, str) and (dest in PATH_FIELDS or (dest == "regulate" and not v.startswith("pjm"))):
                 v = str(base / v)   # relative to the file's folder (an absolute path stays as it is)
-        setattr(out, dest, None if v is msgspec.UNSET else list(v) if dest == "connect" else v)
+        if dest == "operator_pub" and args.config and v is not msgspec.UNSET:
+            v = [str(base / x) for x in v]   # each relative to the file's folder, like the other paths
+        setattr(out, dest, None if v is msgspec.UNSET else list(v) if dest in ("connect", "operator_pub") else v)
     if isinstance(out.alpha, float):
         out.alpha = repr(out.alpha)
     src = f" or in {args.config}" if args.config else ""
@@ -168,6 +174,12 @@ def _run(args: argparse.Namespace) -> int:
         except (SignalError, ValueError) as e:
             raise UsageError(f"--regulate: {e}") from None
         cfg.mode = "regulate"
+    from .requests import load_operator_keys
+
+    try:
+        operators = load_operator_keys(args.operator_pub or [], key)
+    except ValueError as e:
+        raise UsageError(f"--operator-pub: {e}") from None
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)
     run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
@@ -176,7 +188,7 @@ def _run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: done.set())
     coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
                                                   connect=args.connect or None), sink=store.sink(run_id),
-                        follower=follower, regulator=regulator)
+                        follower=follower, regulator=regulator, operators=operators)
     coord.start()
     print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)
     t0 = time.monotonic()

@@ -19,7 +19,10 @@ Regulation signal frames use the same envelope with ``"kind": "sig"`` and the bo
 verifier is made for one kind (a signal can never pass as a command, nor the reverse), and
 each kind keeps its own ``last_seq``. Harness control frames (``tclfleet agent`` with
 ``[harness] control = "signed"``) use kind ``"ctl"`` and the body ``{"frame": bin}``, the plain
-ctl frame of ``edge_agent.wire`` (≤ 64 KiB), signed with the harness key. The envelope, the
+ctl frame of ``edge_agent.wire`` (≤ 64 KiB), signed with the harness key. Operator requests to the
+coordinator (``coordinator.requests``; the MQTT gateway sends them) use kind ``"req"``, the body
+``{"op", "mode"?, "alpha"?, "on"?, "via"}`` (≤ 1 KiB), signed with an operator key the coordinator
+trusts; no agent verifier accepts that kind. The envelope, the
 payloads and the bodies are declared once in :mod:`tclfleet.schema.frames` (``edge_agent/PROTOCOL.md``
 shows them); :func:`check_body` checks a body against its declaration.
 
@@ -57,6 +60,7 @@ from tclfleet.schema.frames import (
     ENVELOPE_VERSION,
     MAX_CTL_FRAME_BYTES,
     MAX_FLEET_AGENTS,
+    MAX_REQUEST_ENVELOPE_BYTES,
     MAX_SEQ,
     PAYLOADS,
     Envelope,
@@ -85,7 +89,7 @@ def envelope_limit(n_agents: int) -> int:
 MAX_ENVELOPE_BYTES = envelope_limit(MAX_FLEET_AGENTS)    # ≈ 1.13 MiB
 MAX_SIG_ENVELOPE_BYTES = 1024
 MAX_FLEET_LEN = 128
-KINDS = ("cmd", "sig", "ctl")
+KINDS = ("cmd", "sig", "ctl", "req")
 
 
 class CommandRejected(Exception):
@@ -108,12 +112,17 @@ def _rejected(e: SchemaError, what: str) -> CommandRejected:
     return CommandRejected(reason, f"{what}.{e.path}: {e.message}" if e.path else f"{what}: {e.message}")
 
 
+def _fields(body: msgspec.Struct) -> dict[str, Any]:
+    """A body's fields as a map, without the optional ones it leaves out (a request's ``alpha``)."""
+    return {k: v for k, v in msgspec.structs.asdict(body).items() if v is not msgspec.UNSET}
+
+
 def check_body(kind: str, body: Any) -> dict[str, Any]:
-    """Check a body of ``kind`` (``cmd``, ``sig``, ``ctl``) against its declaration
+    """Check a body of ``kind`` (``cmd``, ``sig``, ``ctl``, ``req``) against its declaration
     (:data:`tclfleet.schema.frames.BODIES`) and return it normalised (numbers as declared).
     Raises :class:`CommandRejected` ``malformed`` or ``out_of_range``."""
     try:
-        return msgspec.structs.asdict(convert(body, BODIES[kind], "body"))
+        return _fields(convert(body, BODIES[kind], "body"))
     except SchemaError as e:
         raise _rejected(e, "body") from None
 
@@ -126,7 +135,8 @@ def envelope_unpack_limits(max_bytes: int) -> dict[str, int]:
                 max_str_len=4 * MAX_KID_LEN, max_array_len=0, max_map_len=8)
 
 
-ENVELOPE_LIMITS = {"cmd": MAX_ENVELOPE_BYTES, "sig": MAX_SIG_ENVELOPE_BYTES, "ctl": MAX_CTL_FRAME_BYTES + 1024}
+ENVELOPE_LIMITS = {"cmd": MAX_ENVELOPE_BYTES, "sig": MAX_SIG_ENVELOPE_BYTES, "ctl": MAX_CTL_FRAME_BYTES + 1024,
+                   "req": MAX_REQUEST_ENVELOPE_BYTES}
 
 
 def _unsigned(raw: bytes, max_bytes: int) -> bool:
@@ -174,7 +184,7 @@ def open_payload(p: bytes, kind: str, fleet: str, max_ttl: float) -> dict[str, A
         raise CommandRejected("out_of_range",
                               f"validity window {pl.expires - pl.issued:g} s > max_ttl {max_ttl:g} s")
     return {"kind": kind, "fleet": pl.fleet, "seq": pl.seq, "issued": float(pl.issued),
-            "expires": float(pl.expires), "body": msgspec.structs.asdict(pl.body)}
+            "expires": float(pl.expires), "body": _fields(pl.body)}
 
 
 def seal(key: FleetKey, payload: Mapping[str, Any]) -> bytes:
@@ -237,7 +247,8 @@ class CommandSigner:
     def sign(self, body: Mapping[str, Any], ttl: float, now: float | None = None, kind: str = "cmd") -> bytes:
         """Validate ``body``, wrap it in a payload valid for ``ttl`` seconds and sign it.
 
-        ``kind``: ``"cmd"`` (α command) or ``"sig"`` (regulation signal). Returns the msgpack
+        ``kind``: ``"cmd"`` (α command), ``"sig"`` (regulation signal), ``"ctl"`` or ``"req"``
+        (an operator request to the coordinator). Returns the msgpack
         envelope bytes. Raises ``ValueError`` for an invalid body or ttl (the signer refuses to
         emit what a verifier would reject).
         """

@@ -16,6 +16,8 @@ key expression                                   kind (wire.py)  who puts / who 
 ``tclfleet/<fleet>/cmd/current``                 signed command  queryable of the coordinator; a joining
                                                                  agent ``get``s the command in force
 ``tclfleet/<fleet>/alive/<id>``                  liveliness      token of agent ``<id>`` (membership)
+``tclfleet/<fleet>/coord/request``               signed request  queryable of the coordinator: operator
+                                                                 requests (kind ``req``) → a ``rep`` reply
 ===============================================  ==============  ==========================================
 """
 
@@ -82,6 +84,11 @@ def cmd_signal(fleet: str) -> str:
 
 def cmd_current(fleet: str) -> str:
     return _fleet_key(fleet, "cmd", "current")
+
+
+def coord_request(fleet: str) -> str:
+    """Operator requests to the coordinator (signed, kind ``req``): a queryable it serves."""
+    return _fleet_key(fleet, "coord", "request")
 
 
 def alive(fleet: str, agent: str) -> str:

@@ -38,6 +38,9 @@ class CoordinatorTable(Struct, forbid_unknown_fields=True):
     store: Path_ = "runs/tclfleet.db"       # --store: SQLite telemetry store
     name: Name = "coordinator"              # --name: run name in the store
     seq_file: Path_ | UnsetType = UNSET     # --seq-file: last sequence number across restarts
+    # --operator-pub (repeatable): Ed25519 public key files of operators whose signed requests
+    # (coordinator/requests.py, e.g. from `tclfleet mqtt-gateway`) the coordinator carries out
+    operators: Annotated[list[Path_], Meta(max_length=64)] = field(default_factory=list)
 
 
 class ZenohTable(Struct, forbid_unknown_fields=True):

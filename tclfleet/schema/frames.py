@@ -280,6 +280,53 @@ class CtlBody(Struct, forbid_unknown_fields=True):
     frame: Annotated[bytes, Meta(min_length=1, max_length=MAX_CTL_FRAME_BYTES)]
 
 
+REQUEST_OPS = ("mode", "alpha", "regulate")
+MAX_REQUEST_ENVELOPE_BYTES = 1024
+MAX_REPLY_BYTES = 1024
+
+
+class RequestBody(Struct, forbid_unknown_fields=True):
+    """An operator request to the coordinator (kind ``req``, ``tclfleet/<fleet>/coord/request``).
+
+    ``op = "mode"`` sets the fleet's mode (``alpha`` optionally pins α with it; absent: the
+    coordinator's own α policy); ``op = "alpha"`` pins α in the mode in force (``alpha = -1``
+    hands α back to the coordinator's policy); ``op = "regulate"`` starts (``on = true``) or
+    stops regulation (back to ``desync``), refused ``no_regulator`` by a coordinator without one.
+    The coordinator signs the real fleet command; agents never see a request."""
+
+    op: Annotated[Literal[REQUEST_OPS], Meta(description="what to change")]  # type: ignore[valid-type]
+    mode: Annotated[Mode, Meta(description="op mode: the fleet mode")] | UnsetType = UNSET
+    alpha: Annotated[float, Meta(ge=-1.0, le=TWO_PI, description=(
+        "op mode / alpha: α to pin, rad; −1 (op alpha): back to the coordinator's policy"))] | UnsetType = UNSET
+    on: Annotated[bool, Meta(description="op regulate: start (true) or stop (false)")] | UnsetType = UNSET
+    via: Annotated[str, Meta(max_length=128, description="where it came from (e.g. mqtt:<topic>), for the log")] = ""
+
+    def __post_init__(self) -> None:
+        need = {"mode": ("mode",), "alpha": ("alpha",), "regulate": ("on",)}[self.op]
+        allowed = {"mode": ("mode", "alpha"), "alpha": ("alpha",), "regulate": ("on",)}[self.op]
+        for f in need:
+            if getattr(self, f) is UNSET:
+                raise invalid("schema", f, f"op {self.op!r} needs {f}")
+        for f in ("mode", "alpha", "on"):
+            if f not in allowed and getattr(self, f) is not UNSET:
+                raise invalid("schema", f, f"not allowed with op {self.op!r}")
+        if self.op == "mode" and self.alpha is not UNSET and self.alpha < 0:
+            raise invalid("range", "alpha", "must be in [0, 2π] with op 'mode'")
+        if self.alpha is not UNSET and -1.0 < self.alpha < 0:
+            raise invalid("range", "alpha", "−1 (policy) or a phase separation in [0, 2π]")
+
+
+class Reply(_Frame):
+    """The coordinator's answer to a request (plain msgpack, on the query's reply): ``ok`` with the
+    request's ``seq``, or a refusal naming its ``reason`` (``req_rejected_<reason>`` is counted)."""
+
+    k: Literal["rep"]
+    ok: Annotated[bool, Meta(description="accepted and queued for the next signed command")]
+    seq: Annotated[Annotated[int, Meta(ge=-1, le=MAX_SEQ)], Meta(description="the request's seq (−1 if unreadable)")]
+    reason: Annotated[str, Meta(max_length=64, description="\"\" when ok, else why it was refused")]
+    detail: Annotated[str, Meta(max_length=512, description="a sentence naming the field or the check")]
+
+
 _Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
 _When = Annotated[float, Meta(ge=-1e12, le=1e12)]
 
@@ -308,9 +355,14 @@ class CtlPayload(_Payload):
     body: CtlBody
 
 
-PAYLOADS = {"cmd": CommandPayload, "sig": SignalPayload, "ctl": CtlPayload}
-BODIES = {"cmd": CommandBody, "sig": SignalBody, "ctl": CtlBody}
+class RequestPayload(_Payload):
+    kind: Literal["req"]
+    body: RequestBody
+
+
+PAYLOADS = {"cmd": CommandPayload, "sig": SignalPayload, "ctl": CtlPayload, "req": RequestPayload}
+BODIES = {"cmd": CommandBody, "sig": SignalBody, "ctl": CtlBody, "req": RequestBody}
 
 __all__ = ["VERSION", "Gossip", "Telemetry", "Hello", "Ctl", "Consensus", "Envelope",
-           "CommandBody", "SignalBody", "CtlBody", "CommandPayload", "SignalPayload", "CtlPayload", "PAYLOADS",
-           "BODIES", "MAX_INT"]
+           "CommandBody", "SignalBody", "CtlBody", "RequestBody", "Reply", "CommandPayload", "SignalPayload",
+           "CtlPayload", "RequestPayload", "PAYLOADS", "BODIES", "MAX_INT", "REQUEST_OPS"]

@@ -507,7 +507,7 @@ class Agent:
                 "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,
                 "ovr": self.law.overrides, "duty": self.law.duty, "dnat": self.cfg.d, "Prated": self.cfg.P,
-                "lock": self.law.lockouts, "offer": self.offer(), "E": self.law.energy,
+                "lock": self.law.lockouts, "offer": self.offer(), "E": self.law.energy, "Ts": self.cfg.Ts,
                 "cons": {"y": float(self.cons.y), "z": float(self.cons.z), "r": self.cons.round,
                          "D": len(self.live), "est": self.cons.estimate},
                 "cnt": cnt}

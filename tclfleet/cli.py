@@ -29,6 +29,7 @@ SUBCOMMAND_MODULES = [
     "tclfleet.deploy.cli",     # deploy certs|init|install|router|check
     "tclfleet.firmware.cli",   # flash, firmware, bridge
     "tclfleet.fleet.cli",      # fleet run, fleet report
+    "tclfleet.gateway.cli",    # mqtt-gateway
 ]
 
 

@@ -158,6 +158,9 @@ class Telemetry(_AgentFrame):
         The fleet capacity up / down this agent estimates it can hold, kW (−1: unknown).
     E
         Energy drawn since start, kWh (P_agg over a window is ΣΔE/Δt).
+    Ts
+        Set point of the local thermostat, °C (its deadband is centred on it); absent from
+        agents older than the MQTT gateway, which then shows no set point.
     cons
         The consensus state (:class:`Consensus`).
     """
@@ -182,6 +185,7 @@ class Telemetry(_AgentFrame):
     lock: Count
     offer: Offer
     E: Sum
+    Ts: Celsius | UnsetType = UNSET
 
 
 class Hello(_AgentFrame):

@@ -1,0 +1,1 @@
+"""Gateways between a tclfleet fleet and other systems: :mod:`.mqtt` (Home Assistant over MQTT)."""

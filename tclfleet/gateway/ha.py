@@ -131,7 +131,7 @@ def fleet_configs(t: Topics, version: str, commands: bool) -> dict[str, dict[str
         out[t.config("number", "alpha")] = {"name": "Phase separation", "unique_id": f"{t.node}_alpha", **common,
                                             "command_topic": t.set_alpha, "state_topic": fs,
                                             "value_template": "{{ value_json.alpha }}", "min": 0.0,
-                                            "max": round(2 * math.pi, 4), "step": 0.0001, "mode": "box",
+                                            "max": round(2 * math.pi, 3), "step": 0.001, "mode": "box",
                                             "unit_of_measurement": "rad"}
         out[t.config("switch", "regulate")] = {"name": "Regulation", "unique_id": f"{t.node}_regulate", **common,
                                                "command_topic": t.set_regulate, "state_topic": fs,

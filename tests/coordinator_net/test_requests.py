@@ -145,3 +145,29 @@ def test_operator_keys_are_checked_when_loaded(net, tmp_path):
         load_operator_keys([net["tmp"] / "fleet.key.pub"], net["fleet_key"])
     with pytest.raises(ValueError, match="operator key"):
         load_operator_keys([tmp_path / "missing.pub"])
+
+
+def test_coordinator_cli_takes_operator_keys_from_flags_and_its_toml_file(tmp_path):
+    import argparse
+    import subprocess
+    import sys
+
+    from coordinator import service_cli
+
+    save_key(generate_key(kid="fleet"), tmp_path / "fleet.key")
+    save_key(generate_key(kid="op"), tmp_path / "op.key")
+    save_key(generate_key("hmac-sha256", kid="h"), tmp_path / "h.key")
+    (tmp_path / "c.toml").write_text('[coordinator]\nfleet = "f"\nkey = "fleet.key"\noperators = ["op.key.pub"]\n')
+    p = argparse.ArgumentParser()
+    service_cli.register(p.add_subparsers())
+    args = service_cli.settings(p.parse_args(["coordinator", "--config", str(tmp_path / "c.toml")]))
+    assert args.operator_pub == [str(tmp_path / "op.key.pub")]     # relative to the file's folder
+    args = service_cli.settings(p.parse_args(["coordinator", "--config", str(tmp_path / "c.toml"),
+                                              "--operator-pub", "x.pub"]))
+    assert args.operator_pub == ["x.pub"]                            # the flag overrides the file
+    exe = [sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "f", "--key", str(tmp_path / "fleet.key"),
+           "--connect", "tcp/127.0.0.1:1", "--duration", "1"]
+    for bad, needle in ((tmp_path / "h.key", "Ed25519"), (tmp_path / "fleet.key.pub", "fleet's command key"),
+                        (tmp_path / "none.pub", "none.pub")):
+        r = subprocess.run(exe + ["--operator-pub", str(bad)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "--operator-pub" in r.stderr and needle in r.stderr, r.stderr

@@ -26,7 +26,8 @@ LAYOUT = ("/etc/tclfleet/", "/var/lib/tclfleet/")   # absolute paths of the inst
 FLAGS = {
     "coordinator": {"fleet": "--fleet", "key": "--key: the signing key `deploy install` puts there",
                     "store": "--store: SQLite telemetry store", "name": "--name: run name in the store",
-                    "seq_file": "--seq-file: last sequence number across restarts"},
+                    "seq_file": "--seq-file: last sequence number across restarts",
+                    "operators": "--operator-pub: public keys of operators (mqtt-gateway)"},
     "zenoh": {"config": "--zenoh-config: TLS + user/password of principal `coordinator`",
               "connect": "--connect: extra endpoints (the config names its router)"},
     "commands": {"mode": "--mode: free | sync | desync | regulate | thermostat",

@@ -15,7 +15,11 @@ agent ``<id>``      ``agent-<id>``         put its own ``gossip``, ``telemetry``
 worker ``<name>``   ``worker-<name>``      the union of the agent rights of the ids it hosts
 bridge ``<pfx>``    ``bridge-<pfx>``       the same for the Uno's agents ``<pfx>0`` … ``<pfx>3``
 coordinator         ``coordinator``        the only one that may put ``cmd/state`` and serve
-                                           ``cmd/current``; subscribe to telemetry, hello, ``alive/*``
+                                           ``cmd/current`` and ``coord/request``; subscribe to
+                                           telemetry, hello, ``alive/*``
+gateway ``<name>``  ``gateway-<name>``     the MQTT gateway: subscribe to telemetry, hello, watch
+                                           ``alive/*``; query ``coord/request`` (signed operator
+                                           requests; it can put nothing)
 harness             ``harness``            put ``ctl`` (fault injection, neighbour lists) — test
                                            rigs only: leave it out of production rosters
 router ``<name>``   ``router-<name>``      everything under ``tclfleet/<fleet>/**`` (routers are
@@ -36,7 +40,7 @@ from pathlib import Path
 from edge_agent import keys
 from edge_agent.config import ZENOH_MAX_MESSAGE_BYTES
 
-ROLES = ("agent", "worker", "bridge", "coordinator", "harness", "router")
+ROLES = ("agent", "worker", "bridge", "coordinator", "harness", "router", "gateway")
 DEFAULT_PORT = 7447
 LIVELINESS = ("liveliness_token",)
 LV_WATCH = ("declare_liveliness_subscriber", "liveliness_query")
@@ -180,7 +184,8 @@ def _client(F: str, u: str, pub: list[str], sub: list[str], ingress: tuple[dict,
     """What every client may do, besides its own ``ingress`` / ``egress`` rules: put/delete on
     ``pub``, subscribe to ``sub`` and receive its data, watch the liveliness tokens, and get the
     declarations its publishers need (see :func:`_decl`)."""
-    return [_rule(f"{u}/pub", ["put", "delete"], "ingress", pub),
+    # a principal that may put nothing (the gateway) gets no put rule: Zenoh refuses an empty key list
+    return [*([_rule(f"{u}/pub", ["put", "delete"], "ingress", pub)] if pub else []),
             _rule(f"{u}/sub", ["declare_subscriber"], "ingress", sub),
             *ingress,
             _rule(f"{u}/watch", LV_WATCH, "ingress", [keys.alive_all(F)]),
@@ -202,10 +207,16 @@ def client_rules(fleet: str, p: Principal) -> list[dict]:
                                 _rule(f"{u}/token", LIVELINESS, "ingress", [keys.alive(F, i) for i in ids])),
                        egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.cmd_current(F)]),))
     if p.role == "coordinator":
-        # it alone publishes commands and serves the current one to joiners
+        # it alone publishes commands, serves the current one to joiners and takes operator requests
+        served = [keys.cmd_current(F), keys.coord_request(F)]
         return _client(F, u, [keys.cmd_state(F)], [keys.telemetry_all(F), keys.hello(F, "*")],
-                       ingress=(_rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", [keys.cmd_current(F)]),),
-                       egress=(_rule(f"{u}/rx-query", ["query"], "egress", [keys.cmd_current(F)]),))
+                       ingress=(_rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", served),),
+                       egress=(_rule(f"{u}/rx-query", ["query"], "egress", served),))
+    if p.role == "gateway":
+        # reads the fleet like the coordinator; its only way in is a signed request the coordinator judges
+        return _client(F, u, [], [keys.telemetry_all(F), keys.hello(F, "*")],
+                       ingress=(_rule(f"{u}/ask", ["query"], "ingress", [keys.coord_request(F)]),),
+                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.coord_request(F)]),))
     if p.role == "harness":
         return _client(F, u, [keys.fleet_ctl(F), keys.agent_ctl(F, "*")], [keys.telemetry_all(F), keys.hello(F, "*")])
     return []
@@ -349,13 +360,14 @@ def load_roster(path: str | Path) -> Roster:
 # ---------------------------------------------------------------------------- examples
 
 def example_roster() -> Roster:
-    """The roster behind ``deploy/zenoh/secure/``: two hosts, agents, a worker, a bridge, a coordinator."""
+    """The roster behind ``deploy/zenoh/secure/``: two hosts, agents, a worker, a bridge, a coordinator,
+    an MQTT gateway."""
     return Roster(fleet="demo", routers=[RouterSpec("hub", "hub.example.lan"),
                                          RouterSpec("site", "site.example.lan", connect=["hub"])],
                   principals=[Principal("agent", "a0"), Principal("agent", "a1", router="site"),
                               Principal("worker", "w1", agents=[f"e{i}" for i in range(4)], router="site"),
                               Principal("bridge", "uno", agents=[f"uno{i}" for i in range(4)]),
-                              Principal("coordinator", "coordinator")])
+                              Principal("coordinator", "coordinator"), Principal("gateway", "ha")])
 
 
 def render_examples(out: str | Path) -> list[Path]:

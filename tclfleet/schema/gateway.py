@@ -27,7 +27,29 @@ Mode = Literal[MODES]  # type: ignore[valid-type]
 
 
 class GatewayTable(Struct, forbid_unknown_fields=True):
-    """``[gateway]``: the fleet side and the publishing rates."""
+    """``[gateway]``: the fleet side and the publishing rates.
+
+    Attributes
+    ----------
+    fleet
+        Fleet name (--fleet; required here or as the flag).
+    connect
+        Zenoh router endpoints (--connect).
+    zenoh_config
+        Zenoh JSON5 config: TLS, user/password of principal gateway-NAME (--zenoh-config).
+    operator_key
+        Ed25519 key file signing operator requests (--operator-key); absent: read-only.
+    agent_interval_s
+        Least time between two state messages of one agent, s (--agent-interval).
+    budget_per_s
+        MQTT messages per second for the whole gateway, discovery and availability first (--budget).
+    fleet_interval_s
+        Period of the fleet sensors, s (--fleet-interval).
+    request_timeout_s
+        How long to wait for the coordinator's reply, s (--request-timeout).
+    request_ttl_s
+        Validity of a signed request, s (--request-ttl; the coordinator accepts at most 300).
+    """
 
     fleet: Name | UnsetType = UNSET                  # --fleet (required here or as the flag)
     connect: Annotated[list[Endpoint], Meta(max_length=64)] = field(default_factory=list)   # --connect
@@ -44,7 +66,27 @@ class GatewayTable(Struct, forbid_unknown_fields=True):
 
 
 class MqttTable(Struct, forbid_unknown_fields=True):
-    """``[mqtt]``: the broker and the topics."""
+    """``[mqtt]``: the broker and the topics.
+
+    Attributes
+    ----------
+    broker
+        mqtt://HOST:PORT or mqtts://HOST:PORT, no credentials (--broker).
+    username
+        Broker user (--username).
+    password_file
+        File whose first line is the broker password, mode 0600 (--password-file).
+    ca_file
+        CA bundle verifying an mqtts:// broker; absent: the system's CAs (--ca-file).
+    client_id
+        MQTT client id; absent: tclfleet-gw-FLEET (--client-id).
+    discovery_prefix
+        Home Assistant's discovery prefix (--discovery-prefix).
+    base_topic
+        State and command topics go under BASE/FLEET/ (--base-topic).
+    keepalive_s
+        MQTT keep-alive, s (--keepalive).
+    """
 
     broker: Annotated[str, Meta(min_length=1, max_length=512, description="mqtt://HOST:PORT or mqtts://HOST:PORT")] = \
         "mqtt://127.0.0.1:1883"                      # --broker

@@ -78,7 +78,7 @@ def roster(port: int, mtls: bool = True) -> zconf.Roster:
     ps = [zconf.Principal("agent", a) for a in AGENTS]
     ps += [zconf.Principal("worker", "w1", agents=list(HONEST)), zconf.Principal("coordinator", "coordinator"),
            zconf.Principal("bridge", "uno", agents=[f"uno{i}" for i in range(4)]),
-           zconf.Principal("harness", "harness")]
+           zconf.Principal("harness", "harness"), zconf.Principal("gateway", "ha")]
     return zconf.Roster(fleet=FLEET, mtls=mtls, routers=[zconf.RouterSpec("hub", "127.0.0.1", port,
                                                                           listen=f"tls/127.0.0.1:{port}")],
                         principals=ps)
@@ -116,8 +116,8 @@ class SecureFleet:
         shorter connect timeout and optional JSON5 overrides ``{"a/b": value or None}``."""
         from edge_agent.config import zenoh_config
 
-        if user == "harness":
-            path = self.harness_config()
+        if user in ("harness", "gateway-ha"):
+            path = self.harness_config(user)
         else:
             path = self.config(user)
         if over:
@@ -139,17 +139,18 @@ class SecureFleet:
         c.insert_json5("connect/timeout_ms", "2000")
         return c
 
-    def harness_config(self) -> Path:
+    def harness_config(self, user: str = "harness") -> Path:
+        """The client config of a principal ``install`` has no unit for (the harness, a gateway)."""
         from tclfleet.deploy.zconf import Paths, client_config, dumps
 
-        p = self.etc / "zenoh" / "harness.json5"
+        p = self.etc / "zenoh" / f"{user}.json5"
         if not p.exists():
             import shutil
 
             for ext in ("pem", "key"):
-                shutil.copy2(self.bundle_dir / "certs" / f"client-harness.{ext}", self.etc / "certs")
-            p.write_text(dumps(client_config(self.bundle.roster, "harness", self.bundle.passwords["harness"],
-                                             Paths(str(self.etc))), "harness"))
+                shutil.copy2(self.bundle_dir / "certs" / f"client-{user}.{ext}", self.etc / "certs")
+            p.write_text(dumps(client_config(self.bundle.roster, user, self.bundle.passwords[user],
+                                             Paths(str(self.etc))), user))
             os.chmod(p, 0o600)
         return p
 

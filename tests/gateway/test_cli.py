@@ -9,8 +9,8 @@ import subprocess
 import sys
 import time
 
-from conftest import USERS, Observer
 from ha_schema import validate
+from mqtt_helpers import USERS, Observer
 
 from edge_agent.config import AgentConfig, zenoh_config
 from edge_agent.fleetkeys import generate_key, save_key

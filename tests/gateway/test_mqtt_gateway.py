@@ -12,8 +12,8 @@ import threading
 import time
 
 import pytest
-from conftest import USERS, Observer
 from ha_schema import validate
+from mqtt_helpers import USERS, Observer
 
 from coordinator.requests import load_operator_keys
 from coordinator.service import Coordinator, CoordinatorConfig

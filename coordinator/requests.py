@@ -21,7 +21,8 @@ verifier's reasons; each operator key has its own ``last_seq``, kept in a file n
 coordinator's sequence file when it has one, so a captured request stays refused across a
 restart) → what the request asks is possible here (``no_regulator``: regulation without a
 regulation signal). Every outcome is counted in the coordinator's counters (``req_accepted``,
-``req_rejected_<reason>``) and logged.
+``req_rejected_<reason>``), logged, and recorded as an ``operator_request`` event in the
+coordinator's history (its store's ``events`` table).
 """
 
 from __future__ import annotations
@@ -120,7 +121,7 @@ class OperatorRequests:
     def handle(self, raw: bytes, now: float | None = None) -> bytes:
         """Judge one request and apply it; returns the reply frame (never raises on bad input)."""
         now = time.time() if now is None else now
-        seq = -1
+        seq, kid, body = -1, None, None
         try:
             if len(raw) > ENVELOPE_LIMITS["req"]:
                 raise CommandRejected("malformed", f"request of {len(raw)} bytes exceeds {ENVELOPE_LIMITS['req']}")
@@ -129,15 +130,26 @@ class OperatorRequests:
             if verifier is None:
                 raise CommandRejected("unknown_key", f"kid {kid[:64]!r} is not a trusted operator key")
             payload = verifier.verify(raw, now)
-            seq = payload["seq"]
-            self._apply(payload["body"])
+            seq, body = payload["seq"], payload["body"]
+            self._apply(body)
         except (CommandRejected, Refused) as e:
             self.coord.count("req_rejected_" + e.reason)
             log.warning("operator request refused (%s): %s", e.reason, e.detail)
+            self._record(now, False, seq, kid, body, e.reason, e.detail)
             return reply_frame(False, seq, e.reason, e.detail)
         self.coord.count("req_accepted")
-        log.info("operator request %s accepted: %s", seq, payload["body"])
+        log.info("operator request %s accepted: %s", seq, body)
+        self._record(now, True, seq, kid, body, "", "")
         return reply_frame(True, seq)
+
+    def _record(self, ts: float, ok: bool, seq: int, kid: str | None, body: dict | None, reason: str,
+                detail: str) -> None:
+        """An ``operator_request`` event in the coordinator's history (its store's ``events``): the
+        audit trail of who asked for what, accepted or not (the kid of a refused request is what
+        the envelope claimed, not proven)."""
+        self.coord._emit("event", {"ts": ts, "kind": "operator_request", "agent": None,
+                                   "detail": {"ok": ok, "seq": seq, "kid": None if kid is None else kid[:64],
+                                              "body": body, "reason": reason, "detail": detail[:200]}})
 
     def _apply(self, body: dict[str, Any]) -> None:
         """Turn a verified body into one call of the control API (raises :class:`Refused`)."""

@@ -37,9 +37,11 @@ def net(tmp_path_factory):
     save_key(op_key, tmp / "op1.key")
     client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
     operators = load_operator_keys([tmp / "op1.key.pub"], fleet_key)
+    events: list[dict] = []
     coord = Coordinator(CoordinatorConfig(fleet=FLEET, key=fleet_key, speedup=50.0, ttl_s=10.0, resign_every_s=1.0,
                                           seq_file=str(tmp / "coord.seq")),
-                        client, operators=operators).start()
+                        client, operators=operators,
+                        sink=lambda kind, rec: events.append(rec) if kind == "event" else None).start()
     w = Worker(client, session_mode="shared").start()
     law = LawConfig(dt=1.0, samples_per_tick=10)
     agents = [w.add_agent(AgentConfig(id=f"r{i}", fleet=FLEET, neighbours=[f"r{(i + 1) % N}", f"r{(i - 1) % N}"],
@@ -47,7 +49,7 @@ def net(tmp_path_factory):
                                       command_key_file=str(tmp / "fleet.key.pub"))) for i in range(N)]
     sess = open_session(client)
     yield {"coord": coord, "agents": agents, "op": op_key, "fleet_key": fleet_key, "sess": sess, "tmp": tmp,
-           "signer": CommandSigner(op_key, None, FLEET)}
+           "signer": CommandSigner(op_key, None, FLEET), "events": events}
     sess.close()
     w.stop()
     coord.stop()
@@ -112,6 +114,10 @@ def test_bad_requests_are_refused_counted_and_change_nothing(net):
     assert not rep["ok"] and rep["reason"] == "replayed"
     time.sleep(1.5)   # > the re-sign period: any command the refused requests had caused would be out
     assert all(a.mode == "desync" and math.isclose(a.alpha, 2 * math.pi / N) for a in agents)
+    # every outcome is in the coordinator's history, the refusals with their reason
+    audit = [e["detail"] for e in net["events"] if e["kind"] == "operator_request"]
+    assert {d["reason"] for d in audit if not d["ok"]} >= {r for _, r in cases} | {"replayed"}
+    assert any(d["ok"] and d["kid"] == "op1" and d["body"]["mode"] == "desync" for d in audit)
 
 
 def test_replay_protection_survives_a_restart_of_the_request_channel(net):

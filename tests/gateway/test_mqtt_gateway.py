@@ -67,7 +67,7 @@ def net(broker, tmp_path_factory):
                                  budget_per_s=50.0, fleet_interval_s=0.5, counters_every_s=1.0), client).start()
     ha = Observer(broker.port, "homeassistant")
     yield {"coord": coord, "agents": agents, "gw": gw, "ha": ha, "frames": frames, "lock": lock, "broker": broker,
-           "client": client, "tmp": tmp, "ep": ep}
+           "client": client, "tmp": tmp, "ep": ep, "worker": w}
     ha.close()
     gw.stop()
     sub.undeclare()
@@ -261,3 +261,13 @@ def test_the_gateway_survives_a_broker_restart(net, broker):
     t0 = time.monotonic()
     ha.publish(gw.topics.set_mode, "desync")
     assert wait_for(lambda: (_result_after(ha, t0, gw.topics.set_mode) or {}).get("ok") is True, 15)
+
+
+def test_an_agent_that_leaves_becomes_unavailable(net):
+    gw, ha, agents = net["gw"], net["ha"], net["agents"]
+    gone = agents[-1]
+    assert wait_for(lambda: ha.get(gw.topics.agent_availability(gone.id)) == b"online", 20)
+    net["worker"].remove_agent(gone.id)     # its liveliness token goes with it
+    assert wait_for(lambda: ha.get(gw.topics.agent_availability(gone.id)) == b"offline", 15)
+    assert wait_for(lambda: (_fleet_state(net) or {}).get("live") == N - 1, 15)
+    assert all(ha.get(gw.topics.agent_availability(a.id)) == b"online" for a in agents[:-1])

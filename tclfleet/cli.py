@@ -30,6 +30,7 @@ SUBCOMMAND_MODULES = [
     "tclfleet.firmware.cli",   # flash, firmware, bridge
     "tclfleet.fleet.cli",      # fleet run, fleet report
     "tclfleet.dashboard.cli",  # dashboard (live or replay, in a browser)
+    "tclfleet.gateway.cli",    # mqtt-gateway
 ]
 
 

@@ -41,6 +41,9 @@ class CoordinatorTable(Struct, forbid_unknown_fields=True):
     seq_file: Path_ | UnsetType = UNSET     # --seq-file: last sequence number across restarts
     metrics_port: Port | UnsetType = UNSET  # --metrics-port: OpenMetrics on http://ADDR:PORT/metrics (0: free)
     metrics_addr: Annotated[str, Meta(min_length=1, max_length=256)] = "127.0.0.1"   # --metrics-addr
+    # --operator-pub (repeatable): Ed25519 public key files of operators whose signed requests
+    # (coordinator/requests.py, e.g. from `tclfleet mqtt-gateway`) the coordinator carries out
+    operators: Annotated[list[Path_], Meta(max_length=64)] = field(default_factory=list)
 
 
 class ZenohTable(Struct, forbid_unknown_fields=True):

@@ -111,6 +111,10 @@ class Coordinator:
         self.cfg = cfg
         self.follower = follower
         self.regulator = regulator   # coordinator.regulate.LiveRegulator: signal frames in "regulate" mode
+        # coordinator.dispatch.Dispatch (set before start; needs a regulator): while one of a utility's
+        # set points is active the fleet regulates at its r, then returns to self.mode (coordinator.openadr)
+        self.dispatch: Any = None
+        self._dispatching = False
         self._follow_alpha: float | None = None
         self._samples: list[tuple[float, float]] = []
         self._zcfg = zenoh_config
@@ -168,12 +172,18 @@ class Coordinator:
     def fleet_time(self, now: float | None = None) -> float:
         return ((time.time() if now is None else now) - self.epoch) * self.cfg.speedup
 
+    def commanded_mode(self) -> str:
+        """The mode the command carries: ``regulate`` while a dispatch set point is active, else :attr:`mode`."""
+        return "regulate" if self._dispatching else self.mode
+
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
         import zenoh
 
         from edge_agent.worker import open_session
 
+        if self.dispatch is not None and self.regulator is None:
+            raise ValueError("a dispatch needs a regulator (its capacity and frame period)")
         self._session = s = open_session(self._zcfg)
         f = self.cfg.fleet
 
@@ -253,6 +263,12 @@ class Coordinator:
                     self.mode = ev[1]
                     self.alpha_override = ev[2]
                     dirty_at = time.monotonic()
+            # a set point starting or ending changes the commanded mode at once (a ("wake",) item
+            # from the protocol thread gets here without waiting for the queue timeout)
+            if self.dispatch is not None and (self.dispatch.active(time.time()) is not None) != self._dispatching:
+                self._dispatching = not self._dispatching
+                self.count("dispatch_started" if self._dispatching else "dispatch_ended")
+                dirty_at = next_signal = time.monotonic()
             now = time.monotonic()
             if dirty_at is not None and now >= dirty_at:
                 self._publish()
@@ -272,7 +288,7 @@ class Coordinator:
                 if stepped:
                     self._publish()
                     next_resign = now + self.cfg.resign_every_s
-            if self.regulator is not None and self.mode == "regulate" and now >= next_signal:
+            if self.regulator is not None and self.commanded_mode() == "regulate" and now >= next_signal:
                 period = max(self.regulator.period_s / self.cfg.speedup, 0.05)
                 next_signal = now + period
                 try:
@@ -325,6 +341,9 @@ class Coordinator:
         base = self.baseline_kW()
         first = reg.t_start is None
         body = reg.body(self.fleet_time(), base)
+        sp = self.dispatch.active(time.time()) if self._dispatching else None
+        if sp is not None:           # a utility's set point replaces the signal's r while it is active
+            body["r"] = sp.r(base, body["cap"])
         if first:
             self._write_state()      # a restart resumes the signal where it is, not from its start
         raw = self.sig_signer.sign(body, ttl=max(period * reg.ttl_periods, reg.min_ttl_s), kind="sig")
@@ -362,7 +381,8 @@ class Coordinator:
             # coordinator missed (it started after them)
             duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
             duties.update({a: v["d"] for a, v in self.view.info.items() if a in live})
-        layout = self.mode == "regulate" or (self.mode == "desync" and self.regulator is not None)
+        mode = self.commanded_mode()
+        layout = mode == "regulate" or (mode == "desync" and self.regulator is not None)
         if layout and not self._balanced and len(duties) == len(live) and live:
             # both ON-arc edges evenly spread: pair long arcs with short ones (balanced slots),
             # laid out once: at the first desync of a coordinator that will regulate (the phases
@@ -387,7 +407,7 @@ class Coordinator:
         else:
             alpha = float(self.cfg.alpha)
         body = {"epoch": float(self.epoch), "speedup": float(self.cfg.speedup), "alpha": float(alpha),
-                "mode": self.mode, "n": int(n), "slots": slots}
+                "mode": mode, "n": int(n), "slots": slots}
         raw = self.signer.sign(body, ttl=self.cfg.ttl_s)
         self._current = raw
         try:
@@ -398,7 +418,7 @@ class Coordinator:
             self.view.slots = slots
             self.view.alpha = alpha
             self.view.commands += 1
-        self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": self.mode,
+        self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": mode,
                                "moved": moved(old, slots), "bytes": len(raw)})
 
 

@@ -1,0 +1,623 @@
+"""OpenADR 2.0b VEN inside the coordinator: a utility's events become regulation set points.
+
+``tclfleet coordinator --openadr-vtn URL --ven-name NAME`` runs an `openleadr
+<https://openleadr.org>`_ client (the ``[openadr]`` extra) in its own thread with its own asyncio
+loop. It registers with the VTN, polls it for events, answers each with ``optIn`` or ``optOut``
+and reports the fleet's telemetry back. It never commands the fleet itself: an accepted event
+becomes :class:`coordinator.dispatch.SetPoint` s in the coordinator's :class:`~coordinator.dispatch.Dispatch`,
+and the coordinator thread, which still signs every command and signal frame, regulates at
+their ``r`` while one is active and returns to its configured mode after.
+
+Signal mapping (``r`` is the regulation signal, a fraction of the committed capacity ``cap``;
+negative sheds load; the baseline is Σ P d of the live agents, kW):
+
+=============  ==============================  ============================================
+signal name    signal type                     set point
+=============  ==============================  ============================================
+SIMPLE         level 0 / 1 / 2 / 3             r = 0 / −shed[0] / −shed[1] / −shed[2]
+                                               (``shed_levels``, default 1/3, 2/3, 1)
+LOAD_DISPATCH  setpoint (kW)                   fleet mean power → target: r = (x − base) / cap
+LOAD_DISPATCH  delta (kW)                      r = x / cap
+LOAD_CONTROL   x-loadControlCapacity (0…1)     fleet at x · base: r = (x − 1) base / cap
+LOAD_CONTROL   x-loadControlPercentOffset (%)  r = (x / 100) base / cap
+LOAD_CONTROL   x-loadControlLevelOffset        like SIMPLE: +k sheds shed[k−1], −k adds it
+=============  ==============================  ============================================
+
+A LOAD_DISPATCH signal with a measurement must be real power in W (scale none, k or M); without
+one it is kW. ``r`` is clamped to [−1, 1] when the frame is signed.
+
+**Opt in / out** (:func:`decide`, at reception, on the fleet as the coordinator sees it): optIn
+only if every non-zero request ``Δ`` (kW) fits the committed capacity (``|Δ| ≤ cap``) *and* the
+capacity the agents say the fleet can hold in that direction (median telemetry ``offer``, up or
+down), and no continuous stretch of requests lasts longer (in fleet seconds: wall × speed-up) than
+the agents' holding time ``hold_s`` (their ``[law] reg_hold``: the offer is promised for that long).
+An event the fleet cannot hold is opted out and not played. An event that asks nothing (level 0)
+is opted in.
+
+**Refused** (optOut, logged, counted ``openadr_refused_<reason>``; the dispatch is not touched,
+so the fleet keeps its last valid mode): expired (ended before it arrived; openleadr sends no
+reply for those), unsupported signal name or type, payload out of range or not a number,
+malformed or overlapping intervals, an open-ended interval, a cancellation of an event never
+accepted. A cancellation of an accepted event withdraws it.
+
+Reports (one ``TELEMETRY_USAGE`` report, real power in kW, every ``report_s``): ``p_agg`` (Direct
+Read: eq. (2), the live agents that are ON), ``offer_down`` / ``offer_up`` (Projected: the
+capacity the fleet can shed / add and hold, 0 while unknown), ``baseline`` (Derived: Σ P d).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+from .dispatch import Dispatch, SetPoint
+
+__all__ = ["VEN", "EventError", "EventPlan", "FleetStatus", "VenConfig", "decide", "fleet_status", "parse_event"]
+
+log = logging.getLogger("coordinator.openadr")
+
+SHED_LEVELS = (1 / 3, 2 / 3, 1.0)
+W_SCALE = {"none": 1e-3, "k": 1.0, "M": 1e3}      # OpenADR SI scale of a W measurement -> kW
+
+
+@dataclass
+class VenConfig:
+    """What the VEN needs (``[openadr]`` of the coordinator's TOML file).
+
+    Parameters
+    ----------
+    vtn_url : str
+        The VTN's base URL, e.g. ``https://vtn.example.com/OpenADR2/Simple/2.0b``.
+    ven_name : str
+        The name this VEN registers under.
+    ven_id : str, optional
+        A venID the utility assigned (else the VTN assigns one at registration).
+    ven_cert, ven_key : str, optional
+        PEM certificate and private key: TLS client authentication and XML signatures.
+    vtn_ca : str, optional
+        PEM CA bundle the VTN's TLS certificate is checked against (required with a certificate).
+    vtn_fingerprint : str, optional
+        The VTN certificate's fingerprint: incoming messages whose signature does not match are ignored.
+    hold_s : float
+        Fleet seconds the agents promise their offer for (their ``[law] reg_hold``).
+    report_s : int
+        Seconds between telemetry reports (a whole number of seconds dividing 60, or a multiple of 60).
+    retry_s : float
+        Seconds between registration attempts while the VTN is unreachable.
+    shed_levels : sequence of float
+        Fractions of the committed capacity shed at SIMPLE levels 1, 2, 3 (non-decreasing, in (0, 1]).
+    """
+
+    vtn_url: str
+    ven_name: str
+    ven_id: str | None = None
+    ven_cert: str | None = None
+    ven_key: str | None = None
+    vtn_ca: str | None = None
+    vtn_fingerprint: str | None = None
+    hold_s: float = 600.0
+    report_s: int = 10
+    retry_s: float = 10.0
+    shed_levels: Sequence[float] = SHED_LEVELS
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.vtn_url, str) and self.vtn_url.startswith(("http://", "https://"))):
+            raise ValueError(f"openadr vtn_url must be an http:// or https:// URL, got {self.vtn_url!r}")
+        if not (isinstance(self.ven_name, str) and self.ven_name.strip()):
+            raise ValueError("openadr ven_name must be a non-empty name")
+        if (self.ven_cert is None) != (self.ven_key is None):
+            raise ValueError("openadr ven_cert and ven_key go together (give both or neither)")
+        if self.ven_cert is not None and self.vtn_ca is None:
+            raise ValueError("openadr ven_cert needs vtn_ca (the CA bundle the VTN's TLS certificate is checked against)")
+        for name in ("ven_cert", "ven_key", "vtn_ca"):
+            v = getattr(self, name)
+            if v is not None and not Path(v).is_file():
+                raise ValueError(f"openadr {name}: no such file {v!r}")
+        if not (math.isfinite(self.hold_s) or self.hold_s == math.inf) or not self.hold_s > 0:
+            raise ValueError(f"openadr hold_s must be a positive number of fleet seconds, got {self.hold_s!r}")
+        r = self.report_s
+        if not (isinstance(r, int) and r > 0 and (60 % r == 0 if r < 60 else r % 60 == 0)):
+            raise ValueError(f"openadr report_s must be whole seconds dividing 60 (or a multiple of 60), got {r!r}")
+        if not (math.isfinite(self.retry_s) and self.retry_s > 0):
+            raise ValueError(f"openadr retry_s must be positive, got {self.retry_s!r}")
+        lv = tuple(float(x) for x in self.shed_levels)
+        if len(lv) != 3 or not all(0 < x <= 1 for x in lv) or list(lv) != sorted(lv):
+            raise ValueError(f"openadr shed_levels must be 3 non-decreasing fractions in (0, 1], got {self.shed_levels!r}")
+        self.shed_levels = lv
+
+
+# ---------------------------------------------------------------------------- parsing events
+
+class EventError(ValueError):
+    """An event the VEN refuses; ``reason`` is the counter suffix (``openadr_refused_<reason>``)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass
+class EventPlan:
+    """A validated event: its set points (wall clock) and what it is."""
+
+    event_id: str
+    modification: int
+    status: str
+    signal: str                       # "SIMPLE/level", ...
+    points: list[SetPoint]
+    start: float                      # Unix s of the first interval
+    end: float                        # Unix s the last interval ends
+    cancelled: bool = False
+
+
+PREFERENCE = ("LOAD_DISPATCH", "LOAD_CONTROL", "SIMPLE")   # the most specific supported signal wins
+
+
+def _unix(dt: Any, what: str) -> float:
+    if not isinstance(dt, datetime):
+        raise EventError("malformed", f"{what} is not a date-time: {dt!r}")
+    if dt.tzinfo is None:
+        raise EventError("malformed", f"{what} has no time zone: {dt!r}")
+    return dt.timestamp()
+
+
+def _seconds(td: Any, what: str) -> float:
+    if not isinstance(td, timedelta):
+        raise EventError("malformed", f"{what} is not a duration: {td!r}")
+    return td.total_seconds()
+
+
+def _number(x: Any, what: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        raise EventError("payload", f"{what} is not a finite number: {x!r}")
+    return float(x)
+
+
+def _level(x: float, what: str, lo: int, hi: int) -> int:
+    if x != int(x) or not lo <= x <= hi:
+        raise EventError("payload", f"{what} must be an integer level in [{lo}, {hi}], got {x:g}")
+    return int(x)
+
+
+def _kw_factor(sig: dict) -> float:
+    m = sig.get("measurement")
+    if not m:
+        return 1.0
+    unit, scale = m.get("unit"), m.get("scale") or "none"
+    if unit != "W" or scale not in W_SCALE:
+        raise EventError("unit", f"LOAD_DISPATCH measurement must be real power in W (scale none, k or M), "
+                                 f"got unit {unit!r} scale {scale!r}")
+    return W_SCALE[scale]
+
+
+def _setpoint(name: str, typ: str, x: float, kw: float, shed: Sequence[float], start: float, end: float,
+              eid: str) -> SetPoint:
+    """One interval's set point (see the module's table)."""
+    what = f"{name} {typ} payload"
+    if name == "SIMPLE":
+        if typ != "level":
+            raise EventError("signal_type", f"SIMPLE signals must be of type level, got {typ!r}")
+        k = _level(x, what, 0, 3)
+        return SetPoint(start, end, "r", -shed[k - 1] if k else 0.0, eid)
+    if name == "LOAD_DISPATCH":
+        if typ == "setpoint":
+            if x * kw < 0:
+                raise EventError("payload", f"{what} must be a power >= 0 kW, got {x * kw:g} kW")
+            return SetPoint(start, end, "target_kw", x * kw, eid)
+        if typ == "delta":
+            return SetPoint(start, end, "delta_kw", x * kw, eid)
+        raise EventError("signal_type", f"LOAD_DISPATCH signal type {typ!r} not supported (setpoint, delta)")
+    if typ == "x-loadControlCapacity":
+        if not 0 <= x <= 1:
+            raise EventError("payload", f"{what} must be a fraction in [0, 1], got {x:g}")
+        return SetPoint(start, end, "delta_frac", x - 1.0, eid)
+    if typ == "x-loadControlPercentOffset":
+        if not -100 <= x <= 100:
+            raise EventError("payload", f"{what} must be a percentage in [-100, 100], got {x:g}")
+        return SetPoint(start, end, "delta_frac", x / 100.0, eid)
+    if typ == "x-loadControlLevelOffset":
+        k = _level(x, what, -3, 3)
+        return SetPoint(start, end, "r", -math.copysign(shed[abs(k) - 1], k) if k else 0.0, eid)
+    raise EventError("signal_type", f"LOAD_CONTROL signal type {typ!r} not supported (x-loadControlCapacity, "
+                                    "x-loadControlPercentOffset, x-loadControlLevelOffset)")
+
+
+def parse_event(event: dict, now: float, shed_levels: Sequence[float] = SHED_LEVELS) -> EventPlan:
+    """Validate one event as openleadr parses it and turn it into set points.
+
+    Parameters
+    ----------
+    event : dict
+        An ``oadrEvent`` as openleadr hands it to ``on_event`` (``event_descriptor``,
+        ``active_period``, ``event_signals`` with ``intervals`` of ``dtstart``, ``duration`` and
+        ``signal_payload``).
+    now : float
+        Unix s, to refuse events that have already ended.
+    shed_levels : sequence of float
+        Fractions of the committed capacity shed at SIMPLE levels 1–3.
+
+    Returns
+    -------
+    EventPlan
+        ``cancelled = True`` (and no points) for a cancellation.
+
+    Raises
+    ------
+    EventError
+        Naming the field and the reason (``expired``, ``malformed``, ``unsupported_signal``,
+        ``signal_type``, ``payload``, ``unit``, ``open_ended``).
+    """
+    try:
+        desc = event["event_descriptor"]
+        eid = desc["event_id"]
+        if not (isinstance(eid, str) and eid):
+            raise EventError("malformed", f"event_id must be a non-empty string, got {eid!r}")
+        mod = desc.get("modification_number", 0)
+        status = str(desc.get("event_status", ""))
+        if status == "cancelled":
+            return EventPlan(eid, int(mod), status, "", [], now, now, cancelled=True)
+        signals = event["event_signals"]
+        if isinstance(signals, dict):
+            signals = signals.get("event_signals", [])
+        if not isinstance(signals, list) or not signals:
+            raise EventError("malformed", "event_signals must be a non-empty list")
+        by_name = {str(s.get("signal_name", "")).upper(): s for s in signals if isinstance(s, dict)}
+        name = next((n for n in PREFERENCE if n in by_name), None)
+        if name is None:
+            raise EventError("unsupported_signal", f"no supported signal (SIMPLE, LOAD_DISPATCH, LOAD_CONTROL) in "
+                                                   f"{sorted(by_name)}")
+        sig = by_name[name]
+        typ = str(sig.get("signal_type", ""))
+        kw = _kw_factor(sig) if name == "LOAD_DISPATCH" else 1.0
+        intervals = sig.get("intervals")
+        if not isinstance(intervals, list) or not intervals:
+            raise EventError("malformed", f"{name} signal has no intervals")
+        points: list[SetPoint] = []
+        prev_end = -math.inf
+        for i, iv in enumerate(sorted(intervals, key=lambda iv: _unix(iv.get("dtstart"), "interval dtstart"))):
+            start = _unix(iv.get("dtstart"), f"interval {i} dtstart")
+            dur = _seconds(iv.get("duration"), f"interval {i} duration")
+            if dur == 0:
+                raise EventError("open_ended", f"interval {i} is open-ended (duration 0): the fleet's offer holds "
+                                               "for a finite time only")
+            if dur < 0:
+                raise EventError("malformed", f"interval {i} duration must be positive, got {dur:g} s")
+            if start < prev_end - 1e-6:
+                raise EventError("malformed", f"interval {i} overlaps the one before it")
+            x = _number(iv.get("signal_payload"), f"interval {i} signal_payload")
+            points.append(_setpoint(name, typ, x, kw, shed_levels, start, start + dur, eid))
+            prev_end = start + dur
+    except EventError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError, OverflowError) as e:
+        raise EventError("malformed", f"event not understood: {e.__class__.__name__}: {e}") from None
+    end = max(p.end for p in points)
+    if status == "completed" or end <= now:
+        raise EventError("expired", f"event ended {now - end:.0f} s ago")
+    return EventPlan(eid, int(mod), status, f"{name}/{typ}", points, min(p.start for p in points), end)
+
+
+# ---------------------------------------------------------------------------- opting in or out
+
+@dataclass(frozen=True)
+class FleetStatus:
+    """What the opt-in rule looks at (kW unless stated).
+
+    ``offer_up`` / ``offer_down``: median of the agents' telemetry ``offer`` (``None`` while no
+    agent reports one); ``speedup``: fleet seconds per wall second."""
+
+    n_live: int
+    baseline_kW: float
+    capacity_kW: float
+    offer_up: float | None
+    offer_down: float | None
+    speedup: float
+
+
+def fleet_status(coord: Any) -> FleetStatus:
+    """A consistent snapshot of the coordinator's view (taken under its lock, from any thread)."""
+    from .regulate import LiveRegulator
+
+    base = coord.baseline_kW()
+    with coord.lock:
+        n = len(coord.view.live)
+        offers = [tm["offer"] for a, tm in coord.view.latest.items() if a in coord.view.live and "offer" in tm]
+    off = LiveRegulator.offer(offers)
+    reg = coord.regulator
+    cap = 0.0 if reg is None else (reg.capacity_kW if reg.capacity_kW is not None else reg.capacity_frac * base)
+    return FleetStatus(n, base, cap, None if off is None else off[0], None if off is None else off[1],
+                       coord.cfg.speedup)
+
+
+def decide(plan: EventPlan, st: FleetStatus, hold_s: float, now: float) -> tuple[str, str]:
+    """``("optIn" | "optOut", reason)`` for an event (see the module's opt-in rule).
+
+    Parameters
+    ----------
+    plan : EventPlan
+    st : FleetStatus
+    hold_s : float
+        Fleet seconds the agents promise their offer for.
+    now : float
+        Unix s; what is left of a running event is judged.
+    """
+    asks = [(p, p.delta_kw(st.baseline_kW, st.capacity_kW)) for p in plan.points if p.end > now]
+    asks = [(p, d) for p, d in asks if abs(d) > 1e-9]
+    if not asks:
+        return "optIn", "asks no change of power"
+    if st.n_live == 0 or st.baseline_kW <= 0:
+        return "optOut", "no live agents with a known baseline"
+    for _, d in asks:
+        if abs(d) > st.capacity_kW * (1 + 1e-9):
+            return "optOut", (f"asks {d:+.2f} kW, beyond the committed capacity {st.capacity_kW:.2f} kW "
+                              f"(baseline {st.baseline_kW:.2f} kW)")
+        offer = st.offer_up if d > 0 else st.offer_down
+        if offer is None:
+            return "optOut", "the agents report no offer yet (they gossip their totals in desync/regulate)"
+        if abs(d) > offer:
+            return "optOut", (f"asks {d:+.2f} kW; the fleet can {'add' if d > 0 else 'shed'} and hold only "
+                              f"{offer:.2f} kW")
+    # the longest run of consecutive requests, from now on, in fleet seconds
+    longest = run = 0.0
+    last_end = None
+    for p, _ in asks:
+        a = max(p.start, now)
+        run = (run if last_end is not None and a - last_end <= 1.0 else 0.0) + (p.end - a)
+        last_end = p.end
+        longest = max(longest, run)
+    if longest * st.speedup > hold_s:
+        return "optOut", (f"lasts {longest:.0f} s ({longest * st.speedup:.0f} fleet s), longer than the agents hold "
+                          f"their offer ({hold_s:.0f} fleet s)")
+    return "optIn", f"fits capacity {st.capacity_kW:.2f} kW and offer, {longest * st.speedup:.0f} fleet s"
+
+
+# ---------------------------------------------------------------------------- the VEN
+
+@dataclass
+class Decision:
+    """One event answered: kept in :attr:`VEN.decisions` (newest last)."""
+
+    ts: float
+    event_id: str
+    modification: int
+    opt: str
+    reason: str
+    signal: str = ""
+    refused: str | None = None        # the refusal reason, for a bad event
+
+
+class VEN:
+    """The openleadr client of one coordinator (run with :meth:`start` / :meth:`stop`).
+
+    Parameters
+    ----------
+    coord : coordinator.service.Coordinator
+        Its ``dispatch`` is set to this VEN's :class:`Dispatch` (before ``coord.start``), and it
+        needs a regulator (``LiveRegulator(idle_signal(), ...)`` when it regulates only for events).
+    cfg : VenConfig
+    """
+
+    def __init__(self, coord: Any, cfg: VenConfig) -> None:
+        self.coord = coord
+        self.cfg = cfg
+        self.dispatch = coord.dispatch if coord.dispatch is not None else Dispatch()
+        coord.dispatch = self.dispatch
+        self.decisions: list[Decision] = []
+        self.registered = threading.Event()
+        self.reports_sent = 0
+        self.ven_id: str | None = None
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifecycle (coordinator thread)
+    def start(self) -> VEN:
+        logging.getLogger("openleadr").setLevel(logging.WARNING)   # it logs every report sample at INFO
+        ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(ready,), name="openadr-ven", daemon=True)
+        self._thread.start()
+        ready.wait(5.0)
+        return self
+
+    def stop(self) -> None:
+        loop, ev = self._loop, self._stop
+        if loop is not None and ev is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(ev.set)
+            except RuntimeError:
+                pass
+        if self._thread is not None:
+            self._thread.join(15.0)
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            ds = list(self.decisions)
+        return {"registered": self.registered.is_set(), "ven_id": self.ven_id, "reports": self.reports_sent,
+                "opt_in": sum(d.opt == "optIn" for d in ds), "opt_out": sum(d.opt == "optOut" for d in ds),
+                "refused": sum(d.refused is not None for d in ds)}
+
+    # ------------------------------------------------------------------ the asyncio thread
+    def _run(self, ready: threading.Event) -> None:
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        self._loop = loop
+        self._stop = asyncio.Event()
+        ready.set()
+        try:
+            loop.run_until_complete(self._main())
+        except Exception:
+            self._count("errors")
+            log.exception("OpenADR VEN stopped on an error")
+        finally:
+            loop.close()
+
+    def _client(self) -> Any:
+        from openleadr import OpenADRClient, enums, utils
+
+        c = self.cfg
+        if c.ven_cert is not None:
+            log.info("VEN certificate fingerprint %s (give it to the utility)",
+                     utils.certificate_fingerprint(Path(c.ven_cert).read_bytes()))
+        client = OpenADRClient(ven_name=c.ven_name, vtn_url=c.vtn_url, ven_id=c.ven_id, cert=c.ven_cert,
+                               key=c.ven_key, ca_file=c.vtn_ca, vtn_fingerprint=c.vtn_fingerprint,
+                               show_fingerprint=False, allow_jitter=False)
+        client.add_handler("on_event", self._on_event)
+        client.add_handler("on_update_event", self._on_event)
+        every = timedelta(seconds=c.report_s)
+        common = dict(measurement="REAL_POWER", unit="W", scale="k", report_specifier_id="tclfleet-telemetry",
+                      report_duration=every, sampling_rate=every)
+        client.add_report(self._report("p_agg"), resource_id="p_agg", r_id="p_agg",
+                          reading_type=enums.READING_TYPE.DIRECT_READ, **common)
+        client.add_report(self._report("offer_down"), resource_id="offer_down", r_id="offer_down",
+                          reading_type=enums.READING_TYPE.PROJECTED, **common)
+        client.add_report(self._report("offer_up"), resource_id="offer_up", r_id="offer_up",
+                          reading_type=enums.READING_TYPE.PROJECTED, **common)
+        client.add_report(self._report("baseline"), resource_id="baseline", r_id="baseline",
+                          reading_type=enums.READING_TYPE.DERIVED, **common)
+        return client
+
+    async def _main(self) -> None:
+        assert self._stop is not None
+        house = asyncio.ensure_future(self._housekeeping())
+        try:
+            while not self._stop.is_set():
+                client = self._client()
+                try:
+                    await client.run()
+                except Exception as e:      # a VTN that answers garbage must not stop the coordinator
+                    log.warning("OpenADR registration with %s failed: %s: %s", self.cfg.vtn_url,
+                                e.__class__.__name__, e)
+                if client.registration_id:
+                    self.ven_id = client.ven_id
+                    self._count("registered")
+                    log.info("OpenADR VEN %r registered with %s as venID %s", self.cfg.ven_name, self.cfg.vtn_url,
+                             client.ven_id)
+                    self.registered.set()
+                    await self._stop.wait()
+                    await _quietly(client.stop())
+                    break
+                self._count("register_failed")
+                log.warning("OpenADR VTN %s did not register VEN %r; retrying in %g s", self.cfg.vtn_url,
+                            self.cfg.ven_name, self.cfg.retry_s)
+                await _quietly(client.stop())
+                try:
+                    await asyncio.wait_for(self._stop.wait(), self.cfg.retry_s)
+                except TimeoutError:
+                    pass
+        finally:
+            house.cancel()
+
+    async def _housekeeping(self) -> None:
+        """Forget events that have ended (logged once each)."""
+        while True:
+            await asyncio.sleep(1.0)
+            for eid in self.dispatch.prune(time.time()):
+                self._count("completed")
+                log.info("OpenADR event %s completed", eid)
+
+    def _report(self, what: str):
+        def value() -> float:
+            try:
+                if what == "p_agg":
+                    v = self.coord.p_agg()
+                else:
+                    st = fleet_status(self.coord)
+                    v = {"baseline": st.baseline_kW, "offer_down": st.offer_down, "offer_up": st.offer_up}[what]
+                self.reports_sent += what == "p_agg"
+                return float(v) if v is not None else 0.0
+            except Exception:        # a report callback must never take the client down
+                self._count("report_errors")
+                log.exception("OpenADR report %s failed", what)
+                return 0.0
+        return value
+
+    async def _on_event(self, event: dict) -> str:
+        """openleadr's on_event / on_update_event: never raises (an exception would opt out silently)."""
+        try:
+            return self.handle_event(event)
+        except Exception:
+            self._count("errors")
+            log.exception("OpenADR event handling failed; opting out")
+            return "optOut"
+
+    # ------------------------------------------------------------------ decisions (any thread)
+    def handle_event(self, event: dict, now: float | None = None) -> str:
+        """Validate, decide and (when accepted) install one event; returns the opt type."""
+        now = time.time() if now is None else now
+        eid = _event_id(event)
+        mod = _modification(event)
+        try:
+            plan = parse_event(event, now, self.cfg.shed_levels)
+        except EventError as e:
+            self._count(f"refused_{e.reason}")
+            log.warning("OpenADR event %s (modification %s) refused (%s): %s; the fleet keeps its mode",
+                        eid, mod, e.reason, e)
+            return self._decided(Decision(now, eid, mod, "optOut", str(e), refused=e.reason))
+        if plan.cancelled:
+            if self.dispatch.remove(plan.event_id):
+                self._count("cancelled")
+                self._wake()
+                log.info("OpenADR event %s cancelled by the VTN: withdrawn", plan.event_id)
+                return self._decided(Decision(now, eid, mod, "optIn", "cancelled: withdrawn"))
+            self._count("refused_cancelled")
+            log.warning("OpenADR event %s cancelled but never accepted: ignored", plan.event_id)
+            return self._decided(Decision(now, eid, mod, "optOut", "cancellation of an event not accepted",
+                                          refused="cancelled"))
+        opt, reason = decide(plan, fleet_status(self.coord), self.cfg.hold_s, now)
+        if opt == "optIn":
+            self.dispatch.put(plan.event_id, plan.points)
+            self._count("opt_in")
+            self._wake()
+            log.info("OpenADR event %s (%s, %s to %s) opted in: %s", eid, plan.signal, _iso(plan.start),
+                     _iso(plan.end), reason)
+        else:
+            self._count("opt_out")
+            log.warning("OpenADR event %s (%s) opted out: %s", eid, plan.signal, reason)
+        return self._decided(Decision(now, eid, mod, opt, reason, plan.signal))
+
+    def _decided(self, d: Decision) -> str:
+        with self._lock:
+            self.decisions.append(d)
+            del self.decisions[:-1000]
+        return d.opt
+
+    def _count(self, what: str) -> None:
+        self.coord.count("openadr_" + what)
+
+    def _wake(self) -> None:
+        # a control item: the coordinator thread re-reads the dispatch at once
+        self.coord.intake.inbox.put(("wake",))
+
+
+def _event_id(event: Any) -> str:
+    try:
+        return str(event["event_descriptor"]["event_id"])
+    except Exception:
+        return "?"
+
+
+def _modification(event: Any) -> int:
+    try:
+        return int(event["event_descriptor"].get("modification_number", 0))
+    except Exception:
+        return -1
+
+
+def _iso(ts: float) -> str:
+    return datetime.fromtimestamp(ts, UTC).isoformat(timespec="seconds")
+
+
+async def _quietly(coro: Any) -> None:
+    try:
+        await coro
+    except Exception:
+        pass

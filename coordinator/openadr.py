@@ -103,35 +103,69 @@ class VenConfig:
     ven_key: str | None = None
     vtn_ca: str | None = None
     vtn_fingerprint: str | None = None
-    hold_s: float = 600.0
-    report_s: int = 10
+    hold_s: float | None = 600.0      # None: the default (as from an unset flag)
+    report_s: int | None = 10
     retry_s: float = 10.0
     shed_levels: Sequence[float] = SHED_LEVELS
 
     def __post_init__(self) -> None:
+        # messages name the flag and the [openadr] field
         if not (isinstance(self.vtn_url, str) and self.vtn_url.startswith(("http://", "https://"))):
-            raise ValueError(f"openadr vtn_url must be an http:// or https:// URL, got {self.vtn_url!r}")
+            raise ValueError(f"--openadr-vtn (vtn_url) must be an http:// or https:// URL, got {self.vtn_url!r}")
         if not (isinstance(self.ven_name, str) and self.ven_name.strip()):
-            raise ValueError("openadr ven_name must be a non-empty name")
+            raise ValueError("--ven-name (ven_name) must be a non-empty name")
         if (self.ven_cert is None) != (self.ven_key is None):
-            raise ValueError("openadr ven_cert and ven_key go together (give both or neither)")
+            raise ValueError("--ven-cert and --ven-key (ven_cert, ven_key) go together: give both or neither")
         if self.ven_cert is not None and self.vtn_ca is None:
-            raise ValueError("openadr ven_cert needs vtn_ca (the CA bundle the VTN's TLS certificate is checked against)")
+            raise ValueError("--ven-cert needs --vtn-ca (vtn_ca): the CA bundle the VTN's TLS certificate is checked against")
         for name in ("ven_cert", "ven_key", "vtn_ca"):
             v = getattr(self, name)
             if v is not None and not Path(v).is_file():
-                raise ValueError(f"openadr {name}: no such file {v!r}")
-        if not (math.isfinite(self.hold_s) or self.hold_s == math.inf) or not self.hold_s > 0:
-            raise ValueError(f"openadr hold_s must be a positive number of fleet seconds, got {self.hold_s!r}")
+                raise ValueError(f"--{name.replace('_', '-')} ({name}): no such file {v!r}")
+        if self.hold_s is None:
+            self.hold_s = 600.0
+        if self.report_s is None:
+            self.report_s = 10
+        if not (isinstance(self.hold_s, (int, float)) and self.hold_s > 0 and not math.isnan(self.hold_s)):
+            raise ValueError(f"--openadr-hold (hold_s) must be a positive number of fleet seconds, got {self.hold_s!r}")
         r = self.report_s
         if not (isinstance(r, int) and r > 0 and (60 % r == 0 if r < 60 else r % 60 == 0)):
-            raise ValueError(f"openadr report_s must be whole seconds dividing 60 (or a multiple of 60), got {r!r}")
+            raise ValueError(f"--openadr-report (report_s) must be whole seconds dividing 60 (or a multiple of 60), "
+                             f"got {r!r}")
         if not (math.isfinite(self.retry_s) and self.retry_s > 0):
-            raise ValueError(f"openadr retry_s must be positive, got {self.retry_s!r}")
+            raise ValueError(f"retry_s must be positive, got {self.retry_s!r}")
         lv = tuple(float(x) for x in self.shed_levels)
         if len(lv) != 3 or not all(0 < x <= 1 for x in lv) or list(lv) != sorted(lv):
-            raise ValueError(f"openadr shed_levels must be 3 non-decreasing fractions in (0, 1], got {self.shed_levels!r}")
+            raise ValueError(f"shed_levels must be 3 non-decreasing fractions in (0, 1], got {self.shed_levels!r}")
         self.shed_levels = lv
+
+
+def ven_settings(args: Any) -> VenConfig:
+    """The VEN's settings from ``tclfleet coordinator``'s effective settings (flags over ``[openadr]``).
+
+    Raises :class:`tclfleet.errors.UsageError` (exit 2) naming the flag or field, or
+    :class:`~tclfleet.errors.MissingExtra` naming the ``[openadr]`` extra when openleadr is absent.
+    Also sends this module's log (every event decision) to stderr when nothing else handles it."""
+    from tclfleet.errors import EXTRAS, UsageError, require
+
+    require("coordinator --openadr-vtn", EXTRAS["openadr"])
+    if not args.ven_name:
+        raise UsageError("--openadr-vtn needs --ven-name NAME (or [openadr] ven_name)")
+    shed = getattr(args, "openadr_shed", None)
+    try:
+        cfg = VenConfig(vtn_url=args.openadr_vtn, ven_name=args.ven_name, ven_id=args.ven_id, ven_cert=args.ven_cert,
+                        ven_key=args.ven_key, vtn_ca=args.vtn_ca, vtn_fingerprint=args.vtn_fingerprint,
+                        hold_s=args.openadr_hold, report_s=args.openadr_report,
+                        retry_s=getattr(args, "openadr_retry", None) or 10.0,
+                        shed_levels=SHED_LEVELS if shed is None else tuple(shed))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if not log.handlers and not logging.getLogger().handlers:
+        h = logging.StreamHandler()
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        log.addHandler(h)
+        log.setLevel(logging.INFO)
+    return cfg
 
 
 # ---------------------------------------------------------------------------- parsing events
@@ -421,7 +455,8 @@ class VEN:
 
     # ------------------------------------------------------------------ lifecycle (coordinator thread)
     def start(self) -> VEN:
-        logging.getLogger("openleadr").setLevel(logging.WARNING)   # it logs every report sample at INFO
+        for name in ("openleadr", "apscheduler"):      # they log every report sample and poll at INFO
+            logging.getLogger(name).setLevel(logging.WARNING)
         ready = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(ready,), name="openadr-ven", daemon=True)
         self._thread.start()

@@ -23,8 +23,15 @@ FILE_FIELDS = {
     "pjm_time_scale": ("follow", "pjm_time_scale"),
     "regulate": ("regulate", "signal"), "capacity": ("regulate", "capacity"),
     "capacity_kw": ("regulate", "capacity_kw"), "signal_period": ("regulate", "period_s"),
+    **{dest: ("openadr", name) for dest, name in (
+        ("openadr_vtn", "vtn_url"), ("ven_name", "ven_name"), ("ven_id", "ven_id"), ("ven_cert", "ven_cert"),
+        ("ven_key", "ven_key"), ("vtn_ca", "vtn_ca"), ("vtn_fingerprint", "vtn_fingerprint"),
+        ("openadr_hold", "hold_s"), ("openadr_report", "report_s"), ("openadr_retry", "retry_s"),
+        ("openadr_shed", "shed_levels"))},
 }
-PATH_FIELDS = ("key", "store", "seq_file", "zenoh_config")   # relative to the file's folder when read from it
+PATH_FIELDS = ("key", "store", "seq_file", "zenoh_config", "ven_cert", "ven_key", "vtn_ca")   # relative to the file's folder
+# fields of a table that turns a feature on: not taken from the table's defaults when the file has no such table
+SWITCHES = ("follow", "regulate", "openadr_vtn", "ven_name")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -37,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "sign and publish α commands (re-signed before they expire, answered to joiners by a "
                     "queryable), and record telemetry, P_agg, commands and membership in a SQLite store "
                     "(render it with `tclfleet report`). Settings come from --config FILE (TOML: tables "
-                    "[coordinator], [zenoh], [commands], [follow], [regulate]; `tclfleet deploy init` writes one); "
+                    "[coordinator], [zenoh], [commands], [follow], [regulate], [openadr]; `tclfleet deploy init` writes one); "
                     "a flag overrides the field of the file it names. The defaults below apply to what "
                     "neither gives.")
     # every default is None: "not given", so that a --config value can stand (defaults: the schema's)
@@ -71,6 +78,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pjm-day", help=f"PJM column: index or date like 8/1/2017 (default {fo.pjm_day})")
     p.add_argument("--pjm-time-scale", type=float,
                    help=f"PJM signal seconds per wall second (default {fo.pjm_time_scale:g})")
+    oa = p.add_argument_group("OpenADR 2.0b VEN (the [openadr] extra; deploy/README.md)")
+    oa.add_argument("--openadr-vtn", metavar="URL",
+                    help="register with this VTN (e.g. https://vtn.example.com/OpenADR2/Simple/2.0b) and turn its "
+                         "events into regulation set points, opted in when the fleet can hold them")
+    oa.add_argument("--ven-name", metavar="NAME", help="the VEN name the utility registered (required with --openadr-vtn)")
+    oa.add_argument("--ven-id", metavar="ID", help="a venID the utility assigned (default: the one the VTN gives)")
+    oa.add_argument("--ven-cert", metavar="PEM", help="VEN certificate: TLS client authentication and XML signatures")
+    oa.add_argument("--ven-key", metavar="PEM", help="the certificate's private key")
+    oa.add_argument("--vtn-ca", metavar="PEM", help="CA bundle the VTN's TLS certificate is checked against")
+    oa.add_argument("--vtn-fingerprint", metavar="FP", help="the VTN certificate's fingerprint (AB:CD:...): only "
+                                                            "messages it signed are accepted")
+    oa.add_argument("--openadr-hold", type=float, metavar="S",
+                    help="fleet seconds the agents hold their offer (their [law] reg_hold; default 600): longer "
+                         "events are opted out")
+    oa.add_argument("--openadr-report", type=int, metavar="S", help="seconds between telemetry reports (default 10)")
     p.set_defaults(func=_run)
 
 
@@ -80,7 +102,7 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     import msgspec
 
     from tclfleet.schema import SchemaError, load_toml
-    from tclfleet.schema.coordinator import CoordinatorFile, FollowTable, RegulateTable
+    from tclfleet.schema.coordinator import CoordinatorFile, FollowTable, OpenADRTable, RegulateTable
 
     base = Path(".")
     if args.config:
@@ -92,19 +114,20 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     else:
         doc = CoordinatorFile()
     # an absent [follow] / [regulate] turns neither on, but its other fields keep their defaults
-    tables = {"follow": FollowTable(), "regulate": RegulateTable(signal="")}
+    tables = {"follow": FollowTable(), "regulate": RegulateTable(signal=""),
+              "openadr": OpenADRTable(vtn_url="http://unset", ven_name="unset")}
     out = argparse.Namespace(**vars(args))
     for dest, (table, name) in FILE_FIELDS.items():
-        if getattr(args, dest) is not None:
+        if getattr(args, dest, None) is not None:
             continue
         t = getattr(doc, table)
         if t is msgspec.UNSET:
-            v = None if dest in ("follow", "regulate") else getattr(tables[table], name)
+            v = None if dest in SWITCHES else getattr(tables[table], name)
         else:
             v = getattr(t, name)
             if args.config and isinstance(v, str) and (dest in PATH_FIELDS or (dest == "regulate" and not v.startswith("pjm"))):
                 v = str(base / v)   # relative to the file's folder (an absolute path stays as it is)
-        setattr(out, dest, None if v is msgspec.UNSET else list(v) if dest == "connect" else v)
+        setattr(out, dest, None if v is msgspec.UNSET else list(v) if dest in ("connect", "openadr_shed") else v)
     if isinstance(out.alpha, float):
         out.alpha = repr(out.alpha)
     src = f" or in {args.config}" if args.config else ""
@@ -168,6 +191,20 @@ def _run(args: argparse.Namespace) -> int:
         except (SignalError, ValueError) as e:
             raise UsageError(f"--regulate: {e}") from None
         cfg.mode = "regulate"
+    vcfg = None
+    if args.openadr_vtn:
+        from .openadr import ven_settings
+
+        vcfg = ven_settings(args)          # UsageError naming the flag or field; needs the [openadr] extra
+        if regulator is None:              # regulates only while an event is active, at the committed capacity
+            from .dispatch import idle_signal
+            from .regulate import LiveRegulator
+
+            try:
+                regulator = LiveRegulator(idle_signal(), capacity_frac=args.capacity, capacity_kW=args.capacity_kw,
+                                          period_s=args.signal_period)
+            except ValueError as e:
+                raise UsageError(f"--capacity: {e}") from None
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)
     run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
@@ -177,7 +214,14 @@ def _run(args: argparse.Namespace) -> int:
     coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
                                                   connect=args.connect or None), sink=store.sink(run_id),
                         follower=follower, regulator=regulator)
+    ven = None
+    if vcfg is not None:
+        from .openadr import VEN
+
+        ven = VEN(coord, vcfg)          # sets coord.dispatch: before coord.start()
     coord.start()
+    if ven is not None:
+        ven.start()
     print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)
     t0 = time.monotonic()
     try:
@@ -185,9 +229,14 @@ def _run(args: argparse.Namespace) -> int:
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
     finally:
+        if ven is not None:
+            ven.stop()
         coord.stop()
         metrics = {"live": len(coord.view.live), "commands": coord.view.commands,
                    "counters": dict(coord.view.counters)}
+        if ven is not None:
+            metrics["openadr"] = ven.summary()
+            print(f"openadr: {metrics['openadr']}")
         if follower is not None:
             store.add_windows(run_id, [w.__dict__ for w in follower.windows])
             metrics["load_following"] = follower.summary()

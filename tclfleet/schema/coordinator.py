@@ -7,7 +7,9 @@ field it names, and what neither gives takes the default below (the flags' defau
 paths in the file are relative to the file's folder.
 
 ``[follow]`` present turns on live load following, ``[regulate]`` present turns on regulation
-(``mode`` then becomes ``"regulate"``), exactly as ``--follow`` / ``--regulate`` do.
+(``mode`` then becomes ``"regulate"``), exactly as ``--follow`` / ``--regulate`` do. ``[openadr]``
+present runs an OpenADR 2.0b VEN in the coordinator, as ``--openadr-vtn`` does (the ``[openadr]``
+extra; :mod:`coordinator.openadr`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from msgspec import UNSET, Meta, Struct, UnsetType, field
 from edge_agent.modes import MODES
 
 from .core import invalid
-from .types import KW, Name, PositiveSeconds
+from .types import KW, Fraction, Name, PositiveSeconds
 
 Path_ = Annotated[str, Meta(min_length=1, max_length=4096, description="file path")]
 Endpoint = Annotated[str, Meta(min_length=1, max_length=256, description="Zenoh endpoint, e.g. tls/hub:7447")]
@@ -28,6 +30,10 @@ Alpha = Annotated[float, Meta(ge=0.0, le=2 * math.pi, description="phase separat
 Speedup = Annotated[float, Meta(gt=0.0, le=1e6, description="fleet seconds per wall second")]
 TimeScale = Annotated[float, Meta(gt=0.0, le=1e6, description="signal seconds per wall second")]
 Mode = Literal[MODES]  # type: ignore[valid-type]  # edge_agent.modes
+Url = Annotated[str, Meta(pattern=r"\Ahttps?://\S+\Z", max_length=2048, description="http(s) URL")]
+VenName = Annotated[str, Meta(min_length=1, max_length=256)]
+Fingerprint = Annotated[str, Meta(pattern=r"\A[0-9A-Fa-f]{2}(:[0-9A-Fa-f]{2}){1,63}\Z",
+                                  description="certificate fingerprint, hex pairs joined by ':'")]
 
 
 class CoordinatorTable(Struct, forbid_unknown_fields=True):
@@ -80,6 +86,34 @@ class RegulateTable(Struct, forbid_unknown_fields=True):
     period_s: PositiveSeconds = 2.0                                  # --signal-period
 
 
+class OpenADRTable(Struct, forbid_unknown_fields=True):
+    """``[openadr]``: an OpenADR 2.0b VEN (``--openadr-vtn URL``): a utility's events become
+    regulation set points, opted in only when the fleet can hold them."""
+
+    vtn_url: Url                                      # --openadr-vtn: e.g. https://vtn.example.com/OpenADR2/Simple/2.0b
+    ven_name: VenName                                 # --ven-name: the name the utility registered
+    ven_id: VenName | UnsetType = UNSET               # --ven-id: a venID the utility assigned (else the VTN's)
+    ven_cert: Path_ | UnsetType = UNSET               # --ven-cert: PEM certificate (TLS client, XML signatures)
+    ven_key: Path_ | UnsetType = UNSET                # --ven-key: its PEM private key
+    vtn_ca: Path_ | UnsetType = UNSET                 # --vtn-ca: CA bundle for the VTN's TLS certificate
+    vtn_fingerprint: Fingerprint | UnsetType = UNSET  # --vtn-fingerprint: only messages signed by it count
+    hold_s: PositiveSeconds = 600.0                   # --openadr-hold: fleet s the agents hold their offer ([law] reg_hold)
+    report_s: Annotated[int, Meta(ge=1, le=86400, description="s")] = 10   # --openadr-report: report period
+    retry_s: PositiveSeconds = 10.0                   # registration retry while the VTN is unreachable
+    shed_levels: Annotated[list[Fraction], Meta(min_length=3, max_length=3)] = field(
+        default_factory=lambda: [1 / 3, 2 / 3, 1.0])  # fractions of capacity shed at SIMPLE levels 1, 2, 3
+
+    def __post_init__(self) -> None:
+        if not (0 < self.shed_levels[0] <= self.shed_levels[1] <= self.shed_levels[2]):
+            raise invalid("range", "shed_levels", f"must be non-decreasing and > 0, got {self.shed_levels}")
+        r = self.report_s
+        if not (60 % r == 0 if r < 60 else r % 60 == 0):
+            raise invalid("range", "report_s", f"must divide 60 or be a multiple of 60 (a cron period), got {r}")
+        if (self.ven_cert is UNSET) != (self.ven_key is UNSET):
+            raise invalid("schema", "ven_key" if self.ven_key is UNSET else "ven_cert",
+                          "ven_cert and ven_key go together")
+
+
 class CoordinatorFile(Struct, forbid_unknown_fields=True):
     """The whole file."""
 
@@ -88,6 +122,8 @@ class CoordinatorFile(Struct, forbid_unknown_fields=True):
     commands: CommandsTable = field(default_factory=CommandsTable)
     follow: FollowTable | UnsetType = UNSET
     regulate: RegulateTable | UnsetType = UNSET
+    openadr: OpenADRTable | UnsetType = UNSET
 
 
-__all__ = ["CommandsTable", "CoordinatorFile", "CoordinatorTable", "FollowTable", "RegulateTable", "ZenohTable"]
+__all__ = ["CommandsTable", "CoordinatorFile", "CoordinatorTable", "FollowTable", "OpenADRTable", "RegulateTable",
+           "ZenohTable"]

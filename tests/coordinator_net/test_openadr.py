@@ -40,7 +40,7 @@ from edge_agent.worker import Worker, open_session  # noqa: E402
 from tclfleet.fleet.procs import free_port, wait_until  # noqa: E402
 
 N = 50
-SPEEDUP = 40.0           # a 320-s TCL cycle takes 8 s of wall time
+SPEEDUP = 60.0           # a 320-s TCL cycle takes 5.3 s of wall time
 CAP_KW = 6.0             # committed capacity: above what 50 TCLs offer to shed for 600 s (~5 kW), so
                          # a level-3 shed (6 kW) is opted out on the offer and a level-2 one (4 kW) fits
 HOLD_S = 600.0           # the agents' [law] reg_hold, fleet s (the default), told to the VEN
@@ -177,8 +177,8 @@ def setup(tmp_path_factory):
             "".join(log)
         # desynchronised and settled: modes all desync and the 10-Hz P_agg steady over a cycle
         assert wait_until(lambda: fleet.modes(time.time() - 1, time.time()) == {"desync"}, 30), "".join(log)
-        assert wait_until(lambda: np.std([s[1] for s in fleet.window(time.time() - 8, time.time())]) < 2.5
-                          and time.time() - fleet.samples[0][0] > 12, 60)
+        assert wait_until(lambda: np.std([s[1] for s in fleet.window(time.time() - 6, time.time())]) < 2.5
+                          and time.time() - fleet.samples[0][0] > 8, 60)
         yield vtn, fleet, proc, log
     finally:
         fleet.stop()
@@ -203,45 +203,34 @@ def _logged(log: list[str], pattern: str, timeout: float = 10) -> bool:
 
 
 @pytest.mark.timeout(180)
-def test_bad_events_are_refused_and_the_fleet_keeps_desync(setup):
+def test_bad_events_are_refused_and_unholdable_ones_opted_out_and_the_fleet_keeps_desync(setup):
     vtn, fleet, proc, log = setup
-    now = time.time()
-    t0 = now
+    now = t0 = time.time()
+    hold_wall = HOLD_S / SPEEDUP
     expired = vtn.event("SIMPLE", "level", [(now - 60, 10, 2)])
-    bad = {
+    refused = {   # reason the VEN refuses it -> event id
         # (a SIMPLE level out of 0..3 never leaves openleadr's VTN: its preflight refuses it)
-        "range": vtn.event("LOAD_CONTROL", "x-loadControlCapacity", [(now + 1, 5, 1.7)]),
-        "name": vtn.event("x-unknownSignal", "level", [(now + 1, 5, 2)]),
-        "type": vtn.event("LOAD_CONTROL", "x-loadControlSetpoint", [(now + 1, 5, 22.0)]),
+        "payload": vtn.event("LOAD_CONTROL", "x-loadControlCapacity", [(now + 1, 3, 1.7)]),
+        "unsupported_signal": vtn.event("x-unknownSignal", "level", [(now + 1, 3, 2)]),
+        "signal_type": vtn.event("LOAD_CONTROL", "x-loadControlSetpoint", [(now + 1, 3, 22.0)]),
     }
-    assert _answered(vtn, list(bad.values())), (vtn.opts, "".join(log))
-    assert {k: vtn.opts[v] for k, v in bad.items()} == {k: "optOut" for k in bad}
+    unholdable = {   # what the VEN says -> event id
+        "can shed and hold only": vtn.event("SIMPLE", "level", [(now + 1, 3, 3)]),       # 6 kW > the ~5 kW offered
+        "longer than the agents hold": vtn.event("SIMPLE", "level", [(now + 1, hold_wall, 1),
+                                                                     (now + 1 + hold_wall, hold_wall, 1)]),
+        "beyond the committed capacity": vtn.event("LOAD_DISPATCH", "delta", [(now + 1, 3, -10.0)]),
+    }
+    ids = list(refused.values()) + list(unholdable.values())
+    assert _answered(vtn, ids), (vtn.opts, "".join(log))
+    assert [vtn.opts[i] for i in ids] == ["optOut"] * len(ids), vtn.opts
     assert expired not in vtn.opts                       # openleadr answers no completed event ...
     assert _logged(log, rf"event {expired} .*refused \(expired\)")   # ... the VEN logs and counts it
-    for k, reason in (("range", "payload"), ("name", "unsupported_signal"), ("type", "signal_type")):
-        assert _logged(log, rf"event {bad[k]} .*refused \({reason}\)"), "".join(log)
-    # the events' intervals have passed: had any been accepted, the fleet would have regulated
-    assert wait_until(lambda: time.time() > now + 7, 10)
-    assert fleet.modes(t0, time.time()) == {"desync"}
-
-
-@pytest.mark.timeout(180)
-def test_events_the_fleet_cannot_hold_are_opted_out(setup):
-    vtn, fleet, proc, log = setup
-    now = time.time()
-    t0 = now
-    hold_wall = HOLD_S / SPEEDUP
-    ids = {
-        "offer": vtn.event("SIMPLE", "level", [(now + 1, 5, 3)]),             # 6 kW > the ~5 kW offered
-        "duration": vtn.event("SIMPLE", "level", [(now + 1, hold_wall, 1), (now + 1 + hold_wall, hold_wall, 1)]),
-        "capacity": vtn.event("LOAD_DISPATCH", "delta", [(now + 1, 5, -10.0)]),   # beyond the committed 6 kW
-    }
-    assert _answered(vtn, list(ids.values())), (vtn.opts, "".join(log))
-    assert {k: vtn.opts[v] for k, v in ids.items()} == {k: "optOut" for k in ids}
-    assert _logged(log, rf"event {ids['offer']} .*opted out: .*can shed and hold only")
-    assert _logged(log, rf"event {ids['duration']} .*opted out: .*longer than the agents hold")
-    assert _logged(log, rf"event {ids['capacity']} .*opted out: .*beyond the committed capacity")
-    assert wait_until(lambda: time.time() > now + 7, 10)
+    for reason, eid in refused.items():
+        assert _logged(log, rf"event {eid} .*refused \({reason}\)"), "".join(log)
+    for why, eid in unholdable.items():
+        assert _logged(log, rf"event {eid} .*opted out: .*{why}"), "".join(log)
+    # the short events' intervals have passed: had any been accepted, the fleet would have regulated
+    assert wait_until(lambda: time.time() > now + 5, 10)
     assert fleet.modes(t0, time.time()) == {"desync"}
 
 
@@ -249,14 +238,14 @@ def test_events_the_fleet_cannot_hold_are_opted_out(setup):
 def test_a_shed_event_moves_p_agg_within_comfort_and_the_vtn_gets_reports(setup):
     vtn, fleet, proc, log = setup
     now = time.time()
-    before = (now - 8, now)                               # one TCL cycle of the desynchronised fleet
-    start, dur = now + 3, 0.9 * HOLD_S / SPEEDUP          # 540 fleet s: inside the holding time
+    before = (now - 8, now)                               # 1.5 TCL cycles of the desynchronised fleet
+    start, dur = now + 2, 0.9 * HOLD_S / SPEEDUP          # 540 fleet s: inside the holding time
     eid = vtn.event("SIMPLE", "level", [(start, dur, 2)])
     assert _answered(vtn, [eid]) and vtn.opts[eid] == "optIn", (vtn.opts, "".join(log))
     assert wait_until(lambda: time.time() > start + dur + 4, dur + 20)
     want = -2 / 3 * CAP_KW                                # level 2: 2/3 of the committed capacity
     p0 = fleet.mean_p(*before)
-    # from 1 s after the start (one signal frame, one control tick) to the end: 13.5 s, 1.7 cycles
+    # from 1 s after the start (signal frames every 2 fleet s, a control tick) to the end: 8 s, 1.5 cycles
     p1 = fleet.mean_p(start + 1.0, start + dur)
     during = fleet.window(start + 1.0, start + dur)
     p2 = fleet.mean_p(start + dur + 1.0, start + dur + 4.0)
@@ -264,7 +253,7 @@ def test_a_shed_event_moves_p_agg_within_comfort_and_the_vtn_gets_reports(setup)
           f"(Δ {p1 - p0:+.2f} vs asked {want:+.2f}), after {p2:.2f} kW; T in "
           f"[{min(s[2] for s in during):.2f}, {max(s[3] for s in during):.2f}] °C, band {fleet.band}")
     # 50 TCLs of 1.66 kW: the ask is 2.4 units. The residual error is the ripple not averaged out
-    # over 1.7 cycles and the consensus error of the totals (measured ~0.2 kW); 1.2 kW is 0.7 of one
+    # over 1.5 cycles and the consensus error of the totals (measured ~0.2 kW); 1.2 kW is 0.7 of one
     # unit and 30 % of the ask — a fleet that ignored the event (Δ 0) or shed the whole 6 kW fails.
     assert abs((p1 - p0) - want) < 1.2, (p0, p1, want)
     assert abs(p1 - (fleet.baseline + want)) < 1.2, (p1, fleet.baseline, want)
@@ -275,7 +264,7 @@ def test_a_shed_event_moves_p_agg_within_comfort_and_the_vtn_gets_reports(setup)
     # reports: P_agg every second (the VEN's, from the coordinator's telemetry view) against the
     # agents' own state; the baseline is Σ P d exactly
     rep = [(t, v) for rid, t, v in vtn.reports if rid == "p_agg" and start + 1.0 <= t < start + dur]
-    assert len(rep) >= 8
+    assert len(rep) >= 5
     assert abs(np.mean([v for _, v in rep]) - p1) < 1.5, (rep, p1)
     base = [v for rid, t, v in vtn.reports if rid == "baseline" and t > start]
     assert base and all(abs(v - fleet.baseline) < 1e-6 for v in base), (base[:3], fleet.baseline)

@@ -383,12 +383,16 @@ def decide(plan: EventPlan, st: FleetStatus, hold_s: float, now: float) -> tuple
     now : float
         Unix s; what is left of a running event is judged.
     """
-    asks = [(p, p.delta_kw(st.baseline_kW, st.capacity_kW)) for p in plan.points if p.end > now]
+    # what is left of the event, without the intervals that are "normal operation" whatever the fleet
+    left = [p for p in plan.points if p.end > now and not (p.kind != "target_kw" and p.value == 0)]
+    if not left:
+        return "optIn", "asks no change of power"
+    if st.n_live == 0 or st.baseline_kW <= 0 or st.capacity_kW <= 0:
+        return "optOut", "no live agents with a known baseline and capacity"
+    asks = [(p, p.delta_kw(st.baseline_kW, st.capacity_kW)) for p in left]
     asks = [(p, d) for p, d in asks if abs(d) > 1e-9]
     if not asks:
         return "optIn", "asks no change of power"
-    if st.n_live == 0 or st.baseline_kW <= 0:
-        return "optOut", "no live agents with a known baseline"
     for _, d in asks:
         if abs(d) > st.capacity_kW * (1 + 1e-9):
             return "optOut", (f"asks {d:+.2f} kW, beyond the committed capacity {st.capacity_kW:.2f} kW "

@@ -38,7 +38,8 @@ is opted in.
 so the fleet keeps its last valid mode): expired (ended before it arrived; openleadr sends no
 reply for those), unsupported signal name or type, payload out of range or not a number,
 malformed or overlapping intervals, an open-ended interval, a cancellation of an event never
-accepted. A cancellation of an accepted event withdraws it.
+accepted. A cancellation of an accepted event withdraws it, and so does an optOut to a
+modification of one (the VTN no longer counts on it; counted ``openadr_withdrawn``).
 
 Reports (one ``TELEMETRY_USAGE`` report, real power in kW, every ``report_s``): ``p_agg`` (Direct
 Read: eq. (2), the live agents that are ON), ``offer_down`` / ``offer_up`` (Projected: the
@@ -450,7 +451,7 @@ class VEN:
         coord.dispatch = self.dispatch
         self.decisions: list[Decision] = []
         self.registered = threading.Event()
-        self.reports_sent = 0
+        self.report_samples = 0           # P_agg values handed to openleadr's reports
         self.ven_id: str | None = None
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -480,7 +481,7 @@ class VEN:
     def summary(self) -> dict[str, Any]:
         with self._lock:
             ds = list(self.decisions)
-        return {"registered": self.registered.is_set(), "ven_id": self.ven_id, "reports": self.reports_sent,
+        return {"registered": self.registered.is_set(), "ven_id": self.ven_id, "report_samples": self.report_samples,
                 "opt_in": sum(d.opt == "optIn" for d in ds), "opt_out": sum(d.opt == "optOut" for d in ds),
                 "refused": sum(d.refused is not None for d in ds)}
 
@@ -571,7 +572,7 @@ class VEN:
                 else:
                     st = fleet_status(self.coord)
                     v = {"baseline": st.baseline_kW, "offer_down": st.offer_down, "offer_up": st.offer_up}[what]
-                self.reports_sent += what == "p_agg"
+                self.report_samples += what == "p_agg"
                 return float(v) if v is not None else 0.0
             except Exception:        # a report callback must never take the client down
                 self._count("report_errors")
@@ -600,6 +601,7 @@ class VEN:
             self._count(f"refused_{e.reason}")
             log.warning("OpenADR event %s (modification %s) refused (%s): %s; the fleet keeps its mode",
                         eid, mod, e.reason, e)
+            self._withdraw(eid)
             return self._decided(Decision(now, eid, mod, "optOut", str(e), refused=e.reason))
         if plan.cancelled:
             if self.dispatch.remove(plan.event_id):
@@ -621,7 +623,16 @@ class VEN:
         else:
             self._count("opt_out")
             log.warning("OpenADR event %s (%s) opted out: %s", eid, plan.signal, reason)
+            self._withdraw(eid)
         return self._decided(Decision(now, eid, mod, opt, reason, plan.signal))
+
+    def _withdraw(self, eid: str) -> None:
+        # a modification we answer optOut to: the VTN no longer counts on the event, so its earlier
+        # accepted version is not played either (a new event was never in the dispatch: no change)
+        if self.dispatch.remove(eid):
+            self._count("withdrawn")
+            self._wake()
+            log.warning("OpenADR event %s withdrawn: its modification was opted out", eid)
 
     def _decided(self, d: Decision) -> str:
         with self._lock:

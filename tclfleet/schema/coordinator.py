@@ -31,7 +31,7 @@ Speedup = Annotated[float, Meta(gt=0.0, le=1e6, description="fleet seconds per w
 TimeScale = Annotated[float, Meta(gt=0.0, le=1e6, description="signal seconds per wall second")]
 Mode = Literal[MODES]  # type: ignore[valid-type]  # edge_agent.modes
 Url = Annotated[str, Meta(pattern=r"\Ahttps?://\S+\Z", max_length=2048, description="http(s) URL")]
-VenName = Annotated[str, Meta(min_length=1, max_length=256)]
+VenName = Annotated[str, Meta(min_length=1, max_length=256, description="as registered with the VTN")]
 Fingerprint = Annotated[str, Meta(pattern=r"\A[0-9A-Fa-f]{2}(:[0-9A-Fa-f]{2}){1,63}\Z",
                                   description="certificate fingerprint, hex pairs joined by ':'")]
 

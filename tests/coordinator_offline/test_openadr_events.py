@@ -222,3 +222,50 @@ def test_cli_misuse_exits_2_naming_the_flag_or_the_extra(tmp_path):
     finally:
         router.close()
     assert r.returncode == 0 and "coordinator stopped" in r.stdout, r.stdout + r.stderr
+
+
+def test_ven_decisions_drive_the_dispatch_and_bad_events_leave_it_alone():
+    """The VEN's handler on an (unstarted) coordinator whose view holds 10 agents offering 5 kW."""
+    import time as _time
+
+    from coordinator.dispatch import idle_signal
+    from coordinator.openadr import VEN
+    from coordinator.regulate import LiveRegulator
+    from coordinator.service import Coordinator, CoordinatorConfig
+    from edge_agent.fleetkeys import generate_key
+
+    coord = Coordinator(CoordinatorConfig(fleet="u", key=generate_key(kid="u"), speedup=10.0), lambda: None,
+                        regulator=LiveRegulator(idle_signal(), capacity_kW=CAP))
+    for i in range(10):
+        coord.view.live.add(f"a{i}")
+        coord.view.info[f"a{i}"] = {"P": 4.0, "d": 1.0, "fnat": 0.003}                 # Σ P d = 40 kW
+        coord.view.latest[f"a{i}"] = {"offer": [5.5, 5.0], "P": 0.0, "s": 0}
+    ven = VEN(coord, VenConfig(vtn_url="http://127.0.0.1:1/x", ven_name="v"))
+    assert coord.dispatch is ven.dispatch
+    now = _time.time()
+    shift = now - NOW
+
+    def ev(eid, intervals, status="far", mod=0, **kw):
+        e = event(intervals=[(t + shift, d, x) for t, d, x in intervals], status=status, eid=eid, **kw)
+        e["event_descriptor"]["modification_number"] = mod
+        return e
+
+    assert ven.handle_event(ev("ok", [(1, 50, 2)]), now) == "optIn"
+    sp = ven.dispatch.active(now + 2)
+    assert sp.source == "ok" and sp.r(40.0, CAP) == -2 / 3
+    # a bad new event and one the fleet cannot hold leave the accepted one in force
+    assert ven.handle_event(ev("bad", [(1, 50, 1.7)], name="LOAD_CONTROL", typ="x-loadControlCapacity"), now) == "optOut"
+    assert ven.handle_event(ev("big", [(1, 50, 3)]), now) == "optOut"
+    assert ven.dispatch.active(now + 2).source == "ok"
+    # an opted-out modification withdraws it; a cancellation of an unknown event is refused
+    assert ven.handle_event(ev("ok", [(1, 50, 3)], mod=1), now) == "optOut"
+    assert ven.dispatch.active(now + 2) is None
+    assert ven.handle_event(ev("ok2", [(1, 50, 1)]), now) == "optIn"
+    assert ven.handle_event(ev("ok2", [(1, 50, 1)], status="cancelled", mod=1), now) == "optIn"
+    assert ven.dispatch.active(now + 2) is None
+    assert ven.handle_event(ev("ghost", [(1, 50, 1)], status="cancelled"), now) == "optOut"
+    assert ven.handle_event("garbage", now) == "optOut"
+    c = coord.view.counters
+    assert (c["openadr_opt_in"], c["openadr_opt_out"], c["openadr_withdrawn"], c["openadr_cancelled"]) == (2, 2, 1, 1)
+    assert (c["openadr_refused_payload"], c["openadr_refused_cancelled"], c["openadr_refused_malformed"]) == (1, 1, 1)
+    assert ven.summary()["refused"] == 3

@@ -133,6 +133,7 @@ class Coordinator:
         self.epoch = cfg.epoch if cfg.epoch is not None else state.get("epoch", time.time())
         if regulator is not None and regulator.t_start is None and "reg_t_start" in state:
             regulator.t_start = float(state["reg_t_start"])
+        self._state = state
         self._write_state()
         self.signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet, seq_file=cfg.seq_file)
         # signal frames carry their own sequence (agents verify each kind with its own last_seq)
@@ -152,8 +153,11 @@ class Coordinator:
         if self._state_file is None:
             return
         st = {"epoch": self.epoch}
-        if self.regulator is not None and self.regulator.t_start is not None:
-            st["reg_t_start"] = self.regulator.t_start
+        reg = self.regulator
+        if reg is not None and reg.t_start is not None and reg.signal.label != "idle":
+            st["reg_t_start"] = reg.t_start
+        elif "reg_t_start" in self._state:   # a dispatch-only (idle) regulator keeps where a real signal was
+            st["reg_t_start"] = self._state["reg_t_start"]
         tmp = self._state_file.with_suffix(".tmp")
         with open(tmp, "w") as fh:
             json.dump(st, fh)

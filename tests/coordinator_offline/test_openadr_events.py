@@ -269,3 +269,30 @@ def test_ven_decisions_drive_the_dispatch_and_bad_events_leave_it_alone():
     assert (c["openadr_opt_in"], c["openadr_opt_out"], c["openadr_withdrawn"], c["openadr_cancelled"]) == (2, 2, 1, 1)
     assert (c["openadr_refused_payload"], c["openadr_refused_cancelled"], c["openadr_refused_malformed"]) == (1, 1, 1)
     assert ven.summary()["refused"] == 3
+
+
+def test_a_dispatch_only_regulator_never_moves_a_signals_start(tmp_path):
+    """An idle regulator (``--openadr-vtn`` without ``--regulate``) must not persist its start:
+    a later ``--regulate pjm`` would resume the hour far past its end (r = 0 for ever)."""
+    import json
+
+    from coordinator.dispatch import idle_signal
+    from coordinator.regulate import LiveRegulator
+    from coordinator.service import Coordinator, CoordinatorConfig
+    from edge_agent.fleetkeys import generate_key
+
+    seq = tmp_path / "c.seq"
+    state = tmp_path / "c.seq.state.json"
+
+    def make():
+        cfg = CoordinatorConfig(fleet="u", key=generate_key(kid="u"), seq_file=str(seq))
+        return Coordinator(cfg, lambda: None, regulator=LiveRegulator(idle_signal(), capacity_kW=1.0))
+    c = make()
+    c.regulator.body(100.0, 10.0)           # the first frame sets its start ...
+    c._write_state()
+    assert "reg_t_start" not in json.loads(state.read_text())   # ... which is not persisted
+    state.write_text(json.dumps({"epoch": 5.0, "reg_t_start": 123.0}))    # a real signal's, from an earlier run
+    c = make()
+    c.regulator.body(1e6, 10.0)
+    c._write_state()
+    assert json.loads(state.read_text()) == {"epoch": 5.0, "reg_t_start": 123.0}

@@ -26,7 +26,9 @@ import numpy as np
 
 from .regsignal import Signal
 
-__all__ = ["Dispatch", "SetPoint", "idle_signal"]
+__all__ = ["IDLE", "Dispatch", "SetPoint", "idle_signal"]
+
+IDLE = "<idle>"     # the label of idle_signal(): no signal spec or CSV path looks like it
 
 Kind = Literal["r", "delta_kw", "delta_frac", "target_kw"]
 KINDS = ("r", "delta_kw", "delta_frac", "target_kw")
@@ -138,4 +140,4 @@ class Dispatch:
 def idle_signal() -> Signal:
     """r = 0 at every time: the signal of a coordinator that regulates only for dispatches
     (``tclfleet coordinator --openadr-vtn`` without ``--regulate``)."""
-    return Signal(np.zeros(1), np.zeros(1), "idle")
+    return Signal(np.zeros(1), np.zeros(1), IDLE)

@@ -40,6 +40,7 @@ from edge_agent import keys
 from edge_agent.envelope import CommandSigner
 from edge_agent.modes import MODES
 
+from .dispatch import IDLE
 from .intake import FleetView, Intake
 from .slots import assign_slots, balanced_slots, moved
 
@@ -154,7 +155,7 @@ class Coordinator:
             return
         st = {"epoch": self.epoch}
         reg = self.regulator
-        if reg is not None and reg.t_start is not None and reg.signal.label != "idle":
+        if reg is not None and reg.t_start is not None and reg.signal.label != IDLE:
             st["reg_t_start"] = reg.t_start
         elif "reg_t_start" in self._state:   # a dispatch-only (idle) regulator keeps where a real signal was
             st["reg_t_start"] = self._state["reg_t_start"]

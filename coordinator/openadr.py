@@ -53,6 +53,7 @@ import logging
 import math
 import threading
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -501,7 +502,10 @@ class VEN:
             loop.close()
 
     def _client(self) -> Any:
-        from openleadr import OpenADRClient, enums, utils
+        with warnings.catch_warnings():
+            # signxml 3 warns at import that DSA is deprecated; OpenADR signs with RSA/ECDSA only
+            warnings.filterwarnings("ignore", message=".*DSA.*", module="signxml.*")
+            from openleadr import OpenADRClient, enums, utils
 
         c = self.cfg
         if c.ven_cert is not None:

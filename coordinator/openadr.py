@@ -150,7 +150,7 @@ def ven_settings(args: Any) -> VenConfig:
     Also sends this module's log (every event decision) to stderr when nothing else handles it."""
     from tclfleet.errors import EXTRAS, UsageError, require
 
-    require("coordinator --openadr-vtn", EXTRAS["openadr"])
+    require("coordinator", EXTRAS["openadr"])
     if not args.ven_name:
         raise UsageError("--openadr-vtn needs --ven-name NAME (or [openadr] ven_name)")
     shed = getattr(args, "openadr_shed", None)

@@ -146,6 +146,10 @@ def _run(args: argparse.Namespace) -> int:
     from .store import TelemetryStore
 
     args = settings(args)
+    if args.openadr_vtn:   # named first: without openleadr no part of the VEN can run
+        from tclfleet.errors import EXTRAS, require
+
+        require("coordinator", EXTRAS["openadr"])
     if not args.zenoh_config and not args.connect:
         raise UsageError("give --connect ENDPOINT or --zenoh-config FILE")
     try:

@@ -145,6 +145,9 @@ def test_edge_commands_help(lean, cmd):
     (["dnn", "predict", "--n", "10", "--p-norm", "50"], "[coordinator] extra"),
     (["report", "x.db"], "[plots] extra"),
     (["fleet", "run", "x.toml"], "[coordinator] and [plots] extras"),
+    # the base coordinator runs (test_one_agent_session_on_the_base_install); its VEN needs the extra
+    (["coordinator", "--fleet", "f", "--key", "x.key", "--openadr-vtn", "http://127.0.0.1:1/x", "--ven-name", "v"],
+     "[openadr] extra"),
 ])
 def test_commands_needing_an_extra_name_it(lean, cmd, extras):
     r = _run(lean, *cmd)

@@ -50,11 +50,11 @@ FLEET = "oadr"
 class VTN:
     """An openleadr VTN in its own thread and event loop; records opt answers and report values."""
 
-    def __init__(self) -> None:
+    def __init__(self, port: int | None = None) -> None:
         from openleadr import OpenADRServer
 
         logging.getLogger("openleadr").setLevel(logging.WARNING)   # it logs every poll and report at INFO
-        self.port = free_port()
+        self.port = port or free_port()
         self.opts: dict[str, str] = {}
         self.reports: list[tuple[str, float, float]] = []     # (resource_id, unix s, value)
         self.ven_ids: list[str] = []
@@ -269,3 +269,30 @@ def test_a_shed_event_moves_p_agg_within_comfort_and_the_vtn_gets_reports(setup)
     base = [v for rid, t, v in vtn.reports if rid == "baseline" and t > start]
     assert base and all(abs(v - fleet.baseline) < 1e-6 for v in base), (base[:3], fleet.baseline)
     assert _logged(log, rf"event {eid} .*opted in")
+
+
+@pytest.mark.timeout(60)
+def test_the_ven_retries_registration_until_the_vtn_is_up():
+    """A VTN that is not up yet: the VEN counts the failed attempt, retries, registers once it is,
+    and its reports reach the VTN (the coordinator is not started: the VEN only reads its view)."""
+    from coordinator.dispatch import idle_signal
+    from coordinator.openadr import VEN, VenConfig
+    from coordinator.regulate import LiveRegulator
+    from coordinator.service import Coordinator, CoordinatorConfig
+
+    coord = Coordinator(CoordinatorConfig(fleet="retry", key=generate_key(kid="r")), lambda: None,
+                        regulator=LiveRegulator(idle_signal(), capacity_kW=1.0))
+    port = free_port()
+    ven = VEN(coord, VenConfig(vtn_url=f"http://127.0.0.1:{port}/OpenADR2/Simple/2.0b", ven_name="late",
+                               retry_s=0.5, report_s=1)).start()
+    vtn = None
+    try:
+        assert wait_until(lambda: coord.view.counters.get("openadr_register_failed", 0) >= 1, 20)
+        assert not ven.registered.is_set()
+        vtn = VTN(port=port)
+        assert ven.registered.wait(20) and ven.ven_id == "VEN-late"
+        assert wait_until(lambda: any(r[0] == "p_agg" and r[2] == 0.0 for r in vtn.reports), 20)   # no agents: 0 kW
+    finally:
+        ven.stop()
+        if vtn is not None:
+            vtn.stop()

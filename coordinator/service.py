@@ -40,6 +40,7 @@ from edge_agent import keys
 from edge_agent.envelope import CommandSigner
 from edge_agent.modes import MODES
 
+from .dispatch import IDLE
 from .intake import FleetView, Intake
 from .slots import assign_slots, balanced_slots, moved
 
@@ -114,6 +115,10 @@ class Coordinator:
         self.cfg = cfg
         self.follower = follower
         self.regulator = regulator   # coordinator.regulate.LiveRegulator: signal frames in "regulate" mode
+        # coordinator.dispatch.Dispatch (set before start; needs a regulator): while one of a utility's
+        # set points is active the fleet regulates at its r, then returns to self.mode (coordinator.openadr)
+        self.dispatch: Any = None
+        self._dispatching = False
         self._follow_alpha: float | None = None
         self._samples: list[tuple[float, float]] = []
         self._zcfg = zenoh_config
@@ -132,6 +137,7 @@ class Coordinator:
         self.epoch = cfg.epoch if cfg.epoch is not None else state.get("epoch", time.time())
         if regulator is not None and regulator.t_start is None and "reg_t_start" in state:
             regulator.t_start = float(state["reg_t_start"])
+        self._state = state
         self._write_state()
         self.signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet, seq_file=cfg.seq_file)
         # signal frames carry their own sequence (agents verify each kind with its own last_seq)
@@ -156,8 +162,11 @@ class Coordinator:
         if self._state_file is None:
             return
         st = {"epoch": self.epoch}
-        if self.regulator is not None and self.regulator.t_start is not None:
-            st["reg_t_start"] = self.regulator.t_start
+        reg = self.regulator
+        if reg is not None and reg.t_start is not None and reg.signal.label != IDLE:
+            st["reg_t_start"] = reg.t_start
+        elif "reg_t_start" in self._state:   # a dispatch-only (idle) regulator keeps where a real signal was
+            st["reg_t_start"] = self._state["reg_t_start"]
         tmp = self._state_file.with_suffix(".tmp")
         with open(tmp, "w") as fh:
             json.dump(st, fh)
@@ -176,12 +185,18 @@ class Coordinator:
     def fleet_time(self, now: float | None = None) -> float:
         return ((time.time() if now is None else now) - self.epoch) * self.cfg.speedup
 
+    def commanded_mode(self) -> str:
+        """The mode the command carries: ``regulate`` while a dispatch set point is active, else :attr:`mode`."""
+        return "regulate" if self._dispatching else self.mode
+
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Coordinator:
         import zenoh
 
         from edge_agent.worker import open_session
 
+        if self.dispatch is not None and self.regulator is None:
+            raise ValueError("a dispatch needs a regulator (its capacity and frame period)")
         self._session = s = open_session(self._zcfg)
         f = self.cfg.fleet
 
@@ -263,6 +278,12 @@ class Coordinator:
                     self.mode = ev[1]
                     self.alpha_override = ev[2]
                     dirty_at = time.monotonic()
+            # a set point starting or ending changes the commanded mode at once (a ("wake",) item
+            # from the protocol thread gets here without waiting for the queue timeout)
+            if self.dispatch is not None and (self.dispatch.active(time.time()) is not None) != self._dispatching:
+                self._dispatching = not self._dispatching
+                self.count("dispatch_started" if self._dispatching else "dispatch_ended")
+                dirty_at = next_signal = time.monotonic()
             now = time.monotonic()
             if dirty_at is not None and now >= dirty_at:
                 self._publish()
@@ -282,7 +303,7 @@ class Coordinator:
                 if stepped:
                     self._publish()
                     next_resign = now + self.cfg.resign_every_s
-            if self.regulator is not None and self.mode == "regulate" and now >= next_signal:
+            if self.regulator is not None and self.commanded_mode() == "regulate" and now >= next_signal:
                 period = max(self.regulator.period_s / self.cfg.speedup, 0.05)
                 next_signal = now + period
                 try:
@@ -335,6 +356,9 @@ class Coordinator:
         base = self.baseline_kW()
         first = reg.t_start is None
         body = reg.body(self.fleet_time(), base)
+        sp = self.dispatch.active(time.time()) if self._dispatching else None
+        if sp is not None:           # a utility's set point replaces the signal's r while it is active
+            body["r"] = sp.r(base, body["cap"])
         if first:
             self._write_state()      # a restart resumes the signal where it is, not from its start
         raw = self.sig_signer.sign(body, ttl=max(period * reg.ttl_periods, reg.min_ttl_s), kind="sig")
@@ -372,7 +396,8 @@ class Coordinator:
             # coordinator missed (it started after them)
             duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
             duties.update({a: v["d"] for a, v in self.view.info.items() if a in live})
-        layout = self.mode == "regulate" or (self.mode == "desync" and self.regulator is not None)
+        mode = self.commanded_mode()
+        layout = mode == "regulate" or (mode == "desync" and self.regulator is not None)
         if layout and not self._balanced and len(duties) == len(live) and live:
             # both ON-arc edges evenly spread: pair long arcs with short ones (balanced slots),
             # laid out once: at the first desync of a coordinator that will regulate (the phases
@@ -397,7 +422,7 @@ class Coordinator:
         else:
             alpha = float(self.cfg.alpha)
         body = {"epoch": float(self.epoch), "speedup": float(self.cfg.speedup), "alpha": float(alpha),
-                "mode": self.mode, "n": int(n), "slots": slots}
+                "mode": mode, "n": int(n), "slots": slots}
         raw = self.signer.sign(body, ttl=self.cfg.ttl_s)
         self._current = raw
         try:
@@ -408,7 +433,7 @@ class Coordinator:
             self.view.slots = slots
             self.view.alpha = alpha
             self.view.commands += 1
-        self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": self.mode,
+        self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": mode,
                                "moved": moved(old, slots), "bytes": len(raw)})
 
 

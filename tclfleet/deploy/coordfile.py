@@ -17,7 +17,8 @@ from typing import Any
 import msgspec
 
 from tclfleet.schema import load_toml
-from tclfleet.schema.coordinator import CoordinatorFile, CoordinatorTable, FollowTable, RegulateTable, ZenohTable
+from tclfleet.schema.coordinator import (CoordinatorFile, CoordinatorTable, FollowTable, OpenADRTable, RegulateTable,
+                                         ZenohTable)
 
 BUNDLE_FILE = "coordinator.toml"
 LAYOUT = ("/etc/tclfleet/", "/var/lib/tclfleet/")   # absolute paths of the install layout: re-rooted
@@ -40,13 +41,20 @@ FLAGS = {
     "regulate": {"signal": "--regulate: pjm, pjm:YYYY-MM-DD:HH or a CSV 't_s, r'",
                  "capacity": "--capacity: fraction of the fleet's Σ P d", "capacity_kw": "--capacity-kw",
                  "period_s": "--signal-period"},
+    "openadr": {"vtn_url": "--openadr-vtn: the utility's VTN", "ven_name": "--ven-name: the name it registered",
+                "ven_id": "--ven-id", "ven_cert": "--ven-cert: PEM certificate", "ven_key": "--ven-key: its key",
+                "vtn_ca": "--vtn-ca: CA bundle of the VTN", "vtn_fingerprint": "--vtn-fingerprint",
+                "hold_s": "--openadr-hold: fleet s the agents hold their offer", "report_s": "--openadr-report, s",
+                "retry_s": "registration retry, s", "shed_levels": "capacity shed at SIMPLE levels 1, 2, 3"},
 }
 # what an absent optional table would look like (written commented out)
-EXAMPLES = {"follow": FollowTable(), "regulate": RegulateTable(signal="pjm:2017-08-01:20")}
+EXAMPLES = {"follow": FollowTable(), "regulate": RegulateTable(signal="pjm:2017-08-01:20"),
+            "openadr": OpenADRTable(vtn_url="https://vtn.example.com/OpenADR2/Simple/2.0b", ven_name="tclfleet-ven")}
 ABOUT = {"coordinator": "who it is and where it keeps its state", "zenoh": "how it reaches the fleet",
          "commands": "what it signs and how often",
          "follow": "live load following of PJM RegD through α (present: on)",
-         "regulate": "regulation: the signed signal frame, agents move their duty (present: on, mode regulate)"}
+         "regulate": "regulation: the signed signal frame, agents move their duty (present: on, mode regulate)",
+         "openadr": "an OpenADR 2.0b VEN: a utility's events become regulation set points (present: on)"}
 
 
 def _value(v: Any) -> str:

@@ -167,7 +167,7 @@ def setup(tmp_path_factory):
         [sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", FLEET, "--key", str(tmp / "fleet.key"),
          "--connect", ep, "--speedup", str(SPEEDUP), "--ttl", "10", "--resign", "1", "--store", str(tmp / "store.db"),
          "--capacity-kw", str(CAP_KW), "--openadr-vtn", vtn.url, "--ven-name", "fleet1", "--openadr-report", "1",
-         "--openadr-hold", str(HOLD_S), "--duration", "170"],
+         "--openadr-hold", str(HOLD_S), "--duration", "170", "-v"],   # -v: the VEN's INFO lines (opted in) on stderr
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     reader = threading.Thread(target=lambda: log.extend(iter(proc.stdout.readline, "")), daemon=True)
     reader.start()

@@ -11,11 +11,12 @@ import importlib.util
 
 # extra -> the top-level modules it provides (pyproject.toml [project.optional-dependencies])
 EXTRAS: dict[str, tuple[str, ...]] = {
-    "coordinator": ("torch", "scipy", "tqdm"),
+    "coordinator": ("torch", "scipy", "tqdm", "numba"),
     "plots": ("matplotlib",),
     "firmware": ("platformio", "SCons"),
     "mqtt": ("paho",),
     "openadr": ("openleadr",),
+    "peers": ("gridlabd",),
 }
 MODULE_EXTRA: dict[str, str] = {m: extra for extra, mods in EXTRAS.items() for m in mods}
 

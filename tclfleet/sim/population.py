@@ -166,6 +166,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     decay = step_decay(cfg.dt, p.R, p.C)
     log_decay = -cfg.dt / time_constant(p.R, p.C)
     decay_m = np.exp(m * log_decay)
+    kern = _event_kernels(engine, p, cfg, slots, log_decay, decay_m)
 
     out_every = int(round(sc.output_every / h))
     n_out = n_ticks // out_every + 1
@@ -212,14 +213,18 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
             cfg_t = cfg if lock else _free(cfg)
             alpha = phase.alpha if controller is None else controller(t, p, st, cfg_t, phase.alpha)
             alpha_s[sl] = alpha
-            if engine == "events":
+            if kern is not None:
+                kern.da(st, t, alpha, cfg_t, out=p_agg[sl])
+            elif engine == "events":
                 p_agg[sl] = da_tick_events(p, st, t, slots, alpha, cfg_t, log_decay, decay_m)
             else:
                 p_agg[sl] = da_tick(p, st, t, slots, alpha, cfg_t, decay).astype(float) @ p.P
         elif sc.law == "hysteresis":
             if controller is not None:
                 controller(t, p, st, cfg, phase.alpha)
-            if engine == "events":
+            if kern is not None:
+                kern.hysteresis(st, out=p_agg[sl])
+            elif engine == "events":
                 p_agg[sl] = hysteresis_tick_events(p, st, cfg, log_decay, decay_m)
             else:
                 p_agg[sl] = hysteresis_tick(p, st, cfg, decay).astype(float) @ p.P
@@ -238,7 +243,19 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
                     sample_f=sF[:row], params=p, comfort=comfort.summary(), overrides=int(st.overrides.sum()),
                     slots=slots, lockouts=int(st.lockouts.sum()), law=cfg)
     res.metrics = summarise(res, engine)
+    res.metrics["events_kernel"] = "numba" if kern is not None else "numpy" if engine == "events" else None
     return res
+
+
+def _event_kernels(engine: str, p: TCLParams, cfg: LawConfig, slots: np.ndarray, log_decay: np.ndarray,
+                   decay_m: np.ndarray):
+    """The compiled event ticks (:mod:`tclfleet.sim.kernels`) when the event engine runs and numba is
+    installed; ``None``: the numpy event engine of :mod:`edge_agent.law.tick` (same switching)."""
+    if engine != "events":
+        return None
+    from . import kernels  # imports numba: only a run of the event engine pays for it
+
+    return kernels.EventKernels(p, cfg, slots, log_decay, decay_m) if kernels.AVAILABLE else None
 
 
 def _free(cfg: LawConfig) -> LawConfig:

@@ -30,7 +30,7 @@ from tclfleet.errors import EXTRAS
 from tclfleet.fleet.procs import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
-HEAVY = ("torch", "scipy", "matplotlib", "tqdm")
+HEAVY = ("torch", "scipy", "matplotlib", "tqdm", "numba")
 # what an edge device imports: the agent, its CLI and worker, the bridge, deploy, and the CLI's parser
 EDGE_IMPORTS = ("import edge_agent.agent, edge_agent.cli, edge_agent.worker, tclfleet.firmware.bridge, "
                 "tclfleet.deploy.cli, tclfleet.cli; tclfleet.cli.build_parser()")

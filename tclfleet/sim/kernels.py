@@ -1,0 +1,280 @@
+"""Compiled event ticks for the population simulator (numba): the same law, one pass per tick.
+
+:func:`edge_agent.law.da_tick_events` and :func:`edge_agent.law.hysteresis_tick_events` are the
+readable numpy forms of the event engine. Profiled at the paper's control tick (h = 10 s,
+``cProfile`` of ``benchmarks/bench_simulator.py``'s DA workload), a tick costs ~70 numpy calls:
+at N = 10³ their fixed call overhead is the whole cost (≈ 300 µs a tick), at N ≥ 10⁴ it is the
+memory traffic of as many temporaries of N doubles. The kernels below run the *same* arithmetic
+— term for term and in the same order, so every sample's switch is the numpy engine's (and the
+reference :func:`edge_agent.law.da_tick`'s) — as one loop over TCLs per tick, with no temporary.
+
+What may differ is the last bit of a transcendental: numba calls the C library's ``sin``,
+``exp`` and ``log`` where numpy may use its own SIMD versions. A switch decided by that last
+bit would need ``sin θ − s0`` within ~1e-16 of 0 at a sample; the tests in
+``tests/test_sim_kernels.py`` check the kernels against the reference tick sample by sample,
+and ``benchmarks/bench_simulator.py`` counts identical samples on every row.
+
+numba is part of the ``[coordinator]`` extra. Without it (or with ``TCLFLEET_NUMBA=0``) the
+simulator runs the numpy event engine of :mod:`edge_agent.law.tick`: :data:`AVAILABLE` says
+which. The kernels are compiled on first use and cached beside this file (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge_agent.law.switching import duty_bias
+from edge_agent.law.tick import LawConfig, TCLParams, TCLState
+
+try:  # numba is optional: the [coordinator] extra
+    if os.environ.get("TCLFLEET_NUMBA", "1") == "0":
+        raise ImportError("disabled by TCLFLEET_NUMBA=0")
+    from numba import njit
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - exercised in the lean install
+    AVAILABLE = False
+
+    def njit(*args, **kwargs):   # a no-op decorator keeps the module importable (and testable)
+        if len(args) == 1 and callable(args[0]) and not kwargs:
+            return args[0]
+        return lambda f: f
+
+TWO_PI = 2.0 * np.pi
+HALF_PI = 0.5 * np.pi
+PI = np.pi
+
+
+@njit(cache=True, nogil=True)
+def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, arc, use_arc, k,
+                    Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, t, alpha, m, dt,
+                    guard_on, margin, absolute, gain, max_dev, cycle_factor, lockout, on_min, off_min,
+                    power):
+    """One DA tick (eq. (11), (1)) for every TCL, in place; ``power`` (m,) receives P_agg, kW.
+
+    Line for line the arithmetic of ``_tick_start``, ``da_tick_events``, ``_switch_once`` and
+    ``_locked_out_events`` in :mod:`edge_agent.law.tick` (see those for the why)."""
+    n = T.size
+    base_p = 0.0
+    dp = np.zeros(m + 1)
+    for i in range(n):
+        Ti = T[i]
+        # comfort guard at the tick boundary (comfort.guard_update)
+        g = 0
+        if guard_on:
+            g = guard[i]
+            if g == 1 and Ti <= Tmax[i]:
+                g = 0
+            if g == -1 and Ti >= Tmin[i]:
+                g = 0
+            hot = Ti > Tmax[i] + margin
+            cold = Ti < Tmin[i] - margin
+            if g == 0 and (hot or cold):
+                overrides[i] += 1
+                g = 1 if hot else -1
+        guard[i] = g
+        # phase rate (switching.locked_phase_rate) or the absolute phase of eq. (11)
+        fr = f[i] if cycle_factor == 1.0 else f[i] * cycle_factor
+        th0 = theta[i]
+        if absolute:
+            target = TWO_PI * fr * t + alpha * k[i]
+            th0 = target % TWO_PI
+            omega = TWO_PI * fr
+        else:
+            base = TWO_PI * fr
+            err = (TWO_PI * fr * t + alpha * k[i] - th0 + PI) % TWO_PI - PI
+            u = gain * err
+            lo = -max_dev * base
+            hi = max_dev * base
+            if u < lo:
+                u = lo
+            if u > hi:
+                u = hi
+            omega = base + u
+        inc = omega * dt
+        # duty channel (tick._duty_and_phase)
+        d = duty[i]
+        b = s0[i]
+        th = th0
+        if use_arc:
+            th = th0 - arc[i]
+            if th < 0.0:
+                th = th + TWO_PI
+        s_law = 1 if math.sin(th) - b >= 0 else 0
+        sf = 1 if g == 1 else (0 if g == -1 else s_law)
+        # samples until the phase leaves the ON arc / reaches its start (tick._on_arc_coordinate)
+        phi = th - (HALF_PI - PI * d)
+        if phi < 0:
+            phi = phi + TWO_PI
+        elif phi >= TWO_PI:
+            phi = phi - TWO_PI
+        if g != 0:
+            js = m + 1
+        else:
+            if sf == 1:
+                x = (TWO_PI * d - phi) / inc
+                jf = math.floor(x) + 1.0
+            else:
+                x = (TWO_PI - phi) / inc
+                jf = math.ceil(x)
+            if jf < 1.0:
+                jf = 1.0
+            if jf > m + 1.0:
+                jf = m + 1.0
+            js = int(jf)
+            if js <= m:  # confirm against the sample-wise definition
+                before = 1 if math.sin(th + (js - 1) * inc) - b >= 0 else 0
+                at = 1 if math.sin(th + js * inc) - b >= 0 else 0
+                if before != sf:
+                    js = js - 1
+                elif at == sf:
+                    js = js + 1
+        prev = s[i]
+        if lockout:
+            need = on_min if prev == 1 else off_min
+            j_free = need - held[i]
+            if j_free < 0:
+                j_free = 0
+            if sf != prev:
+                jsw = j_free if j_free < js else m + 1
+                blocked = j_free > 0 or js < m
+            else:
+                jsw = js if js > j_free else j_free
+                blocked = js < m and j_free > js
+            if blocked:
+                lockouts[i] += 1
+            s_start = prev
+            h_new = held[i] + m
+        else:
+            jsw = js if js < m else m + 1
+            s_start = sf
+            h_new = m if sf != prev else held[i] + m
+        # temperature: one exact segment, or two around the switch (tick._two_segment_temperature)
+        Teq_a = Teq_on[i] if s_start == 1 else Ta[i]
+        if s_start == 1:
+            base_p += P[i]
+        if jsw < m:
+            s_end = 1 - s_start
+            Teq_b = Teq_on[i] if s_end == 1 else Ta[i]
+            mid = Teq_a + (Ti - Teq_a) * math.exp(jsw * log_decay[i])
+            T[i] = Teq_b + (mid - Teq_b) * math.exp((m - jsw) * log_decay[i])
+            dp[jsw] += P[i] * (s_end - s_start)
+            h_new = m - jsw
+            s[i] = s_end
+        else:
+            T[i] = Teq_a + (Ti - Teq_a) * decay_m[i]
+            s[i] = s_start
+        held[i] = h_new
+        # phase advance (tick._advance_phase: exact either way)
+        xth = th0 + m * inc
+        if xth >= TWO_PI:
+            xth = xth % TWO_PI
+        theta[i] = xth
+    acc = base_p
+    for j in range(m):
+        acc += dp[j]
+        power[j] = acc
+
+
+@njit(cache=True, nogil=True)
+def _hysteresis_tick_kernel(T, s, held, Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, m, power):
+    """One event tick of the thermostat (eq. (1)) for every TCL, in place (tick.hysteresis_tick_events)."""
+    n = T.size
+    base_p = 0.0
+    dp = np.zeros(m + 1)
+    for i in range(n):
+        Ti = T[i]
+        prev = s[i]
+        sf = 1 if Ti > Tmax[i] else (0 if Ti < Tmin[i] else prev)
+        Teq = Teq_on[i] if sf == 1 else Ta[i]
+        thr = Tmin[i] if sf == 1 else Tmax[i]
+        x = (thr - Teq) / (Ti - Teq)
+        js = m + 1
+        if x > 0:   # else the threshold is never reached with the switch held (reference: inf)
+            jc = math.floor(math.log(x) / log_decay[i]) + 1.0
+            if math.isfinite(jc):
+                if jc < 1.0:
+                    jc = 1.0
+                if jc < m:
+                    js = int(jc)
+        if sf == 1:
+            base_p += P[i]
+        if js < m:
+            s_end = 1 - sf
+            Teq_b = Teq_on[i] if s_end == 1 else Ta[i]
+            mid = Teq + (Ti - Teq) * math.exp(js * log_decay[i])
+            T[i] = Teq_b + (mid - Teq_b) * math.exp((m - js) * log_decay[i])
+            dp[js] += P[i] * (s_end - sf)
+            held[i] = m - js
+            s[i] = s_end
+        else:
+            T[i] = Teq + (Ti - Teq) * decay_m[i]
+            held[i] = m if sf != prev else held[i] + m
+            s[i] = sf
+    acc = base_p
+    for j in range(m):
+        acc += dp[j]
+        power[j] = acc
+
+
+class EventKernels:
+    """The compiled event ticks bound to one fleet: call :meth:`da` / :meth:`hysteresis` per tick.
+
+    Holds the per-TCL constants the kernels read (contiguous float64) and the duty channel's
+    ``s0`` cache, so a tick is one compiled call. Same signature and result as
+    :func:`edge_agent.law.da_tick_events` / :func:`edge_agent.law.hysteresis_tick_events`."""
+
+    def __init__(self, p: TCLParams, cfg: LawConfig, k: NDArray, log_decay: NDArray, decay_m: NDArray) -> None:
+        self.p, self.cfg = p, cfg
+        self.k = np.ascontiguousarray(k, dtype=np.float64)
+        self.log_decay = np.ascontiguousarray(log_decay, dtype=np.float64)
+        self.decay_m = np.ascontiguousarray(decay_m, dtype=np.float64)
+        self.m = cfg.samples_per_tick
+        self.power = np.empty(self.m)
+        self._duty_src: NDArray | None = None
+        self._s0 = p.s0
+
+    def _duty(self, st: TCLState) -> tuple[NDArray, NDArray, bool]:
+        if st.duty is None:
+            return self.p.d, self.p.s0, False
+        if st.duty is not self._duty_src:     # set_duty replaces the array: recompute s0 once
+            self._duty_src, self._s0 = st.duty, duty_bias(st.duty)
+        return st.duty, self._s0, True
+
+    def da(self, st: TCLState, t: float, alpha: float, cfg: LawConfig | None = None,
+           out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """One DA tick; returns P_agg at its ``m`` samples, kW (into ``out`` if given, else a new array)."""
+        cfg = cfg or self.cfg
+        p = self.p
+        duty, s0, use_arc = self._duty(st)
+        on_min, off_min = cfg.lockout_samples()
+        _prepare(st)
+        _da_tick_kernel(st.T, st.s, st.theta, st.f, st.guard, st.overrides, st.held, st.lockouts,
+                        np.ascontiguousarray(duty, dtype=np.float64), s0, st.arc, use_arc, self.k,
+                        p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay, self.decay_m, float(t), float(alpha),
+                        self.m, float(cfg.dt), bool(cfg.guard), float(cfg.guard_margin), cfg.phase_mode == "absolute",
+                        float(cfg.lock_gain), float(cfg.max_rate_dev), float(cfg.cycle_factor), bool(cfg.lockout),
+                        on_min, off_min, self.power if out is None else out)
+        return self.power.copy() if out is None else out
+
+    def hysteresis(self, st: TCLState, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """One thermostat tick; returns P_agg at its ``m`` samples, kW (into ``out`` if given)."""
+        p = self.p
+        _prepare(st)
+        _hysteresis_tick_kernel(st.T, st.s, st.held, p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay,
+                                self.decay_m, self.m, self.power if out is None else out)
+        return self.power.copy() if out is None else out
+
+
+def _prepare(st: TCLState) -> None:
+    """The kernels write the state in place: make sure each array is its own, contiguous, of the
+    dtype they expect (the numpy engine rebinds arrays instead, so views may be shared)."""
+    for name, dtype in (("T", np.float64), ("theta", np.float64), ("f", np.float64), ("arc", np.float64),
+                        ("s", np.int8), ("guard", np.int8), ("overrides", np.int64), ("held", np.int64),
+                        ("lockouts", np.int64)):
+        a = getattr(st, name)
+        if a.dtype != dtype or not a.flags.c_contiguous or not a.flags.writeable or a.base is not None:
+            setattr(st, name, np.array(a, dtype=dtype))

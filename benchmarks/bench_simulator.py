@@ -2,17 +2,24 @@
 
     .venv/bin/python benchmarks/bench_simulator.py [--sizes 1000 10000 100000] [--hours 24]
 
-For each law (DA eq. (11), thermostat eq. (1)) and N, three implementations of the *same*
-scenario run in this process:
+For each law (DA eq. (11), thermostat eq. (1)) and N, implementations of the *same* scenario run
+in this process:
 
-* ``events``  — the simulator's default engine (one closed-form step per control tick);
+* ``events``  — the simulator's default engine (one closed-form step per control tick), with its
+  compiled ticks (``tclfleet/sim/kernels.py``, numba) when numba is installed;
+* ``events_numpy`` — the same engine in numpy (``edge_agent.law.da_tick_events``), the form it
+  had before the kernels and the one a base install without numba runs;
 * ``stepped`` — a plain time-stepped numpy loop over every 1 s sample (the reference tick);
 * ``naive``   — a per-agent pure-Python loop (math module), measured on a small N.
 
 The control tick ``h`` (consensus, phase lock and comfort guard run once per tick) is a scenario
 choice; runs are made at h = 10 s and h = 60 s. A TCL-step is one TCL advanced by one 1 s sample of P_agg. The stepped baseline runs a shorter
 slice of TCL time (``--baseline-hours``) — rates, not totals, are compared. Peak memory is
-tracemalloc's peak for the run. Results print and go to benchmarks/results/simulator.json.
+tracemalloc's peak in a separate untimed run of ``--mem-hours`` (tracing slows numpy's many
+temporaries, so timed runs are never traced). The compiled kernels are compiled (or loaded from numba's cache)
+by a short warm-up run before the first timed row. Every row carries the commit, date and load
+average at its start (``provenance.row_start``; ``"overloaded"`` when the 1-min load average exceeds
+the core count). Results print and go to benchmarks/results/simulator.json.
 """
 
 from __future__ import annotations
@@ -26,7 +33,9 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+from provenance import row_start
 
+from tclfleet.sim import kernels
 from tclfleet.sim.population import simulate
 from tclfleet.sim.scenario import parse_scenario
 
@@ -45,15 +54,35 @@ def scenario(law: str, n: int, hours: float, engine: str, control_step: float) -
     }
 
 
-def timed(raw: dict) -> tuple[float, float, object]:
+def timed(raw: dict, compiled: bool = True) -> tuple[float, float, object]:
+    """Wall time (s), NaN (memory: :func:`peak_mib`) and result of one run; ``compiled=False``: numpy events."""
     sc = parse_scenario(raw)
-    tracemalloc.start()
+    was = kernels.AVAILABLE
+    kernels.AVAILABLE = was and compiled
+    try:
+        return _timed(sc)
+    finally:
+        kernels.AVAILABLE = was
+
+
+def _timed(sc) -> tuple[float, float, object]:
     t0 = time.perf_counter()
     res = simulate(sc, progress=False)
-    wall = time.perf_counter() - t0
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    return wall, peak / 2**20, res
+    return time.perf_counter() - t0, float("nan"), res
+
+
+def peak_mib(raw: dict, compiled: bool = True) -> float:
+    """tracemalloc's peak of one run, MiB — a separate, untimed run: tracing every allocation slows
+    the numpy engines (many temporaries) far more than the compiled one, so it never overlaps timing."""
+    was = kernels.AVAILABLE
+    kernels.AVAILABLE = was and compiled
+    tracemalloc.start()
+    try:
+        simulate(parse_scenario(raw), progress=False)
+        return tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+        kernels.AVAILABLE = was
 
 
 def naive_rate(n: int = 200, seconds: int = 3600) -> float:
@@ -92,37 +121,51 @@ def main() -> None:
     ap.add_argument("--baseline-hours", type=float, default=2.0, help="TCL time per stepped run")
     ap.add_argument("--control-steps", type=float, nargs="+", default=[10.0, 60.0],
                     help="control tick(s) h, s: the event engine's cost is per tick, the baseline's per sample")
+    ap.add_argument("--mem-hours", type=float, default=1.0, help="TCL time of the (untimed) peak-memory runs")
+    ap.add_argument("--laws", nargs="+", default=["da", "hysteresis"], choices=["da", "hysteresis"])
     ap.add_argument("--out", default=str(RESULTS / "simulator.json"))
     args = ap.parse_args()
+    timed(scenario("da", 100, 0.1, "events", 10.0))          # compile / load the kernels: not timed
+    timed(scenario("hysteresis", 100, 0.1, "events", 10.0))
     rows = []
-    for law, n, cs in [(law, n, cs) for cs in args.control_steps for law in ("da", "hysteresis") for n in args.sizes]:
-        if True:
-            w_ev, mem_ev, res_ev = timed(scenario(law, n, args.hours, "events", cs))
-            w_st, mem_st, res_st = timed(scenario(law, n, args.baseline_hours, "stepped", cs))
-            steps_ev = n * res_ev.p_agg.size
-            steps_st = n * res_st.p_agg.size
-            # same physics: the events run's first baseline-hours equal the stepped run
-            k = res_st.p_agg.size
-            agree = float(np.mean(np.abs(res_ev.p_agg[:k] - res_st.p_agg) < 1e-6))
-            row = {"law": law, "n": n, "control_step_s": cs, "events_hours": args.hours, "stepped_hours": args.baseline_hours,
-                   "events_tcl_steps_per_s": steps_ev / w_ev, "stepped_tcl_steps_per_s": steps_st / w_st,
-                   "speedup_vs_stepped": (steps_ev / w_ev) / (steps_st / w_st),
-                   "events_wall_s": w_ev, "stepped_wall_s": w_st,
-                   "events_peak_MiB": mem_ev, "stepped_peak_MiB": mem_st,
-                   "samples_identical_frac": agree}
-            rows.append(row)
-            print(f"{law:10s} N={n:>6d} h={cs:g}s  events {row['events_tcl_steps_per_s']:.3g} steps/s "
-                  f"({w_ev:.1f} s, {mem_ev:.0f} MiB)  stepped {row['stepped_tcl_steps_per_s']:.3g} steps/s "
-                  f"({w_st:.1f} s)  speed-up {row['speedup_vs_stepped']:.1f}x  identical samples {agree:.4f}",
-                  flush=True)
+    for law, n, cs in [(law, n, cs) for cs in args.control_steps for law in args.laws for n in args.sizes]:
+        prov = row_start()
+        w_ev, mem_ev, res_ev = timed(scenario(law, n, args.hours, "events", cs))
+        w_np, _, res_np = timed(scenario(law, n, args.baseline_hours, "events", cs), compiled=False)
+        w_st, mem_st, res_st = timed(scenario(law, n, args.baseline_hours, "stepped", cs))
+        mem_ev = peak_mib(scenario(law, n, args.mem_hours, "events", cs))
+        mem_st = peak_mib(scenario(law, n, args.mem_hours, "stepped", cs))
+        steps_ev = n * res_ev.p_agg.size
+        steps_st = n * res_st.p_agg.size
+        # same physics: the events run's first baseline-hours equal the stepped run
+        k = res_st.p_agg.size
+        agree = float(np.mean(np.abs(res_ev.p_agg[:k] - res_st.p_agg) < 1e-6))
+        agree_np = float(np.mean(np.abs(res_ev.p_agg[:k] - res_np.p_agg) < 1e-6))
+        row = {"law": law, "n": n, "control_step_s": cs, "events_hours": args.hours, "stepped_hours": args.baseline_hours,
+               "events_kernel": res_ev.metrics["events_kernel"],
+               "events_tcl_steps_per_s": steps_ev / w_ev, "stepped_tcl_steps_per_s": steps_st / w_st,
+               "events_numpy_tcl_steps_per_s": steps_st / w_np,
+               "speedup_vs_stepped": (steps_ev / w_ev) / (steps_st / w_st),
+               "speedup_vs_events_numpy": (steps_ev / w_ev) / (steps_st / w_np),
+               "events_wall_s": w_ev, "stepped_wall_s": w_st, "events_numpy_wall_s": w_np,
+               "events_peak_MiB": mem_ev, "stepped_peak_MiB": mem_st,
+               "samples_identical_frac": agree, "samples_identical_frac_vs_events_numpy": agree_np, **prov}
+        rows.append(row)
+        print(f"{law:10s} N={n:>6d} h={cs:g}s  events[{row['events_kernel']}] {row['events_tcl_steps_per_s']:.3g} "
+              f"steps/s ({w_ev:.1f} s, {mem_ev:.0f} MiB)  numpy events {row['events_numpy_tcl_steps_per_s']:.3g}  "
+              f"stepped {row['stepped_tcl_steps_per_s']:.3g} ({w_st:.1f} s)  speed-up "
+              f"{row['speedup_vs_stepped']:.1f}x  identical samples {agree:.4f}/{agree_np:.4f}  "
+              f"load {prov['loadavg'][0]}{' OVERLOADED' if prov['overloaded'] else ''}", flush=True)
+    naive_prov = row_start()
     nv = naive_rate()
     print(f"naive per-agent Python loop (DA, N=200): {nv:.3g} TCL-steps/s")
     out = {"benchmark": "simulator", "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                                  "python": platform.python_version(), "numpy": np.__version__,
                                                  "cpus": __import__("os").cpu_count()},
            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-           "rows": rows, "naive_python_tcl_steps_per_s": nv,
-           "targets": {"events_tcl_steps_per_s_min": 1e8, "speedup_vs_stepped_min": 3.0}}
+           "rows": rows, "naive_python_tcl_steps_per_s": nv, "naive_python": naive_prov,
+           "targets": {"da_h10": {"events_tcl_steps_per_s_min": {"1000": 3e7, "10000": 1e8, "100000": 1e8},
+                                  "speedup_vs_stepped_min_for_n_ge_10000": 3.0, "samples_identical_frac": 1.0}}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -1,0 +1,32 @@
+"""What every benchmark row carries: the build it measured, when, and how loaded the machine was.
+
+A row whose 1-minute load average at its start exceeds the core count was measured on an
+oversubscribed machine (other sessions share these cores): it is marked ``"overloaded": true``
+and the README says so beside its figure. Ratios against a baseline run in the same process
+(the project's rule) suffer less from load than absolute rates, but both are kept honest.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def commit() -> str:
+    """Short hash of HEAD, with ``-dirty`` when the work tree has uncommitted changes to tracked files."""
+    def git(*a):
+        return subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True).stdout.strip()
+    h = git("rev-parse", "--short", "HEAD")
+    return h + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def row_start() -> dict:
+    """The provenance fields of a row, taken at its start."""
+    load = os.getloadavg()
+    cpus = os.cpu_count() or 1
+    return {"commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+            "loadavg": [round(x, 2) for x in load], "cpus": cpus, "overloaded": load[0] > cpus}

@@ -6,7 +6,9 @@ For each law (DA eq. (11), thermostat eq. (1)) and N, implementations of the *sa
 in this process:
 
 * ``events``  — the simulator's default engine (one closed-form step per control tick), with its
-  compiled ticks (``tclfleet/sim/kernels.py``, numba) when numba is installed;
+  compiled ticks (``tclfleet/sim/kernels.py``, numba) when numba is installed (loaded once, before
+  the first row: ``tclfleet simulate`` loads them only for runs of ≥ 10⁷ TCL-ticks, where their
+  ~0.9 s start-up pays off, see ``kernels.worth_it``);
 * ``events_numpy`` — the same engine in numpy (``edge_agent.law.da_tick_events``), the form it
   had before the kernels and the one a base install without numba runs;
 * ``stepped`` — a plain time-stepped numpy loop over every 1 s sample (the reference tick);
@@ -125,6 +127,8 @@ def main() -> None:
     ap.add_argument("--laws", nargs="+", default=["da", "hysteresis"], choices=["da", "hysteresis"])
     ap.add_argument("--out", default=str(RESULTS / "simulator.json"))
     args = ap.parse_args()
+    if kernels.AVAILABLE:
+        kernels.load()   # loaded in this process: every events run below uses them (kernels.worth_it)
     timed(scenario("da", 100, 0.1, "events", 10.0))          # compile / load the kernels: not timed
     timed(scenario("hysteresis", 100, 0.1, "events", 10.0))
     rows = []

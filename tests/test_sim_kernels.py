@@ -152,9 +152,17 @@ def test_hysteresis_kernel_equals_the_numpy_event_tick_and_agrees_with_the_refer
     assert np.mean(np.abs(pa - pc) > 1e-9) < 0.01
 
 
+@pytest.mark.parametrize("kernel", ["numba", "numpy"])
 @pytest.mark.parametrize("law", ["da", "hysteresis"])
-def test_simulate_with_the_kernels_gives_the_stepped_reference_p_agg(law):
-    """The whole simulator (consensus, schedule, comfort, outputs) at h = 10 s, events vs stepped."""
+def test_simulate_with_the_kernels_gives_the_stepped_reference_p_agg(law, kernel, monkeypatch):
+    """The whole simulator (consensus, schedule, comfort, outputs) at h = 10 s, events vs stepped,
+    with the compiled ticks and with the numpy event engine."""
+    if kernel == "numba":
+        if not kernels.AVAILABLE:
+            pytest.skip("numba not installed (the [coordinator] extra)")
+        kernels.load()              # loaded: used whatever the run's length (kernels.worth_it)
+    else:
+        monkeypatch.setattr(kernels, "AVAILABLE", False)
     def raw(engine):
         return {"name": "k", "seed": 3,
                 "fleet": {"n": 300, "law": law, "P": 1.66, "Ts": 24.0, "delta": 2.0, "Ta": 32.0,
@@ -166,7 +174,7 @@ def test_simulate_with_the_kernels_gives_the_stepped_reference_p_agg(law):
     ev = simulate(parse_scenario(raw("events")), progress=False)
     st = simulate(parse_scenario(raw("stepped")), progress=False)
     assert ev.metrics["engine"] == "events" and st.metrics["engine"] == "stepped"
-    assert ev.metrics["events_kernel"] == ("numba" if kernels.AVAILABLE else "numpy")
+    assert ev.metrics["events_kernel"] == kernel
     diff = np.abs(ev.p_agg - st.p_agg)
     if law == "da":
         assert np.max(diff) < 1e-6          # identical switching on every sample

@@ -15,6 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                 needs=("scipy", "tqdm", "matplotlib"))
     p.add_argument("scenario", help="scenario TOML file")
     run_folder_args(p, "runs/<scenario name>")
+    p.add_argument("--no-plots", action="store_true", help="write the data only (metrics and CSV files, no PNG)")
 
     r = command(sub, "reproduce", _reproduce, "reproduce every numeric result of the paper and print the table",
                 needs=("scipy", "tqdm", "matplotlib", "torch"))
@@ -27,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _simulate(args: argparse.Namespace) -> int:
     """Simulate N TCLs under the thermostat, the Boolean phase-oscillator (Kuramoto) or the
     distributed-averaging law, from a scenario file (see tclfleet/scenarios/ for examples). Writes a
-    run folder with metrics.json, power.csv, frequency.csv, tcl_sample.csv and PNG plots."""
+    run folder with metrics.json, power.csv, frequency.csv, tcl_sample.csv and PNG plots (not with
+    --no-plots)."""
     from .output import write_run
     from .population import simulate
     from .scenario import ScenarioError, load_scenario
@@ -37,7 +39,7 @@ def _simulate(args: argparse.Namespace) -> int:
     out = new_run_folder(args.out, sc.name, args.overwrite)
     with usage_on(ScenarioError):
         res = simulate(sc, progress=not args.no_progress)
-    write_run(res, out, overwrite=args.overwrite)
+    write_run(res, out, overwrite=args.overwrite, plots=not args.no_plots)
     print(json.dumps({k: v for k, v in res.metrics.items() if k != "comfort"}, indent=1))
     print(f"run folder: {out}")
     return 0

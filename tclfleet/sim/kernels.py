@@ -17,10 +17,17 @@ and ``benchmarks/bench_simulator.py`` counts identical samples on every row.
 numba is part of the ``[coordinator]`` extra. Without it (or with ``TCLFLEET_NUMBA=0``) the
 simulator runs the numpy event engine of :mod:`edge_agent.law.tick`: :data:`AVAILABLE` says
 which. The kernels are compiled on first use and cached beside this file (``cache=True``).
+
+Start-up is what a compiled kernel costs a short run: importing numba and loading the cached
+kernels takes ~0.9 s of a process here (numba initialises its whole CPU target), about what the
+numpy engine spends on 10⁷ TCL-ticks. :func:`worth_it` therefore uses the kernels once they are
+loaded in the process, or for runs of at least :data:`MIN_TCL_TICKS`; ``TCLFLEET_NUMBA=1`` forces
+them, ``=0`` forbids them. numba is imported only then: a short ``tclfleet simulate`` never pays it.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 
@@ -30,25 +37,37 @@ from numpy.typing import NDArray
 from edge_agent.law.switching import duty_bias
 from edge_agent.law.tick import LawConfig, TCLParams, TCLState
 
-try:  # numba is optional: the [coordinator] extra
-    if os.environ.get("TCLFLEET_NUMBA", "1") == "0":
-        raise ImportError("disabled by TCLFLEET_NUMBA=0")
-    from numba import njit
-    AVAILABLE = True
-except ImportError:  # pragma: no cover - exercised in the lean install
-    AVAILABLE = False
+_FORCE = os.environ.get("TCLFLEET_NUMBA", "")
+#: numba is installed and not forbidden (``TCLFLEET_NUMBA=0``); found without importing it
+AVAILABLE = _FORCE != "0" and importlib.util.find_spec("numba") is not None
+#: a run of at least this many TCL-ticks (N × control ticks) pays for loading the kernels
+MIN_TCL_TICKS = 10_000_000
+_compiled: dict[str, object] = {}
 
-    def njit(*args, **kwargs):   # a no-op decorator keeps the module importable (and testable)
-        if len(args) == 1 and callable(args[0]) and not kwargs:
-            return args[0]
-        return lambda f: f
+
+def worth_it(n_tcl_ticks: int) -> bool:
+    """Whether a run of ``n_tcl_ticks`` should use the compiled kernels (see the module docstring)."""
+    if not AVAILABLE:
+        return False
+    return bool(_compiled) or _FORCE == "1" or n_tcl_ticks >= MIN_TCL_TICKS
+
+
+def load() -> dict[str, object]:
+    """The compiled kernels by name (numba is imported, and they are compiled or loaded from its
+    cache, on the first call)."""
+    if not _compiled:
+        from numba import njit
+
+        for name, fn in (("da", _da_tick_kernel), ("hysteresis", _hysteresis_tick_kernel)):
+            _compiled[name] = njit(cache=True, nogil=True)(fn)
+    return _compiled
+
 
 TWO_PI = 2.0 * np.pi
 HALF_PI = 0.5 * np.pi
 PI = np.pi
 
 
-@njit(cache=True, nogil=True)
 def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, arc, use_arc, k,
                     Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, t, alpha, m, dt,
                     guard_on, margin, absolute, gain, max_dev, cycle_factor, lockout, on_min, off_min,
@@ -179,7 +198,6 @@ def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, 
         power[j] = acc
 
 
-@njit(cache=True, nogil=True)
 def _hysteresis_tick_kernel(T, s, held, Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, m, power):
     """One event tick of the thermostat (eq. (1)) for every TCL, in place (tick.hysteresis_tick_events)."""
     n = T.size
@@ -234,6 +252,8 @@ class EventKernels:
         self.decay_m = np.ascontiguousarray(decay_m, dtype=np.float64)
         self.m = cfg.samples_per_tick
         self.power = np.empty(self.m)
+        k = load()
+        self._da, self._hyst = k["da"], k["hysteresis"]
         self._duty_src: NDArray | None = None
         self._s0 = p.s0
 
@@ -252,7 +272,7 @@ class EventKernels:
         duty, s0, use_arc = self._duty(st)
         on_min, off_min = cfg.lockout_samples()
         _prepare(st)
-        _da_tick_kernel(st.T, st.s, st.theta, st.f, st.guard, st.overrides, st.held, st.lockouts,
+        self._da(st.T, st.s, st.theta, st.f, st.guard, st.overrides, st.held, st.lockouts,
                         np.ascontiguousarray(duty, dtype=np.float64), s0, st.arc, use_arc, self.k,
                         p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay, self.decay_m, float(t), float(alpha),
                         self.m, float(cfg.dt), bool(cfg.guard), float(cfg.guard_margin), cfg.phase_mode == "absolute",
@@ -264,7 +284,7 @@ class EventKernels:
         """One thermostat tick; returns P_agg at its ``m`` samples, kW (into ``out`` if given)."""
         p = self.p
         _prepare(st)
-        _hysteresis_tick_kernel(st.T, st.s, st.held, p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay,
+        self._hyst(st.T, st.s, st.held, p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay,
                                 self.decay_m, self.m, self.power if out is None else out)
         return self.power.copy() if out is None else out
 

@@ -22,8 +22,14 @@ def pyplot():
 
 
 def figure(nrows: int = 1, ncols: int = 1, size: tuple[float, float] = (9, 3.6), **kw):
-    """A new figure of the reports' resolution and its axes (``plt.subplots``)."""
-    return pyplot().subplots(nrows, ncols, figsize=size, dpi=110, **kw)
+    """A new figure of the reports' resolution and its axes (like ``plt.subplots``).
+
+    A bare :class:`matplotlib.figure.Figure`, not a pyplot one: files only, so pyplot's import and
+    its figure manager are not needed (the figure is freed when dropped)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=110)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def save(fig, path: Path, grid=()) -> None:
@@ -32,13 +38,38 @@ def save(fig, path: Path, grid=()) -> None:
         a.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
-    pyplot().close(fig)
+    if getattr(fig, "number", None) is not None:   # a pyplot figure (pyplot keeps it until closed)
+        pyplot().close(fig)
+
+
+def envelope(x: np.ndarray, y: np.ndarray, bins: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """The series a line plot of ``(x, y)`` draws, with at most ``2 bins`` points: per bin of
+    consecutive samples its minimum and maximum, in time order.
+
+    A figure is ~1,000 pixels wide: a day of 1 s samples puts ~90 of them in every pixel column,
+    where the line covers exactly their min–max range. Drawing that range instead of every sample
+    gives the same picture, and the renderer no longer spends seconds on 86,400 vertices (path
+    simplification does not help a signal that changes direction every few samples).
+    """
+    n = y.size
+    if n <= 2 * bins:
+        return x, y
+    w = -(-n // bins)                      # samples per bin (ceil)
+    m = n // w * w
+    yb = y[:m].reshape(-1, w)
+    i_lo, i_hi = yb.argmin(axis=1), yb.argmax(axis=1)
+    rows = np.arange(yb.shape[0])
+    first = np.minimum(i_lo, i_hi)          # keep each bin's extremes in the order they occur
+    second = np.maximum(i_lo, i_hi)
+    idx = np.column_stack([rows * w + first, rows * w + second]).ravel()
+    idx = np.concatenate([idx, np.arange(m, n)])
+    return x[idx], y[idx]
 
 
 def plot_power(res: SimResult, path: Path, title: str | None = None) -> None:
     fig, ax = figure()
-    t_h = res.t / 3600.0
-    ax.plot(t_h, res.p_agg, lw=0.6, color="tab:blue", label=r"$P_{agg}$")
+    t_h, p = envelope(res.t / 3600.0, res.p_agg)
+    ax.plot(t_h, p, lw=0.6, color="tab:blue", label=r"$P_{agg}$")
     ax.axhline(res.metrics["p_target_kW"], color="k", ls="--", lw=0.8, label=r"$\Sigma P_i d_i$")
     ax.axvline(res.scenario.steady_after / 3600.0, color="tab:gray", ls=":", lw=0.8, label="steady window")
     ax.set_xlabel("time [h]")
@@ -90,26 +121,38 @@ def plot_frequency(res: SimResult, path: Path) -> None:
     save(fig, path, (a1, a2))
 
 
-def write_run(res: SimResult, out: str | Path, overwrite: bool = False) -> Path:
-    """Write the run folder atomically; returns its path."""
+def write_csv(path: Path, header: str, fmt: list[str], columns: list[np.ndarray]) -> None:
+    """A CSV byte for byte as ``np.savetxt(path, np.column_stack(columns), delimiter=",",
+    header=header, comments="", fmt=fmt)`` writes it, about twice as fast: one ``%`` format of a row of
+    Python floats instead of numpy's per-row conversions (86,400 rows of power.csv: 0.07 s here)."""
+    row = ",".join(fmt)
+    cols = [np.asarray(c, dtype=float).tolist() for c in columns]
+    with open(path, "w") as f:
+        f.write(header + "\n")
+        f.writelines(row % r + "\n" for r in zip(*cols))
+
+
+def write_run(res: SimResult, out: str | Path, overwrite: bool = False, plots: bool = True) -> Path:
+    """Write the run folder atomically; returns its path. ``plots=False``: data only (no PNG, and
+    matplotlib is never imported)."""
     out = Path(out)
     with atomic_dir(out, overwrite=overwrite) as tmp:
         write_json(tmp / "metrics.json", res.metrics)
-        np.savetxt(tmp / "power.csv", np.column_stack([res.t, res.p_agg, res.alpha]), delimiter=",",
-                   header="t_s,p_agg_kW,alpha_rad", comments="", fmt=["%.6g", "%.6f", "%.9g"])
-        np.savetxt(tmp / "frequency.csv", np.column_stack([res.out_t, res.f_stats]), delimiter=",",
-                   header="t_s,f_mean_Hz,f_std_Hz,f_min_Hz,f_max_Hz,order_parameter", comments="", fmt="%.10g")
+        write_csv(tmp / "power.csv", "t_s,p_agg_kW,alpha_rad", ["%.6g", "%.6f", "%.9g"], [res.t, res.p_agg, res.alpha])
+        write_csv(tmp / "frequency.csv", "t_s,f_mean_Hz,f_std_Hz,f_min_Hz,f_max_Hz,order_parameter", ["%.10g"] * 6,
+                  [res.out_t, *res.f_stats.T])
         if res.sample_T.shape[1]:
-            rows = []
-            for j, i in enumerate(res.sample_ids):
-                rows.append(np.column_stack([res.out_t, np.full(res.out_t.size, i), res.sample_T[:, j],
-                                             res.sample_s[:, j], res.sample_theta[:, j], res.sample_f[:, j]]))
-            np.savetxt(tmp / "tcl_sample.csv", np.vstack(rows), delimiter=",", header="t_s,tcl,T_C,s,theta_rad,f_Hz",
-                       comments="", fmt=["%.6g", "%d", "%.5f", "%d", "%.6f", "%.10g"])
-            plot_sample(res, tmp / "temperatures.png")
-        plot_power(res, tmp / "power.png")
-        if res.scenario.law == "da":
-            plot_frequency(res, tmp / "frequency.png")
+            k = res.out_t.size
+            ids = np.repeat(res.sample_ids, k)
+            write_csv(tmp / "tcl_sample.csv", "t_s,tcl,T_C,s,theta_rad,f_Hz", ["%.6g", "%d", "%.5f", "%d", "%.6f", "%.10g"],
+                      [np.tile(res.out_t, res.sample_ids.size), ids, res.sample_T.T.ravel(), res.sample_s.T.ravel(),
+                       res.sample_theta.T.ravel(), res.sample_f.T.ravel()])
+            if plots:
+                plot_sample(res, tmp / "temperatures.png")
+        if plots:
+            plot_power(res, tmp / "power.png")
+            if res.scenario.law == "da":
+                plot_frequency(res, tmp / "frequency.png")
         (tmp / "scenario.toml").write_text(_toml_dump(res.scenario.source))
     return out
 

@@ -166,7 +166,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     decay = step_decay(cfg.dt, p.R, p.C)
     log_decay = -cfg.dt / time_constant(p.R, p.C)
     decay_m = np.exp(m * log_decay)
-    kern = _event_kernels(engine, p, cfg, slots, log_decay, decay_m)
+    kern = _event_kernels(engine, p, cfg, slots, log_decay, decay_m, n * n_ticks)
 
     out_every = int(round(sc.output_every / h))
     n_out = n_ticks // out_every + 1
@@ -248,14 +248,15 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
 
 
 def _event_kernels(engine: str, p: TCLParams, cfg: LawConfig, slots: np.ndarray, log_decay: np.ndarray,
-                   decay_m: np.ndarray):
-    """The compiled event ticks (:mod:`tclfleet.sim.kernels`) when the event engine runs and numba is
-    installed; ``None``: the numpy event engine of :mod:`edge_agent.law.tick` (same switching)."""
-    if engine != "events":
-        return None
-    from . import kernels  # imports numba: only a run of the event engine pays for it
+                   decay_m: np.ndarray, tcl_ticks: int):
+    """The compiled event ticks (:mod:`tclfleet.sim.kernels`) when the event engine runs, numba is
+    installed and the run is long enough to pay for loading them (:func:`kernels.worth_it`);
+    ``None``: the numpy event engine of :mod:`edge_agent.law.tick` (same switching)."""
+    from . import kernels
 
-    return kernels.EventKernels(p, cfg, slots, log_decay, decay_m) if kernels.AVAILABLE else None
+    if engine != "events" or not kernels.worth_it(tcl_ticks):
+        return None
+    return kernels.EventKernels(p, cfg, slots, log_decay, decay_m)
 
 
 def _free(cfg: LawConfig) -> LawConfig:

@@ -16,11 +16,14 @@ All three tools run in this invocation, each as its own process, timed from spaw
   ``sum(hvac_load)`` over ``class=house`` every 1 s. Skipped, with a message, when the package is
   not installed (or with ``--no-gridlabd``).
 * **numpy loop** (``benchmarks/peers/numpy_loop.py``): every TCL every second, then ``np.savetxt``.
-* **tclfleet**: ``tclfleet simulate`` of the same fleet (``law = "hysteresis"``, the event engine,
-  a 60 s tick — a thermostat has no control tick, the tick only batches samples: every ON and OFF
-  run of this fleet lasts ≥ 133 s, so at most one switch falls in a tick), writing its whole run
-  folder (metrics.json, power.csv, frequency.csv, tcl_sample.csv, PNG plots). numba's compiled
-  kernels are cached on disk by an untimed warm-up run first, as after any earlier run.
+* **tclfleet**: ``tclfleet simulate --no-plots`` of the same fleet (``law = "hysteresis"``, the
+  event engine, a 60 s tick — a thermostat has no control tick, the tick only batches samples:
+  every ON and OFF run of this fleet lasts ≥ 133 s, so at most one switch falls in a tick), writing
+  its run folder's data (metrics.json, power.csv, frequency.csv, tcl_sample.csv, scenario.toml) —
+  data files, as the two peers write. The row ``tclfleet+plots`` is the same command with its PNG
+  plots (matplotlib's import and rendering, ~0.9 s of a process here). numba's compiled kernels are
+  cached on disk by an untimed warm-up run first, as after any earlier run (and are loaded only by
+  runs long enough to pay for it, ``tclfleet.sim.kernels.worth_it``).
 
 Mapping of eq. (1) onto GridLAB-D's house (ETP) model, per TCL:
 
@@ -181,11 +184,12 @@ def measure(n: int, hours: float, gridlabd: bool, tmp: Path) -> list[dict]:
               f"load {r['loadavg'][0]}{' OVERLOADED' if r['overloaded'] else ''}", flush=True)
         return r
 
-    prov = row_start()
-    wall, _ = run([py, "-m", "tclfleet.cli", "simulate", "scenario.toml", "-o", "run", "--no-progress",
-                   "--overwrite"], d)
-    row("tclfleet", wall, column(d / "run" / "power.csv", 1), command="tclfleet simulate (whole run folder)",
-        events_kernel=json.loads((d / "run" / "metrics.json").read_text()).get("events_kernel"), **prov)
+    for tool, extra in (("tclfleet", ["--no-plots"]), ("tclfleet+plots", [])):
+        prov = row_start()
+        wall, _ = run([py, "-m", "tclfleet.cli", "simulate", "scenario.toml", "-o", "run", "--no-progress",
+                       "--overwrite", *extra], d)
+        row(tool, wall, column(d / "run" / "power.csv", 1), command=" ".join(["tclfleet simulate", *extra]),
+            events_kernel=json.loads((d / "run" / "metrics.json").read_text()).get("events_kernel"), **prov)
     prov = row_start()
     wall, r = run([py, str(HERE / "peers" / "numpy_loop.py"), "fleet.npz", "numpy_power.csv"], d)
     row("numpy", wall, column(d / "numpy_power.csv", 1), command="benchmarks/peers/numpy_loop.py",
@@ -214,8 +218,9 @@ def _version(dist: str) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| N, hours | GridLAB-D | numpy loop | tclfleet simulate | GridLAB-D / tclfleet | numpy / tclfleet | "
-           "mean duty GLD / numpy / tclfleet | load avg at start |", "|---|---|---|---|---|---|---|---|"]
+    out = ["| N, hours | GridLAB-D | numpy loop | tclfleet simulate --no-plots | with plots | GridLAB-D / tclfleet | "
+           "numpy / tclfleet | mean duty GLD / numpy / tclfleet | load avg at start |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for n in sorted({r["n"] for r in rows}):
         by = {r["tool"]: r for r in rows if r["n"] == n}
         t = by["tclfleet"]
@@ -231,7 +236,9 @@ def table(rows: list[dict]) -> str:
         duties = " / ".join("—" if k not in by else f"{by[k]['mean_duty']:.4f}" for k in ("gridlabd", "numpy", "tclfleet"))
         loads = ", ".join(f"{by[k]['loadavg'][0]:.2f}" for k in ("gridlabd", "numpy", "tclfleet") if k in by)
         out.append(f"| {n:,}, {t['hours']:g} h | {cell('gridlabd')} | {cell('numpy')} | {cell('tclfleet')} | "
-                   f"{ratio('gridlabd')} | {ratio('numpy')} | {duties} | {loads} |")
+                   f"{cell('tclfleet+plots')} | {ratio('gridlabd')} | {ratio('numpy')} | {duties} | {loads} |")
+    out.append("\n⚠: the 1-min load average at the row's start exceeded the core count (other sessions share "
+               "the machine). Load averages listed GridLAB-D, numpy, tclfleet.")
     return "\n".join(out) + "\n"
 
 

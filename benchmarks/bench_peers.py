@@ -9,7 +9,9 @@ ranges f ∈ [0.0026, 0.0036] Hz, d ∈ [0.4812, 0.5354] and (R, C) derived from
 (:func:`edge_agent.law.rc_from_cycle`); initial temperatures uniform in the deadband, initial
 switch ON with probability d; the aggregate HVAC power P_agg at every 1 s for ``--hours`` hours.
 All three tools run in this invocation, each as its own process, timed from spawn to exit
-(start-up, model build, run and output included — "whole process against whole process"):
+(start-up, model build, run and output included — "whole process against whole process"), in
+wall time and in CPU time (user + system of the process and those it waited for: on a machine
+shared with other work the CPU time is the steadier figure):
 
 * **GridLAB-D** 6.0 through the PyPI ``gridlabd`` package (the ``[peers]`` extra;
   ``benchmarks/peers/run_gridlabd.py``): one ``house`` object per TCL and a ``collector`` of
@@ -62,6 +64,7 @@ import importlib.util
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -142,14 +145,17 @@ def glm(fl: dict, hours: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(cmd: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
-    """Wall time of a whole process, spawn to exit."""
+def run(cmd: list[str], cwd: Path) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall time of a whole process, spawn to exit, and the CPU time (user + system) it and every
+    process it waited for used (GridLAB-D's wrapper runs the model in a worker process)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
         raise RuntimeError(f"{cmd[:3]} exited {r.returncode}: {r.stderr[-2000:]}")
-    return wall, r
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), r
 
 
 def column(path: Path, col: int) -> np.ndarray:
@@ -175,39 +181,42 @@ def measure(n: int, hours: float, gridlabd: bool, tmp: Path) -> list[dict]:
     py = sys.executable
     rows = []
 
-    def row(tool, wall, p, **extra):
+    def row(tool, timing, p, **extra):
+        wall, cpu = timing[:2]
         duty = float(np.mean(p) / total_p)
-        r = {"tool": tool, "n": n, "hours": hours, "wall_s": wall, "samples": int(p.size), "mean_duty": duty,
-             **extra}
+        r = {"tool": tool, "n": n, "hours": hours, "wall_s": wall, "cpu_s": cpu, "samples": int(p.size),
+             "mean_duty": duty, **extra}
         rows.append(r)
-        print(f"  {tool:9s} N={n:>6d} {hours:g} h  {wall:8.2f} s  mean duty {duty:.5f}  "
+        print(f"  {tool:14s} N={n:>6d} {hours:g} h  wall {wall:8.2f} s  cpu {cpu:8.2f} s  mean duty {duty:.5f}  "
               f"load {r['loadavg'][0]}{' OVERLOADED' if r['overloaded'] else ''}", flush=True)
         return r
 
     for tool, extra in (("tclfleet", ["--no-plots"]), ("tclfleet+plots", [])):
         prov = row_start()
-        wall, _ = run([py, "-m", "tclfleet.cli", "simulate", "scenario.toml", "-o", "run", "--no-progress",
-                       "--overwrite", *extra], d)
-        row(tool, wall, column(d / "run" / "power.csv", 1), command=" ".join(["tclfleet simulate", *extra]),
+        timing = run([py, "-m", "tclfleet.cli", "simulate", "scenario.toml", "-o", "run", "--no-progress",
+                      "--overwrite", *extra], d)
+        row(tool, timing, column(d / "run" / "power.csv", 1), command=" ".join(["tclfleet simulate", *extra]),
             events_kernel=json.loads((d / "run" / "metrics.json").read_text()).get("events_kernel"), **prov)
     prov = row_start()
-    wall, r = run([py, str(HERE / "peers" / "numpy_loop.py"), "fleet.npz", "numpy_power.csv"], d)
-    row("numpy", wall, column(d / "numpy_power.csv", 1), command="benchmarks/peers/numpy_loop.py",
-        loop_only_s=json.loads(r.stdout)["loop_s"], **prov)
+    timing = run([py, str(HERE / "peers" / "numpy_loop.py"), "fleet.npz", "numpy_power.csv"], d)
+    row("numpy", timing, column(d / "numpy_power.csv", 1), command="benchmarks/peers/numpy_loop.py",
+        loop_only_s=json.loads(timing[2].stdout)["loop_s"], **prov)
     if gridlabd:
         (d / "model.glm").write_text(glm(fl, hours))
         prov = row_start()
-        wall, _ = run([py, str(HERE / "peers" / "run_gridlabd.py"), "model.glm"], d)
-        row("gridlabd", wall, column(d / "gld_power.csv", 1), command="benchmarks/peers/run_gridlabd.py (gridlabd "
+        timing = run([py, str(HERE / "peers" / "run_gridlabd.py"), "model.glm"], d)
+        row("gridlabd", timing, column(d / "gld_power.csv", 1), command="benchmarks/peers/run_gridlabd.py (gridlabd "
             f"{_version('gridlabd')}, house + collector every 1 s)", **prov)
     ref = next(r for r in rows if r["tool"] == "tclfleet")
     for r in rows:
         r["duty_rel_diff_vs_tclfleet"] = r["mean_duty"] / ref["mean_duty"] - 1.0
         r["duty_agrees"] = abs(r["duty_rel_diff_vs_tclfleet"]) <= DUTY_TOLERANCE
         r["wall_ratio_vs_tclfleet"] = r["wall_s"] / ref["wall_s"]
-        print(f"  {r['tool']:9s} duty {r['duty_rel_diff_vs_tclfleet']:+.3%} vs tclfleet "
+        r["cpu_ratio_vs_tclfleet"] = r["cpu_s"] / ref["cpu_s"]
+        print(f"  {r['tool']:14s} duty {r['duty_rel_diff_vs_tclfleet']:+.3%} vs tclfleet "
               f"({'agrees' if r['duty_agrees'] else 'DISAGREES'} within {DUTY_TOLERANCE:.0%}), "
-              f"{r['wall_ratio_vs_tclfleet']:.1f}x tclfleet's wall time", flush=True)
+              f"{r['wall_ratio_vs_tclfleet']:.1f}x tclfleet's wall time, {r['cpu_ratio_vs_tclfleet']:.1f}x its CPU time",
+              flush=True)
     return rows
 
 
@@ -227,17 +236,20 @@ def table(rows: list[dict]) -> str:
 
         def cell(tool, by=by):
             r = by.get(tool)
-            return "—" if r is None else f"{r['wall_s']:.2f} s" + (" ⚠" if r["overloaded"] else "")
+            return "—" if r is None else f"{r['wall_s']:.2f} s ({r['cpu_s']:.2f})" + (" ⚠" if r["overloaded"] else "")
 
         def ratio(tool, by=by):
             r = by.get(tool)
-            return "—" if r is None else f"{r['wall_ratio_vs_tclfleet']:.0f}×" if r["wall_ratio_vs_tclfleet"] >= 10 \
-                else f"{r['wall_ratio_vs_tclfleet']:.2f}×"
+            if r is None:
+                return "—"
+            w, c = r["wall_ratio_vs_tclfleet"], r["cpu_ratio_vs_tclfleet"]
+            return f"{w:.0f}× ({c:.0f}×)" if w >= 10 else f"{w:.2f}× ({c:.2f}×)"
         duties = " / ".join("—" if k not in by else f"{by[k]['mean_duty']:.4f}" for k in ("gridlabd", "numpy", "tclfleet"))
         loads = ", ".join(f"{by[k]['loadavg'][0]:.2f}" for k in ("gridlabd", "numpy", "tclfleet") if k in by)
         out.append(f"| {n:,}, {t['hours']:g} h | {cell('gridlabd')} | {cell('numpy')} | {cell('tclfleet')} | "
                    f"{cell('tclfleet+plots')} | {ratio('gridlabd')} | {ratio('numpy')} | {duties} | {loads} |")
-    out.append("\n⚠: the 1-min load average at the row's start exceeded the core count (other sessions share "
+    out.append("\nWall time of the whole process (its CPU time, user + system, in brackets; ratios likewise). "
+               "⚠: the 1-min load average at the row's start exceeded the core count (other sessions share "
                "the machine). Load averages listed GridLAB-D, numpy, tclfleet.")
     return "\n".join(out) + "\n"
 

@@ -1,7 +1,7 @@
 """Fleet-harness scale: spawn time, PSS and CPU per agent, gossip deliveries/s, time to converge.
 
     .venv/bin/python benchmarks/bench_fleet.py [--plan 500:shared,500:sessions,500:processes,...]
-                                               [--duration S] [--merge]
+                                               [--duration S] [--out FILE]
 
 Each entry of the plan is a real fleet run (router + coordinator + agents as processes over
 Zenoh, no nemesis) of ``duration`` seconds after every agent is live. Measured from the run:
@@ -11,8 +11,11 @@ seconds of the agent processes per agent per second (from "all live" to the end;
 the spawn included is given too), CPU of the router, coordinator and fork server over the run,
 accepted gossip deliveries per second (agents' own counters), and the time from "all live" until
 every agent is within 1e-6 of the live mean. Prints and writes JSON to
-benchmarks/results/fleet.json (``--merge`` keeps the rows of pairs not re-run). A plan entry that
-fails is recorded with its error. Fleets of 1,000 and more use the shipped scale scenarios.
+benchmarks/results/fleet.json — every row of the file from this one run, on one build (there is no
+merging of older rows: a partial plan writes a partial table; give ``--out`` to keep the published
+one). Each row carries the commit, date and load average at its start and ``"overloaded"`` when
+that load average exceeded the core count (``provenance.row_start``). A plan entry that fails is
+recorded with its error. Fleets of 1,000 and more use the shipped scale scenarios.
 ``N:hosts`` runs ``tclfleet/scenarios/fleet_hosts.toml`` (emulated hosts, its nemesis of real
 packet faults; root) with N agents: its row carries ``"hosts": 4``.
 """
@@ -26,6 +29,8 @@ import tempfile
 import time
 import traceback
 from pathlib import Path
+
+from provenance import row_start
 
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
@@ -82,6 +87,7 @@ def _scenario(n: int, hosting: str, duration: float | None) -> dict:
 
 
 def measure(n: int, hosting: str, duration: float | None, keep: Path | None = None) -> dict:
+    prov = row_start()
     raw = scenario(n, hosting, duration)
     sc = parse_fleet_scenario(raw)
     with tempfile.TemporaryDirectory() as d:
@@ -115,11 +121,7 @@ def measure(n: int, hosting: str, duration: float | None, keep: Path | None = No
             "gossip_period_s": sc.gossip_period_s, "deliveries_per_s": tot["accepted"] / live_s,
             "converge_s": conv, "duration_s": sc.duration_s,
             "final_consensus_error": verdicts["consensus"]["details"]["final_error"], "wall_s": wall,
-            "failed_checkers": {k: v["summary"] for k, v in verdicts.items() if not v["passed"]},
-            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-            "commit": __import__("subprocess").run(["git", "-C", str(Path(__file__).resolve().parent.parent), "rev-parse",
-                                                    "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
-            "loadavg": __import__("os").getloadavg()}
+            "failed_checkers": {k: v["summary"] for k, v in verdicts.items() if not v["passed"]}, **prov}
 
 
 def main() -> None:
@@ -129,26 +131,20 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None,
                     help="seconds after the fleet is up (default: 40, or the scale scenario's)")
     ap.add_argument("--out", default=str(RESULTS / "fleet.json"))
-    ap.add_argument("--merge", action="store_true",
-                    help="keep the rows of --out for (n, hosting) pairs not in this plan")
     ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
                     help="keep each run folder as DIR/bench_<hosting>_<n> (history, report, plots, logs)")
     args = ap.parse_args()
     plan = [(int(n), h) for n, h in (item.split(":") for item in args.plan.split(","))]
-    kept_rows = []
-    if args.merge and Path(args.out).exists():
-        kept_rows = [r for r in json.loads(Path(args.out).read_text()).get("rows", [])
-                if (r.get("n"), r.get("hosting")) not in plan]
     rows = []
     for n, hosting in plan:
         try:
             row = measure(n, hosting, args.duration, args.keep)
         except Exception as e:
-            row = {"n": n, "hosting": hosting, "error": repr(e), "trace": traceback.format_exc(limit=3)}
+            row = {"n": n, "hosting": hosting, "error": repr(e), "trace": traceback.format_exc(limit=3), **row_start()}
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "trace"}),
               flush=True)
-        allrows = sorted(kept_rows + rows, key=lambda r: (r.get("n", 0), r.get("hosting", "")))
+        allrows = sorted(rows, key=lambda r: (r.get("n", 0), r.get("hosting", "")))
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({
             "benchmark": "fleet", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),

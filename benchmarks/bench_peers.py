@@ -19,8 +19,9 @@ shared with other work the CPU time is the steadier figure):
   not installed (or with ``--no-gridlabd``).
 * **numpy loop** (``benchmarks/peers/numpy_loop.py``): every TCL every second, then ``np.savetxt``.
 * **tclfleet**: ``tclfleet simulate --no-plots`` of the same fleet (``law = "hysteresis"``, the
-  event engine, a 60 s tick — a thermostat has no control tick, the tick only batches samples:
-  every ON and OFF run of this fleet lasts ≥ 133 s, so at most one switch falls in a tick), writing
+  event engine, a 120 s tick — a thermostat has no control tick, the tick only batches samples;
+  every ON and OFF run of this fleet lasts ≥ 133 s, and 120 s is the longest whole-minute tick the
+  event engine accepts for it, ``h < 0.9 ×`` the shortest run, so at most one switch falls in a tick), writing
   its run folder's data (metrics.json, power.csv, frequency.csv, tcl_sample.csv, scenario.toml) —
   data files, as the two peers write. The row ``tclfleet+plots`` is the same command with its PNG
   plots (matplotlib's import and rendering, ~0.9 s of a process here). numba's compiled kernels are
@@ -46,7 +47,8 @@ Mapping of eq. (1) onto GridLAB-D's house (ETP) model, per TCL:
 * thermostat: ``cooling_setpoint`` Ts and ``thermostat_deadband`` δ (in °F): GridLAB-D cools
   above Ts + δ/2 and stops below Ts − δ/2, eq. (1)'s hysteresis. Ambient: a ``climate`` object
   held at Ta. Initial air and mass temperature T0, ``system_mode`` COOL where s0 = 1.
-* ``#set threadcount=1``: every tool on one core.
+* ``#set threadcount=1``, and ``OMP/OPENBLAS/MKL/NUMBA_NUM_THREADS=1`` in every tool's
+  environment: every tool on one core.
 
 GridLAB-D's time step is event driven; the 1 s collector makes it visit every second, which is
 the workload (P_agg at 1 s). The check: each tool's mean duty cycle (mean P_agg / Σ P over the run)
@@ -92,7 +94,9 @@ def workload(n: int, hours: float, seed: int = 1) -> dict:
         "name": f"peers_hysteresis_{n}", "seed": seed,
         "fleet": {"n": n, "law": "hysteresis", "P": 1.66, "Ts": 24.0, "delta": 2.0, "Ta": 32.0,
                   "f": [0.0026, 0.0036], "d": [0.4812, 0.5354]},
-        "time": {"duration": hours * 3600.0, "dt": 1.0, "control_step": 60.0, "output_every": 600.0,
+        # lock_gain is the DA law's (unused by a thermostat); the file check wants lock_gain · h ≤ 1
+        "control": {"lock_gain": 0.005},
+        "time": {"duration": hours * 3600.0, "dt": 1.0, "control_step": 120.0, "output_every": 600.0,
                  "steady_after": 0.0, "engine": "events"},
         "output": {"sample_tcls": 20},
     }
@@ -148,9 +152,11 @@ def glm(fl: dict, hours: float) -> str:
 def run(cmd: list[str], cwd: Path) -> tuple[float, float, subprocess.CompletedProcess]:
     """Wall time of a whole process, spawn to exit, and the CPU time (user + system) it and every
     process it waited for used (GridLAB-D's wrapper runs the model in a worker process)."""
+    env = os.environ | {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                         "NUMBA_NUM_THREADS")}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+    r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:

@@ -19,9 +19,9 @@ shared with other work the CPU time is the steadier figure):
   not installed (or with ``--no-gridlabd``).
 * **numpy loop** (``benchmarks/peers/numpy_loop.py``): every TCL every second, then ``np.savetxt``.
 * **tclfleet**: ``tclfleet simulate --no-plots`` of the same fleet (``law = "hysteresis"``, the
-  event engine, a 120 s tick — a thermostat has no control tick, the tick only batches samples;
-  every ON and OFF run of this fleet lasts ≥ 133 s, and 120 s is the longest whole-minute tick the
-  event engine accepts for it, ``h < 0.9 ×`` the shortest run, so at most one switch falls in a tick), writing
+  event engine, a 100 s tick — a thermostat has no control tick, the tick only batches samples;
+  every ON and OFF run of this fleet lasts ≥ 129 s and the event engine accepts ticks up to 0.9 ×
+  that, so at most one switch falls in a tick; ``metrics.json`` must say ``"engine": "events"``), writing
   its run folder's data (metrics.json, power.csv, frequency.csv, tcl_sample.csv, scenario.toml) —
   data files, as the two peers write. The row ``tclfleet+plots`` is the same command with its PNG
   plots (matplotlib's import and rendering, ~0.9 s of a process here). numba's compiled kernels are
@@ -96,7 +96,7 @@ def workload(n: int, hours: float, seed: int = 1) -> dict:
                   "f": [0.0026, 0.0036], "d": [0.4812, 0.5354]},
         # lock_gain is the DA law's (unused by a thermostat); the file check wants lock_gain · h ≤ 1
         "control": {"lock_gain": 0.005},
-        "time": {"duration": hours * 3600.0, "dt": 1.0, "control_step": 120.0, "output_every": 600.0,
+        "time": {"duration": hours * 3600.0, "dt": 1.0, "control_step": 100.0, "output_every": 600.0,
                  "steady_after": 0.0, "engine": "events"},
         "output": {"sample_tcls": 20},
     }
@@ -201,8 +201,11 @@ def measure(n: int, hours: float, gridlabd: bool, tmp: Path) -> list[dict]:
         prov = row_start()
         timing = run([py, "-m", "tclfleet.cli", "simulate", "scenario.toml", "-o", "run", "--no-progress",
                       "--overwrite", *extra], d)
+        met = json.loads((d / "run" / "metrics.json").read_text())
+        if met["engine"] != "events":
+            raise RuntimeError(f"tclfleet fell back to the {met['engine']} engine: the tick is too long for this fleet")
         row(tool, timing, column(d / "run" / "power.csv", 1), command=" ".join(["tclfleet simulate", *extra]),
-            events_kernel=json.loads((d / "run" / "metrics.json").read_text()).get("events_kernel"), **prov)
+            engine=met["engine"], events_kernel=met.get("events_kernel"), **prov)
     prov = row_start()
     timing = run([py, str(HERE / "peers" / "numpy_loop.py"), "fleet.npz", "numpy_power.csv"], d)
     row("numpy", timing, column(d / "numpy_power.csv", 1), command="benchmarks/peers/numpy_loop.py",

@@ -53,7 +53,8 @@ Mapping of eq. (1) onto GridLAB-D's house (ETP) model, per TCL:
 GridLAB-D's time step is event driven; the 1 s collector makes it visit every second, which is
 the workload (P_agg at 1 s). The check: each tool's mean duty cycle (mean P_agg / Σ P over the run)
 agrees with tclfleet's within 2 %, printed per row. At N = 10,000 the horizon is ``--hours-at``
-(default 2 h for all three tools) when GridLAB-D runs, because its 24 h would take ~30 min here.
+(default 2 h for all three tools) when GridLAB-D runs, because its 24 h would take ~50 min here
+(261 s for 2 h, measured).
 
 Rows carry commit, date and load average at their start (``provenance.row_start``). Writes
 benchmarks/results/peers.json and benchmarks/results/peers.md (the README's table).

@@ -37,7 +37,7 @@ EDGE_IMPORTS = ("import edge_agent.agent, edge_agent.cli, edge_agent.worker, tcl
 CHECK_LEAN = (f"import sys; {EDGE_IMPORTS}; "
               f"heavy = sorted({{m.partition('.')[0] for m in sys.modules}} & {set(HEAVY)!r}); "
               "print(heavy); assert not heavy, heavy")
-DIST_MODULE = {"scons": "SCons"}  # distribution name -> top-level module, where they differ
+DIST_MODULE = {"scons": "SCons", "paho-mqtt": "paho"}  # distribution name -> top-level module, where they differ
 
 
 def _dist(req: str) -> str:
@@ -59,7 +59,8 @@ def test_extras_table_matches_pyproject():
     assert not base & {"torch", "scipy", "matplotlib", "tqdm", "platformio", "scons"}, base
     for extra, modules in EXTRAS.items():
         assert sorted(modules) == sorted(DIST_MODULE.get(_dist(d), _dist(d)) for d in opt[extra]), extra
-    assert "tclfleet[coordinator,plots]" in opt["test"]
+    self_extras = [set(x[len("tclfleet["):-1].split(",")) for x in opt["test"] if x.startswith("tclfleet[")]
+    assert any({"coordinator", "plots"} <= e for e in self_extras), opt["test"]   # [test] pulls them in
     makefile = (ROOT / "Makefile").read_text()
     line = next(x for x in makefile.splitlines() if "pip install" in x and " -e " in x)
     assert all(e in line for e in ("coordinator", "plots", "firmware", "test")), line

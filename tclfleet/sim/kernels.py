@@ -242,7 +242,9 @@ class EventKernels:
     """The compiled event ticks bound to one fleet: call :meth:`da` / :meth:`hysteresis` per tick.
 
     Holds the per-TCL constants the kernels read (contiguous float64) and the duty channel's
-    ``s0`` cache, so a tick is one compiled call. Same signature and result as
+    ``s0`` (recomputed, with numpy's ``duty_bias`` as the reference does, whenever ``st.duty`` is a
+    new array — :func:`edge_agent.law.set_duty` always assigns one; a write into ``st.duty`` in
+    place would not be seen), so a tick is one compiled call. Same signature and result as
     :func:`edge_agent.law.da_tick_events` / :func:`edge_agent.law.hysteresis_tick_events`."""
 
     def __init__(self, p: TCLParams, cfg: LawConfig, k: NDArray, log_decay: NDArray, decay_m: NDArray) -> None:

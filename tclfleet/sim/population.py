@@ -3,7 +3,8 @@
 Per control tick (``h = m dt``): the consensus frequency advances by eq. (10) (exact on the
 complete graph, backward Euler on sparse graphs), the control schedule sets α / consensus /
 phase lock, and the tick law of :mod:`edge_agent.law.tick` advances every TCL — event-driven by
-default, sample by sample with ``time.engine = "stepped"``. Aggregate power is kept at every
+default (compiled by numba for long runs, :mod:`tclfleet.sim.kernels`, with the same switching as
+the numpy form), sample by sample with ``time.engine = "stepped"``. Aggregate power is kept at every
 sample ``dt``; temperatures, phases and frequencies of a sample of TCLs at ``output_every``.
 """
 

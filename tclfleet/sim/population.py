@@ -3,7 +3,8 @@
 Per control tick (``h = m dt``): the consensus frequency advances by eq. (10) (exact on the
 complete graph, backward Euler on sparse graphs), the control schedule sets α / consensus /
 phase lock, and the tick law of :mod:`edge_agent.law.tick` advances every TCL — event-driven by
-default, sample by sample with ``time.engine = "stepped"``. Aggregate power is kept at every
+default (compiled by numba for long runs, :mod:`tclfleet.sim.kernels`, with the same switching as
+the numpy form), sample by sample with ``time.engine = "stepped"``. Aggregate power is kept at every
 sample ``dt``; temperatures, phases and frequencies of a sample of TCLs at ``output_every``.
 """
 
@@ -166,6 +167,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     decay = step_decay(cfg.dt, p.R, p.C)
     log_decay = -cfg.dt / time_constant(p.R, p.C)
     decay_m = np.exp(m * log_decay)
+    kern = _event_kernels(engine, p, cfg, slots, log_decay, decay_m, n * n_ticks)
 
     out_every = int(round(sc.output_every / h))
     n_out = n_ticks // out_every + 1
@@ -212,14 +214,18 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
             cfg_t = cfg if lock else _free(cfg)
             alpha = phase.alpha if controller is None else controller(t, p, st, cfg_t, phase.alpha)
             alpha_s[sl] = alpha
-            if engine == "events":
+            if kern is not None:
+                kern.da(st, t, alpha, cfg_t, out=p_agg[sl])
+            elif engine == "events":
                 p_agg[sl] = da_tick_events(p, st, t, slots, alpha, cfg_t, log_decay, decay_m)
             else:
                 p_agg[sl] = da_tick(p, st, t, slots, alpha, cfg_t, decay).astype(float) @ p.P
         elif sc.law == "hysteresis":
             if controller is not None:
                 controller(t, p, st, cfg, phase.alpha)
-            if engine == "events":
+            if kern is not None:
+                kern.hysteresis(st, out=p_agg[sl])
+            elif engine == "events":
                 p_agg[sl] = hysteresis_tick_events(p, st, cfg, log_decay, decay_m)
             else:
                 p_agg[sl] = hysteresis_tick(p, st, cfg, decay).astype(float) @ p.P
@@ -238,7 +244,20 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
                     sample_f=sF[:row], params=p, comfort=comfort.summary(), overrides=int(st.overrides.sum()),
                     slots=slots, lockouts=int(st.lockouts.sum()), law=cfg)
     res.metrics = summarise(res, engine)
+    res.metrics["events_kernel"] = "numba" if kern is not None else "numpy" if engine == "events" else None
     return res
+
+
+def _event_kernels(engine: str, p: TCLParams, cfg: LawConfig, slots: np.ndarray, log_decay: np.ndarray,
+                   decay_m: np.ndarray, tcl_ticks: int):
+    """The compiled event ticks (:mod:`tclfleet.sim.kernels`) when the event engine runs, numba is
+    installed and the run is long enough to pay for loading them (:func:`kernels.worth_it`);
+    ``None``: the numpy event engine of :mod:`edge_agent.law.tick` (same switching)."""
+    from . import kernels
+
+    if engine != "events" or not kernels.worth_it(tcl_ticks):
+        return None
+    return kernels.EventKernels(p, cfg, slots, log_decay, decay_m)
 
 
 def _free(cfg: LawConfig) -> LawConfig:

@@ -30,7 +30,7 @@ from tclfleet.errors import EXTRAS
 from tclfleet.fleet.procs import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
-HEAVY = ("torch", "scipy", "matplotlib", "tqdm")
+HEAVY = ("torch", "scipy", "matplotlib", "tqdm", "numba")
 # what an edge device imports: the agent, its CLI and worker, the bridge, deploy, and the CLI's parser
 EDGE_IMPORTS = ("import edge_agent.agent, edge_agent.cli, edge_agent.worker, tclfleet.firmware.bridge, "
                 "tclfleet.deploy.cli, tclfleet.cli; tclfleet.cli.build_parser()")
@@ -59,7 +59,8 @@ def test_extras_table_matches_pyproject():
     assert not base & {"torch", "scipy", "matplotlib", "tqdm", "platformio", "scons"}, base
     for extra, modules in EXTRAS.items():
         assert sorted(modules) == sorted(DIST_MODULE.get(_dist(d), _dist(d)) for d in opt[extra]), extra
-    assert "tclfleet[coordinator,plots,mqtt,openadr]" in opt["test"]
+    self_extras = [set(x[len("tclfleet["):-1].split(",")) for x in opt["test"] if x.startswith("tclfleet[")]
+    assert any({"coordinator", "plots", "mqtt", "openadr"} <= e for e in self_extras), opt["test"]   # [test] pulls them in
     makefile = (ROOT / "Makefile").read_text()
     line = next(x for x in makefile.splitlines() if "pip install" in x and " -e " in x)
     assert all(e in line for e in ("coordinator", "plots", "firmware", "test")), line

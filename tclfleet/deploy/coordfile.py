@@ -17,8 +17,14 @@ from typing import Any
 import msgspec
 
 from tclfleet.schema import load_toml
-from tclfleet.schema.coordinator import (CoordinatorFile, CoordinatorTable, FollowTable, OpenADRTable, RegulateTable,
-                                         ZenohTable)
+from tclfleet.schema.coordinator import (
+    CoordinatorFile,
+    CoordinatorTable,
+    FollowTable,
+    OpenADRTable,
+    RegulateTable,
+    ZenohTable,
+)
 
 BUNDLE_FILE = "coordinator.toml"
 LAYOUT = ("/etc/tclfleet/", "/var/lib/tclfleet/")   # absolute paths of the install layout: re-rooted

@@ -223,3 +223,34 @@ class Intake:
     def p_agg(self) -> float:
         """Eq. (2), kW (see :meth:`sample`)."""
         return self.sample()["p_agg"]
+
+
+class HeardCommands:
+    """Command and signal frames heard on the fleet's keys (``extra={"cmd": …, "sig": …}`` of
+    :meth:`Intake.subscribe`), verified with the fleet's key as the agents verify them.
+
+    :meth:`record` turns one raw frame into the record a recorder takes: ``("command", {...})``
+    or ``("signal", {...})`` for a valid frame, ``("event", {"kind": "command_rejected" |
+    "signal_rejected", "detail": {"reason"}})`` for a forged, replayed, expired or malformed one.
+    Used by the fleet harness's observer and the dashboard's live feed."""
+
+    def __init__(self, key: Any, fleet: str) -> None:
+        from edge_agent.verifier import CommandVerifier
+
+        self.verifiers = {"cmd": CommandVerifier(key, fleet), "sig": CommandVerifier(key, fleet, kind="sig")}
+
+    def record(self, kind: str, raw: bytes, ts: float) -> tuple[str, dict[str, Any], dict[str, Any] | None]:
+        """``(record kind, record, verified payload or None)`` of frame ``raw`` (kind ``cmd``/``sig``)."""
+        from edge_agent.envelope import CommandRejected
+
+        try:
+            payload = self.verifiers[kind].verify(raw, ts)
+        except CommandRejected as e:
+            return "event", {"ts": ts, "kind": "command_rejected" if kind == "cmd" else "signal_rejected",
+                             "agent": None, "detail": {"reason": e.reason}}, None
+        b = payload["body"]
+        if kind == "sig":
+            return "signal", {"ts": ts, "seq": payload["seq"], "r": b["r"], "cap": b["cap"], "base": b["base"]}, payload
+        return "command", {"ts": ts, "alpha": b["alpha"], "seq": payload["seq"], "mode": b["mode"], "n": b["n"],
+                           "expires": payload["expires"], "slots": b["slots"]}, payload
+

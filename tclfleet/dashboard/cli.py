@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 
-from tclfleet.cliutil import command
+from tclfleet.cliutil import command, load_key_flag
 from tclfleet.errors import UsageError
 
 
@@ -123,14 +123,7 @@ def _run(args: argparse.Namespace) -> int:
             zenoh_config(args.zenoh_config)
         except ConfigError as e:
             raise UsageError(str(e)) from None
-        key = None
-        if args.key:
-            from edge_agent.fleetkeys import KeyFileError, load_key
-
-            try:
-                key = load_key(args.key)
-            except (KeyFileError, OSError) as e:
-                raise UsageError(f"--key {args.key}: {e}") from None
+        key = load_key_flag("--key", args.key) if args.key else None
         from .live import LiveFeed
 
         board = Board(args.fleet)

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from coordinator.intake import Intake
+from coordinator.intake import HeardCommands, Intake
 from edge_agent import keys
 
 from .board import Board
@@ -36,11 +36,7 @@ class LiveFeed:
         self._zcfg = zenoh_config
         self.sample_s = sample_s
         self.intake = Intake(fleet, board.feed)
-        self.verifiers: dict[str, Any] = {}
-        if key is not None:
-            from edge_agent.verifier import CommandVerifier
-
-            self.verifiers = {"cmd": CommandVerifier(key, fleet), "sig": CommandVerifier(key, fleet, kind="sig")}
+        self.heard = HeardCommands(key, fleet) if key is not None else None
         self._running = False
         self._session = None
         self._decls: list[Any] = []
@@ -49,7 +45,7 @@ class LiveFeed:
         from edge_agent.worker import open_session
 
         self._session = open_session(self._zcfg)
-        extra = {"cmd": keys.cmd_state(self.fleet), "sig": keys.cmd_signal(self.fleet)} if self.verifiers else None
+        extra = {"cmd": keys.cmd_state(self.fleet), "sig": keys.cmd_signal(self.fleet)} if self.heard else None
         self._decls = self.intake.subscribe(self._session, extra=extra)
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="dashboard-feed", daemon=True)
@@ -74,24 +70,11 @@ class LiveFeed:
                 self.board.feed("sample", self.intake.sample())
 
     def _handle(self, ev: tuple) -> None:
-        from edge_agent.envelope import CommandRejected
-
-        kind = ev[0]
-        if kind in Intake.KINDS:
+        if ev[0] in Intake.KINDS:
             self.intake.handle(ev)
-            return
-        raw, ts = ev[1], ev[2]
-        try:
-            payload = self.verifiers[kind].verify(raw, ts)
-        except CommandRejected as e:
-            self.board.feed("event", {"ts": ts, "kind": "command_rejected" if kind == "cmd" else "signal_rejected",
-                                      "detail": {"reason": e.reason}})
-            return
-        b = payload["body"]
-        if kind == "sig":
-            self.board.feed("signal", {"ts": ts, "r": b["r"], "cap": b["cap"], "base": b["base"]})
         else:
-            self.board.feed("command", {"ts": ts, "alpha": b["alpha"], "mode": b["mode"], "n": b["n"]})
+            rk, rec, _ = self.heard.record(ev[0], ev[1], ev[2])
+            self.board.feed(rk, rec)
 
     def stop(self) -> None:
         self._running = False

@@ -15,10 +15,8 @@ import threading
 import time
 from typing import Any
 
-from coordinator.intake import Intake
+from coordinator.intake import HeardCommands, Intake
 from edge_agent import keys
-from edge_agent.envelope import CommandRejected
-from edge_agent.verifier import CommandVerifier
 
 from .history import History
 
@@ -39,7 +37,7 @@ class Observer:
         self.sessions: list[Any] = []
         self.history = history
         self.intake = Intake(fleet, history.sink(), inbox_items=100_000, inbox_bytes=64 << 20)
-        self.verifiers = {"cmd": CommandVerifier(key, fleet), "sig": CommandVerifier(key, fleet, kind="sig")}
+        self.heard = HeardCommands(key, fleet)
         self.sample_s = sample_s
         self.valid_alphas: set[float] = set()
         self.last_valid: bytes | None = None
@@ -104,22 +102,11 @@ class Observer:
         if kind in Intake.KINDS:
             self.intake.handle(ev)
             return
-        raw, ts = ev[1], ev[2]
-        try:
-            payload = self.verifiers[kind].verify(raw, ts)
-        except CommandRejected as e:
-            self.history.event("command_rejected" if kind == "cmd" else "signal_rejected", None, ts=ts,
-                               reason=e.reason)
-            return
-        b = payload["body"]
-        if kind == "sig":
-            self.history.record("signal", {"ts": ts, "seq": payload["seq"], "r": b["r"], "cap": b["cap"],
-                                           "base": b["base"]})
-        else:
-            self.valid_alphas.add(float(b["alpha"]))
-            self.last_valid = raw
-            self.history.command(b["alpha"], ts=ts, seq=payload["seq"], mode=b["mode"], n=b["n"],
-                                 expires=payload["expires"], slots=b["slots"])
+        rk, rec, payload = self.heard.record(kind, ev[1], ev[2])
+        if rk == "command":
+            self.valid_alphas.add(float(rec["alpha"]))
+            self.last_valid = ev[1]
+        self.history.record(rk, rec)
 
     def inbox_stats(self) -> dict:
         """The inbox's offered / queued / shed counts by kind (every frame the observer saw)."""

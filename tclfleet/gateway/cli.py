@@ -157,7 +157,7 @@ def read_password(path: str) -> str:
 
 def build(args: argparse.Namespace):
     """The :class:`~tclfleet.gateway.mqtt.GatewaySettings` of parsed (and merged) arguments."""
-    from edge_agent.fleetkeys import KeyFileError, load_key
+    from tclfleet.cliutil import load_key_flag
 
     from .mqtt import GatewaySettings
 
@@ -171,10 +171,7 @@ def build(args: argparse.Namespace):
     password = read_password(args.password_file) if args.password_file else None
     op = None
     if args.operator_key:
-        try:
-            op = load_key(args.operator_key)
-        except (KeyFileError, OSError) as e:
-            raise UsageError(f"--operator-key {args.operator_key}: {e}") from None
+        op = load_key_flag("--operator-key", args.operator_key)
         if not op.can_sign or op.alg != "ed25519":
             raise UsageError(f"--operator-key {args.operator_key}: needs an Ed25519 private key "
                              "(`tclfleet keys new`; give the coordinator its .pub)")

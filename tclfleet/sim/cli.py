@@ -30,16 +30,22 @@ def _simulate(args: argparse.Namespace) -> int:
     distributed-averaging law, from a scenario file (see tclfleet/scenarios/ for examples). Writes a
     run folder with metrics.json, power.csv, frequency.csv, tcl_sample.csv and PNG plots (not with
     --no-plots)."""
-    from .output import write_run
+    from .output import PlotWorker, write_run
     from .population import simulate
     from .scenario import ScenarioError, load_scenario
 
     with usage_on(ScenarioError):
         sc = load_scenario(args.scenario)
     out = new_run_folder(args.out, sc.name, args.overwrite)
-    with usage_on(ScenarioError):
-        res = simulate(sc, progress=not args.no_progress)
-    write_run(res, out, overwrite=args.overwrite, plots=not args.no_plots)
+    # forked before the simulation: it imports matplotlib meanwhile (see PlotWorker)
+    plotter = None if args.no_plots else PlotWorker()
+    try:
+        with usage_on(ScenarioError):
+            res = simulate(sc, progress=not args.no_progress)
+        write_run(res, out, overwrite=args.overwrite, plots=not args.no_plots, plotter=plotter)
+    finally:
+        if plotter is not None:
+            plotter.close()
     print(json.dumps({k: v for k, v in res.metrics.items() if k != "comfort"}, indent=1))
     print(f"run folder: {out}")
     return 0

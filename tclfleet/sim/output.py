@@ -132,11 +132,83 @@ def write_csv(path: Path, header: str, fmt: list[str], columns: list[np.ndarray]
         f.writelines(row % r + "\n" for r in zip(*cols))
 
 
-def write_run(res: SimResult, out: str | Path, overwrite: bool = False, plots: bool = True) -> Path:
+def plot_run(res: SimResult, folder: Path) -> None:
+    """The run folder's PNGs: power, temperatures of the sampled TCLs, frequencies (DA)."""
+    if res.sample_T.shape[1]:
+        plot_sample(res, folder / "temperatures.png")
+    plot_power(res, folder / "power.png")
+    if res.scenario.law == "da":
+        plot_frequency(res, folder / "frequency.png")
+
+
+class PlotWorker:
+    """Draws a run's PNGs in a child process forked before the simulation starts.
+
+    matplotlib's import costs ~0.4 s of CPU, as much as simulating 1,000 TCLs for a day. The child
+    imports it while the parent simulates (on another core), then renders what :meth:`render`
+    sends it while the parent writes the CSV files. On one core nothing is lost but the fork."""
+
+    def __init__(self) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_plot_child, args=(child,), name="tclfleet-plots", daemon=True)
+        self._proc.start()
+        child.close()
+        self._sent = False
+
+    def render(self, res: SimResult, folder: Path) -> None:
+        """Start drawing ``res`` into ``folder``; :meth:`wait` for it."""
+        self._conn.send((res, str(folder)))
+        self._sent = True
+
+    def wait(self) -> None:
+        """Block until the PNGs are written; a failure in the child is raised here."""
+        try:
+            err = self._conn.recv() if self._sent else None
+        except EOFError:
+            err = f"the plotting process died (exit code {self._proc.exitcode})"
+        self.close()
+        if err is not None:
+            raise RuntimeError(f"plotting failed: {err}")
+
+    def close(self) -> None:
+        if self._proc.is_alive() and not self._sent:
+            try:
+                self._conn.send(None)
+            except OSError:
+                pass
+        self._proc.join(10)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._conn.close()
+
+
+def _plot_child(conn) -> None:
+    import matplotlib.backends.backend_agg  # noqa: F401  (the point: imported while the parent simulates)
+    import matplotlib.figure  # noqa: F401
+
+    msg = conn.recv()
+    if msg is None:
+        return
+    res, folder = msg
+    try:
+        plot_run(res, Path(folder))
+        conn.send(None)
+    except Exception as e:   # reported to the parent, which fails the run
+        conn.send(repr(e))
+
+
+def write_run(res: SimResult, out: str | Path, overwrite: bool = False, plots: bool = True,
+              plotter: PlotWorker | None = None) -> Path:
     """Write the run folder atomically; returns its path. ``plots=False``: data only (no PNG, and
-    matplotlib is never imported)."""
+    matplotlib is never imported). ``plotter``: draw the PNGs in that :class:`PlotWorker`, beside
+    the CSV writing."""
     out = Path(out)
     with atomic_dir(out, overwrite=overwrite) as tmp:
+        if plots and plotter is not None:
+            plotter.render(res, tmp)
         write_json(tmp / "metrics.json", res.metrics)
         write_csv(tmp / "power.csv", "t_s,p_agg_kW,alpha_rad", ["%.6g", "%.6f", "%.9g"], [res.t, res.p_agg, res.alpha])
         write_csv(tmp / "frequency.csv", "t_s,f_mean_Hz,f_std_Hz,f_min_Hz,f_max_Hz,order_parameter", ["%.10g"] * 6,
@@ -147,13 +219,11 @@ def write_run(res: SimResult, out: str | Path, overwrite: bool = False, plots: b
             write_csv(tmp / "tcl_sample.csv", "t_s,tcl,T_C,s,theta_rad,f_Hz", ["%.6g", "%d", "%.5f", "%d", "%.6f", "%.10g"],
                       [np.tile(res.out_t, res.sample_ids.size), ids, res.sample_T.T.ravel(), res.sample_s.T.ravel(),
                        res.sample_theta.T.ravel(), res.sample_f.T.ravel()])
-            if plots:
-                plot_sample(res, tmp / "temperatures.png")
-        if plots:
-            plot_power(res, tmp / "power.png")
-            if res.scenario.law == "da":
-                plot_frequency(res, tmp / "frequency.png")
         (tmp / "scenario.toml").write_text(_toml_dump(res.scenario.source))
+        if plots and plotter is not None:
+            plotter.wait()
+        elif plots:
+            plot_run(res, tmp)
     return out
 
 

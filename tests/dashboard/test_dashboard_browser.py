@@ -145,7 +145,7 @@ def test_live_dashboard_in_chromium(tmp_path):
                 fault_seen_at = t_page
             if t_page > 22 and not shot.exists():
                 page.screenshot(path=str(shot), full_page=True)
-            if t_page >= 34:
+            if t_page >= 31:   # the run lasts 34 s: stop reading before its processes are stopped
                 break
             time.sleep(0.7)
         # the checkers' verdicts reach the page once they ran (the run lingers 8 s after its report)

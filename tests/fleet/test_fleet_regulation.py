@@ -89,8 +89,10 @@ def test_live_fleet_regulates_through_loss_and_a_killed_worker(tmp_path):
     assert (out / "check_regulation.png").stat().st_size > 0
     con = sqlite3.connect(out / "history.sqlite")
     n_sig = con.execute("SELECT COUNT(*) FROM events WHERE kind = 'signal'").fetchone()[0]
+    # each agent's last frame (rows are inserted in receive order: the largest id per agent). A
+    # correlated subquery on ts here scanned the table once per row: four minutes of the suite
     counters = [json.loads(r[0]) for r in con.execute(
-        "SELECT counters FROM telemetry t WHERE ts = (SELECT MAX(ts) FROM telemetry WHERE agent = t.agent)")]
+        "SELECT counters FROM telemetry WHERE id IN (SELECT MAX(id) FROM telemetry GROUP BY agent)")]
     con.close()
     assert n_sig > 100
     applied = [c.get("sig_applied", 0) for c in counters]

@@ -72,8 +72,11 @@ def test_dashboard_connect_shows_a_running_fleet(tmp_path):
         forged = CommandSigner(generate_key(kid="k1"), "k1", "dash").sign(
             {"epoch": 0.0, "speedup": 50.0, "alpha": 1.0, "mode": "sync", "n": 5, "slots": {}}, ttl=30)
         s.put(keys.cmd_state("dash"), forged)
-        got = _frames(url, lambda d, seen: any(e["kind"] == "command_rejected" for x in seen for e in x["events"]))
-        assert got[-1]["frame"]["cmd"]["rejected"] >= 1
+        # a message carries the events up to its sending and the frame of the last tick (≤ 0.5 s older):
+        # the rejection shows as an event first, in the frame's count by the next tick
+        got = _frames(url, lambda d, seen: d["frame"]["cmd"]["rejected"] >= 1
+                      and any(e["kind"] == "command_rejected" for x in seen for e in x["events"]))
+        assert got[-1]["frame"]["cmd"]["valid"] >= 2
         assert got[-1]["frame"]["cmd"]["mode"] == "desync"
         # an agent leaving: the live count follows its liveliness token
         w.remove_agent("x4")

@@ -224,18 +224,10 @@ class Coordinator:
         self._q.put(("stop",))
         if self._thread is not None:
             self._thread.join(5.0)
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decls.clear()
-        if self._session is not None:
-            try:
-                self._session.close()
-            except Exception:
-                pass
-            self._session = None
+        from edge_agent.worker import close_session
+
+        close_session(self._session, self._decls)
+        self._session = None
 
     def __enter__(self) -> Coordinator:
         return self.start()

@@ -127,6 +127,22 @@ def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s:
     raise RuntimeError(f"zenoh.open failed after {i} attempts: {err}")
 
 
+def close_session(session: Any, decls: list[Any]) -> None:
+    """Undeclare ``decls`` (emptied) and close ``session`` (may be ``None``), each best effort: what
+    :func:`open_session` opened, torn down on stop even when the router is already gone."""
+    for d in decls:
+        try:
+            d.undeclare()
+        except Exception:
+            pass
+    decls.clear()
+    if session is not None:
+        try:
+            session.close()
+        except Exception:
+            pass
+
+
 class Worker:
     """Scheduler and sessions for a set of agents in this process.
 

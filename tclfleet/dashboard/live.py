@@ -80,10 +80,7 @@ class LiveFeed:
         self._running = False
         if hasattr(self, "_thread"):
             self._thread.join(5.0)
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        if self._session is not None:
-            self._session.close()
+        from edge_agent.worker import close_session
+
+        close_session(self._session, self._decls)
+        self._session = None

@@ -286,18 +286,10 @@ class Gateway:
             self._client.disconnect()
             self._client.loop_stop()
             self._client = None
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decls.clear()
-        if self._session is not None:
-            try:
-                self._session.close()
-            except Exception:
-                pass
-            self._session = None
+        from edge_agent.worker import close_session
+
+        close_session(self._session, self._decls)
+        self._session = None
 
     def __enter__(self) -> Gateway:
         return self.start()

@@ -143,10 +143,11 @@ class Agent:
         """Declare the agent's key expressions, token and timers (called once by the worker)."""
         s, f, me = self.session, self.fleet, self.id
         if self.cfg.gossip_reliability == "best_effort":   # over a UDP link, a lost frame is lost (ratio consensus copes)
+            # only a declared publisher carries a reliability (Session.put has none)
             self._pub_gossip = s.declare_publisher(keys.gossip(f, me), reliability=zenoh.Reliability.BEST_EFFORT)
         else:
-            self._pub_gossip = s.declare_publisher(keys.gossip(f, me))
-        self._pub_tm = s.declare_publisher(keys.telemetry(f, me))
+            self._pub_gossip = KeyPut(s, keys.gossip(f, me))
+        self._pub_tm = KeyPut(s, keys.telemetry(f, me))
         for n in self.neighbours:
             self._subscribe_neighbour(n)
         w = self.worker
@@ -677,6 +678,33 @@ class Agent:
             self.cmd_expires = None
             self.mode = "thermostat"   # comfort first: the local thermostat until a new command
             self.count("cmd_expired")
+
+
+class KeyPut:
+    """Puts on one key expression through ``Session.put`` and a declared key expression, without
+    declaring a publisher.
+
+    Why no publisher: in zenoh 1.10 a declared publisher declares an interest in its key's
+    subscribers, so the router sends the session every matching subscriber declaration, and each
+    of the session's later declarations is matched against all it knows. Measured with 10 raw
+    sessions × 1,000 agents (2 keys put each, 4 neighbours' gossip subscribed, exact-key
+    liveliness): up in 25 s with puts against 68 s with a publisher per key. Why a declared key
+    expression: a put on an undeclared one computes its route anew against every resource the
+    session knows; declared, the route is cached."""
+
+    __slots__ = ("session", "key")
+
+    def __init__(self, session, key: str) -> None:
+        self.session, self.key = session, session.declare_keyexpr(key)
+
+    def put(self, payload: bytes) -> None:
+        self.session.put(self.key, payload)
+
+    def undeclare(self) -> None:
+        try:
+            self.session.undeclare(self.key)
+        except Exception:   # the session may already be closed
+            pass
 
 
 def make_consensus(cfg: AgentConfig):

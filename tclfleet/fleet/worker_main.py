@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     done = stop_event()
     w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"],
                open_pace_s=spec.get("open_pace_s", 0.01), open_deadline_s=spec.get("open_deadline_s", 0.0))
+    t0, c0 = time.monotonic(), time.process_time()
     for d in spec["agents"]:
         if done.is_set():
             break
@@ -45,8 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     # declaring thread waits for the GIL behind it (2,000 agents took 50 s to declare, 5 s without);
     # what arrived meanwhile is queued and handled first
     w.start()
+    declare_s, declare_cpu_s = time.monotonic() - t0, time.process_time() - c0
     print(f"worker up: {len(w.agents)} agents", flush=True)
-    log.info("worker up: %d agents", len(w.agents), extra={"agents": len(w.agents)})
+    # how long declaring took (bring-up diagnostics: benchmarks/bench_bringup.py reads these)
+    log.info("worker up: %d agents", len(w.agents),
+             extra={"agents": len(w.agents), "declare_s": round(declare_s, 3), "declare_cpu_s": round(declare_cpu_s, 3),
+                    "zenoh_subscribers": w.zenoh_subscribers})
     done.wait()   # no polling: thousands of idle worker processes must not wake every second
     t = time.monotonic()
     w.stop()

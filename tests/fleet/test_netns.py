@@ -323,7 +323,13 @@ def test_host_kill_and_close():
     with TestNet("k" + BASE, 2) as n:
         sleeper = n.popen(1, ["sleep", "100"])
         other = n.popen(0, ["sleep", "100"])
+        # `ip netns exec` enters the namespace a moment after the fork: until then the pid is not in it
+        deadline = time.monotonic() + 5.0
+        while sleeper.pid not in n.pids(1) and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert sleeper.pid in n.pids(1)
+        while other.pid not in n.pids(0) and time.monotonic() < deadline:
+            time.sleep(0.02)
         killed = n.host_kill(1)
         assert sleeper.pid in killed and other.pid not in killed
         assert sleeper.wait(5) == -signal.SIGKILL

@@ -74,7 +74,8 @@ def bringup(n: int, hosting: str, aggregate: bool | None, per_worker: int | None
         declared = worker_declares(Path(d) / "logs")
     ru = resource.getrusage(resource.RUSAGE_SELF)
     up = info["resources_at_up"]
-    return {"n": n, "hosting": hosting, "aggregate": sc.aggregate, "agents_per_worker": sc.agents_per_worker, "spawn_pace_s": sc.spawn_pace_s, "spawn_s": round(info["spawn_s"], 2),
+    return {"n": n, "hosting": hosting, "aggregate": sc.aggregate, "agents_per_worker": sc.agents_per_worker,
+            "spawn_pace_s": sc.spawn_pace_s, "spawn_s": round(info["spawn_s"], 2),
             "workers": up.get("worker", {}).get("processes", 0),
             "cpu_s_at_up": {r: round(v.get("cpu_s", 0.0), 2) for r, v in up.items()},
             "harness_cpu_s": round(ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime, 2),
@@ -91,10 +92,15 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the rows as JSON to this file")
     args = ap.parse_args()
     agg = None if args.aggregate is None else args.aggregate == "1"
-    rows = []
+    plan = []
     for item in args.plan.split(","):
-        n, hosting = item.split(":")
-        rows.append(bringup(int(n), hosting, agg, args.per_worker, args.spawn_pace))
+        n, _, hosting = item.partition(":")
+        if not n.isdigit() or int(n) < 1 or hosting not in ("shared", "sessions", "processes"):
+            ap.error(f"--plan: {item!r} is not N:shared, N:sessions or N:processes")   # exit 2
+        plan.append((int(n), hosting))
+    rows = []
+    for n, hosting in plan:
+        rows.append(bringup(n, hosting, agg, args.per_worker, args.spawn_pace))
         print(json.dumps(rows[-1]), flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps({"benchmark": "bringup", "rows": rows}, indent=2) + "\n")

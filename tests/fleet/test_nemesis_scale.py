@@ -5,12 +5,12 @@ limits, so every agent dropped it while the history said "applied". The nemesis 
 targets by a group rule of constant size (``edge_agent.faults.select_group``) and reads back from
 the agents' telemetry how many applied each fault.
 
-The live test: 5,000 agents in two shared-session workers; a 50 % partition for 6 s, then the
+The live test: 5,000 agents in two shared-session workers; a 50 % partition for 8 s, then the
 heal. The history must record 5,000 of 5,000 agents applying both; during the partition every
 agent with a neighbour across the cut drops that neighbour's frames and no other agent drops any
 (every agent evaluated the rule alike, for itself and for its neighbours); the agents whose
 neighbours are all across the cut accept nothing while it lasts and gossip again after the heal.
-About 50 s wall on this 2-core machine when it is otherwise idle (the agents are declared in ~40 s
+About 75 s wall on this 2-core machine when it is otherwise idle (the agents are declared in ~40 s
 with ``[zenoh] aggregate``, and each worker starts its scheduler once its agents are declared).
 """
 
@@ -68,7 +68,7 @@ def test_bad_group_specs_are_refused_naming_the_field(faults, field):
 SCALE = """
 name = "t_partition_5k"
 seed = 4
-duration_s = 18
+duration_s = 26
 [fleet]
 n = 5000
 hosting = "shared"
@@ -77,7 +77,9 @@ topology = "ring_chords"
 chords = 2
 spawn_pace_s = 0.5
 [consensus]
-gossip_period_s = 2.0
+# gossip every 4 s: two workers of 2,500 agents then keep up on 2 cores with the harness and
+# the router beside them (at 2 s the first worker up lagged 4 s behind and confirmed late)
+gossip_period_s = 4.0
 [clock]
 speedup = 2
 [telemetry]
@@ -96,7 +98,7 @@ mode = "desync"
 t_s = 4
 fault = "partition"
 fraction = 0.5
-duration_s = 6
+duration_s = 8
 [checkers]
 # the accounting checker's sent-vs-received window is not judged here: at 5,000 agents reporting
 # every 2 s on a loaded machine it read ~5 % more received than sent (open; the checker is

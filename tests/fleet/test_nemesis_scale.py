@@ -5,12 +5,12 @@ limits, so every agent dropped it while the history said "applied". The nemesis 
 targets by a group rule of constant size (``edge_agent.faults.select_group``) and reads back from
 the agents' telemetry how many applied each fault.
 
-The live test: 5,000 agents in two shared-session workers; a 50 % partition for 8 s, then the
+The live test: 5,000 agents in two shared-session workers; a 50 % partition for 16 s, then the
 heal. The history must record 5,000 of 5,000 agents applying both; during the partition every
 agent with a neighbour across the cut drops that neighbour's frames and no other agent drops any
 (every agent evaluated the rule alike, for itself and for its neighbours); the agents whose
 neighbours are all across the cut accept nothing while it lasts and gossip again after the heal.
-About 75 s wall on this 2-core machine when it is otherwise idle (the agents are declared in ~40 s
+About 2 minutes wall on this 2-core machine when it is otherwise idle (the agents are declared in ~40 s
 with ``[zenoh] aggregate``, and each worker starts its scheduler once its agents are declared).
 """
 
@@ -68,7 +68,7 @@ def test_bad_group_specs_are_refused_naming_the_field(faults, field):
 SCALE = """
 name = "t_partition_5k"
 seed = 4
-duration_s = 26
+duration_s = 55
 [fleet]
 n = 5000
 hosting = "shared"
@@ -83,7 +83,9 @@ gossip_period_s = 4.0
 [clock]
 speedup = 2
 [telemetry]
-rate_hz = 0.5
+# the nemesis reads confirmations back from telemetry and waits 4 periods + 2 s for them (18 s
+# here): a worker of 2,500 agents stalled ~7 s around a fault push in a loaded suite run
+rate_hz = 0.25
 [coordinator]
 ttl_s = 60
 resign_every_s = 20
@@ -95,10 +97,13 @@ aggregate = true
 t_s = 0
 mode = "desync"
 [[nemesis]]
-t_s = 4
+# 15 s after "all live": a worker drains what queued while it declared its 2,500 agents first
+# (its agents' lag fell from ~1 s to ~0.1 s over those seconds; a fault pushed at 4 s went
+# unconfirmed in a loaded suite run)
+t_s = 15
 fault = "partition"
 fraction = 0.5
-duration_s = 8
+duration_s = 16
 [checkers]
 # the accounting checker's sent-vs-received window is not judged here: at 5,000 agents reporting
 # every 2 s on a loaded machine it read ~5 % more received than sent (open; the checker is

@@ -31,11 +31,13 @@ def test_flood_at_a_worker_is_bounded_counted_and_consensus_reaches_eps(tmp_path
 
 
 def test_flood_at_the_coordinator_is_bounded_and_counted():
-    r = bench_flood.flood_coordinator(30_000, inbox_items=200)
+    # an inbox of 20 items: at 200 a fast machine (AMD EPYC) drained 30,000 frames so quickly that
+    # one run in two shed nothing (413 shed in the other); at 20 it sheds ~10,000 of them
+    r = bench_flood.flood_coordinator(30_000, inbox_items=20)
     assert r["rss_growth_mib"] <= 50, r
     st, cnt = r["inbox"], r["counters"]
     assert st["offered"]["tm"] == r["sent_tm"] and st["offered"]["hello"] == r["sent_hello"]
-    assert st["peak_items"] <= 200
+    assert st["peak_items"] <= 20
     shed = sum(st["shed"].values())
     assert shed > 0 and cnt.get("inbox_shed_tm", 0) + cnt.get("inbox_shed_hello", 0) == shed
     assert cnt.get("tm_dropped", 0) + cnt.get("tm_accepted", 0) + st["shed"].get("tm", 0) == r["sent_tm"]

@@ -1,4 +1,11 @@
-"""Golden vectors: the agent's law path reproduces the population simulator bit for bit."""
+"""Golden vectors: the agent's law path reproduces the population simulator.
+
+Every switching sample must match bit for bit. The continuous state (temperature, phase) must
+match to 1e-9 °C and 1e-12 rad, the tolerance ``tests/test_law.py`` gives the simulator. numpy's
+``exp`` over an array runs SIMD code on CPUs with AVX-512F and libm elsewhere, so the last ulp of a
+decay factor depends on the machine that wrote the file. On an AMD EPYC (AVX2 only), temperature
+28.31689376878112 was read against the file's 28.31689376878118.
+"""
 
 from __future__ import annotations
 
@@ -29,14 +36,19 @@ def test_agent_law_path_matches_golden(path: Path) -> None:
             assert s.tolist() == expected[i][j], f"{path.name}: tick {i}, TCL {j}"
             n_samples += s.size
     assert n_samples == len(g["ticks"]) * len(g["tcls"]) * cfg.samples_per_tick
-    # the thermal state and phase end where the simulator's do, bit for bit
-    assert [r.T for r in runners] == g["expected"]["T_end"]
-    assert [r.theta for r in runners] == g["expected"]["theta_end"]
+    # the thermal state and phase end where the simulator's do (to the last ulps of exp)
+    assert_state_matches(runners, g)
     assert [r.overrides for r in runners] == g["expected"]["overrides"]
     assert np.any([r.overrides for r in runners]) or not cfg.guard
     if "lockouts" in g["expected"]:
         assert [r.lockouts for r in runners] == g["expected"]["lockouts"]
         assert [r.duty for r in runners] == g["expected"]["duty_end"]
+
+
+def assert_state_matches(runners: list[LawRunner], g: dict) -> None:
+    """End temperature and phase against the golden file, to the ulps ``exp`` differs in by CPU."""
+    np.testing.assert_allclose([r.T for r in runners], g["expected"]["T_end"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose([r.theta for r in runners], g["expected"]["theta_end"], rtol=0, atol=1e-12)
 
 
 def _mode(tick: dict, j: int):
@@ -64,8 +76,7 @@ def test_batched_law_path_matches_golden(path: Path) -> None:
         s = tick_many(runners, modes[0][0], tick["t"], tick["f"], tick["alpha"], slots, cache, tuple(map(id, runners)),
                       fns)
         assert s.T.tolist() == g["expected"]["s"][i], f"{path.name}: tick {i}"
-    assert [r.T for r in runners] == g["expected"]["T_end"]
-    assert [r.theta for r in runners] == g["expected"]["theta_end"]
+    assert_state_matches(runners, g)
     assert [r.overrides for r in runners] == g["expected"]["overrides"]
 
 

@@ -289,7 +289,7 @@ def flood_coordinator(frames: int, inbox_items: int = 50_000) -> dict:
         with co.lock:
             cnt = dict(co.view.counters)
             cmds = co.view.commands - cmds0
-        sent_tm = sum(v for k, v in res["sent"].items() if k.endswith("/telemetry"))
+        sent_tm = sum(v for k, v in res["sent"].items() if "/telemetry/" in k)
         sent_h = sum(v for k, v in res["sent"].items() if "/hello/" in k)
         tm_dropped, tm_ok = cnt.get("tm_dropped", 0), cnt.get("tm_accepted", 0)
         h_dropped = sum(v for k, v in cnt.items() if k.startswith("hello_drop_"))

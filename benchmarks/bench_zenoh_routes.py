@@ -49,7 +49,9 @@ from provenance import row_start  # noqa: E402
 RESULTS = ROOT / "benchmarks" / "results"
 KEYS = 1000
 PAYLOAD = b"x" * 60
-LEAVES = {"gossip": "tclfleet/f/agent/{i}/gossip", "telemetry": "tclfleet/f/agent/{i}/telemetry"}
+LEAVES = {"gossip": "tclfleet/f/agent/{i}/gossip", "telemetry": "tclfleet/f/agent/{i}/telemetry",
+          # the same put in a subtree of its own: no per-agent key beside it to match against
+          "telemetry_subtree": "tclfleet/f/telemetry/{i}"}
 MODES = ("plain", "declared", "publisher")
 
 
@@ -119,7 +121,7 @@ def measure(ep: str, router_pid: int, worker, leaf: str, mode: str, puts: int) -
             "sessions_us_per_put": round((s1 - s0) / puts * 1e6, 1)}
 
 
-def run(subscribers: int, puts: int) -> list[dict]:
+def run(subscribers: int, puts: int, leaves=tuple(LEAVES), modes=MODES) -> list[dict]:
     import zenoh
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -129,8 +131,8 @@ def run(subscribers: int, puts: int) -> list[dict]:
         subs = [worker.declare_subscriber(LEAVES["gossip"].format(i=i), zenoh.handlers.Callback(lambda s: None))
                 for i in range(subscribers)]
         time.sleep(2.0)
-        for leaf in LEAVES:
-            for mode in MODES:
+        for leaf in leaves:
+            for mode in modes:
                 prov = row_start()
                 row = {"subscribers": subscribers, **measure(ep, router.p.pid, worker, leaf, mode, puts), **prov}
                 print(json.dumps(row), flush=True)
@@ -147,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--subscribers", default="0,1000,5000",
                     help="comma-separated counts of exact gossip subscribers in the putting session")
     ap.add_argument("--puts", type=int, default=3000, help="puts per case")
+    ap.add_argument("--leaves", default=",".join(LEAVES), help=f"comma-separated put keys, of {', '.join(LEAVES)}")
+    ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated put modes, of {', '.join(MODES)}")
     ap.add_argument("--out", default=str(RESULTS / "zenoh_routes.json"))
     a = ap.parse_args(argv)
     try:
@@ -155,13 +159,19 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"--subscribers: expected comma-separated counts >= 0, got {a.subscribers!r}")
+    leaves = [x.strip() for x in a.leaves.split(",") if x.strip()]
+    modes = [x.strip() for x in a.modes.split(",") if x.strip()]
+    for flag, got, known in (("--leaves", leaves, LEAVES), ("--modes", modes, MODES)):
+        bad = [x for x in got if x not in known]
+        if bad or not got:
+            ap.error(f"{flag}: unknown {', '.join(bad) or 'empty list'}; known: {', '.join(known)}")
     if a.puts < 1:
         ap.error("--puts: expected at least 1")
     import zenoh
 
     rows = []
     for s in counts:
-        rows += run(s, a.puts)
+        rows += run(s, a.puts, leaves, modes)
     out = {"zenoh": getattr(zenoh, "__version__", "?"), "keys": KEYS, "payload_bytes": len(PAYLOAD), "rows": rows}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=1) + "\n")

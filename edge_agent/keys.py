@@ -8,7 +8,7 @@ expression into a wildcard.
 key expression                                   kind (wire.py)  who puts / who listens
 ===============================================  ==============  ==========================================
 ``tclfleet/<fleet>/agent/<id>/gossip``           gossip          agent ``<id>`` → its neighbours
-``tclfleet/<fleet>/agent/<id>/telemetry``        telemetry       agent ``<id>`` → coordinator, harness
+``tclfleet/<fleet>/telemetry/<id>``              telemetry       agent ``<id>`` → coordinator, harness
 ``tclfleet/<fleet>/agent/<id>/ctl``              ctl             harness → agent ``<id>`` (faults, neighbours)
 ``tclfleet/<fleet>/ctl``                         ctl             harness → every agent of the fleet
 ``tclfleet/<fleet>/hello/<id>``                  hello           agent ``<id>`` on start → coordinator
@@ -19,6 +19,12 @@ key expression                                   kind (wire.py)  who puts / who 
 ``tclfleet/<fleet>/coord/request``               signed request  queryable of the coordinator: operator
                                                                  requests (kind ``req``) → a ``rep`` reply
 ===============================================  ==============  ==========================================
+
+Telemetry has a subtree of its own (``telemetry/<id>``, not ``agent/<id>/telemetry``): only the
+wildcard ``telemetry/*`` listens to it, so the router holds no resource for a telemetry key and
+routes each put anew against the resources that key could match. Beside the per-agent gossip and
+ctl keys of ``agent/`` that took ~1.3 ms of router CPU a put with 5,000 gossip subscribers
+(zenoh 1.10); in its own subtree, 63 µs (``benchmarks/bench_zenoh_routes.py``, README).
 """
 
 from __future__ import annotations
@@ -54,11 +60,12 @@ def gossip(fleet: str, agent: str) -> str:
 
 
 def telemetry(fleet: str, agent: str) -> str:
-    return _agent_key(fleet, agent, "telemetry")
+    """``tclfleet/<fleet>/telemetry/<id>``: a subtree of its own, apart from the per-agent keys."""
+    return _fleet_key(fleet, "telemetry", agent)
 
 
 def telemetry_all(fleet: str) -> str:
-    return _agent_key(fleet, "*", "telemetry")
+    return _fleet_key(fleet, "telemetry", "*")
 
 
 def agent_ctl(fleet: str, agent: str) -> str:
@@ -99,13 +106,20 @@ def alive_all(fleet: str) -> str:
     return _fleet_key(fleet, "alive", "*")
 
 
+# the subtrees whose keys end in an agent's id: tclfleet/<fleet>/<subtree>/<id>
+SUBTREES = ("alive", "telemetry", "hello")
+
+
 def agent_of(key: str, fleet: str, leaf: str) -> str | None:
-    """``<id>`` from ``tclfleet/<fleet>/agent/<id>/<leaf>`` (or ``alive/<id>`` with leaf ``""``), else None."""
+    """``<id>`` from ``tclfleet/<fleet>/agent/<id>/<leaf>`` (``gossip``, ``ctl``), from
+    ``tclfleet/<fleet>/<leaf>/<id>`` for a leaf of :data:`SUBTREES`, or from ``alive/<id>`` with
+    leaf ``""``; else None."""
     parts = key.split("/")
-    if leaf:
-        if len(parts) == 5 and parts[0] == ROOT and parts[1] == fleet and parts[2] == "agent" and parts[4] == leaf:
-            return parts[3] if NAME_RE.fullmatch(parts[3]) else None
+    if len(parts) < 4 or parts[0] != ROOT or parts[1] != fleet:
         return None
-    if len(parts) == 4 and parts[0] == ROOT and parts[1] == fleet and parts[2] == "alive":
+    if leaf in SUBTREES or not leaf:
+        ok = len(parts) == 4 and parts[2] == (leaf or "alive")
+        return parts[3] if ok and NAME_RE.fullmatch(parts[3]) else None
+    if len(parts) == 5 and parts[2] == "agent" and parts[4] == leaf:
         return parts[3] if NAME_RE.fullmatch(parts[3]) else None
     return None

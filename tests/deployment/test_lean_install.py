@@ -182,7 +182,7 @@ def test_one_agent_session_on_the_base_install(lean, tmp_path):
         procs.append(router)
         assert router.stdout.readline().startswith("ready"), _stop(router)
         sess = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
-        sub = sess.declare_subscriber("tclfleet/lean/agent/*/telemetry",
+        sub = sess.declare_subscriber("tclfleet/lean/telemetry/*",
                                       lambda s: frames.append(wire.decode_telemetry(s.payload.to_bytes())))
         coord = _popen(lean, "coordinator", "--fleet", "lean", "--key", str(key), "--connect", ep,
                        "--speedup", "20", "--store", str(tmp_path / "coord.db"), "--duration", "30")

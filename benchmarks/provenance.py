@@ -24,9 +24,26 @@ def commit() -> str:
     return h + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or ``platform.processor()`` where there is none.
+
+    Absolute figures move with it: the same build brought 10,000 shared agents up in 128.8 s on
+    one 2-core machine and 517 s on another (README, fleet bring-up)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
 def row_start() -> dict:
     """The provenance fields of a row, taken at its start."""
     load = os.getloadavg()
     cpus = os.cpu_count() or 1
     return {"commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-            "loadavg": [round(x, 2) for x in load], "cpus": cpus, "overloaded": load[0] > cpus}
+            "loadavg": [round(x, 2) for x in load], "cpus": cpus, "cpu_model": cpu_model(),
+            "overloaded": load[0] > cpus}

@@ -103,10 +103,10 @@ class Intake:
                 return
             offer("alive", ("alive", key, sample.kind == zenoh.SampleKind.PUT, time.time()), len(key))
 
-        def bounded(kind, limit, drops, at):
+        def bounded(kind, limit, drops, leaf):
             def on(sample):
                 key = str(sample.key_expr)
-                if accept is not None and not ok(key.split("/")[at] if key.count("/") >= abs(at) else ""):
+                if accept is not None and not ok(keys.agent_of(key, f, leaf) or ""):
                     return
                 raw = sample.payload.to_bytes()
                 if len(raw) > limit:   # what the decoder would drop, before queueing
@@ -126,10 +126,10 @@ class Intake:
         decls = [
             session.liveliness().declare_subscriber(keys.alive_all(f), cb(on_alive, indirect=False), history=True),
             session.declare_subscriber(keys.telemetry_all(f), cb(bounded("tm", wire.MAX_TELEMETRY_BYTES,
-                                                                         ("tm_dropped", "tm_drop_size"), -2),
+                                                                         ("tm_dropped", "tm_drop_size"), "telemetry"),
                                                                  indirect=False)),
-            session.declare_subscriber(f"{keys.ROOT}/{f}/hello/*", cb(bounded("hello", wire.MAX_HELLO_BYTES,
-                                                                              ("hello_drop_size",), -1), indirect=False)),
+            session.declare_subscriber(keys.hello(f, "*"), cb(bounded("hello", wire.MAX_HELLO_BYTES,
+                                                                      ("hello_drop_size",), "hello"), indirect=False)),
         ]
         for kind, key in (extra or {}).items():
             decls.append(session.declare_subscriber(key, cb(raw_of(kind), indirect=False)))

@@ -102,7 +102,10 @@ def test_scrape_during_a_live_run_then_logs_and_html(tmp_path):
     assert abs(on - round(on)) < 1e-6 and 1 <= round(on) <= N
     spread = m[("tclfleet_consensus_spread", ())]
     assert 0 <= spread < 0.2 and math.isfinite(m[("tclfleet_frequency_mean_hz", ())])
-    assert m[("tclfleet_agents_by_mode", (("mode", "desync"),))] + m.get(("tclfleet_agents_by_mode", (("mode", "free"),)), 0) == N
+    # the first scrape showing the whole fleet can come before any agent applied the first command
+    # (still free); a family with no agents in a mode has no sample for it
+    by_mode = {mode: m.get(("tclfleet_agents_by_mode", (("mode", mode),)), 0) for mode in ("desync", "free")}
+    assert sum(by_mode.values()) == N, by_mode
     assert m[("tclfleet_exporter_errors_total", ())] == 0
     # the exporter is gone with the run
     try:

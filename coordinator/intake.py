@@ -99,7 +99,7 @@ class Intake:
 
         def on_alive(sample):
             key = str(sample.key_expr)
-            if not ok(key.rpartition("/")[2]):
+            if not ok(keys.agent_of(key, f, "alive") or ""):
                 return
             offer("alive", ("alive", key, sample.kind == zenoh.SampleKind.PUT, time.time()), len(key))
 
@@ -154,7 +154,7 @@ class Intake:
         return False
 
     def on_alive(self, key: str, alive: bool, ts: float) -> bool:
-        agent = keys.agent_of(key, self.fleet, "")
+        agent = keys.agent_of(key, self.fleet, "alive")
         if agent is None:
             self.count("alive_bad_key")
             return False
@@ -166,7 +166,7 @@ class Intake:
         return changed
 
     def on_hello(self, key: str, raw: bytes) -> None:
-        agent = key.rsplit("/", 1)[-1]
+        agent = keys.agent_of(key, self.fleet, "hello")
         try:
             h = wire.decode_hello(raw)
         except wire.Drop as e:

@@ -111,15 +111,14 @@ SUBTREES = ("alive", "telemetry", "hello")
 
 
 def agent_of(key: str, fleet: str, leaf: str) -> str | None:
-    """``<id>`` from ``tclfleet/<fleet>/agent/<id>/<leaf>`` (``gossip``, ``ctl``), from
-    ``tclfleet/<fleet>/<leaf>/<id>`` for a leaf of :data:`SUBTREES`, or from ``alive/<id>`` with
-    leaf ``""``; else None."""
+    """``<id>`` from ``tclfleet/<fleet>/<leaf>/<id>`` for a leaf of :data:`SUBTREES`, or from
+    ``tclfleet/<fleet>/agent/<id>/<leaf>`` (``gossip``, ``ctl``); else None. Every reader of an id
+    in a key goes through here, so a change of layout is made once."""
     parts = key.split("/")
-    if len(parts) < 4 or parts[0] != ROOT or parts[1] != fleet:
+    if leaf in SUBTREES:
+        ok = len(parts) == 4 and parts[2] == leaf
+    else:
+        ok = len(parts) == 5 and parts[2] == "agent" and parts[4] == leaf
+    if not ok or parts[0] != ROOT or parts[1] != fleet:
         return None
-    if leaf in SUBTREES or not leaf:
-        ok = len(parts) == 4 and parts[2] == (leaf or "alive")
-        return parts[3] if ok and NAME_RE.fullmatch(parts[3]) else None
-    if len(parts) == 5 and parts[2] == "agent" and parts[4] == leaf:
-        return parts[3] if NAME_RE.fullmatch(parts[3]) else None
-    return None
+    return parts[3] if NAME_RE.fullmatch(parts[3]) else None

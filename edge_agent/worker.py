@@ -432,7 +432,7 @@ class Worker:
                 from . import keys
 
                 def on_alive(sample):
-                    nid = keys.agent_of(str(sample.key_expr), fleet, "")
+                    nid = keys.agent_of(str(sample.key_expr), fleet, "alive")
                     if nid is not None:
                         self.post(self._alive_event, (fleet, nid), sample.kind == zenoh.SampleKind.PUT)
                 self._alive_subs[fleet] = self.session().liveliness().declare_subscriber(

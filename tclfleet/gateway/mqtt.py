@@ -462,7 +462,7 @@ class Gateway:
         kind = ev[0]
         if kind == "alive":
             self.intake.handle(ev)
-            agent = keys.agent_of(ev[1], self.s.fleet, "")
+            agent = keys.agent_of(ev[1], self.s.fleet, "alive")
             if agent is None:
                 return
             with self.intake.lock:

@@ -105,7 +105,7 @@ def test_auth_cache_is_bounded_in_bytes():
 def test_names_are_matched_whole_and_ascii_only(name):
     with pytest.raises(ValueError):
         keys.check_name(name)
-    assert keys.agent_of(f"tclfleet/f/alive/{name}", "f", "") is None
+    assert keys.agent_of(f"tclfleet/f/alive/{name}", "f", "alive") is None
     assert keys.agent_of(f"tclfleet/f/telemetry/{name}", "f", "telemetry") is None
     assert keys.agent_of(f"tclfleet/f/agent/{name}/gossip", "f", "gossip") is None
     with pytest.raises(wire.Drop):
@@ -117,14 +117,14 @@ def test_names_are_matched_whole_and_ascii_only(name):
 def test_plain_names_still_pass():
     for name in ("a1", "A-b_c.9", "x" * 64):
         assert keys.check_name(name) == name
-    assert keys.agent_of("tclfleet/f/alive/a1", "f", "") == "a1"
+    assert keys.agent_of("tclfleet/f/alive/a1", "f", "alive") == "a1"
     assert keys.agent_of(keys.telemetry("f", "a1"), "f", "telemetry") == "a1"
     assert keys.agent_of(keys.gossip("f", "a1"), "f", "gossip") == "a1"
     assert keys.agent_of(keys.hello("f", "a1"), "f", "hello") == "a1"
     # another fleet, another subtree, a leaf of another kind, or one level too deep: no agent
     for key, leaf in (("tclfleet/g/telemetry/a1", "telemetry"), ("tclfleet/f/alive/a1", "telemetry"),
                       ("tclfleet/f/agent/a1/telemetry", "telemetry"), ("tclfleet/f/telemetry/a1/x", "telemetry"),
-                      ("tclfleet/f/agent/a1/ctl", "gossip"), ("tclfleet/f/telemetry/a1", "")):
+                      ("tclfleet/f/agent/a1/ctl", "gossip"), ("tclfleet/f/telemetry/a1", "alive")):
         assert keys.agent_of(key, "f", leaf) is None, (key, leaf)
 
 

@@ -9,6 +9,7 @@ then refused every frame, and the hosts' checkers found no telemetry at all.
 
 from __future__ import annotations
 
+import queue
 import time
 
 from coordinator.intake import Intake
@@ -38,17 +39,13 @@ def test_accept_takes_only_the_accepted_agents_telemetry_and_hellos():
         s.put(keys.telemetry("other", "a1"), tm("a1"))      # another fleet's key: not subscribed
         got: list[tuple] = []
         end = time.monotonic() + 5.0
-        while len(got) < 4 and time.monotonic() < end:
+        while time.monotonic() < end:   # until 0.5 s after the fourth item (a fifth would be wrong)
+            if len(got) == 4:
+                end = min(end, time.monotonic() + 0.5)
             try:
                 got.append(intake.get(timeout=0.1))
-            except Exception:
+            except queue.Empty:
                 pass
-        time.sleep(0.3)
-        while True:
-            try:
-                got.append(intake.get(timeout=0.05))
-            except Exception:
-                break
     finally:
         close_session(s, decls)
     heard = sorted((ev[0], keys.agent_of(ev[1], FLEET, "telemetry" if ev[0] == "tm" else "hello")) for ev in got)

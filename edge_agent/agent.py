@@ -124,6 +124,7 @@ class Agent:
         self._subs: dict[str, list[Any]] = {}
         self._other: list[Any] = []
         self._token = None
+        self._link = None   # the host transport's link (edge_agent.hostlink), if the worker uses it
 
     # ------------------------------------------------------------------ helpers
     def count(self, key: str, n: int = 1) -> None:
@@ -141,8 +142,15 @@ class Agent:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         """Declare the agent's key expressions, token and timers (called once by the worker)."""
-        s, f, me = self.session, self.fleet, self.id
-        if self.cfg.gossip_reliability == "best_effort":   # over a UDP link, a lost frame is lost (ratio consensus copes)
+        s, f, me, w = self.session, self.fleet, self.id, self.worker
+        best_effort = self.cfg.gossip_reliability == "best_effort"  # over UDP a lost frame is lost (ratio consensus copes)
+        if self._link is None and getattr(w, "transport", "agent") == "host":
+            # the host transport (edge_agent.hostlink): gossip, membership and ctl per worker
+            self._link = w.host_link(s, f, best_effort)
+        if self._link is not None:
+            self._pub_gossip = self._link.gossip_out(me)
+            self._link.join(me, self._rx_ctl)
+        elif best_effort:
             # only a declared publisher carries a reliability (Session.put has none)
             self._pub_gossip = s.declare_publisher(keys.gossip(f, me), reliability=zenoh.Reliability.BEST_EFFORT)
         else:
@@ -150,9 +158,8 @@ class Agent:
         self._pub_tm = KeyPut(s, keys.telemetry(f, me))
         for n in self.neighbours:
             self._subscribe_neighbour(n)
-        w = self.worker
         # through the worker: agents of a shared session listening to one key share one subscriber
-        for key in (keys.agent_ctl(f, me), keys.fleet_ctl(f)):
+        for key in ((keys.fleet_ctl(f),) if self._link is not None else (keys.agent_ctl(f, me), keys.fleet_ctl(f))):
             self._other.append(w.subscribe(s, key, self._rx_ctl))
         self._other.append(w.subscribe(s, keys.cmd_state(f), self._rx_cmd))
         self._other.append(w.subscribe(s, keys.cmd_signal(f), self._rx_signal))
@@ -164,6 +171,9 @@ class Agent:
 
     def _subscribe_neighbour(self, n: str) -> None:
         s, f, w = self.session, self.fleet, self.worker
+        if self._link is not None:   # frames and presence of n through the host transport
+            self._subs[n] = [self._link.listen(self, n, partial(self._rx_gossip, n))]
+            return
         # decoded once per frame for every hosted agent listening to n; shed while overloaded
         self._subs[n] = [w.subscribe(s, keys.gossip(f, n), partial(self._rx_gossip, n),
                                      decode=wire.decode_gossip, shed=True)]
@@ -183,7 +193,7 @@ class Agent:
                                               history=True))
 
     def _unsubscribe_neighbour(self, n: str) -> None:
-        if self.worker.session_mode == "shared":
+        if self.worker.session_mode == "shared" and self._link is None:
             self.worker.unwatch_alive(self, self.fleet, n)
         for sub in self._subs.pop(n, []):
             try:
@@ -227,6 +237,8 @@ class Agent:
         self.closed = True
         if self.owns_session and not close_session:
             return   # the worker closes the session, which undeclares everything at once
+        if self._link is not None:
+            self._link.leave(self.id)
         for n in list(self._subs):
             self._unsubscribe_neighbour(n)
         for obj in (*self._other, getattr(self, "_pub_gossip", None), getattr(self, "_pub_tm", None), self._token):

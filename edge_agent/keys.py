@@ -106,6 +106,31 @@ def alive_all(fleet: str) -> str:
     return _fleet_key(fleet, "alive", "*")
 
 
+# ---- host transport (shared-session workers): keys per host, not per agent
+def host_gossip(fleet: str, host: str) -> str:
+    """``tclfleet/<fleet>/host/<host>/gossip``: gossip batches of the agents ``<host>`` carries."""
+    return _fleet_key(fleet, "host", host, "gossip")
+
+
+def host_roster(fleet: str, host: str) -> str:
+    """``tclfleet/<fleet>/host/<host>/roster``: the host's roster, put on change and served by its
+    queryable."""
+    return _fleet_key(fleet, "host", host, "roster")
+
+
+def host_alive(fleet: str, host: str) -> str:
+    """``tclfleet/<fleet>/host/<host>/alive``: the host's liveliness token."""
+    return _fleet_key(fleet, "host", host, "alive")
+
+
+def host_of(key: str, fleet: str, leaf: str) -> str | None:
+    """``<host>`` from ``tclfleet/<fleet>/host/<host>/<leaf>``, else None."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[1] != fleet or parts[2] != "host" or parts[4] != leaf:
+        return None
+    return parts[3] if NAME_RE.fullmatch(parts[3]) else None
+
+
 # the subtrees whose keys end in an agent's id: tclfleet/<fleet>/<subtree>/<id>
 SUBTREES = ("alive", "telemetry", "hello")
 

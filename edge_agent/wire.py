@@ -14,6 +14,8 @@ Kinds (``k``), version 1:
   value of plain Laplacian averaging (eq. (10)), from one agent to its neighbours.
 * ``"tm"`` telemetry — switch state, temperature, frequency, power, consensus state, counters.
 * ``"hello"`` — an agent announcing itself (its natural cycle and neighbours) on start.
+* ``"gb"`` gossip batch — the gossip frames of the agents of one host (host transport).
+* ``"roster"`` — the agents one host carries (host transport membership).
 * ``"ctl"`` — emulator/harness control: fault injection and neighbour lists at run time (obeyed
   only as the agent's ``[harness] control`` allows: off by default, open, or harness-signed).
 
@@ -31,27 +33,33 @@ from tclfleet.schema import SchemaError, decode_msgpack, to_plain
 from tclfleet.schema.frames import (
     GOSSIP_LAPLACE,
     GOSSIP_RATIO,
+    MAX_BATCH_BYTES,
     MAX_CTL_BYTES,
     MAX_GOSSIP_BYTES,
     MAX_GOSSIP_TOTALS_BYTES,
     MAX_HELLO_BYTES,
+    MAX_ROSTER_BYTES,
     MAX_TELEMETRY_BYTES,
     MAX_TOTALS,
     VERSION,
     Ctl,
     Gossip,
+    GossipBatch,
     Hello,
+    Roster,
     Telemetry,
 )
 from tclfleet.schema.types import MAX_FREQ, MAX_INT, MAX_NEIGHBOURS, MAX_SUM, TS_MAX, TS_MIN
 
 KIND_GOSSIP, KIND_TELEMETRY, KIND_HELLO, KIND_CTL = "g", "tm", "hello", "ctl"
+KIND_BATCH, KIND_ROSTER = "gb", "roster"
 CTL_OPS = ("faults", "neighbours")
 
 __all__ = ["Drop", "VERSION", "GOSSIP_RATIO", "GOSSIP_LAPLACE", "MAX_GOSSIP_BYTES", "MAX_GOSSIP_TOTALS_BYTES",
            "MAX_TOTALS", "MAX_TELEMETRY_BYTES", "MAX_HELLO_BYTES", "MAX_CTL_BYTES", "MAX_NEIGHBOURS", "MAX_INT",
            "MAX_SUM", "MAX_FREQ", "TS_MIN", "TS_MAX", "encode_gossip", "decode_gossip", "encode_telemetry",
-           "decode_telemetry", "encode_hello", "decode_hello", "encode_ctl", "decode_ctl"]
+           "decode_telemetry", "encode_hello", "decode_hello", "encode_ctl", "decode_ctl", "encode_batch", "decode_batch",
+           "encode_roster", "decode_roster"]
 
 
 class Drop(Exception):
@@ -99,6 +107,31 @@ def decode_gossip(raw: bytes) -> tuple:
             raise Drop("size", f"{len(raw)} > {MAX_GOSSIP_BYTES} bytes without totals")
         w = None
     return g.src, g.r, g.q, g.m, float(g.y), float(g.z), float(g.ts), w
+
+
+# ---------------------------------------------------------------- host transport
+def encode_batch(host: str, frames: list[tuple[str, bytes]]) -> bytes:
+    """Gossip batch v1: ``frames`` are ``(sender id, gossip v1 frame)`` pairs (at most
+    :data:`tclfleet.schema.frames.MAX_BATCH_FRAMES`)."""
+    return _pack({"k": KIND_BATCH, "v": VERSION, "host": host, "f": [[a, g] for a, g in frames]})
+
+
+def decode_batch(raw: bytes) -> tuple[str, list[tuple[str, bytes]]]:
+    """Validate a gossip batch (:class:`tclfleet.schema.frames.GossipBatch`); returns
+    ``(host, [(sender, frame bytes), ...])`` or raises :class:`Drop`. The inner frames are left
+    encoded: a receiver decodes (:func:`decode_gossip`) only those its agents listen to."""
+    b = _decode(raw, GossipBatch, MAX_BATCH_BYTES, "gossip batch")
+    return b.host, b.f
+
+
+def encode_roster(host: str, ids: list[str], n: int) -> bytes:
+    return _pack({"k": KIND_ROSTER, "v": VERSION, "host": host, "ids": list(ids), "n": int(n)})
+
+
+def decode_roster(raw: bytes) -> tuple[str, list[str], int]:
+    """Validate a roster (:class:`tclfleet.schema.frames.Roster`); returns ``(host, ids, n)``."""
+    r = _decode(raw, Roster, MAX_ROSTER_BYTES, "roster")
+    return r.host, list(r.ids), r.n
 
 
 # ---------------------------------------------------------------- telemetry

@@ -41,6 +41,7 @@ from .wire import Drop
 log = logging.getLogger("edge_agent.worker")
 
 SESSION_MODES = ("shared", "per_agent")
+TRANSPORTS = ("agent", "host")   # per-agent keys, or per-host keys on a shared session (edge_agent.hostlink)
 FRAME_OVERHEAD = 200          # bytes charged per queued frame besides its payload (tuples, float)
 SHED_REASONS = ("backlog", "key_backlog", "bytes")
 
@@ -77,7 +78,7 @@ class _Fanout:
         self.max_items, self.max_bytes = max_items, max_bytes
         self.seen = self.queued = self.shed = 0    # frames of this key: seen == queued + shed
 
-    def dispatch(self, raw: bytes, t_arr: float) -> None:
+    def dispatch(self, raw: bytes, t_arr: float, *key: str) -> None:
         self.worker._dequeued(self, len(raw))
         msg: Any = raw
         if self.decode is not None:
@@ -87,7 +88,7 @@ class _Fanout:
                 msg = e
         for h in self.handlers:
             try:
-                h(msg, t_arr)
+                h(msg, t_arr, *key)   # keyed subscriptions (wildcards) also pass the sample's key
             except Exception:   # one agent's failure must not starve the others of the frame
                 self.worker._failed(h)
 
@@ -153,12 +154,30 @@ class Worker:
     session_mode : ``"shared"`` or ``"per_agent"``
     open_pace_s : float
         Pause between two session opens.
+    transport : ``"agent"`` or ``"host"``
+        How the hosted agents gossip and learn their neighbours' membership: each on its own keys
+        (``"agent"``, PROTOCOL.md §1), or per host on the shared session (``"host"``,
+        :mod:`edge_agent.hostlink`: a few declarations per worker instead of thousands).
+    host_name : str, optional
+        This worker's name in the host transport (unique in the fleet); default from the PID.
     """
 
     def __init__(self, config_factory: Callable[[], Any], session_mode: str = "shared",
-                 open_pace_s: float = 0.01, open_deadline_s: float = 0.0) -> None:
+                 open_pace_s: float = 0.01, open_deadline_s: float = 0.0, transport: str = "agent",
+                 host_name: str | None = None) -> None:
         if session_mode not in SESSION_MODES:
             raise ValueError(f"session_mode must be one of {SESSION_MODES}")
+        if transport not in TRANSPORTS:
+            raise ValueError(f"transport must be one of {TRANSPORTS}")
+        if transport == "host" and session_mode != "shared":
+            raise ValueError("the host transport needs session_mode 'shared' (one session for the host's agents)")
+        import os
+        import secrets
+
+        from .keys import check_name
+        self.transport = transport
+        self.host_name = check_name(host_name or f"h{os.getpid()}-{secrets.token_hex(3)}", "host name")
+        self._links: dict[tuple[int, str], Any] = {}
         self.config_factory = config_factory
         self.session_mode = session_mode
         self.open_pace_s = open_pace_s
@@ -245,7 +264,8 @@ class Worker:
 
     # ------------------------------------------------------------------ subscriptions (one per key)
     def subscribe(self, session, key: str, handler: Callable, decode: Callable | None = None,
-                  shed: bool = False, max_items: int | None = None, max_bytes: int | None = None) -> Listener:
+                  shed: bool = False, max_items: int | None = None, max_bytes: int | None = None,
+                  keyed: bool = False) -> Listener:
         """Call ``handler(msg, t_arrival)`` on the scheduler thread for every sample on ``key``.
 
         ``msg`` is the payload bytes, or ``decode(bytes)`` (run once per sample for all listeners;
@@ -255,7 +275,8 @@ class Worker:
         defaults 1,024 / 1 MiB for shed keys, 256 / 4 MiB for the others: commands are large) and
         by the worker's :attr:`max_backlog_bytes`; frames beyond are shed and counted in
         :attr:`shed`. The first listener of (session, key) declares the Zenoh subscriber, the
-        last one to leave undeclares it."""
+        last one to leave undeclares it. ``keyed``: the handler is called as
+        ``handler(msg, t_arrival, key)`` with the sample's key expression (for wildcards)."""
         import zenoh
 
         with self._fan_lock:
@@ -269,10 +290,16 @@ class Worker:
                 limit = self.max_backlog if shed else None
                 admit = self._admit
 
-                def cb(sample):
-                    raw = sample.payload.to_bytes()
-                    if admit(e, len(raw), dq, limit):   # else shed here rather than grow without bound
-                        post(dispatch, raw, mono())
+                if keyed:
+                    def cb(sample):
+                        raw = sample.payload.to_bytes()
+                        if admit(e, len(raw), dq, limit):
+                            post(dispatch, raw, mono(), str(sample.key_expr))
+                else:
+                    def cb(sample):
+                        raw = sample.payload.to_bytes()
+                        if admit(e, len(raw), dq, limit):   # else shed here rather than grow without bound
+                            post(dispatch, raw, mono())
                 e.sub = session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False))
                 self.zenoh_subscribers += 1
             e.handlers = e.handlers + (handler,)
@@ -418,6 +445,24 @@ class Worker:
                 c = self._auth_caches[profile] = AuthCache(profile)
             return c
 
+    # ------------------------------------------------------------------ host transport
+    def host_link(self, session, fleet: str, best_effort: bool = False):
+        """The :class:`edge_agent.hostlink.HostLink` of ``fleet`` on ``session`` (made on first use)."""
+        from .hostlink import HostLink
+
+        with self._fan_lock:
+            link = self._links.get((id(session), fleet))
+        if link is None:
+            link = HostLink(self, session, fleet, self.host_name, best_effort=best_effort)
+            with self._fan_lock:
+                self._links[(id(session), fleet)] = link
+        return link
+
+    def host_stats(self) -> dict[str, dict[str, int]]:
+        """The host transport's counters, per fleet."""
+        with self._fan_lock:
+            return {f: link.stats() for (_, f), link in self._links.items()}
+
     # ------------------------------------------------------------------ shared-session liveliness
     def watch_alive(self, agent, fleet: str, n: str) -> None:
         """Deliver the liveliness of agent ``n`` of ``fleet`` to ``agent._on_alive`` (shared sessions).
@@ -557,6 +602,9 @@ class Worker:
             a.closed = True   # closing the sessions below undeclares their entities at once
         sessions, self._sessions, self._shared = list(self._sessions), [], None
         self._alive_subs.clear()   # undeclared with the shared session
+        for link in list(self._links.values()):
+            link.flush()
+        self._links.clear()           # their entities go with the session
         with self._fan_lock:
             for e in self._fanouts.values():
                 e.sub = None            # undeclared with their sessions below

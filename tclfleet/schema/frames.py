@@ -52,6 +52,11 @@ MAX_TELEMETRY_BYTES = 4096
 MAX_HELLO_BYTES = 16384
 MAX_CTL_BYTES = 65536
 MAX_COUNTERS = 128
+# host transport (shared-session workers, PROTOCOL.md §1): a batch of gossip frames, a roster
+MAX_BATCH_FRAMES = 256
+MAX_BATCH_BYTES = MAX_BATCH_FRAMES * (MAX_GOSSIP_TOTALS_BYTES + 80)
+MAX_ROSTER = 16_384
+MAX_ROSTER_BYTES = MAX_ROSTER * 72
 
 GOSSIP_RATIO, GOSSIP_LAPLACE = 0, 1
 
@@ -221,6 +226,32 @@ class Ctl(_Frame):
             raise invalid("schema", other, f"not allowed with op {self.op!r}")
         if self.nbrs is not UNSET:
             _distinct(self.nbrs, "nbrs")
+
+
+class GossipBatch(_Frame):
+    """Gossip batch v1 (host transport): the gossip frames the agents of one host (a worker
+    process sharing one session) sent within one batching window, each as its own gossip v1 frame,
+    keyed by its sender so a receiver decodes only the frames its agents listen to."""
+
+    k: Literal["gb"]
+    host: Annotated[Name, Meta(description="the sending host; must equal the <host> of the key expression")]
+    f: Annotated[list[tuple[Name, Annotated[bytes, Meta(max_length=MAX_GOSSIP_TOTALS_BYTES)]]], Meta(
+        min_length=1, max_length=MAX_BATCH_FRAMES,
+        description="[sender id, gossip v1 frame] pairs; each frame's src must equal its sender id")]
+
+
+class Roster(_Frame):
+    """Roster v1 (host transport): the agents a host carries now. Put whenever it changes and
+    served by the host's queryable; with the host's liveliness token it is the membership of those
+    agents for their neighbours (an id leaving the roster, or the token vanishing, is a departure)."""
+
+    k: Literal["roster"]
+    host: Annotated[Name, Meta(description="the host; must equal the <host> of the key expression")]
+    ids: Annotated[list[Name], Meta(max_length=MAX_ROSTER, description="the agents hosted (distinct)")]
+    n: Annotated[Count, Meta(description="grows with every change of the roster; older rosters are ignored")]
+
+    def __post_init__(self) -> None:
+        _distinct(self.ids, "ids")
 
 
 def _distinct(names: list[str], where: str) -> None:

@@ -66,6 +66,8 @@ def _scenario(n: int, hosting: str, duration: float | None) -> dict:
         raw = read_toml(SCENARIOS / scale_scenario(hosting))
         raw["name"] = f"bench_{hosting}_{n}"
         raw["fleet"].update(n=n, hosting=hosting)
+        if hosting != "shared":   # the host transport is for shared sessions only
+            raw.get("zenoh", {}).pop("transport", None)
         if hosting != "processes":
             raw["fleet"]["agents_per_worker"] = 1000 if n >= 5000 else 100
             raw["fleet"]["spawn_pace_s"] = 1.0 if n >= 5000 else 0.2

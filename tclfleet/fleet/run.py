@@ -267,6 +267,7 @@ class FleetRun:
                     "open_pace_s": 0.005, "agents": [self.agent_cfg[a] for a in agents],
                     "lease_s": sc.lease_s, "lean_runtime": sc.lean_runtime,
                     "aggregate": self.aggregate_keys() if sc.aggregate else None,
+                    "transport": sc.transport, "host_name": name,
                     "max_links": 2 if len(endpoints) > 1 else None,
                     # the harness waits for the fleet up to wait_live's timeout: so may a worker's opens
                     "open_deadline_s": 60.0 + 0.05 * sc.n}

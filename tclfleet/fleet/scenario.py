@@ -80,6 +80,7 @@ class FleetScenario:
     lease_s: float = 10.0
     lean_runtime: bool = False
     aggregate: bool = False      # [zenoh] aggregate: one wildcard declaration per session (Zenoh aggregation)
+    transport: str = "agent"     # [zenoh] transport: agent (per-agent keys) or host (edge_agent.hostlink)
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
@@ -126,6 +127,8 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
         regulation = {k: None if v is UNSET else v for k, v in asdict(rg).items()}
     elif "regulation" in raw:
         raise ScenarioError("regulation", raw["regulation"], "needs a phase with mode = 'regulate'", source)
+    if f.zenoh.transport == "host" and fl.hosting != "shared":
+        raise ScenarioError("zenoh.transport", "host", f"needs fleet.hosting = 'shared', not {fl.hosting!r}", source)
     return FleetScenario(name=f.name, seed=f.seed, duration_s=f.duration_s, fleet_id=f.name if fl.id is UNSET else fl.id,
                          n=n, hosting=fl.hosting, agents_per_worker=fl.agents_per_worker, topology=fl.topology,
                          topo_opts={"k": fl.degree, "chords": fl.chords, "p": fl.rewire}, spawn_pace_s=fl.spawn_pace_s,
@@ -136,7 +139,8 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
                          checks={k: v for k, v in asdict(f.checkers).items() if k != "enabled"},
                          enabled_checkers=list(f.checkers.enabled), router_endpoint=f.router.endpoint,
                          routers=f.router.count, lease_s=f.zenoh.lease_s, lean_runtime=f.zenoh.lean_runtime,
-                         aggregate=f.zenoh.aggregate, description=f.description, regulation=regulation, source=raw,
+                         aggregate=f.zenoh.aggregate, transport=f.zenoh.transport, description=f.description,
+                         regulation=regulation, source=raw,
                          hosts=asdict(f.hosts) if f.hosts is not None else None)
 
 

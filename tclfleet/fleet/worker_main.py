@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     done = stop_event()
     w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"],
-               open_pace_s=spec.get("open_pace_s", 0.01), open_deadline_s=spec.get("open_deadline_s", 0.0))
+               open_pace_s=spec.get("open_pace_s", 0.01), open_deadline_s=spec.get("open_deadline_s", 0.0),
+               transport=spec.get("transport", "agent"), host_name=spec.get("host_name"))
     t0, c0 = time.monotonic(), time.process_time()
     for d in spec["agents"]:
         if done.is_set():

@@ -516,11 +516,16 @@ class FleetZenoh(_Table):
     """``[zenoh]``. The lease is how long a silent session stays declared: long leases spare 2,000
     processes on 2 cores their keep-alives, but a SIGSTOPped agent is noticed only when its lease
     runs out. ``aggregate``: one wildcard declaration per session (Zenoh's
-    ``aggregation/subscribers``/``publishers`` settings)."""
+    ``aggregation/subscribers``/``publishers`` settings). ``transport``: how the agents of a
+    shared-session worker gossip and learn membership — each on its own keys (``agent``), or per
+    worker (``host``: batched gossip, a host token and roster, a few declarations per worker
+    instead of thousands; ``edge_agent.hostlink``). Only with ``hosting = "shared"``."""
 
     lease_s: Annotated[float, Meta(ge=1.0, le=3600.0, description="Zenoh lease, s")] = 10.0
     lean_runtime: Annotated[bool, Meta(description="lean Zenoh runtime pools per process (ZENOH_RUNTIME)")] = False
     aggregate: Annotated[bool, Meta(description="one wildcard declaration per worker session")] = False
+    transport: Annotated[Literal["agent", "host"], Meta(description=(
+        "shared hosting: agent (per-agent keys) or host (per-worker batches and membership)"))] = "agent"
 
 
 class FleetRegulation(_Table):

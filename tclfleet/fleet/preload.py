@@ -17,3 +17,30 @@ import edge_agent.verifier  # noqa: F401
 import edge_agent.worker  # noqa: F401
 import tclfleet.fleet.spec  # noqa: F401
 import tclfleet.fleet.worker_main  # noqa: F401
+
+
+def warm() -> None:
+    """Pay here, once, the first-use costs every agent process would pay again after the fork.
+
+    msgspec builds a declaration's type information the first time it is converted or decoded
+    (the agent's config, each frame kind), and numpy imports ``numpy.random`` on first use: done in
+    each child, that was ~18 ms of CPU per agent process (``AgentConfig`` alone), ~36 CPU-s for
+    2,000 processes. Built here, the children inherit it.
+    """
+    import msgspec
+    import numpy.random  # noqa: F401
+
+    from edge_agent.config import AgentConfig
+    from tclfleet.schema import configs, core, faults, frames
+
+    for mod in (frames, configs, faults):
+        for obj in vars(mod).values():
+            if isinstance(obj, type) and issubclass(obj, msgspec.Struct) and obj.__module__ == mod.__name__:
+                try:
+                    core.msgpack_decoder(obj)
+                except Exception:   # a helper base without fields of its own: nothing to build
+                    pass
+    AgentConfig(id="warm", fleet="warm", neighbours=["warm1"])
+
+
+warm()

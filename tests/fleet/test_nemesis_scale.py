@@ -92,7 +92,9 @@ resign_every_s = 20
 [zenoh]
 lease_s = 60
 lean_runtime = true
-aggregate = true
+# gossip and membership per worker (edge_agent.hostlink): the partition is injected per agent and
+# per neighbour as with the agent transport, and the two workers come up in seconds
+transport = "host"
 [[phases]]
 t_s = 0
 mode = "desync"

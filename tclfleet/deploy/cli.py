@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="agents (and bridges) with their own credentials; ID@ROUTER homes them on ROUTER")
     i.add_argument("--worker", action="append", default=[], metavar="NAME=ID,ID...[@ROUTER]",
                    help="a worker process hosting these agent ids under one credential")
+    i.add_argument("--host-worker", action="append", default=[], metavar="NAME=ID,ID...[@ROUTER]",
+                   help="a worker on the host transport (per-worker gossip and membership keys, "
+                        "edge_agent.hostlink): its ACL is per worker, not per agent")
     i.add_argument("--bridge", action="append", default=[], metavar="PREFIX[@ROUTER]",
                    help="a serial bridge: the Uno's four agents PREFIX0..PREFIX3 under one credential")
     i.add_argument("--coordinator", action="store_true",
@@ -117,12 +120,13 @@ def parse_roster_args(args: argparse.Namespace):
     for a in _split(args.agents):
         aid, _, rt = a.partition("@")
         principals.append(zconf.Principal("agent", aid, router=rt))
-    for spec in args.worker:
-        name, eq, rest = spec.partition("=")
-        ids, _, rt = rest.partition("@")
-        if not eq or not ids:
-            raise UsageError(f"--worker {spec!r}: expected NAME=ID,ID...[@ROUTER]")
-        principals.append(zconf.Principal("worker", name, agents=_split([ids]), router=rt))
+    for flag, specs, transport in (("--worker", args.worker, "agent"), ("--host-worker", args.host_worker, "host")):
+        for spec in specs:
+            name, eq, rest = spec.partition("=")
+            ids, _, rt = rest.partition("@")
+            if not eq or not ids:
+                raise UsageError(f"{flag} {spec!r}: expected NAME=ID,ID...[@ROUTER]")
+            principals.append(zconf.Principal("worker", name, agents=_split([ids]), router=rt, transport=transport))
     for spec in args.bridge:
         prefix, _, rt = spec.partition("@")
         principals.append(zconf.Principal("bridge", prefix, agents=[f"{prefix}{k}" for k in range(4)], router=rt))

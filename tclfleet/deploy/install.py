@@ -198,8 +198,9 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
     state_ref = base / "var/lib/tclfleet"
     if role == "worker" and not (etc / f"worker-{name}.json").exists():
         # the spec of tclfleet.fleet.worker_main: edit agents (neighbours, tcl, law) as needed
+        pr = ro.principal(user)
         spec = {"zenoh_config": env["TCLFLEET_ZENOH_CONFIG"], "endpoints": cfg["connect"]["endpoints"],
-                "session_mode": "shared", "open_pace_s": 0.01,
+                "session_mode": "shared", "open_pace_s": 0.01, "transport": pr.transport, "host_name": name,
                 "agents": [{"id": a, "fleet": ro.fleet, "neighbours": [], "law": {},
                             "command_key_file": env["TCLFLEET_COMMAND_KEY"],
                             "state_dir": str(state_ref / f"worker-{name}")} for a in ro.principal(user).agents]}

@@ -13,6 +13,15 @@ agent ``<id>``      ``agent-<id>``         put its own ``gossip``, ``telemetry``
                                            own ``ctl``, the fleet ``ctl`` and ``cmd/state``; query
                                            ``cmd/current``; watch ``alive/*``
 worker ``<name>``   ``worker-<name>``      the union of the agent rights of the ids it hosts
+  on the host       ``worker-<name>``      put ``host/<name>/gossip`` and ``host/<name>/roster``,
+  transport                                serve that roster, hold ``host/<name>/alive`` and its ids'
+                                           tokens, put its ids' telemetry and hello; subscribe to
+                                           ``host/*/gossip``, ``host/*/roster``, ``agent/*/ctl``, the
+                                           fleet ``ctl`` and ``cmd/state``; query ``host/*/roster``
+                                           and ``cmd/current``; watch ``alive/*``, ``host/*/alive``.
+                                           Its agents' gossip is authenticated per worker: one agent
+                                           of it can speak for another of the same worker, never for
+                                           an agent elsewhere
 bridge ``<pfx>``    ``bridge-<pfx>``       the same for the Uno's agents ``<pfx>0`` … ``<pfx>3``
 coordinator         ``coordinator``        the only one that may put ``cmd/state`` and serve
                                            ``cmd/current`` and ``coord/request``; subscribe to
@@ -69,6 +78,7 @@ class Principal:
     name: str                     # agent id, worker name, router name; "coordinator" / "harness"
     agents: list[str] = field(default_factory=list)    # ids it acts for (agent: [name]; worker: hosted ids)
     router: str = ""              # the router it connects to (clients)
+    transport: str = "agent"      # a worker's: "agent" (per-agent keys) or "host" (edge_agent.hostlink)
 
     @property
     def user(self) -> str:
@@ -119,6 +129,8 @@ class Roster:
                 p.agents = [p.name]
             if p.role in ("worker", "bridge") and not p.agents:
                 raise RosterError(f"worker {p.name!r} hosts no agents")
+            if p.transport not in ("agent", "host") or (p.transport == "host" and p.role != "worker"):
+                raise RosterError(f"{p.user}: transport {p.transport!r} (only a worker may use 'host')")
             for a in p.agents:
                 if a in owner:
                     raise RosterError(f"agent {a!r} belongs to both {owner[a]} and {p.user}")
@@ -198,6 +210,21 @@ def _client(F: str, u: str, pub: list[str], sub: list[str], ingress: tuple[dict,
 def client_rules(fleet: str, p: Principal) -> list[dict]:
     """The allow rules of one client principal (ids prefixed with its username)."""
     F, u, ids = fleet, p.user, p.agents
+    if p.role == "worker" and p.transport == "host":
+        h = p.name
+        own_pub = [keys.host_gossip(F, h), keys.host_roster(F, h), *(k for i in ids for k in (keys.telemetry(F, i),
+                                                                                               keys.hello(F, i)))]
+        sub = [keys.host_gossip(F, "*"), keys.host_roster(F, "*"), keys.agent_ctl(F, "*"), keys.fleet_ctl(F),
+               keys.cmd_state(F)]
+        return _client(F, u, own_pub, sub,
+                       ingress=(_rule(f"{u}/get", ["query"], "ingress", [keys.cmd_current(F), keys.host_roster(F, "*")]),
+                                _rule(f"{u}/token", LIVELINESS, "ingress",
+                                      [keys.host_alive(F, h), *(keys.alive(F, i) for i in ids)]),
+                                _rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", [keys.host_roster(F, h)]),
+                                _rule(f"{u}/watch-hosts", LV_WATCH, "ingress", [keys.host_alive(F, "*")])),
+                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.cmd_current(F), keys.host_roster(F, "*")]),
+                               _rule(f"{u}/rx-query", ["query"], "egress", [keys.host_roster(F, h)]),
+                               _rule(f"{u}/rx-host-token", LIVELINESS, "egress", [keys.host_alive(F, "*")])))
     if p.role in ("agent", "worker", "bridge"):
         own_pub = [k for i in ids for k in (keys.gossip(F, i), keys.telemetry(F, i), keys.hello(F, i))]
         sub = [keys.gossip(F, "*"), keys.fleet_ctl(F), keys.cmd_state(F), *(keys.agent_ctl(F, i) for i in ids)]
@@ -360,12 +387,13 @@ def load_roster(path: str | Path) -> Roster:
 # ---------------------------------------------------------------------------- examples
 
 def example_roster() -> Roster:
-    """The roster behind ``deploy/zenoh/secure/``: two hosts, agents, a worker, a bridge, a coordinator,
-    an MQTT gateway."""
+    """The roster behind ``deploy/zenoh/secure/``: two hosts, agents, a worker, a worker on the host
+    transport, a bridge, a coordinator, an MQTT gateway."""
     return Roster(fleet="demo", routers=[RouterSpec("hub", "hub.example.lan"),
                                          RouterSpec("site", "site.example.lan", connect=["hub"])],
                   principals=[Principal("agent", "a0"), Principal("agent", "a1", router="site"),
                               Principal("worker", "w1", agents=[f"e{i}" for i in range(4)], router="site"),
+                              Principal("worker", "w2", agents=[f"g{i}" for i in range(4)], transport="host"),
                               Principal("bridge", "uno", agents=[f"uno{i}" for i in range(4)]),
                               Principal("coordinator", "coordinator"), Principal("gateway", "ha")])
 

@@ -21,6 +21,7 @@ from tclfleet.fleet.procs import wait_until as wait_for  # noqa: F401
 FLEET = "sec"
 HONEST = [f"h{i}" for i in range(6)]      # hosted by worker w1 (Byzantine tests)
 AGENTS = ["a0", "a1", "a2", "x"]         # x: an authenticated agent turned attacker
+HOSTED = {"hw": ["hw0", "hw1", "hw2"], "hv": ["hv0", "hv1", "hv2"]}   # workers on the host transport
 
 
 def start_router(config: Path, timeout: float = 20.0) -> subprocess.Popen:
@@ -79,6 +80,7 @@ def roster(port: int, mtls: bool = True) -> zconf.Roster:
     ps += [zconf.Principal("worker", "w1", agents=list(HONEST)), zconf.Principal("coordinator", "coordinator"),
            zconf.Principal("bridge", "uno", agents=[f"uno{i}" for i in range(4)]),
            zconf.Principal("harness", "harness"), zconf.Principal("gateway", "ha")]
+    ps += [zconf.Principal("worker", h, agents=ids, transport="host") for h, ids in HOSTED.items()]
     return zconf.Roster(fleet=FLEET, mtls=mtls, routers=[zconf.RouterSpec("hub", "127.0.0.1", port,
                                                                           listen=f"tls/127.0.0.1:{port}")],
                         principals=ps)
@@ -101,6 +103,8 @@ class SecureFleet:
         for a in AGENTS:
             install(self.bundle, "agent", a, root=self.root, command_key=tmp / "command.key")
         install(self.bundle, "worker", "w1", root=self.root, command_key=tmp / "command.key")
+        for h in HOSTED:
+            install(self.bundle, "worker", h, root=self.root, command_key=tmp / "command.key")
         install(self.bundle, "bridge", "uno", root=self.root, command_key=tmp / "command.key")
         install(self.bundle, "coordinator", FLEET, root=self.root, command_key=tmp / "command.key")
         self.etc = self.root / "etc/tclfleet"

@@ -289,13 +289,24 @@ class HostLink:
             return
         was = self.host_state.get(h)
         self.host_state[h] = present
-        if present and not was:
-            self.count("host_joins")
-            self._ask_roster(h)   # the roster it has now (a put may have come before its token)
-        elif not present:
-            self.count("host_leaves")
-        _, ids = self.rosters.get(h, (0, frozenset()))
+        if present:
+            if not was:
+                self.count("host_joins")
+                self._ask_roster(h)   # the roster it has now (a put may have come before its token)
+            _, ids = self.rosters.get(h, (0, frozenset()))
+            for src in ids:
+                self._recompute(src)
+            return
+        self.count("host_leaves")
+        # its roster goes with it (a host back under the same name is asked anew): what a fleet
+        # with churn keeps is one flag per host that ever left, not every roster it ever saw
+        _, ids = self.rosters.pop(h, (0, frozenset()))
         for src in ids:
+            hs = self.hosts_of.get(src)
+            if hs is not None:
+                hs.discard(h)
+                if not hs:
+                    del self.hosts_of[src]
             self._recompute(src)
 
     def _ask_roster(self, h: str) -> None:

@@ -18,7 +18,13 @@ key expression                                   kind (wire.py)  who puts / who 
 ``tclfleet/<fleet>/alive/<id>``                  liveliness      token of agent ``<id>`` (membership)
 ``tclfleet/<fleet>/coord/request``               signed request  queryable of the coordinator: operator
                                                                  requests (kind ``req``) → a ``rep`` reply
+``tclfleet/<fleet>/host/<host>/gossip``          gossip batch    host transport: a worker's agents' gossip
+``tclfleet/<fleet>/host/<host>/roster``          roster          host transport: the agents it carries
+``tclfleet/<fleet>/host/<host>/alive``           liveliness      host transport: the worker's token
 ===============================================  ==============  ==========================================
+
+The three ``host/`` keys belong to the host transport of shared-session workers
+(:mod:`edge_agent.hostlink`): ``<host>`` is a worker's name, under the same rules as ``<id>``.
 
 Telemetry has a subtree of its own (``telemetry/<id>``, not ``agent/<id>/telemetry``): only the
 wildcard ``telemetry/*`` listens to it, so the router holds no resource for a telemetry key and

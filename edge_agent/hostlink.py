@@ -301,6 +301,10 @@ class HostLink:
         # its roster goes with it (a host back under the same name is asked anew): what a fleet
         # with churn keeps is one flag per host that ever left, not every roster it ever saw
         _, ids = self.rosters.pop(h, (0, frozenset()))
+        self._unlist(h, ids)
+
+    def _unlist(self, h: str, ids) -> None:
+        """``ids`` are no longer listed by host ``h``: tell whom it concerns."""
         for src in ids:
             hs = self.hosts_of.get(src)
             if hs is not None:
@@ -350,13 +354,7 @@ class HostLink:
             return
         new = frozenset(ids)
         self.rosters[h] = (n, new)
-        for src in old - new:
-            s = self.hosts_of.get(src)
-            if s is not None:
-                s.discard(h)
-                if not s:
-                    del self.hosts_of[src]
-            self._recompute(src)
+        self._unlist(h, old - new)
         for src in new - old:
             self.hosts_of.setdefault(src, set()).add(h)
             self._recompute(src)

@@ -99,6 +99,18 @@ def test_two_hosts_exact_consensus_departure_and_return(router, made):
     assert all(a.degree == len(a.neighbours) for a in agents_a)
     assert all(a.counters.get("nbr_joined", 0) >= 2 for a in agents_a)
 
+    # one agent leaves a live host (its roster drops it; the host's token stays): its neighbours
+    # see it leave, and only them
+    leaver = agents_c[0]
+    nbrs = {a.id for a in agents_a if leaver.id in a.neighbours}
+    left_before = {a.id: a.counters.get("nbr_left", 0) for a in agents_a}
+    wc.remove_agent(leaver.id)
+    assert wait_for(lambda: all(leaver.id not in a.live for a in agents_a), 20.0)
+    time.sleep(0.3)
+    for a in agents_a:
+        assert a.counters.get("nbr_left", 0) - left_before[a.id] == (1 if a.id in nbrs else 0), a.id
+    assert wa.host_stats()[FLEET]["hosts_live"] == 2
+
 
 @pytest.mark.timeout(120)
 def test_ctl_reaches_its_agent_and_bad_frames_are_counted(router, made):

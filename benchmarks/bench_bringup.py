@@ -51,7 +51,7 @@ def worker_declares(logs: Path) -> dict:
 
 def bringup(n: int, hosting: str, aggregate: bool | None, per_worker: int | None = None,
             pace_s: float | None = None) -> dict:
-    prov = row_start()
+    prov = row_start(quiet_s=180.0)   # the row before may have left a load of hundreds
     raw = scenario(n, hosting, None)
     if per_worker:
         raw["fleet"]["agents_per_worker"] = per_worker

@@ -89,7 +89,7 @@ def _scenario(n: int, hosting: str, duration: float | None) -> dict:
 
 
 def measure(n: int, hosting: str, duration: float | None, keep: Path | None = None) -> dict:
-    prov = row_start()
+    prov = row_start(quiet_s=180.0)   # the row before may have left a load of hundreds
     raw = scenario(n, hosting, duration)
     sc = parse_fleet_scenario(raw)
     with tempfile.TemporaryDirectory() as d:

@@ -40,10 +40,23 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def row_start() -> dict:
-    """The provenance fields of a row, taken at its start."""
+def wait_quiet(max_wait_s: float = 180.0, poll_s: float = 5.0) -> float:
+    """Wait until the 1-minute load average is at most the core count (what the row before left
+    behind has drained: 2,000 agent processes leave a load of hundreds), at most ``max_wait_s``;
+    returns the seconds waited. The row still records the load it started at."""
+    cpus = os.cpu_count() or 1
+    t = time.monotonic()
+    while os.getloadavg()[0] > cpus and time.monotonic() - t < max_wait_s:
+        time.sleep(poll_s)
+    return round(time.monotonic() - t, 1)
+
+
+def row_start(quiet_s: float = 0.0) -> dict:
+    """The provenance fields of a row, taken at its start; with ``quiet_s`` it first waits up to
+    that long for the machine to be quiet (:func:`wait_quiet`) and records the wait."""
+    waited = wait_quiet(quiet_s) if quiet_s > 0 else None
     load = os.getloadavg()
     cpus = os.cpu_count() or 1
     return {"commit": commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
             "loadavg": [round(x, 2) for x in load], "cpus": cpus, "cpu_model": cpu_model(),
-            "overloaded": load[0] > cpus}
+            "overloaded": load[0] > cpus, **({"quiet_wait_s": waited} if waited is not None else {})}

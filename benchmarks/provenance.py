@@ -17,11 +17,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def commit() -> str:
-    """Short hash of HEAD, with ``-dirty`` when the work tree has uncommitted changes to tracked files."""
+    """Short hash of HEAD, with ``-dirty`` when the work tree has uncommitted changes to tracked files
+    other than ``benchmarks/results/`` (a multi-row benchmark rewrites its own results file after
+    each row, which is not a change of the build it measures)."""
     def git(*a):
         return subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True).stdout.strip()
     h = git("rev-parse", "--short", "HEAD")
-    return h + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results")
+    return h + ("-dirty" if dirty else "")
 
 
 def cpu_model() -> str:

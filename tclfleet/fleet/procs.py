@@ -310,30 +310,43 @@ class Supervisor:
             server.close()
 
 
-def _end(kids: list[Child], timeout: float) -> None:
+def _signal(c: Child, sig: int) -> None:
+    """``sig`` to ``c``'s process group (or to ``c`` alone where it has none of its own)."""
+    try:
+        os.killpg(c.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        try:
+            os.kill(c.pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+def _end(kids: list[Child], timeout: float, kill_wait_s: float = 5.0) -> None:
+    """SIGCONT and SIGTERM every live child, wait up to ``timeout`` s for all of them together,
+    then SIGKILL every one left in one pass and wait up to ``kill_wait_s`` s for all of them.
+
+    One deadline for the whole set, never one per child: 2,000 agent processes closing their
+    sessions at once keep a 2-core machine busy for tens of seconds, and killing and waiting for
+    them one by one (2 s each) took ~8 minutes."""
     live = [c for c in kids if c.alive()]
     for c in live:
         for sig in (signal.SIGCONT, signal.SIGTERM):
-            try:
-                os.killpg(c.pid, sig)
-            except (ProcessLookupError, PermissionError):
-                try:
-                    os.kill(c.pid, sig)
-                except ProcessLookupError:
-                    pass
+            _signal(c, sig)
+    left = _wait_all(live, timeout)
+    for c in left:
+        _signal(c, signal.SIGKILL)
+    _wait_all(left, kill_wait_s)
+
+
+def _wait_all(kids: list[Child], timeout: float) -> list[Child]:
+    """Wait until every one of ``kids`` has ended or ``timeout`` s have passed; those still alive.
+    Once the time is up the rest are only polled (a 50 ms wait each was 100 s for 2,000)."""
     end = time.monotonic() + timeout
-    for c in live:
-        c.wait(max(0.05, end - time.monotonic()))
-    for c in live:
-        if c.alive():
-            try:
-                os.killpg(c.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                try:
-                    os.kill(c.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            c.wait(2.0)
+    for c in kids:
+        left = end - time.monotonic()
+        if left > 0:
+            c.wait(left)
+    return [c for c in kids if c.alive()]
 
 
 def wait_until(pred, timeout: float, poll: float = 0.05) -> bool:

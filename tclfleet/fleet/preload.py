@@ -26,11 +26,17 @@ def warm() -> None:
     (the agent's config, each frame kind), and numpy imports ``numpy.random`` on first use: done in
     each child, that was ~18 ms of CPU per agent process (``AgentConfig`` alone), ~36 CPU-s for
     2,000 processes. Built here, the children inherit it.
+
+    Likewise the first signed command: ``cryptography``'s Ed25519 is imported where it is first
+    used (:meth:`edge_agent.fleetkeys.FleetKey.check`), ~15 ms of CPU in each agent process the
+    moment the coordinator's first command reached 2,000 of them at once (a 40 CPU-s burst that
+    starved their liveliness; ``benchmarks/results/fleet.json``, 2,000-process row).
     """
     import msgspec
     import numpy.random  # noqa: F401
 
     from edge_agent.config import AgentConfig
+    from edge_agent.fleetkeys import generate_key
     from tclfleet.schema import configs, core, faults, frames
 
     for mod in (frames, configs, faults):
@@ -41,6 +47,9 @@ def warm() -> None:
                 except Exception:   # a helper base without fields of its own: nothing to build
                     pass
     AgentConfig(id="warm", fleet="warm", neighbours=["warm1"])
+    key = generate_key(kid="warm")
+    if not key.check(b"warm", key.sign(b"warm")):
+        raise RuntimeError("preload: Ed25519 self-check failed")
 
 
 warm()

@@ -59,10 +59,13 @@ def scenario(n: int, hosting: str, duration: float | None) -> dict:
 
 
 def _scenario(n: int, hosting: str, duration: float | None) -> dict:
-    """Fleets of 1,000 and more run the shipped scale scenarios (``fleet_scale_processes.toml``,
-    ``fleet_scale_shared.toml``: slower gossip and telemetry, long leases, lean Zenoh runtimes) with
-    ``n`` and ``hosting`` replaced; smaller fleets a quicker profile."""
-    if n >= 1000:
+    """Fleets of 1,000 and more, and every fleet of agent processes, run the shipped scale scenarios
+    (``fleet_scale_processes.toml``, ``fleet_scale_shared.toml``: slower gossip and telemetry, long
+    leases, lean Zenoh runtimes) with ``n`` and ``hosting`` replaced; smaller shared and sessions
+    fleets a quicker profile. The quick profile (gossip 0.2 s, a 20x clock) costs an agent process
+    ~3.8 ms of CPU a second: 500 of them needed ~2 cores and failed their checkers on this
+    2-core machine, a measure of the machine rather than of the fleet."""
+    if n >= 1000 or hosting == "processes":
         raw = read_toml(SCENARIOS / scale_scenario(hosting))
         raw["name"] = f"bench_{hosting}_{n}"
         raw["fleet"].update(n=n, hosting=hosting)

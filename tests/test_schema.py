@@ -15,7 +15,7 @@ from edge_agent import wire
 from edge_agent.keys import check_name
 from tclfleet.schema import SchemaError, configs, convert, decode_msgpack, docs, faults, fields_table, frames, load_toml
 from tclfleet.schema.core import msgpack_decoder
-from tclfleet.schema.types import Name
+from tclfleet.schema.types import Name, first_bad_name
 
 DECLARATIONS = [frames.Gossip, frames.Telemetry, frames.Hello, frames.Ctl, frames.Envelope, frames.CommandPayload,
                 frames.SignalPayload, frames.CtlPayload, faults.FaultsTable, configs.AgentFile, configs.FaultsFile]
@@ -39,6 +39,28 @@ def test_name_type_is_check_name(s):
     except msgspec.ValidationError:
         assert not ok
 
+
+
+@given(st.lists(st.text(alphabet="ab.-_/\n é", max_size=66), max_size=8))
+def test_names_are_checked_in_one_scan_as_one_by_one(names):
+    # a command's slots are keyed by names checked in one regex scan: it must agree with check_name
+    def ok(n):
+        try:
+            check_name(n)
+            return True
+        except ValueError:
+            return False
+    assert first_bad_name(names) == next((n for n in names if not ok(n)), None)
+
+
+def test_a_command_names_its_bad_slot_key():
+    body = dict(epoch=1.0, speedup=1.0, alpha=0.1, mode="desync", n=3, slots={"a": 0, "b/c": 1})
+    with pytest.raises(SchemaError) as e:
+        convert(body, frames.CommandBody, "body")
+    assert e.value.reason == "schema" and e.value.path.startswith("slots") and "'b/c'" in e.value.message
+    with pytest.raises(SchemaError) as e:
+        convert({**body, "slots": {"a": 0, "b": 5}}, frames.CommandBody, "body")
+    assert (e.value.reason, e.value.path) == ("range", "slots.b")
 
 def test_a_frame_without_its_kind_is_dropped():
     """msgspec accepts a tagged Struct decoded on its own without its tag: the kind is a field."""

@@ -31,6 +31,7 @@ from .types import (
     FleetTime,
     Fraction,
     Hz,
+    KeyName,
     Name,
     Names,
     Rad,
@@ -38,6 +39,7 @@ from .types import (
     SignedSum,
     Sum,
     UnixTime,
+    first_bad_name,
 )
 
 VERSION = 1
@@ -291,14 +293,20 @@ class CommandBody(Struct, forbid_unknown_fields=True):
     alpha: Annotated[float, Meta(ge=0.0, le=TWO_PI, description="phase separation, rad")]
     mode: Mode
     n: Annotated[int, Meta(ge=1, le=MAX_N)]
-    slots: Annotated[dict[Name, Annotated[int, Meta(ge=0, le=MAX_N)]], Meta(max_length=MAX_SLOTS)]
+    # keyed by agent name (the Name rule is checked below, once for all keys: a command lists
+    # every agent, and every agent decodes it)
+    slots: Annotated[dict[KeyName, Annotated[int, Meta(ge=0, le=MAX_N)]], Meta(max_length=MAX_SLOTS)]
 
     def __post_init__(self) -> None:
         if len(self.slots) > self.n:
             raise invalid("range", "slots", f"{len(self.slots)} entries, more than n = {self.n}")
-        for aid, k in self.slots.items():
-            if k >= self.n:
-                raise invalid("range", f"slots.{aid}", f"{k} must be in [0, n = {self.n})")
+        bad = first_bad_name(self.slots)
+        if bad is not None:
+            raise invalid("schema", "slots (a key)",
+                          f"{bad[:80]!r}: expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'")
+        if self.slots and max(self.slots.values()) >= self.n:
+            aid, k = next((a, k) for a, k in self.slots.items() if k >= self.n)
+            raise invalid("range", f"slots.{aid}", f"{k} must be in [0, n = {self.n})")
 
 
 class SignalBody(Struct, forbid_unknown_fields=True):

@@ -4,6 +4,7 @@ Each is an ``Annotated`` msgspec type: the limit is part of the type, stated onc
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
 from msgspec import Meta
@@ -12,6 +13,26 @@ from msgspec import Meta
 # expressions of edge_agent.keys are built from names, so a name can never be a wildcard).
 NAME_PATTERN = r"(?a)\A(?!\.\.?\Z)[A-Za-z0-9_.\-]{1,64}\Z"
 Name = Annotated[str, Meta(pattern=NAME_PATTERN)]
+# A map keyed by names that can be as long as a fleet (a command's slots): its keys are held to
+# the Name pattern by one scan over them all (:func:`first_bad_name`) instead of one regex match
+# per key, which was 80 % of decoding a 2,000-agent command (1.2 ms of 1.45 in each agent)
+KeyName = Annotated[str, Meta(min_length=1, max_length=64,
+                              description="a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'")]
+_NAMES = re.compile(r"(?a)(?:(?!\.\.?\n)[A-Za-z0-9_.\-]{1,64}\n)*\Z")
+_NAME = re.compile(NAME_PATTERN)
+
+
+def first_bad_name(names) -> str | None:
+    """The first of ``names`` (strings) that is not a Name (:data:`NAME_PATTERN`), or ``None``.
+
+    One regex over the names joined by newlines (a character no name holds: a name with one in it
+    adds a separator, which the count catches); only when that fails are the names tried one by one
+    to say which."""
+    names = list(names)
+    joined = "\n".join(names) + "\n"
+    if joined.count("\n") == len(names) and _NAMES.match(joined):
+        return None
+    return next((n for n in names if not _NAME.match(n)), None)
 
 MAX_INT = 2**62          # counters, rounds and sequence numbers stay far below this
 MAX_SUM = 1e15           # running sums of frequencies (Hz · rounds)

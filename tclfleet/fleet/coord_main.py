@@ -25,6 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     spec = read_spec(argv, "tclfleet.fleet.coord_main")
     if spec is None:
         return 2
+    if spec.get("priority") is not None:   # ahead of the agents it commands (tclfleet.fleet.priority)
+        from .priority import raise_priority
+        raise_priority(spec["priority"])
     done = stop_event()
     phases = spec["phases"]
     t0 = spec["t0"]

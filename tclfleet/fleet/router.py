@@ -25,6 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-sessions", type=int, default=4000)
     ap.add_argument("--max-links", type=int, default=1,
                     help="links per session (2: a UDP link beside the TCP one carries best-effort traffic)")
+    ap.add_argument("--priority", type=int, default=None, metavar="NICE",
+                    help="raise this process's priority to NICE (the fleet harness: -20, so agents "
+                         "on the same machine cannot starve it; tclfleet.fleet.priority)")
     ap.add_argument("--label", default="", help="ignored; shows in ps (the harness passes its run folder)")
     ap.add_argument("--lease-s", type=float, default=10.0,
                     help="session lease in seconds (Zenoh's default 10; keep-alives every lease/4)")
@@ -32,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     from tclfleet import logs
 
     logs.setup_from_env("router")   # the harness's TCLFLEET_LOG_* (the name comes from TCLFLEET_LOG_NAME)
+    if a.priority is not None:   # before Zenoh starts its threads: they inherit it
+        from .priority import raise_priority
+        raise_priority(a.priority)
     from edge_agent.config import zenoh_config
     from edge_agent.worker import open_session
 

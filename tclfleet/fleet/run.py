@@ -25,6 +25,7 @@ from edge_agent.fleetkeys import generate_key, load_key, save_key
 from .history import HISTORY_FILE, History
 from .nemesis import Nemesis
 from .observer import Observer
+from .priority import INFRA_NICE
 from .procs import Supervisor, free_port, wait_port
 from .scenario import FleetScenario
 
@@ -123,7 +124,7 @@ class FleetRun:
         connect = [x for j in range(i) for ep in self.host_endpoints(j) for x in ("--connect", ep)]
         links = ["--max-links", "2"] if self.sc.hosts["transport"] == "udp" else []
         self.sup.python(name, "router", "tclfleet.fleet.router", *listen, *connect, *links,
-                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s),
+                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--priority", str(INFRA_NICE),
                         "--label", str(self.out), prefix=self.net.exec_prefix(i))
         self.host_procs.setdefault(i, []).append(name)
         end = time.monotonic() + 20
@@ -151,7 +152,7 @@ class FleetRun:
             self.site_ports = [free_port() for _ in range(self.sc.routers - 1)]
             self.site_endpoints = [self.endpoint] + [f"tcp/127.0.0.1:{p}" for p in self.site_ports]
         self.sup.python("router", "router", "tclfleet.fleet.router", "--listen", self.endpoint,
-                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--label", str(self.out))
+                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--priority", str(INFRA_NICE), "--label", str(self.out))
         if not wait_port(self.port, timeout=20):
             raise RuntimeError("the Zenoh router did not come up")
         self.history.event("process_start", None, process="router", endpoint=self.endpoint)
@@ -161,7 +162,7 @@ class FleetRun:
             if c is not None and c.alive():
                 continue
             self.sup.python(name, "router", "tclfleet.fleet.router", "--listen", ep, "--connect", self.endpoint,
-                            "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--label", str(self.out))
+                            "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--priority", str(INFRA_NICE), "--label", str(self.out))
             if not wait_port(port, timeout=20):
                 raise RuntimeError(f"site router {i} did not come up")
             self.history.event("process_start", None, process=name, endpoint=ep, linked_to=self.endpoint)
@@ -200,7 +201,7 @@ class FleetRun:
                 "speedup": self.sc.speedup, "epoch": self.epoch, "ttl_s": self.sc.ttl_s,
                 "resign_every_s": self.sc.resign_every_s, "seq_file": str(self.out / "coordinator.seq"),
                 "t0": self.t0, "phases": [(p.t_s, p.mode, p.alpha) for p in self.sc.phases],
-                "lease_s": self.sc.lease_s, "regulation": self.sc.regulation}
+                "lease_s": self.sc.lease_s, "regulation": self.sc.regulation, "priority": INFRA_NICE}
         path = self.out / "specs" / "coordinator.json"
         path.parent.mkdir(exist_ok=True)
         path.write_text(json.dumps(spec))

@@ -124,7 +124,7 @@ class FleetRun:
         connect = [x for j in range(i) for ep in self.host_endpoints(j) for x in ("--connect", ep)]
         links = ["--max-links", "2"] if self.sc.hosts["transport"] == "udp" else []
         self.sup.python(name, "router", "tclfleet.fleet.router", *listen, *connect, *links,
-                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--priority", str(INFRA_NICE),
+                        *self._router_flags(),
                         "--label", str(self.out), prefix=self.net.exec_prefix(i))
         self.host_procs.setdefault(i, []).append(name)
         end = time.monotonic() + 20
@@ -133,6 +133,12 @@ class FleetRun:
                 raise RuntimeError(f"the router of host {i} did not come up")
             time.sleep(0.05)
         self.history.event("process_start", None, process=name, host=i, endpoints=self.host_endpoints(i))
+
+    def _router_flags(self) -> list[str]:
+        """What every router of this run is started with: room for its sessions, the lease, and a
+        priority ahead of the agents (tclfleet.fleet.priority)."""
+        return ["--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s),
+                "--priority", str(INFRA_NICE)]
 
     def start_router(self) -> None:
         """Router 0 (the fleet's; restarted by the nemesis on the same port) and, for a multi-host
@@ -152,7 +158,7 @@ class FleetRun:
             self.site_ports = [free_port() for _ in range(self.sc.routers - 1)]
             self.site_endpoints = [self.endpoint] + [f"tcp/127.0.0.1:{p}" for p in self.site_ports]
         self.sup.python("router", "router", "tclfleet.fleet.router", "--listen", self.endpoint,
-                        "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--priority", str(INFRA_NICE), "--label", str(self.out))
+                        *self._router_flags(), "--label", str(self.out))
         if not wait_port(self.port, timeout=20):
             raise RuntimeError("the Zenoh router did not come up")
         self.history.event("process_start", None, process="router", endpoint=self.endpoint)
@@ -162,7 +168,7 @@ class FleetRun:
             if c is not None and c.alive():
                 continue
             self.sup.python(name, "router", "tclfleet.fleet.router", "--listen", ep, "--connect", self.endpoint,
-                            "--max-sessions", str(self.sc.n * 2 + 200), "--lease-s", str(self.sc.lease_s), "--priority", str(INFRA_NICE), "--label", str(self.out))
+                            *self._router_flags(), "--label", str(self.out))
             if not wait_port(port, timeout=20):
                 raise RuntimeError(f"site router {i} did not come up")
             self.history.event("process_start", None, process=name, endpoint=ep, linked_to=self.endpoint)

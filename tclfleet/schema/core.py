@@ -29,6 +29,8 @@ from typing import Any, TypeVar
 import msgpack
 import msgspec
 
+from .types import NAME_RULE
+
 T = TypeVar("T")
 
 # the reasons a frame is dropped for (counter names: drop_<reason>); files only ever say "schema"/"range"
@@ -160,7 +162,7 @@ def _error(e: msgspec.MsgspecError, source: str, raw: Any = None, type_: Any = N
     else:
         reason = "schema"
     if "matching regex" in msg and "A-Za-z0-9_" in msg:   # the Name pattern: say it in words
-        msg = "expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'"
+        msg = NAME_RULE
     elif msg.startswith("Invalid enum value") and type_ is not None:
         t, _ = _field_cached(type_, path)
         if isinstance(t, msgspec.inspect.UnionType):

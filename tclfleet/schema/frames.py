@@ -26,6 +26,7 @@ from .types import (
     MAX_INT,
     MAX_NEIGHBOURS,
     MAX_SUM,
+    NAME_RULE,
     Celsius,
     Count,
     FleetTime,
@@ -303,7 +304,7 @@ class CommandBody(Struct, forbid_unknown_fields=True):
         bad = first_bad_name(self.slots)
         if bad is not None:
             raise invalid("schema", "slots (a key)",
-                          f"{bad[:80]!r}: expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'")
+                          f"{bad[:80]!r}: {NAME_RULE}")
         if self.slots and max(self.slots.values()) >= self.n:
             aid, k = next((a, k) for a, k in self.slots.items() if k >= self.n)
             raise invalid("range", f"slots.{aid}", f"{k} must be in [0, n = {self.n})")

@@ -16,8 +16,8 @@ Name = Annotated[str, Meta(pattern=NAME_PATTERN)]
 # A map keyed by names that can be as long as a fleet (a command's slots): its keys are held to
 # the Name pattern by one scan over them all (:func:`first_bad_name`) instead of one regex match
 # per key, which was 80 % of decoding a 2,000-agent command (1.2 ms of 1.45 in each agent)
-KeyName = Annotated[str, Meta(min_length=1, max_length=64,
-                              description="a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'")]
+NAME_RULE = "expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'"   # said in errors
+KeyName = Annotated[str, Meta(min_length=1, max_length=64, description=NAME_RULE.removeprefix("expected "))]
 _NAMES = re.compile(r"(?a)(?:(?!\.\.?\n)[A-Za-z0-9_.\-]{1,64}\n)*\Z")
 _NAME = re.compile(NAME_PATTERN)
 

@@ -69,6 +69,7 @@ class CoordinatorConfig:
                                    # adopts the slots in force from telemetry instead of moving them)
     inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
     inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
+    retry_s: float = 1.0           # a command that could not be signed or sent (disk full) is retried after this
 
     def __post_init__(self) -> None:
         keys.check_name(self.fleet, "fleet name")
@@ -77,7 +78,7 @@ class CoordinatorConfig:
         if not (self.alpha == "flat" or (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha)
                                          and 0 <= self.alpha <= 2 * math.pi)):
             raise ValueError(f"alpha must be 'flat' or a number in [0, 2π], got {self.alpha!r}")
-        for name in ("speedup", "ttl_s", "resign_every_s", "sample_period_s"):
+        for name in ("speedup", "ttl_s", "resign_every_s", "sample_period_s", "retry_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -151,6 +152,7 @@ class Coordinator:
         self.mode = cfg.mode
         self.alpha_override: float | None = None
         self._balanced = False
+        self.publish_failing_since: float | None = None   # monotonic s of the first failed command in a row
         self.requests = None
         if operators:
             from .requests import OperatorRequests
@@ -246,6 +248,36 @@ class Coordinator:
 
     # ------------------------------------------------------------------ the loop
     def _loop(self) -> None:
+        # never half-dead: an unexpected error anywhere in one pass is counted, logged and the loop
+        # restarted (its first command goes out after learn_s, as at start)
+        while self._running:
+            try:
+                self._run_loop()
+                return
+            except Exception:
+                self.count("loop_errors")
+                log.exception("coordinator loop failed; restarting it in %g s", self.cfg.retry_s)
+                time.sleep(self.cfg.retry_s)
+
+    def _try_publish(self) -> bool:
+        """:meth:`_publish`; a failure (e.g. ``OSError(ENOSPC)`` writing the sequence file) is counted
+        ``publish_errors``, logged, and False returned: the caller retries after ``retry_s``."""
+        try:
+            self._publish()
+        except Exception as e:
+            self.count("publish_errors")
+            if self.publish_failing_since is None:
+                self.publish_failing_since = time.monotonic()
+            log.error("command not published (%s: %s); retrying every %g s (publish_errors %d)",
+                      e.__class__.__name__, e, self.cfg.retry_s, self.view.counters.get("publish_errors", 0))
+            return False
+        if self.publish_failing_since is not None:
+            log.warning("commands published again after %.1f s of failures",
+                        time.monotonic() - self.publish_failing_since)
+            self.publish_failing_since = None
+        return True
+
+    def _run_loop(self) -> None:
         # the first command after listening to the fleet for learn_s (telemetry tells the slots in force)
         dirty_at: float | None = time.monotonic() + self.cfg.learn_s
         next_resign = time.monotonic() + self.cfg.resign_every_s
@@ -278,12 +310,13 @@ class Coordinator:
                 dirty_at = next_signal = time.monotonic()
             now = time.monotonic()
             if dirty_at is not None and now >= dirty_at:
-                self._publish()
-                dirty_at = None
-                next_resign = now + self.cfg.resign_every_s
+                if self._try_publish():
+                    dirty_at = None
+                    next_resign = now + self.cfg.resign_every_s
+                else:
+                    dirty_at = now + self.cfg.retry_s
             elif now >= next_resign:
-                self._publish()
-                next_resign = now + self.cfg.resign_every_s
+                next_resign = now + (self.cfg.resign_every_s if self._try_publish() else self.cfg.retry_s)
             if self.follower is not None and now >= next_window:
                 next_window = now + self.follower.window_s
                 try:
@@ -293,8 +326,10 @@ class Coordinator:
                     log.exception("load-following step failed")
                     stepped = False
                 if stepped:
-                    self._publish()
-                    next_resign = now + self.cfg.resign_every_s
+                    if self._try_publish():
+                        next_resign = now + self.cfg.resign_every_s
+                    else:
+                        dirty_at = now + self.cfg.retry_s
             if self.regulator is not None and self.commanded_mode() == "regulate" and now >= next_signal:
                 period = max(self.regulator.period_s / self.cfg.speedup, 0.05)
                 next_signal = now + period

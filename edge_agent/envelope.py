@@ -71,7 +71,12 @@ __all__ = ["ENVELOPE_VERSION", "MAX_SEQ", "MAX_FLEET_AGENTS", "REASONS", "KINDS"
            "ENVELOPE_LIMITS", "MAX_ENVELOPE_BYTES", "MAX_SIG_ENVELOPE_BYTES"]
 
 REASONS = ("unsigned", "bad_signature", "unknown_key", "replayed", "expired", "future", "out_of_range",
-           "malformed", "wrong_fleet")
+           "malformed", "wrong_fleet", "state_io")
+# A signer numbers its envelopes max(last + 1, Unix µs) (CommandSigner.next_seq): an honest seq never
+# leads its own ``issued`` by more than the signing rate allows. A verifier rejects a seq further than
+# this ahead of its own clock (``future``), so one envelope signed with a far-future seq (a leaked
+# key, a signer's clock excursion) holds a fleet back for at most this long instead of for good.
+SEQ_AHEAD_S = 30.0
 
 # Bounded before trusted: everything decoded before the signature is checked has a size that
 # follows from the fleet's size. A command lists one slot per agent (a name of at most 64 ASCII

@@ -28,6 +28,7 @@ from edge_agent.envelope import (
     MAX_ENVELOPE_BYTES,
     MAX_SEQ,
     REASONS,
+    SEQ_AHEAD_S,
     CommandRejected,
     open_payload,
     unpack_envelope,
@@ -38,29 +39,34 @@ AUTH_CACHE_BYTES = 4 << 20        # envelope bytes an AuthCache may hold (beside
 
 
 class SeqStore:
-    """The highest accepted ``seq`` per kind, persisted in one JSON file (the agent's state dir).
+    """The highest accepted ``seq`` per kind **and key id**, persisted in one JSON file (the agent's state dir).
 
-    ``{"tclfleet_seq": 1, "last_seq": {"cmd": int, "sig": int, ...}}``, rewritten atomically
-    (temporary file, fsync, rename) whenever a kind's maximum grows. Verifiers of many agents in
-    one worker share one store: a command accepted by 1,000 hosted agents is written once. A
-    file that cannot be read is an error naming it (a reset to −1 would re-open every replay).
+    ``{"tclfleet_seq": 2, "last_seq": {"cmd:<kid>": int, "sig:<kid>": int, ...}}``, rewritten
+    atomically (temporary file, fsync, rename) whenever one maximum grows. Keeping the maximum per
+    key id is what lets a key rotation recover a fleet: an envelope signed with an old (perhaps
+    leaked) key can raise only that key's maximum, never the new key's. A version-1 file
+    (``{"cmd": int, ...}``, one maximum per kind) is read as a floor for every key id. Verifiers of
+    many agents in one worker share one store: a command accepted by 1,000 hosted agents is written
+    once. A file that cannot be read is an error naming it (a reset to −1 would re-open every replay).
 
     Verifiers start from :meth:`initial` — what the file held when this process opened it — not
     from the running maximum: the agents of one worker each accept a command once, and the first
     one to do so must not make it a "replay" for the others."""
 
-    VERSION = 1
+    VERSION = 2
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
         self.writes = 0
+        self.errors = 0
         self._seq: dict[str, int] = {}
+        self._legacy: dict[str, int] = {}
         if self.path.exists():
             try:
                 doc = json.loads(self.path.read_text(encoding="utf-8"))
-                if not isinstance(doc, dict) or doc.get("tclfleet_seq") != self.VERSION:
-                    raise ValueError("field 'tclfleet_seq' missing or not 1")
+                if not isinstance(doc, dict) or doc.get("tclfleet_seq") not in (1, self.VERSION):
+                    raise ValueError("field 'tclfleet_seq' missing or not 1 or 2")
                 seqs = doc.get("last_seq")
                 if not isinstance(seqs, dict) or not all(
                         isinstance(k, str) and type(v) is int and -1 <= v <= MAX_SEQ for k, v in seqs.items()):
@@ -68,28 +74,53 @@ class SeqStore:
             except (OSError, ValueError) as e:   # JSONDecodeError and UnicodeDecodeError are ValueErrors
                 raise ValueError(f"{self.path}: unreadable sequence state ({e}); refusing to start "
                                  "without replay protection (move the file away to reset it)") from None
-            self._seq = dict(seqs)
+            if doc["tclfleet_seq"] == 1:
+                self._legacy = dict(seqs)
+            else:
+                self._seq = {k: v for k, v in seqs.items() if ":" in k}
+                self._legacy = {k: v for k, v in seqs.items() if ":" not in k}
         self._boot = dict(self._seq)
 
-    def initial(self, kind: str) -> int:
-        """The highest ``seq`` of ``kind`` accepted before this process started (−1 if none)."""
-        return self._boot.get(kind, -1)
+    @staticmethod
+    def _key(kind: str, kid: str | None) -> str:
+        return f"{kind}:{kid}" if kid is not None else kind
 
-    def get(self, kind: str) -> int:
-        with self._lock:
-            return self._seq.get(kind, -1)
+    def initial(self, kind: str, kid: str | None = None) -> int:
+        """The highest ``seq`` of ``kind`` signed by ``kid`` accepted before this process started
+        (−1 if none; a version-1 file's per-kind value counts for every kid)."""
+        return max(self._boot.get(self._key(kind, kid), -1), self._legacy.get(kind, -1))
 
-    def advance(self, kind: str, seq: int) -> None:
-        """Raise ``kind``'s maximum to ``seq`` and persist it before returning (no-op if not higher)."""
+    def get(self, kind: str, kid: str | None = None) -> int:
         with self._lock:
-            if seq <= self._seq.get(kind, -1):
+            return max(self._seq.get(self._key(kind, kid), -1), self._legacy.get(kind, -1))
+
+    def advance(self, kind: str, seq: int, kid: str | None = None) -> None:
+        """Raise ``(kind, kid)``'s maximum to ``seq`` and persist it before returning (no-op if not
+        higher). An ``OSError`` (a full disk, a read-only state dir) leaves the maximum unchanged
+        and propagates: the caller must not act on what it could not record."""
+        key = self._key(kind, kid)
+        with self._lock:
+            if seq <= self._seq.get(key, -1):
                 return
-            new = dict(self._seq, **{kind: int(seq)})
-            doc = {"tclfleet_seq": self.VERSION, "last_seq": new}
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write(self.path, (json.dumps(doc, sort_keys=True) + "\n").encode(), 0o600, overwrite=True)
+            new = dict(self._seq, **{key: int(seq)})
+            doc = {"tclfleet_seq": self.VERSION, "last_seq": {**self._legacy, **new}}
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write(self.path, (json.dumps(doc, sort_keys=True) + "\n").encode(), 0o600, overwrite=True)
+            except OSError:
+                self.errors += 1
+                raise
             self._seq = new
             self.writes += 1
+
+
+def check_state_file(state_dir: str | Path, fleet: str) -> Path:
+    """The sequence-state file of ``fleet`` in ``state_dir``, checked readable now (``ValueError``
+    naming the file otherwise): a worker calls it before it starts any agent, so a torn file
+    stops it at once instead of leaving its agents rejecting every command."""
+    path = Path(state_dir) / f"{fleet}.lastseq.json"
+    SeqStore(path)
+    return path
 
 
 class AuthCache:
@@ -170,6 +201,10 @@ class CommandVerifier:
         The same, shared by the verifiers of one process (one file, one write per new ``seq``
         for all the agents a worker hosts). Either way the new ``seq`` is on disk (atomic
         rename, fsync'ed) before :meth:`verify` returns, so before the command takes effect.
+    seq_ahead_s : float
+        A ``seq`` is the signer's Unix time in µs (or a small counter); one further than this ahead
+        of ``now`` is rejected (``future``), so no single envelope can hold the fleet back for
+        longer than this.
     cache : AuthCache, optional
         Shares the stateless part of verification (envelope, signature, payload and body shape)
         with other verifiers of the same :attr:`profile`: a worker hosting 1,000 agents
@@ -182,13 +217,14 @@ class CommandVerifier:
     counters : dict
         ``{"accepted": int, <reason>: int, ...}`` for every call of :meth:`verify`.
     last_seq : int
-        Highest accepted sequence number (−1 before any).
+        Highest accepted sequence number over all key ids (−1 before any); per key id:
+        :meth:`last_seq_of`.
     """
 
     def __init__(self, keyring: FleetKey | Iterable[FleetKey] | Mapping[str, FleetKey], fleet: str,
                  max_skew: float = 5.0, max_ttl: float = 24 * 3600.0, max_bytes: int | None = None,
                  state_file: str | Path | None = None, cache: AuthCache | None = None, kind: str = "cmd",
-                 seq_store: SeqStore | None = None) -> None:
+                 seq_store: SeqStore | None = None, seq_ahead_s: float = SEQ_AHEAD_S) -> None:
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         self.kind = kind
@@ -200,16 +236,30 @@ class CommandVerifier:
             max_bytes = ENVELOPE_LIMITS.get(kind, MAX_ENVELOPE_BYTES)
         self.max_skew, self.max_ttl, self.max_bytes = float(max_skew), float(max_ttl), int(max_bytes)
         self.counters: dict[str, int] = {"accepted": 0, **{r: 0 for r in REASONS}}
-        self.last_seq = -1
+        self.seq_ahead_s = float(seq_ahead_s)
+        # the last accepted seq per key id: a far-future seq signed with one key (leaked, or a
+        # signer's clock excursion) cannot lock out another, so rotating the key recovers
+        self._last: dict[str, int] = {}
         self.state_file = Path(state_file) if state_file is not None else None
+        floor = -1
         if self.state_file is not None and self.state_file.exists():
+            text = self.state_file.read_text().strip()
             try:
-                self.last_seq = int(self.state_file.read_text().strip())
+                doc = json.loads(text)
             except ValueError:
-                raise ValueError(f"{self.state_file}: expected an integer sequence number") from None
+                raise ValueError(f"{self.state_file}: expected a sequence number or a JSON map of them") from None
+            if type(doc) is int:          # the old format: one number, a floor for every key
+                floor = doc
+            elif isinstance(doc, dict) and all(isinstance(k, str) and type(v) is int for k, v in doc.items()):
+                self._last.update(doc)
+            else:
+                raise ValueError(f"{self.state_file}: expected a sequence number or a JSON map of them")
         self.seq_store = seq_store
-        if seq_store is not None:
-            self.last_seq = max(self.last_seq, seq_store.initial(kind))
+        for kid in self.keyring:
+            start = max(floor, self._last.get(kid, -1),
+                        seq_store.initial(kind, kid) if seq_store is not None else -1)
+            if start >= 0:
+                self._last[kid] = start
         self._lock = threading.Lock()
         self.cache = None
         if cache is not None:
@@ -246,11 +296,19 @@ class CommandVerifier:
             except Exception as e:  # pragma: no cover - a bug; still never leak another type
                 self.counters["malformed"] += 1
                 raise CommandRejected("malformed", f"internal: {type(e).__name__}") from None
-            if self.seq_store is not None:
-                self.seq_store.advance(self.kind, payload["seq"])
-            self.last_seq = payload["seq"]
-            if self.state_file is not None:
-                atomic_write(self.state_file, f"{self.last_seq}\n".encode(), 0o600, overwrite=True)
+            kid = payload.pop("_kid")
+            try:
+                # on disk before it takes effect: what cannot be recorded is not obeyed
+                if self.seq_store is not None:
+                    self.seq_store.advance(self.kind, payload["seq"], kid)
+                if self.state_file is not None:
+                    doc = dict(self._last, **{kid: payload["seq"]})
+                    atomic_write(self.state_file, (json.dumps(doc, sort_keys=True) + "\n").encode(), 0o600,
+                                 overwrite=True)
+            except OSError as e:
+                self.counters["state_io"] += 1
+                raise CommandRejected("state_io", f"cannot record seq {payload['seq']}: {e.strerror or e}") from None
+            self._last[kid] = payload["seq"]
             self.counters["accepted"] += 1
             return payload
 
@@ -269,14 +327,26 @@ class CommandVerifier:
                 cache.put(raw, hit)
         if isinstance(hit, CommandRejected):
             raise CommandRejected(hit.reason, hit.detail)
-        seq, issued, expires = hit["seq"], hit["issued"], hit["expires"]
+        seq, issued, expires, kid = hit["seq"], hit["issued"], hit["expires"], hit["_kid"]
         if issued > now + self.max_skew:
             raise CommandRejected("future", f"issued {issued - now:.3f} s ahead of the local clock")
         if now > expires:
             raise CommandRejected("expired", f"expired {now - expires:.3f} s ago")
-        if seq <= self.last_seq:
-            raise CommandRejected("replayed", f"seq {seq} <= last accepted {self.last_seq}")
+        if seq > (now + self.seq_ahead_s) * 1e6:
+            raise CommandRejected("future", f"seq {seq} lies more than {self.seq_ahead_s:g} s ahead of the local "
+                                            "clock (a signer numbers by Unix µs)")
+        last = self._last.get(kid, -1)
+        if seq <= last:
+            raise CommandRejected("replayed", f"seq {seq} <= last accepted {last} of key {kid!r}")
         return dict(hit)
+
+    @property
+    def last_seq(self) -> int:
+        return max(self._last.values(), default=-1)
+
+    def last_seq_of(self, kid: str) -> int:
+        """Highest sequence number accepted from key ``kid`` (−1 before any)."""
+        return self._last.get(kid, -1)
 
     def _authenticate(self, raw: bytes) -> dict[str, Any]:
         """The checks that depend on the bytes alone (not on the clock or on ``last_seq``)."""
@@ -288,4 +358,4 @@ class CommandVerifier:
             raise CommandRejected("bad_signature", f"key {kid!r} is {key.alg}, envelope says {alg}")
         if not key.check(p, sig):
             raise CommandRejected("bad_signature", "signature does not verify")
-        return open_payload(p, self.kind, self.fleet, self.max_ttl)
+        return {**open_payload(p, self.kind, self.fleet, self.max_ttl), "_kid": kid}

@@ -70,7 +70,7 @@ def test_command_replayed_after_an_agent_restart_is_rejected(tmp_path):
         me.put(keys.cmd_state(FLEET), captured)
         assert wait_for(lambda: cnt("cmd_applied") == 1, 10)
         stored = json.loads((state / f"{FLEET}.lastseq.json").read_text())
-        assert stored["last_seq"]["cmd"] == signer.last_seq
+        assert stored["last_seq"][f"cmd:{signer.kid}"] == signer.last_seq   # per key id (rotation recovers)
 
         proc.send_signal(signal.SIGKILL)        # no graceful shutdown: the seq was on disk already
         proc.wait(10)

@@ -64,9 +64,9 @@ def pjm_signal(day: str | None = None, hour: int | None = None) -> Signal:
     else:
         raise SignalError(f"PJM day {day!r} not shipped; choose from {sorted(iso)}")
     hour = 17 if hour is None else int(hour)
-    first = 16  # the file starts at 16:00:00
-    if not first <= hour < first + int(t[-1] // 3600 + 1):
-        raise SignalError(f"PJM hour {hour} not shipped; choose from {first}..{first + int(t[-1] // 3600)}")
+    first, n = 16, _whole_hours(t)  # the file starts at 16:00:00 (its last sample, 24:00:00, starts no hour)
+    if not first <= hour < first + n:
+        raise SignalError(f"PJM hour {hour} not shipped; choose from {first}..{first + n - 1}")
     sig = Signal(t, cols[col], f"pjm:{_iso(col)}:{hour:02d}")
     return sig.window((hour - first) * 3600.0, 3600.0)
 
@@ -76,8 +76,13 @@ def pjm_hours() -> list[tuple[str, int]]:
     from coordinator.reference import load_pjm
 
     t, cols = load_pjm()
-    hours = int((t[-1] + 2.0) // 3600)
-    return [(_iso(d), 16 + h) for d in cols for h in range(hours)]
+    return [(_iso(d), 16 + h) for d in cols for h in range(_whole_hours(t))]
+
+
+def _whole_hours(t: np.ndarray) -> int:
+    """How many whole hours samples at times ``t`` (s, evenly spaced from 0) cover."""
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+    return int((float(t[-1]) + dt + 1e-9) // 3600)
 
 
 def _iso(day: str) -> str:

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from edge_agent.modes import MODES
+from tclfleet.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
 from tclfleet.errors import UsageError
 
 # flag dest -> (table, field) of the --config file (tclfleet/schema/coordinator.py)
@@ -68,6 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", help=f"SQLite telemetry store (default {co.store})")
     p.add_argument("--name", help=f"run name in the store (default {co.name})")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    connect_timeout_arg(p, "the coordinator")
     p.add_argument("--metrics-port", type=int, metavar="PORT",
                    help="serve OpenMetrics (Prometheus) on http://ADDR:PORT/metrics (0: a free port; "
                         "coordinator/openmetrics.py lists the metrics)")
@@ -126,6 +128,7 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     tables = {"follow": FollowTable(), "regulate": RegulateTable(signal=""),
               "openadr": OpenADRTable(vtn_url="http://unset", ven_name="unset")}
     out = argparse.Namespace(**vars(args))
+    out.connect_source = "--connect" if args.connect is not None else f"[zenoh] connect of {args.config}"
     for dest, (table, name) in FILE_FIELDS.items():
         if getattr(args, dest, None) is not None:
             continue
@@ -163,10 +166,14 @@ def _run(args: argparse.Namespace) -> int:
         require("coordinator", EXTRAS["openadr"])
     if not args.zenoh_config and not args.connect:
         raise UsageError("give --connect ENDPOINT or --zenoh-config FILE")
+    check_endpoints(args.connect_source, args.connect)
     try:
         key = load_key(args.key)
     except (KeyFileError, OSError) as e:
         raise UsageError(f"--key {args.key}: {e}") from None
+    if not key.can_sign:
+        raise UsageError(f"--key {args.key}: a public-only key (a .pub file) cannot sign commands; the coordinator "
+                         f"needs the signing key file of `tclfleet keys new` (the one without .pub)")
     alpha: str | float = "flat"
     if args.alpha != "flat":
         try:
@@ -180,12 +187,18 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError("--duration must be a positive number of seconds")
+    timeout = connect_timeout(args)
     if args.metrics_port is not None and not 0 <= args.metrics_port <= 65535:
         raise UsageError(f"--metrics-port must be a TCP port in [0, 65535], got {args.metrics_port}")
+    def zcfg():
+        return zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client", connect=args.connect or None)
+
     try:
-        zenoh_config(args.zenoh_config)  # validate the file before anything starts
+        zcfg()  # validate the file (and the endpoints on top of it) before anything starts
     except ConfigError as e:
         raise UsageError(str(e)) from None
+    except Exception as e:   # zenoh.ZError: a value of the JSON5 file zenoh refuses
+        raise UsageError(f"--zenoh-config {args.zenoh_config}: {one_line(e)}") from None
     follower = None
     if args.follow:
         from .follow import LiveFollower
@@ -228,6 +241,7 @@ def _run(args: argparse.Namespace) -> int:
                                           period_s=args.signal_period)
             except ValueError as e:
                 raise UsageError(f"--capacity: {e}") from None
+    reach(zcfg, timeout)   # before the store is created: an unreachable router leaves nothing behind (exit 3)
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)
     run_id = store.begin_run(args.name, kind="coordinator", meta={"fleet": args.fleet, "mode": args.mode})
@@ -240,9 +254,7 @@ def _run(args: argparse.Namespace) -> int:
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    coord = Coordinator(cfg, lambda: zenoh_config(args.zenoh_config, mode=None if args.zenoh_config else "client",
-                                                  connect=args.connect or None), sink=sink,
-                        follower=follower, regulator=regulator, operators=operators)
+    coord = Coordinator(cfg, zcfg, sink=sink, follower=follower, regulator=regulator, operators=operators)
     exporter = None
     if tap is not None:   # bound before the coordinator starts: a port in use stops nothing half-started
         from .openmetrics import FleetCollector, serve
@@ -258,7 +270,14 @@ def _run(args: argparse.Namespace) -> int:
         from .openadr import VEN
 
         ven = VEN(coord, vcfg)          # sets coord.dispatch: before coord.start()
-    coord.start()
+    try:
+        coord.start()
+    except RuntimeError as e:   # open_session gave up: the router went away since reach()
+        if exporter is not None:
+            exporter.close()
+        store.end_run(run_id, {"error": f"router unreachable: {one_line(e)}"})
+        store.close()
+        raise Unreachable(one_line(e)) from None
     if ven is not None:
         ven.start()
     print(f"coordinator of fleet {args.fleet!r} up; store {args.store} run {run_id}", flush=True)

@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 
+from tclfleet.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
 from tclfleet.errors import UsageError
 
 
@@ -42,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
+    connect_timeout_arg(p, "the agent")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print a JSON status line every this many seconds (0: never)")
     p.set_defaults(func=_agent)
@@ -122,23 +124,32 @@ def _agent(args: argparse.Namespace) -> int:
     from .worker import Worker
 
     data, base = _merge(args)
+    timeout = connect_timeout(args)
+    z = data.get("zenoh", {})
     try:
-        cfg = agent_config(data, base)
-        z = data.get("zenoh", {})
+        cfg = agent_config(data, base)   # checks the file's types first (zenoh.connect is an array)
+    except (ConfigError, ValueError) as e:
+        raise UsageError(str(e)) from None
+    for key in ("connect", "listen"):    # a malformed endpoint: exit 2 naming the flag (or the file's field)
+        check_endpoints(f"--{key}" if getattr(args, key) else f"zenoh.{key}", z.get(key))
+    try:
         factory = lambda: zenoh_config(z.get("config"), z.get("mode"), z.get("connect"), z.get("listen"))  # noqa: E731
         factory()  # fail early (exit 2) on a bad JSON5 file
         _check_keys(cfg)
     except (ConfigError, ValueError) as e:   # KeyFileError and unreadable state are ValueErrors
         raise UsageError(str(e)) from None
+    except Exception as e:                   # zenoh.ZError: a value the file's JSON5 holds that zenoh refuses
+        raise UsageError(f"zenoh config: {one_line(e)}") from None
+    reach(factory, timeout)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     w = Worker(factory, session_mode="shared").start()
     try:
         a = w.add_agent(cfg)
-    except RuntimeError as e:
+    except RuntimeError as e:   # open_session gave up: the router went away since reach()
         w.stop()
-        raise UsageError(str(e)) from None
+        raise Unreachable(one_line(e)) from None
     print(json.dumps({"agent": cfg.id, "fleet": cfg.fleet, "neighbours": cfg.neighbours, "f_nat": cfg.f,
                       "algorithm": cfg.algorithm}), flush=True)
     t_end = time.monotonic() + args.duration if args.duration else None

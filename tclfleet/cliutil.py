@@ -6,22 +6,57 @@
   of which is required;
 * :func:`run_folder_args` / :func:`new_run_folder` — ``-o/--out``, ``--overwrite``, ``--no-progress``
   and the rule that an existing run folder is kept unless ``--overwrite``;
-* :func:`usage_on` — turn the errors of bad input into :class:`~tclfleet.errors.UsageError` (exit 2).
+* :func:`usage_on` — turn the errors of bad input into :class:`~tclfleet.errors.UsageError` (exit 2);
+* the exit codes (:data:`EXIT_USAGE` 2, :data:`EXIT_UNREACHABLE` 3) and :class:`Unreachable`, and for the
+  networked commands :func:`check_endpoints` (a malformed ``--connect`` is exit 2 naming it),
+  :func:`reach` (wait at most ``--connect-timeout`` for a router, else :class:`Unreachable`) and
+  :func:`one_line` (an error's text without the Rust source paths zenoh appends).
 
-Imports nothing but the standard library and :mod:`tclfleet.errors`: building the parser stays free
-of optional extras.
+Imports nothing but the standard library, :mod:`tclfleet.errors` and :mod:`tclfleet.runfolder` at
+module level: building the parser stays free of optional extras (zenoh is imported by the helpers
+that need it, when called).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from tclfleet.errors import UsageError
+from tclfleet.runfolder import check_run_folder
 
 Handler = Callable[[argparse.Namespace], int]
+
+#: exit codes of every command (README "Exit codes"): 1 is an unexpected internal error
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+#: how long ``tclfleet agent`` / ``coordinator`` wait for a router by default (``--connect-timeout``)
+DEFAULT_CONNECT_TIMEOUT_S = 10.0
+
+
+class Unreachable(Exception):
+    """A router or broker the command needs could not be reached: one line, exit code 3."""
+
+
+_RUST_AT = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+def one_line(e: BaseException | str) -> str:
+    """An error's message on one line, without the source paths of zenoh's build machine (``at
+    /root/.cargo/....rs:447.``) and with zenoh's ``Json5Err(Message { msg: "..." })`` reduced to its msg."""
+    text = str(e)
+    m = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)
+    if m:
+        text = m.group(1)
+    text = " ".join(_RUST_AT.sub("", text).split())
+    if isinstance(e, BaseException) and not text:
+        return type(e).__name__
+    return text
 
 
 def describe(func: Handler) -> str | None:
@@ -55,10 +90,11 @@ def run_folder_args(p: argparse.ArgumentParser, default: str = "runs/<name>") ->
 
 
 def new_run_folder(out: str | None, name: str, overwrite: bool) -> Path:
-    """The run folder to write: ``out`` or ``runs/<name>``; an existing one only with ``overwrite``."""
+    """The run folder to write: ``out`` or ``runs/<name>``; an existing one only with ``overwrite``
+    and only if this tool wrote it (:func:`tclfleet.runfolder.check_run_folder`; else a
+    :class:`UsageError` naming the path, exit 2) — checked before the run starts."""
     path = Path(out or Path("runs") / name)
-    if path.exists() and not overwrite:
-        raise UsageError(f"run folder {path} exists (use --overwrite or -o)")
+    check_run_folder(path, overwrite)
     return path
 
 
@@ -81,3 +117,85 @@ def load_key_flag(flag: str, path: str):
     except (KeyFileError, OSError) as e:
         raise UsageError(f"{flag} {path}: {e}") from None
 
+
+
+def connect_timeout_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """``--connect-timeout S``: how long to wait for the first router (exit 3 after)."""
+    p.add_argument("--connect-timeout", type=float, metavar="S",
+                   help=f"wait at most S seconds for {what} to reach a --connect endpoint (default "
+                        f"{DEFAULT_CONNECT_TIMEOUT_S:g}, at most --duration); unreachable: exit code 3")
+
+
+def connect_timeout(args: argparse.Namespace) -> float:
+    """The connection wait of ``args``: ``--connect-timeout`` (positive, finite: else exit 2) or
+    the default, and never longer than ``--duration`` when that is given."""
+    t = getattr(args, "connect_timeout", None)
+    if t is None:
+        t = DEFAULT_CONNECT_TIMEOUT_S
+    elif not (math.isfinite(t) and t > 0):
+        raise UsageError(f"--connect-timeout must be a positive number of seconds, got {t:g}")
+    d = getattr(args, "duration", None)
+    if d is not None and math.isfinite(d) and d > 0:
+        t = min(t, d)
+    return float(t)
+
+
+def check_endpoints(flag: str, endpoints: list[str] | None) -> None:
+    """Each of ``endpoints`` parses as a Zenoh endpoint (``PROTOCOL/ADDRESS``), else a
+    :class:`UsageError` naming ``flag`` and the endpoint (exit 2)."""
+    import zenoh
+
+    for ep in endpoints or []:
+        cfg = zenoh.Config()
+        try:
+            cfg.insert_json5("connect/endpoints", json.dumps([ep]))
+        except Exception as e:   # zenoh.ZError with the parser's message
+            raise UsageError(f"{flag} {ep!r}: not a Zenoh endpoint ({one_line(e)}); "
+                             f"expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447") from None
+
+
+def _endpoints(cfg: Any) -> list[str]:
+    """The connect endpoints of a ``zenoh.Config`` for its own mode (a list, or per-mode table)."""
+    try:
+        eps = json.loads(cfg.get_json("connect/endpoints"))
+    except Exception:
+        return []
+    if isinstance(eps, dict):
+        try:
+            mode = json.loads(cfg.get_json("mode")) or "peer"
+        except Exception:
+            mode = "peer"
+        eps = eps.get(mode) or []
+    return [str(e) for e in eps or []]
+
+
+def reach(config_factory: Callable[[], Any], timeout_s: float, what: str = "a router") -> None:
+    """Wait at most ``timeout_s`` until one of the connect endpoints of ``config_factory()`` (a
+    ``zenoh.Config``) accepts a session, then close it; :class:`Unreachable` (exit 3) naming them
+    if none did. Nothing to do for a config without connect endpoints (a peer that only listens
+    or scouts).
+
+    The probe is a client session with Zenoh's own connect timeout and no listener: it is what
+    bounds the wait (the sessions a command opens afterwards retry with back-off, and a peer
+    session opens whether or not it reaches anything)."""
+    import zenoh
+
+    cfg = config_factory()
+    eps = _endpoints(cfg)
+    if not eps:
+        return
+    ms = max(int(timeout_s * 1000), 1)
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps(eps))
+    cfg.insert_json5("listen/endpoints", "[]")
+    cfg.insert_json5("connect/timeout_ms", json.dumps({"router": ms, "peer": ms, "client": ms}))
+    cfg.insert_json5("connect/exit_on_failure", json.dumps({"router": True, "peer": True, "client": True}))
+    try:
+        s = zenoh.open(cfg)
+    except Exception as e:
+        raise Unreachable(f"cannot reach {what} at {', '.join(eps)} within {timeout_s:g} s "
+                          f"({one_line(e)}); is it running? (--connect-timeout)") from None
+    try:
+        s.close()
+    except Exception:
+        pass

@@ -37,7 +37,10 @@ from numpy.typing import NDArray
 from edge_agent.law.switching import duty_bias
 from edge_agent.law.tick import LawConfig, TCLParams, TCLState
 
-_FORCE = os.environ.get("TCLFLEET_NUMBA", "")
+_FORCE = os.environ.get("TCLFLEET_NUMBA", "").strip()
+if _FORCE not in ("", "0", "1"):   # an unknown value is an error, not silently "auto" (tclfleet.cli checks it first)
+    raise ValueError(f"environment variable TCLFLEET_NUMBA={_FORCE!r}: unknown value; use one of 0, 1 "
+                     f"(0 forbids the compiled simulator kernels, 1 forces them), or leave it unset")
 #: numba is installed and not forbidden (``TCLFLEET_NUMBA=0``); found without importing it
 AVAILABLE = _FORCE != "0" and importlib.util.find_spec("numba") is not None
 #: a run of at least this many TCL-ticks (N × control ticks) pays for loading the kernels

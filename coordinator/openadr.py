@@ -32,7 +32,17 @@ capacity the agents say the fleet can hold in that direction (median telemetry `
 down), and no continuous stretch of requests lasts longer (in fleet seconds: wall × speed-up) than
 the agents' holding time ``hold_s`` (their ``[law] reg_hold``: the offer is promised for that long).
 An event the fleet cannot hold is opted out and not played. An event that asks nothing (level 0)
-is opted in.
+is opted in. A **budget** bounds chained events: the regulated time already accepted (played or
+to come, any event) plus this event's must not exceed ``budget_s`` in any window of
+``budget_window_s`` fleet seconds (default 1,200 s per hour): ten 600-s sheds 2 s apart no longer
+keep the fleet regulating for 1.7 h. At most ``max_events`` events are held at once and an event
+has at most ``max_intervals`` intervals (refused ``too_many_events`` / ``too_many_intervals``).
+While the coordinator cannot publish commands (e.g. a full disk) every event is opted out.
+
+**Transport**: a plain ``http://`` VTN URL or no ``vtn_fingerprint`` (then anyone who answers the
+URL commands the fleet) is refused unless ``insecure = true``; ``vtn_ca`` alone (no VEN client
+certificate) is honoured: the VTN's TLS certificate is checked against that bundle only, never the
+system's CAs.
 
 **Refused** (optOut, logged, counted ``openadr_refused_<reason>``; the dispatch is not touched,
 so the fleet keeps its last valid mode): expired (ended before it arrived; openleadr sends no
@@ -109,6 +119,11 @@ class VenConfig:
     report_s: int | None = 10
     retry_s: float = 10.0
     shed_levels: Sequence[float] = SHED_LEVELS
+    insecure: bool = False            # allow plain http:// and no vtn_fingerprint (a test VTN)
+    budget_s: float = 1200.0          # regulated fleet s accepted in any window of budget_window_s
+    budget_window_s: float = 3600.0
+    max_events: int = 32
+    max_intervals: int = 96
 
     def __post_init__(self) -> None:
         # messages name the flag and the [openadr] field
@@ -136,10 +151,28 @@ class VenConfig:
                              f"got {r!r}")
         if not (math.isfinite(self.retry_s) and self.retry_s > 0):
             raise ValueError(f"retry_s must be positive, got {self.retry_s!r}")
+        for name in ("budget_s", "budget_window_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number of fleet seconds, got {v!r}")
+        if self.budget_s > self.budget_window_s:
+            raise ValueError(f"budget_s ({self.budget_s:g}) must not exceed budget_window_s ({self.budget_window_s:g})")
+        for name in ("max_events", "max_intervals"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
         lv = tuple(float(x) for x in self.shed_levels)
         if len(lv) != 3 or not all(0 < x <= 1 for x in lv) or list(lv) != sorted(lv):
             raise ValueError(f"shed_levels must be 3 non-decreasing fractions in (0, 1], got {self.shed_levels!r}")
         self.shed_levels = lv
+        if not self.insecure:
+            if self.vtn_url.startswith("http://"):
+                raise ValueError(f"--openadr-vtn (vtn_url) {self.vtn_url!r} is plain HTTP: events and reports would "
+                                 "travel unauthenticated; use https:// with --vtn-fingerprint, or set [openadr] "
+                                 "insecure = true for a test VTN")
+            if self.vtn_fingerprint is None:
+                raise ValueError("--vtn-fingerprint (vtn_fingerprint) is required: without it any server that answers "
+                                 "the VTN URL commands the fleet; or set [openadr] insecure = true for a test VTN")
 
 
 def ven_settings(args: Any) -> VenConfig:
@@ -154,12 +187,13 @@ def ven_settings(args: Any) -> VenConfig:
     if not args.ven_name:
         raise UsageError("--openadr-vtn needs --ven-name NAME (or [openadr] ven_name)")
     shed = getattr(args, "openadr_shed", None)
+    extra = _file_only_settings(args)
     try:
         cfg = VenConfig(vtn_url=args.openadr_vtn, ven_name=args.ven_name, ven_id=args.ven_id, ven_cert=args.ven_cert,
                         ven_key=args.ven_key, vtn_ca=args.vtn_ca, vtn_fingerprint=args.vtn_fingerprint,
                         hold_s=args.openadr_hold, report_s=args.openadr_report,
                         retry_s=getattr(args, "openadr_retry", None) or 10.0,
-                        shed_levels=SHED_LEVELS if shed is None else tuple(shed))
+                        shed_levels=SHED_LEVELS if shed is None else tuple(shed), **extra)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if not log.handlers and not logging.getLogger().handlers:
@@ -168,6 +202,35 @@ def ven_settings(args: Any) -> VenConfig:
         log.addHandler(h)
         log.setLevel(logging.INFO)
     return cfg
+
+
+FILE_ONLY = ("insecure", "budget_s", "budget_window_s", "max_events", "max_intervals")
+
+
+def _file_only_settings(args: Any) -> dict[str, Any]:
+    """``[openadr]`` fields without a flag (:data:`FILE_ONLY`): from ``args.openadr_<field>`` when a
+    caller sets one, else from the ``--config`` file, else the defaults."""
+    out: dict[str, Any] = {}
+    table = None
+    if getattr(args, "config", None):
+        import msgspec
+
+        from tclfleet.errors import UsageError
+        from tclfleet.schema import SchemaError, load_toml
+        from tclfleet.schema.coordinator import CoordinatorFile
+
+        try:
+            doc = load_toml(args.config, CoordinatorFile)
+        except SchemaError as e:
+            raise UsageError(str(e)) from None
+        table = None if doc.openadr is msgspec.UNSET else doc.openadr
+    for name in FILE_ONLY:
+        v = getattr(args, f"openadr_{name}", None)
+        if v is None and table is not None:
+            v = getattr(table, name)
+        if v is not None:
+            out[name] = v
+    return out
 
 
 # ---------------------------------------------------------------------------- parsing events
@@ -266,7 +329,8 @@ def _setpoint(name: str, typ: str, x: float, kw: float, shed: Sequence[float], s
                                     "x-loadControlPercentOffset, x-loadControlLevelOffset)")
 
 
-def parse_event(event: dict, now: float, shed_levels: Sequence[float] = SHED_LEVELS) -> EventPlan:
+def parse_event(event: dict, now: float, shed_levels: Sequence[float] = SHED_LEVELS,
+                max_intervals: int = 96) -> EventPlan:
     """Validate one event as openleadr parses it and turn it into set points.
 
     Parameters
@@ -289,7 +353,7 @@ def parse_event(event: dict, now: float, shed_levels: Sequence[float] = SHED_LEV
     ------
     EventError
         Naming the field and the reason (``expired``, ``malformed``, ``unsupported_signal``,
-        ``signal_type``, ``payload``, ``unit``, ``open_ended``).
+        ``signal_type``, ``payload``, ``unit``, ``open_ended``, ``too_many_intervals``).
     """
     try:
         desc = event["event_descriptor"]
@@ -305,6 +369,8 @@ def parse_event(event: dict, now: float, shed_levels: Sequence[float] = SHED_LEV
             signals = signals.get("event_signals", [])
         if not isinstance(signals, list) or not signals:
             raise EventError("malformed", "event_signals must be a non-empty list")
+        if len(signals) > 16:
+            raise EventError("malformed", f"{len(signals)} event signals (at most 16)")
         by_name = {str(s.get("signal_name", "")).upper(): s for s in signals if isinstance(s, dict)}
         name = next((n for n in PREFERENCE if n in by_name), None)
         if name is None:
@@ -316,6 +382,9 @@ def parse_event(event: dict, now: float, shed_levels: Sequence[float] = SHED_LEV
         intervals = sig.get("intervals")
         if not isinstance(intervals, list) or not intervals:
             raise EventError("malformed", f"{name} signal has no intervals")
+        if len(intervals) > max_intervals:
+            raise EventError("too_many_intervals", f"{name} signal has {len(intervals)} intervals (at most "
+                                                   f"max_intervals = {max_intervals})")
         points: list[SetPoint] = []
         prev_end = -math.inf
         for i, iv in enumerate(sorted(intervals, key=lambda iv: _unix(iv.get("dtstart"), "interval dtstart"))):
@@ -373,7 +442,9 @@ def fleet_status(coord: Any) -> FleetStatus:
                        coord.cfg.speedup)
 
 
-def decide(plan: EventPlan, st: FleetStatus, hold_s: float, now: float) -> tuple[str, str]:
+def decide(plan: EventPlan, st: FleetStatus, hold_s: float, now: float,
+           committed: Sequence[tuple[float, float]] = (), budget_s: float = math.inf,
+           budget_window_s: float = 3600.0) -> tuple[str, str]:
     """``("optIn" | "optOut", reason)`` for an event (see the module's opt-in rule).
 
     Parameters
@@ -384,6 +455,10 @@ def decide(plan: EventPlan, st: FleetStatus, hold_s: float, now: float) -> tuple
         Fleet seconds the agents promise their offer for.
     now : float
         Unix s; what is left of a running event is judged.
+    committed : sequence of (start, end)
+        Unix s: the regulated stretches already accepted for other events (played or to come).
+    budget_s, budget_window_s : float
+        Fleet seconds: at most ``budget_s`` regulated in any window of ``budget_window_s``.
     """
     # what is left of the event, without the intervals that are "normal operation" whatever the fleet
     left = [p for p in plan.points if p.end > now and not (p.kind != "target_kw" and p.value == 0)]
@@ -416,7 +491,59 @@ def decide(plan: EventPlan, st: FleetStatus, hold_s: float, now: float) -> tuple
     if longest * st.speedup > hold_s:
         return "optOut", (f"lasts {longest:.0f} s ({longest * st.speedup:.0f} fleet s), longer than the agents hold "
                           f"their offer ({hold_s:.0f} fleet s)")
+    if math.isfinite(budget_s):
+        mine = [(max(p.start, now), p.end) for p, _ in asks]
+        used = max_in_window(list(committed) + mine, budget_window_s / st.speedup, mine)
+        if used * st.speedup > budget_s * (1 + 1e-9):
+            return "optOut", (f"with the events accepted before it the fleet would regulate {used * st.speedup:.0f} "
+                              f"fleet s within {budget_window_s:.0f} fleet s, beyond the budget of {budget_s:.0f} s")
     return "optIn", f"fits capacity {st.capacity_kW:.2f} kW and offer, {longest * st.speedup:.0f} fleet s"
+
+
+def _merge(spans: Sequence[tuple[float, float]]) -> list[list[float]]:
+    out: list[list[float]] = []
+    for a, b in sorted((a, b) for a, b in spans if b > a):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return out
+
+
+def max_in_window(spans: Sequence[tuple[float, float]], window: float,
+                  touching: Sequence[tuple[float, float]] | None = None) -> float:
+    """The longest time covered by ``spans`` (their union) within any window of length ``window``
+    (only windows that overlap one of ``touching``, when given). O(n log n)."""
+    import bisect
+
+    m = _merge(spans)
+    if not m:
+        return 0.0
+    starts = [a for a, _ in m]
+    cum = [0.0]
+    for a, b in m:
+        cum.append(cum[-1] + (b - a))
+
+    def covered(t0: float, t1: float) -> float:
+        # union length within [t0, t1]
+        i = bisect.bisect_right(starts, t0) - 1     # the last span starting at or before t0 (-1: none)
+        j = bisect.bisect_left(starts, t1)          # spans before j start before t1
+        if j == 0:
+            return 0.0
+        total = cum[j] - cum[max(i, 0)]
+        if i >= 0:
+            total -= max(0.0, min(m[i][1], t0) - m[i][0])       # the part of span i before t0
+        total -= max(0.0, m[j - 1][1] - max(t1, m[j - 1][0]))    # the part of the last span after t1
+        return max(0.0, total)
+
+    best = 0.0
+    lo = min(a for a, _ in touching) - window if touching else -math.inf
+    hi = max(b for _, b in touching) + window if touching else math.inf
+    for a, b in m:               # the maximum is reached by a window starting at a span's start or ending at its end
+        for t0 in (a, b - window):
+            if t0 + window >= lo and t0 <= hi:
+                best = max(best, covered(t0, t0 + window))
+    return best
 
 
 # ---------------------------------------------------------------------------- the VEN
@@ -458,11 +585,16 @@ class VEN:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._lock = threading.Lock()
+        # regulated stretches (Unix s) of accepted events, played or to come: the budget's input
+        self._committed: dict[str, list[tuple[float, float]]] = {}
 
     # ------------------------------------------------------------------ lifecycle (coordinator thread)
     def start(self) -> VEN:
         for name in ("openleadr", "apscheduler"):      # they log every report sample and poll at INFO
             logging.getLogger(name).setLevel(logging.WARNING)
+        if self.cfg.insecure:
+            log.warning("OpenADR VEN runs insecure (insecure = true): %s%s", self.cfg.vtn_url,
+                        "" if self.cfg.vtn_fingerprint else ", no VTN fingerprint: any server answering it is obeyed")
         ready = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(ready,), name="openadr-ven", daemon=True)
         self._thread.start()
@@ -494,10 +626,17 @@ class VEN:
         self._stop = asyncio.Event()
         ready.set()
         try:
-            loop.run_until_complete(self._main())
-        except Exception:
-            self._count("errors")
-            log.exception("OpenADR VEN stopped on an error")
+            while not self._stop.is_set():
+                try:
+                    loop.run_until_complete(self._main())
+                except Exception:    # never half-dead: the VEN starts over (a new client, a new registration)
+                    self._count("errors")
+                    self.registered.clear()
+                    log.exception("OpenADR VEN failed; starting it again in %g s", self.cfg.retry_s)
+                    try:
+                        loop.run_until_complete(asyncio.wait_for(self._stop.wait(), self.cfg.retry_s))
+                    except TimeoutError:
+                        pass
         finally:
             loop.close()
 
@@ -514,6 +653,10 @@ class VEN:
         client = OpenADRClient(ven_name=c.ven_name, vtn_url=c.vtn_url, ven_id=c.ven_id, cert=c.ven_cert,
                                key=c.ven_key, ca_file=c.vtn_ca, vtn_fingerprint=c.vtn_fingerprint,
                                show_fingerprint=False, allow_jitter=False)
+        if c.vtn_ca is not None and c.ven_cert is None:
+            # openleadr uses ca_file only with a client certificate (else the system's CAs): check the
+            # VTN against vtn_ca alone
+            _verify_vtn_with(client, c.vtn_ca)
         client.add_handler("on_event", self._on_event)
         client.add_handler("on_update_event", self._on_event)
         every = timedelta(seconds=c.report_s)
@@ -600,7 +743,10 @@ class VEN:
         eid = _event_id(event)
         mod = _modification(event)
         try:
-            plan = parse_event(event, now, self.cfg.shed_levels)
+            plan = parse_event(event, now, self.cfg.shed_levels, self.cfg.max_intervals)
+            if not plan.cancelled and not self.dispatch.has(plan.event_id) \
+                    and len(self.dispatch.events()) >= self.cfg.max_events:
+                raise EventError("too_many_events", f"{self.cfg.max_events} events accepted already (max_events)")
         except EventError as e:
             self._count(f"refused_{e.reason}")
             log.warning("OpenADR event %s (modification %s) refused (%s): %s; the fleet keeps its mode",
@@ -608,6 +754,7 @@ class VEN:
             self._withdraw(eid)
             return self._decided(Decision(now, eid, mod, "optOut", str(e), refused=e.reason))
         if plan.cancelled:
+            self._uncommit(plan.event_id, now)
             if self.dispatch.remove(plan.event_id):
                 self._count("cancelled")
                 self._wake()
@@ -617,9 +764,15 @@ class VEN:
             log.warning("OpenADR event %s cancelled but never accepted: ignored", plan.event_id)
             return self._decided(Decision(now, eid, mod, "optOut", "cancellation of an event not accepted",
                                           refused="cancelled"))
-        opt, reason = decide(plan, fleet_status(self.coord), self.cfg.hold_s, now)
+        failing = getattr(self.coord, "publish_failing_since", None)
+        if failing is not None:
+            opt, reason = "optOut", f"the coordinator cannot publish commands (failing for {time.monotonic() - failing:.0f} s)"
+        else:
+            opt, reason = decide(plan, fleet_status(self.coord), self.cfg.hold_s, now, self._others(plan.event_id, now),
+                                 self.cfg.budget_s, self.cfg.budget_window_s)
         if opt == "optIn":
             self.dispatch.put(plan.event_id, plan.points)
+            self._commit(plan, now)
             self._count("opt_in")
             self._wake()
             log.info("OpenADR event %s (%s, %s to %s) opted in: %s", eid, plan.signal, _iso(plan.start),
@@ -630,9 +783,37 @@ class VEN:
             self._withdraw(eid)
         return self._decided(Decision(now, eid, mod, opt, reason, plan.signal))
 
+    # ------------------------------------------------------------------ the budget's bookkeeping
+    def _played(self, spans: list[tuple[float, float]], now: float) -> list[tuple[float, float]]:
+        return [(a, min(b, now)) for a, b in spans if a < now]
+
+    def _others(self, eid: str, now: float) -> list[tuple[float, float]]:
+        """Regulated stretches of every accepted event but ``eid`` (of which only what was played)."""
+        horizon = now - self.cfg.budget_window_s / max(self.coord.cfg.speedup, 1e-9)
+        with self._lock:
+            for k in list(self._committed):
+                self._committed[k] = [(a, b) for a, b in self._committed[k] if b > horizon]
+                if not self._committed[k]:
+                    del self._committed[k]
+            out = [x for k, v in self._committed.items() if k != eid for x in v]
+            out += self._played(self._committed.get(eid, []), now)
+        return out
+
+    def _commit(self, plan: EventPlan, now: float) -> None:
+        asks = [(max(p.start, now), p.end) for p in plan.points
+                if p.end > now and not (p.kind != "target_kw" and p.value == 0)]
+        with self._lock:
+            self._committed[plan.event_id] = self._played(self._committed.get(plan.event_id, []), now) + asks
+
+    def _uncommit(self, eid: str, now: float) -> None:
+        with self._lock:
+            if eid in self._committed:
+                self._committed[eid] = self._played(self._committed[eid], now)
+
     def _withdraw(self, eid: str) -> None:
         # a modification we answer optOut to: the VTN no longer counts on the event, so its earlier
         # accepted version is not played either (a new event was never in the dispatch: no change)
+        self._uncommit(eid, time.time())
         if self.dispatch.remove(eid):
             self._count("withdrawn")
             self._wake()
@@ -668,6 +849,23 @@ def _modification(event: Any) -> int:
 
 def _iso(ts: float) -> str:
     return datetime.fromtimestamp(ts, UTC).isoformat(timespec="seconds")
+
+
+def _verify_vtn_with(client: Any, ca_file: str) -> None:
+    """Make ``client`` (an openleadr ``OpenADRClient`` without a client certificate) check the VTN's
+    TLS certificate against ``ca_file`` only."""
+    import ssl
+
+    import aiohttp
+
+    async def ensure() -> None:
+        if not client.client_session:
+            ctx = ssl.create_default_context(cafile=ca_file)   # this bundle only, not the system's CAs
+            client.client_session = aiohttp.ClientSession(
+                connector=aiohttp.TCPConnector(ssl=ctx), headers={"content-type": "application/xml"},
+                timeout=aiohttp.ClientTimeout(sock_connect=5, sock_read=10))
+
+    client._ensure_client_session = ensure
 
 
 async def _quietly(coro: Any) -> None:

@@ -108,6 +108,15 @@ class OpenADRTable(Struct, forbid_unknown_fields=True):
     retry_s: PositiveSeconds = 10.0                   # registration retry while the VTN is unreachable
     shed_levels: Annotated[list[Fraction], Meta(min_length=3, max_length=3)] = field(
         default_factory=lambda: [1 / 3, 2 / 3, 1.0])  # fractions of capacity shed at SIMPLE levels 1, 2, 3
+    # plain http:// or no vtn_fingerprint (anyone who answers the URL would command the fleet) is refused unless
+    # this is true (a test VTN on loopback)
+    insecure: bool = False
+    # regulated time accepted in any window of budget_window_s (fleet s): chained sheds with short gaps
+    # cannot keep the fleet regulating for longer than the agents can recover
+    budget_s: PositiveSeconds = 1200.0
+    budget_window_s: PositiveSeconds = 3600.0
+    max_events: Annotated[int, Meta(ge=1, le=1000, description="events")] = 32    # events accepted at once
+    max_intervals: Annotated[int, Meta(ge=1, le=10000, description="intervals")] = 96   # intervals of one event
 
     def __post_init__(self) -> None:
         if not (0 < self.shed_levels[0] <= self.shed_levels[1] <= self.shed_levels[2]):
@@ -118,6 +127,9 @@ class OpenADRTable(Struct, forbid_unknown_fields=True):
         if (self.ven_cert is UNSET) != (self.ven_key is UNSET):
             raise invalid("schema", "ven_key" if self.ven_key is UNSET else "ven_cert",
                           "ven_cert and ven_key go together")
+        if self.budget_s > self.budget_window_s:
+            raise invalid("range", "budget_s", f"must not exceed budget_window_s ({self.budget_window_s:g}), "
+                          f"got {self.budget_s:g}")
 
 
 class CoordinatorFile(Struct, forbid_unknown_fields=True):

@@ -163,8 +163,11 @@ def setup(tmp_path_factory):
     save_key(key, tmp / "fleet.key")
     vtn = VTN()
     log: list[str] = []
+    # a plain-HTTP test VTN without a fingerprint is refused unless the file says insecure
+    (tmp / "c.toml").write_text(f'[openadr]\nvtn_url = "{vtn.url}"\nven_name = "fleet1"\ninsecure = true\n')
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", FLEET, "--key", str(tmp / "fleet.key"),
+        [sys.executable, "-m", "tclfleet.cli", "coordinator", "--config", str(tmp / "c.toml"),
+         "--fleet", FLEET, "--key", str(tmp / "fleet.key"),
          "--connect", ep, "--speedup", str(SPEEDUP), "--ttl", "10", "--resign", "1", "--store", str(tmp / "store.db"),
          "--capacity-kw", str(CAP_KW), "--openadr-vtn", vtn.url, "--ven-name", "fleet1", "--openadr-report", "1",
          "--openadr-hold", str(HOLD_S), "--duration", "170", "-v"],   # -v: the VEN's INFO lines (opted in) on stderr
@@ -284,7 +287,7 @@ def test_the_ven_retries_registration_until_the_vtn_is_up():
                         regulator=LiveRegulator(idle_signal(), capacity_kW=1.0))
     port = free_port()
     ven = VEN(coord, VenConfig(vtn_url=f"http://127.0.0.1:{port}/OpenADR2/Simple/2.0b", ven_name="late",
-                               retry_s=0.5, report_s=1)).start()
+                               retry_s=0.5, report_s=1, insecure=True)).start()
     vtn = None
     try:
         assert wait_until(lambda: coord.view.counters.get("openadr_register_failed", 0) >= 1, 20)

@@ -158,7 +158,7 @@ def test_dispatch_schedule_newest_event_wins_and_prunes():
 
 
 def test_ven_config_names_the_field(tmp_path):
-    ok = dict(vtn_url="http://127.0.0.1:1/OpenADR2/Simple/2.0b", ven_name="v")
+    ok = dict(vtn_url="http://127.0.0.1:1/OpenADR2/Simple/2.0b", ven_name="v", insecure=True)
     VenConfig(**ok)
     for bad, word in ((dict(vtn_url="ftp://x"), "--openadr-vtn"), (dict(ven_name=" "), "--ven-name"),
                       (dict(ven_cert=str(tmp_path / "c.pem")), "--ven-key"), (dict(report_s=7), "--openadr-report"),
@@ -240,7 +240,7 @@ def test_ven_decisions_drive_the_dispatch_and_bad_events_leave_it_alone():
         coord.view.live.add(f"a{i}")
         coord.view.info[f"a{i}"] = {"P": 4.0, "d": 1.0, "fnat": 0.003}                 # Σ P d = 40 kW
         coord.view.latest[f"a{i}"] = {"offer": [5.5, 5.0], "P": 0.0, "s": 0}
-    ven = VEN(coord, VenConfig(vtn_url="http://127.0.0.1:1/x", ven_name="v"))
+    ven = VEN(coord, VenConfig(vtn_url="http://127.0.0.1:1/x", ven_name="v", insecure=True))
     assert coord.dispatch is ven.dispatch
     now = _time.time()
     shift = now - NOW

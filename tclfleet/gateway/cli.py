@@ -6,6 +6,7 @@ import argparse
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -205,12 +206,20 @@ def _run(args: argparse.Namespace) -> int:
     print(f"mqtt-gateway of fleet {gs.fleet!r} up: broker {gs.host}:{gs.port}{' (TLS)' if gs.tls else ''}, "
           f"topics {gw.topics.root}/, discovery {gs.discovery_prefix}/, {mode}", flush=True)
     t0 = time.monotonic()
+    failed = False
     try:
         while not done.wait(1.0):
+            if not gw.healthy():   # a thread ended: exit non-zero so that the supervisor restarts the gateway
+                failed = True
+                print("mqtt-gateway: a worker thread ended unexpectedly (see the log); exiting 1", file=sys.stderr,
+                      flush=True)
+                break
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
     finally:
         gw.stop()
+    if failed:
+        return 1
     st = gw.stats()
     print(f"mqtt-gateway stopped: {st.get('mqtt_published', 0)} messages published, "
           f"{st.get('mqtt_coalesced', 0)} coalesced, {st.get('req_acked', 0)} requests acknowledged", flush=True)

@@ -27,10 +27,20 @@ validates each payload (a malformed one is dropped, counted ``cmd_malformed`` an
 operator key and asks the coordinator, which verifies it and signs the real fleet command. The
 coordinator's reply (ok, or the reason it refused) is published on ``<base>/<fleet>/result``.
 The gateway never holds the fleet's command key: MQTT has no unsigned path into the fleet.
+A **retained** message on a command topic (the broker re-delivers it on every (re)subscription, so a
+stale mode would override later decisions) is never signed: it is ignored, counted
+``cmd_retained_ignored`` and logged. ``mqtt://`` (no TLS) with a password to a broker that is not
+on loopback is warned about at start: the password crosses the network in clear.
+
+**Never half-dead**: an error in one pass of the fleet thread or in one request of the request
+thread is counted (``gateway_errors``, ``request_errors``), logged and the thread goes on; if a
+thread ends anyway, :meth:`Gateway.healthy` turns False and ``tclfleet mqtt-gateway`` exits 1 so
+its supervisor restarts it.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import math
@@ -219,6 +229,10 @@ class Gateway:
         self._commands: queue.Queue = queue.Queue(MAX_PENDING_COMMANDS)
         self._agents: dict[str, bool] = {}        # agents with discovery made -> has a set point
         self.signer = None
+        warning = plain_password_warning(settings)
+        if warning is not None:
+            self.count("mqtt_plain_password_warnings")
+            log.warning("%s", warning)
         if settings.operator_key is not None:
             from edge_agent.envelope import CommandSigner
 
@@ -237,6 +251,10 @@ class Gateway:
             out.update({f"intake_{k}": v for k, v in self.intake.view.counters.items()})
         out["mqtt_pending"] = self.outbox.pending()
         return out
+
+    def healthy(self) -> bool:
+        """False once a thread of the running gateway has ended (the CLI then exits non-zero)."""
+        return not self._running or all(th.is_alive() for th in self._threads)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Gateway:
@@ -320,6 +338,13 @@ class Gateway:
     def _on_message(self, client: Any, userdata: Any, msg: Any) -> None:
         """A command: validate here (cheap), queue for the request thread (the query may wait)."""
         self.count("cmd_rx")
+        if getattr(msg, "retain", False):
+            # re-delivered by the broker at every (re)subscription: a decision of the past, never signed
+            self.count("cmd_retained_ignored")
+            log.warning("retained command on %s ignored (%d so far): commands must be published without the "
+                        "retain flag; clear it with an empty retained message", msg.topic,
+                        self.counters["cmd_retained_ignored"])
+            return
         try:
             body = self.parse_command(msg.topic, msg.payload)
         except ValueError as e:
@@ -378,23 +403,31 @@ class Gateway:
                 break
             topic, body = item
             try:
-                raw = self.signer.sign(body, ttl=self.s.request_ttl_s, kind="req")
-            except ValueError as e:   # the body was validated: a bug, but never a crash
-                self.count("cmd_unsignable")
-                self._result(topic, False, "malformed", str(e))
-                continue
-            self.count("req_sent")
-            rep = ask(self._session, self.s.fleet, raw, timeout=self.s.request_timeout_s)
-            if rep is None:
-                self.count("req_no_reply")
-                self._result(topic, False, "no_reply", "no coordinator answered on "
-                             f"tclfleet/{self.s.fleet}/coord/request within {self.s.request_timeout_s:g} s")
-            elif rep["ok"]:
-                self.count("req_acked")
-                self._result(topic, True, "", "", rep["seq"])
-            else:
-                self.count("req_refused_" + rep["reason"])
-                self._result(topic, False, rep["reason"], rep["detail"], rep["seq"])
+                self._request(ask, topic, body)
+            except Exception as e:   # one request's failure (a full disk, a Zenoh error) never stops the thread
+                self.count("request_errors")
+                log.exception("gateway: request from %s failed", topic)
+                self._result(topic, False, "error", f"{e.__class__.__name__}: {e}"[:200])
+
+    def _request(self, ask: Callable, topic: str, body: dict[str, Any]) -> None:
+        try:
+            raw = self.signer.sign(body, ttl=self.s.request_ttl_s, kind="req")
+        except ValueError as e:   # the body was validated: a bug, but never a crash
+            self.count("cmd_unsignable")
+            self._result(topic, False, "malformed", str(e))
+            return
+        self.count("req_sent")
+        rep = ask(self._session, self.s.fleet, raw, timeout=self.s.request_timeout_s)
+        if rep is None:
+            self.count("req_no_reply")
+            self._result(topic, False, "no_reply", "no coordinator answered on "
+                         f"tclfleet/{self.s.fleet}/coord/request within {self.s.request_timeout_s:g} s")
+        elif rep["ok"]:
+            self.count("req_acked")
+            self._result(topic, True, "", "", rep["seq"])
+        else:
+            self.count("req_refused_" + rep["reason"])
+            self._result(topic, False, rep["reason"], rep["detail"], rep["seq"])
 
     def _result(self, topic: str, ok: bool, reason: str, detail: str, seq: int = -1) -> None:
         c = self._client
@@ -479,29 +512,53 @@ class Gateway:
             self.intake.handle(ev)
 
     def _loop(self) -> None:
-        next_fleet = next_counters = time.monotonic()
+        self._next = {"fleet": time.monotonic(), "counters": time.monotonic()}
         while self._running:
             try:
-                self._take(self.intake.get(timeout=0.05))
-                for _ in range(5000):       # drain what is queued, then publish
-                    self._take(self.intake.get(timeout=0))
-            except queue.Empty:
-                pass
-            except Exception:  # a bad frame or a bug in one item must not stop the gateway
+                self._pass()
+            except Exception:  # a bad frame or a bug in one pass must not stop the gateway
                 self.count("gateway_errors")
-                log.exception("gateway: item failed")
-            now = time.monotonic()
-            if now >= next_fleet:
-                next_fleet = now + self.s.fleet_interval_s
-                self.outbox.offer(self.topics.fleet_state, _json(self.fleet_state()), True, FLEET)
-            if self._resync.is_set():
-                self._resync.clear()
-                self.outbox.resync()
-                self.count("mqtt_resyncs")
-            if now >= next_counters and self.connected.is_set():
-                next_counters = now + self.s.counters_every_s
-                self.outbox.offer(self.topics.counters, _json(self.stats()), False, FLEET)
-            self.outbox.flush(self._publish, now)
+                log.exception("gateway: pass failed (gateway_errors %d)", self.counters["gateway_errors"])
+                time.sleep(0.05)
+
+    def _pass(self) -> None:
+        nxt = self._next
+        try:
+            self._take(self.intake.get(timeout=0.05))
+            for _ in range(5000):       # drain what is queued, then publish
+                self._take(self.intake.get(timeout=0))
+        except queue.Empty:
+            pass
+        now = time.monotonic()
+        if now >= nxt["fleet"]:
+            nxt["fleet"] = now + self.s.fleet_interval_s
+            self.outbox.offer(self.topics.fleet_state, _json(self.fleet_state()), True, FLEET)
+        if self._resync.is_set():
+            self._resync.clear()
+            self.outbox.resync()
+            self.count("mqtt_resyncs")
+        if now >= nxt["counters"] and self.connected.is_set():
+            nxt["counters"] = now + self.s.counters_every_s
+            self.outbox.offer(self.topics.counters, _json(self.stats()), False, FLEET)
+        self.outbox.flush(self._publish, now)
+
+
+def is_loopback(host: str) -> bool:
+    """``localhost`` or a loopback address (names are not resolved: any other name counts as remote)."""
+    if host.lower().rstrip(".") in ("localhost", "localhost.localdomain", "ip6-localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def plain_password_warning(s: GatewaySettings) -> str | None:
+    """The warning for a password sent in clear (``mqtt://`` to a broker off loopback), else None."""
+    if s.tls or s.password is None or is_loopback(s.host):
+        return None
+    return (f"mqtt://{s.host}:{s.port} is not TLS and not on loopback: the broker password of {s.username!r} "
+            "crosses the network in clear; use mqtts:// (deploy/mosquitto/ shows a TLS listener)")
 
 
 def _number(text: str) -> float:

@@ -58,7 +58,20 @@ def check_run_folder(final: str | Path, overwrite: bool = False) -> Path:
         if not (final / MARKER).is_file():
             raise RunFolderError(f"{shown} is not a run folder written by tclfleet (no {MARKER} in it); "
                                  f"refusing to replace it (remove it yourself or choose another -o)")
+    _probe(shown, final.parent)
     return final
+
+
+def _probe(shown: str, parent: Path) -> None:
+    """A folder can be made in ``parent`` (or in its nearest existing ancestor): checked by making
+    and removing one, so that a run is refused before it starts, not after."""
+    p = parent
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".tclfleet-probe-", dir=p))
+    except OSError as e:
+        raise _cannot(shown, e) from None
 
 
 def is_run_folder(path: str | Path) -> bool:

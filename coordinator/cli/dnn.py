@@ -84,13 +84,12 @@ def _load(path):
 
 def _dnn_train(args: argparse.Namespace) -> int:
     from coordinator import dnn
-    from tclfleet.runfolder import atomic_dir, write_json
+    from tclfleet.runfolder import atomic_dir, check_run_folder, write_json
 
     if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0:
         raise UsageError("--epochs and --batch-size must be >= 1 and --lr > 0")
     out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
+    check_run_folder(out, args.overwrite)   # before training: exists, or not a run folder of ours -> exit 2
     spec = _spec(args)
     data = dnn.make_dataset(spec, progress=not args.no_progress)
     tr, te = dnn.split(data["alpha"].size, 0.3, args.seed)

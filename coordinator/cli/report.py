@@ -45,7 +45,7 @@ def resolve(run: str | None, store: str) -> tuple[Path, int | str | None, str | 
 def _report(args: argparse.Namespace) -> int:
     from coordinator.report import render_report
     from coordinator.store import StoreError, TelemetryStore
-    from tclfleet.runfolder import atomic_dir
+    from tclfleet.runfolder import atomic_dir, check_run_folder
 
     path, run, name = resolve(args.run, args.store)
     try:
@@ -56,8 +56,7 @@ def _report(args: argparse.Namespace) -> int:
                 return 0
             rid = st.run(run)["id"]
         out = Path(args.out or Path("runs") / f"report-{name or rid}")
-        if out.exists() and not args.overwrite:
-            raise UsageError(f"report folder {out} exists (use --overwrite or -o)")
+        check_run_folder(out, args.overwrite)   # exists, or not a folder of ours -> exit 2
         with atomic_dir(out, overwrite=args.overwrite) as tmp:
             render_report(path, rid, tmp)
     except StoreError as e:

@@ -61,5 +61,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         bad = [x for x in args.only if x not in EXPERIMENTS]
         if bad:
             raise UsageError(f"unknown experiment(s) {bad}; choose from {list(EXPERIMENTS)}")
+    from tclfleet.runfolder import check_run_folder
+
+    check_run_folder(args.out, overwrite=True)   # replaced, but only if a run folder of ours: checked before the runs
     run_reproduction(Path(args.out), only=args.only, quick=args.quick, progress=not args.no_progress)
     return 0

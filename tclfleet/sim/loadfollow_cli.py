@@ -74,7 +74,7 @@ def _loadfollow(args: argparse.Namespace) -> int:
     import numpy as np
 
     from coordinator.delay_calculator import DelayCalculator
-    from tclfleet.runfolder import atomic_dir, write_json
+    from tclfleet.runfolder import atomic_dir, check_run_folder, write_json
     from tclfleet.sim import loadfollow as LF
     from tclfleet.sim.population import build_fleet
     from tclfleet.sim.scenario import ScenarioError, parse_scenario
@@ -92,8 +92,7 @@ def _loadfollow(args: argparse.Namespace) -> int:
     if sc.law != "da":
         raise UsageError(f"{args.scenario}: load following needs fleet.law = 'da', got {sc.law!r}")
     out = Path(args.out or Path("runs") / f"loadfollow-{sc.name}")
-    if out.exists() and not args.overwrite:
-        raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
+    check_run_folder(out, args.overwrite)   # before the run: exists, or not a run folder of ours -> exit 2
     params = build_fleet(sc, np.random.default_rng(sc.seed))
     calc = DelayCalculator(params.P, params.d)
     ref = parse_reference(args.ref, args.p_base, args.amplitude, calc, args.time_scale)

@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tclfleet.runfolder import atomic_dir
+    from tclfleet.runfolder import atomic_dir, check_run_folder
 
     from .regulate import METHODS, SignalError, load_raw, parse_signal, regulate
     from .scenario import ScenarioError
@@ -44,8 +44,7 @@ def _run(args: argparse.Namespace) -> int:
     methods = list(METHODS) if not args.method or "all" in args.method else list(dict.fromkeys(args.method))
     name = raw.get("name", Path(args.scenario).stem)
     out = Path(args.out or Path("runs") / f"{name}-regulate")
-    if out.exists() and not args.overwrite:
-        raise UsageError(f"run folder {out} exists (use --overwrite or -o)")
+    check_run_folder(out, args.overwrite)   # before the runs: exists, or not a run folder of ours -> exit 2
     results = {}
     for m in methods:
         try:

@@ -2,12 +2,19 @@
 
 * ``consensus``      every live agent's frequency within ε (relative) of the mean natural
                      frequency of the live set, within ``converge_within_s`` of every heal
-                     (fault end, join, leave), and at the end of the run.
+                     (fault end, join, leave), and at the end of the run. The live set is the
+                     membership (liveliness joins and leaves), not whoever reported lately; each
+                     member is judged by its latest report, which must be at most
+                     ``liveness_gap_s`` old (a time with a staler member is not converged; the
+                     oldest report and how often the bound was exceeded are reported). The error
+                     is the worst member's.
 * ``desync``         in each desynchronised phase (after ``settle_s``, and ``settle_s/2`` clear of
                      every disturbance and membership change) the ripple of P_agg
                      (half peak-to-peak / mean) within ``desync_margin_pct`` of the floor the
                      law predicts for the live fleet (eq. (11) steady state, same d, P, slots, α).
-* ``comfort``        degree-minutes outside the deadband per agent-hour of fleet time.
+* ``comfort``        degree-minutes outside the deadband per agent-hour of fleet time, within
+                     ``comfort_dm_per_h_max`` for the fleet mean **and for every agent** (the
+                     worst one is named).
 * ``command_safety`` no agent ever ran an (α, mode) pair that no valid signed command carried
                      (besides its initial mode at α = 0 and the thermostat fallback when a command
                      expires); the run sent forged **and** replayed commands, and every agent live
@@ -193,46 +200,96 @@ def components(run: Run, groups: list[list[int]]) -> list[list[str]]:
     return out
 
 
-def consensus_error(run: Run, grid: np.ndarray, window: float, parts: list[list[str]] | None = None) -> np.ndarray:
-    """Max relative error of the live agents' consensus frequency at each grid time, against the
-    live mean of the whole fleet, or (``parts``) of each agent's own part of it."""
-    f_rows, fn_rows, names = [], [], []
+def membership(run: Run) -> dict[str, list[tuple[float, float]]]:
+    """Per agent, the intervals (run time) it was a member of the fleet: from each ``join`` of its
+    liveliness token to the next ``leave`` (or the run's end). A history without membership
+    events (hand-written ones) makes every agent that reported a member from its first report on;
+    so does an agent that reported but whose token the observer never saw (it is judged, never
+    silently left out)."""
+    ev = run.events_of("join", "leave")
+    out: dict[str, list[list[float]]] = {}
+    for e in ev:
+        a = e["agent"]
+        if not a:
+            continue
+        iv = out.setdefault(a, [])
+        if e["kind"] == "join":
+            if not iv or iv[-1][1] < math.inf:
+                iv.append([e["t_run"], math.inf])
+        elif iv and iv[-1][1] == math.inf:
+            iv[-1][1] = e["t_run"]
     for a, d in run.tm.items():
+        if a not in out and d["t_run"].size:
+            out[a] = [[float(d["t_run"][0]), math.inf]]
+    return {a: [(lo, hi) for lo, hi in v] for a, v in out.items()}
+
+
+def consensus_state(run: Run, grid: np.ndarray, stale_s: float,
+                    parts: list[list[str]] | None = None) -> dict[str, np.ndarray]:
+    """The consensus at each grid time, judged on the **live set from membership** (not on who
+    happened to report lately): the truth is the mean natural frequency of every live member (of
+    each part, with ``parts``), and each live member's error is taken from its latest report —
+    which must be at most ``stale_s`` old. ``err``: the max relative error over the live members,
+    ``inf`` where a live member had no report that recent (the judge cannot vouch for it), or where
+    nobody is live; ``n_live``, ``n_stale`` (live members without a recent report), ``oldest``
+    (age of the oldest latest report of a live member, s)."""
+    mem = membership(run)
+    names = [a for a in sorted(run.tm) if a in mem]
+    n = len(names)
+    F = np.full((n, grid.size), np.nan)
+    FN = np.full((n, grid.size), np.nan)
+    AGE = np.full((n, grid.size), np.inf)
+    LIVE = np.zeros((n, grid.size), dtype=bool)
+    for i, a in enumerate(names):
+        d = run.tm[a]
         f, age = _latest_at(d["f"], d["t_run"], grid)
         fn, _ = _latest_at(d["fnat"], d["t_run"], grid)
-        live = age <= window
-        f_rows.append(np.where(live, f, np.nan))
-        fn_rows.append(np.where(live, fn, np.nan))
-        names.append(a)
-    F, FN = np.array(f_rows), np.array(fn_rows)
-    with np.errstate(invalid="ignore", all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # nobody reporting (router down): NaN, not a warning
-        if parts is None or not F.size:
-            truth = np.nanmean(FN, axis=0)
-        else:   # each agent against the live mean of its own component
+        # a member's natural frequency is known from any of its reports (before its first one too)
+        fn = np.where(np.isnan(fn), float(d["fnat"][0]) if d["fnat"].size else np.nan, fn)
+        F[i], FN[i], AGE[i] = f, fn, age
+        for lo, hi in mem[a]:
+            LIVE[i] |= (grid >= lo) & (grid < hi)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # nobody live (router down): NaN, not a warning
+        FNL = np.where(LIVE, FN, np.nan)
+        truth = np.full_like(FN, np.nan)
+        if parts is None:
+            truth[:] = np.nanmean(FNL, axis=0) if n else np.nan
+        else:
             row = {a: i for i, a in enumerate(names)}
-            truth = np.full_like(FN, np.nan)
             for comp in parts:
                 idx = [row[a] for a in comp if a in row]
                 if idx:
-                    truth[idx] = np.nanmean(FN[idx], axis=0)
-        err = np.nanmax(np.abs(F - truth) / truth, axis=0)
-    # A handful of reporters agree trivially (one agent is always "converged"): judge a grid time
-    # only when at least 90 % of the agents reporting around it (± one window) have reported.
-    if F.size:
-        cnt = np.sum(~np.isnan(F), axis=0).astype(float)
-        w = max(1, int(round(window / (grid[1] - grid[0])))) if grid.size > 1 else 1
-        pad = np.concatenate([np.zeros(w), cnt, np.zeros(w)])
-        peak = np.lib.stride_tricks.sliding_window_view(pad, 2 * w + 1).max(axis=1)
-        err = np.where(cnt >= 0.9 * peak, err, np.inf)
-    return err
+                    truth[idx] = np.nanmean(FNL[idx], axis=0)
+        fresh = LIVE & (AGE <= stale_s)
+        stale = LIVE & ~fresh
+        e = np.where(fresh, np.abs(F - truth) / truth, np.nan)
+        err = np.nanmax(np.where(np.isnan(e) & fresh, np.inf, e), axis=0) if n else np.full(grid.size, np.inf)
+    n_live, n_stale = LIVE.sum(axis=0), stale.sum(axis=0)
+    err = np.where((n_live == 0) | (n_stale > 0) | np.isnan(err), np.inf, err)
+    # the oldest latest report of a live member that has reported (one yet to report is stale too)
+    seen = LIVE & np.isfinite(AGE)
+    oldest = np.where(seen.any(axis=0), np.max(np.where(seen, AGE, 0.0), axis=0, initial=0.0), np.nan) if n else \
+        np.full(grid.size, np.nan)
+    return {"err": err, "n_live": n_live, "n_stale": n_stale, "oldest": oldest,
+            "n_unreported": (LIVE & ~np.isfinite(AGE)).sum(axis=0)}
+
+
+def consensus_error(run: Run, grid: np.ndarray, window: float, parts: list[list[str]] | None = None) -> np.ndarray:
+    """Max relative error of the live members' consensus frequency at each grid time, against the
+    live mean of the whole fleet, or (``parts``) of each agent's own part of it; ``window``: the
+    staleness bound on each member's latest report (:func:`consensus_state`)."""
+    return consensus_state(run, grid, window, parts)["err"]
 
 
 def check_consensus(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     eps, within = sc.checks["consensus_eps"], sc.checks["converge_within_s"]
-    window = max(3.0 / sc.telemetry_hz, 1.0)
+    # each live member is judged by its latest report, at most liveness_gap_s old (what the liveness
+    # checker promises of every agent that should be alive); an older one makes the time unjudgeable
+    stale_s = sc.checks["liveness_gap_s"]
     grid = np.arange(0.0, run.duration, 0.25)
-    err = consensus_error(run, grid, window)
+    state = consensus_state(run, grid, stale_s)
+    err = state["err"]
     heals = [0.0] + [e["t_run"] for e in run.events_of("heal", "join", "leave") if 0 <= e["t_run"] < run.duration
                      and (e["kind"] != "heal" or e["detail"]["fault"] in CONSENSUS_FAULTS)]
     heals = sorted(set(round(h, 3) for h in heals))
@@ -260,7 +317,7 @@ def check_consensus(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         groups = (ev or {}).get("detail", {}).get("groups") or []
         parts = components(run, groups)
         sel = (grid >= lo) & (grid < hi)
-        perr = consensus_error(run, grid[sel], window, parts)
+        perr = consensus_error(run, grid[sel], stale_s, parts)
         okt = grid[sel][perr <= eps]
         t_side = float(okt[0] - lo) if okt.size else None
         side_curves.append((grid[sel], perr))
@@ -270,6 +327,11 @@ def check_consensus(run: Run, sc: FleetScenario, out: Path) -> Verdict:
             side_failed.append(lo)
     final = float(err[-1]) if err.size else math.inf
     passed = not failed and not side_failed and final <= eps
+    stale_times = int(np.sum(state["n_stale"] > 0))
+    oldest = float(np.nanmax(state["oldest"])) if np.any(np.isfinite(state["oldest"])) else math.nan
+    staleness = {"bound_s": stale_s, "oldest_report_s": oldest, "grid_times_with_stale_member": stale_times,
+                 "grid_times": int(grid.size), "final_live": int(state["n_live"][-1]) if grid.size else 0,
+                 "final_stale": int(state["n_stale"][-1]) if grid.size else 0}
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
     ax.semilogy(grid, np.maximum(err, 1e-16), lw=0.8, label="against the whole live mean")
@@ -296,8 +358,10 @@ def check_consensus(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     if sides:
         summary += (f"; {len(sides) - len(side_failed)}/{len(sides)} host cuts: every side agreed on its own "
                     "live mean within the cut")
-    return Verdict("consensus", passed, summary, {"heals": results, "final_error": final, "host_cuts": sides},
-                   "check_consensus.png")
+    summary += (f"; judged on {staleness['final_live']} live members at the end, oldest report of a live member "
+                f"{oldest:.1f} s (bound {stale_s:g} s, exceeded at {stale_times} of {grid.size} times)")
+    return Verdict("consensus", passed, summary, {"heals": results, "final_error": final, "host_cuts": sides,
+                                                  "staleness": staleness}, "check_consensus.png")
 
 
 def _phase_windows(sc: FleetScenario, duration: float) -> list[tuple[float, float, str, float | None]]:
@@ -391,7 +455,10 @@ def check_desync(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
 
 def check_comfort(run: Run, sc: FleetScenario, out: Path) -> Verdict:
-    dm_h = []
+    """Degree-minutes outside the deadband per agent-hour, against ``comfort_dm_per_h_max`` for the
+    fleet mean **and for the worst agent**: one TCL far out of its band fails the run however many
+    others sit inside theirs."""
+    dm_h: dict[str, float] = {}
     worst = 0.0
     for a, arr in run.tm.items():
         cfg = run.agents.get(a)
@@ -404,23 +471,30 @@ def check_comfort(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         hours = dtf.sum() / 3600
         if hours <= 0:
             continue
-        dm_h.append(float(np.sum(exc[:-1] * dtf) / 60 / hours))
+        dm_h[a] = float(np.sum(exc[:-1] * dtf) / 60 / hours)
         worst = max(worst, float(exc.max()))
     limit = sc.checks["comfort_dm_per_h_max"]
-    mean = float(np.mean(dm_h)) if dm_h else math.nan
-    passed = bool(dm_h) and mean <= limit
+    vals = list(dm_h.values())
+    mean = float(np.mean(vals)) if vals else math.nan
+    worst_agent = max(dm_h, key=dm_h.__getitem__) if dm_h else None
+    worst_dm = dm_h[worst_agent] if worst_agent else math.nan
+    over = sorted(a for a, v in dm_h.items() if v > limit)
+    passed = bool(dm_h) and mean <= limit and not over
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.4), dpi=110)
-    ax.hist(dm_h, bins=30)
-    ax.axvline(limit, color="k", ls="--", lw=0.8, label="limit (mean)")
+    ax.hist(vals, bins=30)
+    ax.axvline(limit, color="k", ls="--", lw=0.8, label="limit (mean and every agent)")
     ax.set_xlabel("degree-minutes outside deadband per agent-hour")
     ax.set_ylabel("agents")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "check_comfort.png")
     plt.close(fig)
-    return Verdict("comfort", passed, f"mean {mean:.2f} °C·min per agent-hour (limit {limit:g}), worst excursion "
-                   f"{worst:.2f} °C", {"mean_dm_per_h": mean, "worst_C": worst}, "check_comfort.png")
+    return Verdict("comfort", passed, f"mean {mean:.2f} °C·min per agent-hour, worst agent {worst_agent} "
+                   f"{worst_dm:.2f} (limit {limit:g} for both; {len(over)} agents over it), worst excursion "
+                   f"{worst:.2f} °C", {"mean_dm_per_h": mean, "worst_C": worst, "worst_agent": worst_agent,
+                                       "worst_dm_per_h": worst_dm, "agents_over_limit": over[:20],
+                                       "n_over_limit": len(over)}, "check_comfort.png")
 
 
 def _at(arr: dict, key: str, t: float) -> float:

@@ -121,7 +121,8 @@ def test_a_leave_takes_the_agent_out_of_the_live_set(tmp_path):
     for a in AGENTS:
         h.membership(a, "join", ts=T0 - 1.0)
     h.membership("a9", "leave", ts=T0 + 10.0)
-    for t, a, f, T in sorted((t, a, f, T) for a in AGENTS for t, f, T in reports(a)):
+    rows = sorted((t, a, f, T) for a in AGENTS for t, f, T in reports(a))
+    for t, a, f, T in rows:
         h.telemetry(frame(a, f, T), T0 + t)
     h.close()
     v = check_consensus(load(tmp_path / "l.sqlite", sc), sc, tmp_path)

@@ -29,6 +29,7 @@ of them.
 from __future__ import annotations
 
 import base64
+import itertools
 import math
 import threading
 import time
@@ -75,10 +76,14 @@ class Board:
         The comfort band, °C (drawn with the temperatures).
     keep : int
         Frames kept for a page that opens late (the curves start from them).
+    keep_events : int
+        Events kept (the newest; older ones are dropped and counted in :attr:`events_dropped`): a run
+        that faults for hours cannot grow the board without bound.
     """
 
     def __init__(self, fleet: str, t0: float | None = None, agents: Iterable[str] = (),
-                 comfort: tuple[float, float] | None = None, keep: int = 4000, title: str | None = None) -> None:
+                 comfort: tuple[float, float] | None = None, keep: int = 4000, title: str | None = None,
+                 keep_events: int = 10_000) -> None:
         self.fleet = fleet
         self.title = title or fleet
         self.t0 = t0
@@ -103,7 +108,9 @@ class Board:
         self._last_cmd: dict[str, Any] | None = None
         self._first_ts: float | None = None
         self._last_ts: float | None = None
-        self.events: list[dict[str, Any]] = []
+        self.events: deque[dict[str, Any]] = deque(maxlen=keep_events)
+        self._next_event = 0            # id of the next event (ids keep counting when old events are dropped)
+        self.events_dropped = 0
         self.frames: deque[dict[str, Any]] = deque(maxlen=keep)
         self.fed = 0
         for a in sorted(agents, key=_agent_order):
@@ -209,8 +216,11 @@ class Board:
 
     def _event(self, kind: str, ts: Any, **detail: Any) -> None:
         ts = float(ts) if isinstance(ts, (int, float)) else (self._last_ts or time.time())
-        ev = {"id": len(self.events), "kind": kind, "ts": ts, **{k: _plain(v) for k, v in detail.items()}}
+        ev = {"id": self._next_event, "kind": kind, "ts": ts, **{k: _plain(v) for k, v in detail.items()}}
         ev["t"] = None   # run time, filled when read (t0 may arrive after the event)
+        self._next_event += 1
+        if len(self.events) == self.events.maxlen:
+            self.events_dropped += 1
         self.events.append(ev)
 
     def verdicts(self, verdicts: Iterable[Any], ts: float | None = None) -> None:
@@ -282,10 +292,10 @@ class Board:
     def events_since(self, after: int = -1) -> list[dict[str, Any]]:
         """Events with ``id > after``, their run time filled in."""
         with self.lock:
-            out = []
-            for ev in self.events[after + 1:]:
-                out.append(dict(ev, t=round(self.run_time(ev["ts"]), 3)))
-            return out
+            first = self.events[0]["id"] if self.events else 0
+            skip = max(0, after + 1 - first)
+            return [dict(ev, t=round(self.run_time(ev["ts"]), 3))
+                    for ev in itertools.islice(self.events, skip, None)]
 
     def meta(self) -> dict[str, Any]:
         """What a page needs once: the fleet, its agents (the grid's order), the comfort band, t0."""

@@ -51,15 +51,21 @@ def check_host(host: str) -> None:
               file=sys.stderr)
 
 
-def serve_until(server, duration: float | None) -> None:
-    """Block until Ctrl-C / SIGTERM or ``duration`` seconds."""
+def serve_until(server, duration: float | None) -> bool:
+    """Block until Ctrl-C / SIGTERM or ``duration`` seconds; False (at once) if a thread of the
+    server ended (the CLI then exits 1, for its supervisor to restart it)."""
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     t0 = time.monotonic()
     while not done.wait(0.5):
+        if not server.healthy():
+            print("dashboard: a server thread ended unexpectedly (see the log); exiting 1", file=sys.stderr,
+                  flush=True)
+            return False
         if duration is not None and time.monotonic() - t0 >= duration:
             break
+    return True
 
 
 @contextlib.contextmanager
@@ -135,9 +141,9 @@ def _run(args: argparse.Namespace) -> int:
     server.start()
     print(f"dashboard: {server.url}", flush=True)
     try:
-        serve_until(server, args.duration)
+        ok = serve_until(server, args.duration)
     finally:
         server.stop()
         if feed is not None:
             feed.stop()
-    return 0
+    return 0 if ok else 1

@@ -15,6 +15,13 @@ Routes
                       with its grid and the events since the last message, batched so that a page
                       keeps up with 10,000 agents (one message of a few kB per period)
 ``/healthz``          ``ok`` (no token)
+
+**Bounded**: every socket has a timeout (``timeout_s``: a client that sends nothing, or stops
+reading its stream, is dropped), at most ``max_clients`` connections are served at once (beyond,
+``503`` at once, without a thread; counted ``refused``), and the token never reaches a log (the URL
+is printed on stdout only; request lines are logged with the token masked). An error in one request
+is logged and counted (``errors``); the frame clock survives a bad record; if the serving thread
+ends anyway, :meth:`DashboardServer.healthy` turns False and ``tclfleet dashboard`` exits 1.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import json
 import logging
 import math
 import mimetypes
+import re
 import secrets
 import threading
 import time
@@ -41,6 +49,69 @@ __all__ = ["DashboardServer", "STATIC"]
 log = logging.getLogger("tclfleet.dashboard")
 STATIC = Path(__file__).parent / "static"
 COOKIE = "tclfleet_token"
+MAX_CLIENTS = 32          # connections served at once; beyond, 503
+TIMEOUT_S = 15.0          # socket timeout of every connection, s
+_TOKEN_RX = re.compile(r"(token=)[^&\s;]+")
+
+
+def redact(text: str) -> str:
+    """``text`` with every ``token=…`` value masked (request lines, URLs, cookies)."""
+    return _TOKEN_RX.sub(r"\1***", text)
+
+
+class _Server(ThreadingHTTPServer):
+    """One thread per connection, at most ``max_clients`` of them: the one beyond gets 503 at once."""
+
+    daemon_threads = True
+    request_queue_size = 128        # a burst of connections is accepted (and refused) rather than SYN-retried
+
+    def __init__(self, addr: tuple[str, int], handler: type, max_clients: int) -> None:
+        self.max_clients = max_clients
+        self.active = 0
+        self.refused = 0
+        self.errors = 0
+        self._alock = threading.Lock()
+        super().__init__(addr, handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        with self._alock:
+            full = self.active >= self.max_clients
+            if full:
+                self.refused += 1
+            else:
+                self.active += 1
+        if full:
+            body = b"too many clients; try again later\n"
+            try:
+                request.settimeout(1.0)
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
+                                b"Retry-After: 5\r\nConnection: close\r\nContent-Length: "
+                                + str(len(body)).encode() + b"\r\n\r\n" + body)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except Exception:           # no thread could be started: the slot is free again
+            self._release()
+            self.shutdown_request(request)
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._alock:
+            self.active -= 1
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        with self._alock:
+            self.errors += 1
+        log.exception("dashboard: request from %s failed", client_address[0] if client_address else "?")
 
 
 class DashboardServer:
@@ -59,10 +130,15 @@ class DashboardServer:
         Shown by the page (e.g. the run folder).
     token : str, optional
         The access token (default: a fresh random one).
+    max_clients : int
+        Connections served at once (a page holds one or two); beyond, ``503``.
+    timeout_s : float
+        Socket timeout of every connection (reading a request, writing a response or the stream).
     """
 
     def __init__(self, board: Board, host: str = "127.0.0.1", port: int = 0, frames: list[dict] | None = None,
-                 period_s: float = 0.5, info: dict[str, Any] | None = None, token: str | None = None) -> None:
+                 period_s: float = 0.5, info: dict[str, Any] | None = None, token: str | None = None,
+                 max_clients: int = MAX_CLIENTS, timeout_s: float = TIMEOUT_S) -> None:
         self.board = board
         self.replay = frames
         self.period_s = period_s
@@ -74,9 +150,9 @@ class DashboardServer:
         self.running = False
         self.clients = 0
         self.sent = 0
-        handler = type("Handler", (_Handler,), {"dash": self})
-        self.httpd = ThreadingHTTPServer((host, port), handler)
-        self.httpd.daemon_threads = True
+        self.tick_errors = 0
+        handler = type("Handler", (_Handler,), {"dash": self, "timeout": timeout_s})
+        self.httpd = _Server((host, port), handler, max_clients)
         self.host, self.port = self.httpd.server_address[:2]
         self._threads: list[threading.Thread] = []
 
@@ -95,8 +171,17 @@ class DashboardServer:
             t = threading.Thread(target=self._tick, name="dashboard-tick", daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("dashboard on %s", self.url)
+        # never the token: the run's log is no secret (the URL with it is printed on stdout)
+        log.info("dashboard on %s (open the URL with its token, printed on stdout)", self.url.split("?")[0])
         return self
+
+    def healthy(self) -> bool:
+        """False once a thread of the running server has ended (the CLI then exits non-zero)."""
+        return not self.running or all(t.is_alive() for t in self._threads)
+
+    def stats(self) -> dict[str, int]:
+        return {"clients": self.clients, "active": self.httpd.active, "refused": self.httpd.refused,
+                "errors": self.httpd.errors, "tick_errors": self.tick_errors, "sent": self.sent}
 
     def _tick(self) -> None:
         # one frame per period for every page (never one per record: a 10,000-agent fleet sends
@@ -107,7 +192,8 @@ class DashboardServer:
             try:
                 fr = self.board.tick()
             except Exception:   # a bad record must not stop the pages' clock
-                log.exception("dashboard frame failed")
+                self.tick_errors += 1
+                log.exception("dashboard frame failed (%d so far)", self.tick_errors)
                 fr = None
             if fr is not None:
                 with self.cond:
@@ -164,8 +250,8 @@ class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
     server_version = "tclfleet-dashboard"
 
-    def log_message(self, fmt: str, *args: Any) -> None:   # to logging, not stderr
-        log.debug("%s %s", self.address_string(), fmt % args)
+    def log_message(self, fmt: str, *args: Any) -> None:   # to logging, not stderr; never the token
+        log.debug("%s %s", self.address_string(), redact(fmt % args))
 
     def _send(self, status: int, body: bytes, ctype: str, headers: dict[str, str] | None = None) -> None:
         self.send_response(status)

@@ -4,10 +4,32 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from tclfleet.cliutil import actions, command, new_run_folder, run_folder_args, usage_on
 from tclfleet.errors import UsageError
+
+#: the agents' [law] settings of a fleet that regulates, where its scenario leaves them unset:
+#: fleet_regulation.toml's (arc edges centred: each agent computes its level from its own estimate of
+#: the fleet totals, and centred arcs keep those small differences from accumulating). The
+#: coordinator lays out balanced slots itself when it regulates (coordinator/service.py).
+REGULATION_LAW = {"arc_anchor": "start", "arc_edges": "centred", "cycle_factor": 1.25, "min_on": "auto",
+                  "min_off": "auto"}
+
+
+def regulation_law_defaults(sc) -> str | None:
+    """Fill :data:`REGULATION_LAW` into the [law] of a scenario with a ``regulate`` phase where it
+    leaves them unset (``sc.law`` holds the keys the file gives); the line saying which, or None.
+    A fleet that never regulates keeps the plain law's defaults."""
+    if not sc.totals:
+        return None
+    used = {k: v for k, v in REGULATION_LAW.items() if k not in sc.law}
+    if not used:
+        return None
+    sc.law.update(used)
+    return (f"regulation: {sc.name} leaves these to the regulation defaults: "
+            + ", ".join(f"law.{k} = {v!r}" for k, v in used.items()))
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +69,9 @@ def _run(args: argparse.Namespace) -> int:
     with usage_on(ScenarioError):
         sc = load_fleet_scenario(args.scenario)
     out = new_run_folder(args.out, sc.name, args.overwrite)
+    line = regulation_law_defaults(sc)
+    if line:
+        print(line, file=sys.stderr)
     import signal
 
     stopping = []

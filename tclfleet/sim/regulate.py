@@ -15,6 +15,15 @@ and scores the response ``(P_agg − Σ P d) / capacity`` against it by PJM Manu
   broadcast to plain thermostats (steady state of eq. (1): ``ΔP = −ΔTs Σ 1/R``), which is known
   to synchronise the population and rebound (Callaway 2009).
 
+Regulation's settings (:data:`REGULATION_DEFAULTS`): balanced phase slots, ON arcs anchored at
+their slot's start, the switch cycling 1.25× the consensus frequency and the compressor lock-out on
+("auto"), the shipped ``regulation_case1.toml``'s. :func:`regulation_defaults` fills in those a
+scenario leaves unset, and says which: ``regulation.*`` keys are unset when absent from
+``[regulation]``; the ``[control]`` keys count as set only in a regulation scenario (one with a
+``[regulation]`` table) — a plain scenario's ``[control]`` was written for a plain run (Case 1's
+random slots), and is regulated with these. On PJM 2017-08-02 21:00, Case 1 scores 0.879 with its
+plain settings and 0.990 with these. The plain law's defaults (non-regulation runs) are unchanged.
+
 Comfort is judged against each TCL's own deadband (never a shifted one): TCL-minutes beyond
 deadband + guard margin, degree-minutes outside the deadband, the worst excursion, sampled every
 control tick. Switchings are counted against the free thermostat's ``2 f_i`` per second.
@@ -23,6 +32,7 @@ control tick. Switchings are counted against the free thermostat's ``2 f_i`` per
 from __future__ import annotations
 
 import copy
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +49,15 @@ from .population import SimResult, simulate
 from .scenario import ScenarioError, parse_scenario
 
 METHODS = ("tclfleet", "alpha", "setpoint")
+#: (table, key) -> the value a regulation run uses when the scenario leaves it unset (module docstring)
+REGULATION_DEFAULTS: dict[tuple[str, str], Any] = {
+    ("control", "slots"): "balanced",
+    ("control", "arc_anchor"): "start",
+    ("regulation", "cycle_factor"): 1.25,
+    ("control", "min_on"): "auto",
+    ("control", "min_off"): "auto",
+}
+log = logging.getLogger(__name__)
 SCORE_STEP = 10.0      # PJM scores 10-s samples
 SCORE_TAIL = 300.0     # response kept past the hour so that every window can search every shift
 
@@ -202,15 +221,42 @@ class RegulationResult:
     t_ticks: np.ndarray
 
 
+def regulation_defaults(raw_scenario: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], str | None]:
+    """The scenario with :data:`REGULATION_DEFAULTS` filled in where it leaves them unset (module
+    docstring), the ``{"table.key": value}`` filled in, and one line saying so (None if nothing was)."""
+    raw = copy.deepcopy(raw_scenario)
+    plain = "regulation" not in raw
+    reg = raw.setdefault("regulation", {})
+    ctl = raw.setdefault("control", {})
+    used: dict[str, Any] = {}
+    said: list[str] = []
+    for (table, key), value in REGULATION_DEFAULTS.items():
+        t = reg if table == "regulation" else ctl
+        if key in t and not (plain and table == "control"):
+            continue
+        if key not in t or t[key] != value:
+            used[f"{table}.{key}"] = value
+            said.append(f"{table}.{key} = {value!r}" + (f" (not the file's {t[key]!r}: a plain run's, the file "
+                                                        f"has no [regulation] table)" if key in t else ""))
+        t[key] = value
+    if not used:
+        return raw, used, None
+    line = f"regulation: {raw.get('name', 'the scenario')} leaves these to the regulation defaults: {', '.join(said)}"
+    return raw, used, line
+
+
 def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfleet", progress: bool = False,
              capacity_frac: float | None = None) -> RegulationResult:
-    """Run one regulation hour on the simulator (module docstring); returns the scored result."""
+    """Run one regulation hour on the simulator (module docstring); returns the scored result.
+    Regulation settings the scenario leaves unset take :data:`REGULATION_DEFAULTS` (logged at INFO;
+    ``tclfleet regulate`` prints the line)."""
     from coordinator.score import performance_score, resample
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    raw = copy.deepcopy(raw_scenario)
-    raw.setdefault("regulation", {})
+    raw, _, line = regulation_defaults(raw_scenario)
+    if line:
+        log.info(line)
     sc0 = parse_scenario(raw)
     reg = sc0.regulation
     assert reg is not None
@@ -293,5 +339,5 @@ def load_raw(path: str | Path) -> dict[str, Any]:
     return raw
 
 
-__all__ = ["METHODS", "RegulationResult", "Signal", "SignalError", "ScenarioError", "parse_signal", "pjm_hours",
-           "pjm_signal", "read_signal_csv", "regulate"]
+__all__ = ["METHODS", "REGULATION_DEFAULTS", "RegulationResult", "Signal", "SignalError", "ScenarioError",
+           "parse_signal", "pjm_hours", "pjm_signal", "read_signal_csv", "regulate", "regulation_defaults"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 from pathlib import Path
 
 from tclfleet.errors import UsageError
@@ -17,7 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "response by PJM Manual 12 (accuracy, delay, precision, composite; >= 0.75 passes). Methods: "
                     "tclfleet (duty channel of eq. 11 within comfort and lock-out), alpha (the paper's alpha load "
                     "following), setpoint (set-point offset broadcast to plain thermostats). Writes metrics.json, "
-                    "response.csv, scores.md and PNG plots to the run folder.",
+                    "response.csv, scores.md and PNG plots to the run folder. Regulation settings the scenario leaves "
+                    "unset take the regulation defaults (balanced slots, arc_anchor start, cycle_factor 1.25, "
+                    "lock-out auto; a scenario without a [regulation] table gets them all) and one line on "
+                    "stderr says which.",
         epilog="example: tclfleet regulate tclfleet/scenarios/regulation_case1.toml --signal pjm:2017-08-01:17")
     p.add_argument("scenario", help="scenario TOML file (its [regulation] table sets capacity, start, hold...)")
     p.add_argument("--signal", default="pjm",
@@ -33,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from tclfleet.runfolder import atomic_dir, check_run_folder
 
-    from .regulate import METHODS, SignalError, load_raw, parse_signal, regulate
+    from .regulate import METHODS, SignalError, load_raw, parse_signal, regulate, regulation_defaults
     from .scenario import ScenarioError
 
     try:
@@ -45,6 +49,9 @@ def _run(args: argparse.Namespace) -> int:
     name = raw.get("name", Path(args.scenario).stem)
     out = Path(args.out or Path("runs") / f"{name}-regulate")
     check_run_folder(out, args.overwrite)   # before the runs: exists, or not a run folder of ours -> exit 2
+    raw, _, line = regulation_defaults(raw)   # what the scenario leaves unset: said once, on stderr
+    if line:
+        print(line, file=sys.stderr)
     results = {}
     for m in methods:
         try:

@@ -200,16 +200,47 @@ def key_from_json(text: str, source: str = "<key>") -> FleetKey:
         raise KeyFileError(f"{source}: {e}") from None
 
 
+def secret_mode_problem(st: os.stat_result) -> str | None:
+    """Why a file holding a secret must not be used with these permissions, or None.
+
+    Allowed: readable by its owner and, at most, by its group when that group is one of this
+    process's groups (the service's group: ``root:tclfleet`` 0640, what ``tclfleet deploy install
+    --group`` writes and deploy/README.md's ``chmod -R g+rX`` gives). Refused: anything for others,
+    write or execute for the group, and read for a group this process is not in."""
+    mode = st.st_mode & 0o777
+    if mode & 0o007:
+        return f"accessible by group or others (others may use it: mode {oct(mode)})"
+    if mode & 0o030:
+        return f"accessible by group or others (its group may write it: mode {oct(mode)})"
+    if mode & 0o040 and st.st_gid != os.getegid() and st.st_gid not in os.getgroups():
+        return (f"accessible by group or others (group {_group_name(st.st_gid)} may read it, mode {oct(mode)}, and "
+                "this service is not in that group: only the service's own group may)")
+    return None
+
+
+def _group_name(gid: int) -> str:
+    try:
+        import grp
+
+        return repr(grp.getgrgid(gid).gr_name)
+    except (ImportError, KeyError):
+        return str(gid)
+
+
 def load_key(path: str | Path) -> FleetKey:
     """Read a key file written by ``tclfleet keys new`` (or its ``.pub`` companion).
 
     A file holding secret material (an HMAC secret or an Ed25519 private key) is refused with
-    :class:`KeyFileError` when its mode lets group or others read or write it: a key that has
-    been readable by others has to be treated as leaked. Public ``.pub`` files may be 0644."""
+    :class:`KeyFileError` when others may read or write it, its group may write it, or a group this
+    process is not in may read it (:func:`secret_mode_problem`; 0600, or ``root:<service group>``
+    0640 as deploy/README.md sets up, are fine): a key that has been readable by others has to be
+    treated as leaked. A public key (``.pub``, 0644) is refused when group or others may write it:
+    whoever can write it can replace the key the fleet trusts."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
-            mode = os.fstat(f.fileno()).st_mode
+            st = os.fstat(f.fileno())
+            mode = st.st_mode
             data = f.read(MAX_KEY_FILE_BYTES + 1)
     except OSError as e:
         raise KeyFileError(f"{path}: cannot read: {e.strerror}") from None
@@ -220,9 +251,14 @@ def load_key(path: str | Path) -> FleetKey:
     except UnicodeDecodeError:
         raise KeyFileError(f"{path}: not a tclfleet key file (not UTF-8 text)") from None
     key = key_from_json(text, str(path))
-    if key.can_sign and mode & 0o077:
-        raise KeyFileError(f"{path}: secret key file is accessible by group or others (mode {oct(mode & 0o777)}); "
-                           f"refusing to use it — run `chmod 600 {path}` (and rotate the key if others could read it)")
+    if key.can_sign:
+        why = secret_mode_problem(st)
+        if why is not None:
+            raise KeyFileError(f"{path}: secret key file is {why}; refusing to use it — run `chmod 600 {path}` "
+                               f"(or 640 with the service's group) and rotate the key if others could read it")
+    elif mode & 0o022:
+        raise KeyFileError(f"{path}: public key file is writable by group or others (mode {oct(mode & 0o777)}): "
+                           f"anyone who can write it can replace the key the fleet trusts — run `chmod 644 {path}`")
     return key
 
 

@@ -51,7 +51,10 @@ FLAGS = {
                 "ven_id": "--ven-id", "ven_cert": "--ven-cert: PEM certificate", "ven_key": "--ven-key: its key",
                 "vtn_ca": "--vtn-ca: CA bundle of the VTN", "vtn_fingerprint": "--vtn-fingerprint",
                 "hold_s": "--openadr-hold: fleet s the agents hold their offer", "report_s": "--openadr-report, s",
-                "retry_s": "registration retry, s", "shed_levels": "capacity shed at SIMPLE levels 1, 2, 3"},
+                "retry_s": "registration retry, s", "shed_levels": "capacity shed at SIMPLE levels 1, 2, 3",
+                "insecure": "allow http:// or no vtn_fingerprint (a test VTN only)",
+                "budget_s": "regulated fleet s accepted per budget window", "budget_window_s": "that window, fleet s",
+                "max_events": "events held at once", "max_intervals": "intervals of one event"},
 }
 # what an absent optional table would look like (written commented out)
 EXAMPLES = {"follow": FollowTable(), "regulate": RegulateTable(signal="pjm:2017-08-01:20"),

@@ -186,7 +186,7 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
     if role != "router":
         if command_key is None:
             raise InstallError(f"a {role} needs --command-key (agents verify every command with it)")
-        env["TCLFLEET_COMMAND_KEY"] = str(_install_command_key(Path(command_key), role, etc, etc_ref, written))
+        env["TCLFLEET_COMMAND_KEY"] = str(_install_command_key(Path(command_key), role, etc, etc_ref, written, gid))
     if role == "agent":
         cfg_name = f"agent-{name}.toml"
         if agent_config is not None:
@@ -258,9 +258,13 @@ def zpath_ref(etc_ref: Path, user: str) -> Path:
     return etc_ref / "zenoh" / f"{user}.json5"
 
 
-def _install_command_key(src: Path, role: str, etc: Path, etc_ref: Path, written: list[Path]) -> Path:
+def _install_command_key(src: Path, role: str, etc: Path, etc_ref: Path, written: list[Path],
+                         gid: int | None = None) -> Path:
     """Agents get the verifying key only: an Ed25519 ``.pub``; an HMAC secret is shared by design
-    (and then any agent could forge commands — prefer Ed25519, see the security model)."""
+    (and then any agent could forge commands — prefer Ed25519, see the security model).
+
+    With ``gid`` (``--group``) a secret key becomes ``root:<group>`` 0640, like every other secret,
+    so that the unprivileged service can read it (``load_key`` accepts exactly that)."""
     from edge_agent.fleetkeys import KeyFileError, key_to_json, load_key
 
     try:
@@ -277,7 +281,10 @@ def _install_command_key(src: Path, role: str, etc: Path, etc_ref: Path, written
         text, name, mode = key_to_json(key), "command.key", 0o600
     dst = etc / "keys" / name
     dst.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(dst, text.encode(), mode, overwrite=True)
+    secret = mode == 0o600
+    atomic_write(dst, text.encode(), 0o640 if secret and gid is not None else mode, overwrite=True)
+    if gid is not None:
+        os.chown(dst, 0, gid if secret else 0)
     written.append(dst)
     return etc_ref / "keys" / name
 

@@ -134,17 +134,21 @@ def parse_broker(url: str) -> tuple[str, int, bool]:
 
 
 def read_password(path: str) -> str:
-    """The first line of a password file that only its owner may read (like key files)."""
+    """The first line of a password file that only its owner (and the service's group) may read,
+    like key files (:func:`edge_agent.fleetkeys.secret_mode_problem`)."""
+    from edge_agent.fleetkeys import secret_mode_problem
+
     p = Path(path)
     try:
         with open(p, "rb") as f:
-            mode = os.fstat(f.fileno()).st_mode
+            st = os.fstat(f.fileno())
             data = f.read(MAX_PASSWORD_FILE_BYTES + 1)
     except OSError as e:
         raise UsageError(f"--password-file {p}: cannot read: {e.strerror}") from None
-    if mode & 0o077:
-        raise UsageError(f"--password-file {p}: accessible by group or others (mode {oct(mode & 0o777)}); "
-                         f"run `chmod 600 {p}` (and change the password if others could read it)")
+    why = secret_mode_problem(st)
+    if why is not None:
+        raise UsageError(f"--password-file {p}: {why}; run `chmod 600 {p}` (or 640 with the service's group) and "
+                         "change the password if others could read it")
     if len(data) > MAX_PASSWORD_FILE_BYTES:
         raise UsageError(f"--password-file {p}: larger than {MAX_PASSWORD_FILE_BYTES} bytes")
     try:

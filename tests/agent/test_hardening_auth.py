@@ -148,7 +148,8 @@ def test_exposed_secret_key_files_are_refused(tmp_path):
     assert fleetkeys.load_key(tmp_path / "k.key").can_sign          # 0600: fine
     os.chmod(tmp_path / "k.key.pub", 0o644)
     assert not fleetkeys.load_key(tmp_path / "k.key.pub").can_sign  # a public key may be world-readable
-    for name, mode in (("k.key", 0o640), ("h.key", 0o604), ("h.key", 0o620)):
+    # (0640 for the service's own group is fine: tests/deployment/test_key_files.py)
+    for name, mode in (("k.key", 0o660), ("h.key", 0o604), ("h.key", 0o620)):
         os.chmod(tmp_path / name, mode)
         with pytest.raises(fleetkeys.KeyFileError, match="group or others") as e:
             fleetkeys.load_key(tmp_path / name)

@@ -378,6 +378,20 @@ class Coordinator:
                     total += tm["Prated"] * tm["dnat"]
             return total
 
+    def reference_frequency(self) -> float | None:
+        """The consensus anchor the commands carry (``fref``, Hz): the mean of the natural
+        frequencies the live agents announced in their hellos, trimmed by
+        :data:`FREF_TRIM` of them at each end so a minority announcing extremes moves it little
+        (``None`` until at least half the live agents are known)."""
+        with self.lock:
+            fn = sorted(self.view.info[a]["fnat"] for a in self.view.live if a in self.view.info)
+            n_live = len(self.view.live)
+        if not fn or len(fn) * 2 < n_live:
+            return None
+        k = int(len(fn) * FREF_TRIM)
+        kept = fn[k:len(fn) - k] or fn
+        return float(sum(kept) / len(kept))
+
     def _publish_signal(self, period: float) -> None:
         reg = self.regulator
         base = self.baseline_kW()
@@ -450,6 +464,9 @@ class Coordinator:
             alpha = float(self.cfg.alpha)
         body = {"epoch": float(self.epoch), "speedup": float(self.cfg.speedup), "alpha": float(alpha),
                 "mode": mode, "n": int(n), "slots": slots}
+        fref = self.reference_frequency()
+        if fref is not None:
+            body["fref"] = fref
         raw = self.signer.sign(body, ttl=self.cfg.ttl_s)
         self._current = raw
         try:
@@ -462,6 +479,9 @@ class Coordinator:
             self.view.commands += 1
         self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": mode,
                                "moved": moved(old, slots), "bytes": len(raw)})
+
+
+FREF_TRIM = 0.1   # fraction of the announced frequencies dropped at each end for the consensus anchor
 
 
 def _read_state(path: Path | None) -> dict:

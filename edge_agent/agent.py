@@ -35,6 +35,7 @@ import zenoh
 
 from . import keys, wire
 from .config import AgentConfig
+from .defences import VIOLATIONS, Screen, next_round
 from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
 from .gossip import LaplaceConsensus, RatioConsensus
 from .host import COALESCE_S, Host
@@ -100,6 +101,15 @@ class Agent:
         self.f_band = (cfg.f_band[0] * cfg.f, cfg.f_band[1] * cfg.f)
         if cfg.algorithm == "ratio":
             self.cons.band = self.f_band
+        # [consensus.defences] (edge_agent.defences): bounds on what one neighbour adds, rounds
+        # stamped by the wall clock, quarantine of repeat offenders, the signed anchors
+        self.screen: Screen | None = None
+        if cfg.defences.enabled and isinstance(self.cons, RatioConsensus):
+            self.screen = Screen(cfg.defences, cfg.gossip_period_s)
+            self.cons.screen = self.screen
+        self.fref: float | None = None        # the coordinator's signed reference frequency (anchor)
+        self.n_signed: int | None = None      # the fleet size of the command in force
+        self.silent: set[str] = set()         # live neighbours out of the round for silence
         self.law = make_law(self.count) if make_law is not None else make_law_runner(cfg)
         now = time.time()
         # without a configured epoch the agents of one worker share the worker's start time as fleet
@@ -264,6 +274,9 @@ class Agent:
             return
         if not present:
             self.gone.add(n)
+            self.silent.discard(n)
+        elif self.screen is not None and self.screen.quarantined(n, time.time()):
+            return      # a quarantined neighbour stays out until its time is up, token or not
         was = n in self.live
         if present == was:
             return
@@ -278,9 +291,21 @@ class Agent:
         self._new_round("membership")
 
     def _new_round(self, why: str) -> None:
-        """Restart consensus in a fresh round: the live set (hence the out-degree) changed."""
-        self.cons.restart(self.cons.round + 1)
+        """Restart consensus in a fresh round: the live set (hence the out-degree) changed. With
+        the defences on, rounds are wall-clock stamps (``edge_agent.defences.next_round``)."""
+        self.cons.restart(next_round(self.cons.round) if self.screen is not None else self.cons.round + 1)
         self.count("round_restart")
+
+    def _quarantine(self, n: str, reason: str) -> None:
+        """``n`` broke the bounds too often: out of the in-neighbour set, and a new round (which
+        discards whatever it injected, fleet-wide as the round floods)."""
+        self.count("nbr_quarantined")
+        log.warning("%s: neighbour %s quarantined for %.0f s (%s)", self.id, n, self.cfg.defences.quarantine_s, reason)
+        if n in self.live:
+            self.live.discard(n)
+            self.count("nbr_left")
+        self.cons.forget(n)
+        self._new_round("quarantine")
 
     def set_neighbours(self, nbrs: list[str]) -> None:
         """Replace the neighbour list at run time (scheduler thread)."""
@@ -325,6 +350,14 @@ class Agent:
     def _deliver(self, n: str, r: int, q: int, y: float, z: float, ts: float, w=None) -> None:
         if self.closed:
             return
+        sc = self.screen
+        now = time.time()
+        if sc is not None and sc.quarantined(n, now):
+            self._drop("quarantined")
+            return
+        if n in self.silent and r >= self.cons.round:
+            self.silent.discard(n)          # it speaks again: back in the round (a new one)
+            self.count("nbr_spoke")
         if n not in self.live:
             if n not in self._subs or n in self.gone or r < self.cons.round:
                 # delayed frames of a neighbour whose token vanished must not bring it back
@@ -335,9 +368,9 @@ class Agent:
             # at the same time). Its departure is still detected by the token's DELETE.
             self.count("live_by_gossip")
             self._on_alive(n, True)
-        if w is not None and self.gossip_mode == wire.GOSSIP_RATIO:
-            reason = self.cons.receive(n, r, q, y, z, w)
-        elif self.gossip_mode != wire.GOSSIP_RATIO and not (self.f_band[0] <= y <= self.f_band[1]):
+        if self.gossip_mode == wire.GOSSIP_RATIO:
+            reason = self.cons.receive(n, r, q, y, z, w, now) if sc is not None else self.cons.receive(n, r, q, y, z, w)
+        elif not (self.f_band[0] <= y <= self.f_band[1]):
             reason = "implausible"      # a value-gossip frame carries the sender's frequency itself
         else:
             reason = self.cons.receive(n, r, q, y, z)
@@ -345,6 +378,8 @@ class Agent:
             self.count("round_adopted")
         if reason is not None:
             self._drop(reason)
+            if sc is not None and reason in VIOLATIONS and sc.violation(n, now):
+                self._quarantine(n, reason)
             return
         self.counters["gossip_accepted"] += 1
         self.lags.append(time.time() - ts)
@@ -353,7 +388,11 @@ class Agent:
         if self.closed:
             return
         self.worker.call_at(time.monotonic() + self.cfg.gossip_period_s, self._gossip_timer)
-        if self.held or not self.live:
+        if self.held:
+            return
+        if self.screen is not None and self.cfg.defences.silence_s > 0:
+            self._check_silence(time.time())
+        if not self.live:
             return
         seq, y, z = self.cons.step(len(self.live))
         w = getattr(self.cons, "sw", None) or None
@@ -363,6 +402,21 @@ class Agent:
             self.counters["tx_gossip"] += 1
         except Exception:
             self.count("tx_error")
+
+    def _check_silence(self, now: float) -> None:
+        """A live neighbour that sent nothing of the round for ``silence_s`` holds mass it never
+        returns (a sink): it leaves the round until its next frame (``nbr_silent``)."""
+        lim = self.cfg.defences.silence_s
+        since = self.cons.undisturbed_at
+        out = [n for n in self.live if now - max(self.cons.heard.get(n, since), since) > lim]
+        if not out:
+            return
+        for n in out:
+            self.live.discard(n)
+            self.silent.add(n)
+            self.cons.forget(n)
+            self.count("nbr_silent")
+        self._new_round("silence")
 
     # ------------------------------------------------------------------ control ticks (the law)
     def _schedule_control(self) -> None:
@@ -403,13 +457,20 @@ class Agent:
 
     def law_frequency(self) -> float:
         """The consensus frequency the law runs at this tick, kept inside the plausible band
-        (each tick it had to be clamped counts in ``f_clamped``)."""
+        (each tick it had to be clamped counts in ``f_clamped``) and, with the defences on and a
+        signed reference in force, within ``anchor_tol`` of it (``f_anchored``): whatever the
+        neighbours gossip, the law never runs further than that from the fleet's reference."""
         f = self.cons.estimate
         lo, hi = self.f_band
-        if lo <= f <= hi:
-            return f
-        self.count("f_clamped")
-        return lo if f < lo else hi
+        if not lo <= f <= hi:
+            self.count("f_clamped")
+            f = lo if f < lo else hi
+        if self.fref is not None:
+            tol = self.cfg.defences.anchor_tol * self.fref
+            if abs(f - self.fref) > tol:
+                self.count("f_anchored")
+                f = self.fref + math.copysign(tol, f - self.fref)
+        return f
 
     # ------------------------------------------------------------------ regulation
     def law_fn(self):
@@ -453,6 +514,8 @@ class Agent:
             self.count("sig_expired")
             return 0.0
         est = self.cons.extra_estimate if self.gossips_totals else vals
+        req = reg["r"] * reg["cap"]
+        own = up if req >= 0 else down
         if est[0] > 1e-9:
             n = 1.0 / est[0]
         elif est[2] > 0:
@@ -460,14 +523,30 @@ class Agent:
             self.count("reg_n_from_baseline")
         else:
             return 0.0
-        req = reg["r"] * reg["cap"]
+        self.count("reg_ticks")
+        if req == 0:
+            return 0.0
+        if self.screen is not None and self.n_signed:
+            # allocation safety: the gossiped fleet must be the one the coordinator signed (its
+            # live n, its baseline), else the share that needs no gossip; and never more than
+            # share_cap times the request spread evenly over the signed fleet
+            dfc, ns = self.cfg.defences, self.n_signed
+            cap_dd = dfc.share_cap * abs(req) / (ns * self.cfg.P)
+            base_g = n * est[2]
+            if abs(n / ns - 1.0) > dfc.totals_tol or (reg["base"] > 0 and abs(base_g / reg["base"] - 1.0) > dfc.totals_tol):
+                self.count("reg_fallback")
+                dd = self.cfg.d * abs(req) / reg["base"] if reg["base"] > 0 else 0.0
+                return math.copysign(min(dd, own, cap_dd), req)
+        else:
+            cap_dd = math.inf
         g = len(REG_GRID)
         sums = [n * e for e in (est[3:3 + g] if req >= 0 else est[3 + g:3 + 2 * g])]
         if abs(req) > sums[-1]:
             self.count("reg_saturated")      # the fleet cannot deliver this much (counted per tick)
         lam = fill_level_grid(abs(req), REG_GRID, sums)
-        self.count("reg_ticks")
-        return math.copysign(min(lam, up if req >= 0 else down), req) if req != 0 else 0.0
+        if lam > cap_dd:
+            self.count("reg_share_capped")
+        return math.copysign(min(lam, own, cap_dd), req)
 
     def offer(self) -> list[float]:
         """This agent's estimate of what the fleet can add / shed and hold (kW), from the gossiped
@@ -490,8 +569,11 @@ class Agent:
         if payload is None:
             return False
         b = payload["body"]
+        first = self.reg is None
         self.reg = {"r": b["r"], "cap": b["cap"], "base": b["base"], "seq": payload["seq"],
                     "expires": payload["expires"]}
+        if self.screen is not None and first:
+            self._set_anchors(self.fref)
         self.count("sig_applied")
         return True
 
@@ -672,10 +754,20 @@ class Agent:
         except ValueError:
             self.count("cmd_rejected_out_of_range")
             return False
+        layout_before = (self.mode, self.slot, self.n_signed)
         self.alpha = float(b["alpha"])
         self.mode = b["mode"]
         self.slot = int(b["slots"].get(self.id, 0))
         self.cmd_seq, self.cmd_expires = payload["seq"], payload["expires"]
+        self.n_signed = int(b["n"])
+        if self.screen is not None:
+            # one slot-0 indicator in the fleet only when every agent has its own slot
+            self._indicator_exact = len(b["slots"]) == self.n_signed
+            if (self.mode, self.slot, self.n_signed) != layout_before:
+                # every agent's totals move at once (a new slot-0 agent, a new mode): the
+                # neighbours' increments are not judged until the round has settled again
+                self.cons.undisturbed_at = max(self.cons.undisturbed_at, now)
+            self._set_anchors(b.get("fref"))
         self.count("cmd_applied")
         if (self.clock.epoch, self.clock.speedup) != clock_before:
             # the fleet clock jumped: re-aim the next control tick. Only then: a re-signed command
@@ -684,6 +776,21 @@ class Agent:
             self.next_tick = math.floor(self.clock.fleet(now) / self.cfg.law.h) + 1
             self.count("clock_reset")
         return True
+
+    def _set_anchors(self, fref: float | None) -> None:
+        """What the signed frames say the fleet is (``edge_agent.defences``): the reference
+        frequency, and with the totals the slot-0 indicator's mean 1/n and Σ P d / n."""
+        cons, n = self.cons, self.n_signed
+        self.fref = fref
+        cons.mass_cap = float(n) if n else None
+        anchors: dict[int, float] = {}
+        if fref is not None:
+            anchors[-1] = float(fref)
+        if self.gossips_totals and n and getattr(self, "_indicator_exact", False):
+            anchors[0] = 1.0 / n
+            if self.reg is not None and self.reg["base"] > 0:
+                anchors[2] = self.reg["base"] / n
+        cons.anchors = anchors
 
     def _check_expiry(self, now: float) -> None:
         if self.cmd_expires is not None and now > self.cmd_expires:

@@ -25,12 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 from msgspec import UNSET
 
 from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
 from tclfleet.schema import SchemaError, convert, read_toml, to_python
-from tclfleet.schema.configs import AgentFile
+from tclfleet.schema.configs import AgentFile, DefencesTable
 
 from .faults import FaultSpec, FaultSpecError
 
@@ -90,12 +91,18 @@ class AgentConfig:
     totals: bool = False          # gossip the regulation totals with the frequency ([consensus] totals)
     f_band: tuple[float, float] = (0.5, 2.0)   # plausible consensus frequency, × own f ([consensus] f_band)
     gossip_reliability: str = "reliable"       # [consensus] gossip_reliability: "reliable" | "best_effort"
+    defences: DefencesTable = field(default_factory=DefencesTable)   # [consensus.defences], used as declared
     harness_control: str = "off"              # [harness] control: "off" | "open" | "signed"
     harness_key_file: str | None = None       # [harness] key_file: key verifying signed ctl frames
     max_clock_offset_s: float = MAX_CLOCK_OFFSET_DEFAULT_S   # bound on ctl clock faults (|offset_s|)
     max_clock_skew_ppm: float = MAX_CLOCK_SKEW_DEFAULT_PPM   # bound on ctl clock faults (|skew_ppm|)
 
     def __post_init__(self) -> None:
+        if isinstance(self.defences, dict):    # a worker spec carries it as a map
+            try:
+                self.defences = msgspec.convert(self.defences, DefencesTable)
+            except msgspec.ValidationError as e:
+                raise ConfigError(f"consensus.defences: {e}") from None
         # every single-field type and limit is declared once, in the file's tables
         # (tclfleet.schema.configs): an AgentConfig made in code is checked against them too
         try:
@@ -144,6 +151,7 @@ class AgentConfig:
             "consensus": {"algorithm": self.algorithm, "gossip_period_s": self.gossip_period_s,
                           "laplace_step": self.laplace_step, "f_byzantine": self.f_byzantine, "totals": self.totals,
                           "gossip_reliability": self.gossip_reliability,
+                          "defences": msgspec.structs.asdict(self.defences),
                           "f_band": list(self.f_band) if isinstance(self.f_band, (list, tuple)) else self.f_band},
             "clock": {"epoch": self.epoch, "speedup": self.speedup},
             "telemetry": {"rate_hz": self.telemetry_hz, "hello_period_s": self.hello_period_s},
@@ -206,7 +214,7 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
             faults=FaultSpec.from_dict(f.faults), P=t.P, Ts=t.Ts, delta=t.delta, Ta=t.Ta, R=t.R, C=t.C, T0=t.T0,
             theta0=t.theta0, **fd, algorithm=c.algorithm, gossip_period_s=c.gossip_period_s,
             laplace_step=c.laplace_step, f_byzantine=c.f_byzantine, totals=c.totals, f_band=tuple(c.f_band),
-            gossip_reliability=c.gossip_reliability,
+            gossip_reliability=c.gossip_reliability, defences=c.defences,
             epoch=f.clock.epoch, speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz,
             hello_period_s=f.telemetry.hello_period_s, command_kid=f.command.kid,
             command_key_file=path(f.command.key_file), harness_control=h.control, harness_key_file=path(h.key_file),

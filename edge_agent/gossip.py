@@ -29,9 +29,12 @@ survivors re-converge to the exact mean of the live set. Within a round the out-
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 RATIO, LAPLACE = "ratio", "laplace"
+DRIFT_MAX_STEPS = 3        # a frame carrying more steps than this is a catch-up: judged by the band only
+GAP_PERIODS = 10           # a frame after a silence this long disturbs the round (no drift judgement for a while)
 
 
 class RatioConsensus:
@@ -56,6 +59,13 @@ class RatioConsensus:
         # sums carries mass at the ratio Δσ/Δτ of its own estimates, which for honest agents lies
         # in the hull of the fleet's frequencies; ``None``: no check
         self.band: tuple[float, float] | None = None
+        # [consensus.defences] (edge_agent.defences), set by the agent: the screen judging each
+        # sender, the anchors of the judged components (-1: the frequency; k: extra[k]) and the
+        # largest mass a frame may add per step (the signed fleet size)
+        self.screen: Any = None
+        self.anchors: dict[int, float] = {}
+        self.mass_cap: float | None = None
+        self.heard: dict[str, float] = {}     # sender -> wall time of its last frame kept
         self.restart(round_)
 
     def restart(self, round_: int) -> None:
@@ -68,6 +78,7 @@ class RatioConsensus:
         self.seq = 0
         self.rho: dict[str, tuple] = {}    # last absorbed (seq, σ, τ, σw) per sender
         self.inbox: dict[str, tuple] = {}  # newest received, not yet absorbed
+        self.undisturbed_at = time.time()   # the round is judged against the anchors from here + settle
 
     def inject(self, values: list[float]) -> None:
         """Replace this agent's extra values: their change joins its own mass."""
@@ -79,14 +90,24 @@ class RatioConsensus:
             self.yw[i] += float(new) - old
         self.extra = [float(x) for x in values]
 
-    def receive(self, src: str, round_: int, seq: int, y: float, z: float, w: list[float] | None = None) -> str | None:
+    def receive(self, src: str, round_: int, seq: int, y: float, z: float, w: list[float] | None = None,
+                now: float | None = None) -> str | None:
         """Store a validated frame; returns a drop reason (``None`` if kept).
 
         A frame of a later round restarts this agent in that round first (returns ``None`` and
-        sets :attr:`restarted`). ``w``: the sender's running sums of the extra values."""
+        sets :attr:`restarted`). ``w``: the sender's running sums of the extra values. With a
+        :attr:`screen` (``[consensus.defences]``) the frame is also held to the bounds of
+        :mod:`edge_agent.defences`; the reasons of those are in ``edge_agent.defences.VIOLATIONS``."""
         self.restarted = False
         if round_ < self.round:
             return "stale_round"
+        sc = self.screen
+        if sc is not None:
+            now = time.time() if now is None else now
+            if not sc.round_ok(round_, now):
+                return "round_future"
+            if not sc.seq_ok(round_, seq, now):
+                return "seq_future"
         if w is not None and len(w) != len(self.extra):
             self.w_ignored += 1   # not the same totals vector: its mass cannot be absorbed, the rest can
             w = None
@@ -99,10 +120,45 @@ class RatioConsensus:
                 return "non_monotone"   # running sums never decrease within a round
         if self.band is not None and not self._plausible(prev, y, z):
             return "implausible"    # checked before a restart: such a frame cannot even move the round
+        if sc is not None:
+            reason = self._screened(src, prev, round_, seq, y, z, w, now)
+            if reason is not None:
+                return reason
         if round_ > self.round:
+            if sc is not None and not sc.adopt(src, now, now >= self.undisturbed_at + sc.settle_s):
+                return "round_budget"
             self.restart(round_)
             self.restarted = True
         self.inbox[src] = (seq, y, z, w)
+        return None
+
+    def _screened(self, src: str, prev: tuple | None, round_: int, seq: int, y: float, z: float,
+                  w: list[float] | None, now: float) -> str | None:
+        """The mass and drift bounds of :mod:`edge_agent.defences` (``None``: the frame passes)."""
+        sc = self.screen
+        q0, s0, t0 = (prev[0], prev[1], prev[2]) if prev is not None else (0, 0.0, 0.0)
+        dq, dz = seq - q0, z - t0
+        if self.mass_cap is not None and dz > self.mass_cap * dq:
+            return "mass_bound"
+        last = self.heard.get(src)
+        self.heard[src] = now
+        if last is not None and now - last > GAP_PERIODS * sc.period:
+            # back after a silence (a partition healed): its catch-up legitimately differs
+            self.undisturbed_at = max(self.undisturbed_at, now)
+            return None
+        if (round_ != self.round or prev is None or dq > DRIFT_MAX_STEPS or not dz > 0 or not self.anchors
+                or now < self.undisturbed_at + sc.settle_s or not self.z > 0):
+            return None
+        tol = sc.cfg.drift_tol
+        for k, a in self.anchors.items():
+            if k < 0:
+                ratio, own = (y - s0) / dz, self.y / self.z
+            elif w is not None and prev[3] is not None and k < len(w):
+                ratio, own = (w[k] - prev[3][k]) / dz, self.yw[k] / self.z
+            else:
+                continue
+            if sc.drifts(ratio, own, a, tol):
+                return "drift"
         return None
 
     def _plausible(self, prev: tuple | None, y: float, z: float) -> bool:
@@ -163,6 +219,7 @@ class RatioConsensus:
     def forget(self, src: str) -> None:
         self.inbox.pop(src, None)
         self.rho.pop(src, None)
+        self.heard.pop(src, None)
 
 
 class ValueGossip:

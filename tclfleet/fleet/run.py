@@ -229,6 +229,7 @@ class FleetRun:
                 "initial_mode": "free", **tcl, "law": dict(sc.law), "algorithm": sc.algorithm,
                 "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
                 "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.pub_file), "totals": sc.totals,
+                "defences": dict(sc.defences),
                 # the harness drives its agents over ctl: fault injection, neighbour lists at run time
                 "harness_control": "open", **self.clock_bounds(),
                 # over UDP links (emulated hosts, transport = "udp") a lost gossip frame stays lost

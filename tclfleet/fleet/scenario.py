@@ -85,6 +85,7 @@ class FleetScenario:
     source: dict[str, Any] = field(default_factory=dict)
     regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
     hosts: dict[str, Any] | None = None        # [hosts]: count, spread, transport (emulated hosts)
+    defences: dict[str, Any] = field(default_factory=dict)   # [consensus.defences] for every agent
 
     def host_of(self, i: int) -> int:
         """The emulated host of agent ``i`` (0 without [hosts])."""
@@ -141,7 +142,8 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
                          routers=f.router.count, lease_s=f.zenoh.lease_s, lean_runtime=f.zenoh.lean_runtime,
                          aggregate=f.zenoh.aggregate, transport=f.zenoh.transport, description=f.description,
                          regulation=regulation, source=raw,
-                         hosts=asdict(f.hosts) if f.hosts is not None else None)
+                         hosts=asdict(f.hosts) if f.hosts is not None else None,
+                         defences=asdict(f.consensus.defences))
 
 
 def load_fleet_scenario(path: str | Path) -> FleetScenario:

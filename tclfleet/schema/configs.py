@@ -57,6 +57,33 @@ class TclTable(_Table):
     theta0: Annotated[float, Meta(ge=-1e3, le=1e3, description="initial phase, rad (default: seeded draw)")] | None = None
 
 
+class DefencesTable(Struct, forbid_unknown_fields=True, frozen=True):
+    """``[consensus.defences]``: what bounds one faulty or hostile neighbour (``edge_agent/PROTOCOL.md``
+    §3, "What one neighbour can do"). Every check is counted; ``enabled = false`` trusts every
+    neighbour, as tclfleet did before (kept to measure what the defences buy)."""
+
+    enabled: Annotated[bool, Meta(description="bound what a neighbour may add; quarantine repeat offenders")] = True
+    anchor_tol: Annotated[float, Meta(ge=0.0, le=1.0, description=(
+        "the law's frequency stays within this fraction of the coordinator's signed reference (fref)"))] = 0.004
+    settle_s: Annotated[float, Meta(ge=0.0, le=3600.0, description=(
+        "wall s a round runs before neighbours are judged against the anchor"))] = 5.0
+    drift_tol: Annotated[float, Meta(ge=0.0, le=1.0, description=(
+        "a settled neighbour whose increments lie this much (relative) farther from the anchor than "
+        "the receiver's own estimate commits a violation"))] = 0.002
+    violations: Annotated[int, Meta(ge=1, le=1_000_000, description="violations within window_s that quarantine a neighbour")] = 3
+    window_s: Annotated[float, Meta(gt=0.0, le=86400.0, description="s")] = 30.0
+    quarantine_s: Annotated[float, Meta(ge=0.0, le=86400.0, description="how long a quarantined neighbour stays out, s")] = 60.0
+    round_budget: Annotated[int, Meta(ge=1, le=1_000_000, description=(
+        "settled rounds one neighbour may interrupt within window_s (more: a violation each)"))] = 5
+    silence_s: Annotated[float, Meta(ge=0.0, le=86400.0, description=(
+        "a live neighbour that sent nothing of the round for this long leaves it until it speaks (0: never)"))] = 0.0
+    totals_tol: Annotated[float, Meta(ge=0.0, le=10.0, description=(
+        "gossiped N and baseline must agree with the signed n and base within this fraction, else the "
+        "agent takes the proportional share"))] = 0.1
+    share_cap: Annotated[float, Meta(gt=0.0, le=1000.0, description=(
+        "largest duty offset, as a multiple of the fleet request spread evenly over the signed n"))] = 1.25
+
+
 class ConsensusTable(_Table):
     """``[consensus]``: the frequency consensus, eq. (10) (ratio consensus by default)."""
 
@@ -70,6 +97,7 @@ class ConsensusTable(_Table):
         description="best_effort: gossip rides a UDP link when the session has one (loss stays loss)")] = "reliable"
     f_band: Annotated[tuple[Annotated[float, Meta(gt=0.0, le=1.0)], Annotated[float, Meta(ge=1.0, le=1e6)]], Meta(
         description="plausible consensus frequency, × own f; gossip outside is dropped")] = (0.5, 2.0)
+    defences: DefencesTable = field(default_factory=DefencesTable)
 
     def __post_init__(self) -> None:
         if self.totals and self.algorithm != "ratio":

@@ -297,6 +297,12 @@ class CommandBody(Struct, forbid_unknown_fields=True):
     # keyed by agent name (the Name rule is checked below, once for all keys: a command lists
     # every agent, and every agent decodes it)
     slots: Annotated[dict[KeyName, Annotated[int, Meta(ge=0, le=MAX_N)]], Meta(max_length=MAX_SLOTS)]
+    # the consensus anchor (PROTOCOL.md §3, "what one neighbour can do"): a robust mean of the
+    # natural frequencies the live agents announced; an agent's law runs within [consensus]
+    # anchor_tol of it whatever its neighbours gossip (absent: no anchor, as before)
+    fref: Annotated[float, Meta(gt=0.0, le=1000.0, description=(
+        "reference frequency, Hz: trimmed mean of the live agents' announced fnat; the agents' "
+        "law frequency stays within [consensus] anchor_tol of it"))] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         if len(self.slots) > self.n:

@@ -22,6 +22,7 @@ from typing import Annotated, Any, Literal, Union
 from msgspec import UNSET, Meta, Struct, UnsetType, defstruct, field
 from msgspec.structs import fields
 
+from .configs import DefencesTable
 from .core import invalid
 from .faults import Ms, SkewPpm
 from .frames import Mode
@@ -376,6 +377,7 @@ class FleetLaw(_Table):
 class FleetConsensus(_Table):
     algorithm: Annotated[Literal["ratio", "laplace"], Meta(description="ratio (exact under loss) or laplace (eq. 10)")] = "ratio"
     gossip_period_s: Annotated[float, Meta(ge=0.005, le=3600.0, description="gossip period, s")] = 0.1
+    defences: DefencesTable = field(default_factory=DefencesTable)   # the agents' [consensus.defences], as declared
 
 
 class FleetClock(_Table):

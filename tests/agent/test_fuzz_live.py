@@ -8,6 +8,10 @@ non-monotone running sum, wrong algorithm, unsigned or badly signed command — 
 random bytes. The agent's rounds and ticks are held so its state can only change through a
 received frame; it is digested before and after. A final valid frame shows that the digest
 does move when a frame is accepted.
+
+The agent runs with ``[consensus.defences]`` off: with them on, a neighbour that keeps sending
+frames that break the bounds (non-monotone sums, stale rounds from the future) is quarantined —
+a state change by design, tested in ``tests/agent/test_byzantine.py``.
 """
 
 from __future__ import annotations
@@ -144,7 +148,7 @@ class Mutator:
 def test_hundred_thousand_fuzzed_frames(router, worker_factory):
     w = worker_factory(router, "shared")
     a = w.add_agent(AgentConfig(id="target", fleet=FLEET, neighbours=["fzsrc"], command_key=KEY, command_kid="k1",
-                                harness_control="open",
+                                harness_control="open", defences={"enabled": False},
                                 gossip_period_s=0.05, speedup=100.0))
     zs = open_session(client_factory(router))
     try:

@@ -231,6 +231,11 @@ class Coordinator:
         close_session(self._session, self._decls)
         self._session = None
 
+    def healthy(self) -> bool:
+        """False once the coordinator thread of a running coordinator has ended (its loop recovers from
+        errors, so only something that escapes the guard ends it): the caller should exit non-zero."""
+        return not self._running or (self._thread is not None and self._thread.is_alive())
+
     def __enter__(self) -> Coordinator:
         return self.start()
 

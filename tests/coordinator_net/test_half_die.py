@@ -49,7 +49,7 @@ def test_enospc_on_the_seq_file_is_retried_and_the_coordinator_keeps_publishing(
         assert wait_for(lambda: failures["raised"] == 3, 10)
         # the disk has room again: the same thread signs and publishes again
         assert wait_for(lambda: len(got) >= 3, 10), (len(got), coord.view.counters)
-        assert coord._thread.is_alive()
+        assert coord._thread.is_alive() and coord.healthy()
         assert coord.view.counters.get("publish_errors") == 3
         assert coord.publish_failing_since is None
         assert int(seq_file.read_text()) == coord.signer.last_seq

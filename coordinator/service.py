@@ -395,7 +395,10 @@ class Coordinator:
             return None
         k = int(len(fn) * FREF_TRIM)
         kept = fn[k:len(fn) - k] or fn
-        return float(sum(kept) / len(kept))
+        trimmed, mean = sum(kept) / len(kept), sum(fn) / len(fn)
+        # an honest fleet's exact mean (what its consensus converges to) unless the extremes pull
+        # it away from the trimmed one: then the trimmed mean
+        return float(mean if abs(mean - trimmed) <= FREF_AGREE * trimmed else trimmed)
 
     def _publish_signal(self, period: float) -> None:
         reg = self.regulator
@@ -487,6 +490,7 @@ class Coordinator:
 
 
 FREF_TRIM = 0.1   # fraction of the announced frequencies dropped at each end for the consensus anchor
+FREF_AGREE = 0.001   # the plain mean is the anchor while it lies this close (relative) to the trimmed one
 
 
 def _read_state(path: Path | None) -> dict:

@@ -110,6 +110,7 @@ class Agent:
         self.fref: float | None = None        # the coordinator's signed reference frequency (anchor)
         self.n_signed: int | None = None      # the fleet size of the command in force
         self.silent: set[str] = set()         # live neighbours out of the round for silence
+        self.hostile = None                   # the Byzantine nemesis' forger (edge_agent.byzantine), harness only
         self.law = make_law(self.count) if make_law is not None else make_law_runner(cfg)
         now = time.time()
         # without a configured epoch the agents of one worker share the worker's start time as fleet
@@ -396,8 +397,15 @@ class Agent:
             return
         seq, y, z = self.cons.step(len(self.live))
         w = getattr(self.cons, "sw", None) or None
+        r = self.cons.round
+        if self.hostile is not None:
+            forged = self.hostile.forge(self.cfg.f, r, seq, y, z, w)
+            self.count("byz_frames")
+            if forged is None:
+                return
+            r, seq, y, z, w = forged
         try:
-            self._pub_gossip.put(wire.encode_gossip(self.id, self.cons.round, seq, self.gossip_mode, y, z,
+            self._pub_gossip.put(wire.encode_gossip(self.id, r, seq, self.gossip_mode, y, z,
                                                     time.time(), w))
             self.counters["tx_gossip"] += 1
         except Exception:
@@ -408,7 +416,7 @@ class Agent:
         returns (a sink): it leaves the round until its next frame (``nbr_silent``)."""
         lim = self.cfg.defences.silence_s
         since = self.cons.undisturbed_at
-        out = [n for n in self.live if now - max(self.cons.heard.get(n, since), since) > lim]
+        out = [n for n in self.live if now - max(self.cons.heard.get(n, (since, 0))[0], since) > lim]
         if not out:
             return
         for n in out:
@@ -675,7 +683,12 @@ class Agent:
             log.debug("%s: ctl frame dropped: %s", self.id, e)   # the detail names the field
             return
         self._ctl_seq = o["seq"]
-        if spec is not None:
+        if o["op"] == "byzantine":
+            from .byzantine import Hostile
+            self.hostile = None if o["attack"] == "honest" else Hostile(o["attack"])
+            self.count("ctl_byzantine")
+            log.info("%s: harness turned this agent %s", self.id, o["attack"])
+        elif spec is not None:
             self.install_faults(spec, t_arr)
             self.count("ctl_faults")
             # not a counter: the seq of the fault spec in force, read back by the nemesis (telemetry)

@@ -140,13 +140,16 @@ class RatioConsensus:
         dq, dz = seq - q0, z - t0
         if self.mass_cap is not None and dz > self.mass_cap * dq:
             return "mass_bound"
-        last = self.heard.get(src)
-        self.heard[src] = now
+        last, last_q = self.heard.get(src, (None, 0))
+        self.heard[src] = (now, seq)
         if last is not None and now - last > GAP_PERIODS * sc.period:
             # back after a silence (a partition healed): its catch-up legitimately differs
             self.undisturbed_at = max(self.undisturbed_at, now)
             return None
-        if (round_ != self.round or prev is None or dq > DRIFT_MAX_STEPS or not dz > 0 or not self.anchors
+        # steps since the sender's last frame *seen* (a frame refused for drift does not make the
+        # next one a catch-up that escapes the judgement)
+        seen_dq = seq - last_q if round_ == self.round else dq
+        if (round_ != self.round or prev is None or seen_dq > DRIFT_MAX_STEPS or not dz > 0 or not self.anchors
                 or now < self.undisturbed_at + sc.settle_s or not self.z > 0):
             return None
         tol = sc.cfg.drift_tol

@@ -171,6 +171,8 @@ def decode_ctl(raw: bytes) -> dict:
     out = {"k": KIND_CTL, "v": o.v, "op": o.op, "seq": o.seq}
     if o.op == "faults":
         out["faults"] = o.faults
+    elif o.op == "byzantine":
+        out["attack"] = o.attack
     else:
         out["nbrs"] = list(o.nbrs)
     return out

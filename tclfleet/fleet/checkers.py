@@ -806,6 +806,11 @@ def check_regulation(run: Run, sc: FleetScenario, out: Path) -> Verdict:
                    details, "check_regulation.png")
 
 
+def _byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
+    from .byzcheck import check_byzantine  # its own module: hostile participants
+    return check_byzantine(run, sc, out)
+
+
 def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None = None,
                  progress: bool = True) -> list[Verdict]:
     """Every enabled checker on the history ``db``, in order; ``progress``: a bar on stderr
@@ -818,7 +823,8 @@ def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None =
         valid_alphas = sorted({e["detail"]["alpha"] for e in run.events_of("command")})
     fns = {"consensus": check_consensus, "desync": check_desync, "comfort": check_comfort,
            "command_safety": lambda r, s, o: check_command_safety(r, s, o, valid_alphas),
-           "liveness": check_liveness, "accounting": check_accounting, "regulation": check_regulation}
+           "liveness": check_liveness, "accounting": check_accounting, "regulation": check_regulation,
+           "byzantine": _byzantine}
     verdicts = []
     with bar(len(sc.enabled_checkers), "checkers", unit="checker", enabled=progress, leave=False) as pb:
         for name in sc.enabled_checkers:

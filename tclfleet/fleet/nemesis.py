@@ -28,6 +28,14 @@ Each scenario entry ``{t_s, fault, ...}`` (seconds after the fleet is up) maps t
 ``link_down``               ``host``'s link down (``ip link``) for ``duration_s``, then up
 ``host_kill``               SIGKILL of every process of ``host`` (router, workers, coordinator);
                             with ``restart_after_s`` they come back
+``byzantine``               ``count`` live agents (default 5 %) turn hostile inside their own
+                            processes (ctl ``op = "byzantine"``): the ``attacks`` of
+                            ``edge_agent.byzantine`` (inflate, totals, rounds, silent) dealt out
+                            in turn; honest again after ``duration_s`` if given
+``leaked_key``              ``count`` commands signed with the fleet's real key (a leaked key)
+                            under a sequence number 10⁶ s in the future and an α no valid
+                            command carries: every agent must refuse them (``future``) and keep
+                            obeying the coordinator
 ==========================  ================================================================
 
 Packet-level faults are recorded with what was really installed (nftables rule handles, qdiscs,
@@ -89,6 +97,8 @@ class FleetControl(Protocol):
     def publish_faults(self, spec: dict) -> int: ...
     def reported_faults_seq(self, agents: list[str]) -> dict[str, int]: ...
     def forge_commands(self, count: int) -> dict[str, int]: ...
+    def turn_hostile(self, assign: dict[str, str]) -> None: ...
+    def leaked_key_commands(self, count: int) -> dict[str, int]: ...
     def network(self) -> Any: ...            # the emulated hosts (tclfleet.fleet.netns.TestNet) or None
     def kill_host(self, host: int) -> dict[str, Any]: ...
     def restart_host(self, host: int) -> None: ...
@@ -266,6 +276,20 @@ class Nemesis:
             self._record(f, sent=sent["forged"] + sent["replayed"], **sent)
         elif k in ("net_partition", "net_loss", "net_rate", "link_down"):
             self._start_net(f)
+        elif k == "byzantine":
+            from tclfleet.schema.frames import BYZ_ATTACKS
+
+            live = self.run.live_agents()
+            victims = self._pick(p.get("count", max(1, round(0.05 * len(live)))), live)
+            attacks = list(p.get("attacks") or BYZ_ATTACKS)
+            assign = {a: attacks[i % len(attacks)] for i, a in enumerate(victims)}
+            self.run.turn_hostile(assign)
+            self._record(f, hostile=assign)
+            if "duration_s" in p:
+                self._push(self.run.t_run() + p["duration_s"], self._end_byzantine, f, victims)
+        elif k == "leaked_key":
+            sent = self.run.leaked_key_commands(p.get("count", 1))
+            self._record(f, **sent)
         elif k == "host_kill":
             killed = self.run.kill_host(p["host"])
             self._record(f, host=p["host"], **killed)
@@ -302,6 +326,10 @@ class Nemesis:
             self._heal(f, removed=net.unrate(f.params["host"]))
         else:
             self._heal(f, removed=net.link_up(f.params["host"]))
+
+    def _end_byzantine(self, f: Fault, victims: list[str]) -> None:
+        self.run.turn_hostile({a: "honest" for a in victims})
+        self._heal(f, agents=victims)
 
     def _host_up(self, f: Fault) -> None:
         self.run.restart_host(f.params["host"])

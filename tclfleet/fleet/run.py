@@ -394,6 +394,31 @@ class FleetRun:
             latest = {a: self.observer.latest.get(a) for a in agents}
         return {a: int(tm["cnt"].get("ctl_faults_seq", -1)) for a, tm in latest.items() if tm is not None}
 
+    def turn_hostile(self, assign: dict[str, str]) -> None:
+        """The Byzantine nemesis: each agent of ``assign`` runs its attack (``"honest"``: none) from
+        now on, inside its own process (ctl ``op = "byzantine"`` on its own ctl key)."""
+        for a, attack in assign.items():
+            self.send_ctl(keys.agent_ctl(self.sc.fleet_id, a), "byzantine", attack=attack)
+
+    def leaked_key_commands(self, count: int) -> dict[str, int]:
+        """``count`` commands signed with the fleet's own key (as a leaked key would sign them)
+        under a sequence number 10⁶ s in the future and an α no valid command carries; every agent
+        must reject them as ``future`` and go on obeying the coordinator."""
+        from edge_agent.envelope import seal
+        from edge_agent.fleetkeys import load_key
+
+        key = load_key(self.key_file)
+        live = self.live_agents()
+        now = time.time()
+        body = {"epoch": self.epoch, "speedup": self.sc.speedup, "alpha": 2.345678, "mode": "sync",
+                "n": max(1, len(live)), "slots": {a: 0 for a in live}}
+        for i in range(count):
+            raw = seal(key, {"kind": "cmd", "fleet": self.sc.fleet_id, "seq": int((now + 1e6) * 1e6) + i,
+                             "issued": now, "expires": now + 60.0, "body": body})
+            for s in self.observer.sessions:
+                s.put(keys.cmd_state(self.sc.fleet_id), raw)
+        return {"leaked": count, "alpha": body["alpha"]}
+
     def forge_commands(self, count: int) -> dict[str, int]:
         """Put ``count`` forged commands (signed with a stranger's key under the fleet's kid, an α
         no valid command carries) and as many replays of the last valid command; returns

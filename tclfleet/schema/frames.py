@@ -211,22 +211,32 @@ class Hello(_AgentFrame):
         _distinct(self.nbrs, "nbrs")
 
 
+# what a hostile agent of the Byzantine nemesis does (edge_agent.byzantine); "honest" ends it
+BYZ_ATTACKS = ("inflate", "totals", "rounds", "silent")
+_CTL_FIELDS = {"faults": "faults", "neighbours": "nbrs", "byzantine": "attack"}
+
+
 class Ctl(_Frame):
     """Ctl v1: ``op = "faults"`` with ``faults``, the fault spec to apply (it replaces the one in
-    force), or ``op = "neighbours"`` with ``nbrs``, the agent's neighbour list from now on."""
+    force), ``op = "neighbours"`` with ``nbrs``, the agent's neighbour list from now on, or
+    ``op = "byzantine"`` with ``attack``: the emulated thermostat turns hostile (the Byzantine
+    nemesis; ``"honest"`` ends it). Obeyed only as ``[harness] control`` allows."""
 
     k: Literal["ctl"]
-    op: Literal["faults", "neighbours"]
+    op: Literal["faults", "neighbours", "byzantine"]
     seq: Annotated[Count, Meta(description="grows strictly; older frames are ignored")]
     faults: Annotated[FaultsTable, Meta(description="op faults: the fault spec (keys of the [faults] TOML table)")] | UnsetType = UNSET
     nbrs: Annotated[Names, Meta(description="op neighbours: the neighbour list (the agent starts a new round)")] | UnsetType = UNSET
+    attack: Annotated[Literal[(*BYZ_ATTACKS, "honest")], Meta(  # type: ignore[valid-type]
+        description="op byzantine: the attack this agent runs from now on")] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
-        need, other = ("faults", "nbrs") if self.op == "faults" else ("nbrs", "faults")
+        need = _CTL_FIELDS[self.op]
         if getattr(self, need) is UNSET:
             raise invalid("schema", need, f"op {self.op!r} needs {need}")
-        if getattr(self, other) is not UNSET:
-            raise invalid("schema", other, f"not allowed with op {self.op!r}")
+        for other in _CTL_FIELDS.values():
+            if other != need and getattr(self, other) is not UNSET:
+                raise invalid("schema", other, f"not allowed with op {self.op!r}")
         if self.nbrs is not UNSET:
             _distinct(self.nbrs, "nbrs")
 

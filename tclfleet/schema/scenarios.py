@@ -25,7 +25,7 @@ from msgspec.structs import fields
 from .configs import DefencesTable
 from .core import invalid
 from .faults import Ms, SkewPpm
-from .frames import Mode
+from .frames import BYZ_ATTACKS, Mode
 from .law import LawTable
 from .types import (
     MAX_FINITE,
@@ -309,7 +309,8 @@ class SimScenarioFile(_Table, kw_only=True):
 
 # ================================================================================ fleet scenarios
 HOSTING = ("shared", "sessions", "processes")
-CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation")
+CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation", "byzantine")
+DEFAULT_CHECKERS = CHECKERS[:-1]   # byzantine judges runs with hostile agents only: named where it applies
 FleetSize = Annotated[int, Meta(ge=1, le=MAX_FLEET)]
 MAX_HOSTS = 16
 HostIndex = Annotated[int, Meta(ge=0, lt=MAX_HOSTS)]
@@ -446,6 +447,9 @@ FAULT_KEYS: dict[str, Any] = {
     "kbit": _key(Annotated[float, Meta(ge=8.0, le=1e7)], "bandwidth limit, kbit/s (tc tbf)"),
     "action": _key(Literal["drop", "reject"], "drop: silently (leases expire); reject: TCP reset / ICMP "
                                               "admin-prohibited (links close at once); default drop"),
+    # hostile participants (tclfleet.fleet.nemesis, edge_agent.byzantine)
+    "attacks": _key(Annotated[list[Literal[BYZ_ATTACKS]], Meta(min_length=1, max_length=16)],  # type: ignore[valid-type]
+                    "what the hostile agents do, dealt out among them in turn (default: every attack)"),
 }
 # each fault and its keys
 FAULT_KINDS = {
@@ -464,6 +468,8 @@ FAULT_KINDS = {
     "net_rate": ("duration_s", "host", "kbit"),
     "link_down": ("duration_s", "host"),
     "host_kill": ("host", "restart_after_s"),
+    "byzantine": ("count", "attacks", "duration_s"),
+    "leaked_key": ("count",),
 }
 NET_FAULTS = ("net_partition", "net_loss", "net_rate", "link_down", "host_kill")   # need [hosts]
 # one Struct per fault (LinksFault, KillWorkerFault, ...), tagged by its ``fault`` name
@@ -489,7 +495,7 @@ class FleetCheckers(_Table):
     """``[checkers]``: which checkers judge the run, and their thresholds."""
 
     enabled: Annotated[list[Literal[CHECKERS]], Meta(max_length=len(CHECKERS), description="the checkers that judge the run")] = field(
-        default_factory=lambda: list(CHECKERS))
+        default_factory=lambda: list(DEFAULT_CHECKERS))
     consensus_eps: Annotated[Positive, Meta(description="consensus: largest relative error of the agents' frequency against the mean")] = 1e-6
     converge_within_s: Annotated[PositiveSeconds, Meta(description="consensus: time allowed to converge, s")] = 20.0
     settle_s: Annotated[Seconds, Meta(description="desync: settling time after a phase change, s")] = 20.0
@@ -499,6 +505,11 @@ class FleetCheckers(_Table):
     accounting_slack: Annotated[NonNegative, Meta(description="accounting: extra frames the balance may be off by")] = 0.0
     regulation_min_composite: Annotated[Probability, Meta(description="regulation: lowest PJM composite score")] = 0.9
     regulation_settle_s: Annotated[Seconds, Meta(description="regulation: settling time, s")] = 5.0
+    byzantine_consensus_tol: Annotated[Positive, Meta(description="byzantine: honest agents' largest relative error against the honest mean")] = 0.01
+    byzantine_window_s: Annotated[PositiveSeconds, Meta(description="byzantine: the closing window the consensus is judged over, s")] = 20.0
+    byzantine_excursion: Annotated[Positive, Meta(description="byzantine: largest |P_agg − base| in committed capacities")] = 1.5
+    byzantine_obey_s: Annotated[PositiveSeconds, Meta(description="byzantine: every honest agent obeys a valid command this soon after a leaked key's, s")] = 10.0
+    byzantine_settle_s: Annotated[Seconds, Meta(description="byzantine: time after the first attack before judging, s")] = 20.0
 
 
 class FleetRouter(_Table):

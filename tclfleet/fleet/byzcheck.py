@@ -1,0 +1,171 @@
+"""The ``byzantine`` checker: how the honest agents fared beside hostile ones (Jepsen-style: it reads
+the recorded history of a fleet run and returns a verdict and a plot).
+
+The hostile agents are the ones the nemesis turned (``fault`` events of kind ``byzantine``); every
+other agent is honest. Judged, over the part of the run after the first attack (plus
+``byzantine_settle_s``):
+
+* **consensus** — each honest agent's consensus frequency (telemetry ``f``) against the mean
+  natural frequency of the honest agents alive then (the *honest* mean, not the fleet's); the
+  largest relative error over the last ``byzantine_window_s`` must stay within
+  ``byzantine_consensus_tol`` (1 %).
+* **aggregate** — with regulation: P_agg metered from the energy counters
+  (:func:`tclfleet.fleet.checkers.regulation_series`) never further from the baseline than
+  ``byzantine_excursion`` × the committed capacity (1.5), and the largest deviation from
+  base + r · cap is reported.
+* **comfort** — no honest agent outside its deadband + the guard margin (in telemetry).
+* **leaked key** — after each ``leaked_key`` event every honest agent live throughout applied a
+  newer valid command within ``byzantine_obey_s`` (none was locked out), and none ran the leaked α.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .checkers import Run, Verdict, _plt, _shade, regulation_series
+from .scenario import FleetScenario
+
+DEFAULTS = {"byzantine_settle_s": 20.0, "byzantine_window_s": 20.0, "byzantine_consensus_tol": 0.01,
+            "byzantine_excursion": 1.5, "byzantine_obey_s": 10.0}
+
+
+def hostile_agents(run: Run) -> dict[str, str]:
+    """Agent -> attack, for every agent the nemesis turned hostile."""
+    out: dict[str, str] = {}
+    for e in run.events_of("fault"):
+        d = e["detail"]
+        if d.get("fault") == "byzantine":
+            out.update(d.get("hostile", {}))
+    return out
+
+
+def _opt(sc: FleetScenario, k: str) -> float:
+    v = sc.checks.get(k)
+    return float(DEFAULTS[k] if v is None else v)
+
+
+def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
+    hostile = hostile_agents(run)
+    attacks = [e for e in run.events_of("fault") if e["detail"].get("fault") == "byzantine"]
+    if not attacks:
+        return Verdict("byzantine", False, "no byzantine fault in the history: nothing to judge")
+    t_attack = min(e["t_run"] for e in attacks)
+    honest = [a for a in run.tm if a not in hostile and run.tm[a]["t_run"].size]
+    details: dict = {"hostile": hostile, "honest": len(honest)}
+    fails: list[str] = []
+
+    # consensus against the honest mean, at the end
+    t_end = min(sc.duration_s, max(float(run.tm[a]["t_run"].max()) for a in honest))
+    w = _opt(sc, "byzantine_window_s")
+    grid = np.linspace(max(t_end - w, t_attack), t_end - 0.5, 20)
+    errs = []
+    for t in grid:
+        f, fn = [], []
+        for a in honest:
+            arr = run.tm[a]
+            i = np.searchsorted(arr["t_run"], t, side="right") - 1
+            if i < 0 or t - arr["t_run"][i] > 5.0:
+                continue          # not reporting then (dead or stopped): not in the live set
+            f.append(arr["f"][i])
+            fn.append(arr["fnat"][i])
+        if len(f) < 2:
+            continue
+        m = float(np.mean(fn))
+        errs.append(float(np.max(np.abs(np.asarray(f) - m)) / m))
+    tol = _opt(sc, "byzantine_consensus_tol")
+    worst = max(errs) if errs else float("inf")
+    details["consensus_max_rel_err"] = worst
+    if not worst <= tol:
+        fails.append(f"honest consensus {worst:.2e} from the honest mean (tol {tol:g})")
+
+    # the aggregate, with regulation
+    rs = regulation_series(run, sc) if sc.regulation is not None else None
+    if rs is not None:
+        t_f = rs["t"]
+        exc = np.abs(rs["p"] - rs["base"]) / rs["cap"]
+        dev = np.abs(rs["p"] - (rs["base"] + rs["r"] * rs["cap"])) / rs["cap"]
+        lim = _opt(sc, "byzantine_excursion")
+        details.update(max_excursion_cap=float(exc.max()), max_deviation_cap=float(dev.max()))
+        if not exc.max() <= lim:
+            fails.append(f"P_agg {exc.max():.2f} cap from the baseline (limit {lim:g})")
+    else:
+        t_f = None
+
+    # honest comfort
+    out_band = []
+    for a in honest:
+        cfg = run.agents.get(a, {})
+        if "Ts" not in cfg:
+            continue
+        margin = float(sc.law.get("guard_margin", 0.5))
+        lo, hi = cfg["Ts"] - cfg["delta"] / 2 - margin, cfg["Ts"] + cfg["delta"] / 2 + margin
+        T = run.tm[a]["T"].astype(float)
+        if T.size and (np.nanmin(T) < lo - 1e-9 or np.nanmax(T) > hi + 1e-9):
+            out_band.append(a)
+    details["honest_outside_comfort"] = out_band[:20]
+    if out_band:
+        fails.append(f"{len(out_band)} honest agents outside deadband + guard margin")
+
+    # a leaked key signing far-future sequence numbers locks nobody out
+    obey = _opt(sc, "byzantine_obey_s")
+    locked = []
+    for e in run.events_of("fault"):
+        if e["detail"].get("fault") != "leaked_key":
+            continue
+        t = e["t_run"]
+        for a in honest:
+            arr = run.tm[a]
+            tr, ca = arr["t_run"], arr["c:cmd_applied"]
+            i0 = np.searchsorted(tr, t, side="right") - 1
+            i1 = np.searchsorted(tr, t + obey, side="right") - 1
+            if i0 < 0 or i1 >= tr.size - 1 or i1 <= i0:
+                continue          # not reporting around the event
+            if ca[i1] <= ca[i0]:
+                locked.append(a)
+        leaked_alpha = e["detail"].get("alpha")
+        if leaked_alpha is not None and any(np.any(np.isclose(run.tm[a]["alpha"], leaked_alpha)) for a in honest):
+            fails.append("an honest agent ran the leaked key's alpha")
+    details["locked_out"] = locked[:20]
+    if locked:
+        fails.append(f"{len(locked)} honest agents obeyed no command within {obey:g} s of the leaked key")
+
+    plot = _draw(run, honest, hostile, rs, t_f, out)
+    summary = (f"{len(hostile)} hostile ({', '.join(sorted(set(hostile.values())))}), {len(honest)} honest: "
+               f"consensus {worst:.1e} from the honest mean")
+    if rs is not None:
+        summary += f", P_agg within {details['max_excursion_cap']:.2f} cap of base"
+    summary += "; " + ("; ".join(fails) if fails else "every bound held")
+    return Verdict("byzantine", not fails, summary, details, plot)
+
+
+def _draw(run: Run, honest: list[str], hostile: dict[str, str], rs, t_f, out: Path) -> str | None:
+    plt = _plt()
+    if plt is None:
+        return None
+    fig, axes = plt.subplots(2 if rs is not None else 1, 1, figsize=(9, 6 if rs is not None else 3.5), squeeze=False)
+    ax = axes[0][0]
+    for a in honest[:200]:
+        arr = run.tm[a]
+        ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:blue", lw=0.4, alpha=0.4)
+    for a in list(hostile)[:50]:
+        arr = run.tm.get(a)
+        if arr is not None and arr["t_run"].size:
+            ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:red", lw=0.6, alpha=0.6)
+    ax.set_ylabel("consensus f, mHz")
+    ax.set_title("honest (blue) and hostile (red) agents")
+    _shade(ax, run)
+    if rs is not None:
+        ax2 = axes[1][0]
+        ax2.plot(t_f, (rs["p"] - rs["base"]) / rs["cap"], label="(P_agg − base) / cap")
+        ax2.plot(t_f, rs["r"], label="r", lw=0.8)
+        for y in (-1.5, 1.5):
+            ax2.axhline(y, color="tab:red", ls="--", lw=0.8)
+        ax2.set_xlabel("fleet s into regulation")
+        ax2.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    path = out / "byzantine.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return str(path)

@@ -14,8 +14,9 @@ from tclfleet.errors import UsageError
 #: fleet_regulation.toml's (arc edges centred: each agent computes its level from its own estimate of
 #: the fleet totals, and centred arcs keep those small differences from accumulating). The
 #: coordinator lays out balanced slots itself when it regulates (coordinator/service.py).
-REGULATION_LAW = {"arc_anchor": "start", "arc_edges": "centred", "cycle_factor": 1.25, "min_on": "auto",
-                  "min_off": "auto"}
+#: (The lock-out needs no entry: a fleet's agents resolve an absent min_on/min_off as "auto" themselves,
+#: and a literal "auto" in a worker's law settings is refused there.)
+REGULATION_LAW = {"arc_anchor": "start", "arc_edges": "centred", "cycle_factor": 1.25}
 
 
 def regulation_law_defaults(sc) -> str | None:

@@ -59,7 +59,10 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     # consensus against the honest mean, at the end
     t_end = min(sc.duration_s, max(float(run.tm[a]["t_run"].max()) for a in honest))
     w = _opt(sc, "byzantine_window_s")
-    grid = np.linspace(max(t_end - w, t_attack), t_end - 0.5, 20)
+    settle = _opt(sc, "byzantine_settle_s")
+    t_from = min(max(t_end - w, t_attack + settle), t_end - 0.5)
+    details["judged_from_s"] = round(t_from, 1)
+    grid = np.linspace(t_from, t_end - 0.5, 20)
     errs = []
     for t in grid:
         f, fn = [], []
@@ -101,7 +104,8 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
             continue
         margin = float(sc.law.get("guard_margin", 0.5))
         lo, hi = cfg["Ts"] - cfg["delta"] / 2 - margin, cfg["Ts"] + cfg["delta"] / 2 + margin
-        T = run.tm[a]["T"].astype(float)
+        arr = run.tm[a]
+        T = arr["T"].astype(float)[arr["t_run"] >= t_attack + settle]
         if T.size and (np.nanmin(T) < lo - 1e-9 or np.nanmax(T) > hi + 1e-9):
             out_band.append(a)
     details["honest_outside_comfort"] = out_band[:20]

@@ -1,0 +1,110 @@
+"""Hostile participants, with and without the defences: the shipped ``fleet_byzantine.toml``.
+
+    .venv/bin/python benchmarks/bench_byzantine.py [--runs 1] [--variants defended,undefended]
+                                                   [--out FILE] [--keep DIR]
+
+Runs the shipped scenario (300 agents regulating PJM RegD, 15 of them hostile inside their own
+processes: inflate, totals, rounds, silent; three commands of a leaked key under a far-future
+sequence; gossip loss; a killed worker) as shipped (``defended``) and with
+``[consensus.defences] enabled = false`` (``undefended``: every neighbour trusted, as on fc00487),
+one fleet at a time, and writes ``benchmarks/results/byzantine.json``: per run the variant, every
+checker's verdict, the regulation composite, the honest agents' largest consensus error against
+the honest mean, P_agg's largest excursion from the baseline in committed capacities, the
+agents' defence counters summed (drops by reason, quarantines, fallbacks, anchored ticks), wall
+time, and the provenance (commit, date, load average). The file is rewritten after every run.
+Exit code 0 iff every defended run passed every checker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from provenance import row_start
+
+from tclfleet.fleet.run import run_fleet
+from tclfleet.fleet.scenario import parse_fleet_scenario
+from tclfleet.sim.scenario import read_toml
+
+RESULTS = Path(__file__).parent / "results"
+SCENARIO = Path(__file__).parent.parent / "tclfleet" / "scenarios" / "fleet_byzantine.toml"
+COUNTERS = ("drop_mass_bound", "drop_round_future", "drop_round_budget", "drop_seq_future", "drop_drift",
+            "drop_implausible", "drop_quarantined", "nbr_quarantined", "nbr_silent", "reg_fallback",
+            "reg_share_capped", "f_anchored", "cmd_rejected_future", "byz_frames")
+
+
+def variant(raw: dict, name: str) -> dict:
+    raw = copy.deepcopy(raw)
+    if name == "undefended":
+        raw.setdefault("consensus", {}).setdefault("defences", {})["enabled"] = False
+        raw["name"] = raw["name"] + "_undefended"
+    return raw
+
+
+def measure(name: str, index: int, keep: Path | None) -> dict:
+    prov = row_start(quiet_s=20.0)   # the load a run before left drains; the row records the rest
+    sc = parse_fleet_scenario(variant(read_toml(SCENARIO), name), str(SCENARIO))
+    with tempfile.TemporaryDirectory() as d:
+        out_dir = (keep / f"{name}-{index}") if keep else Path(d) / "run"
+        t = time.perf_counter()
+        ok, out = run_fleet(sc, out_dir, progress=False, overwrite=keep is not None)
+        wall = time.perf_counter() - t
+        verdicts = {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
+        from coordinator.store import TelemetryStore
+        totals = dict.fromkeys(COUNTERS, 0)
+        with TelemetryStore(out / "history.sqlite", readonly=True) as st:
+            rid = st.run()["id"]
+            last: dict[str, dict] = {}
+            for r in st.iter_telemetry(rid):
+                last[r["agent"]] = r["cnt"]
+        for cnt in last.values():
+            for k in COUNTERS:
+                totals[k] += int(cnt.get(k, 0))
+    det = lambda k: verdicts.get(k, {}).get("details", {})  # noqa: E731
+    return {"variant": name, "run": index, "n": sc.n, "passed": ok,
+            "verdicts": {k: {"passed": v["passed"], "summary": v["summary"]} for k, v in verdicts.items()},
+            "composite": det("regulation").get("composite"),
+            "honest_consensus_max_rel_err": det("byzantine").get("consensus_max_rel_err"),
+            "max_excursion_cap": det("byzantine").get("max_excursion_cap"),
+            "max_deviation_cap": det("byzantine").get("max_deviation_cap"),
+            "honest_outside_comfort": len(det("byzantine").get("honest_outside_comfort", [])),
+            "locked_out": len(det("byzantine").get("locked_out", [])),
+            "hostile": det("byzantine").get("hostile"), "counters": totals, "wall_s": round(wall, 1),
+            **prov, "load_end": round(float(open("/proc/loadavg").read().split()[0]), 2)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--runs", type=int, default=1, help="runs of each variant (default 1)")
+    ap.add_argument("--variants", default="defended,undefended", help="comma-separated: defended, undefended")
+    ap.add_argument("--out", type=Path, default=RESULTS / "byzantine.json", help="result file (JSON)")
+    ap.add_argument("--keep", type=Path, default=None, help="keep each run folder under this directory")
+    a = ap.parse_args(argv)
+    names = [v.strip() for v in a.variants.split(",") if v.strip()]
+    bad = [v for v in names if v not in ("defended", "undefended")]
+    if bad or a.runs < 1:
+        print(f"bench_byzantine: --variants takes defended and/or undefended, --runs >= 1 (got {a.variants!r}, "
+              f"{a.runs})", file=sys.stderr)
+        return 2
+    rows = []
+    for i in range(a.runs):
+        for v in names:
+            row = measure(v, i, a.keep)
+            rows.append(row)
+            print(f"{v} #{i}: passed={row['passed']} composite={row['composite']} "
+                  f"consensus={row['honest_consensus_max_rel_err']} excursion={row['max_excursion_cap']} "
+                  f"load {row.get('load_start')}->{row['load_end']}", flush=True)
+            a.out.parent.mkdir(parents=True, exist_ok=True)
+            a.out.write_text(json.dumps({"benchmark": "byzantine", "scenario": SCENARIO.name, "rows": rows},
+                                        indent=1) + "\n")
+    return 0 if all(r["passed"] for r in rows if r["variant"] == "defended") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

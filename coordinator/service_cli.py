@@ -152,6 +152,20 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     return out
 
 
+def _check_port(port: int, addr: str) -> None:
+    """``addr:port`` can be bound now (a :class:`UsageError` naming the flags if not); the endpoint
+    binds it for real later (a port taken in between is still an exit 2 there)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(addr, port, type=socket.SOCK_STREAM)
+        with socket.socket(infos[0][0], socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(infos[0][4])
+    except OSError as e:
+        raise UsageError(f"--metrics-port {port} / --metrics-addr {addr}: {e.strerror or e}") from None
+
+
 def _run(args: argparse.Namespace) -> int:
     from edge_agent.config import ConfigError, zenoh_config
     from edge_agent.fleetkeys import KeyFileError, load_key
@@ -241,6 +255,8 @@ def _run(args: argparse.Namespace) -> int:
                                           period_s=args.signal_period)
             except ValueError as e:
                 raise UsageError(f"--capacity: {e}") from None
+    if args.metrics_port:   # a port someone holds is bad input (exit 2), named before the router is waited for
+        _check_port(args.metrics_port, args.metrics_addr)
     reach(zcfg, timeout)   # before the store is created: an unreachable router leaves nothing behind (exit 3)
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     store = TelemetryStore(args.store)

@@ -807,8 +807,9 @@ def check_regulation(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
 
 def _byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
-    from .byzcheck import check_byzantine  # its own module: hostile participants
-    return check_byzantine(run, sc, out)
+    # its own module (hostile participants), which builds on this one: looked up, not imported
+    import importlib
+    return importlib.import_module("tclfleet.fleet.byzcheck").check_byzantine(run, sc, out)
 
 
 def run_checkers(db: Path, sc: FleetScenario, valid_alphas: list[float] | None = None,

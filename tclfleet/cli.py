@@ -104,6 +104,11 @@ def check_env(environ: dict[str, str] | None = None) -> None:
                              f"{', '.join(values)} ({meaning}), or leave it unset")
 
 
+def _bad_endpoint(e: BaseException) -> bool:
+    """zenoh's parser refused an endpoint (from a command that did not check its flags itself)."""
+    return "Endpoints must be of the form" in str(e)
+
+
 def _unreachable(e: BaseException) -> bool:
     """An exception that says a router or broker could not be reached (an open that gave up)."""
     if isinstance(e, (ConnectionError, TimeoutError)):
@@ -161,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         if debug:
             raise
+        if _bad_endpoint(e):
+            return fail(f"a Zenoh endpoint (--connect / --listen or the Zenoh config) is malformed: {clean(e)}",
+                        EXIT_USAGE)
         if _unreachable(e):
             return fail(f"cannot reach the router or broker: {clean(e)}", EXIT_UNREACHABLE)
         return fail(f"{type(e).__name__}: {clean(e)} (an internal error; -vv shows the traceback)", EXIT_ERROR)

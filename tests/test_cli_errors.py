@@ -141,3 +141,12 @@ def test_an_internal_error_is_one_line_exit_1_and_its_traceback_needs_vv(tmp_pat
     assert "RuntimeError" in line and "boom" in line and "-vv" in line, line
     with pytest.raises(RuntimeError, match="config.rs"):
         main(["keys", "new", "--out", str(tmp_path / "k.key"), "-vv"])
+
+
+def test_commands_without_their_own_endpoint_check_get_the_same_policy():
+    """`tclfleet bridge` parses no endpoint itself: zenoh's refusal reaches the top level, which
+    names it in one line, exit 2 (it was a traceback, exit 1)."""
+    r, _ = tclfleet("bridge", "--port", "socket://127.0.0.1:1", "--connect", "not-an-endpoint")
+    assert r.returncode == EXIT_USAGE
+    line = one_clean_line(r.stderr)
+    assert "endpoint" in line and "not-an-endpoint" in line, line

@@ -26,7 +26,9 @@ class Observer:
     gives each host's router (a unix socket: the harness stays in the root namespace) and
     ``host_of`` each agent's host: one client session per host, each taking only its own host's
     agents, so the observer sees every agent also while hosts are cut apart. Commands and signals
-    are heard on the first (the coordinator's host)."""
+    are heard on every host's session (the coordinator's host's alone missed 13 s of re-signed
+    commands after a cut healed, which every agent obeyed: command_safety then failed 300 agents
+    for an α no recorded command carried); each frame is taken once (:class:`FrameCopies`)."""
 
     def __init__(self, fleet: str, endpoints: list[str], history: History, key: Any, sample_s: float = 0.5,
                  host_endpoints: list[list[str]] | None = None, host_of: dict[str, int] | None = None) -> None:
@@ -44,6 +46,7 @@ class Observer:
         self._running = False
         self.session = None
         self._decls: list[Any] = []
+        self.copies = FrameCopies()
 
     # the intake's view, read under ``lock``
     @property
@@ -75,8 +78,9 @@ class Observer:
             for h, eps in enumerate(self.host_endpoints):
                 s = open_session(lambda eps=eps: zenoh_config(mode="client", connect=eps))
                 self.sessions.append(s)
-                self._decls += self.intake.subscribe(s, extra=extra if h == 0 else None,
-                                                     accept=lambda a, h=h: self.host_of.get(a, -1) == h)
+                # commands and signals from every host's router, tagged with the session (kind@h)
+                ex = {(k if h == 0 else f"{k}@{h}"): key for k, key in extra.items()}
+                self._decls += self.intake.subscribe(s, extra=ex, accept=lambda a, h=h: self.host_of.get(a, -1) == h)
             self.session = self.sessions[0]
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="observer", daemon=True)
@@ -102,6 +106,9 @@ class Observer:
         if kind in Intake.KINDS:
             self.intake.handle(ev)
             return
+        kind, _, via = kind.partition("@")
+        if not self.copies.first(kind, ev[1], int(via or 0)):
+            return      # the same frame through another host's router
         rk, rec, payload = self.heard.record(kind, ev[1], ev[2])
         if rk == "command":
             self.valid_alphas.add(float(rec["alpha"]))
@@ -128,3 +135,36 @@ class Observer:
                 pass
         for s in self.sessions:
             s.close()
+
+
+class FrameCopies:
+    """Which arrivals of a command or signal frame are new, when one frame reaches the observer
+    through several sessions (one per emulated host). The k-th arrival of the same bytes through
+    one session is new iff no other session has delivered it k times yet: each copy the routers
+    fan out is taken once, and a frame really sent again (a replay, which every session hears
+    again) is taken again, to be judged (rejected as replayed) like the agents judge it. Remembers
+    the last ``keep`` distinct frames."""
+
+    def __init__(self, keep: int = 512) -> None:
+        from collections import OrderedDict
+
+        self.keep = keep
+        self._seen: OrderedDict[tuple[str, bytes], dict[int, int]] = OrderedDict()
+        self.duplicates = 0
+
+    def first(self, kind: str, raw: bytes, via: int) -> bool:
+        key = (kind, bytes(raw))
+        counts = self._seen.get(key)
+        if counts is None:
+            counts = self._seen[key] = {}
+            if len(self._seen) > self.keep:
+                self._seen.popitem(last=False)
+        else:
+            self._seen.move_to_end(key)
+        k = counts.get(via, 0) + 1
+        counts[via] = k
+        others = max((c for h, c in counts.items() if h != via), default=0)
+        if k > others:
+            return True
+        self.duplicates += 1
+        return False

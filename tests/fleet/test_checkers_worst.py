@@ -155,3 +155,42 @@ def test_comfort_fails_when_one_tcl_is_5_C_out_of_band_all_run(tmp_path):
     assert v.details["mean_dm_per_h"] < 31.0
     assert not v.passed, v.summary
     assert v.details["worst_agent"] == "a3" and abs(v.details["worst_dm_per_h"] - 300.0) < 1.0
+
+
+# ------------------------------------------------------------------ the observer hears every command once
+
+class _Sink:
+    def __init__(self):
+        self.records = []
+
+    def record(self, kind, rec):
+        self.records.append((kind, rec))
+        return True
+
+    def sink(self):
+        return lambda kind, rec: self.record(kind, rec)
+
+
+def test_observer_takes_each_command_once_from_any_hosts_session_and_a_replay_again():
+    """With emulated hosts the observer hears commands on every host's session (kinds ``cmd``,
+    ``cmd@1``…). A command that reached only host 1's session is recorded; its copy through
+    host 0's session is not recorded twice; the same bytes sent again (a replay) are judged again
+    (rejected as replayed), once."""
+    import time
+
+    from edge_agent.envelope import CommandSigner
+    from edge_agent.fleetkeys import generate_key
+    from tclfleet.fleet.observer import Observer
+
+    key = generate_key()
+    obs = Observer("f", [], _Sink(), key, host_endpoints=[["a"], ["b"]], host_of={})
+    now = time.time()
+    cmd = CommandSigner(key, key.kid, "f").sign({"epoch": now, "speedup": 1.0, "alpha": 0.5, "mode": "desync", "n": 3, "slots": {}}, ttl=60.0, now=now)
+    obs._handle(("cmd@1", cmd, now))          # only host 1's router delivered it
+    obs._handle(("cmd", cmd, now + 0.01))     # host 0's copy of the same frame
+    obs._handle(("cmd@1", cmd, now + 5.0))    # sent again: a replay
+    obs._handle(("cmd", cmd, now + 5.01))     # its copy
+    recs = obs.history.records
+    assert [k for k, _ in recs] == ["command", "event"], recs
+    assert recs[0][1]["alpha"] == 0.5 and 0.5 in obs.valid_alphas
+    assert recs[1][1]["kind"] == "command_rejected" and recs[1][1]["detail"]["reason"] == "replayed"

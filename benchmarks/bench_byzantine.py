@@ -35,7 +35,7 @@ RESULTS = Path(__file__).parent / "results"
 SCENARIO = Path(__file__).parent.parent / "tclfleet" / "scenarios" / "fleet_byzantine.toml"
 COUNTERS = ("drop_mass_bound", "drop_round_future", "drop_round_budget", "drop_seq_future", "drop_drift",
             "drop_implausible", "drop_quarantined", "nbr_quarantined", "nbr_silent", "reg_fallback",
-            "reg_share_capped", "f_anchored", "cmd_rejected_future", "byz_frames")
+            "reg_share_capped", "reg_n_mismatch", "reg_ticks", "f_anchored", "cmd_rejected_future", "byz_frames")
 
 
 def variant(raw: dict, name: str) -> dict:
@@ -70,6 +70,8 @@ def measure(name: str, index: int, keep: Path | None) -> dict:
             "verdicts": {k: {"passed": v["passed"], "summary": v["summary"]} for k, v in verdicts.items()},
             "composite": det("regulation").get("composite"),
             "honest_consensus_max_rel_err": det("byzantine").get("consensus_max_rel_err"),
+            "raw_estimate_max_rel_err": det("byzantine").get("raw_estimate_max_rel_err"),
+            "raw_estimate_median_rel_err": det("byzantine").get("raw_estimate_median_rel_err"),
             "max_excursion_cap": det("byzantine").get("max_excursion_cap"),
             "max_deviation_cap": det("byzantine").get("max_deviation_cap"),
             "honest_outside_comfort": len(det("byzantine").get("honest_outside_comfort", [])),

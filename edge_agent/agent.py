@@ -108,6 +108,7 @@ class Agent:
             self.screen = Screen(cfg.defences, cfg.gossip_period_s)
             self.cons.screen = self.screen
         self.fref: float | None = None        # the coordinator's signed reference frequency (anchor)
+        self.f_law = float(cfg.f)             # the frequency of the last control tick (telemetry fl)
         self.n_signed: int | None = None      # the fleet size of the command in force
         self.silent: set[str] = set()         # live neighbours out of the round for silence
         self.hostile = None                   # the Byzantine nemesis' forger (edge_agent.byzantine), harness only
@@ -478,6 +479,7 @@ class Agent:
             if abs(f - self.fref) > tol:
                 self.count("f_anchored")
                 f = self.fref + math.copysign(tol, f - self.fref)
+        self.f_law = f
         return f
 
     # ------------------------------------------------------------------ regulation
@@ -524,7 +526,14 @@ class Agent:
         est = self.cons.extra_estimate if self.gossips_totals else vals
         req = reg["r"] * reg["cap"]
         own = up if req >= 0 else down
-        if est[0] > 1e-9:
+        guarded = self.screen is not None and bool(self.n_signed)
+        if guarded:
+            # the signed live n is the fleet size: the gossiped slot-0 indicator, which one
+            # neighbour can poison (N -> 1: an N-fold share), only has to agree with it
+            n = float(self.n_signed)
+            if getattr(self, "_indicator_exact", False) and not (est[0] > 1e-9 and abs(1.0 / (est[0] * n) - 1.0) <= self.cfg.defences.totals_tol):
+                self.count("reg_n_mismatch")
+        elif est[0] > 1e-9:
             n = 1.0 / est[0]
         elif est[2] > 0:
             n = reg["base"] / est[2]        # no slot-0 indicator heard yet: N from the baseline
@@ -534,14 +543,14 @@ class Agent:
         self.count("reg_ticks")
         if req == 0:
             return 0.0
-        if self.screen is not None and self.n_signed:
-            # allocation safety: the gossiped fleet must be the one the coordinator signed (its
-            # live n, its baseline), else the share that needs no gossip; and never more than
-            # share_cap times the request spread evenly over the signed fleet
-            dfc, ns = self.cfg.defences, self.n_signed
-            cap_dd = dfc.share_cap * abs(req) / (ns * self.cfg.P)
+        if guarded:
+            # allocation safety: the gossiped fleet's baseline must be the one the coordinator
+            # signed, else the share that needs no gossip; and never more than share_cap times
+            # the request spread evenly over the signed fleet
+            dfc = self.cfg.defences
+            cap_dd = dfc.share_cap * abs(req) / (n * self.cfg.P)
             base_g = n * est[2]
-            if abs(n / ns - 1.0) > dfc.totals_tol or (reg["base"] > 0 and abs(base_g / reg["base"] - 1.0) > dfc.totals_tol):
+            if reg["base"] > 0 and not abs(base_g / reg["base"] - 1.0) <= dfc.totals_tol:
                 self.count("reg_fallback")
                 dd = self.cfg.d * abs(req) / reg["base"] if reg["base"] > 0 else 0.0
                 return math.copysign(min(dd, own, cap_dd), req)
@@ -607,7 +616,7 @@ class Agent:
             cnt["lag_p50_ms"] = int(recent[len(recent) // 2] * 1000)
             cnt["lag_p99_ms"] = int(recent[min(len(recent) - 1, (99 * len(recent)) // 100)] * 1000)
         return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
-                "s": s, "T": self.law.T, "f": self.cons.estimate, "fnat": self.cfg.f, "P": s * self.cfg.P,
+                "s": s, "T": self.law.T, "f": self.cons.estimate, "fl": self.f_law, "fnat": self.cfg.f, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,
                 "ovr": self.law.overrides, "duty": self.law.duty, "dnat": self.cfg.d, "Prated": self.cfg.P,
                 "lock": self.law.lockouts, "offer": self.offer(), "E": self.law.energy, "Ts": self.cfg.Ts,

@@ -5,10 +5,13 @@ The hostile agents are the ones the nemesis turned (``fault`` events of kind ``b
 other agent is honest. Judged, over the part of the run after the first attack (plus
 ``byzantine_settle_s``):
 
-* **consensus** — each honest agent's consensus frequency (telemetry ``f``) against the mean
-  natural frequency of the honest agents alive then (the *honest* mean, not the fleet's); the
-  largest relative error over the last ``byzantine_window_s`` must stay within
-  ``byzantine_consensus_tol`` (1 %).
+* **consensus** — the frequency each honest agent's law runs at (telemetry ``fl``: its
+  consensus estimate inside the plausible band and the signed anchor, PROTOCOL.md §3) against
+  the mean natural frequency of the honest agents alive then (the *honest* mean, not the
+  fleet's); the largest relative error over the last ``byzantine_window_s`` must stay within
+  ``byzantine_consensus_tol`` (1 %). The raw gossip estimate (telemetry ``f``) is reported beside
+  it, not judged: every quarantine restarts the round fleet-wide, and a restarted estimate is the
+  agent's own natural frequency until the round converges again.
 * **aggregate** — with regulation: P_agg metered from the energy counters
   (:func:`tclfleet.fleet.checkers.regulation_series`) never further from the baseline than
   ``byzantine_excursion`` × the committed capacity (1.5), and the largest deviation from
@@ -63,23 +66,27 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     t_from = min(max(t_end - w, t_attack + settle), t_end - 0.5)
     details["judged_from_s"] = round(t_from, 1)
     grid = np.linspace(t_from, t_end - 0.5, 20)
-    errs = []
+    errs, raw = [], []
     for t in grid:
-        f, fn = [], []
+        f, fr, fn = [], [], []
         for a in honest:
             arr = run.tm[a]
             i = np.searchsorted(arr["t_run"], t, side="right") - 1
             if i < 0 or t - arr["t_run"][i] > 5.0:
                 continue          # not reporting then (dead or stopped): not in the live set
-            f.append(arr["f"][i])
+            f.append(arr["fl"][i] if "fl" in arr else arr["f"][i])
+            fr.append(arr["f"][i])
             fn.append(arr["fnat"][i])
         if len(f) < 2:
             continue
         m = float(np.mean(fn))
         errs.append(float(np.max(np.abs(np.asarray(f) - m)) / m))
+        raw.append(float(np.max(np.abs(np.asarray(fr) - m)) / m))
     tol = _opt(sc, "byzantine_consensus_tol")
     worst = max(errs) if errs else float("inf")
     details["consensus_max_rel_err"] = worst
+    details["raw_estimate_max_rel_err"] = max(raw) if raw else float("inf")
+    details["raw_estimate_median_rel_err"] = float(np.median(raw)) if raw else float("inf")
     if not worst <= tol:
         fails.append(f"honest consensus {worst:.2e} from the honest mean (tol {tol:g})")
 
@@ -137,7 +144,8 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
     plot = _draw(run, honest, hostile, rs, t_f, out)
     summary = (f"{len(hostile)} hostile ({', '.join(sorted(set(hostile.values())))}), {len(honest)} honest: "
-               f"consensus {worst:.1e} from the honest mean")
+               f"law frequency {worst:.1e} from the honest mean (raw gossip estimate "
+               f"{details['raw_estimate_max_rel_err']:.1e})")
     if rs is not None:
         summary += f", P_agg within {details['max_excursion_cap']:.2f} cap of base"
     summary += "; " + ("; ".join(fails) if fails else "every bound held")
@@ -152,13 +160,14 @@ def _draw(run: Run, honest: list[str], hostile: dict[str, str], rs, t_f, out: Pa
     ax = axes[0][0]
     for a in honest[:200]:
         arr = run.tm[a]
-        ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:blue", lw=0.4, alpha=0.4)
+        ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:gray", lw=0.3, alpha=0.25)
+        ax.plot(arr["t_run"], arr.get("fl", arr["f"]) * 1e3, color="tab:blue", lw=0.4, alpha=0.4)
     for a in list(hostile)[:50]:
         arr = run.tm.get(a)
         if arr is not None and arr["t_run"].size:
             ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:red", lw=0.6, alpha=0.6)
-    ax.set_ylabel("consensus f, mHz")
-    ax.set_title("honest (blue) and hostile (red) agents")
+    ax.set_ylabel("f, mHz")
+    ax.set_title("honest agents' law frequency (blue; raw gossip estimate grey) and hostile agents (red)")
     _shade(ax, run)
     if rs is not None:
         ax2 = axes[1][0]

@@ -102,10 +102,11 @@ def load(db: Path, sc: FleetScenario) -> Run:
         for r in st.iter_telemetry(rid):
             d = tm.get(r["agent"])
             if d is None:
-                d = tm[r["agent"]] = {c: [] for c in ("t_run", *_TM_ARRAYS, "mode", *(f"c:{k}" for k in SERIES))}
+                d = tm[r["agent"]] = {c: [] for c in ("t_run", *_TM_ARRAYS, "fl", "mode", *(f"c:{k}" for k in SERIES))}
             d["t_run"].append(r["ts"] - t0)
             for c, f in _TM_ARRAYS.items():
                 d[c].append(r[f])
+            d["fl"].append(r["extra"].get("fl", r["f"]))   # the law's frequency (older agents: f)
             d["mode"].append(r["mode"])
             cnt = last_cnt[r["agent"]] = r["cnt"]
             for k in SERIES:

@@ -81,7 +81,8 @@ class DefencesTable(Struct, forbid_unknown_fields=True, frozen=True):
         "gossiped N and baseline must agree with the signed n and base within this fraction, else the "
         "agent takes the proportional share"))] = 0.1
     share_cap: Annotated[float, Meta(gt=0.0, le=1000.0, description=(
-        "largest duty offset, as a multiple of the fleet request spread evenly over the signed n"))] = 1.25
+        "largest duty offset, as a multiple of the fleet request spread evenly over the signed n "
+        "(the honest aggregate stays within base +- share_cap * cap)"))] = 1.5
 
 
 class ConsensusTable(_Table):

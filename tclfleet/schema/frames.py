@@ -137,7 +137,7 @@ class Telemetry(_AgentFrame):
     T
         Temperature, °C.
     f
-        Consensus frequency in use, Hz.
+        Consensus estimate of the fleet's mean natural frequency, Hz (eq. (10)).
     fnat
         Natural frequency, Hz.
     P
@@ -169,6 +169,10 @@ class Telemetry(_AgentFrame):
     Ts
         Set point of the local thermostat, °C (its deadband is centred on it); absent from
         agents older than the MQTT gateway, which then shows no set point.
+    fl
+        The frequency the law ran at in its last tick, Hz: ``f`` kept inside the plausible band
+        and, with ``[consensus.defences]`` and a signed ``fref``, within ``anchor_tol`` of it
+        (PROTOCOL.md §3); absent from older agents (then ``f``).
     cons
         The consensus state (:class:`Consensus`).
     """
@@ -194,6 +198,7 @@ class Telemetry(_AgentFrame):
     offer: Offer
     E: Sum
     Ts: Celsius | UnsetType = UNSET
+    fl: Hz | UnsetType = UNSET
 
 
 class Hello(_AgentFrame):

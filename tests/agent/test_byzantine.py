@@ -92,6 +92,7 @@ def agent(defences: bool) -> Agent:
     cfg = AgentConfig(id="a1", neighbours=["a2"], totals=True, defences={"enabled": defences})
     a = Agent(cfg, SimpleNamespace(session_mode="shared", epoch=time.time()), None)
     a.n_signed = 300
+    a._indicator_exact = True      # every agent has its own slot: 1 / indicator is N
     a.reg = {"r": 1.0, "cap": 30.0, "base": 300 * 1.66 * 0.452, "seq": 1, "expires": time.time() + 60}
     return a
 
@@ -99,8 +100,8 @@ def agent(defences: bool) -> Agent:
 @pytest.mark.parametrize("defences", [False, True])
 def test_poisoned_totals_make_one_agent_try_to_deliver_the_whole_request_unless_checked(defences):
     """One frame whose slot-0 indicator sum is 1 makes the estimate of N one: each agent's share
-    of r·cap becomes all of it. With the defences the gossiped N is checked against the signed n
-    and the agent takes the proportional share, capped."""
+    of r·cap becomes all of it. With the defences the allocation runs on the signed n (the
+    poisoned indicator is counted, not believed), and the share is capped."""
     a = agent(defences)
     up = down = 0.1
     vals = a._fleet_totals(up, down)
@@ -111,8 +112,21 @@ def test_poisoned_totals_make_one_agent_try_to_deliver_the_whole_request_unless_
         assert dd == pytest.approx(min(max(REG_GRID), up))   # every agent takes all it can: ~N-fold
         assert dd > 1.5 * fair
     else:
-        assert a.counters["reg_fallback"] == 1
+        assert a.counters["reg_n_mismatch"] == 1 and a.counters.get("reg_fallback", 0) == 0
         assert 0 < dd <= DefencesTable().share_cap * fair + 1e-12
+
+
+def test_a_poisoned_baseline_falls_back_to_the_proportional_share():
+    """Gossiped Σ P d far from the signed base (a pump on the totals): the agent takes the
+    share d·r·cap/base that needs no gossip."""
+    a = agent(True)
+    up = down = 0.1
+    vals = a._fleet_totals(up, down)
+    est = [1 / 300, vals[1], 3.0 * vals[2]] + list(vals[3:])    # Σ P d three times the signed base
+    a.cons.yw = [v * a.cons.z for v in est]
+    dd = a._regulation_offset(up, down)
+    assert a.counters["reg_fallback"] == 1
+    assert dd == pytest.approx(a.cfg.d * 30.0 / a.reg["base"])
 
 
 def test_the_law_never_runs_farther_than_anchor_tol_from_the_signed_reference():

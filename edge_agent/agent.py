@@ -402,6 +402,7 @@ class Agent:
         if self.hostile is not None:
             forged = self.hostile.forge(self.cfg.f, r, seq, y, z, w)
             self.count("byz_frames")
+            self._hostile_extras(r, seq, y, z, w)
             if forged is None:
                 return
             r, seq, y, z, w = forged
@@ -411,6 +412,31 @@ class Agent:
             self.counters["tx_gossip"] += 1
         except Exception:
             self.count("tx_error")
+
+    def _hostile_extras(self, r: int, seq: int, y: float, z: float, w) -> None:
+        """The Byzantine nemesis' replay and impersonation (edge_agent.byzantine), harness only."""
+        h = self.hostile
+        rp = h.replay_due()
+        if rp is not None:
+            try:
+                self.session.put(keys.cmd_state(self.fleet) if rp[0] == "cmd" else keys.cmd_signal(self.fleet), rp[1])
+                self.count("byz_replayed")
+            except Exception:
+                self.count("tx_error")
+        if h.attack != "impersonate":
+            return
+        link = self._link
+        if link is None:
+            self.count("byz_impersonate_no_host")   # the agent transport: another's key is the ACL's to refuse
+            return
+        if h.victims is None:
+            h.victims = [n for n in self.neighbours if n not in link.members]
+            link.claim(h.victims)           # its host's roster lists them: present, also once dead
+        victims = h.victims
+        r2, q2, y2, z2, w2 = h.impersonated(self.cfg.f, r, seq, y, z, w)
+        for v in victims:
+            link.gossip_put(v, wire.encode_gossip(v, r2, q2, self.gossip_mode, y2, z2, time.time(), w2))
+            self.count("byz_impersonated")
 
     def _check_silence(self, now: float) -> None:
         """A live neighbour that sent nothing of the round for ``silence_s`` holds mass it never
@@ -577,6 +603,8 @@ class Agent:
         return [max(est[2 + g] / est[0], 0.0), max(est[2 + 2 * g] / est[0], 0.0)]
 
     def _rx_signal(self, raw: bytes, t_arr: float) -> None:
+        if self.hostile is not None:
+            self.hostile.capture("sig", raw)
         self.handle_signal(raw, time.time())
 
     def handle_signal(self, raw: bytes, now: float) -> bool:
@@ -715,6 +743,8 @@ class Agent:
 
     # ------------------------------------------------------------------ commands
     def _rx_cmd(self, raw: bytes, t_arr: float) -> None:
+        if self.hostile is not None:
+            self.hostile.capture("cmd", raw)
         self.handle_command(raw, time.time())
 
     def _get_verifier(self, kind: str = "cmd"):

@@ -13,6 +13,10 @@ The agent keeps running its own law and consensus honestly; only the gossip it p
 ``rounds``   round jumps: every other frame claims a round ten minutes ahead of the clock, the
              others a fresh round stamped now (each would restart every receiver).
 ``silent``   a mass sink: it absorbs its neighbours' shares and sends nothing back, token alive.
+``replay``   re-puts the signed commands and signal frames it received, old ones first (a
+             captured frame replayed on the fleet's keys), one every :data:`REPLAY_EVERY` frames.
+``impersonate`` (host transport) gossips, inflated, in the names of its neighbours hosted
+             elsewhere, and its host's roster claims them (a dead neighbour kept present).
 
 ``edge_agent.defences`` bounds each (``edge_agent/PROTOCOL.md`` §3); ``tests/agent/test_byzantine.py``
 and the shipped ``fleet_byzantine.toml`` show it.
@@ -26,6 +30,8 @@ from tclfleet.schema.frames import BYZ_ATTACKS
 
 INFLATE_RATIO = 1.3       # × own f: inside the default plausible band (0.5-2 ×)
 FUTURE_MS = 600_000       # a round ten minutes ahead
+REPLAY_EVERY = 20         # gossip periods between two replayed signed frames
+REPLAY_KEEP = 32          # signed frames remembered for replay
 
 
 class Hostile:
@@ -38,6 +44,8 @@ class Hostile:
         self.es = self.et = 0.0     # mass pumped so far (σ, τ)
         self.ew0 = 0.0              # indicator mass pumped so far
         self.n = 0
+        self.captured: list[tuple[str, bytes]] = []   # ("cmd" | "sig", raw envelope) to replay
+        self.victims: list[str] | None = None          # impersonate: the foreign neighbours it speaks for
 
     def forge(self, f_own: float, round_: int, seq: int, y: float, z: float,
               w: list[float] | None) -> tuple[int, int, float, float, list[float] | None] | None:
@@ -46,6 +54,8 @@ class Hostile:
         a = self.attack
         if a == "silent":
             return None
+        if a in ("replay", "impersonate"):
+            return round_, seq, y, z, w       # its own gossip stays honest
         if a == "inflate":
             self.es += INFLATE_RATIO * f_own
             self.et += 1.0
@@ -60,3 +70,25 @@ class Hostile:
         if self.n % 2:
             return now_ms + FUTURE_MS, 1, f_own, 1.0, None
         return max(round_ + 1, now_ms), 1, f_own, 1.0, None
+
+
+    # ------------------------------------------------------------------ replay
+    def capture(self, kind: str, raw: bytes) -> None:
+        """Remember a signed frame this agent received (``kind`` "cmd" or "sig") to replay it."""
+        if self.attack == "replay":
+            self.captured.append((kind, bytes(raw)))
+            del self.captured[:-REPLAY_KEEP]
+
+    def replay_due(self) -> tuple[str, bytes] | None:
+        """The captured frame to re-put now (oldest first, in turn), or ``None``."""
+        if self.attack != "replay" or not self.captured or self.n % REPLAY_EVERY:
+            return None
+        return self.captured[(self.n // REPLAY_EVERY) % len(self.captured)]
+
+    # ------------------------------------------------------------------ impersonation
+    def impersonated(self, f_own: float, round_: int, seq: int, y: float, z: float,
+                     w: list[float] | None) -> tuple[int, int, float, float, list[float] | None]:
+        """The sums to send in a victim's name: an inflated pump like ``inflate``'s."""
+        self.es += INFLATE_RATIO * f_own
+        self.et += 1.0
+        return round_, seq, y + self.es, z + self.et, w

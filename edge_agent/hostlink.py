@@ -34,8 +34,15 @@ the gateways see the fleet as before.
 
 The deploy ACL of this transport is at host granularity: host ``<host>`` may put
 ``host/<host>/*`` and declare its token, and one agent of a host can put gossip in another's name
-within the host (``deploy/README.md``). Devices that run one agent per session keep the agent
-transport and its per-agent ACL.
+within the host (``deploy/README.md``). What a host may say *inside* its keys is bound by its
+**grant** (:mod:`edge_agent.grants`): the ids it may speak for, signed with the fleet key and
+carried in its roster. A link given the fleet's verifying key (``keyring``) drops, and counts,
+rosters without a valid grant (``drop_roster_grant_<reason>``), the roster ids a grant does not
+name (``roster_claims_refused``), batches of a host whose grant it has not verified yet
+(``drop_batch_ungranted``) and batch entries for ids not granted to their host
+(``drop_batch_not_granted``): a compromised worker can speak for no agent of another host, nor
+keep one present after its own host's token vanished. Devices that run one agent per session
+keep the agent transport and its per-agent ACL.
 """
 
 from __future__ import annotations
@@ -98,16 +105,33 @@ class HostLink:
         Put batches best-effort (a declared publisher: only a publisher carries a reliability).
     window_s : float
         Batching window, s.
+    grant : bytes, optional
+        This host's grant (:func:`edge_agent.grants.sign_grant`), sent with its roster.
+    keyring : dict, optional
+        ``{kid: FleetKey}`` verifying other hosts' grants; without it membership is not
+        authenticated (every host may list any id: a warning at start).
     """
 
     def __init__(self, worker: Any, session: Any, fleet: str, host: str, best_effort: bool = False,
-                 window_s: float = BATCH_WINDOW_S) -> None:
+                 window_s: float = BATCH_WINDOW_S, grant: bytes | None = None,
+                 keyring: dict | None = None) -> None:
         import zenoh
 
         from .agent import KeyPut
 
         self.worker, self.session, self.fleet, self.host = worker, session, fleet, keys.check_name(host, "host")
         self.window_s = window_s
+        self.grant, self.keyring = grant, keyring
+        self.granted: dict[str, frozenset[str]] = {}             # host -> the ids its verified grant names
+        self._grants_seen: dict[bytes, frozenset[str]] = {}      # grant bytes -> ids (verified once)
+        if keyring is None:
+            log.warning("host %s: host transport without grants: any host may speak for any agent id", host)
+        elif grant is not None:
+            from .grants import GrantError, verify_grant
+            try:
+                self.granted[self.host] = verify_grant(grant, keyring, fleet, self.host)
+            except GrantError as e:
+                raise ValueError(f"host {host}: its own grant does not verify ({e})") from None
         self.counters: dict[str, int] = {}
         self.listeners: dict[str, tuple[_Listening, ...]] = {}   # sender id -> agents listening
         self.ctl_handlers: dict[str, Callable] = {}              # hosted agent id -> its ctl handler
@@ -171,6 +195,12 @@ class HostLink:
         self.ctl_handlers.pop(agent_id, None)
         self._roster_changed()
 
+    def claim(self, ids) -> None:
+        """List ``ids`` in this host's roster without hosting them: what a compromised worker does
+        (the Byzantine nemesis' ``impersonate``); receivers that verify grants refuse the claim."""
+        self.members.update(ids)
+        self._roster_changed()
+
     def gossip_out(self, agent_id: str) -> _BatchPut:
         return _BatchPut(self, agent_id)
 
@@ -190,7 +220,13 @@ class HostLink:
         self._roster_due = False
         self._roster_n = max(self._roster_n + 1, time.time_ns())   # grows across restarts too
         ids = sorted(self.members)
-        self._roster_frame = wire.encode_roster(self.host, ids, self._roster_n)
+        self._roster_frame = wire.encode_roster(self.host, ids, self._roster_n, self.grant)
+        if self.keyring is not None:
+            extra = [i for i in ids if i not in self.granted.get(self.host, ())]
+            if extra and not self.counters.get("own_ids_not_granted"):
+                log.warning("host %s carries %d agents its grant does not name (e.g. %s): other hosts drop them",
+                            self.host, len(extra), extra[0])
+            self.counters["own_ids_not_granted"] = len(extra)
         # our own roster applies here at once: co-hosted agents are neighbours of each other too
         self.host_state[self.host] = True
         self._apply_roster(self.host, self._roster_n, ids)
@@ -237,7 +273,16 @@ class HostLink:
             self.count("rx_batch_dead_host")
             return
         listeners = self.listeners
+        granted = None
+        if self.keyring is not None and h != self.host:
+            granted = self.granted.get(h)
+            if granted is None:
+                self.count("drop_batch_ungranted")   # no verified grant of that host yet: nobody it may speak for
+                return
         for src, raw in frames:
+            if granted is not None and src not in granted:
+                self.count("drop_batch_not_granted")  # an entry in the name of an agent of another host
+                continue
             ls = listeners.get(src)
             if not ls:
                 continue
@@ -335,7 +380,7 @@ class HostLink:
     def _on_roster(self, raw: bytes, t_arr: float, key: str) -> None:
         h = keys.host_of(key, self.fleet, "roster")
         try:
-            host, ids, n = wire.decode_roster(raw)
+            host, ids, n, grant = wire.decode_roster(raw)
         except Drop as e:
             self._dropped("roster", e.reason, key, str(e))
             return
@@ -344,8 +389,42 @@ class HostLink:
             return
         if h == self.host:
             return   # our own put, already applied
+        if self.keyring is not None:
+            allowed = self._grant_of(h, grant, key)
+            if allowed is None:
+                return
+            refused = [i for i in ids if i not in allowed]
+            if refused:
+                n_ref = self.counters.get("roster_claims_refused", 0) + len(refused)
+                self.counters["roster_claims_refused"] = n_ref
+                if n_ref <= 10 * len(refused) or n_ref % 1000 < len(refused):
+                    log.warning("host %s: roster of host %s claims %d agents its grant does not name (e.g. %s): refused",
+                                self.host, h, len(refused), refused[0])
+                ids = [i for i in ids if i in allowed]
         self.count("rx_rosters")
         self._apply_roster(h, n, ids)
+
+    def _grant_of(self, h: str, grant: bytes | None, key: str) -> frozenset[str] | None:
+        """The ids host ``h`` may speak for, from the grant of its roster (None: dropped, counted)."""
+        from .grants import GrantError, verify_grant
+
+        if grant is None:
+            self._dropped("roster", "grant_missing", key)
+            return None
+        ids = self._grants_seen.get(grant)
+        if ids is None:
+            try:
+                ids = verify_grant(grant, self.keyring, self.fleet, h)
+            except GrantError as e:
+                self._dropped("roster", f"grant_{e.reason}", key, str(e))
+                return None
+            if len(self._grants_seen) > 4096:
+                self._grants_seen.clear()
+            self._grants_seen[grant] = ids
+        if self.granted.get(h) != ids:
+            self.granted[h] = ids
+            self.count("grants_verified")
+        return ids
 
     def _apply_roster(self, h: str, n: int, ids: list[str]) -> None:
         old_n, old = self.rosters.get(h, (-1, frozenset()))

@@ -124,14 +124,18 @@ def decode_batch(raw: bytes) -> tuple[str, list[tuple[str, bytes]]]:
     return b.host, b.f
 
 
-def encode_roster(host: str, ids: list[str], n: int) -> bytes:
-    return _pack({"k": KIND_ROSTER, "v": VERSION, "host": host, "ids": list(ids), "n": int(n)})
+def encode_roster(host: str, ids: list[str], n: int, grant: bytes | None = None) -> bytes:
+    o = {"k": KIND_ROSTER, "v": VERSION, "host": host, "ids": list(ids), "n": int(n)}
+    if grant is not None:
+        o["grant"] = bytes(grant)
+    return _pack(o)
 
 
-def decode_roster(raw: bytes) -> tuple[str, list[str], int]:
-    """Validate a roster (:class:`tclfleet.schema.frames.Roster`); returns ``(host, ids, n)``."""
+def decode_roster(raw: bytes) -> tuple[str, list[str], int, bytes | None]:
+    """Validate a roster (:class:`tclfleet.schema.frames.Roster`); returns ``(host, ids, n,
+    grant)`` (``grant`` None when the roster carries none)."""
     r = _decode(raw, Roster, MAX_ROSTER_BYTES, "roster")
-    return r.host, list(r.ids), r.n
+    return r.host, list(r.ids), r.n, (None if r.grant is UNSET else bytes(r.grant))
 
 
 # ---------------------------------------------------------------- telemetry

@@ -160,11 +160,17 @@ class Worker:
         :mod:`edge_agent.hostlink`: a few declarations per worker instead of thousands).
     host_name : str, optional
         This worker's name in the host transport (unique in the fleet); default from the PID.
+    host_grant : bytes, optional
+        Its grant (:mod:`edge_agent.grants`): the agent ids it may speak for, sent with its roster.
+    grant_keyring : dict, optional
+        ``{kid: FleetKey}`` verifying the other hosts' grants (the fleet's public key): with it, a
+        host's batches and roster count only for the ids its grant names.
     """
 
     def __init__(self, config_factory: Callable[[], Any], session_mode: str = "shared",
                  open_pace_s: float = 0.01, open_deadline_s: float = 0.0, transport: str = "agent",
-                 host_name: str | None = None) -> None:
+                 host_name: str | None = None, host_grant: bytes | None = None,
+                 grant_keyring: dict | None = None) -> None:
         if session_mode not in SESSION_MODES:
             raise ValueError(f"session_mode must be one of {SESSION_MODES}")
         if transport not in TRANSPORTS:
@@ -176,6 +182,7 @@ class Worker:
 
         from .keys import check_name
         self.transport = transport
+        self.host_grant, self.grant_keyring = host_grant, grant_keyring
         self.host_name = check_name(host_name or f"h{os.getpid()}-{secrets.token_hex(3)}", "host name")
         self._links: dict[tuple[int, str], Any] = {}
         self.config_factory = config_factory
@@ -453,7 +460,8 @@ class Worker:
         with self._fan_lock:
             link = self._links.get((id(session), fleet))
         if link is None:
-            link = HostLink(self, session, fleet, self.host_name, best_effort=best_effort)
+            link = HostLink(self, session, fleet, self.host_name, best_effort=best_effort,
+                            grant=self.host_grant, keyring=self.grant_keyring)
             with self._fan_lock:
                 self._links[(id(session), fleet)] = link
         return link

@@ -107,18 +107,6 @@ def usage_on(*errors: type[BaseException], prefix: str = "") -> Iterator[None]:
         raise UsageError(f"{prefix}{e}") from None
 
 
-def load_key_flag(flag: str, path: str):
-    """The key file ``path`` given to ``flag`` (:func:`edge_agent.fleetkeys.load_key`); an unreadable,
-    malformed or over-permissive file is a :class:`UsageError` naming the flag (exit 2)."""
-    from edge_agent.fleetkeys import KeyFileError, load_key  # here: building the parser imports no agent code
-
-    try:
-        return load_key(path)
-    except (KeyFileError, OSError) as e:
-        raise UsageError(f"{flag} {path}: {e}") from None
-
-
-
 def connect_timeout_arg(p: argparse.ArgumentParser, what: str) -> None:
     """``--connect-timeout S``: how long to wait for the first router (exit 3 after)."""
     p.add_argument("--connect-timeout", type=float, metavar="S",

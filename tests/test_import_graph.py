@@ -100,7 +100,9 @@ def test_no_import_cycles_between_modules():
 
 # Layers, bottom up: a module imports only from its own layer or below.
 # base: declarations, errors and leaf utilities that import nothing of the project's (but modes)
-BASE = ("tclfleet", "tclfleet.errors", "tclfleet.schema", "tclfleet.runfolder", "edge_agent.modes")
+# (tclfleet.cliutil: the CLI policy every entry point shares — exit codes, one-line errors, the
+# connect timeout — on the standard library and the two modules before it)
+BASE = ("tclfleet", "tclfleet.errors", "tclfleet.schema", "tclfleet.runfolder", "tclfleet.cliutil", "edge_agent.modes")
 
 
 def layer(mod: str) -> int:
@@ -110,7 +112,7 @@ def layer(mod: str) -> int:
 
 
 def test_layers_import_downwards_only():
-    """base (tclfleet.errors, tclfleet.schema, tclfleet.runfolder, edge_agent.modes) < edge_agent <
+    """base (tclfleet.errors, tclfleet.schema, tclfleet.runfolder, tclfleet.cliutil, edge_agent.modes) < edge_agent <
     coordinator < tclfleet (CLI, harness, simulator, firmware, deploy): nothing imports back up."""
     mods = modules()
     up = sorted((m, t) for m, p in mods.items() for t in imports(m, p, mods) if layer(t) > layer(m))

@@ -11,8 +11,9 @@ import sys
 import threading
 import time
 
-from tclfleet.cliutil import command, load_key_flag
+from tclfleet.cliutil import command
 from tclfleet.errors import UsageError
+from tclfleet.keyflag import load_key_flag
 
 
 def dashboard_args(p: argparse.ArgumentParser, flag: str = "") -> None:

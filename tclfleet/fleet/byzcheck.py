@@ -16,7 +16,10 @@ other agent is honest. Judged, over the part of the run after the first attack (
   (:func:`tclfleet.fleet.checkers.regulation_series`) never further from the baseline than
   ``byzantine_excursion`` × the committed capacity (1.5), and the largest deviation from
   base + r · cap is reported.
-* **comfort** — no honest agent outside its deadband + the guard margin (in telemetry).
+* **comfort** — no honest agent outside its deadband + the guard margin (in telemetry), give or
+  take what its temperature drifts in one control tick (the guard acts at tick boundaries:
+  ``delta · f / min(d, 1 − d)`` °C/s, the deadband's swing over the shorter half-cycle, times
+  the tick ``dt · samples_per_tick``).
 * **leaked key** — after each ``leaked_key`` event every honest agent live throughout applied a
   newer valid command within ``byzantine_obey_s`` (none was locked out), and none ran the leaked α.
 """
@@ -109,7 +112,11 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         cfg = run.agents.get(a, {})
         if "Ts" not in cfg:
             continue
-        margin = float(sc.law.get("guard_margin", 0.5))
+        law = cfg.get("law", sc.law)
+        margin = float(law.get("guard_margin", 0.5))
+        tick = float(law.get("dt", 1.0)) * float(law.get("samples_per_tick", 1))
+        d = float(cfg.get("d", 0.5))
+        margin += cfg["delta"] * float(cfg.get("f", 0.0)) / max(min(d, 1.0 - d), 0.05) * tick
         lo, hi = cfg["Ts"] - cfg["delta"] / 2 - margin, cfg["Ts"] + cfg["delta"] / 2 + margin
         arr = run.tm[a]
         T = arr["T"].astype(float)[arr["t_run"] >= t_attack + settle]

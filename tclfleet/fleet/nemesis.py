@@ -280,8 +280,17 @@ class Nemesis:
             from tclfleet.schema.frames import BYZ_ATTACKS
 
             live = self.run.live_agents()
-            victims = self._pick(p.get("count", max(1, round(0.05 * len(live)))), live)
-            attacks = list(p.get("attacks") or BYZ_ATTACKS)
+            if p.get("worker"):
+                # a compromised host: all agents of one live worker process
+                procs = sorted(w for w, ags in self.run.proc_agents.items() if set(ags) & set(live))
+                w = procs[int(self.rng.integers(len(procs)))] if procs else None
+                victims = sorted(set(self.run.proc_agents.get(w, [])) & set(live))
+            else:
+                victims = self._pick(p.get("count", max(1, round(0.05 * len(live)))), live)
+            # impersonation needs the host transport (on the agent transport another agent's key
+            # is the ACL's to refuse): by default only where it can be tried
+            attacks = list(p.get("attacks") or [a for a in BYZ_ATTACKS
+                                                if a != "impersonate" or self.run.sc.transport == "host"])
             assign = {a: attacks[i % len(attacks)] for i, a in enumerate(victims)}
             self.run.turn_hostile(assign)
             self._record(f, hostile=assign)

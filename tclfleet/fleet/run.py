@@ -281,6 +281,14 @@ class FleetRun:
                     "open_deadline_s": 60.0 + 0.05 * sc.n}
             path = self.out / "specs" / f"{name}.json"
             path.parent.mkdir(exist_ok=True)
+            if sc.transport == "host":
+                # its grant: the ids this worker may speak for, signed with the fleet key (the
+                # worker holds the public half only: it cannot grant itself more)
+                from edge_agent.grants import sign_grant
+
+                gpath = path.with_suffix(".grant")
+                gpath.write_bytes(sign_grant(self.key, sc.fleet_id, name, agents))
+                spec.update(host_grant_file=str(gpath), grant_key_file=str(self.pub_file))
             path.write_text(json.dumps(spec))
             by_prefix.setdefault(prefix, []).append(
                 (name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))

@@ -26,6 +26,32 @@ def agent_config(d: dict):
     return AgentConfig(**d)
 
 
+def host_grant(spec: dict) -> tuple[bytes | None, dict | None]:
+    """The host transport's grant (spec ``host_grant_file``) and the keyring verifying the other
+    hosts' (``grant_key_file``, default the first agent's ``command_key_file``: the fleet key).
+    A grant that does not verify for this host is an error (raises ``ValueError``)."""
+    from edge_agent.fleetkeys import load_key, make_keyring
+    from edge_agent.grants import GrantError, verify_grant
+
+    path = spec.get("host_grant_file")
+    if spec.get("transport", "agent") != "host" or not path:
+        return None, None
+    grant = open(path, "rb").read()
+    key_file = spec.get("grant_key_file") or next((a.get("command_key_file") for a in spec["agents"]
+                                                   if a.get("command_key_file")), None)
+    if not key_file:
+        raise ValueError(f"{path}: a host grant needs the fleet key to verify it (grant_key_file or the agents' "
+                         "command_key_file)")
+    key = load_key(key_file)
+    ring = make_keyring(key.public_only() if key.alg == "ed25519" else key)
+    fleet = spec["agents"][0].get("fleet", "default") if spec["agents"] else "default"
+    try:
+        verify_grant(grant, ring, fleet, spec.get("host_name") or "")
+    except GrantError as e:
+        raise ValueError(f"{path}: not a grant of host {spec.get('host_name')!r} under {key_file} ({e})") from None
+    return grant, ring
+
+
 def main(argv: list[str] | None = None) -> int:
     from edge_agent.worker import Worker
 
@@ -35,9 +61,15 @@ def main(argv: list[str] | None = None) -> int:
     if spec is None:
         return 2
     done = stop_event()
+    try:
+        grant, keyring = host_grant(spec)
+    except (OSError, ValueError) as e:
+        print(f"tclfleet.fleet.worker_main: {e}", file=sys.stderr)
+        return 2
     w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"],
                open_pace_s=spec.get("open_pace_s", 0.01), open_deadline_s=spec.get("open_deadline_s", 0.0),
-               transport=spec.get("transport", "agent"), host_name=spec.get("host_name"))
+               transport=spec.get("transport", "agent"), host_name=spec.get("host_name"),
+               host_grant=grant, grant_keyring=keyring)
     t0, c0 = time.monotonic(), time.process_time()
     for d in spec["agents"]:
         if done.is_set():

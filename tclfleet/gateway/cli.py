@@ -162,7 +162,7 @@ def read_password(path: str) -> str:
 
 def build(args: argparse.Namespace):
     """The :class:`~tclfleet.gateway.mqtt.GatewaySettings` of parsed (and merged) arguments."""
-    from tclfleet.cliutil import load_key_flag
+    from tclfleet.keyflag import load_key_flag
 
     from .mqtt import GatewaySettings
 

@@ -59,7 +59,8 @@ MAX_COUNTERS = 128
 MAX_BATCH_FRAMES = 256
 MAX_BATCH_BYTES = MAX_BATCH_FRAMES * (MAX_GOSSIP_TOTALS_BYTES + 80)
 MAX_ROSTER = 16_384
-MAX_ROSTER_BYTES = MAX_ROSTER * 72
+MAX_GRANT_BYTES = MAX_ROSTER * 72 + 1024     # a signed host grant (edge_agent.grants) naming as many ids
+MAX_ROSTER_BYTES = MAX_ROSTER * 72 + MAX_GRANT_BYTES
 
 GOSSIP_RATIO, GOSSIP_LAPLACE = 0, 1
 
@@ -217,7 +218,7 @@ class Hello(_AgentFrame):
 
 
 # what a hostile agent of the Byzantine nemesis does (edge_agent.byzantine); "honest" ends it
-BYZ_ATTACKS = ("inflate", "totals", "rounds", "silent")
+BYZ_ATTACKS = ("inflate", "totals", "rounds", "silent", "replay", "impersonate")
 _CTL_FIELDS = {"faults": "faults", "neighbours": "nbrs", "byzantine": "attack"}
 
 
@@ -267,6 +268,9 @@ class Roster(_Frame):
     host: Annotated[Name, Meta(description="the host; must equal the <host> of the key expression")]
     ids: Annotated[list[Name], Meta(max_length=MAX_ROSTER, description="the agents hosted (distinct)")]
     n: Annotated[Count, Meta(description="grows with every change of the roster; older rosters are ignored")]
+    grant: Annotated[bytes, Meta(max_length=MAX_GRANT_BYTES, description=(
+        "the host's grant, signed with the fleet key (edge_agent.grants): the ids it may speak for; "
+        "receivers that hold the fleet key drop batch entries and roster ids it does not name"))] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         _distinct(self.ids, "ids")

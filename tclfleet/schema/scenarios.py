@@ -448,6 +448,8 @@ FAULT_KEYS: dict[str, Any] = {
     "action": _key(Literal["drop", "reject"], "drop: silently (leases expire); reject: TCP reset / ICMP "
                                               "admin-prohibited (links close at once); default drop"),
     # hostile participants (tclfleet.fleet.nemesis, edge_agent.byzantine)
+    "worker": _key(bool, "byzantine: every agent of one worker process turns hostile (a compromised host; "
+                         "count is then ignored)"),
     "attacks": _key(Annotated[list[Literal[BYZ_ATTACKS]], Meta(min_length=1, max_length=16)],  # type: ignore[valid-type]
                     "what the hostile agents do, dealt out among them in turn (default: every attack)"),
 }
@@ -468,7 +470,7 @@ FAULT_KINDS = {
     "net_rate": ("duration_s", "host", "kbit"),
     "link_down": ("duration_s", "host"),
     "host_kill": ("host", "restart_after_s"),
-    "byzantine": ("count", "attacks", "duration_s"),
+    "byzantine": ("count", "attacks", "duration_s", "worker"),
     "leaked_key": ("count",),
 }
 NET_FAULTS = ("net_partition", "net_loss", "net_rate", "link_down", "host_kill")   # need [hosts]

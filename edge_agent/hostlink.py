@@ -282,6 +282,8 @@ class HostLink:
         for src, raw in frames:
             if granted is not None and src not in granted:
                 self.count("drop_batch_not_granted")  # an entry in the name of an agent of another host
+                for li in listeners.get(src, ()):
+                    li.agent.count("drop_impersonated")   # aimed at this agent: in its telemetry
                 continue
             ls = listeners.get(src)
             if not ls:

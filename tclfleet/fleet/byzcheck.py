@@ -20,6 +20,10 @@ other agent is honest. Judged, over the part of the run after the first attack (
   take what its temperature drifts in one control tick (the guard acts at tick boundaries:
   ``delta · f / min(d, 1 − d)`` °C/s, the deadband's swing over the shorter half-cycle, times
   the tick ``dt · samples_per_tick``).
+* **membership** — after each killed worker (``process_kill``), every honest survivor that had
+  neighbours on it reports, within ``lease_s`` + ``byzantine_leave_slack_s``, a live degree (telemetry
+  ``cons.D``) no larger than its configured neighbours less the dead ones: a compromised host that
+  keeps claiming them (``impersonate``) must not keep them present.
 * **leaked key** — after each ``leaked_key`` event every honest agent live throughout applied a
   newer valid command within ``byzantine_obey_s`` (none was locked out), and none ran the leaked α.
 """
@@ -34,7 +38,7 @@ from .checkers import Run, Verdict, _plt, _shade, regulation_series
 from .scenario import FleetScenario
 
 DEFAULTS = {"byzantine_settle_s": 20.0, "byzantine_window_s": 20.0, "byzantine_consensus_tol": 0.01,
-            "byzantine_excursion": 1.5, "byzantine_obey_s": 10.0}
+            "byzantine_excursion": 1.5, "byzantine_obey_s": 10.0, "byzantine_leave_slack_s": 3.0}
 
 
 def hostile_agents(run: Run) -> dict[str, str]:
@@ -125,6 +129,33 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     details["honest_outside_comfort"] = out_band[:20]
     if out_band:
         fails.append(f"{len(out_band)} honest agents outside deadband + guard margin")
+
+    # a dead honest host's agents leave within one lease, whatever a compromised roster claims
+    slack = _opt(sc, "byzantine_leave_slack_s")
+    kept, judged = [], 0
+    for e in run.events_of("process_kill"):
+        dead = set(e["detail"].get("agents") or []) - set(hostile)
+        if not dead:
+            continue
+        t_due = e["t_run"] + sc.lease_s + slack
+        for a in honest:
+            if a in dead:
+                continue
+            nb = set(run.agents.get(a, {}).get("neighbours") or [])
+            lost = len(nb & dead)
+            arr = run.tm[a]
+            if not lost or "D" not in arr:
+                continue
+            i = np.searchsorted(arr["t_run"], t_due, side="left")
+            if i >= arr["t_run"].size:
+                continue      # not reporting by then
+            judged += 1
+            if int(arr["D"][i]) > len(nb) - lost:
+                kept.append(a)
+    details.update(membership_judged=judged, dead_kept_present=kept[:20])
+    if kept:
+        fails.append(f"{len(kept)} honest agents still counted dead neighbours {sc.lease_s + slack:g} s after their "
+                     "worker died")
 
     # a leaked key signing far-future sequence numbers locks nobody out
     obey = _opt(sc, "byzantine_obey_s")

@@ -86,7 +86,8 @@ class Run:
 
 # the per-agent telemetry arrays of Run.tm and the store's telemetry fields they hold
 _TM_ARRAYS = {"t_fleet": "t", "s": "s", "T": "T", "f": "f", "fnat": "fnat", "P": "P", "alpha": "alpha",
-              "slot": "slot", "guard": "guard", "ovr": "ovr", "E": "E", "duty": "duty", "lock": "lock"}
+              "slot": "slot", "guard": "guard", "ovr": "ovr", "E": "E", "duty": "duty", "lock": "lock",
+              "D": "degree"}
 
 
 def load(db: Path, sc: FleetScenario) -> Run:

@@ -62,6 +62,7 @@ class FleetRun:
         self.history = History(out / HISTORY_FILE, t0=time.time(), name=sc.name)
         self.agent_proc: dict[str, str] = {}       # agent -> process name
         self.proc_agents: dict[str, list[str]] = {}
+        self.hostile: set[str] = set()      # agents the Byzantine nemesis turned
         self.agent_cfg: dict[str, dict] = {}
         self.neighbours: dict[str, list[str]] = {}
         self.next_index = sc.n
@@ -288,7 +289,9 @@ class FleetRun:
 
                 gpath = path.with_suffix(".grant")
                 gpath.write_bytes(sign_grant(self.key, sc.fleet_id, name, agents))
-                spec.update(host_grant_file=str(gpath), grant_key_file=str(self.pub_file))
+                spec["host_grant_file"] = str(gpath)
+                if sc.defences.get("enabled", True):   # verified by the others (off: the transport as it was)
+                    spec["grant_key_file"] = str(self.pub_file)
             path.write_text(json.dumps(spec))
             by_prefix.setdefault(prefix, []).append(
                 (name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))
@@ -328,7 +331,11 @@ class FleetRun:
         return procs
 
     def kill_workers(self, count: int, rng: np.random.Generator) -> list[str]:
+        """Kill ``count`` live worker processes, honest ones (no hostile agent) while there are
+        any: a dead honest host beside a compromised one is what the Byzantine checks judge."""
         alive = sorted(c.name for c in self.sup.by_role("worker") if c.alive())
+        honest = [w for w in alive if not set(self.proc_agents.get(w, [])) & self.hostile]
+        alive = honest or alive
         pick = [alive[i] for i in rng.choice(len(alive), min(count, len(alive)), replace=False)] if alive else []
         for name in pick:
             self.sup.kill(name)
@@ -407,6 +414,7 @@ class FleetRun:
         now on, inside its own process (ctl ``op = "byzantine"`` on its own ctl key)."""
         for a, attack in assign.items():
             self.send_ctl(keys.agent_ctl(self.sc.fleet_id, a), "byzantine", attack=attack)
+            (self.hostile.discard if attack == "honest" else self.hostile.add)(a)
 
     def leaked_key_commands(self, count: int) -> dict[str, int]:
         """``count`` commands signed with the fleet's own key (as a leaked key would sign them)

@@ -37,11 +37,9 @@ def host_grant(spec: dict) -> tuple[bytes | None, dict | None]:
     if spec.get("transport", "agent") != "host" or not path:
         return None, None
     grant = open(path, "rb").read()
-    key_file = spec.get("grant_key_file") or next((a.get("command_key_file") for a in spec["agents"]
-                                                   if a.get("command_key_file")), None)
+    key_file = spec.get("grant_key_file")
     if not key_file:
-        raise ValueError(f"{path}: a host grant needs the fleet key to verify it (grant_key_file or the agents' "
-                         "command_key_file)")
+        return grant, None      # sent, not verified: membership unauthenticated (a warning at start)
     key = load_key(key_file)
     ring = make_keyring(key.public_only() if key.alg == "ed25519" else key)
     fleet = spec["agents"][0].get("fleet", "default") if spec["agents"] else "default"

@@ -512,6 +512,7 @@ class FleetCheckers(_Table):
     byzantine_excursion: Annotated[Positive, Meta(description="byzantine: largest |P_agg − base| in committed capacities")] = 1.5
     byzantine_obey_s: Annotated[PositiveSeconds, Meta(description="byzantine: every honest agent obeys a valid command this soon after a leaked key's, s")] = 10.0
     byzantine_settle_s: Annotated[Seconds, Meta(description="byzantine: time after the first attack before judging, s")] = 20.0
+    byzantine_leave_slack_s: Annotated[Seconds, Meta(description="byzantine: a dead worker's agents have left every honest neighbour this long after one lease, s")] = 3.0
 
 
 class FleetRouter(_Table):

@@ -33,6 +33,8 @@ from typing import Any
 
 import zenoh
 
+from tclfleet.schema.coordinator import CommandsTable
+
 from . import keys, wire
 from .config import AgentConfig
 from .defences import VIOLATIONS, Screen, next_round
@@ -42,6 +44,9 @@ from .host import COALESCE_S, Host
 from .law.regulation import fill_level_grid
 from .lawpath import FleetClock, LawRunner
 
+# how long an agent with a command key runs its initial mode without a valid command: the
+# coordinator's default command TTL (tclfleet.schema.coordinator.CommandsTable.ttl_s)
+FIRST_COMMAND_TTL_S = CommandsTable().ttl_s
 log = logging.getLogger("edge_agent.agent")
 
 CTL_SEQ_AHEAD_S = 30.0    # a ctl seq (Unix ns at the sender) may lead this agent's wall clock by this much
@@ -119,6 +124,12 @@ class Agent:
         self.clock = FleetClock(cfg.epoch if cfg.epoch is not None else getattr(worker, "epoch", now), cfg.speedup)
         self.mode, self.alpha, self.slot = cfg.initial_mode, 0.0, 0
         self.cmd_expires: float | None = None
+        if cfg.command_key_file or cfg.command_key is not None:
+            # commanded by a coordinator: the initial mode holds as long as one command would
+            # (the coordinator's default TTL), then the local thermostat until a valid command
+            # comes — an agent whose commands are all rejected (a torn state file, a wrong key)
+            # is not left in its initial mode for good
+            self.cmd_expires = now + FIRST_COMMAND_TTL_S
         self.cmd_seq = -1
         self._verifier = None
         self._sig_verifier = None
@@ -848,7 +859,7 @@ class Agent:
         if self.cmd_expires is not None and now > self.cmd_expires:
             self.cmd_expires = None
             self.mode = "thermostat"   # comfort first: the local thermostat until a new command
-            self.count("cmd_expired")
+            self.count("cmd_expired" if self.cmd_seq >= 0 else "cmd_never_fallback")
 
 
 class KeyPut:

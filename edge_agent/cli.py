@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -37,7 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands (give agents "
                                          "the .pub of an Ed25519 key; a secret key file must be 0600)")
     p.add_argument("--state-dir", help="directory keeping the last accepted command/signal sequence numbers, so "
-                                       "a restarted agent still rejects replays (agent.state_dir)")
+                                       "a restarted agent still rejects replays (agent.state_dir; default with a "
+                                       "command key: $XDG_STATE_HOME/tclfleet/agent-ID, ~/.local/state/... or, "
+                                       "as root, /var/lib/tclfleet/agent-ID)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (deploy/zenoh/*.json5)")
     p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (overrides the JSON5 file)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
@@ -102,6 +105,22 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
     return data, base
 
 
+def default_state_dir(leaf: str, environ: dict | None = None, euid: int | None = None) -> Path:
+    """Where an agent (``leaf`` ``agent-<id>``) or a bridge (``bridge-<prefix>``) with a command key
+    keeps its sequence state when none is set (README "Replay protection"):
+    ``$TCLFLEET_STATE_DIR/<leaf>`` when set (the units set it), else ``/var/lib/tclfleet/<leaf>``
+    for root, else ``$XDG_STATE_HOME/tclfleet/<leaf>`` (``~/.local/state`` when unset)."""
+    import os
+
+    env = os.environ if environ is None else environ
+    if env.get("TCLFLEET_STATE_DIR"):
+        return Path(env["TCLFLEET_STATE_DIR"]) / leaf
+    if (os.geteuid() if euid is None else euid) == 0:
+        return Path("/var/lib/tclfleet") / leaf
+    base = env.get("XDG_STATE_HOME") or str(Path(env.get("HOME") or Path.home()) / ".local" / "state")
+    return Path(base) / "tclfleet" / leaf
+
+
 def _check_keys(cfg) -> None:
     """Load the command key and the sequence state now, so a bad or exposed key file, or an
     unreadable state file, is an exit 2 naming the file rather than commands silently ignored."""
@@ -132,6 +151,13 @@ def _agent(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     for key in ("connect", "listen"):    # a malformed endpoint: exit 2 naming the flag (or the file's field)
         check_endpoints(f"--{key}" if getattr(args, key) else f"zenoh.{key}", z.get(key))
+    if (cfg.command_key_file or cfg.command_key is not None) and not cfg.state_dir:
+        # replay protection by default: a captured command replayed after a restart is refused
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, state_dir=str(default_state_dir(f"agent-{cfg.id}")))
+        print(f"tclfleet agent: sequence state in {cfg.state_dir} (agent.state_dir / --state-dir to choose)",
+              file=sys.stderr)
     try:
         factory = lambda: zenoh_config(z.get("config"), z.get("mode"), z.get("connect"), z.get("listen"))  # noqa: E731
         factory()  # fail early (exit 2) on a bad JSON5 file

@@ -163,8 +163,13 @@ def decode_hello(raw: bytes) -> dict:
 # ---------------------------------------------------------------- ctl
 def encode_ctl(op: str, seq: int, **fields: Any) -> bytes:
     """Ctl v1: ``op = "faults"`` with ``faults`` (a fault spec map, see ``faults.py``), or
-    ``op = "neighbours"`` with ``nbrs`` (list of agent names)."""
-    return _pack({"k": KIND_CTL, "v": VERSION, "op": op, "seq": int(seq), **fields})
+    ``op = "neighbours"`` with ``nbrs`` (list of agent names). Raises ``ValueError`` for a frame
+    larger than the agents accept (``MAX_CTL_BYTES``): they would drop it as ``size``."""
+    raw = _pack({"k": KIND_CTL, "v": VERSION, "op": op, "seq": int(seq), **fields})
+    if len(raw) > MAX_CTL_BYTES:
+        raise ValueError(f"ctl frame op={op!r} is {len(raw)} B, above the {MAX_CTL_BYTES} B agents accept "
+                         "(they would drop it as 'size')")
+    return raw
 
 
 def decode_ctl(raw: bytes) -> dict:

@@ -150,3 +150,20 @@ def test_commands_without_their_own_endpoint_check_get_the_same_policy():
     assert r.returncode == EXIT_USAGE
     line = one_clean_line(r.stderr)
     assert "endpoint" in line and "not-an-endpoint" in line, line
+
+
+@pytest.mark.parametrize("given", [True, False], ids=["--state-dir", "default"])
+def test_the_bridge_keeps_its_sequences_and_refuses_a_torn_state_file(tmp_path, keys, given):
+    """With a command key the bridge keeps its agents' last sequences in a state dir (given, or
+    $TCLFLEET_STATE_DIR/bridge-<prefix> by default): a torn file there is exit 2 naming it, before
+    any serial port or router is touched (it never persisted them: a replay after a restart was
+    obeyed)."""
+    sd = tmp_path / "s" if given else tmp_path / "states" / "bridge-uno"
+    sd.mkdir(parents=True)
+    torn = sd / "default.lastseq.json"
+    torn.write_text('{"tclfleet_seq": 2, "last')
+    flags = ["--state-dir", str(sd)] if given else []
+    r, _ = tclfleet("bridge", "--port", "socket://127.0.0.1:1", "--command-key", str(keys), *flags,
+                    "--connect", "tcp/127.0.0.1:1", env={"TCLFLEET_STATE_DIR": str(tmp_path / "states")})
+    assert r.returncode == EXIT_USAGE, r.stderr
+    assert str(torn) in one_clean_line(r.stderr)

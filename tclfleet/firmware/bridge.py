@@ -25,9 +25,11 @@ import argparse
 import dataclasses
 import json
 import signal
+import sys
 import threading
 import time
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 import serial
@@ -320,6 +322,20 @@ def run_bridge(args: argparse.Namespace) -> int:
         except KeyFileError as e:
             raise UsageError(str(e)) from None
         kw["command_key_file"] = args.command_key
+        # the last accepted sequences survive a restart: a captured command replayed after one is refused
+        from edge_agent.cli import default_state_dir
+
+        sd = Path(args.state_dir) if args.state_dir else default_state_dir(f"bridge-{args.prefix}")
+        try:
+            sd.mkdir(parents=True, exist_ok=True, mode=0o700)
+            from edge_agent.verifier import check_state_file
+
+            check_state_file(sd, args.fleet)
+        except (OSError, ValueError) as e:
+            raise UsageError(f"--state-dir {sd}: {e}") from None
+        kw["state_dir"] = str(sd.resolve())
+        if not args.state_dir:
+            print(f"tclfleet bridge: sequence state in {sd} (--state-dir to choose)", file=sys.stderr)
     nbrs = [n for n in (args.neighbours or "").split(",") if n]
     try:
         br = Bridge(args.port, factory, fleet=args.fleet, prefix=args.prefix, neighbours=nbrs, baud=args.baud,

@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     br.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to")
     br.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
     br.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands")
+    br.add_argument("--state-dir", help="directory keeping the last accepted command/signal sequences across "
+                                        "restarts (default with a key: $XDG_STATE_HOME/tclfleet/bridge-PREFIX, as root "
+                                        "/var/lib/tclfleet/bridge-PREFIX)")
     br.add_argument("--speedup", type=float, default=1.0, help="fleet clock speed-up (default 1: LED-scale TCLs)")
     br.add_argument("--epoch", type=float, help="fleet clock zero, unix seconds (default: now)")
     br.add_argument("--telemetry-hz", type=float, default=2.0)

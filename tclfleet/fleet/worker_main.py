@@ -26,6 +26,16 @@ def agent_config(d: dict):
     return AgentConfig(**d)
 
 
+def check_state(spec: dict) -> None:
+    """Every agent's sequence-state file readable before any agent starts (``ValueError`` naming
+    it): a torn file stops the worker (exit 2, which its unit does not restart) instead of leaving
+    its agents rejecting every command."""
+    from edge_agent.verifier import check_state_file
+
+    for sd, fleet in sorted({(a["state_dir"], a.get("fleet", "default")) for a in spec["agents"] if a.get("state_dir")}):
+        check_state_file(sd, fleet)
+
+
 def host_grant(spec: dict) -> tuple[bytes | None, dict | None]:
     """The host transport's grant (spec ``host_grant_file``) and the keyring verifying the other
     hosts' (``grant_key_file``, default the first agent's ``command_key_file``: the fleet key).
@@ -61,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     done = stop_event()
     try:
         grant, keyring = host_grant(spec)
+        check_state(spec)
     except (OSError, ValueError) as e:
         print(f"tclfleet.fleet.worker_main: {e}", file=sys.stderr)
         return 2

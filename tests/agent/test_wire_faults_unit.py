@@ -243,3 +243,17 @@ def wire_name(s: str) -> bool:
         return bool(check_name(s))
     except ValueError:
         return False
+
+
+def test_the_harness_refuses_a_ctl_frame_the_agents_would_drop_for_size():
+    """1,000 neighbour names of 64 characters make a 66 kB frame: refused when encoded, naming
+    the op and the size (it was sent, and every agent dropped it as ``size``)."""
+    import pytest
+
+    from edge_agent import wire
+
+    names = [f"{i:04d}" + "n" * 60 for i in range(1000)]
+    with pytest.raises(ValueError, match=r"op='neighbours' is \d+ B, above the 65536 B"):
+        wire.encode_ctl("neighbours", 1, nbrs=names)
+    ok = wire.encode_ctl("neighbours", 1, nbrs=names[:900])
+    assert wire.decode_ctl(ok)["nbrs"] == names[:900]

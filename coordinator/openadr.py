@@ -601,6 +601,11 @@ class VEN:
         ready.wait(5.0)
         return self
 
+    def healthy(self) -> bool:
+        """False once the VEN's thread, started and not asked to stop, has ended (an exception that
+        escaped its event loop): the service should exit non-zero for its supervisor to restart it."""
+        return self._thread is None or self._thread.is_alive() or (self._stop is not None and self._stop.is_set())
+
     def stop(self) -> None:
         loop, ev = self._loop, self._stop
         if loop is not None and ev is not None and not loop.is_closed():

@@ -340,9 +340,15 @@ class Coordinator:
                 next_signal = now + period
                 try:
                     self._publish_signal(period)
-                except Exception:
+                except Exception as e:
                     self.count("signal_errors")
-                    log.exception("signal frame failed")
+                    # a full disk fails every frame, several a second: the first ones with their
+                    # traceback, then one line per hundred (the counter has them all)
+                    k = self.view.counters.get("signal_errors", 0)
+                    if k <= 3:
+                        log.exception("signal frame failed")
+                    elif k % 100 == 0:
+                        log.error("signal frames failing (%d so far): %s", k, e)
             if now >= next_sample:
                 next_sample = now + self.cfg.sample_period_s
                 rec = self.intake.sample()

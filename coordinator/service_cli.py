@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -300,9 +301,19 @@ def _run(args: argparse.Namespace) -> int:
     if exporter is not None:
         print(f"metrics: {exporter.url}", flush=True)
     t0 = time.monotonic()
+    rc = 0
     try:
         while not done.wait(1.0):
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+            dead = [name for name, part in (("coordinator", coord), ("openadr", ven))
+                    if part is not None and hasattr(part, "healthy") and not part.healthy()]
+            if dead:
+                # a worker thread ended although the process is up: exit non-zero, so that its
+                # supervisor (systemd Restart=on-failure) restarts it, rather than a half-dead service
+                print(f"tclfleet coordinator: the {', '.join(dead)} thread ended unexpectedly (see the log); "
+                      "exiting 1 for a restart", file=sys.stderr, flush=True)
+                rc = 1
                 break
     finally:
         if exporter is not None:
@@ -322,4 +333,4 @@ def _run(args: argparse.Namespace) -> int:
         store.end_run(run_id, metrics)
         store.close()
     print(f"coordinator stopped: {coord.view.commands} commands, {len(coord.view.live)} live agents")
-    return 0
+    return rc

@@ -167,3 +167,18 @@ def test_the_bridge_keeps_its_sequences_and_refuses_a_torn_state_file(tmp_path, 
                     "--connect", "tcp/127.0.0.1:1", env={"TCLFLEET_STATE_DIR": str(tmp_path / "states")})
     assert r.returncode == EXIT_USAGE, r.stderr
     assert str(torn) in one_clean_line(r.stderr)
+
+
+def test_keys_grant_signs_a_host_grant_and_refuses_a_public_key(tmp_path, keys):
+    from edge_agent.fleetkeys import load_key, make_keyring
+    from edge_agent.grants import verify_grant
+
+    out = tmp_path / "w2.grant"
+    assert main(["keys", "grant", "--key", str(keys), "--fleet", "f", "--host", "w2", "--agents", "g0,g1",
+                 "--out", str(out)]) == 0
+    ring = make_keyring(load_key(str(keys) + ".pub"))
+    assert verify_grant(out.read_bytes(), ring, "f", "w2") == {"g0", "g1"}
+    r, _ = tclfleet("keys", "grant", "--key", str(keys) + ".pub", "--fleet", "f", "--host", "w2", "--agents", "g0",
+                    "--out", str(tmp_path / "x.grant"))
+    assert r.returncode == EXIT_USAGE and "public-only" in one_clean_line(r.stderr)
+    assert not (tmp_path / "x.grant").exists()

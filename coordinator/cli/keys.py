@@ -31,6 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("file", help="key file (or .pub)")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=_keys_show)
+    g = ks.add_parser("grant", help="sign a host grant: the agent ids a host-transport worker may speak for",
+                      description="A grant (edge_agent/grants.py, PROTOCOL.md §3) binds a host-transport worker to the "
+                                  "agent ids it may gossip for and list in its roster, signed with the fleet key; other "
+                                  "workers drop what it says in any other id's name. Give the worker the file "
+                                  "(its spec's host_grant_file); it never needs the signing key.")
+    g.add_argument("--key", required=True, help="the fleet's signing key file (not the .pub)")
+    g.add_argument("--fleet", required=True, help="fleet name")
+    g.add_argument("--host", required=True, help="the worker's host name (its spec's host_name)")
+    g.add_argument("--agents", required=True, help="comma-separated agent ids it carries")
+    g.add_argument("--out", required=True, help="grant file to write, e.g. worker-w2.grant")
+    g.set_defaults(func=_keys_grant)
 
 
 def _keys_new(args: argparse.Namespace) -> int:
@@ -70,4 +81,29 @@ def _keys_show(args: argparse.Namespace) -> int:
         for kk, v in info.items():
             if v is not None:
                 print(f"{kk}: {v}")
+    return 0
+
+
+def _keys_grant(args: argparse.Namespace) -> int:
+    from edge_agent.atomic import atomic_write
+    from edge_agent.fleetkeys import KeyFileError, load_key
+    from edge_agent.grants import sign_grant
+
+    try:
+        key = load_key(args.key)
+    except KeyFileError as e:
+        raise UsageError(f"--key {args.key}: {e}") from None
+    ids = [a for a in args.agents.split(",") if a]
+    if not ids:
+        raise UsageError("--agents: no agent id given")
+    try:
+        raw = sign_grant(key, args.fleet, args.host, ids)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    try:
+        atomic_write(Path(args.out), raw, 0o644, overwrite=True)
+    except OSError as e:
+        raise UsageError(f"--out {args.out}: {e.strerror}") from None
+    print(f"wrote {args.out}: host {args.host} of fleet {args.fleet} may speak for {len(set(ids))} agents "
+          f"(key {key.kid})")
     return 0

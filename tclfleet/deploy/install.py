@@ -204,6 +204,19 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
                 "agents": [{"id": a, "fleet": ro.fleet, "neighbours": [], "law": {},
                             "command_key_file": env["TCLFLEET_COMMAND_KEY"],
                             "state_dir": str(state_ref / f"worker-{name}")} for a in ro.principal(user).agents]}
+        if pr.transport == "host":
+            # its grant (edge_agent.grants): the ids it may speak for, signed here with the fleet's
+            # signing key (only its public half is installed); without one the other workers
+            # cannot tell its agents from an impersonation
+            from edge_agent.fleetkeys import load_key
+            from edge_agent.grants import sign_grant
+
+            key = load_key(command_key)
+            if not key.can_sign:
+                raise InstallError(f"worker {name} on the host transport: --command-key {command_key} is public-only; "
+                                   "give the signing key (its grant is signed at install; agents get the .pub)")
+            put(f"worker-{name}.grant", sign_grant(key, ro.fleet, name, pr.agents), 0o644)
+            spec["host_grant_file"] = str(etc_ref / f"worker-{name}.grant")
         put(f"worker-{name}.json", json.dumps(spec, indent=1) + "\n", 0o644)
     if role == "coordinator":
         # `tclfleet coordinator --config` reads it (the unit passes TCLFLEET_COORDINATOR_CONFIG): the

@@ -289,9 +289,9 @@ class FleetRun:
 
                 gpath = path.with_suffix(".grant")
                 gpath.write_bytes(sign_grant(self.key, sc.fleet_id, name, agents))
-                spec["host_grant_file"] = str(gpath)
-                if sc.defences.get("enabled", True):   # verified by the others (off: the transport as it was)
-                    spec["grant_key_file"] = str(self.pub_file)
+                spec.update(host_grant_file=str(gpath), grant_key_file=str(self.pub_file),
+                            # verified by the others; defences off: the transport as it was
+                            verify_grants=bool(sc.defences.get("enabled", True)))
             path.write_text(json.dumps(spec))
             by_prefix.setdefault(prefix, []).append(
                 (name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))

@@ -38,7 +38,8 @@ def check_state(spec: dict) -> None:
 
 def host_grant(spec: dict) -> tuple[bytes | None, dict | None]:
     """The host transport's grant (spec ``host_grant_file``) and the keyring verifying the other
-    hosts' (``grant_key_file``, default the first agent's ``command_key_file``: the fleet key).
+    hosts' (``grant_key_file``, default the first agent's ``command_key_file``: the fleet key;
+    ``verify_grants = false``: none, membership unauthenticated — the undefended benchmark).
     A grant that does not verify for this host is an error (raises ``ValueError``)."""
     from edge_agent.fleetkeys import load_key, make_keyring
     from edge_agent.grants import GrantError, verify_grant
@@ -47,9 +48,13 @@ def host_grant(spec: dict) -> tuple[bytes | None, dict | None]:
     if spec.get("transport", "agent") != "host" or not path:
         return None, None
     grant = open(path, "rb").read()
-    key_file = spec.get("grant_key_file")
-    if not key_file:
+    if spec.get("verify_grants", True) is False:
         return grant, None      # sent, not verified: membership unauthenticated (a warning at start)
+    key_file = spec.get("grant_key_file") or next((a.get("command_key_file") for a in spec["agents"]
+                                                   if a.get("command_key_file")), None)
+    if not key_file:
+        raise ValueError(f"{path}: a host grant needs the fleet key to verify it (grant_key_file or the agents' "
+                         "command_key_file)")
     key = load_key(key_file)
     ring = make_keyring(key.public_only() if key.alg == "ed25519" else key)
     fleet = spec["agents"][0].get("fleet", "default") if spec["agents"] else "default"

@@ -241,3 +241,34 @@ def test_router_and_check_cli(bundle, tmp_path, capsys):
     capsys.readouterr()
     assert main(["deploy", "router", "--config", str(root / "etc/tclfleet/zenoh/router-hub.json5")]) == 1
     assert "cannot open the router" in capsys.readouterr().err
+
+
+def test_a_host_worker_is_installed_with_its_grant_and_worker_main_verifies_it(tmp_path):
+    """`deploy install` of a host-transport worker signs its grant (the ids of its principal) with
+    the signing key given and installs only the public half; worker_main's check verifies it at
+    start against the installed key, and the grant speaks for no other id. A public-only key
+    cannot sign it: refused, naming the worker."""
+    from edge_agent.fleetkeys import load_key, make_keyring
+    from edge_agent.grants import verify_grant
+    from tclfleet.fleet.worker_main import host_grant
+
+    port = free_port()
+    assert main(["deploy", "init", "--fleet", "demo", "--out", str(tmp_path / "b"), "--router", f"hub=127.0.0.1:{port}",
+                 "--host-worker", "w2=g0,g1,g2"]) == 0
+    key = tmp_path / "cmd.key"
+    save_key(generate_key("ed25519", kid="k1"), key)
+    root = tmp_path / "r"
+    assert main(["deploy", "install", "--bundle", str(tmp_path / "b"), "--root", str(root), "--role", "worker",
+                 "--name", "w2", "--command-key", str(key)]) == 0
+    etc = root / "etc/tclfleet"
+    spec = json.loads((etc / "worker-w2.json").read_text())
+    assert spec["transport"] == "host" and Path(spec["host_grant_file"]) == etc / "worker-w2.grant"
+    assert not (etc / "keys/command.key").exists()        # the agents' side holds the public half only
+    ring = make_keyring(load_key(etc / "keys/command.key.pub"))
+    assert verify_grant((etc / "worker-w2.grant").read_bytes(), ring, "demo", "w2") == {"g0", "g1", "g2"}
+    grant, keyring = host_grant(spec)
+    assert grant is not None and set(keyring) == {"k1"}
+    r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "deploy", "install", "--bundle", str(tmp_path / "b"),
+                        "--root", str(tmp_path / "r2"), "--role", "worker", "--name", "w2",
+                        "--command-key", str(key) + ".pub"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "w2" in r.stderr and "public-only" in r.stderr, r.stderr

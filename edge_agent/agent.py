@@ -39,7 +39,7 @@ from . import keys, wire
 from .config import AgentConfig
 from .defences import VIOLATIONS, Screen, next_round
 from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
-from .gossip import LaplaceConsensus, RatioConsensus
+from .gossip import GAP_PERIODS, LaplaceConsensus, RatioConsensus
 from .host import COALESCE_S, Host
 from .law.regulation import fill_level_grid
 from .lawpath import FleetClock, LawRunner
@@ -403,8 +403,12 @@ class Agent:
         self.worker.call_at(time.monotonic() + self.cfg.gossip_period_s, self._gossip_timer)
         if self.held:
             return
-        if self.screen is not None and self.cfg.defences.silence_s > 0:
-            self._check_silence(time.time())
+        if self.screen is not None:
+            self._ticks_gossip = getattr(self, "_ticks_gossip", 0) + 1
+            if self._ticks_gossip % 4 == 0:
+                self._check_disturbed(time.time())
+            if self.cfg.defences.silence_s > 0:
+                self._check_silence(time.time())
         if not self.live:
             return
         seq, y, z = self.cons.step(len(self.live))
@@ -448,6 +452,22 @@ class Agent:
         for v in victims:
             link.gossip_put(v, wire.encode_gossip(v, r2, q2, self.gossip_mode, y2, z2, time.time(), w2))
             self.count("byz_impersonated")
+
+    def _check_disturbed(self, now: float) -> None:
+        """A live neighbour not heard for ``GAP_PERIODS`` gossip periods (a partition, a burst of
+        loss, a router restart) means the round is not converging as a whole: the drift bound,
+        which judges a converged neighbourhood, waits until the round has settled again (a side
+        of a partition is not a drift: without this, honest neighbours were quarantined)."""
+        lim = GAP_PERIODS * self.cfg.gossip_period_s
+        cons = self.cons
+        heard = getattr(cons, "heard", None)
+        if heard is None:
+            return          # value gossip (Laplace, W-MSR): no drift bound to hold back
+        for n in self.live:
+            h = heard.get(n)
+            if h is None or now - h[0] > lim:
+                cons.undisturbed_at = max(cons.undisturbed_at, now)
+                return
 
     def _check_silence(self, now: float) -> None:
         """A live neighbour that sent nothing of the round for ``silence_s`` holds mass it never

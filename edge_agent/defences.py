@@ -43,8 +43,11 @@ ROUND_AHEAD_MS = 60_000       # a round may lie this far ahead of the receiver's
 SEQ_SLACK = 32                # steps a sender may be ahead of the round's age (scheduler bursts)
 SEQ_AGE_SLACK_S = 2.0         # seconds of round age a sender may have seen before the receiver's clock
 SETTLE_ROUNDS = 100           # a round is settled after at least this many gossip periods too
-VIOLATIONS = ("round_future", "round_budget", "seq_future", "mass_bound", "drift", "implausible",
-              "non_monotone")
+# the refusals that count against their sender. Not "implausible": a frame outside the band is
+# never absorbed anyway, and honest transients produce a few (a catch-up after a router restart):
+# counted against the sender they quarantined honest neighbours, and a one-sided quarantine
+# leaks the shares that neighbour still sends (a biased consensus for quarantine_s)
+VIOLATIONS = ("round_future", "round_budget", "seq_future", "mass_bound", "drift", "non_monotone")
 
 
 def next_round(current: int, now: float | None = None) -> int:

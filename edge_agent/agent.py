@@ -34,6 +34,7 @@ from typing import Any
 import zenoh
 
 from tclfleet.schema.coordinator import CommandsTable
+from tclfleet.schema.types import MAX_SUM
 
 from . import keys, wire
 from .config import AgentConfig
@@ -47,6 +48,8 @@ from .lawpath import FleetClock, LawRunner
 # how long an agent with a command key runs its initial mode without a valid command: the
 # coordinator's default command TTL (tclfleet.schema.coordinator.CommandsTable.ttl_s)
 FIRST_COMMAND_TTL_S = CommandsTable().ttl_s
+# a ratio-consensus denominator this small has been drained (each agent starts a round with 1)
+STARVED_Z = 1e-6
 log = logging.getLogger("edge_agent.agent")
 
 CTL_SEQ_AHEAD_S = 30.0    # a ctl seq (Unix ns at the sender) may lead this agent's wall clock by this much
@@ -411,6 +414,12 @@ class Agent:
                 self._check_silence(time.time())
         if not self.live:
             return
+        if self.screen is not None and 0.0 <= getattr(self.cons, "z", 1.0) < STARVED_Z:
+            # drained: its shares went out and nothing came back (a neighbour that refuses it while
+            # it refuses that neighbour's older round; a sink): nothing is left to average, and
+            # the estimate and offer (ratios of vanishing sums) leave their ranges. Start again.
+            self.count("round_starved")
+            self._new_round("starved")
         seq, y, z = self.cons.step(len(self.live))
         w = getattr(self.cons, "sw", None) or None
         r = self.cons.round
@@ -631,7 +640,11 @@ class Agent:
         if not est[0] > 1e-9:
             return [-1.0, -1.0]
         g = len(REG_GRID)
-        return [max(est[2 + g] / est[0], 0.0), max(est[2 + 2 * g] / est[0], 0.0)]
+        out = [est[2 + g] / est[0], est[2 + 2 * g] / est[0]]
+        if not all(math.isfinite(v) and v < MAX_SUM for v in out):
+            self.count("offer_unknown")      # a vanishing indicator estimate: no honest offer to make
+            return [-1.0, -1.0]
+        return [max(v, 0.0) for v in out]
 
     def _rx_signal(self, raw: bytes, t_arr: float) -> None:
         if self.hostile is not None:

@@ -150,3 +150,24 @@ def test_every_attack_forges_what_it_says(attack):
         assert out[2][4][0] == 3.0
     else:
         assert out[0][0] > time.time() * 1000 + 5 * 60_000 and out[1][0] >= 6
+
+
+def test_a_drained_agent_starts_a_new_round_and_keeps_its_telemetry_valid():
+    """An agent whose shares go out and nothing comes back (its one live neighbour refuses it
+    while it refuses that neighbour's older round) drains its sums to ~0: the estimate and the
+    offer, ratios of vanishing sums, left the telemetry ranges (17 s of one agent's telemetry
+    dropped in a fleet_byzantine run). Drained below STARVED_Z it starts again, counted."""
+    from edge_agent import wire
+    from edge_agent.agent import STARVED_Z
+
+    a = agent(True)
+    a.live = {"a2"}
+    a.worker = SimpleNamespace(call_at=lambda *x, **k: None, overload=0)
+    a._pub_gossip = SimpleNamespace(put=lambda frame: None)
+    a.held = a.closed = False
+    for _ in range(200):                 # nothing ever arrives: z halves every step
+        a._gossip_timer()
+        assert a.cons.z >= STARVED_Z / 2
+    assert a.counters["round_starved"] >= 1
+    tm = a.telemetry()
+    assert wire.decode_telemetry(wire.encode_telemetry(tm))["src"] == "a1"

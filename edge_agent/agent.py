@@ -48,8 +48,6 @@ from .lawpath import FleetClock, LawRunner
 # how long an agent with a command key runs its initial mode without a valid command: the
 # coordinator's default command TTL (tclfleet.schema.coordinator.CommandsTable.ttl_s)
 FIRST_COMMAND_TTL_S = CommandsTable().ttl_s
-# a ratio-consensus denominator this small has been drained (each agent starts a round with 1)
-STARVED_Z = 1e-6
 log = logging.getLogger("edge_agent.agent")
 
 CTL_SEQ_AHEAD_S = 30.0    # a ctl seq (Unix ns at the sender) may lead this agent's wall clock by this much
@@ -414,12 +412,6 @@ class Agent:
                 self._check_silence(time.time())
         if not self.live:
             return
-        if self.screen is not None and 0.0 <= getattr(self.cons, "z", 1.0) < STARVED_Z:
-            # drained: its shares went out and nothing came back (a neighbour that refuses it while
-            # it refuses that neighbour's older round; a sink): nothing is left to average, and
-            # the estimate and offer (ratios of vanishing sums) leave their ranges. Start again.
-            self.count("round_starved")
-            self._new_round("starved")
         seq, y, z = self.cons.step(len(self.live))
         w = getattr(self.cons, "sw", None) or None
         r = self.cons.round

@@ -152,22 +152,24 @@ def test_every_attack_forges_what_it_says(attack):
         assert out[0][0] > time.time() * 1000 + 5 * 60_000 and out[1][0] >= 6
 
 
-def test_a_drained_agent_starts_a_new_round_and_keeps_its_telemetry_valid():
-    """An agent whose shares go out and nothing comes back (its one live neighbour refuses it
-    while it refuses that neighbour's older round) drains its sums to ~0: the estimate and the
-    offer, ratios of vanishing sums, left the telemetry ranges (17 s of one agent's telemetry
-    dropped in a fleet_byzantine run). Drained below STARVED_Z it starts again, counted."""
+def test_a_drained_agent_reports_no_offer_rather_than_an_out_of_range_one():
+    """An agent whose shares go out and little comes back drains its denominator; its totals do
+    not drain alike, and the offer (a ratio of them) grew past 6.4e12 kW to beyond the telemetry
+    schema's 1e15: 17 s of one agent's telemetry were dropped in a fleet_byzantine run. The offer is then
+    unknown ([-1, -1], counted) and the frame stays valid; the drained sums themselves are kept
+    (under a partition they are recovered when the frames come through again)."""
     from edge_agent import wire
-    from edge_agent.agent import STARVED_Z
 
     a = agent(True)
-    a.live = {"a2"}
     a.worker = SimpleNamespace(call_at=lambda *x, **k: None, overload=0)
-    a._pub_gossip = SimpleNamespace(put=lambda frame: None)
-    a.held = a.closed = False
-    for _ in range(200):                 # nothing ever arrives: z halves every step
-        a._gossip_timer()
-        assert a.cons.z >= STARVED_Z / 2
-    assert a.counters["round_starved"] >= 1
+    vals = a._fleet_totals(0.1, 0.1)
+    z = 4.8e-17
+    a.cons.z, a.cons.y = z, a.cons.y * z
+    a.cons.yw = [v * z for v in vals]
+    # as seen: the denominator drained while totals mass kept coming (the down offer's sum 1e10
+    # times the denominator) and the indicator estimate stayed small but defined (1e-6)
+    a.cons.yw[0] = 1e-6 * z
+    a.cons.yw[-1] = 1e10 * z
+    assert a.offer() == [-1.0, -1.0] and a.counters["offer_unknown"] == 1
     tm = a.telemetry()
-    assert wire.decode_telemetry(wire.encode_telemetry(tm))["src"] == "a1"
+    assert wire.decode_telemetry(wire.encode_telemetry(tm))["offer"] == [-1.0, -1.0]

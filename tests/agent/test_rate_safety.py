@@ -107,10 +107,10 @@ def test_hostile_neighbour_cannot_pull_the_consensus_frequency(router, worker_fa
         for q in range(1, 41):       # running sums that add mass at 10 Hz: 3,000x the fleet's frequency
             pub.put(wire.encode_gossip("evil", rnd, q, 0, 10.0 * 0.5 * q, 0.5 * q, time.time()))
             time.sleep(0.01)
-        # three implausible frames quarantine the sender ([consensus.defences]); the rest are dropped unread
-        assert wait_for(lambda: a.counters.get("drop_implausible", 0) + a.counters.get("drop_quarantined", 0) >= 35,
-                        10.0), dict(a.counters)
-        assert a.counters["drop_implausible"] == 3 and a.counters["nbr_quarantined"] == 1
+        # every one is refused as implausible and none absorbed (not a violation: a frame outside
+        # the band never moves the estimate, and honest catch-ups produce a few)
+        assert wait_for(lambda: a.counters.get("drop_implausible", 0) >= 35, 10.0), dict(a.counters)
+        assert not a.counters.get("nbr_quarantined")
         time.sleep(0.3)
         assert abs(a.cons.estimate - 0.0031) < 1e-9 and a.law_frequency() == a.cons.estimate
         assert not a.counters.get("gossip_accepted")

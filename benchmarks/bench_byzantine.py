@@ -39,7 +39,7 @@ RESULTS = Path(__file__).parent / "results"
 SCENARIOS = Path(__file__).parent.parent / "tclfleet" / "scenarios"
 COUNTERS = ("drop_mass_bound", "drop_round_future", "drop_round_budget", "drop_seq_future", "drop_drift",
             "drop_implausible", "drop_quarantined", "nbr_quarantined", "nbr_silent", "reg_fallback",
-            "reg_share_capped", "reg_n_mismatch", "reg_ticks", "f_anchored", "cmd_rejected_future", "byz_frames",
+            "reg_share_capped", "reg_n_mismatch", "reg_base_diluted", "reg_ticks", "f_anchored", "cmd_rejected_future", "byz_frames",
             "byz_impersonated", "drop_impersonated", "byz_replayed", "cmd_rejected_replayed", "sig_rejected_replayed")
 
 

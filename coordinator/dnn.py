@@ -400,10 +400,6 @@ def p_norm_check(model: AlphaModel, spec: DatasetSpec, fleets: int = 60, targets
 
 # ------------------------------------------------------------------------------------ files
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def save_model(model: AlphaModel, stem: str | Path, extra: dict[str, Any] | None = None) -> tuple[Path, Path]:
     """Write ``<stem>.pt`` (state dict) and ``<stem>.json`` (metadata, scalers, SHA-256 of the .pt)."""
     import torch

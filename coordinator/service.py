@@ -378,16 +378,23 @@ class Coordinator:
 
     def baseline_kW(self) -> float:
         """Σ P d of the live agents from their hellos (telemetry's rated P and own d as fallback), kW."""
+        return self.fleet_power()[0]
+
+    def fleet_power(self) -> tuple[float, float]:
+        """(Σ P d, Σ P) of the live agents from their hellos (telemetry's rated P and own d as
+        fallback), kW: the baseline and the rated power a signal frame carries."""
         with self.lock:
-            total = 0.0
+            base = rated = 0.0
             for a in self.view.live:
                 inf = self.view.info.get(a)
                 tm = self.view.latest.get(a)
                 if inf is not None:
-                    total += inf["P"] * inf["d"]
+                    base += inf["P"] * inf["d"]
+                    rated += inf["P"]
                 elif tm is not None and "Prated" in tm:
-                    total += tm["Prated"] * tm["dnat"]
-            return total
+                    base += tm["Prated"] * tm["dnat"]
+                    rated += tm["Prated"]
+            return base, rated
 
     def reference_frequency(self) -> float | None:
         """The consensus anchor the commands carry (``fref``, Hz): the mean of the natural
@@ -408,9 +415,11 @@ class Coordinator:
 
     def _publish_signal(self, period: float) -> None:
         reg = self.regulator
-        base = self.baseline_kW()
+        base, rated = self.fleet_power()
         first = reg.t_start is None
         body = reg.body(self.fleet_time(), base)
+        if rated > 0:
+            body["rated"] = rated   # the agents check the gossiped totals' mean duty against base / rated
         sp = self.dispatch.active(time.time()) if self._dispatching else None
         if sp is not None:           # a utility's set point replaces the signal's r while it is active
             body["r"] = sp.r(base, body["cap"])

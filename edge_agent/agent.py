@@ -601,27 +601,52 @@ class Agent:
         self.count("reg_ticks")
         if req == 0:
             return 0.0
+        g = len(REG_GRID)
+        scale = n
         if guarded:
-            # allocation safety: the gossiped fleet's baseline must be the one the coordinator
-            # signed, else the share that needs no gossip; and never more than share_cap times
-            # the request spread evenly over the signed fleet
+            # allocation safety. The gossiped totals share one denominator, so mass pumped into it
+            # (a stubborn neighbour inside the per-frame bound, or the shares of agents that just
+            # died) dilutes every estimate alike: their shape, each sum over Σ P d, holds, and the
+            # scale comes from the signed base. The shape must agree with the signed frame (mean
+            # duty Σ P d / Σ P against base / rated) and be physical, else the share that needs
+            # no gossip; and never more than share_cap times the request spread evenly over the
+            # signed fleet.
             dfc = self.cfg.defences
             cap_dd = dfc.share_cap * abs(req) / (n * self.cfg.P)
-            base_g = n * est[2]
-            if reg["base"] > 0 and not abs(base_g / reg["base"] - 1.0) <= dfc.totals_tol:
+            base = reg["base"]
+            if not self._totals_agree(est, base, reg.get("rated"), dfc.totals_tol):
                 self.count("reg_fallback")
-                dd = self.cfg.d * abs(req) / reg["base"] if reg["base"] > 0 else 0.0
+                dd = self.cfg.d * abs(req) / base if base > 0 else 0.0
                 return math.copysign(min(dd, own, cap_dd), req)
+            if abs(n * est[2] / base - 1.0) > dfc.totals_tol:
+                self.count("reg_base_diluted")   # scaled back to the signed base (counted, harmless)
+            scale = base / est[2]
         else:
             cap_dd = math.inf
-        g = len(REG_GRID)
-        sums = [n * e for e in (est[3:3 + g] if req >= 0 else est[3 + g:3 + 2 * g])]
+        sums = [scale * e for e in (est[3:3 + g] if req >= 0 else est[3 + g:3 + 2 * g])]
         if abs(req) > sums[-1]:
             self.count("reg_saturated")      # the fleet cannot deliver this much (counted per tick)
         lam = fill_level_grid(abs(req), REG_GRID, sums)
         if lam > cap_dd:
             self.count("reg_share_capped")
         return math.copysign(min(lam, own, cap_dd), req)
+
+    @staticmethod
+    def _totals_agree(est: list[float], base: float, rated: float | None, tol: float) -> bool:
+        """Whether the gossiped totals ``est`` (per-agent means of ``[1, P, P d, up grid, down
+        grid]``) have a shape the signed frame allows: Σ P d and Σ P positive and finite, the mean
+        duty Σ P d / Σ P within ``tol`` (relative) of the signed ``base / rated`` (when the frame
+        carries ``rated``), and no flexibility sum above what the fleet physically has (adding
+        λ of duty to every TCL adds at most λ Σ P; shedding at most Σ P d)."""
+        g = len(REG_GRID)
+        vals = est[1:3 + 2 * g]
+        if not (base > 0 and all(math.isfinite(v) for v in vals) and est[2] > 0 and est[1] >= est[2]):
+            return False
+        if rated and rated > 0 and abs((est[2] / est[1]) / (base / rated) - 1.0) > tol:
+            return False
+        slack = 1.0 + tol
+        return all(est[3 + k] <= lam * est[1] * slack and est[3 + g + k] <= min(lam * est[1], est[2]) * slack
+                   for k, lam in enumerate(REG_GRID))
 
     def offer(self) -> list[float]:
         """This agent's estimate of what the fleet can add / shed and hold (kW), from the gossiped
@@ -651,8 +676,8 @@ class Agent:
             return False
         b = payload["body"]
         first = self.reg is None
-        self.reg = {"r": b["r"], "cap": b["cap"], "base": b["base"], "seq": payload["seq"],
-                    "expires": payload["expires"]}
+        self.reg = {"r": b["r"], "cap": b["cap"], "base": b["base"], "rated": b.get("rated"),
+                    "seq": payload["seq"], "expires": payload["expires"]}
         if self.screen is not None and first:
             self._set_anchors(self.fref)
         self.count("sig_applied")

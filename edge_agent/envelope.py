@@ -15,7 +15,7 @@ their files: :mod:`edge_agent.fleetkeys`). ``p`` is the msgpack encoding of the 
               "slots": {agent_id: int}}}
 
 Regulation signal frames use the same envelope with ``"kind": "sig"`` and the body
-``{"r": float in [-1, 1], "cap": kW > 0, "base": kW >= 0}``; a
+``{"r": float in [-1, 1], "cap": kW > 0, "base": kW >= 0, "rated"?: kW >= 0}``; a
 verifier is made for one kind (a signal can never pass as a command, nor the reverse), and
 each kind keeps its own ``last_seq``. Harness control frames (``tclfleet agent`` with
 ``[harness] control = "signed"``) use kind ``"ctl"`` and the body ``{"frame": bin}``, the plain

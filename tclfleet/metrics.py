@@ -13,11 +13,6 @@ from numpy.typing import ArrayLike, NDArray
 from edge_agent.law.switching import TWO_PI, order_parameter  # noqa: F401  (re-exported)
 
 
-def aggregate_power(s: ArrayLike, P: ArrayLike, eta: ArrayLike = 1.0) -> NDArray[np.float64]:
-    """Eq. (2): ``P_agg = Σ_j P_j η_j s_j`` (kW). ``s`` has shape ``(..., N)``."""
-    return np.asarray(s, dtype=float) @ (np.asarray(P, dtype=float) * np.asarray(eta, dtype=float))
-
-
 def fluctuation_pct(p_agg: ArrayLike) -> float:
     """Steady-state fluctuation ``±%``: half the peak-to-peak over the mean, × 100."""
     p = np.asarray(p_agg, dtype=float)

@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -306,12 +305,3 @@ def _env_quote(v: str) -> str:
     if all(c.isalnum() or c in "/._-:@+=," for c in v):
         return v
     return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def uninstall_tree(root: str | Path) -> None:
-    """Remove what :func:`install` wrote under ``root`` (etc/tclfleet, units, var/lib/tclfleet)."""
-    root = Path(root)
-    shutil.rmtree(root / "etc/tclfleet", ignore_errors=True)
-    shutil.rmtree(root / "var/lib/tclfleet", ignore_errors=True)
-    for u in (root / "etc/systemd/system").glob("tclfleet-*@.service"):
-        u.unlink()

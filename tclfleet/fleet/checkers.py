@@ -504,10 +504,6 @@ def _at(arr: dict, key: str, t: float) -> float:
     return float(np.interp(t, arr["t_run"], arr[f"c:{key}"]))
 
 
-def _sum_at(arr: dict, keys: tuple[str, ...], t: float) -> float:
-    return sum(_at(arr, k, t) for k in keys)
-
-
 FORGED_REASONS = ("cmd_rejected_bad_signature", "cmd_rejected_unknown_key")
 REPLAY_REASONS = ("cmd_rejected_replayed", "cmd_rejected_expired")
 

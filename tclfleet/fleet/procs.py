@@ -272,9 +272,6 @@ class Supervisor:
     def by_role(self, role: str) -> list[Child]:
         return [c for c in self.children.values() if c.role == role]
 
-    def alive_pids(self) -> list[int]:
-        return [c.pid for c in self.children.values() if c.alive()]
-
     def resources(self) -> dict[str, dict[str, float]]:
         """Per role: live processes, agents, total PSS and private memory (MiB, from smaps_rollup) and
         CPU seconds used so far."""

@@ -336,11 +336,14 @@ class CommandBody(Struct, forbid_unknown_fields=True):
 
 
 class SignalBody(Struct, forbid_unknown_fields=True):
-    """A regulation signal frame (kind ``sig``): ``r`` in [−1, 1], committed ``cap`` and ``base``."""
+    """A regulation signal frame (kind ``sig``): ``r`` in [−1, 1], committed ``cap``, ``base`` and
+    (optionally) the fleet's ``rated`` power."""
 
     r: Annotated[float, Meta(ge=-1.0, le=1.0, description="normalised regulation signal")]
     cap: Annotated[float, Meta(gt=0.0, le=MAX_CAPACITY_KW, description="committed capacity, kW")]
     base: Annotated[float, Meta(ge=0.0, le=MAX_CAPACITY_KW, description="baseline, kW")]
+    rated: Annotated[float, Meta(ge=0.0, le=MAX_CAPACITY_KW, description=(
+        "Σ P of the live agents, kW (with base: the fleet's mean duty, which the gossiped totals must match)"))] | None = None
 
 
 class CtlBody(Struct, forbid_unknown_fields=True):

@@ -264,16 +264,6 @@ def _metrics(res: Any, windows: list[dict[str, float]], ref: Reference, calc: De
     return out
 
 
-def band_for(raw_scenario: dict[str, Any], margin: float = 0.25) -> dict[str, float]:
-    """:func:`mean_tracking_band` for a scenario's fleet."""
-    from tclfleet.sim.population import build_fleet
-    from tclfleet.sim.scenario import parse_scenario
-
-    sc = parse_scenario(raw_scenario)
-    p = build_fleet(sc, np.random.default_rng(sc.seed))
-    return mean_tracking_band(p.P, p.d, p.R, p.delta, margin)
-
-
 def plot(result: LoadFollowResult, path: str | Path) -> Path:
     """P_ref vs P_agg (instantaneous, window RMS, mean), P_norm target vs measured, α — PNG."""
     import matplotlib

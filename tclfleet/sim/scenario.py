@@ -48,16 +48,6 @@ def decode(raw: Any, type_: type[T], source: str = "") -> T:
         raise ScenarioError(e.path or "<root>", value, e.message, source, e.reason) from None
 
 
-def parse_angle(v: Any, n: int, fieldname: str) -> float:
-    """An angle in rad: a number, or a string ``"2pi/N"``, ``"pi/2"``, ``"pi/500"``, ``"0"``."""
-    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-        raise ScenarioError(fieldname, v, "expected an angle (number or e.g. '2pi/N')")
-    try:
-        return angle(v, n)
-    except ValueError as e:
-        raise ScenarioError(fieldname, v, str(e)) from None
-
-
 @dataclass
 class Dist:
     """A fixed value or a uniform range ``[lo, hi]``."""

@@ -129,6 +129,43 @@ def test_a_poisoned_baseline_falls_back_to_the_proportional_share():
     assert dd == pytest.approx(a.cfg.d * 30.0 / a.reg["base"])
 
 
+def test_a_diluted_denominator_is_scaled_back_to_the_signed_base():
+    """Mass pumped into the shared denominator (a stubborn neighbour, the shares of agents that just
+    died) shrinks every gossiped mean alike. The allocation keeps the totals' shape and takes the
+    scale from the signed base: the same offset as undiluted, no fallback."""
+    clean, diluted = agent(True), agent(True)
+    up = down = 0.1
+    for a, k in ((clean, 1.0), (diluted, 0.7)):       # 30 % too much denominator mass
+        a._fleet_totals(up, down)
+        est = [1 / 300, 1.66, 1.66 * 0.452] + [1.66 * min(g, 0.05) for g in REG_GRID] * 2
+        a.cons.yw = [k * v * a.cons.z for v in est]
+    dd_clean, dd_diluted = clean._regulation_offset(up, down), diluted._regulation_offset(up, down)
+    assert dd_diluted == pytest.approx(dd_clean) and dd_clean > 0
+    assert diluted.counters.get("reg_fallback", 0) == 0 and diluted.counters["reg_base_diluted"] == 1
+    assert clean.counters.get("reg_base_diluted", 0) == 0
+
+
+@pytest.mark.parametrize("bad", ["duty", "flex", "nan"])
+def test_totals_whose_shape_the_signed_frame_rules_out_fall_back(bad):
+    """A pump on one entry of the totals changes their shape: a mean duty far from the signed
+    base / rated, more flexibility than the fleet physically has, or a non-finite sum."""
+    a = agent(True)
+    a.reg["rated"] = 300 * 1.66
+    up = down = 0.1
+    a._fleet_totals(up, down)
+    est = [1 / 300, 1.66, 1.66 * 0.452] + [1.66 * min(g, 0.05) for g in REG_GRID] * 2
+    if bad == "duty":
+        est[2] *= 1.3                        # Σ P d 30 % high against the same Σ P
+    elif bad == "flex":
+        est[3 + len(REG_GRID) - 1] = 0.5 * 1.66   # half of every TCL's power added at λ = 0.1
+    else:
+        est[5] = float("nan")
+    a.cons.yw = [v * a.cons.z for v in est]
+    dd = a._regulation_offset(up, down)
+    assert a.counters["reg_fallback"] == 1
+    assert dd == pytest.approx(a.cfg.d * 30.0 / a.reg["base"])
+
+
 def test_the_law_never_runs_farther_than_anchor_tol_from_the_signed_reference():
     a = agent(True)
     a.fref = F

@@ -251,6 +251,23 @@ class Coordinator:
             raise ValueError("alpha must lie in [0, 2π]")
         self._q.put(("mode", mode, alpha))
 
+    def rotate_key(self, key: Any, kid: str | None = None) -> str:
+        """Sign every command and signal frame from now on with ``key`` (a key file, a
+        :class:`~edge_agent.fleetkeys.FleetKey` or an HMAC secret with ``kid``): the key rotation.
+        Agents provisioned with it (``[command] next_key_file``) obey it at once, under its own
+        key id's last seq, so a fleet the old key held back (a leaked key's far-future seq) is
+        recovered. The sequence files carry on (seq stays monotonic across keys); the new command
+        goes out at once. Returns the new key id; a key that cannot sign is a ``ValueError`` and
+        changes nothing."""
+        signer = CommandSigner(key, kid, self.cfg.fleet, seq_file=self.cfg.seq_file)
+        sig_signer = CommandSigner(key, kid, self.cfg.fleet,
+                                   seq_file=None if self.cfg.seq_file is None else self.cfg.seq_file + ".sig")
+        # a signer without a seq file starts from 0: never below what the old key issued
+        signer.last_seq = max(signer.last_seq, self.signer.last_seq)
+        sig_signer.last_seq = max(sig_signer.last_seq, self.sig_signer.last_seq)
+        self._q.put(("rotate", signer, sig_signer))
+        return signer.kid
+
     # ------------------------------------------------------------------ the loop
     def _loop(self) -> None:
         # never half-dead: an unexpected error anywhere in one pass is counted, logged and the loop
@@ -307,6 +324,14 @@ class Coordinator:
                     self.mode = ev[1]
                     self.alpha_override = ev[2]
                     dirty_at = time.monotonic()
+                elif kind == "rotate":
+                    old = self.signer.kid
+                    self.signer, self.sig_signer = ev[1], ev[2]
+                    self.count("key_rotations")
+                    log.warning("signing key rotated: %s -> %s", old, self.signer.kid)
+                    self._emit("event", {"ts": time.time(), "kind": "key_rotated", "agent": None,
+                                         "detail": {"from": old, "to": self.signer.kid}})
+                    dirty_at = next_signal = time.monotonic()
             # a set point starting or ending changes the commanded mode at once (a ("wake",) item
             # from the protocol thread gets here without waiting for the queue timeout)
             if self.dispatch is not None and (self.dispatch.active(time.time()) is not None) != self._dispatching:

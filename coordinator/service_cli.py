@@ -167,6 +167,34 @@ def _check_port(port: int, addr: str) -> None:
         raise UsageError(f"--metrics-port {port} / --metrics-addr {addr}: {e.strerror or e}") from None
 
 
+def _reload_key(coord, path: str) -> None:
+    """SIGHUP: sign with the key now in ``path`` if it is a new one; a key that cannot sign (or
+    the same key) changes nothing, with one line saying why."""
+    from edge_agent.fleetkeys import KeyFileError, load_key
+
+    try:
+        key = load_key(path)
+    except (KeyFileError, OSError, ValueError) as e:
+        print(f"tclfleet coordinator: reload: --key {path}: {one_line(e)}; still signing with "
+              f"{coord.signer.kid!r}", file=sys.stderr, flush=True)
+        return
+    if not key.can_sign:
+        print(f"tclfleet coordinator: reload: --key {path}: a public-only key (a .pub file) cannot sign; still "
+              f"signing with {coord.signer.kid!r}", file=sys.stderr, flush=True)
+        return
+    if key.kid == coord.signer.kid:
+        print(f"tclfleet coordinator: reload: --key {path} holds the key in force ({key.kid!r}); nothing to rotate",
+              file=sys.stderr, flush=True)
+        return
+    try:
+        kid = coord.rotate_key(key)
+    except ValueError as e:
+        print(f"tclfleet coordinator: reload: --key {path}: {one_line(e)}; still signing with "
+              f"{coord.signer.kid!r}", file=sys.stderr, flush=True)
+        return
+    print(f"tclfleet coordinator: signing key rotated to {kid!r}", file=sys.stderr, flush=True)
+
+
 def _run(args: argparse.Namespace) -> int:
     from edge_agent.config import ConfigError, zenoh_config
     from edge_agent.fleetkeys import KeyFileError, load_key
@@ -268,9 +296,12 @@ def _run(args: argparse.Namespace) -> int:
 
         tap = RecordTap(speedup=cfg.speedup)   # sees the signal frames and telemetry: capacity and live score
         sink = tap.tee(sink)
-    done = threading.Event()
+    done, reload = threading.Event(), threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
+    # SIGHUP (systemctl reload): the key file is read again and, if it holds a new key, every
+    # command and signal frame is signed with it from now on (a key rotation; PROTOCOL.md §3)
+    signal.signal(signal.SIGHUP, lambda *_: reload.set())
     coord = Coordinator(cfg, zcfg, sink=sink, follower=follower, regulator=regulator, operators=operators)
     exporter = None
     if tap is not None:   # bound before the coordinator starts: a port in use stops nothing half-started
@@ -304,6 +335,9 @@ def _run(args: argparse.Namespace) -> int:
     rc = 0
     try:
         while not done.wait(1.0):
+            if reload.is_set():      # within a second of the SIGHUP
+                reload.clear()
+                _reload_key(coord, args.key)
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             dead = [name for name, part in (("coordinator", coord), ("openadr", ven))

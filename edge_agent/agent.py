@@ -134,6 +134,7 @@ class Agent:
         self.cmd_seq = -1
         self._verifier = None
         self._sig_verifier = None
+        self._next_kid: str | None = None   # the kid of [command] next_key_file (a rotation provisioned ahead)
         self._ctl_verifier = None
         self.reg: dict | None = None     # the regulation signal in force: r, cap, base, seq, expires
         self._dd_fn = self._regulation_offset
@@ -820,6 +821,10 @@ class Agent:
                 key = load_key(self.cfg.harness_key_file)
             elif self.cfg.command_key_file:
                 key = load_key(self.cfg.command_key_file)
+                if self.cfg.command_next_key_file:   # a rotation provisioned ahead: both keys verify
+                    nxt = load_key(self.cfg.command_next_key_file)
+                    self._next_kid = nxt.kid
+                    key = [key, nxt]
             elif self.cfg.command_key is not None:
                 key = FleetKey(alg="hmac-sha256", kid=self.cfg.command_kid or "default", secret=self.cfg.command_key)
             else:
@@ -847,10 +852,13 @@ class Agent:
             self.count(f"{kind}_rejected_no_key")
             return None
         try:
-            return v.verify(raw, now)
+            payload = v.verify(raw, now)
         except CommandRejected as e:
             self.count(f"{kind}_rejected_{e.reason}")
             return None
+        if v.last_kid is not None and v.last_kid == self._next_kid:
+            self.count(f"{kind}_next_key")     # verified by the key a rotation moved to
+        return payload
 
     def handle_command(self, raw: bytes, now: float) -> bool:
         """The single path of a coordinator command: verify (``edge_agent.verifier``), then apply.

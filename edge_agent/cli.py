@@ -128,7 +128,12 @@ def _check_keys(cfg) -> None:
     from .verifier import SeqStore
 
     if cfg.command_key_file:
-        load_key(cfg.command_key_file)
+        key = load_key(cfg.command_key_file)
+        if cfg.command_next_key_file:
+            nxt = load_key(cfg.command_next_key_file)
+            if nxt.kid == key.kid:
+                raise ValueError(f"command.next_key_file {cfg.command_next_key_file}: its key id {nxt.kid!r} is "
+                                 "the current key's: a rotation needs a new key id")
     if cfg.state_dir:
         sd = Path(cfg.state_dir)
         try:

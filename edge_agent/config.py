@@ -85,6 +85,7 @@ class AgentConfig:
     command_key: bytes | None = None      # HMAC-SHA256 fleet secret (with command_kid) ...
     command_kid: str | None = None
     command_key_file: str | None = None   # ... or a key file of ``tclfleet keys new`` (edge_agent.fleetkeys)
+    command_next_key_file: str | None = None   # the key a rotation moves to, provisioned ahead ([command] next_key_file)
     state_dir: str | None = None  # persists the last accepted seq per kind (replays after a restart)
     faults: FaultSpec = field(default_factory=FaultSpec)
     lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")
@@ -155,7 +156,8 @@ class AgentConfig:
                           "f_band": list(self.f_band) if isinstance(self.f_band, (list, tuple)) else self.f_band},
             "clock": {"epoch": self.epoch, "speedup": self.speedup},
             "telemetry": {"rate_hz": self.telemetry_hz, "hello_period_s": self.hello_period_s},
-            "command": {"key_file": self.command_key_file, "kid": self.command_kid},
+            "command": {"key_file": self.command_key_file, "kid": self.command_kid,
+                        "next_key_file": self.command_next_key_file},
             "harness": {"control": self.harness_control, "key_file": self.harness_key_file,
                         "max_clock_offset_s": self.max_clock_offset_s, "max_clock_skew_ppm": self.max_clock_skew_ppm},
         }
@@ -217,7 +219,8 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
             gossip_reliability=c.gossip_reliability, defences=c.defences,
             epoch=f.clock.epoch, speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz,
             hello_period_s=f.telemetry.hello_period_s, command_kid=f.command.kid,
-            command_key_file=path(f.command.key_file), harness_control=h.control, harness_key_file=path(h.key_file),
+            command_key_file=path(f.command.key_file), command_next_key_file=path(f.command.next_key_file),
+            harness_control=h.control, harness_key_file=path(h.key_file),
             max_clock_offset_s=h.max_clock_offset_s, max_clock_skew_ppm=h.max_clock_skew_ppm)
     except FaultSpecError as e:
         raise ConfigError(f"faults: {e}") from None

@@ -261,6 +261,7 @@ class CommandVerifier:
             if start >= 0:
                 self._last[kid] = start
         self._lock = threading.Lock()
+        self.last_kid: str | None = None
         self.cache = None
         if cache is not None:
             self.use_cache(cache)
@@ -310,6 +311,7 @@ class CommandVerifier:
                 raise CommandRejected("state_io", f"cannot record seq {payload['seq']}: {e.strerror or e}") from None
             self._last[kid] = payload["seq"]
             self.counters["accepted"] += 1
+            self.last_kid = kid      # which key of the ring verified it (a rotation is judged by it)
             return payload
 
     def _verify(self, raw: Any, now: float) -> dict[str, Any]:

@@ -26,6 +26,9 @@ other agent is honest. Judged, over the part of the run after the first attack (
   keeps claiming them (``impersonate``) must not keep them present.
 * **leaked key** — after each ``leaked_key`` event every honest agent live throughout applied a
   newer valid command within ``byzantine_obey_s`` (none was locked out), and none ran the leaked α.
+* **key rotation** — after each ``rotate_key`` event every honest agent live throughout applied a
+  command verified by the new key (telemetry ``cmd_next_key``) within one re-sign period
+  (``resign_every_s``, plus two telemetry periods for the report to arrive).
 """
 
 from __future__ import annotations
@@ -180,12 +183,41 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     if locked:
         fails.append(f"{len(locked)} honest agents obeyed no command within {obey:g} s of the leaked key")
 
+    # a key rotation: every agent obeys the new key within one re-sign period
+    within = sc.resign_every_s + 2.0 / sc.telemetry_hz
+    late, judged_rot, lags = [], 0, []
+    for e in run.events_of("fault"):
+        if e["detail"].get("fault") != "rotate_key":
+            continue
+        t = e["t_run"]
+        for a in honest:
+            arr = run.tm[a]
+            tr, cn = arr["t_run"], arr["c:cmd_next_key"]
+            i0 = np.searchsorted(tr, t, side="right") - 1
+            i1 = np.searchsorted(tr, t + within, side="right") - 1
+            if i0 < 0 or i1 >= tr.size - 1 or i1 <= i0:
+                continue          # not reporting around the event
+            judged_rot += 1
+            got = np.nonzero(cn[i0:i1 + 1] > cn[i0])[0]
+            if got.size:
+                lags.append(float(tr[i0 + got[0]] - t))
+            else:
+                late.append(a)
+    if judged_rot:
+        details.update(rotation_judged=judged_rot, rotation_late=late[:20],
+                       rotation_max_lag_s=max(lags) if lags else None)
+    if late:
+        fails.append(f"{len(late)} honest agents obeyed no command of the new key within {within:g} s of the rotation")
+
     plot = _draw(run, honest, hostile, rs, t_f, out)
     summary = (f"{len(hostile)} hostile ({', '.join(sorted(set(hostile.values())))}), {len(honest)} honest: "
                f"law frequency {worst:.1e} from the honest mean (raw gossip estimate "
                f"{details['raw_estimate_max_rel_err']:.1e})")
     if rs is not None:
         summary += f", P_agg within {details['max_excursion_cap']:.2f} cap of base"
+    if judged_rot:
+        summary += (f", the rotated key obeyed by {judged_rot - len(late)} of {judged_rot} within "
+                    f"{details['rotation_max_lag_s'] or 0:.1f} s")
     summary += "; " + ("; ".join(fails) if fails else "every bound held")
     return Verdict("byzantine", not fails, summary, details, plot)
 

@@ -64,7 +64,7 @@ class Verdict:
 # counters kept as time series per agent (columns ``c:<name>`` of Run.tm), for the checkers that
 # difference them over intervals
 SERIES = ("tx_gossip", "rx_gossip", "worker_rx_overload", "cmd_rx", "cmd_applied", "cmd_rejected_bad_signature",
-          "cmd_rejected_unknown_key", "cmd_rejected_replayed", "cmd_rejected_expired")
+          "cmd_rejected_unknown_key", "cmd_rejected_replayed", "cmd_rejected_expired", "cmd_next_key")
 
 
 @dataclass

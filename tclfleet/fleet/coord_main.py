@@ -10,8 +10,11 @@ never reissues a sequence number.
 
 from __future__ import annotations
 
+import json
 import logging
+import signal
 import sys
+import threading
 import time
 
 log = logging.getLogger("tclfleet.fleet.coord_main")
@@ -61,7 +64,14 @@ def main(argv: list[str] | None = None) -> int:
     applied = first
     print(f"coordinator up, phase {first}", flush=True)
     log.info("coordinator up, phase %s", first, extra={"phase": list(first)})
+    # SIGHUP: the harness rotated the key (nemesis rotate_key): the spec names the new key file
+    reload = threading.Event()
+    signal.signal(signal.SIGHUP, lambda *_: reload.set())
+    spec_path = (sys.argv[1:] if argv is None else argv)[0]
     while not done.wait(0.05):
+        if reload.is_set():
+            reload.clear()
+            _rotate(coord, spec_path)
         p = phase_at(time.time())
         if p is not applied:
             coord.set_mode(p[1], p[2])
@@ -70,6 +80,21 @@ def main(argv: list[str] | None = None) -> int:
             log.info("phase %s", p, extra={"phase": list(p)})
     coord.stop()
     return 0
+
+
+def _rotate(coord, spec_path: str) -> None:
+    """Sign with the key file the spec names now, if it is a new key (logged either way)."""
+    from edge_agent.fleetkeys import load_key
+
+    try:
+        with open(spec_path) as f:
+            key = load_key(json.load(f)["key_file"])
+        if key.kid != coord.signer.kid:
+            kid = coord.rotate_key(key)
+            print(f"signing key rotated to {kid}", flush=True)
+            log.warning("signing key rotated to %s", kid)
+    except Exception:
+        log.exception("key rotation failed; still signing with %s", coord.signer.kid)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ Each scenario entry ``{t_s, fault, ...}`` (seconds after the fleet is up) maps t
                             under a sequence number 10⁶ s in the future and an α no valid
                             command carries: every agent must refuse them (``future``) and keep
                             obeying the coordinator
+``rotate_key``              the coordinator signs with the fleet's next key from now on (SIGHUP;
+                            every agent was provisioned with it, ``[command] next_key_file``):
+                            every agent must obey it within one re-sign period
 ==========================  ================================================================
 
 Packet-level faults are recorded with what was really installed (nftables rule handles, qdiscs,
@@ -99,6 +102,7 @@ class FleetControl(Protocol):
     def forge_commands(self, count: int) -> dict[str, int]: ...
     def turn_hostile(self, assign: dict[str, str]) -> None: ...
     def leaked_key_commands(self, count: int) -> dict[str, int]: ...
+    def rotate_key(self) -> dict[str, str]: ...
     def network(self) -> Any: ...            # the emulated hosts (tclfleet.fleet.netns.TestNet) or None
     def kill_host(self, host: int) -> dict[str, Any]: ...
     def restart_host(self, host: int) -> None: ...
@@ -299,6 +303,8 @@ class Nemesis:
         elif k == "leaked_key":
             sent = self.run.leaked_key_commands(p.get("count", 1))
             self._record(f, **sent)
+        elif k == "rotate_key":
+            self._record(f, **self.run.rotate_key())
         elif k == "host_kill":
             killed = self.run.kill_host(p["host"])
             self._record(f, host=p["host"], **killed)

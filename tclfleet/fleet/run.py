@@ -59,6 +59,13 @@ class FleetRun:
         self.key = load_key(self.key_file)
         # agents verify with the public half only (Ed25519, the default of generate_key)
         self.pub_file = self.key_file.with_name(self.key_file.name + ".pub")
+        # the key a rotation moves to (nemesis rotate_key), provisioned to every agent ahead
+        # ([command] next_key_file) as a real fleet would be before its coordinator switches
+        self.next_key_file: Path | None = None
+        self.signing_key_file = self.key_file      # the coordinator's (rotate_key moves it to the next key)
+        if any(f.fault == "rotate_key" for f in sc.nemesis):
+            self.next_key_file = out / "fleet.next.key"
+            save_key(generate_key(kid=f"{sc.fleet_id}-key2"), self.next_key_file)
         self.history = History(out / HISTORY_FILE, t0=time.time(), name=sc.name)
         self.agent_proc: dict[str, str] = {}       # agent -> process name
         self.proc_agents: dict[str, list[str]] = {}
@@ -204,7 +211,7 @@ class FleetRun:
 
     # ------------------------------------------------------------------ coordinator
     def start_coordinator(self) -> None:
-        spec = {"endpoints": [self.endpoint], "fleet": self.sc.fleet_id, "key_file": str(self.key_file),
+        spec = {"endpoints": [self.endpoint], "fleet": self.sc.fleet_id, "key_file": str(self.signing_key_file),
                 "speedup": self.sc.speedup, "epoch": self.epoch, "ttl_s": self.sc.ttl_s,
                 "resign_every_s": self.sc.resign_every_s, "seq_file": str(self.out / "coordinator.seq"),
                 "t0": self.t0, "phases": [(p.t_s, p.mode, p.alpha) for p in self.sc.phases],
@@ -218,6 +225,21 @@ class FleetRun:
             self.host_procs.setdefault(0, []).append("coordinator")
         self.history.event("process_start", None, process="coordinator")
 
+    def rotate_key(self) -> dict[str, str]:
+        """The key rotation (nemesis ``rotate_key``): the coordinator's spec names the next key
+        (a restarted coordinator keeps it) and SIGHUP makes the running one sign with it from now
+        on; every agent was provisioned with its public half. Returns ``{"from", "to"}`` key ids."""
+        if self.next_key_file is None:
+            raise RuntimeError("rotate_key: no next key provisioned")
+        path = self.out / "specs" / "coordinator.json"
+        spec = json.loads(path.read_text())
+        old = load_key(spec["key_file"]).kid
+        self.signing_key_file = self.next_key_file     # a restarted coordinator starts on it too
+        spec["key_file"] = str(self.next_key_file)
+        path.write_text(json.dumps(spec))
+        self.sup.signal("coordinator", signal.SIGHUP)
+        return {"from": old, "to": load_key(self.next_key_file).kid}
+
     def kill_coordinator(self) -> None:
         self.sup.kill("coordinator")
         self.history.event("process_kill", None, process="coordinator")
@@ -230,6 +252,7 @@ class FleetRun:
                 "initial_mode": "free", **tcl, "law": dict(sc.law), "algorithm": sc.algorithm,
                 "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": self.epoch,
                 "telemetry_hz": sc.telemetry_hz, "command_key_file": str(self.pub_file), "totals": sc.totals,
+                **({"command_next_key_file": str(self.next_key_file) + ".pub"} if self.next_key_file else {}),
                 "defences": dict(sc.defences),
                 # the harness drives its agents over ctl: fault injection, neighbour lists at run time
                 "harness_control": "open", **self.clock_bounds(),
@@ -506,12 +529,14 @@ class FleetRun:
         if sc.hosts is not None:
             self.start_hosts()
         self.start_router()
+        # the observer verifies what the agents verify: the fleet key and the key a rotation moves to
+        ring = self.key if self.next_key_file is None else [self.key, load_key(self.next_key_file)]
         if self.net is not None:
-            self.observer = Observer(sc.fleet_id, [], self.history, self.key,
+            self.observer = Observer(sc.fleet_id, [], self.history, ring,
                                      host_endpoints=[[self.host_socket(i)] for i in range(sc.hosts["count"])],
                                      host_of=self.agent_host).start()
         else:
-            self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, self.key).start()
+            self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, ring).start()
         if self.metrics_port is not None:
             self.start_metrics()
         t_spawn = time.time()

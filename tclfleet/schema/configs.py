@@ -122,6 +122,13 @@ class CommandTable(_Table):
 
     key_file: Annotated[Path_, Meta(description="a key of `tclfleet keys new` (agents: the .pub)")] | None = None
     kid: Annotated[str, Meta(min_length=1, max_length=64, description="key id (default: the file's)")] | None = None
+    next_key_file: Annotated[Path_, Meta(description=(
+        "the key a rotation moves to, provisioned ahead (agents: its .pub): commands signed by either "
+        "key are obeyed, each key id with its own last seq (counted cmd_next_key)"))] | None = None
+
+    def __post_init__(self) -> None:
+        if self.next_key_file is not None and self.key_file is None:
+            raise invalid("schema", "next_key_file", "needs key_file (the key in force until the rotation)")
 
 
 class HarnessTable(_Table):

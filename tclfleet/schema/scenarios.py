@@ -472,6 +472,7 @@ FAULT_KINDS = {
     "host_kill": ("host", "restart_after_s"),
     "byzantine": ("count", "attacks", "duration_s", "worker"),
     "leaked_key": ("count",),
+    "rotate_key": (),
 }
 NET_FAULTS = ("net_partition", "net_loss", "net_rate", "link_down", "host_kill")   # need [hosts]
 # one Struct per fault (LinksFault, KillWorkerFault, ...), tagged by its ``fault`` name

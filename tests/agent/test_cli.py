@@ -41,6 +41,7 @@ def test_example_files_load():
     ("[agent]\nid = 'x'\n[faults.default]\ndrop = 3\n", "faults.default.drop: Expected `float` <= 1.0 (probability)"),
     ("[agent]\nid = 'x'\n[law]\nsamples_per_tick = true\n", "law.samples_per_tick: Expected `int`, got `bool`"),
     ("[agent]\nid = 'x'\n[zenoh]\nconnect = 'tcp/127.0.0.1:7447'\n", "zenoh.connect: Expected `array`"),
+    ("[agent]\nid = 'x'\n[command]\nnext_key_file = 'n.pub'\n", "command.next_key_file: needs key_file"),
 ])
 def test_bad_config_exits_2(tmp_path, text, msg):
     p = tmp_path / "a.toml"
@@ -81,3 +82,16 @@ def test_wmsr_option_selects_the_resilient_consensus(tmp_path):
     assert isinstance(a.cons, ResilientConsensus) and a.cons.F == 2 and a.gossip_mode == 1
     with pytest.raises(ConfigError):
         AgentConfig(id="w", algorithm="wmsr", f_byzantine=-1)
+
+
+def test_a_next_key_with_the_current_key_id_exits_2(tmp_path):
+    """A rotation needs a new key id: the same kid twice would share one last seq."""
+    from edge_agent.fleetkeys import generate_key, save_key
+
+    save_key(generate_key(kid="k"), tmp_path / "a.key")
+    save_key(generate_key(kid="k"), tmp_path / "b.key")
+    p = tmp_path / "a.toml"
+    p.write_text(f"[agent]\nid = 'x'\n[command]\nkey_file = '{tmp_path}/a.key.pub'\n"
+                 f"next_key_file = '{tmp_path}/b.key.pub'\n")
+    r = run("-c", str(p), "--duration", "1")
+    assert r.returncode == 2 and "command.next_key_file" in r.stderr and "new key id" in r.stderr, r.stderr

@@ -248,3 +248,25 @@ def test_regulation_cli_writes_the_run_folder_and_rejects_bad_input(tmp_path, ca
 def test_signal_outside_range_at_runtime_is_not_accepted():
     with pytest.raises(SignalError):
         Signal(np.array([0.0, 2.0]), np.array([0.0, 2.0]), "x").window(10.0, 5.0)
+
+
+def test_the_delay_calculator_gets_the_slot_permutation_the_run_simulates(monkeypatch):
+    """With ``slots = "random"`` the α method's delay calculator must map α to power for the very
+    permutation the simulator lays out (one rule, ``population.initial_state``): it used to draw
+    its own from a fresh generator, a different layout (issue 27)."""
+    import coordinator.delay_calculator as dc
+
+    seen = {}
+    real = dc.DelayCalculator
+
+    def spy(P, d, k=None, **kw):
+        seen["k"] = np.array(k)
+        return real(P, d, k=k, **kw)
+
+    monkeypatch.setattr(dc, "DelayCalculator", spy)
+    raw = load_raw(SCENARIO)
+    raw["fleet"]["n"], raw["regulation"]["start"] = 60, 600
+    raw.setdefault("control", {})["slots"] = "random"
+    r = regulate(raw, parse_signal("pjm:2017-08-01:17"), "alpha")
+    assert sorted(seen["k"]) == list(range(60)) and not np.array_equal(seen["k"], np.arange(60))
+    np.testing.assert_array_equal(seen["k"], r.sim.slots)

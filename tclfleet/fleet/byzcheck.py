@@ -162,21 +162,9 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
     # a leaked key signing far-future sequence numbers locks nobody out
     obey = _opt(sc, "byzantine_obey_s")
-    locked = []
+    _, locked, _ = _obeyed_after(run, "leaked_key", honest, obey, "cmd_applied")
     for e in run.events_of("fault"):
-        if e["detail"].get("fault") != "leaked_key":
-            continue
-        t = e["t_run"]
-        for a in honest:
-            arr = run.tm[a]
-            tr, ca = arr["t_run"], arr["c:cmd_applied"]
-            i0 = np.searchsorted(tr, t, side="right") - 1
-            i1 = np.searchsorted(tr, t + obey, side="right") - 1
-            if i0 < 0 or i1 >= tr.size - 1 or i1 <= i0:
-                continue          # not reporting around the event
-            if ca[i1] <= ca[i0]:
-                locked.append(a)
-        leaked_alpha = e["detail"].get("alpha")
+        leaked_alpha = e["detail"].get("alpha") if e["detail"].get("fault") == "leaked_key" else None
         if leaked_alpha is not None and any(np.any(np.isclose(run.tm[a]["alpha"], leaked_alpha)) for a in honest):
             fails.append("an honest agent ran the leaked key's alpha")
     details["locked_out"] = locked[:20]
@@ -185,24 +173,7 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
     # a key rotation: every agent obeys the new key within one re-sign period
     within = sc.resign_every_s + 2.0 / sc.telemetry_hz
-    late, judged_rot, lags = [], 0, []
-    for e in run.events_of("fault"):
-        if e["detail"].get("fault") != "rotate_key":
-            continue
-        t = e["t_run"]
-        for a in honest:
-            arr = run.tm[a]
-            tr, cn = arr["t_run"], arr["c:cmd_next_key"]
-            i0 = np.searchsorted(tr, t, side="right") - 1
-            i1 = np.searchsorted(tr, t + within, side="right") - 1
-            if i0 < 0 or i1 >= tr.size - 1 or i1 <= i0:
-                continue          # not reporting around the event
-            judged_rot += 1
-            got = np.nonzero(cn[i0:i1 + 1] > cn[i0])[0]
-            if got.size:
-                lags.append(float(tr[i0 + got[0]] - t))
-            else:
-                late.append(a)
+    judged_rot, late, lags = _obeyed_after(run, "rotate_key", honest, within, "cmd_next_key")
     if judged_rot:
         details.update(rotation_judged=judged_rot, rotation_late=late[:20],
                        rotation_max_lag_s=max(lags) if lags else None)
@@ -221,6 +192,32 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     summary += "; " + ("; ".join(fails) if fails else "every bound held")
     return Verdict("byzantine", not fails, summary, details, plot)
 
+
+
+def _obeyed_after(run: Run, fault: str, agents: list[str], within: float,
+                  counter: str) -> tuple[int, list[str], list[float]]:
+    """After each ``fault`` event, which of ``agents`` (reporting before it and after
+    ``within`` s) raised telemetry counter ``counter`` within ``within`` s: (how many were judged,
+    those that did not, each one's lag in s to its first report of a rise)."""
+    judged, missed, lags = 0, [], []
+    for e in run.events_of("fault"):
+        if e["detail"].get("fault") != fault:
+            continue
+        t = e["t_run"]
+        for a in agents:
+            arr = run.tm[a]
+            tr, c = arr["t_run"], arr[f"c:{counter}"]
+            i0 = np.searchsorted(tr, t, side="right") - 1
+            i1 = np.searchsorted(tr, t + within, side="right") - 1
+            if i0 < 0 or i1 >= tr.size - 1 or i1 <= i0:
+                continue          # not reporting around the event
+            judged += 1
+            rose = np.nonzero(c[i0:i1 + 1] > c[i0])[0]
+            if rose.size:
+                lags.append(float(tr[i0 + rose[0]] - t))
+            else:
+                missed.append(a)
+    return judged, missed, lags
 
 def _draw(run: Run, honest: list[str], hostile: dict[str, str], rs, t_f, out: Path) -> str | None:
     plt = _plt()

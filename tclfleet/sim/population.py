@@ -69,6 +69,22 @@ class SimResult:
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
+def initial_state(sc: Scenario, p: TCLParams, rng: np.random.Generator) -> tuple[TCLState, np.ndarray]:
+    """The fleet's state at t = 0 and its phase slots (eq. (11)'s k_j), drawn from ``rng`` right
+    after :func:`build_fleet` drew ``p`` from it: the one rule for both, so a caller that needs the
+    slots before the run (the delay calculator of :mod:`tclfleet.sim.regulate`) gets the very
+    permutation the run simulates."""
+    n = sc.n
+    T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
+    theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
+    st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
+    if sc.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
+        st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
+    slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
+        else np.arange(n)
+    return st, slots
+
+
 def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
     """Draw per-TCL parameters; derive (R, C) from (f, d) or (f, d) from (R, C), eq. (1)."""
     n = sc.n
@@ -146,13 +162,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     cfg = law_config(sc, p)
     n, m, h = sc.n, cfg.samples_per_tick, cfg.h
     n_ticks = int(round(sc.duration / h))
-    T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
-    theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
-    st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
-    if sc.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
-        st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
-    slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
-        else np.arange(n)
+    st, slots = initial_state(sc, p, rng)
     omega = None
     if sc.law == "kuramoto":
         omega = sc.omega.sample(rng, n)  # type: ignore[union-attr]

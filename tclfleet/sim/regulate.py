@@ -273,7 +273,8 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
     sc = parse_scenario(raw)
 
     from .population import build_fleet
-    p = build_fleet(sc, np.random.default_rng(sc.seed))
+    fleet_rng = np.random.default_rng(sc.seed)       # as simulate() draws the fleet, then its start
+    p = build_fleet(sc, fleet_rng)
     baseline = float(p.P @ p.d)
     # an explicit fraction (the caller's) wins over the scenario's kW, which wins over its fraction
     cap = capacity_frac * baseline if capacity_frac is not None else \
@@ -288,9 +289,8 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
     else:
         from coordinator.delay_calculator import DelayCalculator
 
-        from .population import balanced_slots
-        slots = (np.random.default_rng(sc.seed).permutation(sc.n) if sc.slots == "random"
-                 else balanced_slots(p.d) if sc.slots == "balanced" else np.arange(sc.n))
+        from .population import initial_state
+        _, slots = initial_state(sc, p, fleet_rng)    # the slots the run simulates
         calc = DelayCalculator(p.P, p.d, k=slots)
         ctl = AlphaController(*args, calc=calc, window=reg.alpha_window, alpha0=sc.schedule[0].alpha)
     res = simulate(sc, progress=progress, controller=ctl)

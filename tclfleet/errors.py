@@ -34,7 +34,8 @@ class MissingExtra(UsageError):
         names = ",".join(extras)
         which = " and ".join(f"[{e}]" for e in extras)
         super().__init__(f"tclfleet {command} needs the {which} extra{'s' if len(extras) > 1 else ''} "
-                         f"({', '.join(modules)} not installed): pip install 'tclfleet[{names}]'")
+                         f"({', '.join(modules)} not installed): pip install '.[{names}]' in a tclfleet checkout "
+                         f"(or the wheel with that extra)")
 
 
 def missing_modules(modules: tuple[str, ...] | list[str]) -> list[str]:

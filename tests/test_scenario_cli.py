@@ -101,6 +101,23 @@ def test_simulate_writes_a_complete_run_folder(tmp_path):
     assert main(["simulate", str(path), "-o", str(out), "--no-progress"]) == 2
 
 
+def test_simulate_no_plots_needs_no_plotting_library(tmp_path, monkeypatch, capsys):
+    """``--no-plots`` writes the data without matplotlib; without it, a missing matplotlib is exit 2
+    naming the extra (issue 27: the command demanded [plots] either way)."""
+    import tclfleet.errors
+
+    real = tclfleet.errors.missing_modules
+    monkeypatch.setattr(tclfleet.errors, "missing_modules", lambda mods: [m for m in mods if m == "matplotlib"]
+                        + real([m for m in mods if m != "matplotlib"]))
+    monkeypatch.setitem(sys.modules, "matplotlib", None)       # an import of it would fail
+    path = write(tmp_path, BASE)
+    assert main(["simulate", str(path), "-o", str(tmp_path / "data"), "--no-plots", "--no-progress"]) == 0
+    names = {p.name for p in (tmp_path / "data").iterdir()}
+    assert {"metrics.json", "power.csv"} <= names and not any(n.endswith(".png") for n in names)
+    assert main(["simulate", str(path), "-o", str(tmp_path / "plots"), "--no-progress"]) == 2
+    assert "plots" in capsys.readouterr().err and not (tmp_path / "plots").exists()
+
+
 def test_cli_help_and_misuse():
     exe = [sys.executable, "-m", "tclfleet.cli"]
     r = subprocess.run(exe + ["--help"], capture_output=True, text=True)

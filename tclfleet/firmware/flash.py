@@ -69,7 +69,7 @@ def flash(port: str | None = None, env: str = "uno", avrdude: bool = False, dry_
         if not shutil.which("avrdude") and not dry_run:
             raise FlashError("avrdude is not installed (apt-get install avrdude)")
     elif not (shutil.which("pio") or shutil.which("platformio")) and not dry_run:
-        raise FlashError("PlatformIO is not installed: pip install 'tclfleet[firmware]', or use --avrdude")
+        raise FlashError("PlatformIO is not installed: pip install '.[firmware]' in a tclfleet checkout, or use --avrdude")
     cmd = upload_command(dev, env, avrdude, hex_path)
     print(("would run: " if dry_run else "running: ") + " ".join(cmd), file=sys.stderr)
     if dry_run:

@@ -37,7 +37,7 @@ def pio_executable() -> str:
     exe = Path(sys.executable).with_name("pio")
     found = str(exe) if exe.exists() else shutil.which("pio") or shutil.which("platformio")
     if not found:
-        raise PioUnavailable("PlatformIO is not installed: pip install 'tclfleet[firmware]'")
+        raise PioUnavailable("PlatformIO is not installed: pip install '.[firmware]' in a tclfleet checkout")
     return found
 
 

@@ -153,7 +153,7 @@ def test_edge_commands_help(lean, cmd):
 def test_commands_needing_an_extra_name_it(lean, cmd, extras):
     r = _run(lean, *cmd)
     assert r.returncode == 2, r.stdout + r.stderr
-    assert f"tclfleet {cmd[0]} needs the {extras}" in r.stderr and "pip install 'tclfleet[" in r.stderr, r.stderr
+    assert f"tclfleet {cmd[0]} needs the {extras}" in r.stderr and "pip install '.[" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
 
 

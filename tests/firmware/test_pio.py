@@ -14,7 +14,7 @@ from tclfleet.firmware.emulator import Emulator, led_samples
 
 pytestmark = pytest.mark.skipif(
     importlib.util.find_spec("platformio") is None or importlib.util.find_spec("SCons") is None,
-    reason="PlatformIO not installed (pip install 'tclfleet[firmware]')")
+    reason="PlatformIO not installed (pip install '.[firmware]')")
 
 
 @pytest.fixture(scope="module")

@@ -44,12 +44,10 @@ import numpy as np
 
 from coordinator.store import TelemetryStore
 
-from .scenario import FleetScenario
+# the faults that need emulated hosts and those that perturb the frequency consensus: one table
+from tclfleet.schema.scenarios import CONSENSUS_FAULTS, NET_FAULTS
 
-# faults that perturb the frequency consensus (the others — clocks, commands, the coordinator — do not)
-NET_FAULTS = {"net_partition", "net_loss", "net_rate", "link_down", "host_kill"}   # emulated hosts
-CONSENSUS_FAULTS = {"links", "partition", "kill", "kill_worker", "stop", "churn", "router_restart",
-                    "net_partition", "net_loss", "net_rate", "link_down", "host_kill"}
+from .scenario import FleetScenario
 
 
 @dataclass

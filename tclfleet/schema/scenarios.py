@@ -17,7 +17,7 @@ A *distribution* (``P``, ``f``, ``d``, …) is a number or a uniform range ``[lo
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, NamedTuple, Union
 
 from msgspec import UNSET, Meta, Struct, UnsetType, defstruct, field
 from msgspec.structs import fields
@@ -453,28 +453,43 @@ FAULT_KEYS: dict[str, Any] = {
     "attacks": _key(Annotated[list[Literal[BYZ_ATTACKS]], Meta(min_length=1, max_length=16)],  # type: ignore[valid-type]
                     "what the hostile agents do, dealt out among them in turn (default: every attack)"),
 }
-# each fault and its keys
-FAULT_KINDS = {
-    "links": ("duration_s", "drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder", "reorder_ms"),
-    "partition": ("duration_s", "fraction"),
-    "kill": ("count", "restart_after_s"),
-    "kill_worker": ("count",),
-    "stop": ("count", "duration_s"),
-    "router_restart": ("down_s", "host"),
-    "coordinator_restart": ("down_s",),
-    "skew": ("count", "duration_s", "offset_s", "skew_ppm"),
-    "churn": ("leave", "join"),
-    "forge": ("count",),
-    "net_partition": ("duration_s", "groups", "action"),
-    "net_loss": ("duration_s", "host", "percent", "peer", "proto"),
-    "net_rate": ("duration_s", "host", "kbit"),
-    "link_down": ("duration_s", "host"),
-    "host_kill": ("host", "restart_after_s"),
-    "byzantine": ("count", "attacks", "duration_s", "worker"),
-    "leaked_key": ("count",),
-    "rotate_key": (),
+
+
+class FaultKind(NamedTuple):
+    """One nemesis fault: its keys, whether it needs emulated hosts (``[hosts]``), and whether it
+    perturbs the frequency consensus (the consensus checker waits for the fleet to settle after
+    it; clocks, commands, keys and the coordinator do not)."""
+
+    keys: tuple[str, ...]
+    needs_hosts: bool = False
+    perturbs_consensus: bool = False
+
+
+# every fault kind, once: the schema, the nemesis and the checkers read this table
+FAULTS: dict[str, FaultKind] = {
+    "links": FaultKind(("duration_s", "drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder", "reorder_ms"),
+                       perturbs_consensus=True),
+    "partition": FaultKind(("duration_s", "fraction"), perturbs_consensus=True),
+    "kill": FaultKind(("count", "restart_after_s"), perturbs_consensus=True),
+    "kill_worker": FaultKind(("count",), perturbs_consensus=True),
+    "stop": FaultKind(("count", "duration_s"), perturbs_consensus=True),
+    "router_restart": FaultKind(("down_s", "host"), perturbs_consensus=True),
+    "coordinator_restart": FaultKind(("down_s",)),
+    "skew": FaultKind(("count", "duration_s", "offset_s", "skew_ppm")),
+    "churn": FaultKind(("leave", "join"), perturbs_consensus=True),
+    "forge": FaultKind(("count",)),
+    "net_partition": FaultKind(("duration_s", "groups", "action"), needs_hosts=True, perturbs_consensus=True),
+    "net_loss": FaultKind(("duration_s", "host", "percent", "peer", "proto"), needs_hosts=True, perturbs_consensus=True),
+    "net_rate": FaultKind(("duration_s", "host", "kbit"), needs_hosts=True, perturbs_consensus=True),
+    "link_down": FaultKind(("duration_s", "host"), needs_hosts=True, perturbs_consensus=True),
+    "host_kill": FaultKind(("host", "restart_after_s"), needs_hosts=True, perturbs_consensus=True),
+    "byzantine": FaultKind(("count", "attacks", "duration_s", "worker")),
+    "leaked_key": FaultKind(("count",)),
+    "rotate_key": FaultKind(()),
 }
-NET_FAULTS = ("net_partition", "net_loss", "net_rate", "link_down", "host_kill")   # need [hosts]
+FAULT_KINDS = {k: f.keys for k, f in FAULTS.items()}                           # each fault and its keys
+NET_FAULTS = tuple(k for k, f in FAULTS.items() if f.needs_hosts)               # need [hosts]
+CONSENSUS_FAULTS = frozenset(k for k, f in FAULTS.items() if f.perturbs_consensus)
 # one Struct per fault (LinksFault, KillWorkerFault, ...), tagged by its ``fault`` name
 NEMESIS_FAULTS: tuple[type[_Fault], ...] = tuple(
     defstruct(f"{kind.title().replace('_', '')}Fault", [(k, FAULT_KEYS[k] | UnsetType, UNSET) for k in keys],

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,13 +28,12 @@ import msgspec
 import numpy as np
 from msgspec import UNSET
 
-from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
+from edge_agent.law import LawConfig, auto_lockout_s, natural_cycle, rc_from_cycle
 from tclfleet.schema import SchemaError, convert, read_toml, to_python
 from tclfleet.schema.configs import AgentFile, DefencesTable
 
 from .faults import FaultSpec, FaultSpecError
 
-LOCKOUT_DEFAULT_S = 60.0   # a real compressor's minimum ON/OFF time
 # Harness control (ctl frames: fault injection, neighbour lists). "off": ignored (counted as
 # drop_ctl_disabled), the production default; "open": plain ctl frames are obeyed (the fleet
 # harness and the emulator, behind an ACL); "signed": only ctl frames signed with the harness key
@@ -128,8 +126,7 @@ class AgentConfig:
             raise ConfigError(f"tcl: {e}") from None
         if self.lockout_auto and self.law.min_on == 0 and self.law.min_off == 0:
             # 60 s, or half this TCL's shorter natural run (LED "TCLs": a fraction of a second)
-            lock = min(LOCKOUT_DEFAULT_S, 0.5 * min(self.d, 1 - self.d) / self.f)
-            lock = math.floor(lock / self.law.dt + 1e-9) * self.law.dt
+            lock = auto_lockout_s(self.d, self.f, self.law.dt)
             self.law = dataclasses.replace(self.law, min_on=lock, min_off=lock)
         rng = np.random.default_rng([self.seed, *self.id.encode()])
         if self.T0 is None:

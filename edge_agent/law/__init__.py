@@ -22,6 +22,7 @@ from .tick import (
                         LawConfig,
                         TCLParams,
                         TCLState,
+                        auto_lockout_s,
                         da_tick,
                         da_tick_events,
                         hysteresis_tick,
@@ -37,7 +38,7 @@ __all__ = [
     "duty_bias", "hysteresis_switch", "kuramoto_rate", "locked_phase_rate", "order_parameter",
     "phase_switch", "slot_phase", "wrap_angle",
     "deadband", "natural_cycle", "rc_from_cycle", "step_decay", "temperature_step", "time_constant",
-    "LawConfig", "TCLParams", "TCLState", "da_tick", "da_tick_events", "hysteresis_tick",
+    "LawConfig", "TCLParams", "TCLState", "auto_lockout_s", "da_tick", "da_tick_events", "hysteresis_tick",
     "hysteresis_tick_events", "kuramoto_tick", "regulation_state", "set_duty",
     "allocate", "arc_offset_step", "base_orbit", "duty_limits", "flexibility", "orbit_deviation",
 ]

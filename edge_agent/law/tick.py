@@ -33,6 +33,28 @@ from .regulation import arc_offset_step, base_orbit, duty_limits, flexibility, o
 from .switching import TWO_PI, duty_bias, kuramoto_rate, locked_phase_rate, phase_switch, slot_phase
 from .thermal import deadband, equilibrium_temperature, step_decay, time_constant
 
+LOCKOUT_DEFAULT_S = 60.0    # a real compressor's minimum ON/OFF time
+LOCKOUT_FRACTION = 0.5      # ... but never more than half the shortest natural run
+
+
+def auto_lockout_s(d: ArrayLike, f: ArrayLike, dt: float) -> float:
+    """The lock-out ``min_on = min_off = "auto"`` stands for, s: 60 s, or half the shortest
+    natural ON or OFF run ``min(d, 1 − d) / f`` of the TCLs given if that is shorter (LED "TCLs"
+    cycling at 1 Hz get ~0.25 s), in whole samples ``dt``. One rule for the population simulator
+    (the fleet's shortest run) and the agent (its own).
+
+    Parameters
+    ----------
+    d : array_like
+        Natural duty cycles.
+    f : array_like
+        Natural switching frequencies, Hz.
+    dt : float
+        Sample period, s.
+    """
+    shortest = float(np.min(np.minimum(d, np.subtract(1.0, d)) / np.asarray(f, dtype=float)))
+    return max(float(np.floor(min(LOCKOUT_DEFAULT_S, LOCKOUT_FRACTION * shortest) / dt + 1e-9)) * dt, 0.0)
+
 HELD_LONG = 1 << 40   # "held since forever", in samples (the state before the first switch)
 
 

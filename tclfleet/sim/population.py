@@ -11,7 +11,6 @@ sample ``dt``; temperatures, phases and frequencies of a sample of TCLs at ``out
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +24,7 @@ from edge_agent.law import (
     LawConfig,
     TCLParams,
     TCLState,
+    auto_lockout_s,
     complete_graph_step,
     da_tick,
     da_tick_events,
@@ -106,17 +106,12 @@ def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
     return TCLParams(P=P, R=R, C=C, Ta=Ta, Ts=Ts, delta=delta, d=d, f_nat=f)
 
 
-LOCKOUT_DEFAULT_S = 60.0    # compressor protection of a real air conditioner
-LOCKOUT_FRACTION = 0.5      # ... but never more than half the fleet's shortest natural run
-
-
 def lockout_seconds(value: float | str, p: TCLParams, dt: float) -> float:
-    """The lock-out a scenario asks for; ``"auto"``: 60 s, or half the shortest natural ON or OFF
-    run of the fleet if that is shorter (so LED "TCLs" cycling at 1 Hz get ~0.25 s), in whole ``dt``."""
+    """The lock-out a scenario asks for; ``"auto"``: :func:`edge_agent.law.auto_lockout_s` over the
+    fleet (its shortest natural run)."""
     if value != "auto":
         return float(value)
-    shortest = float(np.min(np.minimum(p.d, 1 - p.d) / p.f_nat))
-    return max(math.floor(min(LOCKOUT_DEFAULT_S, LOCKOUT_FRACTION * shortest) / dt + 1e-9) * dt, 0.0)
+    return auto_lockout_s(p.d, p.f_nat, dt)
 
 
 def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tclfleet.schema import SchemaError, convert, to_python
-from tclfleet.schema.law import PHASE_MODES, LawTable  # noqa: F401 - PHASE_MODES: the law's phase modes
+from tclfleet.schema.law import PHASE_MODES, LawTable, cross_field_error  # noqa: F401 - PHASE_MODES: the law's phase modes
 
 from .comfort import GUARD_FREE, apply_guard, guard_update
 from .regulation import arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
@@ -186,13 +186,12 @@ class LawConfig:
         for name in ("min_on", "min_off"):
             if isinstance(getattr(self, name), str):
                 raise ValueError(f"{name}: a number of seconds ('auto' is for files: AgentConfig resolves it)")
-        if not (self.lock_gain * self.h <= 1):
-            raise ValueError(f"lock_gain*h must lie in [0, 1] (got {self.lock_gain * self.h:g})")
+        bad = cross_field_error(self.lock_gain, self.h, self.guard_margin, self.reg_reserve)
+        if bad is not None:
+            raise ValueError(f"{bad[0]}: {bad[1]}")
         if not self.max_cycles_per_hour <= 3600 / self.dt:
             raise ValueError(f"max_cycles_per_hour must lie in [0, 3600/dt] (0: no limit), got "
                              f"{self.max_cycles_per_hour}")
-        if not (0 <= self.reg_reserve <= self.guard_margin):
-            raise ValueError(f"reg_reserve must lie in [0, guard_margin], got {self.reg_reserve}")
 
 
 @dataclass

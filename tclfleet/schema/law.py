@@ -14,6 +14,24 @@ ARC_ANCHORS = ("centre", "start")
 LockOut = Annotated[float, Meta(ge=0.0, le=1e9, description="s")] | Literal["auto"]
 
 
+def cross_field_error(lock_gain: float | None = None, h: float | None = None, guard_margin: float | None = None,
+                      reg_reserve: float | None = None) -> tuple[str, str] | None:
+    """The rules that tie law settings together, written once for every table that carries them
+    (``LawConfig.validate``, a fleet scenario's ``[law]``, a simulator scenario's ``[control]``):
+    ``(field, message)`` of the first one broken, or ``None``.
+
+    * ``lock_gain · h ≤ 1``: the phase lock's correction per control tick ``h = dt · samples_per_tick``
+      (the simulator's ``control_step``) never overshoots the phase error;
+    * ``0 ≤ reg_reserve ≤ guard_margin``: regulation keeps back part of the guard's margin.
+
+    A rule whose settings are not given (``None``) is not checked."""
+    if lock_gain is not None and h is not None and not lock_gain * h <= 1:
+        return "lock_gain", f"lock_gain * h (the control tick, dt * samples_per_tick) must be <= 1 (is {lock_gain * h:g})"
+    if reg_reserve is not None and guard_margin is not None and not 0 <= reg_reserve <= guard_margin:
+        return "reg_reserve", f"must lie in [0, guard_margin = {guard_margin:g}] (is {reg_reserve:g})"
+    return None
+
+
 class LawTable(Struct, forbid_unknown_fields=True):
     """``[law]``: how the switching law runs (``edge_agent.law.LawConfig``; its cross-field rules,
     e.g. ``lock_gain · h ≤ 1``, are checked by ``LawConfig.validate``)."""

@@ -26,7 +26,7 @@ from .configs import DefencesTable
 from .core import invalid
 from .faults import Ms, SkewPpm
 from .frames import BYZ_ATTACKS, Mode
-from .law import LawTable
+from .law import LawTable, cross_field_error
 from .types import (
     MAX_FINITE,
     MAX_NEIGHBOURS,
@@ -302,9 +302,9 @@ class SimScenarioFile(_Table, kw_only=True):
                 raise invalid("schema", "kuramoto.omega", "required for law = 'kuramoto'")
             if self.kuramoto.alpha is not UNSET:
                 _angle(self.kuramoto.alpha, n, "kuramoto.alpha")
-        if ct.lock_gain * self.time.control_step > 1:
-            raise invalid("range", "control.lock_gain",
-                          f"lock_gain * control_step must be <= 1 (is {ct.lock_gain * self.time.control_step:g})")
+        bad = cross_field_error(ct.lock_gain, self.time.control_step)
+        if bad is not None:
+            raise invalid("range", f"control.{bad[0]}", bad[1])
 
 
 # ================================================================================ fleet scenarios
@@ -369,10 +369,10 @@ class FleetLaw(_Table):
     reg_reserve: RegReserve | UnsetType = UNSET     # <= guard_margin
 
     def __post_init__(self) -> None:
-        if self.reg_reserve is not UNSET and self.reg_reserve > self.guard_margin:
-            raise invalid("range", "reg_reserve", f"must be <= guard_margin = {self.guard_margin:g}")
-        if self.lock_gain * self.dt * self.samples_per_tick > 1:
-            raise invalid("range", "lock_gain", "lock_gain * dt * samples_per_tick must be <= 1")
+        bad = cross_field_error(self.lock_gain, self.dt * self.samples_per_tick, self.guard_margin,
+                                None if self.reg_reserve is UNSET else self.reg_reserve)
+        if bad is not None:
+            raise invalid("range", bad[0], bad[1])
 
 
 class FleetConsensus(_Table):

@@ -19,6 +19,7 @@ from msgspec import UNSET
 from msgspec.structs import asdict, fields
 
 from tclfleet.schema.core import SchemaError, convert, lookup
+from tclfleet.schema.law import cross_field_error
 from tclfleet.schema.scenarios import Law, SimRegulation, SimScenarioFile, Topology, angle, bounds
 
 LAWS, TOPOLOGIES = get_args(Law), get_args(Topology)
@@ -142,9 +143,9 @@ def parse_scenario(raw: dict[str, Any], source: str = "") -> Scenario:
     regulation = None
     if "regulation" in raw:
         rg = f.regulation
-        if rg.reserve > ct.guard_margin:
-            raise ScenarioError("regulation.reserve", rg.reserve, f"must be <= control.guard_margin = {ct.guard_margin:g}",
-                                source, "range")
+        bad = cross_field_error(guard_margin=ct.guard_margin, reg_reserve=rg.reserve)
+        if bad is not None:       # the [regulation] table carries the law's reserve (reg_reserve)
+            raise ScenarioError("regulation.reserve", rg.reserve, bad[1], source, "range")
         if fl.law != "da":
             raise ScenarioError("fleet.law", fl.law, "a [regulation] scenario needs the DA law ('da')", source)
         regulation = Regulation(**{k: None if v is UNSET else v for k, v in asdict(rg).items()})

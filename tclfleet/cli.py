@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     debug = level <= logging.DEBUG
     clean = (lambda e: str(e)) if debug else one_line  # noqa: E731
     try:
-        require(cmd, getattr(args, "needs", ()))
+        needs = getattr(args, "needs", ())
+        require(cmd, needs(args) if callable(needs) else needs)
         rc = args.func(args)
     except MissingExtra as e:
         print(e, file=sys.stderr)

@@ -65,9 +65,10 @@ def describe(func: Handler) -> str | None:
 
 
 def command(sub: argparse._SubParsersAction, name: str, func: Handler, help: str,
-            needs: tuple[str, ...] = ()) -> argparse.ArgumentParser:
+            needs: tuple[str, ...] | Callable[[argparse.Namespace], tuple[str, ...]] = ()) -> argparse.ArgumentParser:
     """Add subcommand ``name`` run by ``func``; ``needs``: modules of extras it imports (checked by
-    ``tclfleet.cli`` before ``func`` runs, exit 2 naming the extra)."""
+    ``tclfleet.cli`` before ``func`` runs, exit 2 naming the extra), or a function of the parsed
+    arguments giving them (what a flag such as ``--no-plots`` spares)."""
     p = sub.add_parser(name, help=help, description=describe(func))
     p.set_defaults(func=func, **({"needs": needs} if needs else {}))
     return p

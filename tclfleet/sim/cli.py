@@ -12,7 +12,7 @@ from tclfleet.errors import UsageError
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = command(sub, "simulate", _simulate, "run a population simulation from a scenario TOML file",
-                needs=("scipy", "tqdm"))      # matplotlib too, unless --no-plots (checked in _simulate)
+                needs=lambda a: ("scipy", "tqdm") + (() if a.no_plots else ("matplotlib",)))
     p.add_argument("scenario", help="scenario TOML file")
     run_folder_args(p, "runs/<scenario name>")
     p.add_argument("--no-plots", action="store_true", help="write the data only (metrics and CSV files, no PNG)")
@@ -30,10 +30,6 @@ def _simulate(args: argparse.Namespace) -> int:
     distributed-averaging law, from a scenario file (see tclfleet/scenarios/ for examples). Writes a
     run folder with metrics.json, power.csv, frequency.csv, tcl_sample.csv and PNG plots (not with
     --no-plots)."""
-    from tclfleet.errors import require
-
-    if not args.no_plots:
-        require("simulate", ("matplotlib",))   # the data alone (--no-plots) needs no plotting library
     from .output import PlotWorker, write_run
     from .population import simulate
     from .scenario import ScenarioError, load_scenario

@@ -80,7 +80,8 @@ def main() -> int:
     out = Path(args.out)
     rows = json.loads(out.read_text())["rows"] if args.append and out.exists() else []
     for name in names:
-        for i in range(1, args.runs + 1):
+        done = sum(r["scenario"] == name for r in rows)   # --append numbers on from the runs recorded
+        for i in range(done + 1, done + args.runs + 1):
             try:
                 row = measure(name, i, args.keep)
             except Exception as e:

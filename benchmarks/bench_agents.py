@@ -46,11 +46,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from edge_agent import topology  # noqa: E402
-from edge_agent.config import AgentConfig, zenoh_config  # noqa: E402
+from edge_agent.config import AgentConfig  # noqa: E402
 from edge_agent.law import LawConfig  # noqa: E402
 from edge_agent.law.consensus import laplacian, spectral_gap  # noqa: E402
-from edge_agent.worker import Worker, open_session  # noqa: E402
+from edge_agent.worker import Worker  # noqa: E402
+from tclbase import topology  # noqa: E402
+from tclbase.zsession import open_session, zenoh_config  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 

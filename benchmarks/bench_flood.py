@@ -39,8 +39,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from edge_agent import keys  # noqa: E402
-from edge_agent.config import zenoh_config  # noqa: E402
+from tclbase import keyexpr  # noqa: E402
+from tclbase.zsession import zenoh_config  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 FLEET = "flood"
@@ -191,7 +191,7 @@ def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None, st
     save_key(generate_key(kid="flood"), tmp / "fleet.key", overwrite=True)
     pub = str(tmp / "fleet.key.pub")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    ghost_key, cmd_key = keys.gossip(FLEET, "ghost"), keys.cmd_state(FLEET)
+    ghost_key, cmd_key = keyexpr.gossip(FLEET, "ghost"), keyexpr.cmd_state(FLEET)
     n_g = frames // 2
     # junk gossip: not msgpack at all (0xc1 is never used) -> decode drops it as malformed
     plan = [(ghost_key, n_g, "\xc1" * 52), (cmd_key, frames - n_g, _junk_envelope_prefix())]
@@ -271,8 +271,8 @@ def flood_coordinator(frames: int, inbox_items: int = 50_000) -> dict:
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     per_key = frames * 9 // 1000       # 90 % telemetry of 100 made-up agents, the rest hellos; not msgpack
-    plan = [(keys.telemetry(FLEET, f"fake{i}"), per_key, "\xc1" * 60) for i in range(100)]
-    plan.append((keys.hello(FLEET, "fake0"), frames - 100 * per_key, "\xc1" * 60))
+    plan = [(keyexpr.telemetry(FLEET, f"fake{i}"), per_key, "\xc1" * 60) for i in range(100)]
+    plan.append((keyexpr.hello(FLEET, "fake0"), frames - 100 * per_key, "\xc1" * 60))
     att = Attacker(ep, plan)
     co = Coordinator(CoordinatorConfig(fleet=FLEET, key=generate_key(kid="c"), ttl_s=5.0, resign_every_s=0.5,
                                        inbox_items=inbox_items),

@@ -7,7 +7,7 @@ Every router runs in its own process on a free loopback port; this process is th
 * **sessions** — client sessions opened one after another to one router (in a fresh interpreter
   per trial) until ``--max`` are open or an open fails: with ``transport/shared_memory/enabled``
   on, with it off, and with Zenoh's default ``transport/unicast/max_sessions``. Why every config
-  tclfleet writes has shared memory off (``edge_agent.config.zenoh_config`` forces it) and why
+  tclfleet writes has shared memory off (``tclbase.zsession.zenoh_config`` forces it) and why
   ``tclfleet deploy init`` raises ``max_sessions`` (``--max-sessions``, default 4000).
 * **acl** — the router config ``tclfleet deploy`` renders for 1,000 agents (one ACL subject and
   its rules each, ``tclfleet.deploy.zconf``): its size and the time ``zenoh.Config.from_file``
@@ -164,9 +164,9 @@ def _throughput(pub_config, sub_config, key_pub: str, key_sub: str, seconds: flo
 
 
 def tls(tmp: Path, opens: int, seconds: float) -> dict:
-    from edge_agent import keys
-    from edge_agent.config import zenoh_config
     from edge_agent.fleetkeys import generate_key, save_key
+    from tclbase import keyexpr
+    from tclbase.zsession import zenoh_config
     from tclfleet.deploy import zconf
     from tclfleet.deploy.install import Bundle, init_bundle, install_many
 
@@ -184,13 +184,13 @@ def tls(tmp: Path, opens: int, seconds: float) -> dict:
                  str(etc / "zenoh/router-hub.json5")]):
         a0, a1 = (lambda: zenoh_config(etc / "zenoh/agent-a0.json5")), (lambda: zenoh_config(etc / "zenoh/agent-a1.json5"))
         out["tls_mtls_password_acl"] = {**_open_times(a0, opens),
-                                        **_throughput(a0, a1, keys.gossip("bench", "a0"), keys.gossip("bench", "*"),
+                                        **_throughput(a0, a1, keyexpr.gossip("bench", "a0"), keyexpr.gossip("bench", "*"),
                                                       seconds)}
     ep = f"tcp/127.0.0.1:{free_port()}"
     with plain_router(ep):
         c = lambda: zenoh_config(mode="client", connect=[ep])   # noqa: E731
         out["plain_tcp"] = {**_open_times(c, opens),
-                            **_throughput(c, c, keys.gossip("bench", "a0"), keys.gossip("bench", "*"), seconds)}
+                            **_throughput(c, c, keyexpr.gossip("bench", "a0"), keyexpr.gossip("bench", "*"), seconds)}
     return out
 
 

@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from provenance import row_start  # noqa: E402
 
-from edge_agent import topology  # noqa: E402
+from tclbase import topology  # noqa: E402
 from tclfleet.fleet.procs import free_port  # noqa: E402
 from tclfleet.fleet.spec import LEAN_RUNTIME  # noqa: E402
 
@@ -52,7 +52,7 @@ F = "tclfleet/m"
 
 
 def _config(ep: str):
-    from edge_agent.config import zenoh_config
+    from tclbase.zsession import zenoh_config
     return zenoh_config(mode="client", connect=[ep])
 
 

@@ -404,7 +404,7 @@ def save_model(model: AlphaModel, stem: str | Path, extra: dict[str, Any] | None
     """Write ``<stem>.pt`` (state dict) and ``<stem>.json`` (metadata, scalers, SHA-256 of the .pt)."""
     import torch
 
-    from edge_agent.atomic import atomic_write
+    from tclbase.atomic import atomic_write
 
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)

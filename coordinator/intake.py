@@ -3,7 +3,7 @@
 Shared by the coordinator (:class:`coordinator.service.Coordinator`) and the fleet harness's
 observer (:class:`tclfleet.fleet.observer.Observer`):
 
-* **Bounded inbox** — Zenoh callbacks only enqueue (:class:`edge_agent.inbox.Inbox`: beyond its
+* **Bounded inbox** — Zenoh callbacks only enqueue (:class:`tclbase.inbox.Inbox`: beyond its
   bounds frames are shed, counted ``inbox_shed_<kind>``); an oversized telemetry or hello frame is
   dropped (counted) before it is queued. Extra subscriptions (signed commands, signal frames) feed
   the same inbox for the owner to handle.
@@ -31,8 +31,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from edge_agent import keys, wire
-from edge_agent.inbox import Inbox
+from edge_agent import wire
+from tclbase import keyexpr
+from tclbase.inbox import Inbox
 
 log = logging.getLogger("coordinator.intake")
 
@@ -99,14 +100,14 @@ class Intake:
 
         def on_alive(sample):
             key = str(sample.key_expr)
-            if not ok(keys.agent_of(key, f, "alive") or ""):
+            if not ok(keyexpr.agent_of(key, f, "alive") or ""):
                 return
             offer("alive", ("alive", key, sample.kind == zenoh.SampleKind.PUT, time.time()), len(key))
 
         def bounded(kind, limit, drops, leaf):
             def on(sample):
                 key = str(sample.key_expr)
-                if accept is not None and not ok(keys.agent_of(key, f, leaf) or ""):
+                if accept is not None and not ok(keyexpr.agent_of(key, f, leaf) or ""):
                     return
                 raw = sample.payload.to_bytes()
                 if len(raw) > limit:   # what the decoder would drop, before queueing
@@ -124,11 +125,11 @@ class Intake:
 
         cb = zenoh.handlers.Callback
         decls = [
-            session.liveliness().declare_subscriber(keys.alive_all(f), cb(on_alive, indirect=False), history=True),
-            session.declare_subscriber(keys.telemetry_all(f), cb(bounded("tm", wire.MAX_TELEMETRY_BYTES,
+            session.liveliness().declare_subscriber(keyexpr.alive_all(f), cb(on_alive, indirect=False), history=True),
+            session.declare_subscriber(keyexpr.telemetry_all(f), cb(bounded("tm", wire.MAX_TELEMETRY_BYTES,
                                                                          ("tm_dropped", "tm_drop_size"), "telemetry"),
                                                                  indirect=False)),
-            session.declare_subscriber(keys.hello(f, "*"), cb(bounded("hello", wire.MAX_HELLO_BYTES,
+            session.declare_subscriber(keyexpr.hello(f, "*"), cb(bounded("hello", wire.MAX_HELLO_BYTES,
                                                                       ("hello_drop_size",), "hello"), indirect=False)),
         ]
         for kind, key in (extra or {}).items():
@@ -154,7 +155,7 @@ class Intake:
         return False
 
     def on_alive(self, key: str, alive: bool, ts: float) -> bool:
-        agent = keys.agent_of(key, self.fleet, "alive")
+        agent = keyexpr.agent_of(key, self.fleet, "alive")
         if agent is None:
             self.count("alive_bad_key")
             return False
@@ -166,7 +167,7 @@ class Intake:
         return changed
 
     def on_hello(self, key: str, raw: bytes) -> None:
-        agent = keys.agent_of(key, self.fleet, "hello")
+        agent = keyexpr.agent_of(key, self.fleet, "hello")
         try:
             h = wire.decode_hello(raw)
         except wire.Drop as e:
@@ -180,7 +181,7 @@ class Intake:
 
     def on_telemetry(self, key: str, raw: bytes, ts: float) -> dict | None:
         """Validate, bound and keep one frame; returns the accepted map (None if dropped)."""
-        agent = keys.agent_of(key, self.fleet, "telemetry")
+        agent = keyexpr.agent_of(key, self.fleet, "telemetry")
         try:
             tm = wire.decode_telemetry(raw)
             if agent is None or tm["src"] != agent:

@@ -178,10 +178,10 @@ class VenConfig:
 def ven_settings(args: Any) -> VenConfig:
     """The VEN's settings from ``tclfleet coordinator``'s effective settings (flags over ``[openadr]``).
 
-    Raises :class:`tclfleet.errors.UsageError` (exit 2) naming the flag or field, or
-    :class:`~tclfleet.errors.MissingExtra` naming the ``[openadr]`` extra when openleadr is absent.
+    Raises :class:`tclbase.errors.UsageError` (exit 2) naming the flag or field, or
+    :class:`~tclbase.errors.MissingExtra` naming the ``[openadr]`` extra when openleadr is absent.
     Also sends this module's log (every event decision) to stderr when nothing else handles it."""
-    from tclfleet.errors import EXTRAS, UsageError, require
+    from tclbase.errors import EXTRAS, UsageError, require
 
     require("coordinator", EXTRAS["openadr"])
     if not args.ven_name:
@@ -215,9 +215,9 @@ def _file_only_settings(args: Any) -> dict[str, Any]:
     if getattr(args, "config", None):
         import msgspec
 
-        from tclfleet.errors import UsageError
-        from tclfleet.schema import SchemaError, load_toml
-        from tclfleet.schema.coordinator import CoordinatorFile
+        from tclbase.errors import UsageError
+        from tclbase.schema import SchemaError, load_toml
+        from tclbase.schema.coordinator import CoordinatorFile
 
         try:
             doc = load_toml(args.config, CoordinatorFile)

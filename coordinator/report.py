@@ -141,7 +141,7 @@ def plot_telemetry(tm: list[dict], path: Path) -> bool:
 
 def render_report(store_path: str | Path, run: int | str | None, folder: str | Path) -> Path:
     """Write the report of one run (by id or name; ``None``: the latest run) into the existing
-    ``folder`` (``tclfleet report`` builds it atomically, :func:`tclfleet.runfolder.atomic_dir`);
+    ``folder`` (``tclfleet report`` builds it atomically, :func:`tclbase.runfolder.atomic_dir`);
     returns the path of ``report.md``."""
     folder = Path(folder)
     with TelemetryStore(store_path, readonly=True) as st:

@@ -1,11 +1,11 @@
 """Operator requests: the one way into the coordinator's control API from outside its process.
 
 A request is a signed envelope of :mod:`edge_agent.envelope` with ``kind = "req"`` and the body
-:class:`tclfleet.schema.frames.RequestBody` (``op`` = ``mode`` | ``alpha`` | ``regulate``), signed
+:class:`tclbase.schema.frames.RequestBody` (``op`` = ``mode`` | ``alpha`` | ``regulate``), signed
 by an **operator key** (Ed25519, ``tclfleet keys new``) whose public half the coordinator was given
 (``--operator-pub FILE`` or ``[coordinator] operators``). It arrives as the payload of a Zenoh query
-on ``tclfleet/<fleet>/coord/request`` (:func:`edge_agent.keys.coord_request`), and the reply is a
-plain :class:`~tclfleet.schema.frames.Reply` frame: ``ok`` with the request's ``seq``, or the
+on ``tclfleet/<fleet>/coord/request`` (:func:`tclbase.keyexpr.coord_request`), and the reply is a
+plain :class:`~tclbase.schema.frames.Reply` frame: ``ok`` with the request's ``seq``, or the
 reason it was refused.
 
 Why requests and not a second signer: the gateway that turns MQTT commands into requests
@@ -38,7 +38,7 @@ import msgpack
 from edge_agent.envelope import ENVELOPE_LIMITS, CommandRejected, unpack_envelope
 from edge_agent.fleetkeys import FleetKey
 from edge_agent.verifier import CommandVerifier
-from tclfleet.schema.frames import MAX_REPLY_BYTES, VERSION
+from tclbase.schema.frames import MAX_REPLY_BYTES, VERSION
 
 __all__ = ["OperatorRequests", "REQUEST_MAX_TTL_S", "Refused", "load_operator_keys", "reply_frame"]
 
@@ -57,7 +57,7 @@ class Refused(Exception):
 
 
 def reply_frame(ok: bool, seq: int, reason: str = "", detail: str = "") -> bytes:
-    """A :class:`~tclfleet.schema.frames.Reply` frame, bounded to its declared sizes."""
+    """A :class:`~tclbase.schema.frames.Reply` frame, bounded to its declared sizes."""
     frame = {"v": VERSION, "k": "rep", "ok": bool(ok), "seq": int(seq), "reason": reason[:64], "detail": detail[:512]}
     raw = msgpack.packb(frame, use_bin_type=True)
     assert len(raw) <= MAX_REPLY_BYTES
@@ -103,9 +103,9 @@ class OperatorRequests:
         threads."""
         import zenoh
 
-        from edge_agent import keys
+        from tclbase import keyexpr
 
-        key = keys.coord_request(self.coord.cfg.fleet)
+        key = keyexpr.coord_request(self.coord.cfg.fleet)
 
         def on_query(query: Any) -> None:
             try:
@@ -201,12 +201,12 @@ def ask(session: Any, fleet: str, raw: bytes, timeout: float = 5.0) -> dict[str,
     """Send one signed request to the coordinator of ``fleet`` and return its reply
     (``{"ok", "seq", "reason", "detail"}``), or ``None`` when no coordinator answered in ``timeout``
     s or the answer was not a valid reply frame (so a caller can say "no reply" and count it)."""
-    from edge_agent import keys
-    from tclfleet.schema import SchemaError, decode_msgpack
-    from tclfleet.schema.frames import Reply
+    from tclbase import keyexpr
+    from tclbase.schema import SchemaError, decode_msgpack
+    from tclbase.schema.frames import Reply
 
     try:
-        replies = session.get(keys.coord_request(fleet), payload=raw, timeout=timeout)
+        replies = session.get(keyexpr.coord_request(fleet), payload=raw, timeout=timeout)
         for reply in replies:
             if reply.ok is None:
                 continue

@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from edge_agent import keys
 from edge_agent.envelope import CommandSigner
-from edge_agent.modes import MODES
+from tclbase import keyexpr
+from tclbase.modes import MODES
 
 from .dispatch import IDLE
 from .intake import FleetView, Intake
@@ -72,7 +72,7 @@ class CoordinatorConfig:
     retry_s: float = 1.0           # a command that could not be signed or sent (disk full) is retried after this
 
     def __post_init__(self) -> None:
-        keys.check_name(self.fleet, "fleet name")
+        keyexpr.check_name(self.fleet, "fleet name")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if not (self.alpha == "flat" or (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha)
@@ -195,7 +195,7 @@ class Coordinator:
     def start(self) -> Coordinator:
         import zenoh
 
-        from edge_agent.worker import open_session
+        from tclbase.zsession import open_session
 
         if self.dispatch is not None and self.regulator is None:
             raise ValueError("a dispatch needs a regulator (its capacity and frame period)")
@@ -206,14 +206,14 @@ class Coordinator:
             cur = self._current
             try:
                 if cur is not None:
-                    query.reply(keys.cmd_current(f), cur)
+                    query.reply(keyexpr.cmd_current(f), cur)
             except Exception:
                 pass
 
         self._decls += self.intake.subscribe(s)
-        self._decls.append(s.declare_queryable(keys.cmd_current(f), zenoh.handlers.Callback(on_query, indirect=False)))
-        self._pub_cmd = s.declare_publisher(keys.cmd_state(f))
-        self._pub_sig = s.declare_publisher(keys.cmd_signal(f))
+        self._decls.append(s.declare_queryable(keyexpr.cmd_current(f), zenoh.handlers.Callback(on_query, indirect=False)))
+        self._pub_cmd = s.declare_publisher(keyexpr.cmd_state(f))
+        self._pub_sig = s.declare_publisher(keyexpr.cmd_signal(f))
         if self.requests is not None:
             self._decls.append(self.requests.declare(s))
         self._running = True
@@ -226,7 +226,7 @@ class Coordinator:
         self._q.put(("stop",))
         if self._thread is not None:
             self._thread.join(5.0)
-        from edge_agent.worker import close_session
+        from tclbase.zsession import close_session
 
         close_session(self._session, self._decls)
         self._session = None

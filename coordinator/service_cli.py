@@ -10,11 +10,11 @@ import threading
 import time
 from pathlib import Path
 
-from edge_agent.modes import MODES
-from tclfleet.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
-from tclfleet.errors import UsageError
+from tclbase.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
+from tclbase.errors import UsageError
+from tclbase.modes import MODES
 
-# flag dest -> (table, field) of the --config file (tclfleet/schema/coordinator.py)
+# flag dest -> (table, field) of the --config file (tclbase/schema/coordinator.py)
 FILE_FIELDS = {
     "fleet": ("coordinator", "fleet"), "key": ("coordinator", "key"), "store": ("coordinator", "store"),
     "name": ("coordinator", "name"), "seq_file": ("coordinator", "seq_file"),
@@ -39,7 +39,7 @@ SWITCHES = ("follow", "regulate", "openadr_vtn", "ven_name")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from tclfleet.schema.coordinator import CommandsTable, CoordinatorTable, FollowTable, RegulateTable
+    from tclbase.schema.coordinator import CommandsTable, CoordinatorTable, FollowTable, RegulateTable
 
     co, cm, fo, rg = CoordinatorTable(), CommandsTable(), FollowTable(), RegulateTable(signal="pjm")
     p = sub.add_parser(
@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "a flag overrides the field of the file it names. The defaults below apply to what "
                     "neither gives.")
     # every default is None: "not given", so that a --config value can stand (defaults: the schema's)
-    p.add_argument("--config", metavar="FILE", help="coordinator TOML file (tclfleet/schema/coordinator.py)")
+    p.add_argument("--config", metavar="FILE", help="coordinator TOML file (tclbase/schema/coordinator.py)")
     p.add_argument("--fleet", help="fleet name (required here or as [coordinator] fleet)")
     p.add_argument("--key", help="signing key file from `tclfleet keys new` (required here or as [coordinator] key)")
     p.add_argument("--operator-pub", action="append", metavar="FILE",
@@ -113,8 +113,8 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     A bad file raises :class:`UsageError` naming the file and the field (exit code 2)."""
     import msgspec
 
-    from tclfleet.schema import SchemaError, load_toml
-    from tclfleet.schema.coordinator import CoordinatorFile, FollowTable, OpenADRTable, RegulateTable
+    from tclbase.schema import SchemaError, load_toml
+    from tclbase.schema.coordinator import CoordinatorFile, FollowTable, OpenADRTable, RegulateTable
 
     base = Path(".")
     if args.config:
@@ -196,15 +196,16 @@ def _reload_key(coord, path: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from edge_agent.config import ConfigError, zenoh_config
     from edge_agent.fleetkeys import KeyFileError, load_key
+    from tclbase.errors import ConfigError
+    from tclbase.zsession import zenoh_config
 
     from .service import Coordinator, CoordinatorConfig
     from .store import TelemetryStore
 
     args = settings(args)
     if args.openadr_vtn:   # named first: without openleadr no part of the VEN can run
-        from tclfleet.errors import EXTRAS, require
+        from tclbase.errors import EXTRAS, require
 
         require("coordinator", EXTRAS["openadr"])
     if not args.zenoh_config and not args.connect:

@@ -66,7 +66,7 @@ from typing import Any
 import msgpack
 
 from edge_agent import wire
-from edge_agent.inbox import Inbox
+from tclbase.inbox import Inbox
 
 log = logging.getLogger("coordinator.store")
 

@@ -1,7 +1,7 @@
 """Edge agent: one smart thermostat — the law (``edge_agent.law``) and its Zenoh networking.
 
 ``Agent`` (one node), ``Worker`` (hosts many agents in one process), ``AgentConfig``.
-Key expressions: :mod:`edge_agent.keys`; wire schemas: :mod:`edge_agent.wire` and PROTOCOL.md.
+Key expressions: :mod:`tclbase.keyexpr`; wire schemas: :mod:`edge_agent.wire` and PROTOCOL.md.
 """
 
 from __future__ import annotations

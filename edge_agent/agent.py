@@ -33,10 +33,11 @@ from typing import Any
 
 import zenoh
 
-from tclfleet.schema.coordinator import CommandsTable
-from tclfleet.schema.types import MAX_SUM
+from tclbase import keyexpr
+from tclbase.schema.coordinator import CommandsTable
+from tclbase.schema.types import MAX_SUM
 
-from . import keys, wire
+from . import wire
 from .config import AgentConfig
 from .defences import VIOLATIONS, Screen, next_round
 from .faults import INJECT_COUNTERS, FaultInjector, FaultSpec, FaultSpecError
@@ -46,7 +47,7 @@ from .law.regulation import fill_level_grid
 from .lawpath import FleetClock, LawRunner
 
 # how long an agent with a command key runs its initial mode without a valid command: the
-# coordinator's default command TTL (tclfleet.schema.coordinator.CommandsTable.ttl_s)
+# coordinator's default command TTL (tclbase.schema.coordinator.CommandsTable.ttl_s)
 FIRST_COMMAND_TTL_S = CommandsTable().ttl_s
 log = logging.getLogger("edge_agent.agent")
 
@@ -62,7 +63,7 @@ N_TOTALS = 3 + 2 * len(REG_GRID)
 
 
 class Agent:
-    """An addressable node of the fleet (keys in :mod:`edge_agent.keys`, schemas in :mod:`edge_agent.wire`).
+    """An addressable node of the fleet (keys in :mod:`tclbase.keyexpr`, schemas in :mod:`edge_agent.wire`).
 
     Create agents through :meth:`edge_agent.worker.Worker.add_agent`; read-only attributes
     (:attr:`estimate`, :attr:`counters`, ...) may be read from any thread.
@@ -177,21 +178,21 @@ class Agent:
             self._link.join(me, self._rx_ctl)
         elif best_effort:
             # only a declared publisher carries a reliability (Session.put has none)
-            self._pub_gossip = s.declare_publisher(keys.gossip(f, me), reliability=zenoh.Reliability.BEST_EFFORT)
+            self._pub_gossip = s.declare_publisher(keyexpr.gossip(f, me), reliability=zenoh.Reliability.BEST_EFFORT)
         else:
-            self._pub_gossip = KeyPut(s, keys.gossip(f, me))
-        self._pub_tm = KeyPut(s, keys.telemetry(f, me))
+            self._pub_gossip = KeyPut(s, keyexpr.gossip(f, me))
+        self._pub_tm = KeyPut(s, keyexpr.telemetry(f, me))
         for n in self.neighbours:
             self._subscribe_neighbour(n)
         # through the worker: agents of a shared session listening to one key share one subscriber
-        for key in ((keys.fleet_ctl(f),) if self._link is not None else (keys.agent_ctl(f, me), keys.fleet_ctl(f))):
+        for key in ((keyexpr.fleet_ctl(f),) if self._link is not None else (keyexpr.agent_ctl(f, me), keyexpr.fleet_ctl(f))):
             self._other.append(w.subscribe(s, key, self._rx_ctl))
-        self._other.append(w.subscribe(s, keys.cmd_state(f), self._rx_cmd))
-        self._other.append(w.subscribe(s, keys.cmd_signal(f), self._rx_signal))
-        self._token = s.liveliness().declare_token(keys.alive(f, me))
+        self._other.append(w.subscribe(s, keyexpr.cmd_state(f), self._rx_cmd))
+        self._other.append(w.subscribe(s, keyexpr.cmd_signal(f), self._rx_signal))
+        self._token = s.liveliness().declare_token(keyexpr.alive(f, me))
         self._send_hello()
         # the command in force, from the coordinator's queryable (agents joining together share the get)
-        w.fetch(s, keys.cmd_current(f), self._rx_cmd, timeout=5.0)
+        w.fetch(s, keyexpr.cmd_current(f), self._rx_cmd, timeout=5.0)
         self.worker.post(self._schedule_timers)
 
     def _subscribe_neighbour(self, n: str) -> None:
@@ -200,7 +201,7 @@ class Agent:
             self._subs[n] = [self._link.listen(self, n, partial(self._rx_gossip, n))]
             return
         # decoded once per frame for every hosted agent listening to n; shed while overloaded
-        self._subs[n] = [w.subscribe(s, keys.gossip(f, n), partial(self._rx_gossip, n),
+        self._subs[n] = [w.subscribe(s, keyexpr.gossip(f, n), partial(self._rx_gossip, n),
                                      decode=wire.decode_gossip, shed=True)]
         if w.session_mode == "shared":
             # one fleet-wide liveliness subscriber per shared session (Worker.watch_alive): a router
@@ -214,7 +215,7 @@ class Agent:
         def on_alive(sample, n=n):
             post(self._on_alive, n, sample.kind == zenoh.SampleKind.PUT)
         self._subs[n].append(
-            s.liveliness().declare_subscriber(keys.alive(f, n), zenoh.handlers.Callback(on_alive, indirect=False),
+            s.liveliness().declare_subscriber(keyexpr.alive(f, n), zenoh.handlers.Callback(on_alive, indirect=False),
                                               history=True))
 
     def _unsubscribe_neighbour(self, n: str) -> None:
@@ -240,7 +241,7 @@ class Agent:
 
     def _send_hello(self) -> None:
         try:
-            self.session.put(keys.hello(self.fleet, self.id),
+            self.session.put(keyexpr.hello(self.fleet, self.id),
                              wire.encode_hello(self.id, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
                                                self.neighbours, _version()))
             self.count("tx_hello")
@@ -436,7 +437,7 @@ class Agent:
         rp = h.replay_due()
         if rp is not None:
             try:
-                self.session.put(keys.cmd_state(self.fleet) if rp[0] == "cmd" else keys.cmd_signal(self.fleet), rp[1])
+                self.session.put(keyexpr.cmd_state(self.fleet) if rp[0] == "cmd" else keyexpr.cmd_signal(self.fleet), rp[1])
                 self.count("byz_replayed")
             except Exception:
                 self.count("tx_error")
@@ -967,7 +968,7 @@ def make_law_runner(cfg: AgentConfig) -> LawRunner:
 
 def _version() -> str:
     try:
-        from tclfleet import __version__
+        from tclbase import __version__
         return __version__
     except Exception:
         return "0"

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 
-from tclfleet.schema.frames import BYZ_ATTACKS
+from tclbase.schema.frames import BYZ_ATTACKS
 
 INFLATE_RATIO = 1.3       # × own f: inside the default plausible band (0.5-2 ×)
 FUTURE_MS = 600_000       # a round ten minutes ahead

@@ -10,8 +10,8 @@ import threading
 import time
 from pathlib import Path
 
-from tclfleet.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
-from tclfleet.errors import UsageError
+from tclbase.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
+from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,8 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
-    from .config import ConfigError, load_toml
+    from tclbase.errors import ConfigError
 
+    from .config import load_toml
     data: dict = {}
     base = None
     if args.config:
@@ -83,9 +84,10 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
     if args.state_dir is not None:
         sec("agent")["state_dir"] = str(Path(args.state_dir).resolve())
     if args.faults:
-        from tclfleet.schema.configs import FaultsFile
+        from tclbase.errors import ConfigError
+        from tclbase.schema.configs import FaultsFile
 
-        from .config import ConfigError, load_toml
+        from .config import load_toml
         try:
             fdata = load_toml(args.faults, FaultsFile)
         except ConfigError as e:
@@ -144,7 +146,10 @@ def _check_keys(cfg) -> None:
 
 
 def _agent(args: argparse.Namespace) -> int:
-    from .config import ConfigError, agent_config, zenoh_config
+    from tclbase.errors import ConfigError
+    from tclbase.zsession import zenoh_config
+
+    from .config import agent_config
     from .worker import Worker
 
     data, base = _merge(args)

@@ -19,7 +19,6 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,8 +28,9 @@ import numpy as np
 from msgspec import UNSET
 
 from edge_agent.law import LawConfig, auto_lockout_s, natural_cycle, rc_from_cycle
-from tclfleet.schema import SchemaError, convert, read_toml, to_python
-from tclfleet.schema.configs import AgentFile, DefencesTable
+from tclbase.errors import ConfigError
+from tclbase.schema import SchemaError, convert, read_toml, to_python
+from tclbase.schema.configs import AgentFile, DefencesTable
 
 from .faults import FaultSpec, FaultSpecError
 
@@ -41,14 +41,7 @@ from .faults import FaultSpec, FaultSpecError
 HARNESS_CONTROL = ("off", "open", "signed")
 MAX_CLOCK_OFFSET_DEFAULT_S = 5.0      # largest clock fault a ctl frame may inject, by default
 MAX_CLOCK_SKEW_DEFAULT_PPM = 500.0
-# Zenoh's largest reassembled message (transport/link/rx/max_message_size; Zenoh's default is
-# 1 GiB): a command of the largest fleet the agents accept (edge_agent.envelope.MAX_ENVELOPE_BYTES,
-# ≈ 1.13 MiB) with room; every config tclfleet writes or ships sets it.
-ZENOH_MAX_MESSAGE_BYTES = 2 << 20
 
-
-class ConfigError(ValueError):
-    """Invalid agent configuration (message names the field)."""
 
 
 @dataclass
@@ -103,7 +96,7 @@ class AgentConfig:
             except msgspec.ValidationError as e:
                 raise ConfigError(f"consensus.defences: {e}") from None
         # every single-field type and limit is declared once, in the file's tables
-        # (tclfleet.schema.configs): an AgentConfig made in code is checked against them too
+        # (tclbase.schema.configs): an AgentConfig made in code is checked against them too
         try:
             convert(to_python(self._as_tables()), AgentFile, "agent config")
         except SchemaError as e:
@@ -166,7 +159,7 @@ _KEY_HEX = ("[command] key_hex is no longer supported: key material lives in fil
 
 def load_toml(path: str | Path, kind: type = AgentFile) -> dict[str, Any]:
     """Read an agent TOML file (or, with ``kind=FaultsFile``, a faults file), rejecting unknown
-    sections and keys and every value outside its declaration (:mod:`tclfleet.schema.configs`).
+    sections and keys and every value outside its declaration (:mod:`tclbase.schema.configs`).
     Returns the parsed map, for command-line flags to be merged into before :func:`agent_config`."""
     try:
         data = read_toml(path)
@@ -222,38 +215,3 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
     except FaultSpecError as e:
         raise ConfigError(f"faults: {e}") from None
 
-
-def zenoh_config(path: str | Path | None = None, mode: str | None = None, connect: list[str] | None = None,
-                 listen: list[str] | None = None):
-    """A ``zenoh.Config`` from an optional JSON5 file, with fleet-safe settings forced on top.
-
-    Shared memory is switched off (it runs out at a few hundred sessions per host); Zenoh's
-    largest reassembled message is capped at :data:`ZENOH_MAX_MESSAGE_BYTES`; multicast
-    scouting is off unless the file turns it on explicitly, so tests and fleets never discover
-    strangers on the LAN."""
-    import zenoh
-
-    if path:
-        try:
-            cfg = zenoh.Config.from_file(str(path))
-        except Exception as e:  # zenoh raises ZError with the parser's message
-            raise ConfigError(f"zenoh config {path}: {e}") from None
-    else:
-        cfg = zenoh.Config()
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("transport/shared_memory/enabled", "false")
-    try:
-        mm = int(json.loads(cfg.get_json("transport/link/rx/max_message_size")))
-    except Exception:
-        mm = 1 << 30
-    if mm > ZENOH_MAX_MESSAGE_BYTES:   # never larger than what tclfleet needs (bounded before trusted)
-        cfg.insert_json5("transport/link/rx/max_message_size", str(ZENOH_MAX_MESSAGE_BYTES))
-    if mode:
-        if mode not in ("peer", "client", "router"):
-            raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
-        cfg.insert_json5("mode", json.dumps(mode))
-    if connect:
-        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return cfg

@@ -37,7 +37,7 @@ from __future__ import annotations
 import time
 from collections import deque
 
-from tclfleet.schema.configs import DefencesTable
+from tclbase.schema.configs import DefencesTable
 
 ROUND_AHEAD_MS = 60_000       # a round may lie this far ahead of the receiver's wall clock (clock skew)
 SEQ_SLACK = 32                # steps a sender may be ahead of the round's age (scheduler bursts)

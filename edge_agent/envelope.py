@@ -23,7 +23,7 @@ ctl frame of ``edge_agent.wire`` (≤ 64 KiB), signed with the harness key. Oper
 coordinator (``coordinator.requests``; the MQTT gateway sends them) use kind ``"req"``, the body
 ``{"op", "mode"?, "alpha"?, "on"?, "via"}`` (≤ 1 KiB), signed with an operator key the coordinator
 trusts; no agent verifier accepts that kind. The envelope, the
-payloads and the bodies are declared once in :mod:`tclfleet.schema.frames` (``edge_agent/PROTOCOL.md``
+payloads and the bodies are declared once in :mod:`tclbase.schema.frames` (``edge_agent/PROTOCOL.md``
 shows them); :func:`check_body` checks a body against its declaration.
 
 * ``seq`` grows strictly: :class:`CommandSigner` issues ``max(last + 1, time_ns // 1000)`` and
@@ -52,10 +52,10 @@ from typing import Any
 import msgpack
 import msgspec
 
-from edge_agent.atomic import atomic_write
 from edge_agent.fleetkeys import MAX_KID_LEN, FleetKey, as_key
-from tclfleet.schema import SchemaError, convert, decode_msgpack
-from tclfleet.schema.frames import (
+from tclbase.atomic import atomic_write
+from tclbase.schema import SchemaError, convert, decode_msgpack
+from tclbase.schema.frames import (
     BODIES,
     ENVELOPE_VERSION,
     MAX_CTL_FRAME_BYTES,
@@ -124,7 +124,7 @@ def _fields(body: msgspec.Struct) -> dict[str, Any]:
 
 def check_body(kind: str, body: Any) -> dict[str, Any]:
     """Check a body of ``kind`` (``cmd``, ``sig``, ``ctl``, ``req``) against its declaration
-    (:data:`tclfleet.schema.frames.BODIES`) and return it normalised (numbers as declared).
+    (:data:`tclbase.schema.frames.BODIES`) and return it normalised (numbers as declared).
     Raises :class:`CommandRejected` ``malformed`` or ``out_of_range``."""
     try:
         return _fields(convert(body, BODIES[kind], "body"))
@@ -154,7 +154,7 @@ def _unsigned(raw: bytes, max_bytes: int) -> bool:
 
 def unpack_envelope(raw: bytes, max_bytes: int) -> tuple[str, str, bytes, bytes]:
     """``(alg, kid, p, sig)`` of an envelope of at most ``max_bytes``, before anything in it is
-    trusted: size, then its declaration (:class:`tclfleet.schema.frames.Envelope`: five keys,
+    trusted: size, then its declaration (:class:`tclbase.schema.frames.Envelope`: five keys,
     a known version and alg, a short kid, two bins) — the signature is the verifier's to check.
 
     Raises :class:`CommandRejected` ``malformed``, or ``unsigned`` when it carries no signature."""
@@ -173,7 +173,7 @@ def unpack_envelope(raw: bytes, max_bytes: int) -> tuple[str, str, bytes, bytes]
 
 def open_payload(p: bytes, kind: str, fleet: str, max_ttl: float) -> dict[str, Any]:
     """The payload ``p`` of an envelope whose signature verified, decoded against the declaration
-    of its ``kind`` (:data:`tclfleet.schema.frames.PAYLOADS`: kind, fleet, seq, times, body) and
+    of its ``kind`` (:data:`tclbase.schema.frames.PAYLOADS`: kind, fleet, seq, times, body) and
     checked: the fleet (``wrong_fleet``) and a validity window of at most ``max_ttl`` s. Returns
     ``{"kind", "fleet", "seq", "issued", "expires", "body"}`` normalised; the time window and
     replay are the verifier's to judge."""

@@ -60,8 +60,8 @@ import random
 from dataclasses import dataclass, field
 from typing import Any
 
-from tclfleet.schema import SchemaError, convert
-from tclfleet.schema.faults import MAX_HASH, ClockFault, FaultsTable, LinkFault
+from tclbase.schema import SchemaError, convert
+from tclbase.schema.faults import MAX_HASH, ClockFault, FaultsTable, LinkFault
 
 __all__ = ["FaultSpecError", "LinkFault", "ClockFault", "Group", "Partition", "ClockGroup", "FaultSpec",
            "FaultInjector", "group_hash", "select_group", "MAX_HASH", "INJECT_COUNTERS"]
@@ -133,7 +133,7 @@ class FaultSpec:
     @classmethod
     def from_dict(cls, d: Any) -> FaultSpec:
         """A ``[faults]`` table or a ctl ``faults`` map, validated against
-        :class:`tclfleet.schema.faults.FaultsTable` (or one already decoded, by ``wire.decode_ctl``);
+        :class:`tclbase.schema.faults.FaultsTable` (or one already decoded, by ``wire.decode_ctl``);
         raises :class:`FaultSpecError` naming the field."""
         if d is None:
             return cls()

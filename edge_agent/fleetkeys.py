@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from edge_agent.atomic import atomic_write
+from tclbase.atomic import atomic_write
 
 ALGS = ("hmac-sha256", "ed25519")
 MAX_KID_LEN = 64

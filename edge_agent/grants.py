@@ -29,10 +29,10 @@ from collections.abc import Iterable
 
 import msgpack
 
-from tclfleet.schema.frames import MAX_GRANT_BYTES
+from tclbase.keyexpr import check_name
+from tclbase.schema.frames import MAX_GRANT_BYTES
 
 from .fleetkeys import FleetKey
-from .keys import check_name
 
 
 class GrantError(ValueError):

@@ -52,9 +52,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from tclfleet.schema.frames import MAX_BATCH_FRAMES
+from tclbase import keyexpr
+from tclbase.schema.frames import MAX_BATCH_FRAMES
 
-from . import keys, wire
+from . import wire
 from .wire import Drop
 
 log = logging.getLogger("edge_agent.hostlink")
@@ -119,7 +120,7 @@ class HostLink:
 
         from .agent import KeyPut
 
-        self.worker, self.session, self.fleet, self.host = worker, session, fleet, keys.check_name(host, "host")
+        self.worker, self.session, self.fleet, self.host = worker, session, fleet, keyexpr.check_name(host, "host")
         self.window_s = window_s
         self.grant, self.keyring = grant, keyring
         self.granted: dict[str, frozenset[str]] = {}             # host -> the ids its verified grant names
@@ -148,33 +149,33 @@ class HostLink:
         f = fleet
         self._decls: list[Any] = []
         if best_effort:
-            self._pub = session.declare_publisher(keys.host_gossip(f, host), reliability=zenoh.Reliability.BEST_EFFORT)
+            self._pub = session.declare_publisher(keyexpr.host_gossip(f, host), reliability=zenoh.Reliability.BEST_EFFORT)
         else:
-            self._pub = KeyPut(session, keys.host_gossip(f, host))
+            self._pub = KeyPut(session, keyexpr.host_gossip(f, host))
         self._decls.append(self._pub)
         # subscriptions first, token last: a host that sees ours may already be answered
-        self._decls.append(worker.subscribe(session, keys.host_gossip(f, "*"), self._on_batch, decode=wire.decode_batch,
+        self._decls.append(worker.subscribe(session, keyexpr.host_gossip(f, "*"), self._on_batch, decode=wire.decode_batch,
                                             shed=True, keyed=True, max_items=4096, max_bytes=32 << 20))
-        self._decls.append(worker.subscribe(session, keys.host_roster(f, "*"), self._on_roster_put, keyed=True))
-        self._decls.append(worker.subscribe(session, keys.agent_ctl(f, "*"), self._on_ctl, keyed=True))
+        self._decls.append(worker.subscribe(session, keyexpr.host_roster(f, "*"), self._on_roster_put, keyed=True))
+        self._decls.append(worker.subscribe(session, keyexpr.agent_ctl(f, "*"), self._on_ctl, keyed=True))
 
         def serve(query):
             frame = self._roster_frame
             if frame is not None:
                 try:
-                    query.reply(keys.host_roster(f, self.host), frame)
+                    query.reply(keyexpr.host_roster(f, self.host), frame)
                 except Exception:
                     pass
-        self._decls.append(session.declare_queryable(keys.host_roster(f, host),
+        self._decls.append(session.declare_queryable(keyexpr.host_roster(f, host),
                                                      zenoh.handlers.Callback(serve, indirect=False)))
         post, PUT = worker.post, zenoh.SampleKind.PUT
 
         def on_host(sample):
-            h = keys.host_of(str(sample.key_expr), f, "alive")
+            h = keyexpr.host_of(str(sample.key_expr), f, "alive")
             if h is not None:
                 post(self._host_event, h, sample.kind == PUT)
         self._decls.append(session.liveliness().declare_subscriber(
-            keys.host_alive(f, "*"), zenoh.handlers.Callback(on_host, indirect=False), history=True))
+            keyexpr.host_alive(f, "*"), zenoh.handlers.Callback(on_host, indirect=False), history=True))
         # the token and the first roster wait for the scheduler: a worker adds its agents before it
         # starts it, so its first roster lists them all (one put, not one per agent)
         worker.post(self._announce)
@@ -213,7 +214,7 @@ class HostLink:
         if self._token is not None:
             return
         self._put_roster()
-        self._token = self.session.liveliness().declare_token(keys.host_alive(self.fleet, self.host))
+        self._token = self.session.liveliness().declare_token(keyexpr.host_alive(self.fleet, self.host))
         self._decls.append(self._token)
 
     def _put_roster(self) -> None:
@@ -231,7 +232,7 @@ class HostLink:
         self.host_state[self.host] = True
         self._apply_roster(self.host, self._roster_n, ids)
         try:
-            self.session.put(keys.host_roster(self.fleet, self.host), self._roster_frame)
+            self.session.put(keyexpr.host_roster(self.fleet, self.host), self._roster_frame)
             self.count("roster_puts")
         except Exception:
             self.count("tx_error")
@@ -258,7 +259,7 @@ class HostLink:
 
     # ------------------------------------------------------------------ gossip in
     def _on_batch(self, msg: Any, t_arr: float, key: str) -> None:
-        h = keys.host_of(key, self.fleet, "gossip")
+        h = keyexpr.host_of(key, self.fleet, "gossip")
         if isinstance(msg, Drop):
             self._dropped("batch", msg.reason, key, str(msg))
             return
@@ -299,7 +300,7 @@ class HostLink:
                     self.worker._failed(li.handler)
 
     def _on_ctl(self, raw: bytes, t_arr: float, key: str) -> None:
-        a = keys.agent_of(key, self.fleet, "ctl")
+        a = keyexpr.agent_of(key, self.fleet, "ctl")
         h = self.ctl_handlers.get(a) if a is not None else None
         if h is not None:   # a frame for an agent hosted elsewhere is not ours to count
             h(raw, t_arr)
@@ -370,7 +371,7 @@ class HostLink:
             if ok is not None:
                 post(self._on_roster, ok.payload.to_bytes(), mono(), str(ok.key_expr))
         try:
-            self.session.get(keys.host_roster(self.fleet, h), zenoh.handlers.Callback(on_reply, indirect=False),
+            self.session.get(keyexpr.host_roster(self.fleet, h), zenoh.handlers.Callback(on_reply, indirect=False),
                              timeout=10.0)
             self.count("roster_gets")
         except Exception:
@@ -380,7 +381,7 @@ class HostLink:
         self._on_roster(raw, t_arr, key)
 
     def _on_roster(self, raw: bytes, t_arr: float, key: str) -> None:
-        h = keys.host_of(key, self.fleet, "roster")
+        h = keyexpr.host_of(key, self.fleet, "roster")
         try:
             host, ids, n, grant = wire.decode_roster(raw)
         except Drop as e:

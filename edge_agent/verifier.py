@@ -21,7 +21,6 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from edge_agent.atomic import atomic_write
 from edge_agent.envelope import (
     ENVELOPE_LIMITS,
     KINDS,
@@ -34,6 +33,7 @@ from edge_agent.envelope import (
     unpack_envelope,
 )
 from edge_agent.fleetkeys import MAX_KID_LEN, FleetKey, make_keyring
+from tclbase.atomic import atomic_write
 
 AUTH_CACHE_BYTES = 4 << 20        # envelope bytes an AuthCache may hold (besides its entry count)
 

@@ -2,7 +2,7 @@
 
 Every payload is a msgpack **map** with string keys; ``"k"`` names the kind and ``"v"`` its
 schema version. The schemas are declared once, as msgspec Structs, in
-:mod:`tclfleet.schema.frames` (types, ranges, sizes; ``edge_agent/PROTOCOL.md`` shows them field
+:mod:`tclbase.schema.frames` (types, ranges, sizes; ``edge_agent/PROTOCOL.md`` shows them field
 by field). Decoding is strict — exact key set, exact types (``bool`` is not an integer), finite
 numbers within range, bounded sizes, known version — and a bad frame raises :class:`Drop` with a
 short reason instead of returning anything partial. Receivers count the reason and discard the
@@ -29,8 +29,8 @@ from typing import Any
 import msgpack
 from msgspec import UNSET
 
-from tclfleet.schema import SchemaError, decode_msgpack, to_plain
-from tclfleet.schema.frames import (
+from tclbase.schema import SchemaError, decode_msgpack, to_plain
+from tclbase.schema.frames import (
     GOSSIP_LAPLACE,
     GOSSIP_RATIO,
     MAX_BATCH_BYTES,
@@ -49,7 +49,7 @@ from tclfleet.schema.frames import (
     Roster,
     Telemetry,
 )
-from tclfleet.schema.types import MAX_FREQ, MAX_INT, MAX_NEIGHBOURS, MAX_SUM, TS_MAX, TS_MIN
+from tclbase.schema.types import MAX_FREQ, MAX_INT, MAX_NEIGHBOURS, MAX_SUM, TS_MAX, TS_MIN
 
 KIND_GOSSIP, KIND_TELEMETRY, KIND_HELLO, KIND_CTL = "g", "tm", "hello", "ctl"
 KIND_BATCH, KIND_ROSTER = "gb", "roster"
@@ -96,7 +96,7 @@ def encode_gossip(src: str, round_: int, seq: int, mode: int, y: float, z: float
 
 
 def decode_gossip(raw: bytes) -> tuple:
-    """Validate a gossip frame (:class:`tclfleet.schema.frames.Gossip`); returns
+    """Validate a gossip frame (:class:`tclbase.schema.frames.Gossip`); returns
     ``(src, round, seq, mode, y, z, ts, w)`` (``w`` the totals' running sums, ``None`` when the
     frame has none) or raises :class:`Drop`. A frame without totals is at most
     :data:`MAX_GOSSIP_BYTES`; with them, :data:`MAX_GOSSIP_TOTALS_BYTES`."""
@@ -112,12 +112,12 @@ def decode_gossip(raw: bytes) -> tuple:
 # ---------------------------------------------------------------- host transport
 def encode_batch(host: str, frames: list[tuple[str, bytes]]) -> bytes:
     """Gossip batch v1: ``frames`` are ``(sender id, gossip v1 frame)`` pairs (at most
-    :data:`tclfleet.schema.frames.MAX_BATCH_FRAMES`)."""
+    :data:`tclbase.schema.frames.MAX_BATCH_FRAMES`)."""
     return _pack({"k": KIND_BATCH, "v": VERSION, "host": host, "f": [[a, g] for a, g in frames]})
 
 
 def decode_batch(raw: bytes) -> tuple[str, list[tuple[str, bytes]]]:
-    """Validate a gossip batch (:class:`tclfleet.schema.frames.GossipBatch`); returns
+    """Validate a gossip batch (:class:`tclbase.schema.frames.GossipBatch`); returns
     ``(host, [(sender, frame bytes), ...])`` or raises :class:`Drop`. The inner frames are left
     encoded: a receiver decodes (:func:`decode_gossip`) only those its agents listen to."""
     b = _decode(raw, GossipBatch, MAX_BATCH_BYTES, "gossip batch")
@@ -132,7 +132,7 @@ def encode_roster(host: str, ids: list[str], n: int, grant: bytes | None = None)
 
 
 def decode_roster(raw: bytes) -> tuple[str, list[str], int, bytes | None]:
-    """Validate a roster (:class:`tclfleet.schema.frames.Roster`); returns ``(host, ids, n,
+    """Validate a roster (:class:`tclbase.schema.frames.Roster`); returns ``(host, ids, n,
     grant)`` (``grant`` None when the roster carries none)."""
     r = _decode(raw, Roster, MAX_ROSTER_BYTES, "roster")
     return r.host, list(r.ids), r.n, (None if r.grant is UNSET else bytes(r.grant))
@@ -140,7 +140,7 @@ def decode_roster(raw: bytes) -> tuple[str, list[str], int, bytes | None]:
 
 # ---------------------------------------------------------------- telemetry
 def encode_telemetry(d: dict) -> bytes:
-    """Telemetry v1 from a dict holding the fields of :class:`~tclfleet.schema.frames.Telemetry`."""
+    """Telemetry v1 from a dict holding the fields of :class:`~tclbase.schema.frames.Telemetry`."""
     return _pack({"k": KIND_TELEMETRY, "v": VERSION, **d})
 
 
@@ -174,7 +174,7 @@ def encode_ctl(op: str, seq: int, **fields: Any) -> bytes:
 
 def decode_ctl(raw: bytes) -> dict:
     """Validate a ctl frame, fault spec included; returns ``{"k", "v", "op", "seq", ...}`` where
-    ``faults`` is the validated :class:`tclfleet.schema.faults.FaultsTable` (for
+    ``faults`` is the validated :class:`tclbase.schema.faults.FaultsTable` (for
     ``FaultSpec.from_dict``) and ``nbrs`` a list of names."""
     o = _decode(raw, Ctl, MAX_CTL_BYTES, "ctl")
     out = {"k": KIND_CTL, "v": o.v, "op": o.op, "seq": o.seq}

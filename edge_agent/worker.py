@@ -35,6 +35,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+from tclbase.zsession import open_session
+
 from .host import COALESCE_S
 from .wire import Drop
 
@@ -103,54 +105,13 @@ class _Fetch:
         self.replies: list[tuple[bytes, float]] = []
 
 
-def open_session(config_factory: Callable[[], Any], retries: int = 8, backoff_s: float = 0.2,
-                 deadline_s: float = 0.0):
-    """``zenoh.open`` with retries and exponential back-off (a fresh Config per attempt).
-
-    At least ``retries`` attempts; with ``deadline_s`` it keeps trying until that many seconds
-    have passed (a router busy accepting a thousand new sessions refuses some for tens of
-    seconds). Back-off grows ×1.5 up to 5 s, with ±25 % jitter so refused clients do not all
-    come back at the same instant."""
-    import random
-
-    import zenoh
-
-    err: Exception | None = None
-    end = time.monotonic() + deadline_s
-    i = 0
-    while i < retries or time.monotonic() < end:
-        try:
-            return zenoh.open(config_factory())
-        except Exception as e:  # ZError("Unable to connect ...") under bursts
-            err = e
-            time.sleep(min(backoff_s * (1.5 ** i), 5.0) * random.uniform(0.75, 1.25))
-            i += 1
-    raise RuntimeError(f"zenoh.open failed after {i} attempts: {err}")
-
-
-def close_session(session: Any, decls: list[Any]) -> None:
-    """Undeclare ``decls`` (emptied) and close ``session`` (may be ``None``), each best effort: what
-    :func:`open_session` opened, torn down on stop even when the router is already gone."""
-    for d in decls:
-        try:
-            d.undeclare()
-        except Exception:
-            pass
-    decls.clear()
-    if session is not None:
-        try:
-            session.close()
-        except Exception:
-            pass
-
-
 class Worker:
     """Scheduler and sessions for a set of agents in this process.
 
     Parameters
     ----------
     config_factory : callable
-        Returns a fresh ``zenoh.Config`` (see :func:`edge_agent.config.zenoh_config`).
+        Returns a fresh ``zenoh.Config`` (see :func:`tclbase.zsession.zenoh_config`).
     session_mode : ``"shared"`` or ``"per_agent"``
     open_pace_s : float
         Pause between two session opens.
@@ -180,7 +141,7 @@ class Worker:
         import os
         import secrets
 
-        from .keys import check_name
+        from tclbase.keyexpr import check_name
         self.transport = transport
         self.host_grant, self.grant_keyring = host_grant, grant_keyring
         self.host_name = check_name(host_name or f"h{os.getpid()}-{secrets.token_hex(3)}", "host name")
@@ -482,14 +443,14 @@ class Worker:
             if fleet not in self._alive_subs:
                 import zenoh
 
-                from . import keys
+                from tclbase import keyexpr
 
                 def on_alive(sample):
-                    nid = keys.agent_of(str(sample.key_expr), fleet, "alive")
+                    nid = keyexpr.agent_of(str(sample.key_expr), fleet, "alive")
                     if nid is not None:
                         self.post(self._alive_event, (fleet, nid), sample.kind == zenoh.SampleKind.PUT)
                 self._alive_subs[fleet] = self.session().liveliness().declare_subscriber(
-                    keys.alive_all(fleet), zenoh.handlers.Callback(on_alive, indirect=False), history=True)
+                    keyexpr.alive_all(fleet), zenoh.handlers.Callback(on_alive, indirect=False), history=True)
         self.post(self._watch, agent, (fleet, n))
 
     def unwatch_alive(self, agent, fleet: str, n: str) -> None:

@@ -1,2 +1,2 @@
 """tclfleet: demand response with thermostatically controlled loads — an edge fleet emulator."""
-__version__ = "0.1.0"
+from tclbase import __version__  # noqa: F401  (one version, declared in the base package)

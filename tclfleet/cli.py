@@ -4,7 +4,7 @@ Each subcommand lives beside the code it drives and exposes ``register(subparser
 module only collects them, and applies one error policy to all of them (README "Exit codes"):
 bad input (a :class:`UsageError`, an unknown value of a documented environment variable) is one
 line naming the thing, exit 2; a router or broker that cannot be reached
-(:class:`~tclfleet.cliutil.Unreachable`) is one line, exit 3; any other exception is one line
+(:class:`~tclbase.cliutil.Unreachable`) is one line, exit 3; any other exception is one line
 naming its type, exit 1. No traceback and no foreign source paths (zenoh's Rust paths) unless
 ``-vv`` (DEBUG), which shows the traceback.
 
@@ -21,10 +21,10 @@ import logging
 import os
 import sys
 
-from tclfleet.cliutil import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_UNREACHABLE, EXIT_USAGE, Unreachable, one_line
-from tclfleet.errors import MODULE_EXTRA, MissingExtra, UsageError, missing_modules, require
+from tclbase.cliutil import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_UNREACHABLE, EXIT_USAGE, Unreachable, one_line
+from tclbase.errors import MODULE_EXTRA, MissingExtra, UsageError, missing_modules, require
 
-__all__ = ["UsageError", "build_parser", "main"]  # UsageError re-exported (it lives in tclfleet.errors)
+__all__ = ["UsageError", "build_parser", "main"]  # UsageError re-exported (it lives in tclbase.errors)
 
 # (module, ...) each providing register(subparsers) -> None; order is the --help order
 SUBCOMMAND_MODULES = [
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "distributed-averaging law, run networked edge agents over Zenoh, coordinate them, and "
                     "flash the same law onto an Arduino Uno.",
     )
-    from tclfleet import __version__
+    from tclbase import __version__
     parser.add_argument("--version", action="version", version=f"tclfleet {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

@@ -1,10 +1,10 @@
 """A key file given on the command line (``--key``, ``--operator-key``): loaded, or one line naming
-the flag (exit 2). Beside :mod:`tclfleet.cliutil` rather than in it: it needs the agent's key code
+the flag (exit 2). Beside :mod:`tclbase.cliutil` rather than in it: it needs the agent's key code
 (:mod:`edge_agent.fleetkeys`), which the CLI base layer must not import."""
 
 from __future__ import annotations
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 
 def load_key_flag(flag: str, path: str):

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from tclbase.runfolder import atomic_dir, write_json
 from tclfleet import metrics as M
-from tclfleet.runfolder import atomic_dir, write_json
 from tclfleet.sim.output import figure, plot_frequency, plot_power, plot_sample, save
 from tclfleet.sim.population import SimResult, simulate
 from tclfleet.sim.scenario import parse_scenario

@@ -1,4 +1,4 @@
-"""The import graph of the three packages has no cycle (every import counted, also those inside
+"""The import graph of the four packages has no cycle (every import counted, also those inside
 functions or under ``TYPE_CHECKING``): boundaries run one way. Walked with ``ast``, nothing imported."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("edge_agent", "coordinator", "tclfleet")
+PACKAGES = ("tclbase", "edge_agent", "coordinator", "tclfleet")
 
 
 def modules() -> dict[str, Path]:
@@ -98,25 +98,31 @@ def test_no_import_cycles_between_modules():
     assert cycles(graph) == []
 
 
-# Layers, bottom up: a module imports only from its own layer or below.
-# base: declarations, errors and leaf utilities that import nothing of the project's (but modes)
-# (tclfleet.cliutil: the CLI policy every entry point shares — exit codes, one-line errors, the
-# connect timeout — on the standard library and the two modules before it)
-BASE = ("tclfleet", "tclfleet.errors", "tclfleet.schema", "tclfleet.runfolder", "tclfleet.cliutil", "edge_agent.modes")
+# Layers, bottom up, by package: a module imports only from its own package or one below it.
+#   tclbase     declarations (schema), errors, CLI policy, modes, run folders, atomic files, the bounded
+#               inbox, key expressions, Zenoh sessions, neighbour graphs: imports nothing of the others
+#   edge_agent  the agent, its law, consensus and wire
+#   coordinator the fleet's coordinator
+#   tclfleet    CLI, fleet harness, simulator, firmware, deploy, gateway, dashboard
+LAYERS = ("tclbase", "edge_agent", "coordinator", "tclfleet")
 
 
 def layer(mod: str) -> int:
-    if any(mod == b or mod.startswith(b + ".") for b in BASE[1:]) or mod in BASE:
-        return 0
-    return {"edge_agent": 1, "coordinator": 2, "tclfleet": 3}[mod.split(".")[0]]
+    return LAYERS.index(mod.split(".")[0])
 
 
 def test_layers_import_downwards_only():
-    """base (tclfleet.errors, tclfleet.schema, tclfleet.runfolder, tclfleet.cliutil, edge_agent.modes) < edge_agent <
-    coordinator < tclfleet (CLI, harness, simulator, firmware, deploy): nothing imports back up."""
+    """tclbase < edge_agent < coordinator < tclfleet: no arrow from a lower package into a higher one."""
     mods = modules()
     up = sorted((m, t) for m, p in mods.items() for t in imports(m, p, mods) if layer(t) > layer(m))
     assert up == []
-    assert layer("tclfleet.schema.frames") == 0 and layer("edge_agent.wire") == 1 and layer("tclfleet.fleet.run") == 3
-    base = [m for m in mods if layer(m) == 0]
-    assert all(layer(t) == 0 for m in base for t in imports(m, mods[m], mods)), "base modules import only base"
+    assert layer("tclbase.schema.frames") == 0 and layer("edge_agent.wire") == 1 and layer("tclfleet.fleet.run") == 3
+
+
+def test_layer_check_sees_an_upward_arrow(tmp_path):
+    """The checker is not vacuous: an import of edge_agent from tclbase is an upward arrow."""
+    p = tmp_path / "bad.py"
+    p.write_text("from edge_agent import wire\n")
+    mods = modules()
+    found = imports("tclbase.bad", p, mods)
+    assert "edge_agent.wire" in found and layer("edge_agent.wire") > layer("tclbase.bad")

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge_agent import topology
 from edge_agent.law import (
     ImplicitConsensus,
     LawConfig,
@@ -31,6 +30,7 @@ from edge_agent.law import (
     temperature_step,
     time_constant,
 )
+from tclbase import topology
 
 GOLDEN = Path(__file__).parent / "golden"
 

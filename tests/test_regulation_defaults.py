@@ -25,7 +25,7 @@ def test_case1_without_a_regulation_table_regulates_with_the_best_settings():
     assert r.sim.scenario.slots == "balanced" and r.sim.scenario.arc_anchor == "start"
     assert r.metrics["min_on_s"] == 60.0 and r.metrics["lockout_violations"] == 0
     # the plain run of the same file keeps its own settings and the plain law's defaults
-    from tclfleet.schema.scenarios import SimControl, SimRegulation
+    from tclbase.schema.scenarios import SimControl, SimRegulation
     from tclfleet.sim.scenario import load_scenario
     sc = load_scenario(SCENARIOS / "case1.toml")
     assert sc.slots == "random" and sc.arc_anchor == "centre"

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from tclbase.runfolder import MARKER, RunFolderError, atomic_dir, check_run_folder
 from tclfleet.cli import main
-from tclfleet.runfolder import MARKER, RunFolderError, atomic_dir, check_run_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 SC = """

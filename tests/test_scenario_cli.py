@@ -104,10 +104,10 @@ def test_simulate_writes_a_complete_run_folder(tmp_path):
 def test_simulate_no_plots_needs_no_plotting_library(tmp_path, monkeypatch, capsys):
     """``--no-plots`` writes the data without matplotlib; without it, a missing matplotlib is exit 2
     naming the extra (issue 27: the command demanded [plots] either way)."""
-    import tclfleet.errors
+    import tclbase.errors
 
-    real = tclfleet.errors.missing_modules
-    monkeypatch.setattr(tclfleet.errors, "missing_modules", lambda mods: [m for m in mods if m == "matplotlib"]
+    real = tclbase.errors.missing_modules
+    monkeypatch.setattr(tclbase.errors, "missing_modules", lambda mods: [m for m in mods if m == "matplotlib"]
                         + real([m for m in mods if m != "matplotlib"]))
     monkeypatch.setitem(sys.modules, "matplotlib", None)       # an import of it would fail
     path = write(tmp_path, BASE)

@@ -1,4 +1,4 @@
-"""The scenario declarations (tclfleet.schema.scenarios) and the two readers built on them:
+"""The scenario declarations (tclbase.schema.scenarios) and the two readers built on them:
 every shipped scenario loads as before, every bad file is refused naming the field, and the
 docs' tables can be generated from the declarations."""
 
@@ -13,10 +13,9 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from tclfleet.fleet.scenario import FAULTS, load_fleet_scenario, parse_fleet_scenario
-from tclfleet.schema.core import SchemaError, fields_table
-from tclfleet.schema.docs import table as docs_table
-from tclfleet.schema.scenarios import (
+from tclbase.schema.core import SchemaError, fields_table
+from tclbase.schema.docs import table as docs_table
+from tclbase.schema.scenarios import (
     MAX_NEMESIS,
     MAX_PHASES,
     MAX_SCHEDULE,
@@ -26,6 +25,7 @@ from tclfleet.schema.scenarios import (
     SimScenarioFile,
     angle,
 )
+from tclfleet.fleet.scenario import FAULTS, load_fleet_scenario, parse_fleet_scenario
 from tclfleet.sim.scenario import ScenarioError, load_scenario, parse_scenario
 
 ROOT = Path(__file__).parent.parent

@@ -12,10 +12,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from edge_agent import wire
-from edge_agent.keys import check_name
-from tclfleet.schema import SchemaError, configs, convert, decode_msgpack, docs, faults, fields_table, frames, load_toml
-from tclfleet.schema.core import msgpack_decoder
-from tclfleet.schema.types import Name, first_bad_name
+from tclbase.keyexpr import check_name
+from tclbase.schema import SchemaError, configs, convert, decode_msgpack, docs, faults, fields_table, frames, load_toml
+from tclbase.schema.core import msgpack_decoder
+from tclbase.schema.types import Name, first_bad_name
 
 DECLARATIONS = [frames.Gossip, frames.Telemetry, frames.Hello, frames.Ctl, frames.Envelope, frames.CommandPayload,
                 frames.SignalPayload, frames.CtlPayload, faults.FaultsTable, configs.AgentFile, configs.FaultsFile]
@@ -142,7 +142,7 @@ def test_fields_table_lists_every_field(t):
 
 
 def test_docs_tables_are_generated_from_the_declarations():
-    assert docs.stale() == [], "run: python -m tclfleet.schema.docs"
+    assert docs.stale() == [], "run: python -m tclbase.schema.docs"
     text = (docs.ROOT / "edge_agent" / "PROTOCOL.md").read_text()
     for name in ("frames.Gossip", "frames.Telemetry", "frames.Hello", "frames.Ctl", "frames.CommandBody",
                  "frames.SignalBody", "faults.FaultsTable"):

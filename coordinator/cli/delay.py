@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 
 def _dataset_args(p: argparse.ArgumentParser, seed: int) -> None:
@@ -84,7 +84,7 @@ def _load(path):
 
 def _dnn_train(args: argparse.Namespace) -> int:
     from coordinator import dnn
-    from tclfleet.runfolder import atomic_dir, check_run_folder, write_json
+    from tclbase.runfolder import atomic_dir, check_run_folder, write_json
 
     if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0:
         raise UsageError("--epochs and --batch-size must be >= 1 and --lr > 0")

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -85,9 +85,9 @@ def _keys_show(args: argparse.Namespace) -> int:
 
 
 def _keys_grant(args: argparse.Namespace) -> int:
-    from edge_agent.atomic import atomic_write
     from edge_agent.fleetkeys import KeyFileError, load_key
     from edge_agent.grants import sign_grant
+    from tclbase.atomic import atomic_write
 
     try:
         key = load_key(args.key)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 DEFAULT_STORE = "runs/tclfleet.db"
 DESCRIPTION = ("Read one run from a SQLite telemetry store — the coordinator's or loadfollow's --store file, or a "
@@ -45,7 +45,7 @@ def resolve(run: str | None, store: str) -> tuple[Path, int | str | None, str | 
 def _report(args: argparse.Namespace) -> int:
     from coordinator.report import render_report
     from coordinator.store import StoreError, TelemetryStore
-    from tclfleet.runfolder import atomic_dir, check_run_folder
+    from tclbase.runfolder import atomic_dir, check_run_folder
 
     path, run, name = resolve(args.run, args.store)
     try:

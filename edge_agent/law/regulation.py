@@ -48,7 +48,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tclfleet.schema.law import ARC_EDGES  # noqa: F401 - the duty channel's arc policies, declared with [law]
+from tclbase.schema.law import ARC_EDGES  # noqa: F401 - the duty channel's arc policies, declared with [law]
 
 from .thermal import time_constant
 

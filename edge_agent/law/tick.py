@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tclfleet.schema import SchemaError, convert, to_python
-from tclfleet.schema.law import PHASE_MODES, LawTable, cross_field_error  # noqa: F401 - PHASE_MODES: the law's phase modes
+from tclbase.schema import SchemaError, convert, to_python
+from tclbase.schema.law import PHASE_MODES, LawTable, cross_field_error  # noqa: F401 - PHASE_MODES: the law's phase modes
 
 from .comfort import GUARD_FREE, apply_guard, guard_update
 from .regulation import arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
@@ -177,7 +177,7 @@ class LawConfig:
         return on * self.dt, off * self.dt
 
     def validate(self) -> None:
-        """Check every field against its declaration (:class:`tclfleet.schema.law.LawTable`),
+        """Check every field against its declaration (:class:`tclbase.schema.law.LawTable`),
         then the rules that tie fields together; raises ``ValueError`` naming the field."""
         try:
             convert(to_python(dataclasses.asdict(self)), LawTable, "law")

@@ -11,8 +11,8 @@ import sys
 import threading
 import time
 
-from tclfleet.cliutil import command
-from tclfleet.errors import UsageError
+from tclbase.cliutil import command
+from tclbase.errors import UsageError
 from tclfleet.keyflag import load_key_flag
 
 
@@ -119,11 +119,11 @@ def _run(args: argparse.Namespace) -> int:
     else:
         if not args.fleet or not (args.connect or args.zenoh_config):
             raise UsageError("give a RUN folder, or --fleet F with --connect EP (or --zenoh-config FILE)")
-        from edge_agent import keys
-        from edge_agent.config import ConfigError, zenoh_config
-
+        from tclbase import keyexpr
+        from tclbase.errors import ConfigError
+        from tclbase.zsession import zenoh_config
         try:
-            keys.check_name(args.fleet, "fleet name")
+            keyexpr.check_name(args.fleet, "fleet name")
         except ValueError as e:
             raise UsageError(f"--fleet: {e}") from None
         try:

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 from coordinator.intake import HeardCommands, Intake
-from edge_agent import keys
+from tclbase import keyexpr
 
 from .board import Board
 
@@ -42,10 +42,10 @@ class LiveFeed:
         self._decls: list[Any] = []
 
     def start(self) -> LiveFeed:
-        from edge_agent.worker import open_session
+        from tclbase.zsession import open_session
 
         self._session = open_session(self._zcfg)
-        extra = {"cmd": keys.cmd_state(self.fleet), "sig": keys.cmd_signal(self.fleet)} if self.heard else None
+        extra = {"cmd": keyexpr.cmd_state(self.fleet), "sig": keyexpr.cmd_signal(self.fleet)} if self.heard else None
         self._decls = self.intake.subscribe(self._session, extra=extra)
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="dashboard-feed", daemon=True)
@@ -80,7 +80,7 @@ class LiveFeed:
         self._running = False
         if hasattr(self, "_thread"):
             self._thread.join(5.0)
-        from edge_agent.worker import close_session
+        from tclbase.zsession import close_session
 
         close_session(self._session, self._decls)
         self._session = None

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from coordinator.store import MEMBERSHIP_EVENTS, RUN_FOLDER_STORE, StoreError, TelemetryStore
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 from .board import Board, comfort_band
 

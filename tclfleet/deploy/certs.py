@@ -27,7 +27,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from edge_agent.atomic import atomic_write
+from tclbase.atomic import atomic_write
 
 NAME_RE = re.compile(r"\A[A-Za-z0-9_.\-]{1,64}\Z", re.ASCII)   # whole name (no trailing newline)
 HOST_RE = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9\-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9\-]{0,61}[A-Za-z0-9])?)*$")

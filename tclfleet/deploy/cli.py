@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from tclfleet.cliutil import actions, command, usage_on
-from tclfleet.errors import UsageError
+from tclbase.cliutil import actions, command, usage_on
+from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -3,7 +3,7 @@
 ``tclfleet deploy init`` puts ``BUNDLE/coordinator.toml`` into the bundle with the paths of an
 install at ``/``; the operator edits its settings there (α, load following, regulation).
 ``tclfleet deploy install --role coordinator`` validates it against
-:class:`tclfleet.schema.coordinator.CoordinatorFile` and writes the host's copy,
+:class:`tclbase.schema.coordinator.CoordinatorFile` and writes the host's copy,
 ``etc/tclfleet/coordinator-<fleet>.toml``, with the paths of that install (the signing key and the
 Zenoh config it installs, the state under ``var/lib/tclfleet``): the file the systemd unit passes.
 """
@@ -16,8 +16,8 @@ from typing import Any
 
 import msgspec
 
-from tclfleet.schema import load_toml
-from tclfleet.schema.coordinator import (
+from tclbase.schema import load_toml
+from tclbase.schema.coordinator import (
     CoordinatorFile,
     CoordinatorTable,
     FollowTable,
@@ -104,7 +104,7 @@ def render(doc: CoordinatorFile, header: str) -> str:
     return text
 
 
-HEADER = ("tclfleet coordinator --config FILE (tables: tclfleet/schema/coordinator.py). A flag overrides the\n"
+HEADER = ("tclfleet coordinator --config FILE (tables: tclbase/schema/coordinator.py). A flag overrides the\n"
           "field it names; relative paths are relative to this file's folder.\n"
           "{where}")
 

@@ -34,8 +34,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from edge_agent.atomic import atomic_write
-from tclfleet.schema import SchemaError
+from tclbase.atomic import atomic_write
+from tclbase.schema import SchemaError
 
 from . import coordfile, zconf
 from .certs import make_certs

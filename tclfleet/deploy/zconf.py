@@ -1,6 +1,6 @@
 """Zenoh JSON5 configurations of a secured fleet: routers, agents, workers, coordinator, harness.
 
-The key expressions come from :mod:`edge_agent.keys` (the one place they are defined); this module
+The key expressions come from :mod:`tclbase.keyexpr` (the one place they are defined); this module
 only decides **who may do what on them** and writes it as Zenoh 1.x ``access_control`` rules.
 
 Principals (one Zenoh username each, and with mutual TLS the same name as certificate CN):
@@ -46,8 +46,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from edge_agent import keys
-from edge_agent.config import ZENOH_MAX_MESSAGE_BYTES
+from tclbase import keyexpr
+from tclbase.zsession import ZENOH_MAX_MESSAGE_BYTES
 
 ROLES = ("agent", "worker", "bridge", "coordinator", "harness", "router", "gateway")
 DEFAULT_PORT = 7447
@@ -96,13 +96,13 @@ class Roster:
 
     def __post_init__(self) -> None:
         try:
-            keys.check_name(self.fleet, "fleet name")
+            keyexpr.check_name(self.fleet, "fleet name")
             for r in self.routers:
-                keys.check_name(r.name, "router name")
+                keyexpr.check_name(r.name, "router name")
             for p in self.principals:
-                keys.check_name(p.name, f"{p.role} name")
+                keyexpr.check_name(p.name, f"{p.role} name")
                 for a in p.agents:
-                    keys.check_name(a, "agent id")
+                    keyexpr.check_name(a, "agent id")
         except ValueError as e:
             raise RosterError(str(e)) from None
         if not self.routers:
@@ -188,7 +188,7 @@ def _decl(fleet: str, u: str) -> dict:
     subscribers, and a subscriber on ``agent/*/gossip`` reaches the publisher of
     ``agent/a0/gossip`` only if the egress rule covers the wildcard itself, not just the
     publisher's key. Declarations reveal who listens to what within the fleet, never payloads."""
-    return _rule(f"{u}/rx-decl", ["declare_subscriber", "declare_queryable"], "egress", [f"{keys.ROOT}/{fleet}/**"])
+    return _rule(f"{u}/rx-decl", ["declare_subscriber", "declare_queryable"], "egress", [f"{keyexpr.ROOT}/{fleet}/**"])
 
 
 def _client(F: str, u: str, pub: list[str], sub: list[str], ingress: tuple[dict, ...] = (),
@@ -200,10 +200,10 @@ def _client(F: str, u: str, pub: list[str], sub: list[str], ingress: tuple[dict,
     return [*([_rule(f"{u}/pub", ["put", "delete"], "ingress", pub)] if pub else []),
             _rule(f"{u}/sub", ["declare_subscriber"], "ingress", sub),
             *ingress,
-            _rule(f"{u}/watch", LV_WATCH, "ingress", [keys.alive_all(F)]),
+            _rule(f"{u}/watch", LV_WATCH, "ingress", [keyexpr.alive_all(F)]),
             _rule(f"{u}/rx", ["put", "delete"], "egress", sub),
             *egress,
-            _rule(f"{u}/rx-token", LIVELINESS, "egress", [keys.alive_all(F)]),
+            _rule(f"{u}/rx-token", LIVELINESS, "egress", [keyexpr.alive_all(F)]),
             _decl(F, u)]
 
 
@@ -212,40 +212,40 @@ def client_rules(fleet: str, p: Principal) -> list[dict]:
     F, u, ids = fleet, p.user, p.agents
     if p.role == "worker" and p.transport == "host":
         h = p.name
-        own_pub = [keys.host_gossip(F, h), keys.host_roster(F, h), *(k for i in ids for k in (keys.telemetry(F, i),
-                                                                                               keys.hello(F, i)))]
-        sub = [keys.host_gossip(F, "*"), keys.host_roster(F, "*"), keys.agent_ctl(F, "*"), keys.fleet_ctl(F),
-               keys.cmd_state(F)]
+        own_pub = [keyexpr.host_gossip(F, h), keyexpr.host_roster(F, h), *(k for i in ids for k in (keyexpr.telemetry(F, i),
+                                                                                               keyexpr.hello(F, i)))]
+        sub = [keyexpr.host_gossip(F, "*"), keyexpr.host_roster(F, "*"), keyexpr.agent_ctl(F, "*"), keyexpr.fleet_ctl(F),
+               keyexpr.cmd_state(F)]
         return _client(F, u, own_pub, sub,
-                       ingress=(_rule(f"{u}/get", ["query"], "ingress", [keys.cmd_current(F), keys.host_roster(F, "*")]),
+                       ingress=(_rule(f"{u}/get", ["query"], "ingress", [keyexpr.cmd_current(F), keyexpr.host_roster(F, "*")]),
                                 _rule(f"{u}/token", LIVELINESS, "ingress",
-                                      [keys.host_alive(F, h), *(keys.alive(F, i) for i in ids)]),
-                                _rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", [keys.host_roster(F, h)]),
-                                _rule(f"{u}/watch-hosts", LV_WATCH, "ingress", [keys.host_alive(F, "*")])),
-                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.cmd_current(F), keys.host_roster(F, "*")]),
-                               _rule(f"{u}/rx-query", ["query"], "egress", [keys.host_roster(F, h)]),
-                               _rule(f"{u}/rx-host-token", LIVELINESS, "egress", [keys.host_alive(F, "*")])))
+                                      [keyexpr.host_alive(F, h), *(keyexpr.alive(F, i) for i in ids)]),
+                                _rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", [keyexpr.host_roster(F, h)]),
+                                _rule(f"{u}/watch-hosts", LV_WATCH, "ingress", [keyexpr.host_alive(F, "*")])),
+                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keyexpr.cmd_current(F), keyexpr.host_roster(F, "*")]),
+                               _rule(f"{u}/rx-query", ["query"], "egress", [keyexpr.host_roster(F, h)]),
+                               _rule(f"{u}/rx-host-token", LIVELINESS, "egress", [keyexpr.host_alive(F, "*")])))
     if p.role in ("agent", "worker", "bridge"):
-        own_pub = [k for i in ids for k in (keys.gossip(F, i), keys.telemetry(F, i), keys.hello(F, i))]
-        sub = [keys.gossip(F, "*"), keys.fleet_ctl(F), keys.cmd_state(F), *(keys.agent_ctl(F, i) for i in ids)]
+        own_pub = [k for i in ids for k in (keyexpr.gossip(F, i), keyexpr.telemetry(F, i), keyexpr.hello(F, i))]
+        sub = [keyexpr.gossip(F, "*"), keyexpr.fleet_ctl(F), keyexpr.cmd_state(F), *(keyexpr.agent_ctl(F, i) for i in ids)]
         # it may also query the current command and hold its own tokens; it receives the replies
         return _client(F, u, own_pub, sub,
-                       ingress=(_rule(f"{u}/get", ["query"], "ingress", [keys.cmd_current(F)]),
-                                _rule(f"{u}/token", LIVELINESS, "ingress", [keys.alive(F, i) for i in ids])),
-                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.cmd_current(F)]),))
+                       ingress=(_rule(f"{u}/get", ["query"], "ingress", [keyexpr.cmd_current(F)]),
+                                _rule(f"{u}/token", LIVELINESS, "ingress", [keyexpr.alive(F, i) for i in ids])),
+                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keyexpr.cmd_current(F)]),))
     if p.role == "coordinator":
         # it alone publishes commands, serves the current one to joiners and takes operator requests
-        served = [keys.cmd_current(F), keys.coord_request(F)]
-        return _client(F, u, [keys.cmd_state(F)], [keys.telemetry_all(F), keys.hello(F, "*")],
+        served = [keyexpr.cmd_current(F), keyexpr.coord_request(F)]
+        return _client(F, u, [keyexpr.cmd_state(F)], [keyexpr.telemetry_all(F), keyexpr.hello(F, "*")],
                        ingress=(_rule(f"{u}/serve", ["declare_queryable", "reply"], "ingress", served),),
                        egress=(_rule(f"{u}/rx-query", ["query"], "egress", served),))
     if p.role == "gateway":
         # reads the fleet like the coordinator; its only way in is a signed request the coordinator judges
-        return _client(F, u, [], [keys.telemetry_all(F), keys.hello(F, "*")],
-                       ingress=(_rule(f"{u}/ask", ["query"], "ingress", [keys.coord_request(F)]),),
-                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keys.coord_request(F)]),))
+        return _client(F, u, [], [keyexpr.telemetry_all(F), keyexpr.hello(F, "*")],
+                       ingress=(_rule(f"{u}/ask", ["query"], "ingress", [keyexpr.coord_request(F)]),),
+                       egress=(_rule(f"{u}/rx-reply", ["reply"], "egress", [keyexpr.coord_request(F)]),))
     if p.role == "harness":
-        return _client(F, u, [keys.fleet_ctl(F), keys.agent_ctl(F, "*")], [keys.telemetry_all(F), keys.hello(F, "*")])
+        return _client(F, u, [keyexpr.fleet_ctl(F), keyexpr.agent_ctl(F, "*")], [keyexpr.telemetry_all(F), keyexpr.hello(F, "*")])
     return []
 
 
@@ -275,7 +275,7 @@ def access_control(roster: Roster, router: RouterSpec) -> dict:
         policies.append({"id": p.user, "rules": [x["id"] for x in rs], "subjects": [p.user]})
     peers = [r for r in roster.routers if r.name != router.name and (r.name in router.connect or router.name in r.connect)]
     if peers:
-        fleet_all = [f"{keys.ROOT}/{F}/**"]
+        fleet_all = [f"{keyexpr.ROOT}/{F}/**"]
         rules += [_rule("routers/in", ALL_MESSAGES, "ingress", fleet_all),
                   _rule("routers/out", ALL_MESSAGES, "egress", fleet_all)]
         # the router that opened the link authenticated with its username; the one that accepted
@@ -309,7 +309,7 @@ def _common(roster: Roster) -> dict:
         "transport": {
             "shared_memory": {"enabled": False},
             # rx max_message_size: Zenoh reassembles up to 1 GiB by default; tclfleet's largest
-            # message is a command of the largest fleet (edge_agent.config.ZENOH_MAX_MESSAGE_BYTES)
+            # message is a command of the largest fleet (tclbase.zsession.ZENOH_MAX_MESSAGE_BYTES)
             "link": {"protocols": ["tls"], "tx": {"lease": roster.lease_ms},
                      "rx": {"max_message_size": ZENOH_MAX_MESSAGE_BYTES}},
         },

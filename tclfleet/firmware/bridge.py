@@ -286,8 +286,8 @@ class Bridge:
 
 
 def run_bridge(args: argparse.Namespace) -> int:
-    from edge_agent.config import ConfigError, zenoh_config
-    from tclfleet.errors import UsageError
+    from tclbase.errors import ConfigError, UsageError
+    from tclbase.zsession import zenoh_config
 
     if args.check:
         conn = BoardConnection(args.port, law_config(board_tcls.LAW), board_tcls.TCLS, baud=args.baud)

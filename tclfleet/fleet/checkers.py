@@ -45,7 +45,7 @@ import numpy as np
 from coordinator.store import TelemetryStore
 
 # the faults that need emulated hosts and those that perturb the frequency consensus: one table
-from tclfleet.schema.scenarios import CONSENSUS_FAULTS, NET_FAULTS
+from tclbase.schema.scenarios import CONSENSUS_FAULTS, NET_FAULTS
 
 from .scenario import FleetScenario
 

@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from tclfleet.cliutil import actions, command, new_run_folder, run_folder_args, usage_on
-from tclfleet.errors import UsageError
+from tclbase.cliutil import actions, command, new_run_folder, run_folder_args, usage_on
+from tclbase.errors import UsageError
 
 #: the agents' [law] settings of a fleet that regulates, where its scenario leaves them unset:
 #: fleet_regulation.toml's (arc edges centred: each agent computes its level from its own estimate of

@@ -281,7 +281,7 @@ class Nemesis:
         elif k in ("net_partition", "net_loss", "net_rate", "link_down"):
             self._start_net(f)
         elif k == "byzantine":
-            from tclfleet.schema.frames import BYZ_ATTACKS
+            from tclbase.schema.frames import BYZ_ATTACKS
 
             live = self.run.live_agents()
             if p.get("worker"):

@@ -16,7 +16,7 @@ import time
 from typing import Any
 
 from coordinator.intake import HeardCommands, Intake
-from edge_agent import keys
+from tclbase import keyexpr
 
 from .history import History
 
@@ -66,10 +66,9 @@ class Observer:
         return self.intake.view.counters
 
     def start(self) -> Observer:
-        from edge_agent.config import zenoh_config
-        from edge_agent.worker import open_session
+        from tclbase.zsession import open_session, zenoh_config
 
-        extra = {"cmd": keys.cmd_state(self.fleet), "sig": keys.cmd_signal(self.fleet)}
+        extra = {"cmd": keyexpr.cmd_state(self.fleet), "sig": keyexpr.cmd_signal(self.fleet)}
         if self.host_endpoints is None:
             self.session = s = open_session(lambda: zenoh_config(mode="client", connect=self.endpoints))
             self.sessions = [s]

@@ -37,7 +37,7 @@ def warm() -> None:
 
     from edge_agent.config import AgentConfig
     from edge_agent.fleetkeys import generate_key
-    from tclfleet.schema import configs, core, faults, frames
+    from tclbase.schema import configs, core, faults, frames
 
     for mod in (frames, configs, faults):
         for obj in vars(mod).values():

@@ -13,7 +13,7 @@ from typing import Any
 
 from coordinator.report import summary_lines
 from coordinator.store import StoreError, TelemetryStore
-from tclfleet.runfolder import write_json
+from tclbase.runfolder import write_json
 
 from .checkers import Verdict
 from .history import HISTORY_FILE

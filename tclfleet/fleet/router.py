@@ -38,8 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.priority is not None:   # before Zenoh starts its threads: they inherit it
         from .priority import raise_priority
         raise_priority(a.priority)
-    from edge_agent.config import zenoh_config
-    from edge_agent.worker import open_session
+    from tclbase.zsession import open_session, zenoh_config
 
     from .spec import lease_json5
 

@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from edge_agent import keys, topology, wire
+from edge_agent import wire
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, load_key, save_key
+from tclbase import keyexpr, topology
 
 from .history import HISTORY_FILE, History
 from .nemesis import Nemesis
@@ -265,8 +266,8 @@ class FleetRun:
         so the router matches a few declarations per worker instead of thousands (Zenoh's
         ``aggregation/subscribers`` and ``aggregation/publishers`` session settings)."""
         f = self.sc.fleet_id
-        return {"subscribers": [keys.gossip(f, "*"), keys.agent_ctl(f, "*")],
-                "publishers": [keys.gossip(f, "*"), keys.telemetry(f, "*")]}
+        return {"subscribers": [keyexpr.gossip(f, "*"), keyexpr.agent_ctl(f, "*")],
+                "publishers": [keyexpr.gossip(f, "*"), keyexpr.telemetry(f, "*")]}
 
     def clock_bounds(self) -> dict[str, float]:
         """The agents' bounds on ctl clock faults: the defaults, widened to the scenario's skews."""
@@ -400,7 +401,7 @@ class FleetRun:
             self.history.event("neighbours", a, nbrs=nbrs)
             for b in nbrs:  # links are symmetric: the new agent's neighbours must listen to it too
                 self.neighbours[b] = sorted(set(self.neighbours.get(b, [])) | {a})
-                self.send_ctl(keys.agent_ctl(self.sc.fleet_id, b), "neighbours", nbrs=self.neighbours[b])
+                self.send_ctl(keyexpr.agent_ctl(self.sc.fleet_id, b), "neighbours", nbrs=self.neighbours[b])
                 self.history.event("neighbours", b, nbrs=self.neighbours[b])
             new.append(a)
         per = 1 if self.sc.hosting == "processes" else max(1, len(new))
@@ -418,7 +419,7 @@ class FleetRun:
         return self._ctl_seq
 
     def publish_faults(self, spec: dict) -> int:
-        seq = self.send_ctl(keys.fleet_ctl(self.sc.fleet_id), "faults", faults=spec)
+        seq = self.send_ctl(keyexpr.fleet_ctl(self.sc.fleet_id), "faults", faults=spec)
         self.history.event("faults_installed", None, spec=spec, seq=seq)
         return seq
 
@@ -436,7 +437,7 @@ class FleetRun:
         """The Byzantine nemesis: each agent of ``assign`` runs its attack (``"honest"``: none) from
         now on, inside its own process (ctl ``op = "byzantine"`` on its own ctl key)."""
         for a, attack in assign.items():
-            self.send_ctl(keys.agent_ctl(self.sc.fleet_id, a), "byzantine", attack=attack)
+            self.send_ctl(keyexpr.agent_ctl(self.sc.fleet_id, a), "byzantine", attack=attack)
             (self.hostile.discard if attack == "honest" else self.hostile.add)(a)
 
     def leaked_key_commands(self, count: int) -> dict[str, int]:
@@ -455,7 +456,7 @@ class FleetRun:
             raw = seal(key, {"kind": "cmd", "fleet": self.sc.fleet_id, "seq": int((now + 1e6) * 1e6) + i,
                              "issued": now, "expires": now + 60.0, "body": body})
             for s in self.observer.sessions:
-                s.put(keys.cmd_state(self.sc.fleet_id), raw)
+                s.put(keyexpr.cmd_state(self.sc.fleet_id), raw)
         return {"leaked": count, "alpha": body["alpha"]}
 
     def forge_commands(self, count: int) -> dict[str, int]:
@@ -466,7 +467,7 @@ class FleetRun:
         live = self.live_agents()
         body = {"epoch": self.epoch, "speedup": self.sc.speedup, "alpha": 1.234567, "mode": "sync",
                 "n": max(1, len(live)), "slots": {a: 0 for a in live}}
-        key = keys.cmd_state(self.sc.fleet_id)
+        key = keyexpr.cmd_state(self.sc.fleet_id)
         sent = {"forged": 0, "replayed": 0}
         started = time.time()   # the burst's time: a report sent during the burst already counts some rejections
         for _ in range(count):   # through every host's router (emulated hosts): cut apart or not, all hear it
@@ -515,7 +516,7 @@ class FleetRun:
             self.exporter = serve(FleetCollector(self.observer.intake, commands=lambda: tap.commands, tap=tap),
                                   self.metrics_port, "127.0.0.1")
         except OSError as e:   # a port in use is the caller's choice gone wrong: exit 2 naming the flag
-            from tclfleet.errors import UsageError
+            from tclbase.errors import UsageError
 
             raise UsageError(f"--metrics-port {self.metrics_port}: {e}") from None
         self.metrics_url = self.exporter.url
@@ -630,7 +631,7 @@ def run_fleet(sc: FleetScenario, out: Path, progress: bool = True, overwrite: bo
     ``on_url(url, run_folder)`` is called once it listens, with the folder the run writes into),
     fed by the history as it is written; the checkers' verdicts appear on it, and it stays up
     ``linger_s`` seconds after the report. ``metrics_port``: OpenMetrics of the run on that port."""
-    from tclfleet.runfolder import atomic_dir, write_json
+    from tclbase.runfolder import atomic_dir, write_json
 
     from .checkers import run_checkers
     from .report import write_report

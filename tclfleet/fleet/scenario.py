@@ -1,6 +1,6 @@
 """Fleet-run scenario files (TOML): the workload, the phase schedule and the nemesis schedule.
 
-The file format is declared once, in :class:`tclfleet.schema.scenarios.FleetScenarioFile`; this
+The file format is declared once, in :class:`tclbase.schema.scenarios.FleetScenarioFile`; this
 module decodes a file against it (in full, before anything starts; errors name the field, exit
 code 2 from the CLI) and builds the runtime :class:`FleetScenario`.
 ``tclfleet/scenarios/fleet_*.toml`` are examples; the README has the reference.
@@ -16,7 +16,7 @@ import numpy as np
 from msgspec import UNSET
 from msgspec.structs import asdict
 
-from tclfleet.schema.scenarios import (
+from tclbase.schema.scenarios import (
     CHECKERS,
     FAULT_KINDS,
     HOSTING,

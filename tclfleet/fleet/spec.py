@@ -54,7 +54,7 @@ def zenoh_factory(spec: dict) -> Callable[[], Any]:
     applied through ``ZENOH_RUNTIME`` before this process opens its first session)."""
     import os
 
-    from edge_agent.config import zenoh_config
+    from tclbase.zsession import zenoh_config
 
     if spec.get("lean_runtime"):
         os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)

@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
-# flag dest -> (table, field) of the --config file (tclfleet/schema/gateway.py)
+# flag dest -> (table, field) of the --config file (tclbase/schema/gateway.py)
 FILE_FIELDS = {
     "fleet": ("gateway", "fleet"), "connect": ("gateway", "connect"), "zenoh_config": ("gateway", "zenoh_config"),
     "operator_key": ("gateway", "operator_key"), "agent_interval": ("gateway", "agent_interval_s"),
@@ -30,7 +30,7 @@ MAX_PASSWORD_FILE_BYTES = 4096
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from tclfleet.schema.gateway import GatewayTable, MqttTable
+    from tclbase.schema.gateway import GatewayTable, MqttTable
 
     g, m = GatewayTable(), MqttTable()
     p = sub.add_parser(
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "coordinator (which must trust its public half: tclfleet coordinator --operator-pub); the "
                     "broker's ACL decides who may publish them. Settings come from --config FILE (tables "
                     "[gateway], [mqtt]); a flag overrides the field it names.")
-    p.add_argument("--config", metavar="FILE", help="gateway TOML file (tclfleet/schema/gateway.py)")
+    p.add_argument("--config", metavar="FILE", help="gateway TOML file (tclbase/schema/gateway.py)")
     p.add_argument("--fleet", help="fleet name (required here or as [gateway] fleet)")
     p.add_argument("--connect", action="append", metavar="EP", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
@@ -71,8 +71,8 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     """Flags over the --config file's fields over the defaults; a bad file is a UsageError naming the field."""
     import msgspec
 
-    from tclfleet.schema import SchemaError, convert, load_toml
-    from tclfleet.schema.gateway import GatewayFile
+    from tclbase.schema import SchemaError, convert, load_toml
+    from tclbase.schema.gateway import GatewayFile
 
     base = Path(".")
     if args.config:
@@ -189,7 +189,8 @@ def build(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from edge_agent.config import ConfigError, zenoh_config
+    from tclbase.errors import ConfigError
+    from tclbase.zsession import zenoh_config
 
     from .mqtt import Gateway
 

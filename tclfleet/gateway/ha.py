@@ -29,7 +29,7 @@ import math
 import re
 from typing import Any
 
-from edge_agent.modes import MODES
+from tclbase.modes import MODES
 
 HA_MODES = ["auto", "cool"]
 

@@ -21,7 +21,7 @@ Counters: ``mqtt_published``, ``mqtt_unchanged``, ``mqtt_coalesced``, ``mqtt_hel
 ``mqtt_held_budget`` (each change held counted once), ``mqtt_publish_errors``.
 
 **Commands**: ``set/mode``, ``set/alpha``, ``set/regulate`` (payloads declared in
-:mod:`tclfleet.schema.gateway`). Who may publish on them is the broker's ACL; the gateway
+:mod:`tclbase.schema.gateway`). Who may publish on them is the broker's ACL; the gateway
 validates each payload (a malformed one is dropped, counted ``cmd_malformed`` and answered on
 ``result``), signs it as an operator request (kind ``req``, :mod:`coordinator.requests`) with its
 operator key and asks the coordinator, which verifies it and signs the real fleet command. The
@@ -53,8 +53,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from edge_agent import keys
 from edge_agent.fleetkeys import FleetKey
+from tclbase import keyexpr
 
 from . import ha
 
@@ -209,7 +209,7 @@ class Gateway:
 
     def __init__(self, settings: GatewaySettings, zenoh_config: Callable[[], Any]) -> None:
         from coordinator.intake import Intake
-        from tclfleet import __version__
+        from tclbase import __version__
 
         self.s = settings
         self.version = __version__
@@ -260,7 +260,7 @@ class Gateway:
     def start(self) -> Gateway:
         import paho.mqtt.client as mqtt
 
-        from edge_agent.worker import open_session
+        from tclbase.zsession import open_session
 
         self._session = open_session(self._zcfg)
         self._decls += self.intake.subscribe(self._session)
@@ -304,7 +304,7 @@ class Gateway:
             self._client.disconnect()
             self._client.loop_stop()
             self._client = None
-        from edge_agent.worker import close_session
+        from tclbase.zsession import close_session
 
         close_session(self._session, self._decls)
         self._session = None
@@ -363,8 +363,8 @@ class Gateway:
         """The request body for an MQTT command; ``ValueError`` naming the field if it is malformed."""
         import msgspec
 
-        from tclfleet.schema import SchemaError, convert
-        from tclfleet.schema.gateway import AlphaCommand, ModeCommand, RegulateCommand
+        from tclbase.schema import SchemaError, convert
+        from tclbase.schema.gateway import AlphaCommand, ModeCommand, RegulateCommand
 
         t = self.topics
         if len(payload) > 256:
@@ -495,7 +495,7 @@ class Gateway:
         kind = ev[0]
         if kind == "alive":
             self.intake.handle(ev)
-            agent = keys.agent_of(ev[1], self.s.fleet, "alive")
+            agent = keyexpr.agent_of(ev[1], self.s.fleet, "alive")
             if agent is None:
                 return
             with self.intake.lock:

@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from tclfleet.cliutil import command, new_run_folder, run_folder_args, usage_on
-from tclfleet.errors import UsageError
+from tclbase.cliutil import command, new_run_folder, run_folder_args, usage_on
+from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -61,7 +61,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         bad = [x for x in args.only if x not in EXPERIMENTS]
         if bad:
             raise UsageError(f"unknown experiment(s) {bad}; choose from {list(EXPERIMENTS)}")
-    from tclfleet.runfolder import check_run_folder
+    from tclbase.runfolder import check_run_folder
 
     check_run_folder(args.out, overwrite=True)   # replaced, but only if a run folder of ours: checked before the runs
     run_reproduction(Path(args.out), only=args.only, quick=args.quick, progress=not args.no_progress)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 
 def parse_reference(spec: str, p_base: float | None, amplitude: float | None, calc=None, time_scale: float = 1.0):
@@ -74,7 +74,7 @@ def _loadfollow(args: argparse.Namespace) -> int:
     import numpy as np
 
     from coordinator.delay_calculator import DelayCalculator
-    from tclfleet.runfolder import atomic_dir, check_run_folder, write_json
+    from tclbase.runfolder import atomic_dir, check_run_folder, write_json
     from tclfleet.sim import loadfollow as LF
     from tclfleet.sim.population import build_fleet
     from tclfleet.sim.scenario import ScenarioError, parse_scenario

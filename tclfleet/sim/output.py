@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tclfleet.runfolder import atomic_dir, write_json
+from tclbase.runfolder import atomic_dir, write_json
 
 from .population import SimResult
 

@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from coordinator.slots import balanced_slots  # noqa: F401  (re-exported for the simulator)
-from edge_agent import topology
 from edge_agent.law import (
     ComfortAccumulator,
     ImplicitConsensus,
@@ -39,6 +38,7 @@ from edge_agent.law import (
     time_constant,
 )
 from edge_agent.law.tick import start_anchored_arcs
+from tclbase import topology
 from tclfleet import metrics as M
 
 from .scenario import Scenario, ScenarioError

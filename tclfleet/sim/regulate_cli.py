@@ -7,7 +7,7 @@ import csv
 import sys
 from pathlib import Path
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tclfleet.runfolder import atomic_dir, check_run_folder
+    from tclbase.runfolder import atomic_dir, check_run_folder
 
     from .regulate import METHODS, SignalError, load_raw, parse_signal, regulate, regulation_defaults
     from .scenario import ScenarioError
@@ -83,7 +83,7 @@ def score_table(results: dict) -> str:
 def write_outputs(folder: Path, results: dict) -> None:
     """metrics.json (the tclfleet method's composite and parts at top level, every method under
     ``methods``), response.csv, scores.md, regulation.png and temperatures.png."""
-    from tclfleet.runfolder import write_json
+    from tclbase.runfolder import write_json
 
     main = results.get("tclfleet") or next(iter(results.values()))
     write_json(folder / "metrics.json", {**main.metrics, "methods": {m: r.metrics for m, r in results.items()}})

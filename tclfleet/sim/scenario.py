@@ -1,6 +1,6 @@
 """Scenario files (TOML) for the population simulator: reading, validation, sampling.
 
-The file format is declared once, in :class:`tclfleet.schema.scenarios.SimScenarioFile` (tables,
+The file format is declared once, in :class:`tclbase.schema.scenarios.SimScenarioFile` (tables,
 keys, types, ranges, defaults, limits); this module decodes a file against it and builds the
 runtime :class:`Scenario`. A bad file raises :class:`ScenarioError` naming the field and the value
 (the CLI turns it into exit code 2). See ``tclfleet/scenarios/*.toml`` and the README's scenario
@@ -18,9 +18,9 @@ import numpy as np
 from msgspec import UNSET
 from msgspec.structs import asdict, fields
 
-from tclfleet.schema.core import SchemaError, convert, lookup
-from tclfleet.schema.law import cross_field_error
-from tclfleet.schema.scenarios import Law, SimRegulation, SimScenarioFile, Topology, angle, bounds
+from tclbase.schema.core import SchemaError, convert, lookup
+from tclbase.schema.law import cross_field_error
+from tclbase.schema.scenarios import Law, SimRegulation, SimScenarioFile, Topology, angle, bounds
 
 LAWS, TOPOLOGIES = get_args(Law), get_args(Topology)
 T = TypeVar("T")
@@ -41,7 +41,7 @@ class ScenarioError(SchemaError):
 
 def decode(raw: Any, type_: type[T], source: str = "") -> T:
     """``raw`` (a parsed TOML file) validated against a declaration of
-    :mod:`tclfleet.schema.scenarios`; a mismatch raises :class:`ScenarioError` naming the field."""
+    :mod:`tclbase.schema.scenarios`; a mismatch raises :class:`ScenarioError` naming the field."""
     try:
         return convert(raw, type_, source)
     except SchemaError as e:
@@ -73,7 +73,7 @@ class Phase:
 
 
 # The ``[regulation]`` table, how a regulation run is set up (``tclfleet regulate``): the fields
-# and defaults of its declaration (:class:`~tclfleet.schema.scenarios.SimRegulation` says what they
+# and defaults of its declaration (:class:`~tclbase.schema.scenarios.SimRegulation` says what they
 # mean); an absent ``capacity_kW`` is None.
 Regulation = make_dataclass("Regulation", [(f.name, f.type, field(default=None if f.default is UNSET else f.default))
                                            for f in fields(SimRegulation)])

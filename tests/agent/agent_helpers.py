@@ -6,10 +6,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from edge_agent import topology
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.faults import FaultSpec
 from edge_agent.law import LawConfig
+from tclbase import topology
+from tclbase.zsession import zenoh_config
 from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
 from tclfleet.fleet.procs import wait_until as wait_for  # noqa: F401
 

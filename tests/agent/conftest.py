@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 from agent_helpers import client_factory, free_port, router_factory
 
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase.zsession import open_session
 
 
 @pytest.fixture(scope="module")

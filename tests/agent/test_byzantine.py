@@ -15,7 +15,7 @@ from edge_agent.byzantine import Hostile
 from edge_agent.config import AgentConfig
 from edge_agent.defences import Screen, next_round
 from edge_agent.gossip import RatioConsensus
-from tclfleet.schema.configs import DefencesTable
+from tclbase.schema.configs import DefencesTable
 
 F = 0.0031
 

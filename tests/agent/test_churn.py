@@ -21,9 +21,10 @@ import pytest
 import zenoh
 from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
 
-from edge_agent import keys, topology, wire
+from edge_agent import wire
 from edge_agent.config import AgentConfig
-from edge_agent.worker import open_session
+from tclbase import keyexpr, topology
+from tclbase.zsession import open_session
 
 N = 50
 VICTIMS = [5, 15, 25, 33, 45]
@@ -93,7 +94,7 @@ def test_sigkill_five_of_fifty_then_join(router, worker_factory, tmp_path):
             deadline = time.monotonic() + 20.0
             while not updated() and time.monotonic() < deadline:   # same seq: repeats are dropped as stale
                 for i, fr in frames.items():
-                    ctl.put(keys.agent_ctl("churn", f"c{i}"), fr, congestion_control=zenoh.CongestionControl.BLOCK)
+                    ctl.put(keyexpr.agent_ctl("churn", f"c{i}"), fr, congestion_control=zenoh.CongestionControl.BLOCK)
                 time.sleep(0.2)
             assert updated()
             assert agents[0].counters["nbr_list_changes"] == 1 and agents[20].counters["nbr_list_changes"] == 1

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from edge_agent.config import AgentConfig, ConfigError, agent_config, load_toml
+from edge_agent.config import AgentConfig, agent_config, load_toml
+from tclbase.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "edge_agent" / "examples" / "agent.toml"

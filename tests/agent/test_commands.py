@@ -15,10 +15,11 @@ import pytest
 import zenoh
 from agent_helpers import client_factory, wait_for
 
-from edge_agent import keys, wire
+from edge_agent import wire
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.zsession import open_session
 
 FLEET = "cmdt"
 KEY = bytes(range(1, 33))
@@ -34,8 +35,8 @@ def test_commands_current_state_rejections_expiry(router, worker_factory):
     current = signer.sign(body, ttl=60.0)
 
     def serve(query):
-        query.reply(keys.cmd_current(FLEET), current)
-    qbl = zs.declare_queryable(keys.cmd_current(FLEET), zenoh.handlers.Callback(serve, indirect=False))
+        query.reply(keyexpr.cmd_current(FLEET), current)
+    qbl = zs.declare_queryable(keyexpr.cmd_current(FLEET), zenoh.handlers.Callback(serve, indirect=False))
     tms: list[dict] = []
     bad_tm = []
 
@@ -44,7 +45,7 @@ def test_commands_current_state_rejections_expiry(router, worker_factory):
             tms.append(wire.decode_telemetry(sample.payload.to_bytes()))
         except wire.Drop as e:
             bad_tm.append(e)
-    tsub = zs.declare_subscriber(keys.telemetry_all(FLEET), zenoh.handlers.Callback(on_tm, indirect=False))
+    tsub = zs.declare_subscriber(keyexpr.telemetry_all(FLEET), zenoh.handlers.Callback(on_tm, indirect=False))
     try:
         w = worker_factory(router, "shared")
         a = w.add_agent(AgentConfig(id="ag", fleet=FLEET, neighbours=[], command_key=KEY, command_kid="k1",
@@ -56,7 +57,7 @@ def test_commands_current_state_rejections_expiry(router, worker_factory):
         state = lambda: (a.mode, a.alpha, a.slot, a.clock.epoch, a.clock.speedup, a.cmd_seq)  # noqa: E731
         s0 = state()
 
-        pub = lambda raw: zs.put(keys.cmd_state(FLEET), raw)  # noqa: E731
+        pub = lambda raw: zs.put(keyexpr.cmd_state(FLEET), raw)  # noqa: E731
         forged = CommandSigner(bytes(32), "k1", FLEET).sign({**body, "alpha": 1.0}, ttl=60.0)
         foreign = CommandSigner(KEY, "k1", "otherfleet").sign({**body, "alpha": 1.0}, ttl=60.0)
         for raw in (forged, foreign, current, b"\x00garbage"):   # current again: a replay

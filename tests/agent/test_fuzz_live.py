@@ -26,9 +26,10 @@ import pytest
 import zenoh
 from agent_helpers import client_factory, wait_for
 
-from edge_agent import keys, wire
+from edge_agent import wire
 from edge_agent.config import AgentConfig
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.zsession import open_session
 
 N_FRAMES = 100_000
 FLEET = "fz"
@@ -152,13 +153,13 @@ def test_hundred_thousand_fuzzed_frames(router, worker_factory):
                                 gossip_period_s=0.05, speedup=100.0))
     zs = open_session(client_factory(router))
     try:
-        tok = zs.liveliness().declare_token(keys.alive(FLEET, "fzsrc"))
+        tok = zs.liveliness().declare_token(keyexpr.alive(FLEET, "fzsrc"))
         assert wait_for(lambda: "fzsrc" in a.live, 10.0)
         a.hold(True)
         pubs = {k: zs.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
-                for k in (keys.gossip(FLEET, "fzsrc"), keys.agent_ctl(FLEET, "target"), keys.fleet_ctl(FLEET),
-                          keys.cmd_state(FLEET))}
-        g_pub = pubs[keys.gossip(FLEET, "fzsrc")]
+                for k in (keyexpr.gossip(FLEET, "fzsrc"), keyexpr.agent_ctl(FLEET, "target"), keyexpr.fleet_ctl(FLEET),
+                          keyexpr.cmd_state(FLEET))}
+        g_pub = pubs[keyexpr.gossip(FLEET, "fzsrc")]
         rnd = on_scheduler(w, lambda: a.cons.round)
         # two valid frames so that the agent holds sums from the fuzzer (a non-trivial state)
         for q, y in ((1, 0.001), (2, 0.002)):
@@ -169,10 +170,10 @@ def test_hundred_thousand_fuzzed_frames(router, worker_factory):
         assert before[0][0] == rnd
         m = Mutator(20261213, rnd, 2, 0.002, 0.6)
         sent = {"g": 0, "ctl": 0, "cmd": 0}
-        ctl_keys = [keys.agent_ctl(FLEET, "target"), keys.fleet_ctl(FLEET)]
+        ctl_keys = [keyexpr.agent_ctl(FLEET, "target"), keyexpr.fleet_ctl(FLEET)]
         # the worker's per-key bounds may shed frames while the fuzzer outpaces the scheduler: each
         # is counted there (Worker.key_stats), and every other frame reaches the agent
-        by_kind = {"g": [keys.gossip(FLEET, "fzsrc")], "ctl": ctl_keys, "cmd": [keys.cmd_state(FLEET)]}
+        by_kind = {"g": [keyexpr.gossip(FLEET, "fzsrc")], "ctl": ctl_keys, "cmd": [keyexpr.cmd_state(FLEET)]}
         shed0 = {k: sum(w.key_stats(x)["shed"] for x in ks) for k, ks in by_kind.items()}
 
         def shed(k):
@@ -186,7 +187,7 @@ def test_hundred_thousand_fuzzed_frames(router, worker_factory):
                 pubs[ctl_keys[i % 2]].put(m.ctl())
                 sent["ctl"] += 1
             else:
-                pubs[keys.cmd_state(FLEET)].put(m.cmd())
+                pubs[keyexpr.cmd_state(FLEET)].put(m.cmd())
                 sent["cmd"] += 1
         c0 = before[1]
 

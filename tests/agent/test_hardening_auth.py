@@ -14,11 +14,14 @@ import msgpack
 import pytest
 from agent_helpers import free_port, wait_for
 
-from edge_agent import envelope, fleetkeys, keys, verifier, wire
-from edge_agent.config import ZENOH_MAX_MESSAGE_BYTES, ConfigError, agent_config, load_toml, zenoh_config
+from edge_agent import envelope, fleetkeys, verifier, wire
+from edge_agent.config import agent_config, load_toml
 from edge_agent.envelope import CommandRejected, CommandSigner
 from edge_agent.fleetkeys import FleetKey
 from edge_agent.verifier import CommandVerifier
+from tclbase import keyexpr
+from tclbase.errors import ConfigError
+from tclbase.zsession import ZENOH_MAX_MESSAGE_BYTES, zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 NOW = 1_800_000_000.0
@@ -64,7 +67,7 @@ def test_envelope_size_follows_the_fleet_size():
 
 def test_envelope_structure_is_bounded_before_the_signature():
     """Strings, arrays and maps in an unauthenticated envelope are refused by its declaration
-    (tclfleet.schema.frames.Envelope), naming the field, before any signature work."""
+    (tclbase.schema.frames.Envelope), naming the field, before any signature work."""
     v = CommandVerifier(HKEY, "f")
     env = msgpack.unpackb(CommandSigner(HKEY, None, "f").sign(body(4), 60.0, now=NOW))
     for bad, field in (({**env, "kid": "k" * 100_000}, "kid"),                       # a long string
@@ -104,10 +107,10 @@ def test_auth_cache_is_bounded_in_bytes():
                                   "a\u0661", "\u212a", "a1\x00", ""])
 def test_names_are_matched_whole_and_ascii_only(name):
     with pytest.raises(ValueError):
-        keys.check_name(name)
-    assert keys.agent_of(f"tclfleet/f/alive/{name}", "f", "alive") is None
-    assert keys.agent_of(f"tclfleet/f/telemetry/{name}", "f", "telemetry") is None
-    assert keys.agent_of(f"tclfleet/f/agent/{name}/gossip", "f", "gossip") is None
+        keyexpr.check_name(name)
+    assert keyexpr.agent_of(f"tclfleet/f/alive/{name}", "f", "alive") is None
+    assert keyexpr.agent_of(f"tclfleet/f/telemetry/{name}", "f", "telemetry") is None
+    assert keyexpr.agent_of(f"tclfleet/f/agent/{name}/gossip", "f", "gossip") is None
     with pytest.raises(wire.Drop):
         wire.decode_hello(wire.encode_hello(name, NOW, 0.003, 0.45, 1.66, [], "1"))
     with pytest.raises(ConfigError):
@@ -116,16 +119,16 @@ def test_names_are_matched_whole_and_ascii_only(name):
 
 def test_plain_names_still_pass():
     for name in ("a1", "A-b_c.9", "x" * 64):
-        assert keys.check_name(name) == name
-    assert keys.agent_of("tclfleet/f/alive/a1", "f", "alive") == "a1"
-    assert keys.agent_of(keys.telemetry("f", "a1"), "f", "telemetry") == "a1"
-    assert keys.agent_of(keys.gossip("f", "a1"), "f", "gossip") == "a1"
-    assert keys.agent_of(keys.hello("f", "a1"), "f", "hello") == "a1"
+        assert keyexpr.check_name(name) == name
+    assert keyexpr.agent_of("tclfleet/f/alive/a1", "f", "alive") == "a1"
+    assert keyexpr.agent_of(keyexpr.telemetry("f", "a1"), "f", "telemetry") == "a1"
+    assert keyexpr.agent_of(keyexpr.gossip("f", "a1"), "f", "gossip") == "a1"
+    assert keyexpr.agent_of(keyexpr.hello("f", "a1"), "f", "hello") == "a1"
     # another fleet, another subtree, a leaf of another kind, or one level too deep: no agent
     for key, leaf in (("tclfleet/g/telemetry/a1", "telemetry"), ("tclfleet/f/alive/a1", "telemetry"),
                       ("tclfleet/f/agent/a1/telemetry", "telemetry"), ("tclfleet/f/telemetry/a1/x", "telemetry"),
                       ("tclfleet/f/agent/a1/ctl", "gossip"), ("tclfleet/f/telemetry/a1", "alive")):
-        assert keys.agent_of(key, "f", leaf) is None, (key, leaf)
+        assert keyexpr.agent_of(key, "f", leaf) is None, (key, leaf)
 
 
 # --------------------------------------------------------------------------------------- keys
@@ -201,7 +204,7 @@ def test_zenoh_config_caps_messages_on_a_real_link():
 
     import zenoh
 
-    from edge_agent.worker import open_session
+    from tclbase.zsession import open_session
 
     assert json.loads(zenoh_config().get_json("transport/link/rx/max_message_size")) == ZENOH_MAX_MESSAGE_BYTES
     ep = f"tcp/127.0.0.1:{free_port()}"

@@ -17,11 +17,13 @@ import pytest
 import zenoh
 from agent_helpers import client_factory, wait_for
 
-from edge_agent import keys, wire
-from edge_agent.config import AgentConfig, ConfigError, agent_config
+from edge_agent import wire
+from edge_agent.config import AgentConfig, agent_config
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.errors import ConfigError
+from tclbase.zsession import open_session
 
 FLEET = "hctl"
 DROP_ALL = {"seed": 1, "default": {"drop": 1.0}}
@@ -64,9 +66,9 @@ def test_ctl_is_ignored_unless_harness_control_is_enabled(router, worker_factory
     ses = open_session(client_factory(router))
     try:
         spec0, nbrs0 = a.faults.spec, list(a.neighbours)
-        _send_until(ses, keys.fleet_ctl(FLEET), wire.encode_ctl("faults", time.time_ns(), faults=DROP_ALL), a,
+        _send_until(ses, keyexpr.fleet_ctl(FLEET), wire.encode_ctl("faults", time.time_ns(), faults=DROP_ALL), a,
                     "drop_ctl_disabled")
-        _send_until(ses, keys.agent_ctl(FLEET, "off0"), wire.encode_ctl("neighbours", time.time_ns(), nbrs=["evil"]),
+        _send_until(ses, keyexpr.agent_ctl(FLEET, "off0"), wire.encode_ctl("neighbours", time.time_ns(), nbrs=["evil"]),
                     a, "drop_ctl_disabled")
         time.sleep(0.2)
         c = a.counters
@@ -82,7 +84,7 @@ def test_open_ctl_bounds_clock_faults_and_a_huge_seq_cannot_lock_the_harness_out
     w = worker_factory(router, "shared")
     a = _agent(w, "open0", harness_control="open", max_clock_offset_s=2.0, max_clock_skew_ppm=100.0)
     ses = open_session(client_factory(router))
-    key = keys.agent_ctl(FLEET, "open0")
+    key = keyexpr.agent_ctl(FLEET, "open0")
     try:
         # a forged frame numbered 2**62 (today it is accepted and every later harness frame is stale)
         _send_until(ses, key, wire.encode_ctl("faults", 2**62, faults=DROP_ALL), a, "drop_ctl_seq_future")
@@ -117,7 +119,7 @@ def test_signed_ctl_needs_the_harness_key_and_its_own_kind(router, worker_factor
     a = _agent(w, "sig0", harness_control="signed", harness_key_file=str(tmp_path / "harness.key.pub"),
                command_key_file=str(tmp_path / "harness.key.pub"))
     ses = open_session(client_factory(router))
-    key = keys.agent_ctl(FLEET, "sig0")
+    key = keyexpr.agent_ctl(FLEET, "sig0")
     signer = CommandSigner(hkey, None, FLEET)
     forger = CommandSigner(generate_key("ed25519", kid="harness"), None, FLEET)
 
@@ -131,7 +133,7 @@ def test_signed_ctl_needs_the_harness_key_and_its_own_kind(router, worker_factor
         _send_until(ses, key, signer.sign(body, ttl=30.0), a, "ctl_rejected_malformed")   # a command
         assert a.counters.get("ctl_faults", 0) == 0 and not a.faults.enabled
         good = signed(signer, frame)
-        ses.put(keys.cmd_state(FLEET), good)          # a signed ctl frame is not a command either
+        ses.put(keyexpr.cmd_state(FLEET), good)          # a signed ctl frame is not a command either
         assert wait_for(lambda: a.counters.get("cmd_rejected_malformed", 0) == 1, 5.0), dict(a.counters)
         _send_until(ses, key, good, a, "ctl_faults")
         assert a.faults.enabled and a.faults.spec.default.drop == 1.0

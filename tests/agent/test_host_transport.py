@@ -16,8 +16,10 @@ import msgpack
 import pytest
 from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
 
-from edge_agent import keys, wire
-from edge_agent.worker import Worker, open_session
+from edge_agent import wire
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session
 
 FLEET = "ht"
 
@@ -135,13 +137,13 @@ def test_ctl_reaches_its_agent_and_bad_frames_are_counted(router, made):
             "size": wire.encode_batch("hY", [("a1", good + b"x" * 900)]),
         }
         for raw in bad_frames.values():
-            zs.put(keys.host_gossip(fl, "hY"), raw)
+            zs.put(keyexpr.host_gossip(fl, "hY"), raw)
         # a well-formed batch whose frame claims another sender: the listening agents drop it
-        zs.put(keys.host_gossip(fl, "hY"), wire.encode_batch("hY", [("a1", wire.encode_gossip(
+        zs.put(keyexpr.host_gossip(fl, "hY"), wire.encode_batch("hY", [("a1", wire.encode_gossip(
             "a5", 10**9, 1, wire.GOSSIP_RATIO, 1e6, 1.0, time.time()))]))
         # a roster of an unknown host naming a1, and a junk roster
-        zs.put(keys.host_roster(fl, "hY"), b"\x00")
-        zs.put(keys.host_roster(fl, "hY"), wire.encode_roster("hZ", ["a1"], 1))
+        zs.put(keyexpr.host_roster(fl, "hY"), b"\x00")
+        zs.put(keyexpr.host_roster(fl, "hY"), wire.encode_roster("hZ", ["a1"], 1))
         st = lambda: w.host_stats()[fl]   # noqa: E731
         assert wait_for(lambda: st().get("drop_batch", 0) == 4 and st().get("drop_roster", 0) == 2, 10.0), st()
         assert st()["drop_roster_host_mismatch"] == 1
@@ -154,7 +156,7 @@ def test_ctl_reaches_its_agent_and_bad_frames_are_counted(router, made):
             assert a.estimate == pytest.approx(e, rel=1e-6)
 
         # a ctl frame on agent/a2/ctl reaches a2 only (through the host's one ctl wildcard)
-        zs.put(keys.agent_ctl(fl, "a2"), wire.encode_ctl("neighbours", time.time_ns(), nbrs=["a1", "a3", "a4"]))
+        zs.put(keyexpr.agent_ctl(fl, "a2"), wire.encode_ctl("neighbours", time.time_ns(), nbrs=["a1", "a3", "a4"]))
         assert wait_for(lambda: agents[2].counters.get("nbr_list_changes", 0) == 1, 10.0)
         time.sleep(0.3)
         assert [a.counters.get("nbr_list_changes", 0) for a in agents] == [0, 0, 1, 0, 0, 0]

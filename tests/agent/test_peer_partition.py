@@ -16,9 +16,10 @@ import pytest
 import zenoh
 from agent_helpers import fleet_configs, free_port, max_rel_err, wait_for
 
-from edge_agent import keys, wire
-from edge_agent.config import zenoh_config
-from edge_agent.worker import Worker, open_session
+from edge_agent import wire
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 
 
 @pytest.mark.timeout(90)
@@ -50,7 +51,7 @@ def test_peer_mode_runtime_partition_and_clock_fault():
         # (same seq: an agent that already has it drops the copy as stale) until all have it
         deadline = time.monotonic() + 20.0
         while not all(a.counters.get("ctl_faults", 0) == 1 for a in agents) and time.monotonic() < deadline:
-            ctl.put(keys.fleet_ctl("peer"), frame, congestion_control=zenoh.CongestionControl.BLOCK)
+            ctl.put(keyexpr.fleet_ctl("peer"), frame, congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.2)
         assert all(a.counters.get("ctl_faults", 0) == 1 for a in agents)
         assert agents[4].clock.offset == 3.0 and agents[4].clock.skew == pytest.approx(5e-5)

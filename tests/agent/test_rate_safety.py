@@ -14,14 +14,16 @@ from agent_helpers import client_factory, wait_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edge_agent import keys, wire
-from edge_agent.config import AgentConfig, ConfigError
+from edge_agent import wire
+from edge_agent.config import AgentConfig
 from edge_agent.gossip import RatioConsensus
 from edge_agent.law import LawConfig
 from edge_agent.law.thermal import rc_from_cycle
 from edge_agent.lawpath import LawRunner
-from edge_agent.modes import MODES
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.errors import ConfigError
+from tclbase.modes import MODES
+from tclbase.zsession import open_session
 
 MIN_ON, MIN_OFF, MAX_CPH = 30.0, 20.0, 40.0        # 40 cycles/h: switch-ONs >= 90 s apart
 
@@ -100,9 +102,9 @@ def test_hostile_neighbour_cannot_pull_the_consensus_frequency(router, worker_fa
                                 gossip_period_s=0.05))
     zs = open_session(client_factory(router))
     try:
-        tok = zs.liveliness().declare_token(keys.alive(fleet, "evil"))
+        tok = zs.liveliness().declare_token(keyexpr.alive(fleet, "evil"))
         assert wait_for(lambda: "evil" in a.live, 10.0)
-        pub = zs.declare_publisher(keys.gossip(fleet, "evil"))
+        pub = zs.declare_publisher(keyexpr.gossip(fleet, "evil"))
         rnd = a.cons.round
         for q in range(1, 41):       # running sums that add mass at 10 Hz: 3,000x the fleet's frequency
             pub.put(wire.encode_gossip("evil", rnd, q, 0, 10.0 * 0.5 * q, 0.5 * q, time.time()))

@@ -16,11 +16,12 @@ import pytest
 import zenoh
 from agent_helpers import client_factory, wait_for
 
-from edge_agent import keys, wire
+from edge_agent import wire
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.law import LawConfig
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.zsession import open_session
 
 FLEET = "regt"
 KEY = bytes(range(7, 39))
@@ -37,10 +38,10 @@ def test_signal_frames_drive_the_duty_channel_and_bad_frames_are_rejected(router
     current = signer.sign(body, ttl=120.0)
 
     def serve(query):
-        query.reply(keys.cmd_current(FLEET), current)
-    qbl = zs.declare_queryable(keys.cmd_current(FLEET), zenoh.handlers.Callback(serve, indirect=False))
+        query.reply(keyexpr.cmd_current(FLEET), current)
+    qbl = zs.declare_queryable(keyexpr.cmd_current(FLEET), zenoh.handlers.Callback(serve, indirect=False))
     tms: list[dict] = []
-    tsub = zs.declare_subscriber(keys.telemetry_all(FLEET),
+    tsub = zs.declare_subscriber(keyexpr.telemetry_all(FLEET),
                                  zenoh.handlers.Callback(lambda s: tms.append(wire.decode_telemetry(
                                      s.payload.to_bytes())), indirect=False))
     try:
@@ -50,7 +51,7 @@ def test_signal_frames_drive_the_duty_channel_and_bad_frames_are_rejected(router
                                     law=LawConfig(dt=1.0, samples_per_tick=2, arc_anchor="start")))
         assert wait_for(lambda: a.counters.get("cmd_applied", 0) == 1, 10.0), a.counters
         assert a.mode == "regulate" and a.law.cfg.min_on == 60.0   # lock-out "auto": 60 s for a real AC
-        put = lambda raw: zs.put(keys.cmd_signal(FLEET), raw)  # noqa: E731
+        put = lambda raw: zs.put(keyexpr.cmd_signal(FLEET), raw)  # noqa: E731
         d0 = a.cfg.d
         # no signal yet: own duty
         assert wait_for(lambda: a.counters.get("reg_no_signal", 0) > 2, 10.0)

@@ -17,11 +17,11 @@ import pytest
 import zenoh
 from agent_helpers import free_port, wait_for
 
-from edge_agent import keys, wire
-from edge_agent.config import zenoh_config
+from edge_agent import wire
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 FLEET = "rp"
@@ -67,7 +67,7 @@ def test_command_replayed_after_an_agent_restart_is_rejected(tmp_path, default_d
         with lock:
             return latest.get("cnt", {}).get(k, 0)
 
-    sub = me.declare_subscriber(keys.telemetry(FLEET, "r1"), zenoh.handlers.Callback(on_tm, indirect=False))
+    sub = me.declare_subscriber(keyexpr.telemetry(FLEET, "r1"), zenoh.handlers.Callback(on_tm, indirect=False))
     signer = CommandSigner(key, None, FLEET)
 
     def command(alpha: float) -> bytes:
@@ -78,7 +78,7 @@ def test_command_replayed_after_an_agent_restart_is_rejected(tmp_path, default_d
     try:
         assert wait_for(lambda: cnt("tx_telemetry") > 0, 30), "the agent never reported"
         captured = command(1.0)
-        me.put(keys.cmd_state(FLEET), captured)
+        me.put(keyexpr.cmd_state(FLEET), captured)
         assert wait_for(lambda: cnt("cmd_applied") == 1, 10)
         stored = json.loads((state / f"{FLEET}.lastseq.json").read_text())
         assert stored["last_seq"][f"cmd:{signer.kid}"] == signer.last_seq   # per key id (rotation recovers)
@@ -89,11 +89,11 @@ def test_command_replayed_after_an_agent_restart_is_rejected(tmp_path, default_d
             latest.clear()
         proc = start_agent(ep, pub, state, default_dir)
         assert wait_for(lambda: cnt("tx_telemetry") > 0, 30), "the restarted agent never reported"
-        me.put(keys.cmd_state(FLEET), captured)  # the replay: signed, unexpired, but already used
+        me.put(keyexpr.cmd_state(FLEET), captured)  # the replay: signed, unexpired, but already used
         assert wait_for(lambda: cnt("cmd_rejected_replayed") == 1, 10)
         time.sleep(0.3)
         assert cnt("cmd_applied") == 0
-        me.put(keys.cmd_state(FLEET), command(2.0))   # a fresh command is still obeyed
+        me.put(keyexpr.cmd_state(FLEET), command(2.0))   # a fresh command is still obeyed
         assert wait_for(lambda: cnt("cmd_applied") == 1, 10)
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -142,7 +142,7 @@ def test_a_shared_worker_writes_the_sequence_once_per_command(tmp_path):
     w, ags = worker()
     try:
         time.sleep(0.5)
-        me.put(keys.cmd_state(FLEET), raw)
+        me.put(keyexpr.cmd_state(FLEET), raw)
         assert wait_for(lambda: all(a.counters["cmd_applied"] == 1 for a in ags), 10), [dict(a.counters) for a in ags]
         assert w.seq_store(str(tmp_path / "state"), FLEET).writes == 1
     finally:
@@ -150,7 +150,7 @@ def test_a_shared_worker_writes_the_sequence_once_per_command(tmp_path):
     w, ags = worker()
     try:
         time.sleep(0.5)
-        me.put(keys.cmd_state(FLEET), raw)
+        me.put(keyexpr.cmd_state(FLEET), raw)
         assert wait_for(lambda: all(a.counters["cmd_rejected_replayed"] == 1 for a in ags), 10)
         assert all(a.counters["cmd_applied"] == 0 for a in ags)
     finally:

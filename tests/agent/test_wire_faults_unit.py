@@ -10,10 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edge_agent import topology, wire
+from edge_agent import wire
 from edge_agent.faults import FaultInjector, FaultSpec, FaultSpecError
 from edge_agent.gossip import LaplaceConsensus, RatioConsensus
 from edge_agent.lawpath import FleetClock
+from tclbase import topology
 
 names = st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True).filter(lambda s: s not in (".", ".."))
 finite = st.floats(min_value=0.0, max_value=1e15, allow_nan=False, allow_infinity=False)
@@ -214,7 +215,7 @@ _field_values = st.one_of(st.none(), st.booleans(), st.integers(-3, 2**63 - 1), 
        st.data())
 def test_gossip_decoder_accepts_exactly_the_declared_frames(d, data):
     """Any mix of good and bad fields: the frame is accepted iff every field is within its
-    declaration (``tclfleet.schema.frames.Gossip``), and a dropped one names a known reason."""
+    declaration (``tclbase.schema.frames.Gossip``), and a dropped one names a known reason."""
     import msgpack
     base = {"k": "g", "v": 1, "src": "a", "r": 1, "q": 2, "m": 0, "y": 0.5, "z": 0.25, "ts": 1.0}
     keep = data.draw(st.sets(st.sampled_from(sorted(base))))
@@ -238,7 +239,7 @@ def test_gossip_decoder_accepts_exactly_the_declared_frames(d, data):
 
 
 def wire_name(s: str) -> bool:
-    from edge_agent.keys import check_name
+    from tclbase.keyexpr import check_name
     try:
         return bool(check_name(s))
     except ValueError:

@@ -15,9 +15,9 @@ import pytest
 import zenoh
 from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
 
-from edge_agent import keys
 from edge_agent.envelope import CommandSigner
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.zsession import open_session
 
 FLEET = "fan"
 KEY = bytes(range(7, 39))
@@ -37,8 +37,8 @@ def test_shared_worker_one_subscriber_per_key_and_one_authentication(router, wor
 
     def serve(query):
         queries.append(1)
-        query.reply(keys.cmd_current(FLEET), current)
-    qbl = zs.declare_queryable(keys.cmd_current(FLEET), zenoh.handlers.Callback(serve, indirect=False))
+        query.reply(keyexpr.cmd_current(FLEET), current)
+    qbl = zs.declare_queryable(keyexpr.cmd_current(FLEET), zenoh.handlers.Callback(serve, indirect=False))
     try:
         w = worker_factory(router, "shared")
         agents = [w.add_agent(c) for c in cfgs]
@@ -61,7 +61,7 @@ def test_shared_worker_one_subscriber_per_key_and_one_authentication(router, wor
         # a forgery and a replay: rejected by every agent, the forgery authenticated (and failed) once
         forged = CommandSigner(bytes(32), "k1", FLEET).sign({**body, "alpha": 1.0}, ttl=60.0)
         for raw in (forged, current):
-            zs.put(keys.cmd_state(FLEET), raw)
+            zs.put(keyexpr.cmd_state(FLEET), raw)
         assert wait_for(lambda: all(a.counters.get("cmd_rx", 0) >= 3 for a in agents), 10.0)
         for a in agents:
             assert a.counters.get("cmd_rejected_bad_signature") == 1, a.counters

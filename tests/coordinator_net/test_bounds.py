@@ -6,10 +6,12 @@ from __future__ import annotations
 import time
 
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import keys, wire
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent import wire
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
@@ -31,7 +33,7 @@ def test_reported_power_is_bounded_by_the_rated_power_of_the_hello():
         # frames on the device's own key claiming 1,000 kW (well-formed: they pass the decoder)
         tm = dict(a.telemetry(), P=1000.0, s=1)
         for _ in range(20):
-            liar.put(keys.telemetry(FLEET, "dev"), wire.encode_telemetry(tm))
+            liar.put(keyexpr.telemetry(FLEET, "dev"), wire.encode_telemetry(tm))
             time.sleep(0.01)
         assert wait_for(lambda: co.view.counters.get("tm_p_over_rated", 0) >= 20, 10), co.view.counters
         with co.lock:

@@ -9,11 +9,12 @@ import numpy as np
 
 from coordinator.follow import LiveFollower
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import topology
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import topology
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 
 N = 30

@@ -9,10 +9,10 @@ import logging
 import threading
 
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import envelope, keys
-from edge_agent.config import zenoh_config
+from edge_agent import envelope
 from edge_agent.fleetkeys import generate_key
-from edge_agent.worker import open_session
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
@@ -38,7 +38,7 @@ def test_enospc_on_the_seq_file_is_retried_and_the_coordinator_keeps_publishing(
 
     got: list[bytes] = []
     sub_sess = open_session(client)
-    sub = sub_sess.declare_subscriber(keys.cmd_state(FLEET), lambda s: got.append(bytes(s.payload.to_bytes())))
+    sub = sub_sess.declare_subscriber(keyexpr.cmd_state(FLEET), lambda s: got.append(bytes(s.payload.to_bytes())))
     coord = Coordinator(CoordinatorConfig(fleet=FLEET, key=generate_key("ed25519", kid="k"), ttl_s=5.0,
                                           resign_every_s=0.3, learn_s=0.1, retry_s=0.2, seq_file=str(seq_file)),
                         client)

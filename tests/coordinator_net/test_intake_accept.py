@@ -13,9 +13,9 @@ import queue
 import time
 
 from coordinator.intake import Intake
-from edge_agent import keys, wire
-from edge_agent.config import zenoh_config
-from edge_agent.worker import close_session, open_session
+from edge_agent import wire
+from tclbase import keyexpr
+from tclbase.zsession import close_session, open_session, zenoh_config
 
 FLEET = "acc"
 
@@ -34,9 +34,9 @@ def test_accept_takes_only_the_accepted_agents_telemetry_and_hellos():
     try:
         time.sleep(0.3)
         for a in ("a1", "a2", "a3"):
-            s.put(keys.telemetry(FLEET, a), tm(a))
-            s.put(keys.hello(FLEET, a), wire.encode_hello(a, 1.7e9, 0.003, 0.5, 2.0, [], "t"))
-        s.put(keys.telemetry("other", "a1"), tm("a1"))      # another fleet's key: not subscribed
+            s.put(keyexpr.telemetry(FLEET, a), tm(a))
+            s.put(keyexpr.hello(FLEET, a), wire.encode_hello(a, 1.7e9, 0.003, 0.5, 2.0, [], "t"))
+        s.put(keyexpr.telemetry("other", "a1"), tm("a1"))      # another fleet's key: not subscribed
         got: list[tuple] = []
         end = time.monotonic() + 5.0
         while time.monotonic() < end:   # until 0.5 s after the fourth item (a fifth would be wrong)
@@ -48,5 +48,5 @@ def test_accept_takes_only_the_accepted_agents_telemetry_and_hellos():
                 pass
     finally:
         close_session(s, decls)
-    heard = sorted((ev[0], keys.agent_of(ev[1], FLEET, "telemetry" if ev[0] == "tm" else "hello")) for ev in got)
+    heard = sorted((ev[0], keyexpr.agent_of(ev[1], FLEET, "telemetry" if ev[0] == "tm" else "hello")) for ev in got)
     assert heard == [("hello", "a1"), ("hello", "a3"), ("tm", "a1"), ("tm", "a3")], got

@@ -14,10 +14,11 @@ import time
 import pytest
 
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 

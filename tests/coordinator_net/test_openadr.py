@@ -32,11 +32,12 @@ import pytest
 
 pytest.importorskip("openleadr")
 
-from edge_agent import topology  # noqa: E402
-from edge_agent.config import AgentConfig, zenoh_config  # noqa: E402
+from edge_agent.config import AgentConfig  # noqa: E402
 from edge_agent.fleetkeys import generate_key, save_key  # noqa: E402
 from edge_agent.law import LawConfig  # noqa: E402
-from edge_agent.worker import Worker, open_session  # noqa: E402
+from edge_agent.worker import Worker  # noqa: E402
+from tclbase import topology  # noqa: E402
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port, wait_until  # noqa: E402
 
 N = 50

@@ -11,9 +11,10 @@ from coordinator.regsignal import parse_signal
 from coordinator.regulate import LiveRegulator
 from coordinator.service import Coordinator, CoordinatorConfig
 from coordinator.slots import assign_slots, balanced_slots
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 

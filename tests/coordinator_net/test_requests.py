@@ -13,12 +13,13 @@ import pytest
 
 from coordinator.requests import OperatorRequests, ask, load_operator_keys
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import keys
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner, seal
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.law import LawConfig
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
@@ -132,7 +133,7 @@ def test_replay_protection_survives_a_restart_of_the_request_channel(net):
 
 def test_an_agent_never_obeys_a_request_put_on_the_command_key(net):
     agents = net["agents"]
-    pub = net["sess"].declare_publisher(keys.cmd_state(FLEET))
+    pub = net["sess"].declare_publisher(keyexpr.cmd_state(FLEET))
     try:
         before = [a.counters.get("cmd_rejected_unknown_key", 0) for a in agents]
         pub.put(_req(net, {"op": "mode", "mode": "thermostat"}))

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import keys, topology
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import keyexpr, topology
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
@@ -85,7 +86,7 @@ def test_forged_and_replayed_commands_are_rejected(net):
     coord, agents = net["coord"], net["agents"]
     sess = open_session(net["client"])
     try:
-        pub = sess.declare_publisher(keys.cmd_state(FLEET))
+        pub = sess.declare_publisher(keyexpr.cmd_state(FLEET))
         body = {"epoch": coord.epoch, "speedup": 100.0, "alpha": 1.0, "mode": "sync", "n": N,
                 "slots": {a.id: 0 for a in agents}}
         forged = CommandSigner(generate_key(kid=net["key"].kid), net["key"].kid, FLEET).sign(body, ttl=10)

@@ -8,9 +8,10 @@ import subprocess
 import sys
 import time
 
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 
 

@@ -1,4 +1,4 @@
-"""``edge_agent.atomic.atomic_write``: the file appears whole with its mode, is never clobbered
+"""``tclbase.atomic.atomic_write``: the file appears whole with its mode, is never clobbered
 unless asked, and a failed write leaves the old file and no temporary behind."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import stat
 
 import pytest
 
-from edge_agent.atomic import atomic_write
+from tclbase.atomic import atomic_write
 
 
 def mode(p) -> int:

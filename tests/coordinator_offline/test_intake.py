@@ -12,9 +12,10 @@ import pytest
 from coordinator.intake import Intake
 from coordinator.service import Coordinator, CoordinatorConfig
 from coordinator.store import TelemetryStore
-from edge_agent import keys, wire
+from edge_agent import wire
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key
+from tclbase import keyexpr
 from tclfleet.fleet.history import History
 from tclfleet.fleet.observer import Observer
 
@@ -36,13 +37,13 @@ def wire_reason(raw: bytes) -> str:
 
 def items() -> list[tuple]:
     """What the Zenoh callbacks queue: liveliness, a hello, good and bad telemetry, a leave."""
-    k = lambda a: keys.telemetry(FLEET, a)  # noqa: E731
+    k = lambda a: keyexpr.telemetry(FLEET, a)  # noqa: E731
     return [
-        ("alive", keys.alive(FLEET, "a1"), True, 1.0),
-        ("alive", keys.alive(FLEET, "a2"), True, 1.1),
-        ("alive", keys.alive(FLEET, "a4"), True, 1.15),
+        ("alive", keyexpr.alive(FLEET, "a1"), True, 1.0),
+        ("alive", keyexpr.alive(FLEET, "a2"), True, 1.1),
+        ("alive", keyexpr.alive(FLEET, "a4"), True, 1.15),
         ("alive", "tclfleet/other/alive/a9", True, 1.2),                     # not this fleet's key
-        ("hello", keys.hello(FLEET, "a1"), wire.encode_hello("a1", 1.7e9, 0.003, 0.5, 2.0, ["a2"], "t"), 1.3),
+        ("hello", keyexpr.hello(FLEET, "a1"), wire.encode_hello("a1", 1.7e9, 0.003, 0.5, 2.0, ["a2"], "t"), 1.3),
         ("tm", k("a1"), tm("a1", 1, 2.0), 2.0),
         ("tm", k("a2"), tm("a2", 0, 0.0), 2.1),
         ("tm", k("a2"), tm("a1", 1, 2.0), 2.2),                              # src is not the key's agent
@@ -51,8 +52,8 @@ def items() -> list[tuple]:
         ("tm", k("a1"), tm("a1", 1, 50.0, t=2.0), 2.4),                      # above a1's rated 2 kW: clamped
         ("tm", k("a3"), tm("a3", 1, 1.0), 2.5),                              # a3 is not live
         ("tm", k("a4"), tm("a4", 0, 1.5), 2.55),                             # claims power while OFF
-        ("alive", keys.alive(FLEET, "a2"), True, 2.6),                       # no change
-        ("alive", keys.alive(FLEET, "a2"), False, 3.0),
+        ("alive", keyexpr.alive(FLEET, "a2"), True, 2.6),                       # no change
+        ("alive", keyexpr.alive(FLEET, "a2"), False, 3.0),
     ]
 
 

@@ -210,8 +210,7 @@ def test_cli_misuse_exits_2_naming_the_flag_or_the_extra(tmp_path):
     r = subprocess.run(blocked + base + ["--openadr-vtn", "http://127.0.0.1:1/x", "--ven-name", "v"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "[openadr]" in r.stderr and "pip install" in r.stderr, r.stderr
-    from edge_agent.config import zenoh_config
-    from edge_agent.worker import open_session
+    from tclbase.zsession import open_session, zenoh_config
     from tclfleet.fleet.procs import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"

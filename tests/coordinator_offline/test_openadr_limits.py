@@ -15,7 +15,7 @@ from coordinator.openadr import VEN, VenConfig, max_in_window, ven_settings
 from coordinator.regulate import LiveRegulator
 from coordinator.service import Coordinator, CoordinatorConfig
 from edge_agent.fleetkeys import generate_key
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 from .test_openadr_events import CAP, NOW, event
 

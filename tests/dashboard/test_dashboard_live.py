@@ -10,11 +10,12 @@ import sys
 import time
 import urllib.request
 
-from edge_agent import keys
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 
 
@@ -71,7 +72,7 @@ def test_dashboard_connect_shows_a_running_fleet(tmp_path):
         s = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
         forged = CommandSigner(generate_key(kid="k1"), "k1", "dash").sign(
             {"epoch": 0.0, "speedup": 50.0, "alpha": 1.0, "mode": "sync", "n": 5, "slots": {}}, ttl=30)
-        s.put(keys.cmd_state("dash"), forged)
+        s.put(keyexpr.cmd_state("dash"), forged)
         # a message carries the events up to its sending and the frame of the last tick (≤ 0.5 s older):
         # the rejection shows as an event first, in the frame's count by the next tick
         got = _frames(url, lambda d, seen: d["frame"]["cmd"]["rejected"] >= 1

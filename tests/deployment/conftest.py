@@ -116,9 +116,9 @@ class SecureFleet:
         return self.etc / "zenoh" / f"{user}.json5"
 
     def zconfig(self, user: str, **over):
-        """The installed config as tclfleet loads it (``edge_agent.config.zenoh_config``), with a
+        """The installed config as tclfleet loads it (``tclbase.zsession.zenoh_config``), with a
         shorter connect timeout and optional JSON5 overrides ``{"a/b": value or None}``."""
-        from edge_agent.config import zenoh_config
+        from tclbase.zsession import zenoh_config
 
         if user in ("harness", "gateway-ha"):
             path = self.harness_config(user)

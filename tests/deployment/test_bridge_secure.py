@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from edge_agent import keys
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.worker import Worker
+from tclbase import keyexpr
 from tclfleet.firmware import build
 
 from .conftest import FLEET, exec_start
@@ -59,7 +59,7 @@ def test_bridge_unit_in_secure_fleet(fleet, board):
         time.sleep(1.0)
         body = {"epoch": time.time(), "speedup": 1.0, "alpha": math.pi / 2, "mode": "desync", "n": 5,
                 "slots": {"uno0": 0, "uno1": 1, "uno2": 2, "uno3": 3, "a0": 4}}
-        co.put(keys.cmd_state(FLEET), CommandSigner(fleet.cmd_key, None, FLEET).sign(body, ttl=60))
+        co.put(keyexpr.cmd_state(FLEET), CommandSigner(fleet.cmd_key, None, FLEET).sign(body, ttl=60))
         out, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from edge_agent import keys, wire
+from edge_agent import wire
 from edge_agent.config import AgentConfig
 from edge_agent.gossip import LaplaceConsensus
 from edge_agent.resilient import ResilientConsensus, wmsr_keep, wmsr_step
+from tclbase import keyexpr
 
 from .conftest import FLEET, HONEST
 
@@ -90,10 +91,10 @@ class Attacker:
         self.round = 0
         self.sent = 0
         self.stop = threading.Event()
-        self.token = session.liveliness().declare_token(keys.alive(FLEET, "x"))
-        self.sub = session.declare_subscriber(keys.gossip(FLEET, "*"),
+        self.token = session.liveliness().declare_token(keyexpr.alive(FLEET, "x"))
+        self.sub = session.declare_subscriber(keyexpr.gossip(FLEET, "*"),
                                               zenoh.handlers.Callback(self._cb, indirect=False))
-        self.pub = session.declare_publisher(keys.gossip(FLEET, "x"))
+        self.pub = session.declare_publisher(keyexpr.gossip(FLEET, "x"))
         self.t = threading.Thread(target=self._run, daemon=True)
         self.t.start()
 

@@ -81,9 +81,9 @@ def test_documented_openssl_steps_interoperate(tmp_path):
 
     import zenoh
 
-    from edge_agent import keys
-    from edge_agent.config import zenoh_config
     from edge_agent.fleetkeys import generate_key, save_key
+    from tclbase import keyexpr
+    from tclbase.zsession import zenoh_config
     from tclfleet.deploy import zconf
     from tclfleet.deploy.install import Bundle, init_bundle, install
 
@@ -113,9 +113,9 @@ def test_documented_openssl_steps_interoperate(tmp_path):
         s0 = zenoh.open(zenoh_config(etc / "zenoh/agent-a0.json5"))
         s1 = zenoh.open(zenoh_config(etc / "zenoh/agent-a1.json5"))
         got = []
-        sub = s1.declare_subscriber(keys.gossip("o", "*"), lambda s: got.append(s.payload.to_bytes()))
+        sub = s1.declare_subscriber(keyexpr.gossip("o", "*"), lambda s: got.append(s.payload.to_bytes()))
         time.sleep(0.5)
-        s0.put(keys.gossip("o", "a0"), b"hello")
+        s0.put(keyexpr.gossip("o", "a0"), b"hello")
         assert wait_for(lambda: got == [b"hello"], 5.0)
         sub.undeclare()
         s0.close()

@@ -8,11 +8,11 @@ import time
 
 import pytest
 
-from edge_agent import keys
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key
 from edge_agent.worker import Worker
+from tclbase import keyexpr
 
 from .conftest import FLEET, wait_for
 
@@ -44,7 +44,7 @@ def test_commands_end_to_end(fleet, agents):
     ags, co = agents
     signer = CommandSigner(fleet.cmd_key, None, FLEET)
     good = signer.sign(body(0.5), ttl=60)
-    co.put(keys.cmd_state(FLEET), good)
+    co.put(keyexpr.cmd_state(FLEET), good)
     assert wait_for(lambda: counts(ags, "cmd_applied") == [1, 1, 1], 5.0), [a.counters for a in ags]
     assert [a.alpha for a in ags] == [0.5] * 3 and [a.slot for a in ags] == [0, 1, 2]
     state = [(a.alpha, a.mode, a.slot, a.cmd_seq) for a in ags]
@@ -60,11 +60,11 @@ def test_commands_end_to_end(fleet, agents):
         "expired": signer.sign(body(2.0), ttl=10, now=time.time() - 70),
     }
     for reason, raw in attacks.items():
-        co.put(keys.cmd_state(FLEET), raw)
+        co.put(keyexpr.cmd_state(FLEET), raw)
         assert wait_for(lambda r=reason: counts(ags, f"cmd_rejected_{r}") == [1, 1, 1], 5.0), \
             (reason, [a.counters for a in ags])
     assert [(a.alpha, a.mode, a.slot, a.cmd_seq) for a in ags] == state
     assert counts(ags, "cmd_applied") == [1, 1, 1]
     # and a fresh good command still applies afterwards
-    co.put(keys.cmd_state(FLEET), signer.sign(body(1.0), ttl=60))
+    co.put(keyexpr.cmd_state(FLEET), signer.sign(body(1.0), ttl=60))
     assert wait_for(lambda: [a.alpha for a in ags] == [1.0] * 3, 5.0)

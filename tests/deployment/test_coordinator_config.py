@@ -12,9 +12,9 @@ import pytest
 
 from coordinator.service_cli import settings
 from edge_agent.fleetkeys import generate_key, save_key
+from tclbase.schema import load_toml
+from tclbase.schema.coordinator import CoordinatorFile
 from tclfleet.cli import build_parser, main
-from tclfleet.schema import load_toml
-from tclfleet.schema.coordinator import CoordinatorFile
 
 from .conftest import Units, free_port
 

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from edge_agent import keys, wire
+from edge_agent import wire
 from edge_agent.config import AgentConfig
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker
+from tclbase import keyexpr
 
 from .conftest import FLEET, HOSTED, wait_for
 
@@ -62,23 +63,23 @@ def test_host_workers_converge_through_the_acl_and_forgeries_are_dropped(fleet):
         hv, x, w1 = fleet.open("worker-hv"), fleet.open("agent-x"), fleet.open("worker-w1")
         try:
             got = []
-            sub = ws[1].session().declare_subscriber(keys.host_gossip(F, "hw"),
+            sub = ws[1].session().declare_subscriber(keyexpr.host_gossip(F, "hw"),
                                                    zenoh.handlers.Callback(lambda s: got.append(s.payload.to_bytes()),
                                                                            indirect=False))
             time.sleep(0.5)
             forged = {b"hv-as-hw": hv, b"x-as-hw": x, b"w1-as-hw": w1}
             for payload, s in forged.items():
-                s.put(keys.host_gossip(F, "hw"), payload)
-                s.put(keys.host_roster(F, "hw"), payload)
-            t_bad = x.liveliness().declare_token(keys.host_alive(F, "hz"))
+                s.put(keyexpr.host_gossip(F, "hw"), payload)
+                s.put(keyexpr.host_roster(F, "hw"), payload)
+            t_bad = x.liveliness().declare_token(keyexpr.host_alive(F, "hz"))
             time.sleep(1.0)
             assert not (set(got) & set(forged)), "the ACL let a forged batch through"
             assert got, "no batch of hw's own arrived (positive control)"
             # the forged token is not seen; x may not ask a host for its roster
-            seen = [str(r.ok.key_expr) for r in hv.liveliness().get(keys.host_alive(F, "*"), timeout=2.0) if r.ok]
-            assert sorted(seen) == sorted(keys.host_alive(F, h) for h in HOSTED)
-            assert not [r for r in x.get(keys.host_roster(F, "hw"), timeout=2.0) if r.ok]
-            ok = [r.ok.payload.to_bytes() for r in hv.get(keys.host_roster(F, "hw"), timeout=2.0) if r.ok]
+            seen = [str(r.ok.key_expr) for r in hv.liveliness().get(keyexpr.host_alive(F, "*"), timeout=2.0) if r.ok]
+            assert sorted(seen) == sorted(keyexpr.host_alive(F, h) for h in HOSTED)
+            assert not [r for r in x.get(keyexpr.host_roster(F, "hw"), timeout=2.0) if r.ok]
+            ok = [r.ok.payload.to_bytes() for r in hv.get(keyexpr.host_roster(F, "hw"), timeout=2.0) if r.ok]
             assert [wire.decode_roster(p)[1] for p in ok] == [HOSTED["hw"]]
             for w in ws:   # no forged roster or batch reached the hosts either
                 st = w.host_stats()[F]

@@ -179,9 +179,9 @@ def test_shipped_examples_are_current_and_load(tmp_path):
 def test_worker_spec_and_coordinator_file(bundle, tmp_path):
     """The worker unit's spec builds valid agent configurations with worker_main's own loader, and the
     coordinator unit's TOML file validates against its schema; both point at this install's files."""
+    from tclbase.schema import load_toml
+    from tclbase.schema.coordinator import CoordinatorFile
     from tclfleet.fleet.worker_main import agent_config
-    from tclfleet.schema import load_toml
-    from tclfleet.schema.coordinator import CoordinatorFile
 
     _, b, key, _, _ = bundle
     root = tmp_path / "r"

@@ -5,7 +5,7 @@ torch, scipy or matplotlib (the ``[coordinator]`` and ``[plots]`` extras). The s
 clean venv (no system site-packages), installs this checkout with its base dependencies for real,
 and in it runs the CLI, a Zenoh router, the networked coordinator and one agent session over
 loopback; commands that need an extra must exit 2 naming it. The fast tests check the same import
-boundary in the development venv and that ``tclfleet.errors.EXTRAS`` matches pyproject.toml.
+boundary in the development venv and that ``tclbase.errors.EXTRAS`` matches pyproject.toml.
 
 The venv build takes ~10–20 s with pip's wheel cache warm (about 150 MB). Set
 ``TCLFLEET_SKIP_LEAN_INSTALL=1`` to skip it (e.g. on a machine without access to a package index).
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from tclfleet.errors import EXTRAS
+from tclbase.errors import EXTRAS
 from tclfleet.fleet.procs import free_port, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -162,8 +162,7 @@ def test_one_agent_session_on_the_base_install(lean, tmp_path):
     """Router, coordinator and one agent, all from the lean venv, on loopback: the agent gossips,
     publishes telemetry and applies the coordinator's signed command."""
     from edge_agent import wire
-    from edge_agent.config import zenoh_config
-    from edge_agent.worker import open_session
+    from tclbase.zsession import open_session, zenoh_config
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     rcfg = tmp_path / "router.json5"

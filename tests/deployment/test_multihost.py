@@ -7,10 +7,11 @@ from __future__ import annotations
 import time
 
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import keys
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import zenoh_config
 from tclfleet.deploy import zconf
 from tclfleet.deploy.install import Bundle, init_bundle, install
 
@@ -61,7 +62,7 @@ def test_two_routers(tmp_path):
         xs = __import__("zenoh").open(zenoh_config(etc / "zenoh/agent-x.json5"))
         try:
             for _ in range(5):
-                xs.put(keys.cmd_state(F), b"\x80")     # would be counted as cmd_rejected_unsigned if delivered
+                xs.put(keyexpr.cmd_state(F), b"\x80")     # would be counted as cmd_rejected_unsigned if delivered
             time.sleep(1.5)
         finally:
             xs.close()

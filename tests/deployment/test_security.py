@@ -7,7 +7,8 @@ import time
 import pytest
 import zenoh
 
-from edge_agent import keys, wire
+from edge_agent import wire
+from tclbase import keyexpr
 
 from .conftest import FLEET, wait_for
 
@@ -89,33 +90,33 @@ def test_acl_drops_foreign_keys(fleet, sessions):
     """Raw sessions: every put on a key the principal does not own is dropped by the router;
     the permitted puts on the same keys, from their owners, arrive (positive controls)."""
     a2 = sessions["agent-a2"]
-    probe = Probe(a2, keys.gossip(F, "*"), keys.cmd_state(F), keys.agent_ctl(F, "a2"), keys.fleet_ctl(F))
+    probe = Probe(a2, keyexpr.gossip(F, "*"), keyexpr.cmd_state(F), keyexpr.agent_ctl(F, "a2"), keyexpr.fleet_ctl(F))
     # the wildcard a2 may declare does not widen what it receives: telemetry stays with the coordinator
     wide = Probe(a2, f"tclfleet/{F}/**")
     time.sleep(0.5)
     x = sessions["agent-x"]
     attacks = {
-        keys.gossip(F, "a0"): b"x-as-a0",           # impersonate a neighbour
-        keys.cmd_state(F): b"x-cmd",                # the command key: coordinator only
-        keys.agent_ctl(F, "a2"): b"x-ctl",          # fault injection / neighbour lists: harness only
-        keys.fleet_ctl(F): b"x-fleet-ctl",
-        keys.telemetry(F, "a1"): b"x-tm-as-a1",
-        keys.gossip(F, "h0"): b"x-as-h0",           # a worker-hosted agent
+        keyexpr.gossip(F, "a0"): b"x-as-a0",           # impersonate a neighbour
+        keyexpr.cmd_state(F): b"x-cmd",                # the command key: coordinator only
+        keyexpr.agent_ctl(F, "a2"): b"x-ctl",          # fault injection / neighbour lists: harness only
+        keyexpr.fleet_ctl(F): b"x-fleet-ctl",
+        keyexpr.telemetry(F, "a1"): b"x-tm-as-a1",
+        keyexpr.gossip(F, "h0"): b"x-as-h0",           # a worker-hosted agent
     }
     for k, v in attacks.items():
         x.put(k, v)
-    sessions["worker-w1"].put(keys.gossip(F, "a1"), b"w1-as-a1")   # a worker only for its own ids
-    sessions["agent-a0"].put(keys.cmd_state(F), b"a0-cmd")
+    sessions["worker-w1"].put(keyexpr.gossip(F, "a1"), b"w1-as-a1")   # a worker only for its own ids
+    sessions["agent-a0"].put(keyexpr.cmd_state(F), b"a0-cmd")
     # permitted: owners on their own keys
     legit = {
-        b"a0-own": ("agent-a0", keys.gossip(F, "a0")),
-        b"h0-own": ("worker-w1", keys.gossip(F, "h0")),
-        b"coord-cmd": ("coordinator", keys.cmd_state(F)),
-        b"harness-ctl": ("harness", keys.agent_ctl(F, "a2")),
-        b"harness-fleet-ctl": ("harness", keys.fleet_ctl(F)),
-        b"a1-tm": ("agent-a1", keys.telemetry(F, "a1")),
+        b"a0-own": ("agent-a0", keyexpr.gossip(F, "a0")),
+        b"h0-own": ("worker-w1", keyexpr.gossip(F, "h0")),
+        b"coord-cmd": ("coordinator", keyexpr.cmd_state(F)),
+        b"harness-ctl": ("harness", keyexpr.agent_ctl(F, "a2")),
+        b"harness-fleet-ctl": ("harness", keyexpr.fleet_ctl(F)),
+        b"a1-tm": ("agent-a1", keyexpr.telemetry(F, "a1")),
     }
-    pub = sessions["agent-a1"].declare_publisher(keys.gossip(F, "a1"))   # declared publishers work too
+    pub = sessions["agent-a1"].declare_publisher(keyexpr.gossip(F, "a1"))   # declared publishers work too
     time.sleep(0.3)
     pub.put(b"a1-own-pub")
     for v, (who, k) in legit.items():
@@ -136,11 +137,11 @@ def test_acl_subjects_need_both_username_and_certificate(fleet):
                                    "transport/link/tls/connect_private_key": str(fleet.etc / "certs/client-agent-a0.key")})
     obs = fleet.open("agent-a2")
     try:
-        probe = Probe(obs, keys.gossip(F, "*"))
+        probe = Probe(obs, keyexpr.gossip(F, "*"))
         time.sleep(0.5)
         for i in range(5):
-            s.put(keys.gossip(F, "a1"), b"mixed-%d" % i)
-            s.put(keys.gossip(F, "a0"), b"mixed-a0-%d" % i)
+            s.put(keyexpr.gossip(F, "a1"), b"mixed-%d" % i)
+            s.put(keyexpr.gossip(F, "a0"), b"mixed-a0-%d" % i)
         time.sleep(1.0)
         assert not probe.got
     finally:
@@ -151,13 +152,13 @@ def test_acl_subjects_need_both_username_and_certificate(fleet):
 def test_liveliness_token_only_for_own_id(fleet, sessions):
     co = sessions["coordinator"]
     x = sessions["agent-x"]
-    t_bad = x.liveliness().declare_token(keys.alive(F, "a0"))
-    t_ok = x.liveliness().declare_token(keys.alive(F, "x"))
+    t_bad = x.liveliness().declare_token(keyexpr.alive(F, "a0"))
+    t_ok = x.liveliness().declare_token(keyexpr.alive(F, "x"))
     try:
         def alive():
-            return sorted(str(r.ok.key_expr) for r in co.liveliness().get(keys.alive_all(F), timeout=2.0) if r.ok)
-        assert wait_for(lambda: keys.alive(F, "x") in alive(), 5.0)
-        assert keys.alive(F, "a0") not in alive()
+            return sorted(str(r.ok.key_expr) for r in co.liveliness().get(keyexpr.alive_all(F), timeout=2.0) if r.ok)
+        assert wait_for(lambda: keyexpr.alive(F, "x") in alive(), 5.0)
+        assert keyexpr.alive(F, "a0") not in alive()
     finally:
         t_bad.undeclare()
         t_ok.undeclare()
@@ -166,11 +167,11 @@ def test_liveliness_token_only_for_own_id(fleet, sessions):
 def test_cmd_current_queryable_only_for_coordinator(fleet, sessions):
     """Only the coordinator may answer ``cmd/current``: a rogue queryable is never asked."""
     x, co, a0 = sessions["agent-x"], sessions["coordinator"], sessions["agent-a0"]
-    q_bad = x.declare_queryable(keys.cmd_current(F), lambda q: q.reply(keys.cmd_current(F), b"rogue"))
-    q_ok = co.declare_queryable(keys.cmd_current(F), lambda q: q.reply(keys.cmd_current(F), b"real"))
+    q_bad = x.declare_queryable(keyexpr.cmd_current(F), lambda q: q.reply(keyexpr.cmd_current(F), b"rogue"))
+    q_ok = co.declare_queryable(keyexpr.cmd_current(F), lambda q: q.reply(keyexpr.cmd_current(F), b"real"))
     try:
         time.sleep(0.5)
-        got = [r.ok.payload.to_bytes() for r in a0.get(keys.cmd_current(F), timeout=3.0) if r.ok]
+        got = [r.ok.payload.to_bytes() for r in a0.get(keyexpr.cmd_current(F), timeout=3.0) if r.ok]
         assert got == [b"real"]
     finally:
         q_bad.undeclare()
@@ -194,22 +195,22 @@ def test_agent_victim_state_unchanged(fleet, sessions):
         state = (a1.mode, a1.alpha, a1.slot, a1.neighbours, a1.faults.spec, a1.cons.round)
         x = sessions["agent-x"]
         frame = wire.encode_gossip("a0", 0, 1, wire.GOSSIP_RATIO, 999.0, 1.0, time.time())
-        x.put(keys.gossip(F, "a0"), frame)
-        x.put(keys.agent_ctl(F, "a1"), wire.encode_ctl("neighbours", 10**9, nbrs=["x"]))
-        x.put(keys.fleet_ctl(F), wire.encode_ctl("faults", 10**9, faults={"loss": 1.0}))
+        x.put(keyexpr.gossip(F, "a0"), frame)
+        x.put(keyexpr.agent_ctl(F, "a1"), wire.encode_ctl("neighbours", 10**9, nbrs=["x"]))
+        x.put(keyexpr.fleet_ctl(F), wire.encode_ctl("faults", 10**9, faults={"loss": 1.0}))
         from edge_agent.envelope import CommandSigner
 
         forged = CommandSigner(fleet.cmd_key, None, F).sign({"epoch": time.time(), "speedup": 1.0, "alpha": 1.0, "mode": "desync",
                                                        "n": 2, "slots": {"a1": 1}}, ttl=60)
-        x.put(keys.cmd_state(F), forged)      # validly signed (a stolen command), wrong publisher
+        x.put(keyexpr.cmd_state(F), forged)      # validly signed (a stolen command), wrong publisher
         time.sleep(1.5)
         for k in ("rx_gossip", "rx_ctl", "cmd_rx", "cmd_applied"):
             assert a1.counters.get(k, 0) == before.get(k, 0), (k, a1.counters)
         assert (a1.mode, a1.alpha, a1.slot, a1.neighbours, a1.faults.spec, a1.cons.round) == state
         # positive controls: the owners' frames do arrive
-        sessions["agent-a0"].put(keys.gossip(F, "a0"), frame)
-        sessions["harness"].put(keys.agent_ctl(F, "a1"), wire.encode_ctl("faults", 1, faults={}))
-        sessions["coordinator"].put(keys.cmd_state(F), forged)
+        sessions["agent-a0"].put(keyexpr.gossip(F, "a0"), frame)
+        sessions["harness"].put(keyexpr.agent_ctl(F, "a1"), wire.encode_ctl("faults", 1, faults={}))
+        sessions["coordinator"].put(keyexpr.cmd_state(F), forged)
         assert wait_for(lambda: a1.counters.get("rx_gossip", 0) >= 1 and a1.counters.get("rx_ctl", 0) >= 1
                         and a1.counters.get("cmd_applied", 0) == 1, 5.0), a1.counters
         assert a1.mode == "desync" and a1.slot == 1 and isinstance(a1.faults.spec, FaultSpec)

@@ -13,11 +13,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from edge_agent import keys, wire
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent import wire
+from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.law import wrap_angle
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.firmware import board_tcls
 from tclfleet.firmware import protocol as pr
 from tclfleet.firmware.bridge import Bridge, law_config
@@ -60,7 +62,7 @@ def test_board_in_fleet(router, firmware_elf, harness):
         except wire.Drop:
             return
         tms.setdefault(d["src"], []).append(d)
-    sub = zs.declare_subscriber(keys.telemetry_all(FLEET), zenoh.handlers.Callback(on_tm, indirect=False))
+    sub = zs.declare_subscriber(keyexpr.telemetry_all(FLEET), zenoh.handlers.Callback(on_tm, indirect=False))
     try:
         br.start()
         assert br.conn.connected, "bridge did not reach the emulated board"
@@ -91,8 +93,8 @@ def test_board_in_fleet(router, firmware_elf, harness):
         body = {"epoch": time.time(), "speedup": 1.0, "alpha": math.pi / 2, "mode": "desync", "n": 6,
                 "slots": {"uno0": 0, "uno1": 1, "uno2": 2, "uno3": 3, "py0": 4, "py1": 5}}
         forged = CommandSigner(bytes(32), "k1", FLEET).sign({**body, "alpha": 1.0}, ttl=60.0)
-        zs.put(keys.cmd_state(FLEET), forged)
-        zs.put(keys.cmd_state(FLEET), signer.sign(body, ttl=120.0))
+        zs.put(keyexpr.cmd_state(FLEET), forged)
+        zs.put(keyexpr.cmd_state(FLEET), signer.sign(body, ttl=120.0))
         assert wait_for(lambda: all(a.counters.get("cmd_applied", 0) == 1 for a in br.agents), 10)
         assert all(a.counters.get("cmd_rejected_bad_signature", 0) == 1 for a in br.agents)
         assert all((a.mode, a.alpha) == ("desync", math.pi / 2) for a in br.agents)

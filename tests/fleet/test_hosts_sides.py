@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge_agent import topology
+from tclbase import topology
 from tclfleet.fleet.scenario import parse_fleet_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -24,8 +24,9 @@ import tomllib
 import msgpack
 import pytest
 
-from edge_agent import topology, wire
+from edge_agent import wire
 from edge_agent.faults import FaultInjector, FaultSpec, select_group
+from tclbase import topology
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
 

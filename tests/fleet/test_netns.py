@@ -277,8 +277,7 @@ def test_link_down_up(net, probes, clean_faults):
 def test_router_over_unixsock(net, probes):
     """A router inside host 0 (TCP on its address + a unix socket); a client in the root namespace on
     the unix socket sees a put made by a client inside host 1 over TCP to host 0's address."""
-    from edge_agent.config import zenoh_config
-    from edge_agent.worker import open_session
+    from tclbase.zsession import open_session, zenoh_config
 
     sock = f"/tmp/tf-a{BASE}-r0.sock"
     if os.path.exists(sock):
@@ -296,8 +295,8 @@ def test_router_over_unixsock(net, probes):
             time.sleep(0.3)
             put = textwrap.dedent(f"""
                 import time
-                from edge_agent.config import zenoh_config
-                from edge_agent.worker import open_session
+                from tclbase.zsession import zenoh_config
+                from tclbase.zsession import open_session
                 s = open_session(lambda: zenoh_config(mode="client", connect=["{tcp}"]))
                 for i in range(20):
                     s.put("tf/netns/h1", b"from-h1")

@@ -12,9 +12,10 @@ import time
 from ha_schema import validate
 from mqtt_helpers import USERS, Observer
 
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 

@@ -15,9 +15,8 @@ from mqtt_helpers import USERS, Observer
 import coordinator.requests
 from coordinator.requests import load_operator_keys
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent.config import zenoh_config
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import open_session
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 from tclfleet.gateway.mqtt import Gateway, GatewaySettings, plain_password_warning

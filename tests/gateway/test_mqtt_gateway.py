@@ -17,11 +17,13 @@ from mqtt_helpers import USERS, Observer
 
 from coordinator.requests import load_operator_keys
 from coordinator.service import Coordinator, CoordinatorConfig
-from edge_agent import keys, wire
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent import wire
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.law import LawConfig
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase import keyexpr
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 from tclfleet.gateway.mqtt import Gateway, GatewaySettings
@@ -61,7 +63,7 @@ def net(broker, tmp_path_factory):
             return
         with lock:
             frames.setdefault(tm["src"], []).append(tm)
-    sub = sess.declare_subscriber(keys.telemetry_all(FLEET), on_tm)
+    sub = sess.declare_subscriber(keyexpr.telemetry_all(FLEET), on_tm)
     gw = Gateway(GatewaySettings(fleet=FLEET, port=broker.port, username="tclfleet-gateway",
                                  password=USERS["tclfleet-gateway"], operator_key=op_key, agent_interval_s=INTERVAL,
                                  budget_per_s=50.0, fleet_interval_s=0.5, counters_every_s=1.0), client).start()

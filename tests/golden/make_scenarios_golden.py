@@ -5,7 +5,7 @@ loads to, field by field (types included: ``4`` is not ``4.0``).
 
 Run it after changing a shipped scenario on purpose (``tests/test_scenario_schema.py`` names the
 file that differs). The first version was written by the hand-written readers that the
-declarations of ``tclfleet.schema.scenarios`` replaced: the declarations load every shipped
+declarations of ``tclbase.schema.scenarios`` replaced: the declarations load every shipped
 file to the very same objects.
 """
 

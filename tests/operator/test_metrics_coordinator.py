@@ -15,14 +15,15 @@ import pytest
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 
 from coordinator.service_cli import settings
-from edge_agent.config import AgentConfig, zenoh_config
+from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
-from edge_agent.worker import Worker, open_session
+from edge_agent.worker import Worker
+from tclbase.errors import UsageError
+from tclbase.schema.coordinator import CoordinatorFile, CoordinatorTable
+from tclbase.zsession import open_session, zenoh_config
 from tclfleet.cli import build_parser
 from tclfleet.deploy.coordfile import render
-from tclfleet.errors import UsageError
 from tclfleet.fleet.procs import free_port
-from tclfleet.schema.coordinator import CoordinatorFile, CoordinatorTable
 
 EXE = [sys.executable, "-m", "tclfleet.cli", "coordinator"]
 

@@ -4,10 +4,10 @@
 
 Every table, key, type, range, default and array limit is stated here and nowhere else;
 ``tclfleet.sim.scenario`` and ``tclfleet.fleet.scenario`` decode a file against these
-declarations (:func:`tclfleet.schema.core.convert`) and build their runtime objects from the
+declarations (:func:`tclbase.schema.core.convert`) and build their runtime objects from the
 typed result. Rules that tie several keys together (a range's ends, ``lock_gain · control_step``,
 an angle ``"2pi/N"`` that needs ``fleet.n``) are in the Structs' ``__post_init__`` and raise
-through :func:`~tclfleet.schema.core.invalid`, so they name their field too. A key given
+through :func:`~tclbase.schema.core.invalid`, so they name their field too. A key given
 ``absent`` as its default is optional with no fixed default: the reader (or ``__post_init__``)
 says what its absence means.
 

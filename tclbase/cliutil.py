@@ -6,13 +6,13 @@
   of which is required;
 * :func:`run_folder_args` / :func:`new_run_folder` — ``-o/--out``, ``--overwrite``, ``--no-progress``
   and the rule that an existing run folder is kept unless ``--overwrite``;
-* :func:`usage_on` — turn the errors of bad input into :class:`~tclfleet.errors.UsageError` (exit 2);
+* :func:`usage_on` — turn the errors of bad input into :class:`~tclbase.errors.UsageError` (exit 2);
 * the exit codes (:data:`EXIT_USAGE` 2, :data:`EXIT_UNREACHABLE` 3) and :class:`Unreachable`, and for the
   networked commands :func:`check_endpoints` (a malformed ``--connect`` is exit 2 naming it),
   :func:`reach` (wait at most ``--connect-timeout`` for a router, else :class:`Unreachable`) and
   :func:`one_line` (an error's text without the Rust source paths zenoh appends).
 
-Imports nothing but the standard library, :mod:`tclfleet.errors` and :mod:`tclfleet.runfolder` at
+Imports nothing but the standard library, :mod:`tclbase.errors` and :mod:`tclbase.runfolder` at
 module level: building the parser stays free of optional extras (zenoh is imported by the helpers
 that need it, when called).
 """
@@ -28,8 +28,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from tclfleet.errors import UsageError
-from tclfleet.runfolder import check_run_folder
+from tclbase.errors import UsageError
+from tclbase.runfolder import check_run_folder
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -92,7 +92,7 @@ def run_folder_args(p: argparse.ArgumentParser, default: str = "runs/<name>") ->
 
 def new_run_folder(out: str | None, name: str, overwrite: bool) -> Path:
     """The run folder to write: ``out`` or ``runs/<name>``; an existing one only with ``overwrite``
-    and only if this tool wrote it (:func:`tclfleet.runfolder.check_run_folder`; else a
+    and only if this tool wrote it (:func:`tclbase.runfolder.check_run_folder`; else a
     :class:`UsageError` naming the path, exit 2) — checked before the run starts."""
     path = Path(out or Path("runs") / name)
     check_run_folder(path, overwrite)

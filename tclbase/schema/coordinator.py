@@ -19,7 +19,7 @@ from typing import Annotated, Literal
 
 from msgspec import UNSET, Meta, Struct, UnsetType, field
 
-from edge_agent.modes import MODES
+from tclbase.modes import MODES
 
 from .core import invalid
 from .types import KW, Fraction, Name, PositiveSeconds
@@ -30,7 +30,7 @@ Alpha = Annotated[float, Meta(ge=0.0, le=2 * math.pi, description="phase separat
 Speedup = Annotated[float, Meta(gt=0.0, le=1e6, description="fleet seconds per wall second")]
 TimeScale = Annotated[float, Meta(gt=0.0, le=1e6, description="signal seconds per wall second")]
 Port = Annotated[int, Meta(ge=0, le=65535, description="TCP port")]
-Mode = Literal[MODES]  # type: ignore[valid-type]  # edge_agent.modes
+Mode = Literal[MODES]  # type: ignore[valid-type]  # tclbase.modes
 Url = Annotated[str, Meta(pattern=r"\Ahttps?://\S+\Z", max_length=2048, description="http(s) URL")]
 VenName = Annotated[str, Meta(min_length=1, max_length=256, description="as registered with the VTN")]
 Fingerprint = Annotated[str, Meta(pattern=r"\A[0-9A-Fa-f]{2}(:[0-9A-Fa-f]{2}){1,63}\Z",

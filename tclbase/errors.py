@@ -25,6 +25,11 @@ class UsageError(Exception):
     """Bad command-line use or bad input file: printed, exit code 2."""
 
 
+class ConfigError(ValueError):
+    """Invalid configuration: an agent file, a flag on top of it, or a Zenoh JSON5 file (the message
+    names the field)."""
+
+
 class MissingExtra(UsageError):
     """A command needs modules of an optional extra that is not installed (exit code 2)."""
 

@@ -1,8 +1,8 @@
 """The docs' tables, generated from the declarations: every block of a Markdown file between
 ``<!-- schema: <module>.<Class> -->`` and ``<!-- /schema -->`` is the field table of that Struct.
 
-    python -m tclfleet.schema.docs            # rewrite the blocks of the project's docs
-    python -m tclfleet.schema.docs --check    # exit 1 if a block is stale (tests/test_schema.py)
+    python -m tclbase.schema.docs            # rewrite the blocks of the project's docs
+    python -m tclbase.schema.docs --check    # exit 1 if a block is stale (tests/test_schema.py)
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ _BLOCK = re.compile(r"(<!-- schema: (?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /s
 
 
 def table(dotted: str) -> str:
-    """The Markdown table of the Struct ``dotted`` (``tclfleet.schema.frames.Gossip`` or short
+    """The Markdown table of the Struct ``dotted`` (``tclbase.schema.frames.Gossip`` or short
     ``frames.Gossip``)."""
     mod, _, cls = dotted.rpartition(".")
     if not mod.startswith("tclfleet."):
-        mod = f"tclfleet.schema.{mod}"
+        mod = f"tclbase.schema.{mod}"
     type_ = getattr(importlib.import_module(mod), cls)
     rows = ["| field | type | limits | default | meaning |", "|---|---|---|---|---|"]
     for name, typ, limits, default, meaning in fields_table(type_):
@@ -50,13 +50,13 @@ def stale(root: Path = ROOT) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tclfleet.schema.docs", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tclbase.schema.docs", description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="only report stale blocks (exit 1 if any)")
     args = ap.parse_args(argv)
     bad = stale()
     if args.check:
         for rel in bad:
-            print(f"{rel}: schema tables are stale: run python -m tclfleet.schema.docs", file=sys.stderr)
+            print(f"{rel}: schema tables are stale: run python -m tclbase.schema.docs", file=sys.stderr)
         return 1 if bad else 0
     for rel in bad:
         p = ROOT / rel

@@ -5,7 +5,7 @@ beside it. Every folder built here holds a marker file, :data:`MARKER`: ``--over
 only a folder that has one (a run folder this tool wrote). Anything else — a folder of the user's
 without the marker, a plain file, a symlink, the current folder or one of its parents, a path
 that cannot be created (under a file, in ``/proc``) — is a :class:`RunFolderError`, a
-:class:`~tclfleet.errors.UsageError` naming the path (exit 2).
+:class:`~tclbase.errors.UsageError` naming the path (exit 2).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from tclfleet.errors import UsageError
+from tclbase.errors import UsageError
 
 #: the file every run folder holds: ``--overwrite`` replaces only a folder that has it
 MARKER = ".tclfleet-run"

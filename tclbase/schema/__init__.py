@@ -8,8 +8,8 @@
 * :mod:`.configs` — the agent's TOML file;
 * :mod:`.scenarios` — simulator and fleet scenarios.
 
-This package sits at the bottom of the import graph, beside ``tclfleet.errors``: it imports
-nothing of tclfleet but ``edge_agent.modes``, so the edge agent, the coordinator and the tools
+This package sits at the bottom of the import graph, beside ``tclbase.errors``: it imports
+nothing of tclfleet but ``tclbase.modes``, so the edge agent, the coordinator and the tools
 all validate with the same declarations.
 """
 

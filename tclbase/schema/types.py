@@ -10,7 +10,7 @@ from typing import Annotated
 from msgspec import Meta
 
 # A fleet or agent name: 1–64 characters of [A-Za-z0-9_.-], ASCII, not "." or ".." (the key
-# expressions of edge_agent.keys are built from names, so a name can never be a wildcard).
+# expressions of tclbase.keyexpr are built from names, so a name can never be a wildcard).
 NAME_PATTERN = r"(?a)\A(?!\.\.?\Z)[A-Za-z0-9_.\-]{1,64}\Z"
 Name = Annotated[str, Meta(pattern=NAME_PATTERN)]
 # A map keyed by names that can be as long as a fleet (a command's slots): its keys are held to

@@ -14,7 +14,7 @@ from typing import Annotated, Literal
 
 from msgspec import UNSET, Meta, Struct, UnsetType, field
 
-from edge_agent.modes import MODES
+from tclbase.modes import MODES
 
 from .types import Name, PositiveSeconds
 

@@ -4,7 +4,7 @@ carries.
 
 Each frame is a msgpack **map** with string keys. The agent's own frames carry ``"k"`` (the kind:
 the Struct's tag) and ``"v"`` (the schema version, 1); receivers decode them with
-:func:`tclfleet.schema.core.decode_msgpack`, count the :class:`~tclfleet.schema.core.SchemaError`
+:func:`tclbase.schema.core.decode_msgpack`, count the :class:`~tclbase.schema.core.SchemaError`
 reason of a bad one and drop it. ``edge_agent/PROTOCOL.md`` shows these tables, generated from the
 declarations here (``tests/test_schema.py`` checks that they agree).
 """
@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 
 from msgspec import UNSET, Meta, Struct, UnsetType
 
-from edge_agent.modes import MODES
+from tclbase.modes import MODES
 
 from .core import invalid
 from .faults import FaultsTable
@@ -45,7 +45,7 @@ from .types import (
 
 VERSION = 1
 Version = Annotated[Literal[1], Meta(description="schema version")]
-Mode = Literal[MODES]  # type: ignore[valid-type]  # the operating modes, edge_agent.modes
+Mode = Literal[MODES]  # type: ignore[valid-type]  # the operating modes, tclbase.modes
 
 # ------------------------------------------------------------------------- sizes, bytes per frame
 MAX_GOSSIP_BYTES = 256
@@ -144,7 +144,7 @@ class Telemetry(_AgentFrame):
     P
         Power drawn now, kW (s · P).
     mode
-        Operating mode (edge_agent.modes).
+        Operating mode (tclbase.modes).
     alpha
         Phase separation in force, rad.
     slot

@@ -13,7 +13,7 @@ export PLATFORMIO_SETTING_ENABLE_TELEMETRY := no
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[coordinator,plots,firmware,test]'
+	$(BIN)/pip install -q -e '.[all,test]'   # every extra but [peers] (docs/install.md)
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -40,6 +40,12 @@ demo: $(STAMP)
 test: $(STAMP) sysdeps
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -ra --durations=25
+
+# The fast lane (tests/README.md): no sockets, Zenoh, root, browser, AVR toolchain, nor anything over ~10 s;
+# under a minute on 2 cores. `make test` still runs every test.
+.PHONY: test-fast
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not (net or root or browser or avr or slow)"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_simulator.py

@@ -11,7 +11,7 @@ the CPU seconds each role (router, workers, fork server) had used when the fleet
 harness's own CPU, each worker's time to declare its agents (from its "worker up" log line), and
 the provenance of ``provenance.row_start`` (commit, date, load average).
 ``--aggregate`` overrides the scenario's ``[zenoh] aggregate``. Used to find what bring-up costs
-(README, "Benchmarks": fleet bring-up); the published spawn times are ``bench_fleet.py``'s.
+(docs/benchmarks.md, "Fleet bring-up"); the published spawn times are ``bench_fleet.py``'s.
 """
 
 from __future__ import annotations

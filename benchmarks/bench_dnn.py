@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coordinator import dnn
+from coordinator import dnn, dnn_dataset, dnn_training
 from coordinator.delay_calculator import DelayCalculator
 
 TARGET = 15.0  # requested P_norm, %
@@ -46,10 +46,10 @@ def main() -> int:
     models = {arch: dnn.load_model(dnn.PACKAGED.parent / f"alpha_{arch}") for arch in ("paper", "mlp")}
 
     # accuracy on a fresh dataset (seed never used for training) and through the exact calculator
-    spec = dnn.DatasetSpec(seed=2024, n_step=7 if args.quick else 1)
-    data = dnn.make_dataset(spec)
-    acc = {arch: {"alpha": dnn.evaluate(m, data),
-                  "p_norm_check": dnn.p_norm_check(m, spec, fleets=fleets, targets_per_fleet=10, seed=31)}
+    spec = dnn_dataset.DatasetSpec(seed=2024, n_step=7 if args.quick else 1)
+    data = dnn_dataset.make_dataset(spec)
+    acc = {arch: {"alpha": dnn_training.evaluate(m, data),
+                  "p_norm_check": dnn_training.p_norm_check(m, spec, fleets=fleets, targets_per_fleet=10, seed=31)}
            for arch, m in models.items()}
 
     # latency per single query at several N
@@ -97,7 +97,7 @@ def main() -> int:
 
     res = {"benchmark": "dnn", "python": platform.python_version(), "torch": torch.__version__,
            "threads": torch.get_num_threads(), "quick": args.quick, "dataset_rows": int(data["alpha"].size),
-           "paper_table4": dnn.PAPER_TABLE4, "accuracy": acc, "latency": lat,
+           "paper_table4": dnn_training.PAPER_TABLE4, "accuracy": acc, "latency": lat,
            "mlp_batch_10000_queries_s": batch_s, "closed_loop_sim_feedforward": loop}
     print(f"{'model':6s} {'RMSE%':>8s} {'MSE%':>9s} {'MAE rad':>10s} {'MAE deg':>9s} {'P_norm MAE pp':>14s} "
           f"{'max pp':>8s}")

@@ -265,7 +265,8 @@ def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None, st
 
 def flood_coordinator(frames: int, inbox_items: int = 50_000) -> dict:
     """``frames`` junk telemetry and hello frames at a coordinator."""
-    from coordinator.service import Coordinator, CoordinatorConfig
+    from coordinator.service import Coordinator
+    from coordinator.service_config import CoordinatorConfig
     from edge_agent.fleetkeys import generate_key
     from tclfleet.fleet.procs import free_port
 

@@ -57,7 +57,7 @@ agrees with tclfleet's within 2 %, printed per row. At N = 10,000 the horizon is
 (261 s for 2 h, measured).
 
 Rows carry commit, date and load average at their start (``provenance.row_start``). Writes
-benchmarks/results/peers.json and benchmarks/results/peers.md (the README's table).
+benchmarks/results/peers.json and benchmarks/results/peers.md (docs/benchmarks.md's table: docs/gen_tables.py).
 """
 
 from __future__ import annotations

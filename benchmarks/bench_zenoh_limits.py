@@ -180,7 +180,7 @@ def tls(tmp: Path, opens: int, seconds: float) -> dict:
     install_many(b, [("router", "hub"), ("agent", "a0"), ("agent", "a1")], tmp / "root", command_key=tmp / "cmd.key")
     etc = tmp / "root/etc/tclfleet"
     out: dict = {}
-    with Router([sys.executable, "-m", "tclfleet.cli", "deploy", "router", "--config",
+    with Router([sys.executable, "-m", "tclfleet.cli", "deploy", "router", "--zenoh-config",
                  str(etc / "zenoh/router-hub.json5")]):
         a0, a1 = (lambda: zenoh_config(etc / "zenoh/agent-a0.json5")), (lambda: zenoh_config(etc / "zenoh/agent-a1.json5"))
         out["tls_mtls_password_acl"] = {**_open_times(a0, opens),

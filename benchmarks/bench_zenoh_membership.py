@@ -21,7 +21,7 @@ scenario (ring with two chords per node). Each session declares, depending on th
   from host tokens and rosters).
 
 The row gives the time until the observer has seen every token, the router's, the sessions' and
-the observer's CPU. What it showed (zenoh 1.10, README "Fleet bring-up"): a session taking in N
+the observer's CPU. What it showed (zenoh 1.10, docs/benchmarks.md "Fleet bring-up"): a session taking in N
 tokens spends time growing as N², so W sessions each watching every token dominate a bring-up,
 and exact-key watches cost the router more still.
 """

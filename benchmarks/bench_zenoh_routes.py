@@ -20,7 +20,7 @@ bursts of 500 with a 20-ms pause; the row gives the router's CPU and this proces
 put with a bare ``Session.put`` on the key string (``plain``), on a key expression declared once
 (``declared``: ``edge_agent.agent.KeyPut``) or through a declared ``publisher``.
 
-What it showed (zenoh 1.10, README "Fleet bring-up"): a telemetry put costs the router
+What it showed (zenoh 1.10, docs/benchmarks.md "Fleet bring-up"): a telemetry put costs the router
 microseconds with no exact subscribers around and about a millisecond with 5,000 of them, whether
 plain or declared, because each put without a router resource is routed anew against every
 ``agent/<id>`` key; a publisher makes the router keep the route. The putting session pays the

@@ -2,7 +2,7 @@
 
 A row whose 1-minute load average at its start exceeds the core count was measured on an
 oversubscribed machine (other sessions share these cores): it is marked ``"overloaded": true``
-and the README says so beside its figure. Ratios against a baseline run in the same process
+and docs/gen_tables.py marks it ⚠ in the docs' tables. Ratios against a baseline run in the same process
 (the project's rule) suffer less from load than absolute rates, but both are kept honest.
 """
 
@@ -31,7 +31,7 @@ def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``), or ``platform.processor()`` where there is none.
 
     Absolute figures move with it: the same build brought 10,000 shared agents up in 128.8 s on
-    one 2-core machine and 517 s on another (README, fleet bring-up)."""
+    one 2-core machine and 517 s on another (docs/benchmarks.md, "Fleet bring-up")."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):

@@ -1,6 +1,6 @@
 """A utility's set points for the regulation channel: a thread-safe schedule the coordinator plays.
 
-A demand-response program (OpenADR, :mod:`coordinator.openadr`) asks the fleet for a change of
+A demand-response program (OpenADR, :mod:`coordinator.openadr_ven`) asks the fleet for a change of
 its mean power over wall-clock intervals. The coordinator turns each request into the ``r`` of
 its signed signal frame (:mod:`coordinator.regulate`), so an external program never bypasses
 signing: it only chooses ``r`` while one of its set points is active.

@@ -10,15 +10,16 @@ observer (:class:`tclfleet.fleet.observer.Observer`):
 * **Validation** — telemetry by :func:`edge_agent.wire.decode_telemetry` (the one validator), hellos
   by :func:`edge_agent.wire.decode_hello`; the frame's ``src`` must be the agent its key names. Bad
   frames are dropped and counted (``tm_dropped``, ``tm_drop_<reason>``; ``hello_drop_<reason>``).
-* **Latest-frame table and live set** — the last accepted frame of each agent; the live set from
-  the liveliness tokens ``tclfleet/<fleet>/alive/<id>`` (joins and leaves go to the sink).
+* **Latest-frame table and live set** (:class:`coordinator.fleet_view.FleetView`) — the last
+  accepted frame of each agent; the live set from the liveliness tokens
+  ``tclfleet/<fleet>/alive/<id>`` (joins and leaves go to the sink).
   A device's reported P is bounded by its rated P (its hello's, else the frame's own ``Prated``):
   one lying device must not skew P_agg; violations are counted (``tm_p_over_rated``) and clamped.
 * **P_agg** — eq. (2) of the paper, ``P_agg = Σ_j P_j s_j`` over the live agents: the sum of the
   latest reported P of the live agents that are ON.
 
 What is taken in goes to the optional ``sink(kind, record)`` (the store's record format,
-:data:`coordinator.store.RECORD_KINDS`): ``membership`` ``{ts, agent, event}`` and ``telemetry``
+:data:`coordinator.store_records.RECORD_KINDS`): ``membership`` ``{ts, agent, event}`` and ``telemetry``
 ``{ts, frame}`` (ts: when it was received); a failing sink is counted (``sink_errors``), never fatal.
 """
 
@@ -28,28 +29,15 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from typing import Any
 
 from edge_agent import wire
 from tclbase import keyexpr
 from tclbase.inbox import Inbox
 
+from .fleet_view import FleetView
+
 log = logging.getLogger("coordinator.intake")
-
-
-@dataclass
-class FleetView:
-    """What a receiver currently believes about the fleet (read under the intake's ``lock``)."""
-
-    live: set[str] = field(default_factory=set)
-    slots: dict[str, int] = field(default_factory=dict)
-    alpha: float = 0.0
-    latest: dict[str, dict] = field(default_factory=dict)   # agent -> last telemetry map
-    info: dict[str, dict] = field(default_factory=dict)     # agent -> {P, d, fnat} from its hello
-    counters: dict[str, int] = field(default_factory=dict)
-    commands: int = 0
-    last_seq: int = -1
 
 
 class Intake:

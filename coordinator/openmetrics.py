@@ -86,11 +86,11 @@ _INTAKE_DROP_NAMES = ("alive_bad_key", "sink_errors")
 
 
 class RecordTap:
-    """Sees the records a receiver writes (``tap(kind, record)``, :data:`coordinator.store.RECORD_KINDS`):
+    """Sees the records a receiver writes (``tap(kind, record)``, :data:`coordinator.store_records.RECORD_KINDS`):
     counts commands, keeps the recent signal frames, and meters the fleet's energy for the live
     regulation score.
 
-    Metering is the ``regulation`` checker's (:func:`tclfleet.fleet.checkers.regulation_series`),
+    Metering is the ``regulation`` checker's (:func:`tclfleet.fleet.powercheck.regulation_series`),
     done as frames arrive: each telemetry frame's energy counter ``E`` (kWh) minus the same agent's
     previous one is spread over the 10-s fleet-time bins between the two frames' clocks ``t`` —
     what interpolating every counter at the grid times gives — so a bin holds the fleet's energy in

@@ -4,7 +4,7 @@ Every ``period_s`` of fleet time (PJM RegD changes every 2 s) the coordinator si
 ``{"r": r(t), "cap": capacity kW, "base": Σ P d kW}`` with a sequence number and an expiry
 (``kind = "sig"``, :mod:`edge_agent.envelope`) and puts it on ``tclfleet/<fleet>/cmd/signal``. It
 dispatches nothing: each agent turns ``r · cap`` into its own duty offset from its flexibility
-and the fleet totals it gossips (:meth:`edge_agent.agent.Agent._regulation_offset`). When the
+and the fleet totals it gossips (:meth:`edge_agent.agent_regulation.Regulation._regulation_offset`). When the
 frames stop (coordinator gone) they expire and the agents fall back to plain desynchronisation.
 
 The baseline is Σ P d of the live agents from their hellos; the capacity a fraction of it (or

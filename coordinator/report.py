@@ -15,7 +15,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .store import TelemetryStore, json_default
+from .store import TelemetryStore
+from .store_records import json_default
 
 PLOTTED_AGENTS = 12
 LISTED_EVENTS = 200

@@ -3,7 +3,7 @@
 A request is a signed envelope of :mod:`edge_agent.envelope` with ``kind = "req"`` and the body
 :class:`tclbase.schema.frames.RequestBody` (``op`` = ``mode`` | ``alpha`` | ``regulate``), signed
 by an **operator key** (Ed25519, ``tclfleet keys new``) whose public half the coordinator was given
-(``--operator-pub FILE`` or ``[coordinator] operators``). It arrives as the payload of a Zenoh query
+(``--operator-key FILE`` or ``[coordinator] operators``). It arrives as the payload of a Zenoh query
 on ``tclfleet/<fleet>/coord/request`` (:func:`tclbase.keyexpr.coord_request`), and the reply is a
 plain :class:`~tclbase.schema.frames.Reply` frame: ``ok`` with the request's ``seq``, or the
 reason it was refused.

@@ -18,20 +18,19 @@ commands and records what the fleet did.
   every ``sample_period_s`` into the optional sink (e.g. the SQLite store).
 
 Zenoh callbacks only enqueue (the intake's bounded inbox); one coordinator thread does the rest.
+Its settings are :class:`coordinator.service_config.CoordinatorConfig`, what it keeps across a
+restart :class:`coordinator.restart_state.RestartState`, its view of the fleet
+:class:`coordinator.fleet_view.FleetView`.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import os
 import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,52 +39,13 @@ from edge_agent.envelope import CommandSigner
 from tclbase import keyexpr
 from tclbase.modes import MODES
 
-from .dispatch import IDLE
-from .intake import FleetView, Intake
+from .fleet_view import FleetView
+from .intake import Intake
+from .restart_state import RestartState
+from .service_config import CoordinatorConfig
 from .slots import assign_slots, balanced_slots, moved
 
-__all__ = ["Coordinator", "CoordinatorConfig", "FleetView"]
-
 log = logging.getLogger("coordinator.service")
-
-
-@dataclass
-class CoordinatorConfig:
-    """What the coordinator needs. ``alpha``: ``"flat"`` (2π/N) or a number (rad)."""
-
-    fleet: str
-    key: Any                       # FleetKey | path of a key file | bytes (HMAC secret)
-    kid: str | None = None
-    mode: str = "desync"
-    alpha: str | float = "flat"
-    speedup: float = 1.0
-    epoch: float | None = None     # unix s of fleet clock zero; default: coordinator start
-    ttl_s: float = 30.0
-    resign_every_s: float = 10.0
-    debounce_s: float = 0.2
-    sample_period_s: float = 1.0
-    seq_file: str | None = None
-    learn_s: float = 1.0           # wall s listening to the fleet before the first command (a restart
-                                   # adopts the slots in force from telemetry instead of moving them)
-    inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
-    inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
-    retry_s: float = 1.0           # a command that could not be signed or sent (disk full) is retried after this
-
-    def __post_init__(self) -> None:
-        keyexpr.check_name(self.fleet, "fleet name")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if not (self.alpha == "flat" or (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha)
-                                         and 0 <= self.alpha <= 2 * math.pi)):
-            raise ValueError(f"alpha must be 'flat' or a number in [0, 2π], got {self.alpha!r}")
-        for name in ("speedup", "ttl_s", "resign_every_s", "sample_period_s", "retry_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if not (isinstance(self.learn_s, (int, float)) and math.isfinite(self.learn_s) and 0 <= self.learn_s <= 60):
-            raise ValueError(f"learn_s must be a number of seconds in [0, 60], got {self.learn_s!r}")
-        if self.resign_every_s >= self.ttl_s:
-            raise ValueError("resign_every_s must be shorter than ttl_s (commands would lapse)")
 
 
 class Coordinator:
@@ -97,7 +57,7 @@ class Coordinator:
     zenoh_config : callable
         Returns a fresh ``zenoh.Config``.
     sink : callable, optional
-        ``sink(kind, record)`` for history (records as :data:`coordinator.store.RECORD_KINDS`):
+        ``sink(kind, record)`` for history (records as :data:`coordinator.store_records.RECORD_KINDS`):
         ``"membership"``, ``"command"``, ``"sample"``, ``"signal"``, ``"telemetry"``; exceptions in
         the sink are counted, never fatal.
     alpha_for : callable, optional
@@ -117,7 +77,7 @@ class Coordinator:
         self.follower = follower
         self.regulator = regulator   # coordinator.regulate.LiveRegulator: signal frames in "regulate" mode
         # coordinator.dispatch.Dispatch (set before start; needs a regulator): while one of a utility's
-        # set points is active the fleet regulates at its r, then returns to self.mode (coordinator.openadr)
+        # set points is active the fleet regulates at its r, then returns to self.mode (coordinator.openadr_ven)
         self.dispatch: Any = None
         self._dispatching = False
         self._follow_alpha: float | None = None
@@ -131,14 +91,12 @@ class Coordinator:
         self._q = self.intake.inbox
         self.count = self.intake.count
         self._emit = self.intake.emit
-        # what a restarted coordinator must keep (next to the sequence file): the fleet clock's
-        # epoch (a new one would jump every agent's phase) and when regulation started
-        self._state_file = None if cfg.seq_file is None else Path(cfg.seq_file + ".state.json")
-        state = _read_state(self._state_file)
+        # the fleet clock's epoch and the signal's start outlive a restart (next to the sequence file)
+        self._restart = RestartState(cfg.seq_file)
+        state = self._restart.loaded
         self.epoch = cfg.epoch if cfg.epoch is not None else state.get("epoch", time.time())
         if regulator is not None and regulator.t_start is None and "reg_t_start" in state:
             regulator.t_start = float(state["reg_t_start"])
-        self._state = state
         self._write_state()
         self.signer = CommandSigner(cfg.key, cfg.kid, cfg.fleet, seq_file=cfg.seq_file)
         # signal frames carry their own sequence (agents verify each kind with its own last_seq)
@@ -161,20 +119,7 @@ class Coordinator:
 
     # ------------------------------------------------------------------ helpers
     def _write_state(self) -> None:
-        if self._state_file is None:
-            return
-        st = {"epoch": self.epoch}
-        reg = self.regulator
-        if reg is not None and reg.t_start is not None and reg.signal.label != IDLE:
-            st["reg_t_start"] = reg.t_start
-        elif "reg_t_start" in self._state:   # a dispatch-only (idle) regulator keeps where a real signal was
-            st["reg_t_start"] = self._state["reg_t_start"]
-        tmp = self._state_file.with_suffix(".tmp")
-        with open(tmp, "w") as fh:
-            json.dump(st, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self._state_file)
+        self._restart.write(self.epoch, self.regulator)
 
     @property
     def sink(self) -> Callable[[str, dict], Any] | None:
@@ -406,37 +351,16 @@ class Coordinator:
         return self.fleet_power()[0]
 
     def fleet_power(self) -> tuple[float, float]:
-        """(Σ P d, Σ P) of the live agents from their hellos (telemetry's rated P and own d as
-        fallback), kW: the baseline and the rated power a signal frame carries."""
+        """(Σ P d, Σ P) of the live agents, kW: the baseline and the rated power a signal frame
+        carries (:meth:`coordinator.fleet_view.FleetView.power`)."""
         with self.lock:
-            base = rated = 0.0
-            for a in self.view.live:
-                inf = self.view.info.get(a)
-                tm = self.view.latest.get(a)
-                if inf is not None:
-                    base += inf["P"] * inf["d"]
-                    rated += inf["P"]
-                elif tm is not None and "Prated" in tm:
-                    base += tm["Prated"] * tm["dnat"]
-                    rated += tm["Prated"]
-            return base, rated
+            return self.view.power()
 
     def reference_frequency(self) -> float | None:
-        """The consensus anchor the commands carry (``fref``, Hz): the mean of the natural
-        frequencies the live agents announced in their hellos, trimmed by
-        :data:`FREF_TRIM` of them at each end so a minority announcing extremes moves it little
-        (``None`` until at least half the live agents are known)."""
+        """The consensus anchor the commands carry (``fref``, Hz; ``None`` until at least half the
+        live agents are known): :meth:`coordinator.fleet_view.FleetView.reference_frequency`."""
         with self.lock:
-            fn = sorted(self.view.info[a]["fnat"] for a in self.view.live if a in self.view.info)
-            n_live = len(self.view.live)
-        if not fn or len(fn) * 2 < n_live:
-            return None
-        k = int(len(fn) * FREF_TRIM)
-        kept = fn[k:len(fn) - k] or fn
-        trimmed, mean = sum(kept) / len(kept), sum(fn) / len(fn)
-        # an honest fleet's exact mean (what its consensus converges to) unless the extremes pull
-        # it away from the trimmed one: then the trimmed mean
-        return float(mean if abs(mean - trimmed) <= FREF_AGREE * trimmed else trimmed)
+            return self.view.reference_frequency()
 
     def _publish_signal(self, period: float) -> None:
         reg = self.regulator
@@ -462,25 +386,16 @@ class Coordinator:
                "offer_up": None if offer is None else offer[0], "offer_down": None if offer is None else offer[1]}
         self._emit("signal", rec)
 
-    def _slots_in_force(self, live: set[str]) -> dict[str, int]:
-        """The slots the live agents report running under (a coordinator restarted over a running
-        fleet), if they form one valid layout; else ``{}``. Called under ``lock``."""
-        got = {a: self.view.latest[a].get("slot") for a in live if a in self.view.latest}
-        if not live or len(got) != len(live) or any(self.view.latest[a].get("mode") not in ("desync", "regulate")
-                                                     for a in got):
-            return {}
-        if sorted(got.values()) != list(range(len(got))):
-            return {}
-        self.view.counters["slots_adopted"] = self.view.counters.get("slots_adopted", 0) + 1
-        self._balanced = True       # whatever layout was in force stays (balanced or contiguous)
-        return {a: int(k) for a, k in got.items()}
-
     def _publish(self) -> None:
         with self.lock:
             live = set(self.view.live)
             old = dict(self.view.slots)
             if not old and self.view.commands == 0:
-                old = self._slots_in_force(live)
+                # a coordinator restarted over a running fleet adopts the layout the agents report
+                old = self.view.slots_in_force(live)
+                if old:
+                    self.view.counters["slots_adopted"] = self.view.counters.get("slots_adopted", 0) + 1
+                    self._balanced = True       # whatever layout was in force stays (balanced or contiguous)
             # own duty cycles from the hellos, or from telemetry (dnat) for agents whose hello this
             # coordinator missed (it started after them)
             duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
@@ -527,21 +442,3 @@ class Coordinator:
             self.view.commands += 1
         self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": mode,
                                "moved": moved(old, slots), "bytes": len(raw)})
-
-
-FREF_TRIM = 0.1   # fraction of the announced frequencies dropped at each end for the consensus anchor
-FREF_AGREE = 0.001   # the plain mean is the anchor while it lies this close (relative) to the trimmed one
-
-
-def _read_state(path: Path | None) -> dict:
-    """The coordinator's persisted state (``{}`` when there is none); a corrupt file is an error
-    naming it, never silently a fresh epoch."""
-    if path is None or not path.exists():
-        return {}
-    try:
-        st = json.loads(path.read_text())
-        if not isinstance(st, dict) or not all(isinstance(st.get(k, 0.0), (int, float)) for k in ("epoch", "reg_t_start")):
-            raise ValueError("epoch / reg_t_start must be numbers")
-        return st
-    except (OSError, ValueError) as e:
-        raise ValueError(f"coordinator state file {path} is unreadable ({e}); remove it to start a new fleet clock") from None

@@ -10,7 +10,15 @@ import threading
 import time
 from pathlib import Path
 
-from tclbase.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
+from tclbase.cliutil import (
+    Unreachable,
+    check_endpoints,
+    connect_timeout,
+    connect_timeout_arg,
+    deprecated_alias,
+    one_line,
+    reach,
+)
 from tclbase.errors import UsageError
 from tclbase.modes import MODES
 
@@ -52,14 +60,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "a flag overrides the field of the file it names. The defaults below apply to what "
                     "neither gives.")
     # every default is None: "not given", so that a --config value can stand (defaults: the schema's)
-    p.add_argument("--config", metavar="FILE", help="coordinator TOML file (tclbase/schema/coordinator.py)")
+    p.add_argument("-c", "--config", metavar="FILE", help="coordinator TOML file (tclbase/schema/coordinator.py)")
     p.add_argument("--fleet", help="fleet name (required here or as [coordinator] fleet)")
-    p.add_argument("--key", help="signing key file from `tclfleet keys new` (required here or as [coordinator] key)")
-    p.add_argument("--operator-pub", action="append", metavar="FILE",
+    p.add_argument("--command-key", dest="key", metavar="FILE",
+                   help="command signing key file from `tclfleet keys new` (required here or as [coordinator] key)")
+    deprecated_alias(p, "--key", "--command-key")
+    p.add_argument("--operator-key", dest="operator_pub", action="append", metavar="FILE",
                    help="trust signed operator requests (e.g. from `tclfleet mqtt-gateway`) by this Ed25519 public "
-                        "key file; repeatable (coordinator/requests.py)")
-    p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
-    p.add_argument("--connect", action="append", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+                        "key file (the .pub of the gateway's --operator-key); repeatable (coordinator/requests.py)")
+    deprecated_alias(p, "--operator-pub", "--operator-key")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--mode", choices=list(MODES), help=f"default {cm.mode}")
     p.add_argument("--alpha", help="'flat' (2π/N, the flattest aggregate) or a phase separation in rad")
     p.add_argument("--speedup", type=float, help=f"fleet clock speed-up (emulation), default {cm.speedup:g}")
@@ -68,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resign", type=float, help=f"re-sign period, s (< ttl; default {cm.resign_s:g})")
     p.add_argument("--seq-file", help="file keeping the last sequence number across restarts")
     p.add_argument("--store", help=f"SQLite telemetry store (default {co.store})")
-    p.add_argument("--name", help=f"run name in the store (default {co.name})")
+    p.add_argument("--run-name", dest="name", help=f"run name in the store (default {co.name})")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
     connect_timeout_arg(p, "the coordinator")
     p.add_argument("--metrics-port", type=int, metavar="PORT",
@@ -149,7 +162,7 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     if out.fleet is None:
         raise UsageError(f"give --fleet NAME (or [coordinator] fleet{src})")
     if out.key is None:
-        raise UsageError(f"give --key FILE (or [coordinator] key{src})")
+        raise UsageError(f"give --command-key FILE (or [coordinator] key{src})")
     return out
 
 
@@ -175,21 +188,21 @@ def _reload_key(coord, path: str) -> None:
     try:
         key = load_key(path)
     except (KeyFileError, OSError, ValueError) as e:
-        print(f"tclfleet coordinator: reload: --key {path}: {one_line(e)}; still signing with "
+        print(f"tclfleet coordinator: reload: --command-key {path}: {one_line(e)}; still signing with "
               f"{coord.signer.kid!r}", file=sys.stderr, flush=True)
         return
     if not key.can_sign:
-        print(f"tclfleet coordinator: reload: --key {path}: a public-only key (a .pub file) cannot sign; still "
+        print(f"tclfleet coordinator: reload: --command-key {path}: a public-only key (a .pub file) cannot sign; still "
               f"signing with {coord.signer.kid!r}", file=sys.stderr, flush=True)
         return
     if key.kid == coord.signer.kid:
-        print(f"tclfleet coordinator: reload: --key {path} holds the key in force ({key.kid!r}); nothing to rotate",
+        print(f"tclfleet coordinator: reload: --command-key {path} holds the key in force ({key.kid!r}); nothing to rotate",
               file=sys.stderr, flush=True)
         return
     try:
         kid = coord.rotate_key(key)
     except ValueError as e:
-        print(f"tclfleet coordinator: reload: --key {path}: {one_line(e)}; still signing with "
+        print(f"tclfleet coordinator: reload: --command-key {path}: {one_line(e)}; still signing with "
               f"{coord.signer.kid!r}", file=sys.stderr, flush=True)
         return
     print(f"tclfleet coordinator: signing key rotated to {kid!r}", file=sys.stderr, flush=True)
@@ -200,7 +213,8 @@ def _run(args: argparse.Namespace) -> int:
     from tclbase.errors import ConfigError
     from tclbase.zsession import zenoh_config
 
-    from .service import Coordinator, CoordinatorConfig
+    from .service import Coordinator
+    from .service_config import CoordinatorConfig
     from .store import TelemetryStore
 
     args = settings(args)
@@ -214,9 +228,9 @@ def _run(args: argparse.Namespace) -> int:
     try:
         key = load_key(args.key)
     except (KeyFileError, OSError) as e:
-        raise UsageError(f"--key {args.key}: {e}") from None
+        raise UsageError(f"--command-key {args.key}: {e}") from None
     if not key.can_sign:
-        raise UsageError(f"--key {args.key}: a public-only key (a .pub file) cannot sign commands; the coordinator "
+        raise UsageError(f"--command-key {args.key}: a public-only key (a .pub file) cannot sign commands; the coordinator "
                          f"needs the signing key file of `tclfleet keys new` (the one without .pub)")
     alpha: str | float = "flat"
     if args.alpha != "flat":
@@ -270,10 +284,10 @@ def _run(args: argparse.Namespace) -> int:
     try:
         operators = load_operator_keys(args.operator_pub or [], key)
     except ValueError as e:
-        raise UsageError(f"--operator-pub: {e}") from None
+        raise UsageError(f"--operator-key: {e}") from None
     vcfg = None
     if args.openadr_vtn:
-        from .openadr import ven_settings
+        from .openadr_config import ven_settings
 
         vcfg = ven_settings(args)          # UsageError naming the flag or field; needs the [openadr] extra
         if regulator is None:              # regulates only while an event is active, at the committed capacity
@@ -316,7 +330,7 @@ def _run(args: argparse.Namespace) -> int:
             raise UsageError(f"--metrics-port {args.metrics_port} / --metrics-addr {args.metrics_addr}: {e}") from None
     ven = None
     if vcfg is not None:
-        from .openadr import VEN
+        from .openadr_ven import VEN
 
         ven = VEN(coord, vcfg)          # sets coord.dispatch: before coord.start()
     try:

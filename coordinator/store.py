@@ -4,58 +4,18 @@ The networked coordinator (``tclfleet coordinator --store``), the offline tools 
 loadfollow --store``) and the fleet harness (each run folder's ``history.sqlite``) all write it;
 ``tclfleet report`` (:mod:`coordinator.report`) renders any run in it.
 
-Tables (schema version 2)
--------------------------
-``schema_version``  one row per schema this file was created at or migrated to: version, unix time, note
-``runs``            one row per run: name, kind (``coordinator``, ``loadfollow``, ``fleet``, …), start/end,
-                    JSON metrics
-``run_meta``        per run, key → JSON value (a coordinator's fleet and mode; a fleet run's t0, scenario
-                    and agents)
-``telemetry``       agent frames: receive time ``ts``, agent, fleet clock ``t_fleet``, the agent's own
-                    ``sent_ts``, switch ``s``, ``temp_C``, ``f``, ``fnat``, ``P``, mode, α, slot, guard,
-                    override, consensus round and degree, energy ``E``, duty, lock-outs, ``counters`` (JSON)
-                    and the rest of the frame (``extra``, JSON)
-``p_agg``           aggregate power: wall ``ts`` and/or fleet (or simulated) time ``t_fleet``, ``p_kW``,
-                    live and reporting agents, α in force, ``p_ref_kW``
-``commands``        α commands issued or observed: ts / t_fleet, seq, α, mode, n, P_norm target, expiry,
-                    signed envelope (BLOB), the rest as JSON ``detail``
-``events``          everything else, by kind: membership (``join``, ``leave``, …, with the agent), faults
-                    and heals, process starts and kills, rejected commands, regulation signal frames
-``windows``         load-following control windows (JSON row per window)
-``drops``           per run and reason: records refused (telemetry that
-                    :func:`edge_agent.wire.decode_telemetry` rejects, under its reason; ``unknown_kind``)
-                    and rows shed by a full write-behind queue (``shed:<record kind>``)
-
-Telemetry has one validator, :func:`edge_agent.wire.decode_telemetry`: a frame is stored only as it
-accepts it (a decoded map is re-encoded and checked again). Offline tools record their own rows
-through narrowly typed methods (:meth:`TelemetryStore.add_p_agg_many`, :meth:`TelemetryStore.record_loadfollow`).
-
-Writers
--------
-Every write is a *record* ``(kind, map)`` — the coordinator's sink format, see :data:`RECORD_KINDS` —
-turned into rows in one place. :meth:`TelemetryStore.writer` writes each record in its own
-transaction, committed before the call returns: in WAL mode a committed transaction survives the
-writer being SIGKILLed (the suite checks it). ``synchronous = NORMAL`` is durable against process
-crashes, ``"FULL"`` also against power loss (an fsync per commit). :class:`WriteBehind` queues
-records for one writer thread instead, bounded in rows and bytes (beyond, records are shed and
-counted, and the counts are stored as drops on close), committing a batch at most ``flush_s`` apart:
-a crash loses at most the last batch, never half a row. The connection is shared between threads
-under one lock.
-
-Older files
------------
-A file in an older format is migrated on open: schema 1 of this module (the coordinator's store,
-version in ``meta``) and the fleet harness's unversioned history (``events``/``telemetry``/``samples``/
-``meta``, one run per file). A read-only open migrates an in-memory copy and leaves the file as it was.
+:class:`TelemetryStore` opens a file (creating it, or migrating an older format:
+:mod:`coordinator.store_migrations`), writes records (:mod:`coordinator.store_records`, the one
+format every writer takes; :mod:`coordinator.store_writers` for a run's writer) and reads runs
+back. The tables are in :mod:`coordinator.store_schema`. Offline tools record their own rows
+through narrowly typed methods (:meth:`TelemetryStore.add_p_agg_many`,
+:meth:`TelemetryStore.record_loadfollow`). The connection is shared between threads under one lock.
 """
 
 from __future__ import annotations
 
 import functools
 import json
-import logging
-import math
-import queue
 import sqlite3
 import threading
 import time
@@ -63,291 +23,17 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-import msgpack
+from .store_migrations import create_current, detect_version, migrate
+from .store_records import MEMBERSHIP_EVENTS, BadFrame, record_rows, to_json
+from .store_schema import ADD_DROPS, SCHEMA_VERSION, UPSERT_META, StoreError
+from .store_writers import RunWriter, WriteBehind
 
-from edge_agent import wire
-from tclbase.inbox import Inbox
-
-log = logging.getLogger("coordinator.store")
-
-SCHEMA_VERSION = 2
 RUN_FOLDER_STORE = "history.sqlite"   # the store file of a run folder (the fleet harness writes one per run)
-MEMBERSHIP_EVENTS = ("join", "leave", "fault", "slot", "recover")
-RECORD_KINDS = ("telemetry", "sample", "command", "signal", "membership", "event", "meta")
-
-_SCHEMA = """
-CREATE TABLE schema_version (version INTEGER NOT NULL, applied REAL NOT NULL, note TEXT NOT NULL);
-CREATE TABLE runs (
-  id INTEGER PRIMARY KEY, name TEXT NOT NULL, kind TEXT NOT NULL, started REAL NOT NULL, ended REAL, metrics TEXT);
-CREATE TABLE run_meta (
-  run_id INTEGER NOT NULL REFERENCES runs(id), key TEXT NOT NULL, value TEXT NOT NULL, PRIMARY KEY (run_id, key));
-CREATE TABLE telemetry (
-  id INTEGER PRIMARY KEY, run_id INTEGER NOT NULL REFERENCES runs(id), ts REAL, agent TEXT NOT NULL,
-  t_fleet REAL NOT NULL, sent_ts REAL, s INTEGER NOT NULL CHECK (s IN (0, 1)), temp_C REAL NOT NULL, f REAL NOT NULL,
-  fnat REAL, P REAL NOT NULL, mode TEXT, alpha REAL, slot INTEGER, guard INTEGER, ovr INTEGER, round INTEGER,
-  degree INTEGER, E REAL, duty REAL, lock INTEGER, counters TEXT, extra TEXT);
-CREATE INDEX telemetry_run_ts ON telemetry(run_id, ts);
-CREATE INDEX telemetry_run_agent ON telemetry(run_id, agent);
-CREATE TABLE p_agg (
-  id INTEGER PRIMARY KEY, run_id INTEGER NOT NULL REFERENCES runs(id), ts REAL, t_fleet REAL, p_kW REAL NOT NULL,
-  n_live INTEGER, n_reporting INTEGER, alpha REAL, p_ref_kW REAL, CHECK (ts IS NOT NULL OR t_fleet IS NOT NULL));
-CREATE INDEX p_agg_run ON p_agg(run_id, ts, t_fleet);
-CREATE TABLE commands (
-  id INTEGER PRIMARY KEY, run_id INTEGER NOT NULL REFERENCES runs(id), ts REAL, t_fleet REAL, seq INTEGER,
-  alpha REAL NOT NULL, mode TEXT, n INTEGER, p_norm_target REAL, expires REAL, envelope BLOB, detail TEXT);
-CREATE TABLE events (
-  id INTEGER PRIMARY KEY, run_id INTEGER NOT NULL REFERENCES runs(id), ts REAL, kind TEXT NOT NULL, agent TEXT,
-  detail TEXT NOT NULL DEFAULT '{}');
-CREATE INDEX events_run_ts ON events(run_id, ts);
-CREATE TABLE windows (
-  run_id INTEGER NOT NULL REFERENCES runs(id), idx INTEGER NOT NULL, t0 REAL NOT NULL, t1 REAL NOT NULL,
-  data TEXT NOT NULL, PRIMARY KEY (run_id, idx));
-CREATE TABLE drops (
-  run_id INTEGER NOT NULL REFERENCES runs(id), reason TEXT NOT NULL, count INTEGER NOT NULL,
-  PRIMARY KEY (run_id, reason));
-"""
-
-_TM_SQL = ("INSERT INTO telemetry (run_id, ts, agent, t_fleet, sent_ts, s, temp_C, f, fnat, P, mode, alpha, slot, "
-           "guard, ovr, round, degree, E, duty, lock, counters, extra) "
-           "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
-_P_AGG_SQL = ("INSERT INTO p_agg (run_id, ts, t_fleet, p_kW, n_live, n_reporting, alpha, p_ref_kW) "
-              "VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
-_CMD_SQL = ("INSERT INTO commands (run_id, ts, t_fleet, seq, alpha, mode, n, p_norm_target, expires, envelope, detail) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
-_EVENT_SQL = "INSERT INTO events (run_id, ts, kind, agent, detail) VALUES (?, ?, ?, ?, ?)"
-_META_SQL = "INSERT OR REPLACE INTO run_meta VALUES (?, ?, ?)"
-_DROPS_SQL = ("INSERT INTO drops VALUES (?, ?, ?) ON CONFLICT(run_id, reason) DO UPDATE SET "
-              "count = count + excluded.count")
-# telemetry fields kept in their own columns (the rest of a frame goes to ``extra``)
-_TM_COLUMNS = frozenset(("k", "v", "src", "ts", "t", "s", "T", "f", "fnat", "P", "mode", "alpha", "slot", "guard", "ovr",
-                         "E", "duty", "lock", "cnt"))
+# a telemetry row is read as its _TM_SQL_COLS and returned under the wire names _TM_READ (after the id)
 _TM_READ = ("agent", "ts", "t", "sent_ts", "s", "T", "f", "fnat", "P", "mode", "alpha", "slot", "guard", "ovr", "round",
             "degree", "E", "duty", "lock")
-
-
-class StoreError(Exception):
-    """The file is not a tclfleet store (or is newer than this code), or a run does not exist."""
-
-
-class BadFrame(ValueError):
-    """A record was refused; ``reason`` is the drop counter it is tallied under (for telemetry, the
-    reason :func:`edge_agent.wire.decode_telemetry` gave)."""
-
-    def __init__(self, reason: str, detail: str = "") -> None:
-        self.reason, self.detail = reason, detail
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-
-
-def validate_telemetry(frame: Any) -> dict[str, Any]:
-    """``frame`` (msgpack bytes, or a map) as :func:`edge_agent.wire.decode_telemetry` accepts it;
-    raises :class:`BadFrame` with the wire's drop reason."""
-    if not isinstance(frame, (bytes, bytearray, memoryview)):
-        try:
-            frame = msgpack.packb(frame, use_bin_type=True)
-        except (TypeError, ValueError, OverflowError) as e:
-            raise BadFrame("malformed", type(e).__name__) from None
-    try:
-        return wire.decode_telemetry(bytes(frame))
-    except wire.Drop as e:
-        raise BadFrame(e.reason, str(e)) from None
-
-
-# ------------------------------------------------------------------------------ records → rows
-
-def _num(rec: Mapping[str, Any], key: str, required: bool = False) -> float | None:
-    """``rec[key]`` as a finite float (None when absent, or not finite and not required)."""
-    v = rec.get(key)
-    if v is None:
-        if required:
-            raise BadFrame("schema", f"missing {key}")
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        try:
-            v = float(v)          # numpy scalars
-        except (TypeError, ValueError):
-            raise BadFrame("type", f"{key} is {type(v).__name__}") from None
-    v = float(v)
-    if not math.isfinite(v):
-        if required:
-            raise BadFrame("range", f"{key} is not finite")
-        return None
-    return v
-
-
-def _int(rec: Mapping[str, Any], key: str) -> int | None:
-    v = rec.get(key)
-    if v is None:
-        return None
-    try:
-        if isinstance(v, bool) or int(v) != v:
-            raise ValueError
-    except (TypeError, ValueError, OverflowError):
-        raise BadFrame("type", f"{key} is not an integer") from None
-    return int(v)
-
-
-def _dumps(obj: Any) -> str:
-    return json.dumps(obj, default=json_default)
-
-
-def _rows(run_id: int, kind: str, rec: Mapping[str, Any]) -> list[tuple[str, tuple]]:
-    """The rows one record becomes (see :data:`RECORD_KINDS`); raises :class:`BadFrame`."""
-    if kind == "telemetry":
-        tm = validate_telemetry(rec.get("frame"))
-        cons = tm["cons"]
-        extra = {k: v for k, v in tm.items() if k not in _TM_COLUMNS}
-        extra["cons"] = {k: v for k, v in cons.items() if k not in ("r", "D")}
-        return [(_TM_SQL, (run_id, _num(rec, "ts"), tm["src"], tm["t"], tm["ts"], tm["s"], tm["T"], tm["f"], tm["fnat"],
-                           tm["P"], tm["mode"], tm["alpha"], tm["slot"], tm["guard"], tm["ovr"], cons["r"], cons["D"],
-                           tm["E"], tm["duty"], tm["lock"], json.dumps(tm["cnt"]), _dumps(extra)))]
-    if kind == "sample":
-        ts, t = _num(rec, "ts"), _num(rec, "t")
-        if ts is None and t is None:
-            raise BadFrame("schema", "a sample needs ts or t")
-        return [(_P_AGG_SQL, (run_id, ts, t, _num(rec, "p_agg", required=True), _int(rec, "n_live"),
-                              _int(rec, "n_reporting"), _num(rec, "alpha"), _num(rec, "p_ref")))]
-    if kind == "command":
-        detail = {k: v for k, v in rec.items() if k not in ("ts", "t", "seq", "alpha", "mode", "n", "p_norm_target",
-                                                             "expires", "envelope")}
-        env = rec.get("envelope")
-        return [(_CMD_SQL, (run_id, _num(rec, "ts"), _num(rec, "t"), _int(rec, "seq"), _num(rec, "alpha", required=True),
-                            rec.get("mode"), _int(rec, "n"), _num(rec, "p_norm_target"), _num(rec, "expires"),
-                            None if env is None else bytes(env), _dumps(detail)))]
-    if kind == "signal":     # the regulation signal frame the coordinator signed (or the observer verified)
-        return [(_EVENT_SQL, (run_id, _num(rec, "ts"), "signal", None,
-                              _dumps({k: v for k, v in rec.items() if k != "ts"})))]
-    if kind == "membership":
-        ev = rec.get("event")
-        if ev not in MEMBERSHIP_EVENTS or not isinstance(rec.get("agent"), str):
-            raise BadFrame("schema", "membership needs an agent and an event in " + "/".join(MEMBERSHIP_EVENTS))
-        detail = {k: v for k, v in rec.items() if k not in ("ts", "agent", "event") and v not in (None, "")}
-        return [(_EVENT_SQL, (run_id, _num(rec, "ts"), ev, rec["agent"], _dumps(detail)))]
-    if kind == "event":
-        if not isinstance(rec.get("kind"), str):
-            raise BadFrame("schema", "an event needs a kind")
-        return [(_EVENT_SQL, (run_id, _num(rec, "ts"), rec["kind"], rec.get("agent"), _dumps(rec.get("detail", {}))))]
-    if kind == "meta":
-        if not isinstance(rec.get("key"), str):
-            raise BadFrame("schema", "meta needs a key")
-        return [(_META_SQL, (run_id, rec["key"], _dumps(rec.get("value"))))]
-    raise BadFrame("unknown_kind", repr(kind)[:40])
-
-
-def _nbytes(kind: str, rec: Mapping[str, Any]) -> int:
-    """What a queued record costs against a write-behind queue's byte bound (an estimate)."""
-    if kind == "telemetry":
-        fr = rec["frame"]
-        return len(fr) if isinstance(fr, (bytes, bytearray, memoryview)) else 400 + 32 * len(fr.get("cnt", ()))
-    return 100 + 32 * len(rec) + 32 * len(rec.get("detail", ()))
-
-
-# ------------------------------------------------------------------------------ writers
-
-class Recorder:
-    """What a run records, as records: the same methods over :meth:`record`, which subclasses
-    implement (now, in its own transaction: :class:`RunWriter`; queued: :class:`WriteBehind`)."""
-
-    run_id: int
-
-    def record(self, kind: str, rec: Mapping[str, Any]) -> bool:
-        raise NotImplementedError
-
-    def sink(self) -> Callable[[str, Mapping[str, Any]], Any]:
-        """A ``sink(kind, record)`` callable, e.g. for :class:`coordinator.service.Coordinator`."""
-        return self.record
-
-    def telemetry(self, frame: Any, ts: float | None = None) -> bool:
-        """A telemetry frame (bytes or map), received at unix time ``ts`` (default now)."""
-        return self.record("telemetry", {"ts": time.time() if ts is None else ts, "frame": frame})
-
-    def sample(self, p_agg: float, n_live: int | None = None, n_reporting: int | None = None, ts: float | None = None,
-               **fields: Any) -> bool:
-        """An aggregate-power sample, kW (``fields``: ``t`` fleet time, ``alpha``, ``p_ref``)."""
-        return self.record("sample", {"ts": time.time() if ts is None else ts, "p_agg": p_agg, "n_live": n_live,
-                                      "n_reporting": n_reporting, **fields})
-
-    def command(self, alpha: float, ts: float | None = None, **fields: Any) -> bool:
-        """An α command (``fields``: seq, mode, n, p_norm_target, expires, envelope, anything else as detail)."""
-        return self.record("command", {"ts": time.time() if ts is None else ts, "alpha": alpha, **fields})
-
-    def membership(self, agent: str, event: str, ts: float | None = None, detail: str = "") -> bool:
-        return self.record("membership", {"ts": time.time() if ts is None else ts, "agent": agent, "event": event,
-                                          "detail": detail})
-
-    def event(self, kind: str, agent: str | None = None, ts: float | None = None, **detail: Any) -> bool:
-        return self.record("event", {"ts": time.time() if ts is None else ts, "kind": kind, "agent": agent,
-                                     "detail": detail})
-
-    def meta(self, key: str, value: Any) -> bool:
-        return self.record("meta", {"key": key, "value": value})
-
-
-class RunWriter(Recorder):
-    """Writes each record of one run in its own transaction, committed before the call returns.
-    A refused record is counted in ``drops``; ``record`` returns whether it was stored."""
-
-    def __init__(self, store: TelemetryStore, run_id: int) -> None:
-        self.store, self.run_id = store, run_id
-
-    def record(self, kind: str, rec: Mapping[str, Any]) -> bool:
-        return self.store.write(self.run_id, [(kind, rec)]) == 1
-
-
-class WriteBehind(Recorder):
-    """Records of one run queued for one writer thread, committed in batches at most ``flush_s``
-    apart. The queue is bounded (``max_rows`` records, ``max_bytes``): beyond, records are shed and
-    counted by kind (:attr:`shed`), and stored as drops ``shed:<kind>`` on :meth:`close`. ``meta``
-    records are never shed. ``record`` returns whether the record was queued."""
-
-    def __init__(self, store: TelemetryStore, run_id: int, flush_s: float = 0.5, max_rows: int = 500_000,
-                 max_bytes: int = 128 << 20, batch_rows: int = 20_000) -> None:
-        self.store, self.run_id = store, run_id
-        self.flush_s, self.batch_rows = flush_s, batch_rows
-        self.errors = 0            # batches that failed to commit (logged)
-        self._q = Inbox(max_items=max_rows, max_bytes=max_bytes)
-        self._thread = threading.Thread(target=self._run, name="store-writer", daemon=True)
-        self._thread.start()
-
-    def record(self, kind: str, rec: Mapping[str, Any]) -> bool:
-        if kind == "meta":
-            self._q.put((kind, rec))
-            return True
-        return self._q.offer(kind, (kind, rec), _nbytes(kind, rec))
-
-    @property
-    def shed(self) -> dict[str, int]:
-        """Records shed because the queue was full, by kind."""
-        return self._q.stats()["shed"]
-
-    def _run(self) -> None:
-        stop = False
-        while not stop:
-            batch = []
-            try:
-                batch.append(self._q.get(timeout=self.flush_s))
-                end = time.monotonic() + self.flush_s
-                while time.monotonic() < end and len(batch) < self.batch_rows:
-                    try:
-                        batch.append(self._q.get_nowait())
-                    except queue.Empty:
-                        break
-            except queue.Empty:
-                pass
-            if None in batch:
-                stop = True
-                batch = [b for b in batch if b is not None]
-            if batch:
-                try:
-                    self.store.write(self.run_id, batch)
-                except Exception:  # a failed batch must not stop the writer (the records of it are lost)
-                    self.errors += 1
-                    log.exception("write-behind batch of %d records failed", len(batch))
-
-    def close(self, timeout: float = 30.0) -> None:
-        """Write what is queued, then the shed counts; the writer thread ends."""
-        self._q.put(None)
-        self._thread.join(timeout)
-        self.store.add_drops(self.run_id, {f"shed:{k}": n for k, n in self.shed.items() if n})
+_TM_SQL_COLS = ("id", "agent", "ts", "t_fleet", "sent_ts", "s", "temp_C", "f", "fnat", "P", "mode", "alpha", "slot",
+                "guard", "ovr", "round", "degree", "E", "duty", "lock")
 
 
 def _locked(fn):
@@ -358,8 +44,6 @@ def _locked(fn):
             return fn(self, *a, **kw)
     return wrapper
 
-
-# ------------------------------------------------------------------------------ the store
 
 class TelemetryStore:
     """A SQLite store (see module docstring). Use as a context manager or call :meth:`close`."""
@@ -395,13 +79,13 @@ class TelemetryStore:
             raise
 
     def _open_schema(self) -> None:
-        version = _detect_version(self.db, self.path)
+        version = detect_version(self.db, self.path)
         if version == SCHEMA_VERSION:
             return
         if version is None:
             if self.readonly:
                 raise StoreError(f"{self.path}: not a tclfleet store (empty)")
-            _create(self.db, "created")
+            create_current(self.db, "created")
             return
         if self.readonly:   # migrate a copy in memory: a read-only open never changes the file
             mem = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
@@ -409,7 +93,7 @@ class TelemetryStore:
             self.db.close()
             self.db = mem
         try:
-            _migrate(self.db, version)
+            migrate(self.db, version)
         except (ValueError, TypeError, KeyError, sqlite3.Error) as e:
             raise StoreError(f"{self.path}: cannot migrate from schema {version} ({type(e).__name__}: {e}); "
                              "the file is left as it was") from None
@@ -438,13 +122,13 @@ class TelemetryStore:
             cur = self.db.execute("INSERT INTO runs (name, kind, started) VALUES (?, ?, ?)",
                                   (name, kind, time.time() if started is None else started))
             run_id = int(cur.lastrowid)
-            self.db.executemany(_META_SQL, [(run_id, str(k), _dumps(v)) for k, v in dict(meta or {}).items()])
+            self.db.executemany(UPSERT_META, [(run_id, str(k), to_json(v)) for k, v in dict(meta or {}).items()])
         return run_id
 
     def end_run(self, run_id: int, metrics: Mapping[str, Any] | None = None) -> None:
         with self._tx():
             self.db.execute("UPDATE runs SET ended = ?, metrics = ? WHERE id = ?",
-                            (time.time(), _dumps(dict(metrics or {})), run_id))
+                            (time.time(), to_json(dict(metrics or {})), run_id))
 
     def write(self, run_id: int, records: Iterable[tuple[str, Mapping[str, Any]]], strict: bool = False) -> int:
         """Write records ``(kind, map)`` in one transaction; returns how many were stored. Refused
@@ -453,7 +137,7 @@ class TelemetryStore:
         stored = 0
         for kind, rec in records:
             try:
-                rows += _rows(run_id, kind, rec)
+                rows += record_rows(run_id, kind, rec)
                 stored += 1
             except BadFrame as e:
                 if strict:
@@ -462,7 +146,7 @@ class TelemetryStore:
         with self._tx():
             for sql, args in rows:
                 self.db.execute(sql, args)
-            self.db.executemany(_DROPS_SQL, [(run_id, r, c) for r, c in bad.items()])
+            self.db.executemany(ADD_DROPS, [(run_id, r, c) for r, c in bad.items()])
         return stored
 
     def writer(self, run_id: int) -> RunWriter:
@@ -489,7 +173,7 @@ class TelemetryStore:
 
     def add_drops(self, run_id: int, counts: Mapping[str, int]) -> None:
         with self._tx():
-            self.db.executemany(_DROPS_SQL, [(run_id, r, int(c)) for r, c in counts.items()])
+            self.db.executemany(ADD_DROPS, [(run_id, r, int(c)) for r, c in counts.items()])
 
     def add_p_agg(self, run_id: int, t: float, p_kW: float, alpha: float | None = None,
                   p_ref_kW: float | None = None) -> None:
@@ -515,7 +199,7 @@ class TelemetryStore:
     def add_windows(self, run_id: int, windows: list[Mapping[str, Any]]) -> None:
         with self._tx():
             self.db.executemany("INSERT INTO windows VALUES (?, ?, ?, ?, ?)",
-                                [(run_id, i, float(w["t0"]), float(w["t1"]), _dumps(dict(w)))
+                                [(run_id, i, float(w["t0"]), float(w["t1"]), to_json(dict(w)))
                                  for i, w in enumerate(windows)])
 
     def record_loadfollow(self, res: Any, name: str = "loadfollow", meta: Mapping[str, Any] | None = None) -> int:
@@ -643,10 +327,6 @@ class TelemetryStore:
         return dict(self.db.execute("SELECT reason, count FROM drops WHERE run_id = ?", (run_id,)).fetchall())
 
 
-_TM_SQL_COLS = ("id", "agent", "ts", "t_fleet", "sent_ts", "s", "temp_C", "f", "fnat", "P", "mode", "alpha", "slot",
-                "guard", "ovr", "round", "degree", "E", "duty", "lock")
-
-
 class _Tx:
     """``BEGIN IMMEDIATE … COMMIT`` (rollback on error) on an autocommit connection, under the store's lock."""
 
@@ -669,181 +349,3 @@ class _Tx:
                 self.db.execute("ROLLBACK")
         finally:
             self.lock.release()
-
-
-def json_default(o: Any) -> Any:
-    """``json.dumps(default=...)`` for what the records carry: numpy scalars and arrays, bytes (hex), else str."""
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (bytes, bytearray)):
-        return o.hex()
-    return str(o)
-
-
-# ------------------------------------------------------------------------------ schema versions and migrations
-
-def _tables(db: sqlite3.Connection) -> set[str]:
-    return {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-
-
-def _columns(db: sqlite3.Connection, table: str) -> list[str]:
-    return [r[1] for r in db.execute(f"PRAGMA table_info({table})")]
-
-
-def _detect_version(db: sqlite3.Connection, path: Path) -> int | None:
-    """The file's schema version: ``None`` for an empty file, 1 for the coordinator's store of schema 1,
-    0 for the fleet harness's unversioned history; :class:`StoreError` for anything else."""
-    tables = _tables(db)
-    if not tables:
-        return None
-    if "schema_version" in tables:
-        v = db.execute("SELECT MAX(version) FROM schema_version").fetchone()[0]
-        if v is None or int(v) > SCHEMA_VERSION:
-            raise StoreError(f"{path}: schema version {v!r}, this tclfleet reads up to {SCHEMA_VERSION}")
-        return int(v)
-    if {"meta", "runs"} <= tables:
-        v = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
-        if v is not None and v[0] == "1":
-            return 1
-        raise StoreError(f"{path}: schema version {v and v[0]!r}, this tclfleet reads up to {SCHEMA_VERSION}")
-    if {"events", "telemetry", "samples", "meta"} <= tables and "t_run" in _columns(db, "telemetry"):
-        return 0
-    raise StoreError(f"{path}: not a tclfleet store (tables {sorted(tables)})")
-
-
-def _create_tables(db: sqlite3.Connection) -> None:
-    for stmt in _SCHEMA.split(";"):
-        if stmt.strip():
-            db.execute(stmt)
-
-
-def _create(db: sqlite3.Connection, note: str) -> None:
-    db.execute("BEGIN IMMEDIATE")
-    try:
-        _create_tables(db)
-        db.execute("INSERT INTO schema_version VALUES (?, ?, ?)", (SCHEMA_VERSION, time.time(), note))
-        db.execute("COMMIT")
-    except BaseException:
-        db.execute("ROLLBACK")
-        raise
-
-
-def _rename_old(db: sqlite3.Connection, tables: Iterable[str], prefix: str) -> None:
-    for name, in db.execute("SELECT name FROM sqlite_master WHERE type = 'index' AND sql IS NOT NULL").fetchall():
-        db.execute(f"DROP INDEX {name}")
-    for t in tables:
-        db.execute(f"ALTER TABLE {t} RENAME TO {prefix}{t}")
-
-
-def _from_store_v1(db: sqlite3.Connection) -> None:
-    """from coordinator store schema 1 (meta table; membership table; commands.t wall or simulated time)"""
-    old = ("meta", "runs", "telemetry", "p_agg", "commands", "membership", "windows", "drops")
-    _rename_old(db, old, "_v1_")
-    _create_tables(db)
-    kinds = {}
-    for rid, name, kind, started, ended, meta, metrics in db.execute("SELECT * FROM _v1_runs").fetchall():
-        kinds[rid] = kind
-        db.execute("INSERT INTO runs VALUES (?, ?, ?, ?, ?, ?)", (rid, name, kind, started, ended, metrics))
-        db.executemany(_META_SQL, [(rid, k, _dumps(v)) for k, v in json.loads(meta or "{}").items()])
-
-    def telemetry():
-        for (i, rid, agent, t, ts, s, temp, f, P, mode, alpha, slot, extra) in db.execute(
-                "SELECT * FROM _v1_telemetry ORDER BY id"):
-            x = json.loads(extra) if extra else {}
-            cons = x.pop("cons", {}) if isinstance(x.get("cons"), dict) else {}
-            cnt = x.pop("cnt", None)
-            cols = [x.pop(k, None) for k in ("fnat", "guard", "ovr")] + [cons.pop("r", None), cons.pop("D", None)] + [
-                x.pop(k, None) for k in ("E", "duty", "lock")]
-            if cons:
-                x["cons"] = cons
-            # schema 1 stored the frame's own ts (when the agent sent it); when it was received is unknown
-            yield (i, rid, None, agent, t, ts, s, temp, f, cols[0], P, mode, alpha, slot, *cols[1:],
-                   None if cnt is None else json.dumps(cnt), _dumps(x) if x else None)
-    db.executemany("INSERT INTO telemetry VALUES (" + ",".join("?" * 23) + ")", telemetry())
-    db.execute("INSERT INTO p_agg (run_id, t_fleet, p_kW, alpha, p_ref_kW) "
-               "SELECT run_id, t, p_kW, alpha, p_ref_kW FROM _v1_p_agg ORDER BY run_id, t")
-    for _id, rid, t, seq, alpha, mode, n, target, env, meta in db.execute(
-            "SELECT * FROM _v1_commands ORDER BY id").fetchall():
-        if mode == "regulate-signal":    # schema 1 kept the coordinator's signal frames with the commands
-            db.execute(_EVENT_SQL, (rid, t, "signal", None, meta or "{}"))
-            continue
-        # schema 1's t: simulated seconds for offline load following, the coordinator's wall clock otherwise
-        ts, tf = (None, t) if kinds.get(rid) == "loadfollow" else (t, None)
-        db.execute(_CMD_SQL, (rid, ts, tf, seq, alpha, mode, n, target, None, env, meta))
-    for rid, t, agent, event, detail in db.execute(
-            "SELECT run_id, t, agent, event, detail FROM _v1_membership ORDER BY id").fetchall():
-        db.execute(_EVENT_SQL, (rid, t, event, agent, _dumps({"detail": detail} if detail else {})))
-    db.execute("INSERT INTO windows SELECT * FROM _v1_windows")
-    db.execute("INSERT INTO drops SELECT * FROM _v1_drops")
-    for t in old:
-        db.execute(f"DROP TABLE _v1_{t}")
-
-
-def _from_fleet_history(db: sqlite3.Connection) -> None:
-    """from the fleet harness's history (events, telemetry, samples, meta; one run, no version)"""
-    old = ("events", "telemetry", "samples", "meta")
-    _rename_old(db, old, "_v0_")
-    _create_tables(db)
-    meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM _v0_meta")}
-    span = [db.execute(f"SELECT MIN(ts), MAX(ts) FROM _v0_{t}").fetchone() for t in ("events", "telemetry", "samples")]
-    lo = [s[0] for s in span if s[0] is not None]
-    hi = [s[1] for s in span if s[1] is not None]
-    sc = meta.get("scenario")
-    name = sc.get("name", "fleet") if isinstance(sc, dict) else "fleet"
-    started = meta.get("t0", min(lo) if lo else 0.0)
-    rid = db.execute("INSERT INTO runs (name, kind, started, ended) VALUES (?, 'fleet', ?, ?)",
-                     (str(name), started, max(hi) if hi else None)).lastrowid
-    shed = meta.pop("history_shed", None) or {}
-    db.executemany(_META_SQL, [(rid, k, _dumps(v)) for k, v in meta.items()])
-    # the old writer's queue kinds were table names; shed records are counted by record kind now
-    db.executemany(_DROPS_SQL, [(rid, "shed:" + {"events": "event", "samples": "sample"}.get(k, k), n)
-                                for k, n in shed.items() if n])
-    have = set(_columns(db, "_v0_telemetry"))
-    cols = ", ".join(c if c in have else "NULL" for c in (
-        "ts", "agent", "t_fleet", "s", "T", "f", "fnat", "P", "mode", "alpha", "slot", "guard", "ovr", "round",
-        "degree", "E", "duty", "lock", "counters"))
-    db.execute("INSERT INTO telemetry (run_id, ts, agent, t_fleet, s, temp_C, f, fnat, P, mode, alpha, slot, guard, "
-               f"ovr, round, degree, E, duty, lock, counters) SELECT ?, {cols} FROM _v0_telemetry ORDER BY rowid", (rid,))
-    db.execute("INSERT INTO p_agg (run_id, ts, p_kW, n_live, n_reporting) "
-               "SELECT ?, ts, p_agg, n_live, n_reporting FROM _v0_samples ORDER BY rowid", (rid,))
-    for ts, kind, agent, detail in db.execute("SELECT ts, kind, agent, detail FROM _v0_events ORDER BY rowid").fetchall():
-        d = json.loads(detail) if detail else {}
-        if kind == "command":    # the commands the harness observed (verified) have their own table now
-            rest = {k: v for k, v in d.items() if k not in ("seq", "alpha", "mode", "n", "expires")}
-            db.execute(_CMD_SQL, (rid, ts, None, d.get("seq"), d.get("alpha"), d.get("mode"), d.get("n"), None,
-                                  d.get("expires"), None, _dumps(rest)))
-        else:
-            db.execute(_EVENT_SQL, (rid, ts, kind, agent, _dumps(d)))
-    for t in old:
-        db.execute(f"DROP TABLE _v0_{t}")
-
-
-# every older version has one step towards the current one: version -> (next version, migration)
-_MIGRATIONS: dict[int, tuple[int, Callable[[sqlite3.Connection], None]]] = {
-    0: (2, _from_fleet_history),
-    1: (2, _from_store_v1),
-}
-
-
-def _migrate(db: sqlite3.Connection, version: int) -> None:
-    """Bring a file from ``version`` to :data:`SCHEMA_VERSION`, all in one transaction."""
-    db.execute("PRAGMA foreign_keys = OFF")
-    db.execute("BEGIN IMMEDIATE")
-    try:
-        while version != SCHEMA_VERSION:
-            to, step = _MIGRATIONS[version]
-            step(db)
-            db.execute("INSERT INTO schema_version VALUES (?, ?, ?)",
-                       (to, time.time(), f"migrated {(step.__doc__ or '').strip()}"))
-            version = to
-        bad = db.execute("PRAGMA foreign_key_check").fetchall()
-        if bad:
-            raise StoreError(f"migration left rows without their run: {bad[:5]}")
-        db.execute("COMMIT")
-    except BaseException:
-        db.execute("ROLLBACK")
-        raise

@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "and the distributed-averaging switching law against the fleet clock. Settings come from a "
                     "TOML file (see edge_agent/examples/agent.toml) and are overridden by flags. Key expressions and "
                     "wire schemas: edge_agent/PROTOCOL.md.")
-    p.add_argument("-c", "--config", help="agent TOML file")
+    p.add_argument("-c", "--config", metavar="FILE", help="agent TOML file")
     p.add_argument("--id", help="agent id ([A-Za-z0-9_.-]{1,64})")
     p.add_argument("--fleet", help="fleet name (default: 'default')")
     p.add_argument("--neighbours", help="comma-separated neighbour ids")
@@ -35,14 +35,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--telemetry-hz", type=float, help="telemetry publish rate, Hz")
     p.add_argument("--initial-mode", choices=["free", "sync"], help="mode before any command")
     p.add_argument("--faults", help="TOML file with a [faults] table (edge_agent/faults.py)")
-    p.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands (give agents "
+    p.add_argument("--command-key", metavar="FILE", help="key file of `tclfleet keys new` used to verify commands (give agents "
                                          "the .pub of an Ed25519 key; a secret key file must be 0600)")
     p.add_argument("--state-dir", help="directory keeping the last accepted command/signal sequence numbers, so "
                                        "a restarted agent still rejects replays (agent.state_dir; default with a "
                                        "command key: $XDG_STATE_HOME/tclfleet/agent-ID, ~/.local/state/... or, "
                                        "as root, /var/lib/tclfleet/agent-ID)")
-    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (deploy/zenoh/*.json5)")
-    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (overrides the JSON5 file)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (deploy/zenoh/*.json5)")
+    p.add_argument("--zenoh-mode", choices=["peer", "client"], help="Zenoh mode (overrides the JSON5 file)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
@@ -98,8 +98,8 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
         z["config"] = str(Path(args.zenoh_config).resolve())
     elif "config" in z and base is not None and not Path(z["config"]).is_absolute():
         z["config"] = str(base / z["config"])
-    if args.mode:
-        z["mode"] = args.mode
+    if args.zenoh_mode:
+        z["mode"] = args.zenoh_mode
     if args.connect:
         z["connect"] = args.connect
     if args.listen:
@@ -109,7 +109,7 @@ def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
 
 def default_state_dir(leaf: str, environ: dict | None = None, euid: int | None = None) -> Path:
     """Where an agent (``leaf`` ``agent-<id>``) or a bridge (``bridge-<prefix>``) with a command key
-    keeps its sequence state when none is set (README "Replay protection"):
+    keeps its sequence state when none is set (docs/security.md, "Across restarts"):
     ``$TCLFLEET_STATE_DIR/<leaf>`` when set (the units set it), else ``/var/lib/tclfleet/<leaf>``
     for root, else ``$XDG_STATE_HOME/tclfleet/<leaf>`` (``~/.local/state`` when unset)."""
     import os

@@ -18,7 +18,6 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,7 @@ import msgspec
 import numpy as np
 from msgspec import UNSET
 
-from edge_agent.law import LawConfig, auto_lockout_s, natural_cycle, rc_from_cycle
+from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
 from tclbase.errors import ConfigError
 from tclbase.schema import SchemaError, convert, read_toml, to_python
 from tclbase.schema.configs import AgentFile, DefencesTable
@@ -79,7 +78,6 @@ class AgentConfig:
     command_next_key_file: str | None = None   # the key a rotation moves to, provisioned ahead ([command] next_key_file)
     state_dir: str | None = None  # persists the last accepted seq per kind (replays after a restart)
     faults: FaultSpec = field(default_factory=FaultSpec)
-    lockout_auto: bool = True     # compressor lock-out from the TCL's own cycle (law.min_on/min_off "auto")
     totals: bool = False          # gossip the regulation totals with the frequency ([consensus] totals)
     f_band: tuple[float, float] = (0.5, 2.0)   # plausible consensus frequency, × own f ([consensus] f_band)
     gossip_reliability: str = "reliable"       # [consensus] gossip_reliability: "reliable" | "best_effort"
@@ -90,6 +88,11 @@ class AgentConfig:
     max_clock_skew_ppm: float = MAX_CLOCK_SKEW_DEFAULT_PPM   # bound on ctl clock faults (|skew_ppm|)
 
     def __post_init__(self) -> None:
+        if isinstance(self.law, dict):         # a worker spec carries it as its [law] table
+            try:
+                self.law = msgspec.convert(self.law, LawConfig)
+            except msgspec.ValidationError as e:
+                raise ConfigError(f"law: {e}") from None
         if isinstance(self.defences, dict):    # a worker spec carries it as a map
             try:
                 self.defences = msgspec.convert(self.defences, DefencesTable)
@@ -117,10 +120,8 @@ class AgentConfig:
                 raise ValueError("give either (f, d) or (R, C)")
         except ValueError as e:
             raise ConfigError(f"tcl: {e}") from None
-        if self.lockout_auto and self.law.min_on == 0 and self.law.min_off == 0:
-            # 60 s, or half this TCL's shorter natural run (LED "TCLs": a fraction of a second)
-            lock = auto_lockout_s(self.d, self.f, self.law.dt)
-            self.law = dataclasses.replace(self.law, min_on=lock, min_off=lock)
+        # "auto" lock-outs: 60 s, or half this TCL's shorter natural run (LED "TCLs": a fraction of a second)
+        self.law = self.law.resolved(self.d, self.f)
         rng = np.random.default_rng([self.seed, *self.id.encode()])
         if self.T0 is None:
             lo, hi = self.Ts - self.delta / 2, self.Ts + self.delta / 2
@@ -132,7 +133,7 @@ class AgentConfig:
 
     def _as_tables(self) -> dict[str, Any]:
         """This config as the tables of an agent file (what :class:`AgentFile` checks)."""
-        law = dataclasses.asdict(self.law)
+        law = self.law.as_table()
         return {
             "agent": {"id": self.id, "fleet": self.fleet, "neighbours": list(self.neighbours), "seed": self.seed,
                       "initial_mode": self.initial_mode, "state_dir": self.state_dir},
@@ -189,11 +190,6 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
             return None
         q = Path(p)
         return str(base_dir / q if base_dir is not None and not q.is_absolute() else q)
-    law = {k: getattr(f.law, k) for k in f.law.__struct_fields__}
-    auto = law["min_on"] == "auto" and law["min_off"] == "auto"
-    for k in ("min_on", "min_off"):
-        if law[k] == "auto":
-            law[k] = 0.0
     t, c, a, h = f.tcl, f.consensus, f.agent, f.harness
     if t.R is not None and t.f is UNSET and t.d is UNSET:
         fd = {"f": None, "d": None}          # the natural cycle follows from (R, C)
@@ -202,7 +198,7 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
     try:
         return AgentConfig(
             id=a.id, fleet=a.fleet, neighbours=list(a.neighbours), seed=a.seed, initial_mode=a.initial_mode,
-            state_dir=path(a.state_dir), law=LawConfig(**law), lockout_auto=auto,
+            state_dir=path(a.state_dir), law=f.law,
             faults=FaultSpec.from_dict(f.faults), P=t.P, Ts=t.Ts, delta=t.delta, Ta=t.Ta, R=t.R, C=t.C, T0=t.T0,
             theta0=t.theta0, **fd, algorithm=c.algorithm, gossip_period_s=c.gossip_period_s,
             laplace_step=c.laplace_step, f_byzantine=c.f_byzantine, totals=c.totals, f_band=tuple(c.f_band),

@@ -120,6 +120,3 @@ class Screen:
         """Does an increment of ratio ``ratio`` lie farther from ``anchor`` than ``own`` by more
         than ``tol`` (relative to the anchor)?"""
         return abs(ratio - anchor) > abs(own - anchor) + tol * abs(anchor)
-
-    def forget(self, src: str) -> None:
-        self._adopt.pop(src, None)

@@ -270,7 +270,7 @@ def save_key(key: FleetKey, path: str | Path, overwrite: bool = False) -> list[P
     if not overwrite:
         for p in ([path, pub] if key.alg == "ed25519" else [path]):
             if p.exists():
-                raise FileExistsError(f"{p} exists (use --force to overwrite)")
+                raise FileExistsError(f"{p} exists (use --overwrite to replace it)")
     atomic_write(path, key_to_json(key).encode(), 0o600, overwrite)
     if key.alg == "ed25519":
         atomic_write(pub, key_to_json(key, public_only=True).encode(), 0o644, overwrite)

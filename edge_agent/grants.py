@@ -1,6 +1,6 @@
 """Host grants: which agent ids a host (a worker on the host transport) may speak for.
 
-Why. On the host transport (:mod:`edge_agent.hostlink`) a worker puts one gossip batch and one
+Why. On the host transport (:mod:`edge_agent.host_transport`) a worker puts one gossip batch and one
 roster for all its agents. The deploy ACL confines the *keys* a worker may put
 (``host/<own>/…``), not what is inside them: without more, a batch entry or a roster of host
 ``w1`` may name ``g0`` of host ``w2``, and ``w1`` then gossips as ``g0`` or keeps a dead ``g0``

@@ -9,10 +9,9 @@ the population simulator uses, so the switching sequence is the simulator's bit 
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import astuple
 from operator import attrgetter
 
+import msgspec
 import numpy as np
 
 from edge_agent.law import (
@@ -54,13 +53,13 @@ class LawRunner:
         self.cfg = cfg
         # "free": the natural, uncoordinated oscillator — same tick, phase lock off
         # (every other setting kept: the lock-out protects the compressor in every mode)
-        self.cfg_free = dataclasses.replace(cfg, phase_mode="locked", lock_gain=0.0)
+        self.cfg_free = msgspec.structs.replace(cfg, phase_mode="locked", lock_gain=0.0)
         self.p = TCLParams(P=np.array([P]), R=np.array([R]), C=np.array([C]), Ta=np.array([Ta]), Ts=np.array([Ts]),
                            delta=np.array([delta]), d=np.array([d]), f_nat=np.array([f_nat]))
         self.st = TCLState(T=np.array([T0]), s=np.zeros(1), theta=np.array([theta0]), f=np.array([f_nat]))
         self.decay = step_decay(cfg.dt, self.p.R, self.p.C)
         self._k = np.zeros(1, dtype=np.int64)
-        self.cfg_key = astuple(cfg)   # runners with equal keys can be ticked together (tick_many)
+        self.cfg_key = msgspec.structs.astuple(cfg)   # runners with equal keys can be ticked together (tick_many)
         self.energy = 0.0   # kWh drawn since start (a meter's counter: fleet P_agg over any window from it)
 
     def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd_fn=None) -> np.ndarray:

@@ -6,6 +6,10 @@
   of which is required;
 * :func:`run_folder_args` / :func:`new_run_folder` — ``-o/--out``, ``--overwrite``, ``--no-progress``
   and the rule that an existing run folder is kept unless ``--overwrite``;
+* :func:`json_arg` / :func:`emit` — ``--json``: the command's result as one JSON document on stdout
+  (``tclfleet.cli`` sends everything else the handler prints to stderr), else as text;
+* :func:`deprecated_alias` — an old spelling of a renamed flag, hidden from ``--help``, still
+  accepted with one warning line on stderr;
 * :func:`usage_on` — turn the errors of bad input into :class:`~tclbase.errors.UsageError` (exit 2);
 * the exit codes (:data:`EXIT_USAGE` 2, :data:`EXIT_UNREACHABLE` 3) and :class:`Unreachable`, and for the
   networked commands :func:`check_endpoints` (a malformed ``--connect`` is exit 2 naming it),
@@ -23,6 +27,7 @@ import argparse
 import json
 import math
 import re
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,7 +38,7 @@ from tclbase.runfolder import check_run_folder
 
 Handler = Callable[[argparse.Namespace], int]
 
-#: exit codes of every command (README "Exit codes"): 1 is an unexpected internal error
+#: exit codes of every command (docs/cli.md, "Exit codes"): 1 is an unexpected internal error
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 #: how long ``tclfleet agent`` / ``coordinator`` wait for a router by default (``--connect-timeout``)
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
@@ -84,10 +89,57 @@ def actions(sub: argparse._SubParsersAction, name: str, help: str, description: 
 
 
 def run_folder_args(p: argparse.ArgumentParser, default: str = "runs/<name>") -> None:
-    """``-o/--out`` (a run folder, default ``runs/<name>``), ``--overwrite`` and ``--no-progress``."""
+    """``-o/--out`` (a run folder, default ``runs/<name>``), ``--overwrite``, ``--no-progress`` and ``--json``."""
     p.add_argument("-o", "--out", help=f"run folder to write (default: {default})")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    json_arg(p)
+
+
+def json_arg(p: argparse.ArgumentParser) -> None:
+    """``--json``: print the result as one JSON document on stdout (see :func:`emit`)."""
+    p.add_argument("--json", action="store_true",
+                   help="print the result as one JSON document on stdout (logs, progress and notes go to stderr)")
+
+
+def emit(args: argparse.Namespace, doc: Any, text: str | None = None) -> None:
+    """A command's result: with ``--json`` kept as ``args.json_doc`` for ``tclfleet.cli`` to print
+    as the one document on stdout once the handler is done; else ``text`` (if any) printed."""
+    if getattr(args, "json", False):
+        args.json_doc = doc
+    elif text is not None:
+        print(text, flush=True)
+
+
+class _Aliased:
+    """Mixed into the class of an action that has deprecated spellings (``deprecated``: old -> new)."""
+
+    deprecated: dict[str, str]
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        new = self.deprecated.get(option_string or "")
+        if new is not None:
+            print(f"{parser.prog}: warning: {option_string} is deprecated; use {new}", file=sys.stderr)
+        super().__call__(parser, namespace, values, option_string)   # type: ignore[misc]
+
+
+def deprecated_alias(p: argparse.ArgumentParser, old: str, new: str) -> None:
+    """Accept ``old`` as a spelling of the option ``new`` of ``p`` (already added): the same action
+    (so a required ``new`` is satisfied by ``old``), absent from ``--help`` and from shell
+    completion, and one warning line on stderr each time it is used."""
+    target = p._option_string_actions[new]
+    if old in p._option_string_actions:
+        raise ValueError(f"{p.prog}: {old} is already an option")
+    if not isinstance(target, _Aliased):
+        target.__class__ = type(f"Aliased{type(target).__name__}", (_Aliased, type(target)), {})
+        target.deprecated = {}  # type: ignore[attr-defined]
+    target.deprecated[old] = new  # type: ignore[attr-defined]
+    p._option_string_actions[old] = target
+
+
+def deprecated_spellings(p: argparse.ArgumentParser) -> dict[str, str]:
+    """The deprecated spellings ``p`` accepts: old -> new."""
+    return {old: new for a in p._actions if isinstance(a, _Aliased) for old, new in a.deprecated.items()}
 
 
 def new_run_folder(out: str | None, name: str, overwrite: bool) -> Path:

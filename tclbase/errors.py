@@ -1,24 +1,52 @@
 """Errors shared by every subcommand, and the check that an optional extra is installed.
 
-The base install (``pip install tclfleet``) is what an edge device needs: the agent, the serial
-bridge and ``tclfleet deploy``. The coordinator host's offline tools and the plots live in extras;
-a command that needs one names it (:func:`require`) instead of failing on an ``ImportError``.
+The base install (``pip install .`` of a checkout, or the wheel) is what an edge device needs: the
+agent, the serial bridge, ``tclfleet deploy`` and the networked coordinator. The simulator, the α
+DNN, the plots and the field protocols live in extras (docs/install.md); a command that needs one
+names it (:func:`require`) instead of failing on an ``ImportError``.
 """
 
 from __future__ import annotations
 
 import importlib.util
 
-# extra -> the top-level modules it provides (pyproject.toml [project.optional-dependencies])
+from tclbase import __version__
+
+WHEEL = f"tclfleet-{__version__}-py3-none-any.whl"   # what `pip wheel --no-deps .` builds
+
+# extra -> the top-level modules it brings itself (pyproject.toml [project.optional-dependencies]; the
+# extras made only of other extras, [coordinator], [all] and [test], bring none of their own). A module
+# may come with several (tqdm: the simulator's and the DNN's progress bars).
 EXTRAS: dict[str, tuple[str, ...]] = {
-    "coordinator": ("torch", "scipy", "tqdm", "numba"),
+    "sim": ("scipy", "tqdm", "numba"),
+    "dnn": ("torch", "tqdm"),
     "plots": ("matplotlib",),
     "firmware": ("platformio", "SCons"),
     "mqtt": ("paho",),
     "openadr": ("openleadr",),
     "peers": ("gridlabd",),
 }
-MODULE_EXTRA: dict[str, str] = {m: extra for extra, mods in EXTRAS.items() for m in mods}
+# module -> the first extra that brings it
+MODULE_EXTRA: dict[str, str] = {}
+for _extra, _modules in EXTRAS.items():
+    for _m in _modules:
+        MODULE_EXTRA.setdefault(_m, _extra)
+
+
+def extras_for(modules: list[str] | tuple[str, ...]) -> list[str]:
+    """The fewest extras that bring ``modules``, in :data:`EXTRAS` order: each step takes the extra
+    that brings most of those still missing (``torch, tqdm`` → ``[dnn]``; ``scipy, tqdm, torch`` →
+    ``[sim]``, ``[dnn]``). A module of no extra stands for itself."""
+    left, chosen = list(dict.fromkeys(modules)), []
+    while left:
+        best = max(EXTRAS, key=lambda e: sum(m in EXTRAS[e] for m in left))
+        if not any(m in EXTRAS[best] for m in left):
+            chosen += left
+            break
+        chosen.append(best)
+        left = [m for m in left if m not in EXTRAS[best]]
+    order = list(EXTRAS)
+    return sorted(chosen, key=lambda e: order.index(e) if e in order else len(order))
 
 
 class UsageError(Exception):
@@ -34,13 +62,14 @@ class MissingExtra(UsageError):
     """A command needs modules of an optional extra that is not installed (exit code 2)."""
 
     def __init__(self, command: str, modules: list[str]) -> None:
-        extras = sorted({MODULE_EXTRA.get(m, m) for m in modules}, key=lambda e: list(EXTRAS).index(e) if e in EXTRAS else len(EXTRAS))
+        extras = extras_for(modules)
         self.command, self.modules, self.extras = command, modules, extras
         names = ",".join(extras)
-        which = " and ".join(f"[{e}]" for e in extras)
+        tags = [f"[{e}]" for e in extras]
+        which = tags[0] if len(tags) == 1 else ", ".join(tags[:-1]) + " and " + tags[-1]
         super().__init__(f"tclfleet {command} needs the {which} extra{'s' if len(extras) > 1 else ''} "
-                         f"({', '.join(modules)} not installed): pip install '.[{names}]' in a tclfleet checkout "
-                         f"(or the wheel with that extra)")
+                         f"({', '.join(modules)} not installed): pip install '.[{names}]' in a tclfleet checkout, "
+                         f"or '{WHEEL}[{names}]' (docs/install.md)")
 
 
 def missing_modules(modules: tuple[str, ...] | list[str]) -> list[str]:

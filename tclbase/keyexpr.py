@@ -24,32 +24,20 @@ key expression                                   kind (wire.py)  who puts / who 
 ===============================================  ==============  ==========================================
 
 The three ``host/`` keys belong to the host transport of shared-session workers
-(:mod:`edge_agent.hostlink`): ``<host>`` is a worker's name, under the same rules as ``<id>``.
+(:mod:`edge_agent.host_transport`): ``<host>`` is a worker's name, under the same rules as ``<id>``.
 
 Telemetry has a subtree of its own (``telemetry/<id>``, not ``agent/<id>/telemetry``): only the
 wildcard ``telemetry/*`` listens to it, so the router holds no resource for a telemetry key and
 routes each put anew against the resources that key could match. Beside the per-agent gossip and
 ctl keys of ``agent/`` that took ~1.3 ms of router CPU a put with 5,000 gossip subscribers
-(zenoh 1.10); in its own subtree, 63 µs (``benchmarks/bench_zenoh_routes.py``, README).
+(zenoh 1.10); in its own subtree, 63 µs (``benchmarks/bench_zenoh_routes.py``, docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
-import re
+from tclbase.schema.types import NAME_RE, check_name  # noqa: F401  (check_name: the name rule, said once, for key builders' callers)
 
 ROOT = "tclfleet"
-# Anchored at both ends with \A and \Z (``$`` would also match before a trailing newline, so
-# "a1\n" passed), ASCII only (re.ASCII: no Unicode digits or look-alike letters sneak in through
-# a class). ``NAME_RE.match`` therefore matches whole names, like ``fullmatch``.
-NAME_RE = re.compile(r"\A[A-Za-z0-9_.\-]{1,64}\Z", re.ASCII)
-
-
-def check_name(name: str, what: str = "name") -> str:
-    """Return ``name`` if it is a valid fleet/agent name, else raise ``ValueError``."""
-    if not isinstance(name, str) or not NAME_RE.fullmatch(name) or name in (".", ".."):
-        raise ValueError(f"invalid {what} {name!r}: use 1-64 characters from [A-Za-z0-9_.-]")
-    return name
-
 
 def _fleet_key(fleet: str, *path: str) -> str:
     """``tclfleet/<fleet>/<path...>``: every key of the fleet."""
@@ -134,7 +122,7 @@ def host_of(key: str, fleet: str, leaf: str) -> str | None:
     parts = key.split("/")
     if len(parts) != 5 or parts[0] != ROOT or parts[1] != fleet or parts[2] != "host" or parts[4] != leaf:
         return None
-    return parts[3] if NAME_RE.fullmatch(parts[3]) else None
+    return parts[3] if NAME_RE.match(parts[3]) else None
 
 
 # the subtrees whose keys end in an agent's id: tclfleet/<fleet>/<subtree>/<id>
@@ -152,4 +140,4 @@ def agent_of(key: str, fleet: str, leaf: str) -> str | None:
         ok = len(parts) == 5 and parts[2] == "agent" and parts[4] == leaf
     if not ok or parts[0] != ROOT or parts[1] != fleet:
         return None
-    return parts[3] if NAME_RE.fullmatch(parts[3]) else None
+    return parts[3] if NAME_RE.match(parts[3]) else None

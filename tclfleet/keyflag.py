@@ -1,4 +1,4 @@
-"""A key file given on the command line (``--key``, ``--operator-key``): loaded, or one line naming
+"""A key file given on the command line (``--command-key``, ``--operator-key``): loaded, or one line naming
 the flag (exit 2). Beside :mod:`tclbase.cliutil` rather than in it: it needs the agent's key code
 (:mod:`edge_agent.fleetkeys`), which the CLI base layer must not import."""
 

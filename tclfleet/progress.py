@@ -1,7 +1,7 @@
 """Progress bars on stderr, said once: tqdm when it is installed and wanted, else nothing.
 
 ``disable=None`` is tqdm's "only on a terminal": a run under CI, a pipe or a test prints no bar.
-tqdm belongs to the ``[coordinator]`` extra; a command that can run without it (``fleet report``
+tqdm belongs to the ``[sim]`` and ``[dnn]`` extras; a command that can run without it (``fleet report``
 on a plots-only install) just shows no bar.
 """
 

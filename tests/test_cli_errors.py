@@ -43,7 +43,7 @@ def keys(tmp_path) -> Path:
 
 @pytest.mark.parametrize("command", ["agent", "coordinator"])
 def test_a_malformed_connect_endpoint_exits_2_naming_connect(tmp_path, keys, command):
-    extra = ["--id", "a1"] if command == "agent" else ["--fleet", "f", "--key", str(keys),
+    extra = ["--id", "a1"] if command == "agent" else ["--fleet", "f", "--command-key", str(keys),
                                                         "--store", str(tmp_path / "s.db")]
     r, _ = tclfleet(command, *extra, "--connect", "not-an-endpoint")
     assert r.returncode == EXIT_USAGE
@@ -52,9 +52,10 @@ def test_a_malformed_connect_endpoint_exits_2_naming_connect(tmp_path, keys, com
     assert not (tmp_path / "s.db").exists()
 
 
+@pytest.mark.net
 def test_coordinator_unreachable_router_exits_3_and_creates_no_store(tmp_path, keys):
     store = tmp_path / "store" / "s.db"
-    r, took = tclfleet("coordinator", "--fleet", "f", "--key", str(keys), "--store", str(store),
+    r, took = tclfleet("coordinator", "--fleet", "f", "--command-key", str(keys), "--store", str(store),
                        "--connect", DEAD, "--connect-timeout", "1")
     assert r.returncode == EXIT_UNREACHABLE, r.stderr
     line = one_clean_line(r.stderr)
@@ -63,9 +64,10 @@ def test_coordinator_unreachable_router_exits_3_and_creates_no_store(tmp_path, k
     assert took < 12.0, took    # start-up (imports) + 1 s; was 8 attempts with back-off, ~11 s, then RuntimeError
 
 
+@pytest.mark.net
 def test_agent_unreachable_router_exits_3_within_its_duration():
     for mode in ("peer", "client"):   # peer: used to run unconnected and exit 0; client: 11.6 s, then exit 2
-        r, took = tclfleet("agent", "--id", "a1", "--mode", mode, "--connect", DEAD, "--duration", "3")
+        r, took = tclfleet("agent", "--id", "a1", "--zenoh-mode", mode, "--connect", DEAD, "--duration", "3")
         assert r.returncode == EXIT_UNREACHABLE, (mode, r.stderr)
         line = one_clean_line(r.stderr)
         assert DEAD in line and "3 s" in line, line
@@ -84,11 +86,11 @@ def test_connect_timeout_is_documented_and_checked():
 
 def test_coordinator_with_a_public_only_key_exits_2_asking_for_the_signing_key(tmp_path, keys):
     store = tmp_path / "s.db"
-    r, _ = tclfleet("coordinator", "--fleet", "f", "--key", str(keys) + ".pub", "--store", str(store),
+    r, _ = tclfleet("coordinator", "--fleet", "f", "--command-key", str(keys) + ".pub", "--store", str(store),
                     "--connect", DEAD)
     assert r.returncode == EXIT_USAGE
     line = one_clean_line(r.stderr)
-    assert "--key" in line and "public-only" in line and "signing key" in line, line
+    assert "--command-key" in line and "public-only" in line and "signing key" in line, line
     assert not store.exists()
 
 
@@ -98,7 +100,7 @@ def test_pjm_hour_24_is_refused_with_the_range_the_help_gives(tmp_path, keys):
     with pytest.raises(SignalError, match=r"choose from 16\.\.23$"):
         pjm_signal("2017-08-01", 24)
     assert max(h for _, h in pjm_hours()) == 23 and pjm_signal("2017-08-01", 23).duration == 3600.0
-    r, _ = tclfleet("coordinator", "--fleet", "f", "--key", str(keys), "--store", str(tmp_path / "s.db"),
+    r, _ = tclfleet("coordinator", "--fleet", "f", "--command-key", str(keys), "--store", str(tmp_path / "s.db"),
                     "--connect", DEAD, "--regulate", "pjm:2017-08-01:24")
     assert r.returncode == EXIT_USAGE
     line = one_clean_line(r.stderr)
@@ -146,7 +148,7 @@ def test_an_internal_error_is_one_line_exit_1_and_its_traceback_needs_vv(tmp_pat
 def test_commands_without_their_own_endpoint_check_get_the_same_policy():
     """`tclfleet bridge` parses no endpoint itself: zenoh's refusal reaches the top level, which
     names it in one line, exit 2 (it was a traceback, exit 1)."""
-    r, _ = tclfleet("bridge", "--port", "socket://127.0.0.1:1", "--connect", "not-an-endpoint")
+    r, _ = tclfleet("bridge", "--serial-port", "socket://127.0.0.1:1", "--connect", "not-an-endpoint")
     assert r.returncode == EXIT_USAGE
     line = one_clean_line(r.stderr)
     assert "endpoint" in line and "not-an-endpoint" in line, line
@@ -163,7 +165,7 @@ def test_the_bridge_keeps_its_sequences_and_refuses_a_torn_state_file(tmp_path, 
     torn = sd / "default.lastseq.json"
     torn.write_text('{"tclfleet_seq": 2, "last')
     flags = ["--state-dir", str(sd)] if given else []
-    r, _ = tclfleet("bridge", "--port", "socket://127.0.0.1:1", "--command-key", str(keys), *flags,
+    r, _ = tclfleet("bridge", "--serial-port", "socket://127.0.0.1:1", "--command-key", str(keys), *flags,
                     "--connect", "tcp/127.0.0.1:1", env={"TCLFLEET_STATE_DIR": str(tmp_path / "states")})
     assert r.returncode == EXIT_USAGE, r.stderr
     assert str(torn) in one_clean_line(r.stderr)
@@ -174,11 +176,11 @@ def test_keys_grant_signs_a_host_grant_and_refuses_a_public_key(tmp_path, keys):
     from edge_agent.grants import verify_grant
 
     out = tmp_path / "w2.grant"
-    assert main(["keys", "grant", "--key", str(keys), "--fleet", "f", "--host", "w2", "--agents", "g0,g1",
+    assert main(["keys", "grant", "--command-key", str(keys), "--fleet", "f", "--host-name", "w2", "--agents", "g0,g1",
                  "--out", str(out)]) == 0
     ring = make_keyring(load_key(str(keys) + ".pub"))
     assert verify_grant(out.read_bytes(), ring, "f", "w2") == {"g0", "g1"}
-    r, _ = tclfleet("keys", "grant", "--key", str(keys) + ".pub", "--fleet", "f", "--host", "w2", "--agents", "g0",
+    r, _ = tclfleet("keys", "grant", "--command-key", str(keys) + ".pub", "--fleet", "f", "--host-name", "w2", "--agents", "g0",
                     "--out", str(tmp_path / "x.grant"))
     assert r.returncode == EXIT_USAGE and "public-only" in one_clean_line(r.stderr)
     assert not (tmp_path / "x.grant").exists()

@@ -94,7 +94,8 @@ def test_no_import_cycles_between_modules():
     mods = modules()
     assert len(mods) > 50
     graph = {m: imports(m, p, mods) for m, p in mods.items()}
-    assert graph["edge_agent.worker"] >= {"edge_agent.agent", "edge_agent.host"}
+    assert graph["edge_agent.worker"] >= {"edge_agent.agent", "edge_agent.scheduler"}
+    assert graph["edge_agent.scheduler"] >= {"edge_agent.runtime"}
     assert cycles(graph) == []
 
 
@@ -126,3 +127,13 @@ def test_layer_check_sees_an_upward_arrow(tmp_path):
     mods = modules()
     found = imports("tclbase.bad", p, mods)
     assert "edge_agent.wire" in found and layer("edge_agent.wire") > layer("tclbase.bad")
+
+
+MAX_LINES = 450   # a source file that outgrows this does more than one job: split it along its seams
+
+
+def test_every_source_file_does_one_job():
+    """No source file of the four packages is longer than MAX_LINES."""
+    long = sorted((n, len(p.read_text().splitlines())) for n, p in modules().items()
+                  if len(p.read_text().splitlines()) > MAX_LINES)
+    assert long == []

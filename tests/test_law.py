@@ -78,7 +78,7 @@ def test_paper_case_study_rc_is_inconsistent_with_its_f_and_d():
 def test_hysteresis_thermostat_cycles_at_its_natural_frequency():
     p, rng = fleet(n=50, seed=1)
     st = TCLState(T=np.full(50, 27.0), s=np.zeros(50), theta=np.zeros(50), f=p.f_nat)
-    cfg = LawConfig(dt=0.5, samples_per_tick=20)
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=0.5, samples_per_tick=20)
     s = np.concatenate([hysteresis_tick(p, st, cfg) for _ in range(7200)])  # 20 h
     s = s[len(s) // 4:]
     duty = s.mean(axis=0)
@@ -145,7 +145,7 @@ def test_guard_engages_outside_margin_and_releases_inside_band():
 def test_event_tick_equals_reference_tick(phase_mode):
     p, rng = fleet(n=400, seed=5)
     n = p.n
-    cfg = LawConfig(dt=1.0, samples_per_tick=10, phase_mode=phase_mode)
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=1.0, samples_per_tick=10, phase_mode=phase_mode)
     st = TCLState(T=rng.uniform(p.Tmin - 1, p.Tmax + 1), s=np.zeros(n), theta=rng.uniform(0, 2 * np.pi, n),
                   f=p.f_nat)
     a, b = st.copy(), st.copy()
@@ -169,7 +169,7 @@ def test_event_tick_equals_reference_tick(phase_mode):
 
 def test_hysteresis_event_tick_agrees_with_reference():
     p, rng = fleet(n=300, seed=7)
-    cfg = LawConfig(dt=1.0, samples_per_tick=10)
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=1.0, samples_per_tick=10)
     st = TCLState(T=rng.uniform(p.Tmin, p.Tmax), s=rng.integers(0, 2, p.n), theta=np.zeros(p.n), f=p.f_nat)
     a, b = st.copy(), st.copy()
     dec = step_decay(1.0, p.R, p.C)
@@ -184,7 +184,7 @@ def test_hysteresis_event_tick_agrees_with_reference():
 
 def test_desynchronised_steady_state_is_flat_and_synchronised_is_not():
     p, rng = fleet(n=500, seed=2, d=(0.45, 0.45))
-    cfg = LawConfig(dt=1.0, samples_per_tick=10, guard=False)
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=1.0, samples_per_tick=10, guard=False)
     res = {}
     for alpha in (0.0, 2 * np.pi / p.n):
         st = TCLState(T=rng.uniform(p.Tmin, p.Tmax), s=np.zeros(p.n), theta=rng.uniform(0, 2 * np.pi, p.n),
@@ -205,7 +205,7 @@ def test_desynchronised_steady_state_is_flat_and_synchronised_is_not():
 def test_golden_vectors_are_reproduced_by_the_reference_tick(name):
     g = json.loads((GOLDEN / f"{name}.json").read_text())
     c = g["config"]
-    cfg = LawConfig(dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
                     lock_gain=c["lock_gain"], max_rate_dev=c["max_rate_dev"], guard=c["guard"],
                     guard_margin=c["guard_margin"])
     tc = g["tcls"]

@@ -28,7 +28,8 @@ from edge_agent.law import (
     time_constant,
 )
 from edge_agent.law.regulation import allocate, fill_level, fill_level_grid
-from edge_agent.law.tick import da_tick_events, start_anchored_arcs
+from edge_agent.law.state import start_anchored_arcs
+from edge_agent.law.tick import da_tick_events
 from tclfleet.cli import main as cli
 from tclfleet.sim.population import balanced_slots
 from tclfleet.sim.regulate import Signal, SignalError, load_raw, parse_signal, read_signal_csv, regulate
@@ -140,7 +141,7 @@ def test_unregulated_law_is_unchanged_by_the_duty_channel():
     """With no duty command and no lock-out the tick is the paper's (golden vectors pin it too)."""
     n = 30
     p = fleet(n, seed=2)
-    cfg = LawConfig()
+    cfg = LawConfig(min_on=0.0, min_off=0.0)
     a = TCLState(T=np.full(n, 27.0), s=np.zeros(n), theta=np.linspace(0, 6, n), f=p.f_nat.copy())
     b = a.copy()
     b.duty = p.d.copy()

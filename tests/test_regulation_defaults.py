@@ -22,20 +22,20 @@ def test_case1_without_a_regulation_table_regulates_with_the_best_settings():
     0.990 with regulation_case1.toml's; regulation now uses those."""
     r = regulate(load_raw(SCENARIOS / "case1.toml"), parse_signal("pjm:2017-08-02:21"), "tclfleet")
     assert r.metrics["composite"] >= 0.98, r.metrics["composite"]
-    assert r.sim.scenario.slots == "balanced" and r.sim.scenario.arc_anchor == "start"
+    assert r.sim.scenario.slots == "balanced" and r.sim.scenario.law_settings.arc_anchor == "start"
     assert r.metrics["min_on_s"] == 60.0 and r.metrics["lockout_violations"] == 0
     # the plain run of the same file keeps its own settings and the plain law's defaults
-    from tclbase.schema.scenarios import SimControl, SimRegulation
+    from tclbase.schema.scenarios import SimControl
     from tclfleet.sim.scenario import load_scenario
     sc = load_scenario(SCENARIOS / "case1.toml")
-    assert sc.slots == "random" and sc.arc_anchor == "centre"
-    assert (SimControl().slots, SimControl().arc_anchor, SimRegulation().cycle_factor) == ("random", "centre", 1.0)
+    assert sc.slots == "random" and sc.law_settings.arc_anchor == "centre"
+    assert (SimControl().slots, SimControl().arc_anchor, SimControl().cycle_factor) == ("random", "centre", 1.0)
 
 
 def test_a_regulation_scenario_keeps_what_it_sets():
     raw = load_raw(SCENARIOS / "regulation_case1.toml")
     raw["control"]["slots"] = "random"
-    raw["regulation"]["cycle_factor"] = 1.0
+    raw["control"]["cycle_factor"] = 1.0
     r = regulate(raw, parse_signal("pjm:2017-08-02:21"), "tclfleet")
     assert r.sim.scenario.slots == "random"
     assert r.metrics["composite"] < 0.95   # measured 0.91: what the file asked for, not the defaults
@@ -49,7 +49,7 @@ def test_regulate_says_which_settings_it_left_to_defaults(tmp_path, capsys):
     lines = [x for x in err.splitlines() if "regulation defaults" in x]
     assert len(lines) == 1, err
     for said in ("control.slots = 'balanced'", "'random'", "control.arc_anchor = 'start'",
-                 "regulation.cycle_factor = 1.25", "control.min_on = 'auto'"):
+                 "control.cycle_factor = 1.25", "control.min_on = 'auto'"):
         assert said in lines[0], lines[0]
     assert json.loads((out / "metrics.json").read_text())["composite"] >= 0.98
 
@@ -67,8 +67,8 @@ def test_fleet_regulation_defaults_fill_only_what_a_regulating_scenario_leaves_u
     sc = parse_fleet_scenario(raw)
     line = regulation_law_defaults(sc)
     assert line is not None and all(f"law.{k} = " in line for k in drop), line
-    assert {k: sc.law[k] for k in drop} == {k: shipped.law[k] for k in drop} == \
+    assert {k: getattr(sc.law, k) for k in drop} == {k: getattr(shipped.law, k) for k in drop} == \
         {"arc_anchor": "start", "arc_edges": "centred", "cycle_factor": 1.25}
     demo = load_fleet_scenario(SCENARIOS / "fleet_demo.toml")     # never regulates: the plain law
-    before = dict(demo.law)
+    before = demo.law
     assert regulation_law_defaults(demo) is None and demo.law == before

@@ -8,6 +8,8 @@ import pytest
 
 from tclfleet.reproduce import EXPERIMENTS, consensus_check, run, run_reproduction
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):

@@ -15,16 +15,8 @@ import pytest
 
 from tclbase.schema.core import SchemaError, fields_table
 from tclbase.schema.docs import table as docs_table
-from tclbase.schema.scenarios import (
-    MAX_NEMESIS,
-    MAX_PHASES,
-    MAX_SCHEDULE,
-    NEMESIS_FAULTS,
-    FleetScenarioFile,
-    SimPhase,
-    SimScenarioFile,
-    angle,
-)
+from tclbase.schema.fleet import NEMESIS_FAULTS, FleetScenarioFile
+from tclbase.schema.scenarios import MAX_NEMESIS, MAX_PHASES, MAX_SCHEDULE, SimPhase, SimScenarioFile, angle
 from tclfleet.fleet.scenario import FAULTS, load_fleet_scenario, parse_fleet_scenario
 from tclfleet.sim.scenario import ScenarioError, load_scenario, parse_scenario
 
@@ -109,7 +101,8 @@ def _sim(**patch) -> dict:
     ({"control__alpha": "2pi/Q"}, "control.alpha", "range"),
     ({"control__schedule": [{"t": 5.0}, {"t": 5.0}]}, "control.schedule[1].t", "range"),
     ({"fleet__law": "kuramoto"}, "kuramoto.omega", "schema"),
-    ({"regulation__reserve": 0.9}, "regulation.reserve", "range"),
+    ({"control__reg_reserve": 0.9}, "control.reg_reserve", "range"),
+    ({"regulation__reserve": 0.1}, "regulation.reserve", "schema"),    # moved to [control]: says where
     ({"fleet__law": "hysteresis", "regulation__capacity": 0.1}, "fleet.law", "schema"),
     ({"name": "../x"}, "name", "schema"),
 ])
@@ -209,6 +202,8 @@ def _leaves(cls: type, prefix: str = "") -> set[str]:
     out = set()
     for f in msgspec.structs.fields(cls):
         t = msgspec.inspect.type_info(f.type)
+        if isinstance(t, msgspec.inspect.Metadata):     # Annotated[Table, Meta(description=...)]
+            t = t.type
         if isinstance(t, msgspec.inspect.StructType):
             out |= _leaves(t.cls, f"{prefix}{f.encode_name}.")
         else:
@@ -232,19 +227,15 @@ def test_a_docs_table_generated_from_the_declaration_lists_every_field(cls):
         assert f"len ≤ {MAX_SCHEDULE}" in table["control.schedule"][2]
 
 
-def _readme_block(after: str) -> str | None:
-    text = (ROOT / "README.md").read_text()
-    if after not in text:
-        return None
+def _docs_block(page: str, after: str) -> str:
+    text = (ROOT / "docs" / page).read_text()
+    assert after in text, f"docs/{page} has no {after!r}"
     return text.split(after, 1)[1].split("```toml", 1)[1].split("```", 1)[0]
 
 
-@pytest.mark.parametrize("heading, reader", [
-    ("## Scenario file reference (`tclfleet simulate`)", parse_scenario),
-    ("Fleet scenario reference", parse_fleet_scenario),
+@pytest.mark.parametrize("page, heading, reader", [
+    ("simulator.md", "## Scenario file reference (`tclfleet simulate`)", parse_scenario),
+    ("fleet.md", "## Fleet scenario reference", parse_fleet_scenario),
 ])
-def test_the_readme_reference_examples_match_the_declarations(heading, reader):
-    block = _readme_block(heading)
-    if block is None:
-        pytest.skip("the README has no such reference")
-    reader(tomllib.loads(block))
+def test_the_docs_reference_examples_match_the_declarations(page, heading, reader):
+    reader(tomllib.loads(_docs_block(page, heading)))

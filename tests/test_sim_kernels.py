@@ -1,7 +1,7 @@
 """The simulator's compiled event ticks (tclfleet.sim.kernels) against the reference tick of the law,
 sample by sample: switch states, aggregate power, temperatures, guard, hold and lock-out counters.
 
-Without numba (the [coordinator] extra) the kernel tests skip and the simulator test checks the numpy
+Without numba (the [sim] extra) the kernel tests skip and the simulator test checks the numpy
 event engine instead."""
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ from edge_agent.law import (
     step_decay,
     time_constant,
 )
-from edge_agent.law.tick import start_anchored_arcs
+from edge_agent.law.state import start_anchored_arcs
 from tclfleet.sim import kernels
 from tclfleet.sim.population import simulate
 from tclfleet.sim.scenario import parse_scenario
 
 GOLDEN = Path(__file__).parent / "golden"
-compiled = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not installed (the [coordinator] extra)")
+compiled = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not installed (the [sim] extra)")
 
 
 def fleet(n, seed, f=(0.0029, 0.0033), d=(0.422, 0.482), Ts=27.0, delta=3.0, Ta=32.0):
@@ -62,7 +62,7 @@ def assert_same(a, b, i):
 def test_da_kernel_equals_reference_tick_sample_by_sample(phase_mode, lockout):
     p, rng = fleet(400, seed=5)
     n = p.n
-    lock = {"min_on": 60.0, "min_off": 60.0} if lockout else {}
+    lock = {"min_on": 60.0, "min_off": 60.0} if lockout else {"min_on": 0.0, "min_off": 0.0}
     cfg = LawConfig(dt=1.0, samples_per_tick=10, phase_mode=phase_mode, **lock)
     a = TCLState(T=rng.uniform(p.Tmin - 1, p.Tmax + 1), s=np.zeros(n), theta=rng.uniform(0, 2 * np.pi, n), f=p.f_nat)
     b = a.copy()
@@ -110,7 +110,7 @@ def test_da_kernel_equals_reference_under_duty_changes_and_lockout(edges):
 def test_da_kernel_reproduces_the_golden_vectors(name):
     g = json.loads((GOLDEN / f"{name}.json").read_text())
     c = g["config"]
-    cfg = LawConfig(dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
                     lock_gain=c["lock_gain"], max_rate_dev=c["max_rate_dev"], guard=c["guard"],
                     guard_margin=c["guard_margin"])
     tc = g["tcls"]
@@ -133,7 +133,7 @@ def test_da_kernel_reproduces_the_golden_vectors(name):
 @compiled
 def test_hysteresis_kernel_equals_the_numpy_event_tick_and_agrees_with_the_reference():
     p, rng = fleet(300, seed=7)
-    cfg = LawConfig(dt=1.0, samples_per_tick=10)
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=1.0, samples_per_tick=10)
     st = TCLState(T=rng.uniform(p.Tmin, p.Tmax), s=rng.integers(0, 2, p.n), theta=np.zeros(p.n), f=p.f_nat)
     a, b, c = st.copy(), st.copy(), st.copy()
     ld, dm, dec = consts(p, cfg)
@@ -159,7 +159,7 @@ def test_simulate_with_the_kernels_gives_the_stepped_reference_p_agg(law, kernel
     with the compiled ticks and with the numpy event engine."""
     if kernel == "numba":
         if not kernels.AVAILABLE:
-            pytest.skip("numba not installed (the [coordinator] extra)")
+            pytest.skip("numba not installed (the [sim] extra)")
         kernels.load()              # loaded: used whatever the run's length (kernels.worth_it)
     else:
         monkeypatch.setattr(kernels, "AVAILABLE", False)

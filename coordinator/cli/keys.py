@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from tclbase.cliutil import deprecated_alias, emit, json_arg
 from tclbase.errors import UsageError
 
 
@@ -19,28 +19,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     ks = k.add_subparsers(dest="keys_command", metavar="ACTION")
     ks.required = True
     n = ks.add_parser("new", help="generate a key file (0600, atomic; refuses to overwrite)")
-    n.add_argument("--out", required=True, help="key file to write, e.g. fleet.key")
+    n.add_argument("-o", "--out", required=True, help="key file to write, e.g. fleet.key")
     alg = n.add_mutually_exclusive_group()
     alg.add_argument("--ed25519", action="store_true", help="Ed25519 key pair (the default)")
     alg.add_argument("--hmac", action="store_true",
                      help="HMAC-SHA256 shared secret instead (agents then hold the signing secret)")
     n.add_argument("--kid", help="key id (default: the key's fingerprint)")
-    n.add_argument("--force", action="store_true", help="overwrite an existing file")
+    n.add_argument("--overwrite", action="store_true", help="replace an existing key file")
+    deprecated_alias(n, "--force", "--overwrite")
+    json_arg(n)
     n.set_defaults(func=_keys_new)
     s = ks.add_parser("show", help="print a key file's algorithm, id and fingerprint (never the secret)")
     s.add_argument("file", help="key file (or .pub)")
-    s.add_argument("--json", action="store_true", help="machine-readable output")
+    json_arg(s)
     s.set_defaults(func=_keys_show)
     g = ks.add_parser("grant", help="sign a host grant: the agent ids a host-transport worker may speak for",
                       description="A grant (edge_agent/grants.py, PROTOCOL.md §3) binds a host-transport worker to the "
                                   "agent ids it may gossip for and list in its roster, signed with the fleet key; other "
                                   "workers drop what it says in any other id's name. Give the worker the file "
                                   "(its spec's host_grant_file); it never needs the signing key.")
-    g.add_argument("--key", required=True, help="the fleet's signing key file (not the .pub)")
+    g.add_argument("--command-key", dest="key", required=True, metavar="FILE",
+                   help="the fleet's command signing key file (not the .pub)")
+    deprecated_alias(g, "--key", "--command-key")
     g.add_argument("--fleet", required=True, help="fleet name")
-    g.add_argument("--host", required=True, help="the worker's host name (its spec's host_name)")
+    g.add_argument("--host-name", dest="host", required=True, help="the worker's host name (its spec's host_name)")
     g.add_argument("--agents", required=True, help="comma-separated agent ids it carries")
-    g.add_argument("--out", required=True, help="grant file to write, e.g. worker-w2.grant")
+    g.add_argument("-o", "--out", required=True, help="grant file to write, e.g. worker-w2.grant")
+    json_arg(g)
     g.set_defaults(func=_keys_grant)
 
 
@@ -52,14 +57,14 @@ def _keys_new(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
-        written = save_key(key, args.out, overwrite=args.force)
+        written = save_key(key, args.out, overwrite=args.overwrite)
     except FileExistsError as e:
         raise UsageError(str(e)) from None
     except OSError as e:
         raise UsageError(f"cannot write {args.out}: {e.strerror}") from None
-    for p in written:
-        print(f"wrote {p}")
-    print(f"alg={key.alg} kid={key.kid} fingerprint={key.fingerprint()}")
+    emit(args, {"written": [str(p) for p in written], "alg": key.alg, "kid": key.kid,
+                "fingerprint": key.fingerprint()},
+         "".join(f"wrote {p}\n" for p in written) + f"alg={key.alg} kid={key.kid} fingerprint={key.fingerprint()}")
     return 0
 
 
@@ -75,12 +80,7 @@ def _keys_show(args: argparse.Namespace) -> int:
     pub = key.public_bytes()
     info = {"file": str(Path(args.file)), "alg": key.alg, "kid": key.kid, "fingerprint": key.fingerprint(),
             "can_sign": key.can_sign, "public": base64.b64encode(pub).decode() if pub else None}
-    if args.json:
-        print(json.dumps(info, indent=1))
-    else:
-        for kk, v in info.items():
-            if v is not None:
-                print(f"{kk}: {v}")
+    emit(args, info, "\n".join(f"{kk}: {v}" for kk, v in info.items() if v is not None))
     return 0
 
 
@@ -92,7 +92,7 @@ def _keys_grant(args: argparse.Namespace) -> int:
     try:
         key = load_key(args.key)
     except KeyFileError as e:
-        raise UsageError(f"--key {args.key}: {e}") from None
+        raise UsageError(f"--command-key {args.key}: {e}") from None
     ids = [a for a in args.agents.split(",") if a]
     if not ids:
         raise UsageError("--agents: no agent id given")
@@ -104,6 +104,8 @@ def _keys_grant(args: argparse.Namespace) -> int:
         atomic_write(Path(args.out), raw, 0o644, overwrite=True)
     except OSError as e:
         raise UsageError(f"--out {args.out}: {e.strerror}") from None
-    print(f"wrote {args.out}: host {args.host} of fleet {args.fleet} may speak for {len(set(ids))} agents "
-          f"(key {key.kid})")
+    emit(args, {"written": str(args.out), "fleet": args.fleet, "host": args.host, "agents": sorted(set(ids)),
+                "kid": key.kid},
+         f"wrote {args.out}: host {args.host} of fleet {args.fleet} may speak for {len(set(ids))} agents "
+         f"(key {key.kid})")
     return 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tclbase.cliutil import emit, json_arg
 from tclbase.errors import UsageError
 
 DEFAULT_STORE = "runs/tclfleet.db"
@@ -23,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"store file or fleet run folder (default {DEFAULT_STORE})")
     p.add_argument("-o", "--out", help="report folder (default runs/report-<run id>, for a run folder "
                                        "runs/report-<folder name>)")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
+    json_arg(p)
     p.set_defaults(func=_report, needs=("matplotlib",))
 
 
@@ -44,15 +46,18 @@ def resolve(run: str | None, store: str) -> tuple[Path, int | str | None, str | 
 
 def _report(args: argparse.Namespace) -> int:
     from coordinator.report import render_report
-    from coordinator.store import StoreError, TelemetryStore
+    from coordinator.store import TelemetryStore
+    from coordinator.store_schema import StoreError
     from tclbase.runfolder import atomic_dir, check_run_folder
 
     path, run, name = resolve(args.run, args.store)
     try:
         with TelemetryStore(path, readonly=True) as st:
             if args.run is None:
-                for r in st.runs():
-                    print(f"{r['id']:4d}  {r['name']:30s} {r['kind']:12s} started {r['started']:.0f}")
+                runs = [{k: r[k] for k in ("id", "name", "kind", "started")} for r in st.runs()]
+                emit(args, {"store": str(path), "runs": runs},
+                     "\n".join(f"{r['id']:4d}  {r['name']:30s} {r['kind']:12s} started {r['started']:.0f}"
+                               for r in runs) or None)
                 return 0
             rid = st.run(run)["id"]
         out = Path(args.out or Path("runs") / f"report-{name or rid}")
@@ -61,5 +66,6 @@ def _report(args: argparse.Namespace) -> int:
             render_report(path, rid, tmp)
     except StoreError as e:
         raise UsageError(str(e)) from None
-    print(f"report: {out / 'report.md'}")
+    emit(args, {"store": str(path), "run": rid, "report": str(out / "report.md"), "folder": str(out)},
+         f"report: {out / 'report.md'}")
     return 0

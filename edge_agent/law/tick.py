@@ -19,271 +19,15 @@ Two implementations of the same tick:
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from tclbase.schema import SchemaError, convert, to_python
-from tclbase.schema.law import PHASE_MODES, LawTable, cross_field_error  # noqa: F401 - PHASE_MODES: the law's phase modes
+from tclbase.schema.law import LawConfig
 
 from .comfort import GUARD_FREE, apply_guard, guard_update
-from .regulation import arc_offset_step, base_orbit, duty_limits, flexibility, orbit_deviation
-from .switching import TWO_PI, duty_bias, kuramoto_rate, locked_phase_rate, phase_switch, slot_phase
-from .thermal import deadband, equilibrium_temperature, step_decay, time_constant
-
-LOCKOUT_DEFAULT_S = 60.0    # a real compressor's minimum ON/OFF time
-LOCKOUT_FRACTION = 0.5      # ... but never more than half the shortest natural run
-
-
-def auto_lockout_s(d: ArrayLike, f: ArrayLike, dt: float) -> float:
-    """The lock-out ``min_on = min_off = "auto"`` stands for, s: 60 s, or half the shortest
-    natural ON or OFF run ``min(d, 1 − d) / f`` of the TCLs given if that is shorter (LED "TCLs"
-    cycling at 1 Hz get ~0.25 s), in whole samples ``dt``. One rule for the population simulator
-    (the fleet's shortest run) and the agent (its own).
-
-    Parameters
-    ----------
-    d : array_like
-        Natural duty cycles.
-    f : array_like
-        Natural switching frequencies, Hz.
-    dt : float
-        Sample period, s.
-    """
-    shortest = float(np.min(np.minimum(d, np.subtract(1.0, d)) / np.asarray(f, dtype=float)))
-    return max(float(np.floor(min(LOCKOUT_DEFAULT_S, LOCKOUT_FRACTION * shortest) / dt + 1e-9)) * dt, 0.0)
-
-HELD_LONG = 1 << 40   # "held since forever", in samples (the state before the first switch)
-
-
-@dataclass
-class TCLParams:
-    """Static parameters of N TCLs (arrays of shape ``(N,)``).
-
-    Attributes: power ``P`` (kW), ``R`` (°C/kW), ``C`` (kWh/°C), ambient ``Ta``, set point
-    ``Ts`` and deadband ``delta`` (°C), duty cycle ``d`` and natural frequency ``f_nat`` (Hz).
-    """
-
-    P: NDArray[np.float64]
-    R: NDArray[np.float64]
-    C: NDArray[np.float64]
-    Ta: NDArray[np.float64]
-    Ts: NDArray[np.float64]
-    delta: NDArray[np.float64]
-    d: NDArray[np.float64]
-    f_nat: NDArray[np.float64]
-
-    def __post_init__(self) -> None:
-        arrs = np.broadcast_arrays(*(np.asarray(getattr(self, k), dtype=float) for k in
-                                     ("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat")))
-        for k, a in zip(("P", "R", "C", "Ta", "Ts", "delta", "d", "f_nat"), arrs):
-            setattr(self, k, np.ascontiguousarray(a, dtype=float))
-        self.Tmin, self.Tmax = deadband(self.Ts, self.delta)
-        self.s0 = duty_bias(self.d)
-        self.arc = TWO_PI * self.d  # width of the ON arc of eq. (11), rad
-        self.Teq_on = equilibrium_temperature(1, self.Ta, self.P, self.R)
-
-    @property
-    def n(self) -> int:
-        return int(self.P.size)
-
-
-@dataclass
-class LawConfig:
-    """How the law is run.
-
-    Attributes
-    ----------
-    dt : float
-        Sampling step of the switch and the temperature, s.
-    samples_per_tick : int
-        ``m``; the control tick is ``h = m dt``.
-    phase_mode : str
-        ``"locked"`` (continuous phase, rate-limited lock onto the eq. (11) slot) or
-        ``"absolute"`` (eq. (11) as written, phase jumps included).
-    lock_gain : float
-        κ, 1/s (``κ h ≤ 1``).
-    max_rate_dev : float
-        ρ, largest relative deviation of the phase rate from ``2π f`` (< 1).
-    guard : bool
-        Comfort guard on/off.
-    guard_margin : float
-        °C beyond the deadband before the guard acts.
-    min_on, min_off : float
-        Compressor protection, s: the switch never leaves a state it has held for less
-        (0: off). Enforced on whatever asks for a switch — law, guard or command.
-    max_cycles_per_hour : float
-        Compressor protection, cycles per hour (0: off): the OFF lock-out is lengthened to
-        ``3600 / max_cycles_per_hour − min_on`` when that is longer, so two switch-ONs are at
-        least ``3600 / max_cycles_per_hour`` apart and no hour holds more cycles.
-    arc_edges : str
-        How a duty change moves the ON arc: ``"retreat"`` or ``"centred"``
-        (:mod:`edge_agent.law.regulation`).
-    reg_hold : float
-        Holding time a TCL promises its flexibility for, s.
-    reg_reserve : float
-        Part of the guard margin regulation never uses, °C (the envelope is the deadband ±
-        ``guard_margin − reg_reserve``).
-    arc_anchor : str
-        Where the duty channel puts an ON arc when regulation starts (``st.duty`` was ``None``):
-        ``"centre"`` keeps eq. (11)'s arc centred on π/2; ``"start"`` moves it so that it
-        starts at phase 0 (``arc = π d − π/2``), which with balanced slots spreads both arc
-        edges evenly (``tclfleet.sim.population.balanced_slots``).
-    cycle_factor : float
-        The switch cycles at ``cycle_factor`` × the consensus frequency (1: eq. (11)). Above 1 the
-        temperature swing shrinks inside the deadband, which is room a regulating fleet can use;
-        every TCL switches that much more often.
-    """
-
-    dt: float = 1.0
-    samples_per_tick: int = 10
-    phase_mode: str = "locked"
-    lock_gain: float = 0.01
-    max_rate_dev: float = 0.2
-    guard: bool = True
-    guard_margin: float = 0.5
-    min_on: float = 0.0
-    min_off: float = 0.0
-    max_cycles_per_hour: float = 0.0
-    arc_edges: str = "retreat"
-    reg_hold: float = 600.0
-    reg_reserve: float = 0.1
-    cycle_factor: float = 1.0
-    arc_anchor: str = "centre"
-
-    @property
-    def h(self) -> float:
-        return self.dt * self.samples_per_tick
-
-    @property
-    def lockout(self) -> bool:
-        return self.min_on > 0 or self.min_off > 0 or self.max_cycles_per_hour > 0
-
-    def lockout_samples(self) -> tuple[int, int]:
-        """``(min_on, min_off)`` in whole samples (integers keep every host's count exact); the
-        OFF lock-out includes what ``max_cycles_per_hour`` needs (a cycle is one ON and one OFF
-        run, each at least its lock-out long)."""
-        on = int(np.ceil(self.min_on / self.dt - 1e-9))
-        off = int(np.ceil(self.min_off / self.dt - 1e-9))
-        if self.max_cycles_per_hour > 0:
-            off = max(off, int(np.ceil(3600.0 / self.max_cycles_per_hour / self.dt - 1e-9)) - on)
-        return on, off
-
-    def lockout_seconds(self) -> tuple[float, float]:
-        """The lock-outs in force, s: :meth:`lockout_samples` × ``dt``."""
-        on, off = self.lockout_samples()
-        return on * self.dt, off * self.dt
-
-    def validate(self) -> None:
-        """Check every field against its declaration (:class:`tclbase.schema.law.LawTable`),
-        then the rules that tie fields together; raises ``ValueError`` naming the field."""
-        try:
-            convert(to_python(dataclasses.asdict(self)), LawTable, "law")
-        except SchemaError as e:
-            raise ValueError(f"{e.path}: {e.message}") from None
-        for name in ("min_on", "min_off"):
-            if isinstance(getattr(self, name), str):
-                raise ValueError(f"{name}: a number of seconds ('auto' is for files: AgentConfig resolves it)")
-        bad = cross_field_error(self.lock_gain, self.h, self.guard_margin, self.reg_reserve)
-        if bad is not None:
-            raise ValueError(f"{bad[0]}: {bad[1]}")
-        if not self.max_cycles_per_hour <= 3600 / self.dt:
-            raise ValueError(f"max_cycles_per_hour must lie in [0, 3600/dt] (0: no limit), got "
-                             f"{self.max_cycles_per_hour}")
-
-
-@dataclass
-class TCLState:
-    """Dynamic state of N TCLs: temperature ``T`` (°C), switch ``s``, phase ``theta`` (rad,
-    in [0, 2π)), consensus frequency ``f`` (Hz), guard state and override counts; for regulation
-    the commanded duty ``duty`` (``None``: each TCL's own d), the ON-arc centre offset ``arc``
-    (rad), the samples the switch has held its state ``held`` and the lock-out count
-    ``lockouts`` (control ticks in which the compressor protection held back a switch)."""
-
-    T: NDArray[np.float64]
-    s: NDArray[np.int8]
-    theta: NDArray[np.float64]
-    f: NDArray[np.float64]
-    guard: NDArray[np.int8] = field(default=None)  # type: ignore[assignment]
-    overrides: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
-    duty: NDArray[np.float64] | None = None
-    arc: NDArray[np.float64] = field(default=None)  # type: ignore[assignment]
-    held: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
-    lockouts: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
-
-    def __post_init__(self) -> None:
-        n = np.asarray(self.T).size
-        self.T = np.array(self.T, dtype=float).reshape(n)
-        self.s = np.array(self.s, dtype=np.int8).reshape(n)
-        self.theta = np.array(self.theta, dtype=float).reshape(n)
-        self.f = np.array(self.f, dtype=float).reshape(n)
-        if self.guard is None:
-            self.guard = np.zeros(n, dtype=np.int8)
-        if self.overrides is None:
-            self.overrides = np.zeros(n, dtype=np.int64)
-        if self.duty is not None:
-            self.duty = np.array(self.duty, dtype=float).reshape(n)
-        self.arc = np.zeros(n) if self.arc is None else np.array(self.arc, dtype=float).reshape(n)
-        self.held = np.full(n, HELD_LONG, dtype=np.int64) if self.held is None else \
-            np.array(self.held, dtype=np.int64).reshape(n)
-        self.lockouts = np.zeros(n, dtype=np.int64) if self.lockouts is None else \
-            np.array(self.lockouts, dtype=np.int64).reshape(n)
-
-    def copy(self) -> TCLState:
-        return TCLState(self.T.copy(), self.s.copy(), self.theta.copy(), self.f.copy(),
-                        self.guard.copy(), self.overrides.copy(), None if self.duty is None else self.duty.copy(),
-                        self.arc.copy(), self.held.copy(), self.lockouts.copy())
-
-
-def start_anchored_arcs(d: ArrayLike) -> NDArray[np.float64]:
-    """Arc-centre offsets (rad) that put every ON arc's start at phase 0: ``c = π d − π/2``."""
-    return np.mod(np.pi * np.asarray(d, dtype=float) - 0.5 * np.pi, TWO_PI)
-
-
-def _duty_and_phase(p: TCLParams, st: TCLState) -> tuple[NDArray, NDArray, NDArray]:
-    """``(duty, s0, θ − arc offset)`` in force this tick (the paper's own d and θ when unregulated)."""
-    if st.duty is None:
-        return p.d, p.s0, st.theta
-    th = st.theta - st.arc
-    return st.duty, duty_bias(st.duty), np.where(th < 0.0, th + TWO_PI, th)
-
-
-def set_duty(p: TCLParams, st: TCLState, dd: ArrayLike | None, cfg: LawConfig) -> None:
-    """Command the duty channel of eq. (11): ``d' = clip(d + Δd, d_min, d_max)`` (``None``: own d).
-
-    ``d_min, d_max`` keep every ON and OFF run longer than the lock-out at the consensus
-    frequency; the arc moves per ``cfg.arc_edges``. Called at a tick boundary, before the tick.
-    """
-    if dd is None:
-        target = p.d
-    else:
-        lo, hi = duty_limits(st.f * cfg.cycle_factor * (1.0 + cfg.max_rate_dev), *cfg.lockout_seconds())
-        target = np.clip(p.d + np.asarray(dd, dtype=float), np.maximum(lo, 1e-3), np.minimum(hi, 1.0 - 1e-3))
-    if dd is None and st.duty is None:
-        return
-    if st.duty is None and cfg.arc_anchor == "start":
-        st.arc = start_anchored_arcs(p.d)
-    old = p.d if st.duty is None else st.duty
-    st.arc = arc_offset_step(st.arc, old, target, cfg.arc_edges)
-    st.duty = np.array(target, dtype=float)
-
-
-def regulation_state(p: TCLParams, st: TCLState, cfg: LawConfig) -> tuple[NDArray, NDArray, NDArray]:
-    """Each TCL's flexibility ``(up, down)`` in duty and its state of charge ``x`` (°C), now.
-
-    The base orbit is the TCL's own duty at its consensus frequency; the envelope is the deadband
-    ± (guard margin − reserve); duties stay inside the lock-out limits (eq. (1), (11);
-    :mod:`edge_agent.law.regulation`)."""
-    f_run = st.f * cfg.cycle_factor
-    T_hi, T_lo = base_orbit(p.d, f_run, p.P, p.R, p.C, p.Ta)
-    x = orbit_deviation(st.T, st.s, np.minimum(st.held, 1 << 30) * cfg.dt, T_hi, T_lo, p.P, p.R, p.C, p.Ta)
-    use = cfg.guard_margin - cfg.reg_reserve
-    lo, hi = duty_limits(f_run * (1.0 + cfg.max_rate_dev), *cfg.lockout_seconds())
-    up, down = flexibility(p.d, x, T_hi, T_lo, p.P, p.R, time_constant(p.R, p.C), p.Tmax + use, p.Tmin - use,
-                           cfg.reg_hold, lo, hi)
-    return up, down, x
+from .state import TCLParams, TCLState, duty_and_phase
+from .switching import TWO_PI, kuramoto_rate, locked_phase_rate, phase_switch, slot_phase
+from .thermal import step_decay
 
 
 def _tick_start(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float,
@@ -333,7 +77,7 @@ def da_tick(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg:
     if decay is None:
         decay = step_decay(cfg.dt, p.R, p.C)
     inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
-    duty, s0, th = _duty_and_phase(p, st)
+    duty, s0, th = duty_and_phase(p, st)
     m = cfg.samples_per_tick
     out = np.empty((m, p.n), dtype=np.int8)
     T = st.T
@@ -415,7 +159,7 @@ def da_tick_events(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: floa
         Aggregate power at each sample of the tick, kW (eq. (2) with η = 1).
     """
     inc = _tick_start(p, st, t, np.asarray(k), alpha, cfg)
-    duty, s0, th = _duty_and_phase(p, st)
+    duty, s0, th = duty_and_phase(p, st)
     m = cfg.samples_per_tick
     guarded = bool(st.guard.any())
     s_law = phase_switch(th, s0)

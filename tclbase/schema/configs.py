@@ -15,7 +15,7 @@ from msgspec import UNSET, Meta, Struct, UnsetType, field
 
 from .core import invalid
 from .faults import FaultsTable
-from .law import LawTable
+from .law import LawConfig
 from .types import MAX_POWER, Celsius, Name, Names, UnixTime
 
 Path_ = Annotated[str, Meta(min_length=1, max_length=4096, description="path, relative to the file's folder")]
@@ -164,7 +164,7 @@ class AgentFile(_Table):
 
     agent: AgentTable
     tcl: Annotated[TclTable, Meta(description="the thermal model")] = field(default_factory=TclTable)
-    law: Annotated[LawTable, Meta(description="the switching law")] = field(default_factory=LawTable)
+    law: Annotated[LawConfig, Meta(description="the switching law")] = field(default_factory=LawConfig)
     consensus: Annotated[ConsensusTable, Meta(description="frequency consensus")] = field(default_factory=ConsensusTable)
     clock: Annotated[ClockTable, Meta(description="the fleet clock")] = field(default_factory=ClockTable)
     telemetry: Annotated[TelemetryTable, Meta(description="reports")] = field(default_factory=TelemetryTable)

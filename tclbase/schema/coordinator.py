@@ -9,7 +9,7 @@ paths in the file are relative to the file's folder.
 ``[follow]`` present turns on live load following, ``[regulate]`` present turns on regulation
 (``mode`` then becomes ``"regulate"``), exactly as ``--follow`` / ``--regulate`` do. ``[openadr]``
 present runs an OpenADR 2.0b VEN in the coordinator, as ``--openadr-vtn`` does (the ``[openadr]``
-extra; :mod:`coordinator.openadr`).
+extra; :mod:`coordinator.openadr_ven`).
 """
 
 from __future__ import annotations
@@ -41,13 +41,13 @@ class CoordinatorTable(Struct, forbid_unknown_fields=True):
     """``[coordinator]``: who it is and where it keeps its state."""
 
     fleet: Name | UnsetType = UNSET         # --fleet (required from the file or the flag)
-    key: Path_ | UnsetType = UNSET          # --key: signing key file of `tclfleet keys new`
+    key: Path_ | UnsetType = UNSET          # --command-key: signing key file of `tclfleet keys new`
     store: Path_ = "runs/tclfleet.db"       # --store: SQLite telemetry store
-    name: Name = "coordinator"              # --name: run name in the store
+    name: Name = "coordinator"              # --run-name: run name in the store
     seq_file: Path_ | UnsetType = UNSET     # --seq-file: last sequence number across restarts
     metrics_port: Port | UnsetType = UNSET  # --metrics-port: OpenMetrics on http://ADDR:PORT/metrics (0: free)
     metrics_addr: Annotated[str, Meta(min_length=1, max_length=256)] = "127.0.0.1"   # --metrics-addr
-    # --operator-pub (repeatable): Ed25519 public key files of operators whose signed requests
+    # --operator-key (repeatable): Ed25519 public key files of operators whose signed requests
     # (coordinator/requests.py, e.g. from `tclfleet mqtt-gateway`) the coordinator carries out
     operators: Annotated[list[Path_], Meta(max_length=64)] = field(default_factory=list)
 

@@ -17,7 +17,7 @@ from .core import fields_table
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = ("edge_agent/PROTOCOL.md", "edge_agent/examples/README.md", "tclfleet/scenarios/README.md", "README.md",
-        "deploy/README.md")
+        "deploy/README.md", "docs/schema.md")
 _BLOCK = re.compile(r"(<!-- schema: (?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /schema -->)", re.S)
 
 
@@ -25,7 +25,7 @@ def table(dotted: str) -> str:
     """The Markdown table of the Struct ``dotted`` (``tclbase.schema.frames.Gossip`` or short
     ``frames.Gossip``)."""
     mod, _, cls = dotted.rpartition(".")
-    if not mod.startswith("tclfleet."):
+    if not mod.startswith("tclbase."):
         mod = f"tclbase.schema.{mod}"
     type_ = getattr(importlib.import_module(mod), cls)
     rows = ["| field | type | limits | default | meaning |", "|---|---|---|---|---|"]

@@ -19,7 +19,15 @@ Name = Annotated[str, Meta(pattern=NAME_PATTERN)]
 NAME_RULE = "expected a name: 1-64 characters from [A-Za-z0-9_.-], not '.' or '..'"   # said in errors
 KeyName = Annotated[str, Meta(min_length=1, max_length=64, description=NAME_RULE.removeprefix("expected "))]
 _NAMES = re.compile(r"(?a)(?:(?!\.\.?\n)[A-Za-z0-9_.\-]{1,64}\n)*\Z")
-_NAME = re.compile(NAME_PATTERN)
+NAME_RE = re.compile(NAME_PATTERN)   # (?a): ASCII only, no look-alike letters; \A…\Z: whole names, no trailing newline
+
+
+def check_name(name: str, what: str = "name") -> str:
+    """Return ``name`` if it is a fleet/agent/host name (:data:`NAME_PATTERN`), else raise ``ValueError``
+    saying the rule (:data:`NAME_RULE`)."""
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        raise ValueError(f"invalid {what} {name!r}: {NAME_RULE}")
+    return name
 
 
 def first_bad_name(names) -> str | None:
@@ -32,7 +40,7 @@ def first_bad_name(names) -> str | None:
     joined = "\n".join(names) + "\n"
     if joined.count("\n") == len(names) and _NAMES.match(joined):
         return None
-    return next((n for n in names if not _NAME.match(n)), None)
+    return next((n for n in names if not NAME_RE.match(n)), None)
 
 MAX_INT = 2**62          # counters, rounds and sequence numbers stay far below this
 MAX_SUM = 1e15           # running sums of frequencies (Hz · rounds)

@@ -1,7 +1,7 @@
 """The dashboard's model of a fleet: records in, frames out.
 
 A :class:`Board` takes the same records every tclfleet recorder takes (``(kind, record)`` as
-:data:`coordinator.store.RECORD_KINDS`: telemetry, sample, command, signal, membership, event,
+:data:`coordinator.store_records.RECORD_KINDS`: telemetry, sample, command, signal, membership, event,
 meta) — from the fleet harness's history as it is written, from its own Zenoh intake, or from a
 recorded store — and keeps the latest state of every agent. :meth:`Board.frame` turns that state
 into one *frame*, a small JSON-able map the page draws:
@@ -146,7 +146,7 @@ class Board:
         return ts - t0
 
     def feed(self, kind: str, rec: Mapping[str, Any]) -> None:
-        """Take one record (``kind`` as :data:`coordinator.store.RECORD_KINDS`); unknown ones are ignored."""
+        """Take one record (``kind`` as :data:`coordinator.store_records.RECORD_KINDS`); unknown ones are ignored."""
         with self.lock:
             self.fed += 1
             ts = rec.get("ts")

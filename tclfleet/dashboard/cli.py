@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 
-from tclbase.cliutil import command
+from tclbase.cliutil import command, deprecated_alias
 from tclbase.errors import UsageError
 from tclfleet.keyflag import load_key_flag
 
@@ -27,13 +27,14 @@ def dashboard_args(p: argparse.ArgumentParser, flag: str = "") -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     p = command(sub, "dashboard", _run, "watch a fleet in a browser: live over Zenoh, or replay a recorded run")
     p.add_argument("run", nargs="?", help="run folder (or store file) to replay, with a time slider")
-    p.add_argument("--connect", action="append", metavar="EP",
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="live: router endpoint of the fleet, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--fleet", help="live: fleet name")
     p.add_argument("--zenoh-config", metavar="FILE", help="live: Zenoh JSON5 config (TLS, user/password)")
-    p.add_argument("--key", metavar="FILE",
-                   help="live: the fleet's public key (.pub): commands are verified and shown as valid or "
+    p.add_argument("--command-key", dest="key", metavar="FILE",
+                   help="live: the fleet's public command key (.pub): commands are verified and shown as valid or "
                         "rejected; without it only what the agents report")
+    deprecated_alias(p, "--key", "--command-key")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--step", type=float, default=0.5, help="replay: seconds between frames (default 0.5)")
     dashboard_args(p)
@@ -130,7 +131,7 @@ def _run(args: argparse.Namespace) -> int:
             zenoh_config(args.zenoh_config)
         except ConfigError as e:
             raise UsageError(str(e)) from None
-        key = load_key_flag("--key", args.key) if args.key else None
+        key = load_key_flag("--command-key", args.key) if args.key else None
         from .live import LiveFeed
 
         board = Board(args.fleet)

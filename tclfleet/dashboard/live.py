@@ -3,7 +3,7 @@
 One client session to the fleet's router(s) takes in telemetry, liveliness and hellos through the
 coordinator's intake (:class:`coordinator.intake.Intake`: bounded inbox, the wire validator, drop
 counters), and hears the coordinator's command and signal frames. With the fleet's public key
-(``--key``) each frame is verified as the agents verify it: valid ones are shown as commands,
+(``--command-key``) each frame is verified as the agents verify it: valid ones are shown as commands,
 forged or replayed ones as rejected. Without it the page shows only what the agents report applying
 and rejecting (their telemetry counters), never an unverified frame as a command. P_agg and the live
 count are sampled every ``sample_s`` (eq. (2), as the coordinator computes it).

@@ -14,7 +14,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from coordinator.store import MEMBERSHIP_EVENTS, RUN_FOLDER_STORE, StoreError, TelemetryStore
+from coordinator.store import RUN_FOLDER_STORE, TelemetryStore
+from coordinator.store_records import MEMBERSHIP_EVENTS
+from coordinator.store_schema import StoreError
 from tclbase.errors import UsageError
 
 from .board import Board, comfort_band

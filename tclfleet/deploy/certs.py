@@ -28,8 +28,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from tclbase.atomic import atomic_write
+from tclbase.schema.types import check_name
 
-NAME_RE = re.compile(r"\A[A-Za-z0-9_.\-]{1,64}\Z", re.ASCII)   # whole name (no trailing newline)
 HOST_RE = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9\-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9\-]{0,61}[A-Za-z0-9])?)*$")
 DEFAULT_SAN = ("localhost", "127.0.0.1")
 
@@ -85,7 +85,7 @@ def _write_pair(out: Path, stem: str, cert: x509.Certificate, key: ec.EllipticCu
     if not overwrite:
         for p in (kp, cp):
             if p.exists():
-                raise FileExistsError(f"{p} exists (use --force to overwrite)")
+                raise FileExistsError(f"{p} exists (use --overwrite to replace them)")
     atomic_write(kp, _key_pem(key), 0o600, overwrite)
     atomic_write(cp, _cert_pem(cert), 0o644, overwrite)
     return Written(cp, kp)
@@ -146,8 +146,10 @@ def make_certs(out: str | Path, routers: dict[str, list[str]], clients: list[str
     """
     out = Path(out)
     for n in [*routers, *clients]:
-        if not NAME_RE.fullmatch(n) or n in (".", ".."):
-            raise CertError(f"invalid name {n!r}: use 1-64 characters from [A-Za-z0-9_.-]")
+        try:
+            check_name(n)
+        except ValueError as e:
+            raise CertError(str(e)) from None
     if len(set(clients)) != len(list(clients)):
         raise CertError("duplicate client names")
     for hs in routers.values():

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from tclbase.cliutil import actions, command, usage_on
+from tclbase.cliutil import actions, command, deprecated_alias, emit, json_arg, usage_on
 from tclbase.errors import UsageError
 
 
@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                  dest="deploy_command")
 
     c = command(ds, "certs", _certs, "issue a CA, router certificates (SAN) and client certificates")
-    c.add_argument("--out", required=True, help="directory to write")
+    c.add_argument("-o", "--out", required=True, help="directory to write")
     c.add_argument("--hosts", default="", help="comma-separated hosts of the (single) router 'router' "
                                                 "(short for --router router=HOSTS)")
     c.add_argument("--router", action="append", default=[], metavar="NAME=HOST[,HOST...]",
@@ -28,11 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--client", action="append", default=[], metavar="NAME",
                    help="a client certificate with CN NAME, e.g. agent-a0 (repeatable; comma lists allowed)")
     c.add_argument("--days", type=int, default=825, help="validity of issued certificates (default 825)")
-    c.add_argument("--force", action="store_true", help="overwrite existing certificates")
+    c.add_argument("--overwrite", action="store_true", help="replace existing certificates")
+    deprecated_alias(c, "--force", "--overwrite")
+    json_arg(c)
 
     i = command(ds, "init", _init, "create a fleet bundle: roster, certificates, passwords")
     i.add_argument("--fleet", required=True, help="fleet id")
-    i.add_argument("--out", required=True, help="bundle directory")
+    i.add_argument("-o", "--out", required=True, help="bundle directory")
     i.add_argument("--router", action="append", default=[], required=True,
                    metavar="NAME=HOST[:PORT][@PEER,...]",
                    help="a router; @PEER makes it connect to router PEER (router-to-router, repeatable)")
@@ -42,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a worker process hosting these agent ids under one credential")
     i.add_argument("--host-worker", action="append", default=[], metavar="NAME=ID,ID...[@ROUTER]",
                    help="a worker on the host transport (per-worker gossip and membership keys, "
-                        "edge_agent.hostlink): its ACL is per worker, not per agent")
+                        "edge_agent.host_transport): its ACL is per worker, not per agent")
     i.add_argument("--bridge", action="append", default=[], metavar="PREFIX[@ROUTER]",
                    help="a serial bridge: the Uno's four agents PREFIX0..PREFIX3 under one credential")
     i.add_argument("--coordinator", action="store_true",
@@ -54,7 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="TLS without client certificates (single router only; ACL then matches usernames only)")
     i.add_argument("--max-sessions", type=int, default=4000, help="router transport/unicast/max_sessions")
     i.add_argument("--lease-ms", type=int, default=3000, help="link lease (liveliness loss after SIGSTOP)")
-    i.add_argument("--force", action="store_true", help="replace an existing bundle")
+    i.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
+    deprecated_alias(i, "--force", "--overwrite")
+    json_arg(i)
 
     n = command(ds, "install", _install, "install one host's role from a bundle under a root directory")
     n.add_argument("--bundle", required=True, help="bundle directory from `tclfleet deploy init`")
@@ -63,19 +67,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="router name, agent id (agent/bridge), worker name, or fleet id (coordinator)")
     n.add_argument("--root", default="/", help="install root (default /)")
     n.add_argument("--path-root", help="root the installed files refer to (default: --root)")
-    n.add_argument("--command-key", help="command key file from `tclfleet keys new` (agents get only the "
+    n.add_argument("--command-key", metavar="FILE", help="command key file from `tclfleet keys new` (agents get only the "
                                          "public half of an Ed25519 key; the coordinator the signing key)")
     n.add_argument("--agent-config", help="agent TOML to install as <role>-<name>.toml")
     n.add_argument("--serial-port", default="/dev/ttyACM0", help="bridge: the Arduino's device (default /dev/ttyACM0)")
     n.add_argument("--python", help="interpreter of the venv holding tclfleet, used by the units (default: this one)")
     n.add_argument("--group", help="services' group: secrets become root:GROUP 0640 (needs root)")
+    json_arg(n)
 
     r = command(ds, "router", _router, "run a Zenoh router from a JSON5 config file (until SIGTERM)")
-    r.add_argument("--config", required=True, help="router JSON5 file (e.g. /etc/tclfleet/zenoh/router-hub.json5)")
-    r.add_argument("--log", help="zenoh log level (error, warn, info, debug)")
+    r.add_argument("--zenoh-config", dest="config", metavar="FILE", required=True,
+                   help="router's Zenoh JSON5 file (e.g. /etc/tclfleet/zenoh/router-hub.json5)")
+    deprecated_alias(r, "--config", "--zenoh-config")
+    r.add_argument("--zenoh-log-level", dest="log", metavar="LEVEL",
+                   help="zenoh's own log level (error, warn, info, debug)")
 
     k = command(ds, "check", _check, "load a Zenoh config file and print its mode, endpoints, TLS and ACL summary")
-    k.add_argument("config", help="JSON5 file")
+    k.add_argument("config", metavar="ZENOH_CONFIG", help="Zenoh JSON5 file")
+    json_arg(k)
 
 
 def _split(items: list[str]) -> list[str]:
@@ -95,9 +104,9 @@ def _certs(args: argparse.Namespace) -> int:
         name, _, hosts = spec.partition("=")
         routers[name] = _split([hosts])
     with usage_on(CertError, FileExistsError):
-        made = make_certs(args.out, routers, _split(args.client), overwrite=args.force, days=args.days)
-    for label, w in made.items():
-        print(f"{label}: {w.cert}" + (f" (key {w.key})" if w.key else ""))
+        made = make_certs(args.out, routers, _split(args.client), overwrite=args.overwrite, days=args.days)
+    emit(args, {label: {"cert": str(w.cert), "key": str(w.key) if w.key else None} for label, w in made.items()},
+         "\n".join(f"{label}: {w.cert}" + (f" (key {w.key})" if w.key else "") for label, w in made.items()))
     return 0
 
 
@@ -152,9 +161,11 @@ def _init(args: argparse.Namespace) -> int:
     with usage_on(InstallError, CertError, FileExistsError):
         for r in roster.routers:
             check_host(r.host)
-        written = init_bundle(args.out, roster, overwrite=args.force)
-    print(f"bundle {args.out}: fleet {roster.fleet}, {len(roster.routers)} router(s), "
-          f"{len(roster.principals)} principal(s), mTLS {'on' if roster.mtls else 'off'}; {len(written)} files")
+        written = init_bundle(args.out, roster, overwrite=args.overwrite)
+    emit(args, {"bundle": str(args.out), "fleet": roster.fleet, "routers": [r.name for r in roster.routers],
+                "principals": len(roster.principals), "mtls": roster.mtls, "written": [str(w) for w in written]},
+         f"bundle {args.out}: fleet {roster.fleet}, {len(roster.routers)} router(s), "
+         f"{len(roster.principals)} principal(s), mTLS {'on' if roster.mtls else 'off'}; {len(written)} files")
     print("keep it offline: it holds the CA key (certs/ca.key) and every password (secrets/passwords.json)")
     return 0
 
@@ -172,8 +183,8 @@ def _install(args: argparse.Namespace) -> int:
         written = install(b, args.role, args.name, root=args.root, path_root=args.path_root,
                           command_key=args.command_key, serial_port=args.serial_port, python=args.python,
                           agent_config=args.agent_config, group=args.group)
-    for p in written:
-        print(f"wrote {p}")
+    emit(args, {"written": [str(p) for p in written], "unit": f"tclfleet-{args.role}@{args.name}"},
+         "\n".join(f"wrote {p}" for p in written) or None)
     if args.command_key and args.role in ("agent", "worker", "bridge"):
         from edge_agent.fleetkeys import load_key
 
@@ -217,5 +228,5 @@ def _check(args: argparse.Namespace) -> int:
             "acl": {"enabled": acl.get("enabled"), "default": acl.get("default_permission"),
                     "rules": len(acl.get("rules") or []), "subjects": len(acl.get("subjects") or [])},
             "shared_memory": g("transport/shared_memory/enabled")}
-    print(json.dumps(info, indent=1))
+    emit(args, info, json.dumps(info, indent=1))   # JSON either way; --json also keeps stdout to it
     return 0

@@ -31,12 +31,12 @@ LAYOUT = ("/etc/tclfleet/", "/var/lib/tclfleet/")   # absolute paths of the inst
 
 # one comment per field: the flag of `tclfleet coordinator` that overrides it
 FLAGS = {
-    "coordinator": {"fleet": "--fleet", "key": "--key: the signing key `deploy install` puts there",
-                    "store": "--store: SQLite telemetry store", "name": "--name: run name in the store",
+    "coordinator": {"fleet": "--fleet", "key": "--command-key: the signing key `deploy install` puts there",
+                    "store": "--store: SQLite telemetry store", "name": "--run-name: run name in the store",
                     "seq_file": "--seq-file: last sequence number across restarts",
                     "metrics_port": "--metrics-port: OpenMetrics on http://ADDR:PORT/metrics",
                     "metrics_addr": "--metrics-addr: address of the metrics endpoint",
-                    "operators": "--operator-pub: public keys of operators (mqtt-gateway)"},
+                    "operators": "--operator-key: public keys of operators (mqtt-gateway)"},
     "zenoh": {"config": "--zenoh-config: TLS + user/password of principal `coordinator`",
               "connect": "--connect: extra endpoints (the config names its router)"},
     "commands": {"mode": "--mode: free | sync | desync | regulate | thermostat",

@@ -60,7 +60,7 @@ def init_bundle(out: str | Path, roster: zconf.Roster, overwrite: bool = False) 
     random passwords for every principal. Refuses to touch an existing bundle unless ``overwrite``."""
     out = Path(out)
     if (out / "roster.json").exists() and not overwrite:
-        raise InstallError(f"{out} already holds a bundle (use --force to replace it)")
+        raise InstallError(f"{out} already holds a bundle (use --overwrite to replace it)")
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
     hosts = {r.name: [r.host] for r in roster.routers}

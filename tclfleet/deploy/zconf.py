@@ -78,7 +78,7 @@ class Principal:
     name: str                     # agent id, worker name, router name; "coordinator" / "harness"
     agents: list[str] = field(default_factory=list)    # ids it acts for (agent: [name]; worker: hosted ids)
     router: str = ""              # the router it connects to (clients)
-    transport: str = "agent"      # a worker's: "agent" (per-agent keys) or "host" (edge_agent.hostlink)
+    transport: str = "agent"      # a worker's: "agent" (per-agent keys) or "host" (edge_agent.host_transport)
 
     @property
     def user(self) -> str:

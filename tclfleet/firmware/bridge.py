@@ -22,7 +22,6 @@ with each agent's last reported temperature and phase. Meanwhile the agents stay
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import signal
 import sys
@@ -31,11 +30,12 @@ import time
 from functools import partial
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import serial
 
 from edge_agent.law import LawConfig, TCLParams, TCLState, regulation_state
-from edge_agent.law.tick import HELD_LONG
+from edge_agent.law.state import HELD_LONG
 
 from . import board_tcls
 from . import protocol as pr
@@ -225,13 +225,9 @@ class BoardLaw:
 
 
 def law_config(d: dict) -> LawConfig:
-    """A LawConfig from a law dict (``board_tcls.LAW``, a golden vector's config); the regulation
-    fields (``min_on``, ``min_off``, ``arc_edges``, ``cycle_factor``) are optional."""
-    extra = {k: d[k] for k in ("min_on", "min_off", "max_cycles_per_hour", "arc_edges", "cycle_factor", "reg_hold",
-                               "reg_reserve") if k in d}
-    return LawConfig(dt=d["dt"], samples_per_tick=d["samples_per_tick"], phase_mode=d["phase_mode"],
-                     lock_gain=d["lock_gain"], max_rate_dev=d["max_rate_dev"], guard=d["guard"],
-                     guard_margin=d["guard_margin"], **extra)
+    """A LawConfig from a law dict (``board_tcls.LAW``, a golden vector's config): its ``[law]`` keys,
+    each checked against the declaration; absent ones take the law's defaults."""
+    return msgspec.convert(d, LawConfig)
 
 
 class Bridge:
@@ -255,11 +251,11 @@ class Bridge:
                                 T0=p["T0"], theta0=p["theta0"], law=law, **kw)
                     for aid, p in zip(self.ids, self.tcls)]
         self.cfgs = configs(self.law)
-        # one law for the board: an agent's automatic lock-out (AgentConfig.lockout_auto) depends on its
+        # one law for the board: an agent's automatic lock-out ("auto", resolved by AgentConfig) depends on its
         # own cycle, the board has one CONFIG for all — the longest of them, for every agent
         on, off = max(c.law.min_on for c in self.cfgs), max(c.law.min_off for c in self.cfgs)
         if (on, off) != (self.law.min_on, self.law.min_off):
-            self.law = dataclasses.replace(self.law, min_on=on, min_off=off)
+            self.law = msgspec.structs.replace(self.law, min_on=on, min_off=off)
             self.cfgs = configs(self.law)
         self.conn = BoardConnection(url, self.law, self.tcls, baud=baud)
         self.agents: list = []

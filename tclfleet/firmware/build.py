@@ -1,5 +1,6 @@
 """Offline build of the firmware with Debian's avr-gcc + Arduino core (``firmware/Makefile``),
-the host builds of the C++ core, and the simavr harness."""
+the host builds of the C++ core, and the simavr harness; where the firmware project is
+(:func:`firmware_sources`) and where its builds go (:func:`firmware_workdir`)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,12 @@ import os
 import re
 import shutil
 import subprocess
+from importlib import resources
 from pathlib import Path
 
-from . import FIRMWARE_DIR
+from tclbase import __version__
+
+from . import FIRMWARE_DIR, REPO_ROOT
 
 APT_PKGS = ("gcc-avr", "avr-libc", "binutils-avr", "arduino-core-avr", "simavr", "libsimavr-dev")
 ARDUINO_CORE = Path("/usr/share/arduino/hardware/arduino/avr/cores/arduino")
@@ -19,6 +23,45 @@ SRAM_BYTES, FLASH_BYTES = 2048, 32768 - 512      # ATmega328P; optiboot takes 51
 
 class ToolchainMissing(RuntimeError):
     pass
+
+
+class SourcesMissing(RuntimeError):
+    """Neither the packaged firmware project nor this package's checkout is there (a broken install)."""
+
+
+def _packaged_sources() -> Path:
+    return Path(str(resources.files("tclfleet.firmware") / "sources"))
+
+
+def _is_checkout() -> bool:
+    """This package runs from the checkout that holds ``firmware/`` (an editable install or ``python -m``
+    in the tree), not from an install whose parent folder merely has a ``firmware/``."""
+    pyproject = REPO_ROOT / "pyproject.toml"
+    return (FIRMWARE_DIR / "platformio.ini").is_file() and pyproject.is_file() \
+        and 'name = "tclfleet"' in pyproject.read_text(encoding="utf-8")
+
+
+def firmware_sources() -> Path:
+    """The firmware project (platformio.ini, src/, lib/, test/, emu/, Makefile): the copy a wheel ships
+    as ``tclfleet/firmware/sources`` (pyproject.toml maps firmware/ there), else the checkout's
+    ``firmware/`` when this package runs from it — the same files, which a checkout keeps only once."""
+    packaged = _packaged_sources()
+    if (packaged / "platformio.ini").is_file():
+        return packaged
+    if _is_checkout():
+        return FIRMWARE_DIR
+    raise SourcesMissing(f"the firmware sources are missing: neither {packaged} (an installed wheel) nor "
+                         f"{FIRMWARE_DIR} (a checkout) holds platformio.ini; reinstall tclfleet")
+
+
+def firmware_workdir() -> Path:
+    """Where builds of the firmware go (``build/`` of the Makefile, ``.pio/`` of PlatformIO): the
+    checkout's ``firmware/`` itself (both are git-ignored there), or for an installed wheel a per-user
+    cache folder, since site-packages may be read-only and is no place for build output."""
+    if firmware_sources() == FIRMWARE_DIR:
+        return FIRMWARE_DIR
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "tclfleet" / f"firmware-{__version__}"
 
 
 def missing_tools() -> list[str]:
@@ -33,7 +76,7 @@ def missing_tools() -> list[str]:
 
 def install_sysdeps() -> None:
     """``make -C firmware sysdeps``: apt-get the Debian packages that are missing."""
-    subprocess.run(["make", "-C", str(FIRMWARE_DIR), "sysdeps"], check=True)
+    subprocess.run(["make", "-C", str(firmware_sources()), "sysdeps"], check=True)
 
 
 def ensure_toolchain(install: bool = False) -> None:
@@ -47,9 +90,11 @@ def ensure_toolchain(install: bool = False) -> None:
 
 
 def make(*targets: str, build_dir: str | Path | None = None, extra: dict[str, str] | None = None) -> Path:
-    """Run ``make -C firmware <targets>``; returns the build directory."""
-    bdir = Path(build_dir) if build_dir else FIRMWARE_DIR / "build"
-    args = ["make", "-s", "-C", str(FIRMWARE_DIR), f"BUILD={bdir.resolve()}", f"-j{min(2, os.cpu_count() or 1)}"]
+    """Run ``make -C firmware <targets>`` (the sources stay read-only: output goes to ``build_dir``,
+    default ``build/`` of :func:`firmware_workdir`); returns the build directory."""
+    bdir = Path(build_dir) if build_dir else firmware_workdir() / "build"
+    bdir.mkdir(parents=True, exist_ok=True)
+    args = ["make", "-s", "-C", str(firmware_sources()), f"BUILD={bdir.resolve()}", f"-j{min(2, os.cpu_count() or 1)}"]
     args += [f"{k}={v}" for k, v in (extra or {}).items()]
     r = subprocess.run(args + list(targets), capture_output=True, text=True)
     if r.returncode != 0:
@@ -70,7 +115,7 @@ def build_emulator(build_dir: str | Path | None = None) -> Path:
 
 def build_host(target: str, build_dir: str | Path | None = None) -> Path:
     """A host binary: ``host/test_core_float``, ``host/golden_double``, ..."""
-    bdir = (Path(build_dir) if build_dir else FIRMWARE_DIR / "build").resolve()
+    bdir = (Path(build_dir) if build_dir else firmware_workdir() / "build").resolve()
     make(str(bdir / target), build_dir=bdir)
     return bdir / target
 

@@ -7,45 +7,52 @@ import json
 import sys
 import time
 
-from tclbase.cliutil import actions, command, usage_on
+from tclbase.cliutil import actions, command, deprecated_alias, emit, json_arg, usage_on
 from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     f = command(sub, "flash", _flash, "upload the firmware to an Arduino Uno (pio run -t upload)")
-    f.add_argument("--port", help="serial port of the board (default: auto-detect)")
+    f.add_argument("--serial-port", dest="port", help="serial port of the board (default: auto-detect)")
+    deprecated_alias(f, "--port", "--serial-port")
     f.add_argument("--env", default="uno", help="PlatformIO environment (default: uno)")
     f.add_argument("--avrdude", action="store_true",
                    help="offline: build with Debian's avr-gcc (firmware/Makefile) and upload with avrdude")
     f.add_argument("--dry-run", action="store_true", help="print the upload command instead of running it")
     f.add_argument("--list", action="store_true", help="list the boards found and exit")
+    json_arg(f)
 
     fsub = actions(sub, "firmware", "build the firmware offline, report its size, run it in the emulator",
                    "Offline firmware tools: the same sources `pio run -e uno` builds, compiled with Debian's "
                    "avr-gcc and Arduino core; the simavr emulator.", dest="fw_command")
     b = command(fsub, "build", _build, "build firmware/build/firmware.{elf,hex} and print flash/SRAM use")
     b.add_argument("--install", action="store_true", help="apt-get the toolchain if missing")
+    json_arg(b)
     pi = command(fsub, "pio", _pio, "run PlatformIO offline in firmware/ (e.g. `run -e uno_offline`)")
     pi.add_argument("pio_args", nargs=argparse.REMAINDER, help="arguments for pio")
     e = command(fsub, "emulate", _emulate, "run the firmware in simavr with its UART on a TCP port")
     e.add_argument("--port", type=int, default=0, help="TCP port (default: any free port)")
-    e.add_argument("--seconds", type=float, default=0, help="stop after this much simulated time (default: never)")
-    e.add_argument("--log", help="pin log file")
+    e.add_argument("--duration", dest="seconds", type=float, default=0,
+                   help="stop after this many simulated seconds (default: never)")
+    deprecated_alias(e, "--seconds", "--duration")
+    e.add_argument("--pin-log", dest="log", metavar="FILE", help="pin log file")
     e.add_argument("--vcd", help="VCD trace file (GTKWave)")
     e.add_argument("--realtime", action="store_true", help="throttle to real time")
 
     br = command(sub, "bridge", _bridge, "bridge a board's agents into a Zenoh fleet over serial")
-    br.add_argument("--port", required=True, help="pyserial URL: /dev/ttyACM0, socket://127.0.0.1:PORT, ...")
+    br.add_argument("--serial-port", dest="port", required=True,
+                    help="serial port of the board, a pyserial URL: /dev/ttyACM0, socket://127.0.0.1:PORT, ...")
+    deprecated_alias(br, "--port", "--serial-port")
     br.add_argument("--baud", type=int, default=115200)
     br.add_argument("--check", action="store_true", help="connect, print the board's identity and counters, exit")
     br.add_argument("--fleet", default="default", help="fleet name (default: 'default')")
     br.add_argument("--prefix", default="uno", help="agent ids are <prefix>0..3 (default: uno)")
     br.add_argument("--neighbours", help="comma-separated fleet agents the board's agents gossip with")
-    br.add_argument("--zenoh-config", help="Zenoh JSON5 config file")
-    br.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode")
+    br.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
+    br.add_argument("--zenoh-mode", dest="mode", choices=["peer", "client"], help="Zenoh mode")
     br.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to")
     br.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on")
-    br.add_argument("--command-key", help="key file of `tclfleet keys new` used to verify commands")
+    br.add_argument("--command-key", metavar="FILE", help="key file of `tclfleet keys new` used to verify commands")
     br.add_argument("--state-dir", help="directory keeping the last accepted command/signal sequences across "
                                         "restarts (default with a key: $XDG_STATE_HOME/tclfleet/bridge-PREFIX, as root "
                                         "/var/lib/tclfleet/bridge-PREFIX)")
@@ -64,13 +71,16 @@ def _flash(args: argparse.Namespace) -> int:
     from .flash import BOARD_VIDS, FlashError, detect_boards, flash
     if args.list:
         boards = detect_boards()
-        for p in boards:
-            print(f"{p.device}\t{BOARD_VIDS[p.vid]}\t{p.description}")
         if not boards:
             raise UsageError("no board attached")
+        emit(args, {"boards": [{"device": p.device, "board": BOARD_VIDS[p.vid], "description": p.description}
+                               for p in boards]},
+             "\n".join(f"{p.device}\t{BOARD_VIDS[p.vid]}\t{p.description}" for p in boards))
         return 0
     with usage_on(FlashError):
-        return flash(args.port, args.env, args.avrdude, args.dry_run)
+        rc = flash(args.port, args.env, args.avrdude, args.dry_run)
+    emit(args, {"dry_run": args.dry_run, "exit_code": rc})
+    return rc
 
 
 def _build(args: argparse.Namespace) -> int:
@@ -79,8 +89,8 @@ def _build(args: argparse.Namespace) -> int:
         ensure_toolchain(install=args.install)
     elf = build_firmware()
     mem = memory_usage(elf)
-    print(json.dumps({"elf": str(elf), "hex": str(elf.with_suffix(".hex")),
-                      **{k: v for k, v in mem.items() if k != "sections"}}, indent=1))
+    doc = {"elf": str(elf), "hex": str(elf.with_suffix(".hex")), **{k: v for k, v in mem.items() if k != "sections"}}
+    emit(args, doc, json.dumps(doc, indent=1))   # JSON either way; --json also keeps stdout to it
     return 0
 
 
@@ -97,7 +107,7 @@ def _pio(args: argparse.Namespace) -> int:
 
 def _emulate(args: argparse.Namespace) -> int:
     """Runs the firmware in simavr. Its UART is served on TCP (pyserial URL socket://127.0.0.1:PORT,
-    usable with `tclfleet bridge --port`); pin changes are logged with simulated timestamps."""
+    usable with `tclfleet bridge --serial-port`); pin changes are logged with simulated timestamps."""
     from .build import ToolchainMissing
     from .emulator import Emulator
     with usage_on(ToolchainMissing):

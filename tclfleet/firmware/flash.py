@@ -15,7 +15,7 @@ import sys
 
 from serial.tools import list_ports
 
-from . import FIRMWARE_DIR
+from .build import firmware_sources
 
 # USB vendor IDs: Arduino LLC / Arduino SRL, and the USB-serial chips of Uno clones
 BOARD_VIDS = {0x2341: "Arduino", 0x2A03: "Arduino", 0x1A86: "CH340", 0x0403: "FTDI", 0x10C4: "CP210x"}
@@ -47,7 +47,7 @@ def choose_port(port: str | None, ports=None) -> str:
                       f"(serial ports seen: {seen}). Plug the board in, or give --port.")
     if len(boards) > 1:
         raise NoBoard("several boards attached: " + ", ".join(f"{p.device} ({BOARD_VIDS[p.vid]})" for p in boards)
-                      + "; choose one with --port")
+                      + "; choose one with --serial-port")
     return boards[0].device
 
 
@@ -56,7 +56,7 @@ def upload_command(port: str, env: str = "uno", avrdude: bool = False, hex_path:
         return ["avrdude", "-p", "atmega328p", "-c", "arduino", "-P", port, "-b", "115200", "-D",
                 "-U", f"flash:w:{hex_path}:i"]
     pio = shutil.which("pio") or shutil.which("platformio")
-    return [pio or "pio", "run", "-d", str(FIRMWARE_DIR), "-e", env, "-t", "upload", "--upload-port", port]
+    return [pio or "pio", "run", "-d", str(firmware_sources()), "-e", env, "-t", "upload", "--upload-port", port]
 
 
 def flash(port: str | None = None, env: str = "uno", avrdude: bool = False, dry_run: bool = False) -> int:
@@ -74,5 +74,5 @@ def flash(port: str | None = None, env: str = "uno", avrdude: bool = False, dry_
     print(("would run: " if dry_run else "running: ") + " ".join(cmd), file=sys.stderr)
     if dry_run:
         return 0
-    env_vars = {**os.environ, "PLATFORMIO_SETTING_ENABLE_TELEMETRY": "no"}
-    return subprocess.run(cmd, env=env_vars).returncode
+    from .pio import pio_env
+    return subprocess.run(cmd, env=pio_env()).returncode

@@ -15,13 +15,13 @@ through the duty channel (``set_duty``), with the compressor lock-out switched o
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from msgspec.structs import replace
 
 from . import FIRMWARE_DIR, GOLDEN_DIR
-from .golden import ARC_EDGES, load
+from .golden import ARC_EDGES, law_config, load
 
 HEADER = FIRMWARE_DIR / "src" / "standalone_params.h"
 PYMOD = Path(__file__).with_name("board_tcls.py")
@@ -120,10 +120,10 @@ def regulation_dd(i: int, h: float) -> float | None:
 
 def standalone_reference(n_ticks: int) -> np.ndarray:
     """The standalone run (all four phases) in the Python law: switch states, ``(n_ticks·m, 4)``."""
-    from edge_agent.law import LawConfig, TCLParams, TCLState, complete_graph_step, da_tick, set_duty
+    from edge_agent.law import TCLParams, TCLState, complete_graph_step, da_tick, set_duty
 
     vec = load(GOLDEN_DIR / "da_hardware4.json")
-    base = LawConfig(**vec["config"])
+    base = law_config(vec["config"])
     reg = replace(base, min_on=REGULATION["min_on"], min_off=REGULATION["min_off"],
                   arc_edges=REGULATION["arc_edges"])
     tc = vec["tcls"]

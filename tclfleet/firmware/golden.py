@@ -33,8 +33,9 @@ def load(path: str | Path) -> dict:
 
 
 def law_config(config: dict) -> LawConfig:
-    """The vector's law configuration as an :class:`edge_agent.law.LawConfig`."""
-    return LawConfig(**config)
+    """The vector's law configuration as an :class:`edge_agent.law.LawConfig`; a vector without
+    ``min_on``/``min_off`` runs without lock-out (module docstring)."""
+    return LawConfig(**{"min_on": 0.0, "min_off": 0.0, **config}).validate()
 
 
 def regulation(config: dict) -> tuple[int, int, int, int, float]:

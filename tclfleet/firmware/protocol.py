@@ -328,10 +328,10 @@ class BoardLink:
     def load_vector(self, vec: dict) -> None:
         """Configure the board (bridged mode) with a golden vector's law (lock-out and duty channel
         included) and TCLs."""
-        from edge_agent.law import LawConfig
+        from .golden import law_config
 
         self.set_mode(MODE_BRIDGED)
-        self.request(CONFIG, law_config_payload(LawConfig(**vec["config"]), len(vec["tcls"])), expect=ACK)
+        self.request(CONFIG, law_config_payload(law_config(vec["config"]), len(vec["tcls"])), expect=ACK)
         for i, p in enumerate(vec["tcls"]):
             self.request(SET_AGENT, agent_payload(i, p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"], p["d"],
                                                   p["f_nat"], p["k"], p["T0"], p["theta0"]), expect=ACK)

@@ -1,5 +1,6 @@
 """The ``byzantine`` checker: how the honest agents fared beside hostile ones (Jepsen-style: it reads
-the recorded history of a fleet run and returns a verdict and a plot).
+the recorded history of a fleet run and returns a verdict). Its limits are the ``byzantine_*`` keys
+of ``[checkers]`` (:class:`tclbase.schema.fleet.FleetCheckers`, where their defaults are declared).
 
 The hostile agents are the ones the nemesis turned (``fault`` events of kind ``byzantine``); every
 other agent is honest. Judged, over the part of the run after the first attack (plus
@@ -13,7 +14,7 @@ other agent is honest. Judged, over the part of the run after the first attack (
   it, not judged: every quarantine restarts the round fleet-wide, and a restarted estimate is the
   agent's own natural frequency until the round converges again.
 * **aggregate** — with regulation: P_agg metered from the energy counters
-  (:func:`tclfleet.fleet.checkers.regulation_series`) never further from the baseline than
+  (:func:`tclfleet.fleet.powercheck.regulation_series`) never further from the baseline than
   ``byzantine_excursion`` × the committed capacity (1.5), and the largest deviation from
   base + r · cap is reported.
 * **comfort** — no honest agent outside its deadband + the guard margin (in telemetry), give or
@@ -33,15 +34,16 @@ other agent is honest. Judged, over the part of the run after the first attack (
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from .checkers import Run, Verdict, _plt, _shade, regulation_series
-from .scenario import FleetScenario
+from tclbase.schema.fleet import FleetCheckers
 
-DEFAULTS = {"byzantine_settle_s": 20.0, "byzantine_window_s": 20.0, "byzantine_consensus_tol": 0.01,
-            "byzantine_excursion": 1.5, "byzantine_obey_s": 10.0, "byzantine_leave_slack_s": 3.0}
+from .history import Run
+from .powercheck import regulation_series
+from .scenario import FleetScenario
+from .verdict import Verdict
+
+_DECLARED = FleetCheckers()     # the schema's defaults, for a scenario that leaves a limit unset
 
 
 def hostile_agents(run: Run) -> dict[str, str]:
@@ -54,12 +56,12 @@ def hostile_agents(run: Run) -> dict[str, str]:
     return out
 
 
-def _opt(sc: FleetScenario, k: str) -> float:
+def _limit(sc: FleetScenario, k: str) -> float:
     v = sc.checks.get(k)
-    return float(DEFAULTS[k] if v is None else v)
+    return float(getattr(_DECLARED, k) if v is None else v)
 
 
-def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
+def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
     hostile = hostile_agents(run)
     attacks = [e for e in run.events_of("fault") if e["detail"].get("fault") == "byzantine"]
     if not attacks:
@@ -71,8 +73,8 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
     # consensus against the honest mean, at the end
     t_end = min(sc.duration_s, max(float(run.tm[a]["t_run"].max()) for a in honest))
-    w = _opt(sc, "byzantine_window_s")
-    settle = _opt(sc, "byzantine_settle_s")
+    w = _limit(sc, "byzantine_window_s")
+    settle = _limit(sc, "byzantine_settle_s")
     t_from = min(max(t_end - w, t_attack + settle), t_end - 0.5)
     details["judged_from_s"] = round(t_from, 1)
     grid = np.linspace(t_from, t_end - 0.5, 20)
@@ -92,7 +94,7 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         m = float(np.mean(fn))
         errs.append(float(np.max(np.abs(np.asarray(f) - m)) / m))
         raw.append(float(np.max(np.abs(np.asarray(fr) - m)) / m))
-    tol = _opt(sc, "byzantine_consensus_tol")
+    tol = _limit(sc, "byzantine_consensus_tol")
     worst = max(errs) if errs else float("inf")
     details["consensus_max_rel_err"] = worst
     details["raw_estimate_max_rel_err"] = max(raw) if raw else float("inf")
@@ -102,16 +104,13 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
 
     # the aggregate, with regulation
     rs = regulation_series(run, sc) if sc.regulation is not None else None
+    lim = _limit(sc, "byzantine_excursion")
     if rs is not None:
-        t_f = rs["t"]
         exc = np.abs(rs["p"] - rs["base"]) / rs["cap"]
         dev = np.abs(rs["p"] - (rs["base"] + rs["r"] * rs["cap"])) / rs["cap"]
-        lim = _opt(sc, "byzantine_excursion")
         details.update(max_excursion_cap=float(exc.max()), max_deviation_cap=float(dev.max()))
         if not exc.max() <= lim:
             fails.append(f"P_agg {exc.max():.2f} cap from the baseline (limit {lim:g})")
-    else:
-        t_f = None
 
     # honest comfort
     out_band = []
@@ -119,7 +118,7 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         cfg = run.agents.get(a, {})
         if "Ts" not in cfg:
             continue
-        law = cfg.get("law", sc.law)
+        law = cfg.get("law") or sc.law.as_table()
         margin = float(law.get("guard_margin", 0.5))
         tick = float(law.get("dt", 1.0)) * float(law.get("samples_per_tick", 1))
         d = float(cfg.get("d", 0.5))
@@ -134,7 +133,7 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         fails.append(f"{len(out_band)} honest agents outside deadband + guard margin")
 
     # a dead honest host's agents leave within one lease, whatever a compromised roster claims
-    slack = _opt(sc, "byzantine_leave_slack_s")
+    slack = _limit(sc, "byzantine_leave_slack_s")
     kept, judged = [], 0
     for e in run.events_of("process_kill"):
         dead = set(e["detail"].get("agents") or []) - set(hostile)
@@ -161,7 +160,7 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
                      "worker died")
 
     # a leaked key signing far-future sequence numbers locks nobody out
-    obey = _opt(sc, "byzantine_obey_s")
+    obey = _limit(sc, "byzantine_obey_s")
     _, locked, _ = _obeyed_after(run, "leaked_key", honest, obey, "cmd_applied")
     for e in run.events_of("fault"):
         leaked_alpha = e["detail"].get("alpha") if e["detail"].get("fault") == "leaked_key" else None
@@ -180,7 +179,6 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
     if late:
         fails.append(f"{len(late)} honest agents obeyed no command of the new key within {within:g} s of the rotation")
 
-    plot = _draw(run, honest, hostile, rs, t_f, out)
     summary = (f"{len(hostile)} hostile ({', '.join(sorted(set(hostile.values())))}), {len(honest)} honest: "
                f"law frequency {worst:.1e} from the honest mean (raw gossip estimate "
                f"{details['raw_estimate_max_rel_err']:.1e})")
@@ -190,8 +188,8 @@ def check_byzantine(run: Run, sc: FleetScenario, out: Path) -> Verdict:
         summary += (f", the rotated key obeyed by {judged_rot - len(late)} of {judged_rot} within "
                     f"{details['rotation_max_lag_s'] or 0:.1f} s")
     summary += "; " + ("; ".join(fails) if fails else "every bound held")
-    return Verdict("byzantine", not fails, summary, details, plot)
-
+    return Verdict("byzantine", not fails, summary, details,
+                   figure={"honest": honest, "hostile": hostile, "regulation": rs, "excursion_limit": lim})
 
 
 def _obeyed_after(run: Run, fault: str, agents: list[str], within: float,
@@ -218,34 +216,3 @@ def _obeyed_after(run: Run, fault: str, agents: list[str], within: float,
             else:
                 missed.append(a)
     return judged, missed, lags
-
-def _draw(run: Run, honest: list[str], hostile: dict[str, str], rs, t_f, out: Path) -> str | None:
-    plt = _plt()
-    if plt is None:
-        return None
-    fig, axes = plt.subplots(2 if rs is not None else 1, 1, figsize=(9, 6 if rs is not None else 3.5), squeeze=False)
-    ax = axes[0][0]
-    for a in honest[:200]:
-        arr = run.tm[a]
-        ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:gray", lw=0.3, alpha=0.25)
-        ax.plot(arr["t_run"], arr.get("fl", arr["f"]) * 1e3, color="tab:blue", lw=0.4, alpha=0.4)
-    for a in list(hostile)[:50]:
-        arr = run.tm.get(a)
-        if arr is not None and arr["t_run"].size:
-            ax.plot(arr["t_run"], arr["f"] * 1e3, color="tab:red", lw=0.6, alpha=0.6)
-    ax.set_ylabel("f, mHz")
-    ax.set_title("honest agents' law frequency (blue; raw gossip estimate grey) and hostile agents (red)")
-    _shade(ax, run)
-    if rs is not None:
-        ax2 = axes[1][0]
-        ax2.plot(t_f, (rs["p"] - rs["base"]) / rs["cap"], label="(P_agg − base) / cap")
-        ax2.plot(t_f, rs["r"], label="r", lw=0.8)
-        for y in (-1.5, 1.5):
-            ax2.axhline(y, color="tab:red", ls="--", lw=0.8)
-        ax2.set_xlabel("fleet s into regulation")
-        ax2.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    path = out / "byzantine.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return str(path)

@@ -7,28 +7,30 @@ import json
 import sys
 from pathlib import Path
 
-from tclbase.cliutil import actions, command, new_run_folder, run_folder_args, usage_on
+import msgspec
+
+from tclbase.cliutil import actions, command, emit, json_arg, new_run_folder, run_folder_args, usage_on
 from tclbase.errors import UsageError
+from tclbase.schema.law import REGULATION_SETTINGS
 
 #: the agents' [law] settings of a fleet that regulates, where its scenario leaves them unset:
 #: fleet_regulation.toml's (arc edges centred: each agent computes its level from its own estimate of
 #: the fleet totals, and centred arcs keep those small differences from accumulating). The
 #: coordinator lays out balanced slots itself when it regulates (coordinator/service.py).
-#: (The lock-out needs no entry: a fleet's agents resolve an absent min_on/min_off as "auto" themselves,
-#: and a literal "auto" in a worker's law settings is refused there.)
-REGULATION_LAW = {"arc_anchor": "start", "arc_edges": "centred", "cycle_factor": 1.25}
+#: (The lock-out needs no entry: "auto" is the law's default, each agent resolves it from its own cycle.)
+REGULATION_LAW = {**REGULATION_SETTINGS, "arc_edges": "centred"}
 
 
 def regulation_law_defaults(sc) -> str | None:
     """Fill :data:`REGULATION_LAW` into the [law] of a scenario with a ``regulate`` phase where it
-    leaves them unset (``sc.law`` holds the keys the file gives); the line saying which, or None.
+    leaves them unset (``sc.law_given`` names the keys the file gives); the line saying which, or None.
     A fleet that never regulates keeps the plain law's defaults."""
     if not sc.totals:
         return None
-    used = {k: v for k, v in REGULATION_LAW.items() if k not in sc.law}
+    used = {k: v for k, v in REGULATION_LAW.items() if k not in sc.law_given}
     if not used:
         return None
-    sc.law.update(used)
+    sc.law = msgspec.structs.replace(sc.law, **used)
     return (f"regulation: {sc.name} leaves these to the regulation defaults: "
             + ", ".join(f"law.{k} = {v!r}" for k, v in used.items()))
 
@@ -55,8 +57,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     rp = command(fs, "report", _report, "re-run the checkers on a recorded run and rewrite its report",
                  needs=("matplotlib",))
     rp.add_argument("run", help="run folder")
+    json_arg(rp)
     cl = command(fs, "clean", _clean, "remove the emulated hosts a killed run left behind")
     cl.add_argument("--dry-run", action="store_true", help="only list them")
+    json_arg(cl)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -108,14 +112,20 @@ def _run(args: argparse.Namespace) -> int:
                         metrics_port=args.metrics_port)
     if args.dashboard:
         print(f"replay the run: tclfleet dashboard {out}")
-    print((out / "report.md").read_text())
-    print(f"report: {out / 'report.md'}")
+    emit(args, _verdicts_doc(out), f"{(out / 'report.md').read_text()}\nreport: {out / 'report.md'}")
     return 0 if ok else 1
+
+
+def _verdicts_doc(folder: Path) -> dict:
+    """The ``--json`` result of a judged run folder: its verdicts.json with where the report is."""
+    doc = json.loads((folder / "verdicts.json").read_text())
+    return {"run_folder": str(folder), "report": str(folder / "report.md"), **doc}
 
 
 def _report(args: argparse.Namespace) -> int:
     """Re-judge a finished run folder from its history.sqlite."""
-    from coordinator.store import StoreError, TelemetryStore
+    from coordinator.store import TelemetryStore
+    from coordinator.store_schema import StoreError
     from tclfleet.sim.scenario import ScenarioError
 
     from .checkers import run_checkers
@@ -136,7 +146,7 @@ def _report(args: argparse.Namespace) -> int:
     verdicts = run_checkers(db, sc)
     write_report(folder, sc, verdicts, info)
     ok = all(v.passed for v in verdicts)
-    print((folder / "report.md").read_text())
+    emit(args, _verdicts_doc(folder), (folder / "report.md").read_text())
     return 0 if ok else 1
 
 
@@ -158,7 +168,7 @@ def _clean(args: argparse.Namespace) -> int:
         for d in folders:
             shutil.rmtree(d, ignore_errors=True)
     verb = "would remove" if args.dry_run else "removed"
-    print(f"{verb} {len(names)} namespaces" + (f": {', '.join(names)}" if names else ""))
-    for d in folders:
-        print(f"{verb} {d}")
+    emit(args, {"dry_run": args.dry_run, "namespaces": names, "folders": folders},
+         "\n".join([f"{verb} {len(names)} namespaces" + (f": {', '.join(names)}" if names else ""),
+                    *(f"{verb} {d}" for d in folders)]))
     return 0

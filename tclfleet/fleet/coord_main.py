@@ -21,7 +21,8 @@ log = logging.getLogger("tclfleet.fleet.coord_main")
 
 
 def main(argv: list[str] | None = None) -> int:
-    from coordinator.service import Coordinator, CoordinatorConfig
+    from coordinator.service import Coordinator
+    from coordinator.service_config import CoordinatorConfig
 
     from .spec import read_spec, stop_event, zenoh_factory
 

@@ -1,6 +1,8 @@
-"""Emulated hosts for the fleet harness: network namespaces joined by a bridge, and real packet faults.
+"""Emulated hosts for the fleet harness: network namespaces joined by a bridge. The packet faults on
+them are :mod:`tclfleet.fleet.netfaults` (whose :class:`~tclfleet.fleet.netfaults.TestNet` is the
+class to use).
 
-:class:`TestNet` ``(tag, count, subnet)`` creates, for a run tagged ``tag``::
+:class:`HostNamespaces` ``(tag, count, subnet)`` creates, for a run tagged ``tag``::
 
     tf-<tag>-br                 a namespace holding only the bridge ``br0`` and one veth ``h<i>`` per host
     tf-<tag>-h0 … h<count-1>    one namespace per host: ``lo`` up, ``eth0`` (the veth's peer) with
@@ -15,49 +17,16 @@ namespace (``ip -j addr`` / ``ip -j route show table all``): the addresses exist
 namespaces, and with no default route there no packet can leave them. IPv6 is switched off in every
 namespace, so there are no link-local addresses that the IPv4 nftables rules would not see.
 
-Safety: every command goes through :meth:`TestNet._cmd`, which runs ``ip``/``tc`` with ``-n NS`` or
+Safety: every command goes through :meth:`HostNamespaces._cmd`, which runs ``ip``/``tc`` with ``-n NS`` or
 ``nft``/``sysctl`` under ``ip netns exec NS``, never without a namespace, and refuses any namespace
-this :class:`TestNet` did not create. ``ip netns add/del/pids`` only ever take ``tf-`` names.
+this :class:`HostNamespaces` did not create. ``ip netns add/del/pids`` only ever take ``tf-`` names.
 
-Lifetime: :meth:`TestNet.close` (also the context manager's exit and an :mod:`atexit` hook) SIGKILLs
+Lifetime: :meth:`HostNamespaces.close` (also the context manager's exit and an :mod:`atexit` hook) SIGKILLs
 every process in each namespace (``ip netns pids``), waits for them to go, then ``ip netns del`` each;
 it is idempotent and carries on past errors, so a second call finishes what an interrupted first
 left. Leftovers of a killed harness are found by name: :func:`leftovers` / :func:`clean`
 (``tclfleet fleet clean``).
 
-Faults (each returns a JSON-able record of what was really installed, for the history)::
-
-    partition(groups)         -> {"op": "net_partition", "rules": [{host, ns, chain, handle, rule}, …]}
-    heal(record)                 deletes exactly those rule handles; counters(record): their drops
-    loss(host, percent, peer=None, proto=None, include_lo=False)
-                              -> {"op": "net_loss", "rules": […]};  unloss(record)
-    rate(host, kbit, …)       -> {"op": "net_rate", "qdiscs": [{ns, dev, cmd}, …]};  unrate(host)
-    link_down(host) / link_up(host) -> {"op": "link_down"|"link_up", ns, dev, cmd}
-    host_kill(host, sig)      -> [pids signalled]
-    reset()                      every rule flushed, every tbf removed, every link up
-
-``partition``: in every host, input drops ``ip saddr`` of the hosts in other groups and output drops
-``ip daddr`` of them (two rules per host, both directions cut at both ends). Hosts in no group form
-one more group together. Loopback traffic inside a host is never touched (it carries only the host's
-own addresses).
-
-``loss``: ``numgen random mod 10000 < round(percent*100) drop`` on the host's *input* chain (so
-0.01 % resolution), optionally only from one ``peer`` host's address and only ``udp``/``tcp``.
-Traffic between processes of one host — an agent and its own host's router, even when addressed to
-the host's ``eth0`` address — goes over ``lo`` inside that namespace and also passes the input hook;
-by default the rule carries ``iifname "eth0"`` so it only hits traffic from other hosts;
-``include_lo=True`` drops it on ``lo`` as well. TCP losses are retransmitted (delay, not loss).
-Measured (``tests/fleet/test_netns.py``, 4 runs): 20 % on UDP over 3,000 datagrams dropped 19.7,
-20.2, 20.7, 21.0 %, each time exactly the rule's nft counter. With ``include_lo`` a host's echo to
-itself passes the input hook twice (request and reply on ``lo``): 50 % loss let 24–27 % through.
-
-``rate``: ``tc qdisc replace dev … root tbf rate <kbit>kbit burst <B> latency <ms>ms`` on the host's
-``eth0`` (its egress) and, with ``direction="both"`` (the default), on its bridge-side veth ``h<i>``
-in the bridge namespace (its ingress). There is no ``netem`` on this machine: delay/jitter are not
-offered. Measured: at 2,000 kbit/s, 250 kB over TCP took 1.03 s (expected 1.00 s; 1 ms unlimited).
-
-``link_down``/``link_up``: ``ip -n HOST link set eth0 down|up``; the kernel drops the subnet route
-while the link is down and puts it back when it comes up (the address stays).
 
 Observing the fleet from the root namespace (measured, ``test_router_over_unixsock``): a Zenoh router
 started inside host 0 with ``--listen tcp/<addr0>:7447 --listen unixsock-stream//tmp/<x>.sock`` is
@@ -89,7 +58,6 @@ _TAG_RE = re.compile(r"^[a-z0-9]{1,8}$")
 _NS_RE = re.compile(r"^tf-[a-z0-9]{1,8}-(br|h[0-9]{1,3})$")
 _PREFIX_RE = re.compile(r"^tf-[a-z0-9-]*$")
 _RFC1918 = [ipaddress.ip_network(n) for n in ("10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16")]
-_HANDLE_RE = re.compile(r"# handle (\d+)\s*$", re.M)
 
 
 class NetnsError(RuntimeError):
@@ -194,13 +162,11 @@ def check_subnet(subnet: str, count: int) -> ipaddress.IPv4Network:
     return net
 
 
-class TestNet:
+class HostNamespaces:
     """``count`` emulated hosts in namespaces ``tf-<tag>-h<i>``, bridged in ``tf-<tag>-br``.
 
     Hosts are numbered 0…count-1; host ``i`` has address :meth:`addr` ``(i)`` on ``eth0``. Start a
     process inside host ``i`` with :meth:`exec_prefix` ``(i) + argv`` (or :meth:`run`/:meth:`popen`)."""
-
-    __test__ = False       # not a pytest class
 
     def __init__(self, tag: str, count: int, subnet: str = "10.213.0.0/24"):
         if not _TAG_RE.match(tag or ""):
@@ -250,10 +216,15 @@ class TestNet:
     def pids(self, i: int) -> list[int]:
         return _ns_pids(self._guard(self.ns(i)))
 
+    def host_kill(self, host: int, sig: int = signal.SIGKILL) -> list[int]:
+        """Send ``sig`` to every process of ``host`` (with SIGKILL: until none is left)."""
+        return _kill_ns(self._guard(self.ns(host)), sig)
+
+
     # ---- the one command helper ---------------------------------------------------------------
     def _guard(self, ns: str) -> str:
         if self.closed or ns not in self._mine:
-            raise NetnsError(f"refused: namespace {ns!r} is not one this TestNet ({self.tag}) holds")
+            raise NetnsError(f"refused: namespace {ns!r} is not one this net ({self.tag}) holds")
         return ns
 
     def _cmd(self, ns: str, tool: str, *args: str, input: str | None = None,
@@ -309,172 +280,8 @@ class TestNet:
             self.closed = True
             atexit.unregister(self.close)
 
-    def __enter__(self) -> TestNet:
+    def __enter__(self) -> HostNamespaces:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    # ---- nftables faults ----------------------------------------------------------------------
-    def _add_rule(self, host: int, chain: str, rule: str) -> dict:
-        out = self._cmd(self.ns(host), "nft", "--echo", "--handle", "add", "rule", *TABLE.split(), chain, rule).stdout
-        m = _HANDLE_RE.search(out)
-        if not m:
-            raise NetnsError(f"nft gave no handle for {rule!r}: {out!r}")
-        return {"host": host, "ns": self.ns(host), "chain": chain, "handle": int(m.group(1)), "rule": rule}
-
-    def _del_rules(self, record: dict) -> dict:
-        deleted, missing = [], []
-        for r in record.get("rules", []):
-            p = self._cmd(self.ns(r["host"]), "nft", "delete", "rule", *TABLE.split(), r["chain"],
-                          "handle", str(r["handle"]), check=False)
-            (deleted if p.returncode == 0 else missing).append(r["handle"])
-        return {"op": record.get("op", "") + "_heal", "deleted": deleted, "missing": missing}
-
-    def partition(self, groups: list[list[int]], action: str = "drop") -> dict:
-        """Cut the hosts of each group from those of every other group (hosts in no group form one
-        more group). ``action``: ``"drop"`` (silently: connections time out, leases expire) or
-        ``"reject"`` (TCP answered with a reset, the rest with ICMP admin-prohibited: links close at
-        once). Record: every rule installed, with its host, chain and nft handle."""
-        if action not in ("drop", "reject"):
-            raise NetnsError(f"partition action must be 'drop' or 'reject', got {action!r}")
-        seen: dict[int, int] = {}
-        for g, members in enumerate(groups):
-            for h in members:
-                self.ns(h)
-                if h in seen:
-                    raise NetnsError(f"host {h} in two groups of {groups}")
-                seen[h] = g
-        rest = [h for h in range(self.count) if h not in seen]
-        for h in rest:
-            seen[h] = len(groups)
-        rules = []
-        for h in range(self.count):
-            others = [self.addr(o) for o in range(self.count) if seen[o] != seen[h]]
-            if not others:
-                continue
-            s = "{ " + ", ".join(others) + " }"
-            if action == "drop":
-                for chain, match in (("input", f"ip saddr {s}"), ("output", f"ip daddr {s}")):
-                    rules.append(self._add_rule(h, chain, f"{match} counter drop comment \"tf partition\""))
-            else:
-                # Refused where it arrives, so that the refusal reaches the sender: its resets and
-                # ICMP errors pass; every other packet from the far side is answered with a TCP
-                # reset or ICMP admin-prohibited. (An output rule would turn the sender's own
-                # packets into soft errors: its TCP links would linger until their lease expires.)
-                m = f"ip saddr {s}"
-                for rule in (f"{m} tcp flags rst accept comment \"tf partition\"",
-                             f"{m} meta l4proto icmp accept comment \"tf partition\"",
-                             f"{m} meta l4proto tcp counter reject with tcp reset comment \"tf partition\"",
-                             f"{m} counter reject with icmpx type admin-prohibited comment \"tf partition\""):
-                    rules.append(self._add_rule(h, "input", rule))
-        return {"op": "net_partition", "action": action,
-                "groups": [list(g) for g in groups] + ([rest] if rest and groups else []), "rules": rules}
-
-    def heal(self, record: dict) -> dict:
-        """Delete exactly the rules of ``record`` (partition or loss). Returns the handles deleted and
-        those already gone (``missing``)."""
-        return self._del_rules(record)
-
-    unloss = heal
-
-    def counters(self, record: dict) -> list[dict]:
-        """What ``record``'s rules have dropped so far: one ``{host, chain, handle, packets, bytes}``
-        per rule still installed (nft counters; for the history: the drops really done)."""
-        out = []
-        for r in record.get("rules", []):
-            js = json.loads(self._cmd(self.ns(r["host"]), "nft", "-j", "-a", "list", "chain",
-                                      *TABLE.split(), r["chain"]).stdout)
-            for item in js.get("nftables", []):
-                rule = item.get("rule")
-                if rule and rule.get("handle") == r["handle"]:
-                    for e in rule.get("expr", []):
-                        if "counter" in e:
-                            out.append({"host": r["host"], "chain": r["chain"], "handle": r["handle"],
-                                        **e["counter"]})
-        return out
-
-    def loss(self, host: int, percent: float, peer: int | None = None, proto: str | None = None,
-             include_lo: bool = False) -> dict:
-        """Drop ``percent`` % of the packets arriving at ``host`` at random (nft ``numgen random``):
-        only from ``peer``'s address if given, only ``proto`` (udp/tcp) if given; from other hosts
-        only (``iifname "eth0"``) unless ``include_lo``, which also drops the host's own lo traffic."""
-        if not 0 <= percent <= 100:
-            raise NetnsError(f"loss {percent!r} %: not in 0..100")
-        if proto not in (None, "udp", "tcp"):
-            raise NetnsError(f"loss proto {proto!r}: udp, tcp or None")
-        parts = []
-        if not include_lo:
-            parts.append('iifname "eth0"')
-        if peer is not None:
-            parts.append(f"ip saddr {self.addr(peer)}")
-        if proto:
-            parts.append(f"meta l4proto {proto}")
-        parts.append(f"numgen random mod 10000 < {round(percent * 100)} counter drop comment \"tf loss\"")
-        rule = self._add_rule(host, "input", " ".join(parts))
-        return {"op": "net_loss", "host": host, "percent": percent, "peer": peer, "proto": proto,
-                "include_lo": include_lo, "rules": [rule]}
-
-    # ---- tc / ip link faults ------------------------------------------------------------------
-    def _rate_devs(self, host: int, direction: str) -> list[tuple[str, str]]:
-        if direction not in ("out", "in", "both"):
-            raise NetnsError(f"rate direction {direction!r}: out, in or both")
-        devs = []
-        if direction in ("out", "both"):
-            devs.append((self.ns(host), "eth0"))
-        if direction in ("in", "both"):
-            devs.append((self.bridge_ns, f"h{host}"))
-        return devs
-
-    def rate(self, host: int, kbit: float, direction: str = "both", burst_bytes: int | None = None,
-             latency_ms: float = 50.0) -> dict:
-        """Limit ``host``'s bandwidth to ``kbit`` kbit/s with ``tc tbf``: its egress (``out``, on its
-        ``eth0``), its ingress (``in``, on its veth in the bridge namespace) or ``both``."""
-        if kbit <= 0:
-            raise NetnsError(f"rate {kbit!r} kbit: must be > 0")
-        burst = burst_bytes or max(4096, int(kbit * 1000 / 8 / 50))   # 20 ms worth, ≥ a few MTUs
-        qdiscs = []
-        for ns, dev in self._rate_devs(host, direction):
-            args = ["qdisc", "replace", "dev", dev, "root", "tbf", "rate", f"{kbit:g}kbit",
-                    "burst", str(burst), "latency", f"{latency_ms:g}ms"]
-            self._cmd(ns, "tc", *args)
-            qdiscs.append({"ns": ns, "dev": dev, "cmd": "tc -n " + ns + " " + " ".join(args)})
-        return {"op": "net_rate", "host": host, "kbit": kbit, "direction": direction, "qdiscs": qdiscs}
-
-    def unrate(self, host: int) -> dict:
-        """Remove the tbf (if any) from both of ``host``'s devices. Returns the devices cleared."""
-        cleared = []
-        for ns, dev in self._rate_devs(host, "both"):
-            q = json.loads(self._cmd(ns, "tc", "-j", "qdisc", "show", "dev", dev).stdout or "[]")
-            if any(x.get("kind") == "tbf" and x.get("root") for x in q):
-                self._cmd(ns, "tc", "qdisc", "del", "dev", dev, "root")
-                cleared.append({"ns": ns, "dev": dev})
-        return {"op": "net_unrate", "host": host, "cleared": cleared}
-
-    def _link(self, host: int, state: str) -> dict:
-        args = ["link", "set", "eth0", state]
-        self._cmd(self.ns(host), "ip", *args)
-        return {"op": f"link_{state}", "host": host, "ns": self.ns(host), "dev": "eth0",
-                "cmd": f"ip -n {self.ns(host)} " + " ".join(args)}
-
-    def link_down(self, host: int) -> dict:
-        return self._link(host, "down")
-
-    def link_up(self, host: int) -> dict:
-        return self._link(host, "up")
-
-    def host_kill(self, host: int, sig: int = signal.SIGKILL) -> list[int]:
-        """Send ``sig`` to every process of ``host`` (with SIGKILL: until none is left)."""
-        return _kill_ns(self._guard(self.ns(host)), sig)
-
-    def reset(self) -> dict:
-        """Every host back to normal: rules flushed, tbf removed, eth0 up."""
-        for h in range(self.count):
-            for c in ("input", "output"):
-                self._cmd(self.ns(h), "nft", "flush", "chain", *TABLE.split(), c)
-            self.unrate(h)
-            self.link_up(h)
-        return {"op": "net_reset", "hosts": list(range(self.count))}
-
-
-EmulatedHosts = TestNet

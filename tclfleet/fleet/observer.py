@@ -44,7 +44,6 @@ class Observer:
         self.valid_alphas: set[float] = set()
         self.last_valid: bytes | None = None
         self._running = False
-        self.session = None
         self._decls: list[Any] = []
         self.copies = FrameCopies()
 
@@ -70,7 +69,7 @@ class Observer:
 
         extra = {"cmd": keyexpr.cmd_state(self.fleet), "sig": keyexpr.cmd_signal(self.fleet)}
         if self.host_endpoints is None:
-            self.session = s = open_session(lambda: zenoh_config(mode="client", connect=self.endpoints))
+            s = open_session(lambda: zenoh_config(mode="client", connect=self.endpoints))
             self.sessions = [s]
             self._decls = self.intake.subscribe(s, extra=extra)
         else:
@@ -80,14 +79,10 @@ class Observer:
                 # commands and signals from every host's router, tagged with the session (kind@h)
                 ex = {(k if h == 0 else f"{k}@{h}"): key for k, key in extra.items()}
                 self._decls += self.intake.subscribe(s, extra=ex, accept=lambda a, h=h: self.host_of.get(a, -1) == h)
-            self.session = self.sessions[0]
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="observer", daemon=True)
         self._thread.start()
         return self
-
-    def publisher(self, key: str):
-        return self.session.declare_publisher(key)
 
     def _loop(self) -> None:
         next_sample = time.monotonic() + self.sample_s

@@ -12,12 +12,13 @@ from pathlib import Path
 from typing import Any
 
 from coordinator.report import summary_lines
-from coordinator.store import StoreError, TelemetryStore
+from coordinator.store import TelemetryStore
+from coordinator.store_schema import StoreError
 from tclbase.runfolder import write_json
 
-from .checkers import Verdict
 from .history import HISTORY_FILE
 from .scenario import FleetScenario
+from .verdict import Verdict
 
 DASHBOARD_PNG = "dashboard.png"
 
@@ -66,5 +67,5 @@ def write_report(folder: Path, sc: FleetScenario, verdicts: list[Verdict], info:
         pb.update(1)
     finally:
         pb.close()
-    write_json(folder / "verdicts.json", {"passed": ok, "verdicts": [v.__dict__ for v in verdicts]})
+    write_json(folder / "verdicts.json", {"passed": ok, "verdicts": [v.as_json() for v in verdicts]})
     return path

@@ -1,9 +1,9 @@
 """Fleet-run scenario files (TOML): the workload, the phase schedule and the nemesis schedule.
 
-The file format is declared once, in :class:`tclbase.schema.scenarios.FleetScenarioFile`; this
+The file format is declared once, in :class:`tclbase.schema.fleet.FleetScenarioFile`; this
 module decodes a file against it (in full, before anything starts; errors name the field, exit
 code 2 from the CLI) and builds the runtime :class:`FleetScenario`.
-``tclfleet/scenarios/fleet_*.toml`` are examples; the README has the reference.
+``tclfleet/scenarios/fleet_*.toml`` are examples; docs/fleet.md has the reference.
 """
 
 from __future__ import annotations
@@ -16,16 +16,9 @@ import numpy as np
 from msgspec import UNSET
 from msgspec.structs import asdict
 
-from tclbase.schema.scenarios import (
-    CHECKERS,
-    FAULT_KINDS,
-    HOSTING,
-    FleetScenarioFile,
-    angle,
-    bounds,
-    fault_kind,
-    fault_params,
-)
+from tclbase.schema.fleet import CHECKERS, FAULT_KINDS, HOSTING, FleetScenarioFile, fault_kind, fault_params
+from tclbase.schema.law import LawConfig
+from tclbase.schema.scenarios import angle, bounds
 from tclfleet.sim.scenario import Dist, ScenarioError, decode, read_toml
 
 FAULTS = {kind: set(keys) for kind, keys in FAULT_KINDS.items()}   # fault: its keys (besides t_s, fault)
@@ -64,7 +57,7 @@ class FleetScenario:
     topo_opts: dict[str, float]
     spawn_pace_s: float
     tcl: dict[str, Dist]
-    law: dict[str, Any]
+    law: LawConfig                  # the agents' [law] table, as declared (lock-outs may be "auto")
     algorithm: str
     gossip_period_s: float
     speedup: float
@@ -80,12 +73,13 @@ class FleetScenario:
     lease_s: float = 10.0
     lean_runtime: bool = False
     aggregate: bool = False      # [zenoh] aggregate: one wildcard declaration per session (Zenoh aggregation)
-    transport: str = "agent"     # [zenoh] transport: agent (per-agent keys) or host (edge_agent.hostlink)
+    transport: str = "agent"     # [zenoh] transport: agent (per-agent keys) or host (edge_agent.host_transport)
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
     hosts: dict[str, Any] | None = None        # [hosts]: count, spread, transport (emulated hosts)
     defences: dict[str, Any] = field(default_factory=dict)   # [consensus.defences] for every agent
+    law_given: frozenset[str] = frozenset()    # the [law] keys the file gives (the rest are the law's defaults)
 
     def host_of(self, i: int) -> int:
         """The emulated host of agent ``i`` (0 without [hosts])."""
@@ -114,7 +108,6 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
     f = decode(raw, FleetScenarioFile, source)
     fl, lw = f.fleet, f.law
     n = fl.n
-    law = {k: v for k, v in asdict(lw).items() if v is not UNSET}
     phases = [Phase(p.t_s, p.mode, None if p.alpha is UNSET else angle(p.alpha, n)) for p in f.phases]
     nemesis = sorted((Fault(e.t_s, fault_kind(e), fault_params(e)) for e in f.nemesis), key=lambda e: e.t_s)
     regulation = None
@@ -133,7 +126,7 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
     return FleetScenario(name=f.name, seed=f.seed, duration_s=f.duration_s, fleet_id=f.name if fl.id is UNSET else fl.id,
                          n=n, hosting=fl.hosting, agents_per_worker=fl.agents_per_worker, topology=fl.topology,
                          topo_opts={"k": fl.degree, "chords": fl.chords, "p": fl.rewire}, spawn_pace_s=fl.spawn_pace_s,
-                         tcl={k: Dist(*bounds(v)) for k, v in asdict(f.tcl).items()}, law=law,
+                         tcl={k: Dist(*bounds(v)) for k, v in asdict(f.tcl).items()}, law=lw,
                          algorithm=f.consensus.algorithm, gossip_period_s=f.consensus.gossip_period_s,
                          speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz, ttl_s=f.coordinator.ttl_s,
                          resign_every_s=f.coordinator.resign_every_s, phases=phases, nemesis=nemesis,
@@ -143,7 +136,8 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
                          aggregate=f.zenoh.aggregate, transport=f.zenoh.transport, description=f.description,
                          regulation=regulation, source=raw,
                          hosts=asdict(f.hosts) if f.hosts is not None else None,
-                         defences=asdict(f.consensus.defences))
+                         defences=asdict(f.consensus.defences),
+                         law_given=frozenset(raw.get("law") or ()))
 
 
 def load_fleet_scenario(path: str | Path) -> FleetScenario:

@@ -19,11 +19,8 @@ log = logging.getLogger("tclfleet.fleet.worker_main")
 
 def agent_config(d: dict):
     from edge_agent.config import AgentConfig
-    from edge_agent.law import LawConfig
 
-    d = dict(d)
-    d["law"] = LawConfig(**d["law"])
-    return AgentConfig(**d)
+    return AgentConfig(**d)      # its [law] table is decoded (and checked) by AgentConfig
 
 
 def check_state(spec: dict) -> None:

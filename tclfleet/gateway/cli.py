@@ -40,13 +40,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "fleet sensors (live agents, P_agg, regulation capacity), on an MQTT broker, rate-limited "
                     "(deltas only, a per-agent interval, a global budget). Commands on <base>/<fleet>/set/mode, "
                     "set/alpha and set/regulate are validated, signed with the operator key and sent to the "
-                    "coordinator (which must trust its public half: tclfleet coordinator --operator-pub); the "
+                    "coordinator (which must trust its public half: tclfleet coordinator --operator-key); the "
                     "broker's ACL decides who may publish them. Settings come from --config FILE (tables "
                     "[gateway], [mqtt]); a flag overrides the field it names.")
-    p.add_argument("--config", metavar="FILE", help="gateway TOML file (tclbase/schema/gateway.py)")
+    p.add_argument("-c", "--config", metavar="FILE", help="gateway TOML file (tclbase/schema/gateway.py)")
     p.add_argument("--fleet", help="fleet name (required here or as [gateway] fleet)")
-    p.add_argument("--connect", action="append", metavar="EP", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--zenoh-config", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
     p.add_argument("--broker", help=f"mqtt://HOST:PORT or mqtts://HOST:PORT (default {m.broker})")
     p.add_argument("--username", help="broker user")
     p.add_argument("--password-file", help="file whose first line is the broker password (mode 0600)")
@@ -55,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--discovery-prefix", help=f"Home Assistant discovery prefix (default {m.discovery_prefix})")
     p.add_argument("--base-topic", help=f"topics go under BASE/<fleet>/ (default {m.base_topic})")
     p.add_argument("--keepalive", type=int, help=f"MQTT keep-alive, s (default {m.keepalive_s})")
-    p.add_argument("--operator-key", help="operator key file of `tclfleet keys new` signing requests to the "
+    p.add_argument("--operator-key", metavar="FILE", help="operator key file of `tclfleet keys new` signing requests to the "
                                           "coordinator; without it the gateway is read-only")
     p.add_argument("--agent-interval", type=float,
                    help=f"least seconds between two state messages of one agent (default {g.agent_interval_s:g})")

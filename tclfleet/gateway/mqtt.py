@@ -6,24 +6,14 @@ that reconnects by itself; after every (re)connect it publishes the gateway's st
 discovery config and every retained state again (a restarted broker without persistence has
 forgotten them) and re-subscribes to the command topics.
 
-**What it publishes** (topics: :class:`tclfleet.gateway.ha.Topics`, under ``<base>/<fleet>/``):
-per agent a JSON state ``{hvac, mode, T, Ts, action, P}`` and an availability (``online`` while its
-liveliness token lives); for the fleet ``{live, reporting, p_agg, cap_up, cap_down, mode, alpha}``
-(``mode``/``alpha``: what most live agents report running; ``cap_*``: the median capacity the
-agents offer, :meth:`coordinator.regulate.LiveRegulator.offer`; ``null`` while unknown).
-
-**Rate limits** (10,000 agents must not flood a broker; :class:`Outbox`): a message is queued only
-when its payload differs from the last one sent on its topic (temperatures rounded to 0.1 °C,
-power to 0.01 kW); a newer payload replaces a queued one (*coalesced*); an agent's state goes out
-at most once per ``agent_interval_s``; and the whole gateway sends at most ``budget_per_s``
-messages per second (a token bucket of one second's worth), discovery and availability first.
-Counters: ``mqtt_published``, ``mqtt_unchanged``, ``mqtt_coalesced``, ``mqtt_held_interval``,
-``mqtt_held_budget`` (each change held counted once), ``mqtt_publish_errors``.
+**What it publishes**: per agent a JSON state and an availability (``online`` while its liveliness
+token lives), and the fleet's state (:mod:`tclfleet.gateway.payloads`), under rate limits
+(:mod:`tclfleet.gateway.outbox`).
 
 **Commands**: ``set/mode``, ``set/alpha``, ``set/regulate`` (payloads declared in
 :mod:`tclbase.schema.gateway`). Who may publish on them is the broker's ACL; the gateway
-validates each payload (a malformed one is dropped, counted ``cmd_malformed`` and answered on
-``result``), signs it as an operator request (kind ``req``, :mod:`coordinator.requests`) with its
+validates each payload (:func:`tclfleet.gateway.payloads.parse_command`; a malformed one is
+dropped, counted ``cmd_malformed`` and answered on ``result``), signs it as an operator request (kind ``req``, :mod:`coordinator.requests`) with its
 operator key and asks the coordinator, which verifies it and signs the real fleet command. The
 coordinator's reply (ok, or the reason it refused) is published on ``<base>/<fleet>/result``.
 The gateway never holds the fleet's command key: MQTT has no unsigned path into the fleet.
@@ -41,11 +31,8 @@ its supervisor restarts it.
 from __future__ import annotations
 
 import ipaddress
-import json
 import logging
-import math
 import queue
-import statistics
 import threading
 import time
 from collections import Counter
@@ -56,11 +43,12 @@ from typing import Any
 from edge_agent.fleetkeys import FleetKey
 from tclbase import keyexpr
 
-from . import ha
+from . import ha, payloads
+from .outbox import AGENT, CONTROL, DISCOVERY, FLEET, Outbox
+from .payloads import json_bytes
 
 log = logging.getLogger("tclfleet.gateway")
 
-CONTROL, DISCOVERY, FLEET, AGENT = 0, 1, 2, 3   # publishing classes, in priority order
 MAX_PENDING_COMMANDS = 64                       # queued MQTT commands beyond this are shed (counted)
 
 
@@ -99,102 +87,6 @@ class GatewaySettings:
     request_timeout_s: float = 5.0
     request_ttl_s: float = 30.0
     counters_every_s: float = 10.0
-
-
-class Outbox:
-    """Latest-payload-per-topic publishing under a per-topic interval and a global budget.
-
-    ``offer`` records what a topic should show; ``due`` picks what may go out now. Nothing is
-    sent twice unless the broker may have forgotten it (:meth:`resync` after a reconnect)."""
-
-    def __init__(self, budget_per_s: float, count: Callable[[str, int], None]) -> None:
-        self.rate = float(budget_per_s)
-        self.burst = max(1.0, self.rate)          # one second's worth
-        self.tokens = self.burst
-        self._t = time.monotonic()
-        self.count = count
-        self.want: dict[str, tuple[bytes, bool, int, float]] = {}   # topic -> (payload, retain, cls, interval)
-        self.sent: dict[str, bytes] = {}
-        self.sent_at: dict[str, float] = {}
-        self.dirty: list[dict[str, None]] = [{} for _ in range(4)]  # per class, oldest first
-        self.held: set[str] = set()               # topics whose current change was counted as held
-
-    def offer(self, topic: str, payload: bytes, retain: bool = True, cls: int = AGENT, interval: float = 0.0) -> None:
-        pending = topic in self.dirty[cls]
-        if self.sent.get(topic) == payload:
-            if pending:                            # changed and changed back before it went out
-                del self.dirty[cls][topic]
-                self.held.discard(topic)
-                self.count("mqtt_coalesced", 1)
-            else:
-                self.count("mqtt_unchanged", 1)
-            self.want[topic] = (payload, retain, cls, interval)
-            return
-        if pending:
-            if self.want[topic][0] != payload:
-                self.count("mqtt_coalesced", 1)    # a newer payload replaces the queued one
-        else:
-            self.dirty[cls][topic] = None
-        self.want[topic] = (payload, retain, cls, interval)
-
-    def forget(self, topic: str) -> None:
-        """Stop showing ``topic`` (nothing is sent; a retained message stays on the broker)."""
-        w = self.want.pop(topic, None)
-        if w is not None:
-            self.dirty[w[2]].pop(topic, None)
-        self.sent.pop(topic, None)
-        self.sent_at.pop(topic, None)
-
-    def resync(self) -> None:
-        """The broker may have lost everything: every retained topic is due again."""
-        self.sent.clear()
-        self.sent_at.clear()
-        self.held.clear()
-        for topic, (_p, retain, cls, _i) in self.want.items():
-            if retain:
-                self.dirty[cls][topic] = None
-
-    def pending(self) -> int:
-        return sum(len(d) for d in self.dirty)
-
-    def flush(self, publish: Callable[[str, bytes, bool, int], bool], now: float | None = None) -> int:
-        """Send what is due through ``publish(topic, payload, retain, cls) -> sent?``; returns how many."""
-        now = time.monotonic() if now is None else now
-        self.tokens = min(self.burst, self.tokens + (now - self._t) * self.rate)
-        self._t = now
-        n = 0
-        for cls, dirty in enumerate(self.dirty):
-            for topic in list(dirty):
-                payload, retain, _c, interval = self.want[topic]
-                if interval > 0 and now - self.sent_at.get(topic, -math.inf) < interval:
-                    if topic not in self.held:
-                        self.held.add(topic)
-                        self.count("mqtt_held_interval", 1)
-                    continue
-                if self.tokens < 1.0:
-                    # budget spent: count what waits (once per change), keep the order for next time
-                    for rest in [t for d in self.dirty[cls:] for t in d]:
-                        if rest not in self.held:
-                            self.held.add(rest)
-                            self.count("mqtt_held_budget", 1)
-                    return n
-                if not publish(topic, payload, retain, cls):
-                    return n                        # not connected (any more): try again later
-                self.tokens -= 1.0
-                del dirty[topic]
-                self.held.discard(topic)
-                self.sent[topic] = payload
-                self.sent_at[topic] = now
-                n += 1
-        return n
-
-
-def _json(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), sort_keys=True, allow_nan=False).encode()
-
-
-def _r(x: float, nd: int) -> float:
-    return round(float(x), nd)
 
 
 class Gateway:
@@ -346,7 +238,7 @@ class Gateway:
                         self.counters["cmd_retained_ignored"])
             return
         try:
-            body = self.parse_command(msg.topic, msg.payload)
+            body = payloads.parse_command(self.topics, msg.topic, msg.payload)
         except ValueError as e:
             self.count("cmd_malformed")
             log.warning("malformed command on %s: %s", msg.topic, e)
@@ -359,41 +251,6 @@ class Gateway:
             self._result(msg.topic, False, "busy", f"more than {MAX_PENDING_COMMANDS} commands waiting")
 
     # ------------------------------------------------------------------ commands
-    def parse_command(self, topic: str, payload: bytes) -> dict[str, Any]:
-        """The request body for an MQTT command; ``ValueError`` naming the field if it is malformed."""
-        import msgspec
-
-        from tclbase.schema import SchemaError, convert
-        from tclbase.schema.gateway import AlphaCommand, ModeCommand, RegulateCommand
-
-        t = self.topics
-        if len(payload) > 256:
-            raise ValueError(f"payload of {len(payload)} bytes (at most 256)")
-        try:
-            text = bytes(payload).decode("utf-8").strip()
-        except UnicodeDecodeError:
-            raise ValueError("payload is not UTF-8 text") from None
-        via = f"mqtt:{topic}"[:128]
-        try:
-            if topic == t.set_mode:
-                doc = msgspec.json.decode(text) if text.startswith("{") else {"mode": text}
-                m = convert(doc, ModeCommand, "set/mode")
-                body = {"op": "mode", "mode": m.mode, "via": via}
-                if m.alpha is not msgspec.UNSET:
-                    body["alpha"] = float(m.alpha)
-                return body
-            if topic == t.set_alpha:
-                val: Any = text if text == "auto" else _number(text)
-                a = convert({"alpha": val}, AlphaCommand, "set/alpha")
-                return {"op": "alpha", "alpha": -1.0 if a.alpha == "auto" else float(a.alpha), "via": via}
-            if topic == t.set_regulate:
-                on = {"ON": True, "OFF": False}.get(text.upper(), text)
-                r = convert({"on": on}, RegulateCommand, "set/regulate")
-                return {"op": "regulate", "on": r.on, "via": via}
-        except (SchemaError, msgspec.DecodeError) as e:
-            raise ValueError(str(e)) from None
-        raise ValueError(f"no command topic {topic!r}")
-
     def _request_loop(self) -> None:
         from coordinator.requests import ask
 
@@ -434,7 +291,7 @@ class Gateway:
         if c is None:
             return
         try:
-            c.publish(self.topics.result, _json({"topic": topic, "ok": ok, "reason": reason, "detail": detail,
+            c.publish(self.topics.result, json_bytes({"topic": topic, "ok": ok, "reason": reason, "detail": detail,
                                                  "seq": seq}), qos=1, retain=False)
         except Exception:
             self.count("mqtt_publish_errors")
@@ -442,7 +299,7 @@ class Gateway:
     # ------------------------------------------------------------------ the fleet side (one thread)
     def _offer_fleet_discovery(self) -> None:
         for topic, cfg in ha.fleet_configs(self.topics, self.version, self.signer is not None).items():
-            self.outbox.offer(topic, _json(cfg), True, DISCOVERY)
+            self.outbox.offer(topic, json_bytes(cfg), True, DISCOVERY)
 
     def _agent_seen(self, agent: str, tm: dict | None) -> None:
         # discovery waits for the first telemetry frame: it says whether the agent reports a set point
@@ -451,30 +308,11 @@ class Gateway:
             return
         self._agents[agent] = has_sp
         for topic, cfg in ha.agent_configs(self.topics, agent, self.version, has_sp).items():
-            self.outbox.offer(topic, _json(cfg), True, DISCOVERY)
-
-    def agent_state(self, tm: dict) -> dict[str, Any]:
-        """The JSON state of one agent from its telemetry frame."""
-        st = {"hvac": ha.hvac_mode(tm["mode"]), "mode": tm["mode"], "T": _r(tm["T"], 1),
-              "action": "cooling" if tm["s"] == 1 else "idle", "P": _r(tm["P"], 2)}
-        if "Ts" in tm:
-            st["Ts"] = _r(tm["Ts"], 1)
-        return st
+            self.outbox.offer(topic, json_bytes(cfg), True, DISCOVERY)
 
     def fleet_state(self) -> dict[str, Any]:
         """The fleet sensors' JSON state from the intake's view."""
-        from coordinator.regulate import LiveRegulator
-
-        sample = self.intake.sample()
-        frames = self.intake.live_frames()
-        offer = LiveRegulator.offer([list(tm["offer"]) for tm in frames])
-        modes = Counter(tm["mode"] for tm in frames)
-        mode = modes.most_common(1)[0][0] if modes else None
-        alphas = [tm["alpha"] for tm in frames if tm["mode"] == mode]
-        return {"live": sample["n_live"], "reporting": sample["n_reporting"], "p_agg": _r(sample["p_agg"], 2),
-                "cap_up": None if offer is None else _r(offer[0], 2),
-                "cap_down": None if offer is None else _r(offer[1], 2),
-                "mode": mode, "alpha": _r(statistics.median(alphas), 4) if alphas else None}
+        return payloads.fleet_state(self.intake.sample(), self.intake.live_frames())
 
     def _publish(self, topic: str, payload: bytes, retain: bool, cls: int) -> bool:
         c = self._client
@@ -506,7 +344,7 @@ class Gateway:
             if tm is not None:
                 agent = tm["src"]
                 self._agent_seen(agent, tm)
-                self.outbox.offer(self.topics.agent_state(agent), _json(self.agent_state(tm)), True, AGENT,
+                self.outbox.offer(self.topics.agent_state(agent), json_bytes(payloads.agent_state(tm)), True, AGENT,
                                   self.s.agent_interval_s)
         elif kind == "hello":
             self.intake.handle(ev)
@@ -532,14 +370,14 @@ class Gateway:
         now = time.monotonic()
         if now >= nxt["fleet"]:
             nxt["fleet"] = now + self.s.fleet_interval_s
-            self.outbox.offer(self.topics.fleet_state, _json(self.fleet_state()), True, FLEET)
+            self.outbox.offer(self.topics.fleet_state, json_bytes(self.fleet_state()), True, FLEET)
         if self._resync.is_set():
             self._resync.clear()
             self.outbox.resync()
             self.count("mqtt_resyncs")
         if now >= nxt["counters"] and self.connected.is_set():
             nxt["counters"] = now + self.s.counters_every_s
-            self.outbox.offer(self.topics.counters, _json(self.stats()), False, FLEET)
+            self.outbox.offer(self.topics.counters, json_bytes(self.stats()), False, FLEET)
         self.outbox.flush(self._publish, now)
 
 
@@ -559,13 +397,3 @@ def plain_password_warning(s: GatewaySettings) -> str | None:
         return None
     return (f"mqtt://{s.host}:{s.port} is not TLS and not on loopback: the broker password of {s.username!r} "
             "crosses the network in clear; use mqtts:// (deploy/mosquitto/ shows a TLS listener)")
-
-
-def _number(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"alpha: expected a number of radians or 'auto', got {text[:40]!r}") from None
-    if not math.isfinite(v):
-        raise ValueError("alpha: must be finite")
-    return v

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tclbase.cliutil import command, new_run_folder, run_folder_args, usage_on
+from tclbase.cliutil import command, emit, json_arg, new_run_folder, run_folder_args, usage_on
 from tclbase.errors import UsageError
 
 
@@ -23,6 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--only", action="append", metavar="NAME", help="run only these experiments (repeatable)")
     r.add_argument("--quick", action="store_true", help="shorter runs (for smoke tests)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    json_arg(r)
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -46,8 +47,8 @@ def _simulate(args: argparse.Namespace) -> int:
     finally:
         if plotter is not None:
             plotter.close()
-    print(json.dumps({k: v for k, v in res.metrics.items() if k != "comfort"}, indent=1))
-    print(f"run folder: {out}")
+    metrics = {k: v for k, v in res.metrics.items() if k != "comfort"}
+    emit(args, {"run_folder": str(out), "metrics": metrics}, f"{json.dumps(metrics, indent=1)}\nrun folder: {out}")
     return 0
 
 
@@ -64,5 +65,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     from tclbase.runfolder import check_run_folder
 
     check_run_folder(args.out, overwrite=True)   # replaced, but only if a run folder of ours: checked before the runs
-    run_reproduction(Path(args.out), only=args.only, quick=args.quick, progress=not args.no_progress)
+    results = run_reproduction(Path(args.out), only=args.only, quick=args.quick, progress=not args.no_progress)
+    emit(args, {"report": str(Path(args.out) / "report.md"),
+                "rows": [row.__dict__ for name in results for row in results[name].rows]})
     return 0

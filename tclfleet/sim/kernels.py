@@ -14,7 +14,7 @@ bit would need ``sin θ − s0`` within ~1e-16 of 0 at a sample; the tests in
 ``tests/test_sim_kernels.py`` check the kernels against the reference tick sample by sample,
 and ``benchmarks/bench_simulator.py`` counts identical samples on every row.
 
-numba is part of the ``[coordinator]`` extra. Without it (or with ``TCLFLEET_NUMBA=0``) the
+numba is part of the ``[sim]`` extra. Without it (or with ``TCLFLEET_NUMBA=0``) the
 simulator runs the numpy event engine of :mod:`edge_agent.law.tick`: :data:`AVAILABLE` says
 which. The kernels are compiled on first use and cached beside this file (``cache=True``).
 
@@ -34,8 +34,8 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
+from edge_agent.law import LawConfig, TCLParams, TCLState
 from edge_agent.law.switching import duty_bias
-from edge_agent.law.tick import LawConfig, TCLParams, TCLState
 
 _FORCE = os.environ.get("TCLFLEET_NUMBA", "").strip()
 if _FORCE not in ("", "0", "1"):   # an unknown value is an error, not silently "auto" (tclfleet.cli checks it first)
@@ -117,7 +117,7 @@ def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, 
                 u = hi
             omega = base + u
         inc = omega * dt
-        # duty channel (tick._duty_and_phase)
+        # duty channel (state.duty_and_phase)
         d = duty[i]
         b = s0[i]
         th = th0

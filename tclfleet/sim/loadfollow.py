@@ -203,8 +203,8 @@ def run_load_following(raw_scenario: dict[str, Any], reference: Reference, cfg: 
         # how long the phase lock needs to move every TCL onto its new slot (eq. (11) target):
         # the largest phase step min(|Δα| (N−1), π) at the rate limit ρ 2π f, plus 3/κ of exponential approach
         d_alpha = math.pi if j == 0 else abs(alpha - schedule[-2]["alpha"]) * (sc.n - 1)
-        rate = sc.max_rate_dev * 2 * math.pi * f_now
-        t_settle = (min(d_alpha, math.pi) / rate if rate > 0 else math.inf) + (3 / sc.lock_gain if sc.lock_gain > 0
+        rate = sc.law_settings.max_rate_dev * 2 * math.pi * f_now
+        t_settle = (min(d_alpha, math.pi) / rate if rate > 0 else math.inf) + (3 / sc.law_settings.lock_gain if sc.law_settings.lock_gain > 0
                                                                                else math.inf)
         start = t0 + max(cfg.settle_s, t_settle)
         # and the consensus of eq. (10) must have locked the frequencies by then

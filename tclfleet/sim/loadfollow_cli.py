@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from tclbase.cliutil import deprecated_alias, emit, json_arg
 from tclbase.errors import UsageError
 
 
@@ -53,7 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the reference is a requested RMS aggregate in kW (default) or P_norm in %%")
     p.add_argument("--p-base", type=float, help="PJM: base power, kW (default: middle of the reachable RMS range)")
     p.add_argument("--amplitude", type=float, help="PJM: regulation capacity A, kW (default: 40%% of the range)")
-    p.add_argument("--time-scale", type=float, default=1.0, help="PJM: signal seconds per simulated second")
+    p.add_argument("--pjm-time-scale", dest="time_scale", type=float, default=1.0,
+                   help="PJM: signal seconds per simulated second (default 1)")
+    deprecated_alias(p, "--time-scale", "--pjm-time-scale")
     p.add_argument("--method", choices=["exact", "dnn"], default="exact", help="α from the delay calculator or DNN")
     p.add_argument("--model", help="DNN model (default: the shipped one)")
     p.add_argument("--window", type=float, default=1800.0, help="control window, s (default 1800)")
@@ -61,9 +64,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gain", type=float, default=0.3, help="integral gain on the P_norm error (default 0.3)")
     p.add_argument("--duration", type=float, help="run length, s (default: the scenario's)")
     p.add_argument("-o", "--out", help="run folder (default runs/loadfollow-<scenario>)")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--store", help="also record the run in this SQLite telemetry store")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    json_arg(p)
     p.set_defaults(func=_loadfollow, needs=("scipy", "tqdm", "matplotlib"))
 
 
@@ -118,9 +122,10 @@ def _loadfollow(args: argparse.Namespace) -> int:
             run_id = st.record_loadfollow(res, name=f"loadfollow-{sc.name}", meta={"reference": args.ref,
                                                                                      "scenario": args.scenario})
         print(f"stored as run {run_id} in {args.store}")
-    m = res.metrics
-    print(json.dumps({k: v for k, v in m.items() if k != "comfort"}, indent=1))
-    print(f"mean-tracking band by duty modulation within comfort (not simulated): "
-          f"{band['low_kW']:.1f} .. {band['high_kW']:.1f} kW (±{band['band_pct']:.1f} %)")
-    print(f"run folder: {out}")
+    metrics = {k: v for k, v in res.metrics.items() if k != "comfort"}
+    emit(args, {"run_folder": str(out), "metrics": metrics, "mean_tracking_band": band,
+                "store_run": run_id if args.store else None},
+         f"{json.dumps(metrics, indent=1)}\n"
+         f"mean-tracking band by duty modulation within comfort (not simulated): "
+         f"{band['low_kW']:.1f} .. {band['high_kW']:.1f} kW (±{band['band_pct']:.1f} %)\nrun folder: {out}")
     return 0

@@ -10,11 +10,11 @@ sample ``dt``; temperatures, phases and frequencies of a sample of TCLs at ``out
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from msgspec.structs import replace
 
 from coordinator.slots import balanced_slots  # noqa: F401  (re-exported for the simulator)
 from edge_agent.law import (
@@ -23,7 +23,6 @@ from edge_agent.law import (
     LawConfig,
     TCLParams,
     TCLState,
-    auto_lockout_s,
     complete_graph_step,
     da_tick,
     da_tick_events,
@@ -37,7 +36,7 @@ from edge_agent.law import (
     step_decay,
     time_constant,
 )
-from edge_agent.law.tick import start_anchored_arcs
+from edge_agent.law.state import start_anchored_arcs
 from tclbase import topology
 from tclfleet import metrics as M
 
@@ -78,7 +77,7 @@ def initial_state(sc: Scenario, p: TCLParams, rng: np.random.Generator) -> tuple
     T0 = rng.uniform(p.Tmin, p.Tmax) if sc.T0 == "band" else np.full(n, float(sc.T0))
     theta0 = rng.uniform(0, 2 * np.pi, n) if sc.phase0 == "random" else np.zeros(n)
     st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
-    if sc.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
+    if sc.law_settings.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
         st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
     slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
         else np.arange(n)
@@ -106,26 +105,15 @@ def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
     return TCLParams(P=P, R=R, C=C, Ta=Ta, Ts=Ts, delta=delta, d=d, f_nat=f)
 
 
-def lockout_seconds(value: float | str, p: TCLParams, dt: float) -> float:
-    """The lock-out a scenario asks for; ``"auto"``: :func:`edge_agent.law.auto_lockout_s` over the
-    fleet (its shortest natural run)."""
-    if value != "auto":
-        return float(value)
-    return auto_lockout_s(p.d, p.f_nat, dt)
-
-
 def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
-    reg = sc.regulation
-    lock = {} if p is None or sc.law != "da" else {
-        "min_on": lockout_seconds(sc.min_on, p, sc.dt), "min_off": lockout_seconds(sc.min_off, p, sc.dt)}
-    extra = {} if reg is None else {"reg_hold": reg.hold_s, "reg_reserve": reg.reserve,
-                                    "cycle_factor": reg.cycle_factor}
-    extra["arc_anchor"] = sc.arc_anchor
-    cfg = LawConfig(dt=sc.dt, samples_per_tick=sc.samples_per_tick, phase_mode=sc.phase_mode,
-                    lock_gain=sc.lock_gain, max_rate_dev=sc.max_rate_dev, guard=sc.guard,
-                    guard_margin=sc.guard_margin, arc_edges=sc.arc_edges, **lock, **extra)
-    cfg.validate()
-    return cfg
+    """The scenario's law, its ``"auto"`` lock-outs resolved over the fleet ``p`` (its shortest
+    natural run, :func:`edge_agent.law.auto_lockout_s`; the hysteresis and Kuramoto baselines and a
+    call without ``p`` run without lock-out)."""
+    law = sc.law_settings
+    if p is not None and sc.law == "da":
+        return law.resolved(p.d, p.f_nat).validate()
+    return replace(law, min_on=0.0 if law.min_on == "auto" else law.min_on,
+                    min_off=0.0 if law.min_off == "auto" else law.min_off).validate()
 
 
 def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
@@ -267,7 +255,7 @@ def _event_kernels(engine: str, p: TCLParams, cfg: LawConfig, slots: np.ndarray,
 
 def _free(cfg: LawConfig) -> LawConfig:
     """The law with the phase lock off: each TCL free-runs at its own frequency."""
-    return dataclasses.replace(cfg, phase_mode="locked", lock_gain=0.0)
+    return replace(cfg, phase_mode="locked", lock_gain=0.0)
 
 
 def summarise(res: SimResult, engine: str) -> dict[str, Any]:

@@ -18,10 +18,9 @@ and scores the response ``(P_agg − Σ P d) / capacity`` against it by PJM Manu
 Regulation's settings (:data:`REGULATION_DEFAULTS`): balanced phase slots, ON arcs anchored at
 their slot's start, the switch cycling 1.25× the consensus frequency and the compressor lock-out on
 ("auto"), the shipped ``regulation_case1.toml``'s. :func:`regulation_defaults` fills in those a
-scenario leaves unset, and says which: ``regulation.*`` keys are unset when absent from
-``[regulation]``; the ``[control]`` keys count as set only in a regulation scenario (one with a
-``[regulation]`` table) — a plain scenario's ``[control]`` was written for a plain run (Case 1's
-random slots), and is regulated with these. On PJM 2017-08-02 21:00, Case 1 scores 0.879 with its
+scenario leaves unset, and says which: the ``[control]`` keys count as set only in a regulation
+scenario (one with a ``[regulation]`` table) — a plain scenario's ``[control]`` was written for a
+plain run (Case 1's random slots), and is regulated with these. On PJM 2017-08-02 21:00, Case 1 scores 0.879 with its
 plain settings and 0.990 with these. The plain law's defaults (non-regulation runs) are unchanged.
 
 Comfort is judged against each TCL's own deadband (never a shifted one): TCL-minutes beyond
@@ -44,6 +43,7 @@ from coordinator.regsignal import Signal, SignalError, parse_signal, pjm_hours, 
 from edge_agent.law import allocate, regulation_state, set_duty
 from edge_agent.law.comfort import excursion
 from edge_agent.law.regulation import fill_level
+from tclbase.schema.law import REGULATION_SETTINGS
 
 from .population import SimResult, simulate
 from .scenario import ScenarioError, parse_scenario
@@ -52,8 +52,7 @@ METHODS = ("tclfleet", "alpha", "setpoint")
 #: (table, key) -> the value a regulation run uses when the scenario leaves it unset (module docstring)
 REGULATION_DEFAULTS: dict[tuple[str, str], Any] = {
     ("control", "slots"): "balanced",
-    ("control", "arc_anchor"): "start",
-    ("regulation", "cycle_factor"): 1.25,
+    **{("control", k): v for k, v in REGULATION_SETTINGS.items()},
     ("control", "min_on"): "auto",
     ("control", "min_off"): "auto",
 }
@@ -281,7 +280,7 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
         reg.capacity_kW if reg.capacity_kW is not None else reg.capacity * baseline
     rng = np.random.default_rng(sc.seed + 7)
     sample = np.sort(rng.choice(sc.n, min(12, sc.n), replace=False))
-    args = (sig, start, cap, baseline, sc.n, sc.control_step, sc.guard_margin, sample)
+    args = (sig, start, cap, baseline, sc.n, sc.control_step, sc.law_settings.guard_margin, sample)
     if method == "tclfleet":
         ctl: _Controller = DutyController(*args)
     elif method == "setpoint":
@@ -313,7 +312,7 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
         "comfort_violation_tcl_min": float(tal.beyond_s.sum() / 60.0),
         "comfort_degree_min_mean": float(tal.degree_min.mean()),
         "comfort_worst_excursion_C": tal.worst,
-        "comfort_envelope_C": sc.guard_margin,
+        "comfort_envelope_C": sc.law_settings.guard_margin,
         "switchings_per_tcl_hour": tal.switches / sc.n / (dur / 3600.0),
         "switch_ratio": tal.switches / free_sw if free_sw > 0 else float("nan"),
         "lockouts": tal.lockouts if method != "setpoint" else None,

@@ -7,6 +7,7 @@ import csv
 import sys
 from pathlib import Path
 
+from tclbase.cliutil import emit, json_arg
 from tclbase.errors import UsageError
 
 
@@ -31,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--out", help="run folder (default: runs/<scenario name>-regulate)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    json_arg(p)
     p.set_defaults(func=_run, needs=("scipy", "tqdm", "matplotlib"))
 
 
@@ -61,8 +63,9 @@ def _run(args: argparse.Namespace) -> int:
     with atomic_dir(out, overwrite=args.overwrite) as tmp:
         write_outputs(tmp, results)
     main = results.get("tclfleet") or next(iter(results.values()))
-    print(score_table(results))
-    print(f"composite ({main.method}): {main.metrics['composite']:.3f}   run folder: {out}")
+    emit(args, {"run_folder": str(out), "method": main.method, "composite": main.metrics["composite"],
+                "methods": {m: r.metrics for m, r in results.items()}},
+         f"{score_table(results)}\ncomposite ({main.method}): {main.metrics['composite']:.3f}   run folder: {out}")
     return 0
 
 

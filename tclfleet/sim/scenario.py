@@ -3,7 +3,7 @@
 The file format is declared once, in :class:`tclbase.schema.scenarios.SimScenarioFile` (tables,
 keys, types, ranges, defaults, limits); this module decodes a file against it and builds the
 runtime :class:`Scenario`. A bad file raises :class:`ScenarioError` naming the field and the value
-(the CLI turns it into exit code 2). See ``tclfleet/scenarios/*.toml`` and the README's scenario
+(the CLI turns it into exit code 2). See ``tclfleet/scenarios/*.toml`` and docs/simulator.md's scenario
 reference for examples.
 """
 
@@ -19,7 +19,7 @@ from msgspec import UNSET
 from msgspec.structs import asdict, fields
 
 from tclbase.schema.core import SchemaError, convert, lookup
-from tclbase.schema.law import cross_field_error
+from tclbase.schema.law import LawConfig, LawSettings
 from tclbase.schema.scenarios import Law, SimRegulation, SimScenarioFile, Topology, angle, bounds
 
 LAWS, TOPOLOGIES = get_args(Law), get_args(Topology)
@@ -93,11 +93,7 @@ class Scenario:
     topology: str
     topo_opts: dict[str, float]
     slots: str
-    phase_mode: str
-    lock_gain: float
-    max_rate_dev: float
-    guard: bool
-    guard_margin: float
+    law_settings: LawConfig          # [control]'s law settings on the [time] clock; lock-outs may be "auto"
     schedule: list[Phase]
     omega: Dist | None
     K: float
@@ -110,10 +106,6 @@ class Scenario:
     sample_tcls: int
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
-    min_on: float | str = "auto"      # compressor lock-out, s ("auto": see lockout_seconds)
-    min_off: float | str = "auto"
-    arc_edges: str = "retreat"
-    arc_anchor: str = "centre"        # where an ON arc sits on its phase: "centre" (eq. 11) or "start"
     regulation: Regulation | None = None
 
     @property
@@ -125,8 +117,17 @@ def _d(v: Any) -> Dist:
     return Dist(*bounds(v))
 
 
+#: keys of ``[regulation]`` that are the law's settings, now written once in ``[control]``
+MOVED_TO_CONTROL = {"hold_s": "reg_hold", "reserve": "reg_reserve", "cycle_factor": "cycle_factor"}
+
+
 def parse_scenario(raw: dict[str, Any], source: str = "") -> Scenario:
     """Validate a scenario mapping (as loaded from TOML) and return a :class:`Scenario`."""
+    reg = raw.get("regulation") if isinstance(raw, dict) else None
+    for old, new in MOVED_TO_CONTROL.items():
+        if isinstance(reg, dict) and old in reg:
+            raise ScenarioError(f"regulation.{old}", reg[old], f"a setting of the law: write it as control.{new} "
+                                "(the law's settings live in [control], declared once)", source)
     f = decode(raw, SimScenarioFile, source)
     fl, ct, ku, tm = f.fleet, f.control, f.kuramoto, f.time
     n = fl.n
@@ -143,22 +144,19 @@ def parse_scenario(raw: dict[str, Any], source: str = "") -> Scenario:
     regulation = None
     if "regulation" in raw:
         rg = f.regulation
-        bad = cross_field_error(guard_margin=ct.guard_margin, reg_reserve=rg.reserve)
-        if bad is not None:       # the [regulation] table carries the law's reserve (reg_reserve)
-            raise ScenarioError("regulation.reserve", rg.reserve, bad[1], source, "range")
         if fl.law != "da":
             raise ScenarioError("fleet.law", fl.law, "a [regulation] scenario needs the DA law ('da')", source)
         regulation = Regulation(**{k: None if v is UNSET else v for k, v in asdict(rg).items()})
 
+    law_settings = LawConfig(**{k: getattr(ct, k) for k in LawSettings.__struct_fields__}, dt=tm.dt,
+                             samples_per_tick=int(round(tm.control_step / tm.dt)))
     return Scenario(name=f.name, seed=f.seed, n=n, law=fl.law, params=params, T0=fl.T0, phase0=fl.phase0, W=ct.W,
                     topology=ct.topology, topo_opts={"k": float(ct.degree), "chords": float(ct.chords), "p": ct.rewire},
-                    slots=ct.slots, phase_mode=ct.phase_mode, lock_gain=ct.lock_gain, max_rate_dev=ct.max_rate_dev,
-                    guard=ct.guard, guard_margin=ct.guard_margin, schedule=schedule,
+                    slots=ct.slots, law_settings=law_settings, schedule=schedule,
                     omega=None if ku.omega is UNSET else _d(ku.omega), K=ku.K, duration=tm.duration, dt=tm.dt,
                     control_step=tm.control_step, output_every=tm.output_every, steady_after=tm.steady_after,
                     engine=tm.engine, sample_tcls=min(f.output.sample_tcls, n), description=f.description,
-                    source=raw, min_on=ct.min_on, min_off=ct.min_off, arc_edges=ct.arc_edges,
-                    arc_anchor=ct.arc_anchor, regulation=regulation)
+                    source=raw, regulation=regulation)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

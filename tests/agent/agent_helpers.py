@@ -1,8 +1,6 @@
-"""Helpers of the agent tests: loopback router, fleet builders, polling."""
+"""Helpers of the agent tests: fleet builders, polling."""
 
 from __future__ import annotations
-
-from collections.abc import Callable
 
 import numpy as np
 
@@ -10,21 +8,7 @@ from edge_agent.config import AgentConfig
 from edge_agent.faults import FaultSpec
 from edge_agent.law import LawConfig
 from tclbase import topology
-from tclbase.zsession import zenoh_config
-from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
 from tclfleet.fleet.procs import wait_until as wait_for  # noqa: F401
-
-
-def router_factory(endpoint: str) -> Callable:
-    def cfg():
-        c = zenoh_config(mode="router", listen=[endpoint])
-        c.insert_json5("transport/unicast/max_sessions", "4000")
-        return c
-    return cfg
-
-
-def client_factory(endpoint: str) -> Callable:
-    return lambda: zenoh_config(mode="client", connect=[endpoint])
 
 
 def fleet_configs(n: int, kind: str = "ring_chords", seed: int = 3, algorithm: str = "ratio",

@@ -1,21 +1,11 @@
-"""Fixtures for the agent tests: a real Zenoh router on loopback, workers cleaned up after use."""
+"""Fixtures for the agent tests: workers cleaned up after use (the router is tests/conftest.py's)."""
 
 from __future__ import annotations
 
 import pytest
-from agent_helpers import client_factory, free_port, router_factory
+from helpers.zenoh_net import client_factory
 
 from edge_agent.worker import Worker
-from tclbase.zsession import open_session
-
-
-@pytest.fixture(scope="module")
-def router():
-    """A Zenoh router opened from Python on a free loopback port; yields its endpoint."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    r = open_session(router_factory(ep))
-    yield ep
-    r.close()
 
 
 @pytest.fixture

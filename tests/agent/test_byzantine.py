@@ -10,7 +10,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from edge_agent.agent import REG_GRID, Agent
+from edge_agent.agent import Agent
+from edge_agent.agent_regulation import REG_GRID
 from edge_agent.byzantine import Hostile
 from edge_agent.config import AgentConfig
 from edge_agent.defences import Screen, next_round

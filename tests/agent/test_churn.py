@@ -19,7 +19,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
+from agent_helpers import fleet_configs, max_rel_err, wait_for
+from helpers.zenoh_net import client_factory
 
 from edge_agent import wire
 from edge_agent.config import AgentConfig
@@ -41,12 +42,13 @@ jitter_ms = 10.0
 def _spawn(cfg: AgentConfig, endpoint: str, faults_file: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "tclfleet.cli", "agent", "--id", cfg.id, "--fleet", cfg.fleet,
            "--neighbours", ",".join(cfg.neighbours), "--f", repr(cfg.f), "--d", repr(cfg.d),
-           "--gossip-period", str(cfg.gossip_period_s), "--speedup", "100", "--mode", "client",
+           "--gossip-period", str(cfg.gossip_period_s), "--speedup", "100", "--zenoh-mode", "client",
            "--connect", endpoint, "--faults", faults_file]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_sigkill_five_of_fifty_then_join(router, worker_factory, tmp_path):
     faults_file = tmp_path / "faults.toml"

@@ -61,7 +61,7 @@ def test_bad_zenoh_file_exits_2(tmp_path):
 
 
 def test_agent_runs_from_example_with_flags(router):
-    r = run("-c", str(EXAMPLE), "--id", "cli0", "--fleet", "cli", "--neighbours", "", "--mode", "client",
+    r = run("-c", str(EXAMPLE), "--id", "cli0", "--fleet", "cli", "--neighbours", "", "--zenoh-mode", "client",
             "--connect", router, "--duration", "2", "--status-every", "0.5", "--speedup", "100")
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in r.stdout.splitlines()]

@@ -24,6 +24,7 @@ def _spread(agents) -> float:
     return (max(est) - min(est)) / np.mean(est)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(150)
 def test_ratio_exact_and_laplace_biased_under_loss_and_latency(router, worker_factory):
     cfgs, f, _ = fleet_configs(N, algorithm="ratio", faults=FAULTS, prefix="r", fleet="acc")

@@ -7,11 +7,16 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
 import bench_flood  # noqa: E402
 
+pytestmark = pytest.mark.net
 
+
+@pytest.mark.slow
 def test_flood_at_a_worker_is_bounded_counted_and_consensus_reaches_eps(tmp_path):
     r = bench_flood.flood_worker(30_000, key_dir=tmp_path, stall_s=1.0)   # a stalled scheduler: bounds bind
     assert r["rss_growth_mib"] <= 50, r
@@ -19,8 +24,8 @@ def test_flood_at_a_worker_is_bounded_counted_and_consensus_reaches_eps(tmp_path
     g, c = r["ghost"], r["cmd"]
     sent = r["sent"]
     # every frame sent was seen, and each was either queued or shed (counted), none lost
-    assert g["seen"] == sent[bench_flood.keys.gossip(bench_flood.FLEET, "ghost")] == g["queued"] + g["shed"]
-    assert c["seen"] == sent[bench_flood.keys.cmd_state(bench_flood.FLEET)] == c["queued"] + c["shed"]
+    assert g["seen"] == sent[bench_flood.keyexpr.gossip(bench_flood.FLEET, "ghost")] == g["queued"] + g["shed"]
+    assert c["seen"] == sent[bench_flood.keyexpr.cmd_state(bench_flood.FLEET)] == c["queued"] + c["shed"]
     assert c["shed"] > 0, "the command key's bound was never reached: the test does not exercise shedding"
     # every queued frame was dropped and counted by every listening agent
     assert r["a0_drop_malformed"] == g["queued"]

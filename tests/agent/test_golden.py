@@ -17,6 +17,7 @@ import pytest
 
 from edge_agent.law import LawConfig
 from edge_agent.lawpath import LawRunner
+from tclfleet.firmware.golden import law_config as golden_law
 
 GOLDEN = sorted((Path(__file__).parent.parent / "golden").glob("da_*.json"))
 
@@ -24,7 +25,7 @@ GOLDEN = sorted((Path(__file__).parent.parent / "golden").glob("da_*.json"))
 @pytest.mark.parametrize("path", GOLDEN, ids=[p.stem for p in GOLDEN])
 def test_agent_law_path_matches_golden(path: Path) -> None:
     g = json.loads(path.read_text())
-    cfg = LawConfig(**g["config"])
+    cfg = golden_law(g["config"])
     runners = [LawRunner(c["P"], c["R"], c["C"], c["Ta"], c["Ts"], c["delta"], c["d"], c["f_nat"], c["T0"],
                          c["theta0"], cfg) for c in g["tcls"]]
     expected = g["expected"]["s"]
@@ -65,7 +66,7 @@ def test_batched_law_path_matches_golden(path: Path) -> None:
     from edge_agent.lawpath import tick_many
 
     g = json.loads(path.read_text())
-    cfg = LawConfig(**g["config"])
+    cfg = golden_law(g["config"])
     runners = [LawRunner(c["P"], c["R"], c["C"], c["Ta"], c["Ts"], c["delta"], c["d"], c["f_nat"], c["T0"],
                          c["theta0"], cfg) for c in g["tcls"]]
     cache: dict = {}
@@ -85,7 +86,7 @@ def test_batched_equals_alone_in_every_mode(mode: str) -> None:
     from edge_agent.lawpath import tick_many
 
     rng = np.random.default_rng(5)
-    cfg = LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2, guard=True)
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2, guard=True)
 
     def fleet():
         from edge_agent.law import rc_from_cycle

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from agent_helpers import free_port, wait_for
+from agent_helpers import wait_for
+from helpers.zenoh_net import client_factory
 
 from edge_agent import envelope, fleetkeys, verifier, wire
 from edge_agent.config import agent_config, load_toml
@@ -166,7 +167,7 @@ def test_exposed_secret_key_files_are_refused(tmp_path):
             "--duration", "1", cwd=tmp_path)
     assert r.returncode == 2 and str(tmp_path / "h.key") in r.stderr and "group or others" in r.stderr
     # and so does the coordinator
-    r = cli("coordinator", "--fleet", "f", "--key", str(tmp_path / "h.key"), "--connect", "tcp/127.0.0.1:9",
+    r = cli("coordinator", "--fleet", "f", "--command-key", str(tmp_path / "h.key"), "--connect", "tcp/127.0.0.1:9",
             "--duration", "1", cwd=tmp_path)
     assert r.returncode == 2 and "h.key" in r.stderr
 
@@ -198,7 +199,7 @@ def test_every_shipped_zenoh_config_caps_the_message_size(path):
     assert json.loads(c.get_json("transport/link/rx/max_message_size")) <= ZENOH_MAX_MESSAGE_BYTES
 
 
-def test_zenoh_config_caps_messages_on_a_real_link():
+def test_zenoh_config_caps_messages_on_a_real_link(fresh_router):
     """Zenoh drops a 3 MiB message at the receiving end of a link; 1 MiB still passes."""
     import json
 
@@ -207,10 +208,9 @@ def test_zenoh_config_caps_messages_on_a_real_link():
     from tclbase.zsession import open_session
 
     assert json.loads(zenoh_config().get_json("transport/link/rx/max_message_size")) == ZENOH_MAX_MESSAGE_BYTES
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    a = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
-    b = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
+    ep = fresh_router
+    a = open_session(client_factory(ep))
+    b = open_session(client_factory(ep))
     got: list[int] = []
     try:
         sub = b.declare_subscriber("cap/test", zenoh.handlers.Callback(lambda s: got.append(len(s.payload.to_bytes())),
@@ -226,4 +226,3 @@ def test_zenoh_config_caps_messages_on_a_real_link():
     finally:
         a.close()
         b.close()
-        router.close()

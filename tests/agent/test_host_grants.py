@@ -1,4 +1,4 @@
-"""Authenticated membership on the host transport (``edge_agent.grants``, ``edge_agent.hostlink``):
+"""Authenticated membership on the host transport (``edge_agent.grants``, ``edge_agent.host_transport``):
 one of three workers is compromised and speaks, over a real Zenoh router, in the names of agents
 of the other two hosts (batch entries for them, its roster claiming them). With grants verified
 against the fleet key, not one such frame reaches an agent and the agents of a host that dies
@@ -11,19 +11,21 @@ from __future__ import annotations
 import time
 
 import pytest
-from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
+from agent_helpers import fleet_configs, max_rel_err, wait_for
+from helpers.zenoh_net import client_factory
 
-import edge_agent.hostlink as hostlink
+import edge_agent.host_transport as host_transport
 from edge_agent.byzantine import Hostile
 from edge_agent.fleetkeys import generate_key, make_keyring
 from edge_agent.grants import GrantError, sign_grant, verify_grant
 from edge_agent.worker import Worker
+from tclbase import keyexpr
 
 FLEET = "hg"
 LEASE_S = 10.0      # zenoh's default lease: a dead host's token is gone within it
 
 
-class RecordingLink(hostlink.HostLink):
+class RecordingLink(host_transport.HostLink):
     """The real link, recording which (sending host, sender id) pairs it delivered to an agent."""
 
     def __init__(self, *a, **kw):
@@ -32,7 +34,7 @@ class RecordingLink(hostlink.HostLink):
         self._cur = ""
 
     def _on_batch(self, msg, t_arr, key):
-        self._cur = hostlink.keys.host_of(key, self.fleet, "gossip") or ""
+        self._cur = keyexpr.host_of(key, self.fleet, "gossip") or ""
         super()._on_batch(msg, t_arr, key)
 
     def _listen(self, li):
@@ -73,11 +75,12 @@ def test_a_grant_binds_host_fleet_and_key():
         sign_grant(key.public_only(), FLEET, "hA", ["a1"])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("granted", [True, False], ids=["grants", "no-grants"])
 def test_a_compromised_worker_cannot_speak_for_or_keep_alive_another_hosts_agents(router, made, monkeypatch,
                                                                                   granted):
-    monkeypatch.setattr(hostlink, "HostLink", RecordingLink)
+    monkeypatch.setattr(host_transport, "HostLink", RecordingLink)
     n = 30
     cfgs, f, _ = fleet_configs(n, kind="ring", fleet=FLEET, gossip_period_s=0.05, initial_mode="free")
     key = generate_key()

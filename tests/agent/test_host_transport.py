@@ -1,4 +1,4 @@
-"""The host transport (``edge_agent.hostlink``): agents of shared-session workers gossip in
+"""The host transport (``edge_agent.host_transport``): agents of shared-session workers gossip in
 per-host batches and learn membership from host tokens and rosters, over a real Zenoh router.
 
 What it must keep from the agent transport: exact ratio consensus across hosts; a neighbour on a
@@ -14,7 +14,8 @@ import time
 
 import msgpack
 import pytest
-from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
+from agent_helpers import fleet_configs, max_rel_err, wait_for
+from helpers.zenoh_net import client_factory
 
 from edge_agent import wire
 from edge_agent.worker import Worker

@@ -14,12 +14,15 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from agent_helpers import fleet_configs, free_port, max_rel_err, wait_for
+from agent_helpers import fleet_configs, max_rel_err, wait_for
+from helpers.zenoh_net import free_port
 
 from edge_agent import wire
 from edge_agent.worker import Worker
 from tclbase import keyexpr
 from tclbase.zsession import open_session, zenoh_config
+
+pytestmark = pytest.mark.net
 
 
 @pytest.mark.timeout(90)

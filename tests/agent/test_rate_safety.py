@@ -10,7 +10,8 @@ import time
 
 import numpy as np
 import pytest
-from agent_helpers import client_factory, wait_for
+from agent_helpers import wait_for
+from helpers.zenoh_net import client_factory
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

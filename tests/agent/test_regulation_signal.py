@@ -14,7 +14,8 @@ import time
 import msgpack
 import pytest
 import zenoh
-from agent_helpers import client_factory, wait_for
+from agent_helpers import wait_for
+from helpers.zenoh_net import client_factory
 
 from edge_agent import wire
 from edge_agent.config import AgentConfig

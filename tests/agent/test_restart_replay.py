@@ -15,13 +15,14 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from agent_helpers import free_port, wait_for
+from agent_helpers import wait_for
+from helpers.zenoh_net import client_factory
 
 from edge_agent import wire
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
+from tclbase.zsession import open_session
 
 REPO = Path(__file__).resolve().parents[2]
 FLEET = "rp"
@@ -41,12 +42,11 @@ def start_agent(ep: str, pub: Path, state: Path, default_dir: bool = False) -> s
 
 
 @pytest.mark.parametrize("default_dir", [False, True], ids=["state-dir", "default-state-dir"])
-def test_command_replayed_after_an_agent_restart_is_rejected(tmp_path, default_dir):
+def test_command_replayed_after_an_agent_restart_is_rejected(fresh_router, tmp_path, default_dir):
     """Also without ``--state-dir``: an agent with a command key keeps its sequences in its
     default state dir ($TCLFLEET_STATE_DIR/agent-<id>, else /var/lib/tclfleet/… for root, else XDG)."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    me = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
+    ep = fresh_router
+    me = open_session(client_factory(ep))
     key = generate_key(kid="coord")
     save_key(key, tmp_path / "fleet.key")
     pub, state = tmp_path / "fleet.key.pub", tmp_path / "state"
@@ -103,7 +103,6 @@ def test_command_replayed_after_an_agent_restart_is_rejected(tmp_path, default_d
             proc.kill()
         sub.undeclare()
         me.close()
-        router.close()
 
 
 def test_unreadable_sequence_state_is_an_exit_2_naming_the_file(tmp_path):
@@ -118,21 +117,20 @@ def test_unreadable_sequence_state_is_an_exit_2_naming_the_file(tmp_path):
     assert r.returncode == 2 and str(bad) in r.stderr
 
 
-def test_a_shared_worker_writes_the_sequence_once_per_command(tmp_path):
+def test_a_shared_worker_writes_the_sequence_once_per_command(fresh_router, tmp_path):
     """Agents hosted by one worker share one state file: one write per new seq, not one per agent;
     after the worker restarts, every hosted agent rejects the replay."""
     from edge_agent.config import AgentConfig
     from edge_agent.worker import Worker
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    me = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
+    ep = fresh_router
+    me = open_session(client_factory(ep))
     key = generate_key(kid="coord")
     save_key(key, tmp_path / "fleet.key")
     ids = [f"s{i}" for i in range(5)]
 
     def worker():
-        w = Worker(lambda: zenoh_config(mode="client", connect=[ep]), session_mode="shared").start()
+        w = Worker(client_factory(ep), session_mode="shared").start()
         ags = [w.add_agent(AgentConfig(id=i, fleet=FLEET, command_key_file=str(tmp_path / "fleet.key.pub"),
                                        state_dir=str(tmp_path / "state"), initial_mode="free")) for i in ids]
         return w, ags
@@ -156,7 +154,6 @@ def test_a_shared_worker_writes_the_sequence_once_per_command(tmp_path):
     finally:
         w.stop()
         me.close()
-        router.close()
 
 
 def test_the_default_state_dir_follows_xdg_and_is_var_lib_for_root():

@@ -13,7 +13,8 @@ import time
 
 import pytest
 import zenoh
-from agent_helpers import client_factory, fleet_configs, max_rel_err, wait_for
+from agent_helpers import fleet_configs, max_rel_err, wait_for
+from helpers.zenoh_net import client_factory
 
 from edge_agent.envelope import CommandSigner
 from tclbase import keyexpr

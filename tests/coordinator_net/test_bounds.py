@@ -5,23 +5,24 @@ from __future__ import annotations
 
 import time
 
-from coordinator.service import Coordinator, CoordinatorConfig
+from helpers.zenoh_net import client_factory
+
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent import wire
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
 from edge_agent.worker import Worker
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
+from tclbase.zsession import open_session
 from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "pb"
 
 
-def test_reported_power_is_bounded_by_the_rated_power_of_the_hello():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+def test_reported_power_is_bounded_by_the_rated_power_of_the_hello(fresh_router):
+    ep = fresh_router
+    client = client_factory(ep)
     co = Coordinator(CoordinatorConfig(fleet=FLEET, key=generate_key(kid="c"), sample_period_s=0.1), client).start()
     w = Worker(client, session_mode="shared").start()
     liar = open_session(client)
@@ -44,4 +45,3 @@ def test_reported_power_is_bounded_by_the_rated_power_of_the_hello():
         liar.close()
         w.stop()
         co.stop()
-        router.close()

@@ -5,17 +5,17 @@ was — learning the agents from their telemetry (their one hello went by before
 from __future__ import annotations
 
 import pytest
+from helpers.zenoh_net import client_factory
 
 from coordinator.regsignal import parse_signal
 from coordinator.regulate import LiveRegulator
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker
 from tclbase import topology
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
 N = 12
@@ -23,10 +23,9 @@ FLEET = "crst"
 
 
 @pytest.mark.timeout(120)
-def test_regulation_resumes_after_a_coordinator_restart(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+def test_regulation_resumes_after_a_coordinator_restart(fresh_router, tmp_path):
+    ep = fresh_router
+    client = client_factory(ep)
     key = generate_key("hmac-sha256", kid="crst")
     seq = str(tmp_path / "coordinator.seq")
     nb = topology.neighbours(N, topology.ring_chords(N, 1, seed=3))
@@ -69,4 +68,3 @@ def test_regulation_resumes_after_a_coordinator_restart(tmp_path):
             if c is not None:
                 c.stop()
         w.stop()
-        router.close()

@@ -6,24 +6,25 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
+from helpers.zenoh_net import client_factory
 
 from coordinator.follow import LiveFollower
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker
 from tclbase import topology
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 
 N = 30
 
 
-def test_pjm_following_on_a_live_fleet():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+@pytest.mark.slow
+def test_pjm_following_on_a_live_fleet(fresh_router):
+    ep = fresh_router
+    client = client_factory(ep)
     key = generate_key("hmac-sha256", kid="f")   # in-process agents take the secret as bytes
     follower = LiveFollower.pjm(window_s=10.0, time_scale=600.0)
     coord = Coordinator(CoordinatorConfig(fleet="lf", key=key, speedup=100.0, ttl_s=10, resign_every_s=2,
@@ -41,7 +42,6 @@ def test_pjm_following_on_a_live_fleet():
     finally:
         w.stop()
         coord.stop()
-        router.close()
     s = follower.summary()
     print("load following summary:", s)
     alphas = {round(x.alpha, 9) for x in follower.windows}

@@ -8,21 +8,23 @@ import errno
 import logging
 import threading
 
-from coordinator.service import Coordinator, CoordinatorConfig
+from helpers.zenoh_net import client_factory
+
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent import envelope
 from edge_agent.fleetkeys import generate_key
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
+from tclbase.zsession import open_session
 from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "hd"
 
 
-def test_enospc_on_the_seq_file_is_retried_and_the_coordinator_keeps_publishing(tmp_path, monkeypatch, caplog):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+def test_enospc_on_the_seq_file_is_retried_and_the_coordinator_keeps_publishing(fresh_router, tmp_path, monkeypatch,
+                                                                                 caplog):
+    ep = fresh_router
+    client = client_factory(ep)
     seq_file = tmp_path / "coord.seq"
     real = envelope.atomic_write
     failures = {"left": 3, "raised": 0}
@@ -59,4 +61,3 @@ def test_enospc_on_the_seq_file_is_retried_and_the_coordinator_keeps_publishing(
         coord.stop()
         sub.undeclare()
         sub_sess.close()
-        router.close()

@@ -12,14 +12,14 @@ import sys
 import time
 
 import pytest
+from helpers.zenoh_net import client_factory
 
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "krot"
@@ -35,10 +35,9 @@ def _agents(w: Worker, old_pub, new_pub, n: int = N, **kw):
 
 
 @pytest.mark.timeout(90)
-def test_a_rotated_key_is_obeyed_within_one_resign_period_even_after_a_leaked_key(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+def test_a_rotated_key_is_obeyed_within_one_resign_period_even_after_a_leaked_key(fresh_router, tmp_path):
+    ep = fresh_router
+    client = client_factory(ep)
     old, new = generate_key(kid="krot-1"), generate_key(kid="krot-2")
     save_key(old, tmp_path / "old.key")
     save_key(new, tmp_path / "new.key")
@@ -72,16 +71,14 @@ def test_a_rotated_key_is_obeyed_within_one_resign_period_even_after_a_leaked_ke
         if c is not None:
             c.stop()
         w.stop()
-        router.close()
 
 
 @pytest.mark.timeout(60)
-def test_an_agent_without_the_next_key_refuses_the_rotated_one(tmp_path):
+def test_an_agent_without_the_next_key_refuses_the_rotated_one(fresh_router, tmp_path):
     """Rotation is only as good as its provisioning: an agent that was not given the next key
     counts the new key's commands as unknown_key and obeys none of them."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    ep = fresh_router
+    client = client_factory(ep)
     old, new = generate_key(kid="krot-1"), generate_key(kid="krot-2")
     save_key(old, tmp_path / "old.key")
     w = Worker(client, session_mode="shared").start()
@@ -96,16 +93,14 @@ def test_an_agent_without_the_next_key_refuses_the_rotated_one(tmp_path):
         if c is not None:
             c.stop()
         w.stop()
-        router.close()
 
 
 @pytest.mark.timeout(120)
-def test_the_coordinator_service_rotates_on_sighup(tmp_path):
+def test_the_coordinator_service_rotates_on_sighup(fresh_router, tmp_path):
     """``tclfleet coordinator``: the key file replaced by a new key and SIGHUP: the agents obey the
     new key; a public-only key put there instead is refused with one line, and signing goes on."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    ep = fresh_router
+    client = client_factory(ep)
     old, new = generate_key(kid="krot-1"), generate_key(kid="krot-2")
     keyfile = tmp_path / "fleet.key"
     save_key(old, keyfile)
@@ -113,7 +108,7 @@ def test_the_coordinator_service_rotates_on_sighup(tmp_path):
     save_key(new, tmp_path / "new.key")
     w = Worker(client, session_mode="shared").start()
     env = dict(os.environ, TCLFLEET_STATE_DIR=str(tmp_path / "state"))
-    proc = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", FLEET, "--key",
+    proc = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", FLEET, "--command-key",
                              str(keyfile), "--connect", ep, "--store", str(tmp_path / "c.sqlite"), "--mode",
                              "desync", "--speedup", "20", "--resign", "1", "--ttl", "10"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -137,7 +132,6 @@ def test_the_coordinator_service_rotates_on_sighup(tmp_path):
             proc.kill()
             _, err = proc.communicate()
         w.stop()
-        router.close()
     assert "signing key rotated to 'krot-2'" in err
     assert "reload" in err and "still signing with 'krot-2'" in err
     assert "Traceback" not in err

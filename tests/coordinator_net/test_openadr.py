@@ -32,13 +32,14 @@ import pytest
 
 pytest.importorskip("openleadr")
 
+from helpers.zenoh_net import client_factory, free_port  # noqa: E402
+
 from edge_agent.config import AgentConfig  # noqa: E402
 from edge_agent.fleetkeys import generate_key, save_key  # noqa: E402
 from edge_agent.law import LawConfig  # noqa: E402
 from edge_agent.worker import Worker  # noqa: E402
 from tclbase import topology  # noqa: E402
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port, wait_until  # noqa: E402
+from tclfleet.fleet.procs import wait_until  # noqa: E402
 
 N = 50
 SPEEDUP = 60.0           # a 320-s TCL cycle takes 5.3 s of wall time
@@ -120,7 +121,7 @@ class Fleet:
         # the live regulation settings of tclfleet/scenarios/fleet_regulation.toml
         law = LawConfig(dt=1.0, samples_per_tick=2, lock_gain=0.05, max_rate_dev=0.5, arc_anchor="start",
                         arc_edges="centred", cycle_factor=1.25, reg_hold=HOLD_S)
-        self.worker = Worker(lambda: zenoh_config(mode="client", connect=[ep]), session_mode="shared").start()
+        self.worker = Worker(client_factory(ep), session_mode="shared").start()
         self.agents = [self.worker.add_agent(AgentConfig(
             id=f"a{i:02d}", fleet=FLEET, neighbours=[f"a{j:02d}" for j in nb[i]], seed=i, f=float(f[i]), d=float(d[i]),
             law=law, speedup=SPEEDUP, telemetry_hz=4.0, totals=True, command_key=key.secret, command_kid=key.kid))
@@ -156,10 +157,9 @@ class Fleet:
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(router, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("openadr")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+    ep = router
     key = generate_key("hmac-sha256", kid="oadr")
     save_key(key, tmp / "fleet.key")
     vtn = VTN()
@@ -168,7 +168,7 @@ def setup(tmp_path_factory):
     (tmp / "c.toml").write_text(f'[openadr]\nvtn_url = "{vtn.url}"\nven_name = "fleet1"\ninsecure = true\n')
     proc = subprocess.Popen(
         [sys.executable, "-m", "tclfleet.cli", "coordinator", "--config", str(tmp / "c.toml"),
-         "--fleet", FLEET, "--key", str(tmp / "fleet.key"),
+         "--fleet", FLEET, "--command-key", str(tmp / "fleet.key"),
          "--connect", ep, "--speedup", str(SPEEDUP), "--ttl", "10", "--resign", "1", "--store", str(tmp / "store.db"),
          "--capacity-kw", str(CAP_KW), "--openadr-vtn", vtn.url, "--ven-name", "fleet1", "--openadr-report", "1",
          "--openadr-hold", str(HOLD_S), "--duration", "170", "-v"],   # -v: the VEN's INFO lines (opted in) on stderr
@@ -194,7 +194,6 @@ def setup(tmp_path_factory):
                 proc.kill()
         reader.join(5)
         vtn.stop()
-        router.close()
 
 
 def _answered(vtn: VTN, ids: list[str], timeout: float = 20) -> bool:
@@ -238,6 +237,7 @@ def test_bad_events_are_refused_and_unholdable_ones_opted_out_and_the_fleet_keep
     assert fleet.modes(t0, time.time()) == {"desync"}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_a_shed_event_moves_p_agg_within_comfort_and_the_vtn_gets_reports(setup):
     vtn, fleet, proc, log = setup
@@ -280,9 +280,11 @@ def test_the_ven_retries_registration_until_the_vtn_is_up():
     """A VTN that is not up yet: the VEN counts the failed attempt, retries, registers once it is,
     and its reports reach the VTN (the coordinator is not started: the VEN only reads its view)."""
     from coordinator.dispatch import idle_signal
-    from coordinator.openadr import VEN, VenConfig
+    from coordinator.openadr_config import VenConfig
+    from coordinator.openadr_ven import VEN
     from coordinator.regulate import LiveRegulator
-    from coordinator.service import Coordinator, CoordinatorConfig
+    from coordinator.service import Coordinator
+    from coordinator.service_config import CoordinatorConfig
 
     coord = Coordinator(CoordinatorConfig(fleet="retry", key=generate_key(kid="r")), lambda: None,
                         regulator=LiveRegulator(idle_signal(), capacity_kW=1.0))

@@ -14,13 +14,17 @@ import pytest
 
 pytest.importorskip("openleadr")
 
+from helpers.zenoh_net import free_port  # noqa: E402
+
 from coordinator.dispatch import idle_signal  # noqa: E402
-from coordinator.openadr import VEN, VenConfig  # noqa: E402
+from coordinator.openadr_config import VenConfig  # noqa: E402
+from coordinator.openadr_ven import VEN  # noqa: E402
 from coordinator.regulate import LiveRegulator  # noqa: E402
-from coordinator.service import Coordinator, CoordinatorConfig  # noqa: E402
+from coordinator.service import Coordinator  # noqa: E402
+from coordinator.service_config import CoordinatorConfig  # noqa: E402
 from edge_agent.fleetkeys import generate_key  # noqa: E402
 from tclfleet.deploy.certs import make_certs  # noqa: E402
-from tclfleet.fleet.procs import free_port, wait_until  # noqa: E402
+from tclfleet.fleet.procs import wait_until  # noqa: E402
 
 
 class VTN:

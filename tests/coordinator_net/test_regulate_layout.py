@@ -6,16 +6,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers.zenoh_net import client_factory
 
 from coordinator.regsignal import parse_signal
 from coordinator.regulate import LiveRegulator
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from coordinator.slots import assign_slots, balanced_slots
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key
 from edge_agent.worker import Worker
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
 N = 8
@@ -23,10 +23,9 @@ N = 8
 
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("regulating", [True, False])
-def test_balanced_slots_from_the_first_desync_of_a_regulating_coordinator(regulating):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+def test_balanced_slots_from_the_first_desync_of_a_regulating_coordinator(fresh_router, regulating):
+    ep = fresh_router
+    client = client_factory(ep)
     key = generate_key("hmac-sha256", kid="lay")
     fleet = f"lay{int(regulating)}"
     reg = LiveRegulator(parse_signal("pjm"), capacity_frac=0.1) if regulating else None
@@ -55,4 +54,3 @@ def test_balanced_slots_from_the_first_desync_of_a_regulating_coordinator(regula
         if coord is not None:
             coord.stop()
         w.stop()
-        router.close()

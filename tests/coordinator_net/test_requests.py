@@ -10,17 +10,18 @@ import time
 
 import msgpack
 import pytest
+from helpers.zenoh_net import client_factory
 
 from coordinator.requests import OperatorRequests, ask, load_operator_keys
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner, seal
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
+from tclbase.zsession import open_session
 from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "rq"
@@ -28,15 +29,14 @@ N = 4
 
 
 @pytest.fixture(scope="module")
-def net(tmp_path_factory):
+def net(router, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("req")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+    ep = router
     fleet_key = generate_key(kid="fleet")
     save_key(fleet_key, tmp / "fleet.key")
     op_key = generate_key(kid="op1")
     save_key(op_key, tmp / "op1.key")
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    client = client_factory(ep)
     operators = load_operator_keys([tmp / "op1.key.pub"], fleet_key)
     events: list[dict] = []
     coord = Coordinator(CoordinatorConfig(fleet=FLEET, key=fleet_key, speedup=50.0, ttl_s=10.0, resign_every_s=1.0,
@@ -54,7 +54,6 @@ def net(tmp_path_factory):
     sess.close()
     w.stop()
     coord.stop()
-    router.close()
 
 
 def _req(net, body, ttl=30.0, now=None):
@@ -85,6 +84,7 @@ def test_a_signed_request_changes_the_fleets_mode_through_the_coordinators_comma
     assert _counter(coord, "req_accepted") >= 4
 
 
+@pytest.mark.slow
 def test_bad_requests_are_refused_counted_and_change_nothing(net):
     coord, agents = net["coord"], net["agents"]
     assert wait_for(lambda: all(a.mode == "desync" and math.isclose(a.alpha, 2 * math.pi / N) for a in agents), 15)
@@ -170,11 +170,11 @@ def test_coordinator_cli_takes_operator_keys_from_flags_and_its_toml_file(tmp_pa
     args = service_cli.settings(p.parse_args(["coordinator", "--config", str(tmp_path / "c.toml")]))
     assert args.operator_pub == [str(tmp_path / "op.key.pub")]     # relative to the file's folder
     args = service_cli.settings(p.parse_args(["coordinator", "--config", str(tmp_path / "c.toml"),
-                                              "--operator-pub", "x.pub"]))
+                                              "--operator-key", "x.pub"]))
     assert args.operator_pub == ["x.pub"]                            # the flag overrides the file
-    exe = [sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "f", "--key", str(tmp_path / "fleet.key"),
+    exe = [sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "f", "--command-key", str(tmp_path / "fleet.key"),
            "--connect", "tcp/127.0.0.1:1", "--duration", "1"]
     for bad, needle in ((tmp_path / "h.key", "Ed25519"), (tmp_path / "fleet.key.pub", "fleet's command key"),
                         (tmp_path / "none.pub", "none.pub")):
-        r = subprocess.run(exe + ["--operator-pub", str(bad)], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 2 and "--operator-pub" in r.stderr and needle in r.stderr, r.stderr
+        r = subprocess.run(exe + ["--operator-key", str(bad)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "--operator-key" in r.stderr and needle in r.stderr, r.stderr

@@ -8,16 +8,17 @@ import time
 
 import numpy as np
 import pytest
+from helpers.zenoh_net import client_factory
 
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker
 from tclbase import keyexpr, topology
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
+from tclbase.zsession import open_session
 from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "cn"
@@ -25,16 +26,10 @@ N = 32
 
 
 @pytest.fixture(scope="module")
-def net():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-
-    def rcfg():
-        c = zenoh_config(mode="router", listen=[ep])
-        c.insert_json5("transport/unicast/max_sessions", "1000")
-        return c
-    router = open_session(rcfg)
+def net(router):
+    ep = router
     key = generate_key("hmac-sha256", kid="fleet-test")   # in-process agents take the secret as bytes
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    client = client_factory(ep)
     samples: list[dict] = []
     coord = Coordinator(CoordinatorConfig(fleet=FLEET, key=key, speedup=100.0, ttl_s=20.0, resign_every_s=2.0,
                                           sample_period_s=0.25),
@@ -53,7 +48,6 @@ def net():
            "f": f, "law": law, "nb": nb}
     w.stop()
     coord.stop()
-    router.close()
 
 
 def slot_lock(agents, alpha):

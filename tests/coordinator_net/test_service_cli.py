@@ -8,24 +8,23 @@ import subprocess
 import sys
 import time
 
+from helpers.zenoh_net import client_factory
+
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 
 
-def test_coordinator_command_drives_agents_and_records_the_store(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+def test_coordinator_command_drives_agents_and_records_the_store(fresh_router, tmp_path):
+    ep = fresh_router
     key = generate_key(kid="k1")
     save_key(key, tmp_path / "fleet.key")
     db = tmp_path / "store.db"
-    proc = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "cli", "--key",
+    proc = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "cli", "--command-key",
                              str(tmp_path / "fleet.key"), "--connect", ep, "--speedup", "50", "--ttl", "5",
                              "--resign", "1", "--store", str(db), "--duration", "8"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    w = Worker(lambda: zenoh_config(mode="client", connect=[ep]), session_mode="shared").start()
+    w = Worker(client_factory(ep), session_mode="shared").start()
     try:
         agents = [w.add_agent(AgentConfig(id=f"x{i}", fleet="cli", neighbours=[f"x{(i + 1) % 5}", f"x{(i - 1) % 5}"],
                                           f=0.003 + 1e-5 * i, d=0.45, speedup=50.0, telemetry_hz=4.0,
@@ -39,7 +38,6 @@ def test_coordinator_command_drives_agents_and_records_the_store(tmp_path):
         out, _ = proc.communicate(timeout=30)
     finally:
         w.stop()
-        router.close()
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, out
@@ -53,15 +51,15 @@ def test_coordinator_command_drives_agents_and_records_the_store(tmp_path):
 
 def test_coordinator_cli_misuse_exits_2(tmp_path):
     exe = [sys.executable, "-m", "tclfleet.cli", "coordinator"]
-    r = subprocess.run(exe + ["--fleet", "f", "--key", str(tmp_path / "missing.key"), "--connect", "tcp/127.0.0.1:1"],
+    r = subprocess.run(exe + ["--fleet", "f", "--command-key", str(tmp_path / "missing.key"), "--connect", "tcp/127.0.0.1:1"],
                        capture_output=True, text=True)
-    assert r.returncode == 2 and "--key" in r.stderr
+    assert r.returncode == 2 and "--command-key" in r.stderr
     save_key(generate_key(kid="k"), tmp_path / "k.key")
-    r = subprocess.run(exe + ["--fleet", "f", "--key", str(tmp_path / "k.key")], capture_output=True, text=True)
+    r = subprocess.run(exe + ["--fleet", "f", "--command-key", str(tmp_path / "k.key")], capture_output=True, text=True)
     assert r.returncode == 2 and "--connect" in r.stderr
-    r = subprocess.run(exe + ["--fleet", "bad/name", "--key", str(tmp_path / "k.key"), "--connect", "tcp/1.2.3.4:1"],
+    r = subprocess.run(exe + ["--fleet", "bad/name", "--command-key", str(tmp_path / "k.key"), "--connect", "tcp/1.2.3.4:1"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "fleet" in r.stderr
-    r = subprocess.run(exe + ["--fleet", "f", "--key", str(tmp_path / "k.key"), "--connect", "tcp/127.0.0.1:1",
+    r = subprocess.run(exe + ["--fleet", "f", "--command-key", str(tmp_path / "k.key"), "--connect", "tcp/127.0.0.1:1",
                               "--ttl", "1", "--resign", "5"], capture_output=True, text=True)
     assert r.returncode == 2 and "resign" in r.stderr

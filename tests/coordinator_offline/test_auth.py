@@ -329,7 +329,7 @@ def test_cli_keys(tmp_path):
     r = run_cli("keys", "new", "--out", "fleet.key", cwd=tmp_path)
     assert r.returncode == 2 and "exists" in r.stderr
     assert (tmp_path / "fleet.key").read_bytes() == before
-    r = run_cli("keys", "new", "--out", "fleet.key", "--ed25519", "--force", "--kid", "coord-1", cwd=tmp_path)
+    r = run_cli("keys", "new", "--out", "fleet.key", "--ed25519", "--overwrite", "--kid", "coord-1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     r = run_cli("keys", "show", "fleet.key.pub", "--json", cwd=tmp_path)
     info = json.loads(r.stdout)

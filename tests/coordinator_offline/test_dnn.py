@@ -14,16 +14,16 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from coordinator import dnn  # noqa: E402
+from coordinator import dnn, dnn_dataset, dnn_training  # noqa: E402
 from coordinator.delay_calculator import DelayCalculator  # noqa: E402
 
-SMALL = dnn.DatasetSpec(n_min=10, n_max=200, n_step=2, n_alpha=40, seed=4)
+SMALL = dnn_dataset.DatasetSpec(n_min=10, n_max=200, n_step=2, n_alpha=40, seed=4)
 
 
 @pytest.fixture(scope="module")
 def small():
-    data = dnn.make_dataset(SMALL)
-    tr, te = dnn.split(data["alpha"].size, 0.3, 0)
+    data = dnn_dataset.make_dataset(SMALL)
+    tr, te = dnn_dataset.split(data["alpha"].size, 0.3, 0)
     return data, tr, te
 
 
@@ -45,12 +45,12 @@ def test_dataset_rows_and_consistency(small):
     pn = data["p_norm"].reshape(-1, 40)
     assert np.all(pn.max(axis=1) - pn[:, -1] < 0.1)
     # same seed, same data
-    again = dnn.make_dataset(SMALL)
+    again = dnn_dataset.make_dataset(SMALL)
     np.testing.assert_array_equal(again["p_norm"], data["p_norm"])
 
 
 def test_full_size_dataset_row_count():
-    spec = dnn.DatasetSpec()
+    spec = dnn_dataset.DatasetSpec()
     assert len(range(spec.n_min, spec.n_max + 1, spec.n_step)) * spec.n_alpha == 49_100
 
 
@@ -69,7 +69,7 @@ def trained(small):
     data, tr, te = small
     out = {}
     for arch in ("paper", "mlp"):
-        m, h = dnn.train(data, dnn.TrainConfig(arch=arch, epochs=40, batch_size=64, lr=1e-2), tr, te,
+        m, h = dnn_training.train(data, dnn_training.TrainConfig(arch=arch, epochs=40, batch_size=64, lr=1e-2), tr, te,
                          progress=False)
         out[arch] = (m, h)
     return out
@@ -81,16 +81,16 @@ def test_training_reduces_loss_and_beats_baseline(small, trained):
     baseline_mae = float(np.mean(np.abs(a - np.mean(data["alpha"][tr]))))
     for arch, (m, h) in trained.items():
         assert h["test_mse"][-1] < 0.5 * h["test_mse"][0], arch
-        ev = dnn.evaluate(m, data, te)
+        ev = dnn_training.evaluate(m, data, te)
         assert ev["rows"] == te.size
         assert ev["mae_rad"] < 0.5 * baseline_mae, (arch, ev, baseline_mae)
         assert ev["mse_pct"] == pytest.approx(ev["rmse_pct"] ** 2 / 100, rel=1e-9)
         assert ev["mae_deg"] == pytest.approx(math.degrees(ev["mae_rad"]))
     # the N-normalised target wins: smaller α error and far smaller P_norm error
-    ep, em = (dnn.evaluate(trained[k][0], data, te) for k in ("paper", "mlp"))
+    ep, em = (dnn_training.evaluate(trained[k][0], data, te) for k in ("paper", "mlp"))
     assert em["mae_rad"] < ep["mae_rad"]
-    cm = dnn.p_norm_check(trained["mlp"][0], SMALL, fleets=15, targets_per_fleet=5)
-    cp = dnn.p_norm_check(trained["paper"][0], SMALL, fleets=15, targets_per_fleet=5)
+    cm = dnn_training.p_norm_check(trained["mlp"][0], SMALL, fleets=15, targets_per_fleet=5)
+    cp = dnn_training.p_norm_check(trained["paper"][0], SMALL, fleets=15, targets_per_fleet=5)
     assert cm["p_norm_mae_pp"] < 1.5 and cm["p_norm_mae_pp"] < cp["p_norm_mae_pp"]
     assert cm["exact_p_norm_max_abs_pp"] < 1e-4
 
@@ -138,8 +138,8 @@ def test_shipped_model_small_and_accurate():
     m = dnn.load_model()
     assert m.arch == "mlp"
     # fresh fleets (seed never used in training) through the exact calculator
-    spec = dnn.DatasetSpec(seed=99)
-    c = dnn.p_norm_check(m, spec, fleets=20, targets_per_fleet=5, seed=7)
+    spec = dnn_dataset.DatasetSpec(seed=99)
+    c = dnn_training.p_norm_check(m, spec, fleets=20, targets_per_fleet=5, seed=7)
     assert c["p_norm_mae_pp"] < 0.5 and c["p_norm_max_abs_pp"] < 2.0
     assert c["dnn_s_per_query"] < c["exact_s_per_query"]
     # one concrete fleet

@@ -10,7 +10,8 @@ import time
 import pytest
 
 from coordinator.intake import Intake
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from coordinator.store import TelemetryStore
 from edge_agent import wire
 from edge_agent.envelope import CommandSigner

@@ -13,7 +13,8 @@ from datetime import UTC, datetime, timedelta
 import pytest
 
 from coordinator.dispatch import Dispatch, SetPoint
-from coordinator.openadr import EventError, FleetStatus, VenConfig, decide, parse_event
+from coordinator.openadr_config import VenConfig
+from coordinator.openadr_events import EventError, FleetStatus, decide, parse_event
 
 NOW = 1_800_000_000.0
 
@@ -187,11 +188,11 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def test_cli_misuse_exits_2_naming_the_flag_or_the_extra(tmp_path):
+def test_cli_misuse_exits_2_naming_the_flag_or_the_extra(fresh_router, tmp_path):
     from edge_agent.fleetkeys import generate_key, save_key
 
     save_key(generate_key(kid="k"), tmp_path / "k.key")
-    base = ["coordinator", "--fleet", "f", "--key", str(tmp_path / "k.key"), "--connect", "tcp/127.0.0.1:1",
+    base = ["coordinator", "--fleet", "f", "--command-key", str(tmp_path / "k.key"), "--connect", "tcp/127.0.0.1:1",
             "--store", str(tmp_path / "s.db"), "--duration", "1"]
     exe = [sys.executable, "-m", "tclfleet.cli"]
     r = subprocess.run(exe + base + ["--openadr-vtn", "http://127.0.0.1:1/x"], capture_output=True, text=True, timeout=60)
@@ -210,16 +211,8 @@ def test_cli_misuse_exits_2_naming_the_flag_or_the_extra(tmp_path):
     r = subprocess.run(blocked + base + ["--openadr-vtn", "http://127.0.0.1:1/x", "--ven-name", "v"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "[openadr]" in r.stderr and "pip install" in r.stderr, r.stderr
-    from tclbase.zsession import open_session, zenoh_config
-    from tclfleet.fleet.procs import free_port
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    try:
-        r = subprocess.run(blocked + [ep if a == "tcp/127.0.0.1:1" else a for a in base], capture_output=True,
-                           text=True, timeout=60)
-    finally:
-        router.close()
+    r = subprocess.run(blocked + [fresh_router if a == "tcp/127.0.0.1:1" else a for a in base], capture_output=True,
+                       text=True, timeout=60)
     assert r.returncode == 0 and "coordinator stopped" in r.stdout, r.stdout + r.stderr
 
 
@@ -228,9 +221,10 @@ def test_ven_decisions_drive_the_dispatch_and_bad_events_leave_it_alone():
     import time as _time
 
     from coordinator.dispatch import idle_signal
-    from coordinator.openadr import VEN
+    from coordinator.openadr_ven import VEN
     from coordinator.regulate import LiveRegulator
-    from coordinator.service import Coordinator, CoordinatorConfig
+    from coordinator.service import Coordinator
+    from coordinator.service_config import CoordinatorConfig
     from edge_agent.fleetkeys import generate_key
 
     coord = Coordinator(CoordinatorConfig(fleet="u", key=generate_key(kid="u"), speedup=10.0), lambda: None,
@@ -277,7 +271,8 @@ def test_a_dispatch_only_regulator_never_moves_a_signals_start(tmp_path):
 
     from coordinator.dispatch import idle_signal
     from coordinator.regulate import LiveRegulator
-    from coordinator.service import Coordinator, CoordinatorConfig
+    from coordinator.service import Coordinator
+    from coordinator.service_config import CoordinatorConfig
     from edge_agent.fleetkeys import generate_key
 
     seq = tmp_path / "c.seq"

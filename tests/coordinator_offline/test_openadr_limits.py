@@ -11,9 +11,12 @@ import time
 import pytest
 
 from coordinator.dispatch import idle_signal
-from coordinator.openadr import VEN, VenConfig, max_in_window, ven_settings
+from coordinator.openadr_config import VenConfig, ven_settings
+from coordinator.openadr_events import max_in_window
+from coordinator.openadr_ven import VEN
 from coordinator.regulate import LiveRegulator
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.fleetkeys import generate_key
 from tclbase.errors import UsageError
 

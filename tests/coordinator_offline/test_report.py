@@ -8,10 +8,10 @@ import tomllib
 
 from coordinator.store import TelemetryStore
 from tclfleet.cli import main
-from tclfleet.fleet.checkers import Verdict
 from tclfleet.fleet.history import History
 from tclfleet.fleet.report import write_report
 from tclfleet.fleet.scenario import parse_fleet_scenario
+from tclfleet.fleet.verdict import Verdict
 
 from .test_store import FLEET_DDL, frame, old_file
 

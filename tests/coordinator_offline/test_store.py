@@ -16,7 +16,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coordinator.store import SCHEMA_VERSION, BadFrame, StoreError, TelemetryStore, validate_telemetry
+from coordinator.store import TelemetryStore
+from coordinator.store_records import BadFrame, validate_telemetry
+from coordinator.store_schema import SCHEMA_VERSION, StoreError
 from edge_agent import wire
 
 WIRE_REASONS = {"malformed", "schema", "kind", "version", "range", "nonfinite", "size"}

@@ -20,12 +20,15 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers.fleet_toml import fleet_toml
+
+pytestmark = pytest.mark.browser
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage"]
 
-SCENARIO = """
+SCENARIO = fleet_toml("""
 name = "t_dashboard"
 seed = 11
 duration_s = 34
@@ -34,23 +37,6 @@ n = 40
 hosting = "shared"
 agents_per_worker = 20
 topology = "ring_chords"
-[tcl]
-P = 1.66
-Ts = 27.0
-delta = 3.0
-Ta = 32.0
-f = [0.0029, 0.0033]
-d = [0.422, 0.482]
-[law]
-lock_gain = 0.05
-max_rate_dev = 0.5
-[clock]
-speedup = 20
-[telemetry]
-rate_hz = 5
-[coordinator]
-ttl_s = 8
-resign_every_s = 1
 [[phases]]
 t_s = 0
 mode = "free"
@@ -67,7 +53,7 @@ duration_s = 6
 drop = 0.2
 [checkers]
 enabled = ["liveness", "command_safety"]
-"""
+""")
 
 
 def _browser():

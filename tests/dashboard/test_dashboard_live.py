@@ -10,13 +10,14 @@ import sys
 import time
 import urllib.request
 
+from helpers.zenoh_net import client_factory
+
 from edge_agent.config import AgentConfig
 from edge_agent.envelope import CommandSigner
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
+from tclbase.zsession import open_session
 
 
 def _frames(url: str, until, timeout_s: float = 30.0):
@@ -40,20 +41,19 @@ def _frames(url: str, until, timeout_s: float = 30.0):
     return got
 
 
-def test_dashboard_connect_shows_a_running_fleet(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+def test_dashboard_connect_shows_a_running_fleet(fresh_router, tmp_path):
+    ep = fresh_router
     key = generate_key(kid="k1")
     save_key(key, tmp_path / "fleet.key")
     pub = tmp_path / "fleet.key.pub"
-    coord = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "dash", "--key",
+    coord = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "coordinator", "--fleet", "dash", "--command-key",
                               str(tmp_path / "fleet.key"), "--connect", ep, "--speedup", "50", "--ttl", "5",
                               "--resign", "1", "--store", str(tmp_path / "store.db"), "--duration", "40"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     dash = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "dashboard", "--connect", ep, "--fleet", "dash",
-                             "--key", str(pub), "--duration", "40"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                             "--command-key", str(pub), "--duration", "40"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True)
-    w = Worker(lambda: zenoh_config(mode="client", connect=[ep]), session_mode="shared").start()
+    w = Worker(client_factory(ep), session_mode="shared").start()
     s = None
     try:
         agents = [w.add_agent(AgentConfig(id=f"x{i}", fleet="dash", neighbours=[f"x{(i + 1) % 5}", f"x{(i - 1) % 5}"],
@@ -69,7 +69,7 @@ def test_dashboard_connect_shows_a_running_fleet(tmp_path):
         assert abs(fr["base"] - sum(a.cfg.P * a.cfg.d for a in agents)) < 1e-6 * fr["base"] + 1e-9
         assert 0 <= fr["p_agg"] <= 5 * max(a.cfg.P for a in agents)
         # a command signed by a stranger: the page shows it rejected, never as a command
-        s = open_session(lambda: zenoh_config(mode="client", connect=[ep]))
+        s = open_session(client_factory(ep))
         forged = CommandSigner(generate_key(kid="k1"), "k1", "dash").sign(
             {"epoch": 0.0, "speedup": 50.0, "alpha": 1.0, "mode": "sync", "n": 5, "slots": {}}, ttl=30)
         s.put(keyexpr.cmd_state("dash"), forged)
@@ -90,7 +90,6 @@ def test_dashboard_connect_shows_a_running_fleet(tmp_path):
         for p in (dash, coord):
             p.terminate()
             p.wait(timeout=20)
-        router.close()
 
 
 def test_dashboard_misuse_exits_2(tmp_path):
@@ -103,7 +102,7 @@ def test_dashboard_misuse_exits_2(tmp_path):
         ([str(tmp_path), "--fleet", "f"], "not both"),
         (["--fleet", "f", "--connect", "tcp/127.0.0.1:1", "--port", "70000"], "--port"),
         (["--fleet", "f", "--connect", "tcp/127.0.0.1:1", "--host", "nowhere"], "--host"),
-        (["--fleet", "f", "--connect", "tcp/127.0.0.1:1", "--key", str(tmp_path / "missing.pub")], "--key"),
+        (["--fleet", "f", "--connect", "tcp/127.0.0.1:1", "--command-key", str(tmp_path / "missing.pub")], "--command-key"),
     ]
     for args, word in cases:
         r = subprocess.run(exe + args, capture_output=True, text=True, timeout=60)

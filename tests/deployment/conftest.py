@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers.zenoh_net import free_port
 
 from tclfleet.deploy import zconf
 from tclfleet.deploy.install import Bundle, init_bundle, install
-from tclfleet.fleet.procs import free_port  # noqa: F401  (re-exported to the tests)
 from tclfleet.fleet.procs import wait_until as wait_for  # noqa: F401
 
 FLEET = "sec"
@@ -25,9 +25,9 @@ HOSTED = {"hw": ["hw0", "hw1", "hw2"], "hv": ["hv0", "hv1", "hv2"]}   # workers 
 
 
 def start_router(config: Path, timeout: float = 20.0) -> subprocess.Popen:
-    """``tclfleet deploy router --config FILE`` in a subprocess; returns once it printed ``ready``."""
+    """``tclfleet deploy router --zenoh-config FILE`` in a subprocess; returns once it printed ``ready``."""
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
-    p = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "deploy", "router", "--config", str(config)],
+    p = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "deploy", "router", "--zenoh-config", str(config)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     end = time.monotonic() + timeout
     while time.monotonic() < end:

@@ -40,6 +40,7 @@ def board(tmp_path_factory):
     emu.stop()
 
 
+@pytest.mark.slow
 def test_bridge_unit_in_secure_fleet(fleet, board):
     etc = fleet.root / "etc/tclfleet"
     cmd = exec_start(fleet.root / "etc/systemd/system/tclfleet-bridge@.service", etc / "bridge-uno.env",

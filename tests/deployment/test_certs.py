@@ -80,6 +80,7 @@ def test_documented_openssl_steps_interoperate(tmp_path):
     from pathlib import Path
 
     import zenoh
+    from helpers.zenoh_net import free_port
 
     from edge_agent.fleetkeys import generate_key, save_key
     from tclbase import keyexpr
@@ -87,7 +88,7 @@ def test_documented_openssl_steps_interoperate(tmp_path):
     from tclfleet.deploy import zconf
     from tclfleet.deploy.install import Bundle, init_bundle, install
 
-    from .conftest import free_port, start_router, stop, wait_for
+    from .conftest import start_router, stop, wait_for
 
     port = free_port()
     ro = zconf.Roster(fleet="o", routers=[zconf.RouterSpec("hub", "127.0.0.1", port, listen=f"tls/127.0.0.1:{port}")],

@@ -9,6 +9,7 @@ import sqlite3
 import sys
 
 import pytest
+from helpers.zenoh_net import free_port
 
 from coordinator.service_cli import settings
 from edge_agent.fleetkeys import generate_key, save_key
@@ -16,7 +17,7 @@ from tclbase.schema import load_toml
 from tclbase.schema.coordinator import CoordinatorFile
 from tclfleet.cli import build_parser, main
 
-from .conftest import Units, free_port
+from .conftest import Units
 
 
 @pytest.fixture(scope="module")
@@ -59,11 +60,11 @@ def test_flags_override_the_file_and_paths_are_relative_to_it(tmp_path):
     assert (a.alpha, a.ttl, a.resign, a.mode, a.speedup) == ("1.25", 20.0, 4.0, "desync", 1.0)
     assert (a.regulate, a.capacity, a.signal_period, a.follow, a.window) == ("pjm:2017-08-01:20", 0.15, 2.0, None, 30.0)
     a = parse("--config", str(f), "--fleet", "f2", "--alpha", "flat", "--ttl", "9", "--connect", "tcp/h:1",
-              "--capacity", "0.05", "--key", "rel.key")
+              "--capacity", "0.05", "--command-key", "rel.key")
     assert (a.fleet, a.alpha, a.ttl, a.resign, a.connect, a.capacity) == ("f2", "flat", 9.0, 4.0, ["tcp/h:1"], 0.05)
     assert a.key == "rel.key"                      # a flag's path is the caller's, not the file's
     # no file: the flags' documented defaults
-    a = parse("--fleet", "f", "--key", "k")
+    a = parse("--fleet", "f", "--command-key", "k")
     assert (a.mode, a.alpha, a.ttl, a.resign, a.store, a.name, a.connect, a.regulate, a.follow) == \
         ("desync", "flat", 30.0, 10.0, "runs/tclfleet.db", "coordinator", [], None, None)
 
@@ -122,6 +123,7 @@ def test_install_carries_the_bundles_settings_and_rejects_a_bad_bundle_file(stag
     assert "coordinator.toml: commands.ttl_s" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_installed_coordinator_unit_commands_an_agent(staged, tmp_path):
     """Router, agent and coordinator, each started with its installed unit's ExecStart (env file
     expanded as systemd does): the coordinator reads the installed coordinator-demo.toml, signs α from

@@ -1,4 +1,4 @@
-"""The deploy ACL of workers on the host transport (``edge_agent.hostlink``), against a real
+"""The deploy ACL of workers on the host transport (``edge_agent.host_transport``), against a real
 secured router: two such workers reach exact consensus through it (batches, rosters, the roster
 queryable and host tokens all pass), and every put, token or query on another host's keys — by
 the other host, an agent or an agent-transport worker — is dropped."""

@@ -14,12 +14,13 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from helpers.zenoh_net import free_port
 
 from edge_agent.fleetkeys import generate_key, save_key
 from tclfleet.cli import main
 from tclfleet.deploy import zconf
 
-from .conftest import Units, free_port, wait_for
+from .conftest import Units, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -229,17 +230,17 @@ def test_router_and_check_cli(bundle, tmp_path, capsys):
     assert main(["deploy", "check", str(cfg)]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["mode"] == "client" and info["mtls"] is True and info["user"] == "agent-a0"
-    assert main(["deploy", "router", "--config", str(cfg)]) == 2              # a client config is no router
-    assert main(["deploy", "router", "--config", str(tmp_path / "missing.json5")]) == 2
+    assert main(["deploy", "router", "--zenoh-config", str(cfg)]) == 2              # a client config is no router
+    assert main(["deploy", "router", "--zenoh-config", str(tmp_path / "missing.json5")]) == 2
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: ")
     assert main(["deploy", "check", str(bad)]) == 2
-    assert main(["deploy", "router", "--config", str(bad)]) == 2
+    assert main(["deploy", "router", "--zenoh-config", str(bad)]) == 2
     # a router config whose certificate is missing: the router does not start (exit 1, message)
     assert main(["deploy", "install", "--bundle", str(b), "--root", str(root), "--role", "router", "--name", "hub"]) == 0
     (root / "etc/tclfleet/certs/router-hub.key").unlink()
     capsys.readouterr()
-    assert main(["deploy", "router", "--config", str(root / "etc/tclfleet/zenoh/router-hub.json5")]) == 1
+    assert main(["deploy", "router", "--zenoh-config", str(root / "etc/tclfleet/zenoh/router-hub.json5")]) == 1
     assert "cannot open the router" in capsys.readouterr().err
 
 

@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import time
 
-from coordinator.service import Coordinator, CoordinatorConfig
+from helpers.zenoh_net import free_port
+
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
@@ -15,7 +18,7 @@ from tclbase.zsession import zenoh_config
 from tclfleet.deploy import zconf
 from tclfleet.deploy.install import Bundle, init_bundle, install
 
-from .conftest import free_port, start_router, stop, wait_for
+from .conftest import start_router, stop, wait_for
 
 F = "multi"
 

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from helpers.zenoh_net import client_factory
 
 from edge_agent import wire
 from edge_agent.config import AgentConfig
@@ -19,31 +20,15 @@ from edge_agent.envelope import CommandSigner
 from edge_agent.law import wrap_angle
 from edge_agent.worker import Worker
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
+from tclbase.zsession import open_session
 from tclfleet.firmware import board_tcls
 from tclfleet.firmware import protocol as pr
 from tclfleet.firmware.bridge import Bridge, law_config
 from tclfleet.firmware.emulator import Emulator
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
 FLEET = "brt"
 KEY = bytes(range(7, 39))
-
-
-@pytest.fixture(scope="module")
-def router():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-
-    def cfg():
-        return zenoh_config(mode="router", listen=[ep])
-    r = open_session(cfg)
-    yield ep
-    r.close()
-
-
-def client(ep):
-    return lambda: zenoh_config(mode="client", connect=[ep])
 
 
 @pytest.mark.timeout(180)
@@ -51,9 +36,9 @@ def test_board_in_fleet(router, firmware_elf, harness):
     emu = Emulator(firmware_elf, harness=harness, realtime=True).start()
     tcp_port = emu.port
     kw = {"telemetry_hz": 5.0, "command_key": KEY, "command_kid": "k1"}
-    br = Bridge(emu.url, client(router), fleet=FLEET, prefix="uno", neighbours=["py0", "py1"], agent_kw=kw)
-    w = Worker(client(router), session_mode="shared")
-    zs = open_session(client(router))
+    br = Bridge(emu.url, client_factory(router), fleet=FLEET, prefix="uno", neighbours=["py0", "py1"], agent_kw=kw)
+    w = Worker(client_factory(router), session_mode="shared")
+    zs = open_session(client_factory(router))
     tms: dict[str, list[dict]] = {}
 
     def on_tm(sample):
@@ -144,10 +129,10 @@ def test_board_in_fleet(router, firmware_elf, harness):
 
 def test_bridge_cli_check(firmware_elf, harness):
     with Emulator(firmware_elf, harness=harness, realtime=True) as emu:
-        r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--port", emu.url, "--check"],
+        r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--serial-port", emu.url, "--check"],
                            capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert f'"proto": {pr.PROTO_VERSION}' in r.stdout and '"bad_crc": 0' in r.stdout
-    r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--port", "socket://127.0.0.1:1", "--check"],
+    r = subprocess.run([sys.executable, "-m", "tclfleet.cli", "bridge", "--serial-port", "socket://127.0.0.1:1", "--check"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "cannot open" in r.stderr

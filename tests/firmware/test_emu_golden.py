@@ -92,7 +92,7 @@ def test_tick_one_matches_agent_law_runner(emu):
 
     vec = golden.load(GOLDEN_DIR / "da_case1_small.json")
     c = vec["config"]
-    cfg = LawConfig(dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
+    cfg = LawConfig(min_on=0.0, min_off=0.0, dt=c["dt"], samples_per_tick=c["samples_per_tick"], phase_mode=c["phase_mode"],
                     lock_gain=c["lock_gain"], max_rate_dev=c["max_rate_dev"], guard=c["guard"],
                     guard_margin=c["guard_margin"])
     runners = [LawRunner(p["P"], p["R"], p["C"], p["Ta"], p["Ts"], p["delta"], p["d"], p["f_nat"], p["T0"],

@@ -34,7 +34,7 @@ def test_detects_uno_and_clones_only():
 
 
 def test_no_board_at_port_exits_2():
-    r = run_cli("flash", "--port", "/dev/tclfleet-no-such-board")
+    r = run_cli("flash", "--serial-port", "/dev/tclfleet-no-such-board")
     assert r.returncode == 2
     assert "no board at /dev/tclfleet-no-such-board" in r.stderr
 
@@ -52,9 +52,9 @@ def test_autodetect_without_board_exits_2():
 def test_dry_run_commands(tmp_path, toolchain):
     dev = tmp_path / "ttyACM9"
     dev.touch()
-    r = run_cli("flash", "--port", str(dev), "--dry-run")
+    r = run_cli("flash", "--serial-port", str(dev), "--dry-run")
     assert r.returncode == 0, r.stderr
     assert "run -d" in r.stderr and "-e uno -t upload --upload-port " + str(dev) in r.stderr
-    r = run_cli("flash", "--port", str(dev), "--dry-run", "--avrdude")
+    r = run_cli("flash", "--serial-port", str(dev), "--dry-run", "--avrdude")
     assert r.returncode == 0, r.stderr
     assert f"avrdude -p atmega328p -c arduino -P {dev}" in r.stderr and "firmware.hex:i" in r.stderr

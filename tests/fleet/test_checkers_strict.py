@@ -12,9 +12,11 @@ import tomllib
 
 import pytest
 
-from tclfleet.fleet.checkers import check_accounting, check_command_safety, load
-from tclfleet.fleet.history import History
+from tclfleet.fleet.framecheck import check_accounting, check_command_safety
+from tclfleet.fleet.history import History, load_history
 from tclfleet.fleet.scenario import parse_fleet_scenario
+
+pytestmark = pytest.mark.offline
 
 T0 = 1_000_000.0
 HZ = 2.0
@@ -57,7 +59,7 @@ def write(tmp_path, state, counters, events=(), name="h.sqlite"):
             al, mode = state(a, t)
             h.telemetry(tm(a, al, mode, counters(a, t)), T0 + t + 0.01 * AGENTS.index(a))
     h.close()
-    return load(tmp_path / name, SC)
+    return load_history(tmp_path / name, SC)
 
 
 CMD = (1.0, "command", None, {"seq": 1, "alpha": 0.5, "mode": "desync", "n": 3, "expires": T0 + 99, "slots": {}})
@@ -81,7 +83,7 @@ def rejects(skip_replay=()):
 
 
 def test_command_safety_passes_a_clean_history(tmp_path):
-    v = check_command_safety(write(tmp_path, obeys, rejects(), [CMD, FORGE]), SC, tmp_path, [0.5])
+    v = check_command_safety(write(tmp_path, obeys, rejects(), [CMD, FORGE]), SC, [0.5])
     assert v.passed, v.summary
     assert v.details["judged"] == 3 and v.details["forged"] == 1 and v.details["replayed"] == 1
 
@@ -89,19 +91,19 @@ def test_command_safety_passes_a_clean_history(tmp_path):
 def test_command_safety_fails_on_a_mode_no_command_carried(tmp_path):
     def state(a, t):   # the valid α, but in "sync": no command ever said sync
         return (0.5, "sync") if (a == "a1" and t > 20) else obeys(a, t)
-    v = check_command_safety(write(tmp_path, state, rejects(), [CMD, FORGE]), SC, tmp_path, [0.5])
+    v = check_command_safety(write(tmp_path, state, rejects(), [CMD, FORGE]), SC, [0.5])
     assert not v.passed
     assert v.details["violations"] == [{"agent": "a1", "t": pytest.approx(20.5, abs=0.02), "alpha": 0.5, "mode": "sync"}]
 
 
 def test_command_safety_fails_when_one_agent_did_not_reject_the_replay(tmp_path):
-    v = check_command_safety(write(tmp_path, obeys, rejects(skip_replay={"a2"}), [CMD, FORGE]), SC, tmp_path, [0.5])
+    v = check_command_safety(write(tmp_path, obeys, rejects(skip_replay={"a2"}), [CMD, FORGE]), SC, [0.5])
     assert not v.passed and [m["agent"] for m in v.details["missed"]] == ["a2"]
 
 
 def test_command_safety_fails_when_no_replay_was_sent(tmp_path):
     forged_only = (10.0, "forged", None, {"sent": 1, "forged": 1, "replayed": 0, "alpha": 1.234567})
-    v = check_command_safety(write(tmp_path, obeys, rejects(), [CMD, forged_only]), SC, tmp_path, [0.5])
+    v = check_command_safety(write(tmp_path, obeys, rejects(), [CMD, forged_only]), SC, [0.5])
     assert not v.passed and "no forged and replayed" in v.summary
 
 
@@ -115,7 +117,7 @@ def gossip(rx_rate: float, tx_rate: float = 10.0):
 
 
 def test_accounting_reconciles_sent_with_received(tmp_path):
-    v = check_accounting(write(tmp_path, obeys, gossip(10.0)), SC, tmp_path)
+    v = check_accounting(write(tmp_path, obeys, gossip(10.0)), SC)
     assert v.passed, v.summary
     w = v.details["windows"]
     assert len(w) == 1 and w[0]["sent"] == w[0]["received"] > 0
@@ -123,13 +125,13 @@ def test_accounting_reconciles_sent_with_received(tmp_path):
 
 def test_accounting_fails_when_receivers_got_less_than_was_sent(tmp_path):
     # half the frames vanish between sender and receiver without any counter saying so
-    v = check_accounting(write(tmp_path, obeys, gossip(5.0)), SC, tmp_path)
+    v = check_accounting(write(tmp_path, obeys, gossip(5.0)), SC)
     assert not v.passed and not v.details["bad"], v.summary   # each agent's own identity still holds
     assert v.details["windows"][0]["missing"] > 0
 
 
 def test_accounting_fails_when_receivers_counted_more_than_was_sent(tmp_path):
-    v = check_accounting(write(tmp_path, obeys, gossip(10.0, tx_rate=8.0)), SC, tmp_path)
+    v = check_accounting(write(tmp_path, obeys, gossip(10.0, tx_rate=8.0)), SC)
     assert not v.passed and v.details["windows"][0]["missing"] < 0
 
 
@@ -144,6 +146,6 @@ def test_accounting_skips_windows_broken_by_a_kill(tmp_path):
         return c
     ev = [(14.0, "process_kill", None, {"process": "w9", "agents": []}),
           (15.0, "process_start", None, {"process": "w9", "agents": []})]
-    v = check_accounting(write(tmp_path, obeys, cnt, ev), SC, tmp_path)
+    v = check_accounting(write(tmp_path, obeys, cnt, ev), SC)
     assert v.passed, v.summary
     assert [(round(w["from"]), round(w["to"])) for w in v.details["windows"]] == [(6, 14), (21, 29)]

@@ -13,10 +13,14 @@ from __future__ import annotations
 import tomllib
 
 import numpy as np
+import pytest
 
-from tclfleet.fleet.checkers import check_comfort, check_consensus, load
-from tclfleet.fleet.history import History
+from tclfleet.fleet.consensuscheck import check_consensus
+from tclfleet.fleet.history import History, load_history
+from tclfleet.fleet.powercheck import check_comfort
 from tclfleet.fleet.scenario import parse_fleet_scenario
+
+pytestmark = pytest.mark.offline
 
 T0 = 1_000_000.0
 N = 10
@@ -59,7 +63,7 @@ def write(tmp_path, reports, sc, joins=True, name="h.sqlite"):
     for t, a, f, T in rows:
         h.telemetry(frame(a, f, T, t_fleet=20.0 * t), T0 + t)
     h.close()
-    return load(tmp_path / name, sc)
+    return load_history(tmp_path / name, sc)
 
 
 def every(period: float, until: float = 30.0, offset: float = 0.0) -> np.ndarray:
@@ -80,7 +84,7 @@ def test_a_converged_fleet_whose_slow_reporters_lag_is_converged(tmp_path):
         if a in slow:
             return [(t, MEAN, 27.0) for t in every(2.0, offset=slow[a])]
         return [(t, MEAN, 27.0) for t in every(0.25, offset=0.01 * AGENTS.index(a))]
-    v = check_consensus(write(tmp_path, reports, sc), sc, tmp_path)
+    v = check_consensus(write(tmp_path, reports, sc), sc)
     assert v.passed, v.summary
     assert v.details["final_error"] < 1e-12
     st = v.details["staleness"]
@@ -99,7 +103,7 @@ def test_a_live_member_gone_silent_is_not_left_out_of_the_truth(tmp_path):
         if a == "a9":
             return [(t, MEAN, 27.0) for t in every(0.25, until=10.0, offset=0.2)]
         return [(t, MEAN if t < 10.0 else mean9, 27.0) for t in every(0.25, offset=0.01 * AGENTS.index(a))]
-    v = check_consensus(write(tmp_path, reports, sc), sc, tmp_path)
+    v = check_consensus(write(tmp_path, reports, sc), sc)
     assert not v.passed, v.summary
     assert v.details["final_error"] == float("inf")
     assert v.details["staleness"]["final_stale"] == 1
@@ -125,7 +129,7 @@ def test_a_leave_takes_the_agent_out_of_the_live_set(tmp_path):
     for t, a, f, T in rows:
         h.telemetry(frame(a, f, T), T0 + t)
     h.close()
-    v = check_consensus(load(tmp_path / "l.sqlite", sc), sc, tmp_path)
+    v = check_consensus(load_history(tmp_path / "l.sqlite", sc), sc)
     assert v.passed, v.summary
     assert v.details["staleness"]["final_live"] == N - 1
 
@@ -142,7 +146,7 @@ def comfort_reports(hot: str | None, excess: float):
 
 def test_comfort_passes_a_fleet_inside_its_band(tmp_path):
     sc = scenario(60.0, '["comfort"]')
-    v = check_comfort(write(tmp_path, comfort_reports(None, 0.0), sc), sc, tmp_path)
+    v = check_comfort(write(tmp_path, comfort_reports(None, 0.0), sc), sc)
     assert v.passed, v.summary
     assert v.details["worst_dm_per_h"] == 0.0
 
@@ -151,7 +155,7 @@ def test_comfort_fails_when_one_tcl_is_5_C_out_of_band_all_run(tmp_path):
     """One TCL of ten 5 °C above its band: 300 °C·min per agent-hour for it, 30 for the fleet mean
     (inside the limit of 31, so the mean alone passes) — the worst agent is beyond the limit ten times over."""
     sc = scenario(60.0, '["comfort"]', "comfort_dm_per_h_max = 31")
-    v = check_comfort(write(tmp_path, comfort_reports("a3", 5.0), sc), sc, tmp_path)
+    v = check_comfort(write(tmp_path, comfort_reports("a3", 5.0), sc), sc)
     assert v.details["mean_dm_per_h"] < 31.0
     assert not v.passed, v.summary
     assert v.details["worst_agent"] == "a3" and abs(v.details["worst_dm_per_h"] - 300.0) < 1.0

@@ -12,33 +12,14 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from helpers.fleet_toml import fleet_toml
 
 from tclfleet.cli import main
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
 from tclfleet.sim.scenario import ScenarioError
 
-COMMON = """
-[tcl]
-P = 1.66
-Ts = 27.0
-delta = 3.0
-Ta = 32.0
-f = [0.0029, 0.0033]
-d = [0.422, 0.482]
-[law]
-lock_gain = 0.05
-max_rate_dev = 0.5
-[clock]
-speedup = 20
-[telemetry]
-rate_hz = 5
-[coordinator]
-ttl_s = 8
-resign_every_s = 1
-"""
-
-PROCESSES = """
+PROCESSES = fleet_toml("""
 name = "t_processes"
 seed = 5
 duration_s = 56
@@ -75,9 +56,9 @@ count = 2
 [checkers]
 converge_within_s = 8
 settle_s = 18
-""" + COMMON
+""")
 
-SHARED = """
+SHARED = fleet_toml("""
 name = "t_shared"
 seed = 6
 duration_s = 52
@@ -116,9 +97,9 @@ down_s = 2
 [checkers]
 converge_within_s = 8
 settle_s = 18
-""" + COMMON
+""")
 
-BROKEN = """
+BROKEN = fleet_toml("""
 name = "t_broken"
 seed = 7
 duration_s = 25
@@ -140,7 +121,7 @@ drop = 0.3
 enabled = ["consensus", "accounting", "desync"]
 converge_within_s = 20
 settle_s = 8
-""" + COMMON
+""")
 
 
 def leftovers(tag: str) -> list[int]:
@@ -166,6 +147,7 @@ def run(text: str, tmp_path: Path):
     return ok, out, verdicts
 
 
+@pytest.mark.slow
 def test_processes_hosting_with_kills_stops_restarts_churn_and_forgery(tmp_path):
     ok, out, v = run(PROCESSES, tmp_path)
     assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
@@ -181,6 +163,7 @@ def test_processes_hosting_with_kills_stops_restarts_churn_and_forgery(tmp_path)
     assert main(["fleet", "report", str(out)]) == 0
 
 
+@pytest.mark.slow
 def test_shared_hosting_with_link_faults_partition_skew_and_router_restart(tmp_path):
     ok, out, v = run(SHARED, tmp_path)
     assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
@@ -188,6 +171,7 @@ def test_shared_hosting_with_link_faults_partition_skew_and_router_restart(tmp_p
     assert tot["nemesis"] > 1000 and tot["dup"] > 0   # the link faults really were injected
 
 
+@pytest.mark.slow
 def test_checker_fails_on_plain_averaging_under_loss(tmp_path):
     ok, out, v = run(BROKEN, tmp_path)
     assert not ok
@@ -226,7 +210,7 @@ def test_bad_fleet_scenarios_are_refused_naming_the_field(tmp_path, capsys, patc
     assert os.listdir(tmp_path) == ["sc.toml"]
 
 
-MULTIHOST = """
+MULTIHOST = fleet_toml("""
 name = "t_multihost"
 seed = 8
 duration_s = 30
@@ -246,9 +230,10 @@ count = 1
 [checkers]
 enabled = ["consensus", "command_safety", "liveness", "accounting"]
 converge_within_s = 10
-""" + COMMON
+""")
 
 
+@pytest.mark.slow
 def test_two_routers_linked_router_to_router_carry_one_fleet(tmp_path):
     ok, out, v = run(MULTIHOST, tmp_path)
     info = json.loads((out / "run.json").read_text())
@@ -258,6 +243,7 @@ def test_two_routers_linked_router_to_router_carry_one_fleet(tmp_path):
     assert v["consensus"]["details"]["final_error"] < 1e-6
 
 
+@pytest.mark.slow
 def test_terminated_twice_mid_spawn_leaves_no_process_and_no_run_folder(tmp_path):
     """SIGTERM while the agents come up, then SIGTERM and SIGINT again during the clean-up
     (Ctrl-C twice, `timeout` forwarding a TERM): every process ends, no half-written run folder."""
@@ -267,7 +253,7 @@ def test_terminated_twice_mid_spawn_leaves_no_process_and_no_run_folder(tmp_path
     import time
 
     sc = tmp_path / "sc.toml"
-    sc.write_text(PROCESSES.replace("n = 24", "n = 60").replace("spawn_pace_s = 0.03", "spawn_pace_s = 0.1"))
+    sc.write_text(fleet_toml(PROCESSES, base=None, fleet={"n": 60, "spawn_pace_s": 0.1}))
     out = tmp_path / "run"
     cli = "import sys; from tclfleet.cli import main; sys.exit(main(sys.argv[1:]))"
     p = subprocess.Popen([sys.executable, "-c", cli, "fleet", "run", str(sc), "-o", str(out), "--no-progress"],

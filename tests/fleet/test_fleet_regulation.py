@@ -10,56 +10,20 @@ import json
 import sqlite3
 import tomllib
 
+import pytest
+from helpers.fleet_toml import fleet_toml
 from test_fleet import leftovers
 
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
 
-SCENARIO = """
+SCENARIO = fleet_toml("""
 name = "t_regulation"
 seed = 11
 duration_s = 110
 [fleet]
 n = 150
-hosting = "shared"
 agents_per_worker = 50
-topology = "ring_chords"
-chords = 2
-[tcl]
-P = 1.66
-Ts = 27.0
-delta = 3.0
-Ta = 32.0
-f = [0.0029, 0.0033]
-d = [0.422, 0.482]
-[law]
-samples_per_tick = 2
-lock_gain = 0.05
-max_rate_dev = 0.5
-arc_anchor = "start"
-arc_edges = "centred"
-cycle_factor = 1.25
-[consensus]
-gossip_period_s = 0.05
-[clock]
-speedup = 20
-[telemetry]
-rate_hz = 2
-[coordinator]
-ttl_s = 8
-resign_every_s = 1
-[[phases]]
-t_s = 0
-mode = "sync"
-[[phases]]
-t_s = 12
-mode = "desync"
-[[phases]]
-t_s = 25
-mode = "regulate"
-[regulation]
-signal = "pjm:2017-08-01:20"
-capacity = 0.15
 [[nemesis]]
 t_s = 40
 fault = "links"
@@ -72,9 +36,10 @@ count = 1
 [checkers]
 enabled = ["regulation", "comfort", "liveness", "accounting"]
 regulation_min_composite = 0.5
-"""
+""", base="regulating")
 
 
+@pytest.mark.slow
 def test_live_fleet_regulates_through_loss_and_a_killed_worker(tmp_path):
     sc = parse_fleet_scenario(tomllib.loads(SCENARIO))
     ok, out = run_fleet(sc, tmp_path / sc.name, progress=False)
@@ -84,7 +49,7 @@ def test_live_fleet_regulates_through_loss_and_a_killed_worker(tmp_path):
     summaries = {k: (v["passed"], v["summary"]) for k, v in verdicts.items()}
     assert ok, summaries
     # a fleet that ignored the signal scores accuracy ~0 and precision 0 (test_regulation_checker);
-    # the issue's live target (0.90) is not met yet: this pins the mechanism, the README the figure
+    # the issue's live target (0.90) is not met yet: this pins the mechanism, docs/regulation.md the figure
     assert reg["details"]["composite"] >= 0.5 and reg["details"]["samples"] >= 100, summaries
     assert (out / "check_regulation.png").stat().st_size > 0
     con = sqlite3.connect(out / "history.sqlite")

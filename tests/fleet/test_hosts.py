@@ -13,19 +13,15 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from helpers.fleet_toml import fleet_scenario, fleet_toml
 
 from tclfleet.fleet.netns import leftovers
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import load_fleet_scenario, parse_fleet_scenario
 
+pytestmark = pytest.mark.root
+
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def small(text: str, **over) -> dict:
-    raw = tomllib.loads(text)
-    for k, v in over.items():
-        raw[k] = {**raw.get(k, {}), **v} if isinstance(v, dict) else v
-    return raw
 
 
 @pytest.fixture(autouse=True)
@@ -40,12 +36,11 @@ def verdicts(out: Path) -> dict:
     return {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
 
 
+@pytest.mark.slow
 def test_shipped_hosts_scenario_scaled_down_passes_every_checker(tmp_path):
     """fleet_hosts.toml with 120 agents (30 per host): loss on a host, a 2-against-2 partition,
     a router kill; every checker passes, and each side agreed on its own mean during the cut."""
-    raw = tomllib.loads((ROOT / "tclfleet/scenarios/fleet_hosts.toml").read_text())
-    raw["fleet"] = {**raw["fleet"], "n": 120, "agents_per_worker": 30}
-    sc = parse_fleet_scenario(raw)
+    sc = parse_fleet_scenario(fleet_scenario(base="fleet_hosts", fleet={"n": 120, "agents_per_worker": 30}))
     ok, out = run_fleet(sc, tmp_path / sc.name, progress=False)
     v = verdicts(out)
     assert ok, {k: x["summary"] for k, x in v.items() if not x["passed"]}
@@ -102,6 +97,7 @@ converge_within_s = 15
 """
 
 
+@pytest.mark.slow
 def test_gossip_over_udp_loses_frames_and_ratio_consensus_still_converges(tmp_path):
     """transport = "udp": gossip rides a best-effort UDP link, so 20 % packet loss on a host is
     frame loss the agents see (their rx counters fall behind what was sent), and ratio consensus
@@ -121,7 +117,7 @@ def test_fleet_clean_removes_what_a_killed_run_left(tmp_path):
     """A harness SIGKILLed mid-run leaves its namespaces; `tclfleet fleet clean` finds them by name."""
     tag = f"zz{os.getpid() % 1000}"
     code = (f"import os, sys; sys.path.insert(0, {str(ROOT)!r})\n"
-            "from tclfleet.fleet.netns import TestNet\n"
+            "from tclfleet.fleet.netfaults import TestNet\n"
             f"n = TestNet({tag!r}, 2)\n"
             "n.popen(0, ['sleep', '60'])\n"
             "os._exit(0)\n")
@@ -140,6 +136,7 @@ def test_the_shipped_scenario_loads():
     assert [f.fault for f in sc.nemesis] == ["net_loss", "forge", "net_partition", "router_restart"]
 
 
+@pytest.mark.slow
 def test_interrupted_run_removes_its_hosts(tmp_path):
     """SIGTERM (as Ctrl-C) while the fleet runs on emulated hosts: every process and every
     namespace of the run is gone, and no run folder is left half-written."""
@@ -149,8 +146,7 @@ def test_interrupted_run_removes_its_hosts(tmp_path):
     from tclfleet.fleet.netns import leftovers as ns_left
 
     scen = tmp_path / "h.toml"
-    scen.write_text(UDP.replace('name = "t_hosts_udp"', 'name = "t_hosts_int"').replace("duration_s = 40",
-                                                                                       "duration_s = 120"))
+    scen.write_text(fleet_toml(UDP, base=None, name="t_hosts_int", duration_s=120))
     before = set(ns_left())
     socks = set(Path("/tmp").glob("tf-*"))   # the routers' unix-socket folders
     p = subprocess.Popen([sys.executable, "-m", "tclfleet.cli", "fleet", "run", str(scen), "-o",

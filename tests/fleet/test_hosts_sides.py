@@ -16,9 +16,12 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tclbase import topology
 from tclfleet.fleet.scenario import parse_fleet_scenario
+
+pytestmark = pytest.mark.offline
 
 ROOT = Path(__file__).resolve().parents[2]
 

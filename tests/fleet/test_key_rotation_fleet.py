@@ -10,12 +10,14 @@ import json
 import tomllib
 
 import numpy as np
+import pytest
+from helpers.fleet_toml import fleet_toml
 
-from tclfleet.fleet.checkers import load
+from tclfleet.fleet.history import load_history
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
 
-SCENARIO = """
+SCENARIO = fleet_toml("""
 name = "t_rotation"
 seed = 4
 duration_s = 34
@@ -23,19 +25,8 @@ duration_s = 34
 n = 16
 hosting = "shared"
 agents_per_worker = 8
-[tcl]
-f = [0.0029, 0.0033]
-d = [0.422, 0.482]
-[law]
-lock_gain = 0.05
-max_rate_dev = 0.5
-[clock]
-speedup = 20
 [telemetry]
 rate_hz = 4
-[coordinator]
-ttl_s = 8
-resign_every_s = 1
 [[phases]]
 t_s = 0
 mode = "desync"
@@ -58,9 +49,10 @@ down_s = 2
 [checkers]
 enabled = ["byzantine", "command_safety", "liveness"]
 byzantine_settle_s = 8
-"""
+""")
 
 
+@pytest.mark.slow
 def test_a_fleet_obeys_its_rotated_key_within_one_resign_period_and_after_a_coordinator_restart(tmp_path):
     sc = parse_fleet_scenario(tomllib.loads(SCENARIO))
     ok, out = run_fleet(sc, tmp_path / "run", progress=False)
@@ -71,7 +63,7 @@ def test_a_fleet_obeys_its_rotated_key_within_one_resign_period_and_after_a_coor
     assert det["rotation_max_lag_s"] <= sc.resign_every_s + 2.0 / sc.telemetry_hz
     assert det["locked_out"] == []
     # after the coordinator's restart (20 s + 2 s down) the new key goes on being obeyed
-    run = load(out / "history.sqlite", sc)
+    run = load_history(out / "history.sqlite", sc)
     for a, arr in run.tm.items():
         tr, cn = arr["t_run"], arr["c:cmd_next_key"]
         if tr.size and tr[-1] > 30:

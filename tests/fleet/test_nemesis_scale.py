@@ -93,7 +93,7 @@ resign_every_s = 20
 [zenoh]
 lease_s = 60
 lean_runtime = true
-# gossip and membership per worker (edge_agent.hostlink): the partition is injected per agent and
+# gossip and membership per worker (edge_agent.host_transport): the partition is injected per agent and
 # per neighbour as with the agent transport, and the two workers come up in seconds
 transport = "host"
 [[phases]]
@@ -123,6 +123,7 @@ def series(con, agent_keys=("ctl_faults_seq", "inj_partition", "gossip_accepted"
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)   # ~75 s here with both cores free; far more on a loaded machine
 def test_half_of_5000_shared_agents_partitioned_split_and_rejoin(tmp_path):
     sc = parse_fleet_scenario(tomllib.loads(SCALE))

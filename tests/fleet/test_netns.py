@@ -19,7 +19,10 @@ from pathlib import Path
 import pytest
 
 from tclfleet.fleet import netns
-from tclfleet.fleet.netns import NetnsError, TestNet
+from tclfleet.fleet.netfaults import TestNet
+from tclfleet.fleet.netns import NetnsError
+
+pytestmark = pytest.mark.root
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -344,7 +347,7 @@ def test_clean_after_killed_harness():
     tag = "c" + BASE
     code = textwrap.dedent(f"""
         import os, subprocess
-        from tclfleet.fleet.netns import TestNet
+        from tclfleet.fleet.netfaults import TestNet
         n = TestNet("{tag}", 2)
         p = subprocess.Popen(n.exec_prefix(1) + ["sleep", "100"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         print(p.pid, flush=True)

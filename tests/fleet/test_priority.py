@@ -10,9 +10,12 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.root
+
 PROBE = """
 import json, os, sys
 from tclfleet.fleet.priority import raise_priority
+
 if len(sys.argv) > 2:
     os.setgid(65534); os.setuid(65534)   # an unprivileged user
 got = raise_priority(int(sys.argv[1]))

@@ -6,9 +6,14 @@ from __future__ import annotations
 import tomllib
 
 import numpy as np
+import pytest
 
-from tclfleet.fleet.checkers import Run, check_regulation, regulation_series
+from tclfleet.fleet.history import Run
+from tclfleet.fleet.plots import draw_plots
+from tclfleet.fleet.powercheck import check_regulation, regulation_series
 from tclfleet.fleet.scenario import parse_fleet_scenario
+
+pytestmark = pytest.mark.offline
 
 SC = """
 name = "t_regcheck"
@@ -54,14 +59,15 @@ def test_a_fleet_that_follows_passes_and_the_meter_reads_its_power(tmp_path):
     run, sc = history(True)
     ser = regulation_series(run, sc)
     np.testing.assert_allclose(ser["p"], 10.0 + ser["resp"] * 1.0)
-    v = check_regulation(run, sc, tmp_path)
+    v = check_regulation(run, sc)
     assert v.passed and v.details["composite"] > 0.97, v.summary
-    assert (tmp_path / "check_regulation.png").exists()
+    draw_plots([v], run, sc, tmp_path)
+    assert v.plot == "check_regulation.png" and (tmp_path / "check_regulation.png").exists()
 
 
-def test_a_fleet_that_ignores_the_signal_fails(tmp_path):
+def test_a_fleet_that_ignores_the_signal_fails():
     run, sc = history(False)
-    v = check_regulation(run, sc, tmp_path)
+    v = check_regulation(run, sc)
     assert not v.passed and v.details["accuracy"] < 0.2 and v.details["precision"] == 0.0, v.summary
 
 
@@ -76,9 +82,9 @@ mode = "desync"
 """
 
 
-def test_no_regulate_phase_is_skipped_and_no_frames_fail(tmp_path):
+def test_no_regulate_phase_is_skipped_and_no_frames_fail():
     run, sc = history(True)
     run.events = []
-    assert not check_regulation(run, sc, tmp_path).passed
-    v = check_regulation(run, parse_fleet_scenario(tomllib.loads(NO_REG)), tmp_path)
+    assert not check_regulation(run, sc).passed
+    v = check_regulation(run, parse_fleet_scenario(tomllib.loads(NO_REG)))
     assert v.passed and v.details == {"skipped": True}

@@ -11,7 +11,9 @@ import threading
 import time
 from pathlib import Path
 
-from tclfleet.fleet.procs import free_port, wait_port
+from helpers.zenoh_net import free_port
+
+from tclfleet.fleet.procs import wait_port
 
 ROOT = Path(__file__).resolve().parents[2]
 ACL = ROOT / "deploy" / "mosquitto" / "tclfleet.acl"

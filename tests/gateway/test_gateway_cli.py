@@ -10,13 +10,12 @@ import sys
 import time
 
 from ha_schema import validate
+from helpers.zenoh_net import client_factory
 from mqtt_helpers import USERS, Observer
 
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 
 EXE = [sys.executable, "-m", "tclfleet.cli", "mqtt-gateway"]
@@ -29,9 +28,8 @@ def _password(tmp_path, mode=0o600, text=USERS["tclfleet-gateway"] + "\n"):
     return p
 
 
-def test_the_cli_publishes_a_fleet_from_its_toml_file(broker, tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+def test_the_cli_publishes_a_fleet_from_its_toml_file(fresh_router, broker, tmp_path):
+    ep = fresh_router
     _password(tmp_path)
     save_key(generate_key(kid="op"), tmp_path / "op.key")
     (tmp_path / "gw.toml").write_text(
@@ -39,7 +37,7 @@ def test_the_cli_publishes_a_fleet_from_its_toml_file(broker, tmp_path):
         f'[mqtt]\nbroker = "mqtt://127.0.0.1:{broker.port}"\nusername = "tclfleet-gateway"\n'
         f'password_file = "gw.pass"\n')
     ha = Observer(broker.port, "homeassistant")
-    w = Worker(lambda: zenoh_config(mode="client", connect=[ep]), session_mode="shared").start()
+    w = Worker(client_factory(ep), session_mode="shared").start()
     proc = subprocess.Popen(EXE + ["--config", str(tmp_path / "gw.toml"), "--duration", "30"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -63,7 +61,6 @@ def test_the_cli_publishes_a_fleet_from_its_toml_file(broker, tmp_path):
             proc.kill()
         ha.close()
         w.stop()
-        router.close()
     assert proc.returncode == 0, out
     assert "mqtt-gateway of fleet 'cli' up" in out and "operator key op" in out
 

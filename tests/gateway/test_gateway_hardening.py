@@ -10,14 +10,14 @@ import logging
 import time
 
 import pytest
+from helpers.zenoh_net import client_factory
 from mqtt_helpers import USERS, Observer
 
 import coordinator.requests
 from coordinator.requests import load_operator_keys
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent.fleetkeys import generate_key, save_key
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.procs import wait_until as wait_for
 from tclfleet.gateway.mqtt import Gateway, GatewaySettings, plain_password_warning
 
@@ -25,18 +25,16 @@ FLEET = "gwh"
 
 
 @pytest.fixture(scope="module")
-def fleet(tmp_path_factory):
+def fleet(router, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("gwh")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    ep = router
+    client = client_factory(ep)
     fleet_key, op_key = generate_key(kid="fleet"), generate_key(kid="gw-op")
     save_key(op_key, tmp / "op.key")
     coord = Coordinator(CoordinatorConfig(fleet=FLEET, key=fleet_key, ttl_s=10.0, resign_every_s=1.0, learn_s=0.1),
                         client, operators=load_operator_keys([tmp / "op.key.pub"], fleet_key)).start()
     yield {"coord": coord, "client": client, "op_key": op_key}
     coord.stop()
-    router.close()
 
 
 def _gateway(fleet, broker) -> Gateway:

@@ -13,20 +13,22 @@ import time
 
 import pytest
 from ha_schema import validate
+from helpers.zenoh_net import client_factory
 from mqtt_helpers import USERS, Observer
 
 from coordinator.requests import load_operator_keys
-from coordinator.service import Coordinator, CoordinatorConfig
+from coordinator.service import Coordinator
+from coordinator.service_config import CoordinatorConfig
 from edge_agent import wire
 from edge_agent.config import AgentConfig
 from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.law import LawConfig
 from edge_agent.worker import Worker
 from tclbase import keyexpr
-from tclbase.zsession import open_session, zenoh_config
-from tclfleet.fleet.procs import free_port
+from tclbase.zsession import open_session
 from tclfleet.fleet.procs import wait_until as wait_for
 from tclfleet.gateway.mqtt import Gateway, GatewaySettings
+from tclfleet.gateway.payloads import agent_state
 
 FLEET = "gw"
 N = 4
@@ -34,11 +36,10 @@ INTERVAL = 1.0   # per-agent state interval of the gateway under test, s
 
 
 @pytest.fixture(scope="module")
-def net(broker, tmp_path_factory):
+def net(router, broker, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("gw")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
-    client = lambda: zenoh_config(mode="client", connect=[ep])  # noqa: E731
+    ep = router
+    client = client_factory(ep)
     fleet_key, op_key = generate_key(kid="fleet"), generate_key(kid="gateway-op")
     save_key(fleet_key, tmp / "fleet.key")
     save_key(op_key, tmp / "op.key")
@@ -76,7 +77,6 @@ def net(broker, tmp_path_factory):
     sess.close()
     w.stop()
     coord.stop()
-    router.close()
 
 
 def _json(raw):
@@ -147,7 +147,7 @@ def test_state_matches_the_fleets_telemetry(net):
     for a in agents:
         st = _json(ha.get(gw.topics.agent_state(a.id)))
         with net["lock"]:
-            heard = [gw.agent_state(tm) for tm in net["frames"][a.id]]
+            heard = [agent_state(tm) for tm in net["frames"][a.id]]
         assert st in heard, (a.id, st, heard[-3:])           # exactly what one of its frames said
         assert st["Ts"] == a.cfg.Ts and st["mode"] == a.mode == "desync" and st["hvac"] == "auto"
         assert st["action"] in ("cooling", "idle") and st["P"] in (0.0, round(a.cfg.P, 2))

@@ -6,7 +6,11 @@ from __future__ import annotations
 import time
 from collections import Counter, defaultdict
 
-from tclfleet.gateway.mqtt import AGENT, CONTROL, DISCOVERY, Outbox
+import pytest
+
+from tclfleet.gateway.outbox import AGENT, CONTROL, DISCOVERY, Outbox
+
+pytestmark = pytest.mark.offline
 
 
 def run(n_agents: int, budget: float, interval: float, seconds: float, tick: float = 0.1):

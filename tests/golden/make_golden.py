@@ -98,13 +98,13 @@ def main() -> None:
     # The paper's hardware run: 4 LEDs, random until 6.25 s, synchronised (α = 0) until 12 s,
     # then desynchronised with α = π/2. LED "TCLs" cycle at ~1 Hz; 10 ms samples, 50 ms ticks.
     hw = make("hardware4", 4, (0.9, 1.1), (0.45, 0.55), Ts=24.0, delta=2.0, Ta=32.0, P=0.02,
-              cfg=LawConfig(dt=0.01, samples_per_tick=5, lock_gain=4.0, max_rate_dev=0.5, guard=False),
+              cfg=LawConfig(min_on=0.0, min_off=0.0, dt=0.01, samples_per_tick=5, lock_gain=4.0, max_rate_dev=0.5, guard=False),
               n_ticks=360, W=0.5, schedule=[(0.0, 0.0, False), (6.25, 0.0, True), (12.0, np.pi / 2, True)], seed=4)
     # Fix the lock off during the random phase: encode it as lock_gain applying throughout but consensus off
     # means f = f_nat; the lock still steers toward slot 0-phases — the firmware does exactly the same.
     (HERE / "da_hardware4.json").write_text(json.dumps(hw) + "\n")
     case = make("case1_small", 6, (0.0029, 0.0033), (0.422, 0.482), Ts=27.0, delta=3.0, Ta=32.0, P=1.66,
-                cfg=LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2, guard=True,
+                cfg=LawConfig(min_on=0.0, min_off=0.0, dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2, guard=True,
                               guard_margin=0.5),
                 n_ticks=400, W=5e-4, schedule=[(0.0, 2 * np.pi / 6, True)], seed=1)
     (HERE / "da_case1_small.json").write_text(json.dumps(case) + "\n")

@@ -17,6 +17,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 HERE = Path(__file__).parent
 SCENARIOS = HERE.parent.parent / "tclfleet" / "scenarios"
 GOLDEN = HERE / "scenarios.json"
@@ -29,10 +31,14 @@ def canon(o: Any) -> Any:
     if dataclasses.is_dataclass(o):
         return {"__class__": type(o).__name__,
                 **{f.name: canon(getattr(o, f.name)) for f in dataclasses.fields(o) if f.name != "source"}}
+    if isinstance(o, msgspec.Struct):
+        return {"__class__": type(o).__name__, **{f: canon(getattr(o, f)) for f in o.__struct_fields__}}
     if isinstance(o, dict):
         return {str(k): canon(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
         return [canon(x) for x in o]
+    if isinstance(o, frozenset):
+        return sorted(canon(x) for x in o)
     return o
 
 

@@ -12,6 +12,7 @@ import time
 import urllib.request
 
 import pytest
+from helpers.zenoh_net import client_factory
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 
 from coordinator.service_cli import settings
@@ -20,10 +21,8 @@ from edge_agent.fleetkeys import generate_key, save_key
 from edge_agent.worker import Worker
 from tclbase.errors import UsageError
 from tclbase.schema.coordinator import CoordinatorFile, CoordinatorTable
-from tclbase.zsession import open_session, zenoh_config
 from tclfleet.cli import build_parser
 from tclfleet.deploy.coordfile import render
-from tclfleet.fleet.procs import free_port
 
 EXE = [sys.executable, "-m", "tclfleet.cli", "coordinator"]
 
@@ -39,17 +38,16 @@ def metrics(url: str) -> tuple[str, dict]:
     return body, out
 
 
-def test_coordinator_serves_openmetrics_of_its_fleet(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(lambda: zenoh_config(mode="router", listen=[ep]))
+def test_coordinator_serves_openmetrics_of_its_fleet(fresh_router, tmp_path):
+    ep = fresh_router
     save_key(generate_key(kid="k1"), tmp_path / "fleet.key")
-    proc = subprocess.Popen(EXE + ["--fleet", "om", "--key", str(tmp_path / "fleet.key"), "--connect", ep,
+    proc = subprocess.Popen(EXE + ["--fleet", "om", "--command-key", str(tmp_path / "fleet.key"), "--connect", ep,
                                    "--speedup", "50", "--ttl", "5", "--resign", "1", "--store", str(tmp_path / "s.db"),
                                    "--duration", "60", "--metrics-port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: queue.Queue[str] = queue.Queue()
     threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
-    w = Worker(lambda: zenoh_config(mode="client", connect=[ep]), session_mode="shared").start()
+    w = Worker(client_factory(ep), session_mode="shared").start()
     try:
         url = None
         end = time.monotonic() + 30
@@ -84,7 +82,6 @@ def test_coordinator_serves_openmetrics_of_its_fleet(tmp_path):
         proc.wait(30)
     finally:
         w.stop()
-        router.close()
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0
@@ -92,7 +89,7 @@ def test_coordinator_serves_openmetrics_of_its_fleet(tmp_path):
 
 def test_metrics_flags_and_file_fields_are_checked(tmp_path):
     save_key(generate_key(kid="k"), tmp_path / "k.key")
-    base = EXE + ["--fleet", "f", "--key", str(tmp_path / "k.key"), "--connect", "tcp/127.0.0.1:1",
+    base = EXE + ["--fleet", "f", "--command-key", str(tmp_path / "k.key"), "--connect", "tcp/127.0.0.1:1",
                   "--store", str(tmp_path / "s.db"), "--duration", "1"]
     r = subprocess.run(base + ["--metrics-port", "70000"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--metrics-port" in r.stderr
@@ -110,7 +107,7 @@ def test_metrics_flags_and_file_fields_are_checked(tmp_path):
     assert (out.metrics_port, out.metrics_addr) == (9464, "127.0.0.2")
     out = settings(p.parse_args(["coordinator", "--config", str(cfg), "--metrics-port", "0"]))
     assert (out.metrics_port, out.metrics_addr) == (0, "127.0.0.2")
-    out = settings(p.parse_args(["coordinator", "--fleet", "f", "--key", "k"]))
+    out = settings(p.parse_args(["coordinator", "--fleet", "f", "--command-key", "k"]))
     assert (out.metrics_port, out.metrics_addr) == (None, "127.0.0.1")
     cfg.write_text('[coordinator]\nfleet = "f"\nkey = "k.key"\nmetrics_port = 65536\n')
     with pytest.raises(UsageError, match="metrics_port"):

@@ -15,15 +15,19 @@ import time
 import tomllib
 import urllib.request
 
+import pytest
+from helpers.fleet_toml import fleet_toml
+from helpers.zenoh_net import free_port
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 
 from tclfleet.cli import main
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
 
+pytestmark = pytest.mark.net
+
 N, P = 20, 1.66
-SCENARIO = f"""
+SCENARIO = fleet_toml(f"""
 name = "t_operator"
 seed = 3
 duration_s = 20
@@ -31,26 +35,12 @@ duration_s = 20
 n = {N}
 hosting = "shared"
 agents_per_worker = {N}
-[tcl]
-P = {P}
-Ts = 27.0
-delta = 3.0
-Ta = 32.0
-f = [0.0029, 0.0033]
-d = [0.422, 0.482]
-[clock]
-speedup = 20
-[telemetry]
-rate_hz = 5
-[coordinator]
-ttl_s = 8
-resign_every_s = 1
 [[phases]]
 t_s = 0
 mode = "desync"
 [checkers]
 enabled = ["liveness", "comfort"]   # comfort draws a plot: report.html embeds it
-"""
+""", law=None, tcl={"P": P})
 
 
 def scrape(url: str) -> tuple[str, dict]:
@@ -65,6 +55,7 @@ def scrape(url: str) -> tuple[str, dict]:
     return body, samples
 
 
+@pytest.mark.slow
 def test_scrape_during_a_live_run_then_logs_and_html(tmp_path):
     sc = parse_fleet_scenario(tomllib.loads(SCENARIO))
     port = free_port()

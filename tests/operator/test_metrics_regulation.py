@@ -13,64 +13,27 @@ import time
 import tomllib
 
 import pytest
+from helpers.fleet_toml import fleet_toml
+from helpers.zenoh_net import free_port
 from test_metrics_fleet import scrape
 
-from tclfleet.fleet.procs import free_port
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import parse_fleet_scenario
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.net]
 
 # tests/fleet/test_fleet_regulation.py's fleet, smaller and without faults
-SCENARIO = """
+SCENARIO = fleet_toml("""
 name = "t_live_regulation"
 seed = 11
 duration_s = 78
 [fleet]
 n = 60
-hosting = "shared"
 agents_per_worker = 30
-topology = "ring_chords"
-chords = 2
-[tcl]
-P = 1.66
-Ts = 27.0
-delta = 3.0
-Ta = 32.0
-f = [0.0029, 0.0033]
-d = [0.422, 0.482]
-[law]
-samples_per_tick = 2
-lock_gain = 0.05
-max_rate_dev = 0.5
-arc_anchor = "start"
-arc_edges = "centred"
-cycle_factor = 1.25
-[consensus]
-gossip_period_s = 0.05
-[clock]
-speedup = 20
-[telemetry]
-rate_hz = 2
-[coordinator]
-ttl_s = 8
-resign_every_s = 1
-[[phases]]
-t_s = 0
-mode = "sync"
-[[phases]]
-t_s = 12
-mode = "desync"
-[[phases]]
-t_s = 25
-mode = "regulate"
-[regulation]
-signal = "pjm:2017-08-01:20"
-capacity = 0.15
 [checkers]
 enabled = ["regulation"]
 regulation_min_composite = 0.5
-"""
+""", base="regulating")
 
 
 def test_live_regulation_score_and_capacity_match_the_checker(tmp_path):

@@ -6,10 +6,10 @@ import base64
 import re
 import tomllib
 
-from tclfleet.fleet.checkers import Verdict
 from tclfleet.fleet.htmlreport import markdown_to_html
 from tclfleet.fleet.report import write_report
 from tclfleet.fleet.scenario import parse_fleet_scenario
+from tclfleet.fleet.verdict import Verdict
 
 # a 1×1 PNG
 PNG = base64.b64decode("iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mNk+M9QDwADhgGAWjR9awAAAABJRU5ErkJggg==")

@@ -1,0 +1,1 @@
+"""Helpers shared by the test folders (importable as ``helpers.*``: the root conftest puts ``tests/`` on the path)."""

@@ -18,6 +18,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from tclbase.schema.docs import refresh
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 _BLOCK = re.compile(r"(<!-- figures: (?P<name>[\w.]+#\w+) -->\n)(?P<body>.*?)(<!-- /figures -->)", re.S)
@@ -429,15 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyError, OSError, ValueError) as e:
         print(f"gen_tables: {e}", file=sys.stderr)
         return 2
-    if args.check:
-        for rel in bad:
-            print(f"{rel}: figure tables are stale: run python docs/gen_tables.py", file=sys.stderr)
-        return 1 if bad else 0
-    for rel in bad:
-        p = ROOT / rel
-        p.write_text(render(p.read_text()))
-        print(f"rewrote {rel}")
-    return 0
+    return refresh(bad, render, ROOT, args.check, "figure tables", "python docs/gen_tables.py")
 
 
 if __name__ == "__main__":

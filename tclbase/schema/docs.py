@@ -11,6 +11,7 @@ import argparse
 import importlib
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from .core import fields_table
@@ -53,13 +54,19 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tclbase.schema.docs", description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="only report stale blocks (exit 1 if any)")
     args = ap.parse_args(argv)
-    bad = stale()
-    if args.check:
+    return refresh(stale(), render, ROOT, args.check, "schema tables", "python -m tclbase.schema.docs")
+
+
+def refresh(bad: list[str], render: Callable[[str], str], root: Path, check: bool, what: str, command: str) -> int:
+    """Rewrite the generated blocks of the doc files ``bad`` (relative to ``root``) with ``render``;
+    with ``check`` only say which are stale (exit code 1 if any). Shared by every generator of doc
+    blocks (these schema tables, ``docs/gen_tables.py``'s figure tables)."""
+    if check:
         for rel in bad:
-            print(f"{rel}: schema tables are stale: run python -m tclbase.schema.docs", file=sys.stderr)
+            print(f"{rel}: {what} are stale: run {command}", file=sys.stderr)
         return 1 if bad else 0
     for rel in bad:
-        p = ROOT / rel
+        p = root / rel
         p.write_text(render(p.read_text()))
         print(f"rewrote {rel}")
     return 0

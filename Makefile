@@ -37,9 +37,12 @@ demo: $(STAMP)
 	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_regulation.toml -o runs/fleet_regulation --overwrite
 	$(BIN)/tclfleet reproduce -o runs/reproduce
 
+# Two lanes (pytest-xdist): tests that must not run side by side, or share an expensive fixture, keep to one lane
+# (tests/conftest.py, lane_group; tests/README.md). `make test LANES=0` runs the suite in one process.
+LANES ?= 2
 test: $(STAMP) sysdeps
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -ra --durations=25
+	$(BIN)/python -m pytest -q -ra --durations=25 -n $(LANES) --dist loadgroup
 
 # The fast lane (tests/README.md): no sockets, Zenoh, root, browser, AVR toolchain, nor anything over ~10 s;
 # under a minute on 2 cores. `make test` still runs every test.

@@ -34,6 +34,7 @@ nav:
   - Concepts and the paper:
       - The law in one page: concepts.md
       - Regulation: regulation.md
+      - Weather and an afternoon: weather.md
       - Reproducing the paper: reproduce.md
   - Simulator: simulator.md
   - Fleet harness and scenarios:
@@ -41,6 +42,7 @@ nav:
       - Dashboard: dashboard.md
       - Metrics, logs and reports: observability.md
   - Agents and protocol: agents.md
+  - A real thermostat: thermostat.md
   - Coordinator:
       - Coordinator: coordinator.md
       - OpenADR 2.0b: openadr.md

@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 from tclbase import keyexpr  # noqa: E402
 from tclbase.zsession import zenoh_config  # noqa: E402
+from tclfleet.fleet.procs import wait_until  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 FLEET = "flood"
@@ -144,15 +145,6 @@ class Attacker:
             self.p.wait()
 
 
-def _wait(cond, timeout: float, step: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
-
-
 def _settle(read, timeout: float = 60.0, quiet_s: float = 1.0):
     """Poll ``read()`` until it stops changing for ``quiet_s`` (frames in flight have landed)."""
     last, since, end = read(), time.monotonic(), time.monotonic() + timeout
@@ -233,7 +225,7 @@ def flood_worker(frames: int, n_agents: int = 6, key_dir: Path | None = None, st
             t_flood = time.monotonic() - t0
             err_at_end = max(abs(a.estimate - truth) / truth for a in agents)
             _, drained = _settle(lambda: (w.key_stats(ghost_key), w.key_stats(cmd_key)))
-            converged = _wait(lambda: max(abs(a.estimate - truth) / truth for a in agents) < EPS, 30)
+            converged = wait_until(lambda: max(abs(a.estimate - truth) / truth for a in agents) < EPS, 30)
             stop.set()
             t_eps = first_eps[0] if first_eps else None
         err = max(abs(a.estimate - truth) / truth for a in agents)

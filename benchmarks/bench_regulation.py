@@ -65,7 +65,7 @@ def fleet_row() -> dict:
         wall = time.perf_counter() - t0
         verdicts = {v["name"]: v for v in json.loads((out / "verdicts.json").read_text())["verdicts"]}
     d = verdicts["regulation"]["details"]
-    return {"host": "fleet", "method": "tclfleet", "n": sc.n, "hour": sc.regulation["signal"],
+    return {"host": "fleet", "method": "tclfleet", "n": sc.n, "hour": sc.regulation.signal,
             **{k: d.get(k) for k in ("composite", "accuracy", "delay", "precision", "rmse_pct", "capacity_kW")},
             "comfort_worst_excursion_C": verdicts["comfort"]["details"].get("worst_C"),
             "all_checkers_passed": ok, "checkers": {k: v["passed"] for k, v in verdicts.items()},

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from tclbase.jsondoc import json_object, numpy_default, one_of
+
 from .dnn_dataset import fleet_features
 
 FORMAT = "tclfleet-alpha-dnn"
@@ -182,17 +184,9 @@ def save_model(model: AlphaModel, stem: str | Path, extra: dict[str, Any] | None
             "weights": pt.name, "sha256": hashlib.sha256(data).hexdigest(),
             "torch_version": torch.__version__, **{k: v for k, v in model.meta.items() if k != "history"},
             **(extra or {})}
-    atomic_write(js, (json.dumps(meta, indent=1, sort_keys=True, default=_jsonable) + "\n").encode(), 0o644,
+    atomic_write(js, (json.dumps(meta, indent=1, sort_keys=True, default=numpy_default) + "\n").encode(), 0o644,
                  overwrite=True)
     return pt, js
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def load_model(stem: str | Path | None = None) -> AlphaModel:
@@ -211,18 +205,14 @@ def load_model(stem: str | Path | None = None) -> AlphaModel:
         stem = stem.with_suffix("")
     js, pt = stem.with_suffix(".json"), stem.with_suffix(".pt")
     try:
-        meta = json.loads(js.read_text())
+        meta = json_object(js.read_bytes(), js, ModelFileError, "valid model metadata file")
     except FileNotFoundError:
         raise ModelFileError(f"{js}: model metadata not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except OSError as e:
         raise ModelFileError(f"{js}: not a valid model metadata file ({e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ModelFileError(f"{js}: field 'format' must be {FORMAT!r}")
-    if meta.get("version") != FORMAT_VERSION:
-        raise ModelFileError(f"{js}: field 'version' = {meta.get('version')!r}, this tclfleet reads {FORMAT_VERSION}")
-    arch = meta.get("arch")
-    if arch not in ARCHS:
-        raise ModelFileError(f"{js}: field 'arch' = {arch!r}: expected one of {list(ARCHS)}")
+    one_of(meta, "format", (FORMAT,), js, ModelFileError)
+    one_of(meta, "version", (FORMAT_VERSION,), js, ModelFileError)
+    arch = one_of(meta, "arch", ARCHS, js, ModelFileError)
     if meta.get("features") != FEATURES[arch] or meta.get("target") != TARGETS[arch]:
         raise ModelFileError(f"{js}: features/target {meta.get('features')}/{meta.get('target')} do not match "
                              f"architecture {arch!r} ({FEATURES[arch]}/{TARGETS[arch]})")

@@ -157,14 +157,10 @@ def _file_only_settings(args: Any) -> dict[str, Any]:
     if getattr(args, "config", None):
         import msgspec
 
-        from tclbase.errors import UsageError
-        from tclbase.schema import SchemaError, load_toml
+        from tclbase.cliutil import load_config
         from tclbase.schema.coordinator import CoordinatorFile
 
-        try:
-            doc = load_toml(args.config, CoordinatorFile)
-        except SchemaError as e:
-            raise UsageError(str(e)) from None
+        doc, _ = load_config(args.config, CoordinatorFile)
         table = None if doc.openadr is msgspec.UNSET else doc.openadr
     for name in FILE_ONLY:
         v = getattr(args, f"openadr_{name}", None)

@@ -47,8 +47,9 @@ class Signal:
         return Signal(self.t[m] - start, self.r[m], self.label)
 
 
-def pjm_signal(day: str | None = None, hour: int | None = None) -> Signal:
-    """One hour of the shipped PJM RegD signal (August 2017, 16:00–24:00, 2-s samples).
+def pjm_signal(day: str | None = None, hour: int | None = None, end: int | None = None) -> Signal:
+    """One hour of the shipped PJM RegD signal (August 2017, 16:00–24:00, 2-s samples), or the
+    span of whole hours ``[hour, end)`` (an afternoon: ``hour=16, end=24``).
 
     ``day`` is ``YYYY-MM-DD`` (default the first day), ``hour`` the hour of day (16…23, default 17).
     """
@@ -67,8 +68,13 @@ def pjm_signal(day: str | None = None, hour: int | None = None) -> Signal:
     first, n = 16, _whole_hours(t)  # the file starts at 16:00:00 (its last sample, 24:00:00, starts no hour)
     if not first <= hour < first + n:
         raise SignalError(f"PJM hour {hour} not shipped; choose from {first}..{first + n - 1}")
-    sig = Signal(t, cols[col], f"pjm:{_iso(col)}:{hour:02d}")
-    return sig.window((hour - first) * 3600.0, 3600.0)
+    if end is None:
+        sig = Signal(t, cols[col], f"pjm:{_iso(col)}:{hour:02d}")
+        return sig.window((hour - first) * 3600.0, 3600.0)
+    if not hour < end <= first + n:
+        raise SignalError(f"PJM span {hour}-{end}: the end hour must be after {hour} and at most {first + n}")
+    sig = Signal(t, cols[col], f"pjm:{_iso(col)}:{hour:02d}-{end:02d}")
+    return sig.window((hour - first) * 3600.0, (end - hour) * 3600.0)
 
 
 def pjm_hours() -> list[tuple[str, int]]:
@@ -124,12 +130,13 @@ def read_signal_csv(path: str | Path) -> Signal:
 
 
 def parse_signal(spec: str) -> Signal:
-    """``pjm``, ``pjm:YYYY-MM-DD:HH`` or a CSV path."""
+    """``pjm``, ``pjm:YYYY-MM-DD:HH``, a span of hours ``pjm:YYYY-MM-DD:HH-HH`` (end hour
+    excluded: ``pjm:2017-08-01:16-24`` is the whole shipped afternoon) or a CSV path."""
     if spec == "pjm":
         return pjm_signal()
-    m = re.fullmatch(r"pjm:(\d{4}-\d{2}-\d{2}):(\d{1,2})", spec)
+    m = re.fullmatch(r"pjm:(\d{4}-\d{2}-\d{2}):(\d{1,2})(?:-(\d{1,2}))?", spec)
     if m:
-        return pjm_signal(m.group(1), int(m.group(2)))
+        return pjm_signal(m.group(1), int(m.group(2)), None if m.group(3) is None else int(m.group(3)))
     if spec.startswith("pjm:"):
-        raise SignalError(f"signal {spec!r}: expected pjm or pjm:YYYY-MM-DD:HH")
+        raise SignalError(f"signal {spec!r}: expected pjm, pjm:YYYY-MM-DD:HH or pjm:YYYY-MM-DD:HH-HH")
     return read_signal_csv(spec)

@@ -7,8 +7,10 @@ dispatches nothing: each agent turns ``r · cap`` into its own duty offset from 
 and the fleet totals it gossips (:meth:`edge_agent.agent_regulation.Regulation._regulation_offset`). When the
 frames stop (coordinator gone) they expire and the agents fall back to plain desynchronisation.
 
-The baseline is Σ P d of the live agents from their hellos; the capacity a fraction of it (or
-kW). The capacity the fleet can *offer* for the agents' holding time is what the agents report
+The baseline is Σ P d of the live agents from their hellos — or, when the fleet follows the
+weather and its duties drift, the fleet's own estimate of it (:mod:`coordinator.baseline`: the sum
+of every live agent's prediction of its unregulated draw, the gossiped estimates recorded beside);
+the capacity a fraction of it (or kW). The capacity the fleet can *offer* for the agents' holding time is what the agents report
 from the same totals (telemetry ``offer``: up and down, kW); :meth:`LiveRegulator.offer` takes
 the median report, and a committed capacity above it is counted (``capacity_over_offer``).
 """

@@ -39,6 +39,7 @@ from edge_agent.envelope import CommandSigner
 from tclbase import keyexpr
 from tclbase.modes import MODES
 
+from .baseline import fleet_power, reference_frequency, signal_record
 from .fleet_view import FleetView
 from .intake import Intake
 from .restart_state import RestartState
@@ -352,15 +353,15 @@ class Coordinator:
 
     def fleet_power(self) -> tuple[float, float]:
         """(Σ P d, Σ P) of the live agents, kW: the baseline and the rated power a signal frame
-        carries (:meth:`coordinator.fleet_view.FleetView.power`)."""
+        carries (from the hellos, or the fleet's own estimate under weather: :mod:`coordinator.baseline`)."""
         with self.lock:
-            return self.view.power()
+            return fleet_power(self.view, self.cfg.baseline)
 
     def reference_frequency(self) -> float | None:
         """The consensus anchor the commands carry (``fref``, Hz; ``None`` until at least half the
         live agents are known): :meth:`coordinator.fleet_view.FleetView.reference_frequency`."""
         with self.lock:
-            return self.view.reference_frequency()
+            return reference_frequency(self.view, self.cfg.baseline)
 
     def _publish_signal(self, period: float) -> None:
         reg = self.regulator
@@ -379,11 +380,12 @@ class Coordinator:
         reg.frames += 1
         with self.lock:
             offers = [tm["offer"] for a, tm in self.view.latest.items() if a in self.view.live and "offer" in tm]
+            extra = signal_record(self.view, self.cfg.baseline)   # the gossiped cross-check (coordinator.baseline)
         offer = reg.offer(offers)
         if offer is not None and body["cap"] > min(offer):
             self.count("capacity_over_offer")
         rec = {"ts": time.time(), "t": self.fleet_time(), "r": body["r"], "cap": body["cap"], "base": base,
-               "offer_up": None if offer is None else offer[0], "offer_down": None if offer is None else offer[1]}
+               "offer_up": None if offer is None else offer[0], "offer_down": None if offer is None else offer[1], **extra}
         self._emit("signal", rec)
 
     def _publish(self) -> None:

@@ -31,6 +31,8 @@ class CoordinatorConfig:
     inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
     inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
     retry_s: float = 1.0           # a command that could not be signed or sent (disk full) is retried after this
+    baseline: str = "hellos"       # the signed baseline and fref: "hellos", or the fleet's estimate
+                                   # ("fleet", "gossip") when they move with the weather (coordinator.baseline)
 
     def __post_init__(self) -> None:
         keyexpr.check_name(self.fleet, "fleet name")
@@ -45,5 +47,8 @@ class CoordinatorConfig:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (isinstance(self.learn_s, (int, float)) and math.isfinite(self.learn_s) and 0 <= self.learn_s <= 60):
             raise ValueError(f"learn_s must be a number of seconds in [0, 60], got {self.learn_s!r}")
+        from .baseline import BASELINES
+        if self.baseline not in BASELINES:
+            raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")
         if self.resign_every_s >= self.ttl_s:
             raise ValueError("resign_every_s must be shorter than ttl_s (commands would lapse)")

@@ -163,6 +163,37 @@ def _regulation_scale(d):
     return head, body, big
 
 
+@table("regulation.json#afternoon")
+def _regulation_afternoon(d):
+    a = d.get("afternoon") or {"runs": [], "rows": []}
+    head = ["afternoon", "N", "ambient", "composite per hour 16:00 … 23:00", "worst hour", "baseline error, % of base (max)",
+            "TCL-min beyond", "lock-out breaks", "switchings × free", "saturated hours", "wall"]
+    body = []
+    for run in a["runs"]:
+        hrs = [r for r in a["rows"] if r["hour"].startswith(f"pjm:{run['day']}:") and r["ambient"] == run["ambient"]
+               and r["n"] == run["n"]]
+        wall = f"{run['wall_s']:.1f} s" + (f" ({run['wall_ratio']:.2f}× desync)" if "wall_ratio" in run else "")
+        body.append([run["day"], grp(run["n"]), run["ambient"], " ".join(f3(h["composite"]) for h in hrs),
+                     f3(run["composite_min"]), f2(run["baseline_error_pct_base_max"]),
+                     f"{run['comfort_violation_tcl_min']:.1f}", str(run["lockout_violations"]), f2(run["switch_ratio"]),
+                     ", ".join(f"{16 + h}:00" for h in run["saturated_hours"]) or "none", wall + warn(run)])
+    return head, body, a["runs"]
+
+
+@table("regulation.json#afternoon_hours")
+def _regulation_afternoon_hours(d):
+    a = d.get("afternoon") or {"runs": [], "rows": []}
+    rows = [r for r in a["rows"] if r["n"] == 1000 and r["ambient"] == "weather"]
+    head = ["PJM hour", "composite", "vs estimate", "true baseline kW", "estimate kW", "error % base",
+            "error % capacity", "committed kW", "offered shed / add kW", "saturated", "ambient °C"]
+    body = [[r["hour"].removeprefix("pjm:"), f3(r["composite"]), f3(r["composite_vs_estimate"]),
+             f"{r['baseline_true_kW']:.0f}", f"{r['baseline_est_kW']:.0f}", f"{r['baseline_error_pct_base']:+.2f}",
+             f"{r['baseline_error_pct_capacity']:+.1f}", f"{r['capacity_kW']:.1f}",
+             f"{r['offer_down_kW']:.0f} / {r['offer_up_kW']:.0f}", "yes" if r["saturated"] else "no",
+             f"{r['ambient_mean_C']:.2f}"] for r in rows]
+    return head, body, rows
+
+
 @table("regulation.json#fleet")
 def _regulation_fleet(d):
     rows = [r for r in d["rows"] if r["host"] == "fleet"]

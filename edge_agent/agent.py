@@ -40,10 +40,12 @@ from .agent_gossip import GossipRound
 from .agent_intake import CommandIntake
 from .agent_regulation import REG_GRID, Regulation
 from .agent_telemetry import Reporting
+from .agent_weather import AgentWeather
 from .config import AgentConfig
 from .defences import Screen
 from .faults import FaultInjector, FaultSpec
 from .gossip import LaplaceConsensus, RatioConsensus
+from .io.timesync import ClockOffset
 from .lawpath import FleetClock, LawRunner
 from .runtime import Runtime
 
@@ -52,7 +54,7 @@ from .runtime import Runtime
 FIRST_COMMAND_TTL_S = CommandsTable().ttl_s
 
 
-class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting):
+class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting, AgentWeather):
     """An addressable node of the fleet (keys in :mod:`tclbase.keyexpr`, schemas in :mod:`edge_agent.wire`).
 
     Create agents through :meth:`edge_agent.worker.Worker.add_agent`; read-only attributes
@@ -114,6 +116,13 @@ class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting):
         # without a configured epoch the agents of one worker share the worker's start time as fleet
         # clock zero (until a command sets the fleet's epoch), so their ticks coincide and batch
         self.clock = FleetClock(cfg.epoch if cfg.epoch is not None else getattr(worker, "epoch", now), cfg.speedup)
+        if make_law is None and cfg.io.device:
+            # [io] backend = "device" (edge_agent.io): the law runs on the measured temperature and its
+            # samples drive a relay through the driver's safety layer; the runner is the estimator
+            from .io import make_io_law
+            self.law = make_io_law(cfg, self.law, self.count, self.counters, lambda t: self.clock.wall_at(t),
+                                   lambda: self.clock.speedup)
+        self.clock_offset = ClockOffset()   # measured from the coordinator's signed timestamps (edge_agent.io.timesync)
         self.mode, self.alpha, self.slot = cfg.initial_mode, 0.0, 0
         self.cmd_expires: float | None = None
         if cfg.command_key_file or cfg.command_key is not None:
@@ -141,6 +150,7 @@ class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting):
         self._other: list[Any] = []
         self._token = None
         self._link = None   # the host transport's link (edge_agent.host_transport), if the worker uses it
+        self._weather_init()   # natural cycle, phase clock and weather (edge_agent.agent_weather)
 
     # ------------------------------------------------------------------ helpers
     def count(self, key: str, n: int = 1) -> None:
@@ -234,6 +244,8 @@ class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting):
         if self.closed:
             return
         self.closed = True
+        if hasattr(self.law, "close"):   # a device law (edge_agent.io): relay OFF, pin released
+            self.law.close()
         if self.owns_session and not close_session:
             return   # the worker closes the session, which undeclares everything at once
         if self._link is not None:

@@ -54,8 +54,9 @@ class ControlLoop:
 
     def control_step(self, t: float) -> None:
         """One control tick at fleet time ``t``, alone: the law with the current consensus frequency."""
+        self.pre_tick(t)   # phase clock and weather (edge_agent.agent_weather)
         before = self.law.overrides
-        self.law.tick(self.mode, t, self.law_frequency(), self.alpha, self.slot, self.law_fn())
+        self.law.tick(self.tick_mode(), t, self.law_frequency(), self.alpha, self.slot, self.law_fn())
         self.ticked(t, before)
 
     def law_frequency(self) -> float:
@@ -78,7 +79,25 @@ class ControlLoop:
 
     def tick_group(self, t: float) -> tuple:
         """Agents whose ticks at ``t`` may share one vectorised law call have equal keys."""
-        return (t, self.mode, self.alpha if self.mode in ("desync", "regulate") else 0.0, self.law.cfg_key)
+        self.pre_tick(t)   # called once per tick before it runs: phase clock and weather (edge_agent.agent_weather)
+        mode = self.tick_mode()
+        return (t, mode, self.alpha if mode in ("desync", "regulate") else 0.0, self.law.cfg_key)
+
+    # The mode a tick runs in: the commanded one, unless this agent's clock is too far from the
+    # fleet's to lock phases on it ([io] max_clock_offset_s, measured from the coordinator's signed
+    # timestamps): then its local thermostat (counted). One place, so that a later input to the
+    # tick's mode (weather, say) joins here.
+    def tick_mode(self) -> str:
+        bound = self.cfg.io.clock_bound_s
+        if bound and self.mode in ("desync", "regulate", "sync") and self.clock_offset.beyond(
+                bound, self.clock.local(time.time())):
+            self.count("clock_unsynced_ticks")
+            return "thermostat"
+        return self.mode
+
+    def clock_sample(self, issued: float, now: float) -> None:
+        """A verified signed frame's ``issued`` (coordinator's clock) against this agent's clock."""
+        self.clock_offset.add(issued, self.clock.local(now))
 
     def ticked(self, t: float, overrides_before: int) -> None:
         self.last_t = t

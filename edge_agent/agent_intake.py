@@ -163,6 +163,8 @@ class CommandIntake:
             return None
         if v.last_kid is not None and v.last_kid == self._next_kid:
             self.count(f"{kind}_next_key")     # verified by the key a rotation moved to
+        if kind != "ctl":
+            self.clock_sample(payload["issued"], now)   # the clock offset from the coordinator's (tick_mode)
         return payload
 
     def handle_command(self, raw: bytes, now: float) -> bool:

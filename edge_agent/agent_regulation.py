@@ -37,10 +37,11 @@ class Regulation:
 
     def _fleet_totals(self, up: float, down: float) -> list[float]:
         """This TCL's terms of the gossiped sums (slot-0 indicator, P, P d, the duty grids) —
-        joined to the running-sum consensus when it carries totals."""
+        joined to the running-sum consensus when it carries totals. ``d`` is its natural duty now
+        (under weather it moves: ``d_totals``, edge_agent.agent_weather), so Σ P d is the fleet's baseline now."""
         P = self.cfg.P
         iota = 1.0 if (self.cmd_seq >= 0 and self.slot == 0) else 0.0
-        vals = [iota, P, P * self.cfg.d] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
+        vals = [iota, P, P * self.d_totals] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
         if self.gossips_totals:
             self.cons.inject(vals)
         return vals
@@ -100,7 +101,7 @@ class Regulation:
             base = reg["base"]
             if not self._totals_agree(est, base, reg.get("rated"), dfc.totals_tol):
                 self.count("reg_fallback")
-                dd = self.cfg.d * abs(req) / base if base > 0 else 0.0
+                dd = self.d_nat * abs(req) / base if base > 0 else 0.0
                 return math.copysign(min(dd, own, cap_dd), req)
             if abs(n * est[2] / base - 1.0) > dfc.totals_tol:
                 self.count("reg_base_diluted")   # scaled back to the signed base (counted, harmless)

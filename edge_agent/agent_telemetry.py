@@ -25,7 +25,7 @@ class Reporting:
     def _send_hello(self) -> None:
         try:
             self.session.put(keyexpr.hello(self.fleet, self.id),
-                             wire.encode_hello(self.id, time.time(), self.cfg.f, self.cfg.d, self.cfg.P,
+                             wire.encode_hello(self.id, time.time(), self.f_nat, self.d_nat, self.cfg.P,
                                                self.neighbours, _version()))
             self.count("tx_hello")
         except Exception:
@@ -50,13 +50,13 @@ class Reporting:
             cnt["lag_p50_ms"] = int(recent[len(recent) // 2] * 1000)
             cnt["lag_p99_ms"] = int(recent[min(len(recent) - 1, (99 * len(recent)) // 100)] * 1000)
         return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
-                "s": s, "T": self.law.T, "f": self.cons.estimate, "fl": self.f_law, "fnat": self.cfg.f, "P": s * self.cfg.P,
+                "s": s, "T": self.law.T, "f": self.cons.estimate, "fl": self.f_law, "fnat": self.f_nat, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,
-                "ovr": self.law.overrides, "duty": self.law.duty, "dnat": self.cfg.d, "Prated": self.cfg.P,
+                "ovr": self.law.overrides, "duty": self.law.duty, "dnat": self.d_nat, "Prated": self.cfg.P,
                 "lock": self.law.lockouts, "offer": self.offer(), "E": self.law.energy, "Ts": self.cfg.Ts,
                 "cons": {"y": float(self.cons.y), "z": float(self.cons.z), "r": self.cons.round,
                          "D": len(self.live), "est": self.cons.estimate},
-                "cnt": cnt}
+                "cnt": cnt, **self.weather_telemetry()}   # under weather: Ta, base (edge_agent.agent_weather)
 
     def _telemetry_timer(self) -> None:
         if self.closed:

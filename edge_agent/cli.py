@@ -10,21 +10,23 @@ import threading
 import time
 from pathlib import Path
 
-from tclbase.cliutil import Unreachable, check_endpoints, connect_timeout, connect_timeout_arg, one_line, reach
+from tclbase.cliutil import (
+    Unreachable,
+    check_endpoints,
+    command,
+    connect_timeout,
+    connect_timeout_arg,
+    fleet_args,
+    one_line,
+    reach,
+)
 from tclbase.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "agent", help="run one networked edge agent (a TCL gossiping over Zenoh)",
-        description="Run one edge agent: its thermal model, its consensus on the switching frequency (ratio "
-                    "consensus with running sums, or plain Laplacian averaging) with its neighbours over Zenoh, "
-                    "and the distributed-averaging switching law against the fleet clock. Settings come from a "
-                    "TOML file (see edge_agent/examples/agent.toml) and are overridden by flags. Key expressions and "
-                    "wire schemas: edge_agent/PROTOCOL.md.")
-    p.add_argument("-c", "--config", metavar="FILE", help="agent TOML file")
+    p = command(sub, "agent", _agent, "run one networked edge agent (a TCL gossiping over Zenoh)")
+    fleet_args(p, "fleet name (default: 'default')", "agent TOML file")
     p.add_argument("--id", help="agent id ([A-Za-z0-9_.-]{1,64})")
-    p.add_argument("--fleet", help="fleet name (default: 'default')")
     p.add_argument("--neighbours", help="comma-separated neighbour ids")
     p.add_argument("--f", type=float, help="natural switching frequency, Hz")
     p.add_argument("--d", type=float, help="duty cycle in (0, 1)")
@@ -41,15 +43,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                                        "a restarted agent still rejects replays (agent.state_dir; default with a "
                                        "command key: $XDG_STATE_HOME/tclfleet/agent-ID, ~/.local/state/... or, "
                                        "as root, /var/lib/tclfleet/agent-ID)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (deploy/zenoh/*.json5)")
     p.add_argument("--zenoh-mode", choices=["peer", "client"], help="Zenoh mode (overrides the JSON5 file)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
     connect_timeout_arg(p, "the agent")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print a JSON status line every this many seconds (0: never)")
-    p.set_defaults(func=_agent)
 
 
 def _merge(args: argparse.Namespace) -> tuple[dict, Path | None]:
@@ -146,6 +145,11 @@ def _check_keys(cfg) -> None:
 
 
 def _agent(args: argparse.Namespace) -> int:
+    """Run one edge agent: its thermal model, its consensus on the switching frequency (ratio
+    consensus with running sums, or plain Laplacian averaging) with its neighbours over Zenoh, and
+    the distributed-averaging switching law against the fleet clock. Settings come from a TOML file
+    (see edge_agent/examples/agent.toml) and are overridden by flags. Key expressions and wire
+    schemas: edge_agent/PROTOCOL.md."""
     from tclbase.errors import ConfigError
     from tclbase.zsession import zenoh_config
 

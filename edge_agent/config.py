@@ -14,6 +14,7 @@ TOML layout (every key optional except ``agent.id``; see ``edge_agent/examples/a
     [harness]    control = "off" | "open" | "signed", key_file, max_clock_offset_s, max_clock_skew_ppm
     [zenoh]      config (path to a JSON5 file), mode, connect = [...], listen = [...]
     [faults]     see edge_agent/faults.py
+    [io]         backend = "emulated" | "device", relay, indoor, outdoor, safety, watchdog (edge_agent.io)
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from edge_agent.law import LawConfig, natural_cycle, rc_from_cycle
 from tclbase.errors import ConfigError
 from tclbase.schema import SchemaError, convert, read_toml, to_python
 from tclbase.schema.configs import AgentFile, DefencesTable
+from tclbase.schema.io import IoTable
 
 from .faults import FaultSpec, FaultSpecError
 
@@ -86,6 +88,10 @@ class AgentConfig:
     harness_key_file: str | None = None       # [harness] key_file: key verifying signed ctl frames
     max_clock_offset_s: float = MAX_CLOCK_OFFSET_DEFAULT_S   # bound on ctl clock faults (|offset_s|)
     max_clock_skew_ppm: float = MAX_CLOCK_SKEW_DEFAULT_PPM   # bound on ctl clock faults (|skew_ppm|)
+    io: IoTable = field(default_factory=IoTable)   # [io]: relay and sensors (edge_agent.io), used as declared
+    # the weather this TCL's building sees (edge_agent.agent_weather: series, Ta_mean, offset, scale,
+    # solar[, Ta_lo, Ta_hi, step_s]); None: the constant Ta. The fleet harness gives it (tclfleet.fleet.weather)
+    weather: dict | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.law, dict):         # a worker spec carries it as its [law] table
@@ -98,6 +104,11 @@ class AgentConfig:
                 self.defences = msgspec.convert(self.defences, DefencesTable)
             except msgspec.ValidationError as e:
                 raise ConfigError(f"consensus.defences: {e}") from None
+        if isinstance(self.io, dict):          # a worker spec carries it as a map
+            try:
+                self.io = convert(self.io, IoTable, "io")
+            except SchemaError as e:
+                raise ConfigError(str(e)) from None
         # every single-field type and limit is declared once, in the file's tables
         # (tclbase.schema.configs): an AgentConfig made in code is checked against them too
         try:
@@ -151,6 +162,7 @@ class AgentConfig:
                         "next_key_file": self.command_next_key_file},
             "harness": {"control": self.harness_control, "key_file": self.harness_key_file,
                         "max_clock_offset_s": self.max_clock_offset_s, "max_clock_skew_ppm": self.max_clock_skew_ppm},
+            "io": msgspec.to_builtins(self.io),
         }
 
 
@@ -207,7 +219,15 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
             hello_period_s=f.telemetry.hello_period_s, command_kid=f.command.kid,
             command_key_file=path(f.command.key_file), command_next_key_file=path(f.command.next_key_file),
             harness_control=h.control, harness_key_file=path(h.key_file),
-            max_clock_offset_s=h.max_clock_offset_s, max_clock_skew_ppm=h.max_clock_skew_ppm)
+            max_clock_offset_s=h.max_clock_offset_s, max_clock_skew_ppm=h.max_clock_skew_ppm,
+            io=_io_paths(f.io, path))
     except FaultSpecError as e:
         raise ConfigError(f"faults: {e}") from None
 
+
+
+def _io_paths(io: IoTable, path) -> IoTable:
+    """The ``[io]`` table with its file paths relative to the agent file's folder."""
+    rep = msgspec.structs.replace
+    return rep(io, indoor=rep(io.indoor, path=path(io.indoor.path)),
+               outdoor=rep(io.outdoor, path=path(io.outdoor.path)))

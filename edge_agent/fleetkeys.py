@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from tclbase.atomic import atomic_write
+from tclbase.jsondoc import json_object, one_of
 
 ALGS = ("hmac-sha256", "ed25519")
 MAX_KID_LEN = 64
@@ -155,17 +156,9 @@ def key_to_json(key: FleetKey, public_only: bool = False) -> str:
 
 def key_from_json(text: str, source: str = "<key>") -> FleetKey:
     """Parse a key file's text; :class:`KeyFileError` names ``source`` and the bad field."""
-    try:
-        doc = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise KeyFileError(f"{source}: not a tclfleet key file (invalid JSON: {e})") from None
-    if not isinstance(doc, dict):
-        raise KeyFileError(f"{source}: not a tclfleet key file (expected a JSON object)")
-    if doc.get("tclfleet_key") != KEY_FILE_VERSION:
-        raise KeyFileError(f"{source}: field 'tclfleet_key' = {doc.get('tclfleet_key')!r}: expected {KEY_FILE_VERSION}")
-    alg = doc.get("alg")
-    if alg not in ALGS:
-        raise KeyFileError(f"{source}: field 'alg' = {alg!r}: expected one of {list(ALGS)}")
+    doc = json_object(text, source, KeyFileError, "tclfleet key file")
+    one_of(doc, "tclfleet_key", (KEY_FILE_VERSION,), source, KeyFileError)
+    alg = one_of(doc, "alg", ALGS, source, KeyFileError)
     kid = doc.get("kid")
     try:
         _check_kid(kid)

@@ -35,6 +35,7 @@ from typing import Any
 RATIO, LAPLACE = "ratio", "laplace"
 DRIFT_MAX_STEPS = 3        # a frame carrying more steps than this is a catch-up: judged by the band only
 GAP_PERIODS = 10           # a frame after a silence this long disturbs the round (no drift judgement for a while)
+SPREAD_TOL = 0.25          # a value's change joins at most this share of drift_tol of the estimate per round
 
 
 class RatioConsensus:
@@ -72,6 +73,7 @@ class RatioConsensus:
         """Enter round ``round_`` afresh: own mass only, no sums sent or absorbed."""
         self.round = int(round_)
         self.y, self.z = self.value, 1.0
+        self.pending = 0.0     # the part of set_value's changes not yet joined to y (set_value)
         self.sigma = self.tau = 0.0
         self.yw = list(self.extra)
         self.sw = [0.0] * len(self.extra)
@@ -89,6 +91,24 @@ class RatioConsensus:
         for i, (new, old) in enumerate(zip(values, self.extra)):
             self.yw[i] += float(new) - old
         self.extra = [float(x) for x in values]
+
+    def set_value(self, value: float, spread: bool = True) -> None:
+        """This agent's value moved (its natural frequency under the weather): the change joins its
+        own mass, as :meth:`inject` does for the extra values. Σ y plus the mass in flight (and
+        not yet injected) then equals Σ of the *current* values, so the fleet tracks their mean
+        (dynamic average consensus, Zhu & Martínez 2010); a restart starts from the new value.
+
+        With a :attr:`screen` the change joins over the next rounds, at most
+        :data:`SPREAD_TOL` × ``drift_tol`` of the estimate per round (:meth:`step`): a step of
+        the weather then never moves this agent's increments far enough from its neighbours' to
+        be judged a drift (:mod:`edge_agent.defences`); ``spread=False`` joins it at once (an
+        agent setting its first value before it gossips)."""
+        value = float(value)
+        if self.screen is None or not spread:
+            self.y += value - self.value
+        else:
+            self.pending += value - self.value
+        self.value = value
 
     def receive(self, src: str, round_: int, seq: int, y: float, z: float, w: list[float] | None = None,
                 now: float | None = None) -> str | None:
@@ -193,6 +213,11 @@ class RatioConsensus:
                     yw[i] += w[i] - base[i]
             self.rho[src] = (q, s, t, w)
         self.inbox.clear()
+        if self.pending:
+            cap = SPREAD_TOL * self.screen.cfg.drift_tol * abs(self.y) if self.screen is not None else abs(self.pending)
+            take = max(-cap, min(cap, self.pending))
+            self.y += take
+            self.pending -= take
         share = 1.0 / (degree + 1)
         ys, zs = self.y * share, self.z * share
         self.sigma += ys
@@ -295,6 +320,13 @@ class LaplaceConsensus(ValueGossip):
         self.round = int(round_)
         self.f = self.value
         self._new_round()
+
+    def set_value(self, value: float, spread: bool = True) -> None:
+        """This agent's value moved: ``f`` moves by the same amount (the symmetric exchange of
+        eq. (10) keeps Σ f = Σ of the current values, loss aside); a restart starts from it."""
+        value = float(value)
+        self.f += value - self.value
+        self.value = value
 
     def receive(self, src: str, round_: int, seq: int, y: float, z: float) -> str | None:
         self.restarted = False

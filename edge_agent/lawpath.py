@@ -24,6 +24,7 @@ from edge_agent.law import (
     set_duty,
     step_decay,
 )
+from edge_agent.law.tick import phase_clock
 
 
 def _state_of_one(field: str, cast: type) -> property:
@@ -61,6 +62,9 @@ class LawRunner:
         self._k = np.zeros(1, dtype=np.int64)
         self.cfg_key = msgspec.structs.astuple(cfg)   # runners with equal keys can be ticked together (tick_many)
         self.energy = 0.0   # kWh drawn since start (a meter's counter: fleet P_agg over any window from it)
+        # bumped by whoever changes ``p`` (the weather, edge_agent.agent_weather): tick_many's cache
+        # of concatenated parameters is rebuilt when a runner's version moved
+        self.version = 0
 
     def tick(self, mode: str, t: float, f: float, alpha: float, slot: int, dd_fn=None) -> np.ndarray:
         s = self._tick(mode, t, f, alpha, slot, dd_fn)
@@ -134,12 +138,15 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
     if len(runners) == 1:
         return runners[0].tick(mode, t, f[0], alpha, slots[0], None if dd_fns is None else dd_fns[0])[:, None]
     ent = cache.get(key) if cache is not None and key is not None else None
+    ver = tuple(getattr(r, "version", 0) for r in runners)
+    if ent is not None and ent[3] != ver:
+        ent = None          # a runner's parameters changed (the weather moved its ambient)
     if ent is None:
         cat = lambda name: np.concatenate([getattr(r.p, name) for r in runners])  # noqa: E731
         p = TCLParams(P=cat("P"), R=cat("R"), C=cat("C"), Ta=cat("Ta"), Ts=cat("Ts"), delta=cat("delta"), d=cat("d"),
                       f_nat=cat("f_nat"))
         # the runners are kept in the entry so that their ids (the key) cannot be reused meanwhile
-        ent = (p, np.concatenate([r.decay for r in runners]), list(runners))
+        ent = (p, np.concatenate([r.decay for r in runners]), list(runners), ver)
         if cache is not None and key is not None:
             if len(cache) > 256:
                 cache.clear()
@@ -156,6 +163,14 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
                   arc=np.array([x.arc[0] for x in sts]), held=np.array([x.held[0] for x in sts], dtype=np.int64),
                   lockouts=np.array([x.lockouts[0] for x in sts], dtype=np.int64))
     r0 = runners[0]
+    if r0.cfg.phase_clock == "integrated" and mode != "thermostat":
+        # the integrated slot-phase clock (law.tick.phase_clock) is state: carried in and out; a
+        # runner at its first integrated tick is anchored by the law's own rule first
+        fc = (p.f_nat if mode == "free" else np.asarray(f, dtype=float)) * r0.cfg.cycle_factor
+        for i, x in enumerate(sts):
+            if x.clock is None:
+                phase_clock(x, fc[i:i + 1], t, r0.cfg)
+        st.clock = np.array([x.clock[0] for x in sts])
     if mode == "thermostat":
         out = hysteresis_tick(p, st, r0.cfg, decay)
     else:
@@ -172,6 +187,8 @@ def tick_many(runners: list[LawRunner], mode: str, t: float, f: list[float], alp
     for i, x in enumerate(sts):
         x.T[0], x.s[0], x.theta[0], x.f[0], x.guard[0], x.overrides[0] = T[i], s_[i], th[i], fr[i], g[i], ov[i]
         x.arc[0], x.held[0], x.lockouts[0] = st.arc[i], st.held[i], st.lockouts[i]
+        if st.clock is not None:
+            x.clock = st.clock[i:i + 1].copy()
         if st.duty is not None:
             x.duty = st.duty[i:i + 1].copy()
     on = out.sum(axis=0)

@@ -6,6 +6,9 @@
   of which is required;
 * :func:`run_folder_args` / :func:`new_run_folder` — ``-o/--out``, ``--overwrite``, ``--no-progress``
   and the rule that an existing run folder is kept unless ``--overwrite``;
+* :func:`fleet_args` — ``-c/--config``, ``--fleet``, ``--connect`` and ``--zenoh-config``, the flags
+  of every command that joins a fleet over Zenoh (agent, coordinator, gateway, dashboard);
+* :func:`load_config` — the ``--config`` TOML file read into its declared type (a bad one: exit 2);
 * :func:`json_arg` / :func:`emit` — ``--json``: the command's result as one JSON document on stdout
   (``tclfleet.cli`` sends everything else the handler prints to stderr), else as text;
 * :func:`deprecated_alias` — an old spelling of a renamed flag, hidden from ``--help``, still
@@ -31,12 +34,13 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from tclbase.errors import UsageError
 from tclbase.runfolder import check_run_folder
 
 Handler = Callable[[argparse.Namespace], int]
+T = TypeVar("T")
 
 #: exit codes of every command (docs/cli.md, "Exit codes"): 1 is an unexpected internal error
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -94,6 +98,36 @@ def run_folder_args(p: argparse.ArgumentParser, default: str = "runs/<name>") ->
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     json_arg(p)
+
+
+ZENOH_CONFIG_HELP = "Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples"
+CONNECT_HELP = "Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)"
+
+
+def fleet_args(p: argparse.ArgumentParser, fleet: str, config: str | None = None, prefix: str = "") -> None:
+    """The flags of a command that joins a fleet over Zenoh, one spelling and meaning everywhere:
+    ``-c/--config FILE`` (help ``config``; none if ``None``), ``--fleet`` (help ``fleet``),
+    ``--connect ENDPOINT`` (repeatable) and ``--zenoh-config FILE``; ``prefix`` starts the help
+    of the last two (``"live: "``: what they are for)."""
+    if config is not None:
+        p.add_argument("-c", "--config", metavar="FILE", help=config)
+    p.add_argument("--fleet", help=fleet)
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help=prefix + CONNECT_HELP)
+    p.add_argument("--zenoh-config", metavar="FILE", help=prefix + ZENOH_CONFIG_HELP)
+
+
+def load_config(path: str | None, type_: type[T]) -> tuple[T, Path]:
+    """The ``--config`` file ``path`` read into ``type_`` (``type_()``, its defaults, when no file
+    is given) and the folder its relative paths start from; a bad file is a :class:`UsageError`
+    naming the file and the field (exit 2)."""
+    from tclbase.schema import SchemaError, load_toml
+
+    if not path:
+        return type_(), Path(".")
+    try:
+        return load_toml(path, type_), Path(path).parent
+    except SchemaError as e:
+        raise UsageError(str(e)) from None
 
 
 def json_arg(p: argparse.ArgumentParser) -> None:

@@ -18,13 +18,14 @@ WHEEL = f"tclfleet-{__version__}-py3-none-any.whl"   # what `pip wheel --no-deps
 # extras made only of other extras, [coordinator], [all] and [test], bring none of their own). A module
 # may come with several (tqdm: the simulator's and the DNN's progress bars).
 EXTRAS: dict[str, tuple[str, ...]] = {
-    "sim": ("scipy", "tqdm", "numba"),
+    "sim": ("scipy", "tqdm", "numba", "pvlib"),
     "dnn": ("torch", "tqdm"),
     "plots": ("matplotlib",),
     "firmware": ("platformio", "SCons"),
     "mqtt": ("paho",),
     "openadr": ("openleadr",),
     "peers": ("gridlabd",),
+    "device": ("gpiozero", "w1thermsensor", "smbus2", "bme280"),
 }
 # module -> the first extra that brings it
 MODULE_EXTRA: dict[str, str] = {}

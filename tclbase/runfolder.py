@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from tclbase.errors import UsageError
+from tclbase.jsondoc import numpy_default
 
 #: the file every run folder holds: ``--overwrite`` replaces only a folder that has it
 MARKER = ".tclfleet-run"
@@ -122,14 +123,4 @@ def atomic_dir(final: str | Path, overwrite: bool = False) -> Iterator[Path]:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_default) + "\n")
-
-
-def _default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
+    path.write_text(json.dumps(obj, indent=2, sort_keys=True, default=numpy_default) + "\n")

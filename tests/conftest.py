@@ -2,7 +2,11 @@
 
 Each test gets the marks ``net``, ``root``, ``browser``, ``avr`` from its folder and from the fixtures it
 uses, so a new test is sorted without decorating it; modules mark what those rules cannot see
-(tests/README.md). ``make test-fast`` runs what carries none of them and no ``slow`` either."""
+(tests/README.md). ``make test-fast`` runs what carries none of them and no ``slow`` either.
+
+``make test`` runs in two lanes (pytest-xdist, ``-n 2 --dist loadgroup``): :func:`lane_group` puts tests
+that must not run beside each other, or that share an expensive fixture, in one ``xdist_group`` (one lane
+runs them one after the other), and the groups with a long test start first."""
 
 from __future__ import annotations
 
@@ -47,8 +51,48 @@ def fresh_router():
         yield r.endpoint
 
 
+# Tests that must not run beside each other share a lane (pytest-xdist ``xdist_group``), by mark:
+# root: network namespaces with fixed names, nftables, another user (and test_hosts compares the
+# namespaces before and after); browser: Chromium, one at a time.
+EXCLUSIVE_MARKS = ("root", "browser")
+
+
+def lane_group(item: pytest.Item) -> str | None:
+    """The ``xdist_group`` of ``item``: its exclusive mark; else the test module, or the conftest
+    folder, of a module-, package- or session-scoped fixture of the project that it uses (one lane
+    sets it up once, and its tests keep their order); else ``None`` (any lane)."""
+    for m in EXCLUSIVE_MARKS:
+        if item.get_closest_marker(m) is not None:
+            return m
+    info = getattr(item, "_fixtureinfo", None)
+    group = None
+    for name in getattr(item, "fixturenames", ()):
+        defs = info.name2fixturedefs.get(name) if info is not None else None
+        if not defs or defs[-1].scope == "function" or not defs[-1].baseid:   # baseid "": pytest's or a plugin's
+            continue
+        if defs[-1].scope in ("session", "package"):
+            return f"shared:{defs[-1].baseid}"
+        group = item.nodeid.split("::")[0]
+    return group
+
+
+def _lanes(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist: mark each item's lane group, and start the groups holding a slow test first
+    (they set the length of a two-lane run). Items keep their order within a group."""
+    if not (getattr(config.option, "numprocesses", None) or hasattr(config, "workerinput")):   # controller, workers
+        return
+    groups = {}
+    for item in items:
+        g = lane_group(item)
+        if g is not None:
+            item.add_marker(pytest.mark.xdist_group(g))
+        groups[item] = g or item.nodeid
+    long_ = {groups[i] for i in items if i.get_closest_marker("slow") or i.get_closest_marker("root")}
+    items.sort(key=lambda i: groups[i] not in long_)    # stable: the rest keep their order
+
+
 @pytest.hookimpl(tryfirst=True)   # before ``-m`` deselects by these marks
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         try:
             rel = item.path.relative_to(TESTS)
@@ -62,3 +106,4 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         for m in sorted(marks):
             if item.get_closest_marker(m) is None:
                 item.add_marker(m)
+    _lanes(config, items)

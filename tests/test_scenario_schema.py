@@ -15,7 +15,8 @@ import pytest
 
 from tclbase.schema.core import SchemaError, fields_table
 from tclbase.schema.docs import table as docs_table
-from tclbase.schema.fleet import NEMESIS_FAULTS, FleetScenarioFile
+from tclbase.schema.fleet import FleetScenarioFile
+from tclbase.schema.nemesis import NEMESIS_FAULTS
 from tclbase.schema.scenarios import MAX_NEMESIS, MAX_PHASES, MAX_SCHEDULE, SimPhase, SimScenarioFile, angle
 from tclfleet.fleet.scenario import FAULTS, load_fleet_scenario, parse_fleet_scenario
 from tclfleet.sim.scenario import ScenarioError, load_scenario, parse_scenario

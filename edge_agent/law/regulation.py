@@ -264,7 +264,9 @@ def arc_offset_step(offset: ArrayLike, d_old: ArrayLike, d_new: ArrayLike, edges
     """New ON-arc centre offset (rad, in [0, 2π)) after the duty changes from ``d_old`` to ``d_new``.
 
     ``"retreat"``: the centre moves back by ``π |d_new − d_old|`` (a wider arc starts earlier, a
-    narrower one ends earlier; see the module docstring). ``"centred"``: unchanged.
+    narrower one ends earlier; see the module docstring). ``"centred"``: unchanged (both edges
+    move by half the change: when the weather drifts every TCL's own duty, the ON count's ripple
+    grows half as fast as when one edge takes it all).
     """
     offset = np.asarray(offset, dtype=float)
     if edges == "centred":

@@ -68,6 +68,7 @@ class TCLState:
     arc: NDArray[np.float64] = field(default=None)  # type: ignore[assignment]
     held: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
     lockouts: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
+    clock: NDArray[np.float64] | None = None   # the integrated slot-phase clock, rad (tick.phase_clock)
 
     def __post_init__(self) -> None:
         n = np.asarray(self.T).size
@@ -86,11 +87,14 @@ class TCLState:
             np.array(self.held, dtype=np.int64).reshape(n)
         self.lockouts = np.zeros(n, dtype=np.int64) if self.lockouts is None else \
             np.array(self.lockouts, dtype=np.int64).reshape(n)
+        if self.clock is not None:
+            self.clock = np.array(self.clock, dtype=float).reshape(n)
 
     def copy(self) -> TCLState:
         return TCLState(self.T.copy(), self.s.copy(), self.theta.copy(), self.f.copy(),
                         self.guard.copy(), self.overrides.copy(), None if self.duty is None else self.duty.copy(),
-                        self.arc.copy(), self.held.copy(), self.lockouts.copy())
+                        self.arc.copy(), self.held.copy(), self.lockouts.copy(),
+                        None if self.clock is None else self.clock.copy())
 
 
 def start_anchored_arcs(d: ArrayLike) -> NDArray[np.float64]:

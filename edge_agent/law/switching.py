@@ -141,10 +141,12 @@ def slot_phase(f: ArrayLike, t: float, k: ArrayLike, alpha: float) -> NDArray[np
 
 
 def locked_phase_rate(theta: ArrayLike, f: ArrayLike, t: float, k: ArrayLike, alpha: float,
-                      gain: float, max_dev: float) -> NDArray[np.float64]:
+                      gain: float, max_dev: float, clock: ArrayLike | None = None) -> NDArray[np.float64]:
     """Phase rate that steers ``θ`` onto the eq. (11) slot without a phase jump, rad/s.
 
-    ``ω_i = 2π f_i + clip(κ · wrap(2π f_i t + α k_i − θ_i), −ρ 2π f_i, +ρ 2π f_i)``.
+    ``ω_i = 2π f_i + clip(κ · wrap(2π f_i t + α k_i − θ_i), −ρ 2π f_i, +ρ 2π f_i)``; with an
+    integrated phase ``clock`` (rad, :func:`edge_agent.law.tick` keeps it) ``clock_i`` replaces
+    ``2π f_i t``.
 
     Parameters
     ----------
@@ -162,7 +164,8 @@ def locked_phase_rate(theta: ArrayLike, f: ArrayLike, t: float, k: ArrayLike, al
         ρ, the largest relative deviation of the phase rate from ``2π f``.
     """
     base = TWO_PI * np.asarray(f, dtype=float)
-    err = wrap_angle(slot_phase(f, t, k, alpha) - theta)
+    target = slot_phase(f, t, k, alpha) if clock is None else clock + alpha * np.asarray(k, dtype=float)
+    err = wrap_angle(target - theta)
     return base + np.clip(gain * err, -max_dev * base, max_dev * base)
 
 

@@ -41,12 +41,31 @@ def _tick_start(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float,
     # the fleet may cycle faster than its consensus frequency (regulation: a smaller swing inside
     # the deadband leaves room to shift the orbit); 1.0 is eq. (11) as written
     f = st.f if cfg.cycle_factor == 1.0 else st.f * cfg.cycle_factor
+    clock = phase_clock(st, f, t, cfg)
     if cfg.phase_mode == "absolute":
-        st.theta = slot_phase(f, t, k, alpha) % TWO_PI
+        st.theta = (slot_phase(f, t, k, alpha) if clock is None else clock + alpha * np.asarray(k, dtype=float)) % TWO_PI
         omega = TWO_PI * f
     else:
-        omega = locked_phase_rate(st.theta, f, t, k, alpha, cfg.lock_gain, cfg.max_rate_dev)
+        omega = locked_phase_rate(st.theta, f, t, k, alpha, cfg.lock_gain, cfg.max_rate_dev, clock)
+    if clock is not None:
+        st.clock = _advance_phase(clock, TWO_PI * f * cfg.h)
     return omega * cfg.dt
+
+
+def phase_clock(st: TCLState, f: NDArray, t: float, cfg: LawConfig) -> NDArray | None:
+    """The slot phase's clock for this tick, rad (``None``: ``2π f t``, eq. (11) as written).
+
+    ``cfg.phase_clock = "integrated"``: ``2π ∫ f dt``, advanced by the caller over each tick; the
+    first such tick anchors it at ``2π f t mod 2π``, so switching clocks moves no phase. Eq. (11)'s
+    ``2π f t`` is that integral only while ``f`` is constant: a consensus frequency that follows
+    the weather (``edge_agent.law.ambient``) would move every target by ``2π t Δf`` — at
+    ``t ~ 10⁴ s`` a fraction of a per cent of ``f`` is a whole slot, and the lock could not follow."""
+    if cfg.phase_clock != "integrated":
+        st.clock = None
+        return None
+    if st.clock is None:
+        st.clock = (TWO_PI * f * t) % TWO_PI
+    return st.clock
 
 
 def da_tick(p: TCLParams, st: TCLState, t: float, k: NDArray, alpha: float, cfg: LawConfig,

@@ -15,6 +15,7 @@ from msgspec import UNSET, Meta, Struct, UnsetType, field
 
 from .core import invalid
 from .faults import FaultsTable
+from .io import IoTable
 from .law import LawConfig
 from .types import MAX_POWER, Celsius, Name, Names, UnixTime
 
@@ -172,6 +173,7 @@ class AgentFile(_Table):
     harness: Annotated[HarnessTable, Meta(description="ctl frames")] = field(default_factory=HarnessTable)
     zenoh: Annotated[ZenohTable, Meta(description="the Zenoh session")] = field(default_factory=ZenohTable)
     faults: Annotated[FaultsTable, Meta(description="fault injection")] = field(default_factory=FaultsTable)
+    io: Annotated[IoTable, Meta(description="relay and sensors (tclbase.schema.io)")] = field(default_factory=IoTable)
 
 
 class FaultsFile(_Table):

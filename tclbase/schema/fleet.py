@@ -1,7 +1,6 @@
 """The fleet harness's scenario file (``tclfleet fleet run``, :class:`FleetScenarioFile`), declared
 once: the workload (``[fleet]``, ``[tcl]``, the agents' ``[law]``, ``[consensus]``, clock, telemetry,
-coordinator), the phase schedule, the nemesis schedule (one table per fault kind, :data:`FAULTS`,
-read by the schema, the nemesis and the checkers), the checkers' limits, the router, Zenoh and
+coordinator), the phase schedule, the nemesis schedule (one class per fault kind, in :mod:`.nemesis`), the checkers' limits, the router, Zenoh and
 emulated hosts. The simulator's file and the types both share are in :mod:`.scenarios`; rules that tie
 keys together are in ``__post_init__`` (:func:`~tclbase.schema.core.invalid` names their field).
 """
@@ -9,15 +8,15 @@ keys together are in ``__post_init__`` (:func:`~tclbase.schema.core.invalid` nam
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal, NamedTuple, Union
+from typing import Annotated, Literal
 
-from msgspec import UNSET, Meta, Struct, UnsetType, defstruct, field
+from msgspec import UNSET, Meta, UnsetType, field
 
 from .configs import DefencesTable
 from .core import invalid
-from .faults import Ms, SkewPpm
-from .frames import BYZ_ATTACKS, Mode
+from .frames import Mode
 from .law import LawConfig
+from .nemesis import MAX_HOSTS, NET_FAULTS, FleetSize, NemesisFault
 from .scenarios import (
     MAX_FLEET,
     MAX_NEMESIS,
@@ -41,13 +40,11 @@ from .scenarios import (
     _Table,
 )
 from .types import Name, NonNegative, Positive, PositiveSeconds, Probability, Seconds
+from .weather import WeatherTable
 
 HOSTING = ("shared", "sessions", "processes")
 CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation", "byzantine")
 DEFAULT_CHECKERS = CHECKERS[:-1]   # byzantine judges runs with hostile agents only: named where it applies
-FleetSize = Annotated[int, Meta(ge=1, le=MAX_FLEET)]
-MAX_HOSTS = 16
-HostIndex = Annotated[int, Meta(ge=0, lt=MAX_HOSTS)]
 
 
 class FleetTable(_Table):
@@ -112,109 +109,6 @@ class FleetPhase(_Table):
     t_s: Annotated[Seconds, Meta(description="from this time on, s (increasing)")]
     mode: Annotated[Mode, Meta(description="the fleet's operating mode")] = "desync"
     alpha: Annotated[Angle | UnsetType, Meta(description="α, rad, in [0, 2π] (optional)")] = UNSET
-
-
-# ----------------------------------------------------------------------------- the nemesis faults
-class _Fault(_Table, tag_field="fault", kw_only=True):
-    """A ``[[nemesis]]`` entry: at ``t_s`` (< duration_s), the fault named by ``fault``, with its
-    own keys (tclfleet/fleet/nemesis.py; absent: the nemesis's default). Counts are at most fleet.n."""
-
-    t_s: Seconds
-
-
-# every key a fault may take, with its type
-def _key(t: Any, meaning: str) -> Any:
-    return Annotated[t, Meta(description=meaning)]
-
-
-FAULT_KEYS: dict[str, Any] = {
-    "duration_s": _key(Seconds, "how long the fault lasts, s"),
-    "down_s": _key(Seconds, "how long the process stays down, s"),
-    "restart_after_s": _key(Seconds, "restart the killed agents after, s"),
-    "count": _key(FleetSize, "agents hit (at most fleet.n)"),
-    "leave": _key(FleetSize, "agents leaving (at most fleet.n)"),
-    "join": _key(FleetSize, "agents joining (at most fleet.n)"),
-    "drop": _key(Probability, "probability a frame is dropped"),
-    "dup": _key(Probability, "probability a frame is duplicated"),
-    "reorder": _key(Probability, "probability a frame is held back"),
-    "fraction": _key(Probability, "fraction of the agents cut off"),
-    "delay_ms": _key(Ms, "added delay, ms"),
-    "jitter_ms": _key(Ms, "delay jitter, ms"),
-    "reorder_ms": _key(Ms, "how long a reordered frame is held back, ms"),
-    "dist": _key(Literal["uniform", "normal"], "jitter distribution"),
-    "offset_s": Annotated[float, Meta(ge=-3600.0, le=3600.0, description="clock offset, s")],
-    "skew_ppm": _key(SkewPpm, "clock skew, ppm"),
-    # packet-level faults of emulated hosts ([hosts]; tclfleet.fleet.netns)
-    "host": _key(HostIndex, "the emulated host (0 … hosts.count − 1)"),
-    "peer": _key(HostIndex, "only packets from this host"),
-    "groups": _key(Annotated[list[Annotated[list[HostIndex], Meta(min_length=1, max_length=MAX_HOSTS)]],
-                             Meta(min_length=2, max_length=MAX_HOSTS)],
-                   "sets of hosts cut from each other (default: the first half against the rest)"),
-    "percent": _key(Annotated[float, Meta(ge=0.0, le=100.0)], "packets dropped, %"),
-    "proto": _key(Literal["udp", "tcp"], "only this protocol (default: every packet)"),
-    "kbit": _key(Annotated[float, Meta(ge=8.0, le=1e7)], "bandwidth limit, kbit/s (tc tbf)"),
-    "action": _key(Literal["drop", "reject"], "drop: silently (leases expire); reject: TCP reset / ICMP "
-                                              "admin-prohibited (links close at once); default drop"),
-    # hostile participants (tclfleet.fleet.nemesis, edge_agent.byzantine)
-    "worker": _key(bool, "byzantine: every agent of one worker process turns hostile (a compromised host; "
-                         "count is then ignored)"),
-    "attacks": _key(Annotated[list[Literal[BYZ_ATTACKS]], Meta(min_length=1, max_length=16)],  # type: ignore[valid-type]
-                    "what the hostile agents do, dealt out among them in turn (default: every attack)"),
-}
-
-
-class FaultKind(NamedTuple):
-    """One nemesis fault: its keys, whether it needs emulated hosts (``[hosts]``), and whether it
-    perturbs the frequency consensus (the consensus checker waits for the fleet to settle after
-    it; clocks, commands, keys and the coordinator do not)."""
-
-    keys: tuple[str, ...]
-    needs_hosts: bool = False
-    perturbs_consensus: bool = False
-
-
-# every fault kind, once: the schema, the nemesis and the checkers read this table
-FAULTS: dict[str, FaultKind] = {
-    "links": FaultKind(("duration_s", "drop", "delay_ms", "jitter_ms", "dist", "dup", "reorder", "reorder_ms"),
-                       perturbs_consensus=True),
-    "partition": FaultKind(("duration_s", "fraction"), perturbs_consensus=True),
-    "kill": FaultKind(("count", "restart_after_s"), perturbs_consensus=True),
-    "kill_worker": FaultKind(("count",), perturbs_consensus=True),
-    "stop": FaultKind(("count", "duration_s"), perturbs_consensus=True),
-    "router_restart": FaultKind(("down_s", "host"), perturbs_consensus=True),
-    "coordinator_restart": FaultKind(("down_s",)),
-    "skew": FaultKind(("count", "duration_s", "offset_s", "skew_ppm")),
-    "churn": FaultKind(("leave", "join"), perturbs_consensus=True),
-    "forge": FaultKind(("count",)),
-    "net_partition": FaultKind(("duration_s", "groups", "action"), needs_hosts=True, perturbs_consensus=True),
-    "net_loss": FaultKind(("duration_s", "host", "percent", "peer", "proto"), needs_hosts=True, perturbs_consensus=True),
-    "net_rate": FaultKind(("duration_s", "host", "kbit"), needs_hosts=True, perturbs_consensus=True),
-    "link_down": FaultKind(("duration_s", "host"), needs_hosts=True, perturbs_consensus=True),
-    "host_kill": FaultKind(("host", "restart_after_s"), needs_hosts=True, perturbs_consensus=True),
-    "byzantine": FaultKind(("count", "attacks", "duration_s", "worker")),
-    "leaked_key": FaultKind(("count",)),
-    "rotate_key": FaultKind(()),
-}
-FAULT_KINDS = {k: f.keys for k, f in FAULTS.items()}                           # each fault and its keys
-NET_FAULTS = tuple(k for k, f in FAULTS.items() if f.needs_hosts)               # need [hosts]
-CONSENSUS_FAULTS = frozenset(k for k, f in FAULTS.items() if f.perturbs_consensus)
-# one Struct per fault (LinksFault, KillWorkerFault, ...), tagged by its ``fault`` name
-NEMESIS_FAULTS: tuple[type[_Fault], ...] = tuple(
-    defstruct(f"{kind.title().replace('_', '')}Fault", [(k, FAULT_KEYS[k] | UnsetType, UNSET) for k in keys],
-              bases=(_Fault,), tag=kind, forbid_unknown_fields=True, kw_only=True, module=__name__)
-    for kind, keys in FAULT_KINDS.items())
-globals().update({c.__name__: c for c in NEMESIS_FAULTS})   # importable by name (docs blocks, pickle)
-NemesisFault = Union[NEMESIS_FAULTS]  # noqa: UP007 - a union of a tuple of classes
-
-
-def fault_kind(e: Struct) -> str:
-    """The ``fault`` name of a nemesis entry."""
-    return e.__struct_config__.tag
-
-
-def fault_params(e: Struct) -> dict[str, Any]:
-    """The keys a nemesis entry gives, besides ``t_s`` and ``fault``."""
-    return {k: getattr(e, k) for k in e.__struct_fields__ if k != "t_s" and getattr(e, k) is not UNSET}
 
 
 class FleetCheckers(_Table):
@@ -312,6 +206,7 @@ class FleetScenarioFile(_Table, kw_only=True):
     zenoh: FleetZenoh = field(default_factory=FleetZenoh)
     regulation: FleetRegulation = field(default_factory=FleetRegulation)
     hosts: Annotated[FleetHosts | None, Meta(description="emulated hosts (absent: one, the machine)")] = None
+    weather: Annotated[WeatherTable | UnsetType, Meta(description="the outdoor temperature each agent sees (absent: the constant tcl.Ta)")] = UNSET
 
     def __post_init__(self) -> None:
         n = self.fleet.n
@@ -322,10 +217,6 @@ class FleetScenarioFile(_Table, kw_only=True):
             kind = e.__struct_config__.tag
             if kind in NET_FAULTS and self.hosts is None:
                 raise invalid("schema", f"nemesis[{i}].fault", f"{kind} needs a [hosts] table")
-            for key in {"net_loss": ("host",), "net_rate": ("host", "kbit"), "link_down": ("host",),
-                        "host_kill": ("host",)}.get(kind, ()):
-                if getattr(e, key) is UNSET:
-                    raise invalid("schema", f"nemesis[{i}].{key}", f"{kind} needs {key}")
             for key in ("host", "peer"):
                 v = getattr(e, key, UNSET)
                 if v is not UNSET and v >= k:

@@ -174,6 +174,12 @@ class Telemetry(_AgentFrame):
         The frequency the law ran at in its last tick, Hz: ``f`` kept inside the plausible band
         and, with ``[consensus.defences]`` and a signed ``fref``, within ``anchor_tol`` of it
         (PROTOCOL.md §3); absent from older agents (then ``f``).
+    Ta
+        The ambient the TCL sees now, °C (agents following a weather series only,
+        ``edge_agent.agent_weather``; their ``fnat`` and ``dnat`` are then the natural cycle now).
+    base
+        This agent's estimate of the fleet's baseline Σ P d now, kW, from the gossiped totals
+        (agents following a weather series that gossip the totals; absent while unknown).
     cons
         The consensus state (:class:`Consensus`).
     """
@@ -200,6 +206,8 @@ class Telemetry(_AgentFrame):
     E: Sum
     Ts: Celsius | UnsetType = UNSET
     fl: Hz | UnsetType = UNSET
+    Ta: Celsius | UnsetType = UNSET
+    base: Sum | UnsetType = UNSET
 
 
 class Hello(_AgentFrame):

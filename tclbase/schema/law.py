@@ -100,9 +100,10 @@ class LawSettings(Struct, forbid_unknown_fields=True):
     min_on: Annotated[LockOut, Meta(description="compressor lock-out, s: the switch never leaves ON sooner (0: off); auto: 60 s or half the shorter natural run")] = "auto"
     min_off: Annotated[LockOut, Meta(description="compressor lock-out, s; auto: as min_on")] = "auto"
     max_cycles_per_hour: Annotated[float, Meta(ge=0.0, le=3.6e6, description="0: no limit; lengthens the OFF lock-out to 3600/max − min_on")] = 0.0
-    arc_edges: Annotated[Literal[ARC_EDGES], Meta(description="how a duty change moves the ON arc: retreat or centred")] = "retreat"  # type: ignore[valid-type]
+    arc_edges: Annotated[Literal[ARC_EDGES], Meta(description="how a duty change moves the ON arc: retreat (the edge ahead moves) or centred (both edges, by half)")] = "retreat"  # type: ignore[valid-type]
     arc_anchor: Annotated[Literal[ARC_ANCHORS], Meta(description="where an ON arc sits on its phase when regulation starts: centre (eq. 11) or start (arc = π d − π/2)")] = "centre"  # type: ignore[valid-type]
     cycle_factor: CycleFactor = 1.0
+    phase_clock: Annotated[Literal["time", "integrated"], Meta(description="the slot phase's clock: time (2π f t, eq. 11 as written: exact while f is constant) or integrated (2π ∫ f dt from the first tick that uses it: a frequency that follows the weather moves no phase)")] = "time"
     reg_hold: Annotated[RegHold, Meta(description="how long a TCL promises the flexibility it reports, s")] = 600.0
     reg_reserve: Annotated[RegReserve, Meta(description="part of the guard margin regulation never uses, °C (≤ guard_margin)")] = 0.1
 

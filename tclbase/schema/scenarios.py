@@ -36,6 +36,7 @@ from .types import (
     Rad,
     Seconds,
 )
+from .weather import WeatherTable
 
 # --------------------------------------------------------------------------------- shared types
 MAX_SIM_TCLS = 10_000_000    # TCLs in one simulation
@@ -251,6 +252,7 @@ class SimRegulation(_Table):
     start: Annotated[Seconds, Meta(description="signal start, s (the fleet converges and desynchronises before)")] = 7200.0
     duration: Annotated[PositiveSeconds, Meta(description="signal length, s")] = 3600.0
     alpha_window: Annotated[PositiveSeconds, Meta(description="how often the α baseline re-solves the delay calculator, s")] = 60.0
+    honest_capacity: Annotated[bool, Meta(description="commit each hour at most the capacity the fleet offers at its start (false: always capacity / capacity_kW)")] = True
 
 
 class SimScenarioFile(_Table, kw_only=True):
@@ -266,6 +268,7 @@ class SimScenarioFile(_Table, kw_only=True):
     time: SimTime
     output: SimOutput = field(default_factory=SimOutput)
     regulation: SimRegulation = field(default_factory=SimRegulation)
+    weather: Annotated[WeatherTable | UnsetType, Meta(description="outdoor temperature from a weather file (absent: the constant fleet.Ta)")] = UNSET
 
     def __post_init__(self) -> None:
         if any(c in self.name for c in "/\\\0") or self.name in (".", ".."):

@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 
-from tclbase.cliutil import command, deprecated_alias
+from tclbase.cliutil import command, deprecated_alias, fleet_args
 from tclbase.errors import UsageError
 from tclfleet.keyflag import load_key_flag
 
@@ -27,10 +27,7 @@ def dashboard_args(p: argparse.ArgumentParser, flag: str = "") -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     p = command(sub, "dashboard", _run, "watch a fleet in a browser: live over Zenoh, or replay a recorded run")
     p.add_argument("run", nargs="?", help="run folder (or store file) to replay, with a time slider")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="live: router endpoint of the fleet, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--fleet", help="live: fleet name")
-    p.add_argument("--zenoh-config", metavar="FILE", help="live: Zenoh JSON5 config (TLS, user/password)")
+    fleet_args(p, "live: fleet name", prefix="live: ")
     p.add_argument("--command-key", dest="key", metavar="FILE",
                    help="live: the fleet's public command key (.pub): commands are verified and shown as valid or "
                         "rejected; without it only what the agents report")

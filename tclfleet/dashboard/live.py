@@ -11,19 +11,14 @@ count are sampled every ``sample_s`` (eq. (2), as the coordinator computes it).
 
 from __future__ import annotations
 
-import logging
-import queue
-import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 from coordinator.intake import HeardCommands, Intake
 from tclbase import keyexpr
+from tclfleet.fleet.feed import FeedThread
 
 from .board import Board
-
-log = logging.getLogger("tclfleet.dashboard")
 
 
 class LiveFeed:
@@ -37,9 +32,10 @@ class LiveFeed:
         self.sample_s = sample_s
         self.intake = Intake(fleet, board.feed)
         self.heard = HeardCommands(key, fleet) if key is not None else None
-        self._running = False
         self._session = None
         self._decls: list[Any] = []
+        self._feed = FeedThread(self.intake, self._handle, lambda rec: board.feed("sample", rec), sample_s,
+                                "dashboard-feed", "dashboard_errors")
 
     def start(self) -> LiveFeed:
         from tclbase.zsession import open_session
@@ -47,27 +43,8 @@ class LiveFeed:
         self._session = open_session(self._zcfg)
         extra = {"cmd": keyexpr.cmd_state(self.fleet), "sig": keyexpr.cmd_signal(self.fleet)} if self.heard else None
         self._decls = self.intake.subscribe(self._session, extra=extra)
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="dashboard-feed", daemon=True)
-        self._thread.start()
+        self._feed.start()
         return self
-
-    def _loop(self) -> None:
-        nxt = time.monotonic() + self.sample_s
-        while self._running:
-            try:
-                ev = self.intake.get(timeout=0.1)
-            except queue.Empty:
-                ev = None
-            if ev is not None:
-                try:
-                    self._handle(ev)
-                except Exception:   # one bad item must not stop the page
-                    self.intake.count("dashboard_errors")
-                    log.exception("dashboard feed item failed")
-            if time.monotonic() >= nxt:
-                nxt += self.sample_s
-                self.board.feed("sample", self.intake.sample())
 
     def _handle(self, ev: tuple) -> None:
         if ev[0] in Intake.KINDS:
@@ -77,9 +54,7 @@ class LiveFeed:
             self.board.feed(rk, rec)
 
     def stop(self) -> None:
-        self._running = False
-        if hasattr(self, "_thread"):
-            self._thread.join(5.0)
+        self._feed.stop()
         from tclbase.zsession import close_session
 
         close_session(self._session, self._decls)

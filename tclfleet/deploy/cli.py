@@ -47,6 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "edge_agent.host_transport): its ACL is per worker, not per agent")
     i.add_argument("--bridge", action="append", default=[], metavar="PREFIX[@ROUTER]",
                    help="a serial bridge: the Uno's four agents PREFIX0..PREFIX3 under one credential")
+    i.add_argument("--gateway", action="append", default=[], metavar="NAME[@ROUTER]",
+                   help="an MQTT gateway (tclfleet mqtt-gateway): reads telemetry, puts nothing")
+    i.add_argument("--io", metavar="SPEC", help="the agents' [io] table: 'emulated' or KEY=VALUE,... e.g. "
+                   "relay=gpio:17,active_high=false,indoor=ds18b20,watchdog=on (tclfleet/deploy/iosetup.py; "
+                   "install --role agent then writes it, udev rules and the device groups)")
     i.add_argument("--coordinator", action="store_true",
                    help="add the coordinator principal (and write the bundle's coordinator.toml)")
     i.add_argument("--coordinator-router", default="", help="router of the coordinator (default: the first)")
@@ -62,9 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     n = command(ds, "install", _install, "install one host's role from a bundle under a root directory")
     n.add_argument("--bundle", required=True, help="bundle directory from `tclfleet deploy init`")
-    n.add_argument("--role", required=True, choices=["router", "agent", "worker", "bridge", "coordinator"])
+    n.add_argument("--role", required=True, choices=["router", "agent", "worker", "bridge", "coordinator", "gateway"])
     n.add_argument("--name", required=True,
-                   help="router name, agent id (agent/bridge), worker name, or fleet id (coordinator)")
+                   help="router name, agent id (agent/bridge), worker name, gateway name, or fleet id (coordinator)")
     n.add_argument("--root", default="/", help="install root (default /)")
     n.add_argument("--path-root", help="root the installed files refer to (default: --root)")
     n.add_argument("--command-key", metavar="FILE", help="command key file from `tclfleet keys new` (agents get only the "
@@ -139,6 +144,9 @@ def parse_roster_args(args: argparse.Namespace):
     for spec in args.bridge:
         prefix, _, rt = spec.partition("@")
         principals.append(zconf.Principal("bridge", prefix, agents=[f"{prefix}{k}" for k in range(4)], router=rt))
+    for spec in getattr(args, "gateway", []):
+        name, _, rt = spec.partition("@")
+        principals.append(zconf.Principal("gateway", name, router=rt))
     if args.coordinator:
         principals.append(zconf.Principal("coordinator", "coordinator", router=args.coordinator_router))
     if args.harness:
@@ -156,12 +164,14 @@ def _init(args: argparse.Namespace) -> int:
     --worker w1=a3,a4 --coordinator"""
     from .certs import CertError, check_host
     from .install import InstallError, init_bundle
+    from .iosetup import parse_spec
 
     roster = parse_roster_args(args)
+    io = parse_spec(args.io) if args.io else None
     with usage_on(InstallError, CertError, FileExistsError):
         for r in roster.routers:
             check_host(r.host)
-        written = init_bundle(args.out, roster, overwrite=args.overwrite)
+        written = init_bundle(args.out, roster, overwrite=args.overwrite, io=io)
     emit(args, {"bundle": str(args.out), "fleet": roster.fleet, "routers": [r.name for r in roster.routers],
                 "principals": len(roster.principals), "mtls": roster.mtls, "written": [str(w) for w in written]},
          f"bundle {args.out}: fleet {roster.fleet}, {len(roster.routers)} router(s), "

@@ -37,10 +37,10 @@ from pathlib import Path
 from tclbase.atomic import atomic_write
 from tclbase.schema import SchemaError
 
-from . import coordfile, zconf
+from . import coordfile, iosetup, zconf
 from .certs import make_certs
 
-UNIT_ROLES = ("router", "agent", "worker", "bridge", "coordinator")
+UNIT_ROLES = ("router", "agent", "worker", "bridge", "coordinator", "gateway")
 UNITS_DIR = Path(__file__).resolve().parent.parent.parent / "deploy" / "systemd"
 
 
@@ -55,9 +55,10 @@ def _write(path: Path, text: str, mode: int) -> None:
 
 # ------------------------------------------------------------------------------------- bundle
 
-def init_bundle(out: str | Path, roster: zconf.Roster, overwrite: bool = False) -> list[Path]:
+def init_bundle(out: str | Path, roster: zconf.Roster, overwrite: bool = False, io: dict | None = None) -> list[Path]:
     """Write a bundle: roster, certificates (CA, one per router, one per client with mTLS) and
-    random passwords for every principal. Refuses to touch an existing bundle unless ``overwrite``."""
+    random passwords for every principal; with ``io`` (an ``[io]`` table, ``iosetup.parse_spec``)
+    the agents' ``io.toml``. Refuses to touch an existing bundle unless ``overwrite``."""
     out = Path(out)
     if (out / "roster.json").exists() and not overwrite:
         raise InstallError(f"{out} already holds a bundle (use --overwrite to replace it)")
@@ -74,6 +75,10 @@ def init_bundle(out: str | Path, roster: zconf.Roster, overwrite: bool = False) 
     if any(p.role == "coordinator" for p in roster.principals):
         _write(out / coordfile.BUNDLE_FILE, coordfile.for_bundle(roster.fleet), 0o644)
         written.append(out / coordfile.BUNDLE_FILE)
+    if io is not None:
+        _write(out / iosetup.BUNDLE_FILE, "# the agents' [io] table (tclfleet deploy init --io)\n" + iosetup.to_toml(io),
+               0o644)
+        written.append(out / iosetup.BUNDLE_FILE)
     for w in made.values():
         written += [w.cert] + ([w.key] if w.key else [])
     return written
@@ -182,7 +187,7 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
     if role == "router" or ro.mtls:
         env["TCLFLEET_CERT"] = f"{paths.certs}/{own}.pem"
         env["TCLFLEET_KEY"] = f"{paths.certs}/{own}.key"
-    if role != "router":
+    if role not in ("router", "gateway"):
         if command_key is None:
             raise InstallError(f"a {role} needs --command-key (agents verify every command with it)")
         env["TCLFLEET_COMMAND_KEY"] = str(_install_command_key(Path(command_key), role, etc, etc_ref, written, gid))
@@ -194,6 +199,17 @@ def install(bundle: Bundle, role: str, name: str, root: str | Path = "/", path_r
             put(cfg_name, f'# minimal agent config; see edge_agent/examples/agent.toml\n[agent]\nid = "{name}"\n'
                           f'fleet = "{ro.fleet}"\n', 0o644)
         env["TCLFLEET_AGENT_CONFIG"] = str(etc_ref / cfg_name)
+        written += _install_io(bundle, root, etc / cfg_name, role, name)
+    if role == "bridge":
+        written += _install_io(bundle, root, None, role, name)
+    if role == "gateway" and not (etc / f"gateway-{name}.toml").exists():
+        put(f"gateway-{name}.toml", f'# tclfleet mqtt-gateway --config (tables: tclbase/schema/gateway.py; deploy/README.md)\n'
+                                    f'[gateway]\nfleet = "{ro.fleet}"\nzenoh_config = "zenoh/{user}.json5"\n'
+                                    f'# operator_key = "keys/operator.key"   # absent: read-only\n\n[mqtt]\n'
+                                    f'# broker = "mqtts://broker.lan:8883"\n# username = "tclfleet-gateway"\n'
+                                    f'# password_file = "secrets/mqtt.pass"\n', 0o644)
+    if role == "gateway":
+        env["TCLFLEET_GATEWAY_CONFIG"] = str(etc_ref / f"gateway-{name}.toml")
     state_ref = base / "var/lib/tclfleet"
     if role == "worker" and not (etc / f"worker-{name}.json").exists():
         # the spec of tclfleet.fleet.worker_main: edit agents (neighbours, tcl, law) as needed
@@ -305,3 +321,35 @@ def _env_quote(v: str) -> str:
     if all(c.isalnum() or c in "/._-:@+=," for c in v):
         return v
     return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _install_io(bundle: Bundle, root: Path, agent_toml: Path | None, role: str, name: str) -> list[Path]:
+    """A device's share of the bundle's ``io.toml``: the ``[io]`` table appended to the agent's TOML
+    (unless it has one), udev rules, a unit drop-in with the device groups, ``setup-io.sh``; a bridge
+    gets the udev rule of the Uno and its clones (``iosetup``)."""
+    import tomllib
+
+    src = bundle.path / iosetup.BUNDLE_FILE
+    io = None
+    if src.exists():
+        try:
+            io = iosetup.table(tomllib.loads(src.read_text())["io"])
+        except (tomllib.TOMLDecodeError, KeyError, ValueError) as e:
+            raise InstallError(f"{src}: {e}") from None
+    out: list[Path] = []
+    if role == "agent" and (io is None or not io.device):
+        return out
+    if agent_toml is not None and io is not None:
+        text = agent_toml.read_text()
+        if "io" not in tomllib.loads(text):
+            atomic_write(agent_toml, (text.rstrip("\n") + "\n\n" + src.read_text()).encode(), 0o644, overwrite=True)
+    rules = root / "etc/udev/rules.d" / iosetup.UDEV_FILE
+    _write(rules, iosetup.udev_rules(io, serial=role == "bridge"), 0o644)
+    out.append(rules)
+    if role == "agent":
+        d = root / "etc/systemd/system" / f"tclfleet-agent@{name}.service.d" / "io.conf"
+        _write(d, iosetup.dropin(io), 0o644)
+        script = root / "etc/tclfleet" / "setup-io.sh"
+        _write(script, iosetup.setup_script(io), 0o755)
+        out += [d, script]
+    return out

@@ -36,14 +36,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from tclbase.schema.fleet import FleetCheckers
-
 from .history import Run
 from .powercheck import regulation_series
 from .scenario import FleetScenario
 from .verdict import Verdict
-
-_DECLARED = FleetCheckers()     # the schema's defaults, for a scenario that leaves a limit unset
 
 
 def hostile_agents(run: Run) -> dict[str, str]:
@@ -54,11 +50,6 @@ def hostile_agents(run: Run) -> dict[str, str]:
         if d.get("fault") == "byzantine":
             out.update(d.get("hostile", {}))
     return out
-
-
-def _limit(sc: FleetScenario, k: str) -> float:
-    v = sc.checks.get(k)
-    return float(getattr(_DECLARED, k) if v is None else v)
 
 
 def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
@@ -73,8 +64,8 @@ def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
 
     # consensus against the honest mean, at the end
     t_end = min(sc.duration_s, max(float(run.tm[a]["t_run"].max()) for a in honest))
-    w = _limit(sc, "byzantine_window_s")
-    settle = _limit(sc, "byzantine_settle_s")
+    w = sc.checkers.byzantine_window_s
+    settle = sc.checkers.byzantine_settle_s
     t_from = min(max(t_end - w, t_attack + settle), t_end - 0.5)
     details["judged_from_s"] = round(t_from, 1)
     grid = np.linspace(t_from, t_end - 0.5, 20)
@@ -94,7 +85,7 @@ def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
         m = float(np.mean(fn))
         errs.append(float(np.max(np.abs(np.asarray(f) - m)) / m))
         raw.append(float(np.max(np.abs(np.asarray(fr) - m)) / m))
-    tol = _limit(sc, "byzantine_consensus_tol")
+    tol = sc.checkers.byzantine_consensus_tol
     worst = max(errs) if errs else float("inf")
     details["consensus_max_rel_err"] = worst
     details["raw_estimate_max_rel_err"] = max(raw) if raw else float("inf")
@@ -104,7 +95,7 @@ def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
 
     # the aggregate, with regulation
     rs = regulation_series(run, sc) if sc.regulation is not None else None
-    lim = _limit(sc, "byzantine_excursion")
+    lim = sc.checkers.byzantine_excursion
     if rs is not None:
         exc = np.abs(rs["p"] - rs["base"]) / rs["cap"]
         dev = np.abs(rs["p"] - (rs["base"] + rs["r"] * rs["cap"])) / rs["cap"]
@@ -133,7 +124,7 @@ def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
         fails.append(f"{len(out_band)} honest agents outside deadband + guard margin")
 
     # a dead honest host's agents leave within one lease, whatever a compromised roster claims
-    slack = _limit(sc, "byzantine_leave_slack_s")
+    slack = sc.checkers.byzantine_leave_slack_s
     kept, judged = [], 0
     for e in run.events_of("process_kill"):
         dead = set(e["detail"].get("agents") or []) - set(hostile)
@@ -160,7 +151,7 @@ def check_byzantine(run: Run, sc: FleetScenario) -> Verdict:
                      "worker died")
 
     # a leaked key signing far-future sequence numbers locks nobody out
-    obey = _limit(sc, "byzantine_obey_s")
+    obey = sc.checkers.byzantine_obey_s
     _, locked, _ = _obeyed_after(run, "leaked_key", honest, obey, "cmd_applied")
     for e in run.events_of("fault"):
         leaked_alpha = e["detail"].get("alpha") if e["detail"].get("fault") == "leaked_key" else None

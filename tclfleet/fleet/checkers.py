@@ -48,8 +48,8 @@ def judge(run: Run, sc: FleetScenario, valid_alphas: list[float] | None = None,
     if valid_alphas is None:
         valid_alphas = sorted({e["detail"]["alpha"] for e in run.events_of("command")})
     verdicts = []
-    with bar(len(sc.enabled_checkers), "checkers", unit="checker", enabled=progress, leave=False) as pb:
-        for name in sc.enabled_checkers:
+    with bar(len(sc.checkers.enabled), "checkers", unit="checker", enabled=progress, leave=False) as pb:
+        for name in sc.checkers.enabled:
             pb.set_postfix_str(name)
             if name == "command_safety":
                 verdicts.append(check_command_safety(run, sc, valid_alphas))

@@ -18,7 +18,7 @@ import warnings
 import numpy as np
 
 # the faults that perturb the frequency consensus: one table
-from tclbase.schema.fleet import CONSENSUS_FAULTS
+from tclbase.schema.nemesis import CONSENSUS_FAULTS
 
 from .history import Run
 from .scenario import FleetScenario
@@ -112,10 +112,10 @@ def consensus_error(run: Run, grid: np.ndarray, window: float, parts: list[list[
 
 
 def check_consensus(run: Run, sc: FleetScenario) -> Verdict:
-    eps, within = sc.checks["consensus_eps"], sc.checks["converge_within_s"]
+    eps, within = sc.checkers.consensus_eps, sc.checkers.converge_within_s
     # each live member is judged by its latest report, at most liveness_gap_s old (what the liveness
     # checker promises of every agent that should be alive); an older one makes the time unjudgeable
-    stale_s = sc.checks["liveness_gap_s"]
+    stale_s = sc.checkers.liveness_gap_s
     grid = np.arange(0.0, run.duration, 0.25)
     state = consensus_state(run, grid, stale_s)
     err = state["err"]

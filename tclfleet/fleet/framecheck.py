@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 # the faults that need emulated hosts: one table
-from tclbase.schema.fleet import NET_FAULTS
+from tclbase.schema.nemesis import NET_FAULTS
 
 from .history import Run
 from .scenario import FleetScenario
@@ -61,7 +61,7 @@ def check_command_safety(run: Run, sc: FleetScenario, valid_alphas: list[float] 
             t = arr["t_run"]
             i0 = np.searchsorted(t, tf, side="right") - 1            # last report before the burst
             i1 = np.searchsorted(t, tf + settle, side="left")        # first report after it settled
-            if i0 < 0 or i1 >= t.size or tf - t[i0] > sc.checks["liveness_gap_s"]:
+            if i0 < 0 or i1 >= t.size or tf - t[i0] > sc.checkers.liveness_gap_s:
                 continue                                             # not live across the burst
             if any(lo <= t[i1] and t[i0] <= hi for lo, hi in downs.get(a, [])):
                 continue                                             # killed, stopped or router down
@@ -91,7 +91,7 @@ def check_command_safety(run: Run, sc: FleetScenario, valid_alphas: list[float] 
 
 
 def check_liveness(run: Run, sc: FleetScenario) -> Verdict:
-    gap_max = sc.checks["liveness_gap_s"]
+    gap_max = sc.checkers.liveness_gap_s
     grace = 6.0   # reconnect after a router restart / restart of a process
     downs = expected_down(run)
     worst, failures = 0.0, []
@@ -177,7 +177,7 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
         k = max(1.0, 1.0 / (sc.gossip_period_s * sc.telemetry_hz))
         rx_set = set(receivers)
         links = [1 + len(nb.get(a, set()) & live) * (a in rx_set) + listeners[a] for a in alive]
-        slack = 4.0 * k * math.sqrt(sum(x * x for x in links)) + sc.checks["accounting_slack"] + 0.002 * sent
+        slack = 4.0 * k * math.sqrt(sum(x * x for x in links)) + sc.checkers.accounting_slack + 0.002 * sent
         shed_allow = sum(shed.values()) * max(listeners.values(), default=0)
         ok = -slack <= sent - recv <= slack + shed_allow
         rows.append({"from": A, "to": B, "agents": len(alive), "receivers": len(receivers), "sent": round(sent), "received": round(recv),
@@ -186,7 +186,7 @@ def reconcile_windows(run: Run, sc: FleetScenario) -> list[dict]:
 
 
 def check_accounting(run: Run, sc: FleetScenario) -> Verdict:
-    slack = sc.checks["accounting_slack"]
+    slack = sc.checkers.accounting_slack
     bad, tot = [], {"rx": 0, "dup": 0, "invalid": 0, "nemesis": 0, "accepted": 0, "pending": 0, "tx": 0}
     for a, c in run.counters.items():
         rx, dup = c.get("rx_gossip", 0), c.get("inj_dup", 0)

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import queue
 import threading
-import time
 from typing import Any
 
 from coordinator.intake import HeardCommands, Intake
 from tclbase import keyexpr
 
+from .feed import FeedThread
 from .history import History
 
 
@@ -43,9 +43,10 @@ class Observer:
         self.sample_s = sample_s
         self.valid_alphas: set[float] = set()
         self.last_valid: bytes | None = None
-        self._running = False
         self._decls: list[Any] = []
         self.copies = FrameCopies()
+        self._feed = FeedThread(self.intake, self._handle, lambda rec: self.intake.emit("sample", rec), sample_s,
+                                "observer", "observer_errors")
 
     # the intake's view, read under ``lock``
     @property
@@ -79,21 +80,8 @@ class Observer:
                 # commands and signals from every host's router, tagged with the session (kind@h)
                 ex = {(k if h == 0 else f"{k}@{h}"): key for k, key in extra.items()}
                 self._decls += self.intake.subscribe(s, extra=ex, accept=lambda a, h=h: self.host_of.get(a, -1) == h)
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="observer", daemon=True)
-        self._thread.start()
+        self._feed.start()
         return self
-
-    def _loop(self) -> None:
-        next_sample = time.monotonic() + self.sample_s
-        while self._running:
-            try:
-                self._handle(self.intake.get(timeout=0.1))
-            except queue.Empty:
-                pass
-            if time.monotonic() >= next_sample:
-                next_sample += self.sample_s
-                self.intake.emit("sample", self.intake.sample())
 
     def _handle(self, ev: tuple) -> None:
         kind = ev[0]
@@ -114,9 +102,7 @@ class Observer:
         return self.intake.inbox.stats()
 
     def stop(self) -> None:
-        self._running = False
-        if hasattr(self, "_thread"):
-            self._thread.join(5.0)
+        self._feed.stop()
         while True:
             try:
                 self._handle(self.intake.inbox.get_nowait())

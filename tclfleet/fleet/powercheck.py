@@ -9,6 +9,10 @@
   named).
 * ``regulation`` (limits ``regulation_min_composite``, ``regulation_settle_s``): the PJM Manual 12
   composite score of the regulate phase, the response metered from the agents' energy counters.
+  With ``[weather]`` the baseline moves and the fleet estimates it: the response is scored against
+  the **true** baseline (the harness knows every agent's thermostat and weather:
+  :func:`tclfleet.fleet.weather.true_baseline`), the coordinator's signed estimate reported beside
+  it (its error as % of the base and of the capacity).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from tclbase.schema.fleet import CONSENSUS_FAULTS
+from tclbase.schema.nemesis import CONSENSUS_FAULTS
 
 from .history import Run
 from .scenario import FleetScenario
@@ -48,7 +52,7 @@ def predicted_floor(run: Run, t: float, alpha: float | None, window: float) -> t
 
 
 def check_desync(run: Run, sc: FleetScenario) -> Verdict:
-    settle, margin = sc.checks["settle_s"], sc.checks["desync_margin_pct"]
+    settle, margin = sc.checkers.settle_s, sc.checkers.desync_margin_pct
     window = max(3.0 / sc.telemetry_hz, 1.0)
     s = run.samples
     # the ripple is judged only where the fleet had time to re-settle after a disturbance
@@ -110,7 +114,7 @@ def check_comfort(run: Run, sc: FleetScenario) -> Verdict:
             continue
         dm_h[a] = float(np.sum(exc[:-1] * dtf) / 60 / hours)
         worst = max(worst, float(exc.max()))
-    limit = sc.checks["comfort_dm_per_h_max"]
+    limit = sc.checkers.comfort_dm_per_h_max
     vals = list(dm_h.values())
     mean = float(np.mean(vals)) if vals else math.nan
     worst_agent = max(dm_h, key=dm_h.__getitem__) if dm_h else None
@@ -142,7 +146,7 @@ def regulation_series(run: Run, sc: FleetScenario, step: float = 10.0) -> dict[s
     S, epoch = float(any_cfg["speedup"]), float(any_cfg["epoch"])
     to_fleet = lambda t_run: (t_run + run.t0 - epoch) * S  # noqa: E731
     a, b = reg[0]
-    fa = to_fleet(a + sc.checks["regulation_settle_s"])
+    fa = to_fleet(a + sc.checkers.regulation_settle_s)
     # up to the last counter every surviving meter reported (a dead agent's counter stops)
     last = [float(np.nanmax(arr["t_fleet"])) for arr in run.tm.values() if arr["t_fleet"].size]
     fb = min(to_fleet(b - 2.0), float(np.percentile(last, 90)) if last else to_fleet(b))
@@ -164,7 +168,33 @@ def regulation_series(run: Run, sc: FleetScenario, step: float = 10.0) -> dict[s
     r = np.array([sig[i]["detail"]["r"] for i in idx])
     base = np.array([sig[i]["detail"]["base"] for i in idx])
     cap = np.array([sig[i]["detail"]["cap"] for i in idx])
-    return {"t": grid[:-1] - fa, "p": p, "r": r, "base": base, "cap": cap, "resp": (p - base) / cap}
+    out = {"t": grid[:-1] - fa, "p": p, "r": r, "base": base, "cap": cap, "resp": (p - base) / cap}
+    fw = sc.fleet_weather()
+    if fw is not None:
+        from .weather import true_baseline
+
+        # each agent counts while its meter reports (a killed agent's counter stops, and its draw)
+        meter = {a: (float(np.nanmin(arr["t_fleet"])), float(np.nanmax(arr["t_fleet"])))
+                 for a, arr in run.tm.items() if arr["t_fleet"].size}
+        mid = 0.5 * (grid[:-1] + grid[1:])
+        true, amb = true_baseline(fw.series, run.agents, mid, meter)
+        out.update(base=true, base_est=base, resp=(p - true) / cap, ambient=amb, outdoor=fw.outdoor(mid))
+    return out
+
+
+def baseline_error(ser: dict[str, Any], n: int) -> dict[str, float]:
+    """The signed (estimated) baseline against the true one over the scored samples: mean and worst
+    absolute error, % of the true base and % of the capacity."""
+    est, true, cap = ser["base_est"][:n], ser["base"][:n], ser["cap"][:n]
+    err = np.abs(est - true)
+    return {"baseline_true_kW": float(np.mean(true)), "baseline_est_kW": float(np.mean(est)),
+            "baseline_err_pct_base": float(np.mean(err / true) * 100),
+            "baseline_err_pct_cap": float(np.mean(err / cap) * 100),
+            "baseline_err_max_pct_base": float(np.max(err / true) * 100),
+            "baseline_err_max_pct_cap": float(np.max(err / cap) * 100),
+            "baseline_bias_pct_cap": float(np.mean((est - true) / cap) * 100),
+            "ambient_mean_C": float(np.nanmean(ser["ambient"][:n])),
+            "outdoor_min_C": float(np.min(ser["outdoor"][:n])), "outdoor_max_C": float(np.max(ser["outdoor"][:n]))}
 
 
 def check_regulation(run: Run, sc: FleetScenario) -> Verdict:
@@ -181,11 +211,16 @@ def check_regulation(run: Run, sc: FleetScenario) -> Verdict:
     if n < 30:
         return Verdict("regulation", False, f"regulate phase scores {n} samples of 10 s, need >= 30", {})
     sc_ = performance_score(ser["r"][:n], ser["resp"])
-    limit = sc.checks["regulation_min_composite"]
+    limit = sc.checkers.regulation_min_composite
     details = {**sc_.as_dict(), "samples": int(n), "capacity_kW": float(np.median(ser["cap"])),
                "baseline_kW": float(np.median(ser["base"])),
                "rmse_pct": float(np.sqrt(np.mean((ser["resp"][:n] - ser["r"][:n]) ** 2)) * 100)}
+    against = ""
+    if "base_est" in ser:     # weather: scored against the true baseline, the estimate's error beside it
+        details.update(baseline_error(ser, n), scored_against="true baseline")
+        against = (f"; against the true baseline, estimate off by {details['baseline_err_pct_base']:.2f} % of base "
+                   f"({details['baseline_err_pct_cap']:.1f} % of capacity)")
     return Verdict("regulation", sc_.composite >= limit,
                    f"PJM composite {sc_.composite:.3f} (limit {limit:g}): accuracy {sc_.accuracy:.3f}, delay "
-                   f"{sc_.delay:.3f}, precision {sc_.precision:.3f} over {n * 10 / 60:.0f} fleet minutes",
+                   f"{sc_.delay:.3f}, precision {sc_.precision:.3f} over {n * 10 / 60:.0f} fleet minutes{against}",
                    details, figure={"series": ser})

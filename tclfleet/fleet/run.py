@@ -130,7 +130,7 @@ class FleetRun(InfraControl, AgentControl):
         ring = keys.key if keys.next_key_file is None else [keys.key, load_key(keys.next_key_file)]
         if self.net is not None:
             self.observer = Observer(sc.fleet_id, [], self.history, ring,
-                                     host_endpoints=[[self.host_socket(i)] for i in range(sc.hosts["count"])],
+                                     host_endpoints=[[self.host_socket(i)] for i in range(sc.hosts.count)],
                                      host_of=self.agent_host).start()
         else:
             self.observer = Observer(sc.fleet_id, [self.endpoint], self.history, ring).start()
@@ -153,12 +153,12 @@ class FleetRun(InfraControl, AgentControl):
         self.history.meta("scenario", sc.source)
         self.history.meta("agents", self.agent_cfg)
         if self.net is not None:
-            self.history.meta("hosts", {"agents": self.agent_host, "count": sc.hosts["count"],
-                                        "addrs": [self.net.addr(i) for i in range(sc.hosts["count"])],
-                                        "transport": sc.hosts["transport"]})
+            self.history.meta("hosts", {"agents": self.agent_host, "count": sc.hosts.count,
+                                        "addrs": [self.net.addr(i) for i in range(sc.hosts.count)],
+                                        "transport": sc.hosts.transport})
         self.start_coordinator()
         schedule = list(sc.nemesis)
-        if "command_safety" in sc.enabled_checkers and not any(f.fault == "forge" for f in schedule):
+        if "command_safety" in sc.checkers.enabled and not any(f.fault == "forge" for f in schedule):
             # the checker requires every live agent to reject forged and replayed commands: send some
             from .scenario import Fault
             schedule.append(Fault(min(sc.duration_s / 2, max(sc.duration_s - 5.0, 0.0)), "forge", {"count": 1}))
@@ -194,7 +194,7 @@ class FleetRun(InfraControl, AgentControl):
                                                         "namespaces": self.net.names(),
                                                         "agents_per_host": {h: sum(1 for x in self.agent_host.values()
                                                                                    if x == h)
-                                                                            for h in range(sc.hosts["count"])}}}
+                                                                            for h in range(sc.hosts.count)}}}
         return info
 
     def close(self) -> None:

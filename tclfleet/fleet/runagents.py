@@ -56,7 +56,7 @@ class AgentControl:
                 gpath.write_bytes(sign_grant(self.keys.key, sc.fleet_id, name, agents))
                 spec.update(host_grant_file=str(gpath), grant_key_file=str(self.keys.pub_file),
                             # verified by the others; defences off: the transport as it was
-                            verify_grants=bool(sc.defences.get("enabled", True)))
+                            verify_grants=sc.defences.enabled)
             write_spec(self.out, name, spec)
             by_prefix.setdefault(prefix, []).append(
                 (name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))

@@ -32,7 +32,7 @@ class InfraControl:
 
         from .netfaults import TestNet
 
-        k = self.sc.hosts["count"]
+        k = self.sc.hosts.count
         tag = hashlib.sha1(f"{self.out}:{time.time_ns()}".encode()).hexdigest()[:6]
         self.net = TestNet(tag, k)
         # unix sockets (≤ 108 bytes of path) in a short folder of their own: the harness, in the
@@ -45,7 +45,7 @@ class InfraControl:
         """The endpoints agents of host ``i`` use to reach its router (TCP, and UDP with
         ``transport = "udp"``: a best-effort link beside the reliable one)."""
         a = self.net.addr(i)
-        return [f"tcp/{a}:7447"] + ([f"udp/{a}:7447"] if self.sc.hosts["transport"] == "udp" else [])
+        return [f"tcp/{a}:7447"] + ([f"udp/{a}:7447"] if self.sc.hosts.transport == "udp" else [])
 
     def host_socket(self, i: int) -> str:
         return f"unixsock-stream/{self.sock_dir / f'r{i}.sock'}"
@@ -62,7 +62,7 @@ class InfraControl:
         # partition leaves together still reaches each other
         # (with transport = "udp" the routers link over UDP too: gossip crosses hosts best effort)
         connect = [x for j in range(i) for ep in self.host_endpoints(j) for x in ("--connect", ep)]
-        links = ["--max-links", "2"] if self.sc.hosts["transport"] == "udp" else []
+        links = ["--max-links", "2"] if self.sc.hosts.transport == "udp" else []
         self.sup.python(name, "router", "tclfleet.fleet.router", *listen, *connect, *links,
                         *self._router_flags(),
                         "--label", str(self.out), prefix=self.net.exec_prefix(i))
@@ -85,7 +85,7 @@ class InfraControl:
         layout, routers 1… ("sites") linked to it router-to-router; workers are spread over all.
         With emulated hosts, one router per host, inside its namespace."""
         if self.net is not None:
-            for i in range(self.sc.hosts["count"]):
+            for i in range(self.sc.hosts.count):
                 self._start_host_router(i)
             self.endpoint = self.host_endpoints(0)[0]
             return

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from msgspec.structs import asdict
+
 from edge_agent.fleetkeys import FleetKey, generate_key, load_key, save_key
 from tclbase import keyexpr
 
@@ -54,7 +56,10 @@ def coordinator_spec(sc: FleetScenario, endpoint: str, key_file: Path, epoch: fl
             "speedup": sc.speedup, "epoch": epoch, "ttl_s": sc.ttl_s,
             "resign_every_s": sc.resign_every_s, "seq_file": str(out / "coordinator.seq"),
             "t0": t0, "phases": [(p.t_s, p.mode, p.alpha) for p in sc.phases],
-            "lease_s": sc.lease_s, "regulation": sc.regulation, "priority": INFRA_NICE}
+            "lease_s": sc.lease_s, "regulation": sc.regulation_spec(), "priority": INFRA_NICE,
+            # under weather the baseline and the consensus anchor move: the coordinator takes them
+            # from the fleet's reports (coordinator.baseline), not from the hellos
+            "baseline": "fleet" if sc.weather is not None else "hellos"}
 
 
 def agent_config(sc: FleetScenario, i: int, neighbours: list[str], epoch: float, keys: RunKeys) -> dict[str, Any]:
@@ -66,11 +71,13 @@ def agent_config(sc: FleetScenario, i: int, neighbours: list[str], epoch: float,
             "gossip_period_s": sc.gossip_period_s, "speedup": sc.speedup, "epoch": epoch,
             "telemetry_hz": sc.telemetry_hz, "command_key_file": str(keys.pub_file), "totals": sc.totals,
             **({"command_next_key_file": str(keys.next_key_file) + ".pub"} if keys.next_key_file else {}),
-            "defences": dict(sc.defences),
+            "defences": asdict(sc.defences),
             # the harness drives its agents over ctl: fault injection, neighbour lists at run time
             "harness_control": "open", **clock_bounds(sc),
             # over UDP links (emulated hosts, transport = "udp") a lost gossip frame stays lost
-            "gossip_reliability": "best_effort" if sc.hosts and sc.hosts["transport"] == "udp" else "reliable"}
+            "gossip_reliability": "best_effort" if sc.hosts and sc.hosts.transport == "udp" else "reliable",
+            # its building's view of the weather; the series is in its worker's spec (tclfleet.fleet.weather)
+            **({"weather": sc.fleet_weather().agent(i)} if sc.weather is not None else {})}
 
 
 def clock_bounds(sc: FleetScenario) -> dict[str, float]:
@@ -100,4 +107,6 @@ def worker_spec(sc: FleetScenario, name: str, endpoints: list[str], agents: list
             "transport": sc.transport, "host_name": name,
             "max_links": 2 if len(endpoints) > 1 else None,
             # the harness waits for the fleet up to wait_live's timeout: so may a worker's opens
-            "open_deadline_s": 60.0 + 0.05 * sc.n}
+            "open_deadline_s": 60.0 + 0.05 * sc.n,
+            # the weather series, once for all the worker's agents (their coefficients are in their configs)
+            **({"weather_series": sc.fleet_weather().series_table()} if sc.weather is not None else {})}

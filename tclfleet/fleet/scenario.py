@@ -16,9 +16,12 @@ import numpy as np
 from msgspec import UNSET
 from msgspec.structs import asdict
 
-from tclbase.schema.fleet import CHECKERS, FAULT_KINDS, HOSTING, FleetScenarioFile, fault_kind, fault_params
+from tclbase.schema.configs import DefencesTable
+from tclbase.schema.fleet import CHECKERS, HOSTING, FleetCheckers, FleetHosts, FleetRegulation, FleetScenarioFile
 from tclbase.schema.law import LawConfig
+from tclbase.schema.nemesis import FAULT_KINDS, fault_kind, fault_params
 from tclbase.schema.scenarios import angle, bounds
+from tclbase.schema.weather import WeatherTable
 from tclfleet.sim.scenario import Dist, ScenarioError, decode, read_toml
 
 FAULTS = {kind: set(keys) for kind, keys in FAULT_KINDS.items()}   # fault: its keys (besides t_s, fault)
@@ -66,8 +69,7 @@ class FleetScenario:
     resign_every_s: float
     phases: list[Phase]
     nemesis: list[Fault]
-    checks: dict[str, Any]
-    enabled_checkers: list[str]
+    checkers: FleetCheckers         # [checkers]: which judge the run, their limits
     router_endpoint: str | None
     routers: int = 1
     lease_s: float = 10.0
@@ -76,17 +78,38 @@ class FleetScenario:
     transport: str = "agent"     # [zenoh] transport: agent (per-agent keys) or host (edge_agent.host_transport)
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
-    regulation: dict[str, Any] | None = None   # [regulation]: signal, capacity, period_s
-    hosts: dict[str, Any] | None = None        # [hosts]: count, spread, transport (emulated hosts)
-    defences: dict[str, Any] = field(default_factory=dict)   # [consensus.defences] for every agent
+    regulation: FleetRegulation | None = None   # [regulation], when a phase regulates
+    hosts: FleetHosts | None = None             # [hosts]: emulated hosts
+    defences: DefencesTable = field(default_factory=DefencesTable)   # [consensus.defences] for every agent
     law_given: frozenset[str] = frozenset()    # the [law] keys the file gives (the rest are the law's defaults)
+    weather: WeatherTable | None = None        # [weather]; None: every agent at its constant tcl.Ta
+    weather_dir: str = ""                      # relative weather files are read from the scenario's folder
+
+    def fleet_weather(self):
+        """The run's :class:`tclfleet.fleet.weather.FleetWeather` (read and drawn once, kept on the
+        object, not a field), or ``None``."""
+        if self.weather is None:
+            return None
+        fw = self.__dict__.get("_fleet_weather")
+        if fw is None:
+            from .weather import FleetWeather, run_span_s
+            fw = self.__dict__["_fleet_weather"] = FleetWeather.for_scenario(
+                self.weather, self.weather_dir, [self.draw_tcl(i) for i in range(self.n)], self.seed,
+                run_span_s(self.duration_s, self.n, self.speedup), self.name)
+        return fw
 
     def host_of(self, i: int) -> int:
         """The emulated host of agent ``i`` (0 without [hosts])."""
         if self.hosts is None:
             return 0
-        k = self.hosts["count"]
-        return i % k if self.hosts["spread"] == "round_robin" else min(k - 1, i * k // max(self.n, 1))
+        k = self.hosts.count
+        return i % k if self.hosts.spread == "round_robin" else min(k - 1, i * k // max(self.n, 1))
+
+    def regulation_spec(self) -> dict[str, Any] | None:
+        """``[regulation]`` as the coordinator's spec carries it (absent keys: ``None``), or ``None``."""
+        if self.regulation is None:
+            return None
+        return {k: None if v is UNSET else v for k, v in asdict(self.regulation).items()}
 
     @property
     def totals(self) -> bool:
@@ -118,26 +141,28 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
             parse_signal(rg.signal)
         except SignalError as e:
             raise ScenarioError("regulation.signal", rg.signal, str(e), source) from None
-        regulation = {k: None if v is UNSET else v for k, v in asdict(rg).items()}
+        regulation = rg
     elif "regulation" in raw:
         raise ScenarioError("regulation", raw["regulation"], "needs a phase with mode = 'regulate'", source)
     if f.zenoh.transport == "host" and fl.hosting != "shared":
         raise ScenarioError("zenoh.transport", "host", f"needs fleet.hosting = 'shared', not {fl.hosting!r}", source)
-    return FleetScenario(name=f.name, seed=f.seed, duration_s=f.duration_s, fleet_id=f.name if fl.id is UNSET else fl.id,
-                         n=n, hosting=fl.hosting, agents_per_worker=fl.agents_per_worker, topology=fl.topology,
-                         topo_opts={"k": fl.degree, "chords": fl.chords, "p": fl.rewire}, spawn_pace_s=fl.spawn_pace_s,
-                         tcl={k: Dist(*bounds(v)) for k, v in asdict(f.tcl).items()}, law=lw,
-                         algorithm=f.consensus.algorithm, gossip_period_s=f.consensus.gossip_period_s,
-                         speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz, ttl_s=f.coordinator.ttl_s,
-                         resign_every_s=f.coordinator.resign_every_s, phases=phases, nemesis=nemesis,
-                         checks={k: v for k, v in asdict(f.checkers).items() if k != "enabled"},
-                         enabled_checkers=list(f.checkers.enabled), router_endpoint=f.router.endpoint,
-                         routers=f.router.count, lease_s=f.zenoh.lease_s, lean_runtime=f.zenoh.lean_runtime,
-                         aggregate=f.zenoh.aggregate, transport=f.zenoh.transport, description=f.description,
-                         regulation=regulation, source=raw,
-                         hosts=asdict(f.hosts) if f.hosts is not None else None,
-                         defences=asdict(f.consensus.defences),
-                         law_given=frozenset(raw.get("law") or ()))
+    sc = FleetScenario(name=f.name, seed=f.seed, duration_s=f.duration_s, fleet_id=f.name if fl.id is UNSET else fl.id,
+                       n=n, hosting=fl.hosting, agents_per_worker=fl.agents_per_worker, topology=fl.topology,
+                       topo_opts={"k": fl.degree, "chords": fl.chords, "p": fl.rewire}, spawn_pace_s=fl.spawn_pace_s,
+                       tcl={k: Dist(*bounds(v)) for k, v in asdict(f.tcl).items()}, law=lw,
+                       algorithm=f.consensus.algorithm, gossip_period_s=f.consensus.gossip_period_s,
+                       speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz, ttl_s=f.coordinator.ttl_s,
+                       resign_every_s=f.coordinator.resign_every_s, phases=phases, nemesis=nemesis,
+                       checkers=f.checkers, router_endpoint=f.router.endpoint,
+                       routers=f.router.count, lease_s=f.zenoh.lease_s, lean_runtime=f.zenoh.lean_runtime,
+                       aggregate=f.zenoh.aggregate, transport=f.zenoh.transport, description=f.description,
+                       regulation=regulation, source=raw,
+                       hosts=f.hosts, defences=f.consensus.defences,
+                       law_given=frozenset(raw.get("law") or ()),
+                       weather=None if f.weather is UNSET else f.weather,
+                       weather_dir=str(Path(source).parent) if source and f.weather is not UNSET else "")
+    sc.fleet_weather()   # a weather file that cannot be read or does not cover the run: an error now, naming it
+    return sc
 
 
 def load_fleet_scenario(path: str | Path) -> FleetScenario:

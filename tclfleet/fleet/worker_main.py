@@ -17,9 +17,13 @@ import time
 log = logging.getLogger("tclfleet.fleet.worker_main")
 
 
-def agent_config(d: dict):
+def agent_config(d: dict, weather_series=None):
     from edge_agent.config import AgentConfig
 
+    if d.get("weather") is not None:   # the spec carries the series once for all its agents (tclfleet.fleet.weather)
+        if weather_series is None:
+            raise ValueError(f"agent {d.get('id')!r} has a weather but the spec no weather_series")
+        d = {**d, "weather": {**d["weather"], "series": weather_series}}
     return AgentConfig(**d)      # its [law] table is decoded (and checked) by AgentConfig
 
 
@@ -82,10 +86,14 @@ def main(argv: list[str] | None = None) -> int:
                transport=spec.get("transport", "agent"), host_name=spec.get("host_name"),
                host_grant=grant, grant_keyring=keyring)
     t0, c0 = time.monotonic(), time.process_time()
+    series = None
+    if spec.get("weather_series"):   # one WeatherSeries shared by the worker's agents
+        from tclbase.weather import WeatherSeries
+        series = WeatherSeries.from_table(spec["weather_series"])
     for d in spec["agents"]:
         if done.is_set():
             break
-        w.add_agent(agent_config(d))
+        w.add_agent(agent_config(d, series))
     # the scheduler starts once every agent is declared: while it runs, each Zenoh call of the
     # declaring thread waits for the GIL behind it (2,000 agents took 50 s to declare, 5 s without);
     # what arrived meanwhile is queued and handled first

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from tclbase.cliutil import fleet_args, load_config
 from tclbase.errors import UsageError
 
 # flag dest -> (table, field) of the --config file (tclbase/schema/gateway.py)
@@ -43,11 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "coordinator (which must trust its public half: tclfleet coordinator --operator-key); the "
                     "broker's ACL decides who may publish them. Settings come from --config FILE (tables "
                     "[gateway], [mqtt]); a flag overrides the field it names.")
-    p.add_argument("-c", "--config", metavar="FILE", help="gateway TOML file (tclbase/schema/gateway.py)")
-    p.add_argument("--fleet", help="fleet name (required here or as [gateway] fleet)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (TLS, user/password) — deploy/ ships examples")
+    fleet_args(p, "fleet name (required here or as [gateway] fleet)", "gateway TOML file (tclbase/schema/gateway.py)")
     p.add_argument("--broker", help=f"mqtt://HOST:PORT or mqtts://HOST:PORT (default {m.broker})")
     p.add_argument("--username", help="broker user")
     p.add_argument("--password-file", help="file whose first line is the broker password (mode 0600)")
@@ -72,18 +69,10 @@ def settings(args: argparse.Namespace) -> argparse.Namespace:
     """Flags over the --config file's fields over the defaults; a bad file is a UsageError naming the field."""
     import msgspec
 
-    from tclbase.schema import SchemaError, convert, load_toml
+    from tclbase.schema import SchemaError, convert
     from tclbase.schema.gateway import GatewayFile
 
-    base = Path(".")
-    if args.config:
-        try:
-            doc = load_toml(args.config, GatewayFile)
-        except SchemaError as e:
-            raise UsageError(str(e)) from None
-        base = Path(args.config).parent
-    else:
-        doc = GatewayFile()
+    doc, base = load_config(args.config, GatewayFile)
     out = argparse.Namespace(**vars(args))
     for dest, (table, name) in FILE_FIELDS.items():
         if getattr(args, dest) is not None:

@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from edge_agent.law import LawConfig, TCLParams, TCLState
 from edge_agent.law.switching import duty_bias
+from edge_agent.law.tick import phase_clock
 
 _FORCE = os.environ.get("TCLFLEET_NUMBA", "").strip()
 if _FORCE not in ("", "0", "1"):   # an unknown value is an error, not silently "auto" (tclfleet.cli checks it first)
@@ -58,9 +59,12 @@ def worth_it(n_tcl_ticks: int) -> bool:
 def load() -> dict[str, object]:
     """The compiled kernels by name (numba is imported, and they are compiled or loaded from its
     cache, on the first call)."""
+    global _temperature
     if not _compiled:
         from numba import njit
 
+        # the kernels call the compiled helper: numba resolves the module global when it compiles them
+        _temperature = njit(cache=True, nogil=True)(_temperature_py)
         for name, fn in (("da", _da_tick_kernel), ("hysteresis", _hysteresis_tick_kernel)):
             _compiled[name] = njit(cache=True, nogil=True)(fn)
     return _compiled
@@ -71,10 +75,26 @@ HALF_PI = 0.5 * np.pi
 PI = np.pi
 
 
+def _temperature_py(Ti, s_start, js, m, Teq_on, Ta, log_decay, decay_m):
+    """One TCL's temperature at the end of a tick of ``m`` samples starting in state ``s_start``
+    from ``Ti``: one exact segment, or two when it switches at sample ``js < m``
+    (tick._two_segment_temperature). Returns (T, state at the end)."""
+    Teq_a = Teq_on if s_start == 1 else Ta
+    if js < m:
+        s_end = 1 - s_start
+        Teq_b = Teq_on if s_end == 1 else Ta
+        mid = Teq_a + (Ti - Teq_a) * math.exp(js * log_decay)
+        return Teq_b + (mid - Teq_b) * math.exp((m - js) * log_decay), s_end
+    return Teq_a + (Ti - Teq_a) * decay_m, s_start
+
+
+_temperature = _temperature_py   # replaced by its compiled form in load()
+
+
 def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, arc, use_arc, k,
                     Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, t, alpha, m, dt,
                     guard_on, margin, absolute, gain, max_dev, cycle_factor, lockout, on_min, off_min,
-                    power):
+                    clock, use_clock, h, power):
     """One DA tick (eq. (11), (1)) for every TCL, in place; ``power`` (m,) receives P_agg, kW.
 
     Line for line the arithmetic of ``_tick_start``, ``da_tick_events``, ``_switch_once`` and
@@ -101,13 +121,24 @@ def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, 
         # phase rate (switching.locked_phase_rate) or the absolute phase of eq. (11)
         fr = f[i] if cycle_factor == 1.0 else f[i] * cycle_factor
         th0 = theta[i]
+        # the slot phase's clock: 2π f t, or the integrated clock (tick.phase_clock), advanced here
+        ref = clock[i] if use_clock else TWO_PI * fr * t
+        if use_clock:
+            adv = TWO_PI * fr * h
+            xc = clock[i] + adv
+            if adv < TWO_PI:
+                if xc >= TWO_PI:
+                    xc = xc - TWO_PI
+            else:
+                xc = xc % TWO_PI
+            clock[i] = xc
         if absolute:
-            target = TWO_PI * fr * t + alpha * k[i]
+            target = ref + alpha * k[i]
             th0 = target % TWO_PI
             omega = TWO_PI * fr
         else:
             base = TWO_PI * fr
-            err = (TWO_PI * fr * t + alpha * k[i] - th0 + PI) % TWO_PI - PI
+            err = (ref + alpha * k[i] - th0 + PI) % TWO_PI - PI
             u = gain * err
             lo = -max_dev * base
             hi = max_dev * base
@@ -174,21 +205,13 @@ def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, 
             jsw = js if js < m else m + 1
             s_start = sf
             h_new = m if sf != prev else held[i] + m
-        # temperature: one exact segment, or two around the switch (tick._two_segment_temperature)
-        Teq_a = Teq_on[i] if s_start == 1 else Ta[i]
         if s_start == 1:
             base_p += P[i]
-        if jsw < m:
-            s_end = 1 - s_start
-            Teq_b = Teq_on[i] if s_end == 1 else Ta[i]
-            mid = Teq_a + (Ti - Teq_a) * math.exp(jsw * log_decay[i])
-            T[i] = Teq_b + (mid - Teq_b) * math.exp((m - jsw) * log_decay[i])
+        T[i], s_end = _temperature(Ti, s_start, jsw, m, Teq_on[i], Ta[i], log_decay[i], decay_m[i])
+        if s_end != s_start:
             dp[jsw] += P[i] * (s_end - s_start)
             h_new = m - jsw
-            s[i] = s_end
-        else:
-            T[i] = Teq_a + (Ti - Teq_a) * decay_m[i]
-            s[i] = s_start
+        s[i] = s_end
         held[i] = h_new
         # phase advance (tick._advance_phase: exact either way)
         xth = th0 + m * inc
@@ -223,18 +246,13 @@ def _hysteresis_tick_kernel(T, s, held, Tmin, Tmax, Teq_on, Ta, P, log_decay, de
                     js = int(jc)
         if sf == 1:
             base_p += P[i]
-        if js < m:
-            s_end = 1 - sf
-            Teq_b = Teq_on[i] if s_end == 1 else Ta[i]
-            mid = Teq + (Ti - Teq) * math.exp(js * log_decay[i])
-            T[i] = Teq_b + (mid - Teq_b) * math.exp((m - js) * log_decay[i])
+        T[i], s_end = _temperature(Ti, sf, js, m, Teq_on[i], Ta[i], log_decay[i], decay_m[i])
+        if s_end != sf:
             dp[js] += P[i] * (s_end - sf)
             held[i] = m - js
-            s[i] = s_end
         else:
-            T[i] = Teq + (Ti - Teq) * decay_m[i]
             held[i] = m if sf != prev else held[i] + m
-            s[i] = sf
+        s[i] = s_end
     acc = base_p
     for j in range(m):
         acc += dp[j]
@@ -261,6 +279,7 @@ class EventKernels:
         self._da, self._hyst = k["da"], k["hysteresis"]
         self._duty_src: NDArray | None = None
         self._s0 = p.s0
+        self._no_clock = np.zeros(1)
 
     def _duty(self, st: TCLState) -> tuple[NDArray, NDArray, bool]:
         if st.duty is None:
@@ -276,13 +295,15 @@ class EventKernels:
         p = self.p
         duty, s0, use_arc = self._duty(st)
         on_min, off_min = cfg.lockout_samples()
+        clock = phase_clock(st, st.f if cfg.cycle_factor == 1.0 else st.f * cfg.cycle_factor, t, cfg)
         _prepare(st)
         self._da(st.T, st.s, st.theta, st.f, st.guard, st.overrides, st.held, st.lockouts,
                         np.ascontiguousarray(duty, dtype=np.float64), s0, st.arc, use_arc, self.k,
                         p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay, self.decay_m, float(t), float(alpha),
                         self.m, float(cfg.dt), bool(cfg.guard), float(cfg.guard_margin), cfg.phase_mode == "absolute",
                         float(cfg.lock_gain), float(cfg.max_rate_dev), float(cfg.cycle_factor), bool(cfg.lockout),
-                        on_min, off_min, self.power if out is None else out)
+                        on_min, off_min, st.clock if clock is not None else self._no_clock, clock is not None,
+                        float(cfg.h), self.power if out is None else out)
         return self.power.copy() if out is None else out
 
     def hysteresis(self, st: TCLState, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
@@ -299,7 +320,9 @@ def _prepare(st: TCLState) -> None:
     dtype they expect (the numpy engine rebinds arrays instead, so views may be shared)."""
     for name, dtype in (("T", np.float64), ("theta", np.float64), ("f", np.float64), ("arc", np.float64),
                         ("s", np.int8), ("guard", np.int8), ("overrides", np.int64), ("held", np.int64),
-                        ("lockouts", np.int64)):
+                        ("lockouts", np.int64), ("clock", np.float64)):
         a = getattr(st, name)
+        if a is None:
+            continue
         if a.dtype != dtype or not a.flags.c_contiguous or not a.flags.writeable or a.base is not None:
             setattr(st, name, np.array(a, dtype=dtype))

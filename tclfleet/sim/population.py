@@ -33,6 +33,7 @@ from edge_agent.law import (
     natural_cycle,
     order_parameter,
     rc_from_cycle,
+    set_duty,
     step_decay,
     time_constant,
 )
@@ -79,9 +80,23 @@ def initial_state(sc: Scenario, p: TCLParams, rng: np.random.Generator) -> tuple
     st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
     if sc.law_settings.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
         st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
-    slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(p.d) if sc.slots == "balanced" \
+    slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(layout_duty(sc, p)) if sc.slots == "balanced" \
         else np.arange(n)
     return st, slots
+
+
+def layout_duty(sc: Scenario, p: TCLParams) -> np.ndarray:
+    """The duties balanced slots are laid out for: each TCL's own, or — a weather-driven regulation
+    run — the natural duty each forecasts for the regulation's start from its weather (a layout
+    made two hours early for the duties of then would start the regulation already scrambled by
+    the drift: the last hours of the shipped afternoon score 0.005–0.01 lower)."""
+    if sc.weather is None or sc.regulation is None:
+        return p.d
+    from edge_agent.law.ambient import ambient_cycle
+
+    clim = climate(sc, p)
+    return ambient_cycle(p.R, p.C, p.P, clim.ambient(float(sc.regulation.start)), p.Ts, p.delta,
+                         clim.Ta_lo, clim.Ta_hi)[1]
 
 
 def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
@@ -102,7 +117,19 @@ def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:
         f = sc.params["f"].sample(rng, n)
         d = sc.params["d"].sample(rng, n)
         R, C = rc_from_cycle(f, d, P, Ta, Ts, delta)
-    return TCLParams(P=P, R=R, C=C, Ta=Ta, Ts=Ts, delta=delta, d=d, f_nat=f)
+    p = TCLParams(P=P, R=R, C=C, Ta=Ta, Ts=Ts, delta=delta, d=d, f_nat=f)
+    clim = climate(sc, p)
+    if clim is not None:    # (f, d) above are the design point at fleet.Ta; the run starts in its weather
+        clim.step(p, 0.0)
+    return p
+
+
+def climate(sc: Scenario, p: TCLParams):
+    """The scenario's :class:`~.climate.Climate` over the fleet ``p`` (None: constant ambient)."""
+    if sc.weather is None:
+        return None
+    from .climate import Climate
+    return Climate.for_fleet(sc.weather, sc.weather_dir, p, sc.seed, sc.duration)
 
 
 def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
@@ -116,19 +143,20 @@ def law_config(sc: Scenario, p: TCLParams | None = None) -> LawConfig:
                     min_off=0.0 if law.min_off == "auto" else law.min_off).validate()
 
 
-def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig) -> str:
-    """The event engine needs at most one switch per TCL per tick; else fall back to stepping."""
+def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig, clim=None) -> str:
+    """The event engine needs at most one switch per TCL per tick; else fall back to stepping.
+    Under weather the natural cycles move: the bound holds for their extremes over the run."""
     if sc.engine != "events" or sc.law == "kuramoto":
         return "stepped"
+    dlo, dhi, fmax = (p.d, p.d, float(p.f_nat.max())) if clim is None else clim.duty_extremes(p, sc.duration)
     if sc.law == "da":
         if cfg.lockout and min(cfg.min_on, cfg.min_off) < cfg.h:
             return "stepped"   # a lock-out shorter than a tick may allow two switches in it
         # regulated duties reach 0.1 beyond the own duty at most (flexibility is a few per cent)
         dd = 0.1 if sc.regulation is not None else 0.0
-        shortest = np.min(np.minimum(p.d - dd, 1 - p.d - dd) / (p.f_nat.max() * cfg.cycle_factor
-                                                                 * (1 + cfg.max_rate_dev)))
+        shortest = np.min(np.minimum(dlo - dd, 1 - dhi - dd) / (fmax * cfg.cycle_factor * (1 + cfg.max_rate_dev)))
     else:
-        shortest = np.min(np.minimum(p.d, 1 - p.d) / p.f_nat)
+        shortest = np.min(np.minimum(dlo, 1 - dhi) / fmax)
     return "events" if cfg.h < 0.9 * shortest else "stepped"
 
 
@@ -156,7 +184,9 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
                               chords=int(sc.topo_opts["chords"]), p=sc.topo_opts["p"])
         implicit = ImplicitConsensus(laplacian(n, edges), sc.W, h)
 
-    engine = _check_event_engine(sc, p, cfg)
+    clim = climate(sc, p)
+    engine = _check_event_engine(sc, p, cfg, clim)
+    clock_anchor = clock_anchor_s(sc) if cfg.phase_clock == "integrated" else 0.0
     decay = step_decay(cfg.dt, p.R, p.C)
     log_decay = -cfg.dt / time_constant(p.R, p.C)
     decay_m = np.exp(m * log_decay)
@@ -192,6 +222,12 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
         while si + 1 < len(sched) and sched[si + 1].t <= t + 1e-9:
             si += 1
         phase = sched[si]
+        if clim is not None and tick:
+            df = clim.step(p, t)        # the ambient at the tick's start, held over it (eq. (1) exact)
+            if sc.law == "da" and phase.consensus:
+                st.f = st.f + df        # dynamic average consensus: Σ f follows Σ f_nat(t)
+            if controller is None and st.duty is not None:
+                set_duty(p, st, None, cfg)   # a start-anchored duty channel follows the moving d
         comfort.add(st.T, p.Tmin, p.Tmax, h)
         if tick % out_every == 0:
             record(row, t)
@@ -205,6 +241,8 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
                 st.f = complete_graph_step(st.f, sc.W, h) if implicit is None else implicit.step(st.f)
             lock = phase.lock
             cfg_t = cfg if lock else _free(cfg)
+            if t < clock_anchor:      # the integrated clock starts at the anchor (clock_anchor_s)
+                cfg_t = replace(cfg_t, phase_clock="time")
             alpha = phase.alpha if controller is None else controller(t, p, st, cfg_t, phase.alpha)
             alpha_s[sl] = alpha
             if kern is not None:
@@ -251,6 +289,14 @@ def _event_kernels(engine: str, p: TCLParams, cfg: LawConfig, slots: np.ndarray,
     if engine != "events" or not kernels.worth_it(tcl_ticks):
         return None
     return kernels.EventKernels(p, cfg, slots, log_decay, decay_m)
+
+
+def clock_anchor_s(sc: Scenario) -> float:
+    """When the integrated slot-phase clock (``phase_clock = "integrated"``) starts, s: the
+    regulation's start, else the start of the steady state — the consensus has converged by then,
+    so every TCL anchors its clock on the same ``2π f t`` (eq. (11)); before it, the law runs on
+    that clock as written."""
+    return float(sc.regulation.start) if sc.regulation is not None else float(sc.steady_after)
 
 
 def _free(cfg: LawConfig) -> LawConfig:

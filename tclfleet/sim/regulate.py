@@ -33,18 +33,26 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from dataclasses import dataclass, field
+import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from coordinator.regsignal import Signal, SignalError, parse_signal, pjm_hours, pjm_signal, read_signal_csv
-from edge_agent.law import allocate, regulation_state, set_duty
-from edge_agent.law.comfort import excursion
-from edge_agent.law.regulation import fill_level
 from tclbase.schema.law import REGULATION_SETTINGS
 
+from .controllers import (
+    HOUR,
+    SCORE_TAIL,
+    AlphaController,
+    Commitment,
+    DutyController,
+    NullController,
+    SetpointController,
+    _Controller,
+)
 from .population import SimResult, simulate
 from .scenario import ScenarioError, parse_scenario
 
@@ -58,153 +66,6 @@ REGULATION_DEFAULTS: dict[tuple[str, str], Any] = {
 }
 log = logging.getLogger(__name__)
 SCORE_STEP = 10.0      # PJM scores 10-s samples
-SCORE_TAIL = 300.0     # response kept past the hour so that every window can search every shift
-
-
-# ---------------------------------------------------------------------------------------------- hosts
-@dataclass
-class Tally:
-    """What a controller saw at every control tick of the signal: comfort and switchings."""
-
-    n: int
-    h: float
-    margin: float
-    beyond_s: np.ndarray = field(default=None)  # type: ignore[assignment]
-    degree_min: np.ndarray = field(default=None)  # type: ignore[assignment]
-    worst: float = 0.0
-    switches: int = 0
-    ticks: int = 0
-    rho_max: float = 0.0
-    short_ticks: int = 0
-    last_s: np.ndarray | None = None
-    last_held: np.ndarray | None = None
-    violations: int = 0
-    lockouts0: int | None = None
-    lockouts: int = 0
-    shortest: list[int] = field(default_factory=lambda: [1 << 40, 1 << 40])   # OFF, ON runs, samples
-    T_trace: list[np.ndarray] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.beyond_s = np.zeros(self.n)
-        self.degree_min = np.zeros(self.n)
-
-    def runs(self, s: np.ndarray, held: np.ndarray, m: int, min_samples: tuple[int, int]) -> None:
-        """Check the runs that ended in the last tick against the lock-out (from the law's own
-        ``held`` counters: a run ended at sample ``m − held`` of the tick, after ``held_before + m − held``
-        samples). The lock-out is at least a tick, so a TCL switches at most once per tick."""
-        if self.last_s is not None and self.last_held is not None:
-            ended = np.nonzero(s != self.last_s)[0]
-            if ended.size:
-                length = self.last_held[ended] + m - held[ended]
-                left = self.last_s[ended]          # the state the run was in
-                need = np.where(left == 1, min_samples[0], min_samples[1])
-                fresh = self.last_held[ended] < 1 << 39   # runs that started inside the record
-                self.violations += int(np.count_nonzero((length < need) & fresh))
-                for state in (0, 1):
-                    sel = fresh & (left == state)
-                    if sel.any():
-                        self.shortest[state] = min(self.shortest[state], int(length[sel].min()))
-        self.last_held = held.copy()
-
-    def add(self, T: np.ndarray, s: np.ndarray, Tmin: np.ndarray, Tmax: np.ndarray, sample: np.ndarray) -> None:
-        e = excursion(T, Tmin, Tmax)
-        self.beyond_s += (e > self.margin + 1e-9) * self.h
-        self.degree_min += e * (self.h / 60.0)
-        self.worst = max(self.worst, float(e.max(initial=0.0)))
-        if self.last_s is not None:
-            self.switches += int(np.count_nonzero(s != self.last_s))
-        self.last_s = s.copy()
-        self.ticks += 1
-        self.T_trace.append(T[sample].copy())
-
-
-class _Controller:
-    """Called by :func:`simulate` at each tick; acts during ``[start, start + duration)``."""
-
-    def __init__(self, sig: Signal, start: float, capacity: float, baseline: float, n: int, h: float,
-                 margin: float, sample: np.ndarray) -> None:
-        self.sig, self.start, self.cap, self.base = sig, start, capacity, baseline
-        self.end = start + sig.duration + SCORE_TAIL
-        self.tally = Tally(n, h, margin)
-        self.sample = sample
-        self.Tmin0 = self.Tmax0 = None
-
-    def r(self, t: float) -> float:
-        return float(self.sig.at(t - self.start)) if self.start <= t < self.start + self.sig.duration else 0.0
-
-    def observe(self, t: float, p, st, cfg=None) -> None:
-        if self.start <= t < self.start + self.sig.duration:
-            if self.Tmin0 is None:
-                self.Tmin0, self.Tmax0 = p.Tmin.copy(), p.Tmax.copy()
-            if cfg is not None and cfg.lockout:
-                self.tally.runs(st.s, st.held, cfg.samples_per_tick, cfg.lockout_samples())
-                total = int(st.lockouts.sum())
-                if self.tally.lockouts0 is None:
-                    self.tally.lockouts0 = total
-                self.tally.lockouts = total - self.tally.lockouts0
-            self.tally.add(st.T, st.s, self.Tmin0, self.Tmax0, self.sample)
-
-
-class DutyController(_Controller):
-    """tclfleet regulation: a common duty offset where flexibility allows (exact fleet totals)."""
-
-    fill = True
-
-    def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
-        self.observe(t, p, st, cfg)
-        if not self.start <= t < self.end:
-            set_duty(p, st, None, cfg)
-            return alpha
-        up, down, _ = regulation_state(p, st, cfg)
-        req = self.r(t) * self.cap
-        if self.fill:
-            lam = fill_level(abs(req), p.P, up if req >= 0 else down)
-            dd = np.sign(req) * np.minimum(lam, up if req >= 0 else down)
-            rho = 1.0 if abs(req) >= float(p.P @ (up if req >= 0 else down)) else 0.0
-        else:
-            dd, rho = allocate(req, float(p.P @ up), float(p.P @ down), up, down)
-        if t < self.start + self.sig.duration:
-            self.tally.rho_max = max(self.tally.rho_max, rho)
-            self.tally.short_ticks += int(rho >= 1.0 and req != 0.0 and abs(req) > float(p.P @ (up if req > 0 else down)))
-        set_duty(p, st, dd, cfg)
-        return alpha
-
-
-class AlphaController(_Controller):
-    """The paper's α load following: the delay calculator's α for P_ref = Σ P d + capacity · r̄."""
-
-    def __init__(self, *a, calc, window: float, alpha0: float, **kw) -> None:
-        super().__init__(*a, **kw)
-        self.calc, self.window, self.alpha = calc, window, alpha0
-        self.next = self.start
-        self.lo, self.hi = calc.reachable()
-
-    def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
-        self.observe(t, p, st, cfg)
-        if not self.start <= t < self.end:
-            return alpha
-        if t >= self.next - 1e-9:
-            ts = t - self.start + np.arange(0.0, self.window, 2.0)
-            req = self.base + self.cap * float(np.mean(self.sig.at(ts)))
-            pn = float(np.clip((self.calc.rms0 - req) / self.calc.rms0 * 100.0, self.lo, self.hi))
-            self.alpha = self.calc.alpha_for(pn, tol=1e-8, clip=True)
-            self.next = t + self.window
-        return self.alpha
-
-
-class SetpointController(_Controller):
-    """Broadcast set-point offset to plain thermostats: ``ΔTs = −r · capacity / Σ (1/R)``."""
-
-    def __call__(self, t: float, p, st, cfg, alpha: float) -> float:
-        self.observe(t, p, st)
-        if self.Tmin0 is None:
-            self.Tmin0, self.Tmax0 = p.Tmin.copy(), p.Tmax.copy()
-        shift = 0.0
-        if self.start <= t < self.end:
-            shift = -self.r(t) * self.cap / float(np.sum(1.0 / p.R))
-        p.Tmin = self.Tmin0 + shift
-        p.Tmax = self.Tmax0 + shift
-        return alpha
 
 
 @dataclass
@@ -218,6 +79,11 @@ class RegulationResult:
     metrics: dict[str, Any]
     T_sample: np.ndarray       # temperatures of sample TCLs at each tick of the hour, °C
     t_ticks: np.ndarray
+    baseline_est: np.ndarray = None   # type: ignore[assignment]  # Σ P d per 10-s sample, kW (the fleet's estimate)
+    baseline_true: np.ndarray = None  # type: ignore[assignment]  # the counterfactual's P_agg per 10-s sample, kW
+    capacity: np.ndarray = None       # type: ignore[assignment]  # committed capacity per 10-s sample, kW
+    ambient: np.ndarray = None        # type: ignore[assignment]  # mean building ambient per tick, °C
+    weather: Any = None               # the buildings' weather (tclbase.weather.BuildingWeather), None: constant
 
 
 def regulation_defaults(raw_scenario: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], str | None]:
@@ -245,12 +111,16 @@ def regulation_defaults(raw_scenario: dict[str, Any]) -> tuple[dict[str, Any], d
 
 
 def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfleet", progress: bool = False,
-             capacity_frac: float | None = None) -> RegulationResult:
-    """Run one regulation hour on the simulator (module docstring); returns the scored result.
+             capacity_frac: float | None = None, counterfactual: bool = True) -> RegulationResult:
+    """Regulate through the signal on the simulator (module docstring) and score it hour by hour.
+
+    The signal may span several hours (``pjm:2017-08-01:16-24``): it is played continuously and
+    every whole hour is scored by PJM Manual 12 on its own, against the **counterfactual** — the
+    same fleet, weather and seed run without regulation (``counterfactual=False``: against the
+    fleet's own baseline estimate ``Σ P d``, the pre-weather reading). Each hour's capacity is
+    committed at its start, never above what the fleet offers then (:class:`.controllers.Commitment`).
     Regulation settings the scenario leaves unset take :data:`REGULATION_DEFAULTS` (logged at INFO;
     ``tclfleet regulate`` prints the line)."""
-    from coordinator.score import performance_score, resample
-
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     raw, _, line = regulation_defaults(raw_scenario)
@@ -270,17 +140,21 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
         raw["fleet"]["law"] = "hysteresis"
         raw.pop("regulation", None)
     sc = parse_scenario(raw)
+    cf_raw = copy.deepcopy(raw)
+    if method == "setpoint":          # the counterfactual keeps the DA law (the fleet's own baseline)
+        cf_raw = copy.deepcopy(regulation_defaults(raw_scenario)[0])
+        cf_raw["time"] = raw["time"]
 
     from .population import build_fleet
     fleet_rng = np.random.default_rng(sc.seed)       # as simulate() draws the fleet, then its start
     p = build_fleet(sc, fleet_rng)
-    baseline = float(p.P @ p.d)
+    frac = capacity_frac if capacity_frac is not None else reg.capacity
     # an explicit fraction (the caller's) wins over the scenario's kW, which wins over its fraction
-    cap = capacity_frac * baseline if capacity_frac is not None else \
-        reg.capacity_kW if reg.capacity_kW is not None else reg.capacity * baseline
+    commitment = Commitment(frac=frac, kW=None if capacity_frac is not None else reg.capacity_kW,
+                            honest=reg.honest_capacity)
     rng = np.random.default_rng(sc.seed + 7)
     sample = np.sort(rng.choice(sc.n, min(12, sc.n), replace=False))
-    args = (sig, start, cap, baseline, sc.n, sc.control_step, sc.law_settings.guard_margin, sample)
+    args = (sig, start, commitment, sc.n, sc.control_step, sc.law_settings.guard_margin, sample)
     if method == "tclfleet":
         ctl: _Controller = DutyController(*args)
     elif method == "setpoint":
@@ -292,23 +166,104 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
         _, slots = initial_state(sc, p, fleet_rng)    # the slots the run simulates
         calc = DelayCalculator(p.P, p.d, k=slots)
         ctl = AlphaController(*args, calc=calc, window=reg.alpha_window, alpha0=sc.schedule[0].alpha)
+    cf = _counterfactual_async(cf_raw, args) if counterfactual else None
     res = simulate(sc, progress=progress, controller=ctl)
-    if not np.allclose(res.params.d, p.d):
-        raise AssertionError("controller and simulated fleet differ")
-    resp_t0 = start
-    p10 = resample(res.t, res.p_agg, resp_t0, resp_t0 + dur + SCORE_TAIL, SCORE_STEP)
+    p_cf, cf_ctl = cf.result() if cf is not None else (None, None)
+    out = _scored(method, sc, sig, start, dur, res, ctl, p_cf, cf_ctl)
+    from .population import climate
+    clim = climate(sc, res.params)
+    out.weather = None if clim is None else clim.weather
+    return out
+
+
+def _counterfactual_async(raw: dict[str, Any], args: tuple):
+    """The unregulated run (:class:`.controllers.NullController`) on the second core (a forked
+    process; in this one where fork is unavailable): ``future.result() -> (p_agg, controller)``."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    if "fork" in mp.get_all_start_methods() and (os.cpu_count() or 1) > 1:
+        pool = cf.ProcessPoolExecutor(1, mp_context=mp.get_context("fork"))
+        fut = pool.submit(_run_counterfactual, raw, args)
+        pool.shutdown(wait=False)
+        return fut
+    fut: cf.Future = cf.Future()
+    fut.set_result(_run_counterfactual(raw, args))
+    return fut
+
+
+def _run_counterfactual(raw: dict[str, Any], args: tuple):
+    sc = parse_scenario(raw)
+    ctl = NullController(*args)
+    res = simulate(sc, progress=False, controller=ctl)
+    ctl.tally.T_trace = []
+    return res.p_agg, ctl
+
+
+def _scored(method: str, sc, sig: Signal, start: float, dur: float, res: SimResult, ctl: _Controller,
+            p_cf: np.ndarray | None, cf_ctl: _Controller | None) -> RegulationResult:
+    """Score every hour of the response against the counterfactual (or the estimate)."""
+    from coordinator.score import performance_score, resample
+
+    t1 = start + dur + SCORE_TAIL
+    p10 = resample(res.t, res.p_agg, start, t1, SCORE_STEP)
+    est10 = resample(np.asarray(ctl.est_t), np.asarray(ctl.est), start, t1, SCORE_STEP)
+    # sample by sample: the counterfactual shares the regulated fleet's phases, hence most of its
+    # 10-s ripple, which the difference cancels (its 5-min mean instead scores 0.03–0.15 lower)
+    true10 = resample(res.t, p_cf, start, t1, SCORE_STEP) if p_cf is not None else est10
     r10 = resample(sig.t, sig.r, 0.0, dur, SCORE_STEP)
-    resp = (p10 - baseline) / cap
-    score = performance_score(r10, resp)
-    n_hour = r10.size
-    err = resp[:n_hour] - r10
+    per = int(round(HOUR / SCORE_STEP))
+    tail = int(round(SCORE_TAIL / SCORE_STEP))
+    n_hours = ctl.n_hours
+    cap10 = np.repeat(np.asarray(ctl.caps), per)[:p10.size]
+    cap10 = np.concatenate([cap10, np.full(p10.size - cap10.size, ctl.caps[-1])])
+    safe = np.where(cap10 > 0, cap10, np.nan)
+    resp = (p10 - true10) / safe
+    resp_est = (p10 - est10) / safe
+    hours = []
+    for k in range(n_hours):
+        a, b = k * per, min((k + 1) * per, r10.size)
+        if b - a < 2:
+            break
+        sl = slice(a, min(b + tail, resp.size))
+        cap = ctl.caps[k]
+        sc_true = performance_score(r10[a:b], np.nan_to_num(resp[sl])) if cap > 0 else None
+        sc_est = performance_score(r10[a:b], np.nan_to_num(resp_est[sl])) if cap > 0 else None
+        base_true, base_est = float(true10[a:b].mean()), float(est10[a:b].mean())
+        bias = base_est - base_true
+        want = ctl.commitment.kW if ctl.commitment.kW is not None else ctl.commitment.frac * float(est10[a])
+        hours.append({
+            "hour": k, "start_s": a * SCORE_STEP, "composite": sc_true.composite if sc_true else 0.0,
+            **({f"{key}": v for key, v in sc_true.as_dict().items() if key != "composite"} if sc_true else {}),
+            "composite_vs_estimate": sc_est.composite if sc_est else 0.0,
+            "baseline_true_kW": base_true, "baseline_est_kW": base_est,
+            "baseline_error_pct_base": 100.0 * bias / base_true if base_true > 0 else float("nan"),
+            "baseline_error_pct_capacity": 100.0 * bias / cap if cap > 0 else float("nan"),
+            "baseline_rms_10s_pct_base": 100.0 * float(np.sqrt(np.mean((est10[a:b] - true10[a:b]) ** 2))) / base_true,
+            "capacity_kW": cap, "capacity_wanted_kW": want,
+            "offer_up_kW": ctl.offers[k][0], "offer_down_kW": ctl.offers[k][1],
+            "saturated": bool(cap < want - 1e-9),
+            "ambient_mean_C": float(np.mean(ctl.ambient[k * int(round(HOUR / sc.control_step)):
+                                                        (k + 1) * int(round(HOUR / sc.control_step))])),
+        })
     tal = ctl.tally
-    free_sw = 2.0 * float(np.sum(p.f_nat)) * dur
+    free_sw = 2.0 * ctl.f_sum
+    comp = [h["composite"] for h in hours]
     metrics = {
         "method": method, "signal": sig.label, "n": sc.n, "scenario": sc.name,
-        "capacity_kW": cap, "capacity_frac": cap / baseline, "baseline_kW": baseline,
-        **score.as_dict(),
-        "rmse_pct": float(np.sqrt(np.mean(err ** 2)) * 100.0),
+        "weather": None if sc.weather is None else {"file": sc.weather.file, "start": sc.weather.start or None},
+        "scored_against": "counterfactual" if p_cf is not None else "estimate",
+        "capacity_kW": ctl.caps[0], "capacity_frac": ctl.caps[0] / float(est10[0]), "baseline_kW": float(true10[:per].mean()),
+        # a span's parts are the means over its hours (one hour: that hour's)
+        **{k: float(np.mean([h.get(k, 0.0) for h in hours])) for k in ("accuracy", "delay", "precision",
+                                                                       "mean_shift_s")},
+        "passed": all(h.get("passed", False) for h in hours),
+        **{k: int(sum(h.get(k, 0) for h in hours)) for k in ("n_windows", "n_low_variance")},
+        "composite": float(np.mean(comp)), "composite_min": float(np.min(comp)), "hours_scored": len(hours),
+        "composite_vs_estimate": float(np.mean([h["composite_vs_estimate"] for h in hours])),
+        "baseline_error_pct_base_max": float(max(abs(h["baseline_error_pct_base"]) for h in hours)),
+        "saturated_hours": [h["hour"] for h in hours if h["saturated"]],
+        "rmse_pct": float(np.sqrt(np.nanmean((resp[:r10.size] - r10) ** 2)) * 100.0),
         "comfort_violation_tcl_min": float(tal.beyond_s.sum() / 60.0),
         "comfort_degree_min_mean": float(tal.degree_min.mean()),
         "comfort_worst_excursion_C": tal.worst,
@@ -323,11 +278,19 @@ def regulate(raw_scenario: dict[str, Any], signal: Signal, method: str = "tclfle
         "shortest_off_s": tal.shortest[0] * sc.dt if tal.shortest[0] < 1 << 40 else None,
         "guard_overrides": res.overrides,
         "flexibility_exhausted_ticks": tal.short_ticks,
+        "counterfactual": None if cf_ctl is None else {
+            "comfort_violation_tcl_min": float(cf_ctl.tally.beyond_s.sum() / 60.0),
+            "switch_ratio": cf_ctl.tally.switches / free_sw if free_sw > 0 else float("nan"),
+            "comfort_worst_excursion_C": cf_ctl.tally.worst},
+        "hours": hours,
         "start_s": start, "duration_s": dur,
     }
-    return RegulationResult(method=method, signal=sig, sim=res, t=np.arange(resp.size) * SCORE_STEP, response=resp,
-                            target=r10, metrics=metrics, T_sample=np.array(tal.T_trace),
-                            t_ticks=np.arange(len(tal.T_trace)) * sc.control_step)
+    if len(hours) == 1:
+        metrics["composite"] = hours[0]["composite"]
+    return RegulationResult(method=method, signal=sig, sim=res, t=np.arange(resp.size) * SCORE_STEP,
+                            response=np.nan_to_num(resp), target=r10, metrics=metrics, T_sample=np.array(tal.T_trace),
+                            t_ticks=np.arange(len(tal.T_trace)) * sc.control_step, baseline_est=est10,
+                            baseline_true=true10, capacity=cap10, ambient=np.asarray(ctl.ambient))
 
 
 def load_raw(path: str | Path) -> dict[str, Any]:

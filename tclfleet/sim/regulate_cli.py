@@ -23,10 +23,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "unset take the regulation defaults (balanced slots, arc_anchor start, cycle_factor 1.25, "
                     "lock-out auto; a scenario without a [regulation] table gets them all) and one line on "
                     "stderr says which.",
-        epilog="example: tclfleet regulate tclfleet/scenarios/regulation_case1.toml --signal pjm:2017-08-01:17")
+        epilog="examples:\n  tclfleet regulate tclfleet/scenarios/regulation_case1.toml --signal pjm:2017-08-01:17\n"
+               "  tclfleet regulate tclfleet/scenarios/regulation_afternoon.toml --signal pjm:2017-08-01:16-24 "
+               "--method tclfleet\n(a [weather] table drives the fleet from a weather file; every hour is scored "
+               "against the true counterfactual: the same fleet, weather and seed run without regulation)",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", help="scenario TOML file (its [regulation] table sets capacity, start, hold...)")
     p.add_argument("--signal", default="pjm",
-                   help="pjm (2017-08-01 17:00), pjm:YYYY-MM-DD:HH (a shipped hour, 16..23), or a CSV 't_s, r'")
+                   help="pjm (2017-08-01 17:00), pjm:YYYY-MM-DD:HH (a shipped hour, 16..23), a span of hours "
+                        "pjm:YYYY-MM-DD:HH-HH (end excluded: pjm:2017-08-01:16-24 is the whole afternoon, played "
+                        "continuously and scored hour by hour), or a CSV 't_s, r'")
     p.add_argument("--method", action="append", choices=["tclfleet", "alpha", "setpoint", "all"],
                    help="method(s) to run (repeatable; default: all three, side by side)")
     p.add_argument("-o", "--out", help="run folder (default: runs/<scenario name>-regulate)")
@@ -69,7 +75,7 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-COLUMNS = [("composite", "{:.3f}"), ("accuracy", "{:.3f}"), ("delay", "{:.3f}"), ("precision", "{:.3f}"),
+COLUMNS = [("composite", "{:.3f}"), ("composite_min", "{:.3f}"), ("accuracy", "{:.3f}"), ("delay", "{:.3f}"), ("precision", "{:.3f}"),
            ("rmse_pct", "{:.1f}"), ("comfort_violation_tcl_min", "{:.1f}"), ("comfort_worst_excursion_C", "{:.2f}"),
            ("switch_ratio", "{:.2f}"), ("lockouts", "{}")]
 
@@ -85,7 +91,8 @@ def score_table(results: dict) -> str:
 
 def write_outputs(folder: Path, results: dict) -> None:
     """metrics.json (the tclfleet method's composite and parts at top level, every method under
-    ``methods``), response.csv, scores.md, regulation.png and temperatures.png."""
+    ``methods``), response.csv, hours.csv (the main method's hours), scores.md, regulation.png,
+    temperatures.png and afternoon.png (:mod:`.regulate_report`)."""
     from tclbase.runfolder import write_json
 
     main = results.get("tclfleet") or next(iter(results.values()))
@@ -96,10 +103,17 @@ def write_outputs(folder: Path, results: dict) -> None:
         for i in range(main.target.size):
             w.writerow([f"{main.t[i]:g}", f"{main.target[i]:.6f}"] + [f"{r.response[i]:.6f}" for r in results.values()])
     sig = main.signal.label
+    from .regulate_report import hours_table, plot_afternoon, write_hours_csv
+
+    per_hour = "".join(f"\n## {m}: hour by hour (scored against the {r.metrics['scored_against']})\n\n"
+                       f"{hours_table(r)}\n" for m, r in results.items())
     (folder / "scores.md").write_text(f"# Regulation scores, {sig}, N = {main.metrics['n']}, capacity "
-                                      f"{main.metrics['capacity_kW']:.1f} kW\n\n{score_table(results)}\n")
+                                      f"{main.metrics['capacity_kW']:.1f} kW in the first hour\n\n"
+                                      f"{score_table(results)}\n{per_hour}")
+    write_hours_csv(main, folder / "hours.csv")
     plot_response(results, folder / "regulation.png")
     plot_temperatures(main, folder / "temperatures.png")
+    plot_afternoon(main, folder / "afternoon.png", main.weather)
 
 
 def plot_response(results: dict, path: Path) -> None:

@@ -21,6 +21,7 @@ from msgspec.structs import asdict, fields
 from tclbase.schema.core import SchemaError, convert, lookup
 from tclbase.schema.law import LawConfig, LawSettings
 from tclbase.schema.scenarios import Law, SimRegulation, SimScenarioFile, Topology, angle, bounds
+from tclbase.schema.weather import WeatherTable
 
 LAWS, TOPOLOGIES = get_args(Law), get_args(Topology)
 T = TypeVar("T")
@@ -107,6 +108,8 @@ class Scenario:
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     regulation: Regulation | None = None
+    weather: WeatherTable | None = None   # [weather]; None: the constant ambient of [fleet] Ta
+    weather_dir: str = ""                 # relative weather files are read from the scenario's folder
 
     @property
     def samples_per_tick(self) -> int:
@@ -156,7 +159,8 @@ def parse_scenario(raw: dict[str, Any], source: str = "") -> Scenario:
                     omega=None if ku.omega is UNSET else _d(ku.omega), K=ku.K, duration=tm.duration, dt=tm.dt,
                     control_step=tm.control_step, output_every=tm.output_every, steady_after=tm.steady_after,
                     engine=tm.engine, sample_tcls=min(f.output.sample_tcls, n), description=f.description,
-                    source=raw, regulation=regulation)
+                    source=raw, regulation=regulation, weather=None if f.weather is UNSET else f.weather,
+                    weather_dir=str(Path(source).parent) if source and f.weather is not UNSET else "")
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

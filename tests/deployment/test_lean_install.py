@@ -40,7 +40,7 @@ EDGE_IMPORTS = ("import edge_agent.agent, edge_agent.cli, edge_agent.worker, tcl
 CHECK_LEAN = (f"import sys; {EDGE_IMPORTS}; "
               f"heavy = sorted({{m.partition('.')[0] for m in sys.modules}} & {set(HEAVY)!r}); "
               "print(heavy); assert not heavy, heavy")
-DIST_MODULE = {"scons": "SCons", "paho-mqtt": "paho"}  # distribution name -> top-level module, where they differ
+DIST_MODULE = {"scons": "SCons", "paho-mqtt": "paho", "rpi.bme280": "bme280"}  # distribution name -> top-level module, where they differ
 TOOLING = {"test", "docs"}   # extras of the suite's and the docs site's tools: no command needs them
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 

@@ -88,7 +88,7 @@ def test_a_converged_fleet_whose_slow_reporters_lag_is_converged(tmp_path):
     assert v.passed, v.summary
     assert v.details["final_error"] < 1e-12
     st = v.details["staleness"]
-    assert st["bound_s"] == sc.checks["liveness_gap_s"] and 1.0 < st["oldest_report_s"] <= 2.0 + 1e-9
+    assert st["bound_s"] == sc.checkers.liveness_gap_s and 1.0 < st["oldest_report_s"] <= 2.0 + 1e-9
     assert st["final_live"] == N and st["final_stale"] == 0
 
 

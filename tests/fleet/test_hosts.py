@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from helpers.fleet_toml import fleet_scenario, fleet_toml
 
+from tclbase.schema.fleet import FleetHosts
 from tclfleet.fleet.netns import leftovers
 from tclfleet.fleet.run import run_fleet
 from tclfleet.fleet.scenario import load_fleet_scenario, parse_fleet_scenario
@@ -132,7 +133,7 @@ def test_fleet_clean_removes_what_a_killed_run_left(tmp_path):
 
 def test_the_shipped_scenario_loads():
     sc = load_fleet_scenario(ROOT / "tclfleet/scenarios/fleet_hosts.toml")
-    assert sc.hosts == {"count": 4, "spread": "block", "transport": "tcp"} and sc.n == 400
+    assert sc.hosts == FleetHosts(count=4, spread="block", transport="tcp") and sc.n == 400
     assert [f.fault for f in sc.nemesis] == ["net_loss", "forge", "net_partition", "router_restart"]
 
 

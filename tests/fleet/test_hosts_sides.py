@@ -50,7 +50,7 @@ def test_every_side_of_the_shipped_cut_converges_well_inside_the_cut():
     assert cuts
     fnat = raw["tcl"]["f"]
     spread = (fnat[1] - fnat[0]) / (0.5 * (fnat[0] + fnat[1]))      # a side restarts from its own f_nat
-    eps = sc.checks["consensus_eps"]
+    eps = sc.checkers.consensus_eps
     for cut in cuts:
         for side in cut["groups"]:
             members = [i for i in range(sc.n) if sc.host_of(i) in side]

@@ -33,6 +33,8 @@ def canon(o: Any) -> Any:
                 **{f.name: canon(getattr(o, f.name)) for f in dataclasses.fields(o) if f.name != "source"}}
     if isinstance(o, msgspec.Struct):
         return {"__class__": type(o).__name__, **{f: canon(getattr(o, f)) for f in o.__struct_fields__}}
+    if o is msgspec.UNSET:
+        return None
     if isinstance(o, dict):
         return {str(k): canon(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):

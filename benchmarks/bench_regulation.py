@@ -107,6 +107,14 @@ def main() -> int:
                           "composite_mean": sum(x["composite"] for x in rows if x["method"] == m) / len(hours)}
                       for m in ("tclfleet", "alpha", "setpoint")}
     if not args.quick:
+        # load the compiled ticks first (numba, ~1 s once per process): the ratio compares runs, not start-up
+        warm = copy.deepcopy(raw)
+        warm.pop("regulation")
+        warm["time"].update(duration=600.0, steady_after=300.0)
+        from tclfleet.sim import kernels
+        if kernels.AVAILABLE:
+            kernels.load()
+        simulate(parse_scenario(warm), progress=False)
         big = copy.deepcopy(raw)
         big["fleet"]["n"] = 10_000
         big["name"] = "regulation_case1_n10000"
@@ -129,6 +137,10 @@ def main() -> int:
                          "wall_desync_s": t_desync, "wall_ratio": t_reg / t_desync}
     if args.fleet:
         rows.append(fleet_row())
+    prev = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
+    if not args.fleet:   # the live fleet's row and other benchmarks' sections stay as they were measured
+        rows.extend(x for x in prev.get("rows", []) if x.get("host") == "fleet")
+    out.update({k: v for k, v in prev.items() if k not in out and k != "rows"})
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"{'hour':<20} " + " ".join(f"{m:>9}" for m in ("tclfleet", "alpha", "setpoint")) + "   comfort  switch")

@@ -1,0 +1,114 @@
+"""A worker process of device agents for a fleet run (:mod:`helpers.io_harness`): like
+``tclfleet.fleet.worker_main``, it hosts the agents of its spec on one Zenoh session, but each agent
+has an ``[io]`` table (``backend = "device"``: a relay on gpiozero's mock pins, a DS18B20 read through
+w1thermsensor) and this process also runs their emulated rooms (:mod:`edge_agent.io.bench`) — the
+mock pins exist only in the process that drives them. The relay pin drives the room, the room writes
+the sensor's sysfs file.
+
+    python tests/helpers/io_worker.py SPEC.json
+
+Besides a worker spec, SPEC carries ``bench`` ({"speedup", "step_s", "write_s"}) and ``dump`` (a JSON
+path): on SIGTERM the rooms stop first (what they saw is what the agents did while the fleet ran, not
+the relay forced OFF at exit), then every relay is de-energised and the agents stop, then each room's
+record is written to ``dump`` (see :func:`room_record`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parents[1])]
+
+from edge_agent.io.bench import Bench, Room  # noqa: E402
+
+
+class MeteredRoom(Room):
+    """A room that also integrates its own time outside the deadband ``[Ts ∓ delta/2]`` (°C·min),
+    the true comfort (the agents' telemetry carries their estimate)."""
+
+    def __init__(self, *a, band: tuple[float, float], **kw) -> None:
+        super().__init__(*a, **kw)
+        self.band = band
+        self.dm = 0.0
+        self.worst = 0.0
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        lo, hi = self.band
+        exc = max(self.T - hi, lo - self.T, 0.0)
+        self.dm += exc * dt / 60.0
+        self.worst = max(self.worst, exc)
+
+
+def room_record(agent_id: str, room: MeteredRoom, cfg, max_dt: float) -> dict:
+    """What the lock-out and comfort judgements read: the shortest complete ON and OFF runs seen on
+    the pin (device s), the law's lock-outs, the room's time outside its band, its meter."""
+    on, off = room.shortest_runs()
+    lo_on, lo_off = cfg.law.lockout_seconds()
+    fin = lambda x: x if math.isfinite(x) else None   # noqa: E731  (JSON has no inf)
+    return {"agent": agent_id, "shortest_on_s": fin(on), "shortest_off_s": fin(off), "lockout_on_s": lo_on,
+            "lockout_off_s": lo_off, "switches": len(room.edges), "max_dt_s": max_dt, "T": room.T,
+            "hours": room.t / 3600.0, "dm": room.dm, "worst_C": room.worst, "on_time_s": room.on_time,
+            "energy_kWh": room.P * room.on_time / 3600.0}
+
+
+def main(argv: list[str]) -> int:
+    from edge_agent.config import AgentConfig
+    from edge_agent.worker import Worker
+    from tclfleet.fleet.spec import read_spec, stop_event, zenoh_factory
+
+    spec = read_spec(argv, "tests/helpers/io_worker.py")
+    if spec is None:
+        return 2
+    done = stop_event()          # chained behind the relays' SIGTERM handler (edge_agent.io.safety.ExitGuard)
+    cfgs = [AgentConfig(**d) for d in spec["agents"]]
+    rooms = {}
+    for c in cfgs:
+        ind, rel = c.io.indoor, c.io.relay
+        rooms[c.id] = MeteredRoom(ind.w1_dir, ind.sensor_id, rel.pin, c.P, c.R, c.C, c.Ta, c.T0,
+                                  active_high=rel.active_high, band=(c.Ts - c.delta / 2, c.Ts + c.delta / 2))
+    b = spec["bench"]
+    bench = Bench(list(rooms.values()), speedup=b["speedup"], step_s=b["step_s"], write_s=b["write_s"])
+    bench.record = False
+    bench.start()
+    w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"], open_pace_s=spec.get("open_pace_s", 0.01),
+               open_deadline_s=spec.get("open_deadline_s", 0.0))
+    for c in cfgs:
+        w.add_agent(c)
+    w.start()
+    # SIGTERM: freeze the rooms, then the relays' handler (every relay OFF) hands on to ``done``
+    relays_off = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum, frame):
+        bench.stop()
+        if callable(relays_off):
+            relays_off(signum, frame)
+        done.set()
+    signal.signal(signal.SIGTERM, on_term)
+    print(f"device worker up: {len(cfgs)} agents on mock pins, rooms at {b['speedup']:g}x", flush=True)
+    done.wait()
+    bench.stop()
+    records = [room_record(c.id, rooms[c.id], c, bench.max_dt) for c in cfgs]
+    counters = {a.id: dict(a.counters) for a in w.agents.values()}
+    t = time.monotonic()
+    for a in list(w.agents.values()):
+        a.law.close()
+    w.stop()
+    out = Path(spec["dump"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"rooms": records, "counters": counters, "max_dt_s": bench.max_dt}))
+    tmp.replace(out)
+    print(f"device worker stopped in {time.monotonic() - t:.2f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    threading.current_thread().name = "io-worker"
+    sys.exit(main(sys.argv[1:]))

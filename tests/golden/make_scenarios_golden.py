@@ -22,15 +22,16 @@ import msgspec
 HERE = Path(__file__).parent
 SCENARIOS = HERE.parent.parent / "tclfleet" / "scenarios"
 GOLDEN = HERE / "scenarios.json"
+LOCATION = ("source", "weather_dir")   # where a scenario was read from, not what it means
 
 
 def canon(o: Any) -> Any:
     """A runtime scenario object as JSON: dataclasses tagged with their class, ``source`` (the
-    raw file) left out. Compare :func:`dumps` texts, not objects: JSON keeps ``4.0`` apart
+    raw file) and ``weather_dir`` (where the file was read from: a checkout's path) left out. Compare :func:`dumps` texts, not objects: JSON keeps ``4.0`` apart
     from ``4``, Python's ``==`` does not."""
     if dataclasses.is_dataclass(o):
         return {"__class__": type(o).__name__,
-                **{f.name: canon(getattr(o, f.name)) for f in dataclasses.fields(o) if f.name != "source"}}
+                **{f.name: canon(getattr(o, f.name)) for f in dataclasses.fields(o) if f.name not in LOCATION}}
     if isinstance(o, msgspec.Struct):
         return {"__class__": type(o).__name__, **{f: canon(getattr(o, f)) for f in o.__struct_fields__}}
     if o is msgspec.UNSET:

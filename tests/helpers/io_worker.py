@@ -96,15 +96,17 @@ def main(argv: list[str]) -> int:
     bench.stop()
     records = [room_record(c.id, rooms[c.id], c, bench.max_dt) for c in cfgs]
     counters = {a.id: dict(a.counters) for a in w.agents.values()}
-    t = time.monotonic()
-    for a in list(w.agents.values()):
-        a.law.close()
-    w.stop()
+    # the record first: closing 25 Zenoh sessions can outlast the supervisor's grace on a loaded
+    # machine (SIGKILL then), and what the rooms saw is complete already
     out = Path(spec["dump"])
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps({"rooms": records, "counters": counters, "max_dt_s": bench.max_dt}))
     tmp.replace(out)
+    t = time.monotonic()
+    for a in list(w.agents.values()):
+        a.law.close()
+    w.stop()
     print(f"device worker stopped in {time.monotonic() - t:.2f} s", flush=True)
     return 0
 

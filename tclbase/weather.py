@@ -22,7 +22,6 @@ References
 from __future__ import annotations
 
 import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -227,10 +226,6 @@ class BuildingWeather:
 
     def outdoor(self, t: ArrayLike) -> NDArray[np.float64]:
         return self.series.at(t)[0]
-
-
-def hours(duration: float) -> int:
-    return int(math.ceil(duration / 3600.0))
 
 
 __all__ = ["BuildingWeather", "building_ambient", "WeatherError", "WeatherSeries", "load_weather", "read_tmy", "read_weather_csv",

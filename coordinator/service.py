@@ -44,7 +44,7 @@ from .fleet_view import FleetView
 from .intake import Intake
 from .restart_state import RestartState
 from .service_config import CoordinatorConfig
-from .slots import assign_slots, balanced_slots, moved
+from .slots import SlotBook, balanced_slots, moved
 
 log = logging.getLogger("coordinator.service")
 
@@ -111,6 +111,7 @@ class Coordinator:
         self.mode = cfg.mode
         self.alpha_override: float | None = None
         self._balanced = False
+        self.slot_book = SlotBook(cfg.slot_hold_s)   # absent agents' slots held through short absences
         self.publish_failing_since: float | None = None   # monotonic s of the first failed command in a row
         self.requests = None
         if operators:
@@ -398,6 +399,7 @@ class Coordinator:
                 if old:
                     self.view.counters["slots_adopted"] = self.view.counters.get("slots_adopted", 0) + 1
                     self._balanced = True       # whatever layout was in force stays (balanced or contiguous)
+                    self.slot_book.reset(old)
             # own duty cycles from the hellos, or from telemetry (dnat) for agents whose hello this
             # coordinator missed (it started after them)
             duties = {a: v["dnat"] for a, v in self.view.latest.items() if a in live and "dnat" in v}
@@ -414,9 +416,12 @@ class Coordinator:
             order = sorted(live)
             k = balanced_slots(np.array([duties[a] for a in order]))
             slots = {a: int(x) for a, x in zip(order, k)}
+            self.slot_book.reset(slots)
         else:
-            slots = assign_slots(old, live)
-        n = max(len(slots), 1)
+            # an absent agent's slot is held for slot_hold_s, then the layout compacts (SlotBook)
+            slots = self.slot_book.update(live, time.time())
+        n = max(len(slots), 1)                       # the live fleet the command addresses
+        n_layout = max(self.slot_book.n_layout, n)   # the slots α tiles, held ones included
         if self.alpha_override is not None:
             alpha = self.alpha_override
         elif self._follow_alpha is not None:
@@ -424,11 +429,13 @@ class Coordinator:
         elif self.alpha_for is not None:
             alpha = float(self.alpha_for(self.view))
         elif self.cfg.alpha == "flat":
-            alpha = 2 * math.pi / n
+            alpha = 2 * math.pi / n_layout
         else:
             alpha = float(self.cfg.alpha)
         body = {"epoch": float(self.epoch), "speedup": float(self.cfg.speedup), "alpha": float(alpha),
                 "mode": mode, "n": int(n), "slots": slots}
+        if n_layout > n:
+            body["layout"] = int(n_layout)
         fref = self.reference_frequency()
         if fref is not None:
             body["fref"] = fref
@@ -442,5 +449,5 @@ class Coordinator:
             self.view.slots = slots
             self.view.alpha = alpha
             self.view.commands += 1
-        self._emit("command", {"ts": time.time(), "n": n, "alpha": alpha, "mode": mode,
+        self._emit("command", {"ts": time.time(), "n": n, "n_layout": n_layout, "alpha": alpha, "mode": mode,
                                "moved": moved(old, slots), "bytes": len(raw)})

@@ -30,6 +30,7 @@ FILE_FIELDS = {
     "zenoh_config": ("zenoh", "config"), "connect": ("zenoh", "connect"),
     "mode": ("commands", "mode"), "alpha": ("commands", "alpha"), "speedup": ("commands", "speedup"),
     "ttl": ("commands", "ttl_s"), "resign": ("commands", "resign_s"),
+    "slot_hold": ("commands", "slot_hold_s"),
     "follow": ("follow", "signal"), "window": ("follow", "window_s"), "pjm_day": ("follow", "pjm_day"),
     "pjm_time_scale": ("follow", "pjm_time_scale"),
     "regulate": ("regulate", "signal"), "capacity": ("regulate", "capacity"),
@@ -79,6 +80,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ttl", type=float, help=f"command lifetime, s (agents fall back to their thermostat when it "
                                              f"lapses; default {cm.ttl_s:g})")
     p.add_argument("--resign", type=float, help=f"re-sign period, s (< ttl; default {cm.resign_s:g})")
+    p.add_argument("--slot-hold", type=float, help=f"how long an absent agent's phase slot is held for its return "
+                                                   f"before the layout compacts, s (default {cm.slot_hold_s:g})")
     p.add_argument("--seq-file", help="file keeping the last sequence number across restarts")
     p.add_argument("--store", help=f"SQLite telemetry store (default {co.store})")
     p.add_argument("--run-name", dest="name", help=f"run name in the store (default {co.name})")
@@ -240,7 +243,8 @@ def _run(args: argparse.Namespace) -> int:
             raise UsageError(f"--alpha must be 'flat' or a number, got {args.alpha!r}") from None
     try:
         cfg = CoordinatorConfig(fleet=args.fleet, key=key, mode=args.mode, alpha=alpha, speedup=args.speedup,
-                                ttl_s=args.ttl, resign_every_s=args.resign, seq_file=args.seq_file)
+                                ttl_s=args.ttl, resign_every_s=args.resign, slot_hold_s=args.slot_hold,
+                                seq_file=args.seq_file)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):

@@ -31,6 +31,8 @@ class CoordinatorConfig:
     inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
     inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
     retry_s: float = 1.0           # a command that could not be signed or sent (disk full) is retried after this
+    slot_hold_s: float = 60.0      # an absent agent's slot is held this long (wall s) before the layout
+                                   # compacts: a partition that heals moves nobody (coordinator.slots)
     baseline: str = "hellos"       # the signed baseline and fref: "hellos", or the fleet's estimate
                                    # ("fleet", "gossip") when they move with the weather (coordinator.baseline)
 
@@ -47,6 +49,8 @@ class CoordinatorConfig:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (isinstance(self.learn_s, (int, float)) and math.isfinite(self.learn_s) and 0 <= self.learn_s <= 60):
             raise ValueError(f"learn_s must be a number of seconds in [0, 60], got {self.learn_s!r}")
+        if not (isinstance(self.slot_hold_s, (int, float)) and math.isfinite(self.slot_hold_s) and self.slot_hold_s >= 0):
+            raise ValueError(f"slot_hold_s must be a number of seconds >= 0, got {self.slot_hold_s!r}")
         from .baseline import BASELINES
         if self.baseline not in BASELINES:
             raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")

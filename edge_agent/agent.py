@@ -124,6 +124,7 @@ class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting, Agen
                                    lambda: self.clock.speedup)
         self.clock_offset = ClockOffset()   # measured from the coordinator's signed timestamps (edge_agent.io.timesync)
         self.mode, self.alpha, self.slot = cfg.initial_mode, 0.0, 0
+        self.indicator = False            # this agent holds the lowest slot in force (the totals' slot-0 indicator)
         self.cmd_expires: float | None = None
         if cfg.command_key_file or cfg.command_key is not None:
             # commanded by a coordinator: the initial mode holds as long as one command would

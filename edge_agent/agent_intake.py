@@ -186,6 +186,9 @@ class CommandIntake:
         self.alpha = float(b["alpha"])
         self.mode = b["mode"]
         self.slot = int(b["slots"].get(self.id, 0))
+        # the slot-0 indicator of the gossiped totals: the lowest slot in force (slot 0's holder
+        # may be away while the coordinator holds its slot: coordinator.slots.SlotBook)
+        self.indicator = self.id in b["slots"] and self.slot == min(b["slots"].values())
         self.cmd_seq, self.cmd_expires = payload["seq"], payload["expires"]
         self.n_signed = int(b["n"])
         if self.screen is not None:

@@ -40,7 +40,7 @@ class Regulation:
         joined to the running-sum consensus when it carries totals. ``d`` is its natural duty now
         (under weather it moves: ``d_totals``, edge_agent.agent_weather), so Σ P d is the fleet's baseline now."""
         P = self.cfg.P
-        iota = 1.0 if (self.cmd_seq >= 0 and self.slot == 0) else 0.0
+        iota = 1.0 if (self.cmd_seq >= 0 and self.indicator) else 0.0
         vals = [iota, P, P * self.d_totals] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
         if self.gossips_totals:
             self.cons.inject(vals)

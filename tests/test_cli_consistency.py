@@ -147,6 +147,7 @@ MEANINGS = {
     "--request-timeout": "seconds to wait for the coordinator",
     "--request-ttl": "validity of a signed request",
     "--resign": "re-sign period",
+    "--slot-hold": "how long an absent agent's phase slot is held",
     "--role": "role to install",
     "--root": "install root",
     "--router": "a router",

@@ -67,6 +67,8 @@ class CommandsTable(Struct, forbid_unknown_fields=True):
     speedup: Speedup = 1.0                  # --speedup
     ttl_s: PositiveSeconds = 30.0           # --ttl
     resign_s: PositiveSeconds = 10.0        # --resign
+    slot_hold_s: Annotated[float, Meta(ge=0, le=86400, description=(   # --slot-hold
+        "an absent agent's phase slot is held this long for its return before the layout compacts, s"))] = 60.0
 
     def __post_init__(self) -> None:
         if self.resign_s >= self.ttl_s:

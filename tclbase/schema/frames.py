@@ -330,17 +330,25 @@ class CommandBody(Struct, forbid_unknown_fields=True):
     fref: Annotated[float, Meta(gt=0.0, le=1000.0, description=(
         "reference frequency, Hz: trimmed mean of the live agents' announced fnat; the agents' "
         "law frequency stays within [consensus] anchor_tol of it"))] | UnsetType = UNSET
+    # slots held for absent agents (coordinator.slots.SlotBook) leave the layout wider than the
+    # live fleet ``n``: slots then lie in [0, layout) and α tiles the layout
+    layout: Annotated[int, Meta(ge=1, le=MAX_N, description=(
+        "slots the layout spans (≥ n: absent agents' slots held); absent: n"))] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
+        span = self.n if self.layout is UNSET else self.layout
+        if span < self.n:
+            raise invalid("range", "layout", f"{span} must be >= n = {self.n}")
         if len(self.slots) > self.n:
             raise invalid("range", "slots", f"{len(self.slots)} entries, more than n = {self.n}")
         bad = first_bad_name(self.slots)
         if bad is not None:
             raise invalid("schema", "slots (a key)",
                           f"{bad[:80]!r}: {NAME_RULE}")
-        if self.slots and max(self.slots.values()) >= self.n:
-            aid, k = next((a, k) for a, k in self.slots.items() if k >= self.n)
-            raise invalid("range", f"slots.{aid}", f"{k} must be in [0, n = {self.n})")
+        if self.slots and max(self.slots.values()) >= span:
+            aid, k = next((a, k) for a, k in self.slots.items() if k >= span)
+            what = "n" if self.layout is UNSET else "layout"
+            raise invalid("range", f"slots.{aid}", f"{k} must be in [0, {what} = {span})")
 
 
 class SignalBody(Struct, forbid_unknown_fields=True):

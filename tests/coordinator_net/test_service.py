@@ -97,10 +97,16 @@ def test_forged_and_replayed_commands_are_rejected(net):
 
 def test_leave_and_join_reassign_slots(net):
     coord, agents, w = net["coord"], net["agents"], net["worker"]
+    coord.slot_book.hold_s = 4.0       # the default (60 s) outlasts the test: a short hold, same code
     gone = agents[5]
+    before = {a.id: a.slot for a in agents}
     w.remove_agent(gone.id)
     assert wait_for(lambda: len(coord.view.live) == N - 1 and gone.id not in coord.view.slots, 15)
     survivors = [a for a in agents if a is not gone]
+    # within the hold nobody moves and α still tiles the N slots (the absent one's held)
+    assert {a.id: a.slot for a in survivors} == {a: k for a, k in before.items() if a != gone.id}
+    assert all(abs(a.alpha - 2 * math.pi / N) < 1e-12 for a in survivors)
+    # the hold expires at a re-sign (every 2 s): the layout compacts
     assert wait_for(lambda: sorted(a.slot for a in survivors) == list(range(N - 1)), 15)
     assert wait_for(lambda: all(abs(a.alpha - 2 * math.pi / (N - 1)) < 1e-12 for a in survivors), 15)
     new = w.add_agent(AgentConfig(id="newcomer", fleet=FLEET, neighbours=["a0", "a1"], f=0.003, d=0.45,

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from msgspec.structs import replace
 
-from coordinator.slots import balanced_slots  # noqa: F401  (re-exported for the simulator)
+from coordinator.slots import balanced_slots, horizon_slots  # noqa: F401  (balanced_slots re-exported for the simulator)
 from edge_agent.law import (
     ComfortAccumulator,
     ImplicitConsensus,
@@ -80,8 +80,14 @@ def initial_state(sc: Scenario, p: TCLParams, rng: np.random.Generator) -> tuple
     st = TCLState(T=T0, s=(rng.random(n) < p.d).astype(np.int8), theta=theta0, f=p.f_nat.copy())
     if sc.law_settings.arc_anchor == "start":   # regulation from t = 0: no arc move when the signal starts
         st.duty, st.arc = p.d.copy(), start_anchored_arcs(p.d)
-    slots = rng.permutation(n) if sc.slots == "random" else balanced_slots(layout_duty(sc, p)) if sc.slots == "balanced" \
-        else np.arange(n)
+    if sc.slots == "random":
+        slots = rng.permutation(n)
+    elif sc.slots == "balanced":
+        D = layout_forecast(sc, p)
+        slots = balanced_slots(layout_duty(sc, p)) if D is None else \
+            horizon_slots(D, p.P, edges=sc.law_settings.arc_edges, seed=sc.seed)
+    else:
+        slots = np.arange(n)
     return st, slots
 
 
@@ -97,6 +103,26 @@ def layout_duty(sc: Scenario, p: TCLParams) -> np.ndarray:
     clim = climate(sc, p)
     return ambient_cycle(p.R, p.C, p.P, clim.ambient(float(sc.regulation.start)), p.Ts, p.delta,
                          clim.Ta_lo, clim.Ta_hi)[1]
+
+
+FORECAST_STEP_S = 1800.0   # the duty forecast a weather-driven layout is balanced over: every half hour
+
+
+def layout_forecast(sc: Scenario, p: TCLParams) -> np.ndarray | None:
+    """A weather-driven regulation run's duty forecast (T, N): each TCL's natural duty at its own
+    ambient every :data:`FORECAST_STEP_S` over the regulation, from its start (the weather file is
+    the forecast; a real fleet's comes from its weather service). None otherwise. Balanced slots
+    are then laid out to stay balanced over it (:func:`coordinator.slots.horizon_slots`: at N =
+    1,000 the Miami afternoon's last hours score 0.97-0.98 instead of 0.93)."""
+    if sc.weather is None or sc.regulation is None:
+        return None
+    from edge_agent.law.ambient import ambient_cycle
+
+    clim = climate(sc, p)
+    t0 = float(sc.regulation.start)
+    ts = t0 + np.arange(0.0, float(sc.regulation.duration) + 1e-9, FORECAST_STEP_S)
+    return np.array([ambient_cycle(p.R, p.C, p.P, clim.ambient(t), p.Ts, p.delta, clim.Ta_lo, clim.Ta_hi)[1]
+                     for t in ts])
 
 
 def build_fleet(sc: Scenario, rng: np.random.Generator) -> TCLParams:

@@ -5,9 +5,10 @@ commands and records what the fleet did.
 
 * **Membership** — the liveliness tokens ``tclfleet/<fleet>/alive/<id>`` (a SIGKILLed agent's
   token vanishes within milliseconds, a stopped one after the link lease).
-* **Slots** — :func:`coordinator.slots.assign_slots` on every membership change (debounced),
-  and α = 2π/N (``alpha = "flat"``), a fixed α, or the α a delay calculator picks for a
-  requested P_norm.
+* **Slots** — :class:`coordinator.slots.SlotBook` on every membership change (debounced): an
+  absent agent's slot is held ``slot_hold_s`` (a partition that heals moves nobody), then the
+  layout compacts (:func:`coordinator.slots.assign_slots`); α = 2π/(slots in the layout)
+  (``alpha = "flat"``), a fixed α, or the α a delay calculator picks for a requested P_norm.
 * **Commands** — signed by :class:`edge_agent.auth.CommandSigner`, put on
   ``tclfleet/<fleet>/cmd/state`` on every change and re-signed before they expire (an agent
   that stops hearing the coordinator keeps the last command until it expires, then falls back to
@@ -418,10 +419,8 @@ class Coordinator:
             slots = {a: int(x) for a, x in zip(order, k)}
             self.slot_book.reset(slots)
         else:
-            # an absent agent's slot is held for slot_hold_s, then the layout compacts (SlotBook)
-            slots = self.slot_book.update(live, time.time())
-        n = max(len(slots), 1)                       # the live fleet the command addresses
-        n_layout = max(self.slot_book.n_layout, n)   # the slots α tiles, held ones included
+            slots = self.slot_book.update(live, time.time())   # absent agents' slots held, then compacted
+        n, n_layout = max(len(slots), 1), max(self.slot_book.n_layout, len(slots), 1)   # live; slots α tiles
         if self.alpha_override is not None:
             alpha = self.alpha_override
         elif self._follow_alpha is not None:
@@ -433,9 +432,7 @@ class Coordinator:
         else:
             alpha = float(self.cfg.alpha)
         body = {"epoch": float(self.epoch), "speedup": float(self.cfg.speedup), "alpha": float(alpha),
-                "mode": mode, "n": int(n), "slots": slots}
-        if n_layout > n:
-            body["layout"] = int(n_layout)
+                "mode": mode, "n": int(n), "slots": slots, **({"layout": int(n_layout)} if n_layout > n else {})}
         fref = self.reference_frequency()
         if fref is not None:
             body["fref"] = fref

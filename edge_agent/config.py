@@ -220,9 +220,28 @@ def agent_config(data: dict[str, Any], base_dir: Path | None = None) -> AgentCon
             command_key_file=path(f.command.key_file), command_next_key_file=path(f.command.next_key_file),
             harness_control=h.control, harness_key_file=path(h.key_file),
             max_clock_offset_s=h.max_clock_offset_s, max_clock_skew_ppm=h.max_clock_skew_ppm,
-            io=_io_paths(f.io, path))
+            io=_io_paths(f.io, path), weather=None if f.weather is None else agent_weather(f.weather, a.seed, base_dir))
     except FaultSpecError as e:
         raise ConfigError(f"faults: {e}") from None
+
+
+def agent_weather(tab, seed: int, base_dir: Path | None = None) -> dict[str, Any]:
+    """The configuration's ``weather`` (:mod:`edge_agent.agent_weather`) from an agent file's
+    ``[weather]`` table: the series read once (:func:`tclbase.weather.load_weather`; a TMY file
+    needs pvlib, the ``[sim]`` extra; a CSV ``t_s,Ta[,ghi]`` does not) and this building's
+    coefficients — a number as given, a ``[lo, hi]`` drawn from the agent's ``seed`` (as a fleet
+    draws them, :meth:`tclbase.weather.BuildingWeather.draw`). Errors name ``weather``."""
+    from tclbase.weather import BuildingWeather, WeatherError, load_weather
+
+    from .agent_weather import WEATHER_STEP_S
+
+    try:
+        series = load_weather(tab, base_dir)
+        b = BuildingWeather.draw(series, tab, 1, seed, min(86400.0, float(series.t_s[-1])))
+    except WeatherError as e:
+        raise ConfigError(str(e)) from None
+    return {"series": series.as_table(), "Ta_mean": float(b.Ta_mean), "offset": float(b.offset[0]),
+            "scale": float(b.scale[0]), "solar": float(b.solar[0]), "step_s": WEATHER_STEP_S}
 
 
 

@@ -18,6 +18,7 @@ from .faults import FaultsTable
 from .io import IoTable
 from .law import LawConfig
 from .types import MAX_POWER, Celsius, Name, Names, UnixTime
+from .weather import WeatherTable
 
 Path_ = Annotated[str, Meta(min_length=1, max_length=4096, description="path, relative to the file's folder")]
 
@@ -174,6 +175,9 @@ class AgentFile(_Table):
     zenoh: Annotated[ZenohTable, Meta(description="the Zenoh session")] = field(default_factory=ZenohTable)
     faults: Annotated[FaultsTable, Meta(description="fault injection")] = field(default_factory=FaultsTable)
     io: Annotated[IoTable, Meta(description="relay and sensors (tclbase.schema.io)")] = field(default_factory=IoTable)
+    weather: Annotated[WeatherTable, Meta(description=(
+        "the weather this TCL's building sees (tclbase.schema.weather): fleet time 0 is the file's start; "
+        "a [lo, hi] offset/scale/solar is drawn from [agent] seed"))] | None = None
 
 
 class FaultsFile(_Table):

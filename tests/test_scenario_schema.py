@@ -167,7 +167,7 @@ def _fleet(**patch) -> dict:
     ({"nemesis__0__fault": "meteor"}, "nemesis[0].fault", "schema"),   # unknown fault kind
     ({"phases": [{"t_s": float(i)} for i in range(MAX_PHASES + 1)]}, "phases", "schema"),   # oversize arrays
     ({"nemesis": [{"t_s": 1.0, "fault": "forge"}] * (MAX_NEMESIS + 1)}, "nemesis", "schema"),
-    ({"checkers__enabled": ["consensus"] * 9}, "checkers.enabled", "schema"),
+    ({"checkers__enabled": ["consensus"] * 10}, "checkers.enabled", "schema"),
     ({"phases": []}, "phases", "schema"),
     ({"nemesis__0__t_s": 140}, "nemesis[0].t_s", "range"),            # cross-field rules
     ({"nemesis": [{"t_s": 1.0, "fault": "kill", "count": 301}]}, "nemesis[0].count", "range"),

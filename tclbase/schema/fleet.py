@@ -15,6 +15,7 @@ from msgspec import UNSET, Meta, UnsetType, field
 from .configs import DefencesTable
 from .core import invalid
 from .frames import Mode
+from .io import SafetyTable
 from .law import LawConfig
 from .nemesis import MAX_HOSTS, NET_FAULTS, FleetSize, NemesisFault
 from .scenarios import (
@@ -43,8 +44,14 @@ from .types import Name, NonNegative, Positive, PositiveSeconds, Probability, Se
 from .weather import WeatherTable
 
 HOSTING = ("shared", "sessions", "processes")
-CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation", "byzantine")
-DEFAULT_CHECKERS = CHECKERS[:-1]   # byzantine judges runs with hostile agents only: named where it applies
+# what the agents switch and measure: their thermal models (emulated), or device agents on mock pins
+# wired to emulated rooms in their worker processes (tclfleet.fleet.devices)
+FLEET_IO = ("emulated", "mock_devices")
+MAX_DEVICES_PER_WORKER = 26    # a Raspberry Pi's header: BCM 2..27, one relay pin per agent
+CHECKERS = ("consensus", "desync", "comfort", "command_safety", "liveness", "accounting", "regulation", "byzantine",
+            "lockout")
+# byzantine judges runs with hostile agents only, lockout device fleets only: each named where it applies
+DEFAULT_CHECKERS = tuple(c for c in CHECKERS if c not in ("byzantine", "lockout"))
 
 
 class FleetTable(_Table):
@@ -53,6 +60,10 @@ class FleetTable(_Table):
     n: Annotated[int, Meta(ge=2, le=MAX_FLEET, description="number of agents")]
     id: Annotated[Name | UnsetType, Meta(description="the fleet's name in its key expressions (absent: the scenario's name)")] = UNSET
     hosting: Annotated[Literal[HOSTING], Meta(description="shared: agents share their worker's Zenoh session; sessions: a session per agent; processes: a process per agent")] = "shared"
+    io: Annotated[Literal[FLEET_IO], Meta(description=(
+        "emulated: each agent's thermal model is its TCL; mock_devices: device agents ([io] backend = device: a relay "
+        "on gpiozero's mock pins, a DS18B20 read through w1thermsensor), each wired to an emulated room in its worker "
+        "process ([devices]; at most 26 agents per worker)"))] = "emulated"
     agents_per_worker: Annotated[FleetSize, Meta(description="agents per worker process (shared, sessions)")] = 100
     topology: Annotated[Topology, Meta(description="the gossip graph (complete: n <= 50)")] = "ring_chords"
     degree: Annotated[Degree, Meta(description="random_regular / small_world degree")] = 4
@@ -63,6 +74,9 @@ class FleetTable(_Table):
     def __post_init__(self) -> None:
         if self.topology == "complete" and self.n > 50:
             raise invalid("range", "topology", "complete gossip graphs are for n <= 50")
+        if self.io == "mock_devices" and self.hosting != "processes" and self.agents_per_worker > MAX_DEVICES_PER_WORKER:
+            raise invalid("range", "agents_per_worker", f"io = 'mock_devices' hosts at most {MAX_DEVICES_PER_WORKER} "
+                          "agents per worker (one relay pin each on a Pi's header, BCM 2..27)")
 
 
 class FleetTcl(_Table):
@@ -183,6 +197,27 @@ class FleetHosts(_Table):
         description="gossip on TCP, or best effort on a UDP link beside the session's TCP one")] = "tcp"
 
 
+class FleetDevices(_Table):
+    """``[devices]`` (only with ``fleet.io = "mock_devices"``): the mock devices of a device fleet.
+    Each agent of a worker gets the relay pin BCM 2 + its place in the worker on gpiozero's
+    MockFactory and a DS18B20 in the worker's fake ``/sys/bus/w1/devices`` (the run folder's
+    ``w1/<worker>``); the worker steps the agents' rooms (``edge_agent.io.bench``) at ``step_s``:
+    the pin drives the room, the room rewrites the sensor's file every ``write_s``. ``safety``:
+    overrides of the agents' ``[io.safety]`` (declared there; device s = wall s x clock.speedup)
+    over the harness's own: poll_s 0.2, max_age_s 60, stuck_s 300, fault_timeout_s 600, stall_s 60
+    (what a 20x fleet on a loaded 2-core machine holds), the other keys at [io.safety]'s defaults."""
+
+    step_s: Annotated[float, Meta(ge=0.001, le=1.0, description="the rooms' step, wall s")] = 0.02
+    write_s: Annotated[float, Meta(ge=0.001, le=10.0, description="each room rewrites its sensor file this often, wall s")] = 0.1
+    safety: Annotated[SafetyTable | UnsetType, Meta(description=(
+        "overrides of the agents' [io.safety]; a key absent: the harness's (poll_s 0.2, max_age_s 60, stuck_s 300, "
+        "fault_timeout_s 600, stall_s 60), else [io.safety]'s default"))] = UNSET
+
+    def __post_init__(self) -> None:
+        if self.write_s < self.step_s:
+            raise invalid("range", "write_s", f"must be at least step_s = {self.step_s:g}")
+
+
 class FleetScenarioFile(_Table, kw_only=True):
     """A fleet-harness scenario (``tclfleet fleet run``): the workload, the phase schedule and
     the nemesis schedule."""
@@ -207,9 +242,17 @@ class FleetScenarioFile(_Table, kw_only=True):
     regulation: FleetRegulation = field(default_factory=FleetRegulation)
     hosts: Annotated[FleetHosts | None, Meta(description="emulated hosts (absent: one, the machine)")] = None
     weather: Annotated[WeatherTable | UnsetType, Meta(description="the outdoor temperature each agent sees (absent: the constant tcl.Ta)")] = UNSET
+    devices: Annotated[FleetDevices | UnsetType, Meta(description="with fleet.io = mock_devices: the mock devices (absent: the defaults)")] = UNSET
 
     def __post_init__(self) -> None:
         n = self.fleet.n
+        devices = self.fleet.io == "mock_devices"
+        if self.devices is not UNSET and not devices:
+            raise invalid("schema", "devices", "needs fleet.io = 'mock_devices'")
+        if "lockout" in self.checkers.enabled and not devices:
+            raise invalid("schema", "checkers.enabled", "lockout judges the relay pins of fleet.io = 'mock_devices'")
+        if devices and self.weather is not UNSET:
+            raise invalid("schema", "weather", "not with fleet.io = 'mock_devices' (each room's ambient is its tcl.Ta)")
         k = self.hosts.count if self.hosts is not None else 0
         if self.hosts is not None and (self.router.endpoint is not None or self.router.count != 1):
             raise invalid("schema", "router", "with [hosts], each host runs its own router")

@@ -321,19 +321,15 @@ class CommandBody(Struct, forbid_unknown_fields=True):
     alpha: Annotated[float, Meta(ge=0.0, le=TWO_PI, description="phase separation, rad")]
     mode: Mode
     n: Annotated[int, Meta(ge=1, le=MAX_N)]
-    # keyed by agent name (the Name rule is checked below, once for all keys: a command lists
-    # every agent, and every agent decodes it)
+    # keyed by agent name (the Name rule checked once for all keys below: every agent decodes it)
     slots: Annotated[dict[KeyName, Annotated[int, Meta(ge=0, le=MAX_N)]], Meta(max_length=MAX_SLOTS)]
-    # the consensus anchor (PROTOCOL.md §3, "what one neighbour can do"): a robust mean of the
-    # natural frequencies the live agents announced; an agent's law runs within [consensus]
-    # anchor_tol of it whatever its neighbours gossip (absent: no anchor, as before)
+    # the consensus anchor (PROTOCOL.md §3, "what one neighbour can do"): an agent's law runs
+    # within [consensus] anchor_tol of it whatever its neighbours gossip (absent: no anchor)
     fref: Annotated[float, Meta(gt=0.0, le=1000.0, description=(
         "reference frequency, Hz: trimmed mean of the live agents' announced fnat; the agents' "
         "law frequency stays within [consensus] anchor_tol of it"))] | UnsetType = UNSET
-    # slots held for absent agents (coordinator.slots.SlotBook) leave the layout wider than the
-    # live fleet ``n``: slots then lie in [0, layout) and α tiles the layout
-    layout: Annotated[int, Meta(ge=1, le=MAX_N, description=(
-        "slots the layout spans (≥ n: absent agents' slots held); absent: n"))] | UnsetType = UNSET
+    layout: Annotated[int, Meta(ge=1, le=MAX_N, description=(   # coordinator.slots.SlotBook
+        "slots the layout spans (≥ n: absent agents' slots held; slots lie in [0, layout), α tiles it); absent: n"))] | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         span = self.n if self.layout is UNSET else self.layout
@@ -343,12 +339,10 @@ class CommandBody(Struct, forbid_unknown_fields=True):
             raise invalid("range", "slots", f"{len(self.slots)} entries, more than n = {self.n}")
         bad = first_bad_name(self.slots)
         if bad is not None:
-            raise invalid("schema", "slots (a key)",
-                          f"{bad[:80]!r}: {NAME_RULE}")
+            raise invalid("schema", "slots (a key)", f"{bad[:80]!r}: {NAME_RULE}")
         if self.slots and max(self.slots.values()) >= span:
             aid, k = next((a, k) for a, k in self.slots.items() if k >= span)
-            what = "n" if self.layout is UNSET else "layout"
-            raise invalid("range", f"slots.{aid}", f"{k} must be in [0, {what} = {span})")
+            raise invalid("range", f"slots.{aid}", f"{k} must be in [0, {'n' if self.layout is UNSET else 'layout'} = {span})")
 
 
 class SignalBody(Struct, forbid_unknown_fields=True):

@@ -14,7 +14,11 @@ checker            limits (``[checkers]``)                     judged by
 ``liveness``       ``liveness_gap_s``                          :func:`~tclfleet.fleet.framecheck.check_liveness`
 ``accounting``     ``accounting_slack``                        :func:`~tclfleet.fleet.framecheck.check_accounting`
 ``byzantine``      ``byzantine_*``                             :func:`~tclfleet.fleet.byzcheck.check_byzantine`
+``lockout``        (the law's lock-outs; device fleets only)   :func:`~tclfleet.fleet.devicecheck.check_lockout`
 =================  ==========================================  =========================================
+
+A device fleet's (``[fleet] io = "mock_devices"``) comfort is judged on its rooms' true temperatures
+too (:func:`tclfleet.fleet.devicecheck.check_comfort`).
 """
 
 from __future__ import annotations
@@ -24,9 +28,10 @@ from pathlib import Path
 
 from .byzcheck import check_byzantine
 from .consensuscheck import check_consensus
+from .devicecheck import check_comfort, check_lockout
 from .framecheck import check_accounting, check_command_safety, check_liveness
 from .history import Run, load_history
-from .powercheck import check_comfort, check_desync, check_regulation
+from .powercheck import check_desync, check_regulation
 from .scenario import FleetScenario
 from .verdict import Verdict
 
@@ -34,7 +39,7 @@ from .verdict import Verdict
 CHECKERS: dict[str, Callable[..., Verdict]] = {
     "consensus": check_consensus, "desync": check_desync, "comfort": check_comfort,
     "command_safety": check_command_safety, "liveness": check_liveness, "accounting": check_accounting,
-    "regulation": check_regulation, "byzantine": check_byzantine,
+    "regulation": check_regulation, "byzantine": check_byzantine, "lockout": check_lockout,
 }
 
 

@@ -204,6 +204,7 @@ class FleetRun(InfraControl, AgentControl):
         for c in self.sup.by_role("worker"):
             if c.stopped:
                 self.sup.signal(c.name, signal.SIGCONT)
+        self.end_agents()    # device workers: their rooms' records first (runagents)
         self.sup.shutdown(timeout=10.0)
         if hasattr(self, "observer"):
             self.observer.stop()

@@ -5,6 +5,7 @@ the nemesis injects (:class:`AgentControl`, part of :class:`tclfleet.fleet.run.F
 
 from __future__ import annotations
 
+import logging
 import signal
 import time
 from typing import Any
@@ -17,6 +18,9 @@ from edge_agent.fleetkeys import generate_key
 from tclbase import keyexpr, topology
 
 from .runsetup import agent_config, worker_spec, write_spec
+
+log = logging.getLogger("tclfleet.fleet.runagents")
+WORKER_TARGET = "tclfleet.fleet.worker_main:main"
 
 
 class AgentControl:
@@ -44,7 +48,9 @@ class AgentControl:
                 self.host_procs.setdefault(host, []).append(name)
             else:
                 endpoints, prefix = [self.site_endpoints[self._worker_no % len(self.site_endpoints)]], ()
+            target, extra = self.worker_entry(name, agents)
             spec = worker_spec(sc, name, endpoints, [self.agent_cfg[a] for a in agents])
+            spec.update(extra)
             path = self.out / "specs" / f"{name}.json"
             if sc.transport == "host":
                 # its grant: the ids this worker may speak for, signed with the fleet key (the
@@ -59,7 +65,7 @@ class AgentControl:
                             verify_grants=sc.defences.enabled)
             write_spec(self.out, name, spec)
             by_prefix.setdefault(prefix, []).append(
-                (name, "worker", "tclfleet.fleet.worker_main:main", [str(path)], agents, k * pace_s))
+                (name, "worker", target, [str(path)], agents, k * pace_s))
             self.worker_site[name] = endpoints[0]
         entries = [e for prefix, es in by_prefix.items() for e in es]
         for prefix, es in by_prefix.items():
@@ -70,6 +76,29 @@ class AgentControl:
             self.proc_agents[name] = list(agents)
             self.history.event("process_start", None, process=name, agents=agents)
         return [e[0] for e in entries]
+
+    def worker_entry(self, name: str, agents: list[str]) -> tuple[str, dict[str, Any]]:
+        """The hook for how worker ``name`` hosts ``agents``: its entry point and what its spec
+        carries besides :func:`~tclfleet.fleet.runsetup.worker_spec`'s. Device hosting
+        (``[fleet] io = "mock_devices"``, :func:`tclfleet.fleet.devices.worker_entry`) also gives
+        the agents' configurations their ``[io]`` tables."""
+        if self.sc.io == "mock_devices":
+            from .devices import worker_entry
+
+            return worker_entry(self, name, agents)
+        return WORKER_TARGET, {}
+
+    def end_agents(self) -> None:
+        """Called when the run ends, before the supervisor stops every process: device workers are
+        stopped first, each given the time to write its rooms' record, which goes into the history
+        (:func:`tclfleet.fleet.devices.stop_workers`)."""
+        if self.sc.io == "mock_devices":
+            from .devices import stop_workers
+
+            try:
+                stop_workers(self)
+            except Exception:      # whatever went wrong here, the supervisor's shutdown must follow
+                log.exception("device workers: their rooms' records were not collected")
 
     def start_agents(self) -> None:
         sc = self.sc
@@ -146,6 +175,8 @@ class AgentControl:
                 self.history.event("neighbours", b, nbrs=self.neighbours[b])
             new.append(a)
         per = 1 if self.sc.hosting == "processes" else max(1, len(new))
+        if self.sc.io == "mock_devices":   # a device worker's pins: at most agents_per_worker (<= 26)
+            per = min(per, self.sc.agents_per_worker)
         self._spawn([new[k:k + per] for k in range(0, len(new), per)], pace_s=self.sc.spawn_pace_s)
         return new
 

@@ -17,7 +17,15 @@ from msgspec import UNSET
 from msgspec.structs import asdict
 
 from tclbase.schema.configs import DefencesTable
-from tclbase.schema.fleet import CHECKERS, HOSTING, FleetCheckers, FleetHosts, FleetRegulation, FleetScenarioFile
+from tclbase.schema.fleet import (
+    CHECKERS,
+    HOSTING,
+    FleetCheckers,
+    FleetDevices,
+    FleetHosts,
+    FleetRegulation,
+    FleetScenarioFile,
+)
 from tclbase.schema.law import LawConfig
 from tclbase.schema.nemesis import FAULT_KINDS, fault_kind, fault_params
 from tclbase.schema.scenarios import angle, bounds
@@ -84,6 +92,8 @@ class FleetScenario:
     law_given: frozenset[str] = frozenset()    # the [law] keys the file gives (the rest are the law's defaults)
     weather: WeatherTable | None = None        # [weather]; None: every agent at its constant tcl.Ta
     weather_dir: str = ""                      # relative weather files are read from the scenario's folder
+    io: str = "emulated"                       # [fleet] io: emulated, or mock_devices (tclfleet.fleet.devices)
+    devices: FleetDevices | None = None        # [devices] with io = mock_devices (absent: its defaults)
 
     def fleet_weather(self):
         """The run's :class:`tclfleet.fleet.weather.FleetWeather` (read and drawn once, kept on the
@@ -160,7 +170,9 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
                        hosts=f.hosts, defences=f.consensus.defences,
                        law_given=frozenset(raw.get("law") or ()),
                        weather=None if f.weather is UNSET else f.weather,
-                       weather_dir=str(Path(source).parent) if source and f.weather is not UNSET else "")
+                       weather_dir=str(Path(source).parent) if source and f.weather is not UNSET else "",
+                       io=fl.io, devices=(f.devices if f.devices is not UNSET else FleetDevices())
+                       if fl.io == "mock_devices" else None)
     sc.fleet_weather()   # a weather file that cannot be read or does not cover the run: an error now, naming it
     return sc
 

@@ -10,6 +10,8 @@ from edge_agent.config import AgentConfig
 from edge_agent.io.bench import Bench, Room
 from edge_agent.law import LawConfig
 from tclbase import topology
+from tclfleet.fleet import devices
+from tclfleet.fleet.devices import sensor_id
 
 SPEEDUP = 100.0
 LAW = LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2)
@@ -17,15 +19,10 @@ LAW = LawConfig(dt=1.0, samples_per_tick=10, lock_gain=0.01, max_rate_dev=0.2)
 SAFETY = {"poll_s": 0.05, "max_age_s": 30.0, "stuck_s": 60.0, "fault_timeout_s": 150.0, "stall_s": 30.0}
 
 
-def sensor_id(i: int) -> str:
-    return f"{0x75a0000 + i:012x}"
-
-
 def device_io(w1_dir, pin: int, safety: dict | None = None, **kw) -> dict:
-    """The [io] table of a device agent on mock pin ``pin``, its DS18B20 numbered after the pin."""
-    return {"backend": "device", "relay": {"pin": pin, "pin_factory": "mock", "active_high": False},
-            "indoor": {"kind": "ds18b20", "sensor_id": sensor_id(pin), "w1_dir": str(w1_dir)},
-            "safety": {**SAFETY, **(safety or {})}, **kw}
+    """The [io] table of a device agent on mock pin ``pin`` (the fleet harness's,
+    :func:`tclfleet.fleet.devices.device_io`), with this bench's :data:`SAFETY` under ``safety``."""
+    return devices.device_io(w1_dir, pin, {**SAFETY, **(safety or {})}, **kw)
 
 
 def fleet(n: int, w1_dir, fleet_name: str, seed: int = 5, pin0: int = 2, **kw) -> tuple[list[AgentConfig], list[Room]]:

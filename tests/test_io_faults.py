@@ -124,7 +124,7 @@ def test_no_lockout_break_at_the_relay_under_a_law_switching_at_2hz(worker, tmp_
                      "max_age_s": 5.0, "t_min": -50.0, "t_max": 100.0}}
     cfg = AgentConfig(id="fast", fleet="io2hz", f=1.0, d=0.5, law=law, initial_mode="free", io=io)
     room = Room(tmp_path, "00000000a2a2", 20, cfg.P, cfg.R, cfg.C, cfg.Ta, cfg.T0, active_high=True)
-    b = Bench([room], speedup=1.0, step_s=0.002).start()
+    b = Bench([room], speedup=1.0, write_s=0.002).start()
     a = worker.add_agent(cfg)
     asked = []
     orig = a.law.driver.submit

@@ -60,9 +60,9 @@ def test_device_fleet_desynchronises_regulates_and_keeps_lockouts(router, tmp_pa
             assert a.law.energy == pytest.approx(c.P * r.on_time / 3600.0, rel=0.05, abs=0.002), a.id
         tol = 2 * bench.max_dt   # the rooms see the pins at their own steps
     finally:
+        bench.stop()      # the rooms first: what they saw is the fleet's run, not the relays forced OFF at exit
         for a in agents:
             a.law.close()
-        bench.stop()
         zs.close()
         w.stop()
     print(f"sync: ptp {sync_ptp} of mean {sync_mean:.1f} ON; desync: ptp {de_ptp} of mean {de_mean:.1f}; "

@@ -45,7 +45,7 @@ def test_the_shipped_device_scenario_hosts_300_agents_on_12_device_workers():
     ({"fleet": {"agents_per_worker": 27}}, "fleet.agents_per_worker"),
     ({"fleet": {"io": "emulated"}, "checkers": {"enabled": ["liveness"]}}, "devices"),
     ({"fleet": {"io": "emulated"}, "devices": None}, "checkers.enabled"),
-    ({"devices": {"step_s": 0.1, "write_s": 0.05}}, "devices.write_s"),
+    ({"devices": {"write_s": 0.0}}, "devices.write_s"),
     ({"devices": {"safety": {"max_age_s": 0}}}, "devices.safety.max_age_s"),
     ({"devices": {"pins": 3}}, "devices.pins"),
     ({"weather": {"file": "pvlib:12839.tm2", "start": "07-04T14:00"}}, "weather"),

@@ -201,21 +201,17 @@ class FleetDevices(_Table):
     """``[devices]`` (only with ``fleet.io = "mock_devices"``): the mock devices of a device fleet.
     Each agent of a worker gets the relay pin BCM 2 + its place in the worker on gpiozero's
     MockFactory and a DS18B20 in the worker's fake ``/sys/bus/w1/devices`` (the run folder's
-    ``w1/<worker>``); the worker steps the agents' rooms (``edge_agent.io.bench``) at ``step_s``:
-    the pin drives the room, the room rewrites the sensor's file every ``write_s``. ``safety``:
+    ``w1/<worker>``); the worker keeps the agents' rooms (``edge_agent.io.bench``: eq. (1) exact
+    between the pin's recorded switches): the pin drives the room, the room rewrites the sensor's
+    file every ``write_s``. ``safety``:
     overrides of the agents' ``[io.safety]`` (declared there; device s = wall s x clock.speedup)
     over the harness's own: poll_s 0.2, max_age_s 60, stuck_s 300, fault_timeout_s 600, stall_s 60
     (what a 20x fleet on a loaded 2-core machine holds), the other keys at [io.safety]'s defaults."""
 
-    step_s: Annotated[float, Meta(ge=0.001, le=1.0, description="the rooms' step, wall s")] = 0.02
     write_s: Annotated[float, Meta(ge=0.001, le=10.0, description="each room rewrites its sensor file this often, wall s")] = 0.1
     safety: Annotated[SafetyTable | UnsetType, Meta(description=(
         "overrides of the agents' [io.safety]; a key absent: the harness's (poll_s 0.2, max_age_s 60, stuck_s 300, "
         "fault_timeout_s 600, stall_s 60), else [io.safety]'s default"))] = UNSET
-
-    def __post_init__(self) -> None:
-        if self.write_s < self.step_s:
-            raise invalid("range", "write_s", f"must be at least step_s = {self.step_s:g}")
 
 
 class FleetScenarioFile(_Table, kw_only=True):

@@ -7,7 +7,7 @@ pin drives the room, the room writes the sensor's sysfs file.
 
     python -m tclfleet.fleet.device_worker SPEC.json
 
-Besides a worker spec, SPEC carries ``bench`` ({"speedup", "step_s", "write_s"}) and ``dump`` (a JSON
+Besides a worker spec, SPEC carries ``bench`` ({"speedup", "write_s"}) and ``dump`` (a JSON
 path). On SIGTERM the rooms stop first (what they saw is what the agents did while the fleet ran,
 not the relays forced OFF at exit), then every relay is de-energised; then each room's record
 (:func:`room_record`) and the agents' counters are written to ``dump`` — atomically, and before the
@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from edge_agent.io.bench import Bench, Room
+from edge_agent.io.bench import Bench, Room, excursion
 
 
 class MeteredRoom(Room):
@@ -52,12 +52,11 @@ class MeteredRoom(Room):
             self._written = None
         super().write()
 
-    def step(self, dt: float) -> None:
-        super().step(dt)
-        lo, hi = self.band
-        exc = max(self.T - hi, lo - self.T, 0.0)
-        self.dm += exc * dt / 60.0
-        self.worst = max(self.worst, exc)
+    def segment(self, T0: float, Teq: float, L: float) -> None:
+        # each exact run of the room, integrated in closed form (edge_agent.io.bench.excursion)
+        area, worst = excursion(T0, Teq, self.tau, L, *self.band)
+        self.dm += area / 60.0
+        self.worst = max(self.worst, worst)
 
 
 def room_record(agent_id: str, room: MeteredRoom, cfg, max_dt: float) -> dict:
@@ -105,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         rooms[c.id] = MeteredRoom(ind.w1_dir, ind.sensor_id, rel.pin, c.P, c.R, c.C, c.Ta, c.T0,
                                   active_high=rel.active_high, band=(c.Ts - c.delta / 2, c.Ts + c.delta / 2))
     b = spec["bench"]
-    bench = Bench(list(rooms.values()), speedup=b["speedup"], step_s=b["step_s"], write_s=b["write_s"])
+    bench = Bench(list(rooms.values()), speedup=b["speedup"], write_s=b["write_s"])
     bench.record = False
     bench.start()
     w = Worker(zenoh_factory(spec), session_mode=spec["session_mode"], open_pace_s=spec.get("open_pace_s", 0.01),

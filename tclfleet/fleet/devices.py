@@ -82,8 +82,7 @@ def worker_entry(run, name: str, agents: list[str]) -> tuple[str, dict[str, Any]
     dump = out / "rooms" / f"{name}.json"
     dumps = run.__dict__.setdefault("device_dumps", {})
     dumps[name] = dump
-    return WORKER_TARGET, {"bench": {"speedup": sc.speedup, "step_s": sc.devices.step_s,
-                                     "write_s": sc.devices.write_s}, "dump": str(dump)}
+    return WORKER_TARGET, {"bench": {"speedup": sc.speedup, "write_s": sc.devices.write_s}, "dump": str(dump)}
 
 
 def record_grace_s(workers: int) -> float:

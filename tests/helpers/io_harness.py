@@ -18,7 +18,7 @@ from tclfleet.fleet.verdict import Verdict
 # [devices] of the small 20x device fleets of the tests: the rooms step every 0.2 device s and
 # rewrite their sensors every device s; a sensor is faulty after 3 wall s without a good reading
 # (a loaded 2-core host)
-DEVICES_20X: dict[str, Any] = {"step_s": 0.01, "write_s": 0.05, "safety": {
+DEVICES_20X: dict[str, Any] = {"write_s": 0.05, "safety": {
     "poll_s": 0.1, "max_age_s": 60.0, "stuck_s": 300.0, "fault_timeout_s": 600.0, "stall_s": 60.0}}
 
 

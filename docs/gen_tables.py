@@ -283,11 +283,18 @@ def _scenarios(d):
 def _fleet(d):
     head = ["N, hosting", "spawn", "memory per agent", "CPU per agent", "gossip deliveries/s", "to ε = 1e-6",
             "checkers", "load at start"]
-    body = [[f"{r['n']:,}, {r['hosting']}" + (f" ({r['hosts']} emulated hosts)" if r.get("hosts", 1) > 1 else ""),
+    def conv(r):   # a regulating fleet under weather follows a moving mean: no convergence time
+        return "—" if r.get("converge_s") is None else f"{r['converge_s']:.1f} s"
+
+    def final(r):
+        return "" if r.get("final_consensus_error") is None else f" (final {sci(r['final_consensus_error'])})"
+    body = [[f"{r['n']:,}, {r['hosting']}" + (f" ({r['hosts']} emulated hosts)" if r.get("hosts", 1) > 1 else "")
+             + (f", {r['transport']} transport" if r.get("transport") else "")
+             + (f", {r['workload']}" if r.get("workload") else ""),
              f"{r['spawn_s']:.1f} s", f"{r['private_MiB_per_agent']:.2f} MiB private",
              f"{100 * r['cpu_s_per_agent_per_s']:.3f} % of a core",
-             f"{r['deliveries_per_s']:,.0f} (gossip {r['gossip_period_s']:g} s)", f"{r['converge_s']:.1f} s",
-             ("pass" if r["passed"] else "fail") + f" (final {sci(r['final_consensus_error'])})", load(r)]
+             f"{r['deliveries_per_s']:,.0f} (gossip {r['gossip_period_s']:g} s)", conv(r),
+             ("pass" if r["passed"] else "fail") + final(r), load(r)]
             for r in d["rows"]]
     return head, body, d["rows"]
 

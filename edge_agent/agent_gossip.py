@@ -101,8 +101,11 @@ class GossipRound:
         if m != self.gossip_mode:
             self._drop("algorithm_mismatch")
             return
-        delays = self.faults.decide(n, t_arr)
-        for d in delays:
+        faults = self.faults
+        if not faults.enabled:      # no fault injected: decide() would deliver it once, now
+            self._deliver(n, r, q, y, z, ts, w)
+            return
+        for d in faults.decide(n, t_arr):
             if d <= 0.0:
                 self._deliver(n, r, q, y, z, ts, w)
             else:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import itertools
 import time
 
+import numpy as np
+
 from tclbase import keyexpr
 
 from . import wire
@@ -46,9 +48,13 @@ class Reporting:
             cnt[k] = self.faults.counts[k]
         cnt["worker_rx_overload"] = self.worker.overload
         if self.lags:   # gauges: the gossip lag (sender's clock to delivery) of the last frames, ms
-            recent = sorted(itertools.islice(reversed(self.lags), LAG_WINDOW))
-            cnt["lag_p50_ms"] = int(recent[len(recent) // 2] * 1000)
-            cnt["lag_p99_ms"] = int(recent[min(len(recent) - 1, (99 * len(recent)) // 100)] * 1000)
+            # the two order statistics of a sort, by a partial sort (np.partition puts them in place)
+            recent = np.fromiter(itertools.islice(reversed(self.lags), LAG_WINDOW), dtype=float)
+            n = len(recent)
+            i50, i99 = n // 2, min(n - 1, (99 * n) // 100)
+            recent.partition(sorted({i50, i99}))
+            cnt["lag_p50_ms"] = int(float(recent[i50]) * 1000)
+            cnt["lag_p99_ms"] = int(float(recent[i99]) * 1000)
         return {"src": self.id, "ts": time.time(), "t": self.last_t if self.last_t == self.last_t else 0.0,
                 "s": s, "T": self.law.T, "f": self.cons.estimate, "fl": self.f_law, "fnat": self.f_nat, "P": s * self.cfg.P,
                 "mode": self.mode, "alpha": self.alpha, "slot": self.slot, "guard": self.law.guard,

@@ -41,6 +41,8 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from .law.ambient import set_ambient
+
 WEATHER_STEP_S = 30.0     # fleet s between two weather samples (module docstring)
 
 
@@ -132,10 +134,10 @@ class AgentWeather:
     def follow_weather(self, t: float, first: bool = False) -> None:
         """Move this TCL to its ambient at the weather sample in force at fleet time ``t``
         (``first``: before the agent gossips, its consensus value is replaced at once)."""
-        from edge_agent.law.ambient import set_ambient
-
         wx = self._wx
-        th = float(held_time(t, wx.step))
+        # held_time of one fleet time, in scalar arithmetic (the same operations: this runs every tick)
+        x = t / wx.step + 1e-9
+        th = math.floor(x) * wx.step if math.isfinite(x) else float(held_time(t, wx.step))
         if th == wx.t_held:
             return
         wx.t_held = th

@@ -251,12 +251,13 @@ def fill_level_grid(request: float, levels: ArrayLike, sums: ArrayLike) -> float
     ``S`` is concave, piecewise linear and increasing: linear interpolation between grid points
     never over-promises (it lands at or below the exact λ of :func:`fill_level` in power).
     """
-    lv = np.concatenate(([0.0], np.asarray(levels, dtype=float)))
-    sv = np.concatenate(([0.0], np.asarray(sums, dtype=float)))
     if request <= 0:
         return 0.0
+    # plain lists (np.interp makes the float arrays itself): this runs once per agent and tick
+    sv = [0.0, *(float(x) for x in np.ravel(sums))] if isinstance(sums, np.ndarray) else [0.0, *map(float, sums)]
+    lv = [0.0, *(float(x) for x in np.ravel(levels))] if isinstance(levels, np.ndarray) else [0.0, *map(float, levels)]
     if request >= sv[-1]:
-        return float(lv[-1])
+        return lv[-1]
     return float(np.interp(request, sv, lv))
 
 

@@ -66,6 +66,33 @@ def host_grant(spec: dict) -> tuple[bytes | None, dict | None]:
     return grant, ring
 
 
+def _profile_scheduler(w):
+    """``TCLFLEET_WORKER_PROFILE=DIR``: profile the worker's scheduler thread (cProfile, where
+    every agent's work runs) and write ``DIR/worker-<pid>.prof`` when it stops (a diagnostic:
+    deterministic call counts beside a sampling profiler's picture). Returns the writer, or None."""
+    import os
+
+    out = os.environ.get("TCLFLEET_WORKER_PROFILE")
+    if not out:
+        return None
+    import cProfile
+
+    prof, loop = cProfile.Profile(), w._loop
+
+    def profiled_loop():
+        prof.enable()
+        try:
+            loop()
+        finally:
+            prof.disable()
+    w._loop = profiled_loop
+
+    def write():
+        os.makedirs(out, exist_ok=True)
+        prof.dump_stats(os.path.join(out, f"worker-{os.getpid()}.prof"))
+    return write
+
+
 def main(argv: list[str] | None = None) -> int:
     from edge_agent.worker import Worker
 
@@ -94,9 +121,15 @@ def main(argv: list[str] | None = None) -> int:
         if done.is_set():
             break
         w.add_agent(agent_config(d, series))
+    # what bring-up made lives as long as the worker (agents, their laws, configs, modules): out of
+    # the collector's generations, so its full collections walk only what the run allocates since
+    import gc
+    gc.collect()   # bring-up's garbage first: frozen objects are never freed
+    gc.freeze()
     # the scheduler starts once every agent is declared: while it runs, each Zenoh call of the
     # declaring thread waits for the GIL behind it (2,000 agents took 50 s to declare, 5 s without);
     # what arrived meanwhile is queued and handled first
+    prof = _profile_scheduler(w)
     w.start()
     declare_s, declare_cpu_s = time.monotonic() - t0, time.process_time() - c0
     print(f"worker up: {len(w.agents)} agents", flush=True)
@@ -107,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     done.wait()   # no polling: thousands of idle worker processes must not wake every second
     t = time.monotonic()
     w.stop()
+    if prof is not None:
+        prof()
     print(f"worker stopped in {time.monotonic() - t:.2f} s", flush=True)
     return 0
 

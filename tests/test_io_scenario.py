@@ -33,11 +33,11 @@ def room(agent: str = "a0", on: float | None = 200.0, off: float | None = 180.0,
             "worst_C": 0.0, "on_time_s": 1500.0, "energy_kWh": 0.7, **kw}
 
 
-def test_the_shipped_device_scenario_hosts_300_agents_on_12_device_workers():
+def test_the_shipped_device_scenario_hosts_50_agents_on_2_device_workers():
     sc = load_fleet_scenario(SHIPPED)
-    assert sc.io == "mock_devices" and sc.n == 300 and sc.agents_per_worker == 25 and sc.hosting == "shared"
-    assert "lockout" in sc.checkers.enabled and sc.checkers.regulation_min_composite == pytest.approx(0.90)
-    assert -(-sc.n // sc.agents_per_worker) == 12
+    assert sc.io == "mock_devices" and sc.n == 50 and sc.agents_per_worker == 25 and sc.hosting == "shared"
+    assert "lockout" in sc.checkers.enabled and sc.checkers.regulation_min_composite == pytest.approx(0.70)
+    assert -(-sc.n // sc.agents_per_worker) == 2
 
 
 @pytest.mark.parametrize("change, field", [

@@ -22,6 +22,10 @@ temporaries, so timed runs are never traced). The compiled kernels are compiled 
 by a short warm-up run before the first timed row. Every row carries the commit, date and load
 average at its start (``provenance.row_start``; ``"overloaded"`` when the 1-min load average exceeds
 the core count). Results print and go to benchmarks/results/simulator.json.
+
+``--threads-only`` runs the thread rows instead (``thread_rows``, merged into the same file): at
+N = 10⁵ over 24 h one thread against two in this process, P_agg compared bit for bit, and N = 10⁶
+for 24 h of DA at h = 10 s on every thread (``TCLFLEET_THREADS`` or every core).
 """
 
 from __future__ import annotations
@@ -116,6 +120,70 @@ def naive_rate(n: int = 200, seconds: int = 3600) -> float:
     return n * seconds / (time.perf_counter() - t0)
 
 
+def thread_rows(n_ratio: int, hours_ratio: float, n_big: int, hours_big: float, laws: list[str]) -> list[dict]:
+    """Both cores (issue 30): at N = ``n_ratio`` one thread against two, same process, P_agg compared
+    bit for bit; then N = ``n_big`` for ``hours_big`` h (DA, h = 10 s) on every thread (target 120 s)."""
+    rows = []
+    for law in laws:
+        prov = row_start()
+        raw = scenario(law, n_ratio, hours_ratio, "events", 10.0)
+        walls, res = {}, {}
+        cpu = {}
+        for thr in (1, 2):
+            kernels.set_threads(thr)
+            c0 = time.process_time()
+            walls[thr], _, res[thr] = timed(raw)
+            cpu[thr] = time.process_time() - c0
+        kernels.set_threads(None)
+        same = bool(np.array_equal(res[1].p_agg, res[2].p_agg)
+                    and np.array_equal(res[1].f_stats, res[2].f_stats) and res[1].comfort == res[2].comfort)
+        row = {"kind": "threads_ratio", "law": law, "n": n_ratio, "hours": hours_ratio, "control_step_s": 10.0,
+               "wall_s_1_thread": walls[1], "wall_s_2_threads": walls[2], "speedup_2_threads": walls[1] / walls[2],
+               "target_speedup_min": 1.7, "p_agg_bit_identical": same, "block": kernels.BLOCK,
+               "cpu_s_1_thread": cpu[1], "cpu_s_2_threads": cpu[2], "cores_used_2_threads": cpu[2] / walls[2],
+               "events_kernel": res[2].metrics["events_kernel"], **_build(), **prov, "loadavg_end": _load()}
+        rows.append(row)
+        print(f"{law:10s} N={n_ratio:>7,d} {hours_ratio:g} h h=10s  1 thread {walls[1]:.1f} s  2 threads "
+              f"{walls[2]:.1f} s  speed-up {row['speedup_2_threads']:.2f}x ({row['cores_used_2_threads']:.2f} cores used)  "
+              f"bit-identical {same}  "
+              f"load {prov['loadavg'][0]}->{row['loadavg_end'][0]}", flush=True)
+    if n_big:
+        prov = row_start()
+        c0 = time.process_time()
+        w, _, res = timed(scenario("da", n_big, hours_big, "events", 10.0))
+        cpu_big = time.process_time() - c0
+        row = {"kind": "million", "law": "da", "n": n_big, "hours": hours_big, "control_step_s": 10.0,
+               "threads": kernels.threads, "wall_s": w, "target_wall_s_max": 120.0, "cpu_s": cpu_big,
+               "cores_used": cpu_big / w,
+               "tcl_steps_per_s": n_big * res.p_agg.size / w, "events_kernel": res.metrics["events_kernel"],
+               "block": kernels.BLOCK, **_build(), **prov, "loadavg_end": _load()}
+        rows.append(row)
+        print(f"da         N={n_big:>7,d} {hours_big:g} h h=10s  {kernels.threads} threads  {w:.1f} s  "
+              f"(target <= 120 s; {cpu_big / w:.2f} cores used)  load {prov['loadavg'][0]}->{row['loadavg_end'][0]}", flush=True)
+    return rows
+
+
+def _build() -> dict:
+    """The build measured: the base commit and whether the work tree had uncommitted changes."""
+    c = row_start()["commit"]
+    return {"base_commit": c.removesuffix("-dirty"), "working_tree": c.endswith("-dirty")}
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in __import__("os").getloadavg()]
+
+
+def merge(path: Path, doc: dict) -> None:
+    """Write ``doc``'s keys into the results file, keeping what it does not replace; new
+    ``thread_rows`` are added to the old (each carries its build, date and load: a row measured
+    on a machine other sessions load is kept beside a quieter one, not overwritten)."""
+    old = json.loads(path.read_text()) if path.exists() else {}
+    if "thread_rows" in doc:
+        doc["thread_rows"] = old.get("thread_rows", []) + doc["thread_rows"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**old, **doc}, indent=2) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
@@ -126,11 +194,28 @@ def main() -> None:
     ap.add_argument("--mem-hours", type=float, default=1.0, help="TCL time of the (untimed) peak-memory runs")
     ap.add_argument("--laws", nargs="+", default=["da", "hysteresis"], choices=["da", "hysteresis"])
     ap.add_argument("--out", default=str(RESULTS / "simulator.json"))
+    ap.add_argument("--threads-only", action="store_true",
+                    help="only the thread rows (1 vs 2 threads at --ratio-n, the --big-n run), merged into --out")
+    ap.add_argument("--ratio-n", type=int, default=100_000, help="N of the 1-vs-2-thread rows")
+    ap.add_argument("--ratio-hours", type=float, default=24.0, help="TCL time of the 1-vs-2-thread rows")
+    ap.add_argument("--ratio-laws", nargs="+", default=["da", "hysteresis"], choices=["da", "hysteresis"])
+    ap.add_argument("--big-n", type=int, default=1_000_000, help="N of the all-threads DA row (0: none)")
+    ap.add_argument("--big-hours", type=float, default=24.0, help="TCL time of the all-threads DA row")
+    ap.add_argument("--note", default="", help="a note every thread row of this run carries")
     args = ap.parse_args()
     if kernels.AVAILABLE:
         kernels.load()   # loaded in this process: every events run below uses them (kernels.worth_it)
     timed(scenario("da", 100, 0.1, "events", 10.0))          # compile / load the kernels: not timed
     timed(scenario("hysteresis", 100, 0.1, "events", 10.0))
+    if args.threads_only:
+        if not kernels.AVAILABLE:
+            raise SystemExit("the thread rows need the compiled kernels (numba, the [sim] extra)")
+        rows = thread_rows(args.ratio_n, args.ratio_hours, args.big_n, args.big_hours, args.ratio_laws)
+        merge(Path(args.out), {"thread_rows": [{**r, "note": args.note} if args.note else r for r in rows],
+                               "thread_targets": {"speedup_2_threads_min_for_n_ge_100000": 1.7,
+                                                  "da_n_1e6_24h_h10_wall_s_max": 120.0}})
+        print(f"wrote {args.out}")
+        return
     rows = []
     for law, n, cs in [(law, n, cs) for cs in args.control_steps for law in args.laws for n in args.sizes]:
         prov = row_start()
@@ -170,8 +255,7 @@ def main() -> None:
            "rows": rows, "naive_python_tcl_steps_per_s": nv, "naive_python": naive_prov,
            "targets": {"da_h10": {"events_tcl_steps_per_s_min": {"1000": 3e7, "10000": 1e8, "100000": 1e8},
                                   "speedup_vs_stepped_min_for_n_ge_10000": 3.0, "samples_identical_frac": 1.0}}}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    merge(Path(args.out), out)   # the thread rows of a --threads-only run are kept
     print(f"wrote {args.out}")
 
 

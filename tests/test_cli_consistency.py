@@ -165,7 +165,7 @@ MEANINGS = {
     "--store": "SQLite telemetry store",
     "--target": "what the reference requests",
     "--telemetry-hz": "telemetry rate, Hz",
-    "--threads": "torch threads",
+    "--threads": "compute threads (torch's; the simulator kernels')",
     "--ttl": "command lifetime",
     "--username": "broker user",
     "--vcd": "VCD trace file",

@@ -156,7 +156,8 @@ def test_compiled_kernel_runs_the_integrated_clock_as_numpy_does():
     from edge_agent.law.thermal import time_constant
     log_decay = -cfg.dt / time_constant(p.R, p.C)
     decay_m = np.exp(cfg.samples_per_tick * log_decay)
-    kern = kernels.EventKernels(p, cfg, k, log_decay, decay_m)
+    from tclfleet.sim.kernel_run import EventKernels
+    kern = EventKernels(p, cfg, k, log_decay, decay_m)
     for tick in range(200):
         st_a.f = st_a.f * (1 + 1e-4)   # a frequency that moves (the weather's)
         st_b.f = st_b.f * (1 + 1e-4)

@@ -9,6 +9,8 @@ from pathlib import Path
 from tclbase.cliutil import command, emit, json_arg, new_run_folder, run_folder_args, usage_on
 from tclbase.errors import UsageError
 
+from .threads_cli import threads_arg, use_threads
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = command(sub, "simulate", _simulate, "run a population simulation from a scenario TOML file",
@@ -16,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scenario", help="scenario TOML file")
     run_folder_args(p, "runs/<scenario name>")
     p.add_argument("--no-plots", action="store_true", help="write the data only (metrics and CSV files, no PNG)")
+    threads_arg(p)
 
     r = command(sub, "reproduce", _reproduce, "reproduce every numeric result of the paper and print the table",
                 needs=("scipy", "tqdm", "matplotlib", "torch"))
@@ -35,6 +38,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from .population import simulate
     from .scenario import ScenarioError, load_scenario
 
+    use_threads(args)
     with usage_on(ScenarioError):
         sc = load_scenario(args.scenario)
     out = new_run_folder(args.out, sc.name, args.overwrite)

@@ -23,6 +23,19 @@ kernels takes ~0.9 s of a process here (numba initialises its whole CPU target),
 numpy engine spends on 10⁷ TCL-ticks. :func:`worth_it` therefore uses the kernels once they are
 loaded in the process, or for runs of at least :data:`MIN_TCL_TICKS`; ``TCLFLEET_NUMBA=1`` forces
 them, ``=0`` forbids them. numba is imported only then: a short ``tclfleet simulate`` never pays it.
+
+Both cores: a tick runs the fleet in blocks of :data:`BLOCK` TCLs, each block summing its own
+P_agg (its power at the tick start, its steps at the switches), the blocks then added in order
+(:func:`_combine_py`). The block size does not depend on the thread count, so neither does one
+bit of P_agg: :data:`threads` threads (``TCLFLEET_THREADS``, default every core this process may
+run on, :func:`threads_setting`) take runs of blocks in turn, on a persistent pool, the kernels
+releasing the GIL (``nogil``); a fleet of one block runs in the calling thread
+(:mod:`tclfleet.sim.kernel_run` binds the kernels to a fleet and runs them).
+
+Half of a TCL's tick was its ``sin`` and a fifth its ``fmod``: :func:`_on_arc_py` decides the
+switch from the ON arc's edges wherever the sine's sign is certain, :func:`_mod_2pi_py` takes the
+remainder with one fused multiply-add wherever that is exact — the same bits either way (tests
+compare each with its plain form) — and the constants are read as rows of one array.
 """
 
 from __future__ import annotations
@@ -34,10 +47,6 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
-from edge_agent.law import LawConfig, TCLParams, TCLState
-from edge_agent.law.switching import duty_bias
-from edge_agent.law.tick import phase_clock
-
 _FORCE = os.environ.get("TCLFLEET_NUMBA", "").strip()
 if _FORCE not in ("", "0", "1"):   # an unknown value is an error, not silently "auto" (tclfleet.cli checks it first)
     raise ValueError(f"environment variable TCLFLEET_NUMBA={_FORCE!r}: unknown value; use one of 0, 1 "
@@ -46,7 +55,41 @@ if _FORCE not in ("", "0", "1"):   # an unknown value is an error, not silently 
 AVAILABLE = _FORCE != "0" and importlib.util.find_spec("numba") is not None
 #: a run of at least this many TCL-ticks (N × control ticks) pays for loading the kernels
 MIN_TCL_TICKS = 10_000_000
+#: TCLs per block of a tick (the unit of work of a thread; fixed, so P_agg is the same bits whatever the threads)
+BLOCK = 4096
 _compiled: dict[str, object] = {}
+
+
+def threads_setting(value: str | int | None = None, source: str = "environment variable TCLFLEET_THREADS") -> int:
+    """The number of threads the kernels run a tick on — the one rule: ``value`` (an integer >= 1 or
+    its digits), else ``TCLFLEET_THREADS`` (empty: unset), else every core this process may run on
+    (its CPU affinity). A bad value is a :class:`ValueError` naming ``source``."""
+    if value is None:
+        value = os.environ.get("TCLFLEET_THREADS", "").strip()
+        if not value:
+            return _cores()
+    text = str(value).strip()
+    if isinstance(value, bool) or not (text.isascii() and text.isdigit()) or int(text) < 1:
+        shown = f"{source}={value!r}" if source else repr(value)
+        raise ValueError(f"{shown}: the number of simulator threads must be an integer >= 1 "
+                         f"(unset: every core this process may run on, {_cores()} here)")
+    return int(text)
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+#: the threads a tick runs on (:func:`threads_setting`; :func:`set_threads` changes it)
+threads = threads_setting()
+
+
+def set_threads(n: int | str | None, source: str = "--threads") -> int:
+    """Set :data:`threads` (``None``: back to the environment / every core; a bad value: a
+    :class:`ValueError` naming ``source``); returns it. Kernels bound before keep theirs."""
+    global threads
+    threads = threads_setting(n, source) if n is not None else threads_setting()
+    return threads
 
 
 def worth_it(n_tcl_ticks: int) -> bool:
@@ -59,18 +102,25 @@ def worth_it(n_tcl_ticks: int) -> bool:
 def load() -> dict[str, object]:
     """The compiled kernels by name (numba is imported, and they are compiled or loaded from its
     cache, on the first call)."""
-    global _temperature
+    global _temperature, _combine, _on_arc, _mod_2pi, _fma, _tally
     if not _compiled:
         from numba import njit
 
-        # the kernels call the compiled helper: numba resolves the module global when it compiles them
+        # the kernels call the compiled helpers: numba resolves the module globals when it compiles them
         _temperature = njit(cache=True, nogil=True)(_temperature_py)
+        _tally = njit(cache=True, nogil=True)(_tally_py)
+        _combine = njit(cache=True, nogil=True)(_combine_py)
+        _on_arc = njit(cache=True, nogil=True)(_on_arc_py)
+        _fma = _fma_intrinsic()
+        _mod_2pi = njit(cache=True, nogil=True)(_mod_2pi_py)
+        _compiled["combine"] = _combine
         for name, fn in (("da", _da_tick_kernel), ("hysteresis", _hysteresis_tick_kernel)):
             _compiled[name] = njit(cache=True, nogil=True)(fn)
     return _compiled
 
 
 TWO_PI = 2.0 * np.pi
+INV_TWO_PI = 1.0 / TWO_PI
 HALF_PI = 0.5 * np.pi
 PI = np.pi
 
@@ -91,238 +141,274 @@ def _temperature_py(Ti, s_start, js, m, Teq_on, Ta, log_decay, decay_m):
 _temperature = _temperature_py   # replaced by its compiled form in load()
 
 
-def _da_tick_kernel(T, s, theta, f, guard, overrides, held, lockouts, duty, s0, arc, use_arc, k,
-                    Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, t, alpha, m, dt,
-                    guard_on, margin, absolute, gain, max_dev, cycle_factor, lockout, on_min, off_min,
-                    clock, use_clock, h, power):
-    """One DA tick (eq. (11), (1)) for every TCL, in place; ``power`` (m,) receives P_agg, kW.
+def _tally_py(i, Ti, Tmin, Tmax, h, h_min, time_outside, degree_minutes, worst):
+    """``ComfortAccumulator.add`` for TCL ``i`` at ``Ti``, the same bits: ``excursion`` (numpy's
+    ``maximum``: the first operand unless the second is larger or it is NaN), then the tallies —
+    untouched inside the band, where numpy adds +0.0 to sums that are never −0.0 and takes the
+    maximum of a worst ≥ 0 and 0 (three arrays less to read and write for most TCLs)."""
+    a = Ti - Tmax
+    if not (a >= 0.0 or a != a):
+        a = 0.0
+    c = Tmin - Ti
+    if not (c >= 0.0 or c != c):
+        c = 0.0
+    e = a + c
+    if e != 0.0:        # outside the band, or NaN
+        time_outside[i] += h if e > 0 else 0.0
+        degree_minutes[i] += e * h_min
+        w = worst[i]
+        worst[i] = w if (w >= e or w != w) else e
+
+
+_tally = _tally_py               # replaced by its compiled form in load()
+
+# the columns of a fleet's constants ``C`` (n, 8) and of its duty channel ``D`` (n, 4), a row per
+# TCL: one stream of memory each (at N = 10⁶ the kernels wait on memory: twelve arrays cost 16 % more)
+_K, _TMIN, _TMAX, _TEQ, _TA, _P, _LD, _DM = range(8)
+_DUTY, _S0, _LO, _HI = range(4)
+
+#: |s0| beyond which the arc's edges are not used (the sine is then flat at them): always the sine
+EDGE_S0_MAX = 0.999
+#: a phase this far (rad) from both edges of the ON arc is ON or OFF whatever the last bits of a sine
+ARC_EDGE = 1e-6
+
+
+def arc_edges(s0: NDArray) -> tuple[NDArray, NDArray]:
+    """The edges of each ON arc ``sin θ ≥ s0``: ``asin s0`` and ``π − asin s0`` (NaN where
+    ``|s0| > EDGE_S0_MAX``: the kernels then take the sine)."""
+    s0 = np.asarray(s0, dtype=np.float64)
+    lo = np.arcsin(np.clip(s0, -1.0, 1.0))
+    lo[~(np.abs(s0) <= EDGE_S0_MAX)] = np.nan
+    return lo, np.pi - lo
+
+
+def _on_arc_py(th, b, lo, hi, edge):
+    """``1 if sin th − b >= 0 else 0`` — the law's switch — without the sine when ``th`` (in
+    [0, 2π)) is further than ``edge`` from both roots ``lo``, ``hi`` of ``sin θ = b`` (its
+    :func:`arc_edges`; ``v``: the signed distance to the nearer, > 0 on the ON arc). There
+    ``|sin th − b| ≥ edge · √(1 − b²)/2 > 2e-8`` (``|b| ≤ 0.999``), or the signs of ``sin th`` and
+    ``b`` differ, while the computed sine is within 1e-15 of the true one and of its sign: the
+    switch is the one the sine gives (any faithful sine's, numpy's included). The sine was half
+    the cost of a TCL's tick."""
+    v = min(th - lo, hi - th) if lo >= 0.0 else max(hi - th, th - (lo + TWO_PI))
+    if th >= 0.0 and th < TWO_PI and abs(v) >= edge:   # NaN edges: v is NaN
+        return 1 if v > 0.0 else 0
+    return 1 if math.sin(th) - b >= 0 else 0
+
+
+def _mod_2pi_py(x):
+    """``x % TWO_PI``, the same bits (Python's modulo, numba's ``fmod`` and sign fix), without
+    ``fmod`` for 0 ≤ x < 1e6: ``x − q·2π`` with ``q = ⌊x · (1/2π)⌋`` is the exact remainder when
+    ``q`` is the true quotient, so one fused multiply-add (one rounding of an exact, representable value)
+    gives it; a ``q`` off by one puts the result outside [0, 2π), where ``fmod`` decides."""
+    if x >= 0.0 and x < 1e6:
+        r = _fma(-math.floor(x * INV_TWO_PI), TWO_PI, x)
+        if r >= 0.0 and r < TWO_PI:
+            return r
+    return x % TWO_PI
+
+
+def _fma_intrinsic():
+    """``fma(a, b, c)`` = a·b + c rounded once (llvm.fma), for the compiled kernels."""
+    from numba.core import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def fma(typingctx, a, b, c):
+        def codegen(context, builder, signature, args):
+            return builder.fma(*args)
+        return types.float64(types.float64, types.float64, types.float64), codegen
+    return fma
+
+
+_on_arc = _on_arc_py             # replaced by their compiled forms in load()
+_mod_2pi = _fma = None
+
+
+def _combine_py(base_out, dp_out, m, power):
+    """P_agg of a tick from its blocks' sums, in block order: the power at the tick start, then the
+    steps of each sample (one block: exactly the sum of a single pass over the fleet)."""
+    nb = base_out.size
+    acc = 0.0
+    for blk in range(nb):
+        acc += base_out[blk]
+    for j in range(m):
+        step = 0.0
+        for blk in range(nb):
+            step += dp_out[blk, j]
+        acc += step
+        power[j] = acc
+
+
+_combine = _combine_py           # replaced by its compiled form in load()
+
+
+def _da_tick_kernel(b0, b1, block, base_out, dp_out, finish, T, s, theta, f, guard, overrides, held, lockouts,
+                    D, arc, use_arc, C, t, alpha, m, dt, guard_on, margin, absolute, gain, max_dev, cycle_factor,
+                    lockout, on_min, off_min, clock, use_clock, h, edge, power):
+    """One DA tick (eq. (11), (1)) for the TCLs of blocks ``b0 .. b1 - 1`` (``block`` TCLs each), in
+    place: a block's power at the tick start goes to ``base_out[blk]``, its steps at the switches to
+    ``dp_out[blk]``; with ``finish``, ``power`` (m,) then receives P_agg, kW (:func:`_combine_py`).
 
     Line for line the arithmetic of ``_tick_start``, ``da_tick_events``, ``_switch_once`` and
     ``_locked_out_events`` in :mod:`edge_agent.law.tick` (see those for the why)."""
     n = T.size
-    base_p = 0.0
-    dp = np.zeros(m + 1)
-    for i in range(n):
-        Ti = T[i]
-        # comfort guard at the tick boundary (comfort.guard_update)
-        g = 0
-        if guard_on:
-            g = guard[i]
-            if g == 1 and Ti <= Tmax[i]:
-                g = 0
-            if g == -1 and Ti >= Tmin[i]:
-                g = 0
-            hot = Ti > Tmax[i] + margin
-            cold = Ti < Tmin[i] - margin
-            if g == 0 and (hot or cold):
-                overrides[i] += 1
-                g = 1 if hot else -1
-        guard[i] = g
-        # phase rate (switching.locked_phase_rate) or the absolute phase of eq. (11)
-        fr = f[i] if cycle_factor == 1.0 else f[i] * cycle_factor
-        th0 = theta[i]
-        # the slot phase's clock: 2π f t, or the integrated clock (tick.phase_clock), advanced here
-        ref = clock[i] if use_clock else TWO_PI * fr * t
-        if use_clock:
-            adv = TWO_PI * fr * h
-            xc = clock[i] + adv
-            if adv < TWO_PI:
-                if xc >= TWO_PI:
-                    xc = xc - TWO_PI
+    for blk in range(b0, b1):
+        base_p = 0.0
+        dp = dp_out[blk]
+        dp[:] = 0.0
+        for i in range(blk * block, min(n, (blk + 1) * block)):
+            Ti = T[i]
+            # comfort guard at the tick boundary (comfort.guard_update)
+            g = 0
+            if guard_on:
+                g = guard[i]
+                if g == 1 and Ti <= C[i, _TMAX]:
+                    g = 0
+                if g == -1 and Ti >= C[i, _TMIN]:
+                    g = 0
+                hot = Ti > C[i, _TMAX] + margin
+                cold = Ti < C[i, _TMIN] - margin
+                if g == 0 and (hot or cold):
+                    overrides[i] += 1
+                    g = 1 if hot else -1
+            guard[i] = g
+            # phase rate (switching.locked_phase_rate) or the absolute phase of eq. (11)
+            fr = f[i] if cycle_factor == 1.0 else f[i] * cycle_factor
+            th0 = theta[i]
+            # the slot phase's clock: 2π f t, or the integrated clock (tick.phase_clock), advanced here
+            ref = clock[i] if use_clock else TWO_PI * fr * t
+            if use_clock:
+                adv = TWO_PI * fr * h
+                xc = clock[i] + adv
+                if adv < TWO_PI:
+                    if xc >= TWO_PI:
+                        xc = xc - TWO_PI
+                else:
+                    xc = _mod_2pi(xc)
+                clock[i] = xc
+            if absolute:
+                target = ref + alpha * C[i, _K]
+                th0 = _mod_2pi(target)
+                omega = TWO_PI * fr
             else:
-                xc = xc % TWO_PI
-            clock[i] = xc
-        if absolute:
-            target = ref + alpha * k[i]
-            th0 = target % TWO_PI
-            omega = TWO_PI * fr
-        else:
-            base = TWO_PI * fr
-            err = (ref + alpha * k[i] - th0 + PI) % TWO_PI - PI
-            u = gain * err
-            lo = -max_dev * base
-            hi = max_dev * base
-            if u < lo:
-                u = lo
-            if u > hi:
-                u = hi
-            omega = base + u
-        inc = omega * dt
-        # duty channel (state.duty_and_phase)
-        d = duty[i]
-        b = s0[i]
-        th = th0
-        if use_arc:
-            th = th0 - arc[i]
-            if th < 0.0:
-                th = th + TWO_PI
-        s_law = 1 if math.sin(th) - b >= 0 else 0
-        sf = 1 if g == 1 else (0 if g == -1 else s_law)
-        # samples until the phase leaves the ON arc / reaches its start (tick._on_arc_coordinate)
-        phi = th - (HALF_PI - PI * d)
-        if phi < 0:
-            phi = phi + TWO_PI
-        elif phi >= TWO_PI:
-            phi = phi - TWO_PI
-        if g != 0:
-            js = m + 1
-        else:
-            if sf == 1:
-                x = (TWO_PI * d - phi) / inc
-                jf = math.floor(x) + 1.0
+                base = TWO_PI * fr
+                err = _mod_2pi(ref + alpha * C[i, _K] - th0 + PI) - PI
+                u = gain * err
+                lo = -max_dev * base
+                hi = max_dev * base
+                if u < lo:
+                    u = lo
+                if u > hi:
+                    u = hi
+                omega = base + u
+            inc = omega * dt
+            # duty channel (state.duty_and_phase)
+            d = D[i, _DUTY]
+            b = D[i, _S0]
+            th = th0
+            if use_arc:
+                th = th0 - arc[i]
+                if th < 0.0:
+                    th = th + TWO_PI
+            lo, hi = D[i, _LO], D[i, _HI]
+            s_law = _on_arc(th, b, lo, hi, edge)
+            sf = 1 if g == 1 else (0 if g == -1 else s_law)
+            # samples until the phase leaves the ON arc / reaches its start (tick._on_arc_coordinate)
+            phi = th - (HALF_PI - PI * d)
+            if phi < 0:
+                phi = phi + TWO_PI
+            elif phi >= TWO_PI:
+                phi = phi - TWO_PI
+            if g != 0:
+                js = m + 1
             else:
-                x = (TWO_PI - phi) / inc
-                jf = math.ceil(x)
-            if jf < 1.0:
-                jf = 1.0
-            if jf > m + 1.0:
-                jf = m + 1.0
-            js = int(jf)
-            if js <= m:  # confirm against the sample-wise definition
-                before = 1 if math.sin(th + (js - 1) * inc) - b >= 0 else 0
-                at = 1 if math.sin(th + js * inc) - b >= 0 else 0
-                if before != sf:
-                    js = js - 1
-                elif at == sf:
-                    js = js + 1
-        prev = s[i]
-        if lockout:
-            need = on_min if prev == 1 else off_min
-            j_free = need - held[i]
-            if j_free < 0:
-                j_free = 0
-            if sf != prev:
-                jsw = j_free if j_free < js else m + 1
-                blocked = j_free > 0 or js < m
+                # (selects, not branches: ON/OFF is a coin toss per TCL, a mispredicted branch each)
+                x = ((TWO_PI * d - phi) if sf == 1 else (TWO_PI - phi)) / inc
+                fx = math.floor(x)
+                cx = math.ceil(x)
+                jf = (fx + 1.0) if sf == 1 else cx
+                if jf < 1.0:
+                    jf = 1.0
+                if jf > m + 1.0:
+                    jf = m + 1.0
+                js = int(jf)
+                if js <= m:  # confirm against the sample-wise definition
+                    before = _on_arc(th + (js - 1) * inc, b, lo, hi, edge)
+                    at = _on_arc(th + js * inc, b, lo, hi, edge)
+                    if before != sf:
+                        js = js - 1
+                    elif at == sf:
+                        js = js + 1
+            prev = s[i]
+            if lockout:
+                need = on_min if prev == 1 else off_min
+                j_free = need - held[i]
+                if j_free < 0:
+                    j_free = 0
+                if sf != prev:
+                    jsw = j_free if j_free < js else m + 1
+                    blocked = j_free > 0 or js < m
+                else:
+                    jsw = js if js > j_free else j_free
+                    blocked = js < m and j_free > js
+                if blocked:
+                    lockouts[i] += 1
+                s_start = prev
+                h_new = held[i] + m
             else:
-                jsw = js if js > j_free else j_free
-                blocked = js < m and j_free > js
-            if blocked:
-                lockouts[i] += 1
-            s_start = prev
-            h_new = held[i] + m
-        else:
-            jsw = js if js < m else m + 1
-            s_start = sf
-            h_new = m if sf != prev else held[i] + m
-        if s_start == 1:
-            base_p += P[i]
-        T[i], s_end = _temperature(Ti, s_start, jsw, m, Teq_on[i], Ta[i], log_decay[i], decay_m[i])
-        if s_end != s_start:
-            dp[jsw] += P[i] * (s_end - s_start)
-            h_new = m - jsw
-        s[i] = s_end
-        held[i] = h_new
-        # phase advance (tick._advance_phase: exact either way)
-        xth = th0 + m * inc
-        if xth >= TWO_PI:
-            xth = xth % TWO_PI
-        theta[i] = xth
-    acc = base_p
-    for j in range(m):
-        acc += dp[j]
-        power[j] = acc
+                jsw = js if js < m else m + 1
+                s_start = sf
+                h_new = m if sf != prev else held[i] + m
+            base_p += C[i, _P] if s_start == 1 else 0.0
+            T[i], s_end = _temperature(Ti, s_start, jsw, m, C[i, _TEQ], C[i, _TA], C[i, _LD], C[i, _DM])
+            if s_end != s_start:
+                dp[jsw] += C[i, _P] * (s_end - s_start)
+                h_new = m - jsw
+            s[i] = s_end
+            held[i] = h_new
+            # phase advance (tick._advance_phase: exact either way)
+            xth = th0 + m * inc
+            if xth >= TWO_PI:
+                xth = _mod_2pi(xth)
+            theta[i] = xth
+        base_out[blk] = base_p
+    if finish:
+        _combine(base_out, dp_out, m, power)
 
 
-def _hysteresis_tick_kernel(T, s, held, Tmin, Tmax, Teq_on, Ta, P, log_decay, decay_m, m, power):
-    """One event tick of the thermostat (eq. (1)) for every TCL, in place (tick.hysteresis_tick_events)."""
+def _hysteresis_tick_kernel(b0, b1, block, base_out, dp_out, finish, T, s, held, C, m, power):
+    """One event tick of the thermostat (eq. (1)) for the TCLs of blocks ``b0 .. b1 - 1``, in place
+    (tick.hysteresis_tick_events; the blocks as in :func:`_da_tick_kernel`)."""
     n = T.size
-    base_p = 0.0
-    dp = np.zeros(m + 1)
-    for i in range(n):
-        Ti = T[i]
-        prev = s[i]
-        sf = 1 if Ti > Tmax[i] else (0 if Ti < Tmin[i] else prev)
-        Teq = Teq_on[i] if sf == 1 else Ta[i]
-        thr = Tmin[i] if sf == 1 else Tmax[i]
-        x = (thr - Teq) / (Ti - Teq)
-        js = m + 1
-        if x > 0:   # else the threshold is never reached with the switch held (reference: inf)
-            jc = math.floor(math.log(x) / log_decay[i]) + 1.0
-            if math.isfinite(jc):
-                if jc < 1.0:
-                    jc = 1.0
-                if jc < m:
-                    js = int(jc)
-        if sf == 1:
-            base_p += P[i]
-        T[i], s_end = _temperature(Ti, sf, js, m, Teq_on[i], Ta[i], log_decay[i], decay_m[i])
-        if s_end != sf:
-            dp[js] += P[i] * (s_end - sf)
-            held[i] = m - js
-        else:
-            held[i] = m if sf != prev else held[i] + m
-        s[i] = s_end
-    acc = base_p
-    for j in range(m):
-        acc += dp[j]
-        power[j] = acc
-
-
-class EventKernels:
-    """The compiled event ticks bound to one fleet: call :meth:`da` / :meth:`hysteresis` per tick.
-
-    Holds the per-TCL constants the kernels read (contiguous float64) and the duty channel's
-    ``s0`` (recomputed, with numpy's ``duty_bias`` as the reference does, whenever ``st.duty`` is a
-    new array — :func:`edge_agent.law.set_duty` always assigns one; a write into ``st.duty`` in
-    place would not be seen), so a tick is one compiled call. Same signature and result as
-    :func:`edge_agent.law.da_tick_events` / :func:`edge_agent.law.hysteresis_tick_events`."""
-
-    def __init__(self, p: TCLParams, cfg: LawConfig, k: NDArray, log_decay: NDArray, decay_m: NDArray) -> None:
-        self.p, self.cfg = p, cfg
-        self.k = np.ascontiguousarray(k, dtype=np.float64)
-        self.log_decay = np.ascontiguousarray(log_decay, dtype=np.float64)
-        self.decay_m = np.ascontiguousarray(decay_m, dtype=np.float64)
-        self.m = cfg.samples_per_tick
-        self.power = np.empty(self.m)
-        k = load()
-        self._da, self._hyst = k["da"], k["hysteresis"]
-        self._duty_src: NDArray | None = None
-        self._s0 = p.s0
-        self._no_clock = np.zeros(1)
-
-    def _duty(self, st: TCLState) -> tuple[NDArray, NDArray, bool]:
-        if st.duty is None:
-            return self.p.d, self.p.s0, False
-        if st.duty is not self._duty_src:     # set_duty replaces the array: recompute s0 once
-            self._duty_src, self._s0 = st.duty, duty_bias(st.duty)
-        return st.duty, self._s0, True
-
-    def da(self, st: TCLState, t: float, alpha: float, cfg: LawConfig | None = None,
-           out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-        """One DA tick; returns P_agg at its ``m`` samples, kW (into ``out`` if given, else a new array)."""
-        cfg = cfg or self.cfg
-        p = self.p
-        duty, s0, use_arc = self._duty(st)
-        on_min, off_min = cfg.lockout_samples()
-        clock = phase_clock(st, st.f if cfg.cycle_factor == 1.0 else st.f * cfg.cycle_factor, t, cfg)
-        _prepare(st)
-        self._da(st.T, st.s, st.theta, st.f, st.guard, st.overrides, st.held, st.lockouts,
-                        np.ascontiguousarray(duty, dtype=np.float64), s0, st.arc, use_arc, self.k,
-                        p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay, self.decay_m, float(t), float(alpha),
-                        self.m, float(cfg.dt), bool(cfg.guard), float(cfg.guard_margin), cfg.phase_mode == "absolute",
-                        float(cfg.lock_gain), float(cfg.max_rate_dev), float(cfg.cycle_factor), bool(cfg.lockout),
-                        on_min, off_min, st.clock if clock is not None else self._no_clock, clock is not None,
-                        float(cfg.h), self.power if out is None else out)
-        return self.power.copy() if out is None else out
-
-    def hysteresis(self, st: TCLState, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-        """One thermostat tick; returns P_agg at its ``m`` samples, kW (into ``out`` if given)."""
-        p = self.p
-        _prepare(st)
-        self._hyst(st.T, st.s, st.held, p.Tmin, p.Tmax, p.Teq_on, p.Ta, p.P, self.log_decay,
-                                self.decay_m, self.m, self.power if out is None else out)
-        return self.power.copy() if out is None else out
-
-
-def _prepare(st: TCLState) -> None:
-    """The kernels write the state in place: make sure each array is its own, contiguous, of the
-    dtype they expect (the numpy engine rebinds arrays instead, so views may be shared)."""
-    for name, dtype in (("T", np.float64), ("theta", np.float64), ("f", np.float64), ("arc", np.float64),
-                        ("s", np.int8), ("guard", np.int8), ("overrides", np.int64), ("held", np.int64),
-                        ("lockouts", np.int64), ("clock", np.float64)):
-        a = getattr(st, name)
-        if a is None:
-            continue
-        if a.dtype != dtype or not a.flags.c_contiguous or not a.flags.writeable or a.base is not None:
-            setattr(st, name, np.array(a, dtype=dtype))
+    for blk in range(b0, b1):
+        base_p = 0.0
+        dp = dp_out[blk]
+        dp[:] = 0.0
+        for i in range(blk * block, min(n, (blk + 1) * block)):
+            Ti = T[i]
+            prev = s[i]
+            sf = 1 if Ti > C[i, _TMAX] else (0 if Ti < C[i, _TMIN] else prev)
+            Teq = C[i, _TEQ] if sf == 1 else C[i, _TA]
+            thr = C[i, _TMIN] if sf == 1 else C[i, _TMAX]
+            x = (thr - Teq) / (Ti - Teq)
+            js = m + 1
+            if x > 0:   # else the threshold is never reached with the switch held (reference: inf)
+                jc = math.floor(math.log(x) / C[i, _LD]) + 1.0
+                if math.isfinite(jc):
+                    if jc < 1.0:
+                        jc = 1.0
+                    if jc < m:
+                        js = int(jc)
+            if sf == 1:
+                base_p += C[i, _P]
+            T[i], s_end = _temperature(Ti, sf, js, m, C[i, _TEQ], C[i, _TA], C[i, _LD], C[i, _DM])
+            if s_end != sf:
+                dp[js] += C[i, _P] * (s_end - sf)
+                held[i] = m - js
+            else:
+                held[i] = m if sf != prev else held[i] + m
+            s[i] = s_end
+        base_out[blk] = base_p
+    if finish:
+        _combine(base_out, dp_out, m, power)

@@ -228,10 +228,15 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     f_stats = np.empty((n_out, 5))
     sT, sS, sTh, sF = (np.empty((n_out, ns)) for _ in range(4))
     comfort = ComfortAccumulator(n)
+    # with the compiled kernels, what else touches every TCL each tick runs over their blocks and
+    # threads too (the same bits: tclfleet.sim.kernel_run)
+    comfort_add = comfort.add if kern is None else (lambda *a: kern.comfort(comfort, *a))
+    consensus = complete_graph_step if kern is None else kern.consensus
+    order_r = order_parameter if kern is None else kern.order_parameter
 
     def record(row: int, t: float) -> None:
         out_t[row] = t
-        f_stats[row] = (st.f.mean(), st.f.std(), st.f.min(), st.f.max(), order_parameter(st.theta))
+        f_stats[row] = (st.f.mean(), st.f.std(), st.f.min(), st.f.max(), order_r(st.theta))
         sT[row], sS[row], sTh[row], sF[row] = (st.T[sample_ids], st.s[sample_ids],
                                                st.theta[sample_ids], st.f[sample_ids])
 
@@ -254,7 +259,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
                 st.f = st.f + df        # dynamic average consensus: Σ f follows Σ f_nat(t)
             if controller is None and st.duty is not None:
                 set_duty(p, st, None, cfg)   # a start-anchored duty channel follows the moving d
-        comfort.add(st.T, p.Tmin, p.Tmax, h)
+        comfort_add(st.T, p.Tmin, p.Tmax, h)
         if tick % out_every == 0:
             record(row, t)
             row += 1
@@ -264,7 +269,7 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
             if not phase.consensus:
                 st.f = p.f_nat.copy()
             elif sc.W > 0:
-                st.f = complete_graph_step(st.f, sc.W, h) if implicit is None else implicit.step(st.f)
+                st.f = consensus(st.f, sc.W, h) if implicit is None else implicit.step(st.f)
             lock = phase.lock
             cfg_t = cfg if lock else _free(cfg)
             if t < clock_anchor:      # the integrated clock starts at the anchor (clock_anchor_s)
@@ -314,7 +319,9 @@ def _event_kernels(engine: str, p: TCLParams, cfg: LawConfig, slots: np.ndarray,
 
     if engine != "events" or not kernels.worth_it(tcl_ticks):
         return None
-    return kernels.EventKernels(p, cfg, slots, log_decay, decay_m)
+    from .kernel_run import EventKernels
+
+    return EventKernels(p, cfg, slots, log_decay, decay_m)
 
 
 def clock_anchor_s(sc: Scenario) -> float:

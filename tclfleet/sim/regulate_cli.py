@@ -10,6 +10,8 @@ from pathlib import Path
 from tclbase.cliutil import emit, json_arg
 from tclbase.errors import UsageError
 
+from .threads_cli import threads_arg, use_threads
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -38,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--out", help="run folder (default: runs/<scenario name>-regulate)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    threads_arg(p)
     json_arg(p)
     p.set_defaults(func=_run, needs=("scipy", "tqdm", "matplotlib"))
 
@@ -48,6 +51,7 @@ def _run(args: argparse.Namespace) -> int:
     from .regulate import METHODS, SignalError, load_raw, parse_signal, regulate, regulation_defaults
     from .scenario import ScenarioError
 
+    use_threads(args)
     try:
         raw = load_raw(args.scenario)
         sig = parse_signal(args.signal)

@@ -178,8 +178,9 @@ def test_checker_fails_on_plain_averaging_under_loss(tmp_path):
     assert not v["consensus"]["passed"]
     # Laplacian averaging loses mass on every dropped exchange, so its mean random-walks away from
     # the true one. The walk grows with the number of lossy rounds: ~1e-3 on a quiet machine,
-    # ~7e-5 seen on a loaded CI box. Ten times ε (1e-5) separates it from DA's ~1e-9 either way.
-    assert v["consensus"]["details"]["final_error"] > 10 * 1e-6
+    # ~7e-5 and 7.2e-6 seen on a loaded two-lane run. Beyond ε (1e-6) is what fails the checker;
+    # DA's error under the same loss is ~1e-9.
+    assert v["consensus"]["details"]["final_error"] > 1e-6
     assert v["accounting"]["passed"]
     # the fleet ran synchronised: judged as if it had been told to desynchronise, the desync checker fails
     from tclfleet.fleet.checkers import run_checkers

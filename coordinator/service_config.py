@@ -8,6 +8,7 @@ from typing import Any
 
 from tclbase import keyexpr
 from tclbase.modes import MODES
+from tclbase.schema.coordinator import CommandsTable
 
 
 @dataclass
@@ -31,8 +32,9 @@ class CoordinatorConfig:
     inbox_items: int = 50_000      # bound of the Zenoh → coordinator queue (frames) ...
     inbox_bytes: int = 32 << 20    # ... and bytes; beyond either, frames are shed and counted
     retry_s: float = 1.0           # a command that could not be signed or sent (disk full) is retried after this
-    slot_hold_s: float = 60.0      # an absent agent's slot is held this long (wall s) before the layout
-                                   # compacts: a partition that heals moves nobody (coordinator.slots)
+    # an absent agent's slot is held this long (wall s) before the layout compacts (coordinator.slots);
+    # default and rule declared once, in [commands] slot_hold_s (tclbase.schema.coordinator)
+    slot_hold_s: float = CommandsTable().slot_hold_s
     baseline: str = "hellos"       # the signed baseline and fref: "hellos", or the fleet's estimate
                                    # ("fleet", "gossip") when they move with the weather (coordinator.baseline)
 

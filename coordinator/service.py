@@ -6,9 +6,9 @@ commands and records what the fleet did.
 * **Membership** — the liveliness tokens ``tclfleet/<fleet>/alive/<id>`` (a SIGKILLed agent's
   token vanishes within milliseconds, a stopped one after the link lease).
 * **Slots** — :class:`coordinator.slots.SlotBook` on every membership change (debounced): an
-  absent agent's slot is held ``slot_hold_s`` (a partition that heals moves nobody), then the
-  layout compacts (:func:`coordinator.slots.assign_slots`); α = 2π/(slots in the layout)
-  (``alpha = "flat"``), a fixed α, or the α a delay calculator picks for a requested P_norm.
+  absent agent's slot is held ``slot_hold_s`` fleet s (a partition that heals moves nobody;
+  fleet time: the hold weighs the same against a TCL cycle at any speedup), then it compacts
+  (:func:`coordinator.slots.assign_slots`); α = 2π/(slots in the layout) (``alpha = "flat"``), a fixed α, or the α a delay calculator picks for a requested P_norm.
 * **Commands** — signed by :class:`edge_agent.auth.CommandSigner`, put on
   ``tclfleet/<fleet>/cmd/state`` on every change and re-signed before they expire (an agent
   that stops hearing the coordinator keeps the last command until it expires, then falls back to
@@ -419,7 +419,7 @@ class Coordinator:
             slots = {a: int(x) for a, x in zip(order, k)}
             self.slot_book.reset(slots)
         else:
-            slots = self.slot_book.update(live, time.time())   # absent agents' slots held, then compacted
+            slots = self.slot_book.update(live, self.fleet_time())   # held slot_hold_s fleet s, then compacted
         n, n_layout = max(len(slots), 1), max(self.slot_book.n_layout, len(slots), 1)   # live; slots α tiles
         if self.alpha_override is not None:
             alpha = self.alpha_override

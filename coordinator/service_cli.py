@@ -81,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                              f"lapses; default {cm.ttl_s:g})")
     p.add_argument("--resign", type=float, help=f"re-sign period, s (< ttl; default {cm.resign_s:g})")
     p.add_argument("--slot-hold", type=float, help=f"how long an absent agent's phase slot is held for its return "
-                                                   f"before the layout compacts, s (default {cm.slot_hold_s:g})")
+                                                   f"before the layout compacts, fleet s (default {cm.slot_hold_s:g})")
     p.add_argument("--seq-file", help="file keeping the last sequence number across restarts")
     p.add_argument("--store", help=f"SQLite telemetry store (default {co.store})")
     p.add_argument("--run-name", dest="name", help=f"run name in the store (default {co.name})")

@@ -24,6 +24,16 @@ absent agent's slot for ``hold_s``: the survivors keep their slots and α keeps 
 layout (``n_layout`` slots, the vacant ones spread wherever their holders sat); an agent that
 comes back within the hold gets its own slot back, and nobody moves. Only when a hold expires does
 the layout compact as above. ``hold_s = 0`` is the plain policy.
+
+The hold has a price: while it lasts, the vacant slots are a gap in the phase layout, and the live
+fleet's ON count ripples by about the gap's own (≈ √(L d (1 − d)) devices for L absent agents spread
+at random, more when they sat together). An agent that is gone for good (a dead host) pays that
+ripple for the whole hold, one that comes back saves the survivors' re-locking (several TCL cycles).
+Both costs are counted in cycles, so the coordinator runs the book on **fleet time** (the TCLs'
+clock, :meth:`coordinator.service.Coordinator.fleet_time`): a 60-s hold is a fifth of a 5-min cycle
+at any speedup. Measured on ``fleet_regulation.toml`` (300 agents at 20×, one worker of 50
+SIGKILLed): a 60-s *wall* hold (20 fleet minutes, four cycles) cost the hour's composite 0.925 →
+0.867, the 60-s fleet hold none of it.
 """
 
 from __future__ import annotations

@@ -175,6 +175,7 @@ def _fleet(**patch) -> dict:
     ({"phases__1__alpha": "3pi"}, "phases[1].alpha", "range"),
     ({"fleet__topology": "complete"}, "fleet.topology", "range"),
     ({"coordinator__resign_every_s": 10}, "coordinator.resign_every_s", "range"),
+    ({"coordinator__slot_hold_s": -1}, "coordinator.slot_hold_s", "range"),
     ({"law__lock_gain": 0.5}, "law.lock_gain", "range"),
     ({"router__endpoint": "localhost"}, "router.endpoint", "schema"),
     ({"regulation__capacity": 0.1}, "regulation", "schema"),
@@ -187,6 +188,16 @@ def test_bad_fleet_scenarios_name_the_field(patch, field, reason):
         parse_fleet_scenario(copy.deepcopy(raw))
     assert (e.value.field, e.value.reason) == (field, reason)
     assert f"scenario field '{field}'" in str(e.value) and len(str(e.value)) < 400
+
+
+def test_fleet_slot_hold_reaches_the_coordinator(tmp_path):
+    from tclbase.schema.coordinator import CommandsTable
+    from tclfleet.fleet.runsetup import coordinator_spec
+
+    assert parse_fleet_scenario(_fleet()).slot_hold_s == CommandsTable().slot_hold_s   # one default
+    sc = parse_fleet_scenario(_fleet(coordinator__slot_hold_s=600))
+    spec = coordinator_spec(sc, "tcp/127.0.0.1:7447", tmp_path / "k", 0.0, 0.0, tmp_path)
+    assert spec["slot_hold_s"] == 600.0
 
 
 def test_fleet_file_errors_name_the_file(tmp_path):

@@ -59,6 +59,12 @@ class ZenohTable(Struct, forbid_unknown_fields=True):
     connect: Annotated[list[Endpoint], Meta(max_length=64)] = field(default_factory=list)   # --connect
 
 
+# coordinator.slots.SlotBook's hold; a fleet scenario's [coordinator] slot_hold_s takes the same type
+SlotHold = Annotated[float, Meta(ge=0, le=86400, description=(
+    "an absent agent's phase slot is held this long for its return before the layout compacts, "
+    "fleet s (the TCLs' clock: wall s x speedup)"))]
+
+
 class CommandsTable(Struct, forbid_unknown_fields=True):
     """``[commands]``: what it signs and how often."""
 
@@ -67,8 +73,7 @@ class CommandsTable(Struct, forbid_unknown_fields=True):
     speedup: Speedup = 1.0                  # --speedup
     ttl_s: PositiveSeconds = 30.0           # --ttl
     resign_s: PositiveSeconds = 10.0        # --resign
-    slot_hold_s: Annotated[float, Meta(ge=0, le=86400, description=(   # --slot-hold
-        "an absent agent's phase slot is held this long for its return before the layout compacts, s"))] = 60.0
+    slot_hold_s: SlotHold = 60.0            # --slot-hold
 
     def __post_init__(self) -> None:
         if self.resign_s >= self.ttl_s:

@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 from msgspec import UNSET, Meta, UnsetType, field
 
 from .configs import DefencesTable
+from .coordinator import CommandsTable, SlotHold
 from .core import invalid
 from .frames import Mode
 from .io import SafetyTable
@@ -111,6 +112,8 @@ class FleetTelemetry(_Table):
 class FleetCoordinator(_Table):
     ttl_s: Annotated[PositiveSeconds, Meta(description="a command's lifetime, s")] = 10.0
     resign_every_s: Annotated[PositiveSeconds, Meta(description="the coordinator re-signs its command this often, s (< ttl_s)")] = 2.0
+    # the coordinator's own [commands] slot_hold_s: rule, unit and default declared there once
+    slot_hold_s: SlotHold = CommandsTable().slot_hold_s
 
     def __post_init__(self) -> None:
         if self.resign_every_s >= self.ttl_s:

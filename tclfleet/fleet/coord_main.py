@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     first = phase_at(time.time())
     cfg = CoordinatorConfig(fleet=spec["fleet"], key=spec["key_file"], mode=first[1], speedup=spec["speedup"],
                             epoch=spec["epoch"], ttl_s=spec["ttl_s"], resign_every_s=spec["resign_every_s"],
-                            seq_file=spec["seq_file"], baseline=spec.get("baseline", "hellos"))
+                            slot_hold_s=spec["slot_hold_s"], seq_file=spec["seq_file"], baseline=spec.get("baseline", "hellos"))
     regulator = None
     if spec.get("regulation"):
         from coordinator.regsignal import parse_signal

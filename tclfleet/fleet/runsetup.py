@@ -54,7 +54,7 @@ def coordinator_spec(sc: FleetScenario, endpoint: str, key_file: Path, epoch: fl
                      out: Path) -> dict[str, Any]:
     return {"endpoints": [endpoint], "fleet": sc.fleet_id, "key_file": str(key_file),
             "speedup": sc.speedup, "epoch": epoch, "ttl_s": sc.ttl_s,
-            "resign_every_s": sc.resign_every_s, "seq_file": str(out / "coordinator.seq"),
+            "resign_every_s": sc.resign_every_s, "slot_hold_s": sc.slot_hold_s, "seq_file": str(out / "coordinator.seq"),
             "t0": t0, "phases": [(p.t_s, p.mode, p.alpha) for p in sc.phases],
             "lease_s": sc.lease_s, "regulation": sc.regulation_spec(), "priority": INFRA_NICE,
             # under weather the baseline and the consensus anchor move: the coordinator takes them

@@ -75,6 +75,7 @@ class FleetScenario:
     telemetry_hz: float
     ttl_s: float
     resign_every_s: float
+    slot_hold_s: float              # [coordinator] slot_hold_s, fleet s (coordinator.slots.SlotBook)
     phases: list[Phase]
     nemesis: list[Fault]
     checkers: FleetCheckers         # [checkers]: which judge the run, their limits
@@ -162,7 +163,8 @@ def parse_fleet_scenario(raw: dict[str, Any], source: str = "") -> FleetScenario
                        tcl={k: Dist(*bounds(v)) for k, v in asdict(f.tcl).items()}, law=lw,
                        algorithm=f.consensus.algorithm, gossip_period_s=f.consensus.gossip_period_s,
                        speedup=f.clock.speedup, telemetry_hz=f.telemetry.rate_hz, ttl_s=f.coordinator.ttl_s,
-                       resign_every_s=f.coordinator.resign_every_s, phases=phases, nemesis=nemesis,
+                       resign_every_s=f.coordinator.resign_every_s, slot_hold_s=f.coordinator.slot_hold_s,
+                       phases=phases, nemesis=nemesis,
                        checkers=f.checkers, router_endpoint=f.router.endpoint,
                        routers=f.router.count, lease_s=f.zenoh.lease_s, lean_runtime=f.zenoh.lean_runtime,
                        aggregate=f.zenoh.aggregate, transport=f.zenoh.transport, description=f.description,

@@ -54,3 +54,36 @@ def test_balanced_slots_from_the_first_desync_of_a_regulating_coordinator(fresh_
         if coord is not None:
             coord.stop()
         w.stop()
+
+
+@pytest.mark.timeout(90)
+def test_slot_hold_runs_on_fleet_time(fresh_router):
+    """The hold is counted in fleet seconds (coordinator.slots, *Short absences*): at 50x a
+    150-fleet-s hold keeps an absent agent's slot for 3 wall s, then the layout compacts. A hold
+    counted in wall seconds would keep the gap for 150 s, four TCL cycles of ripple at 50x."""
+    ep = fresh_router
+    client = client_factory(ep)
+    key = generate_key("hmac-sha256", kid="hold")
+    w = Worker(client, session_mode="shared").start()
+    coord = None
+    try:
+        coord = Coordinator(CoordinatorConfig(fleet="hold", key=key, speedup=50.0, mode="desync", ttl_s=20.0,
+                                              resign_every_s=0.5, slot_hold_s=150.0), client).start()
+        ids = [f"a{i}" for i in range(N)]
+        for a in ids:
+            w.add_agent(AgentConfig(id=a, fleet="hold", neighbours=[], speedup=50.0,
+                                    command_key=key.secret, command_kid=key.kid, telemetry_hz=4.0))
+        assert wait_for(lambda: len(coord.view.slots) == N, 20), coord.view.slots
+        first = dict(coord.view.slots)
+        gone = min(ids, key=first.get)                  # slot 0's holder: its slot is a real gap
+        w.remove_agent(gone)
+        assert wait_for(lambda: gone not in coord.view.slots, 10)
+        held = dict(coord.view.slots)
+        # held: the survivors keep their slots and α still tiles N slots
+        assert held == {a: k for a, k in first.items() if a != gone} and coord.slot_book.n_layout == N
+        assert wait_for(lambda: coord.slot_book.compactions == 1, 15), coord.slot_book.away
+        assert sorted(coord.view.slots.values()) == list(range(N - 1))
+    finally:
+        if coord is not None:
+            coord.stop()
+        w.stop()

@@ -1,7 +1,7 @@
 """Peers side by side: one hysteresis workload in GridLAB-D, a plain numpy loop and tclfleet.
 
     .venv/bin/python benchmarks/bench_peers.py [--sizes 1000 10000] [--hours 24] [--hours-at 10000=2]
-                                               [--no-gridlabd]
+                                               [--no-gridlabd] [--ticks 100 10]
 
 The workload: N air conditioners under their own thermostat (eq. (1), no control law), P = 1.66 kW,
 set point 24 °C, deadband 2 °C, ambient 32 °C, natural cycles (f, d) drawn uniformly in Case 2's
@@ -26,7 +26,10 @@ shared with other work the CPU time is the steadier figure):
   data files, as the two peers write. The row ``tclfleet+plots`` is the same command with its PNG
   plots (matplotlib's import and rendering, ~0.9 s of a process here). numba's compiled kernels are
   cached on disk by an untimed warm-up run first, as after any earlier run (and are loaded only by
-  runs long enough to pay for it, ``tclfleet.sim.kernels.worth_it``).
+  runs long enough to pay for it, ``tclfleet.sim.kernels.worth_it``). Rows ``tclfleet@<t>s`` run
+  the same fleet at the other ``--ticks`` (default a 10-s tick beside the 100-s one): the numpy
+  event engine then advances several ticks a pass (``tclfleet.sim.hysteresis_events``), so a short
+  tick costs what a long one does.
 
 Mapping of eq. (1) onto GridLAB-D's house (ETP) model, per TCL:
 
@@ -89,15 +92,16 @@ MASS_LAG_S = 1.0         # Cm / Hm: how closely the mass node follows the air
 DUTY_TOLERANCE = 0.02    # relative agreement of mean duty cycles
 
 
-def workload(n: int, hours: float, seed: int = 1) -> dict:
-    """The tclfleet scenario of the workload (the other tools get the fleet it draws)."""
+def workload(n: int, hours: float, seed: int = 1, tick_s: float = 100.0) -> dict:
+    """The tclfleet scenario of the workload (the other tools get the fleet it draws); ``tick_s``
+    batches its samples (a thermostat has no control tick)."""
     return {
         "name": f"peers_hysteresis_{n}", "seed": seed,
         "fleet": {"n": n, "law": "hysteresis", "P": 1.66, "Ts": 24.0, "delta": 2.0, "Ta": 32.0,
                   "f": [0.0026, 0.0036], "d": [0.4812, 0.5354]},
         # lock_gain is the DA law's (unused by a thermostat); the file check wants lock_gain · h ≤ 1
         "control": {"lock_gain": 0.005},
-        "time": {"duration": hours * 3600.0, "dt": 1.0, "control_step": 100.0, "output_every": 600.0,
+        "time": {"duration": hours * 3600.0, "dt": 1.0, "control_step": tick_s, "output_every": 600.0,
                  "steady_after": 0.0, "engine": "events"},
         "output": {"sample_tcls": 20},
     }
@@ -177,8 +181,8 @@ def column(path: Path, col: int) -> np.ndarray:
     return np.array(vals)
 
 
-def measure(n: int, hours: float, gridlabd: bool, tmp: Path) -> list[dict]:
-    raw = workload(n, hours)
+def measure(n: int, hours: float, gridlabd: bool, tmp: Path, ticks: list[float] = (100.0,)) -> list[dict]:
+    raw = workload(n, hours, tick_s=ticks[0])
     fl = draw_fleet(raw)
     total_p = float(fl["P"].sum())
     d = tmp / f"n{n}"
@@ -198,7 +202,10 @@ def measure(n: int, hours: float, gridlabd: bool, tmp: Path) -> list[dict]:
               f"load {r['loadavg'][0]}{' OVERLOADED' if r['overloaded'] else ''}", flush=True)
         return r
 
-    for tool, extra in (("tclfleet", ["--no-plots"]), ("tclfleet+plots", [])):
+    runs = [("tclfleet", ["--no-plots"], ticks[0]), ("tclfleet+plots", [], ticks[0])]
+    runs += [(f"tclfleet@{t:g}s", ["--no-plots"], t) for t in ticks[1:]]
+    for tool, extra, tick in runs:
+        (d / "scenario.toml").write_text(toml(workload(n, hours, tick_s=tick)))
         prov = row_start()
         timing = run([py, "-m", "tclfleet.cli", "simulate", "scenario.toml", "-o", "run", "--no-progress",
                       "--overwrite", *extra], d)
@@ -206,7 +213,7 @@ def measure(n: int, hours: float, gridlabd: bool, tmp: Path) -> list[dict]:
         if met["engine"] != "events":
             raise RuntimeError(f"tclfleet fell back to the {met['engine']} engine: the tick is too long for this fleet")
         row(tool, timing, column(d / "run" / "power.csv", 1), command=" ".join(["tclfleet simulate", *extra]),
-            engine=met["engine"], events_kernel=met.get("events_kernel"), **prov)
+            engine=met["engine"], events_kernel=met.get("events_kernel"), tick_s=tick, **prov)
     prov = row_start()
     timing = run([py, str(HERE / "peers" / "numpy_loop.py"), "fleet.npz", "numpy_power.csv"], d)
     row("numpy", timing, column(d / "numpy_power.csv", 1), command="benchmarks/peers/numpy_loop.py",
@@ -237,9 +244,11 @@ def _version(dist: str) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| N, hours | GridLAB-D | numpy loop | tclfleet simulate --no-plots | with plots | GridLAB-D / tclfleet | "
-           "numpy / tclfleet | mean duty GLD / numpy / tclfleet | load avg at start |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    others = sorted({r["tool"] for r in rows if r["tool"].startswith("tclfleet@")}, key=lambda k: -float(k[9:-1]))
+    out = ["| N, hours | GridLAB-D | numpy loop | tclfleet simulate --no-plots | with plots | "
+           + "".join(f"at a {k[9:-1]}-s tick | numpy / it | " for k in others)
+           + "GridLAB-D / tclfleet | numpy / tclfleet | mean duty GLD / numpy / tclfleet | load avg at start |",
+           "|---|---|---|---|---|" + "---|---|" * len(others) + "---|---|---|---|"]
     for n in sorted({r["n"] for r in rows}):
         by = {r["tool"]: r for r in rows if r["n"] == n}
         t = by["tclfleet"]
@@ -256,8 +265,13 @@ def table(rows: list[dict]) -> str:
             return f"{w:.0f}× ({c:.0f}×)" if w >= 10 else f"{w:.2f}× ({c:.2f}×)"
         duties = " / ".join("—" if k not in by else f"{by[k]['mean_duty']:.4f}" for k in ("gridlabd", "numpy", "tclfleet"))
         loads = ", ".join(f"{by[k]['loadavg'][0]:.2f}" for k in ("gridlabd", "numpy", "tclfleet") if k in by)
-        out.append(f"| {n:,}, {t['hours']:g} h | {cell('gridlabd')} | {cell('numpy')} | {cell('tclfleet')} | "
-                   f"{cell('tclfleet+plots')} | {ratio('gridlabd')} | {ratio('numpy')} | {duties} | {loads} |")
+        def vs_numpy(tool, by=by):
+            r, q = by.get(tool), by.get("numpy")
+            return "—" if r is None or q is None else f"{q['wall_s'] / r['wall_s']:.2f}× ({q['cpu_s'] / r['cpu_s']:.2f}×)"
+        at = "".join(f"{cell(k)} | {vs_numpy(k)} | " for k in others)
+        out.append(f"| {n:,}, {t['hours']:g} h | {cell('gridlabd')} | {cell('numpy')} | {cell('tclfleet')} "
+                   f"(tick {t.get('tick_s', 100.0):g} s) | {cell('tclfleet+plots')} | {at}{ratio('gridlabd')} | "
+                   f"{ratio('numpy')} | {duties} | {loads} |")
     out.append("\nWall time of the whole process (its CPU time, user + system, in brackets; ratios likewise). "
                "⚠: the 1-min load average at the row's start exceeded the core count (other sessions share "
                "the machine). Load averages listed GridLAB-D, numpy, tclfleet.")
@@ -271,6 +285,8 @@ def main() -> None:
     ap.add_argument("--hours-at", nargs="*", default=["10000=2"], metavar="N=H",
                     help="a shorter horizon for all three tools at this N when GridLAB-D runs (default 10000=2)")
     ap.add_argument("--no-gridlabd", action="store_true", help="skip GridLAB-D even if installed")
+    ap.add_argument("--ticks", type=float, nargs="+", default=[100.0, 10.0], metavar="S",
+                    help="tclfleet's tick lengths, s (the first is the reference row; default 100 10)")
     ap.add_argument("--out", default=str(RESULTS / "peers.json"))
     args = ap.parse_args()
     gld = not args.no_gridlabd and importlib.util.find_spec("gridlabd") is not None
@@ -287,13 +303,14 @@ def main() -> None:
         run([sys.executable, "-m", "tclfleet.cli", "simulate", "s.toml", "-o", "r", "--no-progress"], warm)
         for n in args.sizes:
             hours = short.get(n, args.hours) if gld else args.hours
-            rows += measure(n, hours, gld, tmp)
+            rows += measure(n, hours, gld, tmp, args.ticks)
     out = {"benchmark": "peers", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
            "machine": {"platform": platform.platform(), "python": platform.python_version(),
                        "numpy": np.__version__, "cpus": os.cpu_count()},
            "workload": workload(0, args.hours)["fleet"] | {"dt_s": 1.0, "n": args.sizes},
            "duty_tolerance": DUTY_TOLERANCE, "gridlabd": _version("gridlabd") if gld else None,
-           "rows": rows, "targets": {"gridlabd_over_tclfleet_at_1000_min": 400.0}}
+           "rows": rows, "targets": {"gridlabd_over_tclfleet_at_1000_min": 1000.0,   # issue 30
+                                     "numpy_over_tclfleet_every_tick_min": 1.0}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     md = Path(args.out).with_suffix(".md")

@@ -86,6 +86,15 @@ class ComfortAccumulator:
         np.maximum(self.worst, e, out=self.worst)
         self.duration += h
 
+    def add_many(self, T: ArrayLike, Tmin: ArrayLike, Tmax: ArrayLike, h: float) -> None:
+        """Account ``K`` samples of all TCLs at once, ``T`` of shape ``(K, N)``, each held for ``h``
+        seconds: :meth:`add` of each row, summed over the rows first (equal up to rounding)."""
+        e = excursion(T, Tmin, Tmax)
+        self.time_outside += (e > 0).sum(axis=0) * h
+        self.degree_minutes += e.sum(axis=0) * (h / 60.0)
+        np.maximum(self.worst, e.max(axis=0, initial=0.0), out=self.worst)
+        self.duration += h * e.shape[0]
+
     def summary(self) -> dict[str, float]:
         """Fleet summary: means and maxima over TCLs."""
         dur = max(self.duration, 1e-12)

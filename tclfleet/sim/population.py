@@ -41,6 +41,7 @@ from edge_agent.law.state import start_anchored_arcs
 from tclbase import topology
 from tclfleet import metrics as M
 
+from .hysteresis_events import FreeThermostatChunks, chunk_ticks
 from .scenario import Scenario, ScenarioError
 
 
@@ -182,8 +183,16 @@ def _check_event_engine(sc: Scenario, p: TCLParams, cfg: LawConfig, clim=None) -
         dd = 0.1 if sc.regulation is not None else 0.0
         shortest = np.min(np.minimum(dlo - dd, 1 - dhi - dd) / (fmax * cfg.cycle_factor * (1 + cfg.max_rate_dev)))
     else:
-        shortest = np.min(np.minimum(dlo, 1 - dhi) / fmax)
+        shortest = _shortest_run(p, dlo, dhi, fmax)
     return "events" if cfg.h < 0.9 * shortest else "stepped"
+
+
+def _shortest_run(p: TCLParams, dlo=None, dhi=None, fmax=None) -> float:
+    """A lower bound of every natural ON and OFF run of the fleet, s (its own duties and frequencies)."""
+    dlo = p.d if dlo is None else dlo
+    dhi = p.d if dhi is None else dhi
+    fmax = float(p.f_nat.max()) if fmax is None else fmax
+    return float(np.min(np.minimum(dlo, 1 - dhi) / fmax))
 
 
 def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
@@ -248,7 +257,23 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
         bar = tqdm(total=n_ticks, desc=f"simulate {sc.name}", unit="tick", mininterval=0.5,
                    disable=None, leave=False)
     row = 0
-    for tick in range(n_ticks):
+    # a free thermostat fleet nothing else moves runs several ticks a pass (numpy event engine)
+    chunk = (chunk_ticks(out_every, h, _shortest_run(p)) if engine == "events" and kern is None
+             and sc.law == "hysteresis" and controller is None and clim is None else 1)
+    for c0 in range(0, n_ticks if chunk > 1 else 0, chunk):
+        k = min(chunk, n_ticks - c0)
+        if c0 % out_every == 0:
+            record(row, c0 * h)
+            row += 1
+        p_agg[c0 * m:(c0 + k) * m], T_starts = FreeThermostatChunks(p, m, log_decay).advance(st, k)
+        comfort.add_many(T_starts, p.Tmin, p.Tmax, h)
+        for tick in range(c0, c0 + k):
+            while si + 1 < len(sched) and sched[si + 1].t <= tick * h + 1e-9:
+                si += 1
+            alpha_s[tick * m:(tick + 1) * m] = sched[si].alpha
+        if bar is not None:
+            bar.update(k)
+    for tick in range(n_ticks if chunk == 1 else 0):
         t = tick * h
         while si + 1 < len(sched) and sched[si + 1].t <= t + 1e-9:
             si += 1

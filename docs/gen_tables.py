@@ -328,11 +328,20 @@ def _simulator(d):
 @table("peers.json#rows")
 def _peers(d):
     by = {(r["n"], r["tool"]): r for r in d["rows"]}
+    # tclfleet at its other ticks (bench_peers --ticks): rows tclfleet@<t>s
+    others = sorted({r["tool"] for r in d["rows"] if r["tool"].startswith("tclfleet@")}, key=lambda k: -float(k[9:-1]))
     head = ["N, hours", "GridLAB-D", "numpy loop", "tclfleet simulate --no-plots", "with plots",
+            *[x for k in others for x in (f"at a {k[9:-1]}-s tick", "numpy / it")],
             "GridLAB-D / tclfleet", "numpy / tclfleet", "mean duty GLD / numpy / tclfleet", "load avg at start"]
     body = []
     for n in sorted({r["n"] for r in d["rows"]}):
         g, np_, t, tp = (by[(n, k)] for k in ("gridlabd", "numpy", "tclfleet", "tclfleet+plots"))
+        at = []
+        for k in others:
+            o = by.get((n, k))
+            at += ["—", "—"] if o is None else [
+                f"{o['wall_s']:.2f} s ({o['cpu_s']:.2f}){warn(o)}",
+                f"{np_['wall_s'] / o['wall_s']:.2f}× ({np_['cpu_s'] / o['cpu_s']:.2f}×)"]
 
         def wall(r):
             return f"{r['wall_s']:.2f} s ({r['cpu_s']:.2f}){warn(r)}"
@@ -340,7 +349,8 @@ def _peers(d):
         def ratio(r):
             return f"{r['wall_ratio_vs_tclfleet']:.{0 if r['wall_ratio_vs_tclfleet'] > 100 else 2}f}× " \
                    f"({r['cpu_ratio_vs_tclfleet']:.{0 if r['cpu_ratio_vs_tclfleet'] > 100 else 2}f}×)"
-        body.append([f"{n:,}, {t['hours']:g} h", wall(g), wall(np_), wall(t), wall(tp), ratio(g), ratio(np_),
+        body.append([f"{n:,}, {t['hours']:g} h", wall(g), wall(np_), f"{wall(t)} (tick {t.get('tick_s', 100.0):g} s)",
+                     wall(tp), *at, ratio(g), ratio(np_),
                      f"{g['mean_duty']:.4f} / {np_['mean_duty']:.4f} / {t['mean_duty']:.4f}",
                      ", ".join(f"{r['loadavg'][0]:.2f}" for r in (g, np_, t))])
     return head, body, d["rows"]

@@ -33,11 +33,14 @@ def room(agent: str = "a0", on: float | None = 200.0, off: float | None = 180.0,
             "worst_C": 0.0, "on_time_s": 1500.0, "energy_kWh": 0.7, **kw}
 
 
-def test_the_shipped_device_scenario_hosts_50_agents_on_2_device_workers():
+def test_the_shipped_device_scenario_hosts_200_agents_on_8_device_workers():
     sc = load_fleet_scenario(SHIPPED)
-    assert sc.io == "mock_devices" and sc.n == 50 and sc.agents_per_worker == 25 and sc.hosting == "shared"
-    assert "lockout" in sc.checkers.enabled and sc.checkers.regulation_min_composite == pytest.approx(0.70)
-    assert -(-sc.n // sc.agents_per_worker) == 2
+    assert sc.io == "mock_devices" and sc.n == 200 and sc.agents_per_worker == 25 and sc.hosting == "shared"
+    assert "lockout" in sc.checkers.enabled and sc.checkers.regulation_min_composite == pytest.approx(0.90)
+    assert -(-sc.n // sc.agents_per_worker) == 8
+    # at 5x its wall-clock periods are 4x fleet_regulation's (20x): the same in fleet time
+    assert sc.speedup == 5 and sc.gossip_period_s * sc.speedup == pytest.approx(1.0)
+    assert sc.devices.write_s * sc.speedup == pytest.approx(2.0) and sc.telemetry_hz / sc.speedup == pytest.approx(0.1)
 
 
 @pytest.mark.parametrize("change, field", [

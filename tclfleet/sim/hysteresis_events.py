@@ -12,7 +12,7 @@ engine's own bound for one tick), and gives the simulator what its per-tick loop
 * the aggregate power of every sample, eq. (2) — each TCL switches at most once in the chunk, at
   the first sample reading beyond its threshold, ``j* = ⌊ln((thr − T_eq)/(T_0 − T_eq)) / log_decay⌋ + 1``;
 * the temperature at every tick start (the comfort tallies read them; a ``K × N`` pass), exact
-  two-segment updates of eq. (1) as in the tick (:func:`edge_agent.law.tick._two_segment_temperature`);
+  two-segment updates of eq. (1), the tick's own (:func:`edge_agent.law.tick._two_segment_temperature`);
 * the state at the chunk's end (``T``, ``s``, ``held``).
 
 The results are the event tick's up to rounding: its temperature is carried tick by tick, this
@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge_agent.law.state import TCLParams, TCLState
+from edge_agent.law.tick import _Sub, _two_segment_temperature
 
 
 def chunk_ticks(out_every: int, h: float, shortest_run_s: float) -> int:
@@ -76,13 +77,12 @@ class FreeThermostatChunks:
             js, s_a = j[sw], s0[sw]
             s_b = 1 - s_a
             power += np.cumsum(np.bincount(js, weights=p.P[sw] * (s_b - s_a), minlength=L)[:L])
-            Teq_b = np.where(s_b == 1, p.Teq_on[sw], p.Ta[sw])
-            lds = ld[sw]
-            mid = Teq[sw] + (T0[sw] - Teq[sw]) * np.exp(js * lds)      # at the switch
-            T_end[sw] = Teq_b + (mid - Teq_b) * np.exp((L - js) * lds)
-            after = starts[:, None] > js[None, :]                      # tick starts past the switch
-            two = Teq_b + (mid - Teq_b) * np.exp((starts[:, None] - js[None, :]) * lds)
-            Tk[:, sw] = np.where(after, two, Tk[:, sw])
+            sub, lds = _Sub(p, sw), ld[sw]
+            # eq. (1) in two exact segments, the event tick's own update, at the chunk's end and
+            # (broadcast over the tick starts) at every tick start past the switch
+            T_end[sw] = _two_segment_temperature(T0[sw], s_a, s_b, js, L, sub, lds)
+            two = _two_segment_temperature(T0[sw], s_a, s_b, js, starts[:, None], sub, lds)
+            Tk[:, sw] = np.where(starts[:, None] > js[None, :], two, Tk[:, sw])
             held[sw] = L - js
             s_end = s0.copy()
             s_end[sw] = s_b

@@ -260,12 +260,13 @@ def simulate(sc: Scenario, progress: bool = True, controller=None) -> SimResult:
     # a free thermostat fleet nothing else moves runs several ticks a pass (numpy event engine)
     chunk = (chunk_ticks(out_every, h, _shortest_run(p)) if engine == "events" and kern is None
              and sc.law == "hysteresis" and controller is None and clim is None else 1)
+    chunks = FreeThermostatChunks(p, m, log_decay) if chunk > 1 else None
     for c0 in range(0, n_ticks if chunk > 1 else 0, chunk):
         k = min(chunk, n_ticks - c0)
         if c0 % out_every == 0:
             record(row, c0 * h)
             row += 1
-        p_agg[c0 * m:(c0 + k) * m], T_starts = FreeThermostatChunks(p, m, log_decay).advance(st, k)
+        p_agg[c0 * m:(c0 + k) * m], T_starts = chunks.advance(st, k)
         comfort.add_many(T_starts, p.Tmin, p.Tmax, h)
         for tick in range(c0, c0 + k):
             while si + 1 < len(sched) and sched[si + 1].t <= tick * h + 1e-9:

@@ -3,8 +3,10 @@ takes from them (``regulate`` mode).
 
 The regulation totals ride the gossip with the frequency (running sums, same denominator): an
 indicator that is 1 at slot 0 only (its mean is 1/N), Σ P, Σ P d, and on a grid of duty levels
-λ_g the water-filling sums Σ P min(λ_g, up_i) and Σ P min(λ_g, down_i)
-(``edge_agent.law.regulation``).
+λ_g the water-filling sums Σ P clip(λ_g, −down_i, up_i) and Σ P clip(λ_g, −up_i, down_i): the
+fleet's signed fill function S at ±λ_g (``edge_agent.law.regulation.signed_fill_level``). With
+every TCL inside its lock-out limits they are Σ P min(λ_g, up_i) and Σ P min(λ_g, down_i); a TCL
+the clip already holds below its own duty (up_i < 0) counts that shift at every level.
 
 A mixin of :class:`edge_agent.agent.Agent`: its methods run on the agent's scheduler thread and
 use the agent's state.
@@ -17,9 +19,10 @@ import time
 
 from tclbase.schema.types import MAX_SUM
 
-from .law.regulation import fill_level_grid
+from .law.regulation import signed_fill_level_grid
 
 REG_GRID = (0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.07, 0.1)
+SIGNED_GRID = tuple(-g for g in reversed(REG_GRID)) + REG_GRID   # the levels of S, increasing
 
 
 class Regulation:
@@ -41,7 +44,8 @@ class Regulation:
         (under weather it moves: ``d_totals``, edge_agent.agent_weather), so Σ P d is the fleet's baseline now."""
         P = self.cfg.P
         iota = 1.0 if (self.cmd_seq >= 0 and self.indicator) else 0.0
-        vals = [iota, P, P * self.d_totals] + [P * min(g, up) for g in REG_GRID] + [P * min(g, down) for g in REG_GRID]
+        vals = ([iota, P, P * self.d_totals] + [P * min(max(g, -down), up) for g in REG_GRID]
+                + [P * min(max(g, -up), down) for g in REG_GRID])
         if self.gossips_totals:
             self.cons.inject(vals)
         return vals
@@ -54,9 +58,12 @@ class Regulation:
         """This TCL's duty offset for the tick, from its flexibility and the fleet totals.
 
         Called by the law in ``regulate`` mode with this TCL's flexibility (duty it can add /
-        shed and hold within comfort, :func:`edge_agent.law.regulation_state`). Its totals join
-        the gossiped running sums; the fleet's come back as consensus estimates. No signal in
-        force (none yet, or expired): Δd = 0, plain desynchronisation."""
+        shed and hold within comfort, :func:`edge_agent.law.regulation_state`; signed: its offsets
+        lie in ``[−down, up]``). Its totals join the gossiped running sums; the fleet's come back
+        as consensus estimates, and every agent takes the same level λ where the fleet's S(λ)
+        meets the request — at r = 0 too, where the TCLs inside their limits make up for those the
+        lock-out holds off their own duty. No signal in force (none yet, or expired): Δd = 0,
+        plain desynchronisation."""
         vals = self._fleet_totals(up, down)
         reg = self.reg
         if reg is None:
@@ -68,7 +75,6 @@ class Regulation:
             return 0.0
         est = self.cons.extra_estimate if self.gossips_totals else vals
         req = reg["r"] * reg["cap"]
-        own = up if req >= 0 else down
         guarded = self.screen is not None and bool(self.n_signed)
         if guarded:
             # the signed live n is the fleet size: the gossiped slot-0 indicator, which one
@@ -84,8 +90,6 @@ class Regulation:
         else:
             return 0.0
         self.count("reg_ticks")
-        if req == 0:
-            return 0.0
         g = len(REG_GRID)
         scale = n
         if guarded:
@@ -94,44 +98,52 @@ class Regulation:
             # died) dilutes every estimate alike: their shape, each sum over Σ P d, holds, and the
             # scale comes from the signed base. The shape must agree with the signed frame (mean
             # duty Σ P d / Σ P against base / rated) and be physical, else the share that needs
-            # no gossip; and never more than share_cap times the request spread evenly over the
-            # signed fleet.
+            # no gossip; and never more than share_cap times the request (or the fleet's gap from
+            # it at λ = 0, never above the signed capacity) spread evenly over the signed fleet.
             dfc = self.cfg.defences
-            cap_dd = dfc.share_cap * abs(req) / (n * self.cfg.P)
             base = reg["base"]
             if not self._totals_agree(est, base, reg.get("rated"), dfc.totals_tol):
                 self.count("reg_fallback")
                 dd = self.d_nat * abs(req) / base if base > 0 else 0.0
-                return math.copysign(min(dd, own, cap_dd), req)
+                dd = math.copysign(min(dd, dfc.share_cap * abs(req) / (n * self.cfg.P)), req)
+                return min(max(dd, -down), up)
             if abs(n * est[2] / base - 1.0) > dfc.totals_tol:
                 self.count("reg_base_diluted")   # scaled back to the signed base (counted, harmless)
             scale = base / est[2]
-        else:
-            cap_dd = math.inf
-        sums = [scale * e for e in (est[3:3 + g] if req >= 0 else est[3 + g:3 + 2 * g])]
-        if abs(req) > sums[-1]:
+        sums = [-scale * e for e in reversed(est[3 + g:3 + 2 * g])] + [scale * e for e in est[3:3 + g]]
+        if not sums[0] <= req <= sums[-1]:
             self.count("reg_saturated")      # the fleet cannot deliver this much (counted per tick)
-        lam = fill_level_grid(abs(req), REG_GRID, sums)
-        if lam > cap_dd:
-            self.count("reg_share_capped")
-        return math.copysign(min(lam, own, cap_dd), req)
+        lam = signed_fill_level_grid(req, SIGNED_GRID, sums)
+        if guarded:
+            # S(0), between the grid's two innermost (symmetric) levels: the fleet's shift at λ = 0
+            gap = abs(req - 0.5 * (sums[g - 1] + sums[g]))
+            cap_dd = dfc.share_cap * min(max(abs(req), gap), reg["cap"]) / (n * self.cfg.P)
+            if abs(lam) > cap_dd:
+                self.count("reg_share_capped")
+                lam = math.copysign(cap_dd, lam)
+        return min(max(lam, -down), up)
 
     @staticmethod
     def _totals_agree(est: list[float], base: float, rated: float | None, tol: float) -> bool:
         """Whether the gossiped totals ``est`` (per-agent means of ``[1, P, P d, up grid, down
         grid]``) have a shape the signed frame allows: Σ P d and Σ P positive and finite, the mean
         duty Σ P d / Σ P within ``tol`` (relative) of the signed ``base / rated`` (when the frame
-        carries ``rated``), and no flexibility sum above what the fleet physically has (adding
-        λ of duty to every TCL adds at most λ Σ P; shedding at most Σ P d)."""
+        carries ``rated``), and a fill function S the fleet can physically have. Every TCL's
+        ``P clip(λ, −down, up)`` is non-decreasing in λ with slope at most P, sheds at most P d and
+        adds at most P (1 − d); running means with one denominator keep all of that, so S must:
+        non-decreasing, rising at most Σ P per unit of λ, within ``[−Σ P d, Σ P − Σ P d]``."""
         g = len(REG_GRID)
         vals = est[1:3 + 2 * g]
         if not (base > 0 and all(math.isfinite(v) for v in vals) and est[2] > 0 and est[1] >= est[2]):
             return False
         if rated and rated > 0 and abs((est[2] / est[1]) / (base / rated) - 1.0) > tol:
             return False
-        slack = 1.0 + tol
-        return all(est[3 + k] <= lam * est[1] * slack and est[3 + g + k] <= min(lam * est[1], est[2]) * slack
-                   for k, lam in enumerate(REG_GRID))
+        S = [-e for e in reversed(est[3 + g:3 + 2 * g])] + list(est[3:3 + g])
+        P, Pd, eps = est[1], est[2], tol * est[1]
+        if S[0] < -Pd - eps or S[-1] > P - Pd + eps:
+            return False
+        return all(-tol * (b - a) * P <= S[k + 1] - S[k] <= (b - a) * P * (1.0 + tol)
+                   for k, (a, b) in enumerate(zip(SIGNED_GRID, SIGNED_GRID[1:])))
 
     def offer(self) -> list[float]:
         """This agent's estimate of what the fleet can add / shed and hold (kW), from the gossiped

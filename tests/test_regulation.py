@@ -27,7 +27,7 @@ from edge_agent.law import (
     step_decay,
     time_constant,
 )
-from edge_agent.law.regulation import allocate, fill_level, fill_level_grid
+from edge_agent.law.regulation import allocate, signed_fill_level, signed_fill_level_grid
 from edge_agent.law.state import start_anchored_arcs
 from edge_agent.law.tick import da_tick_events
 from tclfleet.cli import main as cli
@@ -77,16 +77,59 @@ def test_flexibility_at_the_envelope_is_the_duty_that_holds_the_orbit_there():
 def test_allocation_water_filling_and_proportional():
     P = np.array([1.0, 1.0, 2.0])
     cap = np.array([0.01, 0.05, 0.05])
-    lam = fill_level(0.1, P, cap)
+    lam = signed_fill_level(0.1, P, -cap, cap)
     assert np.isclose(P @ np.minimum(lam, cap), 0.1)
     assert np.isclose(lam, 0.03)
-    assert fill_level(10.0, P, cap) == 0.05 and fill_level(0.0, P, cap) == 0.0
-    grid = np.linspace(0.005, 0.05, 10)
-    sums = [P @ np.minimum(g, cap) for g in grid]
-    lam_g = fill_level_grid(0.1, grid, sums)
+    assert signed_fill_level(10.0, P, -cap, cap) == 0.05 and abs(signed_fill_level(0.0, P, -cap, cap)) < 1e-15
+    assert np.isclose(signed_fill_level(-0.1, P, -cap, cap), -0.03)
+    levels = np.concatenate((-np.linspace(0.05, 0.005, 10), np.linspace(0.005, 0.05, 10)))
+    sums = [P @ np.clip(g, -cap, cap) for g in levels]
+    lam_g = signed_fill_level_grid(0.1, levels, sums)
     assert P @ np.minimum(lam_g, cap) <= 0.1 + 1e-12 and abs(lam_g - lam) < 0.005
     dd, rho = allocate(-0.05, 1.0, 0.2, cap, cap)
     assert rho == 0.25 and np.allclose(dd, -0.25 * cap)
+
+
+def _S(lam, P, lo, hi):
+    return float(P @ np.clip(lam, lo, hi))
+
+
+def test_signed_fill_meets_a_request_the_lockout_clip_already_shifts():
+    """TCLs whose own duty lies above d_max run below their baseline at Δd = 0 (up < 0): the signed
+    level makes that up with the others, at r = 0 and on both sides, and equals plain water
+    filling when nobody is clipped."""
+    rng = np.random.default_rng(11)
+    n = 300
+    P = rng.uniform(1.0, 3.0, n)
+    d = rng.uniform(0.4, 0.8, n)
+    d_max, d_min = np.full(n, 0.7), np.full(n, 0.2)
+    up_c, down_c = rng.uniform(0.0, 0.08, n), rng.uniform(0.0, 0.08, n)
+    T = np.zeros(n)   # flexibility from its pieces: comfort bounds given as the static ones
+    up, down = flexibility(d, T, T - down_c * P, T + up_c * P, P, np.ones(n), np.ones(n), 0.0, 0.0, np.inf,
+                           d_min, d_max)
+    clipped = d > d_max
+    assert np.all(up[clipped] < 0) and np.allclose(up[clipped], (d_max - d)[clipped])
+    assert np.all(-down <= up + 1e-15)
+    np.testing.assert_allclose(np.clip(0.0, -down, up), np.clip(d, d_min, d_max) - d, atol=1e-15)
+    assert _S(0.0, P, -down, up) < 0                     # the fleet's shift at λ = 0
+    for req in (0.0, 3.0, -3.0, 0.5 * _S(0.0, P, -down, up)):
+        lam = signed_fill_level(req, P, -down, up)
+        assert abs(_S(lam, P, -down, up) - req) < 1e-9, req
+    assert signed_fill_level(1e6, P, -down, up) == up.max()
+    assert signed_fill_level(-1e6, P, -down, up) == -down.max()
+    # nobody clipped: the one-sided water filling Σ P min(λ, up) = request
+    ok = ~clipped & (d > d_min)
+    lam = signed_fill_level(2.0, P[ok], -down[ok], up[ok])
+    assert abs(P[ok] @ np.minimum(lam, up[ok]) - 2.0) < 1e-9
+    # the gossiped grid lands within one grid step of the exact level, at every request
+    from edge_agent.agent_regulation import SIGNED_GRID
+    sums = [_S(g, P, -down, up) for g in SIGNED_GRID]
+    for req in np.linspace(sums[0] - 1, sums[-1] + 1, 41):
+        lam_g = signed_fill_level_grid(float(req), SIGNED_GRID, sums)
+        lam = signed_fill_level(float(req), P, -down, up)
+        k = np.searchsorted(SIGNED_GRID, lam)
+        step = SIGNED_GRID[min(k, len(SIGNED_GRID) - 1)] - SIGNED_GRID[max(k - 1, 0)]
+        assert abs(lam_g - np.clip(lam, SIGNED_GRID[0], SIGNED_GRID[-1])) <= step + 1e-12
 
 
 @pytest.mark.parametrize("edges", ["retreat", "centred"])

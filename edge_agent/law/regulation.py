@@ -19,6 +19,9 @@ The pieces, each a small function over numpy arrays (one TCL or N):
   ``hold`` seconds without its orbit leaving the comfort envelope, from its state of charge. At
   the envelope the bound becomes the static one that holds the orbit there, so a TCL that keeps
   obeying it never leaves deadband + margin (the comfort guard stays the last resort).
+* :func:`signed_fill_level` — the common duty offset λ that meets a signed request from every
+  TCL's interval of offsets (water filling; the lock-out's clip included), exactly or from
+  fleet sums on a grid (:func:`signed_fill_level_grid`, what the agents gossip).
 * :func:`allocate` — the fleet's request ``r · capacity`` shared in proportion to each TCL's
   flexibility in the requested direction; only fleet *totals* are needed (from consensus).
 * :func:`arc_offset_step` — where the ON arc moves when its width changes (see below).
@@ -148,8 +151,14 @@ def flexibility(d: ArrayLike, x: ArrayLike, T_hi: ArrayLike, T_lo: ArrayLike, P:
 
     ``up = (T_lo − floor + x e) / (P R (1 − e))``,  ``down = (ceiling − T_hi − x e) / (P R (1 − e))``,
 
-    both clipped to ``[0, d_max − d]`` and ``[0, d − d_min]``. On the envelope the bound is the
+    both ≥ 0 and clipped to ``d_max − d`` and ``d − d_min``. On the envelope the bound is the
     duty that holds the orbit there, so obeying it never leaves the envelope.
+
+    The offsets a TCL can run are the interval ``[−down, up]``, which always holds the offset the
+    lock-out imposes at Δd = 0: ``clip(d, d_min, d_max) − d``. A TCL whose own duty lies above
+    ``d_max`` (a hot afternoon under a fast consensus cycle) has ``up < 0``: it draws less than its
+    baseline even unregulated, and the fleet's regulation must make that up elsewhere
+    (:func:`signed_fill_level`); below ``d_min``, ``down < 0``.
 
     Parameters
     ----------
@@ -171,7 +180,8 @@ def flexibility(d: ArrayLike, x: ArrayLike, T_hi: ArrayLike, T_lo: ArrayLike, P:
     Returns
     -------
     up, down : numpy.ndarray
-        Duty that can be added / shed, ≥ 0.
+        Duty that can be added / shed relative to ``d`` (negative where the lock-out's clip
+        already shifts the TCL the other way); ``−down ≤ up``.
     """
     e = np.exp(-float(hold) / np.asarray(tau, dtype=float)) if np.isfinite(hold) else 0.0
     x = np.asarray(x, dtype=float)
@@ -179,7 +189,14 @@ def flexibility(d: ArrayLike, x: ArrayLike, T_hi: ArrayLike, T_lo: ArrayLike, P:
     d = np.asarray(d, dtype=float)
     up = np.clip((np.asarray(T_lo) - floor + x * e) / PR, 0.0, None)
     down = np.clip((ceiling - np.asarray(T_hi) - x * e) / PR, 0.0, None)
-    return np.minimum(up, np.maximum(np.asarray(d_max) - d, 0.0)), np.minimum(down, np.maximum(d - np.asarray(d_min), 0.0))
+    d_min, d_max = np.asarray(d_min, dtype=float), np.asarray(d_max, dtype=float)
+    # the duty the lock-out lets the TCL run at Δd = 0 (set_duty clips to it): a TCL whose own d lies
+    # outside [d_min, d_max] is already shifted by the clip, and its interval of offsets keeps that
+    # shift (up < 0 above d_max, down < 0 below d_min) so the fleet totals count it
+    held = np.minimum(np.maximum(d, d_min), d_max)
+    hi = np.maximum(np.minimum(d_max, d + up), held)
+    lo = np.minimum(np.maximum(d_min, d - down), held)
+    return hi - d, d - lo
 
 
 def allocate(request_kW: float, total_up_kW: float, total_down_kW: float, up: ArrayLike,
@@ -214,51 +231,63 @@ def allocate(request_kW: float, total_up_kW: float, total_down_kW: float, up: Ar
     return -rho * np.asarray(down, dtype=float), rho
 
 
-def fill_level(request: float, P: ArrayLike, cap: ArrayLike) -> float:
-    """The common duty offset λ with ``Σ P_i min(λ, cap_i) = request`` (water filling), or max(cap).
+def signed_fill_level(request: float, P: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> float:
+    """The common level λ with ``Σ P_i clip(λ, lo_i, hi_i) = request`` (water filling both ways).
 
-    Every TCL then takes the *same* Δd = λ unless its own flexibility caps it: identical arcs keep
+    ``[lo_i, hi_i] = [−down_i, up_i]`` from :func:`flexibility`: the request is signed (kW relative
+    to the baseline Σ P d) and so is λ. The fleet's sum ``S(λ)`` is piecewise linear and
+    non-decreasing, with ``S(0) = Σ P clip(0, lo, hi)`` the shift the lock-out's clip already
+    makes; a request beyond ``S``'s range gets its end (``min lo`` or ``max hi``: saturated). With
+    every ``lo_i ≤ 0 ≤ hi_i`` it is plain water filling on the requested side,
+    ``Σ P_i min(λ, up_i) = request``.
+
+    Every TCL then takes the *same* Δd = λ unless its own interval caps it: identical arcs keep
     the fleet's evenly spread arc edges evenly spread (:mod:`tclfleet.sim.population`
     ``balanced_slots``), where shares proportional to flexibility would scatter them.
 
     Parameters
     ----------
     request : float
-        kW, ≥ 0.
-    P, cap : array_like
-        Power (kW) and flexibility (duty, ≥ 0) per TCL.
+        kW (> 0: draw more than the baseline).
+    P, lo, hi : array_like
+        Power (kW) and the interval of duty offsets each TCL can run, ``lo ≤ hi``.
     """
-    P = np.asarray(P, dtype=float)
-    cap = np.asarray(cap, dtype=float)
-    if request <= 0 or cap.size == 0:
+    P, lo, hi = (np.asarray(v, dtype=float).ravel() for v in (P, lo, hi))
+    if P.size == 0:
         return 0.0
-    order = np.argsort(cap)
-    c, w = cap[order], P[order]
-    # S(λ) at λ = c_j: Σ_{i<j} w_i c_i + c_j Σ_{i≥j} w_i
-    below = np.concatenate(([0.0], np.cumsum(w * c)[:-1]))
-    above = np.cumsum(w[::-1])[::-1]
-    S = below + c * above
-    j = int(np.searchsorted(S, request, side="left"))
-    if j >= c.size:
-        return float(c[-1])
-    lo_s = below[j]
-    return float((request - lo_s) / above[j])
+    # breakpoints: S's slope rises by P_i at lo_i and falls by P_i at hi_i
+    x = np.concatenate((lo, hi))
+    order = np.argsort(x, kind="stable")
+    x = x[order]
+    slope = np.cumsum(np.concatenate((P, -P))[order])
+    S = float(P @ lo) + np.concatenate(([0.0], np.cumsum(slope[:-1] * np.diff(x))))
+    if request <= S[0]:
+        return float(x[0])
+    if request >= S[-1]:
+        return float(x[-1])
+    k = int(np.searchsorted(S, request, side="right")) - 1
+    return float(x[k] + (request - S[k]) / slope[k])
 
 
-def fill_level_grid(request: float, levels: ArrayLike, sums: ArrayLike) -> float:
-    """λ from the fleet sums ``S(λ_g) = Σ P_i min(λ_g, cap_i)`` gossiped at grid levels ``λ_g``.
-
-    ``S`` is concave, piecewise linear and increasing: linear interpolation between grid points
-    never over-promises (it lands at or below the exact λ of :func:`fill_level` in power).
-    """
-    if request <= 0:
-        return 0.0
-    # plain lists (np.interp makes the float arrays itself): this runs once per agent and tick
-    sv = [0.0, *(float(x) for x in np.ravel(sums))] if isinstance(sums, np.ndarray) else [0.0, *map(float, sums)]
-    lv = [0.0, *(float(x) for x in np.ravel(levels))] if isinstance(levels, np.ndarray) else [0.0, *map(float, levels)]
+def signed_fill_level_grid(request: float, levels: ArrayLike, sums: ArrayLike) -> float:
+    """λ from the fleet sums ``S(λ_g) = Σ P_i clip(λ_g, −down_i, up_i)`` gossiped at signed grid
+    levels ``λ_g`` (increasing, both signs): linear interpolation, the grid's ends when the
+    request lies beyond them. ``S`` is non-decreasing and piecewise linear, so interpolating
+    between grid points lands within one grid step of the exact :func:`signed_fill_level`. The
+    gossiped sums are running means with one denominator, so they keep each agent's monotone
+    ``S``; rounding is made monotone before interpolating."""
+    # plain lists (this runs once per agent and tick): S made monotone, then a linear search
+    sv, top = [], -np.inf
+    for x in (np.ravel(sums).tolist() if isinstance(sums, np.ndarray) else sums):
+        top = max(top, float(x))
+        sv.append(top)
+    lv = np.ravel(levels).tolist() if isinstance(levels, np.ndarray) else list(levels)
+    if request <= sv[0]:
+        return float(lv[0])
     if request >= sv[-1]:
-        return lv[-1]
-    return float(np.interp(request, sv, lv))
+        return float(lv[-1])
+    k = next(i for i in range(1, len(sv)) if sv[i] > request)   # sv[k-1] <= request < sv[k]
+    return float(lv[k - 1] + (request - sv[k - 1]) * (lv[k] - lv[k - 1]) / (sv[k] - sv[k - 1]))
 
 
 def arc_offset_step(offset: ArrayLike, d_old: ArrayLike, d_new: ArrayLike, edges: str = "retreat") -> NDArray[np.float64]:

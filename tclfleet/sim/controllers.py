@@ -21,7 +21,7 @@ import numpy as np
 from coordinator.regsignal import Signal
 from edge_agent.law import allocate, regulation_state, set_duty
 from edge_agent.law.comfort import excursion
-from edge_agent.law.regulation import fill_level
+from edge_agent.law.regulation import signed_fill_level
 
 SCORE_TAIL = 300.0     # response kept past the hour so that every window can search every shift
 HOUR = 3600.0
@@ -95,7 +95,7 @@ class Commitment:
 
     def commit(self, est_base: float, offer_up: float, offer_down: float) -> float:
         want = self.kW if self.kW is not None else self.frac * est_base
-        return min(want, offer_up, offer_down) if self.honest else want
+        return max(0.0, min(want, offer_up, offer_down)) if self.honest else want
 
 
 class _Controller:
@@ -180,17 +180,20 @@ class DutyController(_Controller):
         if not self.start <= t < self.end:
             set_duty(p, st, None, cfg)
             return alpha
-        up, down, _ = regulation_state(p, st, cfg)
+        up, down, _ = regulation_state(p, st, cfg)   # offsets in [−down, up]: the lock-out's clip included
         req = self.r(t) * self.cap
+        s_lo, s_hi = -float(p.P @ down), float(p.P @ up)   # what the fleet can shed / add, kW
         if self.fill:
-            lam = fill_level(abs(req), p.P, up if req >= 0 else down)
-            dd = np.sign(req) * np.minimum(lam, up if req >= 0 else down)
-            rho = 1.0 if abs(req) >= float(p.P @ (up if req >= 0 else down)) else 0.0
+            # one signed level for all (the same law as the agents' gossiped grid): at r = 0 too,
+            # the TCLs inside their limits make up for those the clip holds off their own duty
+            dd = np.clip(signed_fill_level(req, p.P, -down, up), -down, up)
+            rho = 1.0 if not s_lo < req < s_hi else 0.0
         else:
-            dd, rho = allocate(req, float(p.P @ up), float(p.P @ down), up, down)
+            dd, rho = allocate(req, max(s_hi, 0.0), max(-s_lo, 0.0), np.maximum(up, 0.0), np.maximum(down, 0.0))
+            dd = np.clip(dd, -down, up)
         if t < self.start + self.sig.duration:
             self.tally.rho_max = max(self.tally.rho_max, rho)
-            self.tally.short_ticks += int(rho >= 1.0 and req != 0.0 and abs(req) > float(p.P @ (up if req > 0 else down)))
+            self.tally.short_ticks += int(not s_lo <= req <= s_hi)
         set_duty(p, st, dd, cfg)
         return alpha
 

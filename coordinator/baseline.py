@@ -14,7 +14,7 @@ with every signal frame as a cross-check (``base_gossip``). ``baseline = "gossip
 median itself (falling back to the sum while fewer than half the live agents report one).
 
 Either is what the agents' defences hold the gossiped totals to (the signed ``base`` and
-``rated``: :meth:`edge_agent.agent_regulation.Regulation._totals_agree`); ``rated`` stays the hellos'
+``rated``: :meth:`edge_agent.agent_regulation.Regulation._totals_shape_error`); ``rated`` stays the hellos'
 Σ P. The anchor ``fref`` is the mean of the live agents' *current* natural frequencies (telemetry
 ``fnat``), reports outside :data:`FREF_BAND` of their median left out (:func:`reference_frequency`).
 

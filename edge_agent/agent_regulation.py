@@ -102,8 +102,10 @@ class Regulation:
             # it at λ = 0, never above the signed capacity) spread evenly over the signed fleet.
             dfc = self.cfg.defences
             base = reg["base"]
-            if not self._totals_agree(est, base, reg.get("rated"), dfc.totals_tol):
+            why = self._totals_shape_error(est, base, reg.get("rated"), dfc.totals_tol)
+            if why is not None:
                 self.count("reg_fallback")
+                self.count(f"reg_fallback_{why}")     # which rule the totals broke: duty, fill or value
                 dd = self.d_nat * abs(req) / base if base > 0 else 0.0
                 dd = math.copysign(min(dd, dfc.share_cap * abs(req) / (n * self.cfg.P)), req)
                 return min(max(dd, -down), up)
@@ -124,26 +126,29 @@ class Regulation:
         return min(max(lam, -down), up)
 
     @staticmethod
-    def _totals_agree(est: list[float], base: float, rated: float | None, tol: float) -> bool:
-        """Whether the gossiped totals ``est`` (per-agent means of ``[1, P, P d, up grid, down
-        grid]``) have a shape the signed frame allows: Σ P d and Σ P positive and finite, the mean
-        duty Σ P d / Σ P within ``tol`` (relative) of the signed ``base / rated`` (when the frame
-        carries ``rated``), and a fill function S the fleet can physically have. Every TCL's
-        ``P clip(λ, −down, up)`` is non-decreasing in λ with slope at most P, sheds at most P d and
-        adds at most P (1 − d); running means with one denominator keep all of that, so S must:
-        non-decreasing, rising at most Σ P per unit of λ, within ``[−Σ P d, Σ P − Σ P d]``."""
+    def _totals_shape_error(est: list[float], base: float, rated: float | None, tol: float) -> str | None:
+        """Which rule of the shape the signed frame allows the gossiped totals ``est`` (per-agent
+        means of ``[1, P, P d, up grid, down grid]``) break, ``None`` if none: ``"value"`` — Σ P d
+        and Σ P positive and finite, Σ P ≥ Σ P d; ``"duty"`` — the mean duty Σ P d / Σ P within
+        ``tol`` (relative) of the signed ``base / rated`` (when the frame carries ``rated``);
+        ``"fill"`` — no fill function S above what the fleet physically has: every TCL's
+        ``P clip(λ, −down, up)`` rises at most P per unit of λ, sheds at most P d and adds at most
+        P (1 − d), so S may rise at most Σ P per unit of λ between grid levels, and lies within
+        ``[−Σ P d, Σ P − Σ P d]``. (S is not required to be monotone: while the weather moves the
+        agents' terms, the running sums can cross slightly; the fill makes it monotone.)"""
         g = len(REG_GRID)
         vals = est[1:3 + 2 * g]
         if not (base > 0 and all(math.isfinite(v) for v in vals) and est[2] > 0 and est[1] >= est[2]):
-            return False
+            return "value"
         if rated and rated > 0 and abs((est[2] / est[1]) / (base / rated) - 1.0) > tol:
-            return False
+            return "duty"
         S = [-e for e in reversed(est[3 + g:3 + 2 * g])] + list(est[3:3 + g])
         P, Pd, eps = est[1], est[2], tol * est[1]
         if S[0] < -Pd - eps or S[-1] > P - Pd + eps:
-            return False
-        return all(-tol * (b - a) * P <= S[k + 1] - S[k] <= (b - a) * P * (1.0 + tol)
-                   for k, (a, b) in enumerate(zip(SIGNED_GRID, SIGNED_GRID[1:])))
+            return "fill"
+        if any(S[k + 1] - S[k] > (b - a) * P * (1.0 + tol) for k, (a, b) in enumerate(zip(SIGNED_GRID, SIGNED_GRID[1:]))):
+            return "fill"
+        return None
 
     def offer(self) -> list[float]:
         """This agent's estimate of what the fleet can add / shed and hold (kW), from the gossiped

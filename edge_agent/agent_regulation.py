@@ -131,22 +131,26 @@ class Regulation:
         means of ``[1, P, P d, up grid, down grid]``) break, ``None`` if none: ``"value"`` — Σ P d
         and Σ P positive and finite, Σ P ≥ Σ P d; ``"duty"`` — the mean duty Σ P d / Σ P within
         ``tol`` (relative) of the signed ``base / rated`` (when the frame carries ``rated``);
-        ``"fill"`` — no fill function S above what the fleet physically has: every TCL's
-        ``P clip(λ, −down, up)`` rises at most P per unit of λ, sheds at most P d and adds at most
-        P (1 − d), so S may rise at most Σ P per unit of λ between grid levels, and lies within
-        ``[−Σ P d, Σ P − Σ P d]``. (S is not required to be monotone: while the weather moves the
-        agents' terms, the running sums can cross slightly; the fill makes it monotone.)"""
+        ``"fill"`` — no fill function S above what the fleet physically has. Every TCL's
+        ``P clip(λ, −down, up)`` moves at most P λ away from its value at λ = 0, sheds at most P d
+        and adds at most P (1 − d): so ``S(±λ_g)`` lies within ``λ_g Σ P`` (+ ``tol``) of the
+        fleet's shift ``S(0)`` (read between the two innermost levels) and S within
+        ``[−Σ P d, Σ P − Σ P d]``. With ``S(0) = 0`` (no TCL clipped) these are the grid sums'
+        bounds ``λ Σ P`` and ``min(λ Σ P, Σ P d)``. The bounds are per level, as loose as
+        ``tol`` of ``λ_g Σ P``: the running sums of the agents' moving terms can cross slightly
+        between levels (the fill makes S monotone)."""
         g = len(REG_GRID)
         vals = est[1:3 + 2 * g]
         if not (base > 0 and all(math.isfinite(v) for v in vals) and est[2] > 0 and est[1] >= est[2]):
             return "value"
         if rated and rated > 0 and abs((est[2] / est[1]) / (base / rated) - 1.0) > tol:
             return "duty"
-        S = [-e for e in reversed(est[3 + g:3 + 2 * g])] + list(est[3:3 + g])
-        P, Pd, eps = est[1], est[2], tol * est[1]
-        if S[0] < -Pd - eps or S[-1] > P - Pd + eps:
+        P, Pd, slack = est[1], est[2], 1.0 + tol
+        ups, downs = est[3:3 + g], est[3 + g:3 + 2 * g]
+        s0 = 0.5 * (ups[0] - downs[0])
+        if -downs[-1] < -Pd * slack or ups[-1] > P - Pd + tol * P:
             return "fill"
-        if any(S[k + 1] - S[k] > (b - a) * P * (1.0 + tol) for k, (a, b) in enumerate(zip(SIGNED_GRID, SIGNED_GRID[1:]))):
+        if any(u - s0 > lam * P * slack or s0 + w > lam * P * slack for lam, u, w in zip(REG_GRID, ups, downs)):
             return "fill"
         return None
 

@@ -282,3 +282,26 @@ def test_fleet_reference_is_the_mean_of_current_frequencies_without_outliers():
     assert rated == pytest.approx(1.66 * 201)
     assert fleet_power(v, "gossip")[0] == pytest.approx(200.0)
     assert fleet_power(v, "hellos")[0] == pytest.approx(1.66 * 0.45 * 201)
+
+
+def test_the_shipped_live_afternoon_is_2000_agents_on_4_hosts_under_loss_and_a_partition():
+    """``fleet_weather_hosts.toml`` (issue 28's live target, run at full size by
+    ``benchmarks/bench_scenarios.py``): the faults lie inside the scored hour, and its settings keep
+    the far side of the cut on its slots and phases through the cut (commands outlive it, the
+    coordinator holds its slots)."""
+    from pathlib import Path
+
+    from tclfleet.fleet.scenario import load_fleet_scenario
+
+    sc = load_fleet_scenario(Path(__file__).resolve().parents[1] / "tclfleet" / "scenarios" / "fleet_weather_hosts.toml")
+    assert sc.n == 2000 and sc.hosts.count == 4 and sc.transport == "host" and sc.hosting == "shared"
+    assert sc.weather is not None and sc.regulation is not None
+    assert sc.checkers.regulation_min_composite == pytest.approx(0.93)
+    assert {"regulation", "comfort", "command_safety", "liveness", "accounting"} <= set(sc.checkers.enabled)
+    faults = {f.fault: f for f in sc.nemesis}
+    assert set(faults) == {"net_loss", "net_partition"}
+    reg = next(p.t_s for p in sc.phases if p.mode == "regulate")
+    assert all(reg < f.t_s and f.t_s + f.duration_s < sc.duration_s for f in sc.nemesis)   # inside the scored hour
+    cut = faults["net_partition"].duration_s
+    assert sc.ttl_s > cut and sc.slot_hold_s > cut * sc.speedup      # wall s / fleet s
+    assert sc.law.max_rate_dev == pytest.approx(0.2) and sc.law.cycle_factor == pytest.approx(1.25)

@@ -73,6 +73,46 @@ def fleet_row() -> dict:
             **provenance()}
 
 
+def describe_nemesis(sc) -> str:
+    """The scenario's faults in a phrase, from its ``[[nemesis]]`` list (the row says what it was scored under)."""
+    parts = []
+    for f in sc.nemesis:
+        p, dur = f.params, f.params.get("duration_s", 0)
+        if f.fault == "links":
+            parts.append(f"{p.get('drop', 0) * 100:g} % gossip loss for {dur:g} s")
+        elif f.fault == "kill_worker":
+            parts.append(f"{p.get('count', 1)} worker(s) SIGKILLed")
+        elif f.fault == "net_loss":
+            parts.append(f"{p.get('percent', 0):g} % of host {p.get('host')}'s packets dropped for {dur:g} s")
+        elif f.fault == "net_partition":
+            parts.append(f"hosts {p.get('groups')} cut for {dur:g} s")
+        else:
+            parts.append(f.fault)
+    return ", ".join(parts) + f" (wall s, {sc.speedup:g}x)" if parts else "none"
+
+
+def scenario_rows(path: Path) -> list[dict]:
+    """``benchmarks/results/scenarios.json``'s runs of a fleet scenario that regulates, as regulation rows
+    (one per run, measured by ``bench_scenarios.py``: its commit, date and load average)."""
+    from tclfleet.fleet.scenario import load_fleet_scenario
+
+    out = []
+    for r in json.loads(path.read_text())["rows"]:
+        reg = r.get("regulation")
+        if not reg or "composite" not in reg:
+            continue
+        sc = load_fleet_scenario(ROOT / "tclfleet" / "scenarios" / f"{r['scenario']}.toml")
+        out.append({"host": "fleet", "method": "tclfleet", "n": r["n"], "hour": sc.regulation.signal,
+                    "scenario": r["scenario"], "run": r["run"], **reg,
+                    "comfort_worst_dm_per_h": r.get("comfort_worst_dm_per_h"),
+                    "all_checkers_passed": r["passed"],
+                    "checkers": {k: v["passed"] for k, v in r["verdicts"].items()},
+                    "hosts": r.get("hosts"), "weather": sc.weather is not None, "nemesis": describe_nemesis(sc),
+                    "wall_s": r.get("wall_s"), "commit": r.get("commit"), "date": r.get("date"),
+                    "loadavg": r.get("loadavg"), "overloaded": r.get("overloaded")})
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "regulation.json"))
@@ -81,7 +121,20 @@ def main() -> int:
                     help="also run the live fleet (tclfleet/scenarios/fleet_regulation.toml: 300 agents over Zenoh, "
                          "20 %% gossip loss, a killed worker; ~4 min) and add its row")
     ap.add_argument("--fleet-only", action="store_true", help="only the live fleet row, merged into --out")
+    ap.add_argument("--from-scenarios", type=Path, default=None, metavar="FILE",
+                    help="only merge the regulating scenarios' runs recorded by bench_scenarios.py (FILE: its "
+                         "scenarios.json) into --out as live rows, replacing the rows of those scenarios")
     args = ap.parse_args()
+    if args.from_scenarios is not None:
+        new = scenario_rows(args.from_scenarios)
+        names = {x["scenario"] for x in new}
+        out = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {"rows": []}
+        out["rows"] = [x for x in out["rows"] if x.get("scenario") not in names] + new
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+        for x in new:
+            print(json.dumps({k: x.get(k) for k in ("scenario", "run", "n", "composite", "all_checkers_passed", "commit")}))
+        print(f"merged {len(new)} live rows ({', '.join(sorted(names)) or 'none'}) into {args.out}")
+        return 0
     from tqdm import tqdm
 
     if args.fleet_only:

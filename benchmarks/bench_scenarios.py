@@ -34,6 +34,9 @@ from tclfleet.fleet.scenario import parse_fleet_scenario
 from tclfleet.sim.scenario import read_toml
 
 RESULTS = Path(__file__).parent / "results"
+REGULATION_KEYS = ("composite", "accuracy", "delay", "precision", "rmse_pct", "samples", "capacity_kW", "baseline_kW",
+                   "baseline_true_kW", "baseline_est_kW", "baseline_err_pct_base", "baseline_err_pct_cap",
+                   "baseline_err_max_pct_base", "ambient_mean_C", "scored_against")
 SCENARIOS = Path(__file__).parent.parent / "tclfleet" / "scenarios"
 
 
@@ -59,6 +62,8 @@ def measure(name: str, index: int, keep: Path | None = None) -> dict:
             "final_consensus_error": det("consensus").get("final_error"),
             "consensus_staleness": det("consensus").get("staleness"),
             "regulation_composite": det("regulation").get("composite"),
+            # the regulation verdict's figures (bench_regulation.py --from-scenarios makes them regulation.json rows)
+            "regulation": {k: det("regulation")[k] for k in REGULATION_KEYS if k in det("regulation")} or None,
             "comfort_worst_dm_per_h": det("comfort").get("worst_dm_per_h"),
             "wall_s": round(wall, 1), **prov, "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
 

@@ -104,7 +104,7 @@ def scenario_rows(path: Path) -> list[dict]:
         sc = load_fleet_scenario(ROOT / "tclfleet" / "scenarios" / f"{r['scenario']}.toml")
         out.append({"host": "fleet", "method": "tclfleet", "n": r["n"], "hour": sc.regulation.signal,
                     "scenario": r["scenario"], "run": r["run"], **reg,
-                    "comfort_worst_dm_per_h": r.get("comfort_worst_dm_per_h"),
+                    "comfort_worst_excursion_C": r.get("comfort_worst_excursion_C"),
                     "all_checkers_passed": r["passed"],
                     "checkers": {k: v["passed"] for k, v in r["verdicts"].items()},
                     "hosts": r.get("hosts"), "weather": sc.weather is not None, "nemesis": describe_nemesis(sc),

@@ -65,6 +65,7 @@ def measure(name: str, index: int, keep: Path | None = None) -> dict:
             # the regulation verdict's figures (bench_regulation.py --from-scenarios makes them regulation.json rows)
             "regulation": {k: det("regulation")[k] for k in REGULATION_KEYS if k in det("regulation")} or None,
             "comfort_worst_dm_per_h": det("comfort").get("worst_dm_per_h"),
+            "comfort_worst_excursion_C": det("comfort").get("worst_C"),
             "wall_s": round(wall, 1), **prov, "loadavg_end": [round(x, 2) for x in os.getloadavg()]}
 
 

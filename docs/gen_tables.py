@@ -198,11 +198,17 @@ def _regulation_afternoon_hours(d):
 def _regulation_fleet(d):
     rows = [r for r in d["rows"] if r["host"] == "fleet"]
     head = ["live fleet", "PJM hour", "composite", "accuracy", "delay", "precision", "capacity",
-            "worst excursion °C", "checkers", "load avg at start"]
-    body = [[f"{r['n']} agents; {r['nemesis']}", r["hour"].removeprefix("pjm:"), f3(r["composite"]),
+            "baseline estimate off, % of base", "worst excursion °C", "checkers", "load avg at start"]
+
+    def who(r):   # rows from bench_scenarios.py name their scenario and run
+        at = f" ({r['scenario']}, run {r['run']}{', ' + str(r['hosts']) + ' hosts' if r.get('hosts', 1) > 1 else ''}" \
+             f"{', weather' if r.get('weather') else ''})" if "scenario" in r else ""
+        return f"{r['n']:,} agents{at}; {r['nemesis']}"
+    body = [[who(r), r["hour"].removeprefix("pjm:"), f3(r["composite"]),
              f2(r["accuracy"]), f2(r["delay"]), f2(r["precision"]), f"{r['capacity_kW']:.1f} kW",
-             f2(r["comfort_worst_excursion_C"]), "all pass" if r["all_checkers_passed"] else "fail",
-             load(r)] for r in rows]
+             f2(r["baseline_err_pct_base"]) if r.get("baseline_err_pct_base") is not None else "— (known)",
+             f2(r["comfort_worst_excursion_C"]) if r.get("comfort_worst_excursion_C") is not None else "—",
+             "all pass" if r["all_checkers_passed"] else "fail", load(r)] for r in rows]
     return head, body, rows
 
 

@@ -182,7 +182,7 @@ class Agent(CommandIntake, GossipRound, ControlLoop, Regulation, Reporting, Agen
             self._pub_gossip = s.declare_publisher(keyexpr.gossip(f, me), reliability=zenoh.Reliability.BEST_EFFORT)
         else:
             self._pub_gossip = KeyPut(s, keyexpr.gossip(f, me))
-        self._pub_tm = KeyPut(s, keyexpr.telemetry(f, me))
+        self._pub_tm = KeyPut(s, keyexpr.telemetry(f, me), block=True)   # the meter: never dropped unseen
         for n in self.neighbours:
             self._subscribe_neighbour(n)
         # through the worker: agents of a shared session listening to one key share one subscriber
@@ -281,15 +281,28 @@ class KeyPut:
     sessions × 1,000 agents (2 keys put each, 4 neighbours' gossip subscribed, exact-key
     liveliness): up in 25 s with puts against 68 s with a publisher per key. Why a declared key
     expression: a put on an undeclared one computes its route anew against every resource the
-    session knows; declared, the route is cached."""
+    session knows; declared, the route is cached.
 
-    __slots__ = ("session", "key")
+    ``block``: put with Zenoh's ``CongestionControl.BLOCK`` — a full transmit queue (on this
+    session or a router on the way) holds the put back instead of dropping it, which Zenoh does
+    silently to a default (``DROP``) put once a queue stays full for 1 ms. For what must not be
+    lost unseen: the telemetry (the energy meter; silences fail liveness) and the host transport's
+    batches (each carries a worker's gossip; a lost one is mass nobody counts). Measured on 2,000
+    agents saturating 2 cores (``fleet_weather_hosts``, 5x): default puts lost 5.8 % of the
+    telemetry frames and 0.8 % of the gossip."""
 
-    def __init__(self, session, key: str) -> None:
+    __slots__ = ("session", "key", "_kw")
+
+    def __init__(self, session, key: str, block: bool = False) -> None:
         self.session, self.key = session, session.declare_keyexpr(key)
+        if block:
+            import zenoh
+            self._kw = {"congestion_control": zenoh.CongestionControl.BLOCK}
+        else:
+            self._kw = {}
 
     def put(self, payload: bytes) -> None:
-        self.session.put(self.key, payload)
+        self.session.put(self.key, payload, **self._kw)
 
     def undeclare(self) -> None:
         try:

@@ -143,7 +143,7 @@ class HostLink(RosterMembership):
         if best_effort:
             self._pub = session.declare_publisher(keyexpr.host_gossip(f, host), reliability=zenoh.Reliability.BEST_EFFORT)
         else:
-            self._pub = KeyPut(session, keyexpr.host_gossip(f, host))
+            self._pub = KeyPut(session, keyexpr.host_gossip(f, host), block=True)   # a worker's gossip: never dropped unseen
         self._decls.append(self._pub)
         # subscriptions first, token last: a host that sees ours may already be answered
         self._decls.append(worker.subscribe(session, keyexpr.host_gossip(f, "*"), self._on_batch, decode=wire.decode_batch,

@@ -25,6 +25,12 @@ REG_GRID = (0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.07, 0.1)
 SIGNED_GRID = tuple(-g for g in reversed(REG_GRID)) + REG_GRID   # the levels of S, increasing
 
 
+def _shift_at_zero(est: list[float]) -> float:
+    """S(0) per agent from gossiped totals ``est``: the fleet's shift at λ = 0 (the lock-out's clip),
+    read between the grid's two innermost (symmetric) levels, ``(S(+λ_1) + S(−λ_1)) / 2``."""
+    return 0.5 * (est[3] - est[3 + len(REG_GRID)])
+
+
 class Regulation:
     """The gossiped totals of one agent, its duty offset in ``regulate`` and its offer."""
 
@@ -117,8 +123,7 @@ class Regulation:
             self.count("reg_saturated")      # the fleet cannot deliver this much (counted per tick)
         lam = signed_fill_level_grid(req, SIGNED_GRID, sums)
         if guarded:
-            # S(0), between the grid's two innermost (symmetric) levels: the fleet's shift at λ = 0
-            gap = abs(req - 0.5 * (sums[g - 1] + sums[g]))
+            gap = abs(req - scale * _shift_at_zero(est))
             cap_dd = dfc.share_cap * min(max(abs(req), gap), reg["cap"]) / (n * self.cfg.P)
             if abs(lam) > cap_dd:
                 self.count("reg_share_capped")
@@ -147,7 +152,7 @@ class Regulation:
             return "duty"
         P, Pd, slack = est[1], est[2], 1.0 + tol
         ups, downs = est[3:3 + g], est[3 + g:3 + 2 * g]
-        s0 = 0.5 * (ups[0] - downs[0])
+        s0 = _shift_at_zero(est)
         if -downs[-1] < -Pd * slack or ups[-1] > P - Pd + tol * P:
             return "fill"
         if any(u - s0 > lam * P * slack or s0 + w > lam * P * slack for lam, u, w in zip(REG_GRID, ups, downs)):

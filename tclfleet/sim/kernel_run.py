@@ -45,9 +45,27 @@ def run_pool(n_workers: int):
 
 
 def _comfort_py(b0, b1, block, T, Tmin, Tmax, h, h_min, time_outside, degree_minutes, worst):
-    """``ComfortAccumulator.add`` for the TCLs of blocks ``b0 .. b1 - 1`` (``kernels._tally_py``)."""
+    """``ComfortAccumulator.add`` for the TCLs of blocks ``b0 .. b1 - 1``, the same bits: ``excursion``
+    (numpy's ``maximum``: the first operand unless the second is larger or it is NaN), then the
+    tallies — untouched inside the band, where numpy adds +0.0 to sums that are never −0.0 and takes
+    the maximum of a worst ≥ 0 and 0 (three arrays less to read and write for most TCLs).
+
+    The body is written out here, not called: a compiled helper taking the three tally arrays cost
+    ~30 ns a TCL (the arrays passed, and reference-counted, on every call), 4x this whole loop."""
     for i in range(b0 * block, min(T.size, b1 * block)):
-        K._tally(i, T[i], Tmin[i], Tmax[i], h, h_min, time_outside, degree_minutes, worst)
+        Ti = T[i]
+        a = Ti - Tmax[i]
+        if not (a >= 0.0 or a != a):
+            a = 0.0
+        c = Tmin[i] - Ti
+        if not (c >= 0.0 or c != c):
+            c = 0.0
+        e = a + c
+        if e != 0.0:        # outside the band, or NaN
+            time_outside[i] += h if e > 0 else 0.0
+            degree_minutes[i] += e * h_min
+            w = worst[i]
+            worst[i] = w if (w >= e or w != w) else e
 
 
 def _consensus_py(b0, b1, block, f, mean, c, out):

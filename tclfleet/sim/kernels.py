@@ -102,13 +102,12 @@ def worth_it(n_tcl_ticks: int) -> bool:
 def load() -> dict[str, object]:
     """The compiled kernels by name (numba is imported, and they are compiled or loaded from its
     cache, on the first call)."""
-    global _temperature, _combine, _on_arc, _mod_2pi, _fma, _tally
+    global _temperature, _combine, _on_arc, _mod_2pi, _fma
     if not _compiled:
         from numba import njit
 
         # the kernels call the compiled helpers: numba resolves the module globals when it compiles them
         _temperature = njit(cache=True, nogil=True)(_temperature_py)
-        _tally = njit(cache=True, nogil=True)(_tally_py)
         _combine = njit(cache=True, nogil=True)(_combine_py)
         _on_arc = njit(cache=True, nogil=True)(_on_arc_py)
         _fma = _fma_intrinsic()
@@ -140,27 +139,6 @@ def _temperature_py(Ti, s_start, js, m, Teq_on, Ta, log_decay, decay_m):
 
 _temperature = _temperature_py   # replaced by its compiled form in load()
 
-
-def _tally_py(i, Ti, Tmin, Tmax, h, h_min, time_outside, degree_minutes, worst):
-    """``ComfortAccumulator.add`` for TCL ``i`` at ``Ti``, the same bits: ``excursion`` (numpy's
-    ``maximum``: the first operand unless the second is larger or it is NaN), then the tallies —
-    untouched inside the band, where numpy adds +0.0 to sums that are never −0.0 and takes the
-    maximum of a worst ≥ 0 and 0 (three arrays less to read and write for most TCLs)."""
-    a = Ti - Tmax
-    if not (a >= 0.0 or a != a):
-        a = 0.0
-    c = Tmin - Ti
-    if not (c >= 0.0 or c != c):
-        c = 0.0
-    e = a + c
-    if e != 0.0:        # outside the band, or NaN
-        time_outside[i] += h if e > 0 else 0.0
-        degree_minutes[i] += e * h_min
-        w = worst[i]
-        worst[i] = w if (w >= e or w != w) else e
-
-
-_tally = _tally_py               # replaced by its compiled form in load()
 
 # the columns of a fleet's constants ``C`` (n, 8) and of its duty channel ``D`` (n, 4), a row per
 # TCL: one stream of memory each (at N = 10⁶ the kernels wait on memory: twelve arrays cost 16 % more)

@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 APT_PKGS := gcc-avr avr-libc binutils-avr arduino-core-avr simavr libsimavr-dev nftables iproute2 chromium mosquitto
 export PLATFORMIO_SETTING_ENABLE_TELEMETRY := no
 
-.PHONY: demo test venv sysdeps lint bench reproduce clean
+.PHONY: demo test venv sysdeps lint bench reproduce clean bytecode
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -17,6 +17,12 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+# The project's bytecode, compiled once: with PYTHONDONTWRITEBYTECODE set (as on these machines) no process writes
+# it, so every agent worker, coordinator and CLI process the demo or the suite starts would compile the sources
+# again (~0.1 s of CPU each). compileall writes it whatever that variable says, and skips what is up to date.
+bytecode: $(STAMP)
+	@$(BIN)/python -m compileall -q -j 0 tclbase edge_agent coordinator tclfleet >/dev/null
 
 # System packages (Debian; skipped when present): the firmware build and emulator, nftables for the emulated hosts,
 # chromium for the dashboard's browser test, mosquitto for the MQTT gateway's broker tests.
@@ -32,7 +38,7 @@ sysdeps:
 # at the printed dashboard URL,
 # judged and reported in runs/fleet_demo/report.md; the same fleet size following PJM RegD
 # (runs/fleet_regulation/report.md); then the paper reproduction in runs/reproduce/.
-demo: $(STAMP)
+demo: $(STAMP) bytecode
 	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_demo.toml -o runs/fleet_demo --overwrite --dashboard
 	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_regulation.toml -o runs/fleet_regulation --overwrite
 	$(BIN)/tclfleet reproduce -o runs/reproduce
@@ -42,7 +48,7 @@ demo: $(STAMP)
 # not run side by side, or share an expensive fixture, keep to one lane (tests/conftest.py, lane_group).
 # `make test LANES=0` runs the suite in one process.
 LANES ?= 3
-test: $(STAMP) sysdeps
+test: $(STAMP) sysdeps bytecode
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -ra --durations=25 -n $(LANES) --dist loadgroup
 

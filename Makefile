@@ -43,11 +43,10 @@ demo: $(STAMP) bytecode
 	$(BIN)/tclfleet fleet run tclfleet/scenarios/fleet_regulation.toml -o runs/fleet_regulation --overwrite
 	$(BIN)/tclfleet reproduce -o runs/reproduce
 
-# Three lanes (pytest-xdist) on the 2 cores: most fleet tests wait on fleet time as much as they compute, so a third
-# lane fills the idle CPU (two lanes used ~60 % of it: 16.2 min; three: 11.5 min, tests/README.md). Tests that must
-# not run side by side, or share an expensive fixture, keep to one lane (tests/conftest.py, lane_group).
-# `make test LANES=0` runs the suite in one process.
-LANES ?= 3
+# Two lanes (pytest-xdist): tests that must not run side by side, or share an expensive fixture, keep to one lane
+# (tests/conftest.py, lane_group). Three lanes finish in ~12 min instead of ~16 but starve the live-fleet tests of
+# CPU: 2 of 3 runs here failed a timing-bound assertion (tests/README.md). `make test LANES=0` runs it in one process.
+LANES ?= 2
 test: $(STAMP) sysdeps bytecode
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -ra --durations=25 -n $(LANES) --dist loadgroup

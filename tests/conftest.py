@@ -4,7 +4,7 @@ Each test gets the marks ``net``, ``root``, ``browser``, ``avr`` from its folder
 uses, so a new test is sorted without decorating it; modules mark what those rules cannot see
 (tests/README.md). ``make test-fast`` runs what carries none of them and no ``slow`` either.
 
-``make test`` runs in three lanes (pytest-xdist, ``-n 3 --dist loadgroup``): :func:`lane_group` puts tests
+``make test`` runs in two lanes (pytest-xdist, ``-n 2 --dist loadgroup``): :func:`lane_group` puts tests
 that must not run beside each other, or that share an expensive fixture, in one ``xdist_group`` (one lane
 runs them one after the other), and the groups with a long test start first."""
 

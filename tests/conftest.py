@@ -10,7 +10,6 @@ runs them one after the other), and the groups with a long test start first."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
@@ -77,64 +76,19 @@ def lane_group(item: pytest.Item) -> str | None:
     return group
 
 
-#: each test's last measured time (call + setup + teardown, s), to start the longest lane groups first;
-#: ``pytest --record-durations tests/durations.json`` (tests/README.md) rewrites it
-DURATIONS = TESTS / "durations.json"
-#: the time assumed for a test the table does not know: a slow or root one, any other
-UNKNOWN_SLOW_S, UNKNOWN_S = 30.0, 0.5
-
-
-def _durations() -> dict[str, float]:
-    try:
-        return {str(k): float(v) for k, v in json.loads(DURATIONS.read_text())["seconds"].items()}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):   # no table, or not one: marks only
-        return {}
-
-
 def _lanes(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Under pytest-xdist: mark each item's lane group, and start the longest groups first — by the
-    measured times of :data:`DURATIONS` (a lane that takes a 150-s group last runs on alone), a test
-    it does not know taking 30 s if ``slow`` or ``root``, else 0.5 s. Items keep their order within a
-    group; the order is the same in every process (xdist compares the collections)."""
+    """Under pytest-xdist: mark each item's lane group, and start the groups holding a slow test first
+    (they set the length of a two-lane run). Items keep their order within a group."""
     if not (getattr(config.option, "numprocesses", None) or hasattr(config, "workerinput")):   # controller, workers
         return
-    table = _durations()
-    groups, est, first = {}, {}, {}
-    for n, item in enumerate(items):
+    groups = {}
+    for item in items:
         g = lane_group(item)
         if g is not None:
             item.add_marker(pytest.mark.xdist_group(g))
-        key = groups[item] = g or item.nodeid
-        long_ = item.get_closest_marker("slow") or item.get_closest_marker("root")
-        est[key] = est.get(key, 0.0) + table.get(item.nodeid, UNKNOWN_SLOW_S if long_ else UNKNOWN_S)
-        first.setdefault(key, n)
-    items.sort(key=lambda i: (-round(est[groups[i]], 1), first[groups[i]]))
-
-
-def pytest_addoption(parser: pytest.Parser) -> None:
-    parser.addoption("--record-durations", metavar="PATH", default=None,
-                     help="write each test's time (setup + call + teardown, s) to PATH as JSON, the table "
-                          "tests/conftest.py orders the lanes by (tests/durations.json)")
-
-
-_recorded: dict[str, float] = {}
-
-
-def pytest_runtest_logreport(report: pytest.TestReport) -> None:
-    """Sums each test's phases (on the controller too: xdist forwards the workers' reports)."""
-    _recorded[report.nodeid] = _recorded.get(report.nodeid, 0.0) + float(report.duration)
-
-
-def pytest_sessionfinish(session: pytest.Session) -> None:
-    path = session.config.getoption("--record-durations")
-    if not path or hasattr(session.config, "workerinput") or not _recorded:   # the controller writes it
-        return
-    doc = {"about": "each test's time (s) in the run that wrote it: tests/conftest.py starts the longest "
-                    "lane groups first by it; rewrite with pytest --record-durations tests/durations.json",
-           "seconds": {k: round(v, 2) for k, v in sorted(_recorded.items())}}
-    tmp = Path(path).with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=0) + "\n")
-    tmp.replace(path)
+        groups[item] = g or item.nodeid
+    long_ = {groups[i] for i in items if i.get_closest_marker("slow") or i.get_closest_marker("root")}
+    items.sort(key=lambda i: groups[i] not in long_)    # stable: the rest keep their order
 
 
 @pytest.hookimpl(tryfirst=True)   # before ``-m`` deselects by these marks

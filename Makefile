@@ -45,7 +45,7 @@ demo: $(STAMP) bytecode
 
 # Two lanes (pytest-xdist): tests that must not run side by side, or share an expensive fixture, keep to one lane
 # (tests/conftest.py, lane_group). Three lanes finish in ~12 min instead of ~16 but starve the live-fleet tests of
-# CPU: 2 of 3 runs here failed a timing-bound assertion (tests/README.md). `make test LANES=0` runs it in one process.
+# CPU: 2 of 4 runs here failed a timing-bound assertion (tests/README.md). `make test LANES=0` runs it in one process.
 LANES ?= 2
 test: $(STAMP) sysdeps bytecode
 	$(BIN)/ruff check .
